@@ -1,0 +1,207 @@
+"""The whole configuration: frozen dataclasses loaded from one TOML file plus dotted-key overrides.
+
+Where it comes from, first match wins: ``--config FILE``, the ``DNCTL_CONFIG`` variable, else the
+embedded default (the simulated rod). Then ``--set section.key=value`` overrides are applied; a value is
+read as TOML (``--set motors.ids=[1,2]``, ``--set sim.clock=lockstep`` works unquoted too).
+Every error is a ConfigError naming the dotted key and the reason. See docs/configuration.md.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from drivers.config import CameraConfig, MotorsConfig, require
+from drivers.errors import ConfigError
+from model.config import PerceptionConfig, PlannerConfig
+from sim_backend.config import SimConfig
+
+CONFIG_ENV = "DNCTL_CONFIG"
+
+
+def default_runtime_dir() -> str:
+    """A private directory for the ipc sockets: $XDG_RUNTIME_DIR/dnctl, else /tmp/dnctl-$UID."""
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    return str(Path(base) / "dnctl") if base else f"/tmp/dnctl-{os.getuid()}"
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """``[daemon]``: the loop and its sockets.
+
+    rate_hz: control rate. runtime_dir: where ipc sockets live (created with mode 0700).
+    command_endpoint, telemetry_endpoint: ZeroMQ endpoints; "" puts ipc sockets in runtime_dir.
+    curve_server_secret_key: path of the server's CURVE secret key file; curve_clients_dir: directory of
+    allowed client public keys. Both are required to bind beyond localhost.
+    max_message_bytes: larger requests disconnect the peer. image_every: publish images every Nth cycle.
+    sched_fifo_priority: 0 off; 1..99 asks for SCHED_FIFO on the control thread (warns if not permitted).
+    torch_threads: intra-op threads for the planner. state_dir: default place for recordings and models.
+    """
+
+    rate_hz: float = 30.0
+    runtime_dir: str = field(default_factory=default_runtime_dir)
+    command_endpoint: str = ""
+    telemetry_endpoint: str = ""
+    curve_server_secret_key: str = ""
+    curve_clients_dir: str = ""
+    max_message_bytes: int = 4 * 1024 * 1024
+    image_every: int = 3
+    sched_fifo_priority: int = 0
+    torch_threads: int = 1
+    state_dir: str = "dnctl-data"
+
+    def __post_init__(self):
+        require(1 <= self.rate_hz <= 500, "rate_hz", "must be in 1..500 Hz")
+        require(1024 <= self.max_message_bytes <= 256 * 1024 * 1024, "max_message_bytes", "1 KiB..256 MiB")
+        require(self.image_every >= 1, "image_every", "must be >= 1")
+        require(0 <= self.sched_fifo_priority <= 99, "sched_fifo_priority", "must be in 0..99")
+        require(self.torch_threads >= 1, "torch_threads", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """``[record]``: random torque for data collection (the paper: 0.2 Nm, 0.1 Nm/frame).
+
+    tau_max: Nm, 0 takes the motors' tau_max. dtau_max: largest change per frame, Nm.
+    seed: seed of the random torque. queue_frames: writer queue length (overflow is counted).
+    fsync_s: how often the dataset is made durable.
+    """
+
+    tau_max: float = 0.0
+    dtau_max: float = 0.1
+    seed: int = 0
+    queue_frames: int = 256
+    fsync_s: float = 1.0
+
+    def __post_init__(self):
+        require(self.tau_max >= 0, "tau_max", "must be >= 0 (0 = motors.tau_max)")
+        require(self.dtau_max > 0, "dtau_max", "must be > 0")
+        require(self.queue_frames >= 8, "queue_frames", "must be >= 8")
+        require(0 < self.fsync_s <= 10, "fsync_s", "must be in (0, 10] s")
+
+
+@dataclass(frozen=True)
+class Config:
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    motors: MotorsConfig = field(default_factory=MotorsConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+
+
+def _coerce(value: Any, hint: Any, key: str) -> Any:
+    """Convert a TOML value to the annotated type, or raise ConfigError naming ``key``."""
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, Mapping):
+            raise ConfigError(key, f"expected a table, got {type(value).__name__}")
+        return build(hint, value, prefix=key)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)):
+            value = [value]  # a single number where a list is expected
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(key, f"expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(hint):
+            if arg is type(None) and value is None:
+                return None
+        return _coerce(value, next(a for a in typing.get_args(hint) if a is not type(None)), key)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ConfigError(key, "must be finite")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    raise ConfigError(key, f"unsupported type {hint!r}")
+
+
+def build(cls, table: Mapping[str, Any], prefix: str = ""):
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and naming bad ones."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for name, value in table.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name not in names:
+            raise ConfigError(key, f"unknown key (known: {', '.join(sorted(names))})")
+        kwargs[name] = _coerce(value, hints[name], key)
+    try:
+        return cls(**kwargs)
+    except ConfigError as error:
+        raise error.under(prefix) if prefix else error from None
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"sim.scene=string"`` -> (["sim", "scene"], "string"). The value is TOML, else a bare string."""
+    path, sep, raw = text.partition("=")
+    if not sep or not path.strip():
+        raise ConfigError(text, "an override is written section.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return [part.strip() for part in path.strip().split(".")], value
+
+
+def _merge(table: dict, path: list[str], value: Any) -> None:
+    for part in path[:-1]:
+        child = table.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(".".join(path), f"{part} is not a table")
+        table = child
+    table[path[-1]] = value
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] = ()) -> Config:
+    """Load the config from ``path`` (or $DNCTL_CONFIG, or the embedded default) plus overrides."""
+    path = path or os.environ.get(CONFIG_ENV) or None
+    table: dict = {}
+    if path is not None:
+        try:
+            with open(path, "rb") as handle:
+                table = tomllib.load(handle)
+        except FileNotFoundError:
+            raise ConfigError("", f"config file not found: {path}") from None
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError("", f"{path} is not valid TOML: {error}") from None
+    for text in overrides:
+        _merge(table, *parse_override(text))
+    return build(Config, table)
+
+
+def to_table(config) -> dict:
+    """The config as plain TOML-compatible data (tuples become lists), for metadata and `dnctl config`."""
+    def plain(value):
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        return value
+    return plain(config)

@@ -1,0 +1,159 @@
+"""The Camera and MotorBus contracts, with their lifecycle enforced here rather than by convention.
+
+Lifecycle (after ros2_control): DISCONNECTED -> connect() -> PASSIVE -> activate() -> ACTIVE.
+- PASSIVE: the device is open, reads work, torque is off, writes raise LifecycleError.
+- ACTIVE: commands flow. deactivate() returns to PASSIVE (torque off), disconnect() closes.
+Backends implement the underscored hooks; the public methods check the state and keep it consistent.
+A hook that raises leaves the device in the safest state it can reach: a failed activate stays PASSIVE,
+and disconnect() always ends DISCONNECTED.
+"""
+from __future__ import annotations
+
+import abc
+import enum
+
+import numpy as np
+
+from drivers.errors import LifecycleError
+from drivers.types import AppliedCommand, CameraFrame, JointState
+
+
+class Lifecycle(enum.Enum):
+    DISCONNECTED = "disconnected"
+    PASSIVE = "passive"
+    ACTIVE = "active"
+
+
+class Device(abc.ABC):
+    """Common lifecycle of every device. Constructors do no I/O: connect() does."""
+
+    def __init__(self) -> None:
+        self._lifecycle = Lifecycle.DISCONNECTED
+
+    @property
+    def lifecycle(self) -> Lifecycle:
+        return self._lifecycle
+
+    def _require(self, *allowed: Lifecycle, action: str) -> None:
+        if self._lifecycle not in allowed:
+            names = " or ".join(state.value for state in allowed)
+            raise LifecycleError(f"{type(self).__name__}: cannot {action} while {self._lifecycle.value} "
+                                 f"(needs {names})")
+
+    def connect(self) -> None:
+        self._require(Lifecycle.DISCONNECTED, action="connect")
+        self._connect()
+        self._lifecycle = Lifecycle.PASSIVE
+
+    def activate(self) -> None:
+        self._require(Lifecycle.PASSIVE, action="activate")
+        self._activate()
+        self._lifecycle = Lifecycle.ACTIVE
+
+    def deactivate(self) -> None:
+        """Back to PASSIVE (torque off). A no-op when already passive or disconnected."""
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            return
+        try:
+            self._deactivate()
+        finally:
+            self._lifecycle = Lifecycle.PASSIVE
+
+    def disconnect(self) -> None:
+        """Deactivate if needed and close. Always ends DISCONNECTED, even if a hook raises."""
+        if self._lifecycle is Lifecycle.DISCONNECTED:
+            return
+        try:
+            self.deactivate()
+        finally:
+            try:
+                self._disconnect()
+            finally:
+                self._lifecycle = Lifecycle.DISCONNECTED
+
+    def __enter__(self):
+        self.connect()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.disconnect()
+
+    @abc.abstractmethod
+    def _connect(self) -> None: ...
+
+    def _activate(self) -> None:
+        """Start commanding (motors: torque on). Default: nothing to do."""
+
+    def _deactivate(self) -> None:
+        """Stop commanding (motors: torque off). Default: nothing to do."""
+
+    @abc.abstractmethod
+    def _disconnect(self) -> None: ...
+
+
+class Camera(Device):
+    """A camera that always holds its newest frame.
+
+    read() never waits for the next frame inside a control cycle: it returns the newest one the device
+    has delivered (check ``frame.age(clock.now())``), and raises DeviceTimeoutError when none has ever
+    arrived or the device stalled past its tolerance.
+    """
+
+    @property
+    @abc.abstractmethod
+    def has_depth(self) -> bool: ...
+
+    @property
+    @abc.abstractmethod
+    def resolution(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+
+    def read(self) -> CameraFrame:
+        self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read")
+        return self._read()
+
+    @abc.abstractmethod
+    def _read(self) -> CameraFrame: ...
+
+
+class MotorBus(Device):
+    """M torque-controlled actuators read and written together.
+
+    write() takes (M,) torques in Nm, clamps them to +-tau_max, sends them in one bus transaction and
+    returns what was actually applied. Torque is off unless ACTIVE.
+    """
+
+    @property
+    @abc.abstractmethod
+    def num_actuators(self) -> int: ...
+
+    @property
+    @abc.abstractmethod
+    def tau_max(self) -> np.ndarray:
+        """(M,) float64 Nm: the configured torque limit of each actuator (positive)."""
+
+    @property
+    @abc.abstractmethod
+    def actuator_models(self) -> tuple[str, ...]:
+        """Model name of each actuator, e.g. ('XM430-W350',)."""
+
+    def read(self) -> JointState:
+        self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read")
+        return self._read()
+
+    def write(self, torque) -> AppliedCommand:
+        self._require(Lifecycle.ACTIVE, action="write torque")
+        torque = np.asarray(torque, dtype=np.float64)
+        if torque.shape != (self.num_actuators,):
+            raise ValueError(f"torque: expected shape ({self.num_actuators},), got {torque.shape}")
+        if not np.all(np.isfinite(torque)):
+            raise ValueError(f"torque: not finite: {torque.tolist()}")
+        limit = self.tau_max
+        return self._write(np.clip(torque, -limit, limit))
+
+    @abc.abstractmethod
+    def _read(self) -> JointState: ...
+
+    @abc.abstractmethod
+    def _write(self, torque: np.ndarray) -> AppliedCommand:
+        """Send already-clamped (M,) torques; return what was applied."""

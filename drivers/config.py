@@ -1,0 +1,87 @@
+"""Config sections of the two device kinds. Validation names the field; the loader adds the section."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from drivers.errors import ConfigError
+
+
+def require(condition: bool, key: str, reason: str) -> None:
+    """Raise ConfigError(key, reason) unless ``condition`` holds. Used by every config dataclass."""
+    if not condition:
+        raise ConfigError(key, reason)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """``[camera]``: which camera, at which resolution and rate.
+
+    type: backend name (sim, fake, realsense). serial: RealSense serial number, "" for the first found.
+    width, height, fps: colour stream. depth: also stream depth aligned to colour.
+    exposure_us: manual exposure in microseconds, 0 for auto exposure (with auto_exposure_priority off).
+    max_frame_age_s: a frame older than this when read is a fault (stalled camera).
+    """
+
+    type: str = "sim"
+    serial: str = ""
+    width: int = 640
+    height: int = 480
+    fps: int = 30
+    depth: bool = False
+    exposure_us: int = 0
+    max_frame_age_s: float = 0.2
+
+    def __post_init__(self):
+        require(self.width > 0 and self.height > 0, "width", "resolution must be positive")
+        require(0 < self.fps <= 90, "fps", "must be in 1..90")
+        require(self.exposure_us >= 0, "exposure_us", "must be >= 0 (0 = auto)")
+        require(self.max_frame_age_s > 0, "max_frame_age_s", "must be > 0")
+
+
+@dataclass(frozen=True)
+class MotorsConfig:
+    """``[motors]``: the actuators and their limits.
+
+    type: backend name (sim, fake, dynamixel). port, baudrate: serial bus (dynamixel).
+    ids: Dynamixel IDs, one per actuator, in the order of the model's actuator axis.
+    model: XM430-W350 or XM430-W210 (the sim takes the scene's model when left at "").
+    tau_max: torque limit in Nm (positive); 0 takes the default of the model (0.2 W350, 0.3 W210, the paper's).
+    current_limit_a: hardware Current Limit written to the motor, in amperes.
+    torque_constant: Nm per A, one per actuator or one for all; empty takes the model's stall ratio.
+    torque_offset: Nm at zero current (calibration), one per actuator or one for all; empty means 0.
+    watchdog_ms: Bus Watchdog period (multiple of 20 ms, 20..2540), 0 disables (not recommended).
+    max_consecutive_errors: failed bus transactions tolerated in a row before a fault.
+    """
+
+    type: str = "sim"
+    port: str = "/dev/ttyUSB0"
+    baudrate: int = 1_000_000
+    ids: tuple[int, ...] = (1,)
+    model: str = ""
+    tau_max: float = 0.0
+    current_limit_a: float = 1.0
+    torque_constant: tuple[float, ...] = ()
+    torque_offset: tuple[float, ...] = ()
+    watchdog_ms: int = 100
+    max_consecutive_errors: int = 3
+
+    def __post_init__(self):
+        require(len(self.ids) >= 1, "ids", "at least one motor id")
+        require(len(set(self.ids)) == len(self.ids), "ids", "ids must be unique")
+        require(all(0 <= i <= 252 for i in self.ids), "ids", "Dynamixel ids are 0..252")
+        require(self.model in ("", "XM430-W350", "XM430-W210"), "model", "XM430-W350, XM430-W210 or empty")
+        require(self.tau_max >= 0, "tau_max", "must be >= 0 (0 = model default)")
+        require(0 < self.current_limit_a <= 3.2, "current_limit_a", "must be in (0, 3.2] A")
+        require(self.baudrate > 0, "baudrate", "must be positive")
+        for name in ("torque_constant", "torque_offset"):
+            values = getattr(self, name)
+            require(len(values) in (0, 1, len(self.ids)), name, "give none, one, or one per id")
+        require(all(k > 0 for k in self.torque_constant), "torque_constant", "must be > 0")
+        require(self.watchdog_ms == 0 or (20 <= self.watchdog_ms <= 2540 and self.watchdog_ms % 20 == 0),
+                "watchdog_ms", "0 or a multiple of 20 in 20..2540")
+        require(self.max_consecutive_errors >= 1, "max_consecutive_errors", "must be >= 1")
+
+
+# Paper defaults per model: tau_max (Nm) and the stall torque/stall current ratio (Nm/A) at 12 V.
+MODEL_TAU_MAX = {"XM430-W350": 0.2, "XM430-W210": 0.3}
+MODEL_TORQUE_CONSTANT = {"XM430-W350": 4.1 / 2.3, "XM430-W210": 3.0 / 2.3}

@@ -1,0 +1,1 @@
+"""pymunk worlds that implement the driver contracts: the rod, string, string_floor and cloth scenes."""

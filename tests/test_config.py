@@ -1,0 +1,50 @@
+import pytest
+
+from daemon.config import Config, load_config
+from drivers.errors import ConfigError
+
+
+def test_embedded_default_is_the_simulated_rod():
+    config = load_config(None, [])
+    assert isinstance(config, Config)
+    assert (config.camera.type, config.motors.type, config.sim.scene) == ("sim", "sim", "rod")
+
+
+def test_dotted_overrides_are_typed():
+    config = load_config(None, ["sim.scene=string", "motors.ids=[1, 2]", "daemon.rate_hz=60"])
+    assert config.sim.scene == "string"
+    assert config.motors.ids == (1, 2)
+    assert config.daemon.rate_hz == 60.0
+
+
+def test_file_then_overrides(tmp_path, monkeypatch):
+    path = tmp_path / "dnctl.toml"
+    path.write_text('[sim]\nscene = "cloth"\nseed = 4\n')
+    monkeypatch.setenv("DNCTL_CONFIG", str(path))
+    config = load_config(None, ["sim.seed=5"])
+    assert (config.sim.scene, config.sim.seed) == ("cloth", 5)
+
+
+@pytest.mark.parametrize("override, key", [
+    ("motors.tau_max=-1", "motors.tau_max"),
+    ("sim.scene=banana", "sim.scene"),
+    ("sim.bogus=1", "sim.bogus"),
+    ("daemon.rate_hz=\"fast\"", "daemon.rate_hz"),
+    ("motors.ids=[1, 1]", "motors.ids"),
+    ("camera.depth=3", "camera.depth"),
+    ("record.dtau_max=nan", "record.dtau_max"),
+])
+def test_bad_values_name_the_key(override, key):
+    with pytest.raises(ConfigError) as caught:
+        load_config(None, [override])
+    assert caught.value.key == key
+    assert key in str(caught.value)
+
+
+def test_missing_file_and_bad_toml(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.toml", [])
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sim\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad, [])

@@ -1,0 +1,46 @@
+import numpy as np
+import pytest
+
+from drivers.base import Lifecycle
+from drivers.checker import ContractViolation, check_camera, check_motor_bus
+from drivers.clock import LockstepClock
+from drivers.config import CameraConfig, MotorsConfig
+from drivers.errors import LifecycleError
+from drivers.fake import FakeCamera, FakeMotorBus
+from drivers.types import JointState
+
+
+def test_checker_passes_over_the_fake_backends():
+    clock = LockstepClock()
+    check_camera(lambda: FakeCamera(CameraConfig(type="fake", depth=True), clock=clock.now))
+    check_motor_bus(lambda: FakeMotorBus(MotorsConfig(type="fake", ids=(1, 2)), clock=clock.now))
+
+
+def test_lifecycle_is_enforced_by_the_base_class():
+    bus = FakeMotorBus(MotorsConfig(type="fake"))
+    with pytest.raises(LifecycleError):
+        bus.activate()
+    bus.connect()
+    with pytest.raises(LifecycleError, match="passive"):
+        bus.write([0.0])
+    bus.activate()
+    assert bus.write([1.0]).torque[0] == pytest.approx(0.2)
+    bus.disconnect()
+    assert bus.lifecycle is Lifecycle.DISCONNECTED and not bus.torque_enabled
+
+
+def test_checker_catches_a_backend_that_does_not_clamp():
+    class Unclamped(FakeMotorBus):
+        def _write(self, torque):  # reports (and would send) ten times the clamped torque: a broken backend
+            return super()._write(torque * 10.0)
+
+    with pytest.raises(ContractViolation, match="clamped"):
+        check_motor_bus(lambda: Unclamped(MotorsConfig(type="fake")))
+
+
+def test_values_are_frozen_and_validated():
+    state = JointState([0.0], [1.0], [0.1], [3], 0.0)
+    with pytest.raises(ValueError):
+        state.position[0] = 1.0
+    with pytest.raises(ValueError, match="velocity"):
+        JointState([0.0, 1.0], [1.0], [0.1, 0.1], [3, 3], 0.0)

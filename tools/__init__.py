@@ -1,0 +1,1 @@
+"""dnctl: the command-line client and the offline commands."""

@@ -1,0 +1,71 @@
+"""``dnctl``: one entry point, subcommands grouped by module.
+
+Each module in COMMAND_MODULES has ``register(subparsers, common)`` that adds its subcommands with
+``parser.set_defaults(run=function)``; ``function(args) -> int`` is the exit status. The list is explicit
+(no registration by import side effect) and modules are imported only to build the parser, so they keep
+their heavy imports (torch, cv2) inside the functions.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import warnings
+
+from drivers.errors import DnctlError
+
+COMMAND_MODULES = (
+    "tools.cmd_config",      # config show
+    "tools.cmd_sim",         # sim preview, sim target
+    "tools.cmd_daemon",      # daemon, status, set-target, capture-target, record, stop, watch, ...
+    "tools.cmd_perception",  # perception debug
+    "tools.cmd_dataset",     # dataset info, dataset preview
+    "tools.cmd_model",       # train, model info
+    "tools.cmd_eval",        # eval, demo
+    "tools.cmd_hardware",    # motors scan/read, camera list/snapshot
+)
+
+
+def common_options() -> argparse.ArgumentParser:
+    """Options every subcommand accepts: where the config comes from and overrides of it."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", metavar="FILE", help="TOML config (default: $DNCTL_CONFIG, else the "
+                        "embedded default: the simulated rod)")
+    common.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                        help="override one config value, e.g. --set sim.scene=string (repeatable)")
+    return common
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dnctl", description="Dynamics-Net controller for flexible objects")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers.required = True
+    common = common_options()
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(subparsers, common)
+    return parser
+
+
+def load_config_from(args):
+    """The config named by ``--config``/``--set`` (shared by every command that needs one)."""
+    from daemon.config import load_config
+    return load_config(args.config, args.overrides)
+
+
+def main(argv=None) -> int:
+    # TorchScript is deprecated in torch 2.13 and says so; that must never reach (or break) a user's run.
+    warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\..*")
+    warnings.filterwarnings("ignore", message=r".*TorchScript.*")
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except DnctlError as error:
+        print(f"dnctl: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dnctl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
