@@ -1,0 +1,32 @@
+"""``python -m bench [NAME ...]``: run the benchmarks listed here (all by default), in this order.
+
+Each module has ``run(quick: bool) -> None`` and prints its own figures. Names are the module names
+without the ``bench.`` prefix. ``--quick`` shortens the long runs (for a smoke check, not for figures).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import time
+
+BENCHMARKS: tuple[str, ...] = (
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(prog="python -m bench")
+    parser.add_argument("names", nargs="*", help=f"subset of: {', '.join(BENCHMARKS)}")
+    parser.add_argument("--quick", action="store_true", help="short runs (smoke check, figures not meaningful)")
+    args = parser.parse_args()
+    unknown = set(args.names) - set(BENCHMARKS)
+    if unknown:
+        parser.error(f"unknown benchmark(s): {', '.join(sorted(unknown))}")
+    for name in args.names or BENCHMARKS:
+        started = time.monotonic()
+        print(f"\n=== {name} ===", flush=True)
+        importlib.import_module(f"bench.{name}").run(quick=args.quick)
+        print(f"--- {name}: {time.monotonic() - started:.1f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
