@@ -21,7 +21,8 @@ COMMAND_MODULES = (
     "tools.cmd_perception",  # perception debug
     "tools.cmd_dataset",     # dataset info, dataset preview
     "tools.cmd_model",       # train, model info
-    "tools.cmd_eval",        # eval, demo
+    "tools.cmd_eval",        # eval
+    "tools.cmd_demo",        # demo
     "tools.cmd_hardware",    # motors scan/read, camera list/snapshot
 )
 
