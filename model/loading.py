@@ -1,0 +1,303 @@
+"""The one loader of exported Dynamics-Nets, and the metadata every export carries.
+
+An exported model is a TorchScript file (model/export.py) with ``dnctl/metadata.json`` stored inside it as
+an extra file, so the file alone says what it was trained for. ``load_model(path, expect)`` is the only
+place in dnctl that calls ``torch.jit.load``; given the hardware it is about to drive (``HardwareSpec``) it
+refuses a model built for another number of actuators, input channels, image size or torque limit with a
+``ModelMismatchError`` that names both values. Nothing is changed by a refused load, so a daemon keeps
+its old model.
+
+TorchScript is deprecated in torch 2.13 and every ``torch.jit`` entry point warns; ``quiet_torchscript()``
+silences those warnings where we call them, so that ``-W error`` or a strict warning filter can never turn
+a model load into a failure.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import torch
+
+from drivers.errors import DnctlError
+from model.config import PerceptionConfig
+from model.net import Normalisation
+
+METADATA_FILE = "dnctl/metadata.json"
+FORMAT = "dnctl-dynamics-net"
+FORMAT_VERSION = 1
+# Relative tolerance when comparing a model's tau_max with the hardware's (config values written by hand).
+TAU_MAX_RTOL = 1e-3
+
+
+class ModelLoadError(DnctlError, ValueError):
+    """The file is missing, is not TorchScript, or is not a dnctl model (metadata absent or invalid)."""
+
+
+class ModelMismatchError(DnctlError, ValueError):
+    """The model was trained for other hardware. ``field`` names what differs; both values are kept."""
+
+    def __init__(self, path: str, field_name: str, model_value: Any, hardware_value: Any, what: str):
+        super().__init__(f"model {path} does not fit this hardware: it was trained for {what} "
+                         f"{field_name} = {model_value}, the hardware has {hardware_value}")
+        self.path = path
+        self.field = field_name
+        self.model_value = model_value
+        self.hardware_value = hardware_value
+
+
+@contextlib.contextmanager
+def quiet_torchscript():
+    """Silence warnings raised by torch.jit calls inside the block (deprecation notices of torch 2.13)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
+@dataclass(frozen=True)
+class HardwareSpec:
+    """What the hardware (or sim world) offers, for ``load_model(path, expect=...)``.
+
+    num_actuators: M. channels: 3, or 4 when the camera delivers depth. tau_max: (M,) Nm torque limits.
+    image_size: side of the perception output (PerceptionConfig.size); None skips the check.
+    """
+
+    num_actuators: int
+    channels: int
+    tau_max: tuple[float, ...]
+    image_size: Optional[int] = None
+
+    def __post_init__(self):
+        tau = tuple(float(v) for v in self.tau_max)
+        object.__setattr__(self, "tau_max", tau)
+        if len(tau) != self.num_actuators:
+            raise ValueError(f"tau_max: expected {self.num_actuators} values, got {len(tau)}")
+
+
+@dataclass(frozen=True)
+class DatasetIdentity:
+    """One recording a model was trained on: where it was, a content hash, how many frames, what scene."""
+
+    path: str
+    sha256: str
+    frames: int
+    scene: str = ""
+
+
+@dataclass(frozen=True)
+class ValidationMetrics:
+    """Held-out figures (see model/metrics.py). Chamfer distances in px, mean over samples.
+
+    loss: MSE against the blurred target. chamfer: thresholded prediction vs actual image at t+T.
+    copy_chamfer: the current image as the prediction. mean_chamfer: the mean training image, thresholded.
+    """
+
+    samples: int
+    loss: float
+    chamfer: float
+    copy_chamfer: float
+    mean_chamfer: float
+    train_loss: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class TrainingRecord:
+    """How the model was trained (enough to reproduce it)."""
+
+    seed: int
+    epochs: int
+    best_epoch: int
+    train_samples: int
+    duration_s: float
+    torch_version: str
+    created_utc: str
+    config: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    """Everything an exported model says about itself.
+
+    horizon: T. num_actuators: M. channels: 3 or 4. image_size: S. feature_size: F of encode().
+    tau_max: (M,) Nm the training data was recorded with. rate_hz: frame rate of the training data.
+    beta: the loss blur scale. use_depth: channel 4 is depth. perception: the pipeline settings the
+    training data went through (use the same for live frames). normalisation: the input statistics inside
+    the module. datasets: training data identity. metrics: held-out figures (None if not evaluated).
+    """
+
+    horizon: int
+    num_actuators: int
+    channels: int
+    image_size: int
+    feature_size: int
+    tau_max: tuple[float, ...]
+    rate_hz: float
+    beta: float
+    use_depth: bool
+    perception: PerceptionConfig
+    normalisation: Normalisation
+    datasets: tuple[DatasetIdentity, ...]
+    metrics: Optional[ValidationMetrics]
+    training: Optional[TrainingRecord]
+    format: str = FORMAT
+    version: int = FORMAT_VERSION
+
+    def to_json(self) -> str:
+        return json.dumps(_plain(self), indent=1, sort_keys=True, allow_nan=True)
+
+    @staticmethod
+    def from_json(text: str | bytes) -> "ModelMetadata":
+        """Parse and validate; a missing or malformed field raises ModelLoadError naming it."""
+        try:
+            table = json.loads(text)
+        except (ValueError, UnicodeDecodeError) as error:
+            raise ModelLoadError(f"model metadata is not valid JSON: {error}") from None
+        if not isinstance(table, dict) or table.get("format") != FORMAT:
+            raise ModelLoadError(f"not a dnctl model (metadata format is {table.get('format')!r}, "
+                                 f"expected {FORMAT!r})" if isinstance(table, dict) else "not a dnctl model")
+        if table.get("version") != FORMAT_VERSION:
+            raise ModelLoadError(f"model metadata version {table.get('version')!r} is not supported "
+                                 f"(this dnctl reads version {FORMAT_VERSION})")
+        try:
+            return _metadata_from_table(table)
+        except KeyError as error:
+            raise ModelLoadError(f"model metadata is missing the field {error}") from None
+        except (TypeError, ValueError) as error:
+            raise ModelLoadError(f"model metadata is invalid: {type(error).__name__}: {error}") from None
+
+    def check(self, expect: HardwareSpec, path: str = "") -> None:
+        """Raise ModelMismatchError unless the model fits ``expect``."""
+        if self.num_actuators != expect.num_actuators:
+            raise ModelMismatchError(path, "M", self.num_actuators, expect.num_actuators, "actuators")
+        if self.channels != expect.channels:
+            raise ModelMismatchError(path, "channels", self.channels, expect.channels,
+                                     "input channels (4 = with depth)")
+        if expect.image_size is not None and self.image_size != expect.image_size:
+            raise ModelMismatchError(path, "image_size", self.image_size, expect.image_size, "images of side")
+        for model_tau, hardware_tau in zip(self.tau_max, expect.tau_max):
+            if not math.isclose(model_tau, hardware_tau, rel_tol=TAU_MAX_RTOL):
+                raise ModelMismatchError(path, "tau_max", list(self.tau_max), list(expect.tau_max), "torque limits")
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A loaded TorchScript Dynamics-Net (eval mode) and its metadata.
+
+    module: ``forward(image, joint, torques)``, ``encode(image)``, ``decode(features, joint, torques)`` with
+    the shapes of model/net.py; module attributes horizon, num_actuators, channels, image_size.
+    """
+
+    module: Any
+    metadata: ModelMetadata
+    path: str
+
+
+def read_metadata(path: str | Path) -> ModelMetadata:
+    """The metadata of an exported model without building the module (for `dnctl model info`)."""
+    return _load(path)[1]
+
+
+def load_model(path: str | Path, expect: Optional[HardwareSpec] = None) -> LoadedModel:
+    """Load an exported model; with ``expect``, refuse one that does not fit (ModelMismatchError).
+
+    Raises ModelLoadError for a missing, unreadable or non-dnctl file. The model is checked against its own
+    metadata (sizes, a finite output on a zero input) before it is returned.
+    """
+    module, metadata = _load(path)
+    if expect is not None:
+        metadata.check(expect, str(path))
+    _self_check(module, metadata, str(path))
+    return LoadedModel(module=module, metadata=metadata, path=str(path))
+
+
+def _load(path: str | Path):
+    path = Path(path)
+    if not path.is_file():
+        raise ModelLoadError(f"model file not found: {path}")
+    extra = {METADATA_FILE: ""}
+    try:
+        with quiet_torchscript():
+            module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    except (RuntimeError, ValueError, OSError) as error:
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ModelLoadError(f"{path} is not a TorchScript model: {first_line}") from None
+    if not extra[METADATA_FILE]:
+        raise ModelLoadError(f"{path} is TorchScript but not a dnctl model (no {METADATA_FILE} inside)")
+    metadata = ModelMetadata.from_json(extra[METADATA_FILE])
+    module.eval()
+    return module, metadata
+
+
+def _self_check(module, metadata: ModelMetadata, path: str) -> None:
+    for name in ("horizon", "num_actuators", "channels", "image_size"):
+        actual = getattr(module, name, None)
+        if actual != getattr(metadata, name):
+            raise ModelLoadError(f"{path}: module {name} = {actual} disagrees with its metadata "
+                                 f"({getattr(metadata, name)})")
+    s, m, t = metadata.image_size, metadata.num_actuators, metadata.horizon
+    try:
+        with torch.no_grad():
+            out = module(torch.zeros(1, metadata.channels, s, s), torch.zeros(1, m, 3), torch.zeros(1, t, m))
+    except RuntimeError as error:
+        raise ModelLoadError(f"{path}: the model fails on a zero input: {error}") from None
+    if tuple(out.shape) != (1, s, s) or not bool(torch.isfinite(out).all()):
+        raise ModelLoadError(f"{path}: the model gives a non-finite or mis-shaped output on a zero input")
+
+
+def _plain(value):
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    return value
+
+
+def _tuple(values, depth: int = 1) -> tuple:
+    if depth == 1:
+        return tuple(float(v) for v in values)
+    return tuple(_tuple(v, depth - 1) for v in values)
+
+
+def _perception_from_table(table: Mapping[str, Any]) -> PerceptionConfig:
+    # Fields this dnctl knows; a model from a newer one may carry more, an older one fewer (defaults).
+    known = {f.name for f in dataclasses.fields(PerceptionConfig)}
+    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items() if k in known}
+    return PerceptionConfig(**kwargs)
+
+
+def _metadata_from_table(t: Mapping[str, Any]) -> ModelMetadata:
+    n = t["normalisation"]
+    normalisation = Normalisation(image_mean=_tuple(n["image_mean"]), image_std=_tuple(n["image_std"]),
+                                  joint_mean=_tuple(n["joint_mean"], 2), joint_std=_tuple(n["joint_std"], 2),
+                                  torque_scale=_tuple(n["torque_scale"]))
+    datasets = tuple(DatasetIdentity(path=str(d["path"]), sha256=str(d["sha256"]), frames=int(d["frames"]),
+                                     scene=str(d.get("scene", ""))) for d in t["datasets"])
+    metrics = None
+    if t.get("metrics") is not None:
+        m = t["metrics"]
+        metrics = ValidationMetrics(samples=int(m["samples"]), loss=float(m["loss"]), chamfer=float(m["chamfer"]),
+                                    copy_chamfer=float(m["copy_chamfer"]), mean_chamfer=float(m["mean_chamfer"]),
+                                    train_loss=None if m.get("train_loss") is None else float(m["train_loss"]))
+    training = None
+    if t.get("training") is not None:
+        r = t["training"]
+        training = TrainingRecord(seed=int(r["seed"]), epochs=int(r["epochs"]), best_epoch=int(r["best_epoch"]),
+                                  train_samples=int(r["train_samples"]), duration_s=float(r["duration_s"]),
+                                  torch_version=str(r["torch_version"]), created_utc=str(r["created_utc"]),
+                                  config=dict(r.get("config", {})))
+    metadata = ModelMetadata(
+        horizon=int(t["horizon"]), num_actuators=int(t["num_actuators"]), channels=int(t["channels"]),
+        image_size=int(t["image_size"]), feature_size=int(t["feature_size"]), tau_max=_tuple(t["tau_max"]),
+        rate_hz=float(t["rate_hz"]), beta=float(t["beta"]), use_depth=bool(t["use_depth"]),
+        perception=_perception_from_table(t["perception"]), normalisation=normalisation, datasets=datasets,
+        metrics=metrics, training=training)
+    if len(metadata.tau_max) != metadata.num_actuators:
+        raise ValueError(f"tau_max has {len(metadata.tau_max)} values for {metadata.num_actuators} actuators")
+    return metadata

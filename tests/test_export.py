@@ -1,0 +1,170 @@
+"""Export and loading: TorchScript with metadata inside, eager/scripted agreement (outputs and gradients),
+a fresh process with plain torch.jit.load, refusal of a model for other hardware, clear load errors."""
+import json
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+import pytest
+import torch
+from torch import nn
+
+from model.export import export_model, make_metadata, script
+from model.loading import (DatasetIdentity, HardwareSpec, ModelLoadError, ModelMetadata, ModelMismatchError,
+                           ValidationMetrics, load_model, read_metadata)
+from model.net import DynamicsNet, NetSpec, Normalisation
+
+torch.set_num_threads(1)
+
+
+def _trained_looking_net(spec: NetSpec, seed: int = 0) -> DynamicsNet:
+    torch.manual_seed(seed)
+    m = spec.num_actuators
+    normalisation = Normalisation(image_mean=(0.1,) + (0.0,) * (spec.channels - 1),
+                                  image_std=(0.3,) + (1.5,) * (spec.channels - 1),
+                                  joint_mean=((0.2, 0.0, 0.01),) * m, joint_std=((1.0, 2.0, 0.1),) * m,
+                                  torque_scale=(0.2,) * m)
+    net = DynamicsNet(spec, normalisation)
+    for module in net.modules():
+        if isinstance(module, nn.modules.batchnorm._BatchNorm):
+            module.running_mean.normal_(0, 0.3)
+            module.running_var.uniform_(0.5, 2.0)
+    return net.eval()
+
+
+def _inputs(spec: NetSpec, batch: int, seed: int = 1):
+    generator = torch.Generator().manual_seed(seed)
+    s = spec.image_size
+    image = (torch.rand(batch, spec.channels, s, s, generator=generator) > 0.8).float()
+    joint = torch.randn(batch, spec.num_actuators, 3, generator=generator)
+    torques = torch.rand(batch, spec.horizon, spec.num_actuators, generator=generator) * 0.4 - 0.2
+    return image, joint, torques
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    spec = NetSpec(3, 1, 10)
+    net = _trained_looking_net(spec)
+    metadata = make_metadata(net, 0.2, datasets=(DatasetIdentity("/data/rod", "ab" * 32, 10800, "rod"),),
+                             metrics=ValidationMetrics(samples=100, loss=0.01, chamfer=50.0, copy_chamfer=120.0,
+                                                       mean_chamfer=200.0))
+    path = export_model(net, metadata, tmp_path_factory.mktemp("model") / "rod_T10.pt")
+    return net, metadata, path
+
+
+def test_metadata_travels_inside_the_file(exported):
+    net, metadata, path = exported
+    assert read_metadata(path) == metadata
+    loaded = load_model(path)
+    assert loaded.metadata.horizon == 10 and loaded.metadata.tau_max == (0.2,)
+    assert loaded.metadata.datasets[0].frames == 10800
+    assert loaded.module.horizon == 10 and loaded.module.num_actuators == 1
+    with zipfile.ZipFile(path) as archive:  # a TorchScript archive with our JSON as an extra file
+        name = next(n for n in archive.namelist() if n.endswith("extra/dnctl/metadata.json"))
+        assert json.loads(archive.read(name))["horizon"] == 10
+
+
+@pytest.mark.parametrize("spec", [NetSpec(3, 1, 10), NetSpec(4, 2, 5)])
+def test_eager_and_scripted_agree_in_outputs_and_torque_gradients(spec):
+    net = _trained_looking_net(spec, seed=3)
+    scripted = script(net)
+    image, joint, torques = _inputs(spec, 6)
+    target = torch.rand(6, spec.image_size, spec.image_size)
+    gradients, outputs = [], []
+    for module in (net, scripted):
+        with torch.no_grad():
+            features = module.encode(image)
+        sequence = torques.clone().requires_grad_(True)
+        out = module.decode(features, joint, sequence)
+        ((out - target) ** 2).mean().backward()
+        outputs.append(out.detach())
+        gradients.append(sequence.grad)
+    assert torch.allclose(outputs[0], outputs[1], atol=1e-6)
+    assert float(gradients[0].abs().max()) > 0
+    assert torch.allclose(gradients[0], gradients[1], rtol=1e-4, atol=1e-9)
+
+
+def test_fresh_process_plain_torch_jit_load_reproduces_eager(exported, tmp_path):
+    net, _, path = exported
+    spec = net.spec
+    image, joint, torques = _inputs(spec, 3)
+    with torch.no_grad():
+        expected = net(image, joint, torques)
+    torch.save({"image": image, "joint": joint, "torques": torques, "expected": expected}, tmp_path / "io.pt")
+    code = textwrap.dedent(f"""
+        import torch
+        torch.set_num_threads(1)
+        io = torch.load({str(tmp_path / 'io.pt')!r})
+        module = torch.jit.load({str(path)!r})
+        with torch.no_grad():
+            out = module(io["image"], io["joint"], io["torques"])
+            decoded = module.decode(module.encode(io["image"]), io["joint"], io["torques"])
+        print(float((out - io["expected"]).abs().max()), float((decoded - out).abs().max()))
+    """)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    forward_error, decode_error = map(float, result.stdout.split())
+    assert forward_error < 1e-5 and decode_error < 1e-6
+
+
+def test_loading_survives_warnings_as_errors(exported):
+    _, _, path = exported
+    code = f"from model.loading import load_model; print(load_model({str(path)!r}).metadata.horizon)"
+    result = subprocess.run([sys.executable, "-W", "error", "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "10"
+
+
+@pytest.mark.parametrize("expect,field,values", [
+    (HardwareSpec(num_actuators=2, channels=3, tau_max=(0.2, 0.2)), "M", ("1", "2")),
+    (HardwareSpec(num_actuators=1, channels=4, tau_max=(0.2,)), "channels", ("3", "4")),
+    (HardwareSpec(num_actuators=1, channels=3, tau_max=(0.3,)), "tau_max", ("0.2", "0.3")),
+    (HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), image_size=128), "image_size", ("64", "128")),
+])
+def test_model_for_other_hardware_is_refused_naming_both_values(exported, expect, field, values):
+    _, _, path = exported
+    with pytest.raises(ModelMismatchError) as caught:
+        load_model(path, expect=expect)
+    message = str(caught.value)
+    assert caught.value.field == field
+    assert field in message and str(path) in message
+    assert all(value in message for value in values)
+
+
+def test_matching_hardware_is_accepted(exported):
+    _, _, path = exported
+    loaded = load_model(path, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2000001,),
+                                                  image_size=64))
+    assert loaded.path == str(path)
+
+
+def test_unloadable_files_give_clear_errors(tmp_path):
+    with pytest.raises(ModelLoadError, match="not found"):
+        load_model(tmp_path / "missing.pt")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"this is not a model")
+    with pytest.raises(ModelLoadError, match="not a TorchScript model"):
+        load_model(garbage)
+    foreign = tmp_path / "foreign.pt"
+    torch.jit.save(torch.jit.script(nn.Linear(2, 2)), str(foreign))
+    with pytest.raises(ModelLoadError, match="not a dnctl model"):
+        load_model(foreign)
+
+
+def test_bad_metadata_is_named():
+    with pytest.raises(ModelLoadError, match="not valid JSON"):
+        ModelMetadata.from_json("{")
+    with pytest.raises(ModelLoadError, match="not a dnctl model"):
+        ModelMetadata.from_json('{"format": "other"}')
+    with pytest.raises(ModelLoadError, match="missing the field"):
+        ModelMetadata.from_json('{"format": "dnctl-dynamics-net", "version": 1}')
+
+
+def test_export_refuses_metadata_of_another_net(tmp_path):
+    net = _trained_looking_net(NetSpec(3, 1, 10))
+    other = _trained_looking_net(NetSpec(3, 1, 5))
+    with pytest.raises(ValueError, match="horizon"):
+        export_model(net, make_metadata(other, 0.2), tmp_path / "m.pt")
+    assert list(tmp_path.iterdir()) == []
