@@ -36,14 +36,19 @@ class PerceptionConfig:
         require(self.opening_kernel >= 1, "opening_kernel", "must be >= 1")
 
 
+PLANNER_METHODS = ("random", "constant", "shift", "mixed")
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
-    """The torque-sequence planner (the paper's Section II-B).
+    """The torque-sequence planner (the paper's Section II-B; see docs/method.md).
 
-    method: random, constant, shift or mixed. candidates: N. constant_candidates: N_constant (mixed).
-    alpha: Shift noise as a fraction of tau_max. step: gamma as a fraction of tau_max.
-    beta: loss blur scale. budget_ms: per-cycle planning budget (anytime refinement stops before it).
-    anytime: spend the rest of the budget on more refinement steps.
+    method: the initialiser, random, constant, shift or mixed (the paper's Initialize-methods).
+    candidates: N, initial sequences per cycle (10). constant_candidates: N_constant of mixed (3).
+    alpha: Shift noise as a fraction of tau_max (0.25). step: gamma as a fraction of tau_max (0.25).
+    beta: blur scale of the target in the loss 1 - tanh(beta * DT) (0.5, as in training).
+    budget_ms: per-cycle planning budget in ms; anytime refinement starts no iteration that would end past it.
+    anytime: after the paper's single step, spend the rest of the budget on further steps of all N candidates.
     """
 
     method: str = "mixed"
@@ -56,8 +61,7 @@ class PlannerConfig:
     anytime: bool = False
 
     def __post_init__(self):
-        require(self.method in ("random", "constant", "shift", "mixed"), "method",
-                "random, constant, shift or mixed")
+        require(self.method in PLANNER_METHODS, "method", "one of " + ", ".join(PLANNER_METHODS))
         require(self.candidates >= 1, "candidates", "must be >= 1")
         require(0 <= self.constant_candidates <= self.candidates, "constant_candidates", "in 0..candidates")
         require(0 <= self.alpha <= 1, "alpha", "must be in 0..1")

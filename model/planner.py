@@ -1,0 +1,352 @@
+"""The torque-sequence planner: the paper's Section II-B, plus an optional anytime refinement.
+
+One call of ``Planner.plan`` is one control cycle:
+
+1. the conv features of the current image are computed once, under ``no_grad`` (never back-propagated);
+2. N initial torque sequences come from the configured initialiser (Random, Constant, Shift or Mixed);
+3. all N go through ``net.decode`` in one batch; the loss of each is the training loss, the MSE between the
+   predicted image and the blurred target ``1 - tanh(beta * DT(target))``;
+4. the best one takes one normalised gradient step ``tau - gamma * g / |g|`` (gamma = step * tau_max per
+   actuator), clipped to ``[-tau_max, tau_max]``, and is forwarded again;
+5. the first torque of the optimised sequence is sent if its loss is lower, else that of the initial one;
+   the sequence sent is kept for the next cycle's Shift.
+
+With ``config.anytime`` the rest of the per-cycle budget (``config.budget_ms``) is spent on further
+normalised steps of all N candidates at once; an iteration starts only if the slowest one seen so far
+still fits, so the budget is not overrun by the planner's own choice (a preempted process can still be late).
+
+The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
+``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
+TorchScript export). All buffers are allocated in the constructor and in ``set_target``; ``plan`` only fills
+them. Initialisers are a table (``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from drivers.errors import DnctlError
+from model.config import PLANNER_METHODS, PlannerConfig
+
+
+class PlannerError(DnctlError, ValueError):
+    """The planner was given something it cannot use (wrong shape, empty target, no target yet)."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What one planning cycle decided.
+
+    torque: (M,) float64 Nm, the command to send now (first step of ``sequence``).
+    sequence: (T, M) float64 Nm, the sequence ``torque`` comes from (kept for the next Shift).
+    loss_before: loss of the best initial candidate. loss_after: loss of the optimised sequence (the best
+    found by the gradient step and any anytime refinement); ``improved`` is ``loss_after < loss_before``,
+    and then ``sequence`` is the optimised one.
+    initialiser: which initialiser made the chosen candidate: "random", "constant" or "shift".
+    plan_ms: wall time of the whole call, ms. refinements: anytime iterations run (0 without anytime).
+    predicted: (S, S) float32 in [0, 1], the net's image at t+T for ``sequence``.
+    """
+
+    torque: np.ndarray
+    sequence: np.ndarray
+    loss_before: float
+    loss_after: float
+    initialiser: str
+    plan_ms: float
+    improved: bool = False
+    refinements: int = 0
+    predicted: Optional[np.ndarray] = None
+
+
+def blurred_target(mask: np.ndarray, beta: float) -> np.ndarray:
+    """(S, S) {0,1} mask -> (S, S) float32 ``1 - tanh(beta * DT(mask))``, DT in px to the nearest object pixel.
+
+    Private until model.perception.blurred_target is committed (then this delegates to it).
+    """
+    import cv2
+    background = (np.asarray(mask) == 0).astype(np.uint8)  # cv2 measures the distance to the nearest 0
+    distance = cv2.distanceTransform(background, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return (1.0 - np.tanh(beta * distance)).astype(np.float32)
+
+
+# --- initialisers -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SamplingContext:
+    """What initialisers draw from. tau_max: (M,) Nm. previous: (T, M) Nm, the last sequence sent (zeros after
+    ``reset``). alpha: Shift noise as a fraction of tau_max. generator: the planner's seeded generator."""
+
+    tau_max: torch.Tensor
+    previous: torch.Tensor
+    alpha: float
+    generator: torch.Generator
+
+
+# A factory binds an (n, T, M) view of the candidate buffer once and returns the hot-path fill.
+InitialiserFactory = Callable[[torch.Tensor, SamplingContext], Callable[[], None]]
+
+
+def random_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
+    """Random(n): every element uniform in [-tau_max, tau_max]."""
+    def fill() -> None:
+        out.uniform_(-1.0, 1.0, generator=ctx.generator).mul_(ctx.tau_max)
+    return fill
+
+
+def constant_levels(n: int) -> torch.Tensor:
+    """(n,) fractions of tau_max dividing [-1, 1] equally: endpoints included; n = 1 gives 0."""
+    return torch.linspace(-1.0, 1.0, n) if n > 1 else torch.zeros(n)
+
+
+def constant_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
+    """Constant(n): n sequences constant in time at levels dividing [-tau_max, tau_max] equally.
+
+    With M > 1 every actuator takes the same fraction of its own tau_max in a candidate.
+    """
+    levels = constant_levels(out.shape[0])[:, None, None] * ctx.tau_max  # (n, 1, M)
+    table = levels.expand_as(out).clone()
+
+    def fill() -> None:
+        out.copy_(table)
+    return fill
+
+
+def shift_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
+    """Shift(n, alpha): the last sequence sent moved one step earlier (its last step repeated), plus uniform
+    noise in [-alpha tau_max, alpha tau_max] for each of n samples, clipped to the limits."""
+    noise = torch.empty_like(out)
+    scale = ctx.alpha * ctx.tau_max
+    low, high = -ctx.tau_max, ctx.tau_max
+
+    def fill() -> None:
+        out[:, :-1].copy_(ctx.previous[1:])
+        out[:, -1].copy_(ctx.previous[-1])
+        out.add_(noise.uniform_(-1.0, 1.0, generator=ctx.generator).mul_(scale)).clamp_(low, high)
+    return fill
+
+
+INITIALISERS: dict[str, InitialiserFactory] = {
+    "random": random_initialiser,
+    "constant": constant_initialiser,
+    "shift": shift_initialiser,
+}
+
+# Which initialisers fill the N candidates, in order: method -> ((initialiser, count), ...).
+COMPOSITIONS: dict[str, Callable[[PlannerConfig], tuple[tuple[str, int], ...]]] = {
+    "random": lambda c: (("random", c.candidates),),
+    "constant": lambda c: (("constant", c.candidates),),
+    "shift": lambda c: (("shift", c.candidates),),
+    "mixed": lambda c: (("constant", c.constant_candidates), ("shift", c.candidates - c.constant_candidates)),
+}
+if set(COMPOSITIONS) != set(PLANNER_METHODS):
+    raise ImportError("model.planner.COMPOSITIONS and model.config.PLANNER_METHODS disagree")
+
+LABELS = tuple(INITIALISERS)
+FINISH_S = 0.0003  # s kept back from the anytime budget for choosing and copying out the result
+
+
+# --- the planner ----------------------------------------------------------------------------------------
+class Planner:
+    """Optimised torque sequences toward a target image through a Dynamics-Net.
+
+    net: encode/decode as in the module docstring (eval mode; its parameters are not trained here).
+    config: PlannerConfig. tau_max: (M,) Nm, positive. horizon: T. seed: of every random draw.
+    timer: seconds, monotonic (injected for tests); the budget and ``plan_ms`` use it.
+    """
+
+    def __init__(self, net, config: PlannerConfig, tau_max, horizon: int, seed: int = 0,
+                 timer: Callable[[], float] = time.perf_counter):
+        tau = np.asarray(tau_max, dtype=np.float64).reshape(-1)
+        if tau.size < 1 or not np.all(np.isfinite(tau)) or np.any(tau <= 0):
+            raise PlannerError(f"tau_max must be positive and finite per actuator, got {tau_max!r}")
+        if int(horizon) < 1:
+            raise PlannerError(f"horizon must be >= 1, got {horizon!r}")
+        for name in ("encode", "decode"):
+            if not callable(getattr(net, name, None)):
+                raise PlannerError(f"the net has no {name}() method (need a Dynamics-Net)")
+        self.net = net
+        self.config = config
+        self.horizon = int(horizon)
+        self.num_actuators = m = tau.size
+        self._timer = timer
+        self._seed = int(seed)
+        n, t = config.candidates, self.horizon
+
+        self.tau_max = torch.tensor(tau, dtype=torch.float32)
+        self._low, self._high = -self.tau_max, self.tau_max
+        self._gamma = config.step * self.tau_max                  # (M,) Nm, the step length per actuator
+        self._budget_s = config.budget_ms / 1000.0
+        self._generator = torch.Generator().manual_seed(self._seed)
+        self._previous = torch.zeros(t, m)                         # last sequence sent, for Shift
+        self._candidates = torch.zeros(n, t, m)                    # (N, T, M) initial sequences
+        self._joint = torch.zeros(1, m, 3)
+        self._target: Optional[torch.Tensor] = None                # (S, S) blurred target
+        self._target_mask: Optional[np.ndarray] = None             # (S, S) uint8 {0, 1}, as given
+        self._iteration_s = 0.0                                    # slowest anytime iteration seen
+
+        context = SamplingContext(self.tau_max, self._previous, config.alpha, self._generator)
+        self._fills: list[Callable[[], None]] = []
+        labels: list[int] = []
+        start = 0
+        for name, count in COMPOSITIONS[config.method](config):
+            if count > 0:
+                self._fills.append(INITIALISERS[name](self._candidates[start:start + count], context))
+                labels += [LABELS.index(name)] * count
+                start += count
+        self._labels = tuple(labels)
+        self._refine = self._refine_anytime if config.anytime else _no_refinement
+
+    # -- episode and target ------------------------------------------------------------------------------
+    def reset(self, seed: Optional[int] = None) -> None:
+        """Start a new episode: forget the last sequence (Shift starts from zero torque); reseed if given."""
+        self._previous.zero_()
+        if seed is not None:
+            self._seed = int(seed)
+        self._generator.manual_seed(self._seed)
+
+    def set_target(self, mask: np.ndarray) -> None:
+        """mask: (S, S) {0, 1} (bool or integer), the target binary image. Takes effect at the next plan."""
+        mask = np.asarray(mask)
+        if mask.ndim != 2 or mask.shape[0] != mask.shape[1]:
+            raise PlannerError(f"a target must be a square (S, S) binary image, got shape {mask.shape}")
+        if not np.any(mask):
+            raise PlannerError("the target image is empty (no object pixel)")
+        binary = (mask != 0).astype(np.uint8)
+        self._target = torch.from_numpy(blurred_target(binary, self.config.beta))
+        binary.setflags(write=False)
+        self._target_mask = binary
+
+    @property
+    def has_target(self) -> bool:
+        return self._target is not None
+
+    @property
+    def target_mask(self) -> Optional[np.ndarray]:
+        """(S, S) uint8 {0, 1}, read-only: the target binary image, or None before set_target."""
+        return self._target_mask
+
+    @property
+    def candidates(self) -> np.ndarray:
+        """(N, T, M) Nm: a copy of the initial candidates of the last plan (diagnostics, tests)."""
+        return self._candidates.numpy().astype(np.float64)
+
+    @property
+    def candidate_initialisers(self) -> tuple[str, ...]:
+        """The initialiser of each of the N candidates, in order."""
+        return tuple(LABELS[i] for i in self._labels)
+
+    @property
+    def previous_sequence(self) -> np.ndarray:
+        """(T, M) Nm: the sequence the next Shift starts from."""
+        return self._previous.numpy().astype(np.float64)
+
+    # -- one cycle -------------------------------------------------------------------------------------
+    def _losses(self, predicted: torch.Tensor) -> torch.Tensor:
+        """(B, S, S) -> (B,) MSE against the blurred target (the training loss)."""
+        return (predicted - self._target).square().mean(dim=(1, 2))
+
+    def _step(self, tau: torch.Tensor, gradient: torch.Tensor) -> torch.Tensor:
+        """(B, T, M) -> (B, T, M): one normalised step per sequence, clipped to the limits."""
+        norm = gradient.flatten(1).norm(dim=1).clamp_min(1e-12)[:, None, None]
+        return (tau - self._gamma * gradient / norm).clamp_(self._low, self._high)
+
+    def plan(self, image, joint) -> Plan:
+        """image: (C, S, S) float32 network input; joint: (M, 3) [position rad, velocity rad/s, torque Nm]."""
+        started = self._timer()
+        if self._target is None:
+            raise PlannerError("no target set: call set_target(mask) first")
+        image = torch.as_tensor(image, dtype=torch.float32)
+        if image.ndim != 3 or image.shape[1:] != self._target.shape:
+            raise PlannerError(f"image must be (C, {self._target.shape[0]}, {self._target.shape[1]}), "
+                               f"got {tuple(image.shape)}")
+        self._joint[0].copy_(torch.as_tensor(joint))
+        n = self._candidates.shape[0]
+        with torch.no_grad():
+            features = self.net.encode(image[None])                        # (1, F), never back-propagated
+            features_n = features.expand(n, -1)
+            joint_n = self._joint.expand(n, -1, -1)
+            for fill in self._fills:
+                fill()
+            best = int(torch.argmin(self._losses(self.net.decode(features_n, joint_n, self._candidates))))
+        initial = self._candidates[best:best + 1].clone().requires_grad_(True)
+        grad_began = self._timer()
+        with torch.enable_grad():
+            predicted_before = self.net.decode(features, self._joint, initial)
+            loss_before = self._losses(predicted_before)
+            (gradient,) = torch.autograd.grad(loss_before.sum(), initial)
+        loss_before = float(loss_before.detach())
+        grad_pass_s = self._timer() - grad_began
+        with torch.no_grad():
+            optimised = self._step(initial.detach(), gradient)
+            predicted_after = self.net.decode(features, self._joint, optimised)
+            loss_after = self._losses(predicted_after)
+        result = _Best(optimised, predicted_after, float(loss_after), best)
+        refinements = self._refine(features_n, joint_n, best, optimised, result, started, grad_pass_s)
+        improved = result.loss < loss_before
+        chosen, predicted = ((result.sequence[0], result.predicted[0]) if improved
+                             else (initial.detach()[0], predicted_before.detach()[0]))
+        self._previous.copy_(chosen)
+        sequence = chosen.numpy().astype(np.float64)
+        return Plan(torque=sequence[0].copy(), sequence=sequence, loss_before=loss_before,
+                    loss_after=result.loss, initialiser=LABELS[self._labels[result.index if improved else best]],
+                    plan_ms=(self._timer() - started) * 1000.0, improved=improved, refinements=refinements,
+                    predicted=predicted.numpy().copy())
+
+    def _refine_anytime(self, features_n, joint_n, best, optimised, result: "_Best", started: float,
+                        grad_pass_s: float) -> int:
+        """Anytime: normalised steps of all N candidates (the best one already stepped) while the slowest
+        iteration seen so far (at first: this cycle's one-candidate gradient pass, a lower bound; warm_up
+        measures the real one) still fits in the budget. Updates ``result`` with the best sequence found."""
+        tau = self._candidates.clone()
+        tau[best] = optimised[0]
+        iterations = 0
+        self._iteration_s = max(self._iteration_s, grad_pass_s)
+        while self._timer() - started + self._iteration_s + FINISH_S <= self._budget_s:
+            began = self._timer()
+            tau.requires_grad_(True)
+            with torch.enable_grad():
+                predicted = self.net.decode(features_n, joint_n, tau)
+                losses = self._losses(predicted)
+                (gradient,) = torch.autograd.grad(losses.sum(), tau)
+            with torch.no_grad():
+                index = int(torch.argmin(losses))
+                result.offer(tau[index:index + 1].detach(), predicted[index:index + 1].detach(),
+                             float(losses[index]), index)
+                tau = self._step(tau.detach(), gradient)
+            iterations += 1
+            self._iteration_s = max(self._iteration_s, self._timer() - began)
+        return iterations
+
+    def warm_up(self, image_shape: tuple[int, int, int], cycles: int = 4) -> None:
+        """Run ``cycles`` plans on a blank image toward a dummy target so a TorchScript net is compiled and
+        the anytime iteration time is known before the first real cycle; then reset. Call off the loop."""
+        c, s, _ = image_shape
+        saved = self._target, self._target_mask
+        mask = np.zeros((s, s), np.uint8)
+        mask[s // 2, :] = 1
+        self.set_target(mask)
+        for _ in range(cycles):
+            self.plan(np.zeros(image_shape, np.float32), np.zeros((self.num_actuators, 3)))
+        self._target, self._target_mask = saved
+        self.reset()
+
+
+def _no_refinement(*_args) -> int:
+    """The paper's planner: one gradient step, no refinement."""
+    return 0
+
+
+class _Best:
+    """The best optimised sequence found in a cycle: (1, T, M) sequence, (1, S, S) prediction, loss, index."""
+
+    __slots__ = ("sequence", "predicted", "loss", "index")
+
+    def __init__(self, sequence, predicted, loss: float, index: int):
+        self.sequence, self.predicted, self.loss, self.index = sequence, predicted, loss, index
+
+    def offer(self, sequence, predicted, loss: float, index: int) -> None:
+        if loss < self.loss:
+            self.sequence, self.predicted, self.loss, self.index = sequence, predicted, loss, index

@@ -1,0 +1,260 @@
+"""Behaviour of model.planner on the toy differentiable rod (tests/test_planner_toy.py). Seeded."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from model.config import PLANNER_METHODS, PlannerConfig
+from model.planner import COMPOSITIONS, INITIALISERS, Planner, PlannerError, constant_levels
+from test_planner_toy import S, ToyRod, blob_mask
+
+torch.set_num_threads(1)
+
+IMAGE = np.zeros((3, S, S), np.float32)
+
+
+def joint(m: int, position: float = 0.0) -> np.ndarray:
+    state = np.zeros((m, 3))
+    state[:, 0] = position
+    return state
+
+
+def make(method="mixed", tau_max=(0.2,), horizon=10, seed=0, net=None, target=1.0, **config) -> Planner:
+    planner = Planner(net or ToyRod(), PlannerConfig(method=method, **config), tau_max, horizon, seed=seed)
+    planner.set_target(blob_mask(target))
+    return planner
+
+
+def losses_of(planner: Planner, net, candidates: np.ndarray, position: float = 0.0) -> np.ndarray:
+    """The loss of each candidate, computed independently of the planner."""
+    from model.planner import blurred_target
+    target = torch.from_numpy(blurred_target(planner.target_mask, planner.config.beta))
+    tau = torch.as_tensor(candidates, dtype=torch.float32)
+    n, m = tau.shape[0], tau.shape[2]
+    with torch.no_grad():
+        features = net.encode(torch.from_numpy(IMAGE)[None]).expand(n, -1)
+        predicted = net.decode(features, torch.as_tensor(joint(m, position), dtype=torch.float32)[None]
+                               .expand(n, -1, -1), tau)
+    return (predicted - target).square().mean(dim=(1, 2)).numpy()
+
+
+def test_every_configured_method_has_a_composition_of_known_initialisers():
+    assert set(COMPOSITIONS) == set(PLANNER_METHODS)
+    for method in PLANNER_METHODS:
+        parts = COMPOSITIONS[method](PlannerConfig(method=method))
+        assert all(name in INITIALISERS for name, _ in parts)
+        assert sum(count for _, count in parts) == PlannerConfig().candidates
+
+
+class FakeTimer:
+    """Seconds that advance only when the toy net computes (``cost`` per decode call): deterministic budgets."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class CostlyToy(ToyRod):
+    def __init__(self, timer: FakeTimer, cost_s: float):
+        super().__init__()
+        self.timer, self.cost_s = timer, cost_s
+
+    def decode(self, features, joint, torques):
+        self.timer.now += self.cost_s
+        return super().decode(features, joint, torques)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(method=st.sampled_from(PLANNER_METHODS), m=st.integers(1, 2), horizon=st.integers(1, 15),
+       candidates=st.integers(1, 12), constant_fraction=st.floats(0, 1), alpha=st.floats(0, 1),
+       step=st.floats(0.01, 1), tau=st.lists(st.floats(0.01, 3.0), min_size=2, max_size=2),
+       seed=st.integers(0, 2 ** 31 - 1), anytime=st.booleans(), target=st.floats(-math.pi, math.pi),
+       position=st.floats(-3, 3))
+def test_candidates_and_outputs_never_leave_the_bounds(method, m, horizon, candidates, constant_fraction, alpha,
+                                                       step, tau, seed, anytime, target, position):
+    timer = FakeTimer()
+    tau_max = np.array(tau[:m])
+    planner = Planner(CostlyToy(timer, 0.001), PlannerConfig(
+        method=method, candidates=candidates, constant_candidates=int(constant_fraction * candidates),
+        alpha=alpha, step=step, anytime=anytime, budget_ms=8.0), tau_max, horizon, seed=seed, timer=timer)
+    planner.set_target(blob_mask(target))
+    for cycle in range(4):
+        plan = planner.plan(IMAGE, joint(m, position + 0.3 * cycle))
+        for array in (planner.candidates, plan.sequence, plan.torque[None, None], planner.previous_sequence):
+            assert np.all(np.abs(array) <= tau_max + 1e-7), (cycle, array)
+        assert plan.sequence.shape == (horizon, m) and plan.torque.shape == (m,)
+        np.testing.assert_array_equal(plan.torque, plan.sequence[0])
+        assert np.isfinite(plan.loss_before) and np.isfinite(plan.loss_after)
+
+
+def test_constant_divides_the_limits_equally():
+    planner = make("constant", tau_max=(0.2, 0.4), candidates=5)
+    planner.plan(IMAGE, joint(2))
+    levels = np.array([-1, -0.5, 0, 0.5, 1])
+    expected = levels[:, None, None] * np.array([0.2, 0.4])[None, None, :] * np.ones((1, 10, 1))
+    np.testing.assert_allclose(planner.candidates, expected, atol=1e-7)
+    assert constant_levels(1).tolist() == [0.0]
+
+
+def test_shift_shifts_the_last_sequence_sent():
+    planner = make("shift", alpha=0.0, horizon=6)
+    first = planner.plan(IMAGE, joint(1, 0.4))  # from rest: every candidate is zero torque
+    assert np.all(planner.candidates == 0)
+    planner.plan(IMAGE, joint(1, 0.4))
+    shifted = np.concatenate([first.sequence[1:], first.sequence[-1:]])
+    for candidate in planner.candidates:
+        np.testing.assert_allclose(candidate, shifted, atol=1e-7)
+
+
+def test_shift_noise_stays_within_alpha_of_the_shifted_sequence():
+    planner = make("shift", alpha=0.25, seed=3)
+    previous = planner.plan(IMAGE, joint(1, 0.5)).sequence
+    for _ in range(5):
+        plan = planner.plan(IMAGE, joint(1, 0.5))
+        shifted = np.clip(np.concatenate([previous[1:], previous[-1:]]), -0.2, 0.2)
+        deviation = np.abs(planner.candidates - shifted[None])
+        assert np.all(deviation <= 0.25 * 0.2 + 1e-7)
+        assert deviation.max() > 0.01  # noise was really added
+        previous = plan.sequence
+
+
+def test_mixed_has_the_right_composition():
+    planner = make("mixed", candidates=10, constant_candidates=3, alpha=0.25, seed=1)
+    assert planner.candidate_initialisers == ("constant",) * 3 + ("shift",) * 7
+    previous = planner.plan(IMAGE, joint(1, 0.3)).sequence
+    planner.plan(IMAGE, joint(1, 0.3))
+    constants, shifts = planner.candidates[:3], planner.candidates[3:]
+    np.testing.assert_allclose(constants[:, :, 0], np.array([-0.2, 0.0, 0.2])[:, None] * np.ones((1, 10)),
+                               atol=1e-7)
+    shifted = np.concatenate([previous[1:], previous[-1:]])
+    assert np.all(np.abs(shifts - shifted[None]) <= 0.05 + 1e-7)
+    assert len({tuple(row.ravel()) for row in shifts}) == 7  # seven distinct noisy samples
+
+
+def test_reset_forgets_the_sequence_and_reproduces_the_draws():
+    planner = make("random", seed=5)
+    first = [planner.plan(IMAGE, joint(1)).torque.copy() for _ in range(3)]
+    assert np.any(planner.previous_sequence != 0)
+    planner.reset()
+    assert np.all(planner.previous_sequence == 0)
+    again = [planner.plan(IMAGE, joint(1)).torque.copy() for _ in range(3)]
+    np.testing.assert_array_equal(first, again)
+    planner.reset(seed=6)
+    assert not np.array_equal(planner.plan(IMAGE, joint(1)).torque, first[0])
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_one_gradient_step_lowers_the_loss_on_a_differentiable_model(seed):
+    rng = np.random.default_rng(seed)
+    target = float(rng.uniform(-math.pi, math.pi))
+    planner = make("random", seed=seed, target=target)
+    # The target lies 0.2..0.4 rad (4..8 px) from where the rod is going: near enough for an informative
+    # gradient, beyond what the random candidates (about +-0.15 rad) reach, and far more than one step
+    # (gain * gamma / sqrt(T) = 0.03 rad), so the step cannot overshoot.
+    position = target - rng.choice([-1, 1]) * rng.uniform(0.2, 0.4)
+    plan = planner.plan(IMAGE, joint(1, position))
+    best = planner.candidates[int(np.argmin(losses_of(planner, planner.net, planner.candidates, position)))]
+    assert plan.loss_after < plan.loss_before
+    assert plan.improved
+    step = plan.sequence - best
+    assert np.linalg.norm(step) <= 0.25 * 0.2 + 1e-6  # gamma g / |g|, then clipped
+    assert np.linalg.norm(step) > 0.5 * 0.25 * 0.2
+    np.testing.assert_allclose(losses_of(planner, planner.net, plan.sequence[None], position), plan.loss_after,
+                               rtol=1e-4)
+
+
+def test_selection_sends_the_optimised_torque_when_the_loss_falls():
+    net = ToyRod()
+    planner = make("random", net=net, target=0.3, seed=4)
+    plan = planner.plan(IMAGE, joint(1))
+    losses = losses_of(planner, net, planner.candidates)
+    assert plan.loss_before == pytest.approx(losses.min(), rel=1e-5)
+    assert plan.improved and plan.loss_after < plan.loss_before
+    assert not np.allclose(plan.sequence, planner.candidates[np.argmin(losses)])
+    np.testing.assert_array_equal(planner.previous_sequence, plan.sequence)
+
+
+def test_selection_keeps_the_initial_torque_when_the_step_makes_it_worse():
+    liar = ToyRod(flip_gradient=True)  # its backward returns the negative gradient: the step climbs
+    planner = make("constant", net=liar, target=0.35)
+    plan = planner.plan(IMAGE, joint(1))
+    losses = losses_of(planner, liar, planner.candidates)
+    best = planner.candidates[int(np.argmin(losses))]
+    assert plan.loss_after > plan.loss_before
+    assert not plan.improved
+    np.testing.assert_allclose(plan.sequence, best, atol=1e-7)
+    np.testing.assert_allclose(plan.torque, best[0], atol=1e-7)
+    np.testing.assert_array_equal(planner.previous_sequence, plan.sequence)  # Shift starts from what was sent
+    assert plan.initialiser == "constant"
+
+
+def test_the_chosen_initialiser_is_reported():
+    planner = make("mixed", seed=2, target=0.3)
+    seen = {planner.plan(IMAGE, joint(1, 0.3 + 0.1 * k)).initialiser for k in range(30)}
+    assert seen <= {"constant", "shift"} and seen
+
+
+def test_conv_features_are_computed_once_per_cycle_and_never_back_propagated():
+    calls = []
+
+    class Counting(ToyRod):
+        def encode(self, image):
+            calls.append(torch.is_grad_enabled())
+            return super().encode(image)
+
+    planner = make("mixed", net=Counting(), anytime=False)
+    planner.plan(IMAGE, joint(1))
+    assert calls == [False]
+
+
+def test_anytime_refines_and_never_runs_past_the_budget():
+    timer = FakeTimer()
+    net = CostlyToy(timer, 0.0016)
+    planner = Planner(net, PlannerConfig(method="mixed", anytime=True, budget_ms=15.0), [0.2], 10, seed=0,
+                      timer=timer)
+    planner.warm_up((3, S, S), cycles=2)
+    planner.set_target(blob_mask(0.8))
+    paper = make("mixed", target=0.8)
+    gains = []
+    for k in range(10):
+        plan = planner.plan(IMAGE, joint(1, 0.2 + 0.05 * k))
+        assert plan.plan_ms <= 15.0 + 1e-9
+        assert plan.refinements >= 3
+        assert plan.loss_after <= plan.loss_before
+        gains.append(plan.loss_after <= paper.plan(IMAGE, joint(1, 0.2 + 0.05 * k)).loss_after + 1e-9)
+    assert all(gains)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(tau_max=[0.0]), "tau_max"),
+    (dict(tau_max=[float("nan")]), "tau_max"),
+    (dict(horizon=0), "horizon"),
+    (dict(net=object()), "encode"),
+])
+def test_bad_construction_is_refused(bad, message):
+    args = dict(net=ToyRod(), config=PlannerConfig(), tau_max=[0.2], horizon=10)
+    args.update(bad)
+    with pytest.raises(PlannerError, match=message):
+        Planner(**args)
+
+
+def test_bad_targets_and_images_are_refused_and_change_nothing():
+    planner = Planner(ToyRod(), PlannerConfig(), [0.2], 10)
+    with pytest.raises(PlannerError, match="no target"):
+        planner.plan(IMAGE, joint(1))
+    with pytest.raises(PlannerError, match="empty"):
+        planner.set_target(np.zeros((S, S), np.uint8))
+    with pytest.raises(PlannerError, match="square"):
+        planner.set_target(np.ones((S, S + 1), np.uint8))
+    assert not planner.has_target
+    planner.set_target(blob_mask(0.5))
+    with pytest.raises(PlannerError, match="image"):
+        planner.plan(np.zeros((3, 32, 32), np.float32), joint(1))
+    assert planner.plan(IMAGE, joint(1)).sequence.shape == (10, 1)
