@@ -5,35 +5,55 @@ from dataclasses import dataclass
 
 from drivers.config import require
 
+# model.perception.FLOW_METHODS implements these (kept here so the config needs no OpenCV).
+FLOW_METHOD_NAMES = ("dis_ultrafast", "dis_fast", "dis_medium", "farneback")
+
 
 @dataclass(frozen=True)
 class PerceptionConfig:
     """The seven-step image pipeline and optical flow (see docs/perception.md).
 
-    roi: (x, y, width, height) of the crop in camera pixels; (0, 0, 0, 0) takes the whole frame.
+    roi: (x, y, width, height) of the crop in camera pixels; (0, 0, 0, 0) takes the whole frame. The default
+    is the centred 480x480 square of a 640x480 frame, where every sim scene draws its workspace.
     size: side of the square binary image (64 in the paper).
-    background: "captured" (subtract a frame captured with `dnctl capture-background`) or "running"
-    (a running-average model).
-    blur_kernel: odd Gaussian kernel side. threshold: grey-level difference that counts as object.
-    closing_kernel, opening_kernel: side of the square structuring elements.
+    background: "captured" (subtract a frame captured with `dnctl capture-background`; black until one is
+    captured) or "running" (starts from the captured frame or black, then follows lighting drift).
+    background_rate: running mode, weight of the newest frame at background pixels (0..1).
+    blur_kernel: odd Gaussian kernel side (1 = no blur). threshold: grey-level difference that counts as
+    object. closing_kernel, opening_kernel: side of the square structuring elements (1 = skip the step).
+    flow_method: dis_ultrafast, dis_fast, dis_medium or farneback (OpenCV dense optical flow).
+    flow_scale: S-pixels per frame that map to flow 1.0; flow is clipped to [-1, 1].
+    flow_mask: zero the flow outside the object (current or previous binary image).
+    depth_near_m, depth_far_m: depth in metres mapped to 1 and 0 (clipped; unknown depth reads 0).
     """
 
-    roi: tuple[int, int, int, int] = (0, 0, 0, 0)
+    roi: tuple[int, int, int, int] = (80, 0, 480, 480)
     size: int = 64
     background: str = "captured"
+    background_rate: float = 0.02
     blur_kernel: int = 3
-    threshold: int = 40
+    threshold: int = 80
     closing_kernel: int = 3
     opening_kernel: int = 2
+    flow_method: str = "dis_ultrafast"
+    flow_scale: float = 8.0
+    flow_mask: bool = True
+    depth_near_m: float = 0.3
+    depth_far_m: float = 1.5
 
     def __post_init__(self):
         require(len(self.roi) == 4 and all(v >= 0 for v in self.roi), "roi", "(x, y, width, height) >= 0")
+        require((self.roi[2] == 0) == (self.roi[3] == 0), "roi", "width and height both 0 or both > 0")
         require(8 <= self.size <= 256, "size", "must be in 8..256")
         require(self.background in ("captured", "running"), "background", "captured or running")
+        require(0 < self.background_rate <= 1, "background_rate", "must be in (0, 1]")
         require(self.blur_kernel >= 1 and self.blur_kernel % 2 == 1, "blur_kernel", "odd and >= 1")
         require(0 < self.threshold < 256, "threshold", "must be in 1..255")
         require(self.closing_kernel >= 1, "closing_kernel", "must be >= 1")
         require(self.opening_kernel >= 1, "opening_kernel", "must be >= 1")
+        require(self.flow_method in FLOW_METHOD_NAMES, "flow_method", f"one of {', '.join(FLOW_METHOD_NAMES)}")
+        require(self.flow_scale > 0, "flow_scale", "must be > 0 (pixels per frame)")
+        require(0 <= self.depth_near_m < self.depth_far_m, "depth_near_m", "must be >= 0 and < depth_far_m")
 
 
 PLANNER_METHODS = ("random", "constant", "shift", "mixed")

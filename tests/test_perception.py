@@ -1,0 +1,259 @@
+"""Perception on images with known answers: the seven steps, flow sign and magnitude, DT, chamfer, PNG targets."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.errors import ConfigError, DnctlError
+from drivers.types import CameraFrame
+from model.config import FLOW_METHOD_NAMES, PerceptionConfig
+from model.perception import (FLOW_METHODS, Percept, Perception, PerceptionError, blurred_target, chamfer,
+                              distance_transform, network_input, target_from_png)
+
+S = 64
+ROI = (80, 0, 480, 480)
+
+
+def camera_image(disc=None, bar=None, background=20, noise=6.0, seed=0) -> np.ndarray:
+    """A 640x480 BGR frame: dark curtain, optional bright disc (cx, cy, r) or bar (x0, y0, x1, y1) in ROI
+    coordinates scaled to 64x64 (so the known answer is simple at S resolution)."""
+    rng = np.random.default_rng(seed)
+    image = np.full((480, 640, 3), background, np.float64)
+    k = 480 / S
+    if disc is not None:
+        cx, cy, r = disc
+        cv2.circle(image, (int(round(80 + cx * k)), int(round(cy * k))), int(round(r * k)), (230, 230, 230), -1)
+    if bar is not None:
+        x0, y0, x1, y1 = bar
+        cv2.rectangle(image, (int(80 + x0 * k), int(y0 * k)), (int(80 + x1 * k) - 1, int(y1 * k) - 1),
+                      (230, 230, 230), -1)
+    image += rng.normal(0.0, noise, image.shape)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def frame(image, n=0, depth=None) -> CameraFrame:
+    return CameraFrame(color=image, depth=depth, frame_number=n, timestamp=n / 30)
+
+
+def iou(a, b) -> float:
+    a, b = a.astype(bool), b.astype(bool)
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_config_lists_every_flow_method_and_validates():
+    assert tuple(FLOW_METHODS) == FLOW_METHOD_NAMES
+    assert PerceptionConfig().roi == ROI
+    with pytest.raises(ConfigError, match="flow_method"):
+        PerceptionConfig(flow_method="lucas")
+    with pytest.raises(ConfigError, match="depth_near_m"):
+        PerceptionConfig(depth_near_m=2.0, depth_far_m=1.0)
+    with pytest.raises(ConfigError, match="roi"):
+        PerceptionConfig(roi=(0, 0, 10, 0))
+
+
+def test_binary_matches_known_bar_and_percept_contract():
+    perception = Perception(PerceptionConfig())
+    percept = perception.process(frame(camera_image(bar=(10, 20, 50, 30)), n=7))
+    expected = np.zeros((S, S), np.uint8)
+    expected[20:30, 10:50] = 1
+    assert isinstance(percept, Percept)
+    assert percept.binary.dtype == np.uint8 and percept.binary.shape == (S, S)
+    assert set(np.unique(percept.binary)) <= {0, 1}
+    assert iou(percept.binary, expected) >= 0.9
+    assert percept.flow.shape == (2, S, S) and percept.flow.dtype == np.float32
+    assert not percept.flow.any()  # first frame: no previous frame, zero flow
+    assert percept.depth is None
+    assert percept.grey.shape == (S, S) and percept.grey.dtype == np.uint8
+    assert percept.grey[25, 30] > 200 and percept.grey[5, 5] < 40
+    assert (percept.frame_number, percept.timestamp) == (7, 7 / 30)
+    with pytest.raises(ValueError):
+        percept.binary[0, 0] = 1  # read-only
+
+
+def test_opening_removes_speckle_and_closing_fills_a_hole():
+    image = camera_image(bar=(10, 20, 50, 30), noise=0.0)
+    k = 480 / S
+    image[int(5 * k):int(5 * k) + 4, 80 + int(5 * k):80 + int(5 * k) + 4] = 230  # a sub-pixel speck
+    image[int(25 * k):int(25 * k) + 6, 80 + int(30 * k):80 + int(30 * k) + 6] = 20  # a small dark hole
+    binary = Perception(PerceptionConfig()).process(frame(image)).binary
+    assert binary[5, 5] == 0 and binary[5:7, 5:7].sum() == 0
+    assert binary[25, 30] == 1
+
+
+def test_captured_background_is_subtracted_and_black_without_one():
+    clutter = camera_image(noise=0.0)
+    clutter[300:400, 100:200] = 200  # a bright fixture outside... inside the ROI, part of the background
+    scene = clutter.copy()
+    k = 480 / S
+    cv2.circle(scene, (int(80 + 40 * k), int(20 * k)), int(5 * k), (230, 230, 230), -1)
+    perception = Perception(PerceptionConfig())
+    assert not perception.has_background
+    without = perception.process(frame(scene)).binary
+    assert without[int(350 / k), int((150 - 80) / k)] == 1  # the fixture counts as object on a black curtain
+    perception.set_background(frame(clutter))
+    assert perception.has_background
+    perception.reset()
+    with_bg = perception.process(frame(scene)).binary
+    assert with_bg[int(350 / k), int((150 - 80) / k)] == 0
+    assert with_bg[20, 40] == 1
+    assert perception.has_background  # reset keeps the captured background
+
+
+def test_running_background_follows_lighting_but_keeps_a_resting_object():
+    config = PerceptionConfig(background="running", background_rate=0.2)
+    perception = Perception(config)
+    for n, level in enumerate(range(20, 120, 4)):  # the room slowly brightens by 100 grey levels
+        image = camera_image(disc=(32, 32, 6), background=level, noise=0.0)
+        percept = perception.process(frame(image, n))
+    assert percept.binary[32, 32] == 1  # the resting disc is not absorbed
+    assert percept.binary[5, 5] == 0 and percept.binary.sum() < 200
+    captured = Perception(PerceptionConfig())  # captured mode, black: 116 > threshold 80 everywhere
+    assert captured.process(frame(camera_image(disc=(32, 32, 6), background=116, noise=0.0))).binary.mean() > 0.9
+
+
+@pytest.mark.parametrize("method", FLOW_METHOD_NAMES)
+@pytest.mark.parametrize("dx,dy", [(2, 0), (-2, 0), (0, 3), (1, -1)])
+def test_flow_sign_and_magnitude_on_a_known_shift(method, dx, dy):
+    config = PerceptionConfig(flow_method=method)
+    perception = Perception(config)
+    perception.process(frame(camera_image(disc=(30, 30, 8), seed=1), 0))
+    percept = perception.process(frame(camera_image(disc=(30 + dx, 30 + dy, 8), seed=2), 1))
+    inside = percept.binary.astype(bool)
+    measured = np.array([percept.flow[0][inside].mean(), percept.flow[1][inside].mean()]) * config.flow_scale
+    tolerance = 0.35 if method != "farneback" else 0.6
+    assert measured == pytest.approx([dx, dy], abs=tolerance)
+    ys, xs = np.nonzero(inside)
+    assert not percept.flow[:, :max(0, ys.min() - 4), :].any()  # flow_mask: zero away from the object
+
+
+def test_flow_scale_clip_and_reset():
+    config = PerceptionConfig(flow_scale=1.0, flow_mask=False)
+    perception = Perception(config)
+    perception.process(frame(camera_image(disc=(30, 30, 8), seed=1), 0))
+    percept = perception.process(frame(camera_image(disc=(33, 30, 8), seed=2), 1))
+    assert percept.flow.max() <= 1.0 and percept.flow.min() >= -1.0
+    assert percept.flow[0, 30, 30] == pytest.approx(1.0)  # 3 px/frame clipped at 1.0 with flow_scale 1
+    perception.reset()
+    assert not perception.process(frame(camera_image(disc=(36, 30, 8)), 2)).flow.any()
+
+
+def test_depth_cropped_and_normalised():
+    config = PerceptionConfig(depth_near_m=0.5, depth_far_m=1.5)
+    depth = np.full((480, 640), 1.0, np.float32)
+    depth[:, :80] = 0.2  # outside the ROI: must not appear
+    depth[0:240, 80:320] = 0.5  # top-left quarter of the ROI at the near plane
+    depth[240:480, 320:560] = 0.0  # bottom-right quarter unknown
+    percept = Perception(config, use_depth=True).process(frame(camera_image(), depth=depth))
+    assert percept.depth.dtype == np.float32 and percept.depth.shape == (S, S)
+    assert percept.depth[10, 10] == pytest.approx(1.0)
+    assert percept.depth[10, 50] == pytest.approx(0.5)
+    assert percept.depth[50, 50] == 0.0
+    assert 0.0 <= percept.depth.min() and percept.depth.max() <= 1.0
+    assert network_input(percept).shape == (4, S, S)
+    with pytest.raises(PerceptionError, match="no depth"):
+        Perception(config, use_depth=True).process(frame(camera_image()))
+
+
+def test_network_input_channels():
+    perception = Perception(PerceptionConfig())
+    perception.process(frame(camera_image(disc=(30, 30, 8)), 0))
+    percept = perception.process(frame(camera_image(disc=(32, 30, 8)), 1))
+    x = network_input(percept)
+    assert x.shape == (3, S, S) and x.dtype == np.float32
+    np.testing.assert_array_equal(x[0], percept.binary)
+    np.testing.assert_array_equal(x[1:], percept.flow)
+
+
+def test_roi_outside_the_frame_is_a_clear_error():
+    perception = Perception(PerceptionConfig(roi=(400, 0, 480, 480)))
+    with pytest.raises(PerceptionError, match="roi"):
+        perception.process(frame(camera_image()))
+
+
+def test_distance_transform_known_values():
+    mask = np.zeros((S, S), np.uint8)
+    mask[10, 10] = 1
+    dt = distance_transform(mask)
+    assert dt.dtype == np.float32 and dt.shape == (S, S)
+    assert dt[10, 10] == 0
+    assert dt[10, 13] == pytest.approx(3.0, abs=1e-3)
+    assert dt[14, 13] == pytest.approx(5.0, abs=1e-3)
+    assert np.allclose(distance_transform(np.zeros((S, S))), np.hypot(S, S))
+    target = blurred_target(mask, beta=0.5)
+    assert target[10, 10] == 1.0
+    assert target[10, 13] == pytest.approx(1 - np.tanh(1.5), abs=1e-4)
+    assert np.all((target >= 0) & (target <= 1)) and target[60, 60] < 1e-6
+
+
+def test_chamfer_zero_symmetric_and_grows_with_displacement():
+    def bar(shift):
+        mask = np.zeros((S, S), np.uint8)
+        mask[20:28, 10 + shift:40 + shift] = 1
+        return mask
+    assert chamfer(bar(0), bar(0)) == 0.0
+    distances = [chamfer(bar(0), bar(s)) for s in range(0, 12, 2)]
+    assert all(b > a for a, b in zip(distances, distances[1:]))
+    assert chamfer(bar(0), bar(5)) == pytest.approx(chamfer(bar(5), bar(0)))
+    one = np.zeros((S, S), np.uint8)
+    one[5, 5] = 1
+    other = np.zeros((S, S), np.uint8)
+    other[5, 9] = 1
+    assert chamfer(one, other) == pytest.approx(8.0, abs=1e-3)  # 4 px each way (eq. 5)
+    assert chamfer(np.zeros((S, S)), np.zeros((S, S))) == 0.0
+    with pytest.raises(PerceptionError):
+        chamfer(np.zeros((S, S)), np.zeros((S, S + 1)))
+
+
+def png(image) -> bytes:
+    ok, data = cv2.imencode(".png", image)
+    assert ok
+    return data.tobytes()
+
+
+def test_target_from_png_accepts_camera_image_and_binary_masks():
+    perception = Perception(PerceptionConfig())
+    from_camera = target_from_png(png(camera_image(bar=(10, 20, 50, 30))), perception)
+    expected = np.zeros((S, S), np.uint8)
+    expected[20:30, 10:50] = 1
+    assert from_camera.dtype == np.uint8 and iou(from_camera, expected) >= 0.9
+    grey = cv2.cvtColor(camera_image(bar=(10, 20, 50, 30)), cv2.COLOR_BGR2GRAY)
+    assert iou(target_from_png(png(grey), perception), expected) >= 0.9
+    rgba = cv2.cvtColor(camera_image(bar=(10, 20, 50, 30)), cv2.COLOR_BGR2BGRA)
+    assert iou(target_from_png(png(rgba), perception), expected) >= 0.9
+    np.testing.assert_array_equal(target_from_png(png(expected * 255), perception), expected)
+    np.testing.assert_array_equal(target_from_png(png(expected), perception), expected)
+    colour_mask = cv2.cvtColor(expected * 255, cv2.COLOR_GRAY2BGR)
+    np.testing.assert_array_equal(target_from_png(png(colour_mask), perception), expected)
+    # the target does not disturb the flow state of a perception in use
+    perception.process(frame(camera_image(disc=(30, 30, 8)), 0))
+    target_from_png(png(camera_image(disc=(50, 50, 8))), perception)
+    percept = perception.process(frame(camera_image(disc=(32, 30, 8)), 1))
+    assert percept.flow[0][percept.binary.astype(bool)].mean() > 0
+
+
+@pytest.mark.parametrize("data,message", [
+    (b"GIF89a not a png", "not a PNG"),
+    (b"\x89PNG\r\n\x1a\n truncated", "decoded"),
+    ("a string", "bytes"),
+])
+def test_target_from_png_rejects_non_png(data, message):
+    with pytest.raises(PerceptionError, match=message):
+        target_from_png(data, Perception(PerceptionConfig()))
+
+
+def test_target_from_png_rejects_wrong_shape_grey_levels_colour_and_empty():
+    perception = Perception(PerceptionConfig())
+    for image, message in [
+        (np.zeros((100, 100), np.uint8), "neither"),
+        (np.zeros((S, S + 1), np.uint8), "neither"),
+        ((np.arange(S * S).reshape(S, S) % 7 * 30).astype(np.uint8), "grey levels"),
+        (np.dstack([np.zeros((S, S), np.uint8), np.full((S, S), 255, np.uint8), np.zeros((S, S), np.uint8)]),
+         "colour"),
+        (np.zeros((S, S), np.uint8), "empty"),
+        (camera_image(), "no object"),
+        (np.zeros((S, S), np.uint16) + 1000, "8-bit"),
+    ]:
+        with pytest.raises(PerceptionError, match=message):
+            target_from_png(png(image), perception)
+    assert issubclass(PerceptionError, DnctlError) and issubclass(PerceptionError, ValueError)
