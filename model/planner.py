@@ -175,7 +175,10 @@ class Planner:
         self._seed = int(seed)
         n, t = config.candidates, self.horizon
 
-        self.tau_max = torch.tensor(tau, dtype=torch.float32)
+        # float32 limits rounded toward zero, so no float32 torque ever exceeds the caller's float64 limit
+        tau32 = tau.astype(np.float32)
+        tau32 = np.where(tau32.astype(np.float64) > tau, np.nextafter(tau32, np.float32(0)), tau32)
+        self.tau_max = torch.from_numpy(tau32)
         self._low, self._high = -self.tau_max, self.tau_max
         self._gamma = config.step * self.tau_max                  # (M,) Nm, the step length per actuator
         self._budget_s = config.budget_ms / 1000.0

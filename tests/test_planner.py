@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from model.config import PLANNER_METHODS, PlannerConfig
@@ -77,6 +77,8 @@ class CostlyToy(ToyRod):
        step=st.floats(0.01, 1), tau=st.lists(st.floats(0.01, 3.0), min_size=2, max_size=2),
        seed=st.integers(0, 2 ** 31 - 1), anytime=st.booleans(), target=st.floats(-math.pi, math.pi),
        position=st.floats(-3, 3))
+@example(method="random", m=1, horizon=1, candidates=1, constant_fraction=0.0, alpha=0.0, step=1.0,
+         tau=[2.3113495279720415, 1.0], seed=0, anytime=False, target=0.0, position=1.0)  # float32 rounding
 def test_candidates_and_outputs_never_leave_the_bounds(method, m, horizon, candidates, constant_fraction, alpha,
                                                        step, tau, seed, anytime, target, position):
     timer = FakeTimer()
