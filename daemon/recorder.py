@@ -1,0 +1,253 @@
+"""RECORD mode's two parts: the random-torque policy and the recorder that writes frames off the control thread.
+
+Recorder: the control thread calls ``submit(record)`` (never blocks: a full queue drops the record, counts
+it and returns False); a writer thread appends records to a model.dataset recording, fsyncing about once a
+second. ``stop()`` drains the queue, closes the recording (closed.json) and returns a RecordingSummary, so a
+SIGTERM that ends with stop() loses nothing; a kill -9 loses only the records still queued (the queue holds
+at most ``record.queue_frames``; in steady state the writer keeps it near empty).
+"""
+from __future__ import annotations
+
+import importlib.metadata
+import platform
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from daemon.config import RecordConfig, to_table
+from drivers.errors import DnctlError, LifecycleError
+from model.dataset import DatasetError, DatasetWriter, FrameRecord, RecordLayout
+
+VERSIONED_PACKAGES = ("dnctl", "numpy", "opencv-python-headless", "pymunk", "torch", "pyzmq", "msgpack",
+                      "dynamixel-sdk", "pyrealsense2")
+
+
+class RandomTorque:
+    """The RECORD policy: random torque within +-tau_max whose change per frame is at most dtau_max.
+
+    Each ``next()`` adds a uniform step in [-dtau_max, dtau_max] per actuator to the previous torque and
+    clips to [-tau_max, tau_max]; since the previous torque is inside the box, the clipped change is never
+    larger than the step. Starts from 0 Nm. Seeded: the same seed gives the same sequence.
+    tau_max: (M,) Nm (> 0); dtau_max: scalar or (M,) Nm per frame.
+    resolution: Nm; > 0 keeps every torque on the grid k * resolution (bounds rounded toward zero), so a
+    motor that rounds to the nearest current unit of that size applies exactly the drawn torque and the
+    limits hold for the applied torque too. 0 = continuous.
+    """
+
+    def __init__(self, tau_max, dtau_max, seed: int, resolution: float = 0.0):
+        self.tau_max = np.array(tau_max, dtype=np.float64).reshape(-1)
+        self.dtau_max = np.broadcast_to(np.asarray(dtau_max, np.float64), self.tau_max.shape).copy()
+        if self.tau_max.size == 0 or not np.all(self.tau_max > 0):
+            raise ValueError(f"RandomTorque: tau_max must be (M,) > 0, got {tau_max!r}")
+        if not np.all(self.dtau_max > 0):
+            raise ValueError(f"RandomTorque: dtau_max must be > 0, got {dtau_max!r}")
+        if resolution < 0 or (resolution > 0 and np.any(self.dtau_max < resolution)):
+            raise ValueError(f"RandomTorque: resolution must be >= 0 and <= dtau_max, got {resolution}")
+        self.seed = int(seed)
+        self.resolution = float(resolution)
+        self.reset()
+
+    @property
+    def num_actuators(self) -> int:
+        return int(self.tau_max.shape[0])
+
+    def reset(self) -> None:
+        """Back to 0 Nm and the start of the seeded sequence."""
+        self._rng = np.random.default_rng(self.seed)
+        self._torque = np.zeros_like(self.tau_max)
+
+    def next(self) -> np.ndarray:
+        """(M,) float64 Nm, the next torque."""
+        if self.resolution > 0:
+            q = self.resolution
+            bound = np.floor(self.tau_max / q + 1e-9)
+            step = np.floor(self.dtau_max / q + 1e-9)
+            units = np.rint(self._torque / q) + self._rng.integers(-step, step + 1)
+            self._torque = np.clip(units, -bound, bound) * q
+        else:
+            step = self._rng.uniform(-self.dtau_max, self.dtau_max)
+            self._torque = np.clip(self._torque + step, -self.tau_max, self.tau_max)
+        return self._torque.copy()
+
+
+def record_limits(config, tau_max_motors, scene: str = "") -> tuple[np.ndarray, float]:
+    """The RECORD limits: (tau_max (M,), dtau_max) Nm from ``config.record``, else the motors' tau_max
+    (0.2 Nm for W350 scenes, 0.3 Nm for cloth's W210) and 0.1 Nm/frame."""
+    motors = np.asarray(tau_max_motors, np.float64).reshape(-1)
+    tau = np.full_like(motors, config.record.tau_max) if config.record.tau_max > 0 else motors
+    return np.minimum(tau, motors), float(config.record.dtau_max)
+
+
+def software_versions() -> dict:
+    """Installed versions of Python and the packages that shape a recording (absent ones are skipped)."""
+    versions = {"python": sys.version.split()[0]}
+    for name in VERSIONED_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return versions
+
+
+def recording_metadata(config, source: str, **extra) -> dict:
+    """The self-description of a recording: source (scene name or "hardware"), the whole config
+    (daemon.config.to_table), the perception settings, software versions, host; ``extra`` is added."""
+    return {"source": source, "config": to_table(config), "perception": to_table(config.perception),
+            "rate_hz": config.daemon.rate_hz, "versions": software_versions(), "host": platform.node(),
+            **extra}
+
+
+@dataclass(frozen=True)
+class RecorderStatus:
+    """Live counters. submitted: accepted into the queue; written: on disk; dropped: refused (queue full
+    or writer failed); queued: waiting; error: the writer's failure, "" while healthy."""
+
+    submitted: int
+    written: int
+    dropped: int
+    queued: int
+    error: str
+
+
+@dataclass(frozen=True)
+class RecordingSummary:
+    """What stop() returns. frames: records written; dropped: records refused by submit();
+    duration_s: first to last frame timestamp; gaps: jumps in frame_index among written records."""
+
+    path: str
+    frames: int
+    dropped: int
+    duration_s: float
+    gaps: int
+    error: str
+
+
+_STOP = object()
+
+
+class Recorder:
+    """Writes FrameRecords to a new recording at ``path`` on its own thread.
+
+    metadata: JSON-able dict (recording_metadata()). background: optional (S, S) uint8 background frame.
+    The recording's files are created with the first record (its layout comes from the record's shapes).
+    """
+
+    def __init__(self, path, metadata: dict, config: RecordConfig, background: Optional[np.ndarray] = None):
+        self.path = Path(path)
+        self.metadata = metadata
+        self.config = config
+        self.background = background
+        self._queue: queue.Queue = queue.Queue(maxsize=config.queue_frames)
+        self._thread: Optional[threading.Thread] = None
+        self._layout: Optional[RecordLayout] = None
+        self._submitted = 0
+        self._dropped = 0
+        self._written = 0
+        self._gaps = 0
+        self._first_time: Optional[float] = None
+        self._last_time: Optional[float] = None
+        self._error = ""
+        self._stopped = False
+        self._summary: Optional[RecordingSummary] = None
+
+    def start(self) -> "Recorder":
+        """Check the path and start the writer thread. Raises DatasetError if ``path`` is not new."""
+        if self._thread is not None:
+            raise LifecycleError("Recorder.start: already started")
+        if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            raise DatasetError(f"{self.path}: exists and is not an empty directory (a recording is never "
+                               "overwritten)")
+        self._thread = threading.Thread(target=self._run, name="dnctl-recorder", daemon=True)
+        self._thread.start()
+        return self
+
+    def submit(self, record: FrameRecord) -> bool:
+        """Queue ``record`` for writing. Never blocks. False: dropped (queue full, writer failed, bad shape or
+        stopped), and counted."""
+        if self._error or self._stopped or self._thread is None:
+            self._dropped += 1
+            return False
+        if self._layout is None:
+            self._layout = RecordLayout.of(record)
+        try:
+            self._layout.check(record)
+            self._queue.put_nowait(record)
+        except (queue.Full, DatasetError) as error:
+            if isinstance(error, DatasetError):
+                self._error = str(error)
+            self._dropped += 1
+            return False
+        self._submitted += 1
+        return True
+
+    def status(self) -> RecorderStatus:
+        return RecorderStatus(self._submitted, self._written, self._dropped, self._queue.qsize(), self._error)
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def stop(self, timeout_s: float = 30.0) -> RecordingSummary:
+        """Write everything queued, close the recording and return its summary. Idempotent."""
+        if self._summary is not None:
+            return self._summary
+        self._stopped = True
+        if self._thread is not None:
+            self._queue.put(_STOP)  # the queue may be full: wait for the writer to take records
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                self._error = self._error or f"the writer did not finish within {timeout_s} s"
+        duration = (self._last_time - self._first_time) if self._first_time is not None else 0.0
+        self._summary = RecordingSummary(str(self.path), self._written, self._dropped, round(duration, 4),
+                                         self._gaps, self._error)
+        return self._summary
+
+    # --- the writer thread ----------------------------------------------------------------------------
+    def _run(self) -> None:
+        writer: Optional[DatasetWriter] = None
+        last_index: Optional[int] = None
+        try:
+            while True:
+                try:
+                    item = self._queue.get(timeout=self.config.fsync_s)
+                except queue.Empty:
+                    if writer is not None:
+                        writer.sync()  # idle: make what is written durable on schedule
+                    continue
+                if item is _STOP:
+                    break
+                if writer is None:
+                    writer = DatasetWriter(self.path, self._layout, self.metadata, self.background,
+                                           fsync_s=self.config.fsync_s).open()
+                writer.append(item, dropped=self._dropped)
+                self._written += 1
+                if last_index is not None and item.frame_index != last_index + 1:
+                    self._gaps += 1
+                last_index = item.frame_index
+                if self._first_time is None:
+                    self._first_time = item.timestamp
+                self._last_time = item.timestamp
+        except (DnctlError, OSError) as error:
+            self._error = str(error)
+            self._drain()
+        finally:
+            if writer is not None:
+                try:
+                    writer.close({"dropped": self._dropped, "gaps": self._gaps, "error": self._error,
+                                  "submitted": self._submitted})
+                except OSError as error:
+                    self._error = self._error or f"closing {self.path}: {error}"
+
+    def _drain(self) -> None:
+        """After a writer failure: count what is still queued as dropped, until stop() arrives."""
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                return
+            self._dropped += 1

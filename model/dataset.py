@@ -1,0 +1,483 @@
+"""Recordings: an append-only, crash-safe log of fixed-size frame records, readable with numpy alone.
+
+A recording is a directory (format in docs/data.md, which is the contract):
+  meta.json       written once, atomically, before the first frame: format, version, record layout, metadata
+  background.npy  optional: (S, S) uint8, the captured background perception subtracted
+  frames.log      records, each a 12-byte header (b"DNFR", payload bytes u32, CRC-32 of the payload u32)
+                  and a packed little-endian payload whose fields meta.json lists; every record has the same
+                  size, so frame i starts at byte i * record_bytes
+  closed.json     written atomically by a clean close (frames, drops); missing after a crash
+  repairs.json    appended by open_dataset() each time it cut a torn tail off frames.log
+
+Durability: the writer writes each record with one os.write (a killed process loses only what it had not
+yet written) and fsyncs about once a second (power loss loses at most that). A reader checks every record's
+magic, length and CRC: a torn tail is cut off (repaired) when no writer holds the recording's lock.
+"""
+from __future__ import annotations
+
+import datetime
+import fcntl
+import json
+import os
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from drivers.errors import DnctlError
+
+FORMAT = "dnctl-recording"
+VERSION = 1
+MAGIC = b"DNFR"
+HEADER = np.dtype([("magic", "S4"), ("length", "<u4"), ("crc", "<u4")])
+META_FILE, LOG_FILE, CLOSED_FILE, REPAIRS_FILE, BACKGROUND_FILE, LOCK_FILE = (
+    "meta.json", "frames.log", "closed.json", "repairs.json", "background.npy", ".lock")
+
+
+class DatasetError(DnctlError, ValueError):
+    """A recording cannot be created, appended to or read (the message says which file and why)."""
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One control cycle as recorded. Arrays are used as given (not copied): pass read-only ones.
+
+    frame_index: the loop's cycle index (consecutive while no slot is skipped or record dropped).
+    timestamp: camera capture time, s (daemon clock). frame_number: the camera's counter.
+    binary (S, S) uint8 {0, 1}; flow (2, S, S) float32; depth (S, S) float32 [0, 1] or None;
+    grey (S, S) uint8: the Percept fields (model/perception.py).
+    position rad, velocity rad/s, joint_torque Nm: (M,) float64 joint state; state_timestamp, s.
+    command: (M,) float64 Nm, the applied (clipped, quantised) torque; command_timestamp, s.
+    """
+
+    frame_index: int
+    timestamp: float
+    frame_number: int
+    binary: np.ndarray
+    flow: np.ndarray
+    depth: Optional[np.ndarray]
+    grey: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    joint_torque: np.ndarray
+    state_timestamp: float
+    command: np.ndarray
+    command_timestamp: float
+
+    @classmethod
+    def from_parts(cls, frame_index: int, percept, state, applied) -> "FrameRecord":
+        """From a Percept, a JointState and an AppliedCommand (duck-typed: model/ imports no driver)."""
+        return cls(frame_index=int(frame_index), timestamp=percept.timestamp, frame_number=percept.frame_number,
+                   binary=percept.binary, flow=percept.flow, depth=percept.depth, grey=percept.grey,
+                   position=state.position, velocity=state.velocity, joint_torque=state.torque,
+                   state_timestamp=state.timestamp, command=applied.torque,
+                   command_timestamp=applied.timestamp)
+
+
+@dataclass(frozen=True)
+class RecordLayout:
+    """The fixed layout of every record of one recording: M actuators, S x S images, depth or not."""
+
+    num_actuators: int
+    size: int = 64
+    use_depth: bool = False
+
+    @classmethod
+    def of(cls, record: FrameRecord) -> "RecordLayout":
+        return cls(num_actuators=int(np.shape(record.position)[0]), size=int(np.shape(record.binary)[0]),
+                   use_depth=record.depth is not None)
+
+    def fields(self) -> list[tuple[str, str, tuple[int, ...]]]:
+        """(name, numpy dtype string, shape) of the payload, in file order."""
+        m, s = self.num_actuators, self.size
+        fields = [("frame_index", "<i8", ()), ("timestamp", "<f8", ()), ("frame_number", "<i8", ()),
+                  ("state_timestamp", "<f8", ()), ("command_timestamp", "<f8", ()), ("dropped", "<u8", ()),
+                  ("position", "<f8", (m,)), ("velocity", "<f8", (m,)), ("joint_torque", "<f8", (m,)),
+                  ("command", "<f8", (m,)), ("binary", "u1", (s, s)), ("grey", "u1", (s, s)),
+                  ("flow", "<f2", (2, s, s))]
+        if self.use_depth:
+            fields.append(("depth", "<f2", (s, s)))
+        return fields
+
+    @property
+    def payload_dtype(self) -> np.dtype:
+        return np.dtype([(name, dtype, shape) for name, dtype, shape in self.fields()])
+
+    @property
+    def record_dtype(self) -> np.dtype:
+        """Header and payload: ``np.fromfile(frames.log, record_dtype)`` reads a whole recording."""
+        return np.dtype(HEADER.descr + self.payload_dtype.descr)
+
+    @property
+    def record_bytes(self) -> int:
+        return self.record_dtype.itemsize
+
+    def check(self, record: FrameRecord) -> None:
+        """Raise DatasetError unless ``record`` fits this layout (shapes and depth presence)."""
+        m, s = self.num_actuators, self.size
+        expected = {"binary": (s, s), "grey": (s, s), "flow": (2, s, s), "position": (m,), "velocity": (m,),
+                    "joint_torque": (m,), "command": (m,)}
+        for name, shape in expected.items():
+            if np.shape(getattr(record, name)) != shape:
+                raise DatasetError(f"frame {record.frame_index}: {name} has shape "
+                                   f"{np.shape(getattr(record, name))}, the recording's layout needs {shape}")
+        if (record.depth is not None) != self.use_depth:
+            raise DatasetError(f"frame {record.frame_index}: depth is "
+                               f"{'missing' if self.use_depth else 'present'} but the recording "
+                               f"{'has' if self.use_depth else 'has no'} depth")
+        if self.use_depth and np.shape(record.depth) != (s, s):
+            raise DatasetError(f"frame {record.frame_index}: depth has shape {np.shape(record.depth)}")
+
+    def to_json(self) -> dict:
+        return {"num_actuators": self.num_actuators, "size": self.size, "use_depth": self.use_depth,
+                "magic": MAGIC.decode(), "header": [[n, d] for n, d in HEADER.descr],
+                "fields": [[n, d, list(s)] for n, d, s in self.fields()], "record_bytes": self.record_bytes}
+
+
+def _write_json_atomically(path: Path, data: Any) -> None:
+    """Write to a temporary name, fsync, rename, fsync the directory: the file is whole or absent."""
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "w") as handle:
+        json.dump(data, handle, indent=1, sort_keys=True)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+class DatasetWriter:
+    """Appends FrameRecords to a new recording. Not thread-safe: one writer thread owns it.
+
+    ``DatasetWriter(path, layout, metadata)`` does no I/O; ``open()`` creates the directory (which must not
+    exist or be empty), writes meta.json and background.npy and takes the recording's lock.
+    """
+
+    def __init__(self, path, layout: RecordLayout, metadata: dict, background: Optional[np.ndarray] = None,
+                 fsync_s: float = 1.0):
+        self.path = Path(path)
+        self.layout = layout
+        self.metadata = dict(metadata)
+        self.background = background
+        self.fsync_s = float(fsync_s)
+        self.frames = 0
+        self._fd: Optional[int] = None
+        self._lock_fd: Optional[int] = None
+        self._buffer = np.zeros(1, layout.payload_dtype)
+        self._header = np.zeros(1, HEADER)
+        self._last_sync = 0.0
+
+    def open(self) -> "DatasetWriter":
+        if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            raise DatasetError(f"{self.path}: exists and is not an empty directory (a recording is never "
+                               "overwritten)")
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self._lock_fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if self.background is not None:
+                background = np.ascontiguousarray(self.background, dtype=np.uint8)
+                with open(self.path / BACKGROUND_FILE, "wb") as handle:
+                    np.save(handle, background)
+                    handle.flush()
+                    os.fsync(handle.fileno())
+            meta = {"format": FORMAT, "version": VERSION, "created_utc": _utc_now(),
+                    "layout": self.layout.to_json(), "metadata": self.metadata,
+                    "has_background": self.background is not None}
+            _write_json_atomically(self.path / META_FILE, meta)
+            self._fd = os.open(self.path / LOG_FILE, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            _fsync_dir(self.path)
+        except OSError as error:
+            self._release()
+            raise DatasetError(f"{self.path}: cannot create the recording: {error}") from None
+        self._last_sync = time.monotonic()
+        return self
+
+    def append(self, record: FrameRecord, dropped: int = 0) -> None:
+        """Write one record (one os.write). ``dropped``: records dropped before this one, cumulative."""
+        if self._fd is None:
+            raise DatasetError(f"{self.path}: the writer is not open")
+        self.layout.check(record)
+        row = self._buffer[0]
+        for name in ("frame_index", "timestamp", "frame_number", "state_timestamp", "command_timestamp",
+                     "position", "velocity", "joint_torque", "command", "binary", "grey", "flow"):
+            row[name] = getattr(record, name)
+        row["dropped"] = dropped
+        if self.layout.use_depth:
+            row["depth"] = record.depth
+        payload = self._buffer.tobytes()
+        self._header[0] = (MAGIC, len(payload), zlib.crc32(payload))
+        try:
+            os.write(self._fd, self._header.tobytes() + payload)
+        except OSError as error:
+            raise DatasetError(f"{self.path / LOG_FILE}: write failed: {error}") from None
+        self.frames += 1
+        if time.monotonic() - self._last_sync >= self.fsync_s:
+            self.sync()
+
+    def sync(self) -> None:
+        """Make everything written so far durable (fsync)."""
+        if self._fd is not None:
+            os.fsync(self._fd)
+            self._last_sync = time.monotonic()
+
+    def close(self, summary: Optional[dict] = None) -> None:
+        """fsync and write closed.json (``summary`` is added to it). Idempotent."""
+        if self._fd is None:
+            return
+        try:
+            os.fsync(self._fd)
+            os.close(self._fd)
+            self._fd = None
+            _write_json_atomically(self.path / CLOSED_FILE,
+                                   {"frames": self.frames, "closed_utc": _utc_now(), **(summary or {})})
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the descriptor drops the flock
+            self._lock_fd = None
+
+
+@dataclass(frozen=True)
+class Integrity:
+    """What open_dataset found: clean close, a torn tail (cut off or not), corrupt records in the middle."""
+
+    closed_cleanly: bool
+    live: bool
+    torn_bytes: int
+    torn_records: int
+    repaired: bool
+    corrupt_records: tuple[int, ...]
+    previous_repairs: tuple[dict, ...]
+
+    def describe(self) -> str:
+        parts = []
+        if self.live:
+            parts.append("recording in progress (a writer holds the lock): read as is, nothing repaired")
+        elif not self.closed_cleanly:
+            parts.append("not closed cleanly (the recorder was killed): truncated at the last whole record")
+        if self.torn_bytes:
+            parts.append(f"torn tail: {self.torn_bytes} bytes ({self.torn_records} partial or bad records) "
+                         + ("cut off" if self.repaired else "ignored (not repaired)"))
+        if self.corrupt_records:
+            parts.append(f"{len(self.corrupt_records)} corrupt records skipped (bad CRC) at "
+                         f"{list(self.corrupt_records[:10])}")
+        for repair in self.previous_repairs:
+            parts.append(f"repaired on {repair.get('utc')}: cut {repair.get('torn_bytes')} torn bytes")
+        return "; ".join(parts) or "closed cleanly, intact"
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """Summary of a recording (``dnctl dataset info``). Torque figures are over the applied command, Nm;
+    the per-frame change is taken inside segments only (a gap is not a frame)."""
+
+    path: str
+    frames: int
+    duration_s: float
+    rate_hz: float
+    segments: int
+    gaps: int
+    missing_frames: int
+    dropped: int
+    num_actuators: int
+    size: int
+    use_depth: bool
+    max_abs_tau: tuple[float, ...]
+    max_abs_dtau: tuple[float, ...]
+    mean_tau: tuple[float, ...]
+    std_tau: tuple[float, ...]
+    source: str
+    integrity: Integrity
+    summary: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        data["integrity"]["description"] = self.integrity.describe()
+        return data
+
+
+class Dataset:
+    """A recording opened for reading (``open_dataset``). Arrays have one row per valid record, in order.
+
+    binary (N, S, S) uint8; grey (N, S, S) uint8; flow (N, 2, S, S) float16 (cast with .astype(np.float32));
+    depth (N, S, S) float16 or None; position, velocity, joint_torque, command (N, M) float64;
+    timestamp, state_timestamp, command_timestamp (N,) float64 s; frame_index, frame_number (N,) int64;
+    dropped (N,) uint64 (records dropped before each one). Arrays are read-only views of a memory map.
+    """
+
+    def __init__(self, path: Path, meta: dict, layout: RecordLayout, records: np.ndarray,
+                 integrity: Integrity, closed: dict, background: Optional[np.ndarray]):
+        self.path = path
+        self.meta = meta
+        self.metadata: dict = meta.get("metadata", {})
+        self.layout = layout
+        self.integrity = integrity
+        self.closed = closed
+        self.background = background
+        self._records = records
+        for name, _, _ in layout.fields():
+            setattr(self, name, records[name])
+        if not layout.use_depth:
+            self.depth = None
+
+    def __len__(self) -> int:
+        return int(self._records.shape[0])
+
+    def segments(self) -> list[tuple[int, int]]:
+        """(start, stop) row ranges whose frame_index increases by exactly 1 (no skipped or dropped frame)."""
+        if len(self) == 0:
+            return []
+        breaks = np.nonzero(np.diff(self.frame_index) != 1)[0] + 1
+        edges = [0, *breaks.tolist(), len(self)]
+        return list(zip(edges[:-1], edges[1:]))
+
+    def info(self) -> DatasetInfo:
+        n, m = len(self), self.layout.num_actuators
+        segments = self.segments()
+        command = np.asarray(self.command)
+        if n:
+            duration = float(self.timestamp[-1] - self.timestamp[0]) + (
+                float(np.median(np.diff(self.timestamp))) if n > 1 else 0.0)
+            steps = [np.abs(np.diff(command[a:b], axis=0)) for a, b in segments if b - a > 1]
+            dtau = np.max(np.concatenate(steps), axis=0) if steps else np.zeros(m)
+            jumps = np.diff(self.frame_index)
+            missing = int(np.sum(jumps[jumps > 1] - 1))
+            stats = (np.max(np.abs(command), axis=0), dtau, command.mean(axis=0), command.std(axis=0))
+        else:
+            duration, missing = 0.0, 0
+            stats = (np.zeros(m),) * 4
+        dropped = int(self.closed.get("dropped", self.dropped[-1] if n else 0))
+        rate = (n - 1) / float(self.timestamp[-1] - self.timestamp[0]) if n > 1 and duration > 0 else 0.0
+        as_tuple = lambda a: tuple(round(float(v), 6) for v in a)  # noqa: E731
+        return DatasetInfo(path=str(self.path), frames=n, duration_s=round(duration, 4), rate_hz=round(rate, 3),
+                           segments=len(segments), gaps=max(0, len(segments) - 1), missing_frames=missing,
+                           dropped=dropped, num_actuators=m, size=self.layout.size, use_depth=self.layout.use_depth,
+                           max_abs_tau=as_tuple(stats[0]), max_abs_dtau=as_tuple(stats[1]),
+                           mean_tau=as_tuple(stats[2]), std_tau=as_tuple(stats[3]),
+                           source=str(self.metadata.get("source", "")), integrity=self.integrity,
+                           summary=dict(self.closed))
+
+
+def _read_json(path: Path, what: str) -> Any:
+    try:
+        with open(path) as handle:
+            return json.load(handle)
+    except FileNotFoundError:
+        raise DatasetError(f"{path.parent}: not a dnctl recording ({path.name} is missing)") from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise DatasetError(f"{path}: cannot read the {what}: {error}") from None
+
+
+def _layout_from_meta(meta: dict, path: Path) -> RecordLayout:
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{path}: format is {meta.get('format')!r}, not {FORMAT!r}")
+    if meta.get("version") != VERSION:
+        raise DatasetError(f"{path}: format version {meta.get('version')} is not supported (this dnctl reads "
+                           f"{VERSION})")
+    spec = meta["layout"]
+    layout = RecordLayout(int(spec["num_actuators"]), int(spec["size"]), bool(spec["use_depth"]))
+    if [[n, d, list(s)] for n, d, s in layout.fields()] != spec["fields"]:
+        raise DatasetError(f"{path}: the record fields in meta.json do not match format version {VERSION}")
+    return layout
+
+
+def _try_lock(path: Path) -> Optional[int]:
+    """A non-blocking exclusive lock on the recording, or None when a writer holds it (or it is read-only)."""
+    try:
+        fd = os.open(path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+    except OSError:
+        os.close(fd)
+        return None
+
+
+def open_dataset(path, repair: bool = True, verify: bool = True) -> Dataset:
+    """Open a recording for reading; 10,800 frames open (and verify) in well under a second.
+
+    verify: check every record's CRC (else only magic and length). repair: when no writer holds the
+    recording, cut a torn tail off frames.log and note it in repairs.json. Raises DatasetError when the
+    path is not a recording or its meta.json is unreadable.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise DatasetError(f"{path}: no such recording directory")
+    meta = _read_json(path / META_FILE, "metadata")
+    layout = _layout_from_meta(meta, path)
+    closed = _read_json(path / CLOSED_FILE, "close record") if (path / CLOSED_FILE).exists() else {}
+    repairs = _read_json(path / REPAIRS_FILE, "repair log") if (path / REPAIRS_FILE).exists() else []
+    background = None
+    if (path / BACKGROUND_FILE).exists():
+        background = np.load(path / BACKGROUND_FILE, allow_pickle=False)
+    log = path / LOG_FILE
+    size = log.stat().st_size if log.exists() else 0
+    rb = layout.record_bytes
+    count = size // rb
+    records = _map(log, layout, count)
+    valid = (records["magic"] == MAGIC) & (records["length"] == rb - HEADER.itemsize)
+    raw = None
+    if verify and count:
+        raw = memoryview(records.view(np.uint8))
+        crc = records["crc"]
+        for i in np.nonzero(valid)[0].tolist():
+            if zlib.crc32(raw[i * rb + HEADER.itemsize:(i + 1) * rb]) != crc[i]:
+                valid[i] = False
+    good = np.nonzero(valid)[0]
+    whole = int(good[-1]) + 1 if good.size else 0  # records up to the last valid one
+    torn_bytes = size - whole * rb
+    torn_records = count - whole + (1 if size % rb else 0)
+    corrupt = tuple(int(i) for i in np.nonzero(~valid[:whole])[0])
+    previous = tuple(repairs)
+    repaired = False
+    lock = _try_lock(path)
+    live = lock is None and not closed
+    try:
+        if repair and torn_bytes and lock is not None:
+            records = raw = None  # unmap before truncating
+            try:
+                os.truncate(log, whole * rb)
+                _write_json_atomically(path / REPAIRS_FILE, list(repairs) + [
+                    {"utc": _utc_now(), "torn_bytes": torn_bytes, "torn_records": torn_records,
+                     "frames_kept": int(good.size)}])
+                repaired = True
+            except OSError:
+                pass  # a read-only copy: read it as it is
+            records = _map(log, layout, whole)
+    finally:
+        if lock is not None:
+            os.close(lock)
+    kept = records[:whole] if not corrupt else records[good]
+    integrity = Integrity(closed_cleanly=bool(closed), live=live, torn_bytes=torn_bytes,
+                          torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,
+                          previous_repairs=previous)
+    return Dataset(path, meta, layout, kept, integrity, closed, background)
+
+
+def _map(log: Path, layout: RecordLayout, count: int) -> np.ndarray:
+    """The first ``count`` records of ``log`` as a read-only structured memory map."""
+    if count == 0:
+        return np.zeros(0, layout.record_dtype)
+    return np.memmap(log, dtype=layout.record_dtype, mode="r", shape=(count,))

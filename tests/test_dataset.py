@@ -1,0 +1,180 @@
+"""Recordings: round trip, numpy-only reading, torn-tail repair, corrupt records, segments and info."""
+from __future__ import annotations
+
+import json
+import os
+import zlib
+
+import numpy as np
+import pytest
+
+from model.dataset import (LOG_FILE, MAGIC, DatasetError, DatasetWriter, FrameRecord, RecordLayout,
+                           open_dataset)
+
+S = 16
+
+
+def make_record(i: int, m: int = 2, depth: bool = False, seed: int = 0) -> FrameRecord:
+    rng = np.random.default_rng(seed + i)
+    return FrameRecord(
+        frame_index=i, timestamp=i / 30, frame_number=100 + i,
+        binary=(rng.random((S, S)) > 0.5).astype(np.uint8),
+        flow=rng.uniform(-1, 1, (2, S, S)).astype(np.float32),
+        depth=rng.random((S, S)).astype(np.float32) if depth else None,
+        grey=rng.integers(0, 256, (S, S), dtype=np.uint8),
+        position=rng.normal(size=m), velocity=rng.normal(size=m), joint_torque=rng.normal(size=m) * 0.1,
+        state_timestamp=i / 30 + 0.001, command=np.full(m, 0.01 * (i % 7)), command_timestamp=i / 30 + 0.002)
+
+
+def write(path, indices, m=2, depth=False, close=True, metadata=None, background=None):
+    layout = RecordLayout(num_actuators=m, size=S, use_depth=depth)
+    writer = DatasetWriter(path, layout, metadata or {"source": "test"}, background=background).open()
+    for i in indices:
+        writer.append(make_record(i, m, depth), dropped=0)
+    if close:
+        writer.close({"dropped": 0})
+    return writer
+
+
+@pytest.mark.parametrize("depth", [False, True])
+def test_round_trip_every_field(tmp_path, depth):
+    background = np.full((S, S), 7, np.uint8)
+    write(tmp_path / "rec", range(20), m=3, depth=depth, metadata={"source": "rod", "x": [1, 2]},
+          background=background)
+    ds = open_dataset(tmp_path / "rec")
+    assert len(ds) == 20
+    assert ds.metadata == {"source": "rod", "x": [1, 2]}
+    np.testing.assert_array_equal(ds.background, background)
+    for i in (0, 7, 19):
+        expected = make_record(i, 3, depth)
+        np.testing.assert_array_equal(ds.binary[i], expected.binary)
+        np.testing.assert_array_equal(ds.grey[i], expected.grey)
+        np.testing.assert_allclose(ds.flow[i], expected.flow, atol=1e-3)  # stored as float16
+        np.testing.assert_array_equal(ds.position[i], expected.position)
+        np.testing.assert_array_equal(ds.velocity[i], expected.velocity)
+        np.testing.assert_array_equal(ds.joint_torque[i], expected.joint_torque)
+        np.testing.assert_array_equal(ds.command[i], expected.command)
+        assert ds.timestamp[i] == expected.timestamp and ds.frame_index[i] == i
+        assert ds.frame_number[i] == 100 + i
+        if depth:
+            np.testing.assert_allclose(ds.depth[i], expected.depth, atol=1e-3)
+    assert (ds.depth is None) == (not depth)
+    assert ds.binary.shape == (20, S, S) and ds.flow.shape == (20, 2, S, S) and ds.command.shape == (20, 3)
+    info = ds.info()
+    assert info.frames == 20 and info.gaps == 0 and info.integrity.closed_cleanly
+    assert info.integrity.describe() == "closed cleanly, intact"
+    with pytest.raises(ValueError):
+        ds.binary[0, 0, 0] = 1  # read-only
+
+
+def test_readable_with_numpy_alone_as_documented(tmp_path):
+    write(tmp_path / "rec", range(5))
+    meta = json.loads((tmp_path / "rec" / "meta.json").read_text())
+    layout = meta["layout"]
+    dtype = np.dtype([tuple(h) for h in layout["header"]] + [(n, d, tuple(s)) for n, d, s in layout["fields"]])
+    assert dtype.itemsize == layout["record_bytes"]
+    records = np.fromfile(tmp_path / "rec" / "frames.log", dtype=dtype)
+    assert len(records) == 5 and np.all(records["magic"] == b"DNFR")
+    raw = (tmp_path / "rec" / "frames.log").read_bytes()
+    n = layout["record_bytes"]
+    assert all(zlib.crc32(raw[i * n + 12:(i + 1) * n]) == records["crc"][i] for i in range(5))
+    np.testing.assert_array_equal(records["binary"][3], make_record(3).binary)
+
+
+def test_torn_tail_is_cut_off_and_reported(tmp_path):
+    path = tmp_path / "rec"
+    write(path, range(10), close=False)._release()  # as after kill -9: no closed.json
+    log = path / LOG_FILE
+    record_bytes = RecordLayout(2, S).record_bytes
+    with open(log, "ab") as handle:
+        handle.write(MAGIC + b"\x00" * (record_bytes // 2))  # half a record
+    ds = open_dataset(path)
+    assert len(ds) == 10
+    integrity = ds.integrity
+    assert not integrity.closed_cleanly and integrity.repaired
+    assert integrity.torn_bytes == 4 + record_bytes // 2 and integrity.torn_records == 1
+    assert "not closed cleanly" in integrity.describe() and "cut off" in integrity.describe()
+    assert log.stat().st_size == 10 * record_bytes
+    again = open_dataset(path)
+    assert len(again) == 10 and again.integrity.torn_bytes == 0
+    assert len(again.integrity.previous_repairs) == 1 and "repaired on" in again.integrity.describe()
+
+
+def test_bad_crc_in_the_tail_and_in_the_middle(tmp_path):
+    path = tmp_path / "rec"
+    write(path, range(10))
+    log = path / LOG_FILE
+    n = RecordLayout(2, S).record_bytes
+    data = bytearray(log.read_bytes())
+    data[4 * n + 100] ^= 0xFF  # corrupt record 4 (middle)
+    data[9 * n + 100] ^= 0xFF  # corrupt record 9 (tail)
+    log.write_bytes(bytes(data))
+    ds = open_dataset(path)
+    assert list(ds.frame_index) == [0, 1, 2, 3, 5, 6, 7, 8]
+    assert ds.integrity.corrupt_records == (4,) and ds.integrity.torn_records == 1
+    assert ds.segments() == [(0, 4), (4, 8)]
+    assert ds.info().gaps == 1 and ds.info().missing_frames == 1
+
+
+def test_live_recording_is_not_repaired(tmp_path):
+    path = tmp_path / "rec"
+    writer = write(path, range(3), close=False)
+    os.write(writer._fd, b"DNFR partial")  # the writer is mid-record
+    ds = open_dataset(path)
+    assert len(ds) == 3 and ds.integrity.live and not ds.integrity.repaired
+    assert (path / LOG_FILE).stat().st_size == 3 * RecordLayout(2, S).record_bytes + 12
+    writer._release()
+
+
+def test_segments_and_torque_statistics(tmp_path):
+    path = tmp_path / "rec"
+    write(path, [0, 1, 2, 3, 10, 11, 12])
+    ds = open_dataset(path)
+    assert ds.segments() == [(0, 4), (4, 7)]
+    info = ds.info()
+    assert info.gaps == 1 and info.missing_frames == 6 and info.segments == 2
+    command = np.asarray(ds.command)
+    assert info.max_abs_tau == pytest.approx(tuple(np.abs(command).max(axis=0)))
+    # the jump across the gap (frame 3 -> 10) is not a per-frame change
+    assert info.max_abs_dtau == pytest.approx((0.01, 0.01))
+    json.dumps(info.to_dict())
+
+
+def test_writer_refuses_existing_recordings_and_bad_records(tmp_path):
+    write(tmp_path / "rec", range(2))
+    with pytest.raises(DatasetError, match="never overwritten"):
+        write(tmp_path / "rec", range(2))
+    writer = DatasetWriter(tmp_path / "other", RecordLayout(2, S), {}).open()
+    with pytest.raises(DatasetError, match="position"):
+        writer.append(make_record(0, m=3))
+    with pytest.raises(DatasetError, match="depth"):
+        writer.append(make_record(0, depth=True))
+    writer.close()
+    assert len(open_dataset(tmp_path / "other")) == 0
+
+
+def test_open_rejects_what_is_not_a_recording(tmp_path):
+    with pytest.raises(DatasetError, match="no such"):
+        open_dataset(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="meta.json is missing"):
+        open_dataset(tmp_path / "empty")
+    write(tmp_path / "rec", range(1))
+    meta = json.loads((tmp_path / "rec" / "meta.json").read_text())
+    meta["version"] = 99
+    (tmp_path / "rec" / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="version 99"):
+        open_dataset(tmp_path / "rec")
+
+
+def test_from_parts_takes_percept_state_and_applied_command():
+    from drivers.types import AppliedCommand, JointState
+    from model.perception import Percept
+    percept = Percept(binary=np.zeros((S, S), np.uint8), flow=np.zeros((2, S, S), np.float32), depth=None,
+                      grey=np.zeros((S, S), np.uint8), frame_number=5, timestamp=1.5)
+    state = JointState(np.ones(1), np.zeros(1), np.zeros(1), np.zeros(1, np.int32), 1.6)
+    applied = AppliedCommand(np.full(1, 0.1), np.zeros(1, np.int32), 1.7)
+    record = FrameRecord.from_parts(9, percept, state, applied)
+    assert (record.frame_index, record.timestamp, record.frame_number) == (9, 1.5, 5)
+    assert record.state_timestamp == 1.6 and record.command_timestamp == 1.7 and record.command[0] == 0.1
+    RecordLayout.of(record).check(record)

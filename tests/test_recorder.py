@@ -1,0 +1,165 @@
+"""RECORD mode parts: RandomTorque limits and seeding, the Recorder's queue, drops, summary, kill -9 and SIGTERM."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from daemon.config import Config, RecordConfig, load_config
+from daemon.recorder import RandomTorque, Recorder, record_limits, recording_metadata
+from model import dataset as dataset_module
+from model.dataset import DatasetError, open_dataset
+from tests.test_dataset import make_record
+
+
+@pytest.mark.parametrize("tau_max,dtau", [([0.2], 0.1), ([0.3, 0.3], 0.1), ([0.2, 0.5], [0.05, 0.2])])
+def test_random_torque_stays_inside_both_limits(tau_max, dtau):
+    policy = RandomTorque(tau_max, dtau, seed=3)
+    torques = np.array([policy.next() for _ in range(5000)])
+    assert torques.shape == (5000, len(tau_max))
+    assert np.all(np.abs(torques) <= np.asarray(tau_max) + 1e-12)
+    steps = np.abs(np.diff(np.vstack([np.zeros(len(tau_max)), torques]), axis=0))
+    assert np.all(steps <= np.broadcast_to(dtau, steps.shape[1:]) + 1e-12)
+    # it explores: uses most of the range and reaches both ends
+    assert np.all(torques.max(axis=0) > 0.9 * np.asarray(tau_max))
+    assert np.all(torques.min(axis=0) < -0.9 * np.asarray(tau_max))
+
+
+def test_random_torque_is_seeded_and_resets():
+    a, b, c = RandomTorque([0.2], 0.1, seed=1), RandomTorque([0.2], 0.1, seed=1), RandomTorque([0.2], 0.1, 2)
+    first = [a.next() for _ in range(50)]
+    np.testing.assert_array_equal(first, [b.next() for _ in range(50)])
+    assert not np.array_equal(first, [c.next() for _ in range(50)])
+    a.reset()
+    np.testing.assert_array_equal(first, [a.next() for _ in range(50)])
+
+
+def test_random_torque_on_a_resolution_grid_survives_rounding():
+    q = 1.7826 * 0.00269  # one XM430-W350 current unit, in Nm
+    policy = RandomTorque([0.2], 0.1, seed=0, resolution=q)
+    torques = np.array([policy.next() for _ in range(5000)])[:, 0]
+    applied = np.round(torques / q) * q  # what a motor rounding to the nearest unit applies
+    assert np.abs(applied).max() <= 0.2 and np.abs(np.diff(applied)).max() <= 0.1
+    assert np.abs(applied).max() > 0.19
+    with pytest.raises(ValueError):
+        RandomTorque([0.0], 0.1, seed=0)
+    with pytest.raises(ValueError):
+        RandomTorque([0.2], 0.001, seed=0, resolution=q)
+
+
+def test_record_limits_and_metadata():
+    config = Config()
+    tau, dtau = record_limits(config, [0.3, 0.3])
+    np.testing.assert_array_equal(tau, [0.3, 0.3]) and dtau == 0.1
+    tau, _ = record_limits(load_config(None, ["record.tau_max=0.1"]), [0.2])
+    np.testing.assert_array_equal(tau, [0.1])
+    meta = recording_metadata(config, "rod", note="x")
+    assert meta["source"] == "rod" and meta["note"] == "x"
+    assert meta["config"]["perception"]["roi"] == [80, 0, 480, 480]
+    assert meta["perception"]["size"] == 64 and "numpy" in meta["versions"]
+
+
+def test_recorder_writes_every_submitted_record(tmp_path):
+    recorder = Recorder(tmp_path / "rec", {"source": "test"}, RecordConfig()).start()
+    assert all(recorder.submit(make_record(i)) for i in range(100))
+    summary = recorder.stop()
+    assert (summary.frames, summary.dropped, summary.gaps, summary.error) == (100, 0, 0, "")
+    assert summary.duration_s == pytest.approx(99 / 30)
+    assert recorder.stop() is summary  # idempotent
+    ds = open_dataset(tmp_path / "rec")
+    assert len(ds) == 100 and list(ds.frame_index) == list(range(100))
+    assert ds.info().integrity.closed_cleanly and ds.closed["submitted"] == 100
+    assert not recorder.submit(make_record(100))  # after stop: refused and counted
+    assert recorder.dropped == 1
+
+
+def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
+    gate = threading.Event()
+    original = dataset_module.DatasetWriter.append
+
+    def slow_append(self, record, dropped=0):
+        gate.wait()
+        original(self, record, dropped)
+
+    monkeypatch.setattr(dataset_module.DatasetWriter, "append", slow_append)
+    recorder = Recorder(tmp_path / "rec", {}, RecordConfig(queue_frames=8)).start()
+    accepted = [recorder.submit(make_record(i)) for i in range(50)]
+    assert accepted.count(False) >= 50 - 9 and recorder.status().dropped == accepted.count(False)
+    gate.set()
+    while recorder.status().queued:
+        time.sleep(0.01)
+    assert recorder.submit(make_record(60))
+    summary = recorder.stop()
+    assert summary.dropped == accepted.count(False) and summary.frames == accepted.count(True) + 1
+    info = open_dataset(tmp_path / "rec").info()
+    assert info.dropped == summary.dropped and info.frames == summary.frames
+    assert info.gaps >= 1  # dropped records leave a hole in frame_index
+
+
+def test_recorder_refuses_an_existing_recording_and_bad_records(tmp_path):
+    Recorder(tmp_path / "rec", {}, RecordConfig()).start().submit(make_record(0))
+    time.sleep(0.2)
+    with pytest.raises(DatasetError, match="never overwritten"):
+        Recorder(tmp_path / "rec", {}, RecordConfig()).start()
+    recorder = Recorder(tmp_path / "two", {}, RecordConfig()).start()
+    assert recorder.submit(make_record(0, m=2))
+    assert not recorder.submit(make_record(1, m=3))  # a different M: refused, reported
+    summary = recorder.stop()
+    assert "position" in summary.error and summary.dropped == 1 and summary.frames == 1
+
+
+CHILD = textwrap.dedent("""
+    import signal, sys, time
+    from daemon.config import RecordConfig
+    from daemon.recorder import Recorder
+    from tests.test_dataset import make_record
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *a: stopping.append(1))
+    recorder = Recorder(sys.argv[1], {"source": "child"}, RecordConfig(fsync_s=1.0)).start()
+    start, i = time.monotonic(), 0
+    while not stopping:
+        recorder.submit(make_record(i))
+        print(i, flush=True)
+        i += 1
+        time.sleep(max(0.0, start + i / 30 - time.monotonic()))
+    summary = recorder.stop()
+    print("stopped", summary.frames, summary.dropped, flush=True)
+""")
+
+
+def run_child(path):
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True)
+    last = -1
+    while last < 60:  # two seconds at 30 Hz
+        last = int(child.stdout.readline())
+    return child, last
+
+
+def test_kill_9_loses_at_most_about_a_second(tmp_path):
+    child, last = run_child(tmp_path / "rec")
+    child.send_signal(signal.SIGKILL)
+    child.wait(10)
+    ds = open_dataset(tmp_path / "rec")
+    assert list(ds.frame_index) == list(range(len(ds)))  # intact and contiguous from frame 0
+    assert len(ds) >= last - 30  # every frame older than a second is there
+    info = ds.info()
+    assert not info.integrity.closed_cleanly and "not closed cleanly" in info.integrity.describe()
+
+
+def test_sigterm_loses_nothing(tmp_path):
+    child, last = run_child(tmp_path / "rec")
+    child.send_signal(signal.SIGTERM)
+    out, _ = child.communicate(timeout=20)
+    lines = [str(last)] + out.split()
+    stopped = lines.index("stopped")
+    submitted = int(lines[stopped - 1]) + 1
+    frames, dropped = int(lines[stopped + 1]), int(lines[stopped + 2])
+    assert child.returncode == 0 and dropped == 0 and frames == submitted
+    ds = open_dataset(tmp_path / "rec")
+    assert len(ds) == submitted and ds.info().integrity.closed_cleanly
