@@ -16,11 +16,14 @@ class PerceptionConfig:
     roi: (x, y, width, height) of the crop in camera pixels; (0, 0, 0, 0) takes the whole frame. The default
     is the centred 480x480 square of a 640x480 frame, where every sim scene draws its workspace.
     size: side of the square binary image (64 in the paper).
-    background: "captured" (subtract a frame captured with `dnctl capture-background`; black until one is
-    captured) or "running" (starts from the captured frame or black, then follows lighting drift).
+    background: "captured" (subtract a frame captured with `dnctl capture-background`; until one is captured,
+    a uniform curtain_level grey) or "running" (starts from the captured frame or the uniform curtain, then
+    follows lighting drift). curtain_level: grey level of the dark curtain assumed without a captured frame.
     background_rate: running mode, weight of the newest frame at background pixels (0..1).
-    blur_kernel: odd Gaussian kernel side (1 = no blur). threshold: grey-level difference that counts as
-    object. closing_kernel, opening_kernel: side of the square structuring elements (1 = skip the step).
+    blur_kernel: odd Gaussian kernel side (1 = no blur); blur_sigma: its standard deviation in pixels (a light
+    blur keeps a 2-3 px thin rod's edges where they are). threshold: grey-level difference that counts as
+    object: about half the contrast of the object over the curtain.
+    closing_kernel, opening_kernel: side of the square structuring elements (1 = skip the step).
     flow_method: dis_ultrafast, dis_fast, dis_medium or farneback (OpenCV dense optical flow).
     flow_scale: S-pixels per frame that map to flow 1.0; flow is clipped to [-1, 1].
     flow_mask: zero the flow outside the object (current or previous binary image).
@@ -31,8 +34,10 @@ class PerceptionConfig:
     size: int = 64
     background: str = "captured"
     background_rate: float = 0.02
+    curtain_level: int = 22
     blur_kernel: int = 3
-    threshold: int = 80
+    blur_sigma: float = 0.5
+    threshold: int = 105
     closing_kernel: int = 3
     opening_kernel: int = 2
     flow_method: str = "dis_ultrafast"
@@ -47,7 +52,9 @@ class PerceptionConfig:
         require(8 <= self.size <= 256, "size", "must be in 8..256")
         require(self.background in ("captured", "running"), "background", "captured or running")
         require(0 < self.background_rate <= 1, "background_rate", "must be in (0, 1]")
+        require(0 <= self.curtain_level <= 255, "curtain_level", "must be in 0..255")
         require(self.blur_kernel >= 1 and self.blur_kernel % 2 == 1, "blur_kernel", "odd and >= 1")
+        require(self.blur_sigma > 0, "blur_sigma", "must be > 0 (pixels)")
         require(0 < self.threshold < 256, "threshold", "must be in 1..255")
         require(self.closing_kernel >= 1, "closing_kernel", "must be >= 1")
         require(self.opening_kernel >= 1, "opening_kernel", "must be >= 1")
@@ -88,3 +95,45 @@ class PlannerConfig:
         require(0 < self.step <= 1, "step", "must be in (0, 1]")
         require(self.beta > 0, "beta", "must be > 0")
         require(0 < self.budget_ms < 33, "budget_ms", "must be in (0, 33) ms")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """``[train]``: how ``dnctl train`` trains a Dynamics-Net (model/train.py; see docs/model.md).
+
+    horizon: T, frames ahead (and torque sequence length). epochs: at most this many passes.
+    batch_size: samples per step (a last, smaller batch of an epoch is dropped: batch norm needs > 1).
+    learning_rate, weight_decay: Adam. lr_decay: the learning rate falls linearly to lr * lr_decay by the last
+    epoch. validation_fraction: share of the recording held out. validation_chunk_s: length of the held-out
+    chunks in seconds. patience: epochs without a better validation loss before stopping.
+    beta: loss blur scale (the paper's 0.5). seed: weights and shuffling. threads: torch intra-op threads.
+    max_minutes: stop after the epoch that passes this much training time (the best weights are kept).
+    """
+
+    horizon: int = 10
+    epochs: int = 80
+    batch_size: int = 64
+    learning_rate: float = 2e-3
+    weight_decay: float = 0.0
+    lr_decay: float = 0.1
+    validation_fraction: float = 0.15
+    validation_chunk_s: float = 20.0
+    patience: int = 10
+    beta: float = 0.5
+    seed: int = 0
+    threads: int = 2
+    max_minutes: float = 12.0
+
+    def __post_init__(self):
+        require(1 <= self.horizon <= 120, "horizon", "must be in 1..120 frames")
+        require(self.epochs >= 1, "epochs", "must be >= 1")
+        require(self.batch_size >= 2, "batch_size", "must be >= 2 (batch norm)")
+        require(self.learning_rate > 0, "learning_rate", "must be > 0")
+        require(self.weight_decay >= 0, "weight_decay", "must be >= 0")
+        require(0 < self.lr_decay <= 1, "lr_decay", "must be in (0, 1]")
+        require(0 < self.validation_fraction < 1, "validation_fraction", "must be in (0, 1)")
+        require(self.validation_chunk_s > 0, "validation_chunk_s", "must be > 0")
+        require(self.patience >= 1, "patience", "must be >= 1")
+        require(self.beta > 0, "beta", "must be > 0")
+        require(self.threads >= 1, "threads", "must be >= 1")
+        require(self.max_minutes > 0, "max_minutes", "must be > 0")

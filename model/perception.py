@@ -16,9 +16,10 @@ Scales (documented contract, also in docs/perception.md):
           0 = at or beyond depth_far_m or unknown (d == 0).
   grey:   (S, S) uint8, the resized grey ROI before background subtraction.
 
-Without a captured background (``has_background`` False) the background is taken as black, the paper's dark
-curtain: step 3 leaves the grey image unchanged. In ``running`` mode the background starts from the captured
-frame (or black) and then follows slow lighting changes at pixels currently classified as background.
+Without a captured background (``has_background`` False) the background is a uniform ``curtain_level`` grey,
+the paper's dark curtain, so ``threshold`` means the same (grey levels above the background) with or without
+one. In ``running`` mode the background starts from the captured frame (or the uniform curtain) and then
+follows slow lighting changes at pixels currently classified as background.
 
 Importable without torch; OpenCV is imported here because perception is useless without it.
 """
@@ -118,6 +119,7 @@ class Perception:
         self._flow_gain = np.float32(1.0 / config.flow_scale)
         self._depth_near = np.float32(config.depth_near_m)
         self._depth_span = np.float32(config.depth_far_m - config.depth_near_m)
+        self._curtain = np.full(self._size, config.curtain_level, np.uint8)
         self._captured: Optional[np.ndarray] = None
         self._running: Optional[np.ndarray] = None
         self._previous: Optional[np.ndarray] = None
@@ -130,25 +132,22 @@ class Perception:
         return self._captured is not None
 
     @property
-    def background(self) -> Optional[np.ndarray]:
-        """(S, S) uint8 grey background in use (captured, or the running model), None when black."""
-        if self._running is not None:
-            return np.clip(self._running, 0, 255).astype(np.uint8)
-        return None if self._captured is None else self._captured.copy()
+    def background(self) -> np.ndarray:
+        """(S, S) uint8 grey background in use: the running model, the captured frame, or the uniform curtain."""
+        return self._current_background().copy()
 
     def set_background(self, frame) -> None:
         """Capture ``frame`` (CameraFrame, or a BGR (H, W, 3) uint8 array) as the empty scene."""
         color = frame.color if hasattr(frame, "color") else np.asarray(frame)
         self._captured = self._grey_roi(color)
-        self._running = self._captured.astype(np.float32) if self.config.background == "running" else None
+        self._running = None  # running mode restarts from the captured frame
 
     def reset(self) -> None:
         """Forget the previous frame (the next flow is zero) and restart the running model; keep the
         captured background."""
         self._previous = None
         self._previous_binary = None
-        self._running = (self._captured.astype(np.float32)
-                         if self.config.background == "running" and self._captured is not None else None)
+        self._running = None
 
     # --- the pipeline -------------------------------------------------------------------------------
     def _grey_roi(self, color: np.ndarray) -> np.ndarray:
@@ -178,11 +177,11 @@ class Perception:
                                   f"{image.shape[0]} image")
         return image[y:y + h, x:x + w]
 
-    def _binarise(self, grey: np.ndarray, background: Optional[np.ndarray]) -> np.ndarray:
+    def _binarise(self, grey: np.ndarray, background: np.ndarray) -> np.ndarray:
         """Steps 3-7: (S, S) uint8 grey -> (S, S) uint8 {0, 1}."""
-        diff = grey if background is None else cv2.absdiff(grey, background)
+        diff = cv2.absdiff(grey, background)
         if self.config.blur_kernel > 1:
-            diff = cv2.GaussianBlur(diff, self._blur, 0)
+            diff = cv2.GaussianBlur(diff, self._blur, self.config.blur_sigma)
         _, binary = cv2.threshold(diff, self.config.threshold, 1, cv2.THRESH_BINARY)
         return self._open(self._close(binary))
 
@@ -204,13 +203,13 @@ class Perception:
     def _current_background(self) -> Optional[np.ndarray]:
         if self._running is not None:
             return cv2.convertScaleAbs(self._running)
-        return self._captured
+        return self._curtain if self._captured is None else self._captured
 
     def _update_running(self, grey: np.ndarray, binary: np.ndarray) -> None:
         if self.config.background != "running":
             return
         if self._running is None:
-            self._running = np.zeros(self._size, np.float32)
+            self._running = (self._curtain if self._captured is None else self._captured).astype(np.float32)
         # Only pixels seen as background update the model, so a resting object is not absorbed.
         cv2.accumulateWeighted(grey, self._running, self.config.background_rate, mask=1 - binary)
 
@@ -256,8 +255,8 @@ class Perception:
         crop = self._crop(color)
         grey = self._shrink(cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY))
         background = self._current_background()
-        diff = grey if background is None else cv2.absdiff(grey, background)
-        blurred = cv2.GaussianBlur(diff, self._blur, 0) if self.config.blur_kernel > 1 else diff
+        diff = cv2.absdiff(grey, background)
+        blurred = cv2.GaussianBlur(diff, self._blur, self.config.blur_sigma) if self.config.blur_kernel > 1 else diff
         _, thresholded = cv2.threshold(blurred, self.config.threshold, 1, cv2.THRESH_BINARY)
         closed = self._close(thresholded)
         opened = self._open(closed)

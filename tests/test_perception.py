@@ -101,14 +101,14 @@ def test_captured_background_is_subtracted_and_black_without_one():
 
 
 def test_running_background_follows_lighting_but_keeps_a_resting_object():
-    config = PerceptionConfig(background="running", background_rate=0.2)
+    config = PerceptionConfig(background="running", background_rate=0.2, threshold=40)
     perception = Perception(config)
     for n, level in enumerate(range(20, 120, 4)):  # the room slowly brightens by 100 grey levels
         image = camera_image(disc=(32, 32, 6), background=level, noise=0.0)
         percept = perception.process(frame(image, n))
     assert percept.binary[32, 32] == 1  # the resting disc is not absorbed
     assert percept.binary[5, 5] == 0 and percept.binary.sum() < 200
-    captured = Perception(PerceptionConfig())  # captured mode, black: 116 > threshold 80 everywhere
+    captured = Perception(PerceptionConfig(threshold=40))  # captured mode, black: 116 > 40 everywhere
     assert captured.process(frame(camera_image(disc=(32, 32, 6), background=116, noise=0.0))).binary.mean() > 0.9
 
 
