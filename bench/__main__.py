@@ -10,6 +10,7 @@ import importlib
 import time
 
 BENCHMARKS: tuple[str, ...] = (
+    "planner",        # one planning step against the naive reference (issue 6)
 )
 
 

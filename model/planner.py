@@ -31,6 +31,7 @@ import torch
 
 from drivers.errors import DnctlError
 from model.config import PLANNER_METHODS, PlannerConfig
+from model.perception import blurred_target
 
 
 class PlannerError(DnctlError, ValueError):
@@ -60,17 +61,6 @@ class Plan:
     improved: bool = False
     refinements: int = 0
     predicted: Optional[np.ndarray] = None
-
-
-def blurred_target(mask: np.ndarray, beta: float) -> np.ndarray:
-    """(S, S) {0,1} mask -> (S, S) float32 ``1 - tanh(beta * DT(mask))``, DT in px to the nearest object pixel.
-
-    Private until model.perception.blurred_target is committed (then this delegates to it).
-    """
-    import cv2
-    background = (np.asarray(mask) == 0).astype(np.uint8)  # cv2 measures the distance to the nearest 0
-    distance = cv2.distanceTransform(background, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return (1.0 - np.tanh(beta * distance)).astype(np.float32)
 
 
 # --- initialisers -------------------------------------------------------------------------------------
@@ -146,6 +136,68 @@ if set(COMPOSITIONS) != set(PLANNER_METHODS):
 
 LABELS = tuple(INITIALISERS)
 FINISH_S = 0.0003  # s kept back from the anytime budget for choosing and copying out the result
+
+
+# --- the net the planner runs ---------------------------------------------------------------------------
+def planning_module(net) -> torch.jit.ScriptModule:
+    """A frozen TorchScript copy of a DynamicsNet (eager or exported) made for planning.
+
+    Batch norm (eval statistics) is folded into the preceding convolution, transposed convolution or linear
+    layer, and the parameters become constants, so no weight gradient can ever be computed. ``encode`` and
+    ``decode`` keep their signatures and agree with ``net`` (checked here on random inputs, outputs and
+    gradients with respect to the torques). About 10% faster per plan than the exported module
+    (bench/planner.py). Raises PlannerError if ``net`` is not a DynamicsNet layout or the copy disagrees.
+    """
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
+
+    from model.loading import quiet_torchscript
+    from model.net import DynamicsNet, NetSpec
+
+    try:
+        spec = NetSpec(int(net.channels), int(net.num_actuators), int(net.horizon), int(net.image_size))
+        eager = DynamicsNet(spec)
+        eager.load_state_dict(copy.deepcopy(net.state_dict()))
+    except (AttributeError, RuntimeError, ValueError) as error:
+        raise PlannerError(f"not a DynamicsNet, cannot prepare it for planning: {error}") from None
+    eager.eval()
+    fusers = {torch.nn.Conv2d: lambda a, b: fuse_conv_bn_eval(a, b),
+              torch.nn.ConvTranspose2d: lambda a, b: fuse_conv_bn_eval(a, b, transpose=True),
+              torch.nn.Linear: fuse_linear_bn_eval}
+    for block in eager.modules():
+        if isinstance(block, torch.nn.Sequential):
+            for i in range(len(block) - 1):
+                fuse = fusers.get(type(block[i]))
+                if fuse is not None and isinstance(block[i + 1], (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+                    block[i], block[i + 1] = fuse(block[i], block[i + 1]), torch.nn.Identity()
+    for parameter in eager.parameters():
+        parameter.requires_grad_(False)
+    with quiet_torchscript():
+        frozen = torch.jit.freeze(torch.jit.script(eager), preserved_attrs=["encode", "decode"])
+    _check_agreement(net, frozen, spec)
+    return frozen
+
+
+def _check_agreement(reference, candidate, spec) -> None:
+    generator = torch.Generator().manual_seed(0)
+    b, s, m, t = 3, spec.image_size, spec.num_actuators, spec.horizon
+    image = torch.rand(b, spec.channels, s, s, generator=generator)
+    joint = torch.randn(b, m, 3, generator=generator)
+    torques = torch.rand(b, t, m, generator=generator) * 2 - 1
+    results = []
+    for module in (reference, candidate):
+        with torch.no_grad():
+            features = module.encode(image)
+        tau = torques.clone().requires_grad_(True)
+        with torch.enable_grad():
+            predicted = module.decode(features, joint, tau)
+            (gradient,) = torch.autograd.grad(predicted.square().mean(), tau)
+        results.append((features, predicted.detach(), gradient))
+    for name, a, b_ in zip(("features", "prediction", "torque gradient"), *results):
+        if not torch.allclose(a, b_, rtol=1e-3, atol=1e-5 * max(1.0, float(a.abs().max()))):
+            raise PlannerError(f"the planning copy of the net disagrees with it in its {name} "
+                               f"by {float((a - b_).abs().max()):.3g}")
 
 
 # --- the planner ----------------------------------------------------------------------------------------
@@ -257,7 +309,19 @@ class Planner:
         return (tau - self._gamma * gradient / norm).clamp_(self._low, self._high)
 
     def plan(self, image, joint) -> Plan:
-        """image: (C, S, S) float32 network input; joint: (M, 3) [position rad, velocity rad/s, torque Nm]."""
+        """image: (C, S, S) float32 network input; joint: (M, 3) [position rad, velocity rad/s, torque Nm].
+
+        oneDNN (mkldnn) is switched off for the duration of the call: for these small batches PyTorch's
+        native convolution kernels are faster, the batched decode about 1.5x (bench/planner.py measures both).
+        """
+        previous = torch.backends.mkldnn.enabled
+        torch.backends.mkldnn.enabled = False
+        try:
+            return self._plan(image, joint)
+        finally:
+            torch.backends.mkldnn.enabled = previous
+
+    def _plan(self, image, joint) -> Plan:
         started = self._timer()
         if self._target is None:
             raise PlannerError("no target set: call set_target(mask) first")

@@ -10,6 +10,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from model.config import PLANNER_METHODS, PlannerConfig
+from model.perception import blurred_target
 from model.planner import COMPOSITIONS, INITIALISERS, Planner, PlannerError, constant_levels
 from test_planner_toy import S, ToyRod, blob_mask
 
@@ -32,7 +33,6 @@ def make(method="mixed", tau_max=(0.2,), horizon=10, seed=0, net=None, target=1.
 
 def losses_of(planner: Planner, net, candidates: np.ndarray, position: float = 0.0) -> np.ndarray:
     """The loss of each candidate, computed independently of the planner."""
-    from model.planner import blurred_target
     target = torch.from_numpy(blurred_target(planner.target_mask, planner.config.beta))
     tau = torch.as_tensor(candidates, dtype=torch.float32)
     n, m = tau.shape[0], tau.shape[2]
@@ -260,3 +260,32 @@ def test_bad_targets_and_images_are_refused_and_change_nothing():
     with pytest.raises(PlannerError, match="image"):
         planner.plan(np.zeros((3, 32, 32), np.float32), joint(1))
     assert planner.plan(IMAGE, joint(1)).sequence.shape == (10, 1)
+
+
+def test_the_planning_copy_of_a_dynamics_net_agrees_with_it_and_plans_the_same():
+    from model.export import script
+    from model.net import DynamicsNet, NetSpec
+    from model.planner import planning_module
+    torch.manual_seed(0)
+    net = DynamicsNet(NetSpec(3, 2, 5)).eval()
+    for module in net.modules():  # non-trivial batch-norm statistics, so folding is really exercised
+        if isinstance(module, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+    copy = planning_module(script(net))
+    assert "batch_norm" not in str(copy.decode.graph)
+    image = (np.random.default_rng(0).random((3, S, S)) < 0.2).astype(np.float32)
+    plans = []
+    for module in (net, copy):
+        planner = Planner(module, PlannerConfig(method="mixed"), [0.2, 0.3], 5, seed=7)
+        planner.set_target(blob_mask(0.5))
+        plans.append([planner.plan(image, joint(2, 0.1)) for _ in range(3)])
+    for a, b in zip(*plans):
+        np.testing.assert_allclose(a.sequence, b.sequence, atol=1e-4)
+        assert a.loss_before == pytest.approx(b.loss_before, rel=1e-3)
+
+
+def test_planning_copy_refuses_what_is_not_a_dynamics_net():
+    from model.planner import planning_module
+    with pytest.raises(PlannerError, match="not a DynamicsNet"):
+        planning_module(ToyRod())
