@@ -11,6 +11,7 @@ import time
 
 BENCHMARKS: tuple[str, ...] = (
     "planner",        # one planning step against the naive reference (issue 6)
+    "perception",     # perception + flow per frame, flow methods' speed and accuracy (issue 4)
 )
 
 

@@ -71,14 +71,17 @@ class DaemonConfig:
 class RecordConfig:
     """``[record]``: random torque for data collection (the paper: 0.2 Nm, 0.1 Nm/frame).
 
-    tau_max: Nm, 0 takes the motors' tau_max. dtau_max: largest change per frame, Nm.
-    seed: seed of the random torque. queue_frames: writer queue length (overflow is counted).
-    fsync_s: how often the dataset is made durable.
+    tau_max: Nm, 0 takes the motors' tau_max (0.2 Nm for the W350 scenes, 0.3 Nm for cloth's W210).
+    dtau_max: largest change per frame, Nm. seed: seed of the random torque.
+    quantise: draw torques on the motors' current grid (torque constant x 2.69 mA), so the applied torque,
+    which the motor rounds to that grid, keeps tau_max and dtau_max exactly.
+    queue_frames: writer queue length (overflow is counted). fsync_s: how often the dataset is made durable.
     """
 
     tau_max: float = 0.0
     dtau_max: float = 0.1
     seed: int = 0
+    quantise: bool = True
     queue_frames: int = 256
     fsync_s: float = 1.0
 

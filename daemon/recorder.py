@@ -21,9 +21,11 @@ from typing import Optional
 import numpy as np
 
 from daemon.config import RecordConfig, to_table
+from drivers.config import MODEL_TORQUE_CONSTANT
 from drivers.errors import DnctlError, LifecycleError
 from model.dataset import DatasetError, DatasetWriter, FrameRecord, RecordLayout
 
+CURRENT_UNIT_A = 0.00269  # XM430 Goal/Present Current unit, A (e-Manual)
 VERSIONED_PACKAGES = ("dnctl", "numpy", "opencv-python-headless", "pymunk", "torch", "pyzmq", "msgpack",
                       "dynamixel-sdk", "pyrealsense2")
 
@@ -35,22 +37,25 @@ class RandomTorque:
     clips to [-tau_max, tau_max]; since the previous torque is inside the box, the clipped change is never
     larger than the step. Starts from 0 Nm. Seeded: the same seed gives the same sequence.
     tau_max: (M,) Nm (> 0); dtau_max: scalar or (M,) Nm per frame.
-    resolution: Nm; > 0 keeps every torque on the grid k * resolution (bounds rounded toward zero), so a
-    motor that rounds to the nearest current unit of that size applies exactly the drawn torque and the
-    limits hold for the applied torque too. 0 = continuous.
+    resolution: scalar or (M,) Nm; > 0 keeps every torque on the grid k * resolution (bounds rounded toward
+    zero), so a motor that rounds to the nearest current unit of that size applies exactly the drawn torque
+    and the limits hold for the applied torque too (see torque_resolution()). 0 = continuous.
     """
 
-    def __init__(self, tau_max, dtau_max, seed: int, resolution: float = 0.0):
+    def __init__(self, tau_max, dtau_max, seed: int, resolution=0.0):
         self.tau_max = np.array(tau_max, dtype=np.float64).reshape(-1)
         self.dtau_max = np.broadcast_to(np.asarray(dtau_max, np.float64), self.tau_max.shape).copy()
+        self.resolution = np.broadcast_to(np.asarray(resolution, np.float64), self.tau_max.shape).copy()
         if self.tau_max.size == 0 or not np.all(self.tau_max > 0):
             raise ValueError(f"RandomTorque: tau_max must be (M,) > 0, got {tau_max!r}")
         if not np.all(self.dtau_max > 0):
             raise ValueError(f"RandomTorque: dtau_max must be > 0, got {dtau_max!r}")
-        if resolution < 0 or (resolution > 0 and np.any(self.dtau_max < resolution)):
-            raise ValueError(f"RandomTorque: resolution must be >= 0 and <= dtau_max, got {resolution}")
+        if np.any(self.resolution < 0) or np.any(self.dtau_max < self.resolution):
+            raise ValueError(f"RandomTorque: resolution must be in [0, dtau_max], got {resolution!r}")
         self.seed = int(seed)
-        self.resolution = float(resolution)
+        self._quantised = bool(np.all(self.resolution > 0))
+        if np.any(self.resolution > 0) and not self._quantised:
+            raise ValueError("RandomTorque: give a resolution for every actuator or for none")
         self.reset()
 
     @property
@@ -64,10 +69,10 @@ class RandomTorque:
 
     def next(self) -> np.ndarray:
         """(M,) float64 Nm, the next torque."""
-        if self.resolution > 0:
+        if self._quantised:
             q = self.resolution
             bound = np.floor(self.tau_max / q + 1e-9)
-            step = np.floor(self.dtau_max / q + 1e-9)
+            step = np.floor(self.dtau_max / q + 1e-9).astype(np.int64)
             units = np.rint(self._torque / q) + self._rng.integers(-step, step + 1)
             self._torque = np.clip(units, -bound, bound) * q
         else:
@@ -76,12 +81,31 @@ class RandomTorque:
         return self._torque.copy()
 
 
-def record_limits(config, tau_max_motors, scene: str = "") -> tuple[np.ndarray, float]:
+def record_limits(config, tau_max_motors) -> tuple[np.ndarray, float]:
     """The RECORD limits: (tau_max (M,), dtau_max) Nm from ``config.record``, else the motors' tau_max
     (0.2 Nm for W350 scenes, 0.3 Nm for cloth's W210) and 0.1 Nm/frame."""
     motors = np.asarray(tau_max_motors, np.float64).reshape(-1)
     tau = np.full_like(motors, config.record.tau_max) if config.record.tau_max > 0 else motors
     return np.minimum(tau, motors), float(config.record.dtau_max)
+
+
+def torque_resolution(motors, actuator_models) -> np.ndarray:
+    """(M,) Nm per Goal Current unit (2.69 mA x torque constant) of the motors in ``motors`` (MotorsConfig):
+    the grid RandomTorque draws on when ``record.quantise`` is set."""
+    models = tuple(actuator_models)
+    if motors.torque_constant:
+        k = np.broadcast_to(np.asarray(motors.torque_constant, np.float64), (len(models),))
+    else:
+        k = np.array([MODEL_TORQUE_CONSTANT[model] for model in models])
+    return k * CURRENT_UNIT_A
+
+
+def make_random_torque(config, tau_max_motors, actuator_models) -> RandomTorque:
+    """The RECORD policy of ``config`` for motors with ``tau_max_motors`` (M,) Nm and ``actuator_models``:
+    limits from record_limits(), seed ``record.seed``, on the current grid when ``record.quantise``."""
+    tau, dtau = record_limits(config, tau_max_motors)
+    resolution = torque_resolution(config.motors, actuator_models) if config.record.quantise else 0.0
+    return RandomTorque(tau, dtau, seed=config.record.seed, resolution=resolution)
 
 
 def software_versions() -> dict:

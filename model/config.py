@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from drivers.config import require
 
 # model.perception.FLOW_METHODS implements these (kept here so the config needs no OpenCV).
-FLOW_METHOD_NAMES = ("dis_ultrafast", "dis_fast", "dis_medium", "farneback")
+FLOW_METHOD_NAMES = ("dis", "dis_ultrafast", "dis_fast", "dis_medium", "farneback")
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class PerceptionConfig:
     blur keeps a 2-3 px thin rod's edges where they are). threshold: grey-level difference that counts as
     object: about half the contrast of the object over the curtain.
     closing_kernel, opening_kernel: side of the square structuring elements (1 = skip the step).
-    flow_method: dis_ultrafast, dis_fast, dis_medium or farneback (OpenCV dense optical flow).
+    flow_method: dis (DIS tuned for 64x64), dis_ultrafast, dis_fast, dis_medium (OpenCV presets) or farneback.
     flow_scale: S-pixels per frame that map to flow 1.0; flow is clipped to [-1, 1].
     flow_mask: zero the flow outside the object (current or previous binary image).
     depth_near_m, depth_far_m: depth in metres mapped to 1 and 0 (clipped; unknown depth reads 0).
@@ -40,7 +40,7 @@ class PerceptionConfig:
     threshold: int = 105
     closing_kernel: int = 3
     opening_kernel: int = 2
-    flow_method: str = "dis_ultrafast"
+    flow_method: str = "dis"
     flow_scale: float = 8.0
     flow_mask: bool = True
     depth_near_m: float = 0.3

@@ -67,9 +67,13 @@ class Percept:
         return int(self.binary.shape[0])
 
 
-def _make_dis(preset: int):
+def _make_dis(preset: int, finest_scale=None, refinement_iterations=None):
     def make():
         dis = cv2.DISOpticalFlow_create(preset)
+        if finest_scale is not None:
+            dis.setFinestScale(finest_scale)
+        if refinement_iterations is not None:
+            dis.setVariationalRefinementIterations(refinement_iterations)
         return lambda prev, cur: dis.calc(prev, cur, None)
     return make
 
@@ -80,8 +84,11 @@ def _make_farneback():
 
 
 # The dense optical-flow methods OpenCV (headless) offers; each factory returns flow(prev, cur) -> (S, S, 2)
-# float32 in pixels per frame. The default (dis_ultrafast) was chosen by bench/perception.py.
+# float32 in pixels per frame. "dis" is DIS tuned for 64x64 images (the ultrafast preset's 8 px patches and
+# 12 descent iterations, but down to half resolution instead of a quarter, plus 5 variational refinement
+# iterations): the most accurate and among the fastest in bench/perception.py (docs/perception.md).
 FLOW_METHODS = {
+    "dis": _make_dis(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, finest_scale=1, refinement_iterations=5),
     "dis_ultrafast": _make_dis(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST),
     "dis_fast": _make_dis(cv2.DISOPTICAL_FLOW_PRESET_FAST),
     "dis_medium": _make_dis(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM),

@@ -163,3 +163,17 @@ def test_sigterm_loses_nothing(tmp_path):
     assert child.returncode == 0 and dropped == 0 and frames == submitted
     ds = open_dataset(tmp_path / "rec")
     assert len(ds) == submitted and ds.info().integrity.closed_cleanly
+
+
+def test_make_random_torque_from_the_config_keeps_the_applied_limits():
+    from daemon.recorder import make_random_torque, torque_resolution
+    config = Config()
+    q = torque_resolution(config.motors, ("XM430-W350",))
+    assert q[0] == pytest.approx(4.1 / 2.3 * 0.00269)
+    policy = make_random_torque(config, [0.2], ("XM430-W350",))
+    torques = np.array([policy.next() for _ in range(3000)])[:, 0]
+    applied = np.clip(np.rint(torques / q[0]), -np.floor(0.2 / q[0]), np.floor(0.2 / q[0])) * q[0]
+    assert np.abs(applied).max() <= 0.2 and np.abs(np.diff(applied)).max() <= 0.1
+    continuous = make_random_torque(load_config(None, ["record.quantise=false"]), [0.3, 0.3],
+                                    ("XM430-W210", "XM430-W210"))
+    assert continuous.num_actuators == 2 and not np.any(continuous.resolution)

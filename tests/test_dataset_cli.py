@@ -1,0 +1,69 @@
+"""`dnctl dataset info/preview` and `dnctl perception debug` on small files."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+
+from model.dataset import LOG_FILE, MAGIC
+from tests.test_dataset import write
+from tests.test_perception import camera_image
+from tools.cli import main
+
+
+def test_info_text_and_json(tmp_path, capsys):
+    write(tmp_path / "rec", [0, 1, 2, 3, 8, 9], metadata={"source": "rod"})
+    assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
+    text = capsys.readouterr().out
+    assert "frames        6" in text and "gaps          1 (4 frames missing" in text
+    assert "max |tau|" in text and "closed cleanly, intact" in text
+    assert main(["dataset", "info", str(tmp_path / "rec"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["frames"] == 6 and info["gaps"] == 1 and info["source"] == "rod"
+    assert info["max_abs_tau"] == [0.03, 0.03] and info["max_abs_dtau"] == [0.01, 0.01]
+    assert info["integrity"]["closed_cleanly"] is True
+
+
+def test_info_reports_a_truncation(tmp_path, capsys):
+    write(tmp_path / "rec", range(5), close=False)._release()
+    with open(tmp_path / "rec" / LOG_FILE, "ab") as handle:
+        handle.write(MAGIC + b"\x01" * 100)
+    assert main(["dataset", "info", str(tmp_path / "rec"), "--json"]) == 0
+    integrity = json.loads(capsys.readouterr().out)["integrity"]
+    assert integrity["closed_cleanly"] is False and integrity["repaired"] is True
+    assert integrity["torn_bytes"] == 104 and "not closed cleanly" in integrity["description"]
+    assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
+    assert "repaired on" in capsys.readouterr().out
+
+
+def test_info_of_a_non_recording_is_a_clear_error(tmp_path, capsys):
+    assert main(["dataset", "info", str(tmp_path)]) == 2
+    assert "not a dnctl recording" in capsys.readouterr().err
+
+
+def test_preview_writes_a_png(tmp_path, capsys):
+    write(tmp_path / "rec", range(30), depth=True)
+    out = tmp_path / "sheet.png"
+    assert main(["dataset", "preview", str(tmp_path / "rec"), "--out", str(out), "--frames", "5"]) == 0
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[0] > 200 and image.shape[1] > 400
+
+
+def test_perception_debug_strip(tmp_path, capsys):
+    frame, previous = tmp_path / "frame.png", tmp_path / "prev.png"
+    cv2.imwrite(str(frame), camera_image(disc=(32, 30, 6)))
+    cv2.imwrite(str(previous), camera_image(disc=(30, 30, 6)))
+    out = tmp_path / "strip.png"
+    assert main(["perception", "debug", str(frame), "--previous", str(previous), "--out", str(out)]) == 0
+    assert "9 stages" in capsys.readouterr().out
+    strip = cv2.imread(str(out))
+    assert strip.shape[0] == 192 + 22 and strip.shape[1] > 9 * 192
+    background = tmp_path / "bg.png"
+    cv2.imwrite(str(background), camera_image())
+    assert main(["perception", "debug", str(frame), "--background", str(background), "--out", str(out)]) == 0
+    assert "background: captured" in capsys.readouterr().out
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    assert main(["perception", "debug", str(tmp_path / "bad.png"), "--out", str(out)]) == 2
+    assert "not a readable image" in capsys.readouterr().err
+    assert np.any(cv2.imread(str(out)))
