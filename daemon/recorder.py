@@ -81,9 +81,10 @@ class RandomTorque:
         return self._torque.copy()
 
 
-def record_limits(config, tau_max_motors) -> tuple[np.ndarray, float]:
+def record_limits(config, tau_max_motors, scene: str = "") -> tuple[np.ndarray, float]:
     """The RECORD limits: (tau_max (M,), dtau_max) Nm from ``config.record``, else the motors' tau_max
-    (0.2 Nm for W350 scenes, 0.3 Nm for cloth's W210) and 0.1 Nm/frame."""
+    (0.2 Nm for W350 scenes, 0.3 Nm for cloth's W210) and 0.1 Nm/frame. ``scene`` is not needed (the
+    motors' tau_max already follows the scene's models); it is accepted for existing callers."""
     motors = np.asarray(tau_max_motors, np.float64).reshape(-1)
     tau = np.full_like(motors, config.record.tau_max) if config.record.tau_max > 0 else motors
     return np.minimum(tau, motors), float(config.record.dtau_max)
