@@ -20,6 +20,9 @@ class CameraConfig:
     width, height, fps: colour stream. depth: also stream depth aligned to colour.
     exposure_us: manual exposure in microseconds, 0 for auto exposure (with auto_exposure_priority off).
     max_frame_age_s: a frame older than this when read is a fault (stalled camera).
+    frame_timeout_ms: (realsense) longest wait of the grabber thread for one frameset.
+    reset_after_timeouts: (realsense) consecutive frame timeouts after which the camera gets a hardware
+    reset and is opened again.
     """
 
     type: str = "sim"
@@ -30,9 +33,13 @@ class CameraConfig:
     depth: bool = False
     exposure_us: int = 0
     max_frame_age_s: float = 0.2
+    frame_timeout_ms: int = 1000
+    reset_after_timeouts: int = 3
 
     def __post_init__(self):
         require(self.width > 0 and self.height > 0, "width", "resolution must be positive")
+        require(10 <= self.frame_timeout_ms <= 60_000, "frame_timeout_ms", "must be in 10..60000 ms")
+        require(self.reset_after_timeouts >= 1, "reset_after_timeouts", "must be >= 1")
         require(0 < self.fps <= 90, "fps", "must be in 1..90")
         require(self.exposure_us >= 0, "exposure_us", "must be >= 0 (0 = auto)")
         require(self.max_frame_age_s > 0, "max_frame_age_s", "must be > 0")
@@ -51,6 +58,8 @@ class MotorsConfig:
     torque_offset: Nm at zero current (calibration), one per actuator or one for all; empty means 0.
     watchdog_ms: Bus Watchdog period (multiple of 20 ms, 20..2540), 0 disables (not recommended).
     max_consecutive_errors: failed bus transactions tolerated in a row before a fault.
+    latency_timer_ms: (dynamixel) the USB serial latency timer the packet timeout is matched to (1 with the
+    udev rule; the SDK assumes 16). If the OS reports a larger one, that one is used and a warning names the fix.
     """
 
     type: str = "sim"
@@ -64,6 +73,7 @@ class MotorsConfig:
     torque_offset: tuple[float, ...] = ()
     watchdog_ms: int = 100
     max_consecutive_errors: int = 3
+    latency_timer_ms: int = 1
 
     def __post_init__(self):
         require(len(self.ids) >= 1, "ids", "at least one motor id")
@@ -80,6 +90,7 @@ class MotorsConfig:
         require(self.watchdog_ms == 0 or (20 <= self.watchdog_ms <= 2540 and self.watchdog_ms % 20 == 0),
                 "watchdog_ms", "0 or a multiple of 20 in 20..2540")
         require(self.max_consecutive_errors >= 1, "max_consecutive_errors", "must be >= 1")
+        require(1 <= self.latency_timer_ms <= 255, "latency_timer_ms", "must be in 1..255 ms")
 
 
 # Paper defaults per model: tau_max (Nm) and the stall torque/stall current ratio (Nm/A) at 12 V.

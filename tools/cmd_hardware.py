@@ -1,6 +1,178 @@
-"""dnctl subcommands of this group (filled in by the issue that owns it)."""
+"""Hardware diagnostics, without a daemon: ``dnctl motors scan|read|reboot`` and ``dnctl camera list|snapshot``.
+
+They open the devices themselves (a running daemon holds the serial port exclusively, so stop it first).
+The motor commands take the rest of ``[motors]`` from the config (ids, model, limits), with --port/--baud/
+--ids overriding it; they never turn torque on.
+"""
 from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+
+def _motors_config(args):
+    from tools.cli import load_config_from
+
+    motors = load_config_from(args).motors
+    changes = {"type": "dynamixel", "port": args.port}
+    if getattr(args, "baud", None):
+        changes["baudrate"] = int(args.baud)
+    if getattr(args, "ids", None):
+        changes["ids"] = tuple(args.ids)
+    return dataclasses.replace(motors, **changes)
+
+
+def motors_scan(args) -> int:
+    from drivers.dynamixel.diagnostics import SCAN_BAUDRATES, scan
+
+    bauds = SCAN_BAUDRATES if args.baud == "all" else (int(args.baud),)
+    print(f"scanning {args.port} at {', '.join(map(str, bauds))} baud (about 1 s per rate)...", file=sys.stderr)
+    found = scan(args.port, bauds)
+    if not found:
+        print("no motor answered (check the 12 V supply, the cable, and try --baud all)")
+        return 1
+    print(f"{'id':>4} {'baud':>9} {'model':<12} {'number':>6} {'firmware':>8}")
+    for motor in found:
+        print(f"{motor.motor_id:>4} {motor.baudrate:>9} {motor.model:<12} {motor.model_number:>6} "
+              f"{motor.firmware:>8}")
+    return 0
+
+
+def motors_read(args) -> int:
+    from drivers.dynamixel.bus import DynamixelMotorBus
+    from drivers.dynamixel.units import CURRENT_UNIT_A
+
+    bus = DynamixelMotorBus(_motors_config(args), clock=time.monotonic)
+    bus.connect()
+    try:
+        print(f"{bus.num_actuators} motor(s) {list(bus.ids)}: {', '.join(bus.actuator_models)}; torque off",
+              file=sys.stderr)
+        if not args.json:
+            print(f"{'id':>4} {'position rad':>12} {'velocity rad/s':>14} {'torque Nm':>9} {'current A':>9} "
+                  f"{'voltage V':>9} {'temp C':>6}")
+        count = 0
+        next_time = time.monotonic()
+        while args.count == 0 or count < args.count:
+            state = bus.read()
+            health = bus.health
+            for k, motor_id in enumerate(bus.ids):
+                row = {"id": motor_id, "position_rad": float(state.position[k]),
+                       "velocity_rad_s": float(state.velocity[k]), "torque_nm": float(state.torque[k]),
+                       "current_a": float(state.current_raw[k]) * CURRENT_UNIT_A, "voltage_v": health.voltage_v[k],
+                       "temperature_c": health.temperature_c[k], "stale": health.stale[k]}
+                if args.json:
+                    print(json.dumps(row), flush=True)
+                else:
+                    print(f"{motor_id:>4} {row['position_rad']:>12.4f} {row['velocity_rad_s']:>14.4f} "
+                          f"{row['torque_nm']:>9.4f} {row['current_a']:>9.4f} {row['voltage_v']:>9.1f} "
+                          f"{row['temperature_c']:>6.0f}{'  (stale)' if row['stale'] else ''}", flush=True)
+            count += 1
+            next_time += 1.0 / args.rate
+            time.sleep(max(0.0, next_time - time.monotonic()))
+    finally:
+        bus.disconnect()
+    return 0
+
+
+def motors_reboot(args) -> int:
+    from drivers.dynamixel.diagnostics import reboot
+
+    config = _motors_config(args)
+    reboot(config)
+    print(f"rebooted motor(s) {list(config.ids)} on {config.port}: hardware errors cleared, torque off")
+    return 0
+
+
+def camera_list(args) -> int:
+    from drivers.realsense.source import list_devices
+
+    devices = list_devices()
+    if not devices:
+        print("no RealSense camera found (check the USB 3 cable and port)")
+        return 1
+    print(f"{'serial':<14} {'name':<28} {'firmware':<12} usb")
+    for device in devices:
+        print(f"{device.serial:<14} {device.name:<28} {device.firmware:<12} {device.usb_type}")
+    return 0
+
+
+def camera_snapshot(args) -> int:
+    import cv2
+    import numpy as np
+
+    from drivers.clock import RealClock
+    from drivers.registry import BackendContext, create_camera
+    from tools.cli import load_config_from
+
+    config = load_config_from(args)
+    changes = {"type": args.backend}
+    if args.serial:
+        changes["serial"] = args.serial
+    if args.depth:
+        changes["depth"] = True
+    section = dataclasses.replace(config.camera, **changes)
+    camera = create_camera(section, BackendContext(config, RealClock()))
+    with camera:
+        time.sleep(args.warmup)  # let auto exposure settle
+        frame = camera.read()
+    if not cv2.imwrite(args.out, frame.color):
+        print(f"dnctl: cannot write {args.out}", file=sys.stderr)
+        return 1
+    print(f"{args.out}: {frame.color.shape[1]}x{frame.color.shape[0]} colour, frame {frame.frame_number}")
+    if frame.depth is not None:
+        path = args.out[:-4] + "-depth.png" if args.out.lower().endswith(".png") else args.out + "-depth.png"
+        cv2.imwrite(path, np.clip(frame.depth * 1000.0, 0, 65535).astype(np.uint16))
+        print(f"{path}: depth aligned to colour, 16-bit millimetres")
+    return 0
+
+
+def _baud_or_all(text: str):
+    if text == "all":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a baud rate or 'all', got {text!r}") from None
 
 
 def register(subparsers, common) -> None:
-    """Adds no subcommands yet."""
+    motors = subparsers.add_parser("motors", help="Dynamixel diagnostics (no daemon)").add_subparsers(
+        dest="motors_command", metavar="ACTION")
+    motors.required = True
+
+    scan_parser = motors.add_parser("scan", parents=[common], help="find motors: ids, models, firmware")
+    scan_parser.add_argument("--port", required=True, help="serial port of the U2D2, e.g. /dev/ttyUSB0")
+    scan_parser.add_argument("--baud", type=_baud_or_all, default=1_000_000,
+                             help="baud rate, or 'all' (default 1000000)")
+    scan_parser.set_defaults(run=motors_scan)
+
+    read_parser = motors.add_parser("read", parents=[common], help="live joint states in SI units (torque off)")
+    read_parser.add_argument("--port", required=True)
+    read_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
+    read_parser.add_argument("--ids", type=int, nargs="+", help="default: motors.ids")
+    read_parser.add_argument("--count", type=int, default=0, help="reads to print (0: until Ctrl-C)")
+    read_parser.add_argument("--rate", type=float, default=10.0, help="reads per second (default 10)")
+    read_parser.add_argument("--json", action="store_true", help="JSON lines instead of a table")
+    read_parser.set_defaults(run=motors_read)
+
+    reboot_parser = motors.add_parser("reboot", parents=[common],
+                                      help="reboot motors (clears a latched hardware error)")
+    reboot_parser.add_argument("--port", required=True)
+    reboot_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
+    reboot_parser.add_argument("--ids", type=int, nargs="+", help="default: motors.ids")
+    reboot_parser.set_defaults(run=motors_reboot)
+
+    camera = subparsers.add_parser("camera", help="camera diagnostics (no daemon)").add_subparsers(
+        dest="camera_command", metavar="ACTION")
+    camera.required = True
+    camera.add_parser("list", parents=[common], help="connected RealSense cameras").set_defaults(run=camera_list)
+    snapshot = camera.add_parser("snapshot", parents=[common], help="save one frame as PNG")
+    snapshot.add_argument("--out", required=True, help="PNG path (depth, if on, goes to NAME-depth.png)")
+    snapshot.add_argument("--backend", default="realsense", help="camera backend (default realsense; sim works)")
+    snapshot.add_argument("--serial", help="RealSense serial (default: camera.serial, else the first found)")
+    snapshot.add_argument("--depth", action="store_true", help="also save depth aligned to colour")
+    snapshot.add_argument("--warmup", type=float, default=1.0, help="seconds before the frame is taken")
+    snapshot.set_defaults(run=camera_snapshot)

@@ -1,0 +1,547 @@
+"""DynamixelMotorBus: XM430 motors in current control on dynamixel-sdk, Protocol 2.0.
+
+connect(): open the port (exclusively), check the OS latency timer, ping every configured ID and check
+its model, then per motor: torque off, Status Return Level 2, Operating Mode 0 (current), Return Delay
+Time 0, Current Limit from the config, the indirect addresses of ``STATE_LAYOUT``, Bus Watchdog 0 (cleared).
+EEPROM items are compared first and written only when different (flash wear). One initial sync read.
+
+Each read() is ONE sync read of the indirect data block: hardware error status, current, velocity,
+position, input voltage, temperature and the bus watchdog for every motor. Each write() is ONE sync write
+of Goal Current. activate(): goal 0, torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead daemon
+stops the motors within that time). deactivate()/disconnect(): goal 0, torque off.
+
+Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
+``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
+tripped bus watchdog, is a MotorFault at once. On every fault torque off is attempted on all motors
+(one broadcast write, then a confirmed write to each), and writes are refused until activate() again
+(which needs the fault cleared: ``reboot()`` for hardware errors).
+
+Threading: one caller at a time. Every bus transaction holds ``self._lock``, so a second thread waits
+instead of corrupting the SDK's shared packet state (the SDK has no lock of its own and answers a
+concurrent caller with COMM_PORT_BUSY); the daemon's control thread is the only caller in practice, and
+other processes are kept off the port by the exclusive open.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from drivers.base import Lifecycle, MotorBus
+from drivers.config import MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT, MotorsConfig
+from drivers.dynamixel import control_table as ct
+from drivers.dynamixel.faults import (ALERT_BIT, COMM_SUCCESS, describe_hardware_error, describe_packet_error,
+                                      describe_result)
+from drivers.dynamixel.sdk import import_sdk, latency_fix, make_port_handler, usb_latency_timer_ms
+from drivers.dynamixel.units import (CURRENT_UNIT_A, TorqueModel, current_to_amps, position_to_rad, to_signed,
+                                     to_unsigned, velocity_to_rad_s, voltage_to_volts)
+from drivers.errors import ConfigError, DeviceConnectionError, DeviceError, MotorFault
+from drivers.types import AppliedCommand, JointState
+
+log = logging.getLogger("dnctl.dynamixel")
+
+PING_ATTEMPTS = 3
+REBOOT_WAIT_S = 3.0
+# Indices into a status packet as the SDK returns it (protocol2_packet_handler).
+_PKT_ID, _PKT_LENGTH_L, _PKT_LENGTH_H, _PKT_ERROR, _PKT_PARAMETER0 = 4, 5, 6, 8, 8
+
+
+@dataclass(frozen=True)
+class BusHealth:
+    """The bus after the last read. Arrays are (M,) in the order of ``MotorsConfig.ids``.
+
+    stale: that motor's values are held from an earlier read (its last reply was missing or corrupt).
+    consecutive_errors / total_errors: failed reads in a row / since connect. last_error: the SDK result of
+    the last failure, as text ("" if none). voltage_v, temperature_c: from the last good read.
+    transactions: sync reads done. latency_timer_ms: the latency term the packet timeout is matched to.
+    """
+
+    stale: tuple[bool, ...]
+    consecutive_errors: tuple[int, ...]
+    total_errors: tuple[int, ...]
+    last_error: tuple[str, ...]
+    voltage_v: tuple[float, ...]
+    temperature_c: tuple[float, ...]
+    transactions: int
+    latency_timer_ms: float
+
+
+@dataclass(frozen=True)
+class MotorInfo:
+    """What a ping and the EEPROM tell about one motor."""
+
+    motor_id: int
+    model_number: int
+    model: str
+    firmware: int
+
+
+def _per_actuator(values: Sequence[float], m: int, default: float) -> np.ndarray:
+    if len(values) == 0:
+        return np.full(m, default, dtype=np.float64)
+    if len(values) == 1:
+        return np.full(m, values[0], dtype=np.float64)
+    return np.array(values, dtype=np.float64)
+
+
+class DynamixelMotorBus(MotorBus):
+    """See the module docstring. ``clock`` stamps every state; ``sdk`` is for tests (default: import it)."""
+
+    def __init__(self, config: MotorsConfig, clock, sdk=None):
+        super().__init__()
+        self._config = config
+        self._clock = clock
+        self._sdk_module = sdk
+        self._ids = tuple(config.ids)
+        self._lock = threading.RLock()
+        self._port = None
+        self._packet = None
+        self._writer = None
+        self._models: Optional[tuple[str, ...]] = (config.model,) * len(self._ids) if config.model else None
+        self._torque_model: Optional[TorqueModel] = (
+            self._make_torque_model(self._models) if self._models else None)
+        self._latency_ms = float(config.latency_timer_ms)
+        self._layout = ct.STATE_LAYOUT
+        self._reset_counters()
+        self._fault: Optional[DeviceError] = None
+        self._fault_needs_reboot = False
+        self.motor_info: tuple[MotorInfo, ...] = ()
+
+    # -- properties of the contract
+    @property
+    def num_actuators(self) -> int:
+        return len(self._ids)
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return self._ids
+
+    @property
+    def tau_max(self) -> np.ndarray:
+        return self._require_model().tau_max.copy()
+
+    @property
+    def actuator_models(self) -> tuple[str, ...]:
+        self._require_model()
+        return self._models
+
+    @property
+    def torque_model(self) -> TorqueModel:
+        return self._require_model()
+
+    @property
+    def fault(self) -> Optional[DeviceError]:
+        """The fault that cut torque, until activate() or reboot() clears it."""
+        return self._fault
+
+    @property
+    def health(self) -> BusHealth:
+        return BusHealth(tuple(bool(s) for s in self._stale), tuple(int(e) for e in self._consecutive),
+                         tuple(int(e) for e in self._total_errors), tuple(self._last_error),
+                         tuple(float(v) for v in self._voltage), tuple(float(t) for t in self._temperature),
+                         self._transactions, self._latency_ms)
+
+    def _require_model(self) -> TorqueModel:
+        if self._torque_model is None:
+            raise DeviceError("motors.model is empty: the model (and so tau_max) is read from the motors at "
+                              "connect(); connect first or set motors.model")
+        return self._torque_model
+
+    def _make_torque_model(self, models: Sequence[str]) -> TorqueModel:
+        config, m = self._config, len(self._ids)
+        model = models[0]
+        if any(other != model for other in models):
+            raise ConfigError("motors.model", f"mixed models on one bus ({', '.join(sorted(set(models)))}): "
+                              "give torque_constant and tau_max explicitly per actuator")
+        kt = _per_actuator(config.torque_constant, m, MODEL_TORQUE_CONSTANT[model])
+        offset = _per_actuator(config.torque_offset, m, 0.0)
+        tau_max = np.full(m, config.tau_max or MODEL_TAU_MAX[model])
+        limit = np.full(m, self._current_limit_units())
+        if np.any(np.abs(offset) >= tau_max):
+            raise ConfigError("motors.torque_offset", f"must be smaller than tau_max ({tau_max.tolist()} Nm)")
+        reachable = kt * limit * CURRENT_UNIT_A + offset
+        if np.any(reachable < tau_max):
+            log.warning("motors: Current Limit %.3f A gives at most %s Nm, below tau_max %s Nm: commands are "
+                        "clamped by the current limit", config.current_limit_a, np.round(reachable, 3).tolist(),
+                        tau_max.tolist())
+        return TorqueModel(kt, offset, tau_max, limit)
+
+    def _current_limit_units(self) -> int:
+        return int(min(ct.CURRENT_LIMIT.default, round(self._config.current_limit_a / CURRENT_UNIT_A)))
+
+    def _reset_counters(self) -> None:
+        m = len(self._ids)
+        self._position_raw = np.zeros(m, dtype=np.int64)
+        self._velocity_raw = np.zeros(m, dtype=np.int64)
+        self._current_raw = np.zeros(m, dtype=np.int64)
+        self._voltage = np.zeros(m)
+        self._temperature = np.zeros(m)
+        self._stale = np.ones(m, dtype=bool)
+        self._consecutive = np.zeros(m, dtype=np.int64)
+        self._total_errors = np.zeros(m, dtype=np.int64)
+        self._last_error = [""] * m
+        self._transactions = 0
+        self._bus_errors = 0
+
+    # -- lifecycle hooks
+    def _connect(self) -> None:
+        config = self._config
+        sdk = self._sdk_module or import_sdk()
+        self._sdk = sdk
+        os_latency = usb_latency_timer_ms(config.port)
+        if os_latency is not None and os_latency != config.latency_timer_ms:
+            log.warning("motors: the USB latency timer of %s is %d ms, not %d ms: every read waits up to %d ms "
+                        "longer. Fix: %s", config.port, os_latency, config.latency_timer_ms, os_latency,
+                        latency_fix(config.port))
+        # Never time out before the OS delivers: match the larger of the configured and the real timer.
+        self._latency_ms = float(max(config.latency_timer_ms, os_latency or 0))
+        port = make_port_handler(sdk, config.port, self._latency_ms)
+        try:
+            opened = port.openPort()
+        except Exception as error:  # pyserial raises SerialException (an OSError) with the reason
+            raise DeviceConnectionError(
+                f"cannot open {config.port}: {error}. Is the U2D2 plugged in, is the user in the dialout group, "
+                f"and is no other process (a running daemon?) using the port?") from error
+        if not opened or not port.setBaudRate(config.baudrate):
+            port.closePort()
+            raise DeviceConnectionError(f"{config.port}: baud rate {config.baudrate} is not supported")
+        self._port = port
+        self._packet = sdk.PacketHandler(2.0)
+        try:
+            with self._lock:
+                self.motor_info = tuple(self._identify(i) for i in self._ids)
+                models = tuple(info.model for info in self.motor_info)
+                if config.model and any(model != config.model for model in models):
+                    wrong = [f"ID {info.motor_id} is {info.model}" for info in self.motor_info
+                             if info.model != config.model]
+                    raise DeviceConnectionError(f"motors.model is {config.model} but {', '.join(wrong)}")
+                self._models = models
+                self._torque_model = self._make_torque_model(models)
+                for info in self.motor_info:
+                    if config.watchdog_ms and info.firmware < 38:
+                        raise DeviceConnectionError(
+                            f"motor {info.motor_id}: firmware v{info.firmware} has no Bus Watchdog (needs v38+): "
+                            "update it with DYNAMIXEL Wizard 2.0, or set motors.watchdog_ms = 0 (unsafe)")
+                for motor_id in self._ids:
+                    self._configure(motor_id)
+                self._writer = sdk.GroupSyncWrite(port, self._packet, ct.GOAL_CURRENT.address, ct.GOAL_CURRENT.size)
+                for motor_id in self._ids:
+                    self._writer.addParam(motor_id, [0, 0])
+                self._reset_counters()
+                self._fault = None
+                self._initial_read(hardware=False)
+        except BaseException:
+            self._close_port()
+            raise
+
+    def _activate(self) -> None:
+        with self._lock:
+            if self._fault is not None and self._fault_needs_reboot:
+                raise self._fault
+            self._initial_read()  # every motor answers and reports no hardware error
+            self._fault = None
+            try:
+                self._send_currents(np.zeros(len(self._ids), dtype=np.int64))
+                for motor_id in self._ids:
+                    self._write_item(motor_id, ct.BUS_WATCHDOG, 0)  # clears a trip of an earlier run
+                    self._write_item(motor_id, ct.TORQUE_ENABLE, 1)
+                watchdog = self._config.watchdog_ms // ct.BUS_WATCHDOG_UNIT_MS
+                for motor_id in self._ids:
+                    self._write_item(motor_id, ct.BUS_WATCHDOG, watchdog)
+            except BaseException:
+                self._torque_off_all()
+                raise
+
+    def _deactivate(self) -> None:
+        with self._lock:
+            failed = self._torque_off_all()
+        if not failed:
+            return
+        message = (f"torque off not confirmed by motor(s) {', '.join(map(str, failed))}: cut the motor power "
+                   "if they still hold torque")
+        log.error("motors: %s", message)
+        known = getattr(self._fault, "motor_id", None)
+        if failed != [known]:  # a motor already reported silent is no news; any other is
+            raise DeviceError(message)
+
+    def _disconnect(self) -> None:
+        try:
+            if self._port is not None:
+                with self._lock:
+                    failed = self._torque_off_all()
+                if failed:
+                    log.error("motors: torque off not confirmed by motor(s) %s at disconnect", failed)
+        finally:
+            self._close_port()
+
+    def _close_port(self) -> None:
+        if self._port is not None:
+            try:
+                self._port.closePort()
+            except Exception:  # closing a vanished device must not mask the reason we are closing
+                pass
+            self._port = None
+
+    # -- reads and writes
+    def _read(self) -> JointState:
+        with self._lock:
+            timestamp = self._clock()
+            replies = self._sync_read()
+        self._check_errors(replies)
+        model = self._torque_model
+        return JointState(position=position_to_rad(self._position_raw), velocity=velocity_to_rad_s(self._velocity_raw),
+                          torque=model.torque(self._current_raw), current_raw=self._current_raw, timestamp=timestamp)
+
+    def _write(self, torque: np.ndarray) -> AppliedCommand:
+        if self._fault is not None:
+            raise self._fault
+        raw = self._torque_model.command(torque)
+        with self._lock:
+            timestamp = self._clock()
+            result = self._send_currents(raw)
+        if result != COMM_SUCCESS:
+            self._bus_errors += 1
+            if self._bus_errors >= self._config.max_consecutive_errors:
+                self._trip(None, f"Goal Current sync write failed {self._bus_errors} times in a row "
+                                 f"({describe_result(result)})")
+        else:
+            self._bus_errors = 0
+        return AppliedCommand(self._torque_model.torque(raw), raw, timestamp)
+
+    def _send_currents(self, raw: np.ndarray) -> int:
+        for motor_id, value in zip(self._ids, raw):
+            word = to_unsigned(int(value), 16)
+            self._writer.changeParam(motor_id, [word & 0xFF, word >> 8])
+        return self._writer.txPacket()
+
+    def _sync_read(self) -> dict[int, tuple[int, int, bytes]]:
+        """One SYNC READ of the state block: {id: (sdk result, status error byte, data)} for every id.
+
+        The request goes out through the SDK (syncReadTx sets the matched packet timeout); the status
+        packets are received with the SDK's rxPacket and dispatched by ID here, because GroupSyncRead
+        discards both the error byte and, when one motor is silent, the replies of the motors after it.
+        """
+        sdk, port, packet = self._sdk, self._port, self._packet
+        length = self._layout.length
+        self._transactions += 1
+        result = packet.syncReadTx(port, ct.INDIRECT_DATA_1, length, list(self._ids), len(self._ids), False)
+        if result != COMM_SUCCESS:
+            port.is_using = False
+            return {i: (result, 0, b"") for i in self._ids}
+        replies: dict[int, tuple[int, int, bytes]] = {}
+        answers, last = 0, sdk.COMM_RX_TIMEOUT
+        while answers < len(self._ids):
+            rxpacket, result = packet.rxPacket(port, False)
+            if result == sdk.COMM_RX_TIMEOUT:
+                break
+            answers += 1
+            if result != COMM_SUCCESS:
+                last = result
+                continue
+            motor_id = rxpacket[_PKT_ID]
+            declared = rxpacket[_PKT_LENGTH_L] | (rxpacket[_PKT_LENGTH_H] << 8)
+            if motor_id in self._ids and declared == length + 4 and motor_id not in replies:
+                data = bytes(rxpacket[_PKT_PARAMETER0 + 1:_PKT_PARAMETER0 + 1 + length])
+                replies[motor_id] = (COMM_SUCCESS, rxpacket[_PKT_ERROR], data)
+            else:
+                last = sdk.COMM_RX_CORRUPT
+        port.is_using = False
+        for motor_id in self._ids:
+            replies.setdefault(motor_id, (last, 0, b""))
+        return replies
+
+    def _check_errors(self, replies: dict[int, tuple[int, int, bytes]], tolerate: Optional[bool] = None,
+                      hardware: bool = True) -> None:
+        """Decode good replies into the held state; turn errors past the tolerance into a fault.
+        ``tolerate``: True never faults on missing replies, False faults on any, None uses the tolerance.
+        ``hardware`` False: a hardware error is only logged (connect must succeed so reboot() can clear it)."""
+        offsets = self._layout.offsets
+        hardware_faults, watchdog_faults = [], []
+        for k, motor_id in enumerate(self._ids):
+            result, error, data = replies[motor_id]
+            if result != COMM_SUCCESS:
+                self._stale[k] = True
+                self._consecutive[k] += 1
+                self._total_errors[k] += 1
+                self._last_error[k] = describe_result(result)
+                continue
+            fields = [int.from_bytes(data[o:o + item.size], "little") for o, item in zip(offsets, self._layout.items)]
+            status, current, velocity, position, voltage, temperature, watchdog = fields
+            self._current_raw[k] = to_signed(current, 16)
+            self._velocity_raw[k] = to_signed(velocity, 32)
+            self._position_raw[k] = to_signed(position, 32)
+            self._voltage[k] = voltage_to_volts(voltage)
+            self._temperature[k] = float(temperature)
+            self._stale[k] = False
+            self._consecutive[k] = 0
+            if status or error & ALERT_BIT:
+                hardware_faults.append((motor_id, status, error))
+            if to_signed(watchdog, 8) == ct.BUS_WATCHDOG_TRIPPED:
+                watchdog_faults.append(motor_id)
+        if hardware_faults and not hardware:
+            for motor_id, status, error in hardware_faults:
+                log.warning("motors: motor %d reports a hardware error: %s; reads will fault until it is "
+                            "rebooted", motor_id, describe_hardware_error(status))
+        elif hardware_faults:
+            motor_id, status, error = hardware_faults[0]
+            self._trip(motor_id, f"hardware error: {describe_hardware_error(status)}"
+                                 f"{'' if status else ' (' + describe_packet_error(error) + ')'}; torque is cut "
+                                 f"until a reboot: `dnctl motors reboot --port {self._config.port} --ids {motor_id}`",
+                       needs_reboot=True)
+        if watchdog_faults:
+            self._trip(watchdog_faults[0],
+                       f"bus watchdog expired: no instruction for more than {self._config.watchdog_ms} ms (the "
+                       "control loop stalled), the motor stopped")
+        if tolerate is True:
+            return
+        limit = 1 if tolerate is False else self._config.max_consecutive_errors
+        over = [i for k, i in enumerate(self._ids) if self._consecutive[k] >= limit]
+        if over:
+            k = self._ids.index(over[0])
+            others = f"; also failing: {', '.join(map(str, over[1:]))}" if len(over) > 1 else ""
+            self._trip(over[0], f"no valid reply in {int(self._consecutive[k])} consecutive reads "
+                                f"(last: {self._last_error[k]}){others}")
+
+    def _initial_read(self, hardware: bool = True) -> None:
+        """Sync reads until every motor has answered (up to the tolerance); then a silent one is a fault."""
+        for _ in range(self._config.max_consecutive_errors):
+            replies = self._sync_read()
+            self._check_errors(replies, tolerate=True, hardware=hardware)
+            if not self._stale.any():
+                return
+        self._check_errors(replies, tolerate=False, hardware=hardware)
+
+    # -- faults
+    def _trip(self, motor_id: Optional[int], reason: str, needs_reboot: bool = False) -> None:
+        """Torque off everywhere (attempted), remember the fault, raise it. ``motor_id`` None: the bus itself
+        failed (DeviceConnectionError) rather than one motor (MotorFault)."""
+        with self._lock:
+            failed = self._torque_off_all()
+        if failed:
+            reason += f"; torque off NOT confirmed by motor(s) {', '.join(map(str, failed))}"
+        if motor_id is None:
+            fault: DeviceError = DeviceConnectionError(f"motor bus {self._config.port}: {reason}")
+        else:
+            fault = MotorFault(motor_id, reason)
+        self._fault = fault
+        self._fault_needs_reboot = needs_reboot
+        log.error("motors: %s", fault)
+        raise fault
+
+    def _torque_off_all(self) -> list[int]:
+        """Goal 0 and torque off on every motor: one broadcast write (reaches all at once), then a confirmed
+        write per motor. Returns the ids that did not confirm."""
+        if self._port is None:
+            return list(self._ids)
+        self._port.is_using = False
+        if self._writer is not None:
+            self._send_currents(np.zeros(len(self._ids), dtype=np.int64))
+        self._packet.write1ByteTxOnly(self._port, 0xFE, ct.TORQUE_ENABLE.address, 0)
+        self._packet.write1ByteTxOnly(self._port, 0xFE, ct.BUS_WATCHDOG.address, 0)  # clears a trip (-1)
+        failed = []
+        for motor_id in self._ids:
+            result, error = self._packet.write1ByteTxRx(self._port, motor_id, ct.TORQUE_ENABLE.address, 0)
+            if result != COMM_SUCCESS:
+                failed.append(motor_id)
+        return failed
+
+    # -- single-item access (setup, diagnostics)
+    def _identify(self, motor_id: int) -> MotorInfo:
+        result = None
+        for _ in range(PING_ATTEMPTS):
+            model_number, result, _ = self._packet.ping(self._port, motor_id)
+            if result == COMM_SUCCESS:
+                break
+        else:
+            raise DeviceConnectionError(
+                f"motor {motor_id} does not answer a ping on {self._config.port} at {self._config.baudrate} baud "
+                f"({describe_result(result)}): check its power, ID and baud rate (`dnctl motors scan --port "
+                f"{self._config.port} --baud all`)")
+        model = ct.MODEL_NUMBERS.get(model_number)
+        if model is None:
+            raise DeviceConnectionError(f"motor {motor_id} has model number {model_number}, not an XM430 "
+                                        f"({', '.join(f'{n} {m}' for n, m in ct.MODEL_NUMBERS.items())})")
+        return MotorInfo(motor_id, model_number, model, self._read_item(motor_id, ct.FIRMWARE_VERSION))
+
+    def _configure(self, motor_id: int) -> None:
+        self._write_item(motor_id, ct.TORQUE_ENABLE, 0)
+        self._packet.write1ByteTxOnly(self._port, motor_id, ct.STATUS_RETURN_LEVEL.address, 2)
+        self._ensure_item(motor_id, ct.OPERATING_MODE, ct.OPERATING_MODE_CURRENT)
+        self._ensure_item(motor_id, ct.RETURN_DELAY_TIME, 0)
+        self._ensure_item(motor_id, ct.CURRENT_LIMIT, self._current_limit_units())
+        addresses = self._layout.indirect_addresses()
+        wanted = b"".join(a.to_bytes(2, "little") for a in addresses)
+        data, result, error = self._packet.readTxRx(self._port, motor_id, ct.INDIRECT_ADDRESS_1, len(wanted))
+        self._check(motor_id, "Indirect Address", result, error)
+        if bytes(data) != wanted:
+            result, error = self._packet.writeTxRx(self._port, motor_id, ct.INDIRECT_ADDRESS_1, len(wanted),
+                                                   list(wanted))
+            self._check(motor_id, "Indirect Address", result, error)
+        self._write_item(motor_id, ct.BUS_WATCHDOG, 0)
+
+    def _check(self, motor_id: int, what: str, result: int, error: int) -> None:
+        if result != COMM_SUCCESS:
+            raise DeviceConnectionError(f"motor {motor_id}: {what}: {describe_result(result)}")
+        if error & ~ALERT_BIT:
+            raise DeviceError(f"motor {motor_id}: {what}: {describe_packet_error(error)}")
+
+    def _read_item(self, motor_id: int, item: ct.Item) -> int:
+        readers = {1: self._packet.read1ByteTxRx, 2: self._packet.read2ByteTxRx, 4: self._packet.read4ByteTxRx}
+        for _ in range(self._config.max_consecutive_errors):
+            value, result, error = readers[item.size](self._port, motor_id, item.address)
+            if result == COMM_SUCCESS:
+                break
+        self._check(motor_id, f"read {item.name}", result, error)
+        return to_signed(value, 8 * item.size) if item.signed else int(value)
+
+    def _write_item(self, motor_id: int, item: ct.Item, value: int) -> None:
+        writers = {1: self._packet.write1ByteTxRx, 2: self._packet.write2ByteTxRx, 4: self._packet.write4ByteTxRx}
+        encoded = to_unsigned(value, 8 * item.size)
+        for _ in range(self._config.max_consecutive_errors):
+            result, error = writers[item.size](self._port, motor_id, item.address, encoded)
+            if result == COMM_SUCCESS:
+                break
+        self._check(motor_id, f"write {item.name} = {value}", result, error)
+
+    def _ensure_item(self, motor_id: int, item: ct.Item, value: int) -> None:
+        if self._read_item(motor_id, item) != value:
+            self._write_item(motor_id, item, value)
+
+    # -- commands
+    def read_item(self, motor_id: int, item: ct.Item) -> int:
+        """One control-table item of one motor (diagnostics; not for the control loop)."""
+        self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read an item")
+        with self._lock:
+            return self._read_item(motor_id, item)
+
+    def reboot(self, ids: Optional[Sequence[int]] = None) -> None:
+        """REBOOT the given motors (default: all), wait until they answer, set them up again and clear the
+        fault. Clears latched hardware errors (after fixing their cause). Only while PASSIVE: torque is off."""
+        self._require(Lifecycle.PASSIVE, action="reboot motors")
+        targets = tuple(self._ids if ids is None else ids)
+        unknown = set(targets) - set(self._ids)
+        if unknown:
+            raise ValueError(f"ids {sorted(unknown)} are not on this bus ({list(self._ids)})")
+        with self._lock:
+            for motor_id in targets:
+                result, error = self._packet.reboot(self._port, motor_id)
+                self._check(motor_id, "reboot", result, error & ~ALERT_BIT)
+            for motor_id in targets:
+                deadline = time.monotonic() + REBOOT_WAIT_S
+                while True:
+                    _, result, _ = self._packet.ping(self._port, motor_id)
+                    if result == COMM_SUCCESS:
+                        break
+                    if time.monotonic() > deadline:
+                        raise DeviceConnectionError(f"motor {motor_id} did not come back within "
+                                                    f"{REBOOT_WAIT_S} s of a reboot")
+                    time.sleep(0.02)
+                self._configure(motor_id)
+            self._fault = None
+            self._fault_needs_reboot = False
+            self._consecutive[:] = 0
+            self._initial_read()

@@ -1,0 +1,68 @@
+"""Bus diagnostics outside the control loop: find motors (broadcast ping per baud rate) and reboot them.
+
+These open the port themselves, so they fail with a clear "port busy" while a daemon holds it.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Iterable, Optional, Sequence
+
+from drivers.config import MotorsConfig
+from drivers.dynamixel import control_table as ct
+from drivers.dynamixel.bus import DynamixelMotorBus
+from drivers.dynamixel.sdk import import_sdk, make_port_handler
+from drivers.errors import DeviceConnectionError
+
+# The rates an XM430 can be set to (Baud Rate item codes 0..7), most likely first (1M is dnctl's, 57600 the
+# factory default).
+SCAN_BAUDRATES = (1_000_000, 57_600, 115_200, 2_000_000, 3_000_000, 4_000_000, 9_600)
+
+
+@dataclass(frozen=True)
+class FoundMotor:
+    """One motor that answered a ping."""
+
+    motor_id: int
+    baudrate: int
+    model_number: int
+    model: str       # "XM430-W350", ... or "unknown (model number N)"
+    firmware: int
+
+
+def scan(port: str, baudrates: Iterable[int] = (1_000_000,), latency_timer_ms: float = 16.0) -> list[FoundMotor]:
+    """Broadcast-ping ``port`` at each baud rate; every motor that answers, in (baud, id) order.
+
+    latency_timer_ms only matters for the port handler's other timeouts; the broadcast ping waits a fixed
+    ~0.8 s per baud rate for all 253 possible IDs.
+    """
+    sdk = import_sdk()
+    found: list[FoundMotor] = []
+    for baudrate in baudrates:
+        handler = make_port_handler(sdk, port, latency_timer_ms)
+        try:
+            handler.openPort()
+        except Exception as error:
+            raise DeviceConnectionError(f"cannot open {port}: {error} (is a daemon using it?)") from error
+        try:
+            if not handler.setBaudRate(baudrate):
+                raise DeviceConnectionError(f"{port}: baud rate {baudrate} is not supported")
+            answers, result = sdk.PacketHandler(2.0).broadcastPing(handler)
+            for motor_id, (model_number, firmware) in sorted(answers.items()):
+                model = ct.MODEL_NUMBERS.get(model_number, f"unknown (model number {model_number})")
+                found.append(FoundMotor(motor_id, baudrate, model_number, model, firmware))
+        finally:
+            handler.closePort()
+    return found
+
+
+def reboot(config: MotorsConfig, ids: Optional[Sequence[int]] = None) -> None:
+    """Connect to the bus of ``config`` (torque off), REBOOT ``ids`` (default: all configured), wait for them
+    to answer again, disconnect. Clears latched hardware errors once their cause is fixed."""
+    bus = DynamixelMotorBus(replace(config, ids=tuple(ids) if ids else config.ids), clock=time.monotonic)
+    bus.connect()
+    try:
+        bus.reboot()
+    finally:
+        bus.disconnect()
+

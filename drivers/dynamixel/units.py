@@ -1,0 +1,115 @@
+"""XM430 device units <-> SI, and torque <-> Goal Current through a calibrated linear motor model.
+
+Device units (e-manual): current 2.69 mA, velocity 0.229 rpm, position 4096 counts per revolution,
+input voltage 0.1 V, temperature 1 degC. Raw values arrive from the SDK unsigned; ``to_signed`` restores
+the two's complement. Every SI value produced here is an exact multiple of its unit, so SI -> raw
+(rounding) -> SI gives back the same number: conversions are exact both ways on the device grid.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+CURRENT_UNIT_A = 0.00269
+VELOCITY_UNIT_RAD_S = 0.229 * 2.0 * math.pi / 60.0  # 0.229 rpm = 0.0239808 rad/s
+POSITION_UNIT_RAD = 2.0 * math.pi / 4096.0          # 0.00153398 rad
+VOLTAGE_UNIT_V = 0.1
+TEMPERATURE_UNIT_C = 1.0
+
+
+def to_signed(value, bits: int):
+    """Two's complement of an unsigned ``bits``-wide integer (scalar or integer array)."""
+    if isinstance(value, np.ndarray):
+        value = value.astype(np.int64)
+        return np.where(value >= 1 << (bits - 1), value - (1 << bits), value)
+    value = int(value)
+    return value - (1 << bits) if value >= 1 << (bits - 1) else value
+
+
+def to_unsigned(value: int, bits: int) -> int:
+    """The unsigned ``bits``-wide encoding of a signed integer (what goes on the wire)."""
+    value = int(value)
+    if not -(1 << (bits - 1)) <= value < (1 << bits):
+        raise ValueError(f"{value} does not fit in {bits} bits")
+    return value & ((1 << bits) - 1)
+
+
+def current_to_amps(raw):
+    """Present/Goal Current units (signed) -> A."""
+    return np.asarray(raw, dtype=np.float64) * CURRENT_UNIT_A
+
+
+def amps_to_current(amps):
+    """A -> nearest current unit (int64)."""
+    return np.rint(np.asarray(amps, dtype=np.float64) / CURRENT_UNIT_A).astype(np.int64)
+
+
+def velocity_to_rad_s(raw):
+    return np.asarray(raw, dtype=np.float64) * VELOCITY_UNIT_RAD_S
+
+
+def rad_s_to_velocity(rad_s):
+    return np.rint(np.asarray(rad_s, dtype=np.float64) / VELOCITY_UNIT_RAD_S).astype(np.int64)
+
+
+def position_to_rad(raw):
+    return np.asarray(raw, dtype=np.float64) * POSITION_UNIT_RAD
+
+
+def rad_to_position(rad):
+    return np.rint(np.asarray(rad, dtype=np.float64) / POSITION_UNIT_RAD).astype(np.int64)
+
+
+def voltage_to_volts(raw):
+    return np.asarray(raw, dtype=np.float64) * VOLTAGE_UNIT_V
+
+
+def temperature_to_celsius(raw):
+    return np.asarray(raw, dtype=np.float64) * TEMPERATURE_UNIT_C
+
+
+@dataclass(frozen=True)
+class TorqueModel:
+    """tau = torque_constant * I + torque_offset per actuator, with I = Goal/Present Current.
+
+    torque_constant: (M,) Nm/A (> 0). torque_offset: (M,) Nm at zero current (a calibration intercept).
+    tau_max: (M,) Nm, the torque limit. current_limit: (M,) int, the Current Limit in device units.
+    ``command(tau)`` returns the Goal Current units to send: the nearest unit, clamped so that the torque
+    it stands for stays within +-tau_max and the current within +-current_limit. ``torque(raw)`` is the
+    torque a current stands for (used for both the applied command and the measured joint torque).
+    """
+
+    torque_constant: np.ndarray
+    torque_offset: np.ndarray
+    tau_max: np.ndarray
+    current_limit: np.ndarray
+
+    def __post_init__(self):
+        for name in ("torque_constant", "torque_offset", "tau_max", "current_limit"):
+            array = np.array(getattr(self, name), dtype=np.float64)
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+        nm_per_unit = self.torque_constant * CURRENT_UNIT_A
+        # The largest and smallest current units whose torque lies inside [-tau_max, tau_max].
+        high = np.minimum(np.floor((self.tau_max - self.torque_offset) / nm_per_unit + 1e-9), self.current_limit)
+        low = np.maximum(np.ceil((-self.tau_max - self.torque_offset) / nm_per_unit - 1e-9), -self.current_limit)
+        for name, value in (("_high", high.astype(np.int64)), ("_low", low.astype(np.int64)),
+                            ("_nm_per_unit", nm_per_unit)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def command_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) (M,) int64: the Goal Current units ``command`` can return."""
+        return self._low, self._high
+
+    def command(self, tau: np.ndarray) -> np.ndarray:
+        """(M,) Nm -> (M,) int64 Goal Current units, nearest, clamped to tau_max and the current limit."""
+        raw = np.rint((np.asarray(tau, dtype=np.float64) - self.torque_offset) / self._nm_per_unit)
+        return np.clip(raw, self._low, self._high).astype(np.int64)
+
+    def torque(self, raw) -> np.ndarray:
+        """(M,) current units -> (M,) Nm."""
+        return np.asarray(raw, dtype=np.float64) * self._nm_per_unit + self.torque_offset

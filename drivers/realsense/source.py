@@ -1,0 +1,120 @@
+"""Where RealSense framesets come from. ``FrameSource`` is what the camera backend needs; ``PipelineSource``
+is the real device through ``rs.pipeline``, chosen by serial number.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Optional, Protocol
+
+from drivers.config import CameraConfig
+from drivers.errors import DeviceConnectionError
+from drivers.realsense.sdk import import_rs
+
+RECONNECT_WAIT_S = 15.0  # a D435 takes a few seconds to re-enumerate after a hardware reset
+
+
+class FrameSource(Protocol):
+    """start() opens and streams; wait(ms) returns the next frameset or None on timeout; color_sensor()
+    is where exposure options go; hardware_reset() resets the device (it then re-enumerates); stop()."""
+
+    description: str
+
+    def start(self) -> None: ...
+
+    def wait(self, timeout_ms: int) -> Optional[Any]: ...
+
+    def color_sensor(self) -> Any: ...
+
+    def hardware_reset(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """One connected RealSense device."""
+
+    name: str
+    serial: str
+    firmware: str
+    usb_type: str
+
+
+def list_devices(rs=None) -> list[DeviceInfo]:
+    rs = rs or import_rs()
+
+    def info(device, field):
+        return device.get_info(field) if device.supports(field) else ""
+
+    return [DeviceInfo(info(d, rs.camera_info.name), info(d, rs.camera_info.serial_number),
+                       info(d, rs.camera_info.firmware_version), info(d, rs.camera_info.usb_type_descriptor))
+            for d in rs.context().query_devices()]
+
+
+class PipelineSource:
+    """The real camera: colour BGR8 (+ depth Z16 at the same resolution) at the configured rate."""
+
+    def __init__(self, config: CameraConfig, rs=None):
+        self._config = config
+        self._rs = rs or import_rs()
+        self._pipeline = None
+        self._device = None
+        self.description = f"RealSense {config.serial or '(first found)'}"
+
+    def _find_serial(self) -> str:
+        devices = list_devices(self._rs)
+        serials = [d.serial for d in devices]
+        if not devices:
+            raise DeviceConnectionError("no RealSense camera found (check the USB 3 cable and port; "
+                                        "`dnctl camera list`)")
+        if self._config.serial and self._config.serial not in serials:
+            raise DeviceConnectionError(f"no RealSense camera with serial {self._config.serial}; "
+                                        f"connected: {', '.join(serials)}")
+        return self._config.serial or serials[0]
+
+    def start(self) -> None:
+        rs, config = self._rs, self._config
+        serial = self._find_serial()
+        settings = rs.config()
+        settings.enable_device(serial)
+        settings.enable_stream(rs.stream.color, config.width, config.height, rs.format.bgr8, config.fps)
+        if config.depth:
+            settings.enable_stream(rs.stream.depth, config.width, config.height, rs.format.z16, config.fps)
+        pipeline = rs.pipeline()
+        try:
+            profile = pipeline.start(settings)
+        except RuntimeError as error:
+            raise DeviceConnectionError(f"RealSense {serial}: cannot stream {config.width}x{config.height} at "
+                                        f"{config.fps} fps{' with depth' if config.depth else ''}: {error}") from error
+        self._pipeline, self._device = pipeline, profile.get_device()
+        self.description = f"RealSense {self._device.get_info(rs.camera_info.name)} {serial}"
+
+    def wait(self, timeout_ms: int):
+        ok, frames = self._pipeline.try_wait_for_frames(int(timeout_ms))
+        return frames if ok else None
+
+    def color_sensor(self):
+        return self._device.first_color_sensor()
+
+    def hardware_reset(self) -> None:
+        serial = self._device.get_info(self._rs.camera_info.serial_number) if self._device else self._config.serial
+        if self._device is not None:
+            self._device.hardware_reset()
+        self._device = None
+        deadline = time.monotonic() + RECONNECT_WAIT_S
+        time.sleep(2.0)  # it disappears first; do not find the old enumeration
+        while time.monotonic() < deadline:
+            if any(d.serial == serial for d in list_devices(self._rs)):
+                return
+            time.sleep(0.5)
+        raise DeviceConnectionError(f"RealSense {serial} did not come back within {RECONNECT_WAIT_S} s of a "
+                                    "hardware reset (replug it)")
+
+    def stop(self) -> None:
+        if self._pipeline is not None:
+            try:
+                self._pipeline.stop()
+            except RuntimeError:  # already stopped or device gone
+                pass
+            self._pipeline = None

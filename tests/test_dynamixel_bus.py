@@ -1,0 +1,256 @@
+"""DynamixelMotorBus over the XM430 emulator, through the real dynamixel_sdk: set-up, exact units, one sync
+read + one sync write per cycle, the bus watchdog, tolerated and fatal communication faults, hardware
+errors, reboot, and the shipped contract checker."""
+import logging
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.checker import check_motor_bus
+from drivers.clock import RealClock
+from drivers.config import MotorsConfig
+from drivers.dynamixel import control_table as ct
+from drivers.dynamixel import sdk as dxl_sdk
+from drivers.dynamixel.bus import DynamixelMotorBus
+from drivers.dynamixel.emulator import EmulatorSettings, Fault, Xm430Emulator
+from drivers.dynamixel.faults import HardwareError
+from drivers.dynamixel.units import CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S
+from drivers.errors import DeviceConnectionError, MissingExtraError, MotorFault
+from drivers.registry import BackendContext, create_motor_bus
+
+W350_KT = 4.1 / 2.3
+
+
+@pytest.fixture
+def emulator():
+    with Xm430Emulator(EmulatorSettings(ids=(1, 2))) as running:
+        yield running
+
+
+def config_for(emulator, **changes) -> MotorsConfig:
+    # latency 4 ms: a 10 ms packet timeout, so a busy 2-core test machine does not fake a silent motor
+    values = dict(type="dynamixel", port=emulator.port, ids=(1, 2), model="XM430-W350", latency_timer_ms=4)
+    values.update(changes)
+    return MotorsConfig(**values)
+
+
+def make_bus(emulator, **changes) -> DynamixelMotorBus:
+    return DynamixelMotorBus(config_for(emulator, **changes), clock=time.monotonic)
+
+
+def test_connect_configures_every_motor_for_current_control(emulator):
+    with make_bus(emulator, current_limit_a=1.0) as bus:
+        assert [info.model for info in bus.motor_info] == ["XM430-W350"] * 2
+        for motor_id in (1, 2):
+            snapshot = emulator.snapshot(motor_id)
+            assert snapshot.operating_mode == ct.OPERATING_MODE_CURRENT
+            assert snapshot.return_delay_time == 0
+            assert snapshot.current_limit == round(1.0 / CURRENT_UNIT_A)
+            assert not snapshot.torque_enabled and snapshot.bus_watchdog == 0
+            assert snapshot.indirect_addresses[:ct.STATE_LAYOUT.length] == ct.STATE_LAYOUT.indirect_addresses()
+        assert bus.health.latency_timer_ms == 4
+
+
+def test_model_is_read_from_the_motors_and_checked(emulator):
+    with make_bus(emulator, model="") as bus:
+        assert bus.actuator_models == ("XM430-W350", "XM430-W350")
+        assert np.allclose(bus.tau_max, 0.2)
+    with pytest.raises(DeviceConnectionError, match="ID 1 is XM430-W350"):
+        make_bus(emulator, model="XM430-W210").connect()
+    with pytest.raises(DeviceConnectionError, match="motor 3 does not answer a ping"):
+        make_bus(emulator, ids=(1, 3)).connect()
+
+
+def test_values_and_units_are_exact_both_ways(emulator):
+    emulator.pin_present(1, position=-123_456, velocity=-77, current=-41)
+    emulator.pin_present(2, position=2_000_000_000, velocity=1023, current=1193)
+    emulator.set_environment(2, voltage_raw=118, temperature_raw=47)
+    with make_bus(emulator, torque_offset=(0.01,)) as bus:
+        state = bus.read()
+        assert state.position.tolist() == [-123_456 * POSITION_UNIT_RAD, 2_000_000_000 * POSITION_UNIT_RAD]
+        assert state.velocity.tolist() == [-77 * VELOCITY_UNIT_RAD_S, 1023 * VELOCITY_UNIT_RAD_S]
+        assert state.current_raw.tolist() == [-41, 1193]
+        assert state.torque.tolist() == pytest.approx([W350_KT * -41 * CURRENT_UNIT_A + 0.01,
+                                                       W350_KT * 1193 * CURRENT_UNIT_A + 0.01], abs=1e-15)
+        assert bus.health.voltage_v[1] == pytest.approx(11.8) and bus.health.temperature_c[1] == 47
+        bus.activate()
+        low, high = bus.torque_model.command_range
+        assert (low[0], high[0]) == (-43, 39)  # +-0.2 Nm around the 0.01 Nm offset, 5 mNm per unit
+        for raw in (low[0], -17, -1, 0, 1, 20, high[0]):
+            applied = bus.write(bus.torque_model.torque(np.array([raw, raw])))
+            assert applied.current_raw.tolist() == [raw, raw]
+            assert (emulator.snapshot(1).goal_current, emulator.snapshot(2).goal_current) == (raw, raw)
+
+
+def test_two_motor_cycle_is_one_sync_read_and_one_sync_write(emulator):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        before = [emulator.snapshot(i).instructions_seen for i in (1, 2)]
+        cycles = 30
+        for _ in range(cycles):
+            bus.read()
+            applied = bus.write([0.15, -0.15])
+        after = [emulator.snapshot(i).instructions_seen for i in (1, 2)]
+        assert [b - a for a, b in zip(before, after)] == [2 * cycles] * 2  # each motor saw 2 packets a cycle
+        assert applied.torque.tolist() == pytest.approx([0.15, -0.15], abs=W350_KT * CURRENT_UNIT_A / 2)
+        moved = bus.read()
+        assert moved.velocity[0] > 0.1 and moved.velocity[1] < -0.1  # the plant turned both ways
+        assert bus.health.total_errors == (0, 0)
+
+
+def test_watchdog_trips_when_commands_stop(emulator):
+    with make_bus(emulator, watchdog_ms=100) as bus:
+        bus.activate()
+        assert emulator.snapshot(1).bus_watchdog == 5
+        for _ in range(10):  # a healthy 30 Hz loop keeps it fed
+            bus.read()
+            bus.write([0.1, 0.1])
+            time.sleep(1 / 30)
+        assert not emulator.snapshot(1).watchdog_tripped
+        time.sleep(0.25)  # the daemon "dies"
+        for motor_id in (1, 2):
+            snapshot = emulator.snapshot(motor_id)
+            assert snapshot.watchdog_tripped and snapshot.delivered_current == 0
+        with pytest.raises(MotorFault, match="bus watchdog expired") as fault:
+            bus.read()
+        assert fault.value.motor_id == 1
+        with pytest.raises(MotorFault):
+            bus.write([0.1, 0.1])  # refused while faulted
+        bus.deactivate()
+        bus.activate()  # a watchdog trip needs no reboot: activation clears it and re-arms
+        assert not emulator.snapshot(1).watchdog_tripped and emulator.snapshot(1).torque_enabled
+
+
+def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
+    with make_bus(emulator, max_consecutive_errors=3) as bus:
+        bus.activate()
+        good = bus.read()
+        bus.write([0.1, 0.1])
+        emulator.inject(2, Fault("no_reply"))
+        for k in range(2):  # tolerated: motor 2 holds its last values, motor 1 stays live
+            time.sleep(0.05)
+            state = bus.read()
+            assert bus.health.stale == (False, True) and bus.health.consecutive_errors[1] == k + 1
+            assert state.position[1] == good.position[1] and state.position[0] != good.position[0]
+        with pytest.raises(MotorFault, match="no valid reply in 3 consecutive reads") as fault:
+            bus.read()
+        assert fault.value.motor_id == 2 and "timeout" in fault.value.reason
+        assert not emulator.snapshot(1).torque_enabled  # torque off attempted on the others: done
+        assert not emulator.snapshot(2).torque_enabled  # (the silent one heard the broadcast too)
+        assert emulator.snapshot(1).goal_current == 0
+
+
+def test_corrupt_and_late_replies_within_the_tolerance_are_survived(emulator):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        emulator.inject(1, Fault("corrupt_crc", count=2))
+        for _ in range(2):
+            bus.read()
+            assert bus.health.stale[0]
+        bus.read()
+        assert bus.health.stale == (False, False) and bus.health.total_errors == (2, 0)
+        assert "corrupt" in bus.health.last_error[0]
+        emulator.inject(2, Fault("late_reply", count=1, delay_s=0.05))
+        bus.read()
+        assert bus.health.stale[1]
+        time.sleep(0.06)
+        bus.read()
+        assert bus.health.stale == (False, False)
+        assert emulator.snapshot(1).torque_enabled
+
+
+def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        bus.read()
+        emulator.set_hardware_error(2, HardwareError.OVERLOAD | HardwareError.OVERHEATING)
+        with pytest.raises(MotorFault) as fault:
+            bus.read()
+        assert fault.value.motor_id == 2
+        assert "overload" in fault.value.reason and "overheating" in fault.value.reason
+        assert "dnctl motors reboot" in fault.value.reason
+        assert not emulator.snapshot(1).torque_enabled
+        bus.deactivate()
+        with pytest.raises(MotorFault, match="overload"):
+            bus.activate()
+        bus.reboot([2])
+        assert emulator.snapshot(2).reboots == 1 and emulator.snapshot(2).hardware_error == 0
+        assert emulator.snapshot(2).operating_mode == ct.OPERATING_MODE_CURRENT  # set up again
+        bus.activate()
+        bus.read()
+        bus.write([0.05, 0.05])
+        assert emulator.snapshot(2).torque_enabled
+
+
+def test_a_motor_with_a_latched_error_can_still_be_connected_to_and_rebooted(emulator, caplog):
+    emulator.set_hardware_error(1, HardwareError.INPUT_VOLTAGE)
+    bus = make_bus(emulator)
+    with caplog.at_level(logging.WARNING, logger="dnctl.dynamixel"):
+        bus.connect()
+    assert "input voltage" in caplog.text
+    with pytest.raises(MotorFault, match="input voltage"):
+        bus.read()
+    bus.reboot()
+    bus.read()
+    bus.disconnect()
+
+
+def test_disconnect_turns_torque_off(emulator):
+    bus = make_bus(emulator)
+    bus.connect()
+    bus.activate()
+    bus.write([0.1, 0.1])
+    assert emulator.snapshot(1).torque_enabled
+    bus.disconnect()
+    assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+
+
+def test_one_caller_at_a_time_even_from_two_threads(emulator):
+    with make_bus(emulator) as bus:
+        errors = []
+
+        def hammer():
+            try:
+                for _ in range(40):
+                    bus.read()
+            except Exception as error:  # any COMM_PORT_BUSY would surface as a fault here
+                errors.append(error)
+
+        threads = [threading.Thread(target=hammer) for _ in range(2)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert errors == [] and bus.health.total_errors == (0, 0)
+
+
+def test_latency_timer_warning_names_the_fix(emulator, monkeypatch, caplog):
+    monkeypatch.setattr("drivers.dynamixel.bus.usb_latency_timer_ms", lambda port: 16)
+    with caplog.at_level(logging.WARNING, logger="dnctl.dynamixel"):
+        with make_bus(emulator, latency_timer_ms=1) as bus:
+            assert bus.health.latency_timer_ms == 16  # never time out before the OS delivers
+    assert "latency timer" in caplog.text and "latency_timer" in caplog.text
+    assert "99-dnctl-ftdi.rules" in caplog.text and "echo 1 | sudo tee" in caplog.text
+
+
+def test_the_port_is_held_exclusively(emulator):
+    with make_bus(emulator):
+        with pytest.raises(DeviceConnectionError, match="cannot open"):
+            make_bus(emulator).connect()
+
+
+def test_contract_checker_over_the_registry_factory(emulator):
+    context = BackendContext(config=None, clock=RealClock())
+    check_motor_bus(lambda: create_motor_bus(config_for(emulator), context))
+
+
+def test_a_missing_sdk_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "dynamixel_sdk", None)
+    with pytest.raises(MissingExtraError, match=r"dnctl\[dynamixel\]"):
+        dxl_sdk.import_sdk()
+    bus = DynamixelMotorBus(MotorsConfig(type="dynamixel", model="XM430-W350"), clock=time.monotonic)
+    with pytest.raises(MissingExtraError):
+        bus.connect()

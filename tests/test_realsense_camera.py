@@ -1,0 +1,129 @@
+"""RealSenseCamera on pyrealsense2's software device: synthetic colour + depth through the real SDK frames,
+the syncer's matcher and rs.align; the grabber thread, frame age, stall recovery, exposure, the checker."""
+import os
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from drivers.checker import check_camera
+from drivers.clock import RealClock
+from drivers.config import CameraConfig
+from drivers.errors import DeviceTimeoutError, MissingExtraError
+from drivers.realsense import sdk as rs_sdk
+from drivers.realsense.camera import RealSenseCamera
+from drivers.registry import BackendContext, create_camera
+
+rs = pytest.importorskip("pyrealsense2")
+from drivers.realsense.software import SoftwareD435  # noqa: E402  (needs pyrealsense2)
+
+W, H = 320, 240
+
+
+def square_scene(index):
+    """Colour: grey level = frame index; depth: a 40 px square at 1.0 m, unknown (0) elsewhere."""
+    color = np.full((H, W, 3), index % 256, np.uint8)
+    depth = np.zeros((H, W), np.float32)
+    depth[100:140, 140:180] = 1.0
+    return color, depth
+
+
+def camera(depth=True, scene=square_scene, **config):
+    source = SoftwareD435(W, H, 30, depth=depth, scene=scene, focal_px=600.0, baseline_m=0.015,
+                          capture_latency_ms=config.pop("latency_ms", 0.0))
+    settings = CameraConfig(type="realsense", width=W, height=H, fps=30, depth=depth, **config)
+    return RealSenseCamera(settings, clock=time.monotonic, source=source), source
+
+
+def newest_number(cam) -> int:
+    try:
+        return cam.read().frame_number
+    except DeviceTimeoutError:  # stale while the camera recovers
+        return -1
+
+
+def wait_until(condition, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_depth_is_aligned_to_colour_through_rs_align():
+    cam, _ = camera()
+    with cam:
+        frame = cam.read()
+        assert frame.color.shape == (H, W, 3) and frame.depth.shape == (H, W)
+        columns = np.flatnonzero(frame.depth[120] > 0)
+        # depth sits 15 mm beside colour: at 1 m the square moves 600 * 0.015 / 1.0 = 9 px to the right
+        assert columns.min() == pytest.approx(140 + 9, abs=1) and columns.max() == pytest.approx(179 + 9, abs=1)
+        assert np.allclose(frame.depth[frame.depth > 0], 1.0, atol=1e-3)  # z16 millimetres -> metres
+        assert frame.depth[50, 50] == 0.0  # unknown stays 0
+        assert not frame.color.flags.writeable and not frame.depth.flags.writeable
+        first = frame.frame_number
+        assert wait_until(lambda: newest_number(cam) >= first + 3)
+        later = cam.read()
+        assert int(later.color[0, 0, 0]) == later.frame_number % 256  # the pixels of that very frame
+
+
+def test_the_newest_frame_carries_its_capture_age():
+    cam, _ = camera(latency_ms=40.0)
+    with cam:
+        frame = cam.read()
+        age = frame.age(time.monotonic())
+        assert age >= 0.04  # the system_time stamp is mapped onto the daemon clock
+        assert age < 0.04 + 0.5
+
+
+def test_reading_does_not_wait_and_a_stalled_camera_is_an_error():
+    cam, source = camera(max_frame_age_s=0.15, frame_timeout_ms=50, reset_after_timeouts=1000)
+    with cam:
+        cam.read()
+        source.stall()
+        time.sleep(0.3)
+        with pytest.raises(DeviceTimeoutError, match="ms old"):
+            cam.read()  # returns at once with the reason, never blocks for a frame
+        assert cam.stats.timeouts >= 2 and cam.stats.resets == 0
+
+
+def test_repeated_timeouts_lead_to_a_hardware_reset_and_reconnection():
+    cam, source = camera(frame_timeout_ms=50, reset_after_timeouts=3)
+    with cam:
+        before = cam.read().frame_number
+        source.stall()
+        assert wait_until(lambda: cam.stats.resets >= 1)
+        assert wait_until(lambda: newest_number(cam) > before + 2)  # flowing again, numbers still rising
+        assert source.hardware_resets >= 1 and source.starts >= 2
+
+
+def test_exposure_settings_reach_the_colour_sensor():
+    cam, source = camera(depth=False, exposure_us=2_000)
+    with cam:
+        sensor = source.color_sensor()
+        assert sensor.get_option(rs.option.enable_auto_exposure) == 0
+        assert sensor.get_option(rs.option.exposure) == 20  # 100 us units
+    cam, source = camera(depth=False, exposure_us=0)
+    with cam:
+        sensor = source.color_sensor()
+        assert sensor.get_option(rs.option.enable_auto_exposure) == 1
+        assert sensor.get_option(rs.option.auto_exposure_priority) == 0  # the rate holds under auto exposure
+
+
+@pytest.mark.parametrize("depth", [True, False])
+def test_contract_checker_over_the_software_device(depth):
+    check_camera(lambda: camera(depth=depth)[0])
+
+
+def test_a_missing_sdk_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)
+    with pytest.raises(MissingExtraError, match=r"dnctl\[realsense\]"):
+        rs_sdk.import_rs()
+
+
+@pytest.mark.hardware
+def test_contract_checker_over_a_real_d435():
+    settings = CameraConfig(type="realsense", serial=os.environ.get("DNCTL_REALSENSE_SERIAL", ""), depth=True)
+    check_camera(lambda: create_camera(settings, BackendContext(None, RealClock())))
