@@ -27,7 +27,8 @@ class PerceptionConfig:
     flow_method: dis (DIS tuned for 64x64), dis_ultrafast, dis_fast, dis_medium (OpenCV presets) or farneback.
     flow_scale: S-pixels per frame that map to flow 1.0; flow is clipped to [-1, 1].
     flow_mask: zero the flow outside the object (current or previous binary image).
-    depth_near_m, depth_far_m: depth in metres mapped to 1 and 0 (clipped; unknown depth reads 0).
+    depth_near_m, depth_far_m: depth in metres mapped to 1 and 0 (clipped; unknown depth reads 0); the defaults
+    suit the sim cloth scene (table at 0.9 m, one layer 0.87 m, folded 0.84 m).
     """
 
     roi: tuple[int, int, int, int] = (80, 0, 480, 480)
@@ -43,8 +44,8 @@ class PerceptionConfig:
     flow_method: str = "dis"
     flow_scale: float = 8.0
     flow_mask: bool = True
-    depth_near_m: float = 0.3
-    depth_far_m: float = 1.5
+    depth_near_m: float = 0.75
+    depth_far_m: float = 0.95
 
     def __post_init__(self):
         require(len(self.roi) == 4 and all(v >= 0 for v in self.roi), "roi", "(x, y, width, height) >= 0")
