@@ -43,9 +43,12 @@ class Primitive:
     """One thing to draw, in world coordinates.
 
     kind: "polyline" (points (N, 2), an open line of ``width`` metres), "disc" (points (1, 2) centre,
-    ``width`` = diameter) or "polygon" (points (N, 2), filled, convex or nearly so).
+    ``width`` = diameter), "polygon" (points (N, 2), filled, convex or nearly so) or "polygons"
+    (points (K, N, 2): K such polygons of one shade, drawn in order).
     shade: BGR colour at unit lighting gain. height_m: distance toward the camera from the object plane
-    (depth = object_depth_m - height_m). is_object: part of the ground-truth mask (``true_mask``).
+    (depth = object_depth_m - height_m). is_object: part of the ground-truth mask (``true_mask``); a
+    non-object primitive drawn later hides the object where it covers it. antialias: smooth edges in the
+    colour image (off for many small polygons, where it would cost more than it shows).
     """
 
     kind: str
@@ -54,6 +57,7 @@ class Primitive:
     shade: tuple[int, int, int]
     height_m: float = 0.0
     is_object: bool = True
+    antialias: bool = True
 
 
 def roi_of(width: int, height: int) -> tuple[int, int, int, int]:
@@ -124,19 +128,20 @@ class Renderer:
              gain: float, mask: Optional[np.ndarray] = None) -> None:
         """Draw ``primitives`` into whichever of ``color`` (anti-aliased), ``depth`` and ``mask`` are given.
 
-        The mask gets only object primitives, value 1, without anti-aliasing.
+        The mask gets 1 under object primitives and 0 under the others (they occlude), without
+        anti-aliasing.
         """
         for item in primitives:
-            pixels = self.to_pixels(item.points)
+            pixels = self.to_pixels(item.points.reshape(-1, 2))
             shade = tuple(min(255.0, c * gain) for c in item.shade)
             depth_value = float(self.view.object_depth_m - item.height_m)
             targets = []
             if color is not None:
-                targets.append((color, shade, cv2.LINE_AA))
+                targets.append((color, shade, cv2.LINE_AA if item.antialias else cv2.LINE_8))
             if depth is not None:
                 targets.append((depth, depth_value, cv2.LINE_8))
-            if mask is not None and item.is_object:
-                targets.append((mask, 1, cv2.LINE_8))
+            if mask is not None:  # a nearer non-object part (an arm) hides the object behind it
+                targets.append((mask, 1 if item.is_object else 0, cv2.LINE_8))
             for image, value, line_type in targets:
                 if item.kind == "polyline":
                     cv2.polylines(image, [pixels], False, value, self.pixels_of_length(item.width), line_type,
@@ -147,6 +152,9 @@ class Renderer:
                                SHIFT)
                 elif item.kind == "polygon":
                     cv2.fillConvexPoly(image, pixels, value, line_type, SHIFT)
+                elif item.kind == "polygons":
+                    for polygon in pixels.reshape(item.points.shape):
+                        cv2.fillConvexPoly(image, polygon, value, line_type, SHIFT)
                 else:
                     raise ValueError(f"unknown primitive kind {item.kind!r}")
 

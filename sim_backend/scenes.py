@@ -5,12 +5,17 @@ from typing import Optional
 
 from drivers.errors import ConfigError
 from sim_backend.config import SimConfig
+from sim_backend.cloth import ClothWorld
 from sim_backend.rod import RodWorld
+from sim_backend.string import StringFloorWorld, StringWorld
 from sim_backend.world import SimWorld
 
 # scene name -> SimWorld subclass; SimConfig.SCENES lists the same names (a test checks it).
 SCENE_BUILDERS: dict[str, type[SimWorld]] = {
     "rod": RodWorld,
+    "string": StringWorld,
+    "string_floor": StringFloorWorld,
+    "cloth": ClothWorld,
 }
 
 

@@ -16,7 +16,7 @@ import abc
 import collections
 import math
 from dataclasses import dataclass
-from typing import ClassVar, Iterable, Optional
+from typing import Callable, ClassVar, Iterable, Optional
 
 import numpy as np
 import pymunk
@@ -77,16 +77,16 @@ class SimWorld(abc.ABC):
         self.motors: tuple[SimulatedXM430, ...] = tuple(motors)
         self._drives: tuple[pymunk.Body, ...] = tuple(drives)
         self._actuated = tuple(zip(self.motors, self._drives))
-        self._zero = np.array([body.angle for body in drives])  # the nominal initial pose, before jitter
-        self._perturb()
         self._t0 = float(clock.now())
         self._steps = 0
-        latency_steps = int(round(sim.sensor_latency_s * sim.physics_hz))
-        self._history = collections.deque(maxlen=latency_steps + 1) if latency_steps > 0 else None
-        if self._history is not None:
-            self._history.append(self._sample())
+        self._history = None
         self._renderers: dict[tuple[int, int, bool], Renderer] = {}
         self._frames = 0
+        self._zero = np.array([body.angle for body in drives])  # the nominal initial pose, before jitter
+        self._perturb()
+        latency_steps = int(round(sim.sensor_latency_s * sim.physics_hz))
+        if latency_steps > 0:
+            self._history = collections.deque([self._sample()], maxlen=latency_steps + 1)
 
     # ---- the scene's part --------------------------------------------------------------------------
     @abc.abstractmethod
@@ -203,6 +203,11 @@ class SimWorld(abc.ABC):
         return CameraFrame(color, depth_image, self._frames if frame_number is None else frame_number,
                            self.time if timestamp is None else timestamp)
 
+    def render_empty(self, resolution: tuple[int, int] = (640, 480), depth: Optional[bool] = None) -> CameraFrame:
+        """A frame of the empty workspace (curtain and static parts, no object): a captured background."""
+        color, depth_image = self.renderer(resolution, depth).frame(())
+        return CameraFrame(color, depth_image, 0, self.time)
+
     def true_mask(self, resolution: tuple[int, int] = (640, 480)) -> np.ndarray:
         """(H, W) bool: the object's pixels in camera coordinates now (ground truth for perception)."""
         return self.renderer(resolution, False).mask(self._primitives())
@@ -220,6 +225,25 @@ class SimWorld(abc.ABC):
                   | pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY)
         pymunk.batch.get_space_bodies(self.space, fields, buffer)
         return np.frombuffer(buffer.float_buf(), dtype=np.float64).reshape(-1, 6).copy()
+
+    def pose_reader(self, bodies) -> Callable[[], np.ndarray]:
+        """A fast reader of ``bodies``: calling it returns (N, 3) float64 [angle, x, y] (x, y of the body
+        origin) in the order given, in one native call for the whole space (pymunk.batch)."""
+        fields = pymunk.batch.BodyFields.BODY_ID | pymunk.batch.BodyFields.ANGLE | pymunk.batch.BodyFields.POSITION
+        buffer = pymunk.batch.Buffer()
+        pymunk.batch.get_space_bodies(self.space, fields, buffer)
+        ids = np.frombuffer(buffer.int_buf(), dtype=np.int64)
+        where = {int(body_id): row for row, body_id in enumerate(ids)}
+        order = np.array([where[body.id] for body in bodies])
+        space = self.space
+        angle_position = pymunk.batch.BodyFields.ANGLE | pymunk.batch.BodyFields.POSITION
+
+        def read() -> np.ndarray:
+            buffer.clear()
+            pymunk.batch.get_space_bodies(space, angle_position, buffer)
+            return np.frombuffer(buffer.float_buf(), dtype=np.float64).reshape(-1, 3)[order]
+
+        return read
 
     def settle(self, seconds: float, hold: Optional[Iterable[pymunk.Body]] = None) -> None:
         """Run ``seconds`` of physics with torque off and without advancing ``time``: used by set_pose.

@@ -7,6 +7,7 @@ from drivers.checker import check_camera, check_motor_bus
 from drivers.clock import LockstepClock
 from drivers.errors import ConfigError
 from drivers.registry import BackendContext, create_camera, create_motor_bus
+from sim_backend.config import SCENES
 from sim_backend.scenes import SCENE_BUILDERS
 
 BUILT = sorted(SCENE_BUILDERS)
@@ -15,6 +16,10 @@ BUILT = sorted(SCENE_BUILDERS)
 def context(scene, *overrides):
     config = load_config(None, [f"sim.scene={scene}", "sim.clock=lockstep", *overrides])
     return BackendContext(config, LockstepClock())
+
+
+def test_every_configured_scene_has_a_builder():
+    assert set(SCENE_BUILDERS) == set(SCENES)
 
 
 @pytest.mark.parametrize("scene", BUILT)

@@ -1,6 +1,120 @@
-"""dnctl subcommands of this group (filled in by the issue that owns it)."""
+"""``dnctl sim preview`` and ``dnctl sim target``: look at a simulated scene, render a target image.
+
+preview: runs the scene in lockstep under random torque (within tau_max, at most 0.1 Nm change per frame)
+and writes a contact sheet of camera frames (and depth where the scene uses it) with labels.
+target: puts the scene in a described state (``--pose key=value,...``, keys per scene in
+docs/simulation.md) and writes the target image: the 64x64 binary image that perception makes of the
+rendered frame (what ``dnctl set-target`` uses as is), or with ``--camera`` the camera-size frame (which
+set-target passes through perception itself). ``--frame FILE`` also writes the rendered camera frame.
+"""
 from __future__ import annotations
+
+import inspect
+from pathlib import Path
+
+from drivers.errors import ConfigError, DnctlError
+
+
+def _config(args):
+    from tools.cli import load_config_from
+    overrides = list(args.overrides)
+    overrides.append(f"sim.scene={args.scene}")
+    if args.seed is not None:
+        overrides.append(f"sim.seed={args.seed}")
+    args.overrides = overrides
+    return load_config_from(args)
+
+
+def _write_png(path: str, image) -> None:
+    import cv2
+    target = Path(path)
+    if target.suffix.lower() != ".png":
+        raise ConfigError("--out", f"{path}: the file name must end in .png")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(target), image):
+        raise DnctlError(f"could not write {path}")
+
+
+def preview(args) -> int:
+    from sim_backend.preview import contact_sheet, object_contrast, run_preview
+    config = _config(args)
+    tau_max = config.motors.tau_max or None
+    run = run_preview(config.sim, args.seconds, keep=args.frames, tau_max=tau_max)
+    _write_png(args.out, contact_sheet(run))
+    print(f"{run.scene}: {run.total_frames} frames ({args.seconds:g} s at 30 fps) in lockstep at "
+          f"{run.fps_wall:.0f} frames/s; object/background margin {object_contrast(run):.0f} grey levels; "
+          f"wrote {args.out}")
+    return 0
+
+
+def parse_pose(text: str, set_pose) -> dict[str, float]:
+    """``"angle=1.2,velocity=0"`` -> {"angle": 1.2, "velocity": 0.0}, checked against set_pose's keys."""
+    known = [name for name in inspect.signature(set_pose).parameters]
+    pose: dict[str, float] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in known:
+            raise ConfigError("--pose", f"{item!r}: expected key=value with key one of {', '.join(known)}")
+        try:
+            pose[key] = float(value)
+        except ValueError:
+            raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a number") from None
+    return pose
+
+
+def target(args) -> int:
+    import numpy as np
+    from drivers.clock import LockstepClock
+    from sim_backend.scenes import make_world
+    config = _config(args)
+    world = make_world(config.sim, LockstepClock())
+    try:
+        world.set_pose(**parse_pose(args.pose, world.set_pose))
+    except ValueError as error:
+        if isinstance(error, DnctlError):
+            raise
+        raise ConfigError("--pose", str(error)) from None
+    frame = world.render()
+    if args.frame:
+        _write_png(args.frame, frame.color)
+    if args.camera:
+        _write_png(args.out, frame.color)
+        print(f"{world.scene_name}: wrote the {frame.color.shape[1]}x{frame.color.shape[0]} camera frame "
+              f"{args.out}")
+        return 0
+    from model.perception import Perception
+    perception = Perception(config.perception, use_depth=False)
+    perception.set_background(world.render_empty())
+    binary = perception.process(frame).binary
+    _write_png(args.out, (binary * np.uint8(255)))
+    size = binary.shape[0]
+    print(f"{world.scene_name}: wrote the {size}x{size} binary target {args.out} "
+          f"({int(binary.sum())} object pixels)")
+    return 0
 
 
 def register(subparsers, common) -> None:
-    """Adds no subcommands yet."""
+    sim = subparsers.add_parser("sim", help="the simulated robot").add_subparsers(dest="sim_command",
+                                                                                 metavar="ACTION")
+    sim.required = True
+    from sim_backend.config import SCENES
+
+    def scene_options(parser):
+        parser.add_argument("--scene", required=True, choices=SCENES, help="which simulated world")
+        parser.add_argument("--seed", type=int, default=None, help="world seed (default: sim.seed)")
+        parser.add_argument("--out", required=True, metavar="FILE.png", help="the picture to write")
+
+    p = sim.add_parser("preview", parents=[common], help="run a scene under random torque, write a contact sheet")
+    scene_options(p)
+    p.add_argument("--seconds", type=float, default=6.0, help="simulated seconds (default 6)")
+    p.add_argument("--frames", type=int, default=12, help="frames on the sheet (default 12)")
+    p.set_defaults(run=preview)
+
+    p = sim.add_parser("target", parents=[common], help="render a target image of a described state")
+    scene_options(p)
+    p.add_argument("--pose", default="", metavar="KEY=VALUE,...",
+                   help="the state, e.g. angle=2.0 (rod), arm=1.0,bend=2 (string), unfold=1 (cloth)")
+    p.add_argument("--camera", action="store_true", help="write the camera-size frame instead of the binary")
+    p.add_argument("--frame", metavar="FILE.png", help="also write the rendered camera frame")
+    p.set_defaults(run=target)

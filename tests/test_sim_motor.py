@@ -1,0 +1,80 @@
+"""The simulated XM430: conversions, the current limit and the back-EMF speed limit."""
+import math
+
+import numpy as np
+import pytest
+
+from sim_backend.xm430 import (CURRENT_UNIT_A, POSITION_UNIT_RAD, SPECS, VELOCITY_UNIT_RAD_S, SimulatedXM430,
+                               spec_for)
+
+
+@pytest.mark.parametrize("model", sorted(SPECS))
+def test_torque_and_current_units_convert_both_ways(model):
+    motor = SimulatedXM430(spec_for(model))
+    for torque in np.linspace(-1.0, 1.0, 41):
+        units = motor.torque_to_units(torque)
+        assert abs(motor.units_to_torque(units) - torque) <= motor.units_to_torque(1) / 2 + 1e-12
+    assert motor.units_to_torque(1) == pytest.approx(CURRENT_UNIT_A * motor.spec.stall_torque_nm
+                                                     / motor.spec.stall_current_a)
+
+
+def test_spec_figures_match_the_datasheet():
+    w350, w210 = spec_for("XM430-W350"), spec_for("XM430-W210")
+    assert w350.torque_constant == pytest.approx(4.1 / 2.3) and w210.torque_constant == pytest.approx(3.0 / 2.3)
+    assert w350.no_load_speed == pytest.approx(46 * 2 * math.pi / 60)
+    assert w350.reflected_inertia > w210.reflected_inertia  # N^2: 353.5 vs 212.6
+    assert SimulatedXM430.position_counts(2 * math.pi) == 4096
+    assert SimulatedXM430.velocity_units(VELOCITY_UNIT_RAD_S * 10) == 10
+    assert POSITION_UNIT_RAD == pytest.approx(0.0015340, rel=1e-4)
+    with pytest.raises(ValueError, match="unknown XM430"):
+        spec_for("XM540")
+
+
+@pytest.mark.parametrize("model", sorted(SPECS))
+def test_the_current_never_exceeds_the_current_limit(model):
+    limit_units = 400  # about 1.08 A
+    motor = SimulatedXM430(spec_for(model), current_limit_units=limit_units)
+    motor.set_torque_enabled(True)
+    w0 = motor.no_load_speed
+    for goal in (-5000, -limit_units, -37, 0, 37, limit_units, 5000):
+        assert abs(motor.set_goal_current(goal)) <= limit_units
+        for velocity in np.linspace(-4 * w0, 4 * w0, 81):
+            current = motor.motor_current(float(velocity))
+            assert abs(current) <= limit_units * CURRENT_UNIT_A + 1e-12
+            motor.shaft_torque(float(velocity))
+            assert abs(motor.present_current_units) <= limit_units
+
+
+@pytest.mark.parametrize("model", sorted(SPECS))
+def test_the_motor_saturates_at_its_speed_limit(model):
+    """Full current on the bare output (reflected inertia only): it speeds up to just under the no-load
+    speed and never beyond; past it (driven from outside) it brakes."""
+    motor = SimulatedXM430(spec_for(model))
+    motor.set_torque_enabled(True)
+    motor.set_goal_current(motor.current_limit_units)
+    inertia, dt, velocity, fastest = motor.reflected_inertia, 1 / 600, 0.0, 0.0
+    for _ in range(1200):
+        velocity += motor.shaft_torque(velocity) / inertia * dt
+        fastest = max(fastest, velocity)
+    w0 = motor.no_load_speed
+    assert 0.95 * w0 < velocity <= w0 and fastest <= w0
+    assert motor.shaft_torque(1.2 * w0) < 0  # above the no-load speed the back-EMF brakes
+    assert motor.shaft_torque(0.5 * w0) > 0
+
+
+def test_supply_voltage_scales_the_speed_limit():
+    low = SimulatedXM430(spec_for("XM430-W350"), supply_v=11.1)
+    high = SimulatedXM430(spec_for("XM430-W350"), supply_v=14.8)
+    assert high.no_load_speed / low.no_load_speed == pytest.approx(14.8 / 11.1)
+
+
+def test_torque_off_means_no_current():
+    motor = SimulatedXM430(spec_for("XM430-W350"))
+    motor.set_goal_current(100)
+    assert motor.motor_current(0.0) == 0.0  # torque not enabled yet
+    motor.set_torque_enabled(True)
+    motor.set_goal_current(100)
+    assert motor.motor_current(0.0) == pytest.approx(100 * CURRENT_UNIT_A)
+    motor.set_torque_enabled(False)
+    assert motor.goal_current_units == 0 and motor.motor_current(0.0) == 0.0
+    assert motor.shaft_torque(0.0) == 0.0 and motor.shaft_torque(1.0) < 0  # friction remains

@@ -1,0 +1,46 @@
+"""`dnctl sim preview` and `dnctl sim target`: the pictures are written and show the object clearly."""
+import cv2
+import numpy as np
+import pytest
+
+from sim_backend.config import SimConfig
+from sim_backend.preview import TILE, object_contrast, run_preview
+from sim_backend.scenes import SCENE_BUILDERS
+from tools.cli import main
+
+
+@pytest.mark.parametrize("scene", sorted(SCENE_BUILDERS))
+def test_preview_writes_a_png_in_which_the_object_is_clearly_visible(scene, tmp_path, capsys):
+    out = tmp_path / f"{scene}.png"
+    assert main(["sim", "preview", "--scene", scene, "--seconds", "1", "--frames", "4", "--out", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    sheet = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
+    rows = 2 if SCENE_BUILDERS[scene].uses_depth else 1
+    assert sheet.shape == (28 + rows * TILE, 4 * TILE)
+    tiles = sheet[28:28 + TILE].reshape(TILE, 4, TILE).transpose(1, 0, 2)[:, 50:]  # below the labels
+    for tile in tiles:
+        assert np.median(tile) < 45  # the dark curtain
+        assert (tile > 150).mean() > 0.01  # the bright object
+    run = run_preview(SimConfig(scene=scene, clock="lockstep"), 1.0, keep=4)
+    assert object_contrast(run) > 100  # object vs background grey levels inside the ROI, after noise
+
+
+def test_sim_target_writes_the_binary_image_of_the_described_state(tmp_path):
+    out, frame = tmp_path / "t.png", tmp_path / "frame.png"
+    assert main(["sim", "target", "--scene", "rod", "--pose", "angle=1.5708", "--out", str(out),
+                 "--frame", str(frame)]) == 0
+    binary = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
+    assert binary.shape == (64, 64) and set(np.unique(binary)) == {0, 255}
+    ys, xs = np.nonzero(binary)
+    assert xs.mean() > 40 and abs(ys.mean() - 32) < 4  # horizontal, to the right of the axis (centre)
+    assert cv2.imread(str(frame)).shape == (480, 640, 3)
+    camera = tmp_path / "camera.png"
+    assert main(["sim", "target", "--scene", "cloth", "--pose", "unfold=1", "--camera", "--out", str(camera)]) == 0
+    assert cv2.imread(str(camera)).shape == (480, 640, 3)
+
+
+@pytest.mark.parametrize("pose, message", [("angel=1", "angle, velocity"), ("angle=up", "not a number")])
+def test_a_bad_pose_is_refused_with_the_accepted_keys(pose, message, tmp_path, capsys):
+    assert main(["sim", "target", "--scene", "rod", "--pose", pose, "--out", str(tmp_path / "t.png")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "t.png").exists()
