@@ -86,3 +86,30 @@ def test_flow_follows_the_swinging_rod(velocity):
     measured_px = float(np.mean(percept.flow[0][window])) * config.flow_scale
     assert np.sign(measured_px) == np.sign(expected_px) == np.sign(velocity)
     assert measured_px == pytest.approx(expected_px, rel=0.5)
+
+
+@pytest.mark.parametrize("scene", ["string", "string_floor", "cloth"])
+def test_flexible_scenes_under_random_torque_match_their_truth(scene):
+    """The flexible scenes while the RECORD policy moves them: mean IoU >= 0.9 over 20 sampled frames; the
+    cloth's depth channel is in [0, 1] and reads the sheet nearer (higher) than the table around it."""
+    from daemon.recorder import RandomTorque
+    clock = LockstepClock()
+    world = make_world(SimConfig(scene=scene, clock="lockstep", seed=1), clock)
+    world.set_torque_enabled(True)
+    policy = RandomTorque(world.tau_max, 0.1, seed=0)
+    config = PerceptionConfig()
+    perception = Perception(config, use_depth=world.uses_depth)
+    ious = []
+    for k in range(200):
+        world.apply_torque(policy.next())
+        clock.advance(1 / 30)
+        world.advance_to(clock.now())
+        if k % 10 == 9:
+            percept = perception.process(world.render())
+            ious.append(iou(percept.binary, true_binary(world.true_mask(), config)))
+    assert np.mean(ious) >= 0.9 and min(ious) >= 0.8
+    assert (percept.depth is not None) == (scene == "cloth")
+    if percept.depth is not None:
+        assert 0.0 <= percept.depth.min() and percept.depth.max() <= 1.0
+        sheet = percept.binary.astype(bool)
+        assert np.median(percept.depth[sheet]) > np.median(percept.depth[~sheet]) + 0.1
