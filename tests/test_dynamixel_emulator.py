@@ -15,7 +15,8 @@ sdk = import_sdk()
 def bus():
     """(emulator, port handler, packet handler) for motors 1 and 2 (W350) at 1 Mbps."""
     with Xm430Emulator(EmulatorSettings(ids=(1, 2))) as emulator:
-        port = make_port_handler(sdk, emulator.port, latency_timer_ms=4)
+        # the SDK's 16 ms latency term: a descheduled emulator process must not look like a silent motor
+        port = make_port_handler(sdk, emulator.port, latency_timer_ms=16)
         assert port.openPort() and port.setBaudRate(1_000_000)
         try:
             yield emulator, port, sdk.PacketHandler(2.0)
@@ -98,9 +99,9 @@ def test_injected_faults(bus):
     emulator.inject(2, Fault("corrupt_crc", count=1))
     assert ph.ping(port, 2)[1] == sdk.COMM_RX_CORRUPT
     assert ph.ping(port, 2)[1] == sdk.COMM_SUCCESS
-    emulator.inject(1, Fault("late_reply", count=1, delay_s=0.05))  # past the 10 ms packet timeout
+    emulator.inject(1, Fault("late_reply", count=1, delay_s=0.08))  # past the 34 ms packet timeout
     assert ph.ping(port, 1)[1] == sdk.COMM_RX_TIMEOUT
-    time.sleep(0.06)  # the late packet lands in the input buffer; the next request clears it
+    time.sleep(0.1)  # the late packet lands in the input buffer; the next request clears it
     emulator.inject(1, Fault("late_reply", count=1, delay_s=0.002))  # within it
     assert ph.ping(port, 1)[1] == sdk.COMM_SUCCESS
     emulator.set_hardware_error(2, HardwareError.OVERLOAD)
@@ -116,7 +117,7 @@ def test_injected_faults(bus):
 
 def test_a_motor_at_another_baud_rate_does_not_answer():
     with Xm430Emulator(EmulatorSettings(ids=(4,), baudrate=57_600)) as emulator:
-        port = make_port_handler(sdk, emulator.port, latency_timer_ms=4)
+        port = make_port_handler(sdk, emulator.port, latency_timer_ms=16)
         assert port.openPort() and port.setBaudRate(1_000_000)
         ph = sdk.PacketHandler(2.0)
         assert ph.ping(port, 4)[1] == sdk.COMM_RX_TIMEOUT

@@ -1,4 +1,5 @@
-"""Hardware diagnostics, without a daemon: ``dnctl motors scan|read|reboot`` and ``dnctl camera list|snapshot``.
+"""Hardware diagnostics, without a daemon: ``dnctl motors scan|read|reboot|torque-off`` and
+``dnctl camera list|snapshot``.
 
 They open the devices themselves (a running daemon holds the serial port exclusively, so stop it first).
 The motor commands take the rest of ``[motors]`` from the config (ids, model, limits), with --port/--baud/
@@ -86,6 +87,19 @@ def motors_reboot(args) -> int:
     return 0
 
 
+def motors_torque_off(args) -> int:
+    from drivers.dynamixel.diagnostics import torque_off
+
+    config = _motors_config(args)
+    unconfirmed = torque_off(config.port, config.baudrate, config.ids)
+    if unconfirmed:
+        print(f"torque off sent to all motors; NOT confirmed by {unconfirmed}: cut the motor power",
+              file=sys.stderr)
+        return 1
+    print(f"torque off on {config.port}: confirmed by {list(config.ids)}")
+    return 0
+
+
 def camera_list(args) -> int:
     from drivers.realsense.source import list_devices
 
@@ -164,6 +178,13 @@ def register(subparsers, common) -> None:
     reboot_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
     reboot_parser.add_argument("--ids", type=int, nargs="+", help="default: motors.ids")
     reboot_parser.set_defaults(run=motors_reboot)
+
+    off_parser = motors.add_parser("torque-off", parents=[common],
+                                   help="torque off on every motor (broadcast), confirmed per id")
+    off_parser.add_argument("--port", required=True)
+    off_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
+    off_parser.add_argument("--ids", type=int, nargs="+", help="ids to confirm (default: motors.ids)")
+    off_parser.set_defaults(run=motors_torque_off)
 
     camera = subparsers.add_parser("camera", help="camera diagnostics (no daemon)").add_subparsers(
         dest="camera_command", metavar="ACTION")

@@ -10,7 +10,15 @@ from __future__ import annotations
 
 
 def create_motor_bus(config, context):
-    """Registry factory (``motors.type = "dynamixel"``): an unconnected DynamixelMotorBus on the daemon clock."""
+    """Registry factory (``motors.type = "dynamixel"``): an unconnected DynamixelMotorBus on the daemon clock.
+
+    The daemon needs tau_max before it connects (safety filter, RECORD limits), so here ``motors.model``
+    must be given; connect() checks it against every motor's model number. (The diagnostics commands
+    build the bus directly and read the model from the motors.)
+    """
+    from drivers.config import require
     from drivers.dynamixel.bus import DynamixelMotorBus
 
+    require(bool(config.model), "motors.model", "required for the dynamixel backend (XM430-W350 or XM430-W210): "
+            "tau_max depends on it; connect() checks it against the motors (`dnctl motors scan` shows them)")
     return DynamixelMotorBus(config, clock=context.clock.now)

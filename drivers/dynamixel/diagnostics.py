@@ -1,4 +1,5 @@
-"""Bus diagnostics outside the control loop: find motors (broadcast ping per baud rate) and reboot them.
+"""Bus diagnostics outside the control loop: find motors (broadcast ping per baud rate), reboot them, and
+turn torque off.
 
 These open the port themselves, so they fail with a clear "port busy" while a daemon holds it.
 """
@@ -11,6 +12,7 @@ from typing import Iterable, Optional, Sequence
 from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.bus import DynamixelMotorBus
+from drivers.dynamixel.faults import COMM_SUCCESS
 from drivers.dynamixel.sdk import import_sdk, make_port_handler
 from drivers.errors import DeviceConnectionError
 
@@ -66,3 +68,27 @@ def reboot(config: MotorsConfig, ids: Optional[Sequence[int]] = None) -> None:
     finally:
         bus.disconnect()
 
+
+def torque_off(port: str, baudrate: int, ids: Sequence[int], latency_timer_ms: float = 16.0) -> list[int]:
+    """Torque off without any set-up: one broadcast write of Torque Enable = 0 (every motor on the bus, known
+    or not), then a confirmed write to each of ``ids``. Returns the ids that did not confirm. Meant for a
+    service's stop hook, after the daemon is gone."""
+    sdk = import_sdk()
+    handler = make_port_handler(sdk, port, latency_timer_ms)
+    try:
+        handler.openPort()
+    except Exception as error:
+        raise DeviceConnectionError(f"cannot open {port}: {error} (is a daemon using it?)") from error
+    try:
+        if not handler.setBaudRate(baudrate):
+            raise DeviceConnectionError(f"{port}: baud rate {baudrate} is not supported")
+        packet = sdk.PacketHandler(2.0)
+        packet.write1ByteTxOnly(handler, 0xFE, ct.TORQUE_ENABLE.address, 0)
+        unconfirmed = []
+        for motor_id in ids:
+            result, _ = packet.write1ByteTxRx(handler, motor_id, ct.TORQUE_ENABLE.address, 0)
+            if result != COMM_SUCCESS:
+                unconfirmed.append(motor_id)
+        return unconfirmed
+    finally:
+        handler.closePort()

@@ -331,10 +331,12 @@ class EmulatorCore:
                        if line_baud is None or ct.BAUD_RATES.get(m.get(ct.BAUD_RATE)) == line_baud}
         self.order = tuple(sorted(self.motors))
 
-    def tick(self, now: float) -> None:
-        """Watchdogs, then physics up to ``now`` with the currents delivered since the last tick."""
-        for motor in self.all_motors.values():
-            motor.check_watchdog(now)
+    def tick(self, now: float, watchdogs: bool = True) -> None:
+        """Watchdogs (see ``_serve``), then physics up to ``now`` with the currents delivered since the last
+        tick."""
+        if watchdogs:
+            for motor in self.all_motors.values():
+                motor.check_watchdog(now)
         motors = [self.all_motors[i] for i in self.plant_ids]
         goal = np.array([motor.delivered_current() for motor in motors], dtype=np.int64)
         enabled = np.array([motor.torque_enabled and not motor.watchdog_tripped for motor in motors])
@@ -345,7 +347,7 @@ class EmulatorCore:
     # -- packets
     def handle(self, packet: p2.Packet, now: float, line_baud: Optional[int] = None) -> list[tuple[float, bytes]]:
         """Process one instruction packet sent at ``line_baud`` (motors at another rate do not hear it)."""
-        self.tick(now)
+        self.tick(now, watchdogs=False)
         self._listen(line_baud)
         if packet.packet_id not in self.motors and packet.packet_id != p2.BROADCAST_ID:
             return []  # another device's packet: a real motor ignores it too
@@ -430,7 +432,7 @@ class EmulatorCore:
             number = target.write(address, packet.params[2:])
             if motor is not None:
                 replies += self._reply(target, now, number)
-        self.tick(now)  # a new goal takes effect from now
+        self.tick(now, watchdogs=False)  # a new goal takes effect from now
         return replies
 
     def _sync_read(self, packet, now):
@@ -456,7 +458,7 @@ class EmulatorCore:
             motor = self.motors.get(body[k])
             if motor is not None and self._available(motor, now):
                 motor.write(address, body[k + 1:k + 1 + size])  # no status packet: errors are silent
-        self.tick(now)
+        self.tick(now, watchdogs=False)
         return []
 
     def _reboot(self, packet, now):
@@ -489,7 +491,7 @@ class EmulatorCore:
         self.all_motors[motor_id].pinned = {k: int(v) for k, v in pinned.items() if v is not None}
 
     def rpc_snapshot(self, motor_id: int, now: float) -> MotorSnapshot:
-        self.tick(now)
+        self.tick(now, watchdogs=False)
         return self.all_motors[motor_id].snapshot()
 
     def rpc_read_table(self, motor_id: int, address: int, length: int) -> bytes:
@@ -539,6 +541,8 @@ def _serve(master_fd: int, slave_fd: int, core: EmulatorCore, conn, started: flo
         while pending and pending[0][0] <= time.monotonic() - started:
             os.write(master_fd, pending.popleft()[1])
         if not ready:
+            # Watchdogs are judged only here, when the line has really been idle for tick_s: if this process
+            # was descheduled, the packets queued meanwhile are handled (and feed them) before any verdict.
             core.tick(now)
         if conn is not None and conn in ready:
             try:

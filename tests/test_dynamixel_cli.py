@@ -1,0 +1,60 @@
+"""``dnctl motors scan|read|reboot`` against the XM430 emulator."""
+import json
+
+import pytest
+
+from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
+from drivers.dynamixel.faults import HardwareError
+from tools.cli import main
+
+
+@pytest.fixture
+def emulator():
+    with Xm430Emulator(EmulatorSettings(ids=(3, 7), baudrate=57_600)) as running:
+        yield running
+
+
+def test_scan_finds_ids_models_and_firmware_at_their_baud_rate(emulator, capsys):
+    assert main(["motors", "scan", "--port", emulator.port]) == 1  # nothing at 1 Mbps
+    assert "no motor answered" in capsys.readouterr().out
+    assert main(["motors", "scan", "--port", emulator.port, "--baud", "57600"]) == 0
+    lines = capsys.readouterr().out.splitlines()[1:]
+    assert [line.split() for line in lines] == [["3", "57600", "XM430-W350", "1020", "48"],
+                                                 ["7", "57600", "XM430-W350", "1020", "48"]]
+
+
+def test_read_prints_si_states_and_reboot_clears_a_hardware_error(emulator, capsys):
+    emulator.pin_present(7, position=1024, velocity=-10, current=5)
+    common = ["--port", emulator.port, "--baud", "57600", "--ids", "3", "7",
+              "--set", "motors.latency_timer_ms=16"]
+    assert main(["motors", "read", *common, "--count", "2", "--rate", "50", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(rows) == 4 and [row["id"] for row in rows] == [3, 7, 3, 7]
+    assert rows[1]["position_rad"] == pytest.approx(3.14159265 / 2) and rows[1]["velocity_rad_s"] < 0
+    assert rows[1]["voltage_v"] == pytest.approx(12.0)
+    emulator.set_hardware_error(3, HardwareError.OVERLOAD)
+    assert main(["motors", "read", *common, "--count", "1"]) == 2
+    assert "motor 3: hardware error: overload" in capsys.readouterr().err
+    assert main(["motors", "reboot", *common, "--ids", "3"]) == 0
+    assert "rebooted motor(s) [3]" in capsys.readouterr().out
+    assert emulator.snapshot(3).hardware_error == 0 and emulator.snapshot(3).reboots == 1
+    assert main(["motors", "read", *common, "--count", "1"]) == 0
+
+
+def test_torque_off_reaches_every_motor_and_reports_the_silent(emulator, capsys):
+    from drivers.dynamixel.emulator import Fault
+    from drivers.dynamixel.sdk import import_sdk, make_port_handler
+
+    sdk = import_sdk()
+    port = make_port_handler(sdk, emulator.port, 16)
+    port.openPort()
+    port.setBaudRate(57_600)
+    packet = sdk.PacketHandler(2.0)
+    for motor_id in (3, 7):
+        packet.write1ByteTxRx(port, motor_id, 64, 1)
+    port.closePort()
+    emulator.inject(7, Fault("no_reply"))
+    args = ["motors", "torque-off", "--port", emulator.port, "--baud", "57600", "--ids", "3", "7"]
+    assert main(args) == 1
+    assert "NOT confirmed by [7]" in capsys.readouterr().err
+    assert not emulator.snapshot(3).torque_enabled and not emulator.snapshot(7).torque_enabled  # broadcast
