@@ -136,3 +136,26 @@ def test_matched_packet_timeout_leaves_the_sdk_default_alone():
     stock.setPacketTimeout(11)
     assert stock.packet_timeout == pytest.approx(0.11 + 2 * 16 + 2)
     assert sdk.port_handler.LATENCY_TIMER == 16  # not monkey-patched
+
+
+def test_the_emulated_motor_swings_the_simulated_rod():
+    """The plant is the sim's rod scene: the emulated XM430's current moves the simulated rod, gravity
+    brings it back once torque is off."""
+    from drivers.dynamixel.plant import PlantSpec
+
+    settings = EmulatorSettings(ids=(1,), plant=PlantSpec("drivers.dynamixel.plant:scene_plant", {"scene": "rod"}))
+    with Xm430Emulator(settings) as emulator:
+        port = make_port_handler(sdk, emulator.port, latency_timer_ms=16)
+        assert port.openPort() and port.setBaudRate(1_000_000)
+        ph = sdk.PacketHandler(2.0)
+        ph.write1ByteTxRx(port, 1, ct.OPERATING_MODE.address, 0)
+        ph.write1ByteTxRx(port, 1, ct.TORQUE_ENABLE.address, 1)
+        ph.write2ByteTxRx(port, 1, ct.GOAL_CURRENT.address, 42)  # ~0.2 Nm: lifts the rod, cannot hold it level
+        time.sleep(0.6)
+        lifted = emulator.snapshot(1).present_position
+        assert 100 < lifted < 1024  # up, but below horizontal (1024 counts = 90 degrees)
+        ph.write1ByteTxRx(port, 1, ct.TORQUE_ENABLE.address, 0)
+        time.sleep(0.3)
+        assert emulator.snapshot(1).present_position < lifted  # falls back
+        assert emulator.snapshot(1).present_current == 0
+        port.closePort()
