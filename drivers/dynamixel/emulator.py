@@ -18,7 +18,8 @@ forwarded to that process over a pipe. Not emulated: baud-rate transmission time
 the machine), bulk read/write, fast sync read, Reg Write/Action, factory reset.
 
 Run one by hand (``dnctl motors scan --port <printed path>`` then works without hardware):
-``python -m drivers.dynamixel.emulator --ids 1 2 --model XM430-W350``.
+``python -m drivers.dynamixel.emulator --ids 1 2 --model XM430-W350`` (``--ids 1 --scene rod``: the motor
+swings the simulated rod).
 """
 from __future__ import annotations
 
@@ -682,13 +683,16 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default="XM430-W350", choices=sorted(ct.MODEL_BY_NAME))
     parser.add_argument("--firmware", type=int, default=48)
     parser.add_argument("--baud", type=int, default=1_000_000, help="the motors' baud rate (factory: 57600)")
+    parser.add_argument("--scene", help="drive a simulated scene (e.g. rod) instead of a bare inertia")
     parser.add_argument("--control-fd", type=int, help=argparse.SUPPRESS)  # used by Xm430Emulator
     args = parser.parse_args(argv)
     if args.control_fd is not None:
         conn = Connection(args.control_fd)
         _child_main(conn.recv(), conn)
         return 0
-    settings = EmulatorSettings(ids=tuple(args.ids), model=args.model, firmware=args.firmware, baudrate=args.baud)
+    plant = PlantSpec("drivers.dynamixel.plant:scene_plant", {"scene": args.scene}) if args.scene else PlantSpec()
+    settings = EmulatorSettings(ids=tuple(args.ids), model=args.model, firmware=args.firmware, baudrate=args.baud,
+                                plant=plant)
     master_fd, slave_fd, path = _open_pty()
     print(f"XM430 emulator: ids {list(settings.ids)} ({args.model}, {args.baud} baud) on {path}  (Ctrl-C stops)",
           flush=True)
