@@ -42,9 +42,18 @@ class DaemonConfig:
     command_endpoint, telemetry_endpoint: ZeroMQ endpoints; "" puts ipc sockets in runtime_dir.
     curve_server_secret_key: path of the server's CURVE secret key file; curve_clients_dir: directory of
     allowed client public keys. Both are required to bind beyond localhost.
+    curve_client_secret_key, curve_server_public_key: the client side of CURVE (what `dnctl` uses to reach a
+    daemon configured with the two keys above).
     max_message_bytes: larger requests disconnect the peer. image_every: publish images every Nth cycle.
-    sched_fifo_priority: 0 off; 1..99 asks for SCHED_FIFO on the control thread (warns if not permitted).
-    torch_threads: intra-op threads for the planner. state_dir: default place for recordings and models.
+    telemetry_hwm: telemetry messages queued per subscriber before the slowest loses messages.
+    command_timeout_s: how long the command server waits for the loop to take a command (then "busy").
+    watchdog_stall_s: the loop counts as healthy (systemd WATCHDOG=1, status.healthy) while a cycle
+    finished less than this long ago (real time).
+    stale_command_s: a command computed from a frame older than this is replaced by zero torque + FAULT.
+    torque_rate_limit: largest torque change per cycle the safety filter lets through, Nm; 0 = no limit.
+    sched_fifo_priority: 0 off; 1..99 asks for SCHED_FIFO (and mlockall) on the control thread (warns if
+    not permitted). torch_threads: intra-op threads for the planner. state_dir: default place for
+    recordings and models. test_hooks: accept the `debug_stall` command (tests only).
     """
 
     rate_hz: float = 30.0
@@ -53,11 +62,19 @@ class DaemonConfig:
     telemetry_endpoint: str = ""
     curve_server_secret_key: str = ""
     curve_clients_dir: str = ""
+    curve_client_secret_key: str = ""
+    curve_server_public_key: str = ""
     max_message_bytes: int = 4 * 1024 * 1024
     image_every: int = 3
+    telemetry_hwm: int = 1000
+    command_timeout_s: float = 2.0
+    watchdog_stall_s: float = 0.5
+    stale_command_s: float = 0.5
+    torque_rate_limit: float = 0.0
     sched_fifo_priority: int = 0
     torch_threads: int = 1
     state_dir: str = "dnctl-data"
+    test_hooks: bool = False
 
     def __post_init__(self):
         require(1 <= self.rate_hz <= 500, "rate_hz", "must be in 1..500 Hz")
@@ -65,6 +82,12 @@ class DaemonConfig:
         require(self.image_every >= 1, "image_every", "must be >= 1")
         require(0 <= self.sched_fifo_priority <= 99, "sched_fifo_priority", "must be in 0..99")
         require(self.torch_threads >= 1, "torch_threads", "must be >= 1")
+        require(self.telemetry_hwm >= 10, "telemetry_hwm", "must be >= 10")
+        require(0.05 <= self.command_timeout_s <= 60, "command_timeout_s", "must be in 0.05..60 s")
+        require(0.05 <= self.watchdog_stall_s <= 60, "watchdog_stall_s", "must be in 0.05..60 s")
+        require(0 < self.stale_command_s <= 10, "stale_command_s", "must be in (0, 10] s")
+        require(self.torque_rate_limit >= 0, "torque_rate_limit", "must be >= 0 (0 = no limit)")
+        require(self.runtime_dir != "", "runtime_dir", "must not be empty")
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,358 @@
-"""dnctl subcommands of this group (filled in by the issue that owns it)."""
+"""dnctl commands that run or talk to the daemon (docs/protocol.md), and `torque-off` for systemd.
+
+`dnctl daemon` runs it in the foreground (what the systemd unit starts). The rest are clients: they load
+the same config to find the endpoints, send one command with timeouts and bounded retries, and print the
+answer; `record`, `watch` and `telemetry` also read the telemetry stream.
+"""
 from __future__ import annotations
+
+import base64
+import json
+import math
+import sys
+import time
+from collections import deque
+from pathlib import Path
 
 
 def register(subparsers, common) -> None:
-    """Adds no subcommands yet."""
+    def add(name, function, help_text):
+        parser = subparsers.add_parser(name, parents=[common], help=help_text, description=help_text)
+        parser.set_defaults(run=function)
+        return parser
+
+    parser = add("daemon", cmd_daemon, "run the daemon in the foreground (what systemd runs)")
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add("status", cmd_status, "the daemon's mode, rate, misses, devices").add_argument(
+        "--json", action="store_true", help="print the status as JSON")
+    add("set-target", cmd_set_target, "set the target image (PNG); controls toward it when a model is "
+        "loaded").add_argument("png", metavar="PATH.png")
+    add("capture-target", cmd_capture_target, "save the current binary image as a PNG target").add_argument(
+        "out", metavar="OUT.png")
+    add("capture-background", cmd_capture_background, "use the current frame as the perception background "
+        "(the empty scene)")
+    parser = add("record", cmd_record, "record random-torque data; waits with a progress bar (Ctrl-C stops)")
+    parser.add_argument("--minutes", type=float, required=True, help="recording length in minutes")
+    parser.add_argument("--out", metavar="DIR", default="", help="output directory (default: "
+                        "<daemon.state_dir>/recordings on the daemon's side)")
+    add("stop", cmd_stop, "stop recording or control: back to IDLE, torque off")
+    add("control", cmd_control, "start control toward the stored target (needs a model)")
+    add("load-model", cmd_load_model, "load an exported model (checked against the hardware)").add_argument(
+        "path", metavar="PATH")
+    add("reset-fault", cmd_reset_fault, "leave FAULT: reopen the devices, back to IDLE")
+    add("watch", cmd_watch, "live view: mode, rate, misses, torque, chamfer").add_argument(
+        "--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    parser = add("telemetry", cmd_telemetry, "print telemetry messages as JSON lines")
+    parser.add_argument("--json", action="store_true", help="JSON lines (the only format; accepted for clarity)")
+    parser.add_argument("--count", type=int, default=None, help="stop after N messages")
+    parser.add_argument("--topics", default="cycle,event", help="comma-separated: cycle, image, event")
+    parser.add_argument("--timeout", type=float, default=10.0, help="give up after this many seconds of silence")
+    add("torque-off", cmd_torque_off, "open the configured motor bus directly and turn torque off "
+        "(systemd ExecStopPost; the daemon must not be running)")
+
+
+# --- helpers ------------------------------------------------------------------------------------------
+def _config(args):
+    from tools.cli import load_config_from
+    return load_config_from(args)
+
+
+def _client(args):
+    from tools.client import Client
+    return Client.from_config(_config(args))
+
+
+def _absolute(path: str) -> str:
+    return str(Path(path).expanduser().absolute()) if path else ""
+
+
+def _json_safe(value):
+    """Wire data as JSON: bytes as base64 strings, non-finite floats as null."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (bytes, bytearray)):
+        return base64.b64encode(bytes(value)).decode()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _fmt(values, digits: int = 3) -> str:
+    return "-" if values is None else " ".join(f"{v:+.{digits}f}" for v in values)
+
+
+def _maybe(value, spec: str = ".1f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+# --- commands -----------------------------------------------------------------------------------------
+def cmd_daemon(args) -> int:
+    import logging
+
+    from daemon.service import Daemon
+
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return Daemon(_config(args)).run()
+
+
+def cmd_status(args) -> int:
+    with _client(args) as client:
+        status = client.call("status")
+    if args.json:
+        print(json.dumps(_json_safe(status), indent=1, sort_keys=True))
+        return 0
+    print(f"mode      {status['mode']}" + (f"  (fault: {status['fault']})" if status["fault"] else ""))
+    print(f"loop      {status['measured_hz']:.1f} Hz of {status['rate_hz']:g} ({status['clock']}), "
+          f"{status['overruns']} missed deadlines, lateness p99 {status['lateness_ms_p99']:.2f} ms, "
+          f"cycle p99 {status['cycle_ms_p99']:.2f} ms, {'healthy' if status['healthy'] else 'STALLED'}")
+    print(f"devices   camera {status['camera']}, motors {status['motors']} "
+          f"({status['num_actuators']} x {', '.join(status['actuator_models'])}, tau_max "
+          f"{_fmt(status['tau_max'])} Nm)" + (f", scene {status['scene']}" if status["scene"] else ""))
+    joint = status["joint"]
+    if joint:
+        print(f"joints    position {_fmt(joint['position'])} rad, velocity {_fmt(joint['velocity'])} rad/s")
+    model = status["model"]
+    print(f"model     {model['path']} (T={model['horizon']})" if model else "model     none")
+    print(f"target    {'set' if status['target'] else 'none'}, background "
+          f"{'captured' if status['has_background'] else 'none'}")
+    recording = status["recording"]
+    if recording:
+        print(f"recording {recording['path']}: {recording['frames']}/{recording['total']} frames, "
+              f"{recording['dropped']} dropped")
+    elif status["last_recording"]:
+        last = status["last_recording"]
+        print(f"last rec. {last['path']}: {last['frames']} frames, {last['dropped']} dropped"
+              f"{'' if last['complete'] else ' (stopped early)'}")
+    print(f"daemon    pid {status['pid']}, dnctl {status['version']}, protocol {status['protocol']}")
+    return 0
+
+
+def cmd_set_target(args) -> int:
+    data = Path(args.png).read_bytes()
+    with _client(args) as client:
+        result = client.call("set_target", png=data)
+    state = "controlling toward it" if result["control"] else "stored (load a model to control)"
+    print(f"target: {result['pixels']} object pixels, {state}; mode {result['mode']}")
+    return 0
+
+
+def cmd_capture_target(args) -> int:
+    with _client(args) as client:
+        result = client.call("capture_target")
+    Path(args.out).write_bytes(result["png"])
+    print(f"wrote {args.out} (frame {result['frame_number']})")
+    return 0
+
+
+def cmd_capture_background(args) -> int:
+    with _client(args) as client:
+        result = client.call("capture_background")
+    print(f"background captured (frame {result['frame_number']})")
+    return 0
+
+
+def cmd_stop(args) -> int:
+    with _client(args) as client:
+        result = client.call("stop")
+    print(f"{result['stopped']} -> {result['mode']}")
+    return 0
+
+
+def cmd_control(args) -> int:
+    with _client(args) as client:
+        result = client.call("control")
+    print(f"mode {result['mode']}")
+    return 0
+
+
+def cmd_load_model(args) -> int:
+    with _client(args) as client:
+        result = client.call("load_model", path=_absolute(args.path))
+    note = "" if result.get("perception_matches", True) else " (warning: trained with other perception settings)"
+    print(f"loaded {result['path']}: T={result['horizon']}, M={result['num_actuators']}, "
+          f"{result['channels']} channels, {result['image_size']} px{note}")
+    return 0
+
+
+def cmd_reset_fault(args) -> int:
+    with _client(args) as client:
+        result = client.call("reset_fault")
+    print(f"mode {result['mode']}")
+    return 0 if result["mode"] != "FAULT" else 1
+
+
+def cmd_record(args) -> int:
+    from tqdm import tqdm
+
+    from tools.client import Client, Telemetry
+
+    config = _config(args)
+    with Client.from_config(config) as client, Telemetry.from_config(config, topics=(b"event",)) as events:
+        time.sleep(0.2)  # let the subscription reach the daemon before the recording starts
+        started = client.call("record", minutes=args.minutes, out_dir=_absolute(args.out))
+        path, total = started["path"], started["frames"]
+        print(f"recording {total} frames to {path}", file=sys.stderr)
+        done = None
+        with tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True) as bar:
+            try:
+                done = _follow_recording(client, events, path, bar)
+            except KeyboardInterrupt:
+                bar.write("stopping the recording ...")
+                client.call("stop")
+                done = _follow_recording(client, events, path, bar)
+                _report_recording(done, path)
+                return 130
+    _report_recording(done, path)
+    return 0 if done and done.get("complete") else 1
+
+
+def _follow_recording(client, events, path: str, bar) -> dict:
+    """Progress until the recording at ``path`` ends: its record_done event, or (if events were lost)
+    the status saying it is no longer recording. Returns what is known about the result."""
+    last_poll = time.monotonic()
+    while True:
+        item = events.receive(0.5)
+        if item is not None:
+            message = item[1]
+            if message.get("path") == path and message.get("kind") in ("record_progress", "record_done"):
+                bar.update(message["frames"] - bar.n)
+                bar.set_postfix(dropped=message["dropped"])
+                if message["kind"] == "record_done":
+                    return message
+        if time.monotonic() - last_poll > 2.0:
+            last_poll = time.monotonic()
+            status = client.call("status")
+            if status["recording"] is None or status["recording"]["path"] != path:
+                last = status["last_recording"] or {}
+                if last.get("path") == path:
+                    bar.update(last["frames"] - bar.n)
+                    return {**last, "fault": status["fault"]}
+                if status["mode"] == "FAULT":
+                    return {"path": path, "complete": False, "fault": status["fault"]}
+
+
+def _report_recording(done: dict, path: str) -> None:
+    if done and done.get("fault"):
+        print(f"the daemon faulted: {done['fault']}", file=sys.stderr)
+    if done and "frames" in done:
+        print(f"{done['frames']} frames, {done.get('dropped', 0)} dropped"
+              f"{'' if done.get('complete') else ' (stopped early)'}", file=sys.stderr)
+    print(path)
+
+
+def cmd_watch(args) -> int:
+    from tools.client import Client, Telemetry
+
+    config = _config(args)
+    client = Client.from_config(config)
+    status = client.call("status")  # fails clearly when no daemon runs
+    view = WatchView(status)
+    deadline = None if args.seconds is None else time.monotonic() + args.seconds
+    with client, Telemetry.from_config(config, topics=(b"cycle", b"event")) as telemetry:
+        try:
+            last_draw = 0.0
+            while deadline is None or time.monotonic() < deadline:
+                item = telemetry.receive(0.25)
+                if item is not None:
+                    view.add(*item)
+                if time.monotonic() - last_draw > 0.25:
+                    last_draw = time.monotonic()
+                    sys.stdout.write("\x1b[H\x1b[2J" + view.render() + "\n")
+                    sys.stdout.flush()
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+class WatchView:
+    """The text of `dnctl watch`, from cycle and event messages."""
+
+    def __init__(self, status: dict):
+        self.status = status
+        self.arrivals: deque = deque(maxlen=300)
+        self.latency: deque = deque(maxlen=300)
+        self.cycle = None
+        self.events: deque = deque(maxlen=6)
+
+    def add(self, topic: str, message: dict) -> None:
+        if topic == "cycle":
+            self.cycle = message
+            self.arrivals.append((time.monotonic(), message["index"]))
+            self.latency.append(message["timing"]["lateness"])
+        elif topic == "event":
+            details = {k: v for k, v in message.items() if k not in ("v", "type", "kind", "index", "time")}
+            self.events.append(f"{message['index']:>8}  {message['kind']:<16} {json.dumps(_json_safe(details))[:90]}")
+
+    def rate(self) -> float:
+        if len(self.arrivals) < 2:
+            return 0.0
+        (t0, i0), (t1, i1) = self.arrivals[0], self.arrivals[-1]
+        return (i1 - i0) / (t1 - t0) if t1 > t0 else 0.0
+
+    def render(self) -> str:
+        c = self.cycle
+        lines = [f"dnctl watch  {self.status['camera']}/{self.status['motors']}  "
+                 f"{self.status['clock']} {self.status['rate_hz']:g} Hz   (Ctrl-C to quit)", ""]
+        if c is None:
+            return "\n".join(lines + ["waiting for telemetry ..."])
+        late = sorted(self.latency)
+        p99 = late[min(len(late) - 1, int(0.99 * len(late)))] if late else 0.0
+        lines += [
+            f"mode       {c['mode']}",
+            f"cycle      {c['index']}   rate {self.rate():.1f} Hz   missed deadlines {c['overruns']}",
+            f"timing ms  total {c['timing']['total']:.2f}  plan {c['timing']['plan']:.2f}  "
+            f"lateness p99 {p99:.2f}",
+            f"torque Nm  {_fmt(c['torque'])}  ({'on' if c['torque_on'] else 'off'})",
+            f"position   {_fmt(c['position'])} rad",
+            f"chamfer    {_maybe(c['chamfer'])} px   loss {_maybe(c['loss_before'], '.4f')} -> "
+            f"{_maybe(c['loss_after'], '.4f')}   {c['initialiser'] or ''}",
+            "", "recent events:",
+        ]
+        return "\n".join(lines + list(self.events))
+
+
+def cmd_telemetry(args) -> int:
+    from daemon.protocol import TOPICS
+    from tools.client import Telemetry
+
+    topics = tuple(t.strip().encode() for t in args.topics.split(",") if t.strip())
+    unknown = [t.decode() for t in topics if t not in TOPICS]
+    if unknown:
+        print(f"dnctl: error: unknown topic {unknown[0]!r} (known: cycle, image, event)", file=sys.stderr)
+        return 2
+    config = _config(args)
+    _client(args).call("status")  # a clear error when no daemon runs
+    count = 0
+    with Telemetry.from_config(config, topics=topics) as telemetry:
+        try:
+            while args.count is None or count < args.count:
+                item = telemetry.receive(args.timeout)
+                if item is None:
+                    print(f"dnctl: error: no telemetry for {args.timeout:g} s", file=sys.stderr)
+                    return 1
+                print(json.dumps(_json_safe(item[1]), separators=(",", ":")), flush=True)
+                count += 1
+        except (KeyboardInterrupt, BrokenPipeError):
+            pass
+    return 0
+
+
+def cmd_torque_off(args) -> int:
+    """Connect to the motors with nothing else running and leave them PASSIVE (torque off by contract)."""
+    from daemon.assembly import make_clock
+    from drivers import registry
+
+    config = _config(args)
+    bus = registry.create_motor_bus(config.motors, registry.BackendContext(config, make_clock(config)))
+    bus.connect()  # every backend's connect() ends PASSIVE: torque disabled
+    try:
+        count = bus.num_actuators
+    finally:
+        bus.disconnect()
+    print(f"torque off: {count} motor(s) on {config.motors.type}"
+          + (f" {config.motors.port}" if config.motors.type == "dynamixel" else ""))
+    return 0
+

@@ -1,0 +1,207 @@
+"""The command handlers: one method per protocol command, run on the command-server thread.
+
+Heavy or blocking work (PNG decoding and target perception, model loading, creating a dataset, PNG
+encoding) happens here, off the control thread; what changes loop state is handed to the loop through its
+Mailbox and waited for (``daemon.command_timeout_s``, then ``busy``). ``table()`` maps every name of
+daemon.protocol.COMMANDS (plus the test hooks when enabled) to its handler; each takes the validated
+argument dataclass and returns the reply's ``result`` map.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from daemon import protocol
+from daemon.assembly import clock_name, hardware_spec
+from daemon.loop import ControlLoop, LoopStatus, ModelInfo
+from daemon.protocol import ErrorCode, ProtocolError
+from daemon.records import Mode
+
+log = logging.getLogger("dnctl.commands")
+
+
+def _floats(array) -> list:
+    return [float(v) for v in array]
+
+
+def status_result(status: LoopStatus, static: dict) -> dict:
+    state = status.state
+    return {
+        **static,
+        "mode": status.mode.value, "fault": status.fault, "cycle": status.cycle, "time": status.time,
+        "measured_hz": status.measured_hz, "overruns": status.overruns,
+        "lateness_ms_p99": status.lateness_ms_p99, "cycle_ms_p99": status.cycle_ms_p99,
+        "has_background": status.has_background, "target": status.has_target,
+        "model": None if status.model is None else {
+            "path": status.model.path, "horizon": status.model.horizon,
+            "num_actuators": status.model.num_actuators, "channels": status.model.channels,
+            "image_size": status.model.image_size},
+        "recording": None if status.recording is None else {
+            "path": status.recording.path, "frames": status.recording.frames,
+            "total": status.recording.total, "dropped": status.recording.dropped},
+        "last_recording": None if status.last_recording is None else {
+            "path": status.last_recording.path, "frames": status.last_recording.frames,
+            "dropped": status.last_recording.dropped, "complete": status.last_recording.complete},
+        "joint": None if state is None else {
+            "position": _floats(state.position), "velocity": _floats(state.velocity),
+            "torque": _floats(state.torque)},
+    }
+
+
+class Commands:
+    """loop: the running ControlLoop. config: the daemon's Config. recordings: RecordingFactory.
+    control_factory(loaded_model) -> ControlPolicy, or None when CONTROL is not available."""
+
+    def __init__(self, loop: ControlLoop, config, recordings, control_factory: Optional[Callable] = None):
+        from model.perception import Perception
+
+        self._loop = loop
+        self._config = config
+        self._recordings = recordings
+        self._control_factory = control_factory
+        self._timeout = config.daemon.command_timeout_s
+        # Targets go through their own Perception (same config, same background) on this thread, so a
+        # camera-sized PNG never costs the control thread time.
+        self._target_perception = Perception(config.perception, use_depth=loop.camera.has_depth)
+        motors = loop.motors
+        self._static = {
+            "clock": clock_name(loop.clock), "rate_hz": config.daemon.rate_hz,
+            "num_actuators": motors.num_actuators, "tau_max": _floats(motors.tau_max),
+            "actuator_models": list(motors.actuator_models), "camera": config.camera.type,
+            "motors": config.motors.type,
+            "scene": config.sim.scene if config.camera.type == "sim" else None,
+            "protocol": protocol.PROTOCOL_VERSION, "version": _version(), "pid": os.getpid(),
+        }
+
+    def table(self) -> dict[str, Callable[[Any], dict]]:
+        handlers = {
+            "status": self.status, "set_target": self.set_target, "control": self.control,
+            "capture_target": self.capture_target, "capture_background": self.capture_background,
+            "record": self.record, "stop": self.stop, "load_model": self.load_model,
+            "reset_fault": self.reset_fault,
+        }
+        if self._config.daemon.test_hooks:
+            handlers["debug_stall"] = self.debug_stall
+        return handlers
+
+    def commands(self) -> dict[str, type]:
+        """The accepted command names and their argument types."""
+        if self._config.daemon.test_hooks:
+            return {**protocol.COMMANDS, **protocol.TEST_COMMANDS}
+        return dict(protocol.COMMANDS)
+
+    def _call(self, action: Callable[[], Any]) -> Any:
+        return self._loop.mailbox.call(action, self._timeout)
+
+    def healthy(self) -> bool:
+        return self._loop.heartbeat.age(time.monotonic()) < self._config.daemon.watchdog_stall_s
+
+    # --- handlers -----------------------------------------------------------------------------------
+    def status(self, args) -> dict:
+        result = status_result(self._loop.status(), dict(self._static))
+        result["healthy"] = self.healthy()
+        return result
+
+    def set_target(self, args) -> dict:
+        from model.perception import target_from_png
+
+        mask = target_from_png(args.png, self._target_perception)
+        control = self._call(lambda: self._loop.set_target(mask))
+        return {"pixels": int(mask.sum()), "control": bool(control), "mode": self._loop.mode.value}
+
+    def control(self, args) -> dict:
+        self._call(self._loop.start_control)
+        return {"mode": self._loop.mode.value}
+
+    def capture_target(self, args) -> dict:
+        import cv2
+
+        percept = self._loop.percept
+        if percept is None:
+            raise ProtocolError(ErrorCode.NO_FRAME, "no camera frame has been processed yet")
+        ok, png = cv2.imencode(".png", np.asarray(percept.binary, np.uint8) * np.uint8(255))
+        if not ok:
+            raise ProtocolError(ErrorCode.INTERNAL, "PNG encoding of the current image failed")
+        return {"png": png.tobytes(), "frame_number": int(percept.frame_number)}
+
+    def capture_background(self, args) -> dict:
+        frame = self._call(self._loop.capture_background)
+        self._target_perception.set_background(frame)
+        return {"frame_number": int(frame.frame_number)}
+
+    def record(self, args) -> dict:
+        mode = self._loop.mode
+        if mode is not Mode.IDLE:
+            raise ProtocolError(ErrorCode.BAD_STATE, f"record needs IDLE; the daemon is in {mode.value}")
+        try:
+            session = self._recordings.create(args.minutes, args.out_dir)
+        except OSError as error:
+            raise ProtocolError(ErrorCode.IO_ERROR, f"cannot create the recording in "
+                                                    f"{args.out_dir or self._recordings.default_dir}: "
+                                                    f"{error.strerror or error}") from None
+        try:
+            self._call(lambda: self._loop.start_record(session))
+        except BaseException:
+            session.writer.stop()
+            raise
+        return {"path": session.path, "frames": session.total}
+
+    def stop(self, args) -> dict:
+        before, after = self._call(self._loop.stop)
+        return {"stopped": before.value, "mode": after.value}
+
+    def load_model(self, args) -> dict:
+        from model.loading import load_model
+
+        loaded = load_model(args.path, expect=hardware_spec(self._loop, self._config))
+        meta = loaded.metadata
+        if self._control_factory is None:
+            raise ProtocolError(ErrorCode.MODEL_ERROR, f"{args.path} is a valid model for this hardware, but "
+                                                       "CONTROL is not available in this build "
+                                                       "(daemon/control.py is missing)")
+        if meta.perception != self._config.perception:
+            log.warning("model %s was trained with other perception settings than the daemon's", args.path)
+        policy = self._control_factory(loaded)
+        info = ModelInfo(path=args.path, horizon=meta.horizon, num_actuators=meta.num_actuators,
+                         channels=meta.channels, image_size=meta.image_size)
+        self._call(lambda: self._loop.load_policy(policy, info))
+        return {"path": info.path, "horizon": info.horizon, "num_actuators": info.num_actuators,
+                "channels": info.channels, "image_size": info.image_size,
+                "perception_matches": meta.perception == self._config.perception}
+
+    def reset_fault(self, args) -> dict:
+        return {"mode": self._call(self._loop.reset_fault).value}
+
+    def debug_stall(self, args) -> dict:
+        self._loop.mailbox.post(lambda: self._loop.stall(args.seconds))  # not waited for: it stalls
+        return {}
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("dnctl")
+    except Exception:  # not installed (a bare checkout)
+        return "unknown"
+
+
+def error_codes():
+    """(exception type, code) pairs, first match wins: how a handler's exception becomes an error reply.
+    ProtocolError and ModeError carry their own code."""
+    from daemon.mailbox import LoopBusy
+    from model.dataset import DatasetError
+    from model.loading import ModelLoadError, ModelMismatchError
+    from model.perception import PerceptionError
+
+    return (
+        (LoopBusy, ErrorCode.BUSY),
+        (ModelMismatchError, ErrorCode.MODEL_MISMATCH),
+        (ModelLoadError, ErrorCode.MODEL_ERROR),
+        (PerceptionError, ErrorCode.INVALID_ARGUMENT),
+        (DatasetError, ErrorCode.IO_ERROR),
+        (OSError, ErrorCode.IO_ERROR),
+    )

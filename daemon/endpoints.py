@@ -1,0 +1,175 @@
+"""Where the daemon listens, and who may connect: endpoint resolution, the private runtime directory, and
+CURVE keys (daemon and client side). Pure functions of the config, shared by the daemon and `dnctl`.
+
+Local by default: ipc sockets in a runtime directory only this user (or, at mode 0750, this group) can
+enter. A socket reachable from other machines (tcp on a non-loopback address) or by any local user (an
+abstract ``ipc://@name``) is refused unless CURVE is configured; then every connection must present a
+client key from ``curve_clients_dir`` (Ironhouse), enforced through a ZAP handler on domain "dnctl".
+"""
+from __future__ import annotations
+
+import ipaddress
+import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+from daemon.config import DaemonConfig
+from drivers.errors import ConfigError
+
+IPC_PATH_MAX = 107  # sun_path is 108 bytes with the terminating NUL
+ZAP_DOMAIN = b"dnctl"
+LOCAL_HOSTS = ("localhost", "::1", "[::1]")
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    command: str
+    telemetry: str
+
+
+def resolve(config: DaemonConfig) -> Endpoints:
+    """The two endpoints: as configured, or ipc sockets in runtime_dir. Checks ipc path lengths."""
+    runtime = Path(config.runtime_dir)
+    endpoints = Endpoints(command=config.command_endpoint or f"ipc://{runtime / 'command.sock'}",
+                          telemetry=config.telemetry_endpoint or f"ipc://{runtime / 'telemetry.sock'}")
+    for key, endpoint in (("command_endpoint", endpoints.command), ("telemetry_endpoint", endpoints.telemetry)):
+        if "://" not in endpoint:
+            raise ConfigError(f"daemon.{key}", f"{endpoint!r} is not a ZeroMQ endpoint (ipc://PATH or "
+                                               "tcp://HOST:PORT)")
+        if endpoint.startswith("ipc://") and len(endpoint[6:].encode()) > IPC_PATH_MAX:
+            raise ConfigError(f"daemon.{key}" if getattr(config, key) else "daemon.runtime_dir",
+                              f"the ipc path {endpoint[6:]!r} is longer than {IPC_PATH_MAX} bytes")
+    return endpoints
+
+
+def is_local(endpoint: str) -> bool:
+    """True for a filesystem ipc path, inproc, or tcp on a loopback address."""
+    scheme, _, rest = endpoint.partition("://")
+    if scheme == "ipc":
+        return not rest.startswith("@")
+    if scheme == "inproc":
+        return True
+    if scheme != "tcp":
+        return False
+    host = rest.rsplit(":", 1)[0]
+    if host in LOCAL_HOSTS:
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a name or an interface ("*", "eth0"): may be reachable from outside
+
+
+def prepare_runtime_dir(path: str) -> Path:
+    """Create ``path`` with mode 0700 if missing; refuse one that other users can enter or that belongs to
+    someone else."""
+    directory = Path(path)
+    try:
+        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        info = directory.stat()
+    except OSError as error:
+        raise ConfigError("daemon.runtime_dir", f"cannot create {directory}: {error.strerror}") from None
+    if not stat.S_ISDIR(info.st_mode):
+        raise ConfigError("daemon.runtime_dir", f"{directory} is not a directory")
+    if info.st_uid != os.getuid():
+        raise ConfigError("daemon.runtime_dir", f"{directory} belongs to uid {info.st_uid}, not to this user")
+    if info.st_mode & 0o007:
+        raise ConfigError("daemon.runtime_dir", f"{directory} has mode {stat.S_IMODE(info.st_mode):04o}: "
+                                                "other users could reach the sockets (use 0700 or 0750)")
+    return directory
+
+
+@dataclass(frozen=True)
+class ServerCurve:
+    public_key: bytes
+    secret_key: bytes
+    clients_dir: str
+
+
+@dataclass(frozen=True)
+class ClientCurve:
+    public_key: bytes
+    secret_key: bytes
+    server_public_key: bytes
+
+
+def _load_secret(path: str, key: str) -> tuple[bytes, bytes]:
+    import zmq.auth
+
+    try:
+        public, secret = zmq.auth.load_certificate(path)
+    except (OSError, ValueError) as error:
+        raise ConfigError(key, f"cannot read the CURVE certificate {path}: {error}") from None
+    if secret is None:
+        raise ConfigError(key, f"{path} holds no secret key (give the .key_secret file)")
+    return public, secret
+
+
+def server_curve(config: DaemonConfig, endpoints: Endpoints) -> Optional[ServerCurve]:
+    """The CURVE keys to serve with, or None when both endpoints are local and none are configured.
+    Raises ConfigError for a non-local endpoint without keys, or half a configuration."""
+    exposed = [e for e in (endpoints.command, endpoints.telemetry) if not is_local(e)]
+    configured = bool(config.curve_server_secret_key) + bool(config.curve_clients_dir)
+    if configured == 1:
+        raise ConfigError("daemon.curve_clients_dir" if config.curve_server_secret_key
+                          else "daemon.curve_server_secret_key",
+                          "CURVE needs both curve_server_secret_key and curve_clients_dir")
+    if configured == 0:
+        if exposed:
+            raise ConfigError("daemon.command_endpoint", f"{exposed[0]} is reachable beyond this user on this "
+                                                         "machine; that needs CURVE keys "
+                                                         "(daemon.curve_server_secret_key, "
+                                                         "daemon.curve_clients_dir; see docs/protocol.md)")
+        return None
+    if not Path(config.curve_clients_dir).is_dir():
+        raise ConfigError("daemon.curve_clients_dir", f"{config.curve_clients_dir} is not a directory")
+    public, secret = _load_secret(config.curve_server_secret_key, "daemon.curve_server_secret_key")
+    return ServerCurve(public, secret, config.curve_clients_dir)
+
+
+def client_curve(config: DaemonConfig) -> Optional[ClientCurve]:
+    """The client's CURVE keys, or None when not configured."""
+    if not config.curve_client_secret_key and not config.curve_server_public_key:
+        return None
+    if not (config.curve_client_secret_key and config.curve_server_public_key):
+        raise ConfigError("daemon.curve_server_public_key", "a CURVE client needs both "
+                                                            "curve_client_secret_key and curve_server_public_key")
+    import zmq.auth
+
+    public, secret = _load_secret(config.curve_client_secret_key, "daemon.curve_client_secret_key")
+    try:
+        server_public, _ = zmq.auth.load_certificate(config.curve_server_public_key)
+    except (OSError, ValueError) as error:
+        raise ConfigError("daemon.curve_server_public_key", f"cannot read {config.curve_server_public_key}: "
+                                                            f"{error}") from None
+    return ClientCurve(public, secret, server_public)
+
+
+def apply_server_curve(socket, curve: ServerCurve) -> None:
+    import zmq
+
+    socket.setsockopt(zmq.CURVE_SERVER, 1)
+    socket.setsockopt(zmq.CURVE_PUBLICKEY, curve.public_key)
+    socket.setsockopt(zmq.CURVE_SECRETKEY, curve.secret_key)
+    socket.setsockopt(zmq.ZAP_DOMAIN, ZAP_DOMAIN)
+    socket.setsockopt(zmq.ZAP_ENFORCE_DOMAIN, 1)
+
+
+def apply_client_curve(socket, curve: ClientCurve) -> None:
+    import zmq
+
+    socket.setsockopt(zmq.CURVE_SERVERKEY, curve.server_public_key)
+    socket.setsockopt(zmq.CURVE_PUBLICKEY, curve.public_key)
+    socket.setsockopt(zmq.CURVE_SECRETKEY, curve.secret_key)
+
+
+def start_authenticator(context, curve: ServerCurve):
+    """A ZAP handler thread that admits only the client keys in ``curve.clients_dir``. Stop it at exit."""
+    from zmq.auth.thread import ThreadAuthenticator
+
+    authenticator = ThreadAuthenticator(context)
+    authenticator.start()
+    authenticator.configure_curve(domain=ZAP_DOMAIN.decode(), location=curve.clients_dir)
+    return authenticator

@@ -1,0 +1,623 @@
+"""The fixed-rate control loop: one code path for the daemon, `dnctl eval`, the demo and the tests.
+
+Schedule: absolute deadlines on the injected Clock (``next += period``). A cycle that ends after the next
+deadline skips the slots it missed and counts them in ``overruns`` (ros2_control's policy); it never runs
+catch-up cycles. Each cycle: wait for the deadline, run the commands other threads posted (Mailbox), then
+the mode's cycle function:
+
+- IDLE:           read camera + motors, perception, chamfer to the target; torque off.
+- RECORD/CONTROL: the same, then policy -> safety filter -> one motor write; RECORD also hands the frame
+                  to the dataset writer.
+- FAULT:          devices untouched; a heartbeat record only.
+
+The cycle function, the pacing and the policy are chosen when the mode changes, never per cycle.
+
+Time in simulation (LockstepClock): RECORD and CONTROL run as fast as the machine allows (virtual time
+jumps to each deadline); IDLE and FAULT are paced in real time (one cycle per real period), so an idle
+simulated daemon does not burn a core while virtual time still advances one period per cycle.
+
+Faults: a DeviceError, an UnsafeCommand from the safety filter or any other exception in a cycle turns the
+torque off and enters FAULT with the reason published; ``reset_fault()`` reopens the devices. ``close()``
+(every way out: stop, signals, exceptions) ends any recording and leaves every device disconnected.
+
+Threads: every method that changes state runs on the control thread (through the Mailbox in the daemon,
+directly in-process); ``status()`` and ``post_event()`` may be called from any thread.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from daemon.mailbox import Mailbox
+from daemon.policy import ControlPolicy, Policy
+from daemon.protocol import ErrorCode, ProtocolError
+from daemon.records import (
+    TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
+    ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow,
+)
+from daemon.safety import SafetyFilter, UnsafeCommand
+from drivers.base import Camera, Lifecycle, MotorBus
+from drivers.clock import Clock
+from drivers.errors import DeviceError, DeviceTimeoutError
+
+log = logging.getLogger("dnctl.loop")
+
+# Deadlines fall this long after a camera capture time (see restart_schedule).
+FRAME_MARGIN_S = 0.001
+_tick = time.perf_counter  # work durations: real time, whatever the loop clock
+
+
+class ModeError(ProtocolError):
+    """A command is not allowed in the current mode. ``code`` is the protocol error code."""
+
+    def __init__(self, message: str, code: str = ErrorCode.BAD_STATE):
+        super().__init__(code, message)
+
+
+class FrameWriter:
+    """What RECORD hands frames to (the dataset Recorder has this shape): ``submit`` never blocks and
+    returns False when the frame was dropped; ``stop()`` flushes, closes and returns a summary."""
+
+    def submit(self, record) -> bool:
+        raise NotImplementedError
+
+    def stop(self):
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    path: str
+    horizon: int
+    num_actuators: int
+    channels: int
+    image_size: int
+
+
+@dataclass(frozen=True)
+class RecordingStatus:
+    path: str
+    frames: int
+    total: int
+    dropped: int
+
+
+@dataclass(frozen=True)
+class RecordingResult:
+    path: str
+    frames: int
+    dropped: int
+    complete: bool
+
+
+@dataclass(frozen=True)
+class LoopStatus:
+    """A snapshot for `status` (read from any thread). Times: loop clock s; rates Hz; figures ms."""
+
+    mode: Mode
+    fault: Optional[str]
+    cycle: int
+    time: float
+    overruns: int
+    measured_hz: float
+    lateness_ms_p99: float
+    cycle_ms_p99: float
+    heartbeat_age_s: float
+    has_background: bool
+    has_target: bool
+    model: Optional[ModelInfo]
+    recording: Optional[RecordingStatus]
+    last_recording: Optional[RecordingResult]
+    state: Any
+
+
+def _nothing() -> None:
+    pass
+
+
+class RecordSession:
+    """One recording: the random-torque policy, the writer, how many frames, and how a frame is made.
+
+    make_record(frame_index, percept, state, applied: AppliedCommand) -> what ``writer.submit`` takes;
+    frame_index is the schedule slot since the recording started, so a skipped slot shows as a gap.
+    before_submit: called before every submit; with a virtual clock it waits (real time) until the writer
+    has room, so a lockstep recording drops nothing; under a real clock it is left as a no-op (a full
+    queue then drops the frame and counts it).
+    """
+
+    def __init__(self, path: str, total_frames: int, policy: Policy, writer: FrameWriter,
+                 make_record: Callable, progress_every: int, before_submit: Callable[[], None] = _nothing):
+        self.path = path
+        self.total = int(total_frames)
+        self.policy = policy
+        self.writer = writer
+        self.make_record = make_record
+        self.progress_every = max(1, int(progress_every))
+        self.before_submit = before_submit
+        self.frames = 0
+        self.dropped = 0
+        self.start_time = 0.0
+
+    def status(self) -> RecordingStatus:
+        return RecordingStatus(self.path, self.frames, self.total, self.dropped)
+
+
+class ControlLoop:
+    """See the module docstring. Constructors do no I/O: ``open()`` connects the devices.
+
+    clock: drivers.clock.Clock. camera, motors: unconnected devices. perception: model.perception
+    Perception (process(frame) -> Percept). period: s. chamfer(a, b) -> float px (model.perception.chamfer).
+    max_frame_age_s: a newer frame is required every cycle (camera stall -> FAULT).
+    sinks: called with every CycleRecord; event_sinks: with every Event (control thread).
+    """
+
+    def __init__(self, *, clock: Clock, camera: Camera, motors: MotorBus, perception, safety: SafetyFilter,
+                 period: float, chamfer: Callable[[Any, Any], float], max_frame_age_s: float,
+                 sinks: Sequence[Callable[[CycleRecord], None]] = (),
+                 event_sinks: Sequence[Callable[[Event], None]] = ()):
+        self._clock = clock
+        self._camera = camera
+        self._motors = motors
+        self._perception = perception
+        self._safety = safety
+        self._period = float(period)
+        self._chamfer = chamfer
+        self._max_frame_age_s = float(max_frame_age_s)
+        self._sinks = tuple(sinks)
+        self._event_sinks = tuple(event_sinks)
+        self.mailbox = Mailbox()
+        self.heartbeat = Heartbeat()
+        self._events: queue.SimpleQueue = queue.SimpleQueue()
+        self._timing = TimingWindow()
+        self._finishers: list[threading.Thread] = []
+        self._mode = Mode.IDLE
+        self._fault: Optional[str] = None
+        self._cycle = self._cycle_idle
+        self._pace = self._pace_for(Mode.IDLE)
+        self._policy: Optional[Policy] = None
+        self._control_policy: Optional[ControlPolicy] = None
+        self._model: Optional[ModelInfo] = None
+        self._recording: Optional[RecordSession] = None
+        self._last_recording: Optional[RecordingResult] = None
+        self._target: Optional[np.ndarray] = None
+        self._frame = None
+        self._percept = None
+        self._state = None
+        self._index = 0
+        self._overruns = 0
+        self._next_deadline = 0.0
+        self._idle_real_next = 0.0
+        self._opened = False
+        self._zero = np.zeros(motors.num_actuators)
+        self._zero.setflags(write=False)
+
+    # --- properties (any thread) --------------------------------------------------------------------
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    @property
+    def clock(self) -> Clock:
+        return self._clock
+
+    @property
+    def period(self) -> float:
+        return self._period
+
+    @property
+    def overruns(self) -> int:
+        return self._overruns
+
+    @property
+    def index(self) -> int:
+        return self._index
+
+    @property
+    def camera(self) -> Camera:
+        return self._camera
+
+    @property
+    def motors(self) -> MotorBus:
+        return self._motors
+
+    @property
+    def perception(self):
+        return self._perception
+
+    @property
+    def percept(self):
+        """The newest Percept (None before the first frame and after a fault)."""
+        return self._percept
+
+    @property
+    def target(self) -> Optional[np.ndarray]:
+        return self._target
+
+    def status(self) -> LoopStatus:
+        rate, lateness, total = self._timing.summary()
+        recording = self._recording
+        return LoopStatus(
+            mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
+            overruns=self._overruns, measured_hz=rate, lateness_ms_p99=lateness, cycle_ms_p99=total,
+            heartbeat_age_s=self.heartbeat.age(time.monotonic()),
+            has_background=bool(self._perception.has_background), has_target=self._target is not None,
+            model=self._model, recording=None if recording is None else recording.status(),
+            last_recording=self._last_recording, state=self._state)
+
+    def post_event(self, event: Event) -> None:
+        """Any thread: publish ``event`` from the control thread at the start of the next cycle."""
+        self._events.put(event)
+
+    # --- lifecycle ----------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Connect the devices (torque off) and start in IDLE."""
+        self._camera.connect()
+        try:
+            self._camera.activate()
+            self._motors.connect()
+        except BaseException:
+            self._camera.disconnect()
+            raise
+        self._opened = True
+
+    def close(self) -> None:
+        """Torque off, end any recording (its dataset closed and readable), disconnect everything."""
+        try:
+            if self._recording is not None:
+                self._end_recording(complete=False, asynchronous=False)
+            self._set_mode(Mode.IDLE if self._mode is not Mode.FAULT else Mode.FAULT, "loop closed")
+        finally:
+            try:
+                self._motors.disconnect()
+            finally:
+                self._camera.disconnect()
+                for thread in self._finishers:
+                    thread.join()
+                self._drain_events()
+                self._opened = False
+
+    def __enter__(self) -> "ControlLoop":
+        self.open()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    # --- running ------------------------------------------------------------------------------------
+    def run(self, cycles: Optional[int] = None, until: Optional[Callable[[CycleRecord], bool]] = None,
+            stop: Optional[threading.Event] = None) -> int:
+        """Run cycles until ``cycles`` have run, ``until(record)`` is true, or ``stop`` is set.
+        The schedule starts at the call (first deadline: now). Returns the number of cycles run."""
+        self.restart_schedule()
+        count = 0
+        while (cycles is None or count < cycles) and not (stop is not None and stop.is_set()):
+            record = self.step()
+            count += 1
+            if until is not None and until(record):
+                break
+        return count
+
+    def restart_schedule(self) -> None:
+        """Anchor the schedule at now (nothing counts as missed), phase-locked to the camera: deadlines fall
+        FRAME_MARGIN_S after the newest frame's capture time (plus whole periods), so each cycle reads a
+        fresh frame instead of sometimes the previous one again."""
+        now = self._clock.now()
+        frame = self._frame
+        if frame is None:
+            self._next_deadline = now
+        else:
+            phase = frame.timestamp + FRAME_MARGIN_S
+            self._next_deadline = phase + max(0, math.ceil((now - phase) / self._period)) * self._period
+        self._idle_real_next = time.monotonic()
+
+    def step(self) -> CycleRecord:
+        """One cycle: wait for its deadline, take posted commands, run the mode's cycle, publish.
+
+        Lateness is measured on the loop clock (0 in lockstep); the work durations in CycleTiming on the
+        real performance counter, in every mode, since they are what the machine spent."""
+        deadline = self._next_deadline
+        self._pace(deadline)
+        lateness = self._clock.now() - deadline
+        started = _tick()
+        self.mailbox.drain()
+        self._drain_events()
+        try:
+            record = self._cycle(deadline, lateness, started)
+        except UnsafeCommand as error:
+            self._write_zero()
+            record = self._fault_cycle(deadline, lateness, started, error)
+        except DeviceError as error:
+            record = self._fault_cycle(deadline, lateness, started, error)
+        except Exception as error:  # a bug must not leave torque on: fault, log the traceback
+            log.exception("unexpected error in a %s cycle", self._mode.value)
+            record = self._fault_cycle(deadline, lateness, started, error)
+        for sink in self._sinks:
+            sink(record)
+        self._index += 1
+        end = self._clock.now()
+        finished = time.monotonic()
+        self._timing.add(record.timing.lateness, record.timing.total, finished)
+        self.heartbeat.beat(finished)
+        following = deadline + self._period
+        if end >= following:  # overrun: skip the missed slots, never catch up
+            missed = int((end - following) // self._period) + 1
+            self._overruns += missed
+            following += missed * self._period
+        self._next_deadline = following
+        return record
+
+    # --- pacing -------------------------------------------------------------------------------------
+    def _pace_for(self, mode: Mode) -> Callable[[float], None]:
+        if self._clock.is_virtual and mode in (Mode.IDLE, Mode.FAULT):
+            return self._pace_virtual_in_real_time
+        return self._clock.sleep_until
+
+    def _pace_virtual_in_real_time(self, deadline: float) -> None:
+        self._idle_real_next = max(self._idle_real_next + self._period, time.monotonic())
+        delay = self._idle_real_next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        self._clock.sleep_until(deadline)
+
+    # --- cycles -------------------------------------------------------------------------------------
+    def _sense(self):
+        frame = self._camera.read()
+        now = self._clock.now()
+        if frame.age(now) > self._max_frame_age_s:
+            raise DeviceTimeoutError(f"camera: the newest frame is {frame.age(now):.3f} s old "
+                                     f"(limit {self._max_frame_age_s:g} s): the camera stalled")
+        state = self._motors.read()
+        read_done = _tick()
+        percept = self._perception.process(frame)
+        self._frame, self._percept, self._state = frame, percept, state
+        return state, percept, read_done
+
+    def _score(self, percept) -> Optional[float]:
+        target = self._target
+        return None if target is None else self._chamfer(percept.binary, target)
+
+    def _cycle_idle(self, deadline: float, lateness: float, started: float) -> CycleRecord:
+        state, percept, read_done = self._sense()
+        chamfer = self._score(percept)
+        done = _tick()
+        timing = CycleTiming(lateness, read_done - started, done - read_done, 0.0, 0.0, done - started)
+        return CycleRecord(self._index, deadline, self._mode, state, percept, self._zero, False, None,
+                           chamfer, self._target, self._overruns, timing)
+
+    def _cycle_active(self, deadline: float, lateness: float, started: float) -> CycleRecord:
+        mode = self._mode  # RECORD may end (-> IDLE) inside this cycle
+        state, percept, read_done = self._sense()
+        perceived = _tick()
+        output = self._policy.act(percept, state)
+        planned = _tick()
+        torque = self._safety.filter(output.torque, percept.timestamp, self._clock.now())
+        applied = self._motors.write(torque)
+        written = _tick()
+        chamfer = self._score(percept)
+        self._after_write(deadline, percept, state, applied)
+        timing = CycleTiming(lateness, read_done - started, perceived - read_done, planned - perceived,
+                             written - planned, written - started)
+        return CycleRecord(self._index, deadline, mode, state, percept, applied.torque, True, output,
+                           chamfer, self._target, self._overruns, timing)
+
+    def _cycle_fault(self, deadline: float, lateness: float, started: float) -> CycleRecord:
+        timing = CycleTiming(lateness, 0.0, 0.0, 0.0, 0.0, _tick() - started)
+        return CycleRecord(self._index, deadline, Mode.FAULT, None, None, self._zero, False, None, None,
+                           self._target, self._overruns, timing)
+
+    def _after_nothing(self, deadline, percept, state, applied) -> None:
+        pass
+
+    def _after_record(self, deadline, percept, state, applied) -> None:
+        session = self._recording
+        slot = round((deadline - session.start_time) / self._period)
+        record = session.make_record(slot, percept, state, applied)
+        session.before_submit()
+        if not session.writer.submit(record):
+            session.dropped += 1
+        session.frames += 1
+        if session.frames % session.progress_every == 0 or session.frames >= session.total:
+            self._emit(RecordProgress(session.path, session.frames, session.total, session.dropped))
+        if session.frames >= session.total:
+            self._end_recording(complete=True, asynchronous=True)
+
+    _after_write = _after_nothing
+
+    def _fault_cycle(self, deadline: float, lateness: float, started: float, error: Exception) -> CycleRecord:
+        self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
+        return self._cycle_fault(deadline, lateness, started)
+
+    def _write_zero(self) -> None:
+        try:
+            self._motors.write(self._zero)
+        except Exception:  # the fault that follows turns torque off regardless
+            log.exception("zero-torque write after an unsafe command failed")
+
+    # --- mode changes (control thread) --------------------------------------------------------------
+    _CYCLES = {Mode.IDLE: "_cycle_idle", Mode.RECORD: "_cycle_active", Mode.CONTROL: "_cycle_active",
+               Mode.FAULT: "_cycle_fault"}
+    _AFTER = {Mode.IDLE: "_after_nothing", Mode.RECORD: "_after_record", Mode.CONTROL: "_after_nothing",
+              Mode.FAULT: "_after_nothing"}
+
+    def _set_mode(self, mode: Mode, reason: str) -> None:
+        """Switch the cycle function, pacing and torque for ``mode``; publish the change."""
+        old = self._mode
+        if mode is not old and mode not in TRANSITIONS[old]:
+            raise ModeError(f"cannot go from {old.value} to {mode.value}")
+        torque_on = mode in (Mode.RECORD, Mode.CONTROL)
+        if torque_on:
+            self._safety.reset()
+            if self._motors.lifecycle is Lifecycle.PASSIVE:
+                self._motors.activate()
+        else:
+            self._motors.deactivate()
+        self._mode = mode
+        self._cycle = getattr(self, self._CYCLES[mode])
+        self._after_write = getattr(self, self._AFTER[mode])
+        self._pace = self._pace_for(mode)
+        if mode is not old:
+            log.info("mode %s -> %s (%s)", old.value, mode.value, reason)
+            self._emit(ModeChanged(old.value, mode.value, reason))
+
+    def _enter_fault(self, reason: str, error_type: str) -> None:
+        log.error("FAULT: %s", reason)
+        self._fault = reason
+        self._percept = None
+        try:
+            self._motors.deactivate()  # ends PASSIVE even if the hook raises
+        except Exception:
+            log.exception("torque off during the fault failed (the motor watchdog stops the motors)")
+        if self._recording is not None:
+            self._end_recording(complete=False, asynchronous=True, next_mode=None)
+        self._emit(Faulted(reason, error_type))
+        self._set_mode(Mode.FAULT, reason)
+
+    def _end_recording(self, complete: bool, asynchronous: bool, next_mode: Optional[Mode] = Mode.IDLE) -> None:
+        session, self._recording = self._recording, None
+        if next_mode is not None:
+            self._set_mode(next_mode, "recording complete" if complete else "recording stopped")
+
+        def finish():
+            try:
+                summary = session.writer.stop()
+            except Exception as error:
+                log.exception("closing the dataset %s failed", session.path)
+                summary = {"error": f"{type(error).__name__}: {error}"}
+            result = RecordingResult(session.path, session.frames, session.dropped, complete)
+            self._last_recording = result
+            self.post_event(RecordDone(session.path, session.frames, session.total, session.dropped,
+                                       complete, _plain_summary(summary)))
+
+        if asynchronous:  # closing a dataset flushes and fsyncs: never on the control thread
+            thread = threading.Thread(target=finish, name="dnctl-record-finish")
+            self._finishers = [t for t in self._finishers if t.is_alive()] + [thread]
+            thread.start()
+        else:
+            finish()
+
+    # --- commands (control thread) ------------------------------------------------------------------
+    def start_record(self, session: RecordSession) -> None:
+        if self._mode is not Mode.IDLE:
+            raise ModeError(f"record needs IDLE; the daemon is in {self._mode.value} (stop it first)")
+        session.policy.reset()
+        session.start_time = self._next_deadline  # this cycle's deadline: commands run at its start
+        self._policy = session.policy
+        self._recording = session
+        try:
+            self._set_mode(Mode.RECORD, f"recording {session.total} frames to {session.path}")
+        except BaseException:
+            self._recording = None
+            raise
+
+    def load_policy(self, policy: ControlPolicy, info: ModelInfo) -> None:
+        """Install the control policy (a loaded model); it takes over at once when in CONTROL."""
+        if self._target is not None:
+            policy.set_target(self._target)
+        policy.reset()
+        self._control_policy, self._model = policy, info
+        if self._mode is Mode.CONTROL:
+            self._policy = policy
+        self._emit(ModelLoaded(info.path, info.horizon))
+
+    def set_target(self, mask: np.ndarray) -> bool:
+        """Store the (S, S) {0, 1} target; with a control policy and in IDLE or CONTROL, control toward
+        it (at once). Returns whether control is running toward it."""
+        mask = np.array(mask, dtype=np.uint8)
+        mask.setflags(write=False)
+        self._target = mask
+        self._emit(TargetSet(int(mask.sum())))
+        if self._control_policy is None:
+            return False
+        self._control_policy.set_target(mask)
+        if self._mode is Mode.CONTROL:
+            return True
+        if self._mode is Mode.IDLE:
+            self.start_control()
+            return True
+        return False
+
+    def start_control(self) -> None:
+        if self._control_policy is None:
+            raise ModeError("control needs a model: load one with load_model first", code=ErrorCode.NO_MODEL)
+        if self._target is None:
+            raise ModeError("control needs a target: set one with set_target first", code=ErrorCode.NO_TARGET)
+        if self._mode not in (Mode.IDLE, Mode.CONTROL):
+            raise ModeError(f"control needs IDLE; the daemon is in {self._mode.value}")
+        if self._mode is Mode.IDLE:
+            self._control_policy.reset()
+        self._policy = self._control_policy
+        self._set_mode(Mode.CONTROL, "control toward the target")
+
+    def stop(self) -> tuple[Mode, Mode]:
+        """RECORD or CONTROL -> IDLE, torque off. Returns (mode before, mode after)."""
+        before = self._mode
+        if before is Mode.RECORD:
+            self._end_recording(complete=False, asynchronous=True)
+        elif before is Mode.CONTROL:
+            self._set_mode(Mode.IDLE, "stop")
+        return before, self._mode
+
+    def capture_background(self) -> Any:
+        """The newest frame becomes the perception background. Returns that CameraFrame."""
+        frame = self._frame
+        if frame is None or self._mode is Mode.FAULT:
+            raise ModeError("no camera frame yet", code=ErrorCode.NO_FRAME)
+        self._perception.set_background(frame)
+        self._emit(BackgroundCaptured(int(frame.frame_number)))
+        return frame
+
+    def reset_fault(self) -> Mode:
+        """FAULT -> IDLE after reopening the devices; a device that still fails keeps FAULT."""
+        if self._mode is not Mode.FAULT:
+            raise ModeError(f"reset_fault needs FAULT; the daemon is in {self._mode.value}")
+        try:
+            self._motors.disconnect()
+            self._camera.disconnect()
+            self._camera.connect()
+            self._camera.activate()
+            self._motors.connect()
+        except DeviceError as error:
+            self._fault = f"{type(error).__name__}: {error}"
+            self._emit(Faulted(self._fault, type(error).__name__))
+            return self._mode
+        self._perception.reset()
+        self._fault = None
+        self._frame = None
+        self._set_mode(Mode.IDLE, "fault reset")
+        self.restart_schedule()  # reconnecting takes time on purpose; it is not a missed deadline
+        return self._mode
+
+    def stall(self, seconds: float) -> None:
+        """Test hook: block the control thread (real time) to exercise watchdogs and overrun counting."""
+        time.sleep(seconds)
+
+    # --- events -------------------------------------------------------------------------------------
+    def _emit(self, event: Event) -> None:
+        for sink in self._event_sinks:
+            sink(event)
+
+    def _drain_events(self) -> None:
+        while True:
+            try:
+                event = self._events.get_nowait()
+            except queue.Empty:
+                return
+            self._emit(event)
+
+
+def _plain_summary(summary) -> dict:
+    """A recorder summary (dataclass or map) as plain data for the wire."""
+    if dataclasses.is_dataclass(summary) and not isinstance(summary, type):
+        summary = dataclasses.asdict(summary)
+    if not isinstance(summary, dict):
+        return {"value": repr(summary)}
+    return {str(k): v if isinstance(v, (int, float, str, bool, type(None), list)) else repr(v)
+            for k, v in summary.items()}

@@ -1,0 +1,96 @@
+"""systemd's notify protocol (Type=notify) and the watchdog, without libsystemd.
+
+A notification is one datagram ("READY=1", "WATCHDOG=1", "STOPPING=1", "STATUS=...") to the AF_UNIX
+socket named by $NOTIFY_SOCKET ("@" at the start means the abstract namespace). With $WATCHDOG_USEC set
+(WatchdogSec= in the unit) the Watchdog thread sends WATCHDOG=1 every half period, but only while
+``healthy()`` says the control loop finished a cycle recently: a stalled loop stops the pings and systemd
+restarts the service. Without $NOTIFY_SOCKET everything here is a no-op.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+from typing import Callable, Optional
+
+log = logging.getLogger("dnctl.notify")
+
+
+class Notifier:
+    def __init__(self, address: Optional[str]):
+        self._address = None
+        if address:
+            self._address = "\0" + address[1:] if address.startswith("@") else address
+        self._socket: Optional[socket.socket] = None
+
+    @classmethod
+    def from_environment(cls) -> "Notifier":
+        return cls(os.environ.get("NOTIFY_SOCKET"))
+
+    @property
+    def enabled(self) -> bool:
+        return self._address is not None
+
+    def notify(self, message: str) -> bool:
+        """Send one notification; False (and a log line) if it could not be delivered."""
+        if self._address is None:
+            return False
+        try:
+            if self._socket is None:
+                self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            self._socket.sendto(message.encode(), self._address)
+            return True
+        except OSError as error:
+            log.warning("systemd notification %r failed: %s", message, error)
+            return False
+
+    def close(self) -> None:
+        if self._socket is not None:
+            self._socket.close()
+            self._socket = None
+
+
+def watchdog_interval() -> Optional[float]:
+    """Half of $WATCHDOG_USEC in seconds (None when the watchdog is off or meant for another process)."""
+    usec = os.environ.get("WATCHDOG_USEC")
+    pid = os.environ.get("WATCHDOG_PID")
+    if not usec or (pid and pid.isdigit() and int(pid) != os.getpid()):
+        return None
+    try:
+        value = int(usec)
+    except ValueError:
+        log.warning("ignoring WATCHDOG_USEC=%r (not an integer)", usec)
+        return None
+    return value / 2e6 if value > 0 else None
+
+
+class Watchdog:
+    """Sends WATCHDOG=1 every ``interval`` seconds while ``healthy()`` is true, on its own thread."""
+
+    def __init__(self, notifier: Notifier, interval: float, healthy: Callable[[], bool]):
+        self._notifier = notifier
+        self._interval = interval
+        self._healthy = healthy
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dnctl-watchdog", daemon=True)
+        self.sent = 0
+        self.withheld = 0
+
+    def start(self) -> "Watchdog":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._interval):
+            if self._healthy():
+                self._notifier.notify("WATCHDOG=1")
+                self.sent += 1
+            else:
+                self.withheld += 1
+                if self.withheld == 1 or self.withheld % 10 == 0:
+                    log.warning("control loop unhealthy: withholding WATCHDOG=1")

@@ -1,0 +1,71 @@
+"""What the loop asks for a torque: the Policy contract, and the simple policies the daemon itself needs.
+
+A Policy is called once per cycle on the control thread with the cycle's Percept and JointState and
+returns a PolicyOutput. The loop puts the safety filter (daemon/safety.py) between the output and the
+motors, so a policy may return anything of shape (M,): out-of-range values are clamped, a non-finite one
+faults the loop with the torque off.
+
+CONTROL seam (for the planner): ``daemon/control.py`` provides
+``create_control_policy(model: model.loading.LoadedModel, config: daemon.config.Config, tau_max: (M,)
+np.ndarray) -> ControlPolicy``. The daemon calls it off the control thread when `load_model` succeeds and
+hands the result to the loop; ``set_target(mask)`` is called on the control thread whenever a target is
+set, ``reset()`` whenever CONTROL is entered from another mode (a new episode).
+"""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    """One cycle's decision.
+
+    torque: (M,) float64 Nm, the torque to send now (before the safety filter).
+    loss_before, loss_after: planner loss of the chosen sequence before and after the gradient step.
+    initialiser: name of the initialiser the chosen candidate came from (random, constant, shift).
+    plan_ms: time the policy spent, ms (its own measurement; the loop also times the call).
+    predicted: (S, S) float32 in [0, 1], the model's image at t+T for the chosen sequence, for telemetry.
+    """
+
+    torque: np.ndarray
+    loss_before: Optional[float] = None
+    loss_after: Optional[float] = None
+    initialiser: Optional[str] = None
+    plan_ms: Optional[float] = None
+    predicted: Optional[np.ndarray] = None
+
+
+class Policy(abc.ABC):
+    """Maps (Percept, JointState) to a PolicyOutput. Called only on the control thread."""
+
+    def reset(self) -> None:
+        """Start a new episode (forget kept sequences, reseed nothing). Default: nothing to forget."""
+
+    @abc.abstractmethod
+    def act(self, percept, state) -> PolicyOutput:
+        """percept: model.perception.Percept; state: drivers.types.JointState."""
+
+
+class ControlPolicy(Policy):
+    """A policy that drives toward a target image (the planner)."""
+
+    @abc.abstractmethod
+    def set_target(self, mask: np.ndarray) -> None:
+        """mask: (S, S) uint8 {0, 1}, the target binary image."""
+
+
+class ConstantPolicy(ControlPolicy):
+    """Always the same torque; ignores targets. For tests, dry runs and torque-off holding (zeros)."""
+
+    def __init__(self, torque):
+        self._output = PolicyOutput(torque=np.array(torque, dtype=np.float64))
+
+    def set_target(self, mask: np.ndarray) -> None:
+        pass
+
+    def act(self, percept, state) -> PolicyOutput:
+        return self._output

@@ -1,0 +1,309 @@
+"""The wire protocol (docs/protocol.md is the contract; this module implements it for both sides).
+
+Messages are msgpack maps. A request decodes into a ``Request`` whose ``args`` is the frozen dataclass the
+command table names for that command, every field type-checked and range-checked here, so handlers only
+ever see valid values. Failures are ``ProtocolError(code, message)``: the server turns them into error
+replies (errors as data). Nothing here touches sockets or the loop.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional, Union
+
+import msgpack
+
+from drivers.errors import DnctlError
+
+PROTOCOL_VERSION = 1
+MAX_STRING = 4096
+MAX_RECORD_MINUTES = 24 * 60.0
+MAX_STALL_S = 30.0
+TOPICS = (b"cycle", b"image", b"event")
+
+
+class ErrorCode:
+    """The error codes of docs/protocol.md (plain strings on the wire)."""
+
+    BAD_MESSAGE = "bad_message"
+    UNSUPPORTED_VERSION = "unsupported_version"
+    UNKNOWN_COMMAND = "unknown_command"
+    INVALID_ARGUMENT = "invalid_argument"
+    BAD_STATE = "bad_state"
+    NO_MODEL = "no_model"
+    NO_TARGET = "no_target"
+    NO_FRAME = "no_frame"
+    MODEL_ERROR = "model_error"
+    MODEL_MISMATCH = "model_mismatch"
+    IO_ERROR = "io_error"
+    BUSY = "busy"
+    INTERNAL = "internal"
+
+
+class ProtocolError(DnctlError):
+    """A request was refused. ``code`` is one of ErrorCode; the message is for a human."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+def _invalid(name: str, reason: str) -> ProtocolError:
+    return ProtocolError(ErrorCode.INVALID_ARGUMENT, f"{name}: {reason}")
+
+
+def _require(condition: bool, name: str, reason: str) -> None:
+    if not condition:
+        raise _invalid(name, reason)
+
+
+def _absolute_path(value: str, name: str, allow_empty: bool) -> None:
+    if value == "" and allow_empty:
+        return
+    _require(value != "", name, "must not be empty")
+    _require("\x00" not in value, name, "must not contain NUL")
+    _require(os.path.isabs(value), name, f"must be an absolute path (got {value!r}); the daemon's working "
+                                         "directory is not the client's")
+
+
+# --- command arguments (one frozen dataclass per command) --------------------------------------------
+@dataclass(frozen=True)
+class NoArgs:
+    """Commands without arguments."""
+
+
+@dataclass(frozen=True)
+class SetTargetArgs:
+    """png: PNG bytes, a 64x64 binary mask or a camera-like image (checked by perception)."""
+
+    png: bytes
+
+    def __post_init__(self):
+        _require(len(self.png) > 0, "png", "must not be empty")
+
+
+@dataclass(frozen=True)
+class RecordArgs:
+    """minutes: recording length (0, 1440]. out_dir: absolute directory, "" = <state_dir>/recordings."""
+
+    minutes: float
+    out_dir: str = ""
+
+    def __post_init__(self):
+        _require(0 < self.minutes <= MAX_RECORD_MINUTES, "minutes", f"must be in (0, {MAX_RECORD_MINUTES:g}]")
+        _absolute_path(self.out_dir, "out_dir", allow_empty=True)
+
+
+@dataclass(frozen=True)
+class LoadModelArgs:
+    """path: absolute path of an exported model."""
+
+    path: str
+
+    def __post_init__(self):
+        _absolute_path(self.path, "path", allow_empty=False)
+
+
+@dataclass(frozen=True)
+class StallArgs:
+    """seconds: how long the control thread blocks (test hook)."""
+
+    seconds: float
+
+    def __post_init__(self):
+        _require(0 < self.seconds <= MAX_STALL_S, "seconds", f"must be in (0, {MAX_STALL_S:g}]")
+
+
+# name -> argument type. The server's handler table must have exactly these names (checked at start).
+COMMANDS: dict[str, type] = {
+    "status": NoArgs,
+    "set_target": SetTargetArgs,
+    "control": NoArgs,
+    "capture_target": NoArgs,
+    "capture_background": NoArgs,
+    "record": RecordArgs,
+    "stop": NoArgs,
+    "load_model": LoadModelArgs,
+    "reset_fault": NoArgs,
+}
+# Accepted only when the daemon runs with daemon.test_hooks = true.
+TEST_COMMANDS: dict[str, type] = {"debug_stall": StallArgs}
+
+
+@dataclass(frozen=True)
+class Request:
+    cmd: str
+    args: Any
+    id: Optional[Union[int, str]] = None
+
+
+@dataclass(frozen=True)
+class ErrorInfo:
+    code: str
+    message: str
+
+
+@dataclass(frozen=True)
+class Reply:
+    """ok with ``result`` (a map), or not ok with ``error``."""
+
+    ok: bool
+    cmd: Optional[str]
+    id: Optional[Union[int, str]] = None
+    result: dict = field(default_factory=dict)
+    error: Optional[ErrorInfo] = None
+
+    def to_wire(self) -> dict:
+        message = {"v": PROTOCOL_VERSION, "ok": self.ok, "cmd": self.cmd, "id": self.id}
+        if self.ok:
+            message["result"] = self.result
+        else:
+            message["error"] = {"code": self.error.code, "message": self.error.message}
+        return message
+
+    @staticmethod
+    def success(request: Request, result: dict) -> "Reply":
+        return Reply(ok=True, cmd=request.cmd, id=request.id, result=result)
+
+    @staticmethod
+    def failure(code: str, message: str, cmd: Optional[str] = None, id=None) -> "Reply":
+        return Reply(ok=False, cmd=cmd, id=id, error=ErrorInfo(code, message))
+
+
+# --- msgpack ------------------------------------------------------------------------------------------
+def _refuse_ext(code: int, data: bytes):
+    raise ProtocolError(ErrorCode.BAD_MESSAGE, f"msgpack extension types are not accepted (type {code})")
+
+
+def pack(message: dict) -> bytes:
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def unpack(data: bytes) -> Any:
+    """Decode one msgpack object, refusing extension types, non-string map keys and trailing bytes.
+
+    msgpack bounds every length by ``len(data)`` (a forged length cannot allocate) and limits nesting.
+    """
+    try:
+        return msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext, timestamp=0)
+    except ProtocolError:
+        raise
+    except Exception as error:  # FormatError, StackError, ExtraData, ValueError, UnicodeDecodeError, ...
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a msgpack message ({type(error).__name__})") from None
+
+
+def _string_keys(table: dict, where: str) -> None:
+    for key in table:
+        if not isinstance(key, str):
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, f"{where}: map keys must be strings, got "
+                                                       f"{type(key).__name__}")
+
+
+# --- field validation from type hints -----------------------------------------------------------------
+def _check_value(value: Any, hint: Any, name: str) -> Any:
+    if hint is float:
+        _require(isinstance(value, (int, float)) and not isinstance(value, bool), name,
+                 f"expected a number, got {type(value).__name__}")
+        value = float(value)
+        _require(math.isfinite(value), name, "must be finite")
+        return value
+    if hint is int:
+        _require(isinstance(value, int) and not isinstance(value, bool), name,
+                 f"expected an integer, got {type(value).__name__}")
+        return value
+    if hint is bool:
+        _require(isinstance(value, bool), name, f"expected true or false, got {type(value).__name__}")
+        return value
+    if hint is str:
+        _require(isinstance(value, str), name, f"expected a string, got {type(value).__name__}")
+        _require(len(value) <= MAX_STRING, name, f"longer than {MAX_STRING} characters")
+        return value
+    if hint is bytes:
+        _require(isinstance(value, (bytes, bytearray)), name, f"expected bytes (msgpack bin), got "
+                                                              f"{type(value).__name__}")
+        return bytes(value)
+    raise TypeError(f"unsupported argument type {hint!r} for {name}")  # a bug in this module
+
+
+def build_args(cls: type, table: Any, command: str) -> Any:
+    """The ``cls`` instance described by ``table``, or ProtocolError(invalid_argument) naming the field."""
+    if not isinstance(table, dict):
+        raise _invalid("args", f"expected a map, got {type(table).__name__}")
+    _string_keys(table, "args")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        known = ", ".join(fields) or "none"
+        raise _invalid(unknown[0], f"unknown argument of {command} (known: {known})")
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for name, spec in fields.items():
+        if name in table:
+            values[name] = _check_value(table[name], hints[name], name)
+        elif spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING:
+            raise _invalid(name, f"required by {command}")
+    return cls(**values)
+
+
+_TOP_LEVEL = {"v", "cmd", "args", "id"}
+
+
+def decode_request(data: bytes, commands: dict[str, type]) -> Request:
+    """Validate one request. Raises ProtocolError with the first problem found."""
+    message = unpack(data)
+    if not isinstance(message, dict):
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"a request is a map, got {type(message).__name__}")
+    _string_keys(message, "request")
+    unknown = sorted(set(message) - _TOP_LEVEL)
+    if unknown:
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {unknown[0]!r} (allowed: "
+                                                   "v, cmd, args, id)")
+    version = message.get("v")
+    if version != PROTOCOL_VERSION or isinstance(version, bool):
+        raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {version!r} is not supported; "
+                                                           f"this daemon speaks version {PROTOCOL_VERSION}")
+    request_id = message.get("id")
+    if request_id is not None and not (
+            (isinstance(request_id, int) and not isinstance(request_id, bool))
+            or (isinstance(request_id, str) and len(request_id) <= 64)):
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, "id must be an integer or a string of at most 64 characters")
+    cmd = message.get("cmd")
+    if not isinstance(cmd, str):
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")
+    if cmd not in commands:
+        shown = cmd if len(cmd) <= 40 else cmd[:40] + "..."
+        raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {shown!r} (known: "
+                                                       f"{', '.join(sorted(commands))})")
+    args = build_args(commands[cmd], message.get("args", {}), cmd)
+    return Request(cmd=cmd, args=args, id=request_id)
+
+
+def encode_request(cmd: str, args: Optional[dict] = None, request_id=None) -> bytes:
+    message: dict = {"v": PROTOCOL_VERSION, "cmd": cmd}
+    if args:
+        message["args"] = args
+    if request_id is not None:
+        message["id"] = request_id
+    return pack(message)
+
+
+def decode_reply(data: bytes) -> Reply:
+    """Client side: a reply map into a Reply. Raises ProtocolError(bad_message) on a malformed one."""
+    message = unpack(data)
+    if not isinstance(message, dict) or not isinstance(message.get("ok"), bool):
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, "a reply is a map with a boolean 'ok'")
+    if message.get("v") != PROTOCOL_VERSION:
+        raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION,
+                            f"the daemon speaks protocol {message.get('v')!r}, this client {PROTOCOL_VERSION}")
+    if message["ok"]:
+        result = message.get("result")
+        return Reply(ok=True, cmd=message.get("cmd"), id=message.get("id"),
+                     result=result if isinstance(result, dict) else {})
+    error = message.get("error")
+    if not isinstance(error, dict):
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, "an error reply has an 'error' map")
+    return Reply.failure(str(error.get("code")), str(error.get("message")), message.get("cmd"), message.get("id"))

@@ -1,0 +1,110 @@
+"""RECORD wiring: turns a `record` command into a RecordSession around daemon.recorder's Recorder and
+RandomTorque (the dataset side is the perception owner's; this module only connects it to the loop).
+
+``RecordingFactory.create(minutes, out_dir)`` runs on the command thread: it makes the dataset directory
+name, starts the Recorder (file I/O, never on the control thread) and returns the session the loop then
+runs. Frames: ``round(minutes * 60 * rate_hz)``.
+"""
+from __future__ import annotations
+
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from daemon.loop import RecordSession
+from daemon.policy import Policy, PolicyOutput
+from daemon.recorder import RandomTorque, Recorder, record_limits, recording_metadata
+from drivers.config import MODEL_TORQUE_CONSTANT
+from model.dataset import FrameRecord
+
+# XM430 Goal Current / Present Current unit (control table): 2.69 mA.
+XM430_CURRENT_UNIT_A = 0.00269
+# How long a lockstep recording waits for room in the writer queue before it counts a drop.
+LOCKSTEP_WAIT_S = 10.0
+
+
+class RandomTorquePolicy(Policy):
+    """RandomTorque as a loop Policy (RECORD's policy)."""
+
+    def __init__(self, source: RandomTorque):
+        self._source = source
+
+    def reset(self) -> None:
+        self._source.reset()
+
+    def act(self, percept, state) -> PolicyOutput:
+        return PolicyOutput(torque=self._source.next())
+
+
+def torque_resolution(motors_config, actuator_models) -> float:
+    """Nm per current unit when every actuator has the same torque constant, else 0 (continuous).
+    RandomTorque on this grid is applied exactly by a motor that rounds to current units."""
+    constants = (motors_config.torque_constant if motors_config.torque_constant
+                 else tuple(MODEL_TORQUE_CONSTANT.get(model, 0.0) for model in actuator_models))
+    if len(set(constants)) != 1 or constants[0] <= 0 or motors_config.torque_offset:
+        return 0.0
+    return float(constants[0]) * XM430_CURRENT_UNIT_A
+
+
+def dataset_path(out_dir: Path, source: str) -> Path:
+    """``out_dir/<source>-<UTC time>`` (with -2, -3, ... when taken): a new name, never an existing one."""
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    path = out_dir / f"{source}-{stamp}"
+    suffix = 2
+    while path.exists():
+        path = out_dir / f"{source}-{stamp}-{suffix}"
+        suffix += 1
+    return path
+
+
+class RecordingFactory:
+    """config: the daemon's Config. loop: the ControlLoop whose devices the recording uses."""
+
+    def __init__(self, config, loop, source: str):
+        self._config = config
+        self._loop = loop
+        self._source = source
+        motors = loop.motors
+        self._tau_max, self._dtau_max = record_limits(config, motors.tau_max, source)
+        resolution = torque_resolution(config.motors, motors.actuator_models)
+        self._resolution = resolution if resolution <= self._dtau_max else 0.0
+        self._lockstep = loop.clock.is_virtual
+
+    @property
+    def default_dir(self) -> Path:
+        return Path(self._config.daemon.state_dir).absolute() / "recordings"
+
+    def frames_for(self, minutes: float) -> int:
+        return max(1, round(minutes * 60.0 * self._config.daemon.rate_hz))
+
+    def create(self, minutes: float, out_dir: str) -> RecordSession:
+        directory = Path(out_dir) if out_dir else self.default_dir
+        directory.mkdir(parents=True, exist_ok=True)
+        path = dataset_path(directory, self._source)
+        frames = self.frames_for(minutes)
+        source = RandomTorque(self._tau_max, self._dtau_max, self._config.record.seed, self._resolution)
+        loop = self._loop
+        metadata = recording_metadata(
+            self._config, self._source, frames_planned=frames, minutes=minutes,
+            tau_max=self._tau_max.tolist(), dtau_max=self._dtau_max, torque_resolution=self._resolution,
+            seed=self._config.record.seed, actuator_models=list(loop.motors.actuator_models),
+            motors_tau_max=loop.motors.tau_max.tolist(), camera=self._config.camera.type,
+            camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime")
+        recorder = Recorder(path, metadata, self._config.record, background=loop.perception.background)
+        recorder.start()
+        before_submit = _waiter(recorder, self._config.record.queue_frames) if self._lockstep else _nothing
+        return RecordSession(str(path), frames, RandomTorquePolicy(source), recorder, FrameRecord.from_parts,
+                             progress_every=round(self._config.daemon.rate_hz), before_submit=before_submit)
+
+
+def _nothing() -> None:
+    pass
+
+
+def _waiter(recorder: Recorder, capacity: int):
+    """Lockstep only: block (real time; virtual time stands still) while the writer queue is full."""
+    def wait() -> None:
+        deadline = time.monotonic() + LOCKSTEP_WAIT_S
+        while recorder.status().queued >= capacity and time.monotonic() < deadline:
+            time.sleep(0.001)
+    return wait

@@ -1,0 +1,192 @@
+"""Values the loop produces: modes, per-cycle timing and records, events, and a rolling timing window.
+
+A CycleRecord is handed to every sink (telemetry, `dnctl eval`, tests) once per cycle; events are handed to
+every event sink when they happen. All are frozen; arrays inside are the read-only ones of the frame.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass
+from typing import Any, ClassVar, Optional
+
+import numpy as np
+
+
+class Mode(enum.Enum):
+    IDLE = "IDLE"          # torque off; frames read and processed
+    RECORD = "RECORD"      # random torque, frames written to a dataset
+    CONTROL = "CONTROL"    # the control policy toward the target
+    FAULT = "FAULT"        # torque off, devices not used until reset_fault
+
+
+# The state machine: which mode may follow which (docs/protocol.md, "Modes").
+TRANSITIONS: dict[Mode, frozenset] = {
+    Mode.IDLE: frozenset({Mode.RECORD, Mode.CONTROL, Mode.FAULT}),
+    Mode.RECORD: frozenset({Mode.IDLE, Mode.FAULT}),
+    Mode.CONTROL: frozenset({Mode.IDLE, Mode.CONTROL, Mode.FAULT}),
+    Mode.FAULT: frozenset({Mode.IDLE, Mode.FAULT}),
+}
+
+
+@dataclass(frozen=True)
+class CycleTiming:
+    """Seconds. lateness: wake-up after the deadline, on the loop clock (0 in lockstep). Work durations
+    on the real performance counter: read (camera + motors), perception, plan (the policy), write (safety
+    filter + motor write), total (wake-up to the end of the write, commands included)."""
+
+    lateness: float
+    read: float
+    perception: float
+    plan: float
+    write: float
+    total: float
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """One cycle.
+
+    index: cycle number since the loop opened. time: the deadline on the loop clock, s. mode: Mode.
+    state: JointState read this cycle (None in FAULT). percept: Percept (None in FAULT).
+    torque: (M,) float64 Nm applied (zeros while torque is off). torque_on: whether torque was commanded.
+    output: the policy's PolicyOutput (None when no policy ran). chamfer: px to the target (None without
+    target or frame). target: (S, S) uint8 target mask or None. overruns: cumulative skipped slots.
+    """
+
+    index: int
+    time: float
+    mode: Mode
+    state: Any
+    percept: Any
+    torque: np.ndarray
+    torque_on: bool
+    output: Any
+    chamfer: Optional[float]
+    target: Optional[np.ndarray]
+    overruns: int
+    timing: CycleTiming
+
+
+class TimingWindow:
+    """The last ``size`` cycles' lateness, total and end time (real seconds), for status figures.
+
+    Written by the control thread, read by the server thread; a torn read costs at most one sample.
+    """
+
+    def __init__(self, size: int = 300):
+        self._lateness = np.zeros(size)
+        self._total = np.zeros(size)
+        self._ended = np.zeros(size)
+        self._size = size
+        self._count = 0
+
+    def add(self, lateness: float, total: float, ended: float) -> None:
+        slot = self._count % self._size
+        self._lateness[slot] = lateness
+        self._total[slot] = total
+        self._ended[slot] = ended
+        self._count += 1
+
+    def summary(self) -> tuple[float, float, float]:
+        """(measured rate Hz, lateness p99 ms, cycle time p99 ms) over the window; zeros when empty."""
+        n = min(self._count, self._size)
+        if n < 2:
+            return 0.0, 0.0, 0.0
+        ended = np.sort(self._ended[:n])
+        span = ended[-1] - ended[0]
+        rate = (n - 1) / span if span > 0 else 0.0
+        return (float(rate), float(np.percentile(self._lateness[:n], 99) * 1e3),
+                float(np.percentile(self._total[:n], 99) * 1e3))
+
+
+# --- events -------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Event:
+    """Base of all events; ``kind`` is the wire name (docs/protocol.md, telemetry events)."""
+
+    kind: ClassVar[str] = ""
+
+    def fields(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+@dataclass(frozen=True)
+class ModeChanged(Event):
+    kind: ClassVar[str] = "mode"
+    old: str
+    new: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class Faulted(Event):
+    kind: ClassVar[str] = "fault"
+    reason: str
+    error: str
+
+
+@dataclass(frozen=True)
+class RecordProgress(Event):
+    kind: ClassVar[str] = "record_progress"
+    path: str
+    frames: int
+    total: int
+    dropped: int
+
+
+@dataclass(frozen=True)
+class RecordDone(Event):
+    kind: ClassVar[str] = "record_done"
+    path: str
+    frames: int
+    total: int
+    dropped: int
+    complete: bool
+    summary: dict
+
+
+@dataclass(frozen=True)
+class TargetSet(Event):
+    kind: ClassVar[str] = "target"
+    pixels: int
+
+
+@dataclass(frozen=True)
+class ModelLoaded(Event):
+    kind: ClassVar[str] = "model"
+    path: str
+    horizon: int
+
+
+@dataclass(frozen=True)
+class BackgroundCaptured(Event):
+    kind: ClassVar[str] = "background"
+    frame_number: int
+
+
+@dataclass(frozen=True)
+class Started(Event):
+    kind: ClassVar[str] = "started"
+    pid: int
+    clock: str
+
+
+@dataclass(frozen=True)
+class Stopping(Event):
+    kind: ClassVar[str] = "stopping"
+    reason: str
+
+
+class Heartbeat:
+    """Real (monotonic) time of the last finished cycle, for the watchdog and status.healthy."""
+
+    def __init__(self):
+        self._last: Optional[float] = None  # one float assignment: atomic under the GIL
+
+    def beat(self, now: float) -> None:
+        self._last = now
+
+    def age(self, now: float) -> float:
+        last = self._last
+        return float("inf") if last is None else now - last

@@ -1,0 +1,102 @@
+"""The command server: a ZeroMQ REP socket served on its own thread, never on the control thread.
+
+Every request that arrives gets exactly one reply. Decoding and validation (daemon.protocol) and the
+handler (daemon.commands) run here; an exception becomes an error reply through the ``error_codes`` table
+(first matching type wins; ProtocolError and ModeError carry their own code), anything unexpected is
+``internal`` and logged with its traceback. Requests over ``max_message_bytes`` never reach us: ZeroMQ
+(MAXMSGSIZE) drops that peer's connection.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any, Callable, Sequence
+
+import zmq
+
+from daemon.protocol import ErrorCode, ProtocolError, Reply, decode_request, pack
+
+log = logging.getLogger("dnctl.server")
+
+POLL_MS = 100
+
+
+def bind_command_socket(context: zmq.Context, endpoint: str, max_message_bytes: int, curve=None) -> zmq.Socket:
+    from daemon.endpoints import apply_server_curve
+
+    socket = context.socket(zmq.REP)
+    socket.setsockopt(zmq.LINGER, 0)
+    socket.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
+    if curve is not None:
+        apply_server_curve(socket, curve)
+    socket.bind(endpoint)
+    return socket
+
+
+class CommandServer:
+    """socket: a bound REP socket, used only by this server's thread from ``start()`` on.
+    handlers: command name -> handler(args) -> result map; commands: command name -> argument type."""
+
+    def __init__(self, socket: zmq.Socket, handlers: dict[str, Callable[[Any], dict]],
+                 commands: dict[str, type], error_codes: Sequence[tuple[type, str]]):
+        if set(handlers) != set(commands):
+            raise ValueError(f"handlers and commands differ: {sorted(set(handlers) ^ set(commands))}")
+        self._socket = socket
+        self._handlers = handlers
+        self._commands = commands
+        self._error_codes = tuple(error_codes)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dnctl-commands", daemon=True)
+        self.served = 0
+
+    def start(self) -> "CommandServer":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.ident is not None:
+            self._thread.join()  # the thread closes the socket
+        else:
+            self._socket.close(linger=0)
+
+    def _run(self) -> None:
+        poller = zmq.Poller()
+        poller.register(self._socket, zmq.POLLIN)
+        try:
+            while not self._stop.is_set():
+                if not poller.poll(POLL_MS):
+                    continue
+                try:
+                    data = self._socket.recv(zmq.NOBLOCK)
+                except zmq.Again:
+                    continue
+                self._socket.send(self.handle(data))
+                self.served += 1
+        finally:
+            self._socket.close(linger=0)
+
+    def handle(self, data: bytes) -> bytes:
+        """One request's bytes -> one reply's bytes. Never raises."""
+        request = None
+        try:
+            request = decode_request(data, self._commands)
+            reply = Reply.success(request, self._handlers[request.cmd](request.args))
+        except Exception as error:
+            code, message = self._classify(error)
+            reply = Reply.failure(code, message, cmd=getattr(request, "cmd", None), id=getattr(request, "id", None))
+        try:
+            return pack(reply.to_wire())
+        except Exception as error:  # a result that msgpack cannot carry is a bug: still answer
+            log.exception("reply to %s could not be encoded", reply.cmd)
+            return pack(Reply.failure(ErrorCode.INTERNAL, f"reply could not be encoded: {error}",
+                                      cmd=reply.cmd, id=reply.id).to_wire())
+
+    def _classify(self, error: Exception) -> tuple[str, str]:
+        if isinstance(error, ProtocolError):  # ModeError included
+            return error.code, error.message
+        for kind, mapped in self._error_codes:
+            if isinstance(error, kind):
+                return mapped, str(error)
+        log.exception("command failed unexpectedly")
+        return ErrorCode.INTERNAL, f"{type(error).__name__}: {error}"

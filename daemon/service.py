@@ -1,0 +1,184 @@
+"""The daemon process: what `dnctl daemon` (and systemd) runs.
+
+Start-up, in order: interpreter and torch set-up (before any torch work), endpoints and the private
+runtime directory (one daemon per directory, held by a lock), CURVE if configured, the telemetry socket,
+the loop (devices connected, torque off), a few warm-up cycles, ``gc.freeze()``, the command server, the
+control thread (SCHED_FIFO if configured), then READY=1 and the watchdog.
+
+Threads: main (signals, supervision, shutdown), control (the loop; the only user of the devices and of
+the telemetry socket while it runs), commands (the REP socket), watchdog, ZeroMQ's I/O thread, and the
+recorder's writer while recording.
+
+Every way out ends with torque off and any dataset closed: SIGTERM/SIGINT stop the loop between cycles;
+an exception in the control thread still runs ``loop.close()``; systemd's ExecStopPost turns torque off
+even after a kill -9 (`dnctl torque-off`). Exit status: 0 after a signal, 1 when the control thread died.
+"""
+from __future__ import annotations
+
+import fcntl
+import logging
+import os
+import signal
+import threading
+from pathlib import Path
+from typing import Optional
+
+from daemon import hygiene
+from daemon.endpoints import prepare_runtime_dir, resolve, server_curve, start_authenticator
+from drivers.errors import ConfigError
+
+log = logging.getLogger("dnctl.daemon")
+
+WARMUP_CYCLES = 10
+SUPERVISE_S = 0.2
+
+
+class Daemon:
+    """config: daemon.config.Config. Constructing does nothing; ``run()`` serves until a signal."""
+
+    def __init__(self, config):
+        self.config = config
+        self._stop = threading.Event()
+        self._stop_reason = ""
+        self._control_error: Optional[BaseException] = None
+
+    def request_stop(self, reason: str) -> None:
+        if not self._stop.is_set():
+            self._stop_reason = reason
+            self._stop.set()
+
+    def _on_signal(self, signum, frame) -> None:
+        self.request_stop(signal.Signals(signum).name)
+
+    def run(self) -> int:
+        import zmq
+
+        from daemon.assembly import build_loop, clock_name, source_name
+        from daemon.commands import Commands, error_codes
+        from daemon.notify import Notifier, Watchdog, watchdog_interval
+        from daemon.recording import RecordingFactory
+        from daemon.records import Started, Stopping
+        from daemon.server import CommandServer, bind_command_socket
+        from daemon.telemetry import TelemetryPublisher
+
+        config, cfg = self.config, self.config.daemon
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, self._on_signal)
+        endpoints = resolve(cfg)  # configuration errors first, before the slow imports
+        curve = server_curve(cfg, endpoints)
+        prepare_runtime_dir(cfg.runtime_dir)
+        lock = _lock_runtime_dir(Path(cfg.runtime_dir))
+        hygiene.configure_interpreter()
+        hygiene.prepare_torch(cfg.torch_threads)
+        notifier = Notifier.from_environment()
+        context = zmq.Context()
+        authenticator = publisher_socket = publisher = loop = server = watchdog = control = None
+        try:
+            if curve is not None:
+                authenticator = start_authenticator(context, curve)
+            publisher_socket = _bind_publisher(context, endpoints.telemetry, cfg.telemetry_hwm, curve)
+            # The publisher stamps events with the loop's position, looked up when it publishes.
+            publisher = TelemetryPublisher(publisher_socket, cfg.image_every,
+                                           position=lambda: (loop.index, loop.clock.now()))
+            loop = build_loop(config, sinks=[publisher.cycle], event_sinks=[publisher.event])
+            loop.open()
+            loop.run(cycles=WARMUP_CYCLES)  # first frames, caches, lazy imports: before anything is timed
+            commands = Commands(loop, config, RecordingFactory(config, loop, source_name(config)),
+                                control_factory=_control_factory(config, loop))
+            server = CommandServer(bind_command_socket(context, endpoints.command, cfg.max_message_bytes, curve),
+                                   commands.table(), commands.commands(), error_codes())
+            hygiene.freeze_gc()
+            loop.post_event(Started(os.getpid(), clock_name(loop.clock)))
+            control = threading.Thread(target=self._control, args=(loop,), name="dnctl-control")
+            control.start()
+            server.start()
+            log.info("serving: commands %s, telemetry %s, %s clock, %s", endpoints.command,
+                     endpoints.telemetry, clock_name(loop.clock), source_name(config))
+            notifier.notify(f"READY=1\nSTATUS=serving on {endpoints.command}\nMAINPID={os.getpid()}")
+            interval = watchdog_interval()
+            if interval is not None:
+                watchdog = Watchdog(notifier, interval, commands.healthy).start()
+            while not self._stop.wait(SUPERVISE_S) and control.is_alive():
+                pass
+        finally:
+            notifier.notify("STOPPING=1")
+            self.request_stop("control thread ended")
+            if control is not None:
+                control.join()  # the control thread closes the loop: torque off, dataset closed
+            elif loop is not None:
+                loop.close()  # start-up failed before the control thread took over
+            if watchdog is not None:
+                watchdog.stop()
+            if server is not None:
+                server.stop()
+            if publisher is not None:
+                publisher.event(Stopping(self._stop_reason))
+            if publisher_socket is not None:
+                publisher_socket.close(linger=0)
+            if authenticator is not None:
+                authenticator.stop()
+            context.term()
+            notifier.close()
+            os.close(lock)
+        if self._control_error is not None:
+            log.error("the control thread failed: %r", self._control_error)
+            return 1
+        log.info("stopped (%s), torque off", self._stop_reason)
+        return 0
+
+    def _control(self, loop) -> None:
+        hygiene.realtime_thread(self.config.daemon.sched_fifo_priority)
+        try:
+            loop.run(stop=self._stop)
+        except BaseException as error:
+            self._control_error = error
+            log.exception("the control loop failed")
+        finally:
+            try:
+                loop.close()
+            except BaseException as error:
+                self._control_error = self._control_error or error
+                log.exception("closing the loop failed")
+
+
+def _bind_publisher(context, endpoint: str, hwm: int, curve):
+    import zmq
+
+    from daemon.endpoints import apply_server_curve
+
+    socket = context.socket(zmq.PUB)
+    socket.setsockopt(zmq.SNDHWM, hwm)
+    socket.setsockopt(zmq.LINGER, 0)
+    if curve is not None:
+        apply_server_curve(socket, curve)
+    socket.bind(endpoint)
+    return socket
+
+
+def _lock_runtime_dir(directory: Path) -> int:
+    """Hold ``directory/daemon.lock`` (flock) for the process lifetime: one daemon per runtime dir. Without
+    it a second daemon's ipc bind would silently take the sockets of the first."""
+    path = directory / "daemon.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise ConfigError("daemon.runtime_dir", f"another dnctl daemon (pid {holder}) is running with "
+                                                f"{directory}; stop it or give this one another runtime_dir") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def _control_factory(config, loop):
+    """create_control_policy from daemon/control.py bound to this daemon, or None until that exists."""
+    try:
+        from daemon.control import create_control_policy
+    except ImportError as error:
+        log.warning("CONTROL unavailable (%s): load_model will be refused", error)
+        return None
+    tau_max = loop.motors.tau_max
+    return lambda loaded: create_control_policy(loaded, config, tau_max)
+

@@ -1,0 +1,187 @@
+"""End to end: the real daemon process on the simulated rod (lockstep), driven by the `dnctl` client."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+
+from test_daemon_support import DNCTL, ROOT, DaemonProcess, png_bytes, wait_until
+
+
+@pytest.fixture(scope="module")
+def daemon():
+    process = DaemonProcess(clock="lockstep").start()
+    yield process
+    process.cleanup()
+
+
+def idle(daemon) -> bool:
+    return daemon.status()["mode"] == "IDLE"
+
+
+def test_status_text_and_json(daemon):
+    text = daemon.dnctl("status", check=True).stdout
+    assert "mode      IDLE" in text and "scene rod" in text and "lockstep" in text
+    status = json.loads(daemon.dnctl("status", "--json", check=True).stdout)
+    assert status["mode"] == "IDLE" and status["protocol"] == 1 and status["num_actuators"] == 1
+    assert status["clock"] == "lockstep" and status["healthy"] and status["fault"] is None
+
+
+def test_no_daemon_gives_a_clear_message(tmp_path):
+    process = subprocess.run(DNCTL + ["status", "--set", f"daemon.runtime_dir={tmp_path}/none"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+    assert process.returncode == 2
+    assert "no dnctl daemon answers" in process.stderr and "dnctl daemon" in process.stderr
+
+
+def test_capture_target_then_set_target(daemon, tmp_path):
+    out = tmp_path / "target.png"
+    assert "wrote" in daemon.dnctl("capture-target", str(out), check=True).stdout
+    image = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert image.shape == (64, 64) and set(np.unique(image)) <= {0, 255} and image.any()
+    result = daemon.dnctl("set-target", str(out), check=True)
+    assert "stored (load a model to control)" in result.stdout
+    status = daemon.status()
+    assert status["target"] and status["mode"] == "IDLE"
+
+
+def test_set_target_from_a_camera_image(daemon, tmp_path):
+    from daemon.config import load_config
+    from drivers.clock import LockstepClock
+    from sim_backend.scenes import make_world
+
+    config = load_config(overrides=["sim.clock=lockstep"])
+    world = make_world(config.sim, LockstepClock())
+    frame = world.render((640, 480), False, frame_number=0, timestamp=0.0)
+    path = tmp_path / "camera.png"
+    path.write_bytes(png_bytes(frame.color))
+    result = daemon.dnctl("set-target", str(path), check=True)
+    assert "object pixels" in result.stdout
+    pixels = int(result.stdout.split("target: ")[1].split()[0])
+    assert pixels > 20
+
+
+def test_capture_background(daemon):
+    result = daemon.dnctl("capture-background", check=True)
+    assert "background captured" in result.stdout
+    assert daemon.status()["has_background"]
+
+
+def test_record_makes_a_readable_dataset_with_every_frame(daemon, tmp_path):
+    from model.dataset import open_dataset
+
+    result = daemon.dnctl("record", "--minutes", "0.2", "--out", str(tmp_path), check=True)
+    path = result.stdout.strip().splitlines()[-1]
+    assert path.startswith(str(tmp_path))
+    assert "360 frames, 0 dropped" in result.stderr
+    dataset = open_dataset(path)
+    assert len(dataset) == 360 and dataset.segments() == [(0, 360)]
+    assert np.max(np.abs(dataset.command)) <= 0.2 + 1e-9
+    assert np.max(np.abs(np.diff(dataset.command, axis=0))) <= 0.1 + 1e-9
+    assert np.all(np.diff(dataset.frame_index) == 1)
+    assert dataset.metadata["source"] == "rod" and dataset.metadata["frames_planned"] == 360
+    assert dataset.integrity.closed_cleanly
+    assert wait_until(lambda: idle(daemon), 10)
+
+
+def test_stop_ends_a_recording_early(daemon, tmp_path):
+    from model.dataset import open_dataset
+
+    with daemon.client() as client:
+        started = client.call("record", minutes=30.0, out_dir=str(tmp_path))
+        assert daemon.status()["mode"] == "RECORD"
+        assert wait_until(lambda: daemon.status()["recording"]["frames"] > 30, 30)
+    result = daemon.dnctl("stop", check=True)
+    assert "RECORD -> IDLE" in result.stdout
+    assert wait_until(lambda: (daemon.status()["last_recording"] or {}).get("path") == started["path"], 30)
+    last = daemon.status()["last_recording"]
+    assert not last["complete"] and 30 < last["frames"] < started["frames"]
+    assert len(open_dataset(started["path"])) == last["frames"]
+
+
+def test_record_ctrl_c_stops_cleanly(daemon, tmp_path):
+    from model.dataset import open_dataset
+
+    process = subprocess.Popen(DNCTL + ["record", "--minutes", "30", "--out", str(tmp_path)], cwd=ROOT,
+                               env=daemon.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: (daemon.status()["recording"] or {}).get("frames", 0) > 60, 60)
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 130, err
+    path = out.strip().splitlines()[-1]
+    assert "stopped early" in err
+    assert wait_until(lambda: idle(daemon), 10)
+    assert len(open_dataset(path)) > 60
+
+
+def test_record_refuses_bad_minutes_from_the_cli(daemon):
+    for minutes in ("nan", "-1", "0", "inf"):
+        result = daemon.dnctl("record", "--minutes", minutes)
+        assert result.returncode == 2 and "[invalid_argument]" in result.stderr, result.stderr
+    assert idle(daemon)
+
+
+def test_load_model_refuses_a_bad_file_and_keeps_none(daemon, tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"this is not a TorchScript archive")
+    result = daemon.dnctl("load-model", str(bad))
+    assert result.returncode == 2 and "[model_error]" in result.stderr
+    missing = daemon.dnctl("load-model", str(tmp_path / "missing.pt"))
+    assert missing.returncode == 2 and "[model_error]" in missing.stderr
+    assert daemon.status()["model"] is None
+
+
+def test_load_model_refuses_a_model_for_other_hardware(daemon, tmp_path):
+    import torch
+
+    from model.export import export_model, make_metadata
+    from model.net import DynamicsNet, NetSpec
+
+    torch.set_num_threads(1)
+    net = DynamicsNet(NetSpec(channels=3, num_actuators=2, horizon=3))
+    path = export_model(net, make_metadata(net, 0.2), tmp_path / "two_arms.pt")
+    result = daemon.dnctl("load-model", str(path))
+    assert result.returncode == 2 and "[model_mismatch]" in result.stderr and "actuators" in result.stderr
+    assert daemon.status()["model"] is None
+
+
+def test_control_without_model_is_refused(daemon):
+    result = daemon.dnctl("control")
+    assert result.returncode == 2 and "[no_model]" in result.stderr
+    assert idle(daemon)
+
+
+def test_reset_fault_outside_fault_is_refused(daemon):
+    result = daemon.dnctl("reset-fault")
+    assert result.returncode == 2 and "[bad_state]" in result.stderr
+
+
+def test_telemetry_json_lines(daemon):
+    result = daemon.dnctl("telemetry", "--json", "--count", "5", "--topics", "cycle", check=True)
+    lines = [json.loads(line) for line in result.stdout.splitlines()]
+    assert len(lines) == 5 and all(m["type"] == "cycle" and m["v"] == 1 for m in lines)
+    assert all(m["mode"] == "IDLE" and m["torque_on"] is False for m in lines)
+    indices = [m["index"] for m in lines]
+    assert indices == list(range(indices[0], indices[0] + 5))
+
+
+def test_images_arrive_in_telemetry(daemon):
+    result = daemon.dnctl("telemetry", "--json", "--count", "2", "--topics", "image", check=True)
+    import base64
+    for line in result.stdout.splitlines():
+        message = json.loads(line)
+        current = np.frombuffer(base64.b64decode(message["current"]), np.uint8)
+        assert current.size == message["height"] * message["width"] == 64 * 64
+        assert set(np.unique(current)) <= {0, 255}
+
+
+def test_watch_draws_the_live_view(daemon):
+    result = daemon.dnctl("watch", "--seconds", "1.5", check=True)
+    assert "mode       IDLE" in result.stdout and "missed deadlines" in result.stdout

@@ -1,0 +1,374 @@
+"""The control loop in-process, in lockstep, on the fake devices: schedule, modes, safety, recording."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from daemon.loop import ControlLoop, ModeError, ModelInfo, RecordSession
+from daemon.policy import ConstantPolicy, ControlPolicy, PolicyOutput
+from daemon.recorder import RandomTorque
+from daemon.recording import RandomTorquePolicy
+from daemon.records import Mode
+from daemon.safety import SafetyFilter
+from drivers.clock import LockstepClock
+from drivers.config import CameraConfig, MotorsConfig
+from drivers.errors import DeviceConnectionError
+from drivers.fake import FakeCamera, FakeMotorBus
+
+PERIOD = 1 / 30
+TAU = 0.2
+
+
+class StubPerception:
+    """The perception contract in miniature: a 64x64 mask from the frame's brightest pixels."""
+
+    def __init__(self):
+        self.has_background = False
+        self.resets = 0
+
+    def process(self, frame):
+        grey = frame.color[:448:7, ::10, 0]
+        binary = (grey > 128).astype(np.uint8)
+        return SimpleNamespace(binary=binary, frame_number=frame.frame_number, timestamp=frame.timestamp)
+
+    def set_background(self, frame):
+        self.has_background = True
+
+    def reset(self):
+        self.resets += 1
+
+
+def stub_chamfer(a, b) -> float:
+    return float(np.sum(np.asarray(a) != np.asarray(b)))
+
+
+class Recorder:
+    def __init__(self):
+        self.cycles, self.events = [], []
+
+    def cycle(self, record):
+        self.cycles.append(record)
+
+    def event(self, event):
+        self.events.append(event)
+
+    def kinds(self):
+        return [e.kind for e in self.events]
+
+
+def make_loop(clock=None, rate_limit=0.0, stale=0.5, camera_cls=FakeCamera):
+    clock = clock or LockstepClock()
+    camera = camera_cls(CameraConfig(type="fake"), clock=clock.now)
+    motors = FakeMotorBus(MotorsConfig(type="fake", ids=(1, 2), tau_max=TAU), clock=clock.now)
+    sink = Recorder()
+    loop = ControlLoop(clock=clock, camera=camera, motors=motors, perception=StubPerception(),
+                       safety=SafetyFilter(motors.tau_max, rate_limit, stale), period=PERIOD,
+                       chamfer=stub_chamfer, max_frame_age_s=0.2, sinks=[sink.cycle], event_sinks=[sink.event])
+    return loop, motors, sink
+
+
+class ScriptedPolicy(ControlPolicy):
+    """Returns what ``fn(cycle)`` gives; records targets and resets."""
+
+    def __init__(self, fn):
+        self.fn, self.calls, self.targets, self.resets = fn, 0, [], 0
+
+    def set_target(self, mask):
+        self.targets.append(mask)
+
+    def reset(self):
+        self.resets += 1
+
+    def act(self, percept, state):
+        self.calls += 1
+        return PolicyOutput(torque=np.asarray(self.fn(self.calls), float), loss_before=1.0, loss_after=0.5)
+
+
+INFO = ModelInfo(path="/m.pt", horizon=10, num_actuators=2, channels=3, image_size=64)
+TARGET = np.eye(64, dtype=np.uint8)
+
+
+def test_idle_runs_on_the_absolute_schedule_with_torque_off():
+    loop, motors, sink = make_loop()
+    with loop:
+        assert loop.run(cycles=30) == 30
+        assert loop.mode is Mode.IDLE and loop.overruns == 0 and not motors.torque_enabled
+    times = np.array([r.time for r in sink.cycles])
+    assert np.allclose(np.diff(times), PERIOD)
+    assert all(r.mode is Mode.IDLE and not r.torque_on and r.state is not None for r in sink.cycles)
+    assert [r.index for r in sink.cycles] == list(range(30))
+    assert motors.lifecycle.value == "disconnected"
+
+
+def test_overruns_are_skipped_and_counted_never_caught_up():
+    clock = LockstepClock()
+    loop, motors, sink = make_loop(clock)
+    # cycle 3 takes 2.5 periods: slots 4 and 5 are missed; the next cycle runs at slot 6
+    policy = ScriptedPolicy(lambda n: (clock.advance(2.5 * PERIOD) if n == 3 else None, [0.0, 0.0])[1])
+    with loop:
+        loop.load_policy(policy, INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=6)
+    slots = [round(r.time / PERIOD) for r in sink.cycles]
+    assert slots == [0, 1, 2, 5, 6, 7]
+    assert loop.overruns == 2
+    assert sink.cycles[-1].overruns == 2
+
+
+def test_no_model_means_the_target_is_stored_and_control_refused():
+    loop, motors, sink = make_loop()
+    with loop:
+        assert loop.set_target(TARGET) is False
+        assert loop.mode is Mode.IDLE and loop.target is not None
+        with pytest.raises(ModeError) as caught:
+            loop.start_control()
+        assert caught.value.code == "no_model"
+        loop.run(cycles=3)
+        assert sink.cycles[-1].chamfer is not None
+
+
+def test_control_without_target_is_refused():
+    loop, _, _ = make_loop()
+    with loop:
+        loop.load_policy(ScriptedPolicy(lambda n: [0, 0]), INFO)
+        with pytest.raises(ModeError) as caught:
+            loop.start_control()
+        assert caught.value.code == "no_target"
+
+
+def test_set_target_with_a_model_starts_control_and_switches_targets():
+    loop, motors, sink = make_loop()
+    policy = ScriptedPolicy(lambda n: [0.1, -0.1])
+    with loop:
+        loop.load_policy(policy, INFO)
+        assert loop.set_target(TARGET) is True
+        assert loop.mode is Mode.CONTROL and motors.torque_enabled
+        loop.run(cycles=5)
+        second = np.zeros((64, 64), np.uint8)
+        second[10, 10] = 1
+        assert loop.set_target(second) is True
+        loop.run(cycles=1)
+        assert loop.stop() == (Mode.CONTROL, Mode.IDLE)
+        assert not motors.torque_enabled
+    assert len(policy.targets) == 2 and policy.targets[1][10, 10] == 1
+    assert policy.resets >= 1 and policy.calls == 6
+    active = [r for r in sink.cycles if r.mode is Mode.CONTROL]
+    assert len(active) == 6 and all(np.allclose(r.torque, [0.1, -0.1]) for r in active)
+    assert active[0].output.loss_after == 0.5
+    assert "mode" in sink.kinds() and "model" in sink.kinds() and "target" in sink.kinds()
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0.0], [0.0, np.inf], [0.1, 0.1, 0.1]])
+def test_unsafe_commands_write_zero_and_fault(bad):
+    loop, motors, sink = make_loop()
+    writes = []
+    original = motors._write
+    motors._write = lambda torque: (writes.append(torque.copy()), original(torque))[1]
+    with loop:
+        loop.load_policy(ScriptedPolicy(lambda n: [0.1, 0.1] if n < 3 else bad), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=5)
+        assert loop.mode is Mode.FAULT and not motors.torque_enabled
+        assert np.allclose(writes[-1], 0.0)
+        assert loop.status().fault and "UnsafeCommand" in loop.status().fault
+    assert [r.mode for r in sink.cycles[-2:]] == [Mode.FAULT, Mode.FAULT]
+    assert "fault" in sink.kinds()
+
+
+def test_a_stale_command_faults():
+    clock = LockstepClock()
+    loop, motors, _ = make_loop(clock, stale=0.1)
+    policy = ScriptedPolicy(lambda n: (clock.advance(0.2) if n == 2 else None, [0.05, 0.05])[1])
+    with loop:
+        loop.load_policy(policy, INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=3)
+        assert loop.mode is Mode.FAULT and "stale" in loop.status().fault
+
+
+def test_commands_are_clamped_and_rate_limited_without_fault():
+    loop, motors, sink = make_loop(rate_limit=0.05)
+    with loop:
+        loop.load_policy(ScriptedPolicy(lambda n: [10.0, -10.0]), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=6)
+        assert loop.mode is Mode.CONTROL
+    torques = np.array([r.torque for r in sink.cycles])
+    assert np.allclose(torques[:4, 0], [0.05, 0.10, 0.15, 0.20])
+    assert np.allclose(torques[4:], [TAU, -TAU])
+    assert np.all(np.abs(np.diff(torques, axis=0)) <= 0.05 + 1e-12)
+
+
+def test_a_policy_exception_faults_with_torque_off():
+    loop, motors, _ = make_loop()
+
+    def boom(n):
+        raise RuntimeError("planner bug")
+
+    with loop:
+        loop.load_policy(ScriptedPolicy(boom), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=2)
+        assert loop.mode is Mode.FAULT and not motors.torque_enabled
+        assert "planner bug" in loop.status().fault
+
+
+class FlakyCamera(FakeCamera):
+    broken = False
+
+    def _read(self):
+        if FlakyCamera.broken:
+            raise DeviceConnectionError("camera unplugged")
+        return super()._read()
+
+
+def test_device_error_faults_and_reset_fault_recovers():
+    loop, motors, sink = make_loop(camera_cls=FlakyCamera)
+    try:
+        with loop:
+            loop.run(cycles=2)
+            FlakyCamera.broken = True
+            loop.run(cycles=2)
+            assert loop.mode is Mode.FAULT and "unplugged" in loop.status().fault
+            assert loop.percept is None
+            assert loop.reset_fault() is Mode.IDLE  # reopening works; the next read fails again
+            loop.run(cycles=1)
+            assert loop.mode is Mode.FAULT
+            FlakyCamera.broken = False
+            assert loop.reset_fault() is Mode.IDLE
+            loop.run(cycles=3)
+            assert loop.mode is Mode.IDLE and loop.status().fault is None and loop.overruns == 0
+    finally:
+        FlakyCamera.broken = False
+    assert [e.kind for e in sink.events].count("fault") == 2
+
+
+def test_reset_fault_outside_fault_is_refused():
+    loop, _, _ = make_loop()
+    with loop:
+        with pytest.raises(ModeError):
+            loop.reset_fault()
+
+
+class ListWriter:
+    def __init__(self, capacity=None):
+        self.records, self.stopped, self.capacity = [], False, capacity
+
+    def submit(self, record):
+        if self.capacity is not None and len(self.records) >= self.capacity:
+            return False
+        self.records.append(record)
+        return True
+
+    def stop(self):
+        self.stopped = True
+        return {"frames": len(self.records)}
+
+
+def record_session(writer, total=45, wait=None):
+    policy = RandomTorquePolicy(RandomTorque([0.2, 0.2], 0.1, seed=0))
+    extra = {} if wait is None else {"before_submit": wait}
+    return RecordSession("/tmp/x", total, policy, writer, lambda i, p, s, a: (i, a.torque.copy()),
+                         progress_every=30, **extra)
+
+
+def test_record_writes_exactly_the_frames_asked_for_then_idles():
+    loop, motors, sink = make_loop()
+    writer = ListWriter()
+    with loop:
+        loop.start_record(record_session(writer))
+        assert motors.torque_enabled
+        loop.run(until=lambda r: loop.mode is Mode.IDLE)
+        loop.run(cycles=2)
+        assert not motors.torque_enabled
+    assert len(writer.records) == 45 and writer.stopped
+    assert [i for i, _ in writer.records] == list(range(45))
+    torques = np.array([a for _, a in writer.records])
+    assert np.max(np.abs(torques)) <= 0.2 + 1e-9 and np.max(np.abs(np.diff(torques, axis=0))) <= 0.1 + 1e-9
+    done = [e for e in sink.events if e.kind == "record_done"]
+    assert len(done) == 1 and done[0].complete and done[0].frames == 45 and done[0].summary == {"frames": 45}
+    assert [e.frames for e in sink.events if e.kind == "record_progress"] == [30, 45]
+    assert loop.status().last_recording.complete
+
+
+def test_stop_ends_a_recording_early_and_keeps_what_was_written():
+    loop, motors, sink = make_loop()
+    writer = ListWriter()
+    with loop:
+        loop.start_record(record_session(writer, total=1000))
+        loop.run(cycles=10)
+        assert loop.stop() == (Mode.RECORD, Mode.IDLE)
+        loop.run(cycles=1)
+        with pytest.raises(ModeError):
+            loop.start_control()
+    assert writer.stopped and len(writer.records) == 10
+    done = [e for e in sink.events if e.kind == "record_done"][0]
+    assert not done.complete and done.frames == 10
+
+
+def test_record_refused_unless_idle():
+    loop, _, _ = make_loop()
+    with loop:
+        loop.start_record(record_session(ListWriter(), total=100))
+        with pytest.raises(ModeError):
+            loop.start_record(record_session(ListWriter()))
+
+
+def test_a_full_writer_drops_and_counts_under_a_real_clock_but_waits_in_lockstep():
+    loop, _, sink = make_loop()
+    with loop:
+        loop.start_record(record_session(ListWriter(capacity=5), total=10))
+        loop.run(until=lambda r: loop.mode is Mode.IDLE)
+    assert [e for e in sink.events if e.kind == "record_done"][0].dropped == 5
+
+    writer = ListWriter(capacity=5)
+
+    def wait_for_room():  # what a lockstep session does: wait (the writer drains), then submit
+        if len(writer.records) >= writer.capacity:
+            writer.capacity += 1
+
+    loop, _, sink = make_loop()
+    with loop:
+        loop.start_record(record_session(writer, total=10, wait=wait_for_room))
+        loop.run(until=lambda r: loop.mode is Mode.IDLE)
+    assert len(writer.records) == 10
+    assert [e for e in sink.events if e.kind == "record_done"][0].dropped == 0
+
+
+def test_close_while_controlling_turns_torque_off(monkeypatch):
+    loop, motors, _ = make_loop()
+    loop.open()
+    loop.load_policy(ConstantPolicy([0.1, 0.1]), INFO)
+    loop.set_target(TARGET)
+    loop.run(cycles=2)
+    assert motors.torque_enabled
+    loop.close()
+    assert not motors.torque_enabled and motors.lifecycle.value == "disconnected"
+
+
+def test_lockstep_paces_idle_in_real_time_and_runs_record_flat_out(monkeypatch):
+    import daemon.loop as loop_module
+    sleeps = []
+    monkeypatch.setattr(loop_module.time, "sleep", lambda s: sleeps.append(s))
+    loop, _, _ = make_loop()
+    with loop:
+        loop.run(cycles=5)
+        idle_sleeps = len(sleeps)
+        loop.start_record(record_session(ListWriter(), total=50))
+        loop.run(cycles=40)
+    assert idle_sleeps >= 3  # IDLE waits a real period per cycle
+    assert len(sleeps) == idle_sleeps  # RECORD never sleeps in lockstep
+
+
+def test_capture_background_needs_a_frame():
+    loop, _, sink = make_loop()
+    with loop:
+        with pytest.raises(ModeError) as caught:
+            loop.capture_background()
+        assert caught.value.code == "no_frame"
+        loop.run(cycles=1)
+        frame = loop.capture_background()
+        assert loop.perception.has_background and frame.frame_number >= 1
+    assert "background" in sink.kinds()

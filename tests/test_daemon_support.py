@@ -1,0 +1,146 @@
+"""Helpers for the tests that run the real daemon process (no tests here).
+
+``DaemonProcess`` writes a TOML config into a private directory (short /tmp path: ipc socket paths are
+limited to 107 bytes), starts `python -m tools.cli daemon` with DNCTL_CONFIG pointing at it, and waits
+until it answers `status`. ``dnctl(...)`` runs the real command-line client against it.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional
+
+ROOT = Path(__file__).resolve().parents[1]
+DNCTL = [sys.executable, "-m", "tools.cli"]
+START_TIMEOUT_S = 90.0
+
+
+def toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def write_config(path: Path, sections: dict) -> None:
+    lines = []
+    for section, values in sections.items():
+        lines.append(f"[{section}]")
+        lines += [f"{key} = {toml_value(value)}" for key, value in values.items()]
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+class DaemonProcess:
+    """One daemon on the sim. ``sections`` are merged over the defaults below (clock, dirs, sockets)."""
+
+    def __init__(self, clock: str = "lockstep", sections: Optional[dict] = None, env: Optional[dict] = None):
+        self.home = Path(tempfile.mkdtemp(prefix="dnt", dir="/tmp"))
+        self.runtime = self.home / "run"
+        self.state = self.home / "state"
+        config = {"sim": {"clock": clock}, "daemon": {"runtime_dir": str(self.runtime),
+                                                     "state_dir": str(self.state)}}
+        for section, values in (sections or {}).items():
+            config.setdefault(section, {}).update(values)
+        self.config_path = self.home / "dnctl.toml"
+        write_config(self.config_path, config)
+        self.env = {**os.environ, "DNCTL_CONFIG": str(self.config_path), "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.log_path = self.home / "daemon.log"
+        self.process: Optional[subprocess.Popen] = None
+
+    @property
+    def config(self):
+        from daemon.config import load_config
+        return load_config(self.config_path)
+
+    def start(self, wait: bool = True) -> "DaemonProcess":
+        self._log = open(self.log_path, "wb")
+        self.process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=self._log,
+                                        stderr=subprocess.STDOUT)
+        if wait:
+            self.wait_ready()
+        return self
+
+    def wait_ready(self) -> None:
+        from tools.client import Client, DaemonUnavailable
+
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"the daemon exited with {self.process.returncode}:\n{self.log()}")
+            try:
+                with Client.from_config(self.config, timeout_s=1.0, attempts=1) as client:
+                    client.call("status")
+                return
+            except DaemonUnavailable:
+                time.sleep(0.2)
+        raise RuntimeError(f"the daemon did not answer within {START_TIMEOUT_S} s:\n{self.log()}")
+
+    def client(self, **kwargs):
+        from tools.client import Client
+        return Client.from_config(self.config, **kwargs)
+
+    def telemetry(self, topics=(b"cycle", b"image", b"event")):
+        from tools.client import Telemetry
+        return Telemetry.from_config(self.config, topics=topics)
+
+    def status(self) -> dict:
+        with self.client() as client:
+            return client.call("status")
+
+    def dnctl(self, *args, timeout: float = 120, check: bool = False, **kwargs) -> subprocess.CompletedProcess:
+        result = subprocess.run(DNCTL + list(args), cwd=ROOT, env=self.env, capture_output=True, text=True,
+                                timeout=timeout, **kwargs)
+        if check and result.returncode != 0:
+            raise AssertionError(f"dnctl {' '.join(args)} failed ({result.returncode}):\n{result.stdout}\n"
+                                 f"{result.stderr}")
+        return result
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def signal(self, signum: int = signal.SIGTERM, timeout: float = 60) -> int:
+        self.process.send_signal(signum)
+        return self.process.wait(timeout)
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(30)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        if getattr(self, "_log", None):
+            self._log.close()
+
+    def cleanup(self) -> None:
+        self.stop()
+        shutil.rmtree(self.home, ignore_errors=True)
+
+
+def wait_until(condition, timeout: float, interval: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(interval)
+    return bool(condition())
+
+
+def png_bytes(image) -> bytes:
+    import cv2
+    import numpy as np
+
+    ok, data = cv2.imencode(".png", np.asarray(image))
+    assert ok
+    return data.tobytes()

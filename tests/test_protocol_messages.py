@@ -1,0 +1,115 @@
+"""The wire format without sockets: every request is validated field by field; errors are data."""
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+
+from daemon import protocol
+from daemon.protocol import COMMANDS, ErrorCode, ProtocolError, Reply, decode_reply, decode_request
+
+
+def request(**message) -> bytes:
+    return msgpack.packb({"v": 1, **message}, use_bin_type=True)
+
+
+def refused(data: bytes) -> ProtocolError:
+    with pytest.raises(ProtocolError) as caught:
+        decode_request(data, COMMANDS)
+    return caught.value
+
+
+def test_a_valid_request_decodes_to_its_dataclass():
+    decoded = decode_request(request(cmd="record", args={"minutes": 2, "out_dir": "/data"}, id=7), COMMANDS)
+    assert decoded.cmd == "record" and decoded.id == 7
+    assert decoded.args == protocol.RecordArgs(minutes=2.0, out_dir="/data")
+    assert decode_request(request(cmd="status"), COMMANDS).args == protocol.NoArgs()
+
+
+@pytest.mark.parametrize("data", [b"", b"\xc1", b"\x93\x01", b"garbage \x00\xff bytes", b"\x91" * 100_000,
+                                  msgpack.packb([1, 2]), msgpack.packb("status"), msgpack.packb(None),
+                                  msgpack.packb(msgpack.ExtType(3, b"x")),
+                                  msgpack.packb({"v": 1, "cmd": "status"}) + b"trailing",
+                                  request(cmd="status", extra=1), request(cmd=5), request(),
+                                  request(cmd="status", id=[1]), request(cmd="status", id="x" * 65),
+                                  msgpack.packb({b"v": 1, b"cmd": b"status"}, use_bin_type=True)])
+def test_malformed_messages_are_bad_message(data):
+    assert refused(data).code == ErrorCode.BAD_MESSAGE
+
+
+@pytest.mark.parametrize("version", [0, 2, "1", None, True, 1.5])
+def test_other_versions_are_refused(version):
+    data = msgpack.packb({"v": version, "cmd": "status"})
+    assert refused(data).code == ErrorCode.UNSUPPORTED_VERSION
+
+
+def test_unknown_commands_are_named():
+    error = refused(request(cmd="launch_missiles"))
+    assert error.code == ErrorCode.UNKNOWN_COMMAND and "launch_missiles" in error.message
+    assert refused(request(cmd="x" * 5000)).code == ErrorCode.UNKNOWN_COMMAND
+    assert refused(request(cmd="debug_stall", args={"seconds": 1})).code == ErrorCode.UNKNOWN_COMMAND
+
+
+@pytest.mark.parametrize("cmd,args,field", [
+    ("record", {}, "minutes"),
+    ("record", {"minutes": "5"}, "minutes"),
+    ("record", {"minutes": True}, "minutes"),
+    ("record", {"minutes": None}, "minutes"),
+    ("record", {"minutes": math.nan}, "minutes"),
+    ("record", {"minutes": math.inf}, "minutes"),
+    ("record", {"minutes": -1.0}, "minutes"),
+    ("record", {"minutes": 0}, "minutes"),
+    ("record", {"minutes": 1e9}, "minutes"),
+    ("record", {"minutes": 1, "out_dir": "relative/dir"}, "out_dir"),
+    ("record", {"minutes": 1, "out_dir": 5}, "out_dir"),
+    ("record", {"minutes": 1, "out_dir": "/a\x00b"}, "out_dir"),
+    ("record", {"minutes": 1, "out_dir": "/" + "a" * 5000}, "out_dir"),
+    ("record", {"minutes": 1, "colour": "red"}, "colour"),
+    ("set_target", {}, "png"),
+    ("set_target", {"png": "not bytes"}, "png"),
+    ("set_target", {"png": b""}, "png"),
+    ("set_target", {"png": [1, 2, 3]}, "png"),
+    ("load_model", {"path": "model.pt"}, "path"),
+    ("load_model", {"path": ""}, "path"),
+    ("load_model", {"path": 3}, "path"),
+    ("status", {"verbose": True}, "verbose"),
+    ("stop", [], "args"),
+    ("stop", "now", "args"),
+])
+def test_bad_arguments_are_invalid_argument_naming_the_field(cmd, args, field):
+    error = refused(request(cmd=cmd, args=args))
+    assert error.code == ErrorCode.INVALID_ARGUMENT
+    assert error.message.startswith(field), error.message
+
+
+def test_stall_hook_arguments_are_checked_when_enabled():
+    commands = {**COMMANDS, **protocol.TEST_COMMANDS}
+    assert decode_request(request(cmd="debug_stall", args={"seconds": 0.5}), commands).args.seconds == 0.5
+    for seconds in (0, -1, 31, math.nan):
+        with pytest.raises(ProtocolError):
+            decode_request(request(cmd="debug_stall", args={"seconds": seconds}), commands)
+
+
+def test_replies_round_trip_with_version():
+    ok = Reply.success(protocol.Request("status", protocol.NoArgs(), id=3), {"mode": "IDLE"})
+    wire = msgpack.unpackb(protocol.pack(ok.to_wire()))
+    assert wire == {"v": 1, "ok": True, "cmd": "status", "id": 3, "result": {"mode": "IDLE"}}
+    failure = Reply.failure(ErrorCode.BAD_STATE, "busy recording", cmd="record")
+    wire = msgpack.unpackb(protocol.pack(failure.to_wire()))
+    assert wire["v"] == 1 and wire["ok"] is False
+    assert wire["error"] == {"code": "bad_state", "message": "busy recording"}
+    back = decode_reply(protocol.pack(failure.to_wire()))
+    assert not back.ok and back.error.code == "bad_state"
+
+
+def test_client_refuses_a_reply_of_another_version():
+    with pytest.raises(ProtocolError) as caught:
+        decode_reply(msgpack.packb({"v": 2, "ok": True, "result": {}}))
+    assert caught.value.code == ErrorCode.UNSUPPORTED_VERSION
+
+
+def test_every_command_has_an_argument_dataclass():
+    import dataclasses
+    for name, kind in {**COMMANDS, **protocol.TEST_COMMANDS}.items():
+        assert dataclasses.is_dataclass(kind) and kind.__dataclass_params__.frozen, name

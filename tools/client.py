@@ -1,0 +1,146 @@
+"""The client side of the protocol (docs/protocol.md): commands with the lazy-pirate pattern, telemetry.
+
+``Client.call(cmd, **args)`` sends one request on a REQ socket and waits ``timeout_s``; on silence it
+closes the socket (LINGER 0), opens a new one and tries again, ``attempts`` times in all, then raises
+DaemonUnavailable naming the endpoint. An error reply raises CommandFailed with the daemon's code and
+message. ``Telemetry`` subscribes to topics and yields decoded messages.
+
+Only pyzmq, msgpack and the pure protocol and endpoint modules are imported here: `dnctl status` starts
+fast.
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional, Sequence
+
+import zmq
+
+from daemon import protocol
+from daemon.endpoints import ClientCurve, Endpoints, apply_client_curve, client_curve, resolve
+from drivers.errors import DnctlError
+
+# Per-command reply timeouts (s) beyond the default: these do real work before answering.
+SLOW_COMMANDS = {"load_model": 60.0, "record": 10.0, "set_target": 5.0}
+
+
+class DaemonUnavailable(DnctlError):
+    """No daemon answered at the endpoint."""
+
+
+class CommandFailed(DnctlError):
+    """The daemon refused a command. ``code`` is the protocol error code."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{message} [{code}]")
+        self.code = code
+        self.message = message
+
+
+def _ipc_path(endpoint: str) -> Optional[str]:
+    if endpoint.startswith("ipc://") and not endpoint.startswith("ipc://@"):
+        return endpoint[len("ipc://"):]
+    return None
+
+
+class Client:
+    """endpoints: daemon.endpoints.Endpoints. curve: ClientCurve or None. timeout_s: per attempt."""
+
+    def __init__(self, endpoints: Endpoints, curve: Optional[ClientCurve] = None, timeout_s: float = 3.0,
+                 attempts: int = 3, context: Optional[zmq.Context] = None):
+        self.endpoints = endpoints
+        self._curve = curve
+        self._timeout_s = float(timeout_s)
+        self._attempts = max(1, int(attempts))
+        self._context = context or zmq.Context.instance()
+        self._socket: Optional[zmq.Socket] = None
+        self._next_id = 0
+
+    @classmethod
+    def from_config(cls, config, **kwargs) -> "Client":
+        return cls(resolve(config.daemon), client_curve(config.daemon),
+                   timeout_s=kwargs.pop("timeout_s", config.daemon.command_timeout_s + 1.0), **kwargs)
+
+    def _open(self) -> zmq.Socket:
+        socket = self._context.socket(zmq.REQ)
+        socket.setsockopt(zmq.LINGER, 0)
+        if self._curve is not None:
+            apply_client_curve(socket, self._curve)
+        socket.connect(self.endpoints.command)
+        return socket
+
+    def _reset(self) -> None:
+        if self._socket is not None:
+            self._socket.close(linger=0)
+            self._socket = None
+
+    def close(self) -> None:
+        self._reset()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _unavailable(self, detail: str) -> DaemonUnavailable:
+        return DaemonUnavailable(f"no dnctl daemon answers at {self.endpoints.command} ({detail}); start one "
+                                 "with `dnctl daemon` (or `systemctl start dnctl`), or check --config")
+
+    def request(self, data: bytes, timeout_s: Optional[float] = None) -> protocol.Reply:
+        """Send raw request bytes and return the decoded reply (lazy pirate retries on silence)."""
+        path = _ipc_path(self.endpoints.command)
+        if path is not None and not os.path.exists(path):
+            raise self._unavailable(f"{path} does not exist")
+        timeout_ms = int(1000 * (timeout_s or self._timeout_s))
+        for attempt in range(self._attempts):
+            if self._socket is None:
+                self._socket = self._open()
+            self._socket.send(data)
+            if self._socket.poll(timeout_ms, zmq.POLLIN):
+                return protocol.decode_reply(self._socket.recv())
+            self._reset()  # a REQ socket that lost its reply cannot send again: make a new one
+        raise self._unavailable(f"no reply after {self._attempts} attempts of {timeout_ms / 1000:g} s")
+
+    def call(self, cmd: str, **args) -> dict:
+        """Run ``cmd`` with ``args``; the reply's result map, or CommandFailed / DaemonUnavailable."""
+        self._next_id += 1
+        data = protocol.encode_request(cmd, args, request_id=self._next_id)
+        reply = self.request(data, timeout_s=max(self._timeout_s, SLOW_COMMANDS.get(cmd, 0.0)))
+        if not reply.ok:
+            raise CommandFailed(reply.error.code, reply.error.message)
+        return reply.result
+
+
+class Telemetry:
+    """A SUB socket on the daemon's telemetry endpoint. topics: subset of (b"cycle", b"image", b"event")."""
+
+    def __init__(self, endpoints: Endpoints, topics: Sequence[bytes] = protocol.TOPICS,
+                 curve: Optional[ClientCurve] = None, context: Optional[zmq.Context] = None, hwm: int = 10000):
+        self._socket = (context or zmq.Context.instance()).socket(zmq.SUB)
+        self._socket.setsockopt(zmq.LINGER, 0)
+        self._socket.setsockopt(zmq.RCVHWM, hwm)
+        if curve is not None:
+            apply_client_curve(self._socket, curve)
+        for topic in topics:
+            self._socket.setsockopt(zmq.SUBSCRIBE, topic)
+        self._socket.connect(endpoints.telemetry)
+
+    @classmethod
+    def from_config(cls, config, topics: Sequence[bytes] = protocol.TOPICS, **kwargs) -> "Telemetry":
+        return cls(resolve(config.daemon), topics, client_curve(config.daemon), **kwargs)
+
+    def receive(self, timeout_s: float) -> Optional[tuple[str, dict]]:
+        """(topic, message) or None after ``timeout_s`` of silence."""
+        if not self._socket.poll(int(timeout_s * 1000), zmq.POLLIN):
+            return None
+        topic, payload = self._socket.recv_multipart()
+        return topic.decode(), protocol.unpack(payload)
+
+    def close(self) -> None:
+        self._socket.close(linger=0)
+
+    def __enter__(self) -> "Telemetry":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
