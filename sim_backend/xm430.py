@@ -13,7 +13,8 @@ The model, all at the output shaft (after the gearbox):
   plus viscous b * w.
 - Reflected rotor inertia J_rotor * N^2 is added to the load by whoever integrates the joint.
 - Sensors: Present Position in encoder counts (4096 per revolution, multi-turn), Present Velocity in
-  0.229 rpm units, Present Current in 2.69 mA units.
+  0.229 rpm units, Present Current in 2.69 mA units. Sensor latency (``sim.sensor_latency_s``) is applied
+  by ``SimWorld.read_sensors``, which keeps the readings of the last substeps.
 
 The Protocol 2.0 emulator of the hardware tests drives this class directly; the sim worlds (``world.py``)
 call ``shaft_torque`` once per physics substep.

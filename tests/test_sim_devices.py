@@ -130,3 +130,23 @@ def test_sensor_latency_delays_the_readings():
         return bus.read().position[0]
 
     assert 0 < position_after(0.05) < position_after(0.0)
+
+
+def test_on_the_real_clock_the_world_follows_the_wall_clock():
+    import time
+
+    from drivers.clock import RealClock
+    config = load_config(None, ["sim.scene=rod", "sim.clock=realtime"])
+    ctx = BackendContext(config, RealClock())
+    camera, bus = create_camera(config.camera, ctx), create_motor_bus(config.motors, ctx)
+    camera.connect()
+    bus.connect()
+    first = bus.read()
+    time.sleep(0.1)
+    later = bus.read()
+    world = ctx.shared("sim.world", None)
+    assert later.timestamp - first.timestamp >= 0.1
+    assert world.time >= later.timestamp - 1 / config.sim.physics_hz  # physics caught up to the read
+    assert camera.read().frame_number >= 3  # 30 fps frames have been captured meanwhile
+    bus.disconnect()
+    camera.disconnect()
