@@ -78,6 +78,7 @@ def export_model(net: DynamicsNet, metadata: ModelMetadata, path: str | os.PathL
             torch.jit.save(scripted, temporary, _extra_files={METADATA_FILE: metadata.to_json().encode()})
         if verify:
             _verify(net, temporary)
+        os.chmod(temporary, 0o644)  # mkstemp makes it private; a model is read by the daemon's user too
         os.replace(temporary, path)
     finally:
         if os.path.exists(temporary):

@@ -93,8 +93,9 @@ class DatasetIdentity:
 class ValidationMetrics:
     """Held-out figures (see model/metrics.py). Chamfer distances in px, mean over samples.
 
-    loss: MSE against the blurred target. chamfer: thresholded prediction vs actual image at t+T.
-    copy_chamfer: the current image as the prediction. mean_chamfer: the mean training image, thresholded.
+    loss: MSE against the blurred target. chamfer: prediction thresholded at ``threshold`` vs actual image
+    at t+T. copy_chamfer: the current image as the prediction. mean_chamfer: the mean training image,
+    thresholded. train_loss: the training loss of the kept epoch.
     """
 
     samples: int
@@ -102,6 +103,7 @@ class ValidationMetrics:
     chamfer: float
     copy_chamfer: float
     mean_chamfer: float
+    threshold: float = 0.5
     train_loss: Optional[float] = None
 
 
@@ -284,6 +286,7 @@ def _metadata_from_table(t: Mapping[str, Any]) -> ModelMetadata:
         m = t["metrics"]
         metrics = ValidationMetrics(samples=int(m["samples"]), loss=float(m["loss"]), chamfer=float(m["chamfer"]),
                                     copy_chamfer=float(m["copy_chamfer"]), mean_chamfer=float(m["mean_chamfer"]),
+                                    threshold=float(m.get("threshold", 0.5)),
                                     train_loss=None if m.get("train_loss") is None else float(m["train_loss"]))
     training = None
     if t.get("training") is not None:

@@ -1,6 +1,109 @@
-"""dnctl subcommands of this group (filled in by the issue that owns it)."""
+"""``dnctl train DATASET... --horizon T --out MODEL.pt [--report DIR]`` and ``dnctl model info MODEL.pt``."""
 from __future__ import annotations
+
+import json
+import sys
+import time
 
 
 def register(subparsers, common) -> None:
-    """Adds no subcommands yet."""
+    from model.config import TrainConfig  # torch-free (model.train imports torch: only inside run_train)
+    defaults = TrainConfig.__dataclass_fields__
+    parser = subparsers.add_parser(
+        "train", parents=[common], help="train a Dynamics-Net from recordings and export it (TorchScript)",
+        description="Train a Dynamics-Net on one or more recordings (random torque, `dnctl record`), hold out "
+                    "chunks of the recording by time for validation, and export the best model with its "
+                    "metadata. A checkpoint is written after every epoch (--resume continues from it).")
+    parser.add_argument("datasets", nargs="+", metavar="DATASET", help="recording directories")
+    parser.add_argument("--horizon", "-T", type=int, required=True, help="frames ahead T (the paper: 10)")
+    parser.add_argument("--out", required=True, metavar="MODEL.pt", help="exported model file")
+    parser.add_argument("--report", metavar="DIR", help="write figures and metrics.json here")
+    parser.add_argument("--checkpoint", metavar="FILE", help="checkpoint file (default: MODEL.pt.ckpt)")
+    parser.add_argument("--resume", action="store_true", help="continue from the checkpoint if there is one")
+    for name, kind, text in (("epochs", int, "most epochs"), ("batch_size", int, "samples per step"),
+                             ("learning_rate", float, "Adam learning rate"), ("patience", int,
+                             "epochs without improvement before stopping"), ("seed", int, "random seed"),
+                             ("threads", int, "torch threads"), ("max_minutes", float, "training time budget"),
+                             ("validation_fraction", float, "share held out"),
+                             ("validation_chunk_s", float, "length of held-out chunks, s")):
+        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=defaults[name].default,
+                            help=f"{text} (default {defaults[name].default})")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(run=run_train)
+
+    model = subparsers.add_parser("model", help="exported models")
+    model_commands = model.add_subparsers(dest="model_command", metavar="COMMAND")
+    model_commands.required = True
+    info = model_commands.add_parser("info", parents=[common], help="what an exported model was trained for")
+    info.add_argument("path", metavar="MODEL.pt")
+    info.add_argument("--json", action="store_true", help="the metadata as JSON")
+    info.set_defaults(run=run_info)
+
+
+def run_train(args) -> int:
+    from model.dataset import open_dataset
+    from model.export import export_model
+    from model.config import TrainConfig
+    from model.train import TrainingData, train
+
+    config = TrainConfig(horizon=args.horizon, epochs=args.epochs, batch_size=args.batch_size,
+                         learning_rate=args.learning_rate, patience=args.patience, seed=args.seed,
+                         threads=args.threads, max_minutes=args.max_minutes,
+                         validation_fraction=args.validation_fraction,
+                         validation_chunk_s=args.validation_chunk_s)
+    started = time.monotonic()
+    datasets = [open_dataset(path) for path in args.datasets]
+    data = TrainingData(datasets, config.horizon, config.beta, config.validation_fraction,
+                        config.validation_chunk_s, paths=args.datasets)
+    spec = data.spec
+    print(f"{len(data.binary)} frames from {len(datasets)} recording(s) ({data.facts.scene or 'hardware'}): "
+          f"{len(data.train_index)} training, {len(data.validation_index)} held-out samples; "
+          f"M = {spec.num_actuators}, C = {spec.channels}, T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm "
+          f"(prepared in {time.monotonic() - started:.1f} s)", flush=True)
+    result = train(data, config, checkpoint=args.checkpoint or f"{args.out}.ckpt", resume=args.resume,
+                   progress=not args.quiet)
+    path = export_model(result.net, result.metadata, args.out)
+    summary = result.figures.summary()
+    print(f"trained {len(result.history)} epochs in {result.seconds:.1f} s ({result.seconds / 60:.1f} min, "
+          f"{result.stopped_because}), kept epoch {result.best_epoch}")
+    print(f"held out ({summary['samples']} samples): loss {summary['loss_mean']:.4f}; chamfer "
+          f"{summary['chamfer_mean']:.1f} px vs copy-current {summary['copy_mean']:.1f} px "
+          f"({100 * summary['gain_over_copy']:.0f} % lower) and mean image {summary['mean_mean']:.1f} px")
+    print(f"model: {path}")
+    if args.report:
+        from model.report import write_report
+        files = write_report(result, args.report, extra={"wall_seconds": time.monotonic() - started})
+        print(f"report: {', '.join(str(f) for f in files)}")
+    return 0
+
+
+def run_info(args) -> int:
+    from model.loading import read_metadata
+
+    metadata = read_metadata(args.path)
+    if args.json:
+        json.dump(json.loads(metadata.to_json()), sys.stdout, indent=1, sort_keys=True)
+        print()
+        return 0
+    lines = [f"model       {args.path}",
+             f"horizon     T = {metadata.horizon} frames at {metadata.rate_hz:g} Hz "
+             f"({metadata.horizon / metadata.rate_hz:.2f} s ahead)",
+             f"actuators   M = {metadata.num_actuators}, tau_max = {list(metadata.tau_max)} Nm",
+             f"input       {metadata.channels} channels ({'with' if metadata.use_depth else 'no'} depth), "
+             f"{metadata.image_size}x{metadata.image_size}, {metadata.feature_size} features",
+             f"loss        MSE vs 1 - tanh({metadata.beta:g} DT(target))",
+             f"perception  " + ", ".join(f"{k}={v}" for k, v in vars(metadata.perception).items())]
+    for dataset in metadata.datasets:
+        lines.append(f"dataset     {dataset.path} ({dataset.frames} frames, {dataset.scene or 'hardware'}, "
+                     f"sha256 {dataset.sha256[:12]})")
+    if metadata.metrics is not None:
+        m = metadata.metrics
+        gain = 100 * (1 - m.chamfer / m.copy_chamfer) if m.copy_chamfer > 0 else 0.0
+        lines.append(f"held out    {m.samples} samples: loss {m.loss:.4f}, chamfer {m.chamfer:.1f} px "
+                     f"(copy-current {m.copy_chamfer:.1f}, {gain:.0f} % lower; mean image {m.mean_chamfer:.1f})")
+    if metadata.training is not None:
+        t = metadata.training
+        lines.append(f"training    {t.epochs} epochs (kept {t.best_epoch}) in {t.duration_s:.0f} s, seed {t.seed}, "
+                     f"{t.train_samples} samples, torch {t.torch_version}, {t.created_utc}")
+    print("\n".join(lines))
+    return 0

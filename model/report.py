@@ -1,0 +1,156 @@
+"""The report directory of ``dnctl train --report DIR``: pictures like the paper's Fig. 5 and the figures.
+
+predictions.png   held-out samples: current image with its optical flow (arrows, thinned out), the predicted
+                  image T frames later (the net's output, blurred by the loss), the actual image at t+T, and
+                  the thresholded prediction over the actual image (chamfer in the title).
+torque_sweep.png  held-out states: the predictions for the constant torque sequences -tau_max, 0, +tau_max
+                  (all actuators alike), beside the current image.
+learning_curve.png  training and validation loss per epoch; the kept (best) epoch marked.
+chamfer.png       held-out chamfer distances of the prediction and of the two baselines (copy, mean image).
+metrics.json      ``HeldOutFigures.summary()``, training time and stop reason, the model's metadata.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+FLOW_STEP = 4  # draw one flow arrow per 4 x 4 pixels (the paper's "thinning out")
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def pick_samples(frames: np.ndarray, count: int) -> np.ndarray:
+    """``count`` sample frames spread evenly over ``frames`` (the held-out set)."""
+    if len(frames) == 0:
+        return frames
+    return frames[np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)]
+
+
+def _current_with_flow(axis, image: np.ndarray) -> None:
+    """image (C, S, S): binary in grey, flow (channels 1, 2) as arrows on object pixels."""
+    axis.imshow(image[0], cmap="gray", vmin=0, vmax=1)
+    s = image.shape[-1]
+    ys, xs = np.mgrid[FLOW_STEP // 2:s:FLOW_STEP, FLOW_STEP // 2:s:FLOW_STEP]
+    u, v = image[1][ys, xs], image[2][ys, xs]
+    speed = np.hypot(u, v)
+    moving = speed > 1e-3
+    if moving.any():
+        # the fastest arrow is drawn FLOW_STEP * 1.5 px long; image y points down, so are the arrows
+        axis.quiver(xs[moving], ys[moving], u[moving], v[moving], color="lime", angles="xy",
+                    scale_units="xy", scale=float(speed.max()) / (FLOW_STEP * 1.5), width=0.006)
+
+
+def _blank(axis, title: str) -> None:
+    axis.set_title(title, fontsize=8)
+    axis.set_xticks([])
+    axis.set_yticks([])
+
+
+def constant_sequences(tau_max, horizon: int) -> torch.Tensor:
+    """(3, T, M) Nm: the constant sequences -tau_max, 0, +tau_max."""
+    tau = torch.as_tensor(tau_max, dtype=torch.float32)
+    return torch.stack([-tau, torch.zeros_like(tau), tau])[:, None, :].expand(-1, horizon, -1).contiguous()
+
+
+def sweep_predictions(net, data, frames: np.ndarray) -> np.ndarray:
+    """(B, 3, S, S): predictions from the states at ``frames`` for -tau_max, 0 and +tau_max."""
+    batch = data.batch(frames)
+    sequences = constant_sequences(data.facts.tau_max, data.horizon)
+    net.eval()
+    with torch.no_grad():
+        features = net.encode(batch.image)
+        out = [net.decode(features[i:i + 1], batch.joint[i:i + 1], sequences) for i in range(len(frames))]
+    return torch.stack(out).numpy()
+
+
+def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | None = None) -> list[Path]:
+    """Write the report of a TrainResult (model/train.py) to ``out_dir``; returns the files written."""
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    net, data, figures = result.net, result.data, result.figures
+    threshold = result.metadata.metrics.threshold
+    chosen = pick_samples(data.validation_index, samples)
+    written = []
+
+    batch = data.batch(chosen)
+    net.eval()
+    with torch.no_grad():
+        predicted = net(batch.image, batch.joint, batch.torques).numpy()
+    from model.perception import chamfer
+    fig, axes = plt.subplots(len(chosen), 4, figsize=(8, 2.1 * len(chosen)), squeeze=False)
+    for row, t in enumerate(chosen):
+        _current_with_flow(axes[row, 0], batch.image[row].numpy())
+        _blank(axes[row, 0], f"t = {t} (current, flow)")
+        axes[row, 1].imshow(predicted[row], cmap="gray", vmin=0, vmax=1)
+        _blank(axes[row, 1], f"predicted t+{data.horizon}")
+        actual = batch.future[row].numpy()
+        axes[row, 2].imshow(actual, cmap="gray", vmin=0, vmax=1)
+        _blank(axes[row, 2], f"actual t+{data.horizon}")
+        mask = predicted[row] > threshold
+        overlay = np.stack([mask, actual > 0.5, np.zeros_like(mask)], axis=-1).astype(np.float32)
+        axes[row, 3].imshow(overlay)
+        _blank(axes[row, 3], f"pred (red) / actual (green)\nchamfer {chamfer(mask, actual):.0f} px, "
+                             f"copy {chamfer(batch.current[row].numpy(), actual):.0f}")
+    fig.tight_layout()
+    written.append(_save(fig, out / "predictions.png", plt))
+
+    sweep = sweep_predictions(net, data, chosen)
+    labels = ("-tau_max", "0", "+tau_max")
+    fig, axes = plt.subplots(len(chosen), 4, figsize=(8, 2.1 * len(chosen)), squeeze=False)
+    for row, t in enumerate(chosen):
+        _current_with_flow(axes[row, 0], batch.image[row].numpy())
+        _blank(axes[row, 0], f"t = {t} (current, flow)")
+        for column in range(3):
+            axes[row, column + 1].imshow(sweep[row, column], cmap="gray", vmin=0, vmax=1)
+            _blank(axes[row, column + 1], f"t+{data.horizon}, torque {labels[column]}")
+    fig.tight_layout()
+    written.append(_save(fig, out / "torque_sweep.png", plt))
+
+    fig, axis = plt.subplots(figsize=(5, 3.2))
+    epochs = [r.epoch for r in result.history]
+    axis.semilogy(epochs, [r.train_loss for r in result.history], label="training")
+    axis.semilogy(epochs, [r.validation_loss for r in result.history], label="validation (held out)")
+    if result.best_epoch >= 0:
+        axis.axvline(result.best_epoch, color="grey", linestyle=":", label=f"kept: epoch {result.best_epoch}")
+    axis.set_xlabel("epoch")
+    axis.set_ylabel("MSE vs blurred target")
+    axis.legend(fontsize=8)
+    fig.tight_layout()
+    written.append(_save(fig, out / "learning_curve.png", plt))
+
+    fig, axis = plt.subplots(figsize=(5, 3.2))
+    top = float(np.percentile(np.concatenate([figures.chamfer, figures.copy, figures.mean]), 98))
+    bins = np.linspace(0, max(top, 1.0), 40)
+    for values, label in ((figures.chamfer, "Dynamics-Net"), (figures.copy, "copy current"),
+                          (figures.mean, "mean image")):
+        axis.hist(values, bins=bins, histtype="step", label=f"{label} (mean {values.mean():.0f})")
+    axis.set_xlabel(f"chamfer to the actual image at t+{data.horizon} [px]")
+    axis.set_ylabel("held-out samples")
+    axis.legend(fontsize=8)
+    fig.tight_layout()
+    written.append(_save(fig, out / "chamfer.png", plt))
+
+    summary = {"held_out": figures.summary(), "training_seconds": result.seconds,
+               "epochs": len(result.history), "best_epoch": result.best_epoch,
+               "stopped_because": result.stopped_because, "threshold": threshold,
+               "metadata": json.loads(result.metadata.to_json())}
+    summary.update(extra or {})
+    path = out / "metrics.json"
+    path.write_text(json.dumps(summary, indent=1, sort_keys=True))
+    written.append(path)
+    return written
+
+
+def _save(fig, path: Path, plt) -> Path:
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

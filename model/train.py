@@ -1,0 +1,387 @@
+"""Training a Dynamics-Net from random-torque recordings (``dnctl train``).
+
+One sample is a frame t of a recording: input image (binary, flow x, flow y, (depth)) and joint state
+(position, velocity, torque) at t, the applied command (the dataset's ``command``) at t .. t+T-1, and the
+loss target ``blurred_target(binary[t+T], beta)``. Frames t .. t+T must lie in one gapless run of the
+recording (``Dataset.segments()``), so no sample spans a dropped frame.
+
+Validation is held out by time: every run is cut into chunks of ``validation_chunk_s`` seconds and whole
+chunks, spread evenly over the recording, are validation; a sample belongs to a chunk only if its frames
+t .. t+T all do, so no frame seen in training is the input or the target of a validation sample.
+
+Training is seeded (the shuffling of epoch e uses seed (seed, e)), stops early when the validation loss has
+not improved for ``patience`` epochs (the best epoch's weights are kept) or when ``max_minutes`` is spent,
+and writes a checkpoint after every epoch from which ``resume`` continues exactly.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import os
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from drivers.config import MODEL_TAU_MAX
+from drivers.errors import DnctlError
+from model.config import PerceptionConfig, TrainConfig
+from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord
+from model.net import DynamicsNet, NetSpec, Normalisation
+from model.perception import blurred_target
+
+CHECKPOINT_FORMAT = "dnctl-train-checkpoint-1"
+# Floors of the normalisation scales: a channel or joint quantity that never varies (a motor that never moved)
+# must not be divided by ~0.
+MIN_IMAGE_STD = 1e-2
+MIN_JOINT_STD = 1e-3
+
+
+class TrainingError(DnctlError, ValueError):
+    """The data cannot train a model (too short, inconsistent recordings, a checkpoint of another run)."""
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Tensors of B samples. image (B, C, S, S), joint (B, M, 3), torques (B, T, M) Nm, target (B, S, S)
+    blurred target at t+T, current (B, S, S) and future (B, S, S) binary images at t and t+T."""
+
+    image: torch.Tensor
+    joint: torch.Tensor
+    torques: torch.Tensor
+    target: torch.Tensor
+    current: torch.Tensor
+    future: torch.Tensor
+
+
+@dataclass(frozen=True)
+class RecordingFacts:
+    """What training needs to know about a recording besides its arrays."""
+
+    scene: str
+    tau_max: tuple[float, ...]
+    rate_hz: float
+    perception: PerceptionConfig
+
+
+def recording_facts(dataset) -> RecordingFacts:
+    """Scene, tau_max, frame rate and perception settings from a recording's metadata.
+
+    The recorder (daemon.recorder.recording_metadata) writes ``source`` (the scene, or "hardware"),
+    ``config`` (the whole config table), ``perception``, ``rate_hz`` and the RECORD limits ``tau_max``. A
+    recording without ``tau_max`` takes it from its config: record.tau_max, else motors.tau_max, else the
+    motor model's default (MODEL_TAU_MAX).
+    """
+    meta = dataset.metadata
+    config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    m = dataset.command.shape[1]
+    tau = meta.get("tau_max")
+    if tau is None:
+        record, motors = config.get("record", {}), config.get("motors", {})
+        tau = record.get("tau_max") or motors.get("tau_max") or MODEL_TAU_MAX.get(motors.get("model", ""))
+    if not tau:
+        raise TrainingError(f"{getattr(dataset, 'path', 'dataset')}: the recording says nothing of its torque "
+                            "limit (no tau_max in its metadata or config)")
+    tau = tuple(float(v) for v in np.broadcast_to(np.asarray(tau, dtype=np.float64).reshape(-1), (m,)))
+    rate = meta.get("rate_hz") or config.get("daemon", {}).get("rate_hz")
+    if not rate:
+        steps = np.diff(np.asarray(dataset.timestamp, dtype=np.float64))
+        rate = 1.0 / float(np.median(steps)) if steps.size else 30.0
+    table = meta.get("perception") or config.get("perception") or {}
+    known = {f.name for f in dataclasses.fields(PerceptionConfig)}
+    perception = PerceptionConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                     for k, v in table.items() if k in known})
+    source = str(meta.get("source") or meta.get("scene") or "")
+    return RecordingFacts(scene="" if source == "hardware" else source, tau_max=tau, rate_hz=float(rate),
+                          perception=perception)
+
+
+def dataset_identity(dataset, path: str) -> DatasetIdentity:
+    """A content hash of what training reads (images, joint states, commands, segments), plus size and scene."""
+    digest = hashlib.sha256()
+    for name in ("binary", "flow", "depth", "position", "velocity", "joint_torque", "command"):
+        array = getattr(dataset, name)
+        if array is not None:
+            digest.update(name.encode())
+            digest.update(np.ascontiguousarray(array).tobytes())
+    digest.update(repr(list(dataset.segments())).encode())
+    return DatasetIdentity(path=str(Path(path).resolve()), sha256=digest.hexdigest(), frames=len(dataset.binary),
+                           scene=recording_facts(dataset).scene)
+
+
+class TrainingData:
+    """The frames of one or more recordings, their samples, and the train/validation split.
+
+    Arrays over all frames F of all recordings (concatenated): binary (F, S, S) uint8, flow (F, 2, S, S)
+    float16, depth (F, S, S) float16 or None, joint (F, M, 3) float32, command (F, M) float32, blurred
+    (F, S, S) float16 (the loss target made from each frame). ``train_index`` and ``validation_index``:
+    frame numbers t of the samples, int64.
+    """
+
+    def __init__(self, datasets: Sequence[Any], horizon: int, beta: float = 0.5,
+                 validation_fraction: float = 0.15, validation_chunk_s: float = 20.0,
+                 paths: Optional[Sequence[str]] = None):
+        if not datasets:
+            raise TrainingError("no dataset given")
+        paths = list(paths) if paths is not None else [getattr(d, "path", f"dataset{i}") for i, d in
+                                                       enumerate(datasets)]
+        facts = [recording_facts(d) for d in datasets]
+        self._check_compatible(datasets, facts, paths)
+        self.horizon = horizon
+        self.facts = facts[0]
+        self.identities = tuple(dataset_identity(d, p) for d, p in zip(datasets, paths))
+        self.binary = np.concatenate([np.asarray(d.binary, np.uint8) for d in datasets])
+        self.flow = np.concatenate([np.asarray(d.flow, np.float16) for d in datasets])
+        depth = [d.depth for d in datasets]
+        self.depth = None if depth[0] is None else np.concatenate([np.asarray(x, np.float16) for x in depth])
+        self.joint = np.concatenate([np.stack([d.position, d.velocity, d.joint_torque], axis=-1)
+                                     .astype(np.float32) for d in datasets])
+        self.command = np.concatenate([np.asarray(d.command, np.float32) for d in datasets])
+        self.blurred = np.stack([blurred_target(mask, beta) for mask in self.binary]).astype(np.float16)
+        chunk_frames = max(horizon + 2, int(round(validation_chunk_s * self.facts.rate_hz)))
+        self.train_index, self.validation_index = self._split(datasets, horizon, validation_fraction,
+                                                              chunk_frames)
+        if len(self.train_index) < 2 or len(self.validation_index) < 1:
+            raise TrainingError(f"too little data for T = {horizon}: {len(self.train_index)} training and "
+                                f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
+
+    @staticmethod
+    def _check_compatible(datasets, facts, paths) -> None:
+        first = datasets[0]
+        for dataset, fact, path in zip(datasets, facts, paths):
+            for name in ("binary", "flow", "command"):
+                if getattr(dataset, name).shape[1:] != getattr(first, name).shape[1:]:
+                    raise TrainingError(f"{path}: {name} has shape {getattr(dataset, name).shape[1:]} per "
+                                        f"frame, {paths[0]} has {getattr(first, name).shape[1:]}")
+            if (dataset.depth is None) != (first.depth is None):
+                raise TrainingError(f"{path} and {paths[0]}: one has depth, the other not")
+            if not np.allclose(fact.tau_max, facts[0].tau_max):
+                raise TrainingError(f"{path}: tau_max {fact.tau_max} differs from {paths[0]}'s {facts[0].tau_max}")
+            if len(dataset.binary) == 0:
+                raise TrainingError(f"{path}: the recording is empty")
+
+    @staticmethod
+    def _split(datasets, horizon: int, fraction: float, chunk_frames: int):
+        chunks = []  # (start, stop) in concatenated frame numbers; every chunk lies inside one gapless run
+        offset = 0
+        for dataset in datasets:
+            for start, stop in dataset.segments():
+                for chunk_start in range(start, stop, chunk_frames):
+                    chunks.append((offset + chunk_start, offset + min(stop, chunk_start + chunk_frames)))
+            offset += len(dataset.binary)
+        count = max(1, int(round(fraction * len(chunks)))) if len(chunks) > 1 else 0
+        held_out = {int((i + 0.5) * len(chunks) / count) for i in range(count)}
+        train, validation = [], []
+        for number, (start, stop) in enumerate(chunks):
+            samples = np.arange(start, max(start, stop - horizon), dtype=np.int64)
+            (validation if number in held_out else train).append(samples)
+        empty = np.zeros(0, np.int64)
+        return (np.concatenate(train) if train else empty), (np.concatenate(validation) if validation else empty)
+
+    @property
+    def spec(self) -> NetSpec:
+        channels = 3 if self.depth is None else 4
+        return NetSpec(channels, self.command.shape[1], self.horizon, self.binary.shape[1])
+
+    def normalisation(self) -> Normalisation:
+        """Input statistics over the training samples' frames (the torque sequence is scaled by tau_max)."""
+        frames = self.train_index
+        means, stds = [float(self.binary[frames].mean())], [float(self.binary[frames].std())]
+        for channel in range(2):
+            values = self.flow[frames, channel].astype(np.float32)
+            means.append(float(values.mean()))
+            stds.append(float(values.std()))
+        if self.depth is not None:
+            values = self.depth[frames].astype(np.float32)
+            means.append(float(values.mean()))
+            stds.append(float(values.std()))
+        joint = self.joint[frames]
+        joint_std = np.maximum(joint.std(axis=0), MIN_JOINT_STD)
+        return Normalisation(image_mean=tuple(means), image_std=tuple(max(s, MIN_IMAGE_STD) for s in stds),
+                             joint_mean=tuple(tuple(float(v) for v in row) for row in joint.mean(axis=0)),
+                             joint_std=tuple(tuple(float(v) for v in row) for row in joint_std),
+                             torque_scale=tuple(float(v) for v in self.facts.tau_max))
+
+    def batch(self, frames: np.ndarray) -> Batch:
+        """The samples starting at frame numbers ``frames`` (B,)."""
+        frames = np.asarray(frames, dtype=np.int64)
+        future = frames + self.horizon
+        parts = [self.binary[frames, None].astype(np.float32), self.flow[frames].astype(np.float32)]
+        if self.depth is not None:
+            parts.append(self.depth[frames, None].astype(np.float32))
+        sequence = self.command[frames[:, None] + np.arange(self.horizon)]
+        return Batch(image=torch.from_numpy(np.concatenate(parts, axis=1)),
+                     joint=torch.from_numpy(self.joint[frames]),
+                     torques=torch.from_numpy(np.ascontiguousarray(sequence)),
+                     target=torch.from_numpy(self.blurred[future].astype(np.float32)),
+                     current=torch.from_numpy(self.binary[frames].astype(np.float32)),
+                     future=torch.from_numpy(self.binary[future].astype(np.float32)))
+
+    def mean_image(self) -> np.ndarray:
+        """(S, S) float32: the mean binary image over the training frames (a baseline)."""
+        return self.binary[self.train_index].mean(axis=0, dtype=np.float64).astype(np.float32)
+
+
+@dataclass
+class EpochRecord:
+    epoch: int
+    train_loss: float
+    validation_loss: float
+    learning_rate: float
+    seconds: float
+
+
+@dataclass
+class TrainResult:
+    """The best net (eval mode), its metadata (with held-out metrics), and the per-epoch history."""
+
+    net: DynamicsNet
+    metadata: ModelMetadata
+    history: list[EpochRecord]
+    best_epoch: int
+    seconds: float
+    stopped_because: str
+    figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of the validation samples
+    data: TrainingData = field(repr=False)
+
+
+def validation_loss(net: DynamicsNet, data: TrainingData, frames: np.ndarray, batch_size: int = 256) -> float:
+    """Mean MSE against the blurred target over ``frames`` (net put in eval mode)."""
+    net.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for start in range(0, len(frames), batch_size):
+            batch = data.batch(frames[start:start + batch_size])
+            loss = torch.mean((net(batch.image, batch.joint, batch.torques) - batch.target) ** 2, dim=(1, 2))
+            total += float(loss.sum())
+            count += len(loss)
+    return total / max(count, 1)
+
+
+def _fingerprint(config: TrainConfig, data: TrainingData) -> dict:
+    return {"config": dataclasses.asdict(config), "datasets": [i.sha256 for i in data.identities]}
+
+
+def _learning_rate(config: TrainConfig, epoch: int) -> float:
+    progress = epoch / max(1, config.epochs - 1)
+    return config.learning_rate * (1.0 - (1.0 - config.lr_decay) * progress)
+
+
+def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainConfig, epoch: int,
+                 rate: float) -> float:
+    """One pass over the training samples in the order of seed (config.seed, epoch); the mean batch loss."""
+    for group in optimiser.param_groups:
+        group["lr"] = rate
+    net.train()
+    order = np.random.default_rng([config.seed, epoch]).permutation(data.train_index)
+    batches = len(order) // config.batch_size
+    total = 0.0
+    for number in range(batches):
+        batch = data.batch(order[number * config.batch_size:(number + 1) * config.batch_size])
+        optimiser.zero_grad(set_to_none=True)
+        loss = torch.mean((net(batch.image, batch.joint, batch.torques) - batch.target) ** 2)
+        loss.backward()
+        optimiser.step()
+        total += float(loss.detach())
+    return total / batches
+
+
+def _save_checkpoint(path: Path, state: dict) -> None:
+    temporary = path.with_name(f".{path.name}.tmp")
+    torch.save(state, temporary)
+    os.replace(temporary, path)
+
+
+def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os.PathLike] = None,
+          resume: bool = False, progress: bool = True,
+          on_epoch: Optional[Callable[[EpochRecord], None]] = None) -> TrainResult:
+    """Train a DynamicsNet on ``data`` (built with ``config.horizon``); see the module docstring.
+
+    checkpoint: file written after every epoch (None: none). resume: continue from ``checkpoint`` if it
+    exists; it must come from the same config and data (TrainingError otherwise).
+    """
+    from tqdm import tqdm
+
+    from model.metrics import calibrate_threshold, held_out_figures, validation_metrics
+
+    if data.horizon != config.horizon:
+        raise TrainingError(f"data prepared for T = {data.horizon}, config has T = {config.horizon}")
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    net = DynamicsNet(data.spec, data.normalisation())
+    optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    history: list[EpochRecord] = []
+    best = {"loss": float("inf"), "epoch": -1, "state": copy.deepcopy(net.state_dict())}
+    elapsed, start_epoch = 0.0, 0
+    checkpoint = Path(checkpoint) if checkpoint is not None else None
+    fingerprint = _fingerprint(config, data)
+    if resume and checkpoint is not None and checkpoint.exists():
+        state = torch.load(checkpoint, weights_only=False)
+        if state.get("format") != CHECKPOINT_FORMAT or state.get("fingerprint") != fingerprint:
+            raise TrainingError(f"checkpoint {checkpoint} belongs to another training run (other data or "
+                                f"settings); delete it or train without --resume")
+        net.load_state_dict(state["net"])
+        optimiser.load_state_dict(state["optimiser"])
+        history = [EpochRecord(**r) for r in state["history"]]
+        best = state["best"]
+        elapsed, start_epoch = state["elapsed"], len(history)
+
+    if len(data.train_index) < config.batch_size:
+        raise TrainingError(f"{len(data.train_index)} training samples, fewer than one batch of "
+                            f"{config.batch_size}")
+    stopped = "epochs"
+    bar = tqdm(total=config.epochs, initial=start_epoch, desc=f"train T={config.horizon}", unit="epoch",
+               disable=not progress, dynamic_ncols=True)
+    try:
+        for epoch in range(start_epoch, config.epochs):
+            if history and history[-1].epoch - best["epoch"] >= config.patience:
+                stopped = "early stop"
+                break
+            if elapsed > config.max_minutes * 60:
+                stopped = "time budget"
+                break
+            began = time.monotonic()
+            rate = _learning_rate(config, epoch)
+            train_loss = _train_epoch(net, optimiser, data, config, epoch, rate)
+            record = EpochRecord(epoch=epoch, train_loss=train_loss,
+                                 validation_loss=validation_loss(net, data, data.validation_index),
+                                 learning_rate=rate, seconds=time.monotonic() - began)
+            history.append(record)
+            elapsed += record.seconds
+            if record.validation_loss < best["loss"]:
+                best = {"loss": record.validation_loss, "epoch": epoch, "state": copy.deepcopy(net.state_dict())}
+            if checkpoint is not None:
+                _save_checkpoint(checkpoint, {"format": CHECKPOINT_FORMAT, "fingerprint": fingerprint,
+                                              "net": net.state_dict(), "optimiser": optimiser.state_dict(),
+                                              "history": [dataclasses.asdict(r) for r in history], "best": best,
+                                              "elapsed": elapsed})
+            bar.update(1)
+            bar.set_postfix(train=f"{record.train_loss:.4f}", val=f"{record.validation_loss:.4f}",
+                            best=f"{best['loss']:.4f}@{best['epoch']}")
+            if on_epoch is not None:
+                on_epoch(record)
+    finally:
+        bar.close()
+
+    net.load_state_dict(best["state"])
+    net.eval()
+    threshold = calibrate_threshold(net, data, data.train_index)
+    figures = held_out_figures(net, data, data.validation_index, threshold=threshold)
+    metrics = validation_metrics(figures, threshold,
+                                 train_loss=history[best["epoch"]].train_loss if history else None)
+    training = TrainingRecord(seed=config.seed, epochs=len(history), best_epoch=best["epoch"],
+                              train_samples=len(data.train_index), duration_s=elapsed,
+                              torch_version=torch.__version__,
+                              created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                              config=dataclasses.asdict(config))
+    from model.export import make_metadata
+    metadata = make_metadata(net, data.facts.tau_max, rate_hz=data.facts.rate_hz, beta=config.beta,
+                             perception=data.facts.perception, datasets=data.identities, metrics=metrics,
+                             training=training)
+    return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best["epoch"], seconds=elapsed,
+                       stopped_because=stopped, figures=figures, data=data)

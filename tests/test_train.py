@@ -1,0 +1,165 @@
+"""Training mechanics on a tiny synthetic pendulum (no simulator): the split by time, no sample across a gap,
+seeded and resumable training, metrics and baselines, the command line."""
+import dataclasses
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from model.metrics import held_out_figures, mean_image_mask
+from model.config import TrainConfig
+from model.train import TrainingData, TrainingError, train
+
+torch.set_num_threads(1)
+
+S = 64
+TAU_MAX = 0.2
+
+
+class ArrayDataset:
+    """The access pattern of model.dataset.Dataset over in-memory arrays."""
+
+    def __init__(self, arrays: dict, metadata: dict, segments: list, path: str = "synthetic"):
+        for name, value in arrays.items():
+            setattr(self, name, value)
+        self.metadata = metadata
+        self._segments = segments
+        self.path = path
+
+    def segments(self):
+        return list(self._segments)
+
+
+def pendulum_dataset(frames: int, seed: int = 0, gap_at: int | None = None) -> ArrayDataset:
+    """A weighted rod under random torque at 30 Hz, drawn as a 64x64 binary image with its flow.
+
+    Frame ``gap_at`` (if given) starts a new segment, as after dropped frames.
+    """
+    rng = np.random.default_rng(seed)
+    dt, theta, omega, tau = 1 / 30, 0.0, 0.0, 0.0
+    pivot, length = np.array([32.0, 12.0]), 30.0
+    arrays = {k: [] for k in ("binary", "flow", "position", "velocity", "joint_torque", "command", "timestamp")}
+    for frame in range(frames):
+        tip = pivot + length * np.array([np.sin(theta), np.cos(theta)])
+        image = np.zeros((S, S), np.uint8)
+        cv2.line(image, tuple(int(v) for v in pivot), tuple(int(round(v)) for v in tip), 1, 3)
+        flow = np.zeros((2, S, S), np.float32)
+        ys, xs = np.nonzero(image)
+        radius = np.hypot(xs - pivot[0], ys - pivot[1])
+        flow[0, ys, xs] = np.clip(radius * omega * np.cos(theta) * dt / 4, -1, 1)
+        flow[1, ys, xs] = np.clip(-radius * omega * np.sin(theta) * dt / 4, -1, 1)
+        arrays["binary"].append(image)
+        arrays["flow"].append(flow)
+        arrays["position"].append([theta])
+        arrays["velocity"].append([omega])
+        arrays["joint_torque"].append([tau])
+        tau = float(np.clip(tau + rng.uniform(-0.1, 0.1), -TAU_MAX, TAU_MAX))
+        arrays["command"].append([tau])
+        arrays["timestamp"].append(frame * dt)
+        for _ in range(10):
+            omega += (-9.0 * np.sin(theta) - 0.8 * omega + 60.0 * tau) * dt / 10
+            theta += omega * dt / 10
+    arrays = {k: np.asarray(v, np.float32 if k != "binary" else np.uint8) for k, v in arrays.items()}
+    arrays["timestamp"] = arrays["timestamp"].astype(np.float64)
+    arrays["depth"] = None
+    segments = [(0, frames)] if gap_at is None else [(0, gap_at), (gap_at, frames)]
+    return ArrayDataset(arrays, {"tau_max": [TAU_MAX], "rate_hz": 30.0, "scene": "pendulum"}, segments)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return TrainingData([pendulum_dataset(900, gap_at=450)], horizon=5, validation_fraction=0.25,
+                        validation_chunk_s=5.0)
+
+
+def _windows(frames, horizon):
+    return {int(t) + k for t in frames for k in range(horizon + 1)}
+
+
+def test_validation_is_held_out_by_time_and_no_sample_crosses_a_gap(data):
+    train_frames = _windows(data.train_index, data.horizon)
+    validation_frames = _windows(data.validation_index, data.horizon)
+    assert not train_frames & validation_frames
+    assert 0.15 < len(data.validation_index) / (len(data.train_index) + len(data.validation_index)) < 0.35
+    for t in np.concatenate([data.train_index, data.validation_index]):
+        assert not (t < 450 < t + data.horizon + 1 and t != 450), f"sample {t} spans the gap at 450"
+    # held-out chunks are spread over the recording, not only its end
+    assert data.validation_index.min() < 450 < data.validation_index.max()
+
+
+def test_batches_use_the_applied_command_and_the_future_image(data):
+    t = data.train_index[:4]
+    batch = data.batch(t)
+    assert batch.image.shape == (4, 3, S, S) and batch.torques.shape == (4, data.horizon, 1)
+    assert torch.equal(batch.torques[:, :, 0], torch.from_numpy(data.command[t[:, None] + np.arange(5), 0]))
+    assert torch.equal(batch.future, torch.from_numpy(data.binary[t + 5].astype(np.float32)))
+    assert float(batch.target.max()) == pytest.approx(1.0)
+
+
+def test_normalisation_comes_from_the_data(data):
+    normalisation = data.normalisation()
+    assert normalisation.torque_scale == (TAU_MAX,)
+    assert normalisation.image_mean[0] == pytest.approx(float(data.binary[data.train_index].mean()), rel=1e-5)
+    assert normalisation.joint_std[0][1] > 0.1  # the rod does swing
+
+
+def test_too_little_data_is_refused():
+    with pytest.raises(TrainingError, match="too little data"):
+        TrainingData([pendulum_dataset(12)], horizon=10)
+
+
+CONFIG = TrainConfig(horizon=5, epochs=4, batch_size=32, patience=10, threads=1, validation_chunk_s=5.0,
+                     validation_fraction=0.25)
+
+
+def test_training_lowers_the_loss_is_seeded_and_resumes_exactly(data, tmp_path):
+    first = train(data, CONFIG, checkpoint=tmp_path / "a.ckpt", progress=False)
+    assert first.history[-1].train_loss < first.history[0].train_loss
+    assert first.metadata.metrics.samples == len(data.validation_index)
+    assert first.metadata.training.epochs == 4 and first.metadata.horizon == 5
+    # interrupted (Ctrl-C) after two epochs, then resumed: the same weights as the uninterrupted run
+    def interrupt(record):
+        if record.epoch == 1:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        train(data, CONFIG, checkpoint=tmp_path / "b.ckpt", progress=False, on_epoch=interrupt)
+    resumed = train(data, CONFIG, checkpoint=tmp_path / "b.ckpt", resume=True, progress=False)
+    assert [r.epoch for r in resumed.history] == [0, 1, 2, 3]
+    for a, b in zip(first.net.state_dict().values(), resumed.net.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_resume_refuses_a_checkpoint_of_another_run(data, tmp_path):
+    train(data, dataclasses.replace(CONFIG, epochs=1), checkpoint=tmp_path / "c.ckpt", progress=False)
+    with pytest.raises(TrainingError, match="another training run"):
+        train(data, dataclasses.replace(CONFIG, epochs=1, seed=5), checkpoint=tmp_path / "c.ckpt",
+              resume=True, progress=False)
+
+
+def test_metrics_and_baselines(data):
+    net = train(data, dataclasses.replace(CONFIG, epochs=1), progress=False).net
+    figures = held_out_figures(net, data, data.validation_index)
+    assert figures.chamfer.shape == figures.copy.shape == (len(data.validation_index),)
+    assert (figures.copy >= 0).all() and figures.copy.mean() > 0
+    mask = mean_image_mask(data)
+    area = data.binary[data.train_index].sum(axis=(1, 2)).mean()
+    assert abs(int(mask.sum()) - area) <= 0.2 * area
+    summary = figures.summary()
+    assert json.loads(json.dumps(summary))["samples"] == len(data.validation_index)
+
+
+def test_report_directory(data, tmp_path):
+    from model.report import write_report
+
+    result = train(data, dataclasses.replace(CONFIG, epochs=1), progress=False)
+    files = write_report(result, tmp_path / "report", samples=3)
+    names = {f.name for f in files}
+    assert names == {"predictions.png", "torque_sweep.png", "learning_curve.png", "chamfer.png", "metrics.json"}
+    for f in files:
+        if f.suffix == ".png":
+            assert f.read_bytes().startswith(b"\x89PNG")
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["held_out"]["samples"] == len(data.validation_index)
+    assert metrics["metadata"]["horizon"] == 5 and 0.2 <= metrics["threshold"] <= 0.8

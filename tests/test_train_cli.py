@@ -1,0 +1,64 @@
+"""``dnctl train`` on a short lockstep sim recording, ``dnctl model info``, and the offline recorder."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from bench.sim_recording import record_sim
+from model.dataset import open_dataset
+from model.loading import HardwareSpec, load_model
+from tools.cli import main
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "rod"
+    record_sim(path, "rod", 360, seed=3, progress=False)
+    return path
+
+
+def test_offline_recording_is_a_dataset_with_the_applied_command(recording):
+    dataset = open_dataset(recording)
+    assert len(dataset) == 360 and dataset.segments() == [(0, 360)]
+    assert dataset.metadata["source"] == "rod" and dataset.metadata["tau_max"] == [0.2]
+    command = np.asarray(dataset.command)
+    assert np.abs(command).max() <= 0.2 + 1e-9 and np.abs(command).max() > 0.05
+    # the measured torque follows the applied command one cycle later (zero-order hold in the sim)
+    assert np.corrcoef(command[:-1, 0], np.asarray(dataset.joint_torque)[1:, 0])[0, 1] > 0.9
+    assert np.ptp(np.asarray(dataset.position)) > 0.05  # the rod moved
+
+
+def test_train_command_exports_a_loadable_model_and_report(recording, tmp_path, capsys):
+    out, report = tmp_path / "rod_T5.pt", tmp_path / "report"
+    status = main(["train", str(recording), "--horizon", "5", "--out", str(out), "--report", str(report),
+                   "--epochs", "2", "--batch-size", "16", "--threads", "1", "--validation-chunk-s", "3",
+                   "--quiet"])
+    assert status == 0
+    printed = capsys.readouterr().out
+    assert "held out" in printed and "copy-current" in printed and "trained 2 epochs in" in printed
+    loaded = load_model(out, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), image_size=64))
+    assert loaded.metadata.horizon == 5 and loaded.metadata.datasets[0].frames == 360
+    assert loaded.metadata.datasets[0].scene == "rod"
+    assert (report / "predictions.png").exists() and (report / "metrics.json").exists()
+    assert (tmp_path / "rod_T5.pt.ckpt").exists()
+
+    assert main(["model", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "T = 5 frames" in text and "tau_max = [0.2] Nm" in text and "held out" in text
+    assert main(["model", "info", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["horizon"] == 5
+
+
+def test_model_info_of_a_non_model_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"nope")
+    assert main(["model", "info", str(bad)]) == 2
+    assert "not a TorchScript model" in capsys.readouterr().err
+
+
+def test_train_refuses_a_missing_dataset(tmp_path, capsys):
+    assert main(["train", str(tmp_path / "nothing"), "--horizon", "5", "--out", str(tmp_path / "m.pt")]) == 2
+    assert "no such recording" in capsys.readouterr().err
