@@ -12,6 +12,7 @@ import time
 BENCHMARKS: tuple[str, ...] = (
     "planner",        # one planning step against the naive reference (issue 6)
     "perception",     # perception + flow per frame, flow methods' speed and accuracy (issue 4)
+    "recording",      # lockstep `dnctl record --minutes 6` throughput; 1 real-time minute, 0 gaps (issue 4)
     "sim_throughput",  # lockstep frames/s per scene incl. rendering, x real time; physics-only reference (issue 2)
     "dynamixel_bus",  # sync read + write round trip over the XM430 emulator; silent-motor cost (issue 7)
 )

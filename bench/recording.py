@@ -1,0 +1,129 @@
+"""RECORD throughput and timing, through the real path: a `dnctl daemon` process on the sim rod and the
+`dnctl record` client, then `dnctl dataset info` on the result.
+
+1. Lockstep: `dnctl record --minutes 6` -> exactly 10,800 frames; target 6 simulated minutes in <= 60 s.
+   Reference in the same run: the same 10,800 cycles in-process without daemon, recorder or writer (sim
+   camera + motors, perception, RandomTorque): the floor the recording path adds to.
+2. Real time: `dnctl record --minutes 1` -> 1,800 frames and 0 gaps (skipped slots) at 30 Hz.
+``--quick``: 0.5 lockstep minutes and 0.1 real-time minutes (a smoke check, not figures).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DNCTL = [sys.executable, "-m", "tools.cli"]
+TARGET_LOCKSTEP_S = 60.0
+
+
+class SimDaemon:
+    """A `dnctl daemon` on the sim rod with private sockets and state, for one benchmark."""
+
+    def __init__(self, clock: str):
+        self.home = Path(tempfile.mkdtemp(prefix="dnb", dir="/tmp"))  # short: ipc paths are limited
+        config = self.home / "dnctl.toml"
+        config.write_text(f'[sim]\nclock = "{clock}"\n[daemon]\nruntime_dir = "{self.home / "run"}"\n'
+                          f'state_dir = "{self.home / "state"}"\n')
+        self.env = {**os.environ, "DNCTL_CONFIG": str(config), "PYTHONUNBUFFERED": "1"}
+        self.process = None
+
+    def __enter__(self) -> "SimDaemon":
+        self._log = open(self.home / "daemon.log", "wb")
+        self.process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=self._log,
+                                        stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 120
+        while self.dnctl("status").returncode != 0:
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the daemon did not start:\n{(self.home / 'daemon.log').read_text()}")
+            time.sleep(0.3)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            self.process.wait(60)
+        self._log.close()
+        shutil.rmtree(self.home, ignore_errors=True)
+
+    def dnctl(self, *args, timeout: float = 900) -> subprocess.CompletedProcess:
+        return subprocess.run(DNCTL + list(args), cwd=ROOT, env=self.env, capture_output=True, text=True,
+                              timeout=timeout)
+
+    def record(self, minutes: float) -> tuple[float, dict]:
+        """(wall seconds of `dnctl record`, `dnctl dataset info --json` of the result)."""
+        started = time.monotonic()
+        result = self.dnctl("record", "--minutes", str(minutes), "--out", str(self.home / "out"))
+        seconds = time.monotonic() - started
+        if result.returncode != 0:
+            raise RuntimeError(f"dnctl record failed:\n{result.stdout}\n{result.stderr}")
+        path = result.stdout.strip().splitlines()[-1]
+        info = json.loads(self.dnctl("dataset", "info", path, "--json").stdout)
+        return seconds, info
+
+
+def in_process_floor(frames: int) -> float:
+    """Seconds for ``frames`` lockstep cycles of sim + perception + RandomTorque, nothing written."""
+    from daemon.config import load_config
+    from daemon.recorder import make_random_torque
+    from drivers import registry
+    from drivers.clock import LockstepClock
+    from model.perception import Perception
+
+    config = load_config(None, ["sim.clock=lockstep"])
+    clock = LockstepClock()
+    context = registry.BackendContext(config, clock)
+    camera = registry.create_camera(config.camera, context)
+    motors = registry.create_motor_bus(config.motors, context)
+    camera.connect()
+    motors.connect()
+    motors.activate()
+    perception = Perception(config.perception)
+    policy = make_random_torque(config, motors.tau_max, motors.actuator_models)
+    started = time.monotonic()
+    for k in range(frames):
+        clock.sleep_until(k / config.daemon.rate_hz)
+        perception.process(camera.read())
+        motors.read()
+        motors.write(policy.next())
+    seconds = time.monotonic() - started
+    motors.deactivate()
+    motors.disconnect()
+    camera.disconnect()
+    return seconds
+
+
+def summary(info: dict) -> str:
+    return (f"{info['frames']} frames, {info['duration_s']:.1f} s recorded, {info['gaps']} gaps, "
+            f"{info['dropped']} dropped, max|tau| {max(info['max_abs_tau']):.4f} Nm, max|d tau| "
+            f"{max(info['max_abs_dtau']):.4f} Nm/frame, {info['integrity']['description']}")
+
+
+def run(quick: bool) -> None:
+    lockstep_minutes, realtime_minutes = (0.5, 0.1) if quick else (6.0, 1.0)
+    frames = round(lockstep_minutes * 60 * 30)
+    with SimDaemon("lockstep") as daemon:
+        seconds, info = daemon.record(lockstep_minutes)
+    floor = in_process_floor(frames)
+    print(f"lockstep `dnctl record --minutes {lockstep_minutes:g}`: {seconds:.1f} s wall for "
+          f"{lockstep_minutes * 60:.0f} simulated s ({lockstep_minutes * 60 / seconds:.1f}x real time); "
+          f"{'ok' if info['frames'] == frames else 'WRONG FRAME COUNT'} "
+          f"({'within' if seconds <= TARGET_LOCKSTEP_S * lockstep_minutes / 6 else 'OVER'} the "
+          f"{TARGET_LOCKSTEP_S * lockstep_minutes / 6:.0f} s target)")
+    print(f"  {summary(info)}")
+    print(f"  reference, the same {frames} cycles in-process without daemon or recorder: {floor:.1f} s "
+          f"(recording path / reference = {seconds / floor:.2f}, daemon start and client included)")
+    with SimDaemon("realtime") as daemon:
+        seconds, info = daemon.record(realtime_minutes)
+    expected = round(realtime_minutes * 60 * 30)
+    print(f"real time `dnctl record --minutes {realtime_minutes:g}`: {seconds:.1f} s wall "
+          f"(reference: {realtime_minutes * 60:.0f} s of real time, ratio {seconds / (realtime_minutes * 60):.3f}); "
+          f"{'ok' if info['frames'] == expected and info['gaps'] == 0 else 'NOT'} {expected} frames with 0 gaps")
+    print(f"  {summary(info)}")

@@ -1,0 +1,86 @@
+"""RECORD against the real daemon process on the sim: `dnctl record --minutes 6` in lockstep gives exactly
+10,800 frames within the torque limits; kill -9 mid-recording keeps every frame older than about a second
+and `dataset info` reports the truncation; SIGTERM loses nothing. (Real time: bench/recording.py.)"""
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+
+from test_daemon_support import DaemonProcess, wait_until
+
+
+def dataset_info(daemon, path) -> dict:
+    return json.loads(daemon.dnctl("dataset", "info", path, "--json", check=True).stdout)
+
+
+@pytest.fixture(scope="module")
+def lockstep():
+    process = DaemonProcess(clock="lockstep").start()
+    yield process
+    process.cleanup()
+
+
+def test_lockstep_six_minutes_is_exactly_10800_frames_within_the_limits(lockstep, tmp_path):
+    started = time.monotonic()
+    result = lockstep.dnctl("record", "--minutes", "6", "--out", str(tmp_path), timeout=300, check=True)
+    seconds = time.monotonic() - started
+    path = result.stdout.strip().splitlines()[-1]
+    info = dataset_info(lockstep, path)
+    print(f"lockstep 6-minute recording: {seconds:.1f} s wall")
+    assert info["frames"] == 10_800 and info["gaps"] == 0 and info["dropped"] == 0
+    assert info["duration_s"] == pytest.approx(360.0, abs=1e-6)
+    assert max(info["max_abs_tau"]) <= 0.2 and max(info["max_abs_dtau"]) <= 0.1
+    assert max(info["max_abs_tau"]) > 0.19  # the policy uses the range
+    assert info["integrity"]["closed_cleanly"] and info["source"] == "rod"
+    text = lockstep.dnctl("dataset", "info", path, check=True).stdout
+    assert "frames        10800" in text and "closed cleanly, intact" in text
+
+
+def start_recording(daemon, out_dir) -> str:
+    with daemon.client() as client:
+        return client.call("record", minutes=30.0, out_dir=str(out_dir))["path"]
+
+
+def recorded_frames(daemon) -> int:
+    return (daemon.status()["recording"] or {}).get("frames", 0)
+
+
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_kill_9_mid_recording_keeps_all_but_the_last_second(clock, tmp_path):
+    from model.dataset import open_dataset
+    daemon = DaemonProcess(clock=clock).start()
+    try:
+        path = start_recording(daemon, tmp_path)
+        assert wait_until(lambda: recorded_frames(daemon) > 90, 60)
+        old = recorded_frames(daemon)  # frames the loop had made by now, over a second before the kill
+        time.sleep(1.2)
+        daemon.process.send_signal(signal.SIGKILL)
+        daemon.process.wait(30)
+    finally:
+        daemon.cleanup()
+    dataset = open_dataset(path)
+    assert len(dataset) >= old
+    assert list(dataset.frame_index) == list(range(len(dataset)))  # intact, contiguous from frame 0
+    info = dataset_info(daemon, path)
+    assert info["frames"] == len(dataset) and not info["integrity"]["closed_cleanly"]
+    assert "not closed cleanly" in info["integrity"]["description"]
+
+
+def test_sigterm_mid_recording_loses_nothing(tmp_path):
+    from model.dataset import open_dataset
+    daemon = DaemonProcess(clock="realtime").start()
+    try:
+        path = start_recording(daemon, tmp_path)
+        assert wait_until(lambda: recorded_frames(daemon) > 60, 60)
+        made = recorded_frames(daemon)
+        assert daemon.signal(signal.SIGTERM) == 0
+    finally:
+        daemon.cleanup()
+    dataset = open_dataset(path)
+    info = dataset_info(daemon, path)
+    assert info["integrity"]["closed_cleanly"] and info["integrity"]["torn_bytes"] == 0
+    assert dataset.closed["frames"] == len(dataset) == dataset.closed["submitted"] >= made
+    assert info["dropped"] == 0  # a gap here would be a skipped slot (overrun), which is timing, not loss
