@@ -77,6 +77,7 @@ class PlannerConfig:
     beta: blur scale of the target in the loss 1 - tanh(beta * DT) (0.5, as in training).
     budget_ms: per-cycle planning budget in ms; anytime refinement starts no iteration that would end past it.
     anytime: after the paper's single step, spend the rest of the budget on further steps of all N candidates.
+    seed: of the planner's random draws (Random, Shift noise); reproducible in lockstep simulation.
     """
 
     method: str = "mixed"
@@ -87,6 +88,7 @@ class PlannerConfig:
     beta: float = 0.5
     budget_ms: float = 15.0
     anytime: bool = False
+    seed: int = 0
 
     def __post_init__(self):
         require(self.method in PLANNER_METHODS, "method", "one of " + ", ".join(PLANNER_METHODS))

@@ -1,6 +1,475 @@
-"""dnctl subcommands of this group (filled in by the issue that owns it)."""
+"""``dnctl eval``: the paper's control experiments in lockstep simulation (its Figs. 8 and 11).
+
+For each scene, each of its two targets (``TARGETS``: one the object can hold still, one it cannot), each
+horizon T and each method (an initialiser, the anytime variant, and No Optimization), ``--episodes``
+episodes of ``--seconds`` from rest run in-process through the daemon's own loop
+(daemon.control.run_episode -> daemon.assembly.build_loop). Every frame's chamfer distance to the target is
+kept. Rate(th) is the fraction of a setting's frames (all its episodes pooled) whose chamfer is below th;
+th10 is the chamfer below which No Optimization spends 10% of its frames for that target.
+
+Outputs in ``--out``: ``rate_<scene>.png`` (a row per target, a column per T, a curve per method, like the
+paper's figures), ``episode_<scene>_<target>.png`` (current images, chamfer and torque over time of the
+first episode with T = 10 and the first optimising method), ``summary.json`` and ``table.md``.
+Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them).
+"""
 from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from drivers.errors import DnctlError
+
+SCENES = ("rod", "string", "string_floor", "cloth")
+HORIZONS = (5, 10, 15)
+NO_OPTIMIZATION = "none"
+# method name -> changes to the [planner] config; "none" is the random-torque baseline (no model).
+METHODS: dict[str, dict] = {
+    "random": {"method": "random", "anytime": False},
+    "constant": {"method": "constant", "anytime": False},
+    "shift": {"method": "shift", "anytime": False},
+    "mixed": {"method": "mixed", "anytime": False},
+    "mixed-anytime": {"method": "mixed", "anytime": True},
+    NO_OPTIMIZATION: {},
+}
+LABELS = {"random": "Random", "constant": "Constant", "shift": "Shift", "mixed": "Mixed",
+          "mixed-anytime": "Mixed + anytime", NO_OPTIMIZATION: "No Optimization"}
+RATE_POINTS = 200
+EPISODE_SEED = 1000  # episode e runs on world seed EPISODE_SEED + e and planner seed e, for every method
+
+
+class EvalError(DnctlError, ValueError):
+    """Bad options or missing inputs of `dnctl eval` (the message says what to do)."""
+
+
+@dataclass(frozen=True)
+class EvalTarget:
+    """A target: ``name`` (the paper's A1, ...), the sim pose it is rendered from (``SimWorld.set_pose``
+    keywords, docs/simulation.md), whether the object can stay there with a constant torque, and why."""
+
+    name: str
+    pose: dict
+    holdable: bool
+    description: str
+
+
+TARGETS: dict[str, tuple[EvalTarget, EvalTarget]] = {
+    "rod": (
+        EvalTarget("A1", {"angle": 0.45}, True,
+                   "rod raised 26 deg: inside the static range (tau_max holds it up to about 30 deg)"),
+        EvalTarget("A2", {"angle": 1.5708}, False,
+                   "rod horizontal: holding it needs twice tau_max, so it can only be reached by swinging"),
+    ),
+    "string": (
+        EvalTarget("B1", {"arm": 0.6, "settle": 2.0}, True,
+                   "arm turned 34 deg, the string hanging still from it"),
+        EvalTarget("B2", {"arm": 0.3, "tilt": 0.9}, False,
+                   "string swung out 52 deg to the side: it cannot stay there, only swing through it"),
+    ),
+    "string_floor": (
+        EvalTarget("C1", {"arm": 0.5, "settle": 2.0}, True,
+                   "string dragged to one side and lying still on the floor"),
+        EvalTarget("C2", {"arm": -0.3, "tilt": -0.7}, False,
+                   "string lifted off the floor to the other side: only passed through"),
+    ),
+    "cloth": (
+        EvalTarget("D1", {"unfold": 1.0, "settle": 2.0}, True, "the cloth unfolded flat (the paper's D)"),
+        EvalTarget("D2", {"unfold": 0.5, "settle": 0.0}, False,
+                   "the cloth half unfolded, mid-flip: it falls flat or back when left alone"),
+    ),
+}
+
+
+# --- targets ------------------------------------------------------------------------------------------
+def render_target(config, target: EvalTarget) -> np.ndarray:
+    """(S, S) uint8 {0, 1}: the target's pose rendered by the scene's camera through the perception
+    pipeline of live frames. config: the eval config (its sim scene and perception)."""
+    from drivers.clock import LockstepClock
+    from model.perception import Perception
+    from sim_backend.scenes import make_world
+
+    world = make_world(config.sim, LockstepClock())
+    world.set_pose(**target.pose)
+    perception = Perception(config.perception, use_depth=world.uses_depth or config.camera.depth)
+    frame = world.render((config.camera.width, config.camera.height))
+    mask = np.array(perception.process(frame).binary, np.uint8)
+    if not mask.any():
+        raise EvalError(f"target {target.name} of {config.sim.scene} renders empty: check its pose {target.pose}")
+    return mask
+
+
+# --- runs -----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Setting:
+    """One cell of the experiment: scene x target x horizon x method (horizon None for No Optimization)."""
+
+    scene: str
+    target: str
+    horizon: Optional[int]
+    method: str
+
+
+def scene_config(base, scene: str, seed: int):
+    """``base`` with the sim scene, lockstep time and world seed of an episode (devices simulated)."""
+    return dataclasses.replace(
+        base, sim=dataclasses.replace(base.sim, scene=scene, seed=seed, clock="lockstep"),
+        camera=dataclasses.replace(base.camera, type="sim"), motors=dataclasses.replace(base.motors, type="sim"))
+
+
+def model_path(models: Path, scene: str, horizon: int) -> Path:
+    return models / f"{scene}_T{horizon}.pt"
+
+
+def _policy_factory(base, scene: str, horizon: Optional[int], method: str, models: Path):
+    """(make(seed) -> policy, ModelInfo) for a setting; the model is loaded and prepared once."""
+    from daemon.assembly import build_loop, hardware_spec
+    from daemon.control import NoOptimization, PlannerPolicy, create_planner
+    from daemon.loop import ModelInfo
+    from model.loading import load_model
+
+    config = scene_config(base, scene, EPISODE_SEED)
+    loop = build_loop(config)  # only for its devices' description; nothing is opened
+    tau_max = np.asarray(loop.motors.tau_max, dtype=np.float64)
+    if method == NO_OPTIMIZATION:
+        record_tau = config.record.tau_max or None
+        policy = NoOptimization(tau_max if record_tau is None else np.full_like(tau_max, record_tau),
+                                config.record.dtau_max, seed=0)
+        info = ModelInfo(path="(no optimization)", horizon=0, num_actuators=len(tau_max),
+                         channels=4 if loop.camera.has_depth else 3, image_size=config.perception.size)
+        return policy, info
+    path = model_path(models, scene, horizon)
+    if not path.is_file():
+        raise EvalError(f"no model for {scene} with T = {horizon}: {path} is missing (make it with "
+                        f"`dnctl train DATASET --horizon {horizon} --out {path}`, or pass --models DIR)")
+    loaded = load_model(path, expect=hardware_spec(loop, config))
+    planner_config = dataclasses.replace(config.planner, **METHODS[method])
+    policy = PlannerPolicy(create_planner(loaded, planner_config, tau_max))
+    meta = loaded.metadata
+    info = ModelInfo(path=str(path), horizon=meta.horizon, num_actuators=meta.num_actuators,
+                     channels=meta.channels, image_size=meta.image_size)
+    return policy, info
+
+
+@dataclass
+class SettingResult:
+    setting: Setting
+    chamfer: list          # per episode: (K,) px
+    traces: list           # per episode: EpisodeTrace (images kept for the first only)
+
+
+def run_setting(base, setting: Setting, target_mask: np.ndarray, episodes: int, cycles: int, models: Path,
+                progress=None) -> SettingResult:
+    from daemon.control import run_episode
+
+    policy, info = _policy_factory(base, setting.scene, setting.horizon, setting.method, models)
+    traces = []
+    for episode in range(episodes):
+        policy.reseed(episode)
+        config = scene_config(base, setting.scene, EPISODE_SEED + episode)
+        trace = run_episode(config, policy, target_mask, cycles, info, image_every=10 if episode == 0 else 0)
+        traces.append(trace)
+        if progress is not None:
+            progress.update(1)
+    return SettingResult(setting, [t.chamfer for t in traces], traces)
+
+
+# --- metrics --------------------------------------------------------------------------------------------
+def rate(chamfers: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Rate(th) for each threshold: the fraction of frames whose chamfer is below th (the paper's)."""
+    ordered = np.sort(np.asarray(chamfers, np.float64))
+    return np.searchsorted(ordered, thresholds, side="left") / max(len(ordered), 1)
+
+
+def th10(no_optimization: np.ndarray) -> float:
+    """The chamfer below which No Optimization spends 10% of its frames."""
+    return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
+
+
+def setting_summary(result: SettingResult, threshold: float, reference: np.ndarray, grid: np.ndarray) -> dict:
+    frames = np.concatenate(result.chamfer)
+    curve = rate(frames, grid)
+    traces = result.traces
+    plan_ms = np.concatenate([t.plan_ms for t in traces])
+    improved = np.concatenate([t.loss_after < t.loss_before for t in traces])
+    names = [name for t in traces for name in t.initialiser if name is not None]
+    return {
+        "rate_th10": float(rate(frames, np.array([threshold]))[0]),
+        "rate_th10_per_episode": [float(rate(c, np.array([threshold]))[0]) for c in result.chamfer],
+        "chamfer_mean": float(frames.mean()), "chamfer_median": float(np.median(frames)),
+        "chamfer_min": float(frames.min()),
+        "above_no_optimization": bool(np.all(curve >= reference - 1e-12)),
+        "rate_area_gain": float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
+        "plan_ms_median": float(np.median(plan_ms)), "plan_ms_p99": float(np.percentile(plan_ms, 99)),
+        "step_improved_fraction": float(improved.mean()) if result.setting.method != NO_OPTIMIZATION else None,
+        "initialisers": {name: names.count(name) for name in sorted(set(names))},
+        "frames": int(frames.size),
+    }
+
+
+# --- figures --------------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def rate_figure(path: Path, scene: str, per_target: dict, horizons, methods) -> None:
+    """per_target: target name -> (grid, th10, {horizon: {method: curve}}, no-optimisation curve)."""
+    plt = _pyplot()
+    rows, cols = len(per_target), len(horizons)
+    figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    for r, (target, (grid, threshold, curves, reference)) in enumerate(per_target.items()):
+        for c, horizon in enumerate(horizons):
+            axis = axes[r][c]
+            for method in methods:
+                if method in curves.get(horizon, {}):
+                    axis.plot(grid, curves[horizon][method], label=LABELS[method])
+            axis.plot(grid, reference, "k--", label=LABELS[NO_OPTIMIZATION])
+            axis.axvline(threshold, color="grey", lw=0.8, ls=":")
+            axis.set_title(f"{scene} {target}, T = {horizon}")
+            axis.set_xlabel("th_chamfer [px]")
+            axis.set_ylabel("Rate(th)")
+            axis.set_ylim(0, 1.02)
+            axis.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def episode_figure(path: Path, title: str, trace, tau_max) -> None:
+    """Current images over time (target outlined), chamfer over time, torque over time."""
+    import cv2
+    plt = _pyplot()
+    shown = min(len(trace.images), 10)
+    picks = np.linspace(0, len(trace.images) - 1, shown).round().astype(int) if shown else []
+    figure = plt.figure(figsize=(max(10, 1.3 * shown), 6.5))
+    grid = figure.add_gridspec(3, max(shown, 1), height_ratios=[1.1, 1, 1])
+    contours, _ = cv2.findContours(trace.target.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    for column, k in enumerate(picks):
+        axis = figure.add_subplot(grid[0, column])
+        axis.imshow(trace.images[k], cmap="gray", vmin=0, vmax=1)
+        for contour in contours:
+            points = contour[:, 0, :]
+            axis.plot(np.append(points[:, 0], points[0, 0]), np.append(points[:, 1], points[0, 1]), "r-", lw=0.7)
+        axis.set_title(f"{trace.time[trace.image_index[k]]:.1f} s", fontsize=8)
+        axis.axis("off")
+    axis = figure.add_subplot(grid[1, :])
+    axis.plot(trace.time, trace.chamfer)
+    axis.set_ylabel("d_chamfer [px]")
+    axis.grid(alpha=0.3)
+    axis = figure.add_subplot(grid[2, :])
+    for m in range(trace.torque.shape[1]):
+        axis.plot(trace.time, trace.torque[:, m], label=f"actuator {m}")
+    for limit in np.atleast_1d(tau_max):
+        axis.axhline(limit, color="grey", lw=0.6, ls=":")
+        axis.axhline(-limit, color="grey", lw=0.6, ls=":")
+    axis.set_ylabel("torque [Nm]")
+    axis.set_xlabel("time [s]")
+    axis.grid(alpha=0.3)
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+# --- the whole evaluation -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EvalOptions:
+    scenes: tuple[str, ...] = ("rod", "string")
+    horizons: tuple[int, ...] = HORIZONS
+    methods: tuple[str, ...] = ("random", "constant", "shift", "mixed", "mixed-anytime")
+    targets: tuple[str, ...] = ()      # empty: both targets of each scene
+    episodes: int = 5
+    seconds: float = 10.0
+    models: str = "dnctl-data/models"
+    out: str = "eval-out"
+
+    def __post_init__(self):
+        unknown = [s for s in self.scenes if s not in TARGETS]
+        if unknown:
+            raise EvalError(f"unknown scene(s) {unknown}; choose from {', '.join(TARGETS)}")
+        unknown = [m for m in self.methods if m not in METHODS or m == NO_OPTIMIZATION]
+        if unknown:
+            raise EvalError(f"unknown method(s) {unknown}; choose from "
+                            f"{', '.join(m for m in METHODS if m != NO_OPTIMIZATION)} (No Optimization always runs)")
+        if not self.horizons or any(h < 1 for h in self.horizons):
+            raise EvalError(f"horizons must be >= 1, got {self.horizons}")
+        if self.episodes < 1 or not (0 < self.seconds <= 600):
+            raise EvalError("episodes must be >= 1 and seconds in (0, 600]")
+
+
+def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
+    """Run every setting, write the figures, summary.json and table.md to ``options.out``; return the summary."""
+    from tqdm import tqdm
+
+    out = Path(options.out)
+    out.mkdir(parents=True, exist_ok=True)
+    models = Path(options.models)
+    cycles = int(round(options.seconds * base.daemon.rate_hz))
+    plan = []
+    for scene in options.scenes:
+        targets = [t for t in TARGETS[scene] if not options.targets or t.name in options.targets]
+        for target in targets:
+            plan.append((scene, target, Setting(scene, target.name, None, NO_OPTIMIZATION)))
+            plan += [(scene, target, Setting(scene, target.name, h, m)) for h in options.horizons
+                     for m in options.methods]
+    if not plan:
+        raise EvalError(f"no target matches {options.targets}")
+    for scene in options.scenes:  # fail before hours of work, not after
+        for horizon in options.horizons:
+            if not model_path(models, scene, horizon).is_file():
+                raise EvalError(f"no model for {scene} with T = {horizon}: {model_path(models, scene, horizon)} "
+                                f"is missing (make it with `dnctl train DATASET --horizon {horizon} --out "
+                                f"{model_path(models, scene, horizon)}`, or pass --models DIR)")
+    summary = {"options": dataclasses.asdict(options), "frames_per_episode": cycles, "scenes": {}}
+    results: dict[tuple, SettingResult] = {}
+    masks: dict[tuple, np.ndarray] = {}
+    with tqdm(total=len(plan) * options.episodes, desc="eval episodes", unit="ep", disable=not show_progress,
+              file=sys.stderr) as progress:
+        for scene, target, setting in plan:
+            key = (scene, target.name)
+            if key not in masks:
+                masks[key] = render_target(scene_config(base, scene, EPISODE_SEED), target)
+            progress.set_postfix_str(f"{scene} {target.name} T={setting.horizon} {setting.method}")
+            results[dataclasses.astuple(setting)] = run_setting(base, setting, masks[key], options.episodes,
+                                                                cycles, models, progress)
+    for scene in options.scenes:
+        per_figure = {}
+        scene_summary = summary["scenes"].setdefault(scene, {})
+        for target in TARGETS[scene]:
+            if (scene, target.name) not in masks:
+                continue
+            reference_result = results[(scene, target.name, None, NO_OPTIMIZATION)]
+            reference_frames = np.concatenate(reference_result.chamfer)
+            threshold = th10(reference_frames)
+            every = [np.concatenate(r.chamfer) for k, r in results.items() if k[:2] == (scene, target.name)]
+            grid = np.linspace(0.0, float(max(f.max() for f in every)) * 1.02 + 1e-9, RATE_POINTS)
+            reference = rate(reference_frames, grid)
+            entry = {"description": target.description, "pose": target.pose, "holdable": target.holdable,
+                     "th10": threshold, "no_optimization": setting_summary(reference_result, threshold, reference,
+                                                                          grid),
+                     "horizons": {}}
+            curves: dict = {}
+            for horizon in options.horizons:
+                for method in options.methods:
+                    result = results[(scene, target.name, horizon, method)]
+                    entry["horizons"].setdefault(str(horizon), {})[method] = setting_summary(
+                        result, threshold, reference, grid)
+                    curves.setdefault(horizon, {})[method] = rate(np.concatenate(result.chamfer), grid)
+            scene_summary[target.name] = entry
+            per_figure[target.name] = (grid, threshold, curves, reference)
+            _save_mask(out / f"target_{scene}_{target.name}.png", masks[(scene, target.name)])
+            shown_horizon = 10 if 10 in options.horizons else options.horizons[0]
+            shown = results[(scene, target.name, shown_horizon, options.methods[0])]
+            episode_figure(out / f"episode_{scene}_{target.name}.png",
+                           f"{scene} {target.name}, T = {shown_horizon}, {LABELS[options.methods[0]]}, episode 0",
+                           shown.traces[0], _tau_max(base, scene))
+        if per_figure:
+            rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods)
+    summary["checks"] = checks(summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=False))
+    (out / "table.md").write_text(table(summary, options))
+    return summary
+
+
+def _save_mask(path: Path, mask: np.ndarray) -> None:
+    import cv2
+    cv2.imwrite(str(path), (mask * 255).astype(np.uint8))
+
+
+def _tau_max(base, scene: str) -> np.ndarray:
+    from daemon.assembly import build_loop
+    return np.asarray(build_loop(scene_config(base, scene, EPISODE_SEED)).motors.tau_max)
+
+
+def checks(summary: dict) -> list:
+    """The issue's "Must show" items, evaluated on what ran (absent settings are skipped)."""
+    found = []
+    for scene, targets in summary["scenes"].items():
+        for name, entry in targets.items():
+            horizons = entry["horizons"]
+            if scene == "rod" and "10" in horizons and "mixed" in horizons["10"]:
+                value = horizons["10"]["mixed"]["rate_th10"]
+                found.append({"check": f"rod {name}: Rate(th10) with T=10, Mixed >= 0.7", "value": value,
+                              "passed": value >= 0.7})
+            if scene == "string":
+                best = max(((r["rate_th10"], f"T={h} {m}") for h, ms in horizons.items() for m, r in ms.items()),
+                           default=None)
+                if best is not None:
+                    found.append({"check": f"string {name}: best Rate(th10) >= 0.5 ({best[1]})", "value": best[0],
+                                  "passed": best[0] >= 0.5})
+            below = [f"T={h} {m}" for h, ms in horizons.items() for m, r in ms.items()
+                     if not r["above_no_optimization"]]
+            found.append({"check": f"{scene} {name}: every optimising curve above No Optimization",
+                          "value": below or "all", "passed": not below})
+    return found
+
+
+def table(summary: dict, options: EvalOptions) -> str:
+    lines = ["| scene | target | T | method | Rate(th10) | mean chamfer px | above No Opt | plan ms p50/p99 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for scene, targets in summary["scenes"].items():
+        for name, entry in targets.items():
+            reference = entry["no_optimization"]
+            lines.append(f"| {scene} | {name} (th10 = {entry['th10']:.0f}) | - | No Optimization | "
+                         f"{reference['rate_th10']:.2f} | {reference['chamfer_mean']:.0f} | - | - |")
+            for horizon, methods in entry["horizons"].items():
+                for method, r in methods.items():
+                    lines.append(f"| {scene} | {name} | {horizon} | {LABELS[method]} | {r['rate_th10']:.2f} | "
+                                 f"{r['chamfer_mean']:.0f} | {'yes' if r['above_no_optimization'] else 'no'} | "
+                                 f"{r['plan_ms_median']:.1f}/{r['plan_ms_p99']:.1f} |")
+    lines.append("")
+    lines += [f"- {'PASS' if c['passed'] else 'FAIL'}: {c['check']}: {c['value']}" for c in summary["checks"]]
+    return "\n".join(lines) + "\n"
+
+
+# --- the command ----------------------------------------------------------------------------------------
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(part) for part in _names(text))
+    except ValueError:
+        raise EvalError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def register(subparsers, common) -> None:
-    """Adds no subcommands yet."""
+    parser = subparsers.add_parser(
+        "eval", parents=[common], help="the paper's control experiments in lockstep simulation",
+        description="Run the control experiments (scenes x targets x T x methods, No Optimization as the "
+                    "baseline) through the daemon's loop in lockstep simulation; write Rate(th) figures, "
+                    "per-episode figures, summary.json and table.md.")
+    parser.add_argument("--scenes", default="rod,string", help="comma-separated, of: " + ", ".join(TARGETS))
+    parser.add_argument("--targets", default="", help="comma-separated target names (default: both per scene)")
+    parser.add_argument("--horizons", default="5,10,15", help="comma-separated T values (default 5,10,15)")
+    parser.add_argument("--methods", default="random,constant,shift,mixed,mixed-anytime",
+                        help="comma-separated, of: " + ", ".join(m for m in METHODS if m != NO_OPTIMIZATION))
+    parser.add_argument("--episodes", type=int, default=5, help="episodes per setting (default 5)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of an episode (default 10 s)")
+    parser.add_argument("--models", default="dnctl-data/models", help="directory of <scene>_T<T>.pt models")
+    parser.add_argument("--out", default="eval-out", help="output directory (default eval-out)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(run=run_eval)
+
+
+def run_eval(args) -> int:
+    from tools.cli import load_config_from
+
+    options = EvalOptions(scenes=_names(args.scenes), horizons=_ints(args.horizons), methods=_names(args.methods),
+                          targets=_names(args.targets), episodes=args.episodes, seconds=args.seconds,
+                          models=args.models, out=args.out)
+    import torch
+    torch.set_num_threads(1)
+    summary = evaluate(load_config_from(args), options, show_progress=not args.no_progress)
+    print(table(summary, options), end="")
+    print(f"figures, summary.json and table.md in {options.out}")
+    return 0

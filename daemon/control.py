@@ -1,0 +1,195 @@
+"""CONTROL mode: the planner as the loop's ControlPolicy, and the paper's No Optimization baseline.
+
+The daemon calls ``create_control_policy(model, config, tau_max)`` off the control thread when a model
+has been loaded (daemon/policy.py describes the seam): it makes the planning copy of the net
+(model.planner.planning_module), builds the Planner and warms it up, so the first CONTROL cycle runs at
+full speed. ``dnctl eval`` and the demo build the same policy and run it through the same loop.
+
+Per cycle (control thread) ``PlannerPolicy.act`` turns the Percept into the network input, the JointState
+into the (M, 3) joint input the model was trained with (position rad, velocity rad/s, measured torque Nm)
+and returns the planner's first torque with its telemetry (losses, initialiser, plan time, prediction).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from daemon.policy import ControlPolicy, PolicyOutput
+from model.perception import network_input
+
+
+class PlannerPolicy(ControlPolicy):
+    """Drives toward the target image with a model.planner.Planner (one ``plan`` per cycle)."""
+
+    def __init__(self, planner):
+        self.planner = planner
+        self._joint = np.zeros((planner.num_actuators, 3))
+
+    def reset(self) -> None:
+        """A new episode: the planner forgets its kept sequence (Shift starts from zero torque)."""
+        self.planner.reset()
+
+    def reseed(self, seed: int) -> None:
+        """Seed the draws of the following episodes (evaluation: one seed per episode)."""
+        self.planner.reset(seed=seed)
+
+    def set_target(self, mask: np.ndarray) -> None:
+        """mask: (S, S) uint8 {0, 1}. Raises model.planner.PlannerError (state unchanged) if unusable."""
+        self.planner.set_target(mask)
+
+    def act(self, percept, state) -> PolicyOutput:
+        joint = self._joint
+        joint[:, 0] = state.position
+        joint[:, 1] = state.velocity
+        joint[:, 2] = state.torque
+        plan = self.planner.plan(network_input(percept), joint)
+        return PolicyOutput(torque=plan.torque, loss_before=plan.loss_before, loss_after=plan.loss_after,
+                            initialiser=plan.initialiser, plan_ms=plan.plan_ms, predicted=plan.predicted)
+
+
+class NoOptimization(ControlPolicy):
+    """The paper's baseline: random torque exactly as in recording (daemon.recorder.RandomTorque: within
+    +-tau_max, change per frame at most dtau_max); the target is ignored. tau_max: (M,) Nm."""
+
+    def __init__(self, tau_max, dtau_max: float, seed: int):
+        from daemon.recorder import RandomTorque
+        self._random = RandomTorque(tau_max, dtau_max, seed)
+
+    def reset(self) -> None:
+        self._random.reset()
+
+    def reseed(self, seed: int) -> None:
+        self._random.seed = int(seed)
+        self._random.reset()
+
+    def set_target(self, mask: np.ndarray) -> None:
+        pass
+
+    def act(self, percept, state) -> PolicyOutput:
+        return PolicyOutput(torque=self._random.next())
+
+
+def create_planner(model, planner_config, tau_max, seed: int | None = None, warm_up: bool = True):
+    """model.planner.Planner on the planning copy of ``model`` (a model.loading.LoadedModel).
+
+    tau_max: (M,) Nm of the hardware (the loader has checked it against the model's). seed: of the
+    planner's draws (default: planner_config.seed). warm_up: compile and time it before returning.
+    """
+    from model.planner import Planner, planning_module
+
+    metadata = model.metadata
+    planner = Planner(planning_module(model.module), planner_config, np.asarray(tau_max, dtype=np.float64),
+                      metadata.horizon, seed=planner_config.seed if seed is None else seed)
+    if warm_up:
+        planner.warm_up((metadata.channels, metadata.image_size, metadata.image_size))
+    return planner
+
+
+def create_control_policy(model, config, tau_max) -> PlannerPolicy:
+    """The daemon's CONTROL policy for a loaded model. model: model.loading.LoadedModel; config:
+    daemon.config.Config (its ``planner`` section); tau_max: (M,) Nm of the motors. Off the control thread."""
+    return PlannerPolicy(create_planner(model, config.planner, tau_max))
+
+
+# --- control episodes in-process (dnctl eval, the demo, bench/control_run) --------------------------------
+@dataclass(frozen=True)
+class EpisodeTrace:
+    """One CONTROL episode, K cycles.
+
+    time: (K,) s since the first cycle. chamfer: (K,) px to the target (the loop's). torque: (K, M) Nm
+    applied. position: (K, M) rad. loss_before, loss_after: (K,) planner losses (NaN for a policy without
+    them). initialiser: K names (None without). plan_ms: (K,) the policy's call as the loop timed it.
+    cycle_ms: (K,) wake-up to end of the write. images: (k, S, S) uint8, every ``image_every``-th binary
+    image, at ``image_index`` (k,). predicted: (k, S, S) float32 predictions at the same cycles (or None).
+    target: (S, S) uint8. overruns: skipped deadlines (0 in lockstep).
+    """
+
+    time: np.ndarray
+    chamfer: np.ndarray
+    torque: np.ndarray
+    position: np.ndarray
+    loss_before: np.ndarray
+    loss_after: np.ndarray
+    initialiser: tuple
+    plan_ms: np.ndarray
+    cycle_ms: np.ndarray
+    lateness_ms: np.ndarray
+    images: np.ndarray
+    image_index: np.ndarray
+    predicted: Optional[np.ndarray]
+    target: np.ndarray
+    overruns: int
+
+
+class TraceSink:
+    """A loop sink that keeps what an EpisodeTrace needs from CONTROL cycles (other modes are skipped).
+
+    image_every: keep every n-th binary image and prediction (0: none)."""
+
+    def __init__(self, image_every: int = 0):
+        self.image_every = int(image_every)
+        self._rows: list[tuple] = []
+        self._images: list[np.ndarray] = []
+        self._predicted: list[Optional[np.ndarray]] = []
+        self._image_index: list[int] = []
+        self._target: Optional[np.ndarray] = None
+
+    def __call__(self, record) -> None:
+        if record.mode.value != "CONTROL" or record.percept is None:
+            return
+        output = record.output
+        loss_before = math.nan if output is None or output.loss_before is None else output.loss_before
+        loss_after = math.nan if output is None or output.loss_after is None else output.loss_after
+        chamfer = math.nan if record.chamfer is None else record.chamfer
+        k = len(self._rows)
+        self._rows.append((record.time, chamfer, record.torque, record.state.position, loss_before, loss_after,
+                           None if output is None else output.initialiser, record.timing.plan * 1e3,
+                           record.timing.total * 1e3, record.timing.lateness * 1e3))
+        self._target = record.target
+        if self.image_every and k % self.image_every == 0:
+            self._images.append(np.array(record.percept.binary, np.uint8))
+            self._predicted.append(None if output is None or output.predicted is None
+                                   else np.array(output.predicted, np.float32))
+            self._image_index.append(k)
+
+    def trace(self, overruns: int) -> EpisodeTrace:
+        if not self._rows:
+            raise RuntimeError("no CONTROL cycle was recorded")
+        columns = list(zip(*self._rows))
+        time = np.array(columns[0], np.float64)
+        s = self._target.shape[0]
+        predicted = (np.stack(self._predicted) if self._predicted and all(p is not None for p in self._predicted)
+                     else None)
+        return EpisodeTrace(
+            time=time - time[0], chamfer=np.array(columns[1], np.float64), torque=np.stack(columns[2]),
+            position=np.stack(columns[3]), loss_before=np.array(columns[4], np.float64),
+            loss_after=np.array(columns[5], np.float64), initialiser=tuple(columns[6]),
+            plan_ms=np.array(columns[7], np.float64), cycle_ms=np.array(columns[8], np.float64),
+            lateness_ms=np.array(columns[9], np.float64),
+            images=np.stack(self._images) if self._images else np.zeros((0, s, s), np.uint8),
+            image_index=np.array(self._image_index, np.int64), predicted=predicted,
+            target=np.array(self._target, np.uint8), overruns=int(overruns))
+
+
+def run_episode(config, policy, target: np.ndarray, cycles: int, info, clock=None, image_every: int = 0,
+                sinks=()) -> EpisodeTrace:
+    """One CONTROL episode from the world's initial state, through daemon.assembly.build_loop: the loop,
+    devices, perception and safety filter of the daemon. config: daemon.config.Config (sim devices for a
+    simulated episode; lockstep or real time per ``sim.clock``). policy: a ControlPolicy. target: (S, S)
+    uint8. cycles: how many CONTROL cycles. info: daemon.loop.ModelInfo of the policy's model.
+    sinks: more per-cycle sinks (progress, telemetry)."""
+    from daemon.assembly import build_loop
+
+    trace = TraceSink(image_every)
+    loop = build_loop(config, clock=clock, sinks=(trace, *sinks))
+    loop.open()
+    try:
+        loop.load_policy(policy, info)
+        loop.set_target(target)  # IDLE -> CONTROL at once
+        loop.run(cycles=cycles)
+    finally:
+        loop.close()
+    return trace.trace(overruns=loop.overruns)

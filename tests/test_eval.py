@@ -1,0 +1,108 @@
+"""`dnctl eval`: the Rate(th) metric, target rendering, option checks and a tiny end-to-end evaluation."""
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from daemon.config import load_config
+from tools.cmd_eval import (TARGETS, EvalError, EvalOptions, checks, evaluate, rate, render_target, scene_config,
+                            th10)
+from tools.cli import main
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    """Untrained exported rod models for T = 5 (plumbing, not quality)."""
+    from model.export import export_model, make_metadata
+    from model.net import DynamicsNet, NetSpec
+    directory = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    net = DynamicsNet(NetSpec(3, 1, 5)).eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        export_model(net, make_metadata(net, 0.2), directory / "rod_T5.pt")
+    return directory
+
+
+def test_rate_is_the_fraction_of_frames_below_the_threshold():
+    chamfers = np.array([5.0, 1.0, 3.0, 3.0, 10.0])
+    np.testing.assert_allclose(rate(chamfers, np.array([0.0, 1.0, 1.5, 3.0, 3.5, 11.0])),
+                               [0.0, 0.0, 0.2, 0.2, 0.6, 1.0])
+    assert th10(np.arange(101.0)) == pytest.approx(10.0)
+    grid = np.linspace(0, 12, 50)
+    assert np.all(np.diff(rate(chamfers, grid)) >= 0)
+
+
+def test_every_scene_has_one_holdable_and_one_dynamic_target():
+    for scene, targets in TARGETS.items():
+        assert [t.holdable for t in targets] == [True, False], scene
+        assert len({t.name for t in targets}) == 2
+
+
+def test_rod_targets_render_through_perception_and_differ():
+    config = scene_config(load_config(None, []), "rod", 1000)
+    a1, a2 = (render_target(config, target) for target in TARGETS["rod"])
+    assert a1.shape == (64, 64) and a1.dtype == np.uint8 and set(np.unique(a1)) == {0, 1}
+    assert 20 < a1.sum() < 600 and 20 < a2.sum() < 600
+    assert np.logical_xor(a1, a2).sum() > 0.5 * a1.sum()
+    # A2 is horizontal: its pixels spread wider than high
+    rows, cols = np.nonzero(a2)
+    assert np.ptp(cols) > 2 * np.ptp(rows)
+
+
+@pytest.mark.parametrize("options, message", [
+    (dict(scenes=("moon",)), "unknown scene"),
+    (dict(methods=("newton",)), "unknown method"),
+    (dict(methods=("none",)), "unknown method"),
+    (dict(horizons=(0,)), "horizons"),
+    (dict(episodes=0), "episodes"),
+])
+def test_bad_options_are_refused(options, message):
+    with pytest.raises(EvalError, match=message):
+        EvalOptions(**options)
+
+
+def test_a_missing_model_is_named_before_any_episode_runs(tmp_path):
+    options = EvalOptions(scenes=("rod",), horizons=(10,), methods=("mixed",), episodes=1, seconds=0.2,
+                          models=str(tmp_path), out=str(tmp_path / "out"))
+    with pytest.raises(EvalError, match=r"rod_T10\.pt is missing.*dnctl train"):
+        evaluate(load_config(None, []), options, show_progress=False)
+
+
+def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, capsys):
+    out = tmp_path / "out"
+    status = main(["eval", "--scenes", "rod", "--targets", "A1", "--horizons", "5", "--methods", "mixed,constant",
+                   "--episodes", "2", "--seconds", "0.5", "--models", str(models), "--out", str(out),
+                   "--no-progress"])
+    assert status == 0
+    for name in ("rate_rod.png", "episode_rod_A1.png", "target_rod_A1.png", "summary.json", "table.md"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    entry = summary["scenes"]["rod"]["A1"]
+    assert entry["no_optimization"]["frames"] == 2 * 15
+    assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=0.1)
+    for method in ("mixed", "constant"):
+        result = entry["horizons"]["5"][method]
+        assert result["frames"] == 30 and 0.0 <= result["rate_th10"] <= 1.0
+        assert len(result["rate_th10_per_episode"]) == 2
+        assert set(result["initialisers"]) <= {"constant", "shift"}
+    assert any("every optimising curve" in c["check"] for c in summary["checks"])
+    printed = capsys.readouterr().out
+    assert "| rod | A1 | 5 | Mixed |" in printed and "No Optimization" in printed
+
+
+def test_checks_follow_the_issue():
+    summary = {"scenes": {
+        "rod": {"A1": {"horizons": {"10": {"mixed": {"rate_th10": 0.8, "above_no_optimization": True}}}}},
+        "string": {"B2": {"horizons": {"10": {"shift": {"rate_th10": 0.4, "above_no_optimization": False}},
+                                        "15": {"shift": {"rate_th10": 0.6, "above_no_optimization": True}}}}}}}
+    found = {c["check"]: c["passed"] for c in checks(summary)}
+    assert found["rod A1: Rate(th10) with T=10, Mixed >= 0.7"] is True
+    assert found["string B2: best Rate(th10) >= 0.5 (T=15 shift)"] is True
+    assert found["string B2: every optimising curve above No Optimization"] is False
