@@ -50,6 +50,8 @@ class ProtocolError(DnctlError):
         super().__init__(message)
         self.code = code
         self.message = message
+        self.cmd: Optional[str] = None  # the request's command and id, once known (echoed in the reply)
+        self.id = None
 
 
 def _invalid(name: str, reason: str) -> ProtocolError:
@@ -278,7 +280,11 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
         shown = cmd if len(cmd) <= 40 else cmd[:40] + "..."
         raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {shown!r} (known: "
                                                        f"{', '.join(sorted(commands))})")
-    args = build_args(commands[cmd], message.get("args", {}), cmd)
+    try:
+        args = build_args(commands[cmd], message.get("args", {}), cmd)
+    except ProtocolError as error:
+        error.cmd, error.id = cmd, request_id
+        raise
     return Request(cmd=cmd, args=args, id=request_id)
 
 

@@ -78,13 +78,15 @@ class CommandServer:
 
     def handle(self, data: bytes) -> bytes:
         """One request's bytes -> one reply's bytes. Never raises."""
-        request = None
+        cmd = request_id = None
         try:
             request = decode_request(data, self._commands)
-            reply = Reply.success(request, self._handlers[request.cmd](request.args))
+            cmd, request_id = request.cmd, request.id
+            reply = Reply.success(request, self._handlers[cmd](request.args))
+        except ProtocolError as error:  # ModeError included: refused with its own code
+            reply = Reply.failure(error.code, error.message, cmd=cmd or error.cmd, id=request_id or error.id)
         except Exception as error:
-            code, message = self._classify(error)
-            reply = Reply.failure(code, message, cmd=getattr(request, "cmd", None), id=getattr(request, "id", None))
+            reply = Reply.failure(*self._classify(error), cmd=cmd, id=request_id)
         try:
             return pack(reply.to_wire())
         except Exception as error:  # a result that msgpack cannot carry is a bug: still answer
@@ -93,8 +95,6 @@ class CommandServer:
                                       cmd=reply.cmd, id=reply.id).to_wire())
 
     def _classify(self, error: Exception) -> tuple[str, str]:
-        if isinstance(error, ProtocolError):  # ModeError included
-            return error.code, error.message
         for kind, mapped in self._error_codes:
             if isinstance(error, kind):
                 return mapped, str(error)

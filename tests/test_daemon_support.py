@@ -124,7 +124,11 @@ class DaemonProcess:
             self._log.close()
 
     def cleanup(self) -> None:
+        exited_early = self.process is not None and self.process.poll() is not None
         self.stop()
+        # Shown by pytest only when a test of this daemon failed.
+        tail = "\n".join(self.log().splitlines()[-40:])
+        print(f"--- daemon log ({'exited early, ' if exited_early else ''}{self.log_path}) ---\n{tail}")
         shutil.rmtree(self.home, ignore_errors=True)
 
 

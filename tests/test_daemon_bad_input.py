@@ -1,0 +1,204 @@
+"""Bad input never harms the loop: against the real daemon in real time (30 Hz on the sim rod), every bad
+request gets an error reply (or, oversize, a dropped connection), leaves the state as it was, and costs
+no deadline (the overrun counter is unchanged). Also: telemetry really flows at 30 Hz."""
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from test_daemon_support import DaemonProcess, png_bytes
+
+MAX_BYTES = 64 * 1024
+STATE_KEYS = ("mode", "fault", "target", "model", "recording", "has_background")
+
+
+@pytest.fixture(scope="module")
+def daemon():
+    # SCHED_FIFO where permitted (a warning elsewhere): other work on this shared machine must not be
+    # mistaken for a deadline our input caused.
+    process = DaemonProcess(clock="realtime", sections={"daemon": {"max_message_bytes": MAX_BYTES,
+                                                                   "sched_fifo_priority": 10}}).start()
+    yield process
+    process.cleanup()
+
+
+@pytest.fixture(scope="module")
+def endpoint(daemon):
+    return f"ipc://{daemon.runtime}/command.sock"
+
+
+def send_raw(endpoint: str, data: bytes, timeout_s: float = 3.0):
+    """One raw request on a fresh REQ socket: the decoded reply map, or None when none came."""
+    context = zmq.Context.instance()
+    req = context.socket(zmq.REQ)
+    req.setsockopt(zmq.LINGER, 0)
+    req.connect(endpoint)
+    try:
+        req.send(data)
+        if not req.poll(int(timeout_s * 1000)):
+            return None
+        return msgpack.unpackb(req.recv(), raw=False)
+    finally:
+        req.close(linger=0)
+
+
+def packed(**message) -> bytes:
+    return msgpack.packb({"v": 1, **message}, use_bin_type=True)
+
+
+def png(image) -> bytes:
+    return png_bytes(np.asarray(image, np.uint8))
+
+
+def snapshot(daemon) -> dict:
+    return daemon.status()
+
+
+def assert_unharmed(daemon, before: dict) -> None:
+    time.sleep(0.15)  # a few cycles after the request
+    after = snapshot(daemon)
+    assert {k: after[k] for k in STATE_KEYS} == {k: before[k] for k in STATE_KEYS}
+    assert after["overruns"] == before["overruns"], "a bad request cost a deadline"
+    assert after["cycle"] > before["cycle"] and after["healthy"]
+
+
+GRADIENT = np.tile(np.arange(64, dtype=np.uint8) * 4, (64, 1))
+CASES = {
+    "garbage bytes": (os.urandom(512), "bad_message"),
+    "invalid msgpack": (b"\xc1\xc1\xc1", "bad_message"),
+    "truncated msgpack": (packed(cmd="status")[:-2], "bad_message"),
+    "not a map": (msgpack.packb([1, "status"]), "bad_message"),
+    "deeply nested": (b"\x91" * 50_000, "bad_message"),
+    "extension type": (msgpack.packb({"v": 1, "cmd": msgpack.ExtType(1, b"x")}), "bad_message"),
+    "unknown top-level key": (packed(cmd="status", sudo=True), "bad_message"),
+    "no version": (msgpack.packb({"cmd": "status"}), "unsupported_version"),
+    "future version": (msgpack.packb({"v": 99, "cmd": "status"}), "unsupported_version"),
+    "cmd not a string": (packed(cmd=7), "bad_message"),
+    "unknown command": (packed(cmd="self_destruct"), "unknown_command"),
+    "test hook when disabled": (packed(cmd="debug_stall", args={"seconds": 5}), "unknown_command"),
+    "args not a map": (packed(cmd="record", args=[1]), "invalid_argument"),
+    "unknown argument": (packed(cmd="stop", args={"now": True}), "invalid_argument"),
+    "minutes missing": (packed(cmd="record", args={}), "invalid_argument"),
+    "minutes a string": (packed(cmd="record", args={"minutes": "six"}), "invalid_argument"),
+    "minutes a bool": (packed(cmd="record", args={"minutes": True}), "invalid_argument"),
+    "minutes NaN": (packed(cmd="record", args={"minutes": math.nan}), "invalid_argument"),
+    "minutes negative": (packed(cmd="record", args={"minutes": -6.0}), "invalid_argument"),
+    "minutes zero": (packed(cmd="record", args={"minutes": 0}), "invalid_argument"),
+    "minutes infinite": (packed(cmd="record", args={"minutes": math.inf}), "invalid_argument"),
+    "minutes huge": (packed(cmd="record", args={"minutes": 1e12}), "invalid_argument"),
+    "out_dir relative": (packed(cmd="record", args={"minutes": 1, "out_dir": "data"}), "invalid_argument"),
+    "out_dir not a string": (packed(cmd="record", args={"minutes": 1, "out_dir": b"/x"}), "invalid_argument"),
+    "png not bytes": (packed(cmd="set_target", args={"png": "a picture"}), "invalid_argument"),
+    "png empty": (packed(cmd="set_target", args={"png": b""}), "invalid_argument"),
+    "not a PNG": (packed(cmd="set_target", args={"png": b"GIF89a" + os.urandom(200)}), "invalid_argument"),
+    "truncated PNG": (packed(cmd="set_target", args={"png": png(np.eye(64) * 255)[:60]}), "invalid_argument"),
+    "wrong-shaped PNG": (packed(cmd="set_target", args={"png": png(np.zeros((20, 30)))}), "invalid_argument"),
+    "64x64 not binary": (packed(cmd="set_target", args={"png": png(GRADIENT)}), "invalid_argument"),
+    "64x64 empty mask": (packed(cmd="set_target", args={"png": png(np.zeros((64, 64)))}), "invalid_argument"),
+    "64x64 in colour": (packed(cmd="set_target", args={"png": png(np.dstack([np.eye(64) * 255,
+                                                                             np.zeros((64, 64)),
+                                                                             np.zeros((64, 64))]))}),
+                        "invalid_argument"),
+    "model path relative": (packed(cmd="load_model", args={"path": "model.pt"}), "invalid_argument"),
+    "model missing": (packed(cmd="load_model", args={"path": "/nonexistent/model.pt"}), "model_error"),
+    "model is a directory": (packed(cmd="load_model", args={"path": "/tmp"}), "model_error"),
+    "control without model": (packed(cmd="control"), "no_model"),
+    "reset_fault outside FAULT": (packed(cmd="reset_fault"), "bad_state"),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_bad_request_gets_an_error_and_costs_no_deadline(daemon, endpoint, name):
+    data, code = CASES[name]
+    before = snapshot(daemon)
+    reply = send_raw(endpoint, data)
+    assert reply is not None, "every request that arrives is answered"
+    assert reply["v"] == 1 and reply["ok"] is False
+    assert reply["error"]["code"] == code, reply["error"]
+    assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
+    assert_unharmed(daemon, before)
+
+
+def test_garbage_model_file_is_refused(daemon, endpoint, tmp_path):
+    path = tmp_path / "garbage.pt"
+    path.write_bytes(os.urandom(4096))
+    before = snapshot(daemon)
+    reply = send_raw(endpoint, packed(cmd="load_model", args={"path": str(path)}), timeout_s=30)
+    assert reply["error"]["code"] == "model_error"
+    assert_unharmed(daemon, before)
+
+
+def test_unwritable_output_directory_is_an_io_error(daemon, endpoint, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    before = snapshot(daemon)
+    reply = send_raw(endpoint, packed(cmd="record", args={"minutes": 1, "out_dir": str(blocker / "sub")}))
+    assert reply["error"]["code"] == "io_error" and "a-file" in reply["error"]["message"]
+    assert_unharmed(daemon, before)
+
+
+def test_oversize_message_disconnects_without_reply(daemon, endpoint):
+    before = snapshot(daemon)
+    big = packed(cmd="set_target", args={"png": b"\x89PNG" + b"\0" * (MAX_BYTES * 2)})
+    assert send_raw(endpoint, big, timeout_s=1.5) is None
+    assert send_raw(endpoint, packed(cmd="status"))["ok"]  # the next client is served as usual
+    assert_unharmed(daemon, before)
+
+
+def test_raw_bytes_on_the_socket_file_are_shrugged_off(daemon, endpoint):
+    before = snapshot(daemon)
+    for payload in (os.urandom(1024), b"\xff" * 10 + b"\x00" * 100, b"GET / HTTP/1.1\r\n\r\n"):
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
+            raw.connect(str(daemon.runtime / "command.sock"))
+            raw.sendall(payload)
+            time.sleep(0.05)
+    assert send_raw(endpoint, packed(cmd="status"))["ok"]
+    assert_unharmed(daemon, before)
+
+
+def test_a_burst_of_bad_requests_costs_no_deadline(daemon, endpoint):
+    before = snapshot(daemon)
+    for data, code in list(CASES.values()) * 3:
+        assert send_raw(endpoint, data)["error"]["code"] == code
+    assert_unharmed(daemon, before)
+
+
+def test_a_camera_sized_target_is_processed_off_the_control_thread(daemon, endpoint):
+    """A valid 640x480 target costs perception work, but on the command thread: no deadline."""
+    frame = np.full((480, 640, 3), 10, np.uint8)
+    cv2.rectangle(frame, (300, 100), (340, 400), (230, 230, 230), -1)
+    before = snapshot(daemon)
+    for _ in range(5):
+        reply = send_raw(endpoint, packed(cmd="set_target", args={"png": png_bytes(frame)}))
+        assert reply["ok"] and reply["result"]["pixels"] > 20 and reply["result"]["control"] is False
+    time.sleep(0.15)
+    after = snapshot(daemon)
+    assert after["target"] and after["overruns"] == before["overruns"] and after["mode"] == "IDLE"
+
+
+def test_telemetry_flows_at_30_hz_in_real_time(daemon):
+    with daemon.telemetry(topics=(b"cycle",)) as telemetry:
+        assert telemetry.receive(5.0) is not None  # subscribed
+        started = time.monotonic()
+        messages = []
+        while time.monotonic() - started < 3.0:
+            item = telemetry.receive(1.0)
+            if item is not None:
+                messages.append(item[1])
+    elapsed = time.monotonic() - started
+    indices = np.array([m["index"] for m in messages])
+    times = np.array([m["time"] for m in messages])
+    assert np.all(np.diff(indices) == 1), "no telemetry lost"
+    # Deadlines are exactly one period apart (none skipped), and they came in real time.
+    assert np.allclose(np.diff(times), 1 / 30, atol=1e-6)
+    assert 0.9 * 30 * elapsed <= len(messages) <= 1.1 * 30 * elapsed + 2
+    assert all(m["mode"] == "IDLE" and m["timing"]["total"] < 33.3 for m in messages)
+    assert messages[-1]["overruns"] == messages[0]["overruns"]

@@ -1,0 +1,39 @@
+"""Every way out ends with torque off and a closed, readable dataset: SIGTERM and SIGINT while recording."""
+from __future__ import annotations
+
+import signal
+
+import numpy as np
+import pytest
+
+from test_daemon_support import DaemonProcess, wait_until
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_signal_while_recording_turns_torque_off_and_keeps_the_dataset(signum, tmp_path):
+    from model.dataset import open_dataset
+
+    daemon = DaemonProcess(clock="lockstep").start()
+    try:
+        with daemon.telemetry(topics=(b"event",)) as events:
+            events.receive(0.3)  # let the subscription settle
+            with daemon.client() as client:
+                path = client.call("record", minutes=30.0, out_dir=str(tmp_path))["path"]
+            assert wait_until(lambda: daemon.status()["recording"]["frames"] >= 90, 60)
+            assert daemon.signal(signum) == 0, daemon.log()
+            received = []
+            while (item := events.receive(1.0)) is not None:
+                received.append(item[1])
+        kinds = [m["kind"] for m in received]
+        # The loop went to IDLE (torque off) before the daemon said it was stopping.
+        torque_off = next(i for i, m in enumerate(received) if m["kind"] == "mode" and m["new"] == "IDLE")
+        assert received[torque_off]["old"] == "RECORD"
+        assert kinds.index("stopping") > torque_off and received[kinds.index("stopping")]["reason"] == signum.name
+        done = next(m for m in received if m["kind"] == "record_done")
+        assert done["path"] == path and not done["complete"]
+        assert "torque off" in daemon.log() and signum.name in daemon.log()
+        dataset = open_dataset(path)
+        assert dataset.integrity.closed_cleanly and len(dataset) == done["frames"] >= 90
+        assert np.all(np.diff(dataset.frame_index) == 1)
+    finally:
+        daemon.cleanup()

@@ -1,0 +1,150 @@
+"""systemd integration with a fake NOTIFY_SOCKET (a datagram socket this test binds): READY=1 once
+serving, WATCHDOG=1 periodically while the loop is healthy, none while it is stalled (test hook), and the
+stall's missed slots skipped and counted, not caught up."""
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from daemon.notify import Notifier, Watchdog, watchdog_interval
+from test_daemon_support import DaemonProcess, wait_until
+
+WATCHDOG_USEC = 300_000  # pings every 0.15 s
+STALL_S = 1.5
+
+
+class NotifyListener:
+    """Collects (monotonic time, message) of every datagram sent to ``path``."""
+
+    def __init__(self, path: str):
+        self.socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.socket.bind(path)
+        self.socket.settimeout(0.1)
+        self.messages: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                data = self.socket.recv(4096)
+            except socket.timeout:
+                continue
+            now = time.monotonic()
+            for line in data.decode().splitlines():
+                self.messages.append((now, line))
+
+    def times(self, message: str) -> np.ndarray:
+        return np.array([t for t, m in list(self.messages) if m == message])
+
+    def close(self):
+        self._stop.set()
+        self._thread.join()
+        self.socket.close()
+
+
+@pytest.fixture(scope="module")
+def notified(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("notify") / "notify.sock")
+    listener = NotifyListener(path)
+    process = DaemonProcess(clock="realtime", sections={"daemon": {"test_hooks": True, "watchdog_stall_s": 0.3}},
+                            env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": str(WATCHDOG_USEC)})
+    process.start()
+    yield process, listener
+    process.cleanup()
+    listener.close()
+
+
+def test_ready_once_serving_then_periodic_watchdog(notified):
+    daemon, listener = notified
+    assert wait_until(lambda: len(listener.times("READY=1")) == 1, 10)
+    ready = listener.times("READY=1")[0]
+    assert wait_until(lambda: len(listener.times("WATCHDOG=1")) >= 5, 10)
+    pings = listener.times("WATCHDOG=1")
+    assert pings[0] > ready
+    gaps = np.diff(pings)
+    assert np.all(gaps < WATCHDOG_USEC / 1e6), "a ping within every WatchdogSec"
+    assert any(m.startswith("STATUS=serving") for _, m in listener.messages)
+
+
+def test_no_watchdog_while_the_loop_is_stalled_and_missed_slots_are_skipped(notified):
+    daemon, listener = notified
+    assert wait_until(lambda: len(listener.times("WATCHDOG=1")) >= 3, 10)
+    before = daemon.status()
+    with daemon.telemetry(topics=(b"cycle",)) as telemetry:
+        assert telemetry.receive(5.0) is not None
+        with daemon.client() as client:
+            assert client.call("debug_stall", seconds=STALL_S) == {}
+            asked = time.monotonic()
+            status_during = None
+            time.sleep(0.6)
+            status_during = client.call("status")  # answered by the server thread during the stall
+        cycles = []
+        while time.monotonic() < asked + STALL_S + 1.0:
+            item = telemetry.receive(0.5)
+            if item is not None:
+                cycles.append(item[1])
+    assert status_during["healthy"] is False
+    # No ping from shortly after the stall began (the health bound) until it ended.
+    pings = listener.times("WATCHDOG=1")
+    quiet = pings[(pings > asked + 0.3 + 0.15 + 0.1) & (pings < asked + STALL_S - 0.05)]
+    assert quiet.size == 0, f"WATCHDOG=1 sent while stalled at {quiet - asked}"
+    assert wait_until(lambda: listener.times("WATCHDOG=1").max() > asked + STALL_S, 5), "pings resume"
+    # The stall skipped ~45 slots: counted as overruns, and the loop did not run catch-up cycles.
+    after = daemon.status()
+    missed = after["overruns"] - before["overruns"]
+    assert 0.8 * STALL_S * 30 <= missed <= 1.2 * STALL_S * 30 + 3
+    times = np.array([m["time"] for m in cycles])
+    jumps = np.diff(times) / (1 / 30)
+    assert np.max(jumps) > 0.8 * STALL_S * 30  # one jump over the skipped slots ...
+    assert np.allclose(np.round(jumps), jumps, atol=1e-3)  # ... landing on the schedule grid
+    assert np.sum(jumps > 1.5) == 1  # and regular cycles before and after it
+    assert after["healthy"] and after["mode"] == "IDLE"
+
+
+def test_watchdog_interval_follows_the_environment(monkeypatch):
+    monkeypatch.setenv("WATCHDOG_USEC", "2000000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    assert watchdog_interval() == 1.0
+    monkeypatch.setenv("WATCHDOG_PID", "1")  # meant for another process
+    assert watchdog_interval() is None
+    monkeypatch.setenv("WATCHDOG_PID", "0")
+    monkeypatch.setenv("WATCHDOG_USEC", "garbage")
+    assert watchdog_interval() is None
+    monkeypatch.delenv("WATCHDOG_USEC")
+    assert watchdog_interval() is None
+
+
+def test_watchdog_thread_withholds_pings_when_unhealthy(tmp_path):
+    listener = NotifyListener(str(tmp_path / "n.sock"))
+    healthy = threading.Event()
+    healthy.set()
+    watchdog = Watchdog(Notifier(str(tmp_path / "n.sock")), 0.02, healthy.is_set).start()
+    try:
+        assert wait_until(lambda: len(listener.times("WATCHDOG=1")) >= 3, 5)
+        healthy.clear()
+        time.sleep(0.05)
+        count = len(listener.times("WATCHDOG=1"))
+        time.sleep(0.2)
+        assert len(listener.times("WATCHDOG=1")) == count and watchdog.withheld > 0
+    finally:
+        watchdog.stop()
+        listener.close()
+
+
+def test_abstract_notify_socket_address():
+    name = f"dnctl-test-{time.monotonic_ns()}"
+    receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    receiver.bind("\0" + name)
+    receiver.settimeout(2)
+    try:
+        assert Notifier("@" + name).notify("READY=1")
+        assert receiver.recv(100) == b"READY=1"
+    finally:
+        receiver.close()
+    assert not Notifier(None).notify("READY=1") and not Notifier(None).enabled
