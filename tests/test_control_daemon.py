@@ -1,0 +1,68 @@
+"""CONTROL end to end: the real daemon on the simulated rod (lockstep) driven by `dnctl`: load-model,
+set-target starts control (a new target switches at once), telemetry carries the planner's figures, stop."""
+from __future__ import annotations
+
+import json
+import warnings
+
+import pytest
+import torch
+
+from test_daemon_support import DaemonProcess, wait_until
+
+
+@pytest.fixture(scope="module")
+def daemon():
+    process = DaemonProcess(clock="lockstep").start()
+    yield process
+    process.cleanup()
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    """An untrained exported rod model (M 1, T 5): the plumbing, not the quality of control."""
+    from model.export import export_model, make_metadata
+    from model.net import DynamicsNet, NetSpec
+    torch.manual_seed(0)
+    net = DynamicsNet(NetSpec(3, 1, 5)).eval()
+    path = tmp_path_factory.mktemp("models") / "rod_T5.pt"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        export_model(net, make_metadata(net, 0.2), path)
+    return path
+
+
+def target(daemon, tmp_path, angle: float):
+    path = tmp_path / f"target_{angle}.png"
+    daemon.dnctl("sim", "target", "--scene", "rod", "--pose", f"angle={angle}", "--out", str(path), check=True)
+    return path
+
+
+def cycles(daemon, count: int) -> list[dict]:
+    result = daemon.dnctl("telemetry", "--json", "--count", str(count), "--topics", "cycle", check=True)
+    return [json.loads(line) for line in result.stdout.splitlines()]
+
+
+def test_control_toward_a_target_and_back_to_idle(daemon, model_path, tmp_path):
+    assert "T=5, M=1" in daemon.dnctl("load-model", str(model_path), check=True).stdout
+    assert daemon.status()["mode"] == "IDLE"
+    result = daemon.dnctl("set-target", str(target(daemon, tmp_path, 0.45)), check=True)
+    assert "controlling toward it" in result.stdout and "CONTROL" in result.stdout
+    records = [r for r in cycles(daemon, 20) if r["mode"] == "CONTROL"]
+    assert len(records) >= 10
+    for record in records:
+        assert record["torque_on"] and abs(record["torque"][0]) <= 0.2 + 1e-9
+        assert record["loss_before"] >= 0 and record["loss_after"] >= 0
+        assert record["initialiser"] in ("constant", "shift")
+        assert record["plan_ms"] > 0 and record["chamfer"] >= 0
+    first_chamfer = records[-1]["chamfer"]
+
+    daemon.dnctl("set-target", str(target(daemon, tmp_path, 2.5)), check=True)  # switches at once
+    assert daemon.status()["mode"] == "CONTROL"
+    after = [r for r in cycles(daemon, 5) if r["mode"] == "CONTROL"]
+    assert after and all(abs(r["chamfer"] - first_chamfer) > 1.0 for r in after)
+
+    assert "CONTROL -> IDLE" in daemon.dnctl("stop", check=True).stdout
+    assert wait_until(lambda: daemon.status()["mode"] == "IDLE", 10)
+    idle = cycles(daemon, 3)
+    assert all(not r["torque_on"] and r["loss_before"] is None for r in idle)
