@@ -434,7 +434,7 @@ class DynamixelMotorBus(MotorBus):
 
     def _torque_off_all(self) -> list[int]:
         """Goal 0 and torque off on every motor: one broadcast write (reaches all at once), then a confirmed
-        write per motor. Returns the ids that did not confirm."""
+        write per motor (up to max_consecutive_errors tries). Returns the ids that did not confirm."""
         if self._port is None:
             return list(self._ids)
         self._port.is_using = False
@@ -444,8 +444,11 @@ class DynamixelMotorBus(MotorBus):
         self._packet.write1ByteTxOnly(self._port, 0xFE, ct.BUS_WATCHDOG.address, 0)  # clears a trip (-1)
         failed = []
         for motor_id in self._ids:
-            result, error = self._packet.write1ByteTxRx(self._port, motor_id, ct.TORQUE_ENABLE.address, 0)
-            if result != COMM_SUCCESS:
+            for _ in range(self._config.max_consecutive_errors):  # one lost status packet is no failure
+                result, _ = self._packet.write1ByteTxRx(self._port, motor_id, ct.TORQUE_ENABLE.address, 0)
+                if result == COMM_SUCCESS:
+                    break
+            else:
                 failed.append(motor_id)
         return failed
 

@@ -290,7 +290,9 @@ class EmulatorSettings:
     default is 57600; a motor ignores packets sent at another rate, read from the pty's termios speed).
     plant: what the currents drive.
     reboot_s: how long a motor stays silent after REBOOT. tick_s: physics/watchdog update period when
-    the bus is idle (packets also update it)."""
+    the bus is idle (packets also update it). realtime_priority: SCHED_FIFO priority of the emulator process
+    (0: normal), so that on a loaded machine the emulated motors answer as promptly as real ones, which have
+    their own processors; where not permitted it runs at normal priority and says so on stderr."""
 
     ids: tuple[int, ...] = (1,)
     model: tuple[str, ...] | str = "XM430-W350"
@@ -299,6 +301,7 @@ class EmulatorSettings:
     plant: PlantSpec = field(default_factory=PlantSpec)
     reboot_s: float = 0.2
     tick_s: float = 0.005
+    realtime_priority: int = 0
 
     def models(self) -> tuple[str, ...]:
         return (self.model,) * len(self.ids) if isinstance(self.model, str) else tuple(self.model)
@@ -570,6 +573,11 @@ def _open_pty() -> tuple[int, int, str]:
 
 def _child_main(settings: EmulatorSettings, conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us; Ctrl-C in a test run must not
+    if settings.realtime_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
+        except (PermissionError, OSError) as error:
+            print(f"xm430 emulator: SCHED_FIFO not permitted ({error}); normal priority", file=sys.stderr)
     master_fd, slave_fd, path = _open_pty()
     started = time.monotonic()
     try:
