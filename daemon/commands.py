@@ -157,6 +157,12 @@ class Commands:
     def load_model(self, args) -> dict:
         from model.loading import load_model
 
+        mode = self._loop.mode
+        if mode in (Mode.RECORD, Mode.CONTROL):
+            # Loading compiles TorchScript with the interpreter lock held for long stretches (~1 s): that
+            # would cost deadlines of a loop that is moving the robot.
+            raise ProtocolError(ErrorCode.BAD_STATE, f"load_model needs IDLE (the daemon is in {mode.value}): "
+                                                     "stop first; loading stalls the interpreter")
         loaded = load_model(args.path, expect=hardware_spec(self._loop, self._config))
         meta = loaded.metadata
         if self._control_factory is None:

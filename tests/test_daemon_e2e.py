@@ -185,3 +185,43 @@ def test_images_arrive_in_telemetry(daemon):
 def test_watch_draws_the_live_view(daemon):
     result = daemon.dnctl("watch", "--seconds", "1.5", check=True)
     assert "mode       IDLE" in result.stdout and "missed deadlines" in result.stdout
+
+
+@pytest.fixture(scope="module")
+def rod_model(tmp_path_factory):
+    """An untrained exported model for the rod (M = 1, T = 5): control plumbing, not control quality."""
+    import torch
+
+    from model.export import export_model, make_metadata
+    from model.net import DynamicsNet, NetSpec
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    net = DynamicsNet(NetSpec(channels=3, num_actuators=1, horizon=5))
+    return export_model(net, make_metadata(net, 0.2), tmp_path_factory.mktemp("model") / "rod_T5.pt")
+
+
+def test_load_model_then_set_target_controls_and_stop_idles(daemon, rod_model, tmp_path):
+    result = daemon.dnctl("load-model", str(rod_model), check=True)
+    assert "T=5, M=1, 3 channels, 64 px" in result.stdout
+    assert daemon.status()["model"]["horizon"] == 5
+    target = tmp_path / "target.png"
+    mask = np.zeros((64, 64), np.uint8)
+    mask[8:40, 30:34] = 255  # the rod hanging down
+    target.write_bytes(png_bytes(mask))
+    assert "controlling toward it; mode CONTROL" in daemon.dnctl("set-target", str(target), check=True).stdout
+    lines = daemon.dnctl("telemetry", "--count", "5", "--topics", "cycle", check=True).stdout.splitlines()
+    cycles = [json.loads(line) for line in lines]
+    assert all(c["mode"] == "CONTROL" and c["torque_on"] for c in cycles)
+    assert all(c["loss_before"] is not None and c["loss_after"] <= c["loss_before"] + 1e-9 for c in cycles)
+    assert all(c["initialiser"] in ("random", "constant", "shift") and c["chamfer"] is not None for c in cycles)
+    assert all(abs(c["torque"][0]) <= 0.2 + 1e-9 for c in cycles)
+    # a new target switches at once, still controlling; a model cannot be swapped under control
+    assert "mode CONTROL" in daemon.dnctl("set-target", str(target), check=True).stdout
+    refused = daemon.dnctl("load-model", str(rod_model))
+    assert refused.returncode == 2 and "[bad_state]" in refused.stderr
+    assert "CONTROL -> IDLE" in daemon.dnctl("stop", check=True).stdout
+    assert idle(daemon)
+    assert "mode CONTROL" in daemon.dnctl("control", check=True).stdout  # stored target, loaded model
+    daemon.dnctl("stop", check=True)
+    assert idle(daemon)
