@@ -136,6 +136,7 @@ if set(COMPOSITIONS) != set(PLANNER_METHODS):
 
 LABELS = tuple(INITIALISERS)
 FINISH_S = 0.0003  # s kept back from the anytime budget for choosing and copying out the result
+ITERATION_DECAY = 0.9  # per cycle, of the anytime iteration-time estimate
 
 
 # --- the net the planner runs ---------------------------------------------------------------------------
@@ -364,13 +365,15 @@ class Planner:
 
     def _refine_anytime(self, features_n, joint_n, best, optimised, result: "_Best", started: float,
                         grad_pass_s: float) -> int:
-        """Anytime: normalised steps of all N candidates (the best one already stepped) while the slowest
-        iteration seen so far (at first: this cycle's one-candidate gradient pass, a lower bound; warm_up
-        measures the real one) still fits in the budget. Updates ``result`` with the best sequence found."""
+        """Anytime: normalised steps of all N candidates (the best one already stepped) while the iteration
+        time estimate still fits in the budget. The estimate is the slowest iteration seen, decaying by
+        ITERATION_DECAY per cycle (so one preempted iteration does not switch refinement off for good), and
+        never below this cycle's one-candidate gradient pass (a lower bound; warm_up measures the real
+        iteration before the first cycle). Updates ``result`` with the best sequence found."""
         tau = self._candidates.clone()
         tau[best] = optimised[0]
         iterations = 0
-        self._iteration_s = max(self._iteration_s, grad_pass_s)
+        self._iteration_s = max(self._iteration_s * ITERATION_DECAY, grad_pass_s)
         while self._timer() - started + self._iteration_s + FINISH_S <= self._budget_s:
             began = self._timer()
             tau.requires_grad_(True)
