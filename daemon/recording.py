@@ -13,12 +13,9 @@ from pathlib import Path
 
 from daemon.loop import RecordSession
 from daemon.policy import Policy, PolicyOutput
-from daemon.recorder import RandomTorque, Recorder, record_limits, recording_metadata
-from drivers.config import MODEL_TORQUE_CONSTANT
+from daemon.recorder import RandomTorque, Recorder, make_random_torque, recording_metadata
 from model.dataset import FrameRecord
 
-# XM430 Goal Current / Present Current unit (control table): 2.69 mA.
-XM430_CURRENT_UNIT_A = 0.00269
 # How long a lockstep recording waits for room in the writer queue before it counts a drop.
 LOCKSTEP_WAIT_S = 10.0
 
@@ -34,16 +31,6 @@ class RandomTorquePolicy(Policy):
 
     def act(self, percept, state) -> PolicyOutput:
         return PolicyOutput(torque=self._source.next())
-
-
-def torque_resolution(motors_config, actuator_models) -> float:
-    """Nm per current unit when every actuator has the same torque constant, else 0 (continuous).
-    RandomTorque on this grid is applied exactly by a motor that rounds to current units."""
-    constants = (motors_config.torque_constant if motors_config.torque_constant
-                 else tuple(MODEL_TORQUE_CONSTANT.get(model, 0.0) for model in actuator_models))
-    if len(set(constants)) != 1 or constants[0] <= 0 or motors_config.torque_offset:
-        return 0.0
-    return float(constants[0]) * XM430_CURRENT_UNIT_A
 
 
 def dataset_path(out_dir: Path, source: str) -> Path:
@@ -64,10 +51,6 @@ class RecordingFactory:
         self._config = config
         self._loop = loop
         self._source = source
-        motors = loop.motors
-        self._tau_max, self._dtau_max = record_limits(config, motors.tau_max, source)
-        resolution = torque_resolution(config.motors, motors.actuator_models)
-        self._resolution = resolution if resolution <= self._dtau_max else 0.0
         self._lockstep = loop.clock.is_virtual
 
     @property
@@ -82,11 +65,12 @@ class RecordingFactory:
         directory.mkdir(parents=True, exist_ok=True)
         path = dataset_path(directory, self._source)
         frames = self.frames_for(minutes)
-        source = RandomTorque(self._tau_max, self._dtau_max, self._config.record.seed, self._resolution)
         loop = self._loop
+        source = make_random_torque(self._config, loop.motors.tau_max, loop.motors.actuator_models)
         metadata = recording_metadata(
             self._config, self._source, frames_planned=frames, minutes=minutes,
-            tau_max=self._tau_max.tolist(), dtau_max=self._dtau_max, torque_resolution=self._resolution,
+            tau_max=source.tau_max.tolist(), dtau_max=source.dtau_max.tolist(),
+            torque_resolution=source.resolution.tolist(),
             seed=self._config.record.seed, actuator_models=list(loop.motors.actuator_models),
             motors_tau_max=loop.motors.tau_max.tolist(), camera=self._config.camera.type,
             camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime")

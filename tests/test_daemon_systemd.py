@@ -148,3 +148,63 @@ def test_abstract_notify_socket_address():
     finally:
         receiver.close()
     assert not Notifier(None).notify("READY=1") and not Notifier(None).enabled
+
+
+def test_shipped_unit_rule_and_example_config(tmp_path):
+    from daemon.config import load_config
+    from test_daemon_support import ROOT
+
+    unit = (ROOT / "systemd" / "dnctl.service").read_text()
+    settings = {line.split("=", 1)[0]: line.split("=", 1)[1] for line in unit.splitlines()
+                if "=" in line and not line.startswith("#")}
+    assert settings["Type"] == "notify" and settings["Restart"] == "on-failure"
+    assert float(settings["WatchdogSec"]) >= 2 * load_config(ROOT / "systemd" / "dnctl.toml").daemon.watchdog_stall_s
+    assert settings["ExecStopPost"].endswith("dnctl torque-off")
+    assert settings["RuntimeDirectoryMode"] == "0750" and settings["NoNewPrivileges"] == "yes"
+    for forbidden in ("CPUSchedulingPolicy", "PrivateDevices", "ProtectKernelTunables", "MemoryDenyWriteExecute"):
+        assert forbidden not in settings
+    rule = (ROOT / "systemd" / "99-dnctl-ftdi.rules").read_text()
+    assert 'DRIVER=="ftdi_sio", ATTR{latency_timer}="1"' in rule
+    config = load_config(ROOT / "systemd" / "dnctl.toml")
+    assert config.motors.type == "dynamixel" and config.camera.type == "realsense"
+    assert config.daemon.runtime_dir == "/run/dnctl" and config.daemon.sched_fifo_priority > 0
+
+
+def test_torque_off_command_opens_the_bus_and_leaves_it_passive():
+    import subprocess
+
+    from test_daemon_support import DNCTL, ROOT
+
+    result = subprocess.run(DNCTL + ["torque-off", "--set", "motors.type=fake", "--set", "camera.type=fake",
+                                     "--set", "motors.ids=[1,2]"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "torque off: 2 motor(s) on fake" in result.stdout
+
+
+def test_torque_off_after_a_crash_disables_torque_on_real_protocol_motors():
+    """ExecStopPost's job: a daemon died with torque on (port closed without torque off); `dnctl torque-off`
+    opens the bus directly (real dynamixel-sdk, emulated XM430s on a pty) and every motor ends torque off."""
+    import subprocess
+    import time as clock
+
+    from drivers.config import MotorsConfig
+    from drivers.dynamixel.bus import DynamixelMotorBus
+    from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
+    from test_daemon_support import DNCTL, ROOT
+
+    with Xm430Emulator(EmulatorSettings(ids=(1, 2))) as emulator:
+        config = MotorsConfig(type="dynamixel", port=emulator.port, ids=(1, 2), model="XM430-W350",
+                              latency_timer_ms=16, max_consecutive_errors=5, watchdog_ms=0)
+        crashed = DynamixelMotorBus(config, clock=clock.monotonic)
+        crashed.connect()
+        crashed.activate()
+        assert emulator.snapshot(1).torque_enabled and emulator.snapshot(2).torque_enabled
+        crashed._close_port()  # what a kill -9 leaves behind: the port closed, torque still on
+        result = subprocess.run(
+            DNCTL + ["torque-off", "--set", "motors.type=dynamixel", "--set", f"motors.port={emulator.port}",
+                     "--set", "motors.ids=[1,2]", "--set", "motors.model=XM430-W350", "--set", "camera.type=fake",
+                     "--set", "motors.latency_timer_ms=16", "--set", "motors.watchdog_ms=0"],
+            cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stderr
+        assert "torque off: 2 motor(s) on dynamixel" in result.stdout
+        assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
