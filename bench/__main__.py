@@ -12,6 +12,7 @@ import time
 BENCHMARKS: tuple[str, ...] = (
     "planner",        # one planning step against the naive reference (issue 6)
     "control_run",    # 10 minutes of real-time CONTROL on the sim rod: deadline misses, cycle p99 (issue 6)
+    "loop_timing",    # 10 minutes of the real-time daemon (RECORD, telemetry, client): misses, lateness (issue 3)
     "perception",     # perception + flow per frame, flow methods' speed and accuracy (issue 4)
     "recording",      # lockstep `dnctl record --minutes 6` throughput; 1 real-time minute, 0 gaps (issue 4)
     "sim_throughput",  # lockstep frames/s per scene incl. rendering, x real time; physics-only reference (issue 2)
