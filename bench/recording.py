@@ -4,7 +4,8 @@
 1. Lockstep: `dnctl record --minutes 6` -> exactly 10,800 frames; target 6 simulated minutes in <= 60 s.
    Reference in the same run: the same 10,800 cycles in-process without daemon, recorder or writer (sim
    camera + motors, perception, RandomTorque): the floor the recording path adds to.
-2. Real time: `dnctl record --minutes 1` -> 1,800 frames and 0 gaps (skipped slots) at 30 Hz.
+2. Real time: `dnctl record --minutes 1` -> 1,800 frames and 0 gaps (skipped slots) at 30 Hz, with the
+   control thread at SCHED_FIFO (as the systemd unit runs it) and, for reference, at normal priority.
 ``--quick``: 0.5 lockstep minutes and 0.1 real-time minutes (a smoke check, not figures).
 """
 from __future__ import annotations
@@ -27,11 +28,11 @@ TARGET_LOCKSTEP_S = 60.0
 class SimDaemon:
     """A `dnctl daemon` on the sim rod with private sockets and state, for one benchmark."""
 
-    def __init__(self, clock: str):
+    def __init__(self, clock: str, fifo_priority: int = 0):
         self.home = Path(tempfile.mkdtemp(prefix="dnb", dir="/tmp"))  # short: ipc paths are limited
         config = self.home / "dnctl.toml"
         config.write_text(f'[sim]\nclock = "{clock}"\n[daemon]\nruntime_dir = "{self.home / "run"}"\n'
-                          f'state_dir = "{self.home / "state"}"\n')
+                          f'state_dir = "{self.home / "state"}"\nsched_fifo_priority = {fifo_priority}\n')
         self.env = {**os.environ, "DNCTL_CONFIG": str(config), "PYTHONUNBUFFERED": "1"}
         self.process = None
 
@@ -45,6 +46,9 @@ class SimDaemon:
                 raise RuntimeError(f"the daemon did not start:\n{(self.home / 'daemon.log').read_text()}")
             time.sleep(0.3)
         return self
+
+    def log(self) -> str:
+        return (self.home / "daemon.log").read_text(errors="replace")
 
     def __exit__(self, *exc) -> None:
         if self.process.poll() is None:
@@ -120,10 +124,16 @@ def run(quick: bool) -> None:
     print(f"  {summary(info)}")
     print(f"  reference, the same {frames} cycles in-process without daemon or recorder: {floor:.1f} s "
           f"(recording path / reference = {seconds / floor:.2f}, daemon start and client included)")
-    with SimDaemon("realtime") as daemon:
-        seconds, info = daemon.record(realtime_minutes)
     expected = round(realtime_minutes * 60 * 30)
-    print(f"real time `dnctl record --minutes {realtime_minutes:g}`: {seconds:.1f} s wall "
-          f"(reference: {realtime_minutes * 60:.0f} s of real time, ratio {seconds / (realtime_minutes * 60):.3f}); "
-          f"{'ok' if info['frames'] == expected and info['gaps'] == 0 else 'NOT'} {expected} frames with 0 gaps")
-    print(f"  {summary(info)}")
+    # As deployed (systemd grants LimitRTPRIO): the control thread asks for SCHED_FIFO; without it, on a
+    # machine shared with other work, overruns skip slots. Both are measured, FIFO first.
+    for label, priority in (("SCHED_FIFO 20", 20), ("normal priority", 0)):
+        with SimDaemon("realtime", fifo_priority=priority) as daemon:
+            seconds, info = daemon.record(realtime_minutes)
+            granted = priority == 0 or "not permitted" not in daemon.log()
+        verdict = "ok" if info["frames"] == expected and info["gaps"] == 0 else "NOT"
+        print(f"real time, {label}{'' if granted else ' (refused: ran at normal priority)'}: "
+              f"`dnctl record --minutes {realtime_minutes:g}` {seconds:.1f} s wall (reference: "
+              f"{realtime_minutes * 60:.0f} s of real time, ratio {seconds / (realtime_minutes * 60):.3f}); "
+              f"{verdict} {expected} frames with 0 gaps")
+        print(f"  {summary(info)}")
