@@ -39,10 +39,10 @@ def test_rate_is_the_fraction_of_frames_below_the_threshold():
     assert np.all(np.diff(rate(chamfers, grid)) >= 0)
 
 
-def test_every_scene_has_one_holdable_and_one_dynamic_target():
+def test_every_scene_has_two_targets_one_holdable_and_one_not_where_the_physics_allows():
     for scene, targets in TARGETS.items():
-        assert [t.holdable for t in targets] == [True, False], scene
-        assert len({t.name for t in targets}) == 2
+        assert len({t.name for t in targets}) == 2 and targets[0].holdable, scene
+        assert targets[1].holdable == (scene == "cloth"), scene  # on the table every cloth shape rests
 
 
 def test_rod_targets_render_through_perception_and_differ():
@@ -51,9 +51,8 @@ def test_rod_targets_render_through_perception_and_differ():
     assert a1.shape == (64, 64) and a1.dtype == np.uint8 and set(np.unique(a1)) == {0, 1}
     assert 20 < a1.sum() < 600 and 20 < a2.sum() < 600
     assert np.logical_xor(a1, a2).sum() > 0.5 * a1.sum()
-    # A2 is horizontal: its pixels spread wider than high
-    rows, cols = np.nonzero(a2)
-    assert np.ptp(cols) > 2 * np.ptp(rows)
+    # A2 is raised higher than A1: its pixels reach further sideways (the rod turns counter-clockwise)
+    assert abs(np.nonzero(a2)[1].mean() - 32) > abs(np.nonzero(a1)[1].mean() - 32) + 1
 
 
 @pytest.mark.parametrize("options, message", [

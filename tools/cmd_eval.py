@@ -1,6 +1,7 @@
 """``dnctl eval``: the paper's control experiments in lockstep simulation (its Figs. 8 and 11).
 
-For each scene, each of its two targets (``TARGETS``: one the object can hold still, one it cannot), each
+For each scene, each of its two targets (``TARGETS``: one the object can hold still, one it cannot; on the
+cloth's table every shape rests, so both cloth targets can be held), each
 horizon T and each method (an initialiser, the anytime variant, and No Optimization), ``--episodes``
 episodes of ``--seconds`` from rest run in-process through the daemon's own loop
 (daemon.control.run_episode -> daemon.assembly.build_loop). Every frame's chamfer distance to the target is
@@ -60,27 +61,30 @@ class EvalTarget:
 
 TARGETS: dict[str, tuple[EvalTarget, EvalTarget]] = {
     "rod": (
-        EvalTarget("A1", {"angle": 0.45}, True,
-                   "rod raised 26 deg: inside the static range (tau_max holds it up to about 30 deg)"),
-        EvalTarget("A2", {"angle": 1.5708}, False,
-                   "rod horizontal: holding it needs twice tau_max, so it can only be reached by swinging"),
+        EvalTarget("A1", {"angle": 0.30}, True,
+                   "rod raised 17 deg: held still with 0.12 Nm (tau_max 0.2 Nm holds it up to 30 deg)"),
+        EvalTarget("A2", {"angle": 0.60}, False,
+                   "rod raised 34 deg: beyond the static range (holding it needs 0.23 Nm > tau_max), so it "
+                   "can only be kept near by moving"),
     ),
     "string": (
-        EvalTarget("B1", {"arm": 0.6, "settle": 2.0}, True,
-                   "arm turned 34 deg, the string hanging still from it"),
-        EvalTarget("B2", {"arm": 0.3, "tilt": 0.9}, False,
-                   "string swung out 52 deg to the side: it cannot stay there, only swing through it"),
+        EvalTarget("B1", {"arm": 1.4, "settle": 2.0}, True,
+                   "arm turned 80 deg, the string hanging still from its tip"),
+        EvalTarget("B2", {"arm": 0.0, "tilt": 0.4}, False,
+                   "string swung out 23 deg to the side: it cannot stay there, only swing through it"),
     ),
     "string_floor": (
-        EvalTarget("C1", {"arm": 0.5, "settle": 2.0}, True,
-                   "string dragged to one side and lying still on the floor"),
-        EvalTarget("C2", {"arm": -0.3, "tilt": -0.7}, False,
-                   "string lifted off the floor to the other side: only passed through"),
+        EvalTarget("C1", {"arm": -1.2, "settle": 2.0}, True,
+                   "arm turned 69 deg the other way, the string dragged along and lying still on the floor"),
+        EvalTarget("C2", {"arm": 0.3, "tilt": 0.6}, False,
+                   "string lifted off the floor, swung up 34 deg to the right: it falls back"),
     ),
+    # On the table (planar, seen from above, with friction) every shape of the cloth rests, so both cloth
+    # targets can be held: the fully and the partly unfolded sheet.
     "cloth": (
         EvalTarget("D1", {"unfold": 1.0, "settle": 2.0}, True, "the cloth unfolded flat (the paper's D)"),
-        EvalTarget("D2", {"unfold": 0.5, "settle": 0.0}, False,
-                   "the cloth half unfolded, mid-flip: it falls flat or back when left alone"),
+        EvalTarget("D2", {"unfold": 0.7, "settle": 2.0}, True,
+                   "the cloth 70% unfolded, lying still (no cloth shape is unholdable on the table)"),
     ),
 }
 
