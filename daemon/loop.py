@@ -32,7 +32,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
@@ -62,19 +62,19 @@ class ModeError(ProtocolError):
         super().__init__(code, message)
 
 
-class FrameWriter:
-    """What RECORD hands frames to (the dataset Recorder has this shape): ``submit`` never blocks and
+class FrameWriter(Protocol):
+    """What RECORD hands frames to (daemon.recorder.Recorder has this shape): ``submit`` never blocks and
     returns False when the frame was dropped; ``stop()`` flushes, closes and returns a summary."""
 
-    def submit(self, record) -> bool:
-        raise NotImplementedError
+    def submit(self, record) -> bool: ...
 
-    def stop(self):
-        raise NotImplementedError
+    def stop(self): ...
 
 
 @dataclass(frozen=True)
 class ModelInfo:
+    """The loaded model as `status` reports it: file, T, M, input channels, image side."""
+
     path: str
     horizon: int
     num_actuators: int
@@ -84,6 +84,8 @@ class ModelInfo:
 
 @dataclass(frozen=True)
 class RecordingStatus:
+    """The recording in progress: frames handed to the writer so far of ``total``; ``dropped`` of them."""
+
     path: str
     frames: int
     total: int
@@ -92,6 +94,8 @@ class RecordingStatus:
 
 @dataclass(frozen=True)
 class RecordingResult:
+    """A finished recording; ``complete``: it reached its frame count (not stopped or faulted)."""
+
     path: str
     frames: int
     dropped: int
@@ -195,7 +199,6 @@ class ControlLoop:
         self._overruns = 0
         self._next_deadline = 0.0
         self._idle_real_next = 0.0
-        self._opened = False
         self._zero = np.zeros(motors.num_actuators)
         self._zero.setflags(write=False)
 
@@ -266,14 +269,14 @@ class ControlLoop:
         except BaseException:
             self._camera.disconnect()
             raise
-        self._opened = True
 
     def close(self) -> None:
         """Torque off, end any recording (its dataset closed and readable), disconnect everything."""
         try:
             if self._recording is not None:
                 self._end_recording(complete=False, asynchronous=False)
-            self._set_mode(Mode.IDLE if self._mode is not Mode.FAULT else Mode.FAULT, "loop closed")
+            if self._mode is Mode.CONTROL:
+                self._set_mode(Mode.IDLE, "loop closed")
         finally:
             try:
                 self._motors.disconnect()
@@ -282,7 +285,6 @@ class ControlLoop:
                 for thread in self._finishers:
                     thread.join()
                 self._drain_events()
-                self._opened = False
 
     def __enter__(self) -> "ControlLoop":
         self.open()
@@ -532,11 +534,12 @@ class ControlLoop:
         it (at once). Returns whether control is running toward it."""
         mask = np.array(mask, dtype=np.uint8)
         mask.setflags(write=False)
+        if self._control_policy is not None:
+            self._control_policy.set_target(mask)  # first: a target it refuses changes nothing
         self._target = mask
         self._emit(TargetSet(int(mask.sum())))
         if self._control_policy is None:
             return False
-        self._control_policy.set_target(mask)
         if self._mode is Mode.CONTROL:
             return True
         if self._mode is Mode.IDLE:

@@ -86,11 +86,15 @@ class Watchdog:
         self._thread.join()
 
     def _run(self) -> None:
+        was_healthy = True
         while not self._stop.wait(self._interval):
-            if self._healthy():
+            healthy = self._healthy()
+            if healthy:
                 self._notifier.notify("WATCHDOG=1")
                 self.sent += 1
             else:
                 self.withheld += 1
-                if self.withheld == 1 or self.withheld % 10 == 0:
-                    log.warning("control loop unhealthy: withholding WATCHDOG=1")
+            if healthy != was_healthy:
+                log.log(logging.INFO if healthy else logging.WARNING, "control loop %s",
+                        "healthy again: WATCHDOG=1 resumed" if healthy else "stalled: withholding WATCHDOG=1")
+                was_healthy = healthy

@@ -7,6 +7,8 @@ runs. Frames: ``round(minutes * 60 * rate_hz)``.
 """
 from __future__ import annotations
 
+import errno
+import os
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -63,6 +65,8 @@ class RecordingFactory:
     def create(self, minutes: float, out_dir: str) -> RecordSession:
         directory = Path(out_dir) if out_dir else self.default_dir
         directory.mkdir(parents=True, exist_ok=True)
+        if not os.access(directory, os.W_OK | os.X_OK):
+            raise PermissionError(errno.EACCES, "not writable", str(directory))
         path = dataset_path(directory, self._source)
         frames = self.frames_for(minutes)
         loop = self._loop

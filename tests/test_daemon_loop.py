@@ -372,3 +372,37 @@ def test_capture_background_needs_a_frame():
         frame = loop.capture_background()
         assert loop.perception.has_background and frame.frame_number >= 1
     assert "background" in sink.kinds()
+
+
+def test_the_assembled_sim_loop_faults_on_a_nan_policy_and_recovers():
+    """build_loop (what the daemon, eval and the demo use) on the sim rod with the real perception."""
+    from daemon.assembly import build_loop, make_clock
+    from daemon.config import load_config
+
+    config = load_config(overrides=["sim.clock=lockstep"])
+    sink = Recorder()
+    loop = build_loop(config, clock=make_clock(config), sinks=[sink.cycle], event_sinks=[sink.event])
+    with loop:
+        loop.run(cycles=5)
+        assert loop.percept.binary.shape == (64, 64) and loop.percept.binary.any()
+        loop.load_policy(ConstantPolicy([np.nan]), INFO)
+        loop.set_target(loop.percept.binary)
+        loop.run(cycles=3)
+        assert loop.mode is Mode.FAULT and "non-finite" in loop.status().fault
+        assert loop.motors.lifecycle.value == "passive"
+        assert loop.reset_fault() is Mode.IDLE
+        loop.run(cycles=3)
+        assert loop.mode is Mode.IDLE and loop.percept is not None
+    assert sink.cycles[4].chamfer is None and sink.cycles[5].mode is Mode.FAULT
+    assert sink.cycles[-1].mode is Mode.IDLE and sink.cycles[-1].chamfer is not None
+    assert [e.kind for e in sink.events].count("fault") == 1
+
+
+def test_lockstep_needs_simulated_devices():
+    from daemon.assembly import make_clock
+    from daemon.config import load_config
+    from drivers.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sim.clock"):
+        make_clock(load_config(overrides=["sim.clock=lockstep", "motors.type=dynamixel"]))
+    assert make_clock(load_config(overrides=["sim.clock=lockstep", "motors.type=fake", "camera.type=fake"])).is_virtual
