@@ -17,6 +17,7 @@ BENCHMARKS: tuple[str, ...] = (
     "recording",      # lockstep `dnctl record --minutes 6` throughput; 1 real-time minute, 0 gaps (issue 4)
     "sim_throughput",  # lockstep frames/s per scene incl. rendering, x real time; physics-only reference (issue 2)
     "dynamixel_bus",  # sync read + write round trip over the XM430 emulator; silent-motor cost (issue 7)
+    "training",       # Dynamics-Net on 10,800 frames per scene, T = 10: time, chamfer vs copy baseline (issue 5)
 )
 
 

@@ -22,7 +22,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from drivers.config import CameraConfig, MotorsConfig, require
 from drivers.errors import ConfigError
-from model.config import PerceptionConfig, PlannerConfig
+from model.config import PerceptionConfig, PlannerConfig, TrainConfig
 from sim_backend.config import SimConfig
 
 CONFIG_ENV = "DNCTL_CONFIG"
@@ -51,8 +51,8 @@ class DaemonConfig:
     finished less than this long ago (real time).
     stale_command_s: a command computed from a frame older than this is replaced by zero torque + FAULT.
     torque_rate_limit: largest torque change per cycle the safety filter lets through, Nm; 0 = no limit.
-    sched_fifo_priority: 0 off; 1..99 asks for SCHED_FIFO (and mlockall) on the control thread (warns if
-    not permitted). torch_threads: intra-op threads for the planner. state_dir: default place for
+    sched_fifo_priority: 0 off; 1..99 asks for SCHED_FIFO on the control thread and locks the process's
+    memory as it is touched (mlockall on fault); warns where not permitted. torch_threads: intra-op threads for the planner. state_dir: default place for
     recordings and models. test_hooks: accept the `debug_stall` command (tests only).
     """
 
@@ -123,6 +123,7 @@ class Config:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
 
 

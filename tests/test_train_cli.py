@@ -35,13 +35,14 @@ def test_train_command_exports_a_loadable_model_and_report(recording, tmp_path, 
     out, report = tmp_path / "rod_T5.pt", tmp_path / "report"
     status = main(["train", str(recording), "--horizon", "5", "--out", str(out), "--report", str(report),
                    "--epochs", "2", "--batch-size", "16", "--threads", "1", "--validation-chunk-s", "3",
-                   "--quiet"])
+                   "--set", "train.lr_decay=0.5", "--quiet"])
     assert status == 0
     printed = capsys.readouterr().out
     assert "held out" in printed and "copy-current" in printed and "trained 2 epochs in" in printed
     loaded = load_model(out, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), image_size=64))
     assert loaded.metadata.horizon == 5 and loaded.metadata.datasets[0].frames == 360
     assert loaded.metadata.datasets[0].scene == "rod"
+    assert loaded.metadata.training.config["lr_decay"] == 0.5 and loaded.metadata.training.config["epochs"] == 2
     assert (report / "predictions.png").exists() and (report / "metrics.json").exists()
     assert (tmp_path / "rod_T5.pt.ckpt").exists()
 

@@ -6,6 +6,15 @@ import sys
 import time
 
 
+# TrainConfig fields that have a flag of their own; the others are set with --set train.KEY=VALUE.
+TRAIN_FLAGS = (("epochs", int, "most epochs"), ("batch_size", int, "samples per step"),
+               ("learning_rate", float, "Adam learning rate"),
+               ("patience", int, "epochs without improvement before stopping"), ("seed", int, "random seed"),
+               ("threads", int, "torch threads"), ("max_minutes", float, "training time budget, minutes"),
+               ("validation_fraction", float, "share held out"),
+               ("validation_chunk_s", float, "length of held-out chunks, s"))
+
+
 def register(subparsers, common) -> None:
     from model.config import TrainConfig  # torch-free (model.train imports torch: only inside run_train)
     defaults = TrainConfig.__dataclass_fields__
@@ -20,14 +29,9 @@ def register(subparsers, common) -> None:
     parser.add_argument("--report", metavar="DIR", help="write figures and metrics.json here")
     parser.add_argument("--checkpoint", metavar="FILE", help="checkpoint file (default: MODEL.pt.ckpt)")
     parser.add_argument("--resume", action="store_true", help="continue from the checkpoint if there is one")
-    for name, kind, text in (("epochs", int, "most epochs"), ("batch_size", int, "samples per step"),
-                             ("learning_rate", float, "Adam learning rate"), ("patience", int,
-                             "epochs without improvement before stopping"), ("seed", int, "random seed"),
-                             ("threads", int, "torch threads"), ("max_minutes", float, "training time budget"),
-                             ("validation_fraction", float, "share held out"),
-                             ("validation_chunk_s", float, "length of held-out chunks, s")):
-        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=defaults[name].default,
-                            help=f"{text} (default {defaults[name].default})")
+    for name, kind, text in TRAIN_FLAGS:
+        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None,
+                            help=f"{text} (default: train.{name} of the config, {defaults[name].default})")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(run=run_train)
 
@@ -41,16 +45,15 @@ def register(subparsers, common) -> None:
 
 
 def run_train(args) -> int:
+    import dataclasses
+
     from model.dataset import open_dataset
     from model.export import export_model
-    from model.config import TrainConfig
     from model.train import TrainingData, train
+    from tools.cli import load_config_from
 
-    config = TrainConfig(horizon=args.horizon, epochs=args.epochs, batch_size=args.batch_size,
-                         learning_rate=args.learning_rate, patience=args.patience, seed=args.seed,
-                         threads=args.threads, max_minutes=args.max_minutes,
-                         validation_fraction=args.validation_fraction,
-                         validation_chunk_s=args.validation_chunk_s)
+    flags = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
+    config = dataclasses.replace(load_config_from(args).train, horizon=args.horizon, **flags)
     started = time.monotonic()
     datasets = [open_dataset(path) for path in args.datasets]
     data = TrainingData(datasets, config.horizon, config.beta, config.validation_fraction,
