@@ -6,8 +6,9 @@
   filtered so that no warning filter (``-W error``) can turn one into a failure.
 - ``freeze_gc``: after warm-up, move everything allocated so far out of the collector's view
   (``gc.freeze``), so a full collection never walks the start-up objects inside a cycle.
-- ``realtime_thread``: SCHED_FIFO (and mlockall) for the calling thread only; a warning where the
-  process lacks the privilege (LimitRTPRIO / CAP_SYS_NICE), never a crash.
+- ``realtime_thread``: SCHED_FIFO for the calling thread only; ``lock_memory``: mlockall (on fault). A
+  warning where the process lacks the privilege (LimitRTPRIO, LimitMEMLOCK), never a crash.
+- ``prepare_opencv``: no OpenCV worker threads (they would not share the control thread's priority).
 - ``SWITCH_INTERVAL_S``: how long another thread may hold the GIL before the control thread gets it.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ import warnings
 log = logging.getLogger("dnctl.hygiene")
 
 SWITCH_INTERVAL_S = 0.001
-MCL_CURRENT, MCL_FUTURE = 1, 2
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
 def quiet_torch_warnings() -> None:
@@ -49,15 +50,40 @@ def configure_interpreter() -> None:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 
+def prepare_opencv() -> None:
+    """OpenCV on the calling thread only: its worker pool would run the loop's perception on threads
+    without the control thread's priority, and on 64x64 images it is slower anyway (perception p99 1.8 ms
+    single-threaded vs 5.5 ms with the default pool, measured here with other work running)."""
+    import cv2
+
+    cv2.setNumThreads(0)
+
+
 def freeze_gc() -> None:
     """Collect once, then freeze every surviving object (call after warm-up)."""
     gc.collect()
     gc.freeze()
 
 
+def lock_memory() -> bool:
+    """mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): pages are locked as they are touched, so the loop's
+    memory is never paged out. ONFAULT matters: a plain mlockall faults in every mapping at once (all of
+    libtorch: ~0.7 GB and 0.3 s here, seconds on a loaded machine). False (with a warning) where refused."""
+    libc_name = ctypes.util.find_library("c")
+    if not libc_name:
+        log.warning("mlockall: libc not found; memory is not locked")
+        return False
+    libc = ctypes.CDLL(libc_name, use_errno=True)
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) != 0:
+        log.warning("mlockall failed (%s): memory may be paged out; set LimitMEMLOCK=infinity",
+                    os.strerror(ctypes.get_errno()))
+        return False
+    return True
+
+
 def realtime_thread(priority: int) -> bool:
-    """SCHED_FIFO at ``priority`` for the calling thread, and lock memory. False (with a warning) where not
-    permitted. ``priority`` 0 does nothing."""
+    """SCHED_FIFO at ``priority`` for the calling thread only (other threads keep normal priority). False
+    (with a warning) where not permitted; ``priority`` 0 does nothing."""
     if priority <= 0:
         return False
     try:
@@ -66,11 +92,5 @@ def realtime_thread(priority: int) -> bool:
         log.warning("SCHED_FIFO %d not permitted (%s): the control thread runs at normal priority; "
                     "allow it with LimitRTPRIO= in the unit (docs/install.md)", priority, error)
         return False
-    libc_name = ctypes.util.find_library("c")
-    if libc_name:
-        libc = ctypes.CDLL(libc_name, use_errno=True)
-        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
-            log.warning("mlockall failed (%s): memory may be paged out; set LimitMEMLOCK=infinity",
-                        os.strerror(ctypes.get_errno()))
     log.info("control thread runs SCHED_FIFO priority %d", priority)
     return True

@@ -70,6 +70,9 @@ class Daemon:
         lock = _lock_runtime_dir(Path(cfg.runtime_dir))
         hygiene.configure_interpreter()
         hygiene.prepare_torch(cfg.torch_threads)
+        hygiene.prepare_opencv()
+        if cfg.sched_fifo_priority > 0:
+            hygiene.lock_memory()
         notifier = Notifier.from_environment()
         context = zmq.Context()
         authenticator = publisher_socket = publisher = loop = server = watchdog = control = None

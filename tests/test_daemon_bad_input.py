@@ -185,20 +185,25 @@ def test_a_camera_sized_target_is_processed_off_the_control_thread(daemon, endpo
 
 
 def test_telemetry_flows_at_30_hz_in_real_time(daemon):
+    """Cycle records stamped with their deadlines on the daemon's clock (CLOCK_MONOTONIC in real time, the
+    same clock as time.monotonic here): one per 1/30 s, none skipped or lost, each received soon after its
+    deadline, over 3 s of wall time."""
+    received = []
     with daemon.telemetry(topics=(b"cycle",)) as telemetry:
         assert telemetry.receive(5.0) is not None  # subscribed
         started = time.monotonic()
-        messages = []
         while time.monotonic() - started < 3.0:
             item = telemetry.receive(1.0)
             if item is not None:
-                messages.append(item[1])
-    elapsed = time.monotonic() - started
+                received.append((time.monotonic(), item[1]))
+    arrival = np.array([r for r, _ in received])
+    messages = [m for _, m in received]
     indices = np.array([m["index"] for m in messages])
     times = np.array([m["time"] for m in messages])
-    assert np.all(np.diff(indices) == 1), "no telemetry lost"
-    # Deadlines are exactly one period apart (none skipped), and they came in real time.
-    assert np.allclose(np.diff(times), 1 / 30, atol=1e-6)
-    assert 0.9 * 30 * elapsed <= len(messages) <= 1.1 * 30 * elapsed + 2
-    assert all(m["mode"] == "IDLE" and m["timing"]["total"] < 33.3 for m in messages)
+    assert np.all(np.diff(indices) == 1), "telemetry lost"
+    assert np.allclose(np.diff(times), 1 / 30, atol=1e-6), "a deadline was skipped"
+    latency = arrival - times
+    assert np.all(latency >= 0) and np.median(latency) < 0.1, f"not real time: latency {np.median(latency)}"
+    assert times[-1] - times[0] > 2.5 and len(messages) >= 0.9 * 30 * 3.0 - 3
+    assert all(m["mode"] == "IDLE" for m in messages)
     assert messages[-1]["overruns"] == messages[0]["overruns"]

@@ -79,10 +79,11 @@ class DaemonProcess:
                 raise RuntimeError(f"the daemon exited with {self.process.returncode}:\n{self.log()}")
             try:
                 with Client.from_config(self.config, timeout_s=1.0, attempts=1) as client:
-                    client.call("status")
-                return
+                    if client.call("status")["healthy"]:  # serving, and the control thread cycling
+                        return
             except DaemonUnavailable:
-                time.sleep(0.2)
+                pass
+            time.sleep(0.2)
         raise RuntimeError(f"the daemon did not answer within {START_TIMEOUT_S} s:\n{self.log()}")
 
     def client(self, **kwargs):
