@@ -63,8 +63,13 @@ def run_train(args) -> int:
           f"{len(data.train_index)} training, {len(data.validation_index)} held-out samples; "
           f"M = {spec.num_actuators}, C = {spec.channels}, T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm "
           f"(prepared in {time.monotonic() - started:.1f} s)", flush=True)
-    result = train(data, config, checkpoint=args.checkpoint or f"{args.out}.ckpt", resume=args.resume,
-                   progress=not args.quiet)
+    checkpoint = args.checkpoint or f"{args.out}.ckpt"
+    try:
+        result = train(data, config, checkpoint=checkpoint, resume=args.resume, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"training interrupted; the checkpoint {checkpoint} keeps the last finished epoch: run the same "
+              "command with --resume to continue", file=sys.stderr)
+        raise
     path = export_model(result.net, result.metadata, args.out)
     summary = result.figures.summary()
     print(f"trained {len(result.history)} epochs in {result.seconds:.1f} s ({result.seconds / 60:.1f} min, "
