@@ -2,7 +2,8 @@
 
 ``build_loop(config)`` is what the daemon, `dnctl eval` and the demo call, so all three run the same
 loop on the same devices; the caller passes sinks (telemetry, evaluation) and, if it wants, its clock.
-Nothing here does I/O: ``loop.open()`` connects the devices.
+Nothing here does I/O: ``loop.open()`` connects the devices. A process that runs the loop in real time
+should first apply daemon.hygiene (torch threads, single-threaded OpenCV) as daemon/service.py does.
 """
 from __future__ import annotations
 

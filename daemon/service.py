@@ -31,6 +31,7 @@ log = logging.getLogger("dnctl.daemon")
 
 WARMUP_CYCLES = 10
 SUPERVISE_S = 0.2
+FINAL_LINGER_MS = 200
 
 
 class Daemon:
@@ -117,7 +118,7 @@ class Daemon:
             if publisher is not None:
                 publisher.event(Stopping(self._stop_reason))
             if publisher_socket is not None:
-                publisher_socket.close(linger=0)
+                publisher_socket.close(linger=FINAL_LINGER_MS)  # the last events still go out, boundedly
             if authenticator is not None:
                 authenticator.stop()
             context.term()

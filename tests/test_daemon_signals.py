@@ -9,7 +9,7 @@ import pytest
 from test_daemon_support import DaemonProcess, wait_until
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_signal_while_recording_turns_torque_off_and_keeps_the_dataset(signum, tmp_path):
     from model.dataset import open_dataset
 
