@@ -94,3 +94,11 @@ def realtime_thread(priority: int) -> bool:
         return False
     log.info("control thread runs SCHED_FIFO priority %d", priority)
     return True
+
+
+def normal_priority() -> None:
+    """Back to SCHED_OTHER for the calling thread (threads started by the control thread inherit FIFO)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:  # already normal, or not Linux
+        pass

@@ -36,6 +36,7 @@ from typing import Any, Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
+from daemon.hygiene import normal_priority
 from daemon.mailbox import Mailbox
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
@@ -488,6 +489,8 @@ class ControlLoop:
             self._set_mode(next_mode, "recording complete" if complete else "recording stopped")
 
         def finish():
+            if asynchronous:
+                normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
             try:
                 summary = session.writer.stop()
             except Exception as error:
