@@ -65,6 +65,7 @@ class PerceptionConfig:
 
 
 PLANNER_METHODS = ("random", "constant", "shift", "mixed")
+SHIFT_NOISES = ("sequence", "element")
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,8 @@ class PlannerConfig:
     method: the initialiser, random, constant, shift or mixed (the paper's Initialize-methods).
     candidates: N, initial sequences per cycle (10). constant_candidates: N_constant of mixed (3).
     alpha: Shift noise as a fraction of tau_max (0.25). step: gamma as a fraction of tau_max (0.25).
+    shift_noise: how Shift draws its noise: "sequence" (one offset per sample and actuator, the whole shifted
+    sequence moved by it) or "element" (a draw per time step); the paper does not say (docs/method.md).
     beta: blur scale of the target in the loss 1 - tanh(beta * DT) (0.5, as in training).
     budget_ms: per-cycle planning budget in ms; anytime refinement starts no iteration that would end past it.
     anytime: after the paper's single step, spend the rest of the budget on further steps of all N candidates.
@@ -85,6 +88,7 @@ class PlannerConfig:
     constant_candidates: int = 3
     alpha: float = 0.25
     step: float = 0.25
+    shift_noise: str = "sequence"
     beta: float = 0.5
     budget_ms: float = 15.0
     anytime: bool = False
@@ -96,6 +100,7 @@ class PlannerConfig:
         require(0 <= self.constant_candidates <= self.candidates, "constant_candidates", "in 0..candidates")
         require(0 <= self.alpha <= 1, "alpha", "must be in 0..1")
         require(0 < self.step <= 1, "step", "must be in (0, 1]")
+        require(self.shift_noise in SHIFT_NOISES, "shift_noise", "one of " + ", ".join(SHIFT_NOISES))
         require(self.beta > 0, "beta", "must be > 0")
         require(0 < self.budget_ms < 33, "budget_ms", "must be in (0, 33) ms")
 

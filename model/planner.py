@@ -67,12 +67,14 @@ class Plan:
 @dataclass(frozen=True)
 class SamplingContext:
     """What initialisers draw from. tau_max: (M,) Nm. previous: (T, M) Nm, the last sequence sent (zeros after
-    ``reset``). alpha: Shift noise as a fraction of tau_max. generator: the planner's seeded generator."""
+    ``reset``). alpha: Shift noise as a fraction of tau_max. generator: the planner's seeded generator.
+    shift_noise: "sequence" or "element" (SHIFT_NOISE_SHAPES)."""
 
     tau_max: torch.Tensor
     previous: torch.Tensor
     alpha: float
     generator: torch.Generator
+    shift_noise: str = "sequence"
 
 
 # A factory binds an (n, T, M) view of the candidate buffer once and returns the hot-path fill.
@@ -104,10 +106,18 @@ def constant_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[]
     return fill
 
 
+# Shape of Shift's noise draw for an (n, T, M) slice, per PlannerConfig.shift_noise.
+SHIFT_NOISE_SHAPES: dict[str, Callable[[int, int, int], tuple[int, int, int]]] = {
+    "sequence": lambda n, t, m: (n, 1, m),  # one offset per sample and actuator: the sequence keeps its shape
+    "element": lambda n, t, m: (n, t, m),   # a draw per time step
+}
+
+
 def shift_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
     """Shift(n, alpha): the last sequence sent moved one step earlier (its last step repeated), plus uniform
-    noise in [-alpha tau_max, alpha tau_max] for each of n samples, clipped to the limits."""
-    noise = torch.empty_like(out)
+    noise in [-alpha tau_max, alpha tau_max] for each of n samples (per ``ctx.shift_noise``: one offset per
+    sample, or per element), clipped to the limits."""
+    noise = torch.empty(SHIFT_NOISE_SHAPES[ctx.shift_noise](*out.shape))
     scale = ctx.alpha * ctx.tau_max
     low, high = -ctx.tau_max, ctx.tau_max
 
@@ -243,7 +253,7 @@ class Planner:
         self._target_mask: Optional[np.ndarray] = None             # (S, S) uint8 {0, 1}, as given
         self._iteration_s = 0.0                                    # slowest anytime iteration seen
 
-        context = SamplingContext(self.tau_max, self._previous, config.alpha, self._generator)
+        context = SamplingContext(self.tau_max, self._previous, config.alpha, self._generator, config.shift_noise)
         self._fills: list[Callable[[], None]] = []
         labels: list[int] = []
         start = 0

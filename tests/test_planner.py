@@ -127,8 +127,20 @@ def test_shift_noise_stays_within_alpha_of_the_shifted_sequence():
         previous = plan.sequence
 
 
+@pytest.mark.parametrize("noise", ["sequence", "element"])
+def test_shift_noise_is_one_offset_per_sample_or_one_draw_per_element(noise):
+    planner = make("shift", alpha=0.25, seed=8, shift_noise=noise)
+    planner.plan(IMAGE, joint(1, 0.2))  # from rest: the shifted sequence is zero, candidates are the noise
+    deviation = planner.candidates[:, :, 0]
+    spread_in_time = np.ptp(deviation, axis=1)
+    if noise == "sequence":
+        assert np.all(spread_in_time < 1e-7) and np.ptp(deviation[:, 0]) > 0.01
+    else:
+        assert np.all(spread_in_time > 1e-4)
+
+
 def test_mixed_has_the_right_composition():
-    planner = make("mixed", candidates=10, constant_candidates=3, alpha=0.25, seed=1)
+    planner = make("mixed", candidates=10, constant_candidates=3, alpha=0.25, seed=1, shift_noise="element")
     assert planner.candidate_initialisers == ("constant",) * 3 + ("shift",) * 7
     previous = planner.plan(IMAGE, joint(1, 0.3)).sequence
     planner.plan(IMAGE, joint(1, 0.3))

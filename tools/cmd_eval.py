@@ -63,9 +63,9 @@ TARGETS: dict[str, tuple[EvalTarget, EvalTarget]] = {
     "rod": (
         EvalTarget("A1", {"angle": 0.30}, True,
                    "rod raised 17 deg: held still with 0.12 Nm (tau_max 0.2 Nm holds it up to 30 deg)"),
-        EvalTarget("A2", {"angle": 0.60}, False,
-                   "rod raised 34 deg: beyond the static range (holding it needs 0.23 Nm > tau_max), so it "
-                   "can only be kept near by moving"),
+        EvalTarget("A2", {"angle": 0.57}, False,
+                   "rod raised 33 deg: beyond the static range (holding it needs 0.22 Nm > tau_max), so the "
+                   "rod cannot rest there; the nearest it can stay is 30 deg, at +tau_max"),
     ),
     "string": (
         EvalTarget("B1", {"arm": 1.4, "settle": 2.0}, True,
@@ -207,6 +207,8 @@ def setting_summary(result: SettingResult, threshold: float, reference: np.ndarr
         "chamfer_mean": float(frames.mean()), "chamfer_median": float(np.median(frames)),
         "chamfer_min": float(frames.min()),
         "above_no_optimization": bool(np.all(curve >= reference - 1e-12)),
+        "largest_shortfall": float(np.max(reference - curve)),  # > 0: where No Optimization's curve is higher
+        "shortfall_at_px": float(grid[int(np.argmax(reference - curve))]),
         "rate_area_gain": float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
         "plan_ms_median": float(np.median(plan_ms)), "plan_ms_p99": float(np.percentile(plan_ms, 99)),
         "step_improved_fraction": float(improved.mean()) if result.setting.method != NO_OPTIMIZATION else None,
@@ -426,8 +428,10 @@ def table(summary: dict, options: EvalOptions) -> str:
                          f"{reference['rate_th10']:.2f} | {reference['chamfer_mean']:.0f} | - | - |")
             for horizon, methods in entry["horizons"].items():
                 for method, r in methods.items():
+                    above = ("yes" if r["above_no_optimization"] else
+                             f"no (-{r['largest_shortfall']:.2f} at {r['shortfall_at_px']:.0f} px)")
                     lines.append(f"| {scene} | {name} | {horizon} | {LABELS[method]} | {r['rate_th10']:.2f} | "
-                                 f"{r['chamfer_mean']:.0f} | {'yes' if r['above_no_optimization'] else 'no'} | "
+                                 f"{r['chamfer_mean']:.0f} | {above} | "
                                  f"{r['plan_ms_median']:.1f}/{r['plan_ms_p99']:.1f} |")
     lines.append("")
     lines += [f"- {'PASS' if c['passed'] else 'FAIL'}: {c['check']}: {c['value']}" for c in summary["checks"]]
