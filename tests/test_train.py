@@ -163,3 +163,30 @@ def test_report_directory(data, tmp_path):
     metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
     assert metrics["held_out"]["samples"] == len(data.validation_index)
     assert metrics["metadata"]["horizon"] == 5 and 0.2 <= metrics["threshold"] <= 0.8
+
+
+def test_two_recordings_with_depth_and_two_actuators():
+    def two_actuator_depth(seed):
+        base = pendulum_dataset(300, seed=seed)
+        arrays = {name: getattr(base, name) for name in ("binary", "flow", "timestamp")}
+        for name in ("position", "velocity", "joint_torque", "command"):
+            values = getattr(base, name)
+            arrays[name] = np.concatenate([values, -values], axis=1)
+        arrays["depth"] = (base.binary * 0.5).astype(np.float16)
+        return ArrayDataset(arrays, {"tau_max": [TAU_MAX, 0.3], "rate_hz": 30.0, "source": "cloth"}, [(0, 300)])
+
+    data = TrainingData([two_actuator_depth(1), two_actuator_depth(2)], horizon=5, validation_chunk_s=2.0)
+    assert data.spec.channels == 4 and data.spec.num_actuators == 2
+    assert data.facts.tau_max == (TAU_MAX, 0.3) and data.facts.scene == "cloth"
+    samples = np.concatenate([data.train_index, data.validation_index])
+    assert not np.any((samples < 300) & (samples + 5 >= 300)), "a sample spans the two recordings"
+    assert len(data.normalisation().image_mean) == 4
+    result = train(data, dataclasses.replace(CONFIG, epochs=1), progress=False)
+    assert result.metadata.channels == 4 and result.metadata.use_depth and result.metadata.tau_max == (TAU_MAX, 0.3)
+
+
+def test_recordings_that_disagree_are_refused():
+    other = pendulum_dataset(300)
+    other.metadata = {"tau_max": [0.3], "rate_hz": 30.0}
+    with pytest.raises(TrainingError, match="tau_max"):
+        TrainingData([pendulum_dataset(300), other], horizon=5)
