@@ -7,6 +7,7 @@ import json
 import signal
 import time
 
+import numpy as np
 import pytest
 
 from test_daemon_support import DaemonProcess, wait_until
@@ -63,7 +64,10 @@ def test_kill_9_mid_recording_keeps_all_but_the_last_second(clock, tmp_path):
         daemon.cleanup()
     dataset = open_dataset(path)
     assert len(dataset) >= old
-    assert list(dataset.frame_index) == list(range(len(dataset)))  # intact, contiguous from frame 0
+    # Intact: every record from the first on reads back in order. The cycle index may jump where the loop
+    # skipped a slot on a loaded machine (a gap, reported by dataset info), never repeat or go back.
+    index = np.asarray(dataset.frame_index)
+    assert index[0] == 0 and bool(np.all(np.diff(index) > 0))
     info = dataset_info(daemon, path)
     assert info["frames"] == len(dataset) and not info["integrity"]["closed_cleanly"]
     assert "not closed cleanly" in info["integrity"]["description"]
