@@ -32,13 +32,13 @@ def bare_loop(cycles: int, rate_hz: float, priority: int, out: str) -> None:
 
     fifo = realtime_thread(priority)
     clock, period = RealClock(), 1.0 / rate_hz
-    lateness = np.empty(cycles + WARMUP)
+    record = np.empty((cycles + WARMUP, 2))  # (deadline, lateness) s; CLOCK_MONOTONIC, as the daemon's
     start = clock.now() + period
     for k in range(cycles + WARMUP):
         deadline = start + k * period
         clock.sleep_until(deadline)
-        lateness[k] = clock.now() - deadline
-    np.save(out, lateness[WARMUP:])  # like the daemon, which runs warm-up cycles before serving
+        record[k] = deadline, clock.now() - deadline
+    np.save(out, record[WARMUP:])  # like the daemon, which runs warm-up cycles before serving
     print("fifo" if fifo else "normal", flush=True)
 
 
@@ -103,7 +103,7 @@ def run(quick: bool) -> None:
                 last_index = message["index"]
                 if message["mode"] == "RECORD":
                     cycles.append((message["timing"]["lateness"], message["timing"]["total"],
-                                   message["overruns"]))
+                                   message["overruns"], message["time"]))
             elif topic == "image":
                 images += 1
             elif message["kind"] == "record_done" and message["path"] == started["path"]:
@@ -114,7 +114,7 @@ def run(quick: bool) -> None:
                 polls += 1
         status = client.call("status")
         reference_kind = reference.communicate(timeout=seconds + 60)[0].strip()
-        reference_lateness = np.load(reference_out) * 1e3
+        reference = np.load(reference_out)
         fifo = "SCHED_FIFO" in (home / "daemon.log").read_text()
         telemetry.close()
         client.close()
@@ -124,17 +124,28 @@ def run(quick: bool) -> None:
             daemon.wait(60)
         shutil.rmtree(home, ignore_errors=True)
     timing = np.array(cycles)
+    reference_lateness = reference[:, 1] * 1e3
     misses = int(timing[-1, 2] - timing[0, 2])
+    period = 1.0 / rate
+    # Where the daemon skipped slots, and whether the bare loop (a process that only sleeps) was stalled
+    # past a period within half a second of it: then the machine, not the loop, lost the time.
+    jumps = timing[1:, 3][np.diff(timing[:, 3]) > 1.5 * period]
+    stalls = reference[reference[:, 1] > period, 0]
+    shared = sum(bool(np.any(np.abs(stalls - t) < 0.5)) for t in jumps)
     print(f"  control thread: {'SCHED_FIFO ' + str(PRIORITY) if fifo else 'normal priority (FIFO not permitted)'}; "
           f"reference: {reference_kind}")
     print(f"  cycles seen {len(timing)} of {started['frames']}; dataset {done['frames']} frames, "
           f"{done['dropped']} dropped; telemetry: {len(timing)} cycle + {images} image messages, {lost} lost; "
           f"{polls} status polls")
-    print(f"  deadline misses (skipped slots): {misses} (target 0); daemon total overruns {status['overruns']}")
+    print(f"  deadline misses (skipped slots): {misses} (target 0) in {len(jumps)} episode(s); daemon total "
+          f"overruns {status['overruns']}")
+    print(f"  bare loop late by more than a period: {len(stalls)} time(s); daemon miss episodes within 0.5 s of "
+          f"one: {shared} of {len(jumps)} (machine stalls the loop could not avoid)")
     print(f"  wake lateness, daemon loop : {_percentiles(timing[:, 0])}")
     print(f"  wake lateness, bare loop   : {_percentiles(reference_lateness)}")
     print(f"  cycle time (wake -> write) : p50 {np.percentile(timing[:, 1], 50):6.3f} ms  "
-          f"p99 {np.percentile(timing[:, 1], 99):6.3f} ms  (period {1000 / rate:.1f} ms)")
+          f"p99 {np.percentile(timing[:, 1], 99):6.3f} ms  max {timing[:, 1].max():7.3f} ms  "
+          f"(period {1000 / rate:.1f} ms)")
     ratio = np.percentile(timing[:, 0], 99) / max(np.percentile(reference_lateness, 99), 1e-6)
     print(f"  lateness p99 daemon / bare loop: {ratio:.2f} (target p99 <= 2 ms: "
           f"{'met' if np.percentile(timing[:, 0], 99) <= 2.0 else 'NOT met'})")
