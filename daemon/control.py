@@ -51,12 +51,11 @@ class PlannerPolicy(ControlPolicy):
 
 
 class NoOptimization(ControlPolicy):
-    """The paper's baseline: random torque exactly as in recording (daemon.recorder.RandomTorque: within
-    +-tau_max, change per frame at most dtau_max); the target is ignored. tau_max: (M,) Nm."""
+    """The paper's baseline: random torque exactly as in recording (a daemon.recorder.RandomTorque, made by
+    ``no_optimization(config, motors)`` with the RECORD limits and grid); the target is ignored."""
 
-    def __init__(self, tau_max, dtau_max: float, seed: int):
-        from daemon.recorder import RandomTorque
-        self._random = RandomTorque(tau_max, dtau_max, seed)
+    def __init__(self, random_torque):
+        self._random = random_torque
 
     def reset(self) -> None:
         self._random.reset()
@@ -70,6 +69,13 @@ class NoOptimization(ControlPolicy):
 
     def act(self, percept, state) -> PolicyOutput:
         return PolicyOutput(torque=self._random.next())
+
+
+def no_optimization(config, motors) -> NoOptimization:
+    """The No Optimization policy for ``motors`` (a MotorBus: tau_max, actuator_models) under ``config``:
+    daemon.recorder.make_random_torque, the RECORD policy itself."""
+    from daemon.recorder import make_random_torque
+    return NoOptimization(make_random_torque(config, motors.tau_max, motors.actuator_models))
 
 
 def create_planner(model, planner_config, tau_max, seed: int | None = None, warm_up: bool = True):

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from daemon.config import load_config
-from daemon.control import NoOptimization, PlannerPolicy, create_control_policy, run_episode
+from daemon.control import PlannerPolicy, create_control_policy, no_optimization, run_episode
 from daemon.loop import ModelInfo
 from daemon.recorder import RandomTorque
 from drivers.types import JointState
@@ -93,13 +93,18 @@ def test_planner_policy_hands_the_network_input_and_the_joint_state_to_the_plann
 
 
 def test_no_optimization_is_the_recording_random_torque():
-    policy = NoOptimization(np.array([0.2]), 0.1, seed=3)
-    reference = RandomTorque(np.array([0.2]), 0.1, seed=3)
+    from daemon.assembly import build_loop
+    from daemon.recorder import make_random_torque
+    config = lockstep_config()
+    motors = build_loop(config).motors
+    policy = no_optimization(config, motors)
+    reference = make_random_torque(config, motors.tau_max, motors.actuator_models)
     torques = [policy.act(percept(), state()).torque for _ in range(50)]
     np.testing.assert_array_equal(torques, [reference.next() for _ in range(50)])
-    assert np.all(np.abs(torques) <= 0.2) and np.all(np.abs(np.diff(np.ravel(torques))) <= 0.1 + 1e-12)
+    assert np.all(np.abs(torques) <= 0.2) and np.all(np.abs(np.diff(np.ravel(torques))) <= 0.1 + 1e-9)
     policy.reseed(3)
-    np.testing.assert_array_equal(policy.act(percept(), state()).torque, torques[0])
+    again = RandomTorque(reference.tau_max, reference.dtau_max, seed=3, resolution=reference.resolution)
+    np.testing.assert_array_equal(policy.act(percept(), state()).torque, again.next())
     policy.set_target(target_mask())  # ignored
     assert policy.act(percept(), state()).loss_before is None
 

@@ -132,7 +132,7 @@ def model_path(models: Path, scene: str, horizon: int) -> Path:
 def _policy_factory(base, scene: str, horizon: Optional[int], method: str, models: Path):
     """(make(seed) -> policy, ModelInfo) for a setting; the model is loaded and prepared once."""
     from daemon.assembly import build_loop, hardware_spec
-    from daemon.control import NoOptimization, PlannerPolicy, create_planner
+    from daemon.control import PlannerPolicy, create_planner, no_optimization
     from daemon.loop import ModelInfo
     from model.loading import load_model
 
@@ -140,9 +140,7 @@ def _policy_factory(base, scene: str, horizon: Optional[int], method: str, model
     loop = build_loop(config)  # only for its devices' description; nothing is opened
     tau_max = np.asarray(loop.motors.tau_max, dtype=np.float64)
     if method == NO_OPTIMIZATION:
-        record_tau = config.record.tau_max or None
-        policy = NoOptimization(tau_max if record_tau is None else np.full_like(tau_max, record_tau),
-                                config.record.dtau_max, seed=0)
+        policy = no_optimization(config, loop.motors)
         info = ModelInfo(path="(no optimization)", horizon=0, num_actuators=len(tau_max),
                          channels=4 if loop.camera.has_depth else 3, image_size=config.perception.size)
         return policy, info
