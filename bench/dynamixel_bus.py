@@ -5,21 +5,30 @@
    (GroupSyncRead + GroupSyncWrite on a stock PortHandler), no decoding.
 2. The per-cycle cost of a silent motor (motor 2 never answers): the bus with its packet timeout matched to
    a 1 ms latency timer, against the stock SDK PortHandler (LATENCY_TIMER = 16 ms) doing the same sync read.
-3. The daemon's loop in RECORD mode at 30 Hz in real time for 1 minute (10 s with --quick) with the
-   Dynamixel backend on the emulator, whose motor swings the simulated rod (the sim's XM430 model), and the
-   sim camera: frames recorded, deadline misses (overruns), lateness and cycle time, the dataset's gaps.
+3. The daemon in RECORD mode at 30 Hz in real time for 1 minute (6 s with --quick): a `dnctl daemon`
+   process with the Dynamixel backend on the emulator, whose motor swings the simulated rod (the sim's
+   XM430 model), and the sim camera; `dnctl record --minutes 1`, then `dnctl dataset info`: frames, gaps
+   (= skipped slots, the deadline misses), dropped. Control thread at SCHED_FIFO (as the systemd unit runs
+   it, emulator one step above) and at normal priority. Reference: the same daemon on the sim motor bus.
    (The sim camera renders its own world, so the pictures do not follow the emulated rod: this measures
-   timing and the data path, not the model.) Reference: the same loop on the sim motor bus.
+   timing and the data path, not the model.) ``record_on_emulator`` is the same run in-process (the
+   daemon's ControlLoop), used by the tests.
 A pty has no baud-rate transmission time, so on a real U2D2 at 1 Mbps add about 0.6 ms per cycle.
 """
 from __future__ import annotations
 
 import gc
+import json
 import os
+import shutil
+import signal
+import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -160,6 +169,73 @@ def _report_record(name: str, run: RecordRun) -> None:
           f"fault {run.fault}", flush=True)
 
 
+ROOT = Path(__file__).resolve().parents[1]
+DNCTL = [sys.executable, "-m", "tools.cli"]
+
+
+class EmulatedRobotDaemon:
+    """A `dnctl daemon` process (private sockets and state) on the sim camera and either the emulated
+    Dynamixel bus (``port`` of a running emulator) or, with ``port`` None, the sim motor bus."""
+
+    def __init__(self, port: Optional[str], fifo_priority: int):
+        self.home = Path(tempfile.mkdtemp(prefix="dnx", dir="/tmp"))  # short: ipc paths are limited
+        motors = (f'[motors]\ntype = "dynamixel"\nport = "{port}"\nids = [1]\nmodel = "XM430-W350"\n'
+                  if port else "")
+        (self.home / "dnctl.toml").write_text(
+            f'[camera]\ntype = "sim"\n{motors}[sim]\nscene = "rod"\nclock = "realtime"\n'
+            f'[daemon]\nruntime_dir = "{self.home / "run"}"\nstate_dir = "{self.home / "state"}"\n'
+            f"sched_fifo_priority = {fifo_priority}\n")
+        self.env = {**os.environ, "DNCTL_CONFIG": str(self.home / "dnctl.toml"), "PYTHONUNBUFFERED": "1"}
+        self.process = None
+
+    def dnctl(self, *args, timeout: float = 600) -> subprocess.CompletedProcess:
+        return subprocess.run(DNCTL + list(args), cwd=ROOT, env=self.env, capture_output=True, text=True,
+                              timeout=timeout)
+
+    def __enter__(self) -> "EmulatedRobotDaemon":
+        self._log = open(self.home / "daemon.log", "wb")
+        self.process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=self._log,
+                                        stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 120
+        while self.dnctl("status").returncode != 0:
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the daemon did not start:\n{self.log()}")
+            time.sleep(0.3)
+        return self
+
+    def log(self) -> str:
+        return (self.home / "daemon.log").read_text(errors="replace")
+
+    def record(self, minutes: float) -> tuple[dict, str]:
+        """`dnctl record` then `dnctl dataset info --json` of the result; and the fault that ended it early
+        ("" if none: then the recording is complete)."""
+        result = self.dnctl("record", "--minutes", str(minutes), "--out", str(self.home / "out"))
+        path = result.stdout.strip().splitlines()[0] if result.stdout.strip() else ""
+        if not path or not Path(path).is_dir():
+            raise RuntimeError(f"dnctl record failed:\n{result.stdout}\n{result.stderr}\n{self.log()}")
+        faults = [line.split("FAULT: ", 1)[1] for line in self.log().splitlines() if "FAULT: " in line]
+        fault = faults[0] if faults else ("" if result.returncode == 0 else result.stderr.strip())
+        return json.loads(self.dnctl("dataset", "info", path, "--json").stdout), fault
+
+    def __exit__(self, *exc) -> None:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            self.process.wait(60)
+        self._log.close()
+        shutil.rmtree(self.home, ignore_errors=True)
+
+
+def record_through_the_daemon(minutes: float, dynamixel: bool, fifo_priority: int) -> tuple[dict, str, bool]:
+    """(dataset info, fault or "", whether FIFO was granted) of one `dnctl record` on a fresh daemon."""
+    rod = PlantSpec("drivers.dynamixel.plant:scene_plant", {"scene": "rod"})
+    settings = EmulatorSettings(ids=(1,), plant=rod, realtime_priority=fifo_priority + 1 if fifo_priority else 0)
+    with Xm430Emulator(settings) as emulator:
+        with EmulatedRobotDaemon(emulator.port if dynamixel else None, fifo_priority) as daemon:
+            info, fault = daemon.record(minutes)
+            granted = fifo_priority == 0 or "not permitted" not in daemon.log()
+    return info, fault, granted
+
+
 def run(quick: bool) -> None:
     cycles = 300 if quick else 3000
     silent_cycles = 30 if quick else 200
@@ -200,14 +276,16 @@ def run(quick: bool) -> None:
               f"{default[1]:.2f} ms; ratio (default / matched) {default[0] / matched[0]:.1f}x; a 30 Hz cycle is "
               f"33.3 ms (stale after the run: {stale})")
 
-    seconds = 10.0 if quick else 60.0
-    with tempfile.TemporaryDirectory(prefix="dnctl-bench-record-") as out_dir:
-        dynamixel = record_on_emulator(seconds, out_dir, motors="dynamixel", fifo_priority=FIFO_PRIORITY)
-        _report_record(f"{seconds:.0f} s, Dynamixel on the emulator, daemon.sched_fifo_priority={FIFO_PRIORITY}",
-                       dynamixel)
-        plain = record_on_emulator(seconds, out_dir, motors="dynamixel")
-        _report_record(f"{seconds:.0f} s, Dynamixel on the emulator, normal priority", plain)
-        reference = record_on_emulator(seconds, out_dir, motors="sim", fifo_priority=FIFO_PRIORITY)
-        _report_record(f"{seconds:.0f} s, sim motor bus, sched_fifo_priority={FIFO_PRIORITY} (reference)", reference)
-    print(f"RECORD cycle p99 ratio (dynamixel / sim motor bus, both FIFO) "
-          f"{dynamixel.cycle_p99 / reference.cycle_p99:.2f}")
+    minutes = 0.1 if quick else 1.0
+    expected = round(minutes * 60 * 30)
+    for label, dynamixel, priority in (("Dynamixel on the emulator, SCHED_FIFO", True, FIFO_PRIORITY),
+                                       ("Dynamixel on the emulator, normal priority", True, 0),
+                                       ("sim motor bus (reference), SCHED_FIFO", False, FIFO_PRIORITY)):
+        info, fault, granted = record_through_the_daemon(minutes, dynamixel, priority)
+        verdict = "ok" if info["frames"] == expected and info["gaps"] == 0 else "NOT"
+        print(f"daemon RECORD {minutes:g} min at 30 Hz real time, {label}"
+              f"{'' if granted else ' (FIFO refused: normal priority)'}: {verdict} {expected} frames with 0 "
+              f"deadline misses: {info['frames']} frames, {info['gaps']} gaps (skipped slots), "
+              f"{info['dropped']} dropped, {info['duration_s']:.1f} s recorded, max|tau| "
+              f"{max(info['max_abs_tau']) if info['frames'] else 0:.4f} Nm"
+              f"{'; ended by FAULT: ' + fault if fault else ''}", flush=True)

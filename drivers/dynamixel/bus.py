@@ -45,6 +45,7 @@ from drivers.types import AppliedCommand, JointState
 log = logging.getLogger("dnctl.dynamixel")
 
 PING_ATTEMPTS = 3
+ATTEMPTS = 3  # tries of one set-up or torque-off transaction before it counts as failed
 REBOOT_WAIT_S = 3.0
 # Indices into a status packet as the SDK returns it (protocol2_packet_handler).
 _PKT_ID, _PKT_LENGTH_L, _PKT_LENGTH_H, _PKT_ERROR, _PKT_PARAMETER0 = 4, 5, 6, 8, 8
@@ -408,7 +409,7 @@ class DynamixelMotorBus(MotorBus):
 
     def _initial_read(self, hardware: bool = True) -> None:
         """Sync reads until every motor has answered (up to the tolerance); then a silent one is a fault."""
-        for _ in range(self._config.max_consecutive_errors):
+        for _ in range(min(self._config.max_consecutive_errors, 10)):
             replies = self._sync_read()
             self._check_errors(replies, tolerate=True, hardware=hardware)
             if not self._stale.any():
@@ -434,7 +435,7 @@ class DynamixelMotorBus(MotorBus):
 
     def _torque_off_all(self) -> list[int]:
         """Goal 0 and torque off on every motor: one broadcast write (reaches all at once), then a confirmed
-        write per motor (up to max_consecutive_errors tries). Returns the ids that did not confirm."""
+        write per motor (up to ATTEMPTS tries). Returns the ids that did not confirm."""
         if self._port is None:
             return list(self._ids)
         self._port.is_using = False
@@ -444,7 +445,7 @@ class DynamixelMotorBus(MotorBus):
         self._packet.write1ByteTxOnly(self._port, 0xFE, ct.BUS_WATCHDOG.address, 0)  # clears a trip (-1)
         failed = []
         for motor_id in self._ids:
-            for _ in range(self._config.max_consecutive_errors):  # one lost status packet is no failure
+            for _ in range(ATTEMPTS):  # one lost status packet is no failure
                 result, _ = self._packet.write1ByteTxRx(self._port, motor_id, ct.TORQUE_ENABLE.address, 0)
                 if result == COMM_SUCCESS:
                     break
@@ -494,7 +495,7 @@ class DynamixelMotorBus(MotorBus):
 
     def _read_item(self, motor_id: int, item: ct.Item) -> int:
         readers = {1: self._packet.read1ByteTxRx, 2: self._packet.read2ByteTxRx, 4: self._packet.read4ByteTxRx}
-        for _ in range(self._config.max_consecutive_errors):
+        for _ in range(ATTEMPTS):
             value, result, error = readers[item.size](self._port, motor_id, item.address)
             if result == COMM_SUCCESS:
                 break
@@ -504,7 +505,7 @@ class DynamixelMotorBus(MotorBus):
     def _write_item(self, motor_id: int, item: ct.Item, value: int) -> None:
         writers = {1: self._packet.write1ByteTxRx, 2: self._packet.write2ByteTxRx, 4: self._packet.write4ByteTxRx}
         encoded = to_unsigned(value, 8 * item.size)
-        for _ in range(self._config.max_consecutive_errors):
+        for _ in range(ATTEMPTS):
             result, error = writers[item.size](self._port, motor_id, item.address, encoded)
             if result == COMM_SUCCESS:
                 break
