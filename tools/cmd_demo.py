@@ -2,13 +2,20 @@
 
 The demo is a list of steps (DEMO_STEPS), each a function (config, out_dir) -> list of summary lines that
 writes its pictures into ``out_dir``; they run in order and the summary is printed at the end.
-First version: every scene runs under random torque (within tau_max, 0.1 Nm per frame) and its contact
-sheet is written, with one target image per scene rendered from a described pose. Later steps (record,
-train, control, evaluate) are added by the issues that own them.
+
+1. Every scene under random torque: a contact sheet per scene and one target image each.
+2. The whole job on the simulated rod, the way a user runs it: start the daemon (sim, lockstep) in its own
+   process, `dnctl record --minutes 6`, `dnctl train` (T = 10, time-boxed so the demo stays within 20
+   minutes), `dnctl load-model`, `dnctl set-target` (the rod targets A1, then A2 of `dnctl eval`), follow
+   the CONTROL telemetry, `dnctl stop`; then a short evaluation of the trained model against No
+   Optimization (tools/cmd_eval.py). Pictures: DIR/rod/control.png, the training report in
+   DIR/rod/train/, the Rate(th) curves in DIR/rod/eval/; DIR/rod/report.md sums it up.
 """
 from __future__ import annotations
 
+import functools
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 # One target pose per scene for the demo pictures (keys: docs/simulation.md, set_pose).
@@ -57,9 +64,283 @@ def scene_previews(config, out_dir: Path) -> list[str]:
     return lines
 
 
+# --- the whole job on the simulated rod ------------------------------------------------------------------
+HORIZON = 10
+
+
+@dataclass(frozen=True)
+class RodJobOptions:
+    """record_minutes: the recording (the paper's 6 minutes, 10,800 frames). train_minutes: training time box,
+    so the whole demo stays within 20 minutes on a 2-core machine. control_seconds: loop time toward each
+    target. eval_episodes: episodes per setting of the short evaluation."""
+
+    record_minutes: float = 6.0
+    train_minutes: float = 12.0
+    control_seconds: float = 10.0
+    eval_episodes: int = 2
+
+
+class DemoError(RuntimeError):
+    """A demo stage failed; the message names the stage and what it printed."""
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+
+
+def write_config(config, path: Path) -> None:
+    """``config`` (daemon.config.Config) as a TOML file every demo process reads."""
+    from daemon.config import to_table
+    lines = []
+    for section, values in to_table(config).items():
+        lines.append(f"[{section}]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in values.items()]
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def dnctl(config_path: Path, *args: str) -> str:
+    """Run one dnctl command in this process (the same code as a user's command line); its stdout."""
+    import contextlib
+    import io
+
+    from tools.cli import main
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        status = main([args[0], "--config", str(config_path), *args[1:]])
+    output = buffer.getvalue()
+    print(output, end="", flush=True)
+    if status != 0:
+        raise DemoError(f"`dnctl {' '.join(args)}` failed with status {status}:\n{output}")
+    return output
+
+
+class DemoDaemon:
+    """`dnctl daemon` in its own process on ``config_path``; SIGTERM on exit (torque off, as systemd does)."""
+
+    def __init__(self, config_path: Path, log_path: Path):
+        self.config_path, self.log_path = config_path, log_path
+        self.process = None
+
+    def __enter__(self) -> "DemoDaemon":
+        import subprocess
+        import sys
+
+        from daemon.config import load_config
+        from tools.client import Client, DaemonUnavailable
+        self._log = open(self.log_path, "wb")
+        self.process = subprocess.Popen([sys.executable, "-m", "tools.cli", "daemon", "--config",
+                                         str(self.config_path)], stdout=self._log, stderr=subprocess.STDOUT)
+        config = load_config(self.config_path)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise DemoError(f"the daemon exited with {self.process.returncode}; see {self.log_path}")
+            try:
+                with Client.from_config(config, timeout_s=1.0, attempts=1) as client:
+                    client.call("status")
+                return self
+            except DaemonUnavailable:
+                time.sleep(0.2)
+        raise DemoError(f"the daemon did not answer within 120 s; see {self.log_path}")
+
+    def __exit__(self, *exc_info) -> None:
+        import signal
+        import subprocess
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(60)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self._log.close()
+
+
+def follow_control(telemetry, seconds: float, timeout_s: float = 120.0) -> dict:
+    """Collect CONTROL telemetry from the next target_set event until ``seconds`` of loop time later.
+    Returns cycles (list of cycle messages) and images (list of image messages) of that stretch."""
+    import numpy as np
+    start, cycles, images = None, [], []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        item = telemetry.receive(5.0)
+        if item is None:
+            break
+        topic, message = item
+        if topic == "event" and message.get("kind") == "target" and start is None:
+            start = message["time"]
+        elif start is not None and message.get("time", -1) > start and topic == "cycle":
+            if message["mode"] == "CONTROL":
+                cycles.append(message)
+            if message["time"] >= start + seconds:
+                break
+        elif start is not None and topic == "image" and message.get("time", -1) > start:
+            images.append({key: message[key] for key in ("time", "height", "width")} | {
+                name: None if message[name] is None else
+                np.frombuffer(message[name], np.uint8).reshape(message["height"], message["width"])
+                for name in ("current", "target", "predicted")})
+    if start is None or not cycles:
+        raise DemoError("no CONTROL telemetry arrived after set-target")
+    return {"start": start, "cycles": cycles, "images": images}
+
+
+def control_figure(path: Path, stretches: list, tau_max: float) -> None:
+    """Current images (target outlined in red) and predictions over time, chamfer and torque over time."""
+    import cv2
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    per = 6
+    columns = per * len(stretches)
+    figure = plt.figure(figsize=(14, 2.4 * 14 / columns + 5.2))
+    grid = figure.add_gridspec(4, columns, height_ratios=[14 / columns, 14 / columns, 2.6, 2.6])
+    origin = stretches[0][1]["start"]
+    for s, (name, stretch) in enumerate(stretches):
+        images = stretch["images"]
+        picks = np.linspace(0, len(images) - 1, min(per, len(images))).round().astype(int)
+        for column, k in enumerate(picks):
+            image = images[k]
+            contours, _ = cv2.findContours((image["target"] > 127).astype(np.uint8), cv2.RETR_EXTERNAL,
+                                           cv2.CHAIN_APPROX_NONE)
+            for row, key in ((0, "current"), (1, "predicted")):
+                axis = figure.add_subplot(grid[row, s * per + column])
+                if image[key] is not None:
+                    axis.imshow(image[key], cmap="gray", vmin=0, vmax=255)
+                for contour in contours:
+                    points = contour[:, 0, :]
+                    axis.plot(np.append(points[:, 0], points[0, 0]), np.append(points[:, 1], points[0, 1]),
+                              "r-", lw=0.6)
+                axis.set_xticks([])
+                axis.set_yticks([])
+                if row == 0:
+                    axis.set_title(f"{name} {image['time'] - stretch['start']:.1f} s", fontsize=8)
+                if column == 0 and s == 0:
+                    axis.set_ylabel("current" if row == 0 else f"predicted t+{HORIZON}", fontsize=8)
+    chamfer_axis = figure.add_subplot(grid[2, :])
+    torque_axis = figure.add_subplot(grid[3, :], sharex=chamfer_axis)
+    for name, stretch in stretches:
+        times = np.array([c["time"] for c in stretch["cycles"]]) - origin
+        chamfer_axis.plot(times, [c["chamfer"] for c in stretch["cycles"]], label=f"toward {name}")
+        torque_axis.plot(times, [c["torque"][0] for c in stretch["cycles"]], color="C0", lw=0.8)
+        chamfer_axis.axvline(stretch["start"] - origin, color="grey", ls=":")
+    chamfer_axis.set_ylabel("d_chamfer [px]")
+    chamfer_axis.legend(fontsize=8)
+    chamfer_axis.grid(alpha=0.3)
+    for limit in (tau_max, -tau_max):
+        torque_axis.axhline(limit, color="grey", lw=0.6, ls=":")
+    torque_axis.set_ylabel("torque [Nm]")
+    torque_axis.set_xlabel("time since the first target [s]")
+    torque_axis.grid(alpha=0.3)
+    figure.suptitle("CONTROL on the simulated rod through the daemon (telemetry)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> list[str]:
+    """Daemon, record, train, load, set targets, control, stop; then a short evaluation. See the docstring."""
+    import dataclasses
+    import json
+
+    import cv2
+    import numpy as np
+
+    from tools.client import Client, Telemetry
+    from tools.cmd_eval import TARGETS, EvalOptions, evaluate, render_target, scene_config
+
+    job = (out_dir / "rod").absolute()
+    for sub in ("data", "models", "train", "eval"):  # run/ is made by the daemon (mode 0700)
+        (job / sub).mkdir(parents=True, exist_ok=True)
+    config = dataclasses.replace(
+        config, sim=dataclasses.replace(config.sim, scene="rod", clock="lockstep"),
+        camera=dataclasses.replace(config.camera, type="sim"), motors=dataclasses.replace(config.motors, type="sim"),
+        daemon=dataclasses.replace(config.daemon, runtime_dir=str(job / "run"), state_dir=str(job / "data"),
+                                   command_endpoint="", telemetry_endpoint=""))
+    config_path = job / "dnctl.toml"
+    write_config(config, config_path)
+    model = job / "models" / f"rod_T{HORIZON}.pt"
+    times = {}
+    began = time.monotonic()
+    with DemoDaemon(config_path, job / "daemon.log"):
+        print("demo: recording", flush=True)
+        dataset = dnctl(config_path, "record", "--minutes", str(options.record_minutes), "--out",
+                        str(job / "data")).strip().splitlines()[-1]
+        times["record"] = time.monotonic() - began
+        print("demo: training", flush=True)
+        dnctl(config_path, "train", dataset, "--horizon", str(HORIZON), "--out", str(model), "--report",
+              str(job / "train"), "--max-minutes", str(options.train_minutes), "--checkpoint", str(job / "train.ckpt"))
+        times["train"] = time.monotonic() - began - times["record"]
+        dnctl(config_path, "load-model", str(model))
+        targets = []
+        for target in TARGETS["rod"]:
+            path = job / f"target_{target.name}.png"
+            cv2.imwrite(str(path), render_target(scene_config(config, "rod", 0), target) * np.uint8(255))
+            targets.append((target.name, path))
+        print("demo: control", flush=True)
+        stretches = []
+        with Telemetry.from_config(config) as telemetry:
+            time.sleep(0.3)  # the subscription reaches the daemon before the first target
+            for name, path in targets:
+                dnctl(config_path, "set-target", str(path))
+                stretches.append((name, follow_control(telemetry, options.control_seconds)))
+        dnctl(config_path, "stop")
+        with Client.from_config(config) as client:
+            status = client.call("status")
+    times["control"] = time.monotonic() - began - times["record"] - times["train"]
+    tau_max = float(np.max(np.abs(config.motors.tau_max or 0.2)))
+    control_figure(job / "control.png", stretches, tau_max)
+    print("demo: evaluation (short)", flush=True)
+    summary = evaluate(config, EvalOptions(scenes=("rod",), horizons=(HORIZON,), methods=("mixed",),
+                                           episodes=options.eval_episodes, seconds=options.control_seconds,
+                                           models=str(job / "models"), out=str(job / "eval")))
+    times["eval"] = time.monotonic() - began - sum(times.values())
+    metrics_path = job / "train" / "metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
+    lines = [f"dataset   {dataset}", f"model     {model}"]
+    held = metrics.get("held_out") or {}
+    if held:
+        lines.append(f"training  {metrics.get('epochs')} epochs in {metrics.get('training_seconds', 0):.0f} s "
+                     f"({metrics.get('stopped_because')}); held-out chamfer {held['chamfer_mean']:.0f} px vs "
+                     f"copy-current {held['copy_mean']:.0f} px ({held['gain_over_copy']:.0%} lower)")
+    for name, stretch in stretches:
+        cycles = stretch["cycles"]
+        chamfer = np.array([c["chamfer"] for c in cycles])
+        tail = chamfer[len(chamfer) // 2:]
+        plan_ms = np.array([c["plan_ms"] for c in cycles])
+        improved = np.mean([c["loss_after"] < c["loss_before"] for c in cycles])
+        lines.append(f"target {name}: chamfer {chamfer[0]:.0f} px at the switch, median {np.median(tail):.0f} px "
+                     f"over the last {options.control_seconds / 2:g} s; plan {np.median(plan_ms):.1f}/"
+                     f"{np.percentile(plan_ms, 99):.1f} ms p50/p99; step improved {improved:.0%}; "
+                     f"{len(cycles)} CONTROL cycles received")
+    for name, entry in summary["scenes"]["rod"].items():
+        result = entry["horizons"][str(HORIZON)]["mixed"]
+        lines.append(f"eval {name} ({entry['description']}): Rate(th10 = {entry['th10']:.0f} px) Mixed "
+                     f"{result['rate_th10']:.2f} vs No Optimization {entry['no_optimization']['rate_th10']:.2f}, "
+                     f"{options.eval_episodes} episodes of {options.control_seconds:g} s")
+    lines.append(f"daemon    overruns {status['overruns']}, final mode {status['mode']}")
+    lines.append("time      " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
+    pictures = [job / "control.png", job / "eval" / "rate_rod.png", job / "eval" / "episode_rod_A1.png",
+                *sorted((job / "train").glob("*.png"))]
+    lines += [f"picture   {p}" for p in pictures if p.exists()]
+    (job / "report.md").write_text("# dnctl demo: the simulated rod\n\n" + "\n".join(f"- {l}" for l in lines)
+                                   + "\n\n" + "\n".join(f"![{p.name}]({p.relative_to(job)})" for p in pictures
+                                                          if p.exists()) + "\n")
+    return lines
+
+
 # (title, step): run in this order by `dnctl demo`.
 DEMO_STEPS = (
     ("the simulated scenes under random torque", scene_previews),
+    ("the whole job on the simulated rod: daemon, record, train, control", rod_job),
 )
 
 
@@ -70,7 +351,11 @@ def demo(args) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     report = []
-    for title, step in DEMO_STEPS:
+    options = RodJobOptions(record_minutes=args.record_minutes, train_minutes=args.train_minutes,
+                            control_seconds=args.control_seconds, eval_episodes=args.eval_episodes)
+    steps = [(title, functools.partial(step, options=options) if step is rod_job else step)
+             for title, step in DEMO_STEPS]
+    for title, step in steps:
         print(f"demo: {title}", flush=True)
         report.append(f"== {title}")
         report.extend(step(config, out_dir))
@@ -82,4 +367,13 @@ def demo(args) -> int:
 def register(subparsers, common) -> None:
     p = subparsers.add_parser("demo", parents=[common], help="run the demo on the simulated robot, write pictures")
     p.add_argument("--out", default="demo-out", metavar="DIR", help="where the pictures go (default demo-out)")
+    defaults = RodJobOptions()
+    p.add_argument("--record-minutes", type=float, default=defaults.record_minutes,
+                   help=f"rod recording length (default {defaults.record_minutes:g}, the paper's 10,800 frames)")
+    p.add_argument("--train-minutes", type=float, default=defaults.train_minutes,
+                   help=f"training time box (default {defaults.train_minutes:g})")
+    p.add_argument("--control-seconds", type=float, default=defaults.control_seconds,
+                   help=f"control toward each target, loop seconds (default {defaults.control_seconds:g})")
+    p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes,
+                   help=f"episodes per setting of the short evaluation (default {defaults.eval_episodes})")
     p.set_defaults(run=demo)
