@@ -227,3 +227,26 @@ def test_load_model_then_set_target_controls_and_stop_idles(daemon, rod_model, t
     assert "mode CONTROL" in daemon.dnctl("control", check=True).stdout  # stored target, loaded model
     daemon.dnctl("stop", check=True)
     assert idle(daemon)
+
+
+def test_client_retries_on_a_new_socket_then_gives_up(daemon):
+    """Lazy pirate: a silent daemon (SIGSTOP) costs a timeout per attempt; the client retries on a fresh
+    socket and succeeds once the daemon answers again, or gives up after its bounded attempts."""
+    import threading
+    import time
+
+    from tools.client import Client, DaemonUnavailable
+
+    daemon.process.send_signal(signal.SIGSTOP)
+    try:
+        with Client.from_config(daemon.config, timeout_s=0.3, attempts=2) as client:
+            began = time.monotonic()
+            with pytest.raises(DaemonUnavailable, match="no reply after 2 attempts"):
+                client.call("status")
+            assert time.monotonic() - began >= 0.6 and client.retries == 1
+        threading.Timer(0.8, daemon.process.send_signal, args=(signal.SIGCONT,)).start()
+        with Client.from_config(daemon.config, timeout_s=0.5, attempts=6) as client:
+            assert client.call("status")["mode"] == "IDLE"
+            assert client.retries >= 1
+    finally:
+        daemon.process.send_signal(signal.SIGCONT)

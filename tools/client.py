@@ -54,6 +54,7 @@ class Client:
         self._context = context or zmq.Context.instance()
         self._socket: Optional[zmq.Socket] = None
         self._next_id = 0
+        self.retries = 0  # attempts that timed out and were retried on a new socket
 
     @classmethod
     def from_config(cls, config, **kwargs) -> "Client":
@@ -99,6 +100,7 @@ class Client:
             if self._socket.poll(timeout_ms, zmq.POLLIN):
                 return protocol.decode_reply(self._socket.recv())
             self._reset()  # a REQ socket that lost its reply cannot send again: make a new one
+            self.retries += attempt + 1 < self._attempts
         raise self._unavailable(f"no reply after {self._attempts} attempts of {timeout_ms / 1000:g} s")
 
     def call(self, cmd: str, **args) -> dict:
