@@ -10,7 +10,9 @@ Shapes (B batch, C input channels 3 or 4, S image side, M actuators, T horizon, 
 ``image`` channels: binary object mask {0, 1}, optical flow x, flow y (px/frame, as model.perception
 makes them), depth in [0, 1] (cloth only). ``joint[..., 0:3]``: position rad, velocity rad/s, torque Nm.
 ``torques``: the command at t .. t+T-1 in Nm. Callers pass raw SI values: the normalisation (statistics of
-the training data) lives in the module's buffers and is exported with it.
+the training data) lives in the module's buffers and is exported with it. The position is first wrapped to
+[-pi, pi) (``wrap_angle``): a revolute joint's pose repeats every turn, and a joint that spins freely (the
+string's light arm turns many times under random torque) would otherwise reach values never seen in training.
 
 Layers, as the paper gives them:
 - Conv block: five 3x3 convolutions, stride 2, padding 1, with 4, 8, 16, 32, 64 channels (64 -> 2 px), each
@@ -27,6 +29,7 @@ The planner computes ``encode`` once per cycle (under ``torch.no_grad()``) and b
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -71,7 +74,7 @@ class Normalisation:
     """Input statistics of the training data; the module subtracts the mean and divides by the scale.
 
     image_mean, image_std: (C,) per input channel. joint_mean, joint_std: (M, 3) per actuator and
-    quantity (rad, rad/s, Nm). torque_scale: (M,) Nm, the torque sequence is divided by it (tau_max).
+    quantity (wrapped position rad, velocity rad/s, torque Nm). torque_scale: (M,) Nm, the torque sequence is divided by it (tau_max).
     """
 
     image_mean: tuple[float, ...]
@@ -100,6 +103,11 @@ class Normalisation:
                 raise ValueError(f"normalisation.{name}: must be finite")
             if name != "image_mean" and name != "joint_mean" and not (value > 0).all():
                 raise ValueError(f"normalisation.{name}: must be > 0")
+
+
+def wrap_angle(position: torch.Tensor) -> torch.Tensor:
+    """Angles in rad wrapped to [-pi, pi) (same shape)."""
+    return torch.remainder(position + math.pi, 2 * math.pi) - math.pi
 
 
 def _conv(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -202,6 +210,7 @@ class DynamicsNet(nn.Module):
                              f"got {list(torques.shape)}")
         batch = torques.shape[0]
         features = features.expand(batch, -1)
+        joint = torch.cat([wrap_angle(joint[:, :, :1]), joint[:, :, 1:]], dim=2)
         joint = ((joint - self.joint_mean) / self.joint_std).expand(batch, -1, -1)
         sequence = torques / self.torque_scale
         x = torch.cat([features, joint.flatten(1), sequence.flatten(1)], dim=1)

@@ -32,7 +32,7 @@ from drivers.config import MODEL_TAU_MAX
 from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig
 from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord
-from model.net import DynamicsNet, NetSpec, Normalisation
+from model.net import DynamicsNet, NetSpec, Normalisation, wrap_angle
 from model.perception import blurred_target
 
 CHECKPOINT_FORMAT = "dnctl-train-checkpoint-1"
@@ -200,7 +200,8 @@ class TrainingData:
             values = self.depth[frames].astype(np.float32)
             means.append(float(values.mean()))
             stds.append(float(values.std()))
-        joint = self.joint[frames]
+        joint = self.joint[frames].copy()
+        joint[..., 0] = wrap_angle(torch.from_numpy(joint[..., 0])).numpy()  # as the net sees it
         joint_std = np.maximum(joint.std(axis=0), MIN_JOINT_STD)
         return Normalisation(image_mean=tuple(means), image_std=tuple(max(s, MIN_IMAGE_STD) for s in stds),
                              joint_mean=tuple(tuple(float(v) for v in row) for row in joint.mean(axis=0)),

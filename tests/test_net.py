@@ -134,3 +134,17 @@ def test_spec_validation():
         NetSpec(3, 1, 10, image_size=48)
     with pytest.raises(ValueError, match="horizon"):
         NetSpec(3, 1, 0)
+
+
+def test_joint_position_is_taken_modulo_one_turn():
+    spec = NetSpec(3, 1, 5)
+    net = DynamicsNet(spec).eval()
+    _randomise_batch_norm(net)
+    image, joint, torques = _inputs(spec, 3)
+    turned = joint.clone()
+    turned[:, :, 0] += 2 * torch.pi * torch.tensor([1.0, -3.0, 17.0]).view(3, 1)
+    with torch.no_grad():
+        out = net(image, joint, torques)
+        turned_error = float((net(image, turned, torques) - out).abs().max())
+        shifted_change = float((net(image, joint + 0.5, torques) - out).abs().max())
+    assert turned_error < 1e-4 and shifted_change > 10 * turned_error
