@@ -9,7 +9,7 @@ import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from model.config import PLANNER_METHODS, PlannerConfig
+from model.config import PLANNER_METHODS, SHIFT_NOISES, PlannerConfig
 from model.perception import blurred_target
 from model.planner import COMPOSITIONS, INITIALISERS, Planner, PlannerError, constant_levels
 from test_planner_toy import S, ToyRod, blob_mask
@@ -76,16 +76,18 @@ class CostlyToy(ToyRod):
        candidates=st.integers(1, 12), constant_fraction=st.floats(0, 1), alpha=st.floats(0, 1),
        step=st.floats(0.01, 1), tau=st.lists(st.floats(0.01, 3.0), min_size=2, max_size=2),
        seed=st.integers(0, 2 ** 31 - 1), anytime=st.booleans(), target=st.floats(-math.pi, math.pi),
-       position=st.floats(-3, 3))
+       position=st.floats(-3, 3), noise=st.sampled_from(SHIFT_NOISES))
 @example(method="random", m=1, horizon=1, candidates=1, constant_fraction=0.0, alpha=0.0, step=1.0,
-         tau=[2.3113495279720415, 1.0], seed=0, anytime=False, target=0.0, position=1.0)  # float32 rounding
+         tau=[2.3113495279720415, 1.0], seed=0, anytime=False, target=0.0, position=1.0,
+         noise="element")  # float32 rounding
 def test_candidates_and_outputs_never_leave_the_bounds(method, m, horizon, candidates, constant_fraction, alpha,
-                                                       step, tau, seed, anytime, target, position):
+                                                       step, tau, seed, anytime, target, position, noise):
     timer = FakeTimer()
     tau_max = np.array(tau[:m])
     planner = Planner(CostlyToy(timer, 0.001), PlannerConfig(
         method=method, candidates=candidates, constant_candidates=int(constant_fraction * candidates),
-        alpha=alpha, step=step, anytime=anytime, budget_ms=8.0), tau_max, horizon, seed=seed, timer=timer)
+        alpha=alpha, step=step, anytime=anytime, budget_ms=8.0, shift_noise=noise), tau_max, horizon, seed=seed,
+        timer=timer)
     planner.set_target(blob_mask(target))
     for cycle in range(4):
         plan = planner.plan(IMAGE, joint(m, position + 0.3 * cycle))
