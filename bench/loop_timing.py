@@ -53,6 +53,15 @@ def _start_daemon(home: Path) -> tuple[subprocess.Popen, dict]:
     return process, env
 
 
+def _steal_s() -> float:
+    """CPU time the hypervisor took from this VM so far, all CPUs (s; /proc/stat "steal", 0 elsewhere)."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def _percentiles(values_ms: np.ndarray) -> str:
     return (f"p50 {np.percentile(values_ms, 50):6.3f} ms  p99 {np.percentile(values_ms, 99):6.3f} ms  "
             f"max {values_ms.max():7.3f} ms")
@@ -86,6 +95,7 @@ def run(quick: bool) -> None:
             [sys.executable, "-c", f"from bench.loop_timing import bare_loop; "
                                    f"bare_loop({frames}, {rate}, {PRIORITY}, {reference_out!r})"],
             cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        steal_before = _steal_s()
         started = client.call("record", minutes=seconds / 60.0, out_dir=str(home / "data"))
         print(f"RECORD on the real-time sim rod: {started['frames']} cycles ({seconds} s) at {rate:g} Hz, "
               f"daemon process with telemetry to an attached client; load average {os.getloadavg()[0]:.2f} on "
@@ -113,9 +123,12 @@ def run(quick: bool) -> None:
                 client.call("status")
                 polls += 1
         status = client.call("status")
+        steal = _steal_s() - steal_before
         reference_kind = reference.communicate(timeout=seconds + 60)[0].strip()
         reference = np.load(reference_out)
-        fifo = "SCHED_FIFO" in (home / "daemon.log").read_text()
+        log_text = (home / "daemon.log").read_text()
+        fifo = "control thread runs SCHED_FIFO" in log_text
+        niced = "nice -10 not permitted" not in log_text
         telemetry.close()
         client.close()
     finally:
@@ -132,15 +145,16 @@ def run(quick: bool) -> None:
     jumps = timing[1:, 3][np.diff(timing[:, 3]) > 1.5 * period]
     stalls = reference[reference[:, 1] > period, 0]
     shared = sum(bool(np.any(np.abs(stalls - t) < 0.5)) for t in jumps)
-    print(f"  control thread: {'SCHED_FIFO ' + str(PRIORITY) if fifo else 'normal priority (FIFO not permitted)'}; "
-          f"reference: {reference_kind}")
+    print(f"  control thread: {'SCHED_FIFO ' + str(PRIORITY) if fifo else 'normal priority (FIFO not permitted)'}"
+          f"{', other threads nice -10' if niced else ''}; reference: {reference_kind}")
     print(f"  cycles seen {len(timing)} of {started['frames']}; dataset {done['frames']} frames, "
           f"{done['dropped']} dropped; telemetry: {len(timing)} cycle + {images} image messages, {lost} lost; "
           f"{polls} status polls")
     print(f"  deadline misses (skipped slots): {misses} (target 0) in {len(jumps)} episode(s); daemon total "
           f"overruns {status['overruns']}")
     print(f"  bare loop late by more than a period: {len(stalls)} time(s); daemon miss episodes within 0.5 s of "
-          f"one: {shared} of {len(jumps)} (machine stalls the loop could not avoid)")
+          f"one: {shared} of {len(jumps)} (machine stalls the loop could not avoid); CPU time taken by the "
+          f"hypervisor (steal) during the run: {steal:.2f} s")
     print(f"  wake lateness, daemon loop : {_percentiles(timing[:, 0])}")
     print(f"  wake lateness, bare loop   : {_percentiles(reference_lateness)}")
     print(f"  cycle time (wake -> write) : p50 {np.percentile(timing[:, 1], 50):6.3f} ms  "

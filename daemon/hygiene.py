@@ -9,6 +9,8 @@
 - ``realtime_thread``: SCHED_FIFO for the calling thread only; ``lock_memory``: mlockall (on fault). A
   warning where the process lacks the privilege (LimitRTPRIO, LimitMEMLOCK), never a crash.
 - ``prepare_opencv``: no OpenCV worker threads (they would not share the control thread's priority).
+- ``favour_helper_threads``: the other threads (commands, recorder, watchdog) at nice -10, so one that
+  holds the GIL is not left behind other processes while the control thread waits for it.
 - ``SWITCH_INTERVAL_S``: how long another thread may hold the GIL before the control thread gets it.
 """
 from __future__ import annotations
@@ -24,6 +26,7 @@ import warnings
 log = logging.getLogger("dnctl.hygiene")
 
 SWITCH_INTERVAL_S = 0.001
+HELPER_NICE = -10
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
@@ -77,6 +80,20 @@ def lock_memory() -> bool:
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) != 0:
         log.warning("mlockall failed (%s): memory may be paged out; set LimitMEMLOCK=infinity",
                     os.strerror(ctypes.get_errno()))
+        return False
+    return True
+
+
+def favour_helper_threads(nice: int = HELPER_NICE) -> bool:
+    """Nice ``nice`` for the calling thread and every thread it starts later (Linux nice is per thread and
+    inherited). Call it from the main thread at start-up, before the other threads exist. Why: any thread
+    holding the GIL that the OS preempts for another process keeps the SCHED_FIFO control thread waiting
+    (priority inversion through the GIL); a favoured helper is rescheduled sooner. False (with a warning)
+    where not permitted (LimitNICE / Nice= in the unit)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except (PermissionError, OSError) as error:
+        log.warning("nice %d not permitted (%s): helper threads run at normal priority", nice, error)
         return False
     return True
 

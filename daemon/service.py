@@ -70,10 +70,11 @@ class Daemon:
         prepare_runtime_dir(cfg.runtime_dir)
         lock = _lock_runtime_dir(Path(cfg.runtime_dir))
         hygiene.configure_interpreter()
-        hygiene.prepare_torch(cfg.torch_threads)
-        hygiene.prepare_opencv()
         if cfg.sched_fifo_priority > 0:
             hygiene.lock_memory()
+            hygiene.favour_helper_threads()  # before any other thread exists: they inherit it
+        hygiene.prepare_torch(cfg.torch_threads)
+        hygiene.prepare_opencv()
         notifier = Notifier.from_environment()
         context = zmq.Context()
         authenticator = publisher_socket = publisher = loop = server = watchdog = control = None

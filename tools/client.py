@@ -100,7 +100,8 @@ class Client:
             if self._socket.poll(timeout_ms, zmq.POLLIN):
                 return protocol.decode_reply(self._socket.recv())
             self._reset()  # a REQ socket that lost its reply cannot send again: make a new one
-            self.retries += attempt + 1 < self._attempts
+            if attempt + 1 < self._attempts:
+                self.retries += 1
         raise self._unavailable(f"no reply after {self._attempts} attempts of {timeout_ms / 1000:g} s")
 
     def call(self, cmd: str, **args) -> dict:
