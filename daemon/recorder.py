@@ -21,11 +21,10 @@ from typing import Optional
 import numpy as np
 
 from daemon.config import RecordConfig, to_table
-from drivers.config import MODEL_TORQUE_CONSTANT
+from drivers.config import CURRENT_UNIT_A, MODEL_TORQUE_CONSTANT
 from drivers.errors import DnctlError, LifecycleError
 from model.dataset import DatasetError, DatasetWriter, FrameRecord, RecordLayout
 
-CURRENT_UNIT_A = 0.00269  # XM430 Goal/Present Current unit, A (e-Manual)
 VERSIONED_PACKAGES = ("dnctl", "numpy", "opencv-python-headless", "pymunk", "torch", "pyzmq", "msgpack",
                       "dynamixel-sdk", "pyrealsense2")
 

@@ -96,3 +96,5 @@ class MotorsConfig:
 # Paper defaults per model: tau_max (Nm) and the stall torque/stall current ratio (Nm/A) at 12 V.
 MODEL_TAU_MAX = {"XM430-W350": 0.2, "XM430-W210": 0.3}
 MODEL_TORQUE_CONSTANT = {"XM430-W350": 4.1 / 2.3, "XM430-W210": 3.0 / 2.3}
+# XM430 Goal/Present Current unit, A (e-Manual): the one definition the backends and RECORD share.
+CURRENT_UNIT_A = 0.00269

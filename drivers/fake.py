@@ -10,10 +10,8 @@ import time
 import numpy as np
 
 from drivers.base import Camera, MotorBus
-from drivers.config import MODEL_TAU_MAX, CameraConfig, MotorsConfig
+from drivers.config import CURRENT_UNIT_A, MODEL_TAU_MAX, CameraConfig, MotorsConfig
 from drivers.types import AppliedCommand, CameraFrame, JointState
-
-CURRENT_UNIT_A = 0.00269
 
 
 class FakeCamera(Camera):

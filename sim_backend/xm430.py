@@ -24,7 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-CURRENT_UNIT_A = 0.00269                    # Goal/Present Current: A per unit
+from drivers.config import CURRENT_UNIT_A  # Goal/Present Current: A per unit
+
 VELOCITY_UNIT_RAD_S = 0.229 * 2 * math.pi / 60  # Present Velocity: 0.229 rpm per unit, in rad/s
 COUNTS_PER_REV = 4096                       # Present Position: counts per revolution
 POSITION_UNIT_RAD = 2 * math.pi / COUNTS_PER_REV
