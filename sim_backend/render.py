@@ -59,6 +59,31 @@ class Primitive:
     is_object: bool = True
     antialias: bool = True
 
+    def __post_init__(self):
+        if self.kind not in _DRAW:
+            raise ValueError(f"unknown primitive kind {self.kind!r} (known: {', '.join(_DRAW)})")
+
+
+def _draw_polyline(image, pixels, item, thickness, value, line_type):
+    cv2.polylines(image, [pixels], False, value, thickness, line_type, SHIFT)
+
+
+def _draw_disc(image, pixels, item, radius, value, line_type):
+    cv2.circle(image, (int(pixels[0, 0]), int(pixels[0, 1])), radius, value, -1, line_type, SHIFT)
+
+
+def _draw_polygon(image, pixels, item, size, value, line_type):
+    cv2.fillConvexPoly(image, pixels, value, line_type, SHIFT)
+
+
+def _draw_polygons(image, pixels, item, size, value, line_type):
+    for polygon in pixels.reshape(item.points.shape):
+        cv2.fillConvexPoly(image, polygon, value, line_type, SHIFT)
+
+
+# Primitive.kind -> draw(image, fixed-point pixels (N, 2), primitive, size, value, line type).
+_DRAW = {"polyline": _draw_polyline, "disc": _draw_disc, "polygon": _draw_polygon, "polygons": _draw_polygons}
+
 
 def roi_of(width: int, height: int) -> tuple[int, int, int, int]:
     """The centred square ROI (x, y, side, side) of a width x height frame: (80, 0, 480, 480) for 640x480."""
@@ -133,30 +158,21 @@ class Renderer:
         """
         for item in primitives:
             pixels = self.to_pixels(item.points.reshape(-1, 2))
-            shade = tuple(min(255.0, c * gain) for c in item.shade)
-            depth_value = float(self.view.object_depth_m - item.height_m)
-            targets = []
+            draw = _DRAW[item.kind]
+            size = self._size_of(item)  # line thickness or disc radius, once for every target
             if color is not None:
-                targets.append((color, shade, cv2.LINE_AA if item.antialias else cv2.LINE_8))
+                draw(color, pixels, item, size, tuple(min(255.0, c * gain) for c in item.shade),
+                     cv2.LINE_AA if item.antialias else cv2.LINE_8)
             if depth is not None:
-                targets.append((depth, depth_value, cv2.LINE_8))
+                draw(depth, pixels, item, size, float(self.view.object_depth_m - item.height_m), cv2.LINE_8)
             if mask is not None:  # a nearer non-object part (an arm) hides the object behind it
-                targets.append((mask, 1 if item.is_object else 0, cv2.LINE_8))
-            for image, value, line_type in targets:
-                if item.kind == "polyline":
-                    cv2.polylines(image, [pixels], False, value, self.pixels_of_length(item.width), line_type,
-                                  SHIFT)
-                elif item.kind == "disc":
-                    radius = int(round(item.width / 2 * self.scale * _ONE))
-                    cv2.circle(image, (int(pixels[0, 0]), int(pixels[0, 1])), radius, value, -1, line_type,
-                               SHIFT)
-                elif item.kind == "polygon":
-                    cv2.fillConvexPoly(image, pixels, value, line_type, SHIFT)
-                elif item.kind == "polygons":
-                    for polygon in pixels.reshape(item.points.shape):
-                        cv2.fillConvexPoly(image, polygon, value, line_type, SHIFT)
-                else:
-                    raise ValueError(f"unknown primitive kind {item.kind!r}")
+                draw(mask, pixels, item, size, 1 if item.is_object else 0, cv2.LINE_8)
+
+    def _size_of(self, item: Primitive) -> int:
+        """A disc's radius in fixed-point pixels, else a line's thickness in pixels (unused by polygons)."""
+        if item.kind == "disc":
+            return int(round(item.width / 2 * self.scale * _ONE))
+        return self.pixels_of_length(item.width)
 
     def frame(self, primitives: Iterable[Primitive]) -> tuple[np.ndarray, Optional[np.ndarray]]:
         """A new (color (H, W, 3) uint8 BGR, depth (H, W) float32 metres or None) with ``primitives`` drawn."""
