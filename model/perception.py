@@ -13,7 +13,7 @@ Scales (documented contract, also in docs/perception.md):
           ``flow_scale`` and clipped to [-1, 1]; 0 outside the object when ``flow_mask``; all 0 on the first
           frame after construction or reset().
   depth:  (S, S) float32 in [0, 1], (far - d) / (far - near) clipped: 1 = at or nearer than depth_near_m,
-          0 = at or beyond depth_far_m or unknown (d == 0).
+          0 = at or beyond depth_far_m or unknown (d == 0 or NaN).
   grey:   (S, S) uint8, the resized grey ROI before background subtraction.
 
 Without a captured background (``has_background`` False) the background is a uniform ``curtain_level`` grey,
@@ -184,13 +184,18 @@ class Perception:
                                   f"{image.shape[0]} image")
         return image[y:y + h, x:x + w]
 
+    def _steps(self, grey: np.ndarray, background: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Steps 3-7 on (S, S) uint8 grey: the (S, S) uint8 image after each, (difference, blurred,
+        thresholded {0, 1}, closed, opened). The last one is the binary image."""
+        diff = cv2.absdiff(grey, background)
+        blurred = cv2.GaussianBlur(diff, self._blur, self.config.blur_sigma) if self.config.blur_kernel > 1 else diff
+        _, thresholded = cv2.threshold(blurred, self.config.threshold, 1, cv2.THRESH_BINARY)
+        closed = self._close(thresholded)
+        return diff, blurred, thresholded, closed, self._open(closed)
+
     def _binarise(self, grey: np.ndarray, background: np.ndarray) -> np.ndarray:
         """Steps 3-7: (S, S) uint8 grey -> (S, S) uint8 {0, 1}."""
-        diff = cv2.absdiff(grey, background)
-        if self.config.blur_kernel > 1:
-            diff = cv2.GaussianBlur(diff, self._blur, self.config.blur_sigma)
-        _, binary = cv2.threshold(diff, self.config.threshold, 1, cv2.THRESH_BINARY)
-        return self._open(self._close(binary))
+        return self._steps(grey, background)[-1]
 
     def _close(self, binary: np.ndarray) -> np.ndarray:
         """Step 6, dilate then erode. The second step uses the reflected anchor so that an even-sized element
@@ -228,7 +233,7 @@ class Perception:
         small = cv2.resize(self._crop(depth), self._size, interpolation=cv2.INTER_NEAREST)
         normalised = (self._depth_near + self._depth_span - small) / self._depth_span
         np.clip(normalised, 0.0, 1.0, out=normalised)
-        normalised[small <= 0] = 0.0  # unknown depth reads as far
+        normalised[~(small > 0)] = 0.0  # unknown depth (0, or NaN) reads as far
         return normalised
 
     def process(self, frame) -> Percept:
@@ -259,14 +264,9 @@ class Perception:
         Returns (name, image) pairs: BGR images for input and crop, (S, S) uint8 for the rest (binary
         stages scaled to 0/255).
         """
+        grey = self._grey_roi(color)
+        diff, blurred, thresholded, closed, opened = self._steps(grey, self._current_background())
         crop = self._crop(color)
-        grey = self._shrink(cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY))
-        background = self._current_background()
-        diff = cv2.absdiff(grey, background)
-        blurred = cv2.GaussianBlur(diff, self._blur, self.config.blur_sigma) if self.config.blur_kernel > 1 else diff
-        _, thresholded = cv2.threshold(blurred, self.config.threshold, 1, cv2.THRESH_BINARY)
-        closed = self._close(thresholded)
-        opened = self._open(closed)
         return [("input", color), ("1 crop", np.ascontiguousarray(crop)), ("2 grey+resize", grey),
                 ("3 background", diff), ("4 blur", blurred), ("5 threshold", thresholded * 255),
                 ("6 closing", closed * 255), ("7 opening", opened * 255)]
@@ -366,7 +366,7 @@ def target_from_png(data: bytes, perception: Perception) -> np.ndarray:
             raise PerceptionError("target: the mask is empty (no object pixel)")
         return mask
     x, y, rw, rh = perception.config.roi
-    if (rw and rh and (w < x + rw or h < y + rh)) or (not (rw and rh) and (h, w) == (size, size)):
+    if rw and rh and (w < x + rw or h < y + rh):
         raise PerceptionError(f"target: a {w}x{h} PNG is neither a {size}x{size} mask nor a camera image "
                               f"containing the ROI {perception.config.roi}")
     color = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else np.ascontiguousarray(image)

@@ -144,11 +144,13 @@ def test_depth_cropped_and_normalised():
     depth[:, :80] = 0.2  # outside the ROI: must not appear
     depth[0:240, 80:320] = 0.5  # top-left quarter of the ROI at the near plane
     depth[240:480, 320:560] = 0.0  # bottom-right quarter unknown
+    depth[240:480, 80:320] = np.nan  # bottom-left quarter unknown too (a NaN must not reach the network)
     percept = Perception(config, use_depth=True).process(frame(camera_image(), depth=depth))
     assert percept.depth.dtype == np.float32 and percept.depth.shape == (S, S)
     assert percept.depth[10, 10] == pytest.approx(1.0)
     assert percept.depth[10, 50] == pytest.approx(0.5)
     assert percept.depth[50, 50] == 0.0
+    assert percept.depth[50, 10] == 0.0 and np.isfinite(percept.depth).all()
     assert 0.0 <= percept.depth.min() and percept.depth.max() <= 1.0
     assert network_input(percept).shape == (4, S, S)
     with pytest.raises(PerceptionError, match="no depth"):
