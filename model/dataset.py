@@ -178,6 +178,8 @@ class DatasetWriter:
         self._fd: Optional[int] = None
         self._lock_fd: Optional[int] = None
         self._buffer = np.zeros(1, layout.payload_dtype)
+        # The payload fields a FrameRecord supplies (all but the writer's own drop counter), in file order.
+        self._record_fields = tuple(name for name, _, _ in layout.fields() if name != "dropped")
         self._header = np.zeros(1, HEADER)
         self._last_sync = 0.0
 
@@ -213,12 +215,9 @@ class DatasetWriter:
             raise DatasetError(f"{self.path}: the writer is not open")
         self.layout.check(record)
         row = self._buffer[0]
-        for name in ("frame_index", "timestamp", "frame_number", "state_timestamp", "command_timestamp",
-                     "position", "velocity", "joint_torque", "command", "binary", "grey", "flow"):
+        for name in self._record_fields:
             row[name] = getattr(record, name)
         row["dropped"] = dropped
-        if self.layout.use_depth:
-            row["depth"] = record.depth
         payload = self._buffer.tobytes()
         self._header[0] = (MAGIC, len(payload), zlib.crc32(payload))
         try:
@@ -389,14 +388,21 @@ def _read_json(path: Path, what: str) -> Any:
 
 
 def _layout_from_meta(meta: dict, path: Path) -> RecordLayout:
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: meta.json holds a {type(meta).__name__}, not a JSON object")
     if meta.get("format") != FORMAT:
         raise DatasetError(f"{path}: format is {meta.get('format')!r}, not {FORMAT!r}")
     if meta.get("version") != VERSION:
         raise DatasetError(f"{path}: format version {meta.get('version')} is not supported (this dnctl reads "
                            f"{VERSION})")
-    spec = meta["layout"]
-    layout = RecordLayout(int(spec["num_actuators"]), int(spec["size"]), bool(spec["use_depth"]))
-    if [[n, d, list(s)] for n, d, s in layout.fields()] != spec["fields"]:
+    try:
+        spec = meta["layout"]
+        layout = RecordLayout(int(spec["num_actuators"]), int(spec["size"]), bool(spec["use_depth"]))
+        fields = spec["fields"]
+    except (KeyError, TypeError, ValueError) as error:
+        raise DatasetError(f"{path}: meta.json has no valid record layout ({type(error).__name__}: "
+                           f"{error})") from None
+    if [[n, d, list(s)] for n, d, s in layout.fields()] != fields:
         raise DatasetError(f"{path}: the record fields in meta.json do not match format version {VERSION}")
     return layout
 
@@ -431,7 +437,10 @@ def open_dataset(path, repair: bool = True, verify: bool = True) -> Dataset:
     repairs = _read_json(path / REPAIRS_FILE, "repair log") if (path / REPAIRS_FILE).exists() else []
     background = None
     if (path / BACKGROUND_FILE).exists():
-        background = np.load(path / BACKGROUND_FILE, allow_pickle=False)
+        try:
+            background = np.load(path / BACKGROUND_FILE, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise DatasetError(f"{path / BACKGROUND_FILE}: cannot read the background: {error}") from None
     log = path / LOG_FILE
     size = log.stat().st_size if log.exists() else 0
     rb = layout.record_bytes

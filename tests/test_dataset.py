@@ -167,6 +167,22 @@ def test_open_rejects_what_is_not_a_recording(tmp_path):
         open_dataset(tmp_path / "rec")
 
 
+def test_open_reports_malformed_files_clearly(tmp_path):
+    write(tmp_path / "rec", range(1))
+    meta_path = tmp_path / "rec" / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text("[1, 2]")
+    with pytest.raises(DatasetError, match="not a JSON object"):
+        open_dataset(tmp_path / "rec")
+    meta_path.write_text(json.dumps({**meta, "layout": {"size": "x"}}))
+    with pytest.raises(DatasetError, match="no valid record layout"):
+        open_dataset(tmp_path / "rec")
+    meta_path.write_text(json.dumps(meta))
+    (tmp_path / "rec" / "background.npy").write_bytes(b"not numpy")
+    with pytest.raises(DatasetError, match="cannot read the background"):
+        open_dataset(tmp_path / "rec")
+
+
 def test_from_parts_takes_percept_state_and_applied_command():
     from drivers.types import AppliedCommand, JointState
     from model.perception import Percept
