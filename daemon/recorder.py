@@ -223,8 +223,12 @@ class Recorder:
             return self._summary
         self._stopped = True
         if self._thread is not None:
-            self._queue.put(_STOP)  # the queue may be full: wait for the writer to take records
-            self._thread.join(timeout_s)
+            started = time.monotonic()
+            try:  # the queue may be full: wait (bounded) for the writer to take records
+                self._queue.put(_STOP, timeout=timeout_s)
+            except queue.Full:
+                pass  # a hung writer: reported below, stop() must not hang with it
+            self._thread.join(max(0.0, timeout_s - (time.monotonic() - started)))
             if self._thread.is_alive():
                 self._error = self._error or f"the writer did not finish within {timeout_s} s"
         duration = (self._last_time - self._first_time) if self._first_time is not None else 0.0
