@@ -41,6 +41,9 @@ METHODS: dict[str, dict] = {
 LABELS = {"random": "Random", "constant": "Constant", "shift": "Shift", "mixed": "Mixed",
           "mixed-anytime": "Mixed + anytime", NO_OPTIMIZATION: "No Optimization"}
 RATE_POINTS = 200
+# A Rate curve "lies above" No Optimization's when it is nowhere lower by more than this (1% of the frames:
+# at thresholds near 0 a random swing through the target can give No Optimization a handful of frames).
+ABOVE_TOLERANCE = 0.01
 EPISODE_SEED = 1000  # episode e runs on world seed EPISODE_SEED + e and planner seed e, for every method
 
 
@@ -204,7 +207,7 @@ def setting_summary(result: SettingResult, threshold: float, reference: np.ndarr
         "rate_th10_per_episode": [float(rate(c, np.array([threshold]))[0]) for c in result.chamfer],
         "chamfer_mean": float(frames.mean()), "chamfer_median": float(np.median(frames)),
         "chamfer_min": float(frames.min()),
-        "above_no_optimization": bool(np.all(curve >= reference - 1e-12)),
+        "above_no_optimization": bool(np.all(curve >= reference - ABOVE_TOLERANCE)),
         "largest_shortfall": float(np.max(reference - curve)),  # > 0: where No Optimization's curve is higher
         "shortfall_at_px": float(grid[int(np.argmax(reference - curve))]),
         "rate_area_gain": float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
@@ -426,11 +429,15 @@ def table(summary: dict, options: EvalOptions) -> str:
                          f"{reference['rate_th10']:.2f} | {reference['chamfer_mean']:.0f} | - | - |")
             for horizon, methods in entry["horizons"].items():
                 for method, r in methods.items():
-                    above = ("yes" if r["above_no_optimization"] else
-                             f"no (-{r['largest_shortfall']:.2f} at {r['shortfall_at_px']:.0f} px)")
+                    above = "yes" if r["above_no_optimization"] else \
+                        f"no (-{r['largest_shortfall']:.3f} at {r['shortfall_at_px']:.0f} px)"
                     lines.append(f"| {scene} | {name} | {horizon} | {LABELS[method]} | {r['rate_th10']:.2f} | "
                                  f"{r['chamfer_mean']:.0f} | {above} | "
                                  f"{r['plan_ms_median']:.1f}/{r['plan_ms_p99']:.1f} |")
+    lines.append("")
+    lines.append(f"Rate(th10): share of frames (all episodes) with chamfer below th10, the chamfer below which No "
+                 f"Optimization spends 10% of its frames. above No Opt: the Rate curve is nowhere more than "
+                 f"{ABOVE_TOLERANCE:g} below No Optimization's (else: the largest shortfall and where).")
     lines.append("")
     lines += [f"- {'PASS' if c['passed'] else 'FAIL'}: {c['check']}: {c['value']}" for c in summary["checks"]]
     return "\n".join(lines) + "\n"
