@@ -80,7 +80,8 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
                    "--episodes", "2", "--seconds", "0.5", "--models", str(models), "--out", str(out),
                    "--no-progress"])
     assert status == 0
-    for name in ("rate_rod.png", "episode_rod_A1.png", "target_rod_A1.png", "summary.json", "table.md"):
+    for name in ("rate_rod.png", "episode_rod_A1.png", "target_rod_A1.png", "summary.json", "table.md",
+                 "chamfers.npz"):
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     entry = summary["scenes"]["rod"]["A1"]
@@ -92,6 +93,7 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
         assert len(result["rate_th10_per_episode"]) == 2
         assert set(result["initialisers"]) <= {"constant", "shift"}
     assert any("every optimising curve" in c["check"] for c in summary["checks"])
+    assert np.load(out / "chamfers.npz")["rod_A1_5_mixed"].shape == (2, 15)
     printed = capsys.readouterr().out
     assert "| rod | A1 | 5 | Mixed |" in printed and "No Optimization" in printed
 

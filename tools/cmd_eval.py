@@ -10,7 +10,8 @@ th10 is the chamfer below which No Optimization spends 10% of its frames for tha
 
 Outputs in ``--out``: ``rate_<scene>.png`` (a row per target, a column per T, a curve per method, like the
 paper's figures), ``episode_<scene>_<target>.png`` (current images, chamfer and torque over time of the
-first episode with T = 10 and the first optimising method), ``summary.json`` and ``table.md``.
+first episode with T = 10 and the first optimising method), ``summary.json``, ``table.md`` and
+``chamfers.npz`` (every frame's chamfer per setting).
 Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them).
 """
 from __future__ import annotations
@@ -381,6 +382,8 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
         if per_figure:
             rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods)
     summary["checks"] = checks(summary)
+    np.savez_compressed(out / "chamfers.npz", **{  # every frame's chamfer, (episodes, frames) per setting
+        "_".join(str(part) for part in key): np.stack(result.chamfer) for key, result in results.items()})
     (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=False))
     (out / "table.md").write_text(table(summary, options))
     return summary
