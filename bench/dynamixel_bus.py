@@ -9,10 +9,13 @@
    process with the Dynamixel backend on the emulator, whose motor swings the simulated rod (the sim's
    XM430 model), and the sim camera; `dnctl record --minutes 1`, then `dnctl dataset info`: frames, gaps
    (= skipped slots, the deadline misses), dropped. Control thread at SCHED_FIFO (as the systemd unit runs
-   it, emulator one step above) and at normal priority. Reference: the same daemon on the sim motor bus.
-   (The sim camera renders its own world, so the pictures do not follow the emulated rod: this measures
-   timing and the data path, not the model.) ``record_on_emulator`` is the same run in-process (the
-   daemon's ControlLoop), used by the tests.
+   it), the emulator one step above; motors.latency_timer_ms = PTY_LATENCY_MS (see there); once with the
+   default fault tolerance and once tolerant of transport stalls (a pty under a saturated CPU can stall for
+   100 ms and more). Reference: the same daemon on the sim motor bus. (The sim camera renders its own
+   world, so the pictures do not follow the emulated rod: this measures timing and the data path, not the
+   model.) ``record_on_emulator`` is the same run in-process (the daemon's ControlLoop), for the tests.
+   Before them, the pty transport alone (echo round trips for as long as one recording): its stalls are
+   what the emulator runs cannot be better than.
 A pty has no baud-rate transmission time, so on a real U2D2 at 1 Mbps add about 0.6 ms per cycle.
 """
 from __future__ import annotations
@@ -20,12 +23,14 @@ from __future__ import annotations
 import gc
 import json
 import os
+import select
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+import tty
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -41,6 +46,11 @@ from drivers.dynamixel.sdk import import_sdk
 from drivers.errors import DeviceError
 
 IDS = (1, 2)
+# The emulator's transport is a pty, not an FTDI chip: under a saturated CPU the kernel's tty work (normal
+# priority) delays bytes by up to ~8 ms (measured here: echo between two SCHED_FIFO processes, p99 3.8 ms,
+# max 8 ms). The RECORD runs match the packet timeout to that transport, as the daemon matches it to a 1 ms
+# FTDI timer on hardware: 2 * 8 + 2 = 18 ms, so one late reply is neither a false error nor a missed slot.
+PTY_LATENCY_MS = 8
 FIFO_PRIORITY = 50  # a daemon.sched_fifo_priority for the lab PC (1..99; needs LimitRTPRIO or root)
 
 
@@ -177,10 +187,10 @@ class EmulatedRobotDaemon:
     """A `dnctl daemon` process (private sockets and state) on the sim camera and either the emulated
     Dynamixel bus (``port`` of a running emulator) or, with ``port`` None, the sim motor bus."""
 
-    def __init__(self, port: Optional[str], fifo_priority: int):
+    def __init__(self, port: Optional[str], fifo_priority: int, motors_extra: str = ""):
         self.home = Path(tempfile.mkdtemp(prefix="dnx", dir="/tmp"))  # short: ipc paths are limited
         motors = (f'[motors]\ntype = "dynamixel"\nport = "{port}"\nids = [1]\nmodel = "XM430-W350"\n'
-                  if port else "")
+                  f"latency_timer_ms = {PTY_LATENCY_MS}\n{motors_extra}" if port else "")
         (self.home / "dnctl.toml").write_text(
             f'[camera]\ntype = "sim"\n{motors}[sim]\nscene = "rod"\nclock = "realtime"\n'
             f'[daemon]\nruntime_dir = "{self.home / "run"}"\nstate_dir = "{self.home / "state"}"\n'
@@ -225,15 +235,71 @@ class EmulatedRobotDaemon:
         shutil.rmtree(self.home, ignore_errors=True)
 
 
-def record_through_the_daemon(minutes: float, dynamixel: bool, fifo_priority: int) -> tuple[dict, str, bool]:
-    """(dataset info, fault or "", whether FIFO was granted) of one `dnctl record` on a fresh daemon."""
+def record_through_the_daemon(minutes: float, dynamixel: bool, fifo_priority: int,
+                              motors_extra: str = "") -> tuple[dict, str, bool]:
+    """(dataset info, fault or "", whether FIFO was granted) of one `dnctl record` on a fresh daemon;
+    ``motors_extra``: more TOML lines for its [motors] section."""
     rod = PlantSpec("drivers.dynamixel.plant:scene_plant", {"scene": "rod"})
     settings = EmulatorSettings(ids=(1,), plant=rod, realtime_priority=fifo_priority + 1 if fifo_priority else 0)
     with Xm430Emulator(settings) as emulator:
-        with EmulatedRobotDaemon(emulator.port if dynamixel else None, fifo_priority) as daemon:
+        with EmulatedRobotDaemon(emulator.port if dynamixel else None, fifo_priority, motors_extra) as daemon:
             info, fault = daemon.record(minutes)
             granted = fifo_priority == 0 or "not permitted" not in daemon.log()
     return info, fault, granted
+
+
+_ECHO = """
+import os, select, sys, tty
+fd = os.open(sys.argv[1], os.O_RDWR | os.O_NOCTTY)
+tty.setraw(fd)
+if int(sys.argv[2]):
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[2])))
+    except OSError:
+        pass
+while True:
+    select.select([fd], [], [])
+    data = os.read(fd, 256)
+    if data == b"q":
+        break
+    os.write(fd, data)
+"""
+
+
+def pty_echo(seconds: float, fifo_priority: int) -> tuple[float, float, float]:
+    """The transport alone: 20-byte round trips every 33 ms through a pty to an echo process, both at
+    SCHED_FIFO ``fifo_priority`` (0: normal). (median, p99, max) ms."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    echo = subprocess.Popen([sys.executable, "-c", _ECHO, os.ttyname(slave), str(fifo_priority)])
+    realtime = False
+    times = []
+    try:
+        time.sleep(0.3)
+        if fifo_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+                realtime = True
+            except OSError:
+                pass
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            started = time.perf_counter()
+            os.write(master, b"x" * 20)
+            got = 0
+            while got < 20:
+                select.select([master], [], [], 1.0)
+                got += len(os.read(master, 256))
+            times.append(time.perf_counter() - started)
+            time.sleep(1 / 30)
+    finally:
+        if realtime:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.write(master, b"q")
+        echo.wait(5)
+        os.close(master)
+        os.close(slave)
+    return _stats_ms(times)
 
 
 def run(quick: bool) -> None:
@@ -278,10 +344,17 @@ def run(quick: bool) -> None:
 
     minutes = 0.1 if quick else 1.0
     expected = round(minutes * 60 * 30)
-    for label, dynamixel, priority in (("Dynamixel on the emulator, SCHED_FIFO", True, FIFO_PRIORITY),
-                                       ("Dynamixel on the emulator, normal priority", True, 0),
-                                       ("sim motor bus (reference), SCHED_FIFO", False, FIFO_PRIORITY)):
-        info, fault, granted = record_through_the_daemon(minutes, dynamixel, priority)
+    echo = pty_echo(minutes * 60, FIFO_PRIORITY)
+    print(f"pty transport alone, {minutes * 60:.0f} s of 20-byte echoes at 30 Hz, both ends SCHED_FIFO: median "
+          f"{echo[0]:.2f} ms, p99 {echo[1]:.2f} ms, max {echo[2]:.1f} ms (the kernel's tty work runs at normal "
+          "priority: a saturated CPU delays it, whatever our priorities)", flush=True)
+    tolerant = "max_consecutive_errors = 10\nwatchdog_ms = 500\n"
+    for label, dynamixel, extra in (
+            ("Dynamixel on the emulator, SCHED_FIFO, default tolerance (3 errors, watchdog 100 ms)", True, ""),
+            ("Dynamixel on the emulator, SCHED_FIFO, tolerant of pty stalls (10 errors, watchdog 500 ms)", True,
+             tolerant),
+            ("sim motor bus (reference), SCHED_FIFO", False, "")):
+        info, fault, granted = record_through_the_daemon(minutes, dynamixel, FIFO_PRIORITY, extra)
         verdict = "ok" if info["frames"] == expected and info["gaps"] == 0 else "NOT"
         print(f"daemon RECORD {minutes:g} min at 30 Hz real time, {label}"
               f"{'' if granted else ' (FIFO refused: normal priority)'}: {verdict} {expected} frames with 0 "

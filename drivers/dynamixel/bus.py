@@ -395,8 +395,8 @@ class DynamixelMotorBus(MotorBus):
                        needs_reboot=True)
         if watchdog_faults:
             self._trip(watchdog_faults[0],
-                       f"bus watchdog expired: no instruction for more than {self._config.watchdog_ms} ms (the "
-                       "control loop stalled), the motor stopped")
+                       f"bus watchdog expired: no instruction arrived for more than {self._config.watchdog_ms} ms "
+                       "(the control loop or the serial link stalled), the motor stopped")
         if tolerate is True:
             return
         limit = 1 if tolerate is False else self._config.max_consecutive_errors

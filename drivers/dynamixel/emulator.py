@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import gc
 import os
 import select
 import signal
@@ -586,6 +587,8 @@ def _child_main(settings: EmulatorSettings, conn) -> None:
         conn.send(("error", error))
         return
     conn.send(("ok", path))
+    gc.collect()
+    gc.freeze()  # the plant's objects (a pymunk scene) stay out of every later collection: no long pauses
     try:
         _serve(master_fd, slave_fd, core, conn, started)
     finally:

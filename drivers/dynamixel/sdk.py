@@ -96,5 +96,5 @@ def latency_fix(port: str) -> str:
     """The exact commands that set the latency timer of ``port`` to 1 ms, now and permanently."""
     name = Path(os.path.realpath(port)).name
     return (f"echo 1 | sudo tee /sys/bus/usb-serial/devices/{name}/latency_timer  (now), and permanently: "
-            f"sudo cp systemd/99-dnctl-ftdi.rules /etc/udev/rules.d/ && sudo udevadm control --reload-rules "
-            f"&& sudo udevadm trigger --subsystem-match=usb-serial  (see docs/hardware.md)")
+            f"sudo cp systemd/99-dnctl-ftdi.rules /etc/udev/rules.d/ && sudo udevadm control --reload "
+            f"&& sudo udevadm trigger  (see docs/hardware.md)")
