@@ -20,12 +20,9 @@ from daemon.assembly import clock_name, hardware_spec
 from daemon.loop import ControlLoop, LoopStatus, ModelInfo
 from daemon.protocol import ErrorCode, ProtocolError
 from daemon.records import Mode
+from daemon.telemetry import float_list
 
 log = logging.getLogger("dnctl.commands")
-
-
-def _floats(array) -> list:
-    return [float(v) for v in array]
 
 
 def status_result(status: LoopStatus, static: dict) -> dict:
@@ -47,8 +44,8 @@ def status_result(status: LoopStatus, static: dict) -> dict:
             "path": status.last_recording.path, "frames": status.last_recording.frames,
             "dropped": status.last_recording.dropped, "complete": status.last_recording.complete},
         "joint": None if state is None else {
-            "position": _floats(state.position), "velocity": _floats(state.velocity),
-            "torque": _floats(state.torque)},
+            "position": float_list(state.position), "velocity": float_list(state.velocity),
+            "torque": float_list(state.torque)},
     }
 
 
@@ -70,7 +67,7 @@ class Commands:
         motors = loop.motors
         self._static = {
             "clock": clock_name(loop.clock), "rate_hz": config.daemon.rate_hz,
-            "num_actuators": motors.num_actuators, "tau_max": _floats(motors.tau_max),
+            "num_actuators": motors.num_actuators, "tau_max": float_list(motors.tau_max),
             "actuator_models": list(motors.actuator_models), "camera": config.camera.type,
             "motors": config.motors.type,
             "scene": config.sim.scene if config.camera.type == "sim" else None,

@@ -134,19 +134,19 @@ class RecordSession:
     make_record(frame_index, percept, state, applied: AppliedCommand) -> what ``writer.submit`` takes;
     frame_index is the schedule slot since the recording started, so a skipped slot shows as a gap.
     before_submit: called before every submit; with a virtual clock it waits (real time) until the writer
-    has room, so a lockstep recording drops nothing; under a real clock it is left as a no-op (a full
-    queue then drops the frame and counts it).
+    has room, so a lockstep recording drops nothing; under a real clock it is None, a no-op (a full queue
+    then drops the frame and counts it).
     """
 
     def __init__(self, path: str, total_frames: int, policy: Policy, writer: FrameWriter,
-                 make_record: Callable, progress_every: int, before_submit: Callable[[], None] = _nothing):
+                 make_record: Callable, progress_every: int, before_submit: Optional[Callable[[], None]] = None):
         self.path = path
         self.total = int(total_frames)
         self.policy = policy
         self.writer = writer
         self.make_record = make_record
         self.progress_every = max(1, int(progress_every))
-        self.before_submit = before_submit
+        self.before_submit = before_submit or _nothing  # set up once: no test per frame
         self.frames = 0
         self.dropped = 0
         self.start_time = 0.0

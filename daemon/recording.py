@@ -80,13 +80,9 @@ class RecordingFactory:
             camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime")
         recorder = Recorder(path, metadata, self._config.record, background=loop.perception.background)
         recorder.start()
-        before_submit = _waiter(recorder, self._config.record.queue_frames) if self._lockstep else _nothing
+        before_submit = _waiter(recorder, self._config.record.queue_frames) if self._lockstep else None
         return RecordSession(str(path), frames, RandomTorquePolicy(source), recorder, FrameRecord.from_parts,
                              progress_every=round(self._config.daemon.rate_hz), before_submit=before_submit)
-
-
-def _nothing() -> None:
-    pass
 
 
 def _waiter(recorder: Recorder, capacity: int):

@@ -16,7 +16,8 @@ from daemon.records import CycleRecord, Event
 TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT = b"cycle", b"image", b"event"
 
 
-def _floats(array) -> Optional[list]:
+def float_list(array) -> Optional[list]:
+    """(N,) array -> list of Python floats (msgpack float64); None stays None."""
     return None if array is None else [float(v) for v in array]
 
 
@@ -30,10 +31,10 @@ def cycle_message(record: CycleRecord) -> dict:
         "v": PROTOCOL_VERSION, "type": "cycle", "index": record.index, "time": record.time,
         "mode": record.mode.value,
         "frame_number": None if record.percept is None else int(record.percept.frame_number),
-        "position": None if state is None else _floats(state.position),
-        "velocity": None if state is None else _floats(state.velocity),
-        "joint_torque": None if state is None else _floats(state.torque),
-        "torque": _floats(record.torque), "torque_on": record.torque_on,
+        "position": None if state is None else float_list(state.position),
+        "velocity": None if state is None else float_list(state.velocity),
+        "joint_torque": None if state is None else float_list(state.torque),
+        "torque": float_list(record.torque), "torque_on": record.torque_on,
         "loss_before": None if output is None else output.loss_before,
         "loss_after": None if output is None else output.loss_after,
         "initialiser": None if output is None else output.initialiser,
