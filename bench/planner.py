@@ -7,7 +7,9 @@ plain ``backward()`` through everything, conv block and weight gradients include
 Both are measured in the same run, interleaved in rounds so that load from other work on the machine
 hits them alike, on an untrained DynamicsNet (timing does not depend on the weights) as the eager module,
 its TorchScript export, and the planning copy (model.planner.planning_module: batch norm folded, frozen;
-what the daemon runs). Target: at least 4x faster than the reference, p99 at most 3 ms.
+what the daemon runs). Each is timed at normal priority and under SCHED_FIFO (the deployed daemon's
+control thread; where not permitted, the second pass says so in a warning and runs at normal priority).
+Target: at least 4x faster than the reference, p99 at most 3 ms.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ import numpy as np
 
 N, T = 10, 10
 TAU_MAX = 0.2
+FIFO_PRIORITY = 50
 
 
 def _naive_step(module, image, joint, candidates, target, gamma, tau_max):
@@ -45,8 +48,9 @@ def _percentiles(samples: list[float]) -> tuple[float, float]:
     return float(np.median(ms)), float(np.percentile(ms, 99))
 
 
-def measure(m: int, rounds: int, per_round: int) -> dict[str, tuple[float, float]]:
-    """(median ms, p99 ms) of each variant for M = m."""
+def measure(m: int, rounds: int, per_round: int, fifo: int = 0) -> dict[str, tuple[float, float]]:
+    """(median ms, p99 ms) of each variant for M = m; ``fifo`` > 0: timed under SCHED_FIFO at that priority
+    (the daemon's control thread as deployed, daemon.hygiene), if permitted."""
     import torch
 
     from model.config import PlannerConfig
@@ -78,28 +82,34 @@ def measure(m: int, rounds: int, per_round: int) -> dict[str, tuple[float, float
     for step in steps.values():  # warm-up: TorchScript profiles and optimises on its first calls
         for _ in range(25):
             step()
+    from daemon.hygiene import normal_priority, realtime_thread
     gc.collect()
     gc.freeze()
     samples: dict[str, list[float]] = {name: [] for name in steps}
-    for _ in range(rounds):
-        for name, step in steps.items():
-            for _ in range(per_round):
-                began = time.perf_counter()
-                step()
-                samples[name].append(time.perf_counter() - began)
-    gc.unfreeze()
+    realtime_thread(fifo)
+    try:
+        for _ in range(rounds):
+            for name, step in steps.items():
+                for _ in range(per_round):
+                    began = time.perf_counter()
+                    step()
+                    samples[name].append(time.perf_counter() - began)
+    finally:
+        normal_priority()
+        gc.unfreeze()
     return {name: _percentiles(values) for name, values in samples.items()}
 
 
 def run(quick: bool) -> None:
     import torch
     torch.set_num_threads(1)
-    rounds, per_round = (3, 30) if quick else (20, 100)
+    rounds, per_round = (3, 30) if quick else (10, 100)
     print(f"one planning step, N={N}, T={T}, {rounds * per_round} steps per variant, 1 torch thread; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other work was running)")
-    for m in (1, 2):
-        figures = measure(m, rounds, per_round)
-        print(f"\nM = {m}")
+    for m, fifo in ((1, 0), (2, 0), (1, FIFO_PRIORITY), (2, FIFO_PRIORITY)):
+        figures = measure(m, rounds, per_round, fifo)
+        print(f"\nM = {m}, " + (f"SCHED_FIFO {fifo} (as the daemon's control thread runs)" if fifo else
+                                "normal priority"))
         print(f"  {'variant':<28} {'median ms':>10} {'p99 ms':>8}")
         for name, (median, p99) in figures.items():
             print(f"  {name:<28} {median:>10.3f} {p99:>8.3f}")
