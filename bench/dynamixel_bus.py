@@ -171,14 +171,6 @@ def record_on_emulator(seconds: float, out_dir: str, motors: str = "dynamixel", 
                          health.total_errors if health is not None else ())
 
 
-def _report_record(name: str, run: RecordRun) -> None:
-    print(f"RECORD {name}: {run.frames}/{run.frames_planned} frames in the dataset, {run.dropped} dropped, "
-          f"{run.overruns} deadline misses, segments {run.segments}; lateness p50 {run.lateness_p50:.2f} ms "
-          f"p99 {run.lateness_p99:.2f} ms; cycle p50 {run.cycle_p50:.2f} ms p99 {run.cycle_p99:.2f} ms; "
-          f"joint range {run.joint_range[0]:+.2f}..{run.joint_range[1]:+.2f} rad; bus errors {run.bus_errors}; "
-          f"fault {run.fault}", flush=True)
-
-
 ROOT = Path(__file__).resolve().parents[1]
 DNCTL = [sys.executable, "-m", "tools.cli"]
 

@@ -37,7 +37,7 @@ from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.faults import (ALERT_BIT, COMM_SUCCESS, describe_hardware_error, describe_packet_error,
                                       describe_result)
 from drivers.dynamixel.sdk import import_sdk, latency_fix, make_port_handler, usb_latency_timer_ms
-from drivers.dynamixel.units import (CURRENT_UNIT_A, TorqueModel, current_to_amps, position_to_rad, to_signed,
+from drivers.dynamixel.units import (CURRENT_UNIT_A, TorqueModel, position_to_rad, to_signed,
                                      to_unsigned, velocity_to_rad_s, voltage_to_volts)
 from drivers.errors import ConfigError, DeviceConnectionError, DeviceError, MotorFault
 from drivers.types import AppliedCommand, JointState
