@@ -1,6 +1,7 @@
 """A 10-minute (18,000-cycle) real-time CONTROL run on the simulated rod: deadline misses and cycle times.
 
-The daemon's loop (daemon.assembly.build_loop, real clock, sim devices) runs the daemon's CONTROL policy
+The daemon's loop (daemon.assembly.build_loop, real clock, sim devices, the daemon's process set-up from
+daemon.hygiene with the control thread at SCHED_FIFO 20 as in systemd/dnctl.toml) runs the daemon's CONTROL policy
 (daemon.control.create_control_policy: planning copy, Mixed, the configured anytime setting) toward the
 rod's A1 target. The model is /work/team/models/rod_T10.pt or $DNCTL_BENCH_MODEL when present, else an
 untrained rod model exported for the run (the cost of a cycle does not depend on the weights). Reference in
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 TEAM_MODEL = Path("/work/team/models/rod_T10.pt")
+DEPLOYED_FIFO_PRIORITY = 20  # systemd/dnctl.toml
 
 
 def _model_path(directory: str) -> tuple[Path, str]:
@@ -40,8 +42,7 @@ def _model_path(directory: str) -> tuple[Path, str]:
 
 
 def run(quick: bool) -> None:
-    import torch
-
+    from daemon import hygiene
     from daemon.assembly import build_loop, hardware_spec
     from daemon.config import load_config
     from daemon.control import create_control_policy, run_episode
@@ -49,9 +50,13 @@ def run(quick: bool) -> None:
     from model.loading import load_model
     from tools.cmd_eval import TARGETS, render_target, scene_config
 
-    torch.set_num_threads(1)
     seconds = 30 if quick else 600
-    config = load_config(None, ["sim.scene=rod", "sim.clock=realtime"])
+    config = load_config(None, ["sim.scene=rod", "sim.clock=realtime",
+                                f"daemon.sched_fifo_priority={DEPLOYED_FIFO_PRIORITY}"])
+    # The daemon's process set-up (daemon/service.py), so the loop runs as deployed.
+    hygiene.configure_interpreter()
+    hygiene.prepare_torch(config.daemon.torch_threads)
+    hygiene.prepare_opencv()
     with tempfile.TemporaryDirectory() as directory:
         path, kind = _model_path(directory)
         loaded = load_model(path, expect=hardware_spec(build_loop(config), config))
@@ -64,8 +69,14 @@ def run(quick: bool) -> None:
               f"{config.daemon.rate_hz:g} Hz, model {path} ({kind}), planner {config.planner.method}, "
               f"anytime {config.planner.anytime}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} "
               "cores (other work was running)")
+        hygiene.freeze_gc()
+        fifo = hygiene.realtime_thread(config.daemon.sched_fifo_priority)
+        print(f"  control thread: {'SCHED_FIFO ' + str(config.daemon.sched_fifo_priority) if fifo else 'normal priority'}")
         began = time.monotonic()
-        trace = run_episode(config, policy, target, cycles, info)
+        try:
+            trace = run_episode(config, policy, target, cycles, info)
+        finally:
+            hygiene.normal_priority()
         wall = time.monotonic() - began
     period_ms = 1000.0 / config.daemon.rate_hz
     print(f"  cycles run {len(trace.chamfer)} in {wall:.1f} s wall; deadline misses (skipped slots) "
