@@ -65,9 +65,12 @@ class ModeError(ProtocolError):
 
 class FrameWriter(Protocol):
     """What RECORD hands frames to (daemon.recorder.Recorder has this shape): ``submit`` never blocks and
-    returns False when the frame was dropped; ``stop()`` flushes, closes and returns a summary."""
+    returns False when the frame was dropped; ``failure()`` is "" while the writer is healthy, else why it
+    stopped writing (disk full, I/O error); ``stop()`` flushes, closes and returns a summary."""
 
     def submit(self, record) -> bool: ...
+
+    def failure(self) -> str: ...
 
     def stop(self): ...
 
@@ -426,6 +429,11 @@ class ControlLoop:
         session.before_submit()
         if not session.writer.submit(record):
             session.dropped += 1
+            failure = session.writer.failure()  # asked on a drop only: drops are rare
+            if failure:  # a dead writer would drop every frame: end the recording, keep what is written
+                log.error("recording %s stopped: %s", session.path, failure)
+                self._end_recording(complete=False, asynchronous=True)
+                return
         session.frames += 1
         if session.frames % session.progress_every == 0 or session.frames >= session.total:
             self._emit(RecordProgress(session.path, session.frames, session.total, session.dropped))

@@ -210,6 +210,10 @@ class Recorder:
         self._submitted += 1
         return True
 
+    def failure(self) -> str:
+        """"" while the writer is healthy, else why it stopped writing (the loop then ends the recording)."""
+        return self._error
+
     def status(self) -> RecorderStatus:
         return RecorderStatus(self._submitted, self._written, self._dropped, self._queue.qsize(), self._error)
 

@@ -262,6 +262,9 @@ class ListWriter:
         self.records.append(record)
         return True
 
+    def failure(self):
+        return ""
+
     def stop(self):
         self.stopped = True
         return {"frames": len(self.records)}
@@ -306,6 +309,25 @@ def test_stop_ends_a_recording_early_and_keeps_what_was_written():
     assert writer.stopped and len(writer.records) == 10
     done = [e for e in sink.events if e.kind == "record_done"][0]
     assert not done.complete and done.frames == 10
+
+
+def test_a_failed_writer_ends_the_recording_and_keeps_what_it_wrote():
+    class FailingWriter(ListWriter):  # the disk fills after 5 frames
+        def submit(self, record):
+            return len(self.records) < 5 and super().submit(record)
+
+        def failure(self):
+            return "No space left on device" if len(self.records) >= 5 else ""
+
+    loop, motors, sink = make_loop()
+    writer = FailingWriter()
+    with loop:
+        loop.start_record(record_session(writer, total=1000))
+        loop.run(cycles=20)
+        assert loop.mode is Mode.IDLE and not motors.torque_enabled
+    assert writer.stopped and len(writer.records) == 5
+    done = [e for e in sink.events if e.kind == "record_done"]
+    assert len(done) == 1 and not done[0].complete and done[0].frames == 5
 
 
 def test_record_refused_unless_idle():
