@@ -71,7 +71,8 @@ def run(quick: bool) -> None:
               "cores (other work was running)")
         hygiene.freeze_gc()
         fifo = hygiene.realtime_thread(config.daemon.sched_fifo_priority)
-        print(f"  control thread: {'SCHED_FIFO ' + str(config.daemon.sched_fifo_priority) if fifo else 'normal priority'}")
+        priority = config.daemon.sched_fifo_priority
+        print(f"  control thread: {f'SCHED_FIFO {priority}' if fifo else 'normal priority (FIFO refused)'}")
         began = time.monotonic()
         try:
             trace = run_episode(config, policy, target, cycles, info)

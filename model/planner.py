@@ -12,8 +12,10 @@ One call of ``Planner.plan`` is one control cycle:
    the sequence sent is kept for the next cycle's Shift.
 
 With ``config.anytime`` the rest of the per-cycle budget (``config.budget_ms``) is spent on further
-normalised steps of all N candidates at once; an iteration starts only if the slowest one seen so far
-still fits, so the budget is not overrun by the planner's own choice (a preempted process can still be late).
+normalised steps of all N candidates at once; an iteration starts only if the iteration-time estimate (the
+slowest seen, decaying per cycle) still fits, so the budget is not overrun by the planner's own choice (a
+preempted process can still be late). oneDNN is switched off during ``plan``: PyTorch's native kernels are
+faster on these small batches.
 
 The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
 ``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its

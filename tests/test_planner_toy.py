@@ -27,7 +27,8 @@ class _Flip(torch.autograd.Function):
 
 
 class ToyRod(torch.nn.Module):
-    """encode(image (B, C, S, S)) -> (B, 1); decode(features (B, 1), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)."""
+    """encode(image (B, C, S, S)) -> (B, 1);
+    decode(features (B, 1), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)."""
 
     def __init__(self, gain: float = 2.0, radius: float = 20.0, sigma: float = 3.0, flip_gradient: bool = False):
         super().__init__()
