@@ -340,19 +340,41 @@ def cmd_telemetry(args) -> int:
     return 0
 
 
-def cmd_torque_off(args) -> int:
-    """Connect to the motors with nothing else running and leave them PASSIVE (torque off by contract)."""
+def _torque_off_dynamixel(config) -> int:
+    """A broadcast Torque Enable = 0 first (no ping or set-up that one dead motor could stop), then a
+    confirmed write per id: a stop hook must reach every motor it can."""
+    from drivers.dynamixel.diagnostics import torque_off
+
+    motors = config.motors
+    unconfirmed = torque_off(motors.port, motors.baudrate, motors.ids, motors.latency_timer_ms)
+    if unconfirmed:
+        print(f"torque off sent to all motors on {motors.port}; NOT confirmed by {unconfirmed}: cut the motor power",
+              file=sys.stderr)
+        return 1
+    print(f"torque off: {len(motors.ids)} motor(s) on dynamixel {motors.port}")
+    return 0
+
+
+def _torque_off_by_connect(config) -> int:
+    """Any other backend: connect() ends PASSIVE, torque disabled by contract."""
     from daemon.assembly import make_clock
     from drivers import registry
 
-    config = _config(args)
     bus = registry.create_motor_bus(config.motors, registry.BackendContext(config, make_clock(config)))
-    bus.connect()  # every backend's connect() ends PASSIVE: torque disabled
+    bus.connect()
     try:
         count = bus.num_actuators
     finally:
         bus.disconnect()
-    print(f"torque off: {count} motor(s) on {config.motors.type}"
-          + (f" {config.motors.port}" if config.motors.type == "dynamixel" else ""))
+    print(f"torque off: {count} motor(s) on {config.motors.type}")
     return 0
+
+
+# motors.type -> how to turn its torque off with no daemon running (systemd ExecStopPost).
+_TORQUE_OFF = {"dynamixel": _torque_off_dynamixel}
+
+
+def cmd_torque_off(args) -> int:
+    config = _config(args)
+    return _TORQUE_OFF.get(config.motors.type, _torque_off_by_connect)(config)
 
