@@ -107,7 +107,8 @@ def run(quick: bool) -> None:
         prepared = time.monotonic() - started
         result = train(data, config, progress=True)
         total = time.monotonic() - started
-        model = export_model(result.net, result.metadata, out / f"{scene}_T{HORIZON}.pt")
+        model = export_model(result.net, result.metadata, out / f"{scene}_T{HORIZON}.pt",
+                             compiled=result.compiled)
         extra = {"wall_seconds": total, "prepare_seconds": prepared, "direction": _direction_check(result)}
         write_report(result, out / f"report_{scene}_T{HORIZON}", extra=extra)
         summary = result.figures.summary()

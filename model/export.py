@@ -59,9 +59,13 @@ def metadata_mismatch(net: DynamicsNet, metadata: ModelMetadata) -> list[str]:
 
 
 def export_model(net: DynamicsNet, metadata: ModelMetadata, path: str | os.PathLike,
-                 verify: bool = True) -> Path:
+                 verify: bool = True, compiled: torch.jit.ScriptModule | None = None) -> Path:
     """Write ``net`` + ``metadata`` to ``path`` (atomically) and return the path.
 
+    compiled: a scripted DynamicsNet of the same sizes made earlier (``script``); its weights are replaced
+    by ``net``'s. TorchScript compiles from the source files on disk, so train() scripts before its long
+    loop and exports that: what is exported is the code the net was trained with, even if net.py was
+    edited meanwhile. None scripts ``net`` now.
     With ``verify`` the file is loaded back through load_model and must reproduce the eager outputs on a
     random batch (to 1e-5); ValueError otherwise, and nothing is left at ``path``.
     """
@@ -70,7 +74,12 @@ def export_model(net: DynamicsNet, metadata: ModelMetadata, path: str | os.PathL
         raise ValueError("metadata does not describe this net: " + "; ".join(problems))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    scripted = script(net)
+    if compiled is None:
+        scripted = script(net)
+    else:
+        scripted = compiled
+        scripted.load_state_dict(copy.deepcopy(net).cpu().state_dict())
+        scripted.eval()
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(handle)
     try:

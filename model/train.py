@@ -249,6 +249,7 @@ class TrainResult:
     stopped_because: str
     figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of the validation samples
     data: TrainingData = field(repr=False)
+    compiled: Any = field(default=None, repr=False)  # scripted before training, for export_model(compiled=...)
 
 
 def validation_loss(net: DynamicsNet, data: TrainingData, frames: np.ndarray, batch_size: int = 256) -> float:
@@ -315,6 +316,10 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     net = DynamicsNet(data.spec, data.normalisation())
+    # Script now: a net that cannot be exported fails before the training, not after it, and the export
+    # uses the code as it is now (TorchScript reads net.py from disk when it compiles).
+    from model.export import script
+    compiled = script(net)
     optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     history: list[EpochRecord] = []
     best = {"loss": float("inf"), "epoch": -1, "state": copy.deepcopy(net.state_dict())}
@@ -385,4 +390,4 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                              perception=data.facts.perception, datasets=data.identities, metrics=metrics,
                              training=training)
     return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best["epoch"], seconds=elapsed,
-                       stopped_because=stopped, figures=figures, data=data)
+                       stopped_because=stopped, figures=figures, data=data, compiled=compiled)

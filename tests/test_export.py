@@ -168,3 +168,15 @@ def test_export_refuses_metadata_of_another_net(tmp_path):
     with pytest.raises(ValueError, match="horizon"):
         export_model(net, make_metadata(other, 0.2), tmp_path / "m.pt")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_export_of_a_net_scripted_before_training_carries_the_trained_weights(tmp_path):
+    spec = NetSpec(3, 1, 10)
+    before = _trained_looking_net(spec, seed=1)
+    compiled = script(before)          # as train() does before its loop
+    after = _trained_looking_net(spec, seed=2)  # "trained": other weights, same sizes
+    path = export_model(after, make_metadata(after, 0.2), tmp_path / "m.pt", compiled=compiled)
+    image, joint, torques = _inputs(spec, 2)
+    with torch.no_grad():
+        assert torch.allclose(load_model(path).module(image, joint, torques), after(image, joint, torques),
+                              atol=1e-5)

@@ -70,7 +70,7 @@ def run_train(args) -> int:
         print(f"training interrupted; the checkpoint {checkpoint} keeps the last finished epoch: run the same "
               "command with --resume to continue", file=sys.stderr)
         raise
-    path = export_model(result.net, result.metadata, args.out)
+    path = export_model(result.net, result.metadata, args.out, compiled=result.compiled)
     summary = result.figures.summary()
     print(f"trained {len(result.history)} epochs in {result.seconds:.1f} s ({result.seconds / 60:.1f} min, "
           f"{result.stopped_because}), kept epoch {result.best_epoch}")
