@@ -5,9 +5,9 @@ Per scene: record (bench/sim_recording.py; reused from bench-out/training when a
 train, export, write the report (predictions, torque sweep, learning curve, chamfer histogram, metrics).
 Printed: training time (the budget: 15 minutes per scene), the held-out loss, and the held-out chamfer of
 the thresholded prediction beside the reference measured in the same run, the copy-current baseline
-(target: at least 25 % lower), and the mean-image baseline. A direction check follows: from held-out
-states, does the prediction for +tau_max move the object the other way than -tau_max, and the way the
-joint turns under positive torque (the rod's angle about its axis, the string's centroid x)?
+(target: at least 25 % lower), and the mean-image baseline. Then the torque response is checked against
+the simulator itself: from fresh states (another seed), the predictions for -tau_max, 0, +tau_max beside
+what the sim does under the same torques (``_direction_check``).
 
 ``--quick``: 1,800 frames and 3 epochs per scene (a smoke run; figures not meaningful).
 Output in $DNCTL_BENCH_OUT/training (default bench-out/training).
@@ -45,43 +45,55 @@ def _recording(scene: str, frames: int, out: Path) -> tuple[Path, str]:
     return path, f"recorded in {run.seconds:.0f} s"
 
 
-def _direction_measure(data):
-    """A scalar per image that grows when the joint turns positive, and its correlation with the joint."""
-    frequency = data.binary[data.train_index].mean(axis=0)
-    ys, xs = np.nonzero(frequency >= 0.95 * frequency.max())
-    pivot = (xs.mean(), ys.mean())
-    grid_y, grid_x = np.mgrid[0:frequency.shape[0], 0:frequency.shape[1]]
-
-    def angle(image):
-        weight = max(float(image.sum()), 1e-6)
-        return float(np.arctan2((image * grid_x).sum() / weight - pivot[0],
-                                (image * grid_y).sum() / weight - pivot[1]))
-
-    def centroid_x(image):
-        return float((image * grid_x).sum() / max(float(image.sum()), 1e-6))
-
-    frames = data.train_index[::5]
-    position = data.joint[frames, 0, 0]
-    best = None
-    for name, measure in (("angle", angle), ("centroid x", centroid_x)):
-        values = np.array([measure(data.binary[t].astype(np.float32)) for t in frames])
-        r = float(np.corrcoef(values, position)[0, 1]) if values.std() > 0 else 0.0
-        if best is None or abs(r) > abs(best[2]):
-            best = (name, measure, r)
-    return best
+def _centroid(image: np.ndarray) -> np.ndarray:
+    """(x, y) px: intensity-weighted centroid of an (S, S) image in [0, 1]."""
+    ys, xs = np.mgrid[0:image.shape[0], 0:image.shape[1]]
+    weight = max(float(image.sum()), 1e-6)
+    return np.array([(image * xs).sum() / weight, (image * ys).sum() / weight])
 
 
-def _direction_check(result, states: int = 60) -> dict:
-    from model.report import pick_samples, sweep_predictions
+def _direction_check(result, scene: str, probes: int) -> dict:
+    """From fresh states of the simulator (seed 1, never trained on), the predicted images for -tau_max, 0,
+    +tau_max against what the simulator does under the same constant torques (bench.sim_recording).
 
-    data = result.data
-    name, measure, r = _direction_measure(data)
-    chosen = pick_samples(data.validation_index, states)
-    sweep = sweep_predictions(result.net, data, chosen)
-    sign = np.sign(r) or 1.0
-    difference = np.array([sign * (measure(p[2]) - measure(p[0])) for p in sweep])
-    return {"measure": name, "correlation_with_joint_1": r, "states": len(chosen),
-            "correct_fraction": float(np.mean(difference > 0)), "median_difference": float(np.median(difference))}
+    agree: share of states where the predicted centroid shift between -tau_max and +tau_max points the way
+    the simulated one does (states where the simulated shift is under 1 px are not counted). opposite:
+    share where -tau_max and +tau_max move the predicted centroid to opposite sides of the 0-torque one.
+    matched: share where the +tau_max prediction is closer (chamfer) to the simulated +tau_max outcome than
+    to the -tau_max outcome, and the -tau_max prediction to the -tau_max one.
+    """
+    import torch
+
+    from bench.sim_recording import torque_probes
+    from model.perception import chamfer
+
+    threshold = result.metadata.metrics.threshold
+    horizon = result.data.horizon
+    states = torque_probes(scene, seed=1, frames=[150 * (k + 1) for k in range(probes)], horizon=horizon)
+    agree, opposite, matched, counted, actual_shift, predicted_shift = 0, 0, 0, 0, [], []
+    result.net.eval()
+    for probe in states:
+        k = len(probe.sequences)
+        with torch.no_grad():
+            predicted = result.net(torch.from_numpy(probe.image).expand(k, -1, -1, -1),
+                                   torch.from_numpy(probe.joint).float().expand(k, -1, -1),
+                                   torch.from_numpy(probe.sequences).float()).numpy()
+        minus, zero, plus = (_centroid(p) for p in predicted)
+        d_pred = plus - minus
+        d_actual = _centroid(probe.outcomes[2].astype(np.float32)) - _centroid(probe.outcomes[0].astype(np.float32))
+        actual_shift.append(float(np.linalg.norm(d_actual)))
+        predicted_shift.append(float(np.linalg.norm(d_pred)))
+        if np.linalg.norm(d_actual) >= 1.0:
+            counted += 1
+            agree += float(np.dot(d_pred, d_actual) > 0)
+        opposite += float(np.dot(plus - zero, minus - zero) < 0)
+        masks = predicted > threshold
+        matched += float(chamfer(masks[2], probe.outcomes[2]) < chamfer(masks[2], probe.outcomes[0])
+                         and chamfer(masks[0], probe.outcomes[0]) < chamfer(masks[0], probe.outcomes[2]))
+    n = max(len(states), 1)
+    return {"states": len(states), "counted": counted, "agree": agree / max(counted, 1), "opposite": opposite / n,
+            "matched": matched / n, "actual_shift_px_median": float(np.median(actual_shift)),
+            "predicted_shift_px_median": float(np.median(predicted_shift))}
 
 
 def run(quick: bool) -> None:
@@ -109,7 +121,8 @@ def run(quick: bool) -> None:
         total = time.monotonic() - started
         model = export_model(result.net, result.metadata, out / f"{scene}_T{HORIZON}.pt",
                              compiled=result.compiled)
-        extra = {"wall_seconds": total, "prepare_seconds": prepared, "direction": _direction_check(result)}
+        extra = {"wall_seconds": total, "prepare_seconds": prepared,
+                 "direction": _direction_check(result, scene, probes=3 if quick else 10)}
         write_report(result, out / f"report_{scene}_T{HORIZON}", extra=extra)
         summary = result.figures.summary()
         row = {"scene": scene, "recording": how, "train_s": result.seconds, "total_s": total,
@@ -126,17 +139,19 @@ def run(quick: bool) -> None:
               f"{'ok' if summary['gain_over_copy'] >= TARGET_GAIN else 'MISSED'}); mean image "
               f"{summary['mean_mean']:.1f} px", flush=True)
         d = row["direction"]
-        print(f"  direction ({d['measure']}, r = {d['correlation_with_joint_1']:+.2f} with joint 1): +tau_max "
-              f"vs -tau_max the right way in {100 * d['correct_fraction']:.0f} % of {d['states']} held-out "
-              f"states, median difference {d['median_difference']:.3g}", flush=True)
+        print(f"  torque response vs the simulator ({d['states']} fresh states, seed 1): +tau_max vs -tau_max "
+              f"shifts the predicted centroid the simulated way in {100 * d['agree']:.0f} % of {d['counted']} "
+              f"states (median shift: simulated {d['actual_shift_px_median']:.1f} px, predicted "
+              f"{d['predicted_shift_px_median']:.1f} px); opposite sides of 0 torque in {100 * d['opposite']:.0f} %;"
+              f" each prediction nearer its own outcome in {100 * d['matched']:.0f} %", flush=True)
         del data, result  # a scene's frames take ~0.3 GB
 
-    print("\nscene         train s  epochs  loss     chamfer  copy     mean     ratio  gain   direction")
+    print("\nscene         train s  epochs  loss     chamfer  copy     mean     ratio  gain   agree")
     for row in rows:
         print(f"{row['scene']:<13} {row['train_s']:7.0f}  {row['epochs']:6d}  {row['loss_mean']:.4f}  "
               f"{row['chamfer_mean']:7.1f}  {row['copy_mean']:7.1f}  {row['mean_mean']:7.1f}  "
               f"{row['chamfer_mean'] / row['copy_mean']:.3f}  {100 * row['gain_over_copy']:4.0f} %  "
-              f"{100 * row['direction']['correct_fraction']:.0f} %")
+              f"{100 * row['direction']['agree']:.0f} %")
     (out / "summary.json").write_text(json.dumps({"frames": frames, "horizon": HORIZON, "quick": quick,
                                                   "config": dataclasses.asdict(config), "scenes": rows},
                                                  indent=1, sort_keys=True))

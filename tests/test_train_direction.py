@@ -1,6 +1,7 @@
-"""A rod model trained here, on a short lockstep recording, predicts the rod turning the right way: on
-held-out states, +tau_max turns the predicted rod counter-clockwise (the sim's positive joint direction)
-and -tau_max clockwise, the rod's angle measured in the predicted image."""
+"""A rod model trained here, on a short lockstep recording (2,400 frames, 6 epochs), predicts the rod turning
+the right way: on held-out states, +tau_max turns the predicted rod counter-clockwise (the sim's positive
+joint direction) and -tau_max clockwise, the rod's angle measured in the predicted image; and from fresh
+states of the simulator the predicted turn matches the one the simulator makes under the same torques."""
 import numpy as np
 import pytest
 import torch
@@ -60,3 +61,23 @@ def test_plus_and_minus_tau_max_turn_the_predicted_rod_opposite_correct_ways(tra
     assert np.median(difference) > np.radians(10)
     # zero torque lies between the two for most states
     assert np.mean((minus < zero) & (zero < plus)) >= 0.75
+
+
+def test_predicted_turn_matches_what_the_simulator_does_from_fresh_states(trained):
+    from bench.sim_recording import torque_probes
+
+    data = trained.data
+    frequency = data.binary[data.train_index].mean(axis=0)
+    ys, xs = np.nonzero(frequency >= 0.95 * frequency.max())
+    pivot = (xs.mean(), ys.mean())
+    probes = torque_probes("rod", seed=21, frames=[150, 300, 450], horizon=HORIZON, fractions=(-1.0, 1.0))
+    for probe in probes:
+        with torch.no_grad():
+            predicted = trained.net(torch.from_numpy(probe.image).expand(2, -1, -1, -1),
+                                    torch.from_numpy(probe.joint).float().expand(2, -1, -1),
+                                    torch.from_numpy(probe.sequences).float()).numpy()
+        simulated_turn = rod_angle(probe.outcomes[1].astype(np.float32), pivot) - rod_angle(
+            probe.outcomes[0].astype(np.float32), pivot)
+        predicted_turn = rod_angle(predicted[1], pivot) - rod_angle(predicted[0], pivot)
+        assert simulated_turn > np.radians(5), "the sim's rod should turn counter-clockwise under +tau_max"
+        assert predicted_turn > 0.3 * simulated_turn, (probe.frame, predicted_turn, simulated_turn)
