@@ -107,3 +107,20 @@ def test_checks_follow_the_issue():
     assert found["rod A1: Rate(th10) with T=10, Mixed >= 0.7"] is True
     assert found["string B2: best Rate(th10) >= 0.5 (T=15 shift)"] is True
     assert found["string B2: every optimising curve above No Optimization"] is False
+
+
+def test_a_scene_runs_with_the_perception_its_models_were_trained_with(tmp_path):
+    from model.config import PerceptionConfig
+    from model.export import export_model, make_metadata
+    from model.net import DynamicsNet, NetSpec
+    from tools.cmd_eval import with_model_perception
+    for horizon, threshold in ((5, 90), (10, 90), (15, 120)):
+        net = DynamicsNet(NetSpec(3, 1, horizon)).eval()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            export_model(net, make_metadata(net, 0.2, perception=PerceptionConfig(threshold=threshold)),
+                         tmp_path / f"rod_T{horizon}.pt", verify=False)
+    base = load_config(None, [])
+    assert with_model_perception(base, tmp_path, "rod", (5, 10)).perception.threshold == 90
+    with pytest.raises(EvalError, match="different perception settings"):
+        with_model_perception(base, tmp_path, "rod", (5, 15))

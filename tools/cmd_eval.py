@@ -12,7 +12,8 @@ Outputs in ``--out``: ``rate_<scene>.png`` (a row per target, a column per T, a 
 paper's figures), ``episode_<scene>_<target>.png`` (current images, chamfer and torque over time of the
 first episode with T = 10 and the first optimising method), ``summary.json``, ``table.md`` and
 ``chamfers.npz`` (every frame's chamfer per setting).
-Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them).
+Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them); a scene is run
+with the perception settings its models were trained with (from their metadata).
 """
 from __future__ import annotations
 
@@ -127,6 +128,21 @@ def scene_config(base, scene: str, seed: int):
     return dataclasses.replace(
         base, sim=dataclasses.replace(base.sim, scene=scene, seed=seed, clock="lockstep"),
         camera=dataclasses.replace(base.camera, type="sim"), motors=dataclasses.replace(base.motors, type="sim"))
+
+
+def with_model_perception(base, models: Path, scene: str, horizons) -> object:
+    """``base`` with the perception settings the scene's models were trained with, so that every method,
+    No Optimization and the targets see frames as the models do (the daemon would be configured so).
+    EvalError when the scene's models disagree about them."""
+    from model.loading import read_metadata
+
+    found = {h: read_metadata(model_path(models, scene, h)).perception for h in horizons}
+    settings = set(found.values())
+    if len(settings) > 1:
+        raise EvalError(f"the {scene} models were trained with different perception settings ("
+                        + "; ".join(f"T={h}: threshold {p.threshold}, flow {p.flow_method}" for h, p in found.items())
+                        + "): evaluate them separately (--horizons)")
+    return dataclasses.replace(base, perception=settings.pop())
 
 
 def model_path(models: Path, scene: str, horizon: int) -> Path:
@@ -336,7 +352,9 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
                 raise EvalError(f"no model for {scene} with T = {horizon}: {model_path(models, scene, horizon)} "
                                 f"is missing (make it with `dnctl train DATASET --horizon {horizon} --out "
                                 f"{model_path(models, scene, horizon)}`, or pass --models DIR)")
-    summary = {"options": dataclasses.asdict(options), "frames_per_episode": cycles, "scenes": {}}
+    bases = {scene: with_model_perception(base, models, scene, options.horizons) for scene in options.scenes}
+    summary = {"options": dataclasses.asdict(options), "frames_per_episode": cycles, "scenes": {},
+               "perception": {scene: dataclasses.asdict(bases[scene].perception) for scene in options.scenes}}
     results: dict[tuple, SettingResult] = {}
     masks: dict[tuple, np.ndarray] = {}
     with tqdm(total=len(plan) * options.episodes, desc="eval episodes", unit="ep", disable=not show_progress,
@@ -344,10 +362,10 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
         for scene, target, setting in plan:
             key = (scene, target.name)
             if key not in masks:
-                masks[key] = render_target(scene_config(base, scene, EPISODE_SEED), target)
+                masks[key] = render_target(scene_config(bases[scene], scene, EPISODE_SEED), target)
             progress.set_postfix_str(f"{scene} {target.name} T={setting.horizon} {setting.method}")
-            results[dataclasses.astuple(setting)] = run_setting(base, setting, masks[key], options.episodes,
-                                                                cycles, models, progress)
+            results[dataclasses.astuple(setting)] = run_setting(bases[scene], setting, masks[key],
+                                                                options.episodes, cycles, models, progress)
     for scene in options.scenes:
         per_figure = {}
         scene_summary = summary["scenes"].setdefault(scene, {})
