@@ -115,7 +115,7 @@ class TrainConfig:
     epoch. validation_fraction: share of the recording held out. validation_chunk_s: length of the held-out
     chunks in seconds. patience: epochs without a better validation loss before stopping.
     beta: loss blur scale (the paper's 0.5). seed: weights and shuffling. threads: torch intra-op threads.
-    max_minutes: stop after the epoch that passes this much training time (the best weights are kept).
+    max_minutes: training time budget: the epoch running when it is spent ends after its current batch.
     """
 
     horizon: int = 10

@@ -10,8 +10,8 @@ chunks, spread evenly over the recording, are validation; a sample belongs to a 
 t .. t+T all do, so no frame seen in training is the input or the target of a validation sample.
 
 Training is seeded (the shuffling of epoch e uses seed (seed, e)), stops early when the validation loss has
-not improved for ``patience`` epochs (the best epoch's weights are kept) or when ``max_minutes`` is spent,
-and writes a checkpoint after every epoch from which ``resume`` continues exactly.
+not improved for ``patience`` epochs (the best epoch's weights are kept) or when ``max_minutes`` is spent
+(the epoch running then ends after its current batch and is validated), and writes a checkpoint after every epoch from which ``resume`` continues exactly.
 """
 from __future__ import annotations
 
@@ -275,8 +275,9 @@ def _learning_rate(config: TrainConfig, epoch: int) -> float:
 
 
 def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainConfig, epoch: int,
-                 rate: float) -> float:
-    """One pass over the training samples in the order of seed (config.seed, epoch); the mean batch loss."""
+                 rate: float, deadline: float) -> tuple[float, bool]:
+    """One pass over the training samples in the order of seed (config.seed, epoch), cut short after the
+    batch that passes ``deadline`` (time.monotonic()). Returns the mean batch loss and whether it was whole."""
     for group in optimiser.param_groups:
         group["lr"] = rate
     net.train()
@@ -290,7 +291,9 @@ def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainC
         loss.backward()
         optimiser.step()
         total += float(loss.detach())
-    return total / batches
+        if time.monotonic() > deadline and number + 1 < batches:
+            return total / (number + 1), False
+    return total / batches, True
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
@@ -353,7 +356,8 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                 break
             began = time.monotonic()
             rate = _learning_rate(config, epoch)
-            train_loss = _train_epoch(net, optimiser, data, config, epoch, rate)
+            train_loss, whole = _train_epoch(net, optimiser, data, config, epoch, rate,
+                                             deadline=began + config.max_minutes * 60 - elapsed)
             record = EpochRecord(epoch=epoch, train_loss=train_loss,
                                  validation_loss=validation_loss(net, data, data.validation_index),
                                  learning_rate=rate, seconds=time.monotonic() - began)
@@ -371,6 +375,9 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                             best=f"{best['loss']:.4f}@{best['epoch']}")
             if on_epoch is not None:
                 on_epoch(record)
+            if not whole:
+                stopped = "time budget"
+                break
     finally:
         bar.close()
 

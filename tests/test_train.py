@@ -190,3 +190,9 @@ def test_recordings_that_disagree_are_refused():
     other.metadata = {"tau_max": [0.3], "rate_hz": 30.0}
     with pytest.raises(TrainingError, match="tau_max"):
         TrainingData([pendulum_dataset(300), other], horizon=5)
+
+
+def test_time_budget_cuts_the_running_epoch(data):
+    result = train(data, dataclasses.replace(CONFIG, epochs=50, max_minutes=1e-4), progress=False)
+    assert result.stopped_because == "time budget"
+    assert len(result.history) == 1 and result.best_epoch == 0
