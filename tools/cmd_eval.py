@@ -75,8 +75,8 @@ TARGETS: dict[str, tuple[EvalTarget, EvalTarget]] = {
     "string": (
         EvalTarget("B1", {"arm": 1.4, "settle": 2.0}, True,
                    "arm turned 80 deg, the string hanging still from its tip"),
-        EvalTarget("B2", {"arm": 0.0, "tilt": 0.4}, False,
-                   "string swung out 23 deg to the side: it cannot stay there, only swing through it"),
+        EvalTarget("B2", {"arm": 0.0, "tilt": 0.3}, False,
+                   "string swung out 17 deg to the side, straight: it cannot stay there, only swing through it"),
     ),
     "string_floor": (
         EvalTarget("C1", {"arm": -1.2, "settle": 2.0}, True,
