@@ -10,7 +10,7 @@ th10 is the chamfer below which No Optimization spends 10% of its frames for tha
 
 Outputs in ``--out``: ``rate_<scene>.png`` (a row per target, a column per T, a curve per method, like the
 paper's figures), ``episode_<scene>_<target>.png`` (current images, chamfer and torque over time of the
-first episode with T = 10 and the first optimising method), ``summary.json``, ``table.md`` and
+first episode with T = 10 and Mixed, else the first method), ``summary.json``, ``table.md`` and
 ``chamfers.npz`` (every frame's chamfer per setting).
 Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them); a scene is run
 with the perception settings its models were trained with (from their metadata).
@@ -393,9 +393,10 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
             per_figure[target.name] = (grid, threshold, curves, reference)
             _save_mask(out / f"target_{scene}_{target.name}.png", masks[(scene, target.name)])
             shown_horizon = 10 if 10 in options.horizons else options.horizons[0]
-            shown = results[(scene, target.name, shown_horizon, options.methods[0])]
+            shown_method = "mixed" if "mixed" in options.methods else options.methods[0]  # the paper's Fig. 7
+            shown = results[(scene, target.name, shown_horizon, shown_method)]
             episode_figure(out / f"episode_{scene}_{target.name}.png",
-                           f"{scene} {target.name}, T = {shown_horizon}, {LABELS[options.methods[0]]}, episode 0",
+                           f"{scene} {target.name}, T = {shown_horizon}, {LABELS[shown_method]}, episode 0",
                            shown.traces[0], _tau_max(base, scene))
         if per_figure:
             rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods)
