@@ -21,22 +21,18 @@ A pty has no baud-rate transmission time, so on a real U2D2 at 1 Mbps add about 
 from __future__ import annotations
 
 import gc
-import json
 import os
 import select
-import shutil
-import signal
 import subprocess
 import sys
-import tempfile
 import time
 import tty
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from bench.realtime_daemon import BenchDaemon
 from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.bus import DynamixelMotorBus
@@ -171,60 +167,22 @@ def record_on_emulator(seconds: float, out_dir: str, motors: str = "dynamixel", 
                          health.total_errors if health is not None else ())
 
 
-ROOT = Path(__file__).resolve().parents[1]
-DNCTL = [sys.executable, "-m", "tools.cli"]
+def emulated_robot_daemon(port: Optional[str], fifo_priority: int, motors_extra: str = "") -> BenchDaemon:
+    """A `dnctl daemon` on the sim camera and either the emulated Dynamixel bus (``port`` of a running
+    emulator) or, with ``port`` None, the sim motor bus; ``motors_extra``: more TOML lines for [motors]."""
+    motors = (f'[motors]\ntype = "dynamixel"\nport = "{port}"\nids = [1]\nmodel = "XM430-W350"\n'
+              f"latency_timer_ms = {PTY_LATENCY_MS}\n{motors_extra}" if port else "")
+    return BenchDaemon("dnx", f'[camera]\ntype = "sim"\n{motors}[sim]\nscene = "rod"\nclock = "realtime"\n',
+                       fifo_priority=fifo_priority, client_timeout_s=5.0)
 
 
-class EmulatedRobotDaemon:
-    """A `dnctl daemon` process (private sockets and state) on the sim camera and either the emulated
-    Dynamixel bus (``port`` of a running emulator) or, with ``port`` None, the sim motor bus."""
-
-    def __init__(self, port: Optional[str], fifo_priority: int, motors_extra: str = ""):
-        self.home = Path(tempfile.mkdtemp(prefix="dnx", dir="/tmp"))  # short: ipc paths are limited
-        motors = (f'[motors]\ntype = "dynamixel"\nport = "{port}"\nids = [1]\nmodel = "XM430-W350"\n'
-                  f"latency_timer_ms = {PTY_LATENCY_MS}\n{motors_extra}" if port else "")
-        (self.home / "dnctl.toml").write_text(
-            f'[camera]\ntype = "sim"\n{motors}[sim]\nscene = "rod"\nclock = "realtime"\n'
-            f'[daemon]\nruntime_dir = "{self.home / "run"}"\nstate_dir = "{self.home / "state"}"\n'
-            f"sched_fifo_priority = {fifo_priority}\n")
-        self.env = {**os.environ, "DNCTL_CONFIG": str(self.home / "dnctl.toml"), "PYTHONUNBUFFERED": "1"}
-        self.process = None
-
-    def dnctl(self, *args, timeout: float = 600) -> subprocess.CompletedProcess:
-        return subprocess.run(DNCTL + list(args), cwd=ROOT, env=self.env, capture_output=True, text=True,
-                              timeout=timeout)
-
-    def __enter__(self) -> "EmulatedRobotDaemon":
-        self._log = open(self.home / "daemon.log", "wb")
-        self.process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=self._log,
-                                        stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 120
-        while self.dnctl("status").returncode != 0:
-            if self.process.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the daemon did not start:\n{self.log()}")
-            time.sleep(0.3)
-        return self
-
-    def log(self) -> str:
-        return (self.home / "daemon.log").read_text(errors="replace")
-
-    def record(self, minutes: float) -> tuple[dict, str]:
-        """`dnctl record` then `dnctl dataset info --json` of the result; and the fault that ended it early
-        ("" if none: then the recording is complete)."""
-        result = self.dnctl("record", "--minutes", str(minutes), "--out", str(self.home / "out"))
-        path = result.stdout.strip().splitlines()[0] if result.stdout.strip() else ""
-        if not path or not Path(path).is_dir():
-            raise RuntimeError(f"dnctl record failed:\n{result.stdout}\n{result.stderr}\n{self.log()}")
-        faults = [line.split("FAULT: ", 1)[1] for line in self.log().splitlines() if "FAULT: " in line]
-        fault = faults[0] if faults else ("" if result.returncode == 0 else result.stderr.strip())
-        return json.loads(self.dnctl("dataset", "info", path, "--json").stdout), fault
-
-    def __exit__(self, *exc) -> None:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            self.process.wait(60)
-        self._log.close()
-        shutil.rmtree(self.home, ignore_errors=True)
+def record_with_fault(daemon: BenchDaemon, minutes: float) -> tuple[dict, str]:
+    """`dnctl record` then `dnctl dataset info --json` of the result; and the fault that ended it early
+    ("" if none: then the recording is complete)."""
+    _, result, info = daemon.record(minutes)
+    faults = [line.split("FAULT: ", 1)[1] for line in daemon.log().splitlines() if "FAULT: " in line]
+    fault = faults[0] if faults else ("" if result.returncode == 0 else result.stderr.strip())
+    return info, fault
 
 
 def record_through_the_daemon(minutes: float, dynamixel: bool, fifo_priority: int,
@@ -234,9 +192,9 @@ def record_through_the_daemon(minutes: float, dynamixel: bool, fifo_priority: in
     rod = PlantSpec("drivers.dynamixel.plant:scene_plant", {"scene": "rod"})
     settings = EmulatorSettings(ids=(1,), plant=rod, realtime_priority=fifo_priority + 1 if fifo_priority else 0)
     with Xm430Emulator(settings) as emulator:
-        with EmulatedRobotDaemon(emulator.port if dynamixel else None, fifo_priority, motors_extra) as daemon:
-            info, fault = daemon.record(minutes)
-            granted = fifo_priority == 0 or "not permitted" not in daemon.log()
+        with emulated_robot_daemon(emulator.port if dynamixel else None, fifo_priority, motors_extra) as daemon:
+            info, fault = record_with_fault(daemon, minutes)
+            granted = not daemon.fifo_refused()
     return info, fault, granted
 
 

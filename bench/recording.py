@@ -10,67 +10,16 @@
 """
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import signal
-import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DNCTL = [sys.executable, "-m", "tools.cli"]
+from bench.realtime_daemon import BenchDaemon
+
 TARGET_LOCKSTEP_S = 60.0
 
 
-class SimDaemon:
-    """A `dnctl daemon` on the sim rod with private sockets and state, for one benchmark."""
-
-    def __init__(self, clock: str, fifo_priority: int = 0):
-        self.home = Path(tempfile.mkdtemp(prefix="dnb", dir="/tmp"))  # short: ipc paths are limited
-        config = self.home / "dnctl.toml"
-        config.write_text(f'[sim]\nclock = "{clock}"\n[daemon]\nruntime_dir = "{self.home / "run"}"\n'
-                          f'state_dir = "{self.home / "state"}"\nsched_fifo_priority = {fifo_priority}\n')
-        self.env = {**os.environ, "DNCTL_CONFIG": str(config), "PYTHONUNBUFFERED": "1"}
-        self.process = None
-
-    def __enter__(self) -> "SimDaemon":
-        self._log = open(self.home / "daemon.log", "wb")
-        self.process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=self._log,
-                                        stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 120
-        while self.dnctl("status").returncode != 0:
-            if self.process.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the daemon did not start:\n{(self.home / 'daemon.log').read_text()}")
-            time.sleep(0.3)
-        return self
-
-    def log(self) -> str:
-        return (self.home / "daemon.log").read_text(errors="replace")
-
-    def __exit__(self, *exc) -> None:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            self.process.wait(60)
-        self._log.close()
-        shutil.rmtree(self.home, ignore_errors=True)
-
-    def dnctl(self, *args, timeout: float = 900) -> subprocess.CompletedProcess:
-        return subprocess.run(DNCTL + list(args), cwd=ROOT, env=self.env, capture_output=True, text=True,
-                              timeout=timeout)
-
-    def record(self, minutes: float) -> tuple[float, dict]:
-        """(wall seconds of `dnctl record`, `dnctl dataset info --json` of the result)."""
-        started = time.monotonic()
-        result = self.dnctl("record", "--minutes", str(minutes), "--out", str(self.home / "out"))
-        seconds = time.monotonic() - started
-        if result.returncode != 0:
-            raise RuntimeError(f"dnctl record failed:\n{result.stdout}\n{result.stderr}")
-        path = result.stdout.strip().splitlines()[-1]
-        info = json.loads(self.dnctl("dataset", "info", path, "--json").stdout)
-        return seconds, info
+def sim_daemon(clock: str, fifo_priority: int = 0) -> BenchDaemon:
+    """A `dnctl daemon` on the sim rod with the given clock ("lockstep" or "realtime")."""
+    return BenchDaemon("dnb", f'[sim]\nclock = "{clock}"\n', fifo_priority=fifo_priority)
 
 
 def in_process_floor(frames: int) -> float:
@@ -113,8 +62,8 @@ def summary(info: dict) -> str:
 def run(quick: bool) -> None:
     lockstep_minutes, realtime_minutes = (0.5, 0.1) if quick else (6.0, 1.0)
     frames = round(lockstep_minutes * 60 * 30)
-    with SimDaemon("lockstep") as daemon:
-        seconds, info = daemon.record(lockstep_minutes)
+    with sim_daemon("lockstep") as daemon:
+        seconds, _, info = daemon.record(lockstep_minutes)
     floor = in_process_floor(frames)
     print(f"lockstep `dnctl record --minutes {lockstep_minutes:g}`: {seconds:.1f} s wall for "
           f"{lockstep_minutes * 60:.0f} simulated s ({lockstep_minutes * 60 / seconds:.1f}x real time); "
@@ -128,9 +77,9 @@ def run(quick: bool) -> None:
     # As deployed (systemd grants LimitRTPRIO): the control thread asks for SCHED_FIFO; without it, on a
     # machine shared with other work, overruns skip slots. Both are measured, FIFO first.
     for label, priority in (("SCHED_FIFO 20", 20), ("normal priority", 0)):
-        with SimDaemon("realtime", fifo_priority=priority) as daemon:
-            seconds, info = daemon.record(realtime_minutes)
-            granted = priority == 0 or "not permitted" not in daemon.log()
+        with sim_daemon("realtime", fifo_priority=priority) as daemon:
+            seconds, _, info = daemon.record(realtime_minutes)
+            granted = not daemon.fifo_refused()
         verdict = "ok" if info["frames"] == expected and info["gaps"] == 0 else "NOT"
         print(f"real time, {label}{'' if granted else ' (refused: ran at normal priority)'}: "
               f"`dnctl record --minutes {realtime_minutes:g}` {seconds:.1f} s wall (reference: "

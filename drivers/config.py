@@ -1,6 +1,8 @@
 """Config sections of the two device kinds. Validation names the field; the loader adds the section."""
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 from drivers.errors import ConfigError
@@ -96,5 +98,8 @@ class MotorsConfig:
 # Paper defaults per model: tau_max (Nm) and the stall torque/stall current ratio (Nm/A) at 12 V.
 MODEL_TAU_MAX = {"XM430-W350": 0.2, "XM430-W210": 0.3}
 MODEL_TORQUE_CONSTANT = {"XM430-W350": 4.1 / 2.3, "XM430-W210": 3.0 / 2.3}
-# XM430 Goal/Present Current unit, A (e-Manual): the one definition the backends and RECORD share.
-CURRENT_UNIT_A = 0.00269
+# XM430 control-table units (e-Manual): the one definition the backends, the emulator and RECORD share.
+CURRENT_UNIT_A = 0.00269                              # Goal/Present Current, A per unit
+VELOCITY_UNIT_RAD_S = 0.229 * 2.0 * math.pi / 60.0    # Present Velocity: 0.229 rpm = 0.0239808 rad/s
+COUNTS_PER_REV = 4096                                 # Present Position: counts per revolution
+POSITION_UNIT_RAD = 2.0 * math.pi / COUNTS_PER_REV    # 0.00153398 rad

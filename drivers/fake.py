@@ -10,8 +10,11 @@ import time
 import numpy as np
 
 from drivers.base import Camera, MotorBus
-from drivers.config import CURRENT_UNIT_A, MODEL_TAU_MAX, CameraConfig, MotorsConfig
+from drivers.config import CURRENT_UNIT_A, MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT, CameraConfig, MotorsConfig
 from drivers.types import AppliedCommand, CameraFrame, JointState
+
+
+FAKE_TORQUE_CONSTANT = MODEL_TORQUE_CONSTANT["XM430-W350"]  # Nm/A, for the reported current
 
 
 class FakeCamera(Camera):
@@ -91,12 +94,12 @@ class FakeMotorBus(MotorBus):
         self._last = now
         self._velocity += self._torque * dt
         self._position += self._velocity * dt
-        current = np.round(self._torque / 1.78 / CURRENT_UNIT_A).astype(np.int32)
+        current = np.round(self._torque / FAKE_TORQUE_CONSTANT / CURRENT_UNIT_A).astype(np.int32)
         return JointState(self._position, self._velocity, self._torque, current, now)
 
     def _write(self, torque: np.ndarray) -> AppliedCommand:
         self._torque = torque.copy()
-        current = np.round(torque / 1.78 / CURRENT_UNIT_A).astype(np.int32)
+        current = np.round(torque / FAKE_TORQUE_CONSTANT / CURRENT_UNIT_A).astype(np.int32)
         return AppliedCommand(torque, current, self._clock())
 
 

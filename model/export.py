@@ -34,8 +34,7 @@ def make_metadata(net: DynamicsNet, tau_max, *, rate_hz: float = 30.0, beta: flo
                   ) -> ModelMetadata:
     """The metadata of ``net`` (sizes and normalisation read from it). tau_max: (M,) Nm or one value for all.
 
-    Also what tests elsewhere use to export an untrained model: ``export_model(net, make_metadata(net, 0.2),
-    path)``.
+    An untrained model for plumbing checks is one call of ``export_untrained``.
     """
     tau = torch.as_tensor(tau_max, dtype=torch.float64).flatten()
     tau = tau.expand(net.num_actuators) if tau.numel() == 1 else tau
@@ -93,6 +92,18 @@ def export_model(net: DynamicsNet, metadata: ModelMetadata, path: str | os.PathL
         if os.path.exists(temporary):
             os.unlink(temporary)
     return path
+
+
+def export_untrained(path: str | os.PathLike, channels: int = 3, num_actuators: int = 1, horizon: int = 5,
+                     tau_max=0.2, seed: int = 0, **metadata) -> Path:
+    """Export a freshly initialised DynamicsNet (seeded) to ``path``: for plumbing and timing checks (a
+    planning cycle costs the same whatever the weights), never for control quality. ``metadata``: more
+    ``make_metadata`` keywords (perception, ...)."""
+    from model.net import NetSpec
+    torch.manual_seed(seed)
+    net = DynamicsNet(NetSpec(channels, num_actuators, horizon)).eval()
+    with quiet_torchscript():
+        return export_model(net, make_metadata(net, tau_max, **metadata), path)
 
 
 def _verify(net: DynamicsNet, path: str) -> None:

@@ -24,11 +24,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drivers.config import CURRENT_UNIT_A  # Goal/Present Current: A per unit
+from drivers.config import (  # noqa: F401 (units re-exported for the emulator)
+    COUNTS_PER_REV, CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S)
 
-VELOCITY_UNIT_RAD_S = 0.229 * 2 * math.pi / 60  # Present Velocity: 0.229 rpm per unit, in rad/s
-COUNTS_PER_REV = 4096                       # Present Position: counts per revolution
-POSITION_UNIT_RAD = 2 * math.pi / COUNTS_PER_REV
 DEFAULT_CURRENT_LIMIT_UNITS = 1193          # control table default, about 3.2 A
 NOMINAL_SUPPLY_V = 12.0
 # Default speed (rad/s) below which Coulomb friction is smoothed (tanh), see SimulatedXM430.

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import warnings
 
 import numpy as np
 import pytest
@@ -22,16 +21,9 @@ S = 64
 @pytest.fixture(scope="module")
 def rod_model(tmp_path_factory):
     """An untrained exported rod model (M = 1, T = 5): control plumbing, not control quality."""
-    from model.export import export_model, make_metadata
+    from model.export import export_untrained
     from model.loading import load_model
-    from model.net import DynamicsNet, NetSpec
-    torch.manual_seed(0)
-    net = DynamicsNet(NetSpec(3, 1, 5)).eval()
-    path = tmp_path_factory.mktemp("models") / "rod_T5.pt"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        export_model(net, make_metadata(net, 0.2), path)
-    return load_model(path)
+    return load_model(export_untrained(tmp_path_factory.mktemp("models") / "rod_T5.pt"))
 
 
 def lockstep_config():

@@ -3,10 +3,8 @@ set-target starts control (a new target switches at once), telemetry carries the
 from __future__ import annotations
 
 import json
-import warnings
 
 import pytest
-import torch
 
 from test_daemon_support import DaemonProcess, wait_until
 
@@ -21,15 +19,8 @@ def daemon():
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
     """An untrained exported rod model (M 1, T 5): the plumbing, not the quality of control."""
-    from model.export import export_model, make_metadata
-    from model.net import DynamicsNet, NetSpec
-    torch.manual_seed(0)
-    net = DynamicsNet(NetSpec(3, 1, 5)).eval()
-    path = tmp_path_factory.mktemp("models") / "rod_T5.pt"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        export_model(net, make_metadata(net, 0.2), path)
-    return path
+    from model.export import export_untrained
+    return export_untrained(tmp_path_factory.mktemp("models") / "rod_T5.pt")
 
 
 def target(daemon, tmp_path, angle: float):

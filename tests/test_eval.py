@@ -19,14 +19,9 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     """Untrained exported rod models for T = 5 (plumbing, not quality)."""
-    from model.export import export_model, make_metadata
-    from model.net import DynamicsNet, NetSpec
+    from model.export import export_untrained
     directory = tmp_path_factory.mktemp("models")
-    torch.manual_seed(0)
-    net = DynamicsNet(NetSpec(3, 1, 5)).eval()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        export_model(net, make_metadata(net, 0.2), directory / "rod_T5.pt")
+    export_untrained(directory / "rod_T5.pt")
     return directory
 
 

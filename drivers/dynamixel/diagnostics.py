@@ -32,6 +32,19 @@ class FoundMotor:
     firmware: int
 
 
+def _open_port(sdk, port: str, baudrate: int, latency_timer_ms: float):
+    """An open port handler at ``baudrate``; DeviceConnectionError (port closed again) when that fails."""
+    handler = make_port_handler(sdk, port, latency_timer_ms)
+    try:
+        handler.openPort()
+    except Exception as error:
+        raise DeviceConnectionError(f"cannot open {port}: {error} (is a daemon using it?)") from error
+    if not handler.setBaudRate(baudrate):
+        handler.closePort()
+        raise DeviceConnectionError(f"{port}: baud rate {baudrate} is not supported")
+    return handler
+
+
 def scan(port: str, baudrates: Iterable[int] = (1_000_000,), latency_timer_ms: float = 16.0) -> list[FoundMotor]:
     """Broadcast-ping ``port`` at each baud rate; every motor that answers, in (baud, id) order.
 
@@ -41,14 +54,8 @@ def scan(port: str, baudrates: Iterable[int] = (1_000_000,), latency_timer_ms: f
     sdk = import_sdk()
     found: list[FoundMotor] = []
     for baudrate in baudrates:
-        handler = make_port_handler(sdk, port, latency_timer_ms)
+        handler = _open_port(sdk, port, baudrate, latency_timer_ms)
         try:
-            handler.openPort()
-        except Exception as error:
-            raise DeviceConnectionError(f"cannot open {port}: {error} (is a daemon using it?)") from error
-        try:
-            if not handler.setBaudRate(baudrate):
-                raise DeviceConnectionError(f"{port}: baud rate {baudrate} is not supported")
             answers, result = sdk.PacketHandler(2.0).broadcastPing(handler)
             for motor_id, (model_number, firmware) in sorted(answers.items()):
                 model = ct.MODEL_NUMBERS.get(model_number, f"unknown (model number {model_number})")
@@ -74,14 +81,8 @@ def torque_off(port: str, baudrate: int, ids: Sequence[int], latency_timer_ms: f
     or not), then a confirmed write to each of ``ids``. Returns the ids that did not confirm. Meant for a
     service's stop hook, after the daemon is gone."""
     sdk = import_sdk()
-    handler = make_port_handler(sdk, port, latency_timer_ms)
+    handler = _open_port(sdk, port, baudrate, latency_timer_ms)
     try:
-        handler.openPort()
-    except Exception as error:
-        raise DeviceConnectionError(f"cannot open {port}: {error} (is a daemon using it?)") from error
-    try:
-        if not handler.setBaudRate(baudrate):
-            raise DeviceConnectionError(f"{port}: baud rate {baudrate} is not supported")
         packet = sdk.PacketHandler(2.0)
         packet.write1ByteTxOnly(handler, 0xFE, ct.TORQUE_ENABLE.address, 0)
         unconfirmed = []

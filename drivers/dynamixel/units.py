@@ -7,14 +7,12 @@ the two's complement. Every SI value produced here is an exact multiple of its u
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-CURRENT_UNIT_A = 0.00269
-VELOCITY_UNIT_RAD_S = 0.229 * 2.0 * math.pi / 60.0  # 0.229 rpm = 0.0239808 rad/s
-POSITION_UNIT_RAD = 2.0 * math.pi / 4096.0          # 0.00153398 rad
+from drivers.config import CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S  # noqa: F401 (re-exported)
+
 VOLTAGE_UNIT_V = 0.1
 TEMPERATURE_UNIT_C = 1.0
 

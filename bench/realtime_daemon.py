@@ -1,0 +1,167 @@
+"""What the daemon benches share: a real `dnctl daemon` process with private sockets and state
+(``BenchDaemon``), a bare absolute-deadline sleep loop beside it as the reference, and the accounting that
+tells the loop's own misses from stalls of the machine.
+
+By default the daemon runs the real-time sim rod with its control thread at SCHED_FIFO ``PRIORITY`` where
+permitted, as in systemd/dnctl.toml; the reference runs on the same clock (drivers.clock.RealClock) and
+scheduling class, in its own process.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DNCTL = [sys.executable, "-m", "tools.cli"]
+REALTIME_ROD = '[sim]\nclock = "realtime"\nscene = "rod"\n'
+PRIORITY = 20
+WARMUP = 10
+START_TIMEOUT_S = 120.0
+
+
+def bare_loop(cycles: int, rate_hz: float, priority: int, out: str) -> None:
+    """The reference: wake on absolute deadlines with RealClock, do nothing, save (deadline, lateness) s."""
+    from daemon.hygiene import realtime_thread
+    from drivers.clock import RealClock
+
+    fifo = realtime_thread(priority)
+    clock, period = RealClock(), 1.0 / rate_hz
+    record = np.empty((cycles + WARMUP, 2))  # CLOCK_MONOTONIC, as the daemon's
+    start = clock.now() + period
+    for k in range(cycles + WARMUP):
+        deadline = start + k * period
+        clock.sleep_until(deadline)
+        record[k] = deadline, clock.now() - deadline
+    np.save(out, record[WARMUP:])  # like the daemon, which runs warm-up cycles before serving
+    print("fifo" if fifo else "normal", flush=True)
+
+
+def steal_s() -> float:
+    """CPU time the hypervisor took from this VM so far, all CPUs (s; /proc/stat "steal", 0 elsewhere)."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def percentiles_ms(values_ms) -> str:
+    values = np.asarray(values_ms, np.float64)
+    return (f"p50 {np.percentile(values, 50):6.3f} ms  p99 {np.percentile(values, 99):6.3f} ms  "
+            f"max {values.max():7.3f} ms")
+
+
+class BenchDaemon:
+    """``with BenchDaemon("dnb") as bench:`` a daemon process serving (``bench.client``), stopped with SIGTERM
+    and its home removed on exit. ``sections``: its TOML config but for [daemon] (default the real-time sim
+    rod); ``fifo_priority``: its control thread's SCHED_FIFO priority (0: normal). ``dnctl(...)`` runs the
+    client against it; ``record(minutes)`` records through `dnctl record`. ``start_reference(cycles)``
+    starts the bare loop; ``reference()`` waits for it and returns (its scheduling class, (cycles, 2)
+    deadline/lateness s)."""
+
+    def __init__(self, prefix: str, sections: str = REALTIME_ROD, fifo_priority: int = PRIORITY,
+                 client_timeout_s: float = 2.0):
+        self.home = Path(tempfile.mkdtemp(prefix=prefix, dir="/tmp"))  # short: ipc paths are limited
+        self._sections = sections
+        self._fifo_priority = fifo_priority
+        self._client_timeout_s = client_timeout_s
+        self._process = None
+        self._reference = None
+
+    def __enter__(self) -> "BenchDaemon":
+        from daemon.config import load_config
+        from tools.client import Client, DaemonUnavailable
+
+        config_path = self.home / "dnctl.toml"
+        config_path.write_text(
+            f'{self._sections}\n[daemon]\nruntime_dir = "{self.home}/run"\nstate_dir = "{self.home}/state"\n'
+            f'sched_fifo_priority = {self._fifo_priority}\n')
+        self.env = {**os.environ, "DNCTL_CONFIG": str(config_path), "PYTHONUNBUFFERED": "1"}
+        with open(self.home / "daemon.log", "wb") as log:
+            self._process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=log,
+                                             stderr=subprocess.STDOUT)
+        self.config = load_config(str(config_path))
+        self.rate_hz = self.config.daemon.rate_hz
+        self.client = Client.from_config(self.config, timeout_s=self._client_timeout_s, attempts=1)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            try:
+                self.client.call("status")
+                return self
+            except DaemonUnavailable:
+                if time.monotonic() > deadline or self._process.poll() is not None:
+                    self.__exit__(None, None, None)
+                    raise RuntimeError("the daemon did not start:\n" + self.log()[-3000:])
+                time.sleep(0.3)
+
+    def log(self) -> str:
+        return (self.home / "daemon.log").read_text(errors="replace")
+
+    def dnctl(self, *args, timeout: float = 900) -> subprocess.CompletedProcess:
+        return subprocess.run(DNCTL + list(args), cwd=ROOT, env=self.env, capture_output=True, text=True,
+                              timeout=timeout)
+
+    def record(self, minutes: float) -> tuple[float, subprocess.CompletedProcess, dict]:
+        """(wall seconds of `dnctl record --minutes M`, its result, `dnctl dataset info --json` of the
+        dataset); RuntimeError when no dataset came of it."""
+        started = time.monotonic()
+        result = self.dnctl("record", "--minutes", str(minutes), "--out", str(self.home / "out"))
+        seconds = time.monotonic() - started
+        lines = result.stdout.strip().splitlines()
+        path = next((line for line in lines if Path(line).is_dir()), "")
+        if not path:
+            raise RuntimeError(f"dnctl record failed:\n{result.stdout}\n{result.stderr}\n{self.log()[-3000:]}")
+        return seconds, result, json.loads(self.dnctl("dataset", "info", path, "--json").stdout)
+
+    def fifo_refused(self) -> bool:
+        return self._fifo_priority > 0 and "not permitted" in self.log()
+
+    def telemetry(self):
+        from tools.client import Telemetry
+        return Telemetry.from_config(self.config)
+
+    def start_reference(self, cycles: int) -> None:
+        out = str(self.home / "reference.npy")
+        self._reference = (out, cycles, subprocess.Popen(
+            [sys.executable, "-c", f"from bench.realtime_daemon import bare_loop; "
+                                   f"bare_loop({cycles}, {self.rate_hz}, {PRIORITY}, {out!r})"],
+            cwd=ROOT, stdout=subprocess.PIPE, text=True))
+
+    def reference(self) -> tuple[str, np.ndarray]:
+        out, cycles, process = self._reference
+        kind = process.communicate(timeout=cycles / self.rate_hz + 60)[0].strip()
+        return kind, np.load(out)
+
+    def control_thread_fifo(self) -> bool:
+        return "control thread runs SCHED_FIFO" in self.log()
+
+    def __exit__(self, *_exc) -> None:
+        client = getattr(self, "client", None)
+        if client is not None:
+            client.close()
+        if self._process is not None and self._process.poll() is None:
+            self._process.send_signal(signal.SIGTERM)
+            self._process.wait(60)
+        shutil.rmtree(self.home, ignore_errors=True)
+
+
+def stall_accounting(times_s: np.ndarray, reference: np.ndarray, period: float) -> tuple[int, int, int]:
+    """(miss episodes, bare-loop stalls, miss episodes within 0.5 s of a bare-loop stall).
+
+    times_s: the daemon's cycle times (s, CLOCK_MONOTONIC); a gap over 1.5 periods is a miss episode.
+    reference: the bare loop's (deadline, lateness) s; lateness over a period is a stall. A miss beside a
+    stall of a process that only sleeps is the machine's, not the loop's.
+    """
+    jumps = times_s[1:][np.diff(times_s) > 1.5 * period]
+    stalls = reference[reference[:, 1] > period, 0]
+    shared = sum(bool(np.any(np.abs(stalls - t) < 0.5)) for t in jumps)
+    return len(jumps), len(stalls), shared
