@@ -66,6 +66,7 @@ class PerceptionConfig:
 
 PLANNER_METHODS = ("random", "constant", "shift", "mixed")
 SHIFT_NOISES = ("sequence", "element")
+RANDOM_DRAWS = ("walk", "element")
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,9 @@ class PlannerConfig:
     alpha: Shift noise as a fraction of tau_max (0.25). step: gamma as a fraction of tau_max (0.25).
     shift_noise: how Shift draws its noise: "sequence" (one offset per sample and actuator, the whole shifted
     sequence moved by it) or "element" (a draw per time step); the paper does not say (docs/method.md).
+    random_draw: how Random draws: "walk" (random walks like RECORD's excitation, in the distribution the net
+    was trained on) or "element" (every element uniform, the literal reading of the paper; docs/method.md).
+    random_step: the walk's largest change per step as a fraction of tau_max (0.5: 0.1 Nm for 0.2 Nm, as RECORD).
     beta: blur scale of the target in the loss 1 - tanh(beta * DT) (0.5, as in training).
     budget_ms: per-cycle planning budget in ms; anytime refinement starts no iteration that would end past it.
     anytime: after the paper's single step, spend the rest of the budget on further steps of all N candidates.
@@ -89,6 +93,8 @@ class PlannerConfig:
     alpha: float = 0.25
     step: float = 0.25
     shift_noise: str = "sequence"
+    random_draw: str = "walk"
+    random_step: float = 0.25
     beta: float = 0.5
     budget_ms: float = 15.0
     anytime: bool = False
@@ -101,6 +107,8 @@ class PlannerConfig:
         require(0 <= self.alpha <= 1, "alpha", "must be in 0..1")
         require(0 < self.step <= 1, "step", "must be in (0, 1]")
         require(self.shift_noise in SHIFT_NOISES, "shift_noise", "one of " + ", ".join(SHIFT_NOISES))
+        require(self.random_draw in RANDOM_DRAWS, "random_draw", "one of " + ", ".join(RANDOM_DRAWS))
+        require(0 < self.random_step <= 2, "random_step", "must be in (0, 2]")
         require(self.beta > 0, "beta", "must be > 0")
         require(0 < self.budget_ms < 33, "budget_ms", "must be in (0, 33) ms")
 

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from drivers.errors import DnctlError
-from model.config import PLANNER_METHODS, PlannerConfig
+from model.config import PLANNER_METHODS, RANDOM_DRAWS as CONFIG_RANDOM_DRAWS, PlannerConfig
 from model.perception import blurred_target
 
 
@@ -70,24 +70,56 @@ class Plan:
 class SamplingContext:
     """What initialisers draw from. tau_max: (M,) Nm. previous: (T, M) Nm, the last sequence sent (zeros after
     ``reset``). alpha: Shift noise as a fraction of tau_max. generator: the planner's seeded generator.
-    shift_noise: "sequence" or "element" (SHIFT_NOISE_SHAPES)."""
+    shift_noise: "sequence" or "element" (SHIFT_NOISE_SHAPES). random_draw: "walk" or "element"
+    (RANDOM_DRAWS). random_step: the walk's largest change per step, as a fraction of tau_max."""
 
     tau_max: torch.Tensor
     previous: torch.Tensor
     alpha: float
     generator: torch.Generator
     shift_noise: str = "sequence"
+    random_draw: str = "walk"
+    random_step: float = 0.25
 
 
 # A factory binds an (n, T, M) view of the candidate buffer once and returns the hot-path fill.
 InitialiserFactory = Callable[[torch.Tensor, SamplingContext], Callable[[], None]]
 
 
-def random_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
-    """Random(n): every element uniform in [-tau_max, tau_max]."""
+def _uniform_elements(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
     def fill() -> None:
         out.uniform_(-1.0, 1.0, generator=ctx.generator).mul_(ctx.tau_max)
     return fill
+
+
+def _random_walks(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
+    steps = torch.empty(out.shape)
+    step_scale = ctx.random_step * ctx.tau_max
+    low, high = -ctx.tau_max, ctx.tau_max
+
+    def fill() -> None:
+        steps.uniform_(-1.0, 1.0, generator=ctx.generator)
+        out[:, 0].copy_(steps[:, 0]).mul_(ctx.tau_max)
+        steps.mul_(step_scale)
+        for k in range(1, out.shape[1]):  # T <= ~20 small ops: a clipped walk, exactly as recorded
+            torch.add(out[:, k - 1], steps[:, k], out=out[:, k]).clamp_(low, high)
+    return fill
+
+
+# How Random draws an (n, T, M) slice, per PlannerConfig.random_draw. "walk" keeps the candidates in the
+# distribution the net was trained on (RECORD's excitation changes torque by at most dtau_max per frame);
+# "element" is the literal reading of the paper, every element independent (jumps of up to 2 tau_max).
+RANDOM_DRAWS: dict[str, InitialiserFactory] = {
+    "walk": _random_walks,
+    "element": _uniform_elements,
+}
+
+
+def random_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]:
+    """Random(n): n random sequences within [-tau_max, tau_max]: per ``ctx.random_draw`` random walks like
+    RECORD's excitation (first step uniform in the limits, each next one a uniform change within
+    +-random_step tau_max, clipped), or every element uniform."""
+    return RANDOM_DRAWS[ctx.random_draw](out, ctx)
 
 
 def constant_levels(n: int) -> torch.Tensor:
@@ -143,8 +175,8 @@ COMPOSITIONS: dict[str, Callable[[PlannerConfig], tuple[tuple[str, int], ...]]] 
     "shift": lambda c: (("shift", c.candidates),),
     "mixed": lambda c: (("constant", c.constant_candidates), ("shift", c.candidates - c.constant_candidates)),
 }
-if set(COMPOSITIONS) != set(PLANNER_METHODS):
-    raise ImportError("model.planner.COMPOSITIONS and model.config.PLANNER_METHODS disagree")
+if set(COMPOSITIONS) != set(PLANNER_METHODS) or set(RANDOM_DRAWS) != set(CONFIG_RANDOM_DRAWS):
+    raise ImportError("model.planner's tables and model.config's names (methods, random draws) disagree")
 
 LABELS = tuple(INITIALISERS)
 FINISH_S = 0.0003  # s kept back from the anytime budget for choosing and copying out the result
@@ -255,7 +287,8 @@ class Planner:
         self._target_mask: Optional[np.ndarray] = None             # (S, S) uint8 {0, 1}, as given
         self._iteration_s = 0.0                                    # slowest anytime iteration seen
 
-        context = SamplingContext(self.tau_max, self._previous, config.alpha, self._generator, config.shift_noise)
+        context = SamplingContext(self.tau_max, self._previous, config.alpha, self._generator, config.shift_noise,
+                                  config.random_draw, config.random_step)
         self._fills: list[Callable[[], None]] = []
         labels: list[int] = []
         start = 0

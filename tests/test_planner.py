@@ -9,7 +9,7 @@ import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from model.config import PLANNER_METHODS, SHIFT_NOISES, PlannerConfig
+from model.config import PLANNER_METHODS, RANDOM_DRAWS, SHIFT_NOISES, PlannerConfig
 from model.perception import blurred_target
 from model.planner import COMPOSITIONS, INITIALISERS, Planner, PlannerError, constant_levels
 from test_planner_toy import S, ToyRod, blob_mask
@@ -76,18 +76,20 @@ class CostlyToy(ToyRod):
        candidates=st.integers(1, 12), constant_fraction=st.floats(0, 1), alpha=st.floats(0, 1),
        step=st.floats(0.01, 1), tau=st.lists(st.floats(0.01, 3.0), min_size=2, max_size=2),
        seed=st.integers(0, 2 ** 31 - 1), anytime=st.booleans(), target=st.floats(-math.pi, math.pi),
-       position=st.floats(-3, 3), noise=st.sampled_from(SHIFT_NOISES))
+       position=st.floats(-3, 3), noise=st.sampled_from(SHIFT_NOISES), draw=st.sampled_from(RANDOM_DRAWS),
+       random_step=st.floats(0.01, 2))
 @example(method="random", m=1, horizon=1, candidates=1, constant_fraction=0.0, alpha=0.0, step=1.0,
          tau=[2.3113495279720415, 1.0], seed=0, anytime=False, target=0.0, position=1.0,
-         noise="element")  # float32 rounding
+         noise="element", draw="element", random_step=0.5)  # float32 rounding
 def test_candidates_and_outputs_never_leave_the_bounds(method, m, horizon, candidates, constant_fraction, alpha,
-                                                       step, tau, seed, anytime, target, position, noise):
+                                                       step, tau, seed, anytime, target, position, noise, draw,
+                                                       random_step):
     timer = FakeTimer()
     tau_max = np.array(tau[:m])
     planner = Planner(CostlyToy(timer, 0.001), PlannerConfig(
         method=method, candidates=candidates, constant_candidates=int(constant_fraction * candidates),
-        alpha=alpha, step=step, anytime=anytime, budget_ms=8.0, shift_noise=noise), tau_max, horizon, seed=seed,
-        timer=timer)
+        alpha=alpha, step=step, anytime=anytime, budget_ms=8.0, shift_noise=noise, random_draw=draw,
+        random_step=random_step), tau_max, horizon, seed=seed, timer=timer)
     planner.set_target(blob_mask(target))
     for cycle in range(4):
         plan = planner.plan(IMAGE, joint(m, position + 0.3 * cycle))
@@ -96,6 +98,20 @@ def test_candidates_and_outputs_never_leave_the_bounds(method, m, horizon, candi
         assert plan.sequence.shape == (horizon, m) and plan.torque.shape == (m,)
         np.testing.assert_array_equal(plan.torque, plan.sequence[0])
         assert np.isfinite(plan.loss_before) and np.isfinite(plan.loss_after)
+
+
+def test_random_walks_change_by_at_most_their_step_and_elements_jump():
+    walks = make("random", tau_max=(0.2, 0.4), candidates=50, horizon=12, seed=2, random_draw="walk",
+                 random_step=0.5)
+    walks.plan(IMAGE, joint(2))
+    change = np.abs(np.diff(walks.candidates, axis=1))             # (N, T-1, M)
+    limit = 0.5 * np.array([0.2, 0.4])
+    assert np.all(change <= limit + 1e-6) and np.all(change.max(axis=(0, 1)) > 0.8 * limit)
+    first = walks.candidates[:, 0, :]                               # the start is uniform in the limits
+    assert np.all(np.abs(first) <= [0.2, 0.4]) and np.all(np.ptp(first, axis=0) > [0.3, 0.6])
+    elements = make("random", tau_max=(0.2,), candidates=50, horizon=12, seed=2, random_draw="element")
+    elements.plan(IMAGE, joint(1))
+    assert np.abs(np.diff(elements.candidates, axis=1)).max() > 0.3  # independent draws jump
 
 
 def test_constant_divides_the_limits_equally():
@@ -170,7 +186,7 @@ def test_reset_forgets_the_sequence_and_reproduces_the_draws():
 def test_one_gradient_step_lowers_the_loss_on_a_differentiable_model(seed):
     rng = np.random.default_rng(seed)
     target = float(rng.uniform(-math.pi, math.pi))
-    planner = make("random", seed=seed, target=target)
+    planner = make("random", seed=seed, target=target, random_draw="element")
     # The target lies 0.2..0.4 rad (4..8 px) from where the rod is going: near enough for an informative
     # gradient, beyond what the random candidates (about +-0.15 rad) reach, and far more than one step
     # (gain * gamma / sqrt(T) = 0.03 rad), so the step cannot overshoot.
@@ -188,7 +204,7 @@ def test_one_gradient_step_lowers_the_loss_on_a_differentiable_model(seed):
 
 def test_selection_sends_the_optimised_torque_when_the_loss_falls():
     net = ToyRod()
-    planner = make("random", net=net, target=0.3, seed=4)
+    planner = make("random", net=net, target=0.3, seed=4, random_draw="element")
     plan = planner.plan(IMAGE, joint(1))
     losses = losses_of(planner, net, planner.candidates)
     assert plan.loss_before == pytest.approx(losses.min(), rel=1e-5)
