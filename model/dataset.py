@@ -434,7 +434,11 @@ def open_dataset(path, repair: bool = True, verify: bool = True) -> Dataset:
     meta = _read_json(path / META_FILE, "metadata")
     layout = _layout_from_meta(meta, path)
     closed = _read_json(path / CLOSED_FILE, "close record") if (path / CLOSED_FILE).exists() else {}
+    if not isinstance(closed, dict):
+        raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")
     repairs = _read_json(path / REPAIRS_FILE, "repair log") if (path / REPAIRS_FILE).exists() else []
+    if not isinstance(repairs, list) or not all(isinstance(entry, dict) for entry in repairs):
+        raise DatasetError(f"{path / REPAIRS_FILE}: not a JSON list of repair records")
     background = None
     if (path / BACKGROUND_FILE).exists():
         try:

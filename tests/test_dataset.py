@@ -181,6 +181,14 @@ def test_open_reports_malformed_files_clearly(tmp_path):
     (tmp_path / "rec" / "background.npy").write_bytes(b"not numpy")
     with pytest.raises(DatasetError, match="cannot read the background"):
         open_dataset(tmp_path / "rec")
+    (tmp_path / "rec" / "background.npy").unlink()
+    (tmp_path / "rec" / "closed.json").write_text('"done"')
+    with pytest.raises(DatasetError, match="closed.json: holds a str, not a JSON object"):
+        open_dataset(tmp_path / "rec")
+    (tmp_path / "rec" / "closed.json").unlink()
+    (tmp_path / "rec" / "repairs.json").write_text('[{"utc": "x"}, 3]')
+    with pytest.raises(DatasetError, match="repairs.json: not a JSON list of repair records"):
+        open_dataset(tmp_path / "rec")
 
 
 def test_from_parts_takes_percept_state_and_applied_command():
