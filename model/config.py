@@ -80,7 +80,8 @@ class PlannerConfig:
     sequence moved by it) or "element" (a draw per time step); the paper does not say (docs/method.md).
     random_draw: how Random draws: "walk" (random walks like RECORD's excitation, in the distribution the net
     was trained on) or "element" (every element uniform, the literal reading of the paper; docs/method.md).
-    random_step: the walk's largest change per step as a fraction of tau_max (0.5: 0.1 Nm for 0.2 Nm, as RECORD).
+    random_step: the walk's largest change per step as a fraction of tau_max (0.25: 0.05 Nm at 0.2 Nm, half of
+    RECORD's 0.1 Nm per frame; chosen by the evaluation, docs/method.md).
     beta: blur scale of the target in the loss 1 - tanh(beta * DT) (0.5, as in training).
     budget_ms: per-cycle planning budget in ms; anytime refinement starts no iteration that would end past it.
     anytime: after the paper's single step, spend the rest of the budget on further steps of all N candidates.

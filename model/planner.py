@@ -101,7 +101,7 @@ def _random_walks(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]
         steps.uniform_(-1.0, 1.0, generator=ctx.generator)
         out[:, 0].copy_(steps[:, 0]).mul_(ctx.tau_max)
         steps.mul_(step_scale)
-        for k in range(1, out.shape[1]):  # T <= ~20 small ops: a clipped walk, exactly as recorded
+        for k in range(1, out.shape[1]):  # T small ops; clipped at every step, as RECORD clips its walk
             torch.add(out[:, k - 1], steps[:, k], out=out[:, k]).clamp_(low, high)
     return fill
 
