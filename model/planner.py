@@ -188,9 +188,10 @@ def planning_module(net) -> torch.jit.ScriptModule:
     """A frozen TorchScript copy of a DynamicsNet (eager or exported) made for planning.
 
     Batch norm (eval statistics) is folded into the preceding convolution, transposed convolution or linear
-    layer, and the parameters become constants, so no weight gradient can ever be computed. ``encode`` and
+    layer; the first transposed convolution, on the 2x2 bottleneck, becomes one matrix product
+    (``_DenseTransposedConv``); the parameters become constants, so no weight gradient can ever be computed. ``encode`` and
     ``decode`` keep their signatures and agree with ``net`` (checked here on random inputs, outputs and
-    gradients with respect to the torques). About 10% faster per plan than the exported module
+    gradients with respect to the torques). 12-20% faster per plan than the exported module
     (bench/planner.py). Raises PlannerError if ``net`` is not a DynamicsNet layout or the copy disagrees.
     """
     import copy
@@ -216,12 +217,33 @@ def planning_module(net) -> torch.jit.ScriptModule:
                 fuse = fusers.get(type(block[i]))
                 if fuse is not None and isinstance(block[i + 1], (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
                     block[i], block[i + 1] = fuse(block[i], block[i + 1]), torch.nn.Identity()
+    first = eager.deconv[0]
+    first[0] = _DenseTransposedConv(first[0], (first[0].in_channels, spec.bottleneck_side, spec.bottleneck_side))
     for parameter in eager.parameters():
         parameter.requires_grad_(False)
     with quiet_torchscript():
         frozen = torch.jit.freeze(torch.jit.script(eager), preserved_attrs=["encode", "decode"])
     _check_agreement(net, frozen, spec)
     return frozen
+
+
+class _DenseTransposedConv(torch.nn.Module):
+    """A (transposed) convolution on a fixed input grid as the one matrix it is: the same linear map. On the
+    decoder's 2x2 bottleneck the native kernel's per-call overhead dominates; the product is about 6x faster
+    there (and slower on larger grids, so only the first layer is replaced)."""
+
+    def __init__(self, conv: torch.nn.Module, in_shape: tuple[int, int, int]):
+        super().__init__()
+        c, h, w = in_shape
+        with torch.no_grad():
+            offset = conv(torch.zeros(1, c, h, w))
+            matrix = conv(torch.eye(c * h * w).view(-1, c, h, w)) - offset  # row i: the response to input i
+        self.out_shape: list[int] = list(offset.shape[1:])
+        self.weight = torch.nn.Parameter(matrix.flatten(1), requires_grad=False)
+        self.bias = torch.nn.Parameter(offset.flatten(), requires_grad=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addmm(self.bias, x.flatten(1), self.weight).view([x.shape[0]] + self.out_shape)
 
 
 def _check_agreement(reference, candidate, spec) -> None:

@@ -315,6 +315,20 @@ def test_the_planning_copy_of_a_dynamics_net_agrees_with_it_and_plans_the_same()
         assert a.loss_before == pytest.approx(b.loss_before, rel=1e-3)
 
 
+def test_a_transposed_convolution_on_a_fixed_grid_is_the_matrix_product_it_is_replaced_by():
+    from model.planner import _DenseTransposedConv
+    torch.manual_seed(1)
+    conv = torch.nn.ConvTranspose2d(6, 4, 3, stride=2, padding=1, output_padding=1, bias=True)
+    dense = _DenseTransposedConv(conv, (6, 2, 2))
+    x = torch.randn(5, 6, 2, 2, requires_grad=True)
+    expected, got = conv(x), dense(x)
+    assert got.shape == expected.shape == (5, 4, 4, 4)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    (g_expected,) = torch.autograd.grad(expected.square().sum(), x)
+    (g_got,) = torch.autograd.grad(dense(x).square().sum(), x)
+    torch.testing.assert_close(g_got, g_expected, rtol=1e-5, atol=1e-5)
+
+
 def test_planning_copy_refuses_what_is_not_a_dynamics_net():
     from model.planner import planning_module
     with pytest.raises(PlannerError, match="not a DynamicsNet"):
