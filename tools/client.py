@@ -96,9 +96,13 @@ class Client:
         for attempt in range(self._attempts):
             if self._socket is None:
                 self._socket = self._open()
-            self._socket.send(data)
-            if self._socket.poll(timeout_ms, zmq.POLLIN):
-                return protocol.decode_reply(self._socket.recv())
+            try:
+                self._socket.send(data)
+                if self._socket.poll(timeout_ms, zmq.POLLIN):
+                    return protocol.decode_reply(self._socket.recv())
+            except BaseException:
+                self._reset()  # interrupted (Ctrl-C) between send and reply: the next call needs a new socket
+                raise
             self._reset()  # a REQ socket that lost its reply cannot send again: make a new one
             if attempt + 1 < self._attempts:
                 self.retries += 1

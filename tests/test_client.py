@@ -1,0 +1,68 @@
+"""tools.client.Client against a stand-in daemon (a REP socket in this process): an interrupted call."""
+from __future__ import annotations
+
+import threading
+
+import zmq
+
+from daemon import protocol
+from daemon.endpoints import Endpoints
+from tools.client import Client
+
+
+class Interrupting:
+    """A REQ socket whose first poll raises KeyboardInterrupt, as Ctrl-C does in the middle of a call."""
+
+    def __init__(self, socket):
+        self._socket = socket
+        self.interrupted = False
+
+    def poll(self, *args):
+        if not self.interrupted:
+            self.interrupted = True
+            raise KeyboardInterrupt
+        return self._socket.poll(*args)
+
+    def __getattr__(self, name):
+        return getattr(self._socket, name)
+
+
+def test_a_call_interrupted_between_request_and_reply_leaves_the_client_usable(tmp_path):
+    context = zmq.Context()
+    server = context.socket(zmq.REP)
+    server.setsockopt(zmq.LINGER, 0)
+    endpoint = f"ipc://{tmp_path}/command.sock"
+    server.bind(endpoint)
+
+    def serve(count: int) -> None:
+        for _ in range(count):
+            request = protocol.unpack(server.recv())
+            server.send(protocol.pack({"v": protocol.PROTOCOL_VERSION, "ok": True, "cmd": request["cmd"],
+                                       "id": request.get("id"), "result": {"cmd": request["cmd"]}}))
+
+    thread = threading.Thread(target=serve, args=(2,), daemon=True)
+    thread.start()
+    sockets = []
+
+    class Flaky(Client):
+        def _open(self):
+            socket = super()._open()
+            sockets.append(Interrupting(socket) if not sockets else socket)
+            return sockets[-1]
+
+    client = Flaky(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/telemetry.sock"), timeout_s=5.0,
+                   attempts=1, context=context)
+    try:
+        try:
+            client.call("status")
+            raise AssertionError("the interrupt did not propagate")
+        except KeyboardInterrupt:
+            pass
+        # The first REQ socket still waits for its reply and could not send again: a new one is used.
+        assert client.call("stop") == {"cmd": "stop"}
+        assert len(sockets) == 2 and sockets[0].interrupted
+    finally:
+        client.close()
+        thread.join(5)
+        server.close(linger=0)
+        context.term()
