@@ -107,8 +107,11 @@ def test_stop_ends_a_recording_early(daemon, tmp_path):
 def test_record_ctrl_c_stops_cleanly(daemon, tmp_path):
     from model.dataset import open_dataset
 
+    # A shell starts background jobs with SIGINT ignored, and Python keeps an inherited SIG_IGN: give the
+    # client the SIGINT of a terminal, however this suite was started.
     process = subprocess.Popen(DNCTL + ["record", "--minutes", "30", "--out", str(tmp_path)], cwd=ROOT,
-                               env=daemon.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               env=daemon.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert wait_until(lambda: (daemon.status()["recording"] or {}).get("frames", 0) > 60, 60)
         process.send_signal(signal.SIGINT)
