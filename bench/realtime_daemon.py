@@ -99,8 +99,9 @@ class BenchDaemon:
                 return self
             except DaemonUnavailable:
                 if time.monotonic() > deadline or self._process.poll() is not None:
+                    log = self.log()[-3000:]
                     self.__exit__(None, None, None)
-                    raise RuntimeError("the daemon did not start:\n" + self.log()[-3000:])
+                    raise RuntimeError("the daemon did not start:\n" + log)
                 time.sleep(0.3)
 
     def log(self) -> str:

@@ -34,13 +34,16 @@ def test_a_call_interrupted_between_request_and_reply_leaves_the_client_usable(t
     endpoint = f"ipc://{tmp_path}/command.sock"
     server.bind(endpoint)
 
-    def serve(count: int) -> None:
-        for _ in range(count):
-            request = protocol.unpack(server.recv())
-            server.send(protocol.pack({"v": protocol.PROTOCOL_VERSION, "ok": True, "cmd": request["cmd"],
-                                       "id": request.get("id"), "result": {"cmd": request["cmd"]}}))
+    def serve() -> None:  # owns ``server`` from here on; ends when the context is terminated
+        try:
+            while True:
+                request = protocol.unpack(server.recv())
+                server.send(protocol.pack({"v": protocol.PROTOCOL_VERSION, "ok": True, "cmd": request["cmd"],
+                                           "id": request.get("id"), "result": {"cmd": request["cmd"]}}))
+        except zmq.ContextTerminated:
+            server.close(linger=0)
 
-    thread = threading.Thread(target=serve, args=(2,), daemon=True)
+    thread = threading.Thread(target=serve, daemon=True)
     thread.start()
     sockets = []
 
@@ -63,6 +66,5 @@ def test_a_call_interrupted_between_request_and_reply_leaves_the_client_usable(t
         assert len(sockets) == 2 and sockets[0].interrupted
     finally:
         client.close()
-        thread.join(5)
-        server.close(linger=0)
         context.term()
+        thread.join(5)
