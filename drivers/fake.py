@@ -13,7 +13,6 @@ from drivers.base import Camera, MotorBus
 from drivers.config import CURRENT_UNIT_A, MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT, CameraConfig, MotorsConfig
 from drivers.types import AppliedCommand, CameraFrame, JointState
 
-
 FAKE_TORQUE_CONSTANT = MODEL_TORQUE_CONSTANT["XM430-W350"]  # Nm/A, for the reported current
 
 
