@@ -1,7 +1,7 @@
 """10 minutes (18,000 cycles) of real-time CONTROL on the simulated rod, measured from the outside.
 
 The real daemon process (`dnctl daemon`, real clock, control thread at SCHED_FIFO 20 where permitted, as in
-systemd/dnctl.toml; started as bench/loop_timing.py starts it) loads a rod model (`load_model`), gets the
+systemd/dnctl.toml; bench.realtime_daemon.BenchDaemon) loads a rod model (`load_model`), gets the
 rod's A1 target (`set_target`) and controls toward it with its default planner while telemetry flows to this
 process (every cycle record, images every third). Figures: deadline misses (skipped slots), cycle time
 p50/p99/max, plan time, wake lateness, telemetry lost, chamfer. Reference in the same run, concurrently: the
