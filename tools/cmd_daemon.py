@@ -343,16 +343,10 @@ def cmd_telemetry(args) -> int:
 def _torque_off_dynamixel(config) -> int:
     """A broadcast Torque Enable = 0 first (no ping or set-up that one dead motor could stop), then a
     confirmed write per id: a stop hook must reach every motor it can."""
-    from drivers.dynamixel.diagnostics import torque_off
+    from tools.cmd_hardware import report_torque_off
 
     motors = config.motors
-    unconfirmed = torque_off(motors.port, motors.baudrate, motors.ids, motors.latency_timer_ms)
-    if unconfirmed:
-        print(f"torque off sent to all motors on {motors.port}; NOT confirmed by {unconfirmed}: cut the motor power",
-              file=sys.stderr)
-        return 1
-    print(f"torque off: {len(motors.ids)} motor(s) on dynamixel {motors.port}")
-    return 0
+    return report_torque_off(motors.port, motors.baudrate, motors.ids, latency_timer_ms=motors.latency_timer_ms)
 
 
 def _torque_off_by_connect(config) -> int:

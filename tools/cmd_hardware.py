@@ -87,17 +87,23 @@ def motors_reboot(args) -> int:
     return 0
 
 
-def motors_torque_off(args) -> int:
+def report_torque_off(port: str, baudrate: int, ids, **port_options) -> int:
+    """drivers.dynamixel.diagnostics.torque_off (broadcast, then a confirmed write per id), said plainly:
+    0 when every id confirmed, else 1 with the silent ids on stderr. Shared with `dnctl torque-off`."""
     from drivers.dynamixel.diagnostics import torque_off
 
-    config = _motors_config(args)
-    unconfirmed = torque_off(config.port, config.baudrate, config.ids)
+    unconfirmed = torque_off(port, baudrate, ids, **port_options)
     if unconfirmed:
-        print(f"torque off sent to all motors; NOT confirmed by {unconfirmed}: cut the motor power",
+        print(f"torque off sent to all motors on {port}; NOT confirmed by {unconfirmed}: cut the motor power",
               file=sys.stderr)
         return 1
-    print(f"torque off on {config.port}: confirmed by {list(config.ids)}")
+    print(f"torque off: {len(ids)} motor(s) on dynamixel {port}, confirmed by {list(ids)}")
     return 0
+
+
+def motors_torque_off(args) -> int:
+    config = _motors_config(args)
+    return report_torque_off(config.port, config.baudrate, config.ids)
 
 
 def camera_list(args) -> int:
