@@ -6,8 +6,9 @@ plain ``backward()`` through everything, conv block and weight gradients include
 (oneDNN on). The planner: conv once under no_grad, decode-only gradient, oneDNN off while planning.
 Both are measured in the same run, interleaved in rounds so that load from other work on the machine
 hits them alike, on an untrained DynamicsNet (timing does not depend on the weights) as the eager module,
-its TorchScript export, and the planning copy (model.planner.planning_module: batch norm folded, frozen;
-what the daemon runs). Each is timed at normal priority and under SCHED_FIFO (the deployed daemon's
+its TorchScript export, and the planning copy (model.planning_net.planning_net: batch norm folded, frozen,
+the torque gradient by an explicit backward pass; what the daemon runs), also with its gradient taken by
+autograd instead ("planning copy, autograd"), which shows what the explicit pass saves. Each is timed at normal priority and under SCHED_FIFO (the deployed daemon's
 control thread; where not permitted, the second pass says so in a warning and runs at normal priority).
 Target: at least 4x faster than the reference, p99 at most 3 ms.
 """
@@ -43,6 +44,13 @@ def _naive_step(module, image, joint, candidates, target, gamma, tau_max):
     return chosen[0]
 
 
+class _DecodeOnly:
+    """The planning copy without its ``score``: the planner then takes the gradient by autograd."""
+
+    def __init__(self, net):
+        self.encode, self.decode = net.encode, net.decode
+
+
 def _percentiles(samples: list[float]) -> tuple[float, float]:
     ms = np.asarray(samples) * 1000.0
     return float(np.median(ms)), float(np.percentile(ms, 99))
@@ -57,11 +65,14 @@ def measure(m: int, rounds: int, per_round: int, fifo: int = 0) -> dict[str, tup
     from model.export import script
     from model.net import DynamicsNet, NetSpec
     from model.perception import blurred_target
-    from model.planner import Planner, planning_module
+    from model.planner import Planner
+    from model.planning_net import planning_net
 
     torch.manual_seed(m)
     net = DynamicsNet(NetSpec(3, m, T)).eval()
-    modules = {"eager": net, "torchscript": script(net), "planning copy": planning_module(net)}
+    copy = planning_net(net)
+    modules = {"eager": net, "torchscript": script(net), "planning copy": copy,
+               "planning copy, autograd": _DecodeOnly(copy)}
     mask = np.zeros((64, 64), np.uint8)
     mask[8:40, 30:34] = 1
     rng = np.random.default_rng(0)
@@ -110,11 +121,11 @@ def run(quick: bool) -> None:
         figures = measure(m, rounds, per_round, fifo)
         print(f"\nM = {m}, " + (f"SCHED_FIFO {fifo} (as the daemon's control thread runs)" if fifo else
                                 "normal priority"))
-        print(f"  {'variant':<28} {'median ms':>10} {'p99 ms':>8}")
+        print(f"  {'variant':<36} {'median ms':>10} {'p99 ms':>8}")
         for name, (median, p99) in figures.items():
-            print(f"  {name:<28} {median:>10.3f} {p99:>8.3f}")
+            print(f"  {name:<36} {median:>10.3f} {p99:>8.3f}")
         reference = figures["naive reference, torchscript"][0]
-        for name in ("torchscript", "planning copy"):
+        for name in ("torchscript", "planning copy, autograd", "planning copy"):
             median, p99 = figures[f"planner, {name}"]
             print(f"  speed-up of planner, {name} over naive torchscript: {reference / median:.1f}x "
                   f"(target >= 4x); p99 {p99:.2f} ms (target <= 3 ms)")

@@ -2,7 +2,7 @@
 
 The daemon calls ``create_control_policy(model, config, tau_max)`` off the control thread when a model
 has been loaded (daemon/policy.py describes the seam): it makes the planning copy of the net
-(model.planner.planning_module), builds the Planner and warms it up, so the first CONTROL cycle runs at
+(model.planning_net.planning_net), builds the Planner and warms it up, so the first CONTROL cycle runs at
 full speed. ``dnctl eval`` and the demo build the same policy and run it through the same loop.
 
 Per cycle (control thread) ``PlannerPolicy.act`` turns the Percept into the network input, the JointState
@@ -84,10 +84,11 @@ def create_planner(model, planner_config, tau_max, seed: int | None = None, warm
     tau_max: (M,) Nm of the hardware (the loader has checked it against the model's). seed: of the
     planner's draws (default: planner_config.seed). warm_up: compile and time it before returning.
     """
-    from model.planner import Planner, planning_module
+    from model.planner import Planner
+    from model.planning_net import planning_net
 
     metadata = model.metadata
-    planner = Planner(planning_module(model.module), planner_config, np.asarray(tau_max, dtype=np.float64),
+    planner = Planner(planning_net(model.module), planner_config, np.asarray(tau_max, dtype=np.float64),
                       metadata.horizon, seed=planner_config.seed if seed is None else seed)
     if warm_up:
         planner.warm_up((metadata.channels, metadata.image_size, metadata.image_size))

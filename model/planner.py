@@ -19,7 +19,9 @@ faster on these small batches.
 
 The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
 ``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
-TorchScript export). All buffers are allocated in the constructor and in ``set_target``; ``plan`` only fills
+TorchScript export); steps 3-4 then run by autograd. The daemon plans with the net's planning copy
+(model.planning_net), whose ``score`` does steps 3 and 4's gradient in one call with an explicit backward
+pass; which of the two is used is fixed when the planner is built (``scorers``). All buffers are allocated in the constructor and in ``set_target``; ``plan`` only fills
 them. Initialisers are a table (``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
 """
 from __future__ import annotations
@@ -34,6 +36,7 @@ import torch
 from drivers.errors import DnctlError
 from model.config import PLANNER_METHODS, RANDOM_DRAWS as CONFIG_RANDOM_DRAWS, PlannerConfig
 from model.perception import blurred_target
+from model.planning_net import scorers
 
 
 class PlannerError(DnctlError, ValueError):
@@ -183,90 +186,6 @@ FINISH_S = 0.0003  # s kept back from the anytime budget for choosing and copyin
 ITERATION_DECAY = 0.9  # per cycle, of the anytime iteration-time estimate
 
 
-# --- the net the planner runs ---------------------------------------------------------------------------
-def planning_module(net) -> torch.jit.ScriptModule:
-    """A frozen TorchScript copy of a DynamicsNet (eager or exported) made for planning.
-
-    Batch norm (eval statistics) is folded into the preceding convolution, transposed convolution or linear
-    layer; the first transposed convolution, on the 2x2 bottleneck, becomes one matrix product
-    (``_DenseTransposedConv``); the parameters become constants, so no weight gradient can ever be computed. ``encode`` and
-    ``decode`` keep their signatures and agree with ``net`` (checked here on random inputs, outputs and
-    gradients with respect to the torques). 12-20% faster per plan than the exported module
-    (bench/planner.py). Raises PlannerError if ``net`` is not a DynamicsNet layout or the copy disagrees.
-    """
-    import copy
-
-    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
-
-    from model.loading import quiet_torchscript
-    from model.net import DynamicsNet, NetSpec
-
-    try:
-        spec = NetSpec(int(net.channels), int(net.num_actuators), int(net.horizon), int(net.image_size))
-        eager = DynamicsNet(spec)
-        eager.load_state_dict(copy.deepcopy(net.state_dict()))
-    except (AttributeError, RuntimeError, ValueError) as error:
-        raise PlannerError(f"not a DynamicsNet, cannot prepare it for planning: {error}") from None
-    eager.eval()
-    fusers = {torch.nn.Conv2d: lambda a, b: fuse_conv_bn_eval(a, b),
-              torch.nn.ConvTranspose2d: lambda a, b: fuse_conv_bn_eval(a, b, transpose=True),
-              torch.nn.Linear: fuse_linear_bn_eval}
-    for block in eager.modules():
-        if isinstance(block, torch.nn.Sequential):
-            for i in range(len(block) - 1):
-                fuse = fusers.get(type(block[i]))
-                if fuse is not None and isinstance(block[i + 1], (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
-                    block[i], block[i + 1] = fuse(block[i], block[i + 1]), torch.nn.Identity()
-    first = eager.deconv[0]
-    first[0] = _DenseTransposedConv(first[0], (first[0].in_channels, spec.bottleneck_side, spec.bottleneck_side))
-    for parameter in eager.parameters():
-        parameter.requires_grad_(False)
-    with quiet_torchscript():
-        frozen = torch.jit.freeze(torch.jit.script(eager), preserved_attrs=["encode", "decode"])
-    _check_agreement(net, frozen, spec)
-    return frozen
-
-
-class _DenseTransposedConv(torch.nn.Module):
-    """A (transposed) convolution on a fixed input grid as the one matrix it is: the same linear map. On the
-    decoder's 2x2 bottleneck the native kernel's per-call overhead dominates; the product is about 6x faster
-    there (and slower on larger grids, so only the first layer is replaced)."""
-
-    def __init__(self, conv: torch.nn.Module, in_shape: tuple[int, int, int]):
-        super().__init__()
-        c, h, w = in_shape
-        with torch.no_grad():
-            offset = conv(torch.zeros(1, c, h, w))
-            matrix = conv(torch.eye(c * h * w).view(-1, c, h, w)) - offset  # row i: the response to input i
-        self.out_shape: list[int] = list(offset.shape[1:])
-        self.weight = torch.nn.Parameter(matrix.flatten(1), requires_grad=False)
-        self.bias = torch.nn.Parameter(offset.flatten(), requires_grad=False)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.addmm(self.bias, x.flatten(1), self.weight).view([x.shape[0]] + self.out_shape)
-
-
-def _check_agreement(reference, candidate, spec) -> None:
-    generator = torch.Generator().manual_seed(0)
-    b, s, m, t = 3, spec.image_size, spec.num_actuators, spec.horizon
-    image = torch.rand(b, spec.channels, s, s, generator=generator)
-    joint = torch.randn(b, m, 3, generator=generator)
-    torques = torch.rand(b, t, m, generator=generator) * 2 - 1
-    results = []
-    for module in (reference, candidate):
-        with torch.no_grad():
-            features = module.encode(image)
-        tau = torques.clone().requires_grad_(True)
-        with torch.enable_grad():
-            predicted = module.decode(features, joint, tau)
-            (gradient,) = torch.autograd.grad(predicted.square().mean(), tau)
-        results.append((features, predicted.detach(), gradient))
-    for name, a, b_ in zip(("features", "prediction", "torque gradient"), *results):
-        if not torch.allclose(a, b_, rtol=1e-3, atol=1e-5 * max(1.0, float(a.abs().max()))):
-            raise PlannerError(f"the planning copy of the net disagrees with it in its {name} "
-                               f"by {float((a - b_).abs().max()):.3g}")
-
-
 # --- the planner ----------------------------------------------------------------------------------------
 class Planner:
     """Optimised torque sequences toward a target image through a Dynamics-Net.
@@ -321,6 +240,7 @@ class Planner:
                 start += count
         self._labels = tuple(labels)
         self._refine = self._refine_anytime if config.anytime else _no_refinement
+        self._score, self._score_all = scorers(net)
 
     # -- episode and target ------------------------------------------------------------------------------
     def reset(self, seed: Optional[int] = None) -> None:
@@ -398,61 +318,44 @@ class Planner:
             raise PlannerError(f"image must be (C, {self._target.shape[0]}, {self._target.shape[1]}), "
                                f"got {tuple(image.shape)}")
         self._joint[0].copy_(torch.as_tensor(joint))
-        n = self._candidates.shape[0]
         with torch.no_grad():
             features = self.net.encode(image[None])                        # (1, F), never back-propagated
-            features_n = features.expand(n, -1)
-            joint_n = self._joint.expand(n, -1, -1)
             for fill in self._fills:
                 fill()
-            best = int(torch.argmin(self._losses(self.net.decode(features_n, joint_n, self._candidates))))
-        initial = self._candidates[best:best + 1].clone().requires_grad_(True)
-        grad_began = self._timer()
-        with torch.enable_grad():
-            predicted_before = self.net.decode(features, self._joint, initial)
-            loss_before = self._losses(predicted_before)
-            (gradient,) = torch.autograd.grad(loss_before.sum(), initial)
-        loss_before = float(loss_before.detach())
-        grad_pass_s = self._timer() - grad_began
-        with torch.no_grad():
-            optimised = self._step(initial.detach(), gradient)
+            score_began = self._timer()
+            predicted, losses, best, gradient = self._score(features, self._joint, self._candidates, self._target)
+            score_s = self._timer() - score_began
+            loss_before = float(losses[best])
+            initial = self._candidates[best:best + 1].clone()
+            optimised = self._step(initial, gradient)
             predicted_after = self.net.decode(features, self._joint, optimised)
-            loss_after = self._losses(predicted_after)
-        result = _Best(optimised, predicted_after, float(loss_after), best)
-        refinements = self._refine(features_n, joint_n, best, optimised, result, started, grad_pass_s)
+            result = _Best(optimised, predicted_after, float(self._losses(predicted_after)), best)
+            refinements = self._refine(features, best, optimised, result, started, score_s)
         improved = result.loss < loss_before
-        chosen, predicted = ((result.sequence[0], result.predicted[0]) if improved
-                             else (initial.detach()[0], predicted_before.detach()[0]))
+        chosen, shown = ((result.sequence[0], result.predicted[0]) if improved else (initial[0], predicted[best]))
         self._previous.copy_(chosen)
         sequence = chosen.numpy().astype(np.float64)
         return Plan(torque=sequence[0].copy(), sequence=sequence, loss_before=loss_before,
                     loss_after=result.loss, initialiser=LABELS[self._labels[result.index if improved else best]],
                     plan_ms=(self._timer() - started) * 1000.0, improved=improved, refinements=refinements,
-                    predicted=predicted.numpy().copy())
+                    predicted=shown.numpy().copy())
 
-    def _refine_anytime(self, features_n, joint_n, best, optimised, result: "_Best", started: float,
-                        grad_pass_s: float) -> int:
+    def _refine_anytime(self, features, best, optimised, result: "_Best", started: float, score_s: float) -> int:
         """Anytime: normalised steps of all N candidates (the best one already stepped) while the iteration
         time estimate still fits in the budget. The estimate is the slowest iteration seen, decaying by
         ITERATION_DECAY per cycle (so one preempted iteration does not switch refinement off for good), and
-        never below this cycle's one-candidate gradient pass (a lower bound; warm_up measures the real
+        never below this cycle's scoring of the N candidates (a lower bound; warm_up measures the real
         iteration before the first cycle). Updates ``result`` with the best sequence found."""
         tau = self._candidates.clone()
         tau[best] = optimised[0]
         iterations = 0
-        self._iteration_s = max(self._iteration_s * ITERATION_DECAY, grad_pass_s)
+        self._iteration_s = max(self._iteration_s * ITERATION_DECAY, score_s)
         while self._timer() - started + self._iteration_s + FINISH_S <= self._budget_s:
             began = self._timer()
-            tau.requires_grad_(True)
-            with torch.enable_grad():
-                predicted = self.net.decode(features_n, joint_n, tau)
-                losses = self._losses(predicted)
-                (gradient,) = torch.autograd.grad(losses.sum(), tau)
-            with torch.no_grad():
-                index = int(torch.argmin(losses))
-                result.offer(tau[index:index + 1].detach(), predicted[index:index + 1].detach(),
-                             float(losses[index]), index)
-                tau = self._step(tau.detach(), gradient)
+            predicted, losses, gradient = self._score_all(features, self._joint, tau, self._target)
+            index = int(torch.argmin(losses))
+            result.offer(tau[index:index + 1].clone(), predicted[index:index + 1], float(losses[index]), index)
+            tau = self._step(tau, gradient)
             iterations += 1
             self._iteration_s = max(self._iteration_s, self._timer() - began)
         return iterations

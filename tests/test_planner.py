@@ -292,44 +292,71 @@ def test_bad_targets_and_images_are_refused_and_change_nothing():
     assert planner.plan(IMAGE, joint(1)).sequence.shape == (10, 1)
 
 
-def test_the_planning_copy_of_a_dynamics_net_agrees_with_it_and_plans_the_same():
-    from model.export import script
+def _net_with_batch_norm_statistics(m: int, horizon: int):
     from model.net import DynamicsNet, NetSpec
-    from model.planner import planning_module
     torch.manual_seed(0)
-    net = DynamicsNet(NetSpec(3, 2, 5)).eval()
+    net = DynamicsNet(NetSpec(3, m, horizon)).eval()
     for module in net.modules():  # non-trivial batch-norm statistics, so folding is really exercised
         if isinstance(module, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
             module.running_mean.uniform_(-0.5, 0.5)
             module.running_var.uniform_(0.5, 2.0)
-    copy = planning_module(script(net))
+    return net
+
+
+def ticking_timer(tick_s: float = 0.001):
+    """Seconds advancing by ``tick_s`` per reading: the same budget decisions for any net."""
+    readings = iter(range(10 ** 9))
+    return lambda: next(readings) * tick_s
+
+
+def test_the_planning_copy_of_a_dynamics_net_agrees_with_it_and_plans_the_same():
+    from model.export import script
+    from model.planning_net import planning_net
+    net = _net_with_batch_norm_statistics(2, 5)
+    copy = planning_net(script(net))
     assert "batch_norm" not in str(copy.decode.graph)
     image = (np.random.default_rng(0).random((3, S, S)) < 0.2).astype(np.float32)
-    plans = []
-    for module in (net, copy):
-        planner = Planner(module, PlannerConfig(method="mixed"), [0.2, 0.3], 5, seed=7)
-        planner.set_target(blob_mask(0.5))
-        plans.append([planner.plan(image, joint(2, 0.1)) for _ in range(3)])
-    for a, b in zip(*plans):
-        np.testing.assert_allclose(a.sequence, b.sequence, atol=1e-4)
-        assert a.loss_before == pytest.approx(b.loss_before, rel=1e-3)
+    for anytime in (False, True):
+        plans = []
+        for module in (net, copy):
+            config = PlannerConfig(method="mixed", anytime=anytime)
+            planner = Planner(module, config, [0.2, 0.3], 5, seed=7, timer=ticking_timer())
+            planner.set_target(blob_mask(0.5))
+            plans.append([planner.plan(image, joint(2, 0.1)) for _ in range(3)])
+        for a, b in zip(*plans):
+            np.testing.assert_allclose(a.sequence, b.sequence, atol=1e-4)
+            assert a.loss_before == pytest.approx(b.loss_before, rel=1e-3)
+            assert a.loss_after == pytest.approx(b.loss_after, rel=1e-3)
+            assert a.refinements == b.refinements and (a.refinements > 0) == anytime
 
 
-def test_a_transposed_convolution_on_a_fixed_grid_is_the_matrix_product_it_is_replaced_by():
-    from model.planner import _DenseTransposedConv
-    torch.manual_seed(1)
-    conv = torch.nn.ConvTranspose2d(6, 4, 3, stride=2, padding=1, output_padding=1, bias=True)
-    dense = _DenseTransposedConv(conv, (6, 2, 2))
-    x = torch.randn(5, 6, 2, 2, requires_grad=True)
-    expected, got = conv(x), dense(x)
-    assert got.shape == expected.shape == (5, 4, 4, 4)
-    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
-    (g_expected,) = torch.autograd.grad(expected.square().sum(), x)
-    (g_got,) = torch.autograd.grad(dense(x).square().sum(), x)
-    torch.testing.assert_close(g_got, g_expected, rtol=1e-5, atol=1e-5)
+@pytest.mark.parametrize("m", [1, 2])
+def test_the_explicit_backward_pass_gives_autograds_torque_gradients(m):
+    from model.planning_net import planning_net, scorers
+    net = _net_with_batch_norm_statistics(m, 4)
+    copy = planning_net(net)
+    generator = torch.Generator().manual_seed(3)
+    features = net.encode(torch.rand(1, 3, S, S, generator=generator)).detach()
+    joint_state = torch.randn(1, m, 3, generator=generator)
+    torques = (torch.rand(6, 4, m, generator=generator) * 2 - 1) * 0.2
+    target = torch.rand(S, S, generator=generator)
+    tau = torques.clone().requires_grad_(True)
+    losses = (net.decode(features, joint_state, tau) - target).square().mean(dim=(1, 2))
+    (expected,) = torch.autograd.grad(losses.sum(), tau)
+    scale = float(expected.abs().max())
+    assert scale > 0
+    for score, score_all in (scorers(copy), scorers(net)):
+        with torch.no_grad():
+            predicted, got_losses, best, gradient = score(features, joint_state, torques, target)
+            _, _, gradients = score_all(features, joint_state, torques, target)
+        assert best == int(torch.argmin(losses))
+        torch.testing.assert_close(got_losses, losses.detach(), rtol=1e-4, atol=1e-7)
+        torch.testing.assert_close(gradient[0], expected[best], rtol=1e-3, atol=1e-4 * scale)
+        torch.testing.assert_close(gradients, expected, rtol=1e-3, atol=1e-4 * scale)
+        assert predicted.shape == (6, S, S)
 
 
 def test_planning_copy_refuses_what_is_not_a_dynamics_net():
-    from model.planner import planning_module
-    with pytest.raises(PlannerError, match="not a DynamicsNet"):
-        planning_module(ToyRod())
+    from model.planning_net import PlanningNetError, planning_net
+    with pytest.raises(PlanningNetError, match="not a DynamicsNet"):
+        planning_net(ToyRod())

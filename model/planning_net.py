@@ -1,0 +1,237 @@
+"""The planning copy of a Dynamics-Net: what the planner runs every control cycle.
+
+``planning_net(net)`` turns a DynamicsNet (eager or its TorchScript export) into a frozen TorchScript
+``PlanningNet`` with batch norm folded into the preceding layers and the parameters as constants (no weight
+gradient can ever be computed). Besides ``encode`` and ``decode`` (the net's signatures and results) it has
+``score``: the batched decode of the planner's N candidates, their losses and the torque gradient of the best
+one, by an explicit adjoint (backward) pass through the decoder instead of autograd. For these tiny batches
+PyTorch's per-operation overhead, not arithmetic, sets the time, and the explicit pass saves the second
+forward of the best candidate that autograd needs, and the autograd engine itself (bench/planner.py).
+
+Shapes (F features, M actuators, T horizon, S image side, N candidates):
+
+    encode(image (1, C, S, S))                                   -> features (1, F)
+    decode(features (B|1, F), joint (B|1, M, 3), torques (B, T, M)) -> image (B, S, S)
+    score(features (1, F), joint (1, M, 3), torques (N, T, M), target (S, S))
+        -> predicted (N, S, S), losses (N,), best index, gradient (1, T, M) of losses[best]
+    score_all(same)  -> predicted (N, S, S), losses (N,), gradients (N, T, M) of each loss by its own sequence
+
+The loss is the training loss, the mean over pixels of (predicted - target)^2 against the blurred target.
+``autograd_scorer(net)`` gives the same ``score``/``score_all`` for any net with encode/decode, by autograd:
+the planner falls back to it, and the tests check the explicit adjoint against it.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Callable, List, Tuple
+
+import torch
+import torch.nn.functional as F
+
+from drivers.errors import DnctlError
+
+
+class PlanningNetError(DnctlError, ValueError):
+    """The net cannot be made into a planning copy (not a DynamicsNet layout, or the copy disagrees)."""
+
+
+class PlanningNet(torch.nn.Module):
+    """A DynamicsNet with batch norm folded, for planning. Build it with ``planning_net``; see the module
+    docstring for the methods and shapes. Layers, as model/net.py: conv block (5 convolutions + ReLU), the
+    image-feature linear layer; FC block (4 linear + ReLU), the first transposed convolution as the matrix
+    it is on the 2x2 bottleneck, three transposed convolutions + ReLU, the output one and a sigmoid."""
+
+    def __init__(self, net):
+        super().__init__()
+        from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
+
+        self.channels = int(net.channels)
+        self.num_actuators = int(net.num_actuators)
+        self.horizon = int(net.horizon)
+        self.image_size = int(net.image_size)
+        self.feature_size = int(net.feature_size)
+        self.bottleneck_side = int(net.bottleneck_side)
+        with torch.no_grad():
+            self.image_mean = net.image_mean.detach().clone().view(1, -1, 1, 1)
+            self.image_std = net.image_std.detach().clone().view(1, -1, 1, 1)
+            self.joint_mean = net.joint_mean.detach().clone()
+            self.joint_std = net.joint_std.detach().clone()
+            self.torque_scale = net.torque_scale.detach().clone()
+            convs = [fuse_conv_bn_eval(block[0], block[1]) for block in net.conv]
+            self.conv_weight: List[torch.Tensor] = [c.weight.detach() for c in convs]
+            self.conv_bias: List[torch.Tensor] = [c.bias.detach() for c in convs]
+            feature = fuse_linear_bn_eval(net.image_feature[0], net.image_feature[1])
+            self.feature_weight, self.feature_bias = feature.weight.detach(), feature.bias.detach()
+            fcs = [fuse_linear_bn_eval(block[0], block[1]) for block in net.fc]
+            self.fc_weight: List[torch.Tensor] = [f.weight.detach() for f in fcs]     # (out, in)
+            self.fc_bias: List[torch.Tensor] = [f.bias.detach() for f in fcs]
+            deconvs = [fuse_conv_bn_eval(block[0], block[1], transpose=True) for block in net.deconv]
+            # The first one on the fixed 2x2 grid: its matrix (row i = response to input i, minus the bias);
+            # the native kernel's per-call overhead is 6x the product's there.
+            first = deconvs[0]
+            c, s = first.in_channels, self.bottleneck_side
+            offset = first(torch.zeros(1, c, s, s))
+            self.dense_shape: List[int] = [-1] + list(offset.shape[1:])
+            self.dense_weight = (first(torch.eye(c * s * s).view(-1, c, s, s)) - offset).flatten(1)  # (in, out)
+            self.dense_bias = offset.flatten()
+            self.deconv_weight: List[torch.Tensor] = [d.weight.detach() for d in deconvs[1:]]  # (in, out, 3, 3)
+            self.deconv_bias: List[torch.Tensor] = [d.bias.detach() for d in deconvs[1:]]
+            self.output_weight = net.output.weight.detach().clone()
+            self.output_bias = net.output.bias.detach().clone()
+
+    def forward(self, image: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode(image), joint, torques)
+
+    @torch.jit.export
+    def encode(self, image: torch.Tensor) -> torch.Tensor:
+        """image (B, C, S, S) raw [binary, flow x, flow y, (depth)] -> features (B, F)."""
+        x = (image - self.image_mean) / self.image_std
+        for weight, bias in zip(self.conv_weight, self.conv_bias):
+            x = torch.relu(F.conv2d(x, weight, bias, stride=2, padding=1))
+        return torch.relu(F.linear(x.flatten(1), self.feature_weight, self.feature_bias))
+
+    @torch.jit.export
+    def decode(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> torch.Tensor:
+        """features (B|1, F), joint (B|1, M, 3) raw SI, torques (B, T, M) Nm -> image (B, S, S) in [0, 1]."""
+        return self._activations(features, joint, torques)[-1]
+
+    def _activations(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> List[torch.Tensor]:
+        """Every layer's output after its ReLU (the masks of the adjoint pass); the last is the image (B, S, S)."""
+        batch = torques.shape[0]
+        position = torch.remainder(joint[:, :, :1] + 3.141592653589793, 6.283185307179586) - 3.141592653589793
+        joint = (torch.cat([position, joint[:, :, 1:]], dim=2) - self.joint_mean) / self.joint_std
+        x = torch.cat([features.expand(batch, -1), joint.flatten(1).expand(batch, -1),
+                       (torques / self.torque_scale).flatten(1)], dim=1)
+        out: List[torch.Tensor] = []
+        for weight, bias in zip(self.fc_weight, self.fc_bias):
+            x = torch.relu(F.linear(x, weight, bias))
+            out.append(x)
+        x = torch.relu(torch.addmm(self.dense_bias, x, self.dense_weight)).view(self.dense_shape)
+        out.append(x)
+        for weight, bias in zip(self.deconv_weight, self.deconv_bias):
+            x = torch.relu(F.conv_transpose2d(x, weight, bias, stride=2, padding=1, output_padding=1))
+            out.append(x)
+        x = torch.sigmoid(F.conv_transpose2d(x, self.output_weight, self.output_bias, stride=2, padding=1,
+                                             output_padding=1)).squeeze(1)
+        out.append(x)
+        return out
+
+    def _torque_gradient(self, out: List[torch.Tensor], target: torch.Tensor) -> torch.Tensor:
+        """The adjoint pass: ``out`` the activations of B candidates -> (B, T, M), the gradient of each
+        candidate's loss by its own torque sequence. Each transposed convolution's adjoint is the convolution
+        with the same weight; a ReLU passes the gradient where its output is > 0 (as autograd does)."""
+        predicted = out[-1]
+        g = (predicted - target) * (2.0 / float(target.numel())) * predicted * (1.0 - predicted)
+        g = F.conv2d(g.unsqueeze(1), self.output_weight, stride=2, padding=1)
+        for k in range(len(self.deconv_weight) - 1, -1, -1):
+            g = F.conv2d(g * (out[len(self.fc_weight) + 1 + k] > 0), self.deconv_weight[k], stride=2, padding=1)
+        g = torch.mm((g * (out[len(self.fc_weight)] > 0)).flatten(1), self.dense_weight.t())
+        for k in range(len(self.fc_weight) - 1, -1, -1):
+            g = torch.mm(g * (out[k] > 0), self.fc_weight[k])
+        start = self.feature_size + 3 * self.num_actuators
+        return g[:, start:].reshape(-1, self.horizon, self.num_actuators) / self.torque_scale
+
+    @torch.jit.export
+    def score(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor,
+              target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]:
+        """The N candidates' predictions and losses, the best one's index and its torque gradient (1, T, M)."""
+        out = self._activations(features, joint, torques)
+        losses = (out[-1] - target).square().mean(dim=(1, 2))
+        best = int(torch.argmin(losses))
+        gradient = self._torque_gradient([a[best:best + 1] for a in out], target)
+        return out[-1], losses, best, gradient
+
+    @torch.jit.export
+    def score_all(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor,
+                  target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The N candidates' predictions, losses and torque gradients (N, T, M)."""
+        out = self._activations(features, joint, torques)
+        losses = (out[-1] - target).square().mean(dim=(1, 2))
+        return out[-1], losses, self._torque_gradient(out, target)
+
+
+def planning_net(net) -> torch.jit.ScriptModule:
+    """The frozen TorchScript PlanningNet of ``net``, a DynamicsNet (eager or exported; eval statistics).
+
+    Checked against ``net`` on random inputs (features, predictions, and the torque gradients of ``score``
+    and ``score_all`` against autograd through ``net``). Raises PlanningNetError if ``net`` is not a
+    DynamicsNet layout or the copy disagrees with it.
+    """
+    from model.loading import quiet_torchscript
+    from model.net import DynamicsNet, NetSpec
+
+    try:
+        spec = NetSpec(int(net.channels), int(net.num_actuators), int(net.horizon), int(net.image_size))
+        eager = DynamicsNet(spec)
+        eager.load_state_dict(copy.deepcopy(net.state_dict()))
+    except (AttributeError, RuntimeError, ValueError) as error:
+        raise PlanningNetError(f"not a DynamicsNet, cannot prepare it for planning: {error}") from None
+    with quiet_torchscript():
+        frozen = torch.jit.freeze(torch.jit.script(PlanningNet(eager.eval()).eval()),
+                                  preserved_attrs=["encode", "decode", "score", "score_all"])
+    _check_agreement(net, frozen, spec)
+    return frozen
+
+
+# --- scoring by autograd: any net with encode/decode --------------------------------------------------
+Score = Callable[..., Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]]
+ScoreAll = Callable[..., Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def _losses(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return (predicted - target).square().mean(dim=(1, 2))
+
+
+def _autograd_score(net, features, joint, torques, target):
+    with torch.no_grad():
+        predicted = net.decode(features, joint, torques)
+        losses = _losses(predicted, target)
+    best = int(torch.argmin(losses))
+    tau = torques[best:best + 1].detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        (gradient,) = torch.autograd.grad(_losses(net.decode(features, joint, tau), target).sum(), tau)
+    return predicted, losses, best, gradient
+
+
+def _autograd_score_all(net, features, joint, torques, target):
+    tau = torques.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        predicted = net.decode(features, joint, tau)
+        losses = _losses(predicted, target)
+        (gradient,) = torch.autograd.grad(losses.sum(), tau)
+    return predicted.detach(), losses.detach(), gradient
+
+
+def scorers(net) -> tuple[Score, ScoreAll]:
+    """``net.score`` and ``net.score_all`` where ``net`` has them (a PlanningNet), else the same contract
+    computed by autograd through ``net.decode`` (the second forward of the best candidate included)."""
+    if callable(getattr(net, "score", None)) and callable(getattr(net, "score_all", None)):
+        return net.score, net.score_all
+    return (lambda *args: _autograd_score(net, *args)), (lambda *args: _autograd_score_all(net, *args))
+
+
+def _check_agreement(reference, candidate, spec) -> None:
+    generator = torch.Generator().manual_seed(0)
+    b, s, m, t = 3, spec.image_size, spec.num_actuators, spec.horizon
+    image = torch.rand(1, spec.channels, s, s, generator=generator)
+    joint = torch.randn(1, m, 3, generator=generator)
+    torques = torch.rand(b, t, m, generator=generator) * 2 - 1
+    target = torch.rand(s, s, generator=generator)
+    results = []
+    for module in (reference, candidate):
+        score, score_all = scorers(module)
+        with torch.no_grad():
+            features = module.encode(image)
+        predicted, losses, best, gradient = score(features, joint, torques, target)
+        gradients = score_all(features, joint, torques, target)[2]
+        results.append((best, features, predicted, losses, gradient, gradients))
+    (best_reference, *reference_values), (best_candidate, *candidate_values) = results
+    if best_reference != best_candidate:
+        raise PlanningNetError(f"the planning copy picks candidate {best_candidate}, the net {best_reference}")
+    names = ("features", "prediction", "losses", "torque gradient of the best", "torque gradients")
+    for name, a, b_ in zip(names, reference_values, candidate_values):
+        # gradients of an untrained net can be ~1e-7: their tolerance scales with them
+        atol = 1e-5 * max(1e-3, float(a.abs().max())) if "gradient" in name else 1e-5 * max(1.0, float(a.abs().max()))
+        if not torch.allclose(a, b_, rtol=1e-3, atol=atol):
+            raise PlanningNetError(f"the planning copy of the net disagrees with it in its {name} "
+                                   f"by {float((a - b_).abs().max()):.3g}")
