@@ -10,7 +10,9 @@ its TorchScript export, and the planning copy (model.planning_net.planning_net: 
 the torque gradient by an explicit backward pass; what the daemon runs), also with its gradient taken by
 autograd instead ("planning copy, autograd"), which shows what the explicit pass saves. Each is timed at normal priority and under SCHED_FIFO (the deployed daemon's
 control thread; where not permitted, the second pass says so in a warning and runs at normal priority).
-Target: at least 4x faster than the reference, p99 at most 3 ms.
+A fixed pure-Python loop of about 1.5 ms is timed in the same rounds: its p99 / median is the machine's own
+spread, against which the planner's can be read. Target: at least 4x faster than the reference, p99 at
+most 3 ms.
 """
 from __future__ import annotations
 
@@ -23,6 +25,8 @@ import numpy as np
 N, T = 10, 10
 TAU_MAX = 0.2
 FIFO_PRIORITY = 50
+MACHINE_REFERENCE = "fixed work (machine reference)"
+MACHINE_REFERENCE_S = 0.0015
 
 
 def _naive_step(module, image, joint, candidates, target, gamma, tau_max):
@@ -49,6 +53,24 @@ class _DecodeOnly:
 
     def __init__(self, net):
         self.encode, self.decode = net.encode, net.decode
+
+
+def _fixed_work(iterations: int) -> int:
+    total = 0
+    for i in range(iterations):
+        total += i
+    return total
+
+
+def _calibrated_work(seconds: float):
+    """A CPU-bound step of about ``seconds`` whose work never changes: its spread is the machine's own
+    (preemption, frequency, a busy sibling core), the yardstick for the planner's p99."""
+    trial = 20000
+    began = time.perf_counter()
+    for _ in range(5):
+        _fixed_work(trial)
+    iterations = max(1, int(trial * seconds / ((time.perf_counter() - began) / 5)))
+    return lambda: _fixed_work(iterations)
 
 
 def _percentiles(samples: list[float]) -> tuple[float, float]:
@@ -90,6 +112,7 @@ def measure(m: int, rounds: int, per_round: int, fifo: int = 0) -> dict[str, tup
         module = modules[name]
         steps[f"naive reference, {name}"] = (
             lambda mod=module: _naive_step(mod, image_t, joint_t, candidates, target_t, 0.25 * TAU_MAX, TAU_MAX))
+    steps[MACHINE_REFERENCE] = _calibrated_work(MACHINE_REFERENCE_S)
     for step in steps.values():  # warm-up: TorchScript profiles and optimises on its first calls
         for _ in range(25):
             step()
@@ -116,7 +139,7 @@ def run(quick: bool) -> None:
     torch.set_num_threads(1)
     rounds, per_round = (3, 30) if quick else (10, 100)
     print(f"one planning step, N={N}, T={T}, {rounds * per_round} steps per variant, 1 torch thread; "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other work was running)")
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores at the start")
     for m, fifo in ((1, 0), (2, 0), (1, FIFO_PRIORITY), (2, FIFO_PRIORITY)):
         figures = measure(m, rounds, per_round, fifo)
         print(f"\nM = {m}, " + (f"SCHED_FIFO {fifo} (as the daemon's control thread runs)" if fifo else
@@ -131,3 +154,6 @@ def run(quick: bool) -> None:
                   f"(target >= 4x); p99 {p99:.2f} ms (target <= 3 ms)")
         eager_ratio = figures["naive reference, eager"][0] / figures["planner, eager"][0]
         print(f"  speed-up of planner, eager over naive eager: {eager_ratio:.1f}x")
+        median, p99 = figures[MACHINE_REFERENCE]
+        print(f"  machine reference (the same pure-Python work every step): p99 / median {p99 / median:.2f}; "
+              f"planning copy: {figures['planner, planning copy'][1] / figures['planner, planning copy'][0]:.2f}")
