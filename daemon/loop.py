@@ -98,7 +98,8 @@ class RecordingStatus:
 
 @dataclass(frozen=True)
 class RecordingResult:
-    """A finished recording; ``complete``: it reached its frame count (not stopped or faulted)."""
+    """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's counts);
+    ``complete``: it reached its frame count (not stopped or faulted)."""
 
     path: str
     frames: int
@@ -500,14 +501,16 @@ class ControlLoop:
             if asynchronous:
                 normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
             try:
-                summary = session.writer.stop()
+                summary = _plain_summary(session.writer.stop())
             except Exception as error:
                 log.exception("closing the dataset %s failed", session.path)
                 summary = {"error": f"{type(error).__name__}: {error}"}
-            result = RecordingResult(session.path, session.frames, session.dropped, complete)
-            self._last_recording = result
-            self.post_event(RecordDone(session.path, session.frames, session.total, session.dropped,
-                                       complete, _plain_summary(summary)))
+            # What is on disk, as the writer counts it (after a writer failure it discards what it had
+            # accepted); the loop's own counts where the writer gave none.
+            frames = int(summary.get("frames", session.frames - session.dropped))
+            dropped = int(summary.get("dropped", session.dropped))
+            self._last_recording = RecordingResult(session.path, frames, dropped, complete)
+            self.post_event(RecordDone(session.path, frames, session.total, dropped, complete, summary))
 
         if asynchronous:  # closing a dataset flushes and fsyncs: never on the control thread
             thread = threading.Thread(target=finish, name="dnctl-record-finish")

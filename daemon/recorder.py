@@ -129,8 +129,9 @@ def recording_metadata(config, source: str, **extra) -> dict:
 
 @dataclass(frozen=True)
 class RecorderStatus:
-    """Live counters. submitted: accepted into the queue; written: on disk; dropped: refused (queue full
-    or writer failed); queued: waiting; error: the writer's failure, "" while healthy."""
+    """Live counters. submitted: accepted into the queue; written: on disk; dropped: not written (refused
+    by submit: queue full or writer failed; or accepted and discarded after the writer failed); queued:
+    waiting; error: the writer's failure, "" while healthy."""
 
     submitted: int
     written: int
@@ -141,7 +142,8 @@ class RecorderStatus:
 
 @dataclass(frozen=True)
 class RecordingSummary:
-    """What stop() returns. frames: records written; dropped: records refused by submit();
+    """What stop() returns. frames: records written; dropped: records not written (refused by submit(), or
+    accepted and discarded after a writer failure);
     duration_s: first to last frame timestamp; gaps: jumps in frame_index among written records."""
 
     path: str
@@ -171,7 +173,8 @@ class Recorder:
         self._thread: Optional[threading.Thread] = None
         self._layout: Optional[RecordLayout] = None
         self._submitted = 0
-        self._dropped = 0
+        self._dropped = 0      # refused by submit(): counted on the caller's thread only
+        self._discarded = 0    # accepted, then thrown away after a writer failure: the writer thread only
         self._written = 0
         self._gaps = 0
         self._first_time: Optional[float] = None
@@ -215,11 +218,12 @@ class Recorder:
         return self._error
 
     def status(self) -> RecorderStatus:
-        return RecorderStatus(self._submitted, self._written, self._dropped, self._queue.qsize(), self._error)
+        return RecorderStatus(self._submitted, self._written, self.dropped, self._queue.qsize(), self._error)
 
     @property
     def dropped(self) -> int:
-        return self._dropped
+        """Records not written: refused by submit() plus those discarded after a writer failure."""
+        return self._dropped + self._discarded
 
     def stop(self, timeout_s: float = 30.0) -> RecordingSummary:
         """Write everything queued, close the recording and return its summary. Idempotent."""
@@ -236,7 +240,7 @@ class Recorder:
             if self._thread.is_alive():
                 self._error = self._error or f"the writer did not finish within {timeout_s} s"
         duration = (self._last_time - self._first_time) if self._first_time is not None else 0.0
-        self._summary = RecordingSummary(str(self.path), self._written, self._dropped, round(duration, 4),
+        self._summary = RecordingSummary(str(self.path), self._written, self.dropped, round(duration, 4),
                                          self._gaps, self._error)
         return self._summary
 
@@ -244,42 +248,55 @@ class Recorder:
     def _run(self) -> None:
         writer: Optional[DatasetWriter] = None
         last_index: Optional[int] = None
+        in_hand = False  # a record taken from the queue and not yet written
         try:
             while True:
                 try:
                     item = self._queue.get(timeout=self.config.fsync_s)
                 except queue.Empty:
+                    if self._stopped:  # stop() could not queue _STOP (a full queue, a writer that hung)
+                        break
                     if writer is not None:
                         writer.sync()  # idle: make what is written durable on schedule
                     continue
                 if item is _STOP:
                     break
+                in_hand = True
                 if writer is None:
                     writer = DatasetWriter(self.path, self._layout, self.metadata, self.background,
                                            fsync_s=self.config.fsync_s).open()
-                writer.append(item, dropped=self._dropped)
+                writer.append(item, dropped=self.dropped)
                 self._written += 1
+                in_hand = False
                 if last_index is not None and item.frame_index != last_index + 1:
                     self._gaps += 1
                 last_index = item.frame_index
                 if self._first_time is None:
                     self._first_time = item.timestamp
                 self._last_time = item.timestamp
-        except (DnctlError, OSError) as error:
-            self._error = str(error)
+        except Exception as error:  # any failure ends the recording and says why; it never dies silently
+            self._error = str(error) if isinstance(error, (DnctlError, OSError)) else \
+                f"{type(error).__name__}: {error}"
+            self._discarded += int(in_hand)
             self._drain()
         finally:
             if writer is not None:
                 try:
-                    writer.close({"dropped": self._dropped, "gaps": self._gaps, "error": self._error,
+                    writer.close({"dropped": self.dropped, "gaps": self._gaps, "error": self._error,
                                   "submitted": self._submitted})
                 except OSError as error:
                     self._error = self._error or f"closing {self.path}: {error}"
 
     def _drain(self) -> None:
-        """After a writer failure: count what is still queued as dropped, until stop() arrives."""
+        """After a writer failure: count what is still queued as discarded, until stop() (its _STOP, or its
+        flag once the queue is empty)."""
         while True:
-            item = self._queue.get()
+            try:
+                item = self._queue.get(timeout=self.config.fsync_s)
+            except queue.Empty:
+                if self._stopped:
+                    return
+                continue
             if item is _STOP:
                 return
-            self._dropped += 1
+            self._discarded += 1

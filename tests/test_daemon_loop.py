@@ -330,6 +330,28 @@ def test_a_failed_writer_ends_the_recording_and_keeps_what_it_wrote():
     assert len(done) == 1 and not done[0].complete and done[0].frames == 5
 
 
+def test_record_done_reports_what_the_writer_wrote_not_what_it_accepted():
+    class DiscardingWriter(ListWriter):  # accepts 5, then fails having written only 3 of them
+        def submit(self, record):
+            return len(self.records) < 5 and super().submit(record)
+
+        def failure(self):
+            return "I/O error" if len(self.records) >= 5 else ""
+
+        def stop(self):
+            self.stopped = True
+            return {"frames": 3, "dropped": 3, "error": "I/O error"}
+
+    loop, _, sink = make_loop()
+    with loop:
+        loop.start_record(record_session(DiscardingWriter(), total=1000))
+        loop.run(cycles=20)
+    (done,) = [e for e in sink.events if e.kind == "record_done"]
+    assert (done.frames, done.dropped, done.summary["error"]) == (3, 3, "I/O error")
+    last = loop.status().last_recording
+    assert (last.frames, last.dropped, last.complete) == (3, 3, False)
+
+
 def test_record_refused_unless_idle():
     loop, _, _ = make_loop()
     with loop:

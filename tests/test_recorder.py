@@ -56,7 +56,8 @@ def test_random_torque_on_a_resolution_grid_survives_rounding():
 def test_record_limits_and_metadata():
     config = Config()
     tau, dtau = record_limits(config, [0.3, 0.3])
-    np.testing.assert_array_equal(tau, [0.3, 0.3]) and dtau == 0.1
+    np.testing.assert_array_equal(tau, [0.3, 0.3])
+    assert dtau == pytest.approx(config.record.dtau_max)
     tau, _ = record_limits(load_config(None, ["record.tau_max=0.1"]), [0.2])
     np.testing.assert_array_equal(tau, [0.1])
     meta = recording_metadata(config, "rod", note="x")
@@ -100,6 +101,45 @@ def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
     info = open_dataset(tmp_path / "rec").info()
     assert info.dropped == summary.dropped and info.frames == summary.frames
     assert info.gaps >= 1  # dropped records leave a hole in frame_index
+
+
+def test_a_writer_hung_at_stop_still_closes_the_recording_once_it_is_released(tmp_path, monkeypatch):
+    gate = threading.Event()
+    original = dataset_module.DatasetWriter.append
+
+    def hung_append(self, record, dropped=0):
+        gate.wait()
+        original(self, record, dropped)
+
+    monkeypatch.setattr(dataset_module.DatasetWriter, "append", hung_append)
+    recorder = Recorder(tmp_path / "rec", {}, RecordConfig(queue_frames=8, fsync_s=0.05)).start()
+    accepted = sum(recorder.submit(make_record(i)) for i in range(20))
+    summary = recorder.stop(timeout_s=0.3)  # the queue is full and the writer hung: stop() gives up, bounded
+    assert "did not finish" in summary.error
+    gate.set()  # the writer comes back: it must write what it took, notice the stop and close
+    recorder._thread.join(10)
+    assert not recorder._thread.is_alive()
+    ds = open_dataset(tmp_path / "rec")
+    assert ds.info().integrity.closed_cleanly and len(ds) == accepted
+
+
+def test_an_unexpected_writer_error_ends_the_recording_with_its_reason(tmp_path, monkeypatch):
+    def broken_append(self, record, dropped=0):
+        raise ValueError("bad array")
+
+    monkeypatch.setattr(dataset_module.DatasetWriter, "append", broken_append)
+    recorder = Recorder(tmp_path / "rec", {}, RecordConfig(fsync_s=0.05)).start()
+    assert recorder.submit(make_record(0))
+    for _ in range(500):  # the writer thread takes the record and fails
+        if recorder.failure():
+            break
+        time.sleep(0.01)
+    assert recorder.failure() == "ValueError: bad array"
+    assert not recorder.submit(make_record(1))
+    summary = recorder.stop()
+    assert summary.error == "ValueError: bad array" and summary.frames == 0
+    assert summary.dropped == 2  # the record the writer failed on, and the one refused after
+    assert not recorder._thread.is_alive()
 
 
 def test_recorder_refuses_an_existing_recording_and_bad_records(tmp_path):
