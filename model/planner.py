@@ -21,8 +21,9 @@ The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
 ``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
 TorchScript export); steps 3-4 then run by autograd. The daemon plans with the net's planning copy
 (model.planning_net), whose ``score`` does steps 3 and 4's gradient in one call with an explicit backward
-pass; which of the two is used is fixed when the planner is built (``scorers``). All buffers are allocated in the constructor and in ``set_target``; ``plan`` only fills
-them. Initialisers are a table (``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
+pass; which of the two is used is fixed when the planner is built (``scorers``). All buffers are
+allocated in the constructor and in ``set_target``; ``plan`` only fills them. Initialisers are a table
+(``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
 """
 from __future__ import annotations
 

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from drivers.errors import DnctlError
+from model.net import wrap_angle
 
 
 class PlanningNetError(DnctlError, ValueError):
@@ -98,8 +99,7 @@ class PlanningNet(torch.nn.Module):
     def _activations(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> List[torch.Tensor]:
         """Every layer's output after its ReLU (the masks of the adjoint pass); the last is the image (B, S, S)."""
         batch = torques.shape[0]
-        position = torch.remainder(joint[:, :, :1] + 3.141592653589793, 6.283185307179586) - 3.141592653589793
-        joint = (torch.cat([position, joint[:, :, 1:]], dim=2) - self.joint_mean) / self.joint_std
+        joint = (torch.cat([wrap_angle(joint[:, :, :1]), joint[:, :, 1:]], dim=2) - self.joint_mean) / self.joint_std
         x = torch.cat([features.expand(batch, -1), joint.flatten(1).expand(batch, -1),
                        (torques / self.torque_scale).flatten(1)], dim=1)
         out: List[torch.Tensor] = []
@@ -215,6 +215,7 @@ def _check_agreement(reference, candidate, spec) -> None:
     b, s, m, t = 3, spec.image_size, spec.num_actuators, spec.horizon
     image = torch.rand(1, spec.channels, s, s, generator=generator)
     joint = torch.randn(1, m, 3, generator=generator)
+    joint[..., 0] *= 20.0  # positions many turns out: a net must wrap them as model.net does (a freely spinning arm)
     torques = torch.rand(b, t, m, generator=generator) * 2 - 1
     target = torch.rand(s, s, generator=generator)
     results = []
@@ -226,12 +227,13 @@ def _check_agreement(reference, candidate, spec) -> None:
         gradients = score_all(features, joint, torques, target)[2]
         results.append((best, features, predicted, losses, gradient, gradients))
     (best_reference, *reference_values), (best_candidate, *candidate_values) = results
+    hint = "(a model exported by an older dnctl, which did not wrap joint positions? train it again)"
     if best_reference != best_candidate:
-        raise PlanningNetError(f"the planning copy picks candidate {best_candidate}, the net {best_reference}")
+        raise PlanningNetError(f"the planning copy picks candidate {best_candidate}, the net {best_reference} {hint}")
     names = ("features", "prediction", "losses", "torque gradient of the best", "torque gradients")
     for name, a, b_ in zip(names, reference_values, candidate_values):
         # gradients of an untrained net can be ~1e-7: their tolerance scales with them
-        atol = 1e-5 * max(1e-3, float(a.abs().max())) if "gradient" in name else 1e-5 * max(1.0, float(a.abs().max()))
-        if not torch.allclose(a, b_, rtol=1e-3, atol=atol):
+        scale = max(1e-3, float(a.abs().max())) if "gradient" in name else max(1.0, float(a.abs().max()))
+        if not torch.allclose(a, b_, rtol=1e-3, atol=1e-5 * scale):
             raise PlanningNetError(f"the planning copy of the net disagrees with it in its {name} "
-                                   f"by {float((a - b_).abs().max()):.3g}")
+                                   f"by {float((a - b_).abs().max()):.3g} {hint}")

@@ -360,3 +360,12 @@ def test_planning_copy_refuses_what_is_not_a_dynamics_net():
     from model.planning_net import PlanningNetError, planning_net
     with pytest.raises(PlanningNetError, match="not a DynamicsNet"):
         planning_net(ToyRod())
+
+
+def test_planning_copy_refuses_a_net_that_does_not_wrap_joint_positions(monkeypatch):
+    import model.net
+    from model.planning_net import PlanningNetError, planning_net
+    net = _net_with_batch_norm_statistics(1, 4)
+    monkeypatch.setattr(model.net, "wrap_angle", lambda position: position)  # an old export's decode
+    with pytest.raises(PlanningNetError, match="wrap joint positions"):
+        planning_net(net)
