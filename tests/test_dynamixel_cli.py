@@ -58,3 +58,11 @@ def test_torque_off_reaches_every_motor_and_reports_the_silent(emulator, capsys)
     assert main(args) == 1
     assert "NOT confirmed by [7]" in capsys.readouterr().err
     assert not emulator.snapshot(3).torque_enabled and not emulator.snapshot(7).torque_enabled  # broadcast
+
+
+def test_torque_off_retries_a_lost_status_packet_instead_of_raising_a_false_alarm(emulator, capsys):
+    from drivers.dynamixel.emulator import Fault
+    emulator.inject(7, Fault("no_reply", count=1))  # one lost reply, as on a noisy bus
+    args = ["motors", "torque-off", "--port", emulator.port, "--baud", "57600", "--ids", "3", "7"]
+    assert main(args) == 0
+    assert "confirmed by [3, 7]" in capsys.readouterr().out

@@ -346,7 +346,7 @@ def _torque_off_dynamixel(config) -> int:
     from tools.cmd_hardware import report_torque_off
 
     motors = config.motors
-    return report_torque_off(motors.port, motors.baudrate, motors.ids, latency_timer_ms=motors.latency_timer_ms)
+    return report_torque_off(motors.port, motors.baudrate, motors.ids, motors.latency_timer_ms)
 
 
 def _torque_off_by_connect(config) -> int:

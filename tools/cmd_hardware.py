@@ -87,12 +87,12 @@ def motors_reboot(args) -> int:
     return 0
 
 
-def report_torque_off(port: str, baudrate: int, ids, **port_options) -> int:
+def report_torque_off(port: str, baudrate: int, ids, latency_timer_ms: float) -> int:
     """drivers.dynamixel.diagnostics.torque_off (broadcast, then a confirmed write per id), said plainly:
     0 when every id confirmed, else 1 with the silent ids on stderr. Shared with `dnctl torque-off`."""
     from drivers.dynamixel.diagnostics import torque_off
 
-    unconfirmed = torque_off(port, baudrate, ids, **port_options)
+    unconfirmed = torque_off(port, baudrate, ids, latency_timer_ms=latency_timer_ms)
     if unconfirmed:
         print(f"torque off sent to all motors on {port}; NOT confirmed by {unconfirmed}: cut the motor power",
               file=sys.stderr)
@@ -103,7 +103,7 @@ def report_torque_off(port: str, baudrate: int, ids, **port_options) -> int:
 
 def motors_torque_off(args) -> int:
     config = _motors_config(args)
-    return report_torque_off(config.port, config.baudrate, config.ids)
+    return report_torque_off(config.port, config.baudrate, config.ids, config.latency_timer_ms)
 
 
 def camera_list(args) -> int:

@@ -441,16 +441,8 @@ class DynamixelMotorBus(MotorBus):
         self._port.is_using = False
         if self._writer is not None:
             self._send_currents(np.zeros(len(self._ids), dtype=np.int64))
-        self._packet.write1ByteTxOnly(self._port, 0xFE, ct.TORQUE_ENABLE.address, 0)
+        failed = torque_off_confirmed(self._packet, self._port, self._ids)
         self._packet.write1ByteTxOnly(self._port, 0xFE, ct.BUS_WATCHDOG.address, 0)  # clears a trip (-1)
-        failed = []
-        for motor_id in self._ids:
-            for _ in range(ATTEMPTS):  # one lost status packet is no failure
-                result, _ = self._packet.write1ByteTxRx(self._port, motor_id, ct.TORQUE_ENABLE.address, 0)
-                if result == COMM_SUCCESS:
-                    break
-            else:
-                failed.append(motor_id)
         return failed
 
     # -- single-item access (setup, diagnostics)
@@ -549,3 +541,20 @@ class DynamixelMotorBus(MotorBus):
             self._fault_needs_reboot = False
             self._consecutive[:] = 0
             self._initial_read()
+
+
+def torque_off_confirmed(packet, port, ids: Sequence[int]) -> list[int]:
+    """Torque off: one broadcast write of Torque Enable = 0 (every motor on the bus at once, known or not),
+    then a confirmed write to each of ``ids``, up to ATTEMPTS tries each (one lost status packet is no
+    failure). packet, port: the SDK's PacketHandler (protocol 2.0) and open PortHandler. Returns the ids that
+    did not confirm. The bus's torque-off and the service's stop hook (diagnostics.torque_off) share it."""
+    packet.write1ByteTxOnly(port, 0xFE, ct.TORQUE_ENABLE.address, 0)
+    failed = []
+    for motor_id in ids:
+        for _ in range(ATTEMPTS):
+            result, _ = packet.write1ByteTxRx(port, motor_id, ct.TORQUE_ENABLE.address, 0)
+            if result == COMM_SUCCESS:
+                break
+        else:
+            failed.append(motor_id)
+    return failed

@@ -11,8 +11,7 @@ from typing import Iterable, Optional, Sequence
 
 from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
-from drivers.dynamixel.bus import DynamixelMotorBus
-from drivers.dynamixel.faults import COMM_SUCCESS
+from drivers.dynamixel.bus import DynamixelMotorBus, torque_off_confirmed
 from drivers.dynamixel.sdk import import_sdk, make_port_handler
 from drivers.errors import DeviceConnectionError
 
@@ -78,18 +77,11 @@ def reboot(config: MotorsConfig, ids: Optional[Sequence[int]] = None) -> None:
 
 def torque_off(port: str, baudrate: int, ids: Sequence[int], latency_timer_ms: float = 16.0) -> list[int]:
     """Torque off without any set-up: one broadcast write of Torque Enable = 0 (every motor on the bus, known
-    or not), then a confirmed write to each of ``ids``. Returns the ids that did not confirm. Meant for a
-    service's stop hook, after the daemon is gone."""
+    or not), then a confirmed write to each of ``ids`` (retried, as the bus does: ``torque_off_confirmed``).
+    Returns the ids that did not confirm. Meant for a service's stop hook, after the daemon is gone."""
     sdk = import_sdk()
     handler = _open_port(sdk, port, baudrate, latency_timer_ms)
     try:
-        packet = sdk.PacketHandler(2.0)
-        packet.write1ByteTxOnly(handler, 0xFE, ct.TORQUE_ENABLE.address, 0)
-        unconfirmed = []
-        for motor_id in ids:
-            result, _ = packet.write1ByteTxRx(handler, motor_id, ct.TORQUE_ENABLE.address, 0)
-            if result != COMM_SUCCESS:
-                unconfirmed.append(motor_id)
-        return unconfirmed
+        return torque_off_confirmed(sdk.PacketHandler(2.0), handler, ids)
     finally:
         handler.closePort()
