@@ -238,25 +238,31 @@ def pty_echo(seconds: float, fifo_priority: int) -> tuple[float, float, float]:
             os.write(master, b"x" * 20)
             got = 0
             while got < 20:
-                select.select([master], [], [], 1.0)
+                if not select.select([master], [], [], 1.0)[0]:
+                    raise RuntimeError("the pty echo process stopped answering (no byte back within 1 s)")
                 got += len(os.read(master, 256))
             times.append(time.perf_counter() - started)
             time.sleep(1 / 30)
     finally:
         if realtime:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        os.write(master, b"q")
-        echo.wait(5)
-        os.close(master)
-        os.close(slave)
+        try:
+            os.write(master, b"q")
+            echo.wait(5)
+        except (OSError, subprocess.TimeoutExpired):
+            echo.kill()
+            echo.wait()
+        finally:
+            os.close(master)
+            os.close(slave)
     return _stats_ms(times)
 
 
 def run(quick: bool) -> None:
     cycles = 300 if quick else 3000
     silent_cycles = 30 if quick else 200
-    print("2 XM430 on the emulator (pty, 1 Mbps nominal); measured on the shared 2-core machine with other "
-          "work running", flush=True)
+    print(f"2 XM430 on the emulator (pty, 1 Mbps nominal); load average {os.getloadavg()[0]:.2f} on "
+          f"{os.cpu_count()} cores at the start", flush=True)
     with Xm430Emulator(EmulatorSettings(ids=IDS)) as emulator:
         config = MotorsConfig(type="dynamixel", port=emulator.port, ids=IDS, model="XM430-W350",
                               latency_timer_ms=1, max_consecutive_errors=10 ** 9, watchdog_ms=0)

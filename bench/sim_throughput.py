@@ -9,6 +9,7 @@ work, the CPU rate much less.
 """
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -72,8 +73,8 @@ def physics_only(scene: str, frames: int, seed: int = 0) -> tuple[float, float]:
 
 def run(quick: bool) -> None:
     frames = 90 if quick else 900
-    print(f"lockstep, {frames} frames of 1/30 s per scene, physics at the default sim.physics_hz; measured on a "
-          "shared machine (other work running)")
+    print(f"lockstep, {frames} frames of 1/30 s per scene, physics at the default sim.physics_hz; load average "
+          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores at the start")
     header = (f"{'scene':<13} {'frames/s':>9} {'x real time':>11} {'target':>7} {'cpu frames/s':>13} "
               f"{'physics-only f/s':>17} {'camera cost':>12}")
     print(header)

@@ -443,8 +443,9 @@ def open_dataset(path, repair: bool = True, verify: bool = True) -> Dataset:
     if (path / BACKGROUND_FILE).exists():
         try:
             background = np.load(path / BACKGROUND_FILE, allow_pickle=False)
-        except (OSError, ValueError) as error:
-            raise DatasetError(f"{path / BACKGROUND_FILE}: cannot read the background: {error}") from None
+        except (OSError, ValueError, EOFError) as error:  # EOFError: an empty file
+            raise DatasetError(f"{path / BACKGROUND_FILE}: cannot read the background: {error or 'empty file'}") \
+                from None
     log = path / LOG_FILE
     size = log.stat().st_size if log.exists() else 0
     rb = layout.record_bytes

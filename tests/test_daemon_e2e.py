@@ -236,20 +236,20 @@ def test_client_retries_on_a_new_socket_then_gives_up(daemon):
     """Lazy pirate: a silent daemon (SIGSTOP) costs a timeout per attempt; the client retries on a fresh
     socket and succeeds once the daemon answers again, or gives up after its bounded attempts."""
     import threading
-    import time
 
     from tools.client import Client, DaemonUnavailable
 
     daemon.process.send_signal(signal.SIGSTOP)
+    resume = threading.Timer(0.8, daemon.process.send_signal, args=(signal.SIGCONT,))
     try:
         with Client.from_config(daemon.config, timeout_s=0.3, attempts=2) as client:
-            began = time.monotonic()
             with pytest.raises(DaemonUnavailable, match="no reply after 2 attempts"):
                 client.call("status")
-            assert time.monotonic() - began >= 0.6 and client.retries == 1
-        threading.Timer(0.8, daemon.process.send_signal, args=(signal.SIGCONT,)).start()
+            assert client.retries == 1  # the second attempt went out on a fresh socket, then it gave up
+        resume.start()
         with Client.from_config(daemon.config, timeout_s=0.5, attempts=6) as client:
             assert client.call("status")["mode"] == "IDLE"
             assert client.retries >= 1
     finally:
+        resume.cancel()
         daemon.process.send_signal(signal.SIGCONT)

@@ -178,9 +178,10 @@ def test_open_reports_malformed_files_clearly(tmp_path):
     with pytest.raises(DatasetError, match="no valid record layout"):
         open_dataset(tmp_path / "rec")
     meta_path.write_text(json.dumps(meta))
-    (tmp_path / "rec" / "background.npy").write_bytes(b"not numpy")
-    with pytest.raises(DatasetError, match="cannot read the background"):
-        open_dataset(tmp_path / "rec")
+    for broken in (b"not numpy", b""):  # garbage, and an empty file (numpy raises EOFError for it)
+        (tmp_path / "rec" / "background.npy").write_bytes(broken)
+        with pytest.raises(DatasetError, match="cannot read the background"):
+            open_dataset(tmp_path / "rec")
     (tmp_path / "rec" / "background.npy").unlink()
     (tmp_path / "rec" / "closed.json").write_text('"done"')
     with pytest.raises(DatasetError, match="closed.json: holds a str, not a JSON object"):

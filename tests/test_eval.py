@@ -117,5 +117,5 @@ def test_a_scene_runs_with_the_perception_its_models_were_trained_with(tmp_path)
                          tmp_path / f"rod_T{horizon}.pt", verify=False)
     base = load_config(None, [])
     assert with_model_perception(base, tmp_path, "rod", (5, 10)).perception.threshold == 90
-    with pytest.raises(EvalError, match="different perception settings"):
+    with pytest.raises(EvalError, match=r"different perception settings \(T=5: threshold 90; T=15: threshold 120\)"):
         with_model_perception(base, tmp_path, "rod", (5, 15))

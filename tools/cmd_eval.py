@@ -139,8 +139,11 @@ def with_model_perception(base, models: Path, scene: str, horizons) -> object:
     found = {h: read_metadata(model_path(models, scene, h)).perception for h in horizons}
     settings = set(found.values())
     if len(settings) > 1:
+        values = {h: dataclasses.asdict(p) for h, p in found.items()}
+        differing = [f for f in next(iter(values.values())) if len({repr(v[f]) for v in values.values()}) > 1]
         raise EvalError(f"the {scene} models were trained with different perception settings ("
-                        + "; ".join(f"T={h}: threshold {p.threshold}, flow {p.flow_method}" for h, p in found.items())
+                        + "; ".join(f"T={h}: " + ", ".join(f"{f} {v[f]}" for f in differing)
+                                    for h, v in values.items())
                         + "): evaluate them separately (--horizons)")
     return dataclasses.replace(base, perception=settings.pop())
 
