@@ -31,17 +31,25 @@ from drivers.errors import DnctlError
 SCENES = ("rod", "string", "string_floor", "cloth")
 HORIZONS = (5, 10, 15)
 NO_OPTIMIZATION = "none"
-# method name -> changes to the [planner] config; "none" is the random-torque baseline (no model).
-METHODS: dict[str, dict] = {
-    "random": {"method": "random", "anytime": False},
-    "constant": {"method": "constant", "anytime": False},
-    "shift": {"method": "shift", "anytime": False},
-    "mixed": {"method": "mixed", "anytime": False},
-    "mixed-anytime": {"method": "mixed", "anytime": True},
-    NO_OPTIMIZATION: {},
+
+
+@dataclass(frozen=True)
+class EvalMethod:
+    """A compared method: its label in figures and tables, and its changes to the [planner] config (None for
+    No Optimization, the random-torque baseline that needs no model)."""
+
+    label: str
+    planner: Optional[dict]
+
+
+METHODS: dict[str, EvalMethod] = {
+    "random": EvalMethod("Random", {"method": "random", "anytime": False}),
+    "constant": EvalMethod("Constant", {"method": "constant", "anytime": False}),
+    "shift": EvalMethod("Shift", {"method": "shift", "anytime": False}),
+    "mixed": EvalMethod("Mixed", {"method": "mixed", "anytime": False}),
+    "mixed-anytime": EvalMethod("Mixed + anytime", {"method": "mixed", "anytime": True}),
+    NO_OPTIMIZATION: EvalMethod("No Optimization", None),
 }
-LABELS = {"random": "Random", "constant": "Constant", "shift": "Shift", "mixed": "Mixed",
-          "mixed-anytime": "Mixed + anytime", NO_OPTIMIZATION: "No Optimization"}
 RATE_POINTS = 200
 # A Rate curve "lies above" No Optimization's when it is nowhere lower by more than this (1% of the frames:
 # at thresholds near 0 a random swing through the target can give No Optimization a handful of frames).
@@ -172,7 +180,7 @@ def _policy_factory(base, scene: str, horizon: Optional[int], method: str, model
         raise EvalError(f"no model for {scene} with T = {horizon}: {path} is missing (make it with "
                         f"`dnctl train DATASET --horizon {horizon} --out {path}`, or pass --models DIR)")
     loaded = load_model(path, expect=hardware_spec(loop, config))
-    planner_config = dataclasses.replace(config.planner, **METHODS[method])
+    planner_config = dataclasses.replace(config.planner, **METHODS[method].planner)
     policy = PlannerPolicy(create_planner(loaded, planner_config, tau_max))
     meta = loaded.metadata
     info = ModelInfo(path=str(path), horizon=meta.horizon, num_actuators=meta.num_actuators,
@@ -256,8 +264,8 @@ def rate_figure(path: Path, scene: str, per_target: dict, horizons, methods) -> 
             axis = axes[r][c]
             for method in methods:
                 if method in curves.get(horizon, {}):
-                    axis.plot(grid, curves[horizon][method], label=LABELS[method])
-            axis.plot(grid, reference, "k--", label=LABELS[NO_OPTIMIZATION])
+                    axis.plot(grid, curves[horizon][method], label=METHODS[method].label)
+            axis.plot(grid, reference, "k--", label=METHODS[NO_OPTIMIZATION].label)
             axis.axvline(threshold, color="grey", lw=0.8, ls=":")
             axis.set_title(f"{scene} {target}, T = {horizon}")
             axis.set_xlabel("th_chamfer [px]")
@@ -399,7 +407,7 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
             shown_method = "mixed" if "mixed" in options.methods else options.methods[0]  # the paper's Fig. 7
             shown = results[(scene, target.name, shown_horizon, shown_method)]
             episode_figure(out / f"episode_{scene}_{target.name}.png",
-                           f"{scene} {target.name}, T = {shown_horizon}, {LABELS[shown_method]}, episode 0",
+                           f"{scene} {target.name}, T = {shown_horizon}, {METHODS[shown_method].label}, episode 0",
                            shown.traces[0], _tau_max(base, scene))
         if per_figure:
             rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods)
@@ -456,7 +464,7 @@ def table(summary: dict, options: EvalOptions) -> str:
                 for method, r in methods.items():
                     above = "yes" if r["above_no_optimization"] else \
                         f"no (-{r['largest_shortfall']:.3f} at {r['shortfall_at_px']:.0f} px)"
-                    lines.append(f"| {scene} | {name} | {horizon} | {LABELS[method]} | {r['rate_th10']:.2f} | "
+                    lines.append(f"| {scene} | {name} | {horizon} | {METHODS[method].label} | {r['rate_th10']:.2f} | "
                                  f"{r['chamfer_mean']:.0f} | {above} | "
                                  f"{r['plan_ms_median']:.1f}/{r['plan_ms_p99']:.1f} |")
     lines.append("")
