@@ -80,15 +80,21 @@ def test_recorder_writes_every_submitted_record(tmp_path):
     assert recorder.dropped == 1
 
 
-def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
+def gate_the_writer(monkeypatch) -> threading.Event:
+    """Make every DatasetWriter.append wait until the returned event is set (a slow or hung disk)."""
     gate = threading.Event()
     original = dataset_module.DatasetWriter.append
 
-    def slow_append(self, record, dropped=0):
+    def gated_append(self, record, dropped=0):
         gate.wait()
         original(self, record, dropped)
 
-    monkeypatch.setattr(dataset_module.DatasetWriter, "append", slow_append)
+    monkeypatch.setattr(dataset_module.DatasetWriter, "append", gated_append)
+    return gate
+
+
+def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
+    gate = gate_the_writer(monkeypatch)
     recorder = Recorder(tmp_path / "rec", {}, RecordConfig(queue_frames=8)).start()
     accepted = [recorder.submit(make_record(i)) for i in range(50)]
     assert accepted.count(False) >= 50 - 9 and recorder.status().dropped == accepted.count(False)
@@ -104,14 +110,7 @@ def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
 
 
 def test_a_writer_hung_at_stop_still_closes_the_recording_once_it_is_released(tmp_path, monkeypatch):
-    gate = threading.Event()
-    original = dataset_module.DatasetWriter.append
-
-    def hung_append(self, record, dropped=0):
-        gate.wait()
-        original(self, record, dropped)
-
-    monkeypatch.setattr(dataset_module.DatasetWriter, "append", hung_append)
+    gate = gate_the_writer(monkeypatch)
     recorder = Recorder(tmp_path / "rec", {}, RecordConfig(queue_frames=8, fsync_s=0.05)).start()
     accepted = sum(recorder.submit(make_record(i)) for i in range(20))
     summary = recorder.stop(timeout_s=0.3)  # the queue is full and the writer hung: stop() gives up, bounded
