@@ -110,6 +110,12 @@ def wrap_angle(position: torch.Tensor) -> torch.Tensor:
     return torch.remainder(position + math.pi, 2 * math.pi) - math.pi
 
 
+def image_losses(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The training loss per sample: predicted (B, S, S), target (S, S) or (B, S, S) -> (B,), the mean over
+    pixels of the squared difference (the target is the blurred image, model.perception.blurred_target)."""
+    return (predicted - target).square().mean(dim=(1, 2))
+
+
 def _conv(in_channels: int, out_channels: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(in_channels, out_channels, 3, stride=2, padding=1, bias=False),
                          nn.BatchNorm2d(out_channels), nn.ReLU())

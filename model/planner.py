@@ -36,6 +36,7 @@ import torch
 
 from drivers.errors import DnctlError
 from model.config import PLANNER_METHODS, RANDOM_DRAWS as CONFIG_RANDOM_DRAWS, PlannerConfig
+from model.net import image_losses
 from model.perception import blurred_target
 from model.planning_net import scorers
 
@@ -288,10 +289,6 @@ class Planner:
         return self._previous.numpy().astype(np.float64)
 
     # -- one cycle -------------------------------------------------------------------------------------
-    def _losses(self, predicted: torch.Tensor) -> torch.Tensor:
-        """(B, S, S) -> (B,) MSE against the blurred target (the training loss)."""
-        return (predicted - self._target).square().mean(dim=(1, 2))
-
     def _step(self, tau: torch.Tensor, gradient: torch.Tensor) -> torch.Tensor:
         """(B, T, M) -> (B, T, M): one normalised step per sequence, clipped to the limits."""
         norm = gradient.flatten(1).norm(dim=1).clamp_min(1e-12)[:, None, None]
@@ -330,7 +327,7 @@ class Planner:
             initial = self._candidates[best:best + 1].clone()
             optimised = self._step(initial, gradient)
             predicted_after = self.net.decode(features, self._joint, optimised)
-            result = _Best(optimised, predicted_after, float(self._losses(predicted_after)), best)
+            result = _Best(optimised, predicted_after, float(image_losses(predicted_after, self._target)), best)
             refinements = self._refine(features, best, optimised, result, started, score_s)
         improved = result.loss < loss_before
         chosen, shown = ((result.sequence[0], result.predicted[0]) if improved else (initial[0], predicted[best]))

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from drivers.errors import DnctlError
-from model.net import wrap_angle
+from model.net import image_losses, wrap_angle
 
 
 class PlanningNetError(DnctlError, ValueError):
@@ -136,7 +136,7 @@ class PlanningNet(torch.nn.Module):
               target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]:
         """The N candidates' predictions and losses, the best one's index and its torque gradient (1, T, M)."""
         out = self._activations(features, joint, torques)
-        losses = (out[-1] - target).square().mean(dim=(1, 2))
+        losses = image_losses(out[-1], target)
         best = int(torch.argmin(losses))
         gradient = self._torque_gradient([a[best:best + 1] for a in out], target)
         return out[-1], losses, best, gradient
@@ -146,7 +146,7 @@ class PlanningNet(torch.nn.Module):
                   target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The N candidates' predictions, losses and torque gradients (N, T, M)."""
         out = self._activations(features, joint, torques)
-        losses = (out[-1] - target).square().mean(dim=(1, 2))
+        losses = image_losses(out[-1], target)
         return out[-1], losses, self._torque_gradient(out, target)
 
 
@@ -178,18 +178,14 @@ Score = Callable[..., Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]]
 ScoreAll = Callable[..., Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
-def _losses(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    return (predicted - target).square().mean(dim=(1, 2))
-
-
 def _autograd_score(net, features, joint, torques, target):
     with torch.no_grad():
         predicted = net.decode(features, joint, torques)
-        losses = _losses(predicted, target)
+        losses = image_losses(predicted, target)
     best = int(torch.argmin(losses))
     tau = torques[best:best + 1].detach().clone().requires_grad_(True)
     with torch.enable_grad():
-        (gradient,) = torch.autograd.grad(_losses(net.decode(features, joint, tau), target).sum(), tau)
+        (gradient,) = torch.autograd.grad(image_losses(net.decode(features, joint, tau), target).sum(), tau)
     return predicted, losses, best, gradient
 
 
@@ -197,7 +193,7 @@ def _autograd_score_all(net, features, joint, torques, target):
     tau = torques.detach().clone().requires_grad_(True)
     with torch.enable_grad():
         predicted = net.decode(features, joint, tau)
-        losses = _losses(predicted, target)
+        losses = image_losses(predicted, target)
         (gradient,) = torch.autograd.grad(losses.sum(), tau)
     return predicted.detach(), losses.detach(), gradient
 

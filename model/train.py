@@ -32,7 +32,7 @@ from drivers.config import MODEL_TAU_MAX
 from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig
 from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord
-from model.net import DynamicsNet, NetSpec, Normalisation, wrap_angle
+from model.net import DynamicsNet, NetSpec, Normalisation, image_losses, wrap_angle
 from model.perception import blurred_target
 
 CHECKPOINT_FORMAT = "dnctl-train-checkpoint-1"
@@ -259,7 +259,7 @@ def validation_loss(net: DynamicsNet, data: TrainingData, frames: np.ndarray, ba
     with torch.no_grad():
         for start in range(0, len(frames), batch_size):
             batch = data.batch(frames[start:start + batch_size])
-            loss = torch.mean((net(batch.image, batch.joint, batch.torques) - batch.target) ** 2, dim=(1, 2))
+            loss = image_losses(net(batch.image, batch.joint, batch.torques), batch.target)
             total += float(loss.sum())
             count += len(loss)
     return total / max(count, 1)
