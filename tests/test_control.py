@@ -1,7 +1,6 @@
 """CONTROL mode: the planner policy, the No Optimization baseline, episodes through the daemon's loop."""
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
