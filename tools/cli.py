@@ -27,18 +27,25 @@ COMMAND_MODULES = (
 )
 
 
+def _add_config_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
+    parser.add_argument("--config", metavar="FILE", dest=prefix + "config",
+                        help="TOML config (default: $DNCTL_CONFIG, else the embedded default: the simulated rod)")
+    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest=prefix + "overrides",
+                        help="override one config value, e.g. --set sim.scene=string (repeatable)")
+
+
 def common_options() -> argparse.ArgumentParser:
     """Options every subcommand accepts: where the config comes from and overrides of it."""
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--config", metavar="FILE", help="TOML config (default: $DNCTL_CONFIG, else the "
-                        "embedded default: the simulated rod)")
-    common.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                        help="override one config value, e.g. --set sim.scene=string (repeatable)")
+    _add_config_options(common)
     return common
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dnctl", description="Dynamics-Net controller for flexible objects")
+    # Also before the command (`dnctl --set sim.scene=string record`). Own names: a subparser's defaults
+    # would overwrite the same names; parse_args merges them.
+    _add_config_options(parser, prefix="global_")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     subparsers.required = True
     common = common_options()
@@ -53,15 +60,29 @@ def load_config_from(args):
     return load_config(args.config, args.overrides)
 
 
+def parse_args(argv=None) -> argparse.Namespace:
+    """The parsed command line, the config options given before and after the command merged: a ``--config``
+    after the command wins; ``--set`` overrides apply in the order written, the ones before the command first."""
+    args = build_parser().parse_args(argv)
+    args.config = getattr(args, "config", None) or args.global_config
+    args.overrides = list(args.global_overrides) + list(getattr(args, "overrides", []))
+    del args.global_config, args.global_overrides
+    return args
+
+
 def main(argv=None) -> int:
     # TorchScript is deprecated in torch 2.13 and says so; that must never reach (or break) a user's run.
     warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\..*")
     warnings.filterwarnings("ignore", message=r".*TorchScript.*")
-    args = build_parser().parse_args(argv)
+    args = parse_args(argv)
     try:
         return int(args.run(args) or 0)
     except DnctlError as error:
         print(f"dnctl: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a file the user named: missing, a directory, not writable, ...
+        where = f": {error.filename}" if error.filename else ""
+        print(f"dnctl: error: {error.strerror or error}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("dnctl: interrupted", file=sys.stderr)
