@@ -563,9 +563,10 @@ class ControlLoop:
 
     def start_control(self) -> None:
         if self._control_policy is None:
-            raise ModeError("control needs a model: load one with load_model first", code=ErrorCode.NO_MODEL)
+            raise ModeError("control needs a model: load one first (`dnctl load-model FILE.pt`, request load_model)",
+                            code=ErrorCode.NO_MODEL)
         if self._target is None:
-            raise ModeError("control needs a target: set one with set_target first", code=ErrorCode.NO_TARGET)
+            raise ModeError("control needs a target: set one first (`dnctl set-target FILE.png`, request set_target)", code=ErrorCode.NO_TARGET)
         if self._mode not in (Mode.IDLE, Mode.CONTROL):
             raise ModeError(f"control needs IDLE; the daemon is in {self._mode.value}")
         if self._mode is Mode.IDLE:
