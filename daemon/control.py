@@ -8,6 +8,7 @@ full speed. ``dnctl eval`` and the demo build the same policy and run it through
 Per cycle (control thread) ``PlannerPolicy.act`` turns the Percept into the network input, the JointState
 into the (M, 3) joint input the model was trained with (position rad, velocity rad/s, measured torque Nm)
 and returns the planner's first torque with its telemetry (losses, initialiser, plan time, prediction).
+A plan whose losses are not finite (the model put out NaN or inf) raises UnsafeCommand: the loop faults.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from typing import Optional
 import numpy as np
 
 from daemon.policy import ControlPolicy, PolicyOutput
+from daemon.safety import UnsafeCommand
 from model.perception import network_input
 
 
@@ -46,6 +48,10 @@ class PlannerPolicy(ControlPolicy):
         joint[:, 1] = state.velocity
         joint[:, 2] = state.torque
         plan = self.planner.plan(network_input(percept), joint)
+        if not (math.isfinite(plan.loss_before) and math.isfinite(plan.loss_after)):
+            # A broken model (NaN/inf out) still yields a finite torque, picked by comparing NaNs: never send it.
+            raise UnsafeCommand(f"the model's prediction is not finite (loss before {plan.loss_before}, "
+                                f"after {plan.loss_after}): the model is broken or got an input it cannot take")
         return PolicyOutput(torque=plan.torque, loss_before=plan.loss_before, loss_after=plan.loss_after,
                             initialiser=plan.initialiser, plan_ms=plan.plan_ms, predicted=plan.predicted)
 

@@ -165,3 +165,25 @@ def test_a_new_target_switches_at_once(rod_model):
     finally:
         loop.close()
     assert seen == [("CONTROL", int(first.sum()))] * 3 + [("CONTROL", 25)] * 2
+
+
+class NaNNet(torch.nn.Module):
+    """A broken model: every prediction NaN (still differentiable in the torques)."""
+
+    def encode(self, image):
+        return torch.zeros(image.shape[0], 1)
+
+    def decode(self, features, joint, torques):
+        return torques.sum(dim=(1, 2))[:, None, None] * torch.full((1, S, S), float("nan"))
+
+
+def test_a_model_that_puts_out_nan_faults_instead_of_driving():
+    from daemon.safety import UnsafeCommand
+    from model.config import PlannerConfig
+    from model.planner import Planner
+    planner = Planner(NaNNet(), PlannerConfig(), [0.2], horizon=5)
+    planner.set_target(target_mask())
+    plan = planner.plan(network_input(percept()), np.zeros((1, 3)))
+    assert np.all(np.isfinite(plan.torque))  # the planner alone would hand out a finite torque ...
+    with pytest.raises(UnsafeCommand, match="not finite"):  # ... which the policy refuses
+        PlannerPolicy(planner).act(percept(), state())
