@@ -241,6 +241,7 @@ def build_args(cls: type, table: Any, command: str) -> Any:
     if unknown:
         known = ", ".join(fields) or "none"
         raise _invalid(unknown[0], f"unknown argument of {command} (known: {known})")
+    table = {key: value for key, value in table.items() if value is not None}  # nil: the argument is absent
     hints = typing.get_type_hints(cls)
     values = {}
     for name, spec in fields.items():
@@ -273,17 +274,19 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
             (isinstance(request_id, int) and not isinstance(request_id, bool))
             or (isinstance(request_id, str) and len(request_id) <= 64)):
         raise ProtocolError(ErrorCode.BAD_MESSAGE, "id must be an integer or a string of at most 64 characters")
-    cmd = message.get("cmd")
-    if not isinstance(cmd, str):
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")
-    if cmd not in commands:
-        shown = cmd if len(cmd) <= 40 else cmd[:40] + "..."
-        raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {shown!r} (known: "
-                                                       f"{', '.join(sorted(commands))})")
-    try:
-        args = build_args(commands[cmd], message.get("args", {}), cmd)
+    try:  # from here on every refusal echoes the (valid) id, and the command once it is known
+        cmd = message.get("cmd")
+        if not isinstance(cmd, str):
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")
+        if cmd not in commands:
+            shown = cmd if len(cmd) <= 40 else cmd[:40] + "..."
+            raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {shown!r} (known: "
+                                                           f"{', '.join(sorted(commands))})")
+        args = message.get("args")
+        args = build_args(commands[cmd], {} if args is None else args, cmd)
     except ProtocolError as error:
-        error.cmd, error.id = cmd, request_id
+        error.cmd = cmd if isinstance(cmd, str) and cmd in commands else None
+        error.id = request_id
         raise
     return Request(cmd=cmd, args=args, id=request_id)
 

@@ -84,7 +84,8 @@ class CommandServer:
             cmd, request_id = request.cmd, request.id
             reply = Reply.success(request, self._handlers[cmd](request.args))
         except ProtocolError as error:  # ModeError included: refused with its own code
-            reply = Reply.failure(error.code, error.message, cmd=cmd or error.cmd, id=request_id or error.id)
+            reply = Reply.failure(error.code, error.message, cmd=cmd or error.cmd,
+                                  id=request_id if request_id is not None else error.id)
         except Exception as error:
             reply = Reply.failure(*self._classify(error), cmd=cmd, id=request_id)
         try:

@@ -113,3 +113,24 @@ def test_every_command_has_an_argument_dataclass():
     import dataclasses
     for name, kind in {**COMMANDS, **protocol.TEST_COMMANDS}.items():
         assert dataclasses.is_dataclass(kind) and kind.__dataclass_params__.frozen, name
+
+
+def test_nil_arguments_are_absent():
+    assert decode_request(request(cmd="status", args=None), COMMANDS).args == protocol.NoArgs()
+    decoded = decode_request(request(cmd="record", args={"minutes": 1, "out_dir": None}), COMMANDS)
+    assert decoded.args == protocol.RecordArgs(minutes=1.0)
+    assert refused(request(cmd="status", args={"nosuch": None})).code == ErrorCode.INVALID_ARGUMENT
+
+
+@pytest.mark.parametrize("request_id", [0, 7, "", "abc"])
+def test_a_valid_id_is_echoed_by_every_refusal(request_id):
+    from daemon.server import CommandServer
+
+    def failing(args):
+        raise ProtocolError(ErrorCode.BAD_STATE, "not now")
+
+    server = CommandServer(None, {name: failing for name in COMMANDS}, COMMANDS, ())
+    for message in (dict(cmd="launch_missiles"), dict(cmd=5), dict(cmd="record", args={"minutes": "x"}),
+                    dict(cmd="status")):
+        reply = msgpack.unpackb(server.handle(request(id=request_id, **message)))
+        assert reply["ok"] is False and reply["id"] == request_id, (message, reply)
