@@ -196,6 +196,7 @@ def error_codes():
     """(exception type, code) pairs, first match wins: how a handler's exception becomes an error reply.
     ProtocolError and ModeError carry their own code."""
     from daemon.mailbox import LoopBusy
+    from drivers.errors import DeviceError
     from model.dataset import DatasetError
     from model.loading import ModelLoadError, ModelMismatchError
     from model.perception import PerceptionError
@@ -207,4 +208,5 @@ def error_codes():
         (PerceptionError, ErrorCode.INVALID_ARGUMENT),
         (DatasetError, ErrorCode.IO_ERROR),
         (OSError, ErrorCode.IO_ERROR),
+        (DeviceError, ErrorCode.DEVICE_ERROR),  # a motor that refuses torque at control/record/set_target
     )

@@ -467,8 +467,7 @@ class ControlLoop:
         torque_on = mode in (Mode.RECORD, Mode.CONTROL)
         if torque_on:
             self._safety.reset()
-            if self._motors.lifecycle is Lifecycle.PASSIVE:
-                self._motors.activate()
+            self._activate_motors()
         else:
             self._motors.deactivate()
         self._mode = mode
@@ -478,6 +477,17 @@ class ControlLoop:
         if mode is not old:
             log.info("mode %s -> %s (%s)", old.value, mode.value, reason)
             self._emit(ModeChanged(old.value, mode.value, reason))
+
+    def _activate_motors(self) -> None:
+        """Torque on (PASSIVE -> ACTIVE). Motors that refuse are a device fault like any other: FAULT, and the
+        error goes on to the command that asked for torque."""
+        if self._motors.lifecycle is not Lifecycle.PASSIVE:
+            return
+        try:
+            self._motors.activate()
+        except DeviceError as error:
+            self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
+            raise
 
     def _enter_fault(self, reason: str, error_type: str) -> None:
         log.error("FAULT: %s", reason)
@@ -523,6 +533,7 @@ class ControlLoop:
     def start_record(self, session: RecordSession) -> None:
         if self._mode is not Mode.IDLE:
             raise ModeError(f"record needs IDLE; the daemon is in {self._mode.value} (stop it first)")
+        self._activate_motors()  # before the session is installed: a refusal leaves no recording behind
         session.policy.reset()
         session.start_time = self._next_deadline  # this cycle's deadline: commands run at its start
         self._policy = session.policy
@@ -548,10 +559,21 @@ class ControlLoop:
         it (at once). Returns whether control is running toward it."""
         mask = np.array(mask, dtype=np.uint8)
         mask.setflags(write=False)
+        previous = self._target
         if self._control_policy is not None:
             self._control_policy.set_target(mask)  # first: a target it refuses changes nothing
         self._target = mask
+        try:
+            controlling = self._control_toward_target()
+        except BaseException:  # e.g. the motors refuse torque: a refused request changes nothing
+            self._target = previous
+            if previous is not None and self._control_policy is not None:
+                self._control_policy.set_target(previous)
+            raise
         self._emit(TargetSet(int(mask.sum())))
+        return controlling
+
+    def _control_toward_target(self) -> bool:
         if self._control_policy is None:
             return False
         if self._mode is Mode.CONTROL:
@@ -566,7 +588,8 @@ class ControlLoop:
             raise ModeError("control needs a model: load one first (`dnctl load-model FILE.pt`, request load_model)",
                             code=ErrorCode.NO_MODEL)
         if self._target is None:
-            raise ModeError("control needs a target: set one first (`dnctl set-target FILE.png`, request set_target)", code=ErrorCode.NO_TARGET)
+            raise ModeError("control needs a target: set one first (`dnctl set-target FILE.png`, request set_target)",
+                            code=ErrorCode.NO_TARGET)
         if self._mode not in (Mode.IDLE, Mode.CONTROL):
             raise ModeError(f"control needs IDLE; the daemon is in {self._mode.value}")
         if self._mode is Mode.IDLE:

@@ -39,6 +39,7 @@ class ErrorCode:
     MODEL_ERROR = "model_error"
     MODEL_MISMATCH = "model_mismatch"
     IO_ERROR = "io_error"
+    DEVICE_ERROR = "device_error"
     BUSY = "busy"
     INTERNAL = "internal"
 

@@ -352,6 +352,31 @@ def test_record_done_reports_what_the_writer_wrote_not_what_it_accepted():
     assert (last.frames, last.dropped, last.complete) == (3, 3, False)
 
 
+def test_motors_that_refuse_torque_fault_the_loop_and_the_request_changes_nothing():
+    from drivers.errors import MotorFault
+    loop, motors, sink = make_loop()
+
+    def refuse():
+        raise MotorFault(2, "hardware error: overload")
+
+    motors._activate = refuse
+    policy = ScriptedPolicy(lambda n: [0.1, -0.1])
+    with loop:
+        loop.load_policy(policy, INFO)
+        with pytest.raises(MotorFault, match="overload"):
+            loop.set_target(TARGET)
+        assert loop.mode is Mode.FAULT and "overload" in loop.status().fault
+        assert not loop.status().has_target and "target" not in sink.kinds()  # the target was not taken
+        assert not motors.torque_enabled and policy.calls == 0
+        loop.reset_fault()
+        writer = ListWriter()
+        with pytest.raises(MotorFault):
+            loop.start_record(record_session(writer, total=10))
+        assert loop.mode is Mode.FAULT and loop.status().recording is None
+        loop.run(cycles=3)
+        assert writer.records == [] and loop.mode is Mode.FAULT
+
+
 def test_record_refused_unless_idle():
     loop, _, _ = make_loop()
     with loop:
