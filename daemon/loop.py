@@ -40,6 +40,7 @@ from daemon.hygiene import normal_priority
 from daemon.mailbox import Mailbox
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
+from daemon.recorder import RecordingSummary
 from daemon.records import (
     TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
     ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow,
@@ -66,13 +67,13 @@ class ModeError(ProtocolError):
 class FrameWriter(Protocol):
     """What RECORD hands frames to (daemon.recorder.Recorder has this shape): ``submit`` never blocks and
     returns False when the frame was dropped; ``failure()`` is "" while the writer is healthy, else why it
-    stopped writing (disk full, I/O error); ``stop()`` flushes, closes and returns a summary."""
+    stopped writing (disk full, I/O error); ``stop()`` flushes, closes and returns its RecordingSummary."""
 
     def submit(self, record) -> bool: ...
 
     def failure(self) -> str: ...
 
-    def stop(self): ...
+    def stop(self) -> RecordingSummary: ...
 
 
 @dataclass(frozen=True)
@@ -189,7 +190,13 @@ class ControlLoop:
         self._finishers: list[threading.Thread] = []
         self._mode = Mode.IDLE
         self._fault: Optional[str] = None
-        self._cycle = self._cycle_idle
+        # Per mode: the cycle, and what follows the motor write (RECORD hands the frame to the writer).
+        self._cycles = {Mode.IDLE: self._cycle_idle, Mode.RECORD: self._cycle_active,
+                        Mode.CONTROL: self._cycle_active, Mode.FAULT: self._cycle_fault}
+        self._afters = {Mode.IDLE: self._after_nothing, Mode.RECORD: self._after_record,
+                        Mode.CONTROL: self._after_nothing, Mode.FAULT: self._after_nothing}
+        self._cycle = self._cycles[Mode.IDLE]
+        self._after_write = self._afters[Mode.IDLE]
         self._pace = self._pace_for(Mode.IDLE)
         self._policy: Optional[Policy] = None
         self._control_policy: Optional[ControlPolicy] = None
@@ -441,8 +448,6 @@ class ControlLoop:
         if session.frames >= session.total:
             self._end_recording(complete=True, asynchronous=True)
 
-    _after_write = _after_nothing
-
     def _fault_cycle(self, deadline: float, lateness: float, started: float, error: Exception) -> CycleRecord:
         self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
         return self._cycle_fault(deadline, lateness, started)
@@ -454,11 +459,6 @@ class ControlLoop:
             log.exception("zero-torque write after an unsafe command failed")
 
     # --- mode changes (control thread) --------------------------------------------------------------
-    _CYCLES = {Mode.IDLE: "_cycle_idle", Mode.RECORD: "_cycle_active", Mode.CONTROL: "_cycle_active",
-               Mode.FAULT: "_cycle_fault"}
-    _AFTER = {Mode.IDLE: "_after_nothing", Mode.RECORD: "_after_record", Mode.CONTROL: "_after_nothing",
-              Mode.FAULT: "_after_nothing"}
-
     def _set_mode(self, mode: Mode, reason: str) -> None:
         """Switch the cycle function, pacing and torque for ``mode``; publish the change."""
         old = self._mode
@@ -471,8 +471,8 @@ class ControlLoop:
         else:
             self._motors.deactivate()
         self._mode = mode
-        self._cycle = getattr(self, self._CYCLES[mode])
-        self._after_write = getattr(self, self._AFTER[mode])
+        self._cycle = self._cycles[mode]
+        self._after_write = self._afters[mode]
         self._pace = self._pace_for(mode)
         if mode is not old:
             log.info("mode %s -> %s (%s)", old.value, mode.value, reason)
@@ -511,16 +511,17 @@ class ControlLoop:
             if asynchronous:
                 normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
             try:
-                summary = _plain_summary(session.writer.stop())
-            except Exception as error:
+                # What is on disk, as the writer counts it (after a writer failure it discards what it had
+                # accepted).
+                summary = session.writer.stop()
+            except Exception as error:  # the loop's own counts, then
                 log.exception("closing the dataset %s failed", session.path)
-                summary = {"error": f"{type(error).__name__}: {error}"}
-            # What is on disk, as the writer counts it (after a writer failure it discards what it had
-            # accepted); the loop's own counts where the writer gave none.
-            frames = int(summary.get("frames", session.frames - session.dropped))
-            dropped = int(summary.get("dropped", session.dropped))
+                summary = RecordingSummary(str(session.path), session.frames - session.dropped, session.dropped,
+                                           0.0, 0, f"{type(error).__name__}: {error}")
+            frames, dropped = int(summary.frames), int(summary.dropped)
             self._last_recording = RecordingResult(session.path, frames, dropped, complete)
-            self.post_event(RecordDone(session.path, frames, session.total, dropped, complete, summary))
+            self.post_event(RecordDone(session.path, frames, session.total, dropped, complete,
+                                       dataclasses.asdict(summary)))
 
         if asynchronous:  # closing a dataset flushes and fsyncs: never on the control thread
             thread = threading.Thread(target=finish, name="dnctl-record-finish")
@@ -652,13 +653,3 @@ class ControlLoop:
             except queue.Empty:
                 return
             self._emit(event)
-
-
-def _plain_summary(summary) -> dict:
-    """A recorder summary (dataclass or map) as plain data for the wire."""
-    if dataclasses.is_dataclass(summary) and not isinstance(summary, type):
-        summary = dataclasses.asdict(summary)
-    if not isinstance(summary, dict):
-        return {"value": repr(summary)}
-    return {str(k): v if isinstance(v, (int, float, str, bool, type(None), list)) else repr(v)
-            for k, v in summary.items()}

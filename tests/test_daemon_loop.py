@@ -8,7 +8,7 @@ import pytest
 
 from daemon.loop import ControlLoop, ModeError, ModelInfo, RecordSession
 from daemon.policy import ConstantPolicy, ControlPolicy, PolicyOutput
-from daemon.recorder import RandomTorque
+from daemon.recorder import RandomTorque, RecordingSummary
 from daemon.recording import RandomTorquePolicy
 from daemon.records import Mode
 from daemon.safety import SafetyFilter
@@ -254,10 +254,11 @@ def test_reset_fault_outside_fault_is_refused():
 
 class ListWriter:
     def __init__(self, capacity=None):
-        self.records, self.stopped, self.capacity = [], False, capacity
+        self.records, self.stopped, self.capacity, self.refused = [], False, capacity, 0
 
     def submit(self, record):
         if self.capacity is not None and len(self.records) >= self.capacity:
+            self.refused += 1
             return False
         self.records.append(record)
         return True
@@ -267,7 +268,7 @@ class ListWriter:
 
     def stop(self):
         self.stopped = True
-        return {"frames": len(self.records)}
+        return RecordingSummary("/rec", len(self.records), self.refused, 0.0, 0, "")
 
 
 def record_session(writer, total=45, wait=None):
@@ -291,7 +292,7 @@ def test_record_writes_exactly_the_frames_asked_for_then_idles():
     torques = np.array([a for _, a in writer.records])
     assert np.max(np.abs(torques)) <= 0.2 + 1e-9 and np.max(np.abs(np.diff(torques, axis=0))) <= 0.1 + 1e-9
     done = [e for e in sink.events if e.kind == "record_done"]
-    assert len(done) == 1 and done[0].complete and done[0].frames == 45 and done[0].summary == {"frames": 45}
+    assert len(done) == 1 and done[0].complete and done[0].frames == 45 and done[0].summary["frames"] == 45
     assert [e.frames for e in sink.events if e.kind == "record_progress"] == [30, 45]
     assert loop.status().last_recording.complete
 
@@ -340,7 +341,7 @@ def test_record_done_reports_what_the_writer_wrote_not_what_it_accepted():
 
         def stop(self):
             self.stopped = True
-            return {"frames": 3, "dropped": 3, "error": "I/O error"}
+            return RecordingSummary("/rec", 3, 3, 0.0, 0, "I/O error")
 
     loop, _, sink = make_loop()
     with loop:
