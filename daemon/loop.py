@@ -154,6 +154,7 @@ class RecordSession:
         self.before_submit = before_submit or _nothing  # set up once: no test per frame
         self.frames = 0
         self.dropped = 0
+        self.held = 0  # of the dropped: cycles whose motor state was held (a lost reply), not submitted
         self.start_time = 0.0
 
     def status(self) -> RecordingStatus:
@@ -432,16 +433,20 @@ class ControlLoop:
 
     def _after_record(self, deadline, percept, state, applied) -> None:
         session = self._recording
-        slot = round((deadline - session.start_time) / self._period)
-        record = session.make_record(slot, percept, state, applied)
-        session.before_submit()
-        if not session.writer.submit(record):
+        if state.held:  # a repeated motor state is not data: leave a gap (training splits segments there)
+            session.held += 1
             session.dropped += 1
-            failure = session.writer.failure()  # asked on a drop only: drops are rare
-            if failure:  # a dead writer would drop every frame: end the recording, keep what is written
-                log.error("recording %s stopped: %s", session.path, failure)
-                self._end_recording(complete=False, asynchronous=True)
-                return
+        else:
+            record = session.make_record(round((deadline - session.start_time) / self._period), percept, state,
+                                         applied)
+            session.before_submit()
+            if not session.writer.submit(record):
+                session.dropped += 1
+                failure = session.writer.failure()  # asked on a drop only: drops are rare
+                if failure:  # a dead writer would drop every frame: end the recording, keep what is written
+                    log.error("recording %s stopped: %s", session.path, failure)
+                    self._end_recording(complete=False, asynchronous=True)
+                    return
         session.frames += 1
         if session.frames % session.progress_every == 0 or session.frames >= session.total:
             self._emit(RecordProgress(session.path, session.frames, session.total, session.dropped))
@@ -518,7 +523,7 @@ class ControlLoop:
                 log.exception("closing the dataset %s failed", session.path)
                 summary = RecordingSummary(str(session.path), session.frames - session.dropped, session.dropped,
                                            0.0, 0, f"{type(error).__name__}: {error}")
-            frames, dropped = int(summary.frames), int(summary.dropped)
+            frames, dropped = int(summary.frames), int(summary.dropped) + session.held
             self._last_recording = RecordingResult(session.path, frames, dropped, complete)
             self.post_event(RecordDone(session.path, frames, session.total, dropped, complete,
                                        dataclasses.asdict(summary)))

@@ -297,6 +297,23 @@ def test_record_writes_exactly_the_frames_asked_for_then_idles():
     assert loop.status().last_recording.complete
 
 
+def test_a_held_motor_state_is_not_recorded_but_left_as_a_gap():
+    import dataclasses
+    loop, motors, sink = make_loop()
+    read = motors._read
+    reads = iter(range(10_000))
+    motors._read = lambda: dataclasses.replace(read(), held=next(reads) % 3 == 2)  # every third reply lost
+    writer = ListWriter()
+    with loop:
+        loop.start_record(record_session(writer, total=30))
+        loop.run(until=lambda r: loop.mode is Mode.IDLE)
+    slots = [i for i, _ in writer.records]
+    assert len(set(slots)) == 20 and set(slots) < set(range(30))  # 10 of the 30 slots missing: gaps
+    (done,) = [e for e in sink.events if e.kind == "record_done"]
+    assert (done.frames, done.dropped, done.total) == (20, 10, 30)
+    assert loop.status().last_recording.dropped == 10
+
+
 def test_stop_ends_a_recording_early_and_keeps_what_was_written():
     loop, motors, sink = make_loop()
     writer = ListWriter()
