@@ -1,7 +1,10 @@
 """RealSenseCamera on pyrealsense2's software device: synthetic colour + depth through the real SDK frames,
-the syncer's matcher and rs.align; the grabber thread, frame age, stall recovery, exposure, the checker."""
+the syncer's matcher and rs.align; the grabber thread, frame age, stall recovery (also when a reconnection
+fails or hangs), exposure, the checker."""
+import logging
 import os
 import sys
+import threading
 import time
 
 import numpy as np
@@ -10,9 +13,10 @@ import pytest
 from drivers.checker import check_camera
 from drivers.clock import RealClock
 from drivers.config import CameraConfig
-from drivers.errors import DeviceTimeoutError, MissingExtraError
+from drivers.errors import DeviceConnectionError, DeviceTimeoutError, MissingExtraError
 from drivers.realsense import sdk as rs_sdk
 from drivers.realsense.camera import RealSenseCamera
+from drivers.realsense.source import PipelineSource
 from drivers.registry import BackendContext, create_camera
 
 rs = pytest.importorskip("pyrealsense2")
@@ -29,9 +33,9 @@ def square_scene(index):
     return color, depth
 
 
-def camera(depth=True, scene=square_scene, **config):
-    source = SoftwareD435(W, H, 30, depth=depth, scene=scene, focal_px=600.0, baseline_m=0.015,
-                          capture_latency_ms=config.pop("latency_ms", 0.0))
+def camera(depth=True, scene=square_scene, source_type=SoftwareD435, **config):
+    source = source_type(W, H, 30, depth=depth, scene=scene, focal_px=600.0, baseline_m=0.015,
+                         capture_latency_ms=config.pop("latency_ms", 0.0))
     settings = CameraConfig(type="realsense", width=W, height=H, fps=30, depth=depth, **config)
     return RealSenseCamera(settings, clock=time.monotonic, source=source), source
 
@@ -97,6 +101,112 @@ def test_repeated_timeouts_lead_to_a_hardware_reset_and_reconnection():
         assert wait_until(lambda: cam.stats.resets >= 1)
         assert wait_until(lambda: newest_number(cam) > before + 2)  # flowing again, numbers still rising
         assert source.hardware_resets >= 1 and source.starts >= 2
+
+
+class CameraNotBackYet(SoftwareD435):
+    """The first start() after a stop fails (the camera has not re-enumerated yet); wait() while stopped
+    raises AttributeError, as PipelineSource once did."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.failed_starts = 0
+        self.streaming = False
+
+    def start(self):
+        if self.starts >= 1 and self.failed_starts == 0:
+            self.failed_starts += 1
+            raise DeviceConnectionError("no RealSense camera found")
+        super().start()
+        self.streaming = True
+
+    def stop(self):
+        super().stop()
+        self.streaming = False
+
+    def wait(self, timeout_ms):
+        if not self.streaming:
+            raise AttributeError("'NoneType' object has no attribute 'try_wait_for_frames'")
+        return super().wait(timeout_ms)
+
+
+def grabbers() -> list[threading.Thread]:
+    return [thread for thread in threading.enumerate() if thread.name == "realsense-grabber"]
+
+
+def test_a_failed_reconnection_is_retried_until_frames_flow_again():
+    cam, source = camera(frame_timeout_ms=50, reset_after_timeouts=2, source_type=CameraNotBackYet)
+    with cam:
+        [grabber] = grabbers()
+        before = cam.read().frame_number
+        source.stall()
+        assert wait_until(lambda: source.failed_starts == 1)
+        assert grabber.is_alive()
+        assert wait_until(lambda: newest_number(cam) > before + 2)  # the retry reconnected
+        assert grabbers() == [grabber]
+        stats = cam.stats
+        assert stats.resets >= 2 and stats.errors >= 1 and source.starts >= 2
+
+
+def test_any_error_from_the_source_is_counted_and_logged_once_per_episode(caplog):
+    failures = threading.Semaphore(0)
+
+    class Failing(SoftwareD435):
+        def wait(self, timeout_ms):
+            if failures.acquire(blocking=False):
+                raise ValueError("not an SDK error")
+            return super().wait(timeout_ms)
+
+    cam, _ = camera(frame_timeout_ms=50, reset_after_timeouts=1000, source_type=Failing)
+    with cam, caplog.at_level(logging.INFO, logger="dnctl.realsense"):
+        [grabber] = grabbers()
+        before = cam.read().frame_number
+        failures.release(5)
+        assert wait_until(lambda: cam.stats.errors == 5 and newest_number(cam) > before + 2)
+        assert grabbers() == [grabber] and "not an SDK error" in cam.stats.last_error
+    logged = [record for record in caplog.records if "not an SDK error" in record.getMessage()]
+    assert len(logged) == 1 and logged[0].levelno == logging.ERROR
+    assert any("frames flowing again" in record.getMessage() for record in caplog.records)
+
+
+class HangingReset(SoftwareD435):
+    """hardware_reset() blocks until ``release`` is set, whatever the stop event says: stuck in the SDK."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.resetting, self.release = threading.Event(), threading.Event()
+
+    def hardware_reset(self, stop=None):
+        self.resetting.set()
+        self.release.wait()
+        super().hardware_reset(stop)
+
+
+def test_connect_refuses_while_the_old_grabber_is_stuck_in_a_hardware_reset():
+    cam, source = camera(frame_timeout_ms=50, reset_after_timeouts=2, source_type=HangingReset)
+    cam.connect()
+    [old] = grabbers()
+    source.stall()
+    assert source.resetting.wait(5)
+    cam.disconnect()  # gives up waiting for the grabber after its join timeout
+    assert old.is_alive()
+    with pytest.raises(DeviceConnectionError, match=r"still inside a hardware reset; try again in \d+ s"):
+        cam.connect()
+    assert grabbers() == [old] and source.starts == 1  # no second grabber, the source left alone
+    source.release.set()
+    old.join(timeout=5)
+    assert not old.is_alive() and source.starts == 1  # stopped, not reopened
+    with cam:
+        [new] = grabbers()
+        assert new is not old and cam.read().frame_number >= 1
+    assert grabbers() == []
+
+
+def test_a_stopped_pipeline_source_waits_for_nothing_and_a_stop_ends_its_reset_wait():
+    source = PipelineSource(CameraConfig(type="realsense", serial="000000000042"), rs)
+    assert source.wait(10) is None  # never started: nothing to wait for
+    stop = threading.Event()
+    stop.set()
+    source.hardware_reset(stop)  # returns at once instead of waiting 15 s for a camera that is not there
 
 
 def test_exposure_settings_reach_the_colour_sensor():

@@ -10,7 +10,16 @@ system_time domain, the D435 default with global time enabled) the capture time 
 read() raises DeviceTimeoutError when no frame has arrived yet or the newest one is older than
 ``max_frame_age_s`` (the loop turns that into a fault). After ``reset_after_timeouts`` consecutive wait
 timeouts the grabber hardware-resets the camera and opens it again (``stats.resets``); frame numbers stay
-increasing across the reconnection.
+increasing across the reconnection. A failed reconnection (camera unplugged, not back yet) is retried after
+a pause of ``frame_timeout_ms`` (at most 1 s) until it works or the camera is disconnected. Any error from
+the source is counted (``stats.errors``), kept in ``stats.last_error`` and logged once per episode (until
+frames flow again): the grabber does not end while the camera is connected (a bug in it is logged, and
+read() raises DeviceError with it).
+
+Each connect() starts a grabber with its own stop event; disconnect() waits at most ``JOIN_TIMEOUT_S`` for
+it. A grabber that outlives that (stuck inside the SDK, e.g. in a hardware reset) stops the source itself
+when it returns, and connect() raises DeviceConnectionError until then rather than start a second grabber
+on the same device.
 
 Exposure: ``exposure_us = 0`` keeps auto exposure with auto_exposure_priority off (so auto exposure may not
 lower the frame rate); otherwise auto exposure is off and the colour sensor's exposure is set (in its unit
@@ -19,6 +28,7 @@ of 100 us, clamped to the sensor's range).
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -28,9 +38,9 @@ import numpy as np
 
 from drivers.base import Camera
 from drivers.config import CameraConfig
-from drivers.errors import DeviceError, DeviceTimeoutError
+from drivers.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError
 from drivers.realsense.sdk import import_rs
-from drivers.realsense.source import FrameSource, PipelineSource
+from drivers.realsense.source import RECONNECT_WAIT_S, FrameSource, PipelineSource
 from drivers.types import CameraFrame
 
 log = logging.getLogger("dnctl.realsense")
@@ -38,16 +48,21 @@ log = logging.getLogger("dnctl.realsense")
 FIRST_FRAME_TIMEOUT_S = 10.0  # warm-up: the first frames of a D435 can take seconds
 COLOR_EXPOSURE_UNIT_US = 100.0
 MAX_TIMESTAMP_AGE_S = 1.0
+# disconnect() runs on the daemon's control thread (reset_fault; systemd's WatchdogSec is 2 s): it lets the
+# grabber finish its current frame wait (frame_timeout_ms, 1 s by default) but never waits longer than this
+JOIN_TIMEOUT_S = 1.5
 
 
 @dataclass(frozen=True)
 class CameraStats:
-    """frames: framesets published. timeouts: wait timeouts since connect. resets: hardware resets done.
-    last_error: why the grabber last failed ("" if never)."""
+    """frames: framesets published. timeouts: wait timeouts since connect. resets: hardware resets tried.
+    errors: errors from the source (failed waits and reconnections). last_error: why the grabber last failed
+    ("" if never)."""
 
     frames: int
     timeouts: int
     resets: int
+    errors: int
     last_error: str
 
 
@@ -63,9 +78,11 @@ class RealSenseCamera(Camera):
         self._latest: Optional[CameraFrame] = None
         self._lock = threading.Lock()
         self._first = threading.Event()
-        self._stop = threading.Event()
+        self._stop = threading.Event()  # the current grabber's; a new one per connect
         self._thread: Optional[threading.Thread] = None
-        self._frames = self._timeouts = self._resets = 0
+        self._resetting_since: Optional[float] = None  # monotonic time the grabber entered hardware_reset
+        self._frames = self._timeouts = self._resets = self._errors = 0
+        self._failing = False  # in an episode of source errors (logged once), until frames flow again
         self._last_error = ""
         self._fatal: Optional[BaseException] = None
         self._number_offset = 0
@@ -82,20 +99,24 @@ class RealSenseCamera(Camera):
 
     @property
     def stats(self) -> CameraStats:
-        return CameraStats(self._frames, self._timeouts, self._resets, self._last_error)
+        return CameraStats(self._frames, self._timeouts, self._resets, self._errors, self._last_error)
 
     # -- lifecycle
     def _connect(self) -> None:
+        self._refuse_while_the_old_grabber_runs()
         self._rs = import_rs()
         self._source = self._given_source or PipelineSource(self._config, self._rs)
         self._align = self._rs.align(self._rs.stream.color) if self._config.depth else None
         self._synced_domains = (self._rs.timestamp_domain.global_time, self._rs.timestamp_domain.system_time)
         self._latest, self._fatal = None, None
-        self._frames = self._timeouts = self._resets = 0
+        self._frames = self._timeouts = self._resets = self._errors = 0
+        self._failing = False
         self._open_source()
         self._first.clear()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._grab_loop, name="realsense-grabber", daemon=True)
+        # a fresh event: an old grabber's is never cleared, so it can never come back to life
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._grab_loop, args=(self._stop,), name="realsense-grabber",
+                                        daemon=True)
         self._thread.start()
         if not self._first.wait(FIRST_FRAME_TIMEOUT_S):
             self._shutdown()
@@ -106,12 +127,30 @@ class RealSenseCamera(Camera):
         self._shutdown()
 
     def _shutdown(self) -> None:
+        """Stop the grabber, waiting at most JOIN_TIMEOUT_S; one still running then stops the source itself."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=self._config.frame_timeout_ms / 1000 + 5)
+            self._thread.join(timeout=min(self._config.frame_timeout_ms / 1000 + 0.5, JOIN_TIMEOUT_S))
+            if self._thread.is_alive():
+                log.warning("camera: the grabber thread is still inside %s; it stops the camera when it returns",
+                            "a hardware reset" if self._resetting_since is not None else "the SDK")
+                return  # keep the reference: connect() refuses until it has gone
             self._thread = None
         if self._source is not None:
             self._source.stop()
+
+    def _refuse_while_the_old_grabber_runs(self) -> None:
+        """A second grabber on the same device would fight the first one over it: refuse until it has gone."""
+        if self._thread is None or not self._thread.is_alive():
+            return
+        since = self._resetting_since
+        if since is not None:
+            left = max(1, math.ceil(RECONNECT_WAIT_S - (time.monotonic() - since)))  # PipelineSource's bound
+            raise DeviceConnectionError(f"{self._source.description}: the previous camera thread is still inside "
+                                        f"a hardware reset; try again in {left} s")
+        left = max(1, math.ceil(self._config.frame_timeout_ms / 1000))
+        raise DeviceConnectionError(f"{self._source.description}: the previous camera thread is still inside the "
+                                    f"SDK (opening or waiting for the camera); try again in {left} s")
 
     def _open_source(self) -> None:
         self._source.start()
@@ -142,21 +181,42 @@ class RealSenseCamera(Camera):
             log.warning("camera: the colour sensor has no exposure option")
 
     # -- the grabber thread
-    def _grab_loop(self) -> None:
+    def _grab_loop(self, stop: threading.Event) -> None:
+        try:
+            self._grab(stop)
+        except Exception as error:  # a bug here, not a device error: make it loud, reads report it
+            self._fatal = error
+            log.exception("camera: the grabber thread failed")
+        finally:
+            try:
+                self._source.stop()  # the grabber owns the source while it runs
+            except Exception as error:
+                log.warning("camera: stopping %s failed: %r", self._source.description, error)
+
+    def _grab(self, stop: threading.Event) -> None:
         timeouts_in_a_row = 0
-        while not self._stop.is_set():
+        streaming = True  # _connect opened the source
+        while not stop.is_set():
+            if not streaming:  # the last reconnection failed: back off, then try again
+                if stop.wait(min(1.0, self._config.frame_timeout_ms / 1000)):
+                    return
+                streaming = self._recover(stop)
+                continue
             try:
                 frames = self._source.wait(self._config.frame_timeout_ms)
-            except RuntimeError as error:  # the SDK raises on device loss
-                frames, self._last_error = None, str(error)
-            if self._stop.is_set():
+            except Exception as error:  # the SDK raises RuntimeError on device loss; any error is a lost frame
+                frames = None
+                self._failed(f"waiting for frames failed: {error!r}")
+            if stop.is_set():
                 return
             if frames is None:
                 self._timeouts += 1
                 timeouts_in_a_row += 1
                 if timeouts_in_a_row >= self._config.reset_after_timeouts:
                     timeouts_in_a_row = 0
-                    self._recover()
+                    log.warning("camera: %d frame timeouts in a row on %s: hardware reset and reconnect",
+                                self._config.reset_after_timeouts, self._source.description)
+                    streaming = self._recover(stop)
                 continue
             timeouts_in_a_row = 0
             try:
@@ -170,21 +230,38 @@ class RealSenseCamera(Camera):
                     self._latest = frame
                 self._frames += 1
                 self._first.set()
+                if self._failing:
+                    self._failing = False
+                    log.info("camera: frames flowing again (%d errors so far)", self._errors)
 
-    def _recover(self) -> None:
-        """Hardware reset and reopen, after ``reset_after_timeouts`` timeouts in a row."""
-        log.warning("camera: %d frame timeouts in a row on %s: hardware reset and reconnect",
-                    self._config.reset_after_timeouts, self._source.description)
+    def _recover(self, stop: threading.Event) -> bool:
+        """Hardware reset and reopen; False if that failed (the caller retries). Returns early on ``stop``."""
         self._resets += 1
         self._number_offset = self._last_number
         try:
             self._source.stop()
-            self._source.hardware_reset()
+            self._resetting_since = time.monotonic()
+            try:
+                self._source.hardware_reset(stop)
+            finally:
+                self._resetting_since = None
+            if stop.is_set():
+                return False
             self._open_source()
-        except Exception as error:  # keep trying on the next round of timeouts; reads report the age
-            self._last_error = f"reconnect failed: {error}"
-            log.error("camera: %s", self._last_error)
-            time.sleep(min(1.0, self._config.frame_timeout_ms / 1000))
+            return True
+        except Exception as error:  # reads report the frame age meanwhile
+            self._failed(f"reconnect failed: {error!r}")
+            return False
+
+    def _failed(self, reason: str) -> None:
+        """Count a source error and keep it for read(); log only the first of an episode."""
+        self._errors += 1
+        self._last_error = reason
+        if self._failing:
+            log.debug("camera: %s", reason)
+            return
+        self._failing = True
+        log.error("camera: %s (retrying; further errors are not logged until frames flow again)", reason)
 
     def _convert(self, frames) -> Optional[CameraFrame]:
         arrival = self._clock()
@@ -221,6 +298,8 @@ class RealSenseCamera(Camera):
 
     # -- the contract
     def _read(self) -> CameraFrame:
+        if self._fatal is not None:
+            raise DeviceError(f"camera: the grabber thread failed: {self._fatal!r}")
         with self._lock:
             frame = self._latest
         if frame is None:
@@ -229,5 +308,6 @@ class RealSenseCamera(Camera):
         if age > self._config.max_frame_age_s:
             raise DeviceTimeoutError(f"camera: the newest frame is {age * 1000:.0f} ms old (limit "
                                      f"{self._config.max_frame_age_s * 1000:.0f} ms): the camera stalled "
-                                     f"({self._timeouts} timeouts, {self._resets} resets; {self._last_error or '-'})")
+                                     f"({self._timeouts} timeouts, {self._resets} resets, {self._errors} errors; "
+                                     f"{self._last_error or '-'})")
         return frame

@@ -164,7 +164,7 @@ class SoftwareD435:
     def color_sensor(self):
         return self._color_sensor
 
-    def hardware_reset(self) -> None:
+    def hardware_reset(self, stop: Optional[threading.Event] = None) -> None:
         self.hardware_resets += 1
         self._stalled.clear()
 

@@ -3,6 +3,7 @@ is the real device through ``rs.pipeline``, chosen by serial number.
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Optional, Protocol
@@ -15,8 +16,9 @@ RECONNECT_WAIT_S = 15.0  # a D435 takes a few seconds to re-enumerate after a ha
 
 
 class FrameSource(Protocol):
-    """start() opens and streams; wait(ms) returns the next frameset or None on timeout; color_sensor()
-    is where exposure options go; hardware_reset() resets the device (it then re-enumerates); stop()."""
+    """start() opens and streams; wait(ms) returns the next frameset, or None on timeout or when not
+    streaming; color_sensor() is where exposure options go; hardware_reset(stop) resets the device and waits
+    for it to re-enumerate, returning early once ``stop`` is set; stop() closes it (again: a no-op)."""
 
     description: str
 
@@ -26,7 +28,7 @@ class FrameSource(Protocol):
 
     def color_sensor(self) -> Any: ...
 
-    def hardware_reset(self) -> None: ...
+    def hardware_reset(self, stop: Optional[threading.Event] = None) -> None: ...
 
     def stop(self) -> None: ...
 
@@ -91,23 +93,28 @@ class PipelineSource:
         self.description = f"RealSense {self._device.get_info(rs.camera_info.name)} {serial}"
 
     def wait(self, timeout_ms: int):
+        if self._pipeline is None:  # stopped, or a reconnection failed
+            return None
         ok, frames = self._pipeline.try_wait_for_frames(int(timeout_ms))
         return frames if ok else None
 
     def color_sensor(self):
         return self._device.first_color_sensor()
 
-    def hardware_reset(self) -> None:
+    def hardware_reset(self, stop: Optional[threading.Event] = None) -> None:
+        stop = stop or threading.Event()
         serial = self._device.get_info(self._rs.camera_info.serial_number) if self._device else self._config.serial
         if self._device is not None:
             self._device.hardware_reset()
         self._device = None
         deadline = time.monotonic() + RECONNECT_WAIT_S
-        time.sleep(2.0)  # it disappears first; do not find the old enumeration
+        if stop.wait(2.0):  # it disappears first; do not find the old enumeration
+            return
         while time.monotonic() < deadline:
             if any(d.serial == serial for d in list_devices(self._rs)):
                 return
-            time.sleep(0.5)
+            if stop.wait(0.5):
+                return
         raise DeviceConnectionError(f"RealSense {serial} did not come back within {RECONNECT_WAIT_S} s of a "
                                     "hardware reset (replug it)")
 
