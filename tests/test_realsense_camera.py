@@ -6,6 +6,7 @@ import os
 import sys
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from drivers.checker import check_camera
 from drivers.clock import RealClock
 from drivers.config import CameraConfig
 from drivers.errors import DeviceConnectionError, DeviceTimeoutError, MissingExtraError
+from drivers.realsense import source as source_module
 from drivers.realsense import sdk as rs_sdk
 from drivers.realsense.camera import RealSenseCamera
 from drivers.realsense.source import PipelineSource
@@ -207,6 +209,64 @@ def test_a_stopped_pipeline_source_waits_for_nothing_and_a_stop_ends_its_reset_w
     stop = threading.Event()
     stop.set()
     source.hardware_reset(stop)  # returns at once instead of waiting 15 s for a camera that is not there
+
+
+class PluggableD435:
+    """A device handle for FakeRs; once unplugged its calls raise, like the SDK's for a device gone."""
+
+    def __init__(self, serial):
+        self.serial, self.unplugged = serial, False
+
+    def supports(self, field):
+        return True
+
+    def get_info(self, field):
+        if self.unplugged:
+            raise RuntimeError("device disconnected")
+        return self.serial if field == "serial" else field
+
+    def hardware_reset(self):
+        self.get_info("serial")
+
+
+class FakeRs:
+    """The part of pyrealsense2 that PipelineSource.start/hardware_reset and list_devices touch."""
+
+    camera_info = SimpleNamespace(name="name", serial_number="serial", firmware_version="firmware",
+                                  usb_type_descriptor="usb")
+    stream = SimpleNamespace(color="color", depth="depth")
+    format = SimpleNamespace(bgr8="bgr8", z16="z16")
+
+    def __init__(self, *devices):
+        self.devices = list(devices)
+
+    def context(self):
+        return SimpleNamespace(query_devices=lambda: list(self.devices))
+
+    def config(self):
+        return SimpleNamespace(enable_device=lambda serial: None, enable_stream=lambda *args: None)
+
+    def pipeline(self):
+        return SimpleNamespace(start=lambda settings: SimpleNamespace(get_device=lambda: self.devices[0]),
+                               stop=lambda: None)
+
+
+def test_a_reset_after_an_unplug_waits_for_the_camera_it_had(monkeypatch):
+    monkeypatch.setattr(source_module, "RESET_SETTLE_S", 0.0)
+    monkeypatch.setattr(source_module, "RECONNECT_WAIT_S", 0.1)
+    camera_123 = PluggableD435("123")
+    sdk = FakeRs(camera_123)
+    source = PipelineSource(CameraConfig(type="realsense", serial=""), sdk)  # the first camera found
+    source.start()
+    source.stop()
+    camera_123.unplugged, sdk.devices = True, []
+    for _ in range(2):  # the grabber retries: the serial is remembered, not read from the dead handle
+        with pytest.raises(DeviceConnectionError, match="RealSense 123 did not come back"):
+            source.hardware_reset()
+    sdk.devices = [PluggableD435("123")]  # plugged in again
+    source.hardware_reset()
+    source.start()
+    assert source.description == "RealSense name 123"
 
 
 def test_exposure_settings_reach_the_colour_sensor():

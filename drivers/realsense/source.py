@@ -13,6 +13,7 @@ from drivers.errors import DeviceConnectionError
 from drivers.realsense.sdk import import_rs
 
 RECONNECT_WAIT_S = 15.0  # a D435 takes a few seconds to re-enumerate after a hardware reset
+RESET_SETTLE_S = 2.0  # a reset device disappears first; do not find the old enumeration
 
 
 class FrameSource(Protocol):
@@ -62,6 +63,7 @@ class PipelineSource:
         self._rs = rs or import_rs()
         self._pipeline = None
         self._device = None
+        self._serial = config.serial  # the one found by start(): a reset must wait for that very camera
         self.description = f"RealSense {config.serial or '(first found)'}"
 
     def _find_serial(self) -> str:
@@ -77,7 +79,7 @@ class PipelineSource:
 
     def start(self) -> None:
         rs, config = self._rs, self._config
-        serial = self._find_serial()
+        serial = self._serial = self._find_serial()
         settings = rs.config()
         settings.enable_device(serial)
         settings.enable_stream(rs.stream.color, config.width, config.height, rs.format.bgr8, config.fps)
@@ -103,12 +105,14 @@ class PipelineSource:
 
     def hardware_reset(self, stop: Optional[threading.Event] = None) -> None:
         stop = stop or threading.Event()
-        serial = self._device.get_info(self._rs.camera_info.serial_number) if self._device else self._config.serial
-        if self._device is not None:
-            self._device.hardware_reset()
-        self._device = None
+        serial, device, self._device = self._serial, self._device, None
+        if device is not None:
+            try:
+                device.hardware_reset()
+            except RuntimeError:  # the handle of an unplugged camera: wait for it to come back all the same
+                pass
         deadline = time.monotonic() + RECONNECT_WAIT_S
-        if stop.wait(2.0):  # it disappears first; do not find the old enumeration
+        if stop.wait(RESET_SETTLE_S):
             return
         while time.monotonic() < deadline:
             if any(d.serial == serial for d in list_devices(self._rs)):
