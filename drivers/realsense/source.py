@@ -3,6 +3,7 @@ is the real device through ``rs.pipeline``, chosen by serial number.
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Optional, Protocol
@@ -12,11 +13,13 @@ from drivers.errors import DeviceConnectionError
 from drivers.realsense.sdk import import_rs
 
 RECONNECT_WAIT_S = 15.0  # a D435 takes a few seconds to re-enumerate after a hardware reset
+RESET_SETTLE_S = 2.0  # a reset device disappears first; do not find the old enumeration
 
 
 class FrameSource(Protocol):
-    """start() opens and streams; wait(ms) returns the next frameset or None on timeout; color_sensor()
-    is where exposure options go; hardware_reset() resets the device (it then re-enumerates); stop()."""
+    """start() opens and streams; wait(ms) returns the next frameset, or None on timeout or when not
+    streaming; color_sensor() is where exposure options go; hardware_reset(stop) resets the device and waits
+    for it to re-enumerate, returning early once ``stop`` is set; stop() closes it (again: a no-op)."""
 
     description: str
 
@@ -26,7 +29,7 @@ class FrameSource(Protocol):
 
     def color_sensor(self) -> Any: ...
 
-    def hardware_reset(self) -> None: ...
+    def hardware_reset(self, stop: Optional[threading.Event] = None) -> None: ...
 
     def stop(self) -> None: ...
 
@@ -60,6 +63,7 @@ class PipelineSource:
         self._rs = rs or import_rs()
         self._pipeline = None
         self._device = None
+        self._serial = config.serial  # the one found by start(): a reset must wait for that very camera
         self.description = f"RealSense {config.serial or '(first found)'}"
 
     def _find_serial(self) -> str:
@@ -75,7 +79,7 @@ class PipelineSource:
 
     def start(self) -> None:
         rs, config = self._rs, self._config
-        serial = self._find_serial()
+        serial = self._serial = self._find_serial()
         settings = rs.config()
         settings.enable_device(serial)
         settings.enable_stream(rs.stream.color, config.width, config.height, rs.format.bgr8, config.fps)
@@ -91,23 +95,30 @@ class PipelineSource:
         self.description = f"RealSense {self._device.get_info(rs.camera_info.name)} {serial}"
 
     def wait(self, timeout_ms: int):
+        if self._pipeline is None:  # stopped, or a reconnection failed
+            return None
         ok, frames = self._pipeline.try_wait_for_frames(int(timeout_ms))
         return frames if ok else None
 
     def color_sensor(self):
         return self._device.first_color_sensor()
 
-    def hardware_reset(self) -> None:
-        serial = self._device.get_info(self._rs.camera_info.serial_number) if self._device else self._config.serial
-        if self._device is not None:
-            self._device.hardware_reset()
-        self._device = None
+    def hardware_reset(self, stop: Optional[threading.Event] = None) -> None:
+        stop = stop or threading.Event()
+        serial, device, self._device = self._serial, self._device, None
+        if device is not None:
+            try:
+                device.hardware_reset()
+            except RuntimeError:  # the handle of an unplugged camera: wait for it to come back all the same
+                pass
         deadline = time.monotonic() + RECONNECT_WAIT_S
-        time.sleep(2.0)  # it disappears first; do not find the old enumeration
+        if stop.wait(RESET_SETTLE_S):
+            return
         while time.monotonic() < deadline:
             if any(d.serial == serial for d in list_devices(self._rs)):
                 return
-            time.sleep(0.5)
+            if stop.wait(0.5):
+                return
         raise DeviceConnectionError(f"RealSense {serial} did not come back within {RECONNECT_WAIT_S} s of a "
                                     "hardware reset (replug it)")
 
