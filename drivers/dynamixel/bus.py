@@ -148,8 +148,10 @@ class DynamixelMotorBus(MotorBus):
 
     def _require_model(self) -> TorqueModel:
         if self._torque_model is None:
-            raise DeviceError("motors.model is empty: the model (and so tau_max) is read from the motors at "
-                              "connect(); connect first or set motors.model")
+            # Only a bus built directly (the diagnostics commands) gets here: the registry factory, which the
+            # daemon uses, refuses an empty motors.model because it needs tau_max before connecting.
+            raise DeviceError("motors.model is empty and the motors have not been read yet: connect() reads the "
+                              "model (and so tau_max) from the motors; connect first or set motors.model")
         return self._torque_model
 
     def _make_torque_model(self, models: Sequence[str]) -> TorqueModel:

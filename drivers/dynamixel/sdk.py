@@ -7,7 +7,9 @@
   the OS latency timer is set to 1 ms, see ``usb_latency_timer_ms``). The SDK module constant is left
   untouched: other code in the process that uses the stock PortHandler keeps the stock behaviour.
 - the clock: monotonic instead of wall time (an NTP step cannot stretch or cut a timeout).
-- waiting: a bounded select() on the port instead of a busy loop, so a pending read does not spin a core.
+- waiting: the SDK's receive loop still polls readPort() until its packet timeout, but an empty poll first
+  waits in select() for up to POLL_WAIT_S (0.5 ms), returning as soon as a byte arrives: a pending read
+  wakes about every 0.5 ms instead of spinning a core without pause.
 - exclusive open: a second process (``dnctl motors read`` while the daemon runs) gets a clear "port busy"
   instead of interleaving packets with the daemon.
 """
