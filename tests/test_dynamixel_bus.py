@@ -8,11 +8,14 @@ import time
 
 import numpy as np
 import pytest
+import serial
 
+from drivers.base import Lifecycle
 from drivers.checker import check_motor_bus
 from drivers.clock import RealClock
 from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
+from drivers.dynamixel import bus as bus_module
 from drivers.dynamixel import sdk as dxl_sdk
 from drivers.dynamixel.bus import DynamixelMotorBus
 from drivers.dynamixel.emulator import EmulatorSettings, Fault, Xm430Emulator
@@ -41,6 +44,56 @@ def config_for(emulator, **changes) -> MotorsConfig:
 
 def make_bus(emulator, **changes) -> DynamixelMotorBus:
     return DynamixelMotorBus(config_for(emulator, **changes), clock=time.monotonic)
+
+
+class PortTrouble:
+    """Wraps the port handlers the bus creates (the real SDK PortHandler on the emulator's pty).
+    ``short_sync_writes``: that many SYNC WRITE packets write nothing (the SDK then returns COMM_TX_FAIL).
+    ``unplugged``: every read, write and flush raises SerialException (an OSError), as pyserial does once
+    the U2D2 is pulled out; ``port_calls_until_unplugged``: unplug after that many more calls."""
+
+    def __init__(self, monkeypatch):
+        self.short_sync_writes = 0
+        self.unplugged = False
+        self.port_calls_until_unplugged = None
+        real = bus_module.make_port_handler
+
+        def make(sdk, port_name, latency_timer_ms, exclusive=True):
+            handler = real(sdk, port_name, latency_timer_ms, exclusive)
+            write, read, clear = handler.writePort, handler.readPort, handler.clearPort
+
+            def write_port(packet):
+                self._port_call()
+                if self.short_sync_writes and packet[7] == 0x83:  # the instruction byte: SYNC WRITE
+                    self.short_sync_writes -= 1
+                    return 0
+                return write(packet)
+
+            def read_port(length):
+                self._port_call()
+                return read(length)
+
+            def clear_port():
+                self._port_call()
+                return clear()
+
+            handler.writePort, handler.readPort, handler.clearPort = write_port, read_port, clear_port
+            return handler
+
+        monkeypatch.setattr(bus_module, "make_port_handler", make)
+
+    def _port_call(self):
+        if self.port_calls_until_unplugged is not None:
+            self.port_calls_until_unplugged -= 1
+            if self.port_calls_until_unplugged < 0:
+                self.unplugged, self.port_calls_until_unplugged = True, None
+        if self.unplugged:
+            raise serial.SerialException("write failed: [Errno 5] Input/output error")
+
+
+@pytest.fixture
+def port_trouble(monkeypatch):
+    return PortTrouble(monkeypatch)
 
 
 def test_connect_configures_every_motor_for_current_control(emulator):
@@ -163,6 +216,38 @@ def test_corrupt_and_late_replies_within_the_tolerance_are_survived(emulator):
         time.sleep(0.1)
         bus.read()
         assert bus.health.stale == (False, False)
+        assert emulator.snapshot(1).torque_enabled
+
+
+def test_a_write_that_does_not_go_out_returns_the_goal_the_motors_keep(emulator, port_trouble):
+    with make_bus(emulator, max_consecutive_errors=3) as bus:
+        bus.activate()
+        port_trouble.short_sync_writes = 1
+        assert bus.write([0.1, -0.1]).current_raw.tolist() == [0, 0]  # still activate()'s goal 0
+        sent = bus.write([0.1, -0.1])
+        assert sent.current_raw.tolist() != [0, 0]
+        port_trouble.short_sync_writes = 2
+        for _ in range(2):
+            kept = bus.write([-0.15, 0.15])
+            assert kept.current_raw.tolist() == sent.current_raw.tolist() and kept.timestamp == sent.timestamp
+            assert emulator.snapshot(1).goal_current == sent.current_raw[0]  # the motor did keep it
+        newer = bus.write([-0.15, 0.15])  # a success resets the count of failures in a row
+        assert newer.current_raw[0] < 0 and emulator.snapshot(1).goal_current == newer.current_raw[0]
+        port_trouble.short_sync_writes = 3
+        for _ in range(2):
+            assert bus.write([0.05, 0.05]).current_raw.tolist() == newer.current_raw.tolist()
+        with pytest.raises(DeviceConnectionError, match="sync write failed 3 times in a row"):
+            bus.write([0.05, 0.05])
+        assert bus.fault is not None and not emulator.snapshot(1).torque_enabled
+
+
+def test_activate_refuses_when_the_zero_goal_does_not_go_out(emulator, port_trouble):
+    with make_bus(emulator) as bus:
+        port_trouble.short_sync_writes = 1
+        with pytest.raises(DeviceConnectionError, match="Goal Current 0 before torque on"):
+            bus.activate()
+        assert bus.lifecycle is Lifecycle.PASSIVE and not emulator.snapshot(1).torque_enabled
+        bus.activate()
         assert emulator.snapshot(1).torque_enabled
 
 

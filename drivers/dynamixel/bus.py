@@ -7,8 +7,10 @@ EEPROM items are compared first and written only when different (flash wear). On
 
 Each read() is ONE sync read of the indirect data block: hardware error status, current, velocity,
 position, input voltage, temperature and the bus watchdog for every motor. Each write() is ONE sync write
-of Goal Current. activate(): goal 0, torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead daemon
-stops the motors within that time). deactivate()/disconnect(): goal 0, torque off.
+of Goal Current and returns what the motors hold: a write that fails to go out counts as a bus error
+(``max_consecutive_errors`` in a row are a fault) and returns the previous command, with its own timestamp.
+activate(): goal 0, torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead daemon stops the motors within
+that time). deactivate()/disconnect(): goal 0, torque off.
 
 Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
@@ -110,6 +112,7 @@ class DynamixelMotorBus(MotorBus):
         self._reset_counters()
         self._fault: Optional[DeviceError] = None
         self._fault_needs_reboot = False
+        self._applied: Optional[AppliedCommand] = None  # the last Goal Current that went out (set by activate)
         self.motor_info: tuple[MotorInfo, ...] = ()
 
     # -- properties of the contract
@@ -248,7 +251,13 @@ class DynamixelMotorBus(MotorBus):
             self._initial_read()  # every motor answers and reports no hardware error
             self._fault = None
             try:
-                self._send_currents(np.zeros(len(self._ids), dtype=np.int64))
+                zero = np.zeros(len(self._ids), dtype=np.int64)
+                timestamp = self._clock()
+                result = self._send_currents(zero)
+                if result != COMM_SUCCESS:  # write() reports this goal as applied until a new one goes out
+                    raise DeviceConnectionError(f"motor bus {self._config.port}: Goal Current 0 before torque on "
+                                                f"failed ({describe_result(result)})")
+                self._applied = AppliedCommand(self._torque_model.torque(zero), zero, timestamp)
                 for motor_id in self._ids:
                     self._write_item(motor_id, ct.BUS_WATCHDOG, 0)  # clears a trip of an earlier run
                     self._write_item(motor_id, ct.TORQUE_ENABLE, 1)
@@ -311,9 +320,12 @@ class DynamixelMotorBus(MotorBus):
             if self._bus_errors >= self._config.max_consecutive_errors:
                 self._trip(None, f"Goal Current sync write failed {self._bus_errors} times in a row "
                                  f"({describe_result(result)})")
-        else:
-            self._bus_errors = 0
-        return AppliedCommand(self._torque_model.torque(raw), raw, timestamp)
+            # Not sent (a sync write has no reply: a failure here means the packet did not leave the port
+            # whole): the motors keep the last goal that went out, so that is what is applied.
+            return self._applied
+        self._bus_errors = 0
+        self._applied = AppliedCommand(self._torque_model.torque(raw), raw, timestamp)
+        return self._applied
 
     def _send_currents(self, raw: np.ndarray) -> int:
         for motor_id, value in zip(self._ids, raw):
