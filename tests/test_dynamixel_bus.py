@@ -21,7 +21,7 @@ from drivers.dynamixel.bus import DynamixelMotorBus
 from drivers.dynamixel.emulator import EmulatorSettings, Fault, Xm430Emulator
 from drivers.dynamixel.faults import HardwareError
 from drivers.dynamixel.units import CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S
-from drivers.errors import ConfigError, DeviceConnectionError, MissingExtraError, MotorFault
+from drivers.errors import ConfigError, DeviceConnectionError, DeviceError, MissingExtraError, MotorFault
 from drivers.registry import BackendContext, create_motor_bus
 
 W350_KT = 4.1 / 2.3
@@ -249,6 +249,63 @@ def test_activate_refuses_when_the_zero_goal_does_not_go_out(emulator, port_trou
         assert bus.lifecycle is Lifecycle.PASSIVE and not emulator.snapshot(1).torque_enabled
         bus.activate()
         assert emulator.snapshot(1).torque_enabled
+
+
+def test_an_unplugged_adapter_is_a_bus_fault_and_disconnect_still_closes_the_port(emulator, port_trouble):
+    with make_bus(emulator, watchdog_ms=100) as bus:
+        bus.activate()
+        bus.read()
+        bus.write([0.1, 0.1])
+        port_trouble.unplugged = True
+        with pytest.raises(DeviceConnectionError, match="serial port error during read") as fault:
+            bus.read()
+        assert bus.fault is fault.value
+        assert "torque off NOT confirmed by motor(s) 1, 2" in str(fault.value)  # tried on both, said so
+        with pytest.raises(DeviceConnectionError):
+            bus.write([0.1, 0.1])  # refused: the fault is remembered
+        with pytest.raises(DeviceError, match="torque off not confirmed"):
+            bus.deactivate()  # a DeviceError the loop handles, never a bare OSError
+        bus.disconnect()
+        assert bus.lifecycle is Lifecycle.DISCONNECTED
+    time.sleep(0.15)
+    assert emulator.snapshot(1).delivered_current == 0  # what stopped them: their own bus watchdog
+    port_trouble.unplugged = False
+    with make_bus(emulator) as bus:  # the port was closed: it opens again (exclusively)
+        bus.read()
+
+
+# Port calls before the adapter goes: a sync read flushes (0), writes (1), then reads replies (2); a sync
+# write flushes (0) and writes (1). Each is where pyserial can raise.
+@pytest.mark.parametrize("operation, calls", [("read", 0), ("read", 1), ("read", 2), ("Goal Current write", 0),
+                                              ("Goal Current write", 1)])
+def test_a_serial_error_anywhere_in_a_transaction_is_a_bus_fault(emulator, port_trouble, operation, calls):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        port_trouble.port_calls_until_unplugged = calls
+        with pytest.raises(DeviceConnectionError, match=f"serial port error during {operation}"):
+            bus.read() if operation == "read" else bus.write([0.1, 0.1])
+        assert isinstance(bus.fault, DeviceConnectionError)
+        port_trouble.unplugged = False  # the fake adapter works again: the torque off goes out (not left busy)
+        bus.deactivate()
+    assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+
+
+def test_torque_off_tries_every_motor_when_the_port_raises_for_one(emulator, port_trouble):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        original = bus._packet.write1ByteTxRx
+
+        def refuse_motor_1(port, motor_id, address, value):  # as if the adapter failed on that one packet
+            if motor_id == 1:
+                port.is_using = True
+                raise serial.SerialException("write failed: [Errno 5] Input/output error")
+            return original(port, motor_id, address, value)
+
+        bus._packet.write1ByteTxRx = refuse_motor_1
+        assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == [1]
+        assert not emulator.snapshot(2).torque_enabled  # reached after motor 1 raised
+        bus._packet.write1ByteTxRx = original
+        assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == []  # the port is not left busy
 
 
 def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):

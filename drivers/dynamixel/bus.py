@@ -14,9 +14,11 @@ that time). deactivate()/disconnect(): goal 0, torque off.
 
 Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
-tripped bus watchdog, is a MotorFault at once. On every fault torque off is attempted on all motors
-(one broadcast write, then a confirmed write to each), and writes are refused until activate() again
-(which needs the fault cleared: ``reboot()`` for hardware errors).
+tripped bus watchdog, is a MotorFault at once. A serial port error (pyserial raises OSError once the U2D2
+is unplugged) is a DeviceConnectionError at once. On every fault torque off is attempted on all motors
+(one broadcast write, then a confirmed write to each; a motor the port raises for does not stop the others),
+and writes are refused until activate() again (which needs the fault cleared: ``reboot()`` for hardware
+errors). disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
 
 Threading: one caller at a time. Every bus transaction holds ``self._lock``, so a second thread waits
 instead of corrupting the SDK's shared packet state (the SDK has no lock of its own and answers a
@@ -25,6 +27,7 @@ other processes are kept off the port by the exclusive open.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -240,12 +243,19 @@ class DynamixelMotorBus(MotorBus):
                 self._reset_counters()
                 self._fault = None
                 self._initial_read(hardware=False)
+        except DeviceError:
+            self._close_port()
+            raise
+        except OSError as error:  # the port failed during set-up (unplugged): pyserial raises OSError
+            self._close_port()
+            raise DeviceConnectionError(f"motor bus {config.port}: serial port error during set-up: {error}") \
+                from error
         except BaseException:
             self._close_port()
             raise
 
     def _activate(self) -> None:
-        with self._lock:
+        with self._lock, self._port_errors("activate"):
             if self._fault is not None and self._fault_needs_reboot:
                 raise self._fault
             self._initial_read()  # every motor answers and reports no hardware error
@@ -284,7 +294,7 @@ class DynamixelMotorBus(MotorBus):
         try:
             if self._port is not None:
                 with self._lock:
-                    failed = self._torque_off_all()
+                    failed = self._torque_off_all()  # never raises a serial error: the port is closed anyway
                 if failed:
                     log.error("motors: torque off not confirmed by motor(s) %s at disconnect", failed)
         finally:
@@ -300,7 +310,7 @@ class DynamixelMotorBus(MotorBus):
 
     # -- reads and writes
     def _read(self) -> JointState:
-        with self._lock:
+        with self._lock, self._port_errors("read"):
             timestamp = self._clock()
             replies = self._sync_read()
         self._check_errors(replies)
@@ -312,7 +322,7 @@ class DynamixelMotorBus(MotorBus):
         if self._fault is not None:
             raise self._fault
         raw = self._torque_model.command(torque)
-        with self._lock:
+        with self._lock, self._port_errors("Goal Current write"):
             timestamp = self._clock()
             result = self._send_currents(raw)
         if result != COMM_SUCCESS:
@@ -449,15 +459,32 @@ class DynamixelMotorBus(MotorBus):
 
     def _torque_off_all(self) -> list[int]:
         """Goal 0 and torque off on every motor: one broadcast write (reaches all at once), then a confirmed
-        write per motor (up to ATTEMPTS tries). Returns the ids that did not confirm."""
+        write per motor (up to ATTEMPTS tries). Returns the ids that did not confirm. A serial error is
+        logged, never raised, and the remaining writes are still tried."""
         if self._port is None:
             return list(self._ids)
-        self._port.is_using = False
+        port = self._port
+        port.is_using = False
         if self._writer is not None:
-            self._send_currents(np.zeros(len(self._ids), dtype=np.int64))
-        failed = torque_off_confirmed(self._packet, self._port, self._ids)
-        self._packet.write1ByteTxOnly(self._port, 0xFE, ct.BUS_WATCHDOG.address, 0)  # clears a trip (-1)
+            _attempt(port, "Goal Current 0", lambda: self._send_currents(np.zeros(len(self._ids), dtype=np.int64)))
+        failed = torque_off_confirmed(self._packet, port, self._ids)
+        _attempt(port, "Bus Watchdog clear",  # clears a trip (-1)
+                 lambda: self._packet.write1ByteTxOnly(port, 0xFE, ct.BUS_WATCHDOG.address, 0))
         return failed
+
+    @contextlib.contextmanager
+    def _port_errors(self, what: str):
+        """pyserial raises OSError (SerialException is one) from inside SDK calls once the U2D2 is gone:
+        make it this bus's fault like any other: torque off attempted, the fault remembered,
+        DeviceConnectionError raised."""
+        try:
+            yield
+        except DeviceError:
+            raise  # already ours (DeviceConnectionError and DeviceTimeoutError are OSErrors too)
+        except OSError as error:
+            if self._port is not None:
+                self._port.is_using = False  # the SDK leaves it set when the port raises mid-packet
+            self._trip(None, f"serial port error during {what}: {error} (U2D2 unplugged, or its cable?)")
 
     # -- single-item access (setup, diagnostics)
     def _identify(self, motor_id: int) -> MotorInfo:
@@ -525,7 +552,7 @@ class DynamixelMotorBus(MotorBus):
     def read_item(self, motor_id: int, item: ct.Item) -> int:
         """One control-table item of one motor (diagnostics; not for the control loop)."""
         self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read an item")
-        with self._lock:
+        with self._lock, self._port_errors(f"a read of {item.name}"):
             return self._read_item(motor_id, item)
 
     def reboot(self, ids: Optional[Sequence[int]] = None) -> None:
@@ -536,7 +563,7 @@ class DynamixelMotorBus(MotorBus):
         unknown = set(targets) - set(self._ids)
         if unknown:
             raise ValueError(f"ids {sorted(unknown)} are not on this bus ({list(self._ids)})")
-        with self._lock:
+        with self._lock, self._port_errors("reboot"):
             for motor_id in targets:
                 result, error = self._packet.reboot(self._port, motor_id)
                 self._check(motor_id, "reboot", result, error & ~ALERT_BIT)
@@ -561,14 +588,31 @@ def torque_off_confirmed(packet, port, ids: Sequence[int]) -> list[int]:
     """Torque off: one broadcast write of Torque Enable = 0 (every motor on the bus at once, known or not),
     then a confirmed write to each of ``ids``, up to ATTEMPTS tries each (one lost status packet is no
     failure). packet, port: the SDK's PacketHandler (protocol 2.0) and open PortHandler. Returns the ids that
-    did not confirm. The bus's torque-off and the service's stop hook (diagnostics.torque_off) share it."""
-    packet.write1ByteTxOnly(port, 0xFE, ct.TORQUE_ENABLE.address, 0)
+    did not confirm. A serial error (OSError) is logged, not raised: every motor is still tried, and one the
+    port raised for counts as not confirmed. The bus's torque-off and the service's stop hook
+    (diagnostics.torque_off) share it."""
+    _attempt(port, "broadcast torque off", lambda: packet.write1ByteTxOnly(port, 0xFE, ct.TORQUE_ENABLE.address, 0))
     failed = []
     for motor_id in ids:
         for _ in range(ATTEMPTS):
-            result, _ = packet.write1ByteTxRx(port, motor_id, ct.TORQUE_ENABLE.address, 0)
-            if result == COMM_SUCCESS:
+            reply = _attempt(port, f"torque off of motor {motor_id}",
+                             lambda: packet.write1ByteTxRx(port, motor_id, ct.TORQUE_ENABLE.address, 0))
+            if reply is None:  # the port itself failed: retrying at once will not help; on to the next
+                failed.append(motor_id)
+                break
+            if reply[0] == COMM_SUCCESS:
                 break
         else:
             failed.append(motor_id)
     return failed
+
+
+def _attempt(port, what: str, transaction):
+    """Run one SDK transaction of a torque off; a serial error (OSError) is logged and gives None, so the
+    caller goes on to the other motors."""
+    try:
+        return transaction()
+    except OSError as error:
+        port.is_using = False  # the SDK leaves it set when the port raises mid-packet
+        log.warning("motors: %s: serial port error: %s", what, error)
+        return None

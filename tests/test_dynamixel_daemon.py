@@ -1,0 +1,72 @@
+"""The daemon's control loop on the Dynamixel backend (real dynamixel-sdk, XM430 emulator on a pty) with a fake
+camera, on the real clock: bus failures become FAULT with torque off, and reset_fault brings the loop back."""
+import logging
+import time
+
+import numpy as np
+import pytest
+
+from daemon.loop import ControlLoop
+from daemon.policy import ConstantPolicy
+from daemon.records import Mode
+from daemon.safety import SafetyFilter
+from drivers.base import Lifecycle
+from drivers.clock import RealClock
+from drivers.config import CameraConfig
+from drivers.dynamixel.bus import DynamixelMotorBus
+from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
+from drivers.fake import FakeCamera
+from test_daemon_loop import INFO, TARGET, Recorder, StubPerception, stub_chamfer
+from test_dynamixel_bus import PortTrouble, config_for
+
+
+@pytest.fixture
+def emulator():
+    with Xm430Emulator(EmulatorSettings(ids=(1, 2))) as running:
+        yield running
+
+
+def make_loop(emulator):
+    clock = RealClock()
+    motors = DynamixelMotorBus(config_for(emulator), clock=clock.now)
+    sink = Recorder()
+    loop = ControlLoop(clock=clock, camera=FakeCamera(CameraConfig(type="fake"), clock=clock.now), motors=motors,
+                       perception=StubPerception(), safety=SafetyFilter(motors.tau_max, 0.0, 0.5), period=1 / 30,
+                       chamfer=stub_chamfer, max_frame_age_s=0.2, sinks=[sink.cycle], event_sinks=[sink.event])
+    return loop, motors, sink
+
+
+def start_control(loop) -> None:
+    loop.load_policy(ConstantPolicy([0.05, 0.05]), INFO)
+    assert loop.set_target(TARGET)  # IDLE with a model: control starts, torque on
+
+
+def test_an_unplugged_adapter_faults_the_loop_which_keeps_running_and_resets_once_it_is_back(
+        emulator, monkeypatch, caplog):
+    trouble = PortTrouble(monkeypatch)
+    loop, motors, sink = make_loop(emulator)
+    with loop, caplog.at_level(logging.ERROR):
+        loop.run(cycles=2)
+        start_control(loop)
+        loop.run(cycles=3)
+        assert emulator.snapshot(1).torque_enabled and emulator.snapshot(1).delivered_current > 0
+        trouble.unplugged = True
+        loop.run(cycles=5)  # the fault cycle and four more: the loop keeps running
+        assert loop.mode is Mode.FAULT and motors.lifecycle is Lifecycle.PASSIVE
+        assert "DeviceConnectionError" in loop.status().fault and "serial port error" in loop.status().fault
+        assert [e.error for e in sink.events if e.kind == "fault"][0] == "DeviceConnectionError"
+        assert [r.mode for r in sink.cycles[-4:]] == [Mode.FAULT] * 4
+        assert "unexpected error" not in caplog.text
+        time.sleep(0.15)  # past the 100 ms Bus Watchdog: what stops motors the daemon can no longer reach
+        assert emulator.snapshot(1).delivered_current == 0 and emulator.snapshot(2).delivered_current == 0
+        assert loop.reset_fault() is Mode.FAULT  # still unplugged: the old port closed, a new one fails to open
+        assert "serial port error" in loop.status().fault
+        trouble.unplugged = False
+        assert loop.reset_fault() is Mode.IDLE
+        assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+        loop.run(cycles=3)
+        assert loop.mode is Mode.IDLE and loop.status().fault is None
+        start_control(loop)
+        loop.run(cycles=3)
+        assert loop.mode is Mode.CONTROL and emulator.snapshot(2).torque_enabled
+    assert not emulator.snapshot(1).torque_enabled and np.all(sink.cycles[-1].torque != 0)
