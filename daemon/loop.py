@@ -17,8 +17,9 @@ jumps to each deadline); IDLE and FAULT are paced in real time (one cycle per re
 simulated daemon does not burn a core while virtual time still advances one period per cycle.
 
 Faults: a DeviceError, an UnsafeCommand from the safety filter or any other exception in a cycle turns the
-torque off and enters FAULT with the reason published; ``reset_fault()`` reopens the devices. ``close()``
-(every way out: stop, signals, exceptions) ends any recording and leaves every device disconnected.
+torque off and enters FAULT with the reason published; ``reset_fault()`` reopens the devices and clears
+the faults the motors latch. ``close()`` (every way out: stop, signals, exceptions) ends any recording and
+leaves every device disconnected.
 
 Threads: every method that changes state runs on the control thread (through the Mailbox in the daemon,
 directly in-process); ``status()`` and ``post_event()`` may be called from any thread.
@@ -593,7 +594,9 @@ class ControlLoop:
         return frame
 
     def reset_fault(self) -> Mode:
-        """FAULT -> IDLE after reopening the devices; a device that still fails keeps FAULT."""
+        """FAULT -> IDLE after reopening the devices and clearing the faults the motors latch (an XM430's
+        hardware error, cleared only by a reboot: ``MotorBus.clear_latched_faults``, torque off); a device
+        that still fails, or a latched fault that persists, keeps FAULT with the new reason."""
         if self._mode is not Mode.FAULT:
             raise ModeError(f"reset_fault needs FAULT; the daemon is in {self._mode.value}")
         try:
@@ -602,6 +605,7 @@ class ControlLoop:
             self._camera.connect()
             self._camera.activate()
             self._motors.connect()
+            self._motors.clear_latched_faults()
         except DeviceError as error:
             self._fault = f"{type(error).__name__}: {error}"
             self._emit(Faulted(self._fault, type(error).__name__))

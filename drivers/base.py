@@ -141,6 +141,14 @@ class MotorBus(Device):
         self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read")
         return self._read()
 
+    def clear_latched_faults(self) -> None:
+        """Clear the faults the actuators keep until told to (an XM430 keeps a hardware error, and its torque
+        cut, until a REBOOT), so that a fault reset recovers in the process that holds the bus. Only while
+        PASSIVE (torque off). Raises DeviceError naming the actuator when a fault persists (its cause is
+        not fixed). The daemon's reset_fault calls it after reconnecting."""
+        self._require(Lifecycle.PASSIVE, action="clear latched faults")
+        self._clear_latched_faults()
+
     def write(self, torque) -> AppliedCommand:
         self._require(Lifecycle.ACTIVE, action="write torque")
         torque = np.asarray(torque, dtype=np.float64)
@@ -153,6 +161,9 @@ class MotorBus(Device):
 
     @abc.abstractmethod
     def _read(self) -> JointState: ...
+
+    def _clear_latched_faults(self) -> None:
+        """Default: the backend latches no faults (fake, sim)."""
 
     @abc.abstractmethod
     def _write(self, torque: np.ndarray) -> AppliedCommand:

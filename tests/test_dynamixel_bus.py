@@ -21,7 +21,8 @@ from drivers.dynamixel.bus import DynamixelMotorBus
 from drivers.dynamixel.emulator import EmulatorSettings, Fault, Xm430Emulator
 from drivers.dynamixel.faults import HardwareError
 from drivers.dynamixel.units import CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S
-from drivers.errors import ConfigError, DeviceConnectionError, DeviceError, MissingExtraError, MotorFault
+from drivers.errors import (ConfigError, DeviceConnectionError, DeviceError, LifecycleError, MissingExtraError,
+                            MotorFault)
 from drivers.registry import BackendContext, create_motor_bus
 
 W350_KT = 4.1 / 2.3
@@ -329,6 +330,34 @@ def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):
         bus.read()
         bus.write([0.05, 0.05])
         assert emulator.snapshot(2).torque_enabled
+
+
+def test_clear_latched_faults_reboots_exactly_the_motors_with_a_hardware_error(emulator):
+    reboots = lambda: [emulator.snapshot(i).reboots for i in (1, 2)]  # noqa: E731
+    with make_bus(emulator) as bus:
+        bus.clear_latched_faults()
+        assert reboots() == [0, 0]  # nothing latched: nothing rebooted
+        bus.activate()
+        bus.read()
+        emulator.set_hardware_error(2, HardwareError.OVERLOAD, cause_persists=True)
+        with pytest.raises(MotorFault, match="dnctl reset-fault"):
+            bus.read()
+        with pytest.raises(LifecycleError):
+            bus.clear_latched_faults()  # only with torque off
+        bus.deactivate()
+        with pytest.raises(MotorFault, match="overload") as fault:
+            bus.clear_latched_faults()  # rebooted, and the error is back: the cause persists
+        assert fault.value.motor_id == 2 and reboots() == [0, 1]
+        with pytest.raises(MotorFault, match="overload"):
+            bus.activate()
+        emulator.set_hardware_error(2, HardwareError.OVERLOAD)  # cause fixed; still latched until a reboot
+        bus.clear_latched_faults()
+        assert reboots() == [0, 2] and emulator.snapshot(2).hardware_error == 0
+        assert emulator.snapshot(2).operating_mode == ct.OPERATING_MODE_CURRENT  # set up again
+        bus.activate()
+        bus.read()
+        bus.write([0.05, 0.05])
+        assert emulator.snapshot(2).torque_enabled and emulator.snapshot(2).goal_current > 0
 
 
 def test_a_motor_with_a_latched_error_can_still_be_connected_to_and_rebooted(emulator, caplog):

@@ -15,6 +15,7 @@ from drivers.clock import RealClock
 from drivers.config import CameraConfig
 from drivers.dynamixel.bus import DynamixelMotorBus
 from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
+from drivers.dynamixel.faults import HardwareError
 from drivers.fake import FakeCamera
 from test_daemon_loop import INFO, TARGET, Recorder, StubPerception, stub_chamfer
 from test_dynamixel_bus import PortTrouble, config_for
@@ -70,3 +71,27 @@ def test_an_unplugged_adapter_faults_the_loop_which_keeps_running_and_resets_onc
         loop.run(cycles=3)
         assert loop.mode is Mode.CONTROL and emulator.snapshot(2).torque_enabled
     assert not emulator.snapshot(1).torque_enabled and np.all(sink.cycles[-1].torque != 0)
+
+
+def test_reset_fault_reboots_a_motor_with_a_latched_hardware_error_and_keeps_fault_while_it_persists(emulator):
+    loop, motors, sink = make_loop(emulator)
+    with loop:
+        loop.run(cycles=2)
+        start_control(loop)
+        loop.run(cycles=2)
+        emulator.set_hardware_error(2, HardwareError.OVERLOAD, cause_persists=True)
+        loop.run(cycles=2)
+        assert loop.mode is Mode.FAULT and "motor 2: hardware error: overload" in loop.status().fault
+        assert "`dnctl reset-fault`" in loop.status().fault  # what to do while the daemon holds the port
+        assert loop.reset_fault() is Mode.FAULT  # rebooted, and the overload is back
+        assert "MotorFault: motor 2: hardware error: overload" in loop.status().fault
+        assert [emulator.snapshot(i).reboots for i in (1, 2)] == [0, 1]
+        emulator.set_hardware_error(2, HardwareError.OVERLOAD)  # the cause fixed, the error still latched
+        assert loop.reset_fault() is Mode.IDLE
+        assert [emulator.snapshot(i).reboots for i in (1, 2)] == [0, 2]
+        assert emulator.snapshot(2).hardware_error == 0 and not emulator.snapshot(2).torque_enabled
+        loop.run(cycles=2)
+        start_control(loop)  # the activation that faulted again before, with the error still latched
+        loop.run(cycles=3)
+        assert loop.mode is Mode.CONTROL and emulator.snapshot(2).torque_enabled
+    assert [e.kind for e in sink.events].count("fault") == 2  # the overload, then the failed reset

@@ -113,6 +113,15 @@ def test_injected_faults(bus):
     time.sleep(0.25)
     assert ph.read1ByteTxRx(port, 2, ct.HARDWARE_ERROR_STATUS.address)[:2] == (0, sdk.COMM_SUCCESS)
     assert emulator.snapshot(2).reboots == 1
+    emulator.set_hardware_error(2, HardwareError.INPUT_VOLTAGE, cause_persists=True)  # the supply stays low
+    assert ph.reboot(port, 2)[0] == sdk.COMM_SUCCESS
+    time.sleep(0.25)
+    assert ph.read1ByteTxRx(port, 2, ct.HARDWARE_ERROR_STATUS.address)[:2] == (HardwareError.INPUT_VOLTAGE,
+                                                                                sdk.COMM_SUCCESS)
+    emulator.set_hardware_error(2, HardwareError.INPUT_VOLTAGE)  # fixed, but latched until the next reboot
+    assert ph.reboot(port, 2)[0] == sdk.COMM_SUCCESS
+    time.sleep(0.25)
+    assert ph.read1ByteTxRx(port, 2, ct.HARDWARE_ERROR_STATUS.address)[:2] == (0, sdk.COMM_SUCCESS)
 
 
 def test_a_motor_at_another_baud_rate_does_not_answer():

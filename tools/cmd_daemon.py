@@ -39,7 +39,8 @@ def register(subparsers, common) -> None:
     add("control", cmd_control, "start control toward the stored target (needs a model)")
     add("load-model", cmd_load_model, "load an exported model (checked against the hardware)").add_argument(
         "path", metavar="PATH")
-    add("reset-fault", cmd_reset_fault, "leave FAULT: reopen the devices, back to IDLE")
+    add("reset-fault", cmd_reset_fault, "leave FAULT: reopen the devices, reboot motors that report a hardware "
+        "error, back to IDLE")
     add("watch", cmd_watch, "live view: mode, rate, misses, torque, chamfer").add_argument(
         "--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     parser = add("telemetry", cmd_telemetry, "print telemetry messages as JSON lines")

@@ -17,8 +17,8 @@ Faults. A motor whose reply is missing or corrupt keeps its last good values (``
 tripped bus watchdog, is a MotorFault at once. A serial port error (pyserial raises OSError once the U2D2
 is unplugged) is a DeviceConnectionError at once. On every fault torque off is attempted on all motors
 (one broadcast write, then a confirmed write to each; a motor the port raises for does not stop the others),
-and writes are refused until activate() again (which needs the fault cleared: ``reboot()`` for hardware
-errors). disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
+and writes are refused until activate() again (which needs the fault cleared for hardware errors:
+``clear_latched_faults()`` reboots exactly the motors that report one, ``reboot()`` the ones named). disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
 
 Threading: one caller at a time. Every bus transaction holds ``self._lock``, so a second thread waits
 instead of corrupting the SDK's shared packet state (the SDK has no lock of its own and answers a
@@ -193,6 +193,7 @@ class DynamixelMotorBus(MotorBus):
         self._consecutive = np.zeros(m, dtype=np.int64)
         self._total_errors = np.zeros(m, dtype=np.int64)
         self._last_error = [""] * m
+        self._hardware_status = np.zeros(m, dtype=np.int64)  # Hardware Error Status, from the last good read
         self._transactions = 0
         self._bus_errors = 0
 
@@ -403,6 +404,7 @@ class DynamixelMotorBus(MotorBus):
             self._temperature[k] = float(temperature)
             self._stale[k] = False
             self._consecutive[k] = 0
+            self._hardware_status[k] = status
             if status or error & ALERT_BIT:
                 hardware_faults.append((motor_id, status, error))
             if to_signed(watchdog, 8) == ct.BUS_WATCHDOG_TRIPPED:
@@ -415,7 +417,9 @@ class DynamixelMotorBus(MotorBus):
             motor_id, status, error = hardware_faults[0]
             self._trip(motor_id, f"hardware error: {describe_hardware_error(status)}"
                                  f"{'' if status else ' (' + describe_packet_error(error) + ')'}; torque is cut "
-                                 f"until a reboot: `dnctl motors reboot --port {self._config.port} --ids {motor_id}`",
+                                 "until the motor is rebooted: fix the cause, then `dnctl reset-fault` (the daemon "
+                                 "reboots it), or with no daemon running `dnctl motors reboot --port "
+                                 f"{self._config.port} --ids {motor_id}`",
                        needs_reboot=True)
         if watchdog_faults:
             self._trip(watchdog_faults[0],
@@ -554,6 +558,16 @@ class DynamixelMotorBus(MotorBus):
         self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read an item")
         with self._lock, self._port_errors(f"a read of {item.name}"):
             return self._read_item(motor_id, item)
+
+    def _clear_latched_faults(self) -> None:
+        """REBOOT exactly the motors whose Hardware Error Status is non-zero (``reboot``, which ends with a
+        hardware-checked read): a MotorFault names a motor whose error persists. No error, no reboot."""
+        with self._lock, self._port_errors("clearing hardware errors"):
+            self._initial_read(hardware=False)  # a fresh Hardware Error Status of every motor
+            latched = [motor_id for motor_id, status in zip(self._ids, self._hardware_status) if status]
+            if latched:
+                log.warning("motors: rebooting motor(s) %s to clear their hardware error", latched)
+                self.reboot(latched)
 
     def reboot(self, ids: Optional[Sequence[int]] = None) -> None:
         """REBOOT the given motors (default: all), wait until they answer, set them up again and clear the

@@ -7,7 +7,7 @@ torque is on, Goal Current within Current Limit); Return Delay Time; Status Retu
 (1..127 x 20 ms, armed only with torque on, fed by every instruction that concerns the motor; on expiry
 the motor stops, the item reads -1 and goal writes fail with a data range error until 0 is written);
 hardware errors (the alert bit in every status packet, torque cut by the Shutdown mask, cleared only by
-REBOOT). Injected faults per motor: no reply, corrupt CRC, late reply, for N replies or until cleared.
+REBOOT, or set again by it while their cause persists). Injected faults per motor: no reply, corrupt CRC, late reply, for N replies or until cleared.
 
 The delivered current (goal current while torque is on, clamped to Current Limit) drives a ``Plant``
 (``plant.PlantSpec``): Present Position/Velocity/Current come from it, quantised to device units.
@@ -129,6 +129,7 @@ class EmulatedMotor:
         self.silent_until = 0.0
         self.faults: collections.deque[list] = collections.deque()
         self.pinned: dict[str, int] = {}
+        self.error_cause = 0  # hardware error bits whose cause persists: a REBOOT latches them again
         self.instructions_seen = 0
         self.rejected_goal_writes = 0
         self.reboots = 0
@@ -230,7 +231,8 @@ class EmulatedMotor:
         self._put(ct.PRESENT_VELOCITY, self.pinned.get("velocity", round(velocity_rad_s / VELOCITY_UNIT_RAD_S)))
         self._put(ct.PRESENT_CURRENT, self.pinned.get("current", int(current_units)))
 
-    def set_hardware_error(self, bits: int) -> None:
+    def set_hardware_error(self, bits: int, cause_persists: bool = False) -> None:
+        self.error_cause = bits if cause_persists else 0
         self._put(ct.HARDWARE_ERROR_STATUS, bits)
         if bits & self.get(ct.SHUTDOWN):
             self._put(ct.TORQUE_ENABLE, 0)
@@ -251,6 +253,8 @@ class EmulatedMotor:
         for (base, _), saved in zip(_INDIRECT_ADDRESS_RANGES, indirect):
             self.table[base:base + len(saved)] = saved
         self.set_environment(*environment)
+        if self.error_cause:  # e.g. a supply still out of range: detected again at start-up
+            self.set_hardware_error(self.error_cause, cause_persists=True)
         self.silent_until = now + duration_s
         self.reboots += 1
 
@@ -485,8 +489,8 @@ class EmulatorCore:
         for i in ([motor_id] if motor_id is not None else sorted(self.all_motors)):
             self.all_motors[i].faults.clear()
 
-    def rpc_set_hardware_error(self, motor_id: int, bits: int) -> None:
-        self.all_motors[motor_id].set_hardware_error(bits)
+    def rpc_set_hardware_error(self, motor_id: int, bits: int, cause_persists: bool = False) -> None:
+        self.all_motors[motor_id].set_hardware_error(bits, cause_persists)
 
     def rpc_set_environment(self, motor_id: int, voltage_raw=None, temperature_raw=None) -> None:
         self.all_motors[motor_id].set_environment(voltage_raw, temperature_raw)
@@ -646,8 +650,10 @@ class Xm430Emulator:
     def clear_faults(self, motor_id: Optional[int] = None) -> None:
         self._call("clear_faults", motor_id)
 
-    def set_hardware_error(self, motor_id: int, bits: int) -> None:
-        self._call("set_hardware_error", motor_id, int(bits))
+    def set_hardware_error(self, motor_id: int, bits: int, cause_persists: bool = False) -> None:
+        """Latch ``bits`` in Hardware Error Status. cause_persists: a REBOOT latches them again (until this is
+        called again without it: the cause fixed, the error still latched until the next REBOOT)."""
+        self._call("set_hardware_error", motor_id, int(bits), bool(cause_persists))
 
     def set_environment(self, motor_id: int, voltage_raw: Optional[int] = None,
                         temperature_raw: Optional[int] = None) -> None:
