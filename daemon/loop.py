@@ -54,6 +54,9 @@ log = logging.getLogger("dnctl.loop")
 
 # Deadlines fall this long after a camera capture time (see restart_schedule).
 FRAME_MARGIN_S = 0.001
+# reset_fault may block the control thread this long (a camera's first frame can take 10 s, motor reboots
+# seconds) before the heartbeat, and with it the systemd watchdog, counts the loop as stalled.
+RESET_FAULT_MAX_S = 30.0
 _tick = time.perf_counter  # work durations: real time, whatever the loop clock
 
 
@@ -596,9 +599,11 @@ class ControlLoop:
     def reset_fault(self) -> Mode:
         """FAULT -> IDLE after reopening the devices and clearing the faults the motors latch (an XM430's
         hardware error, cleared only by a reboot: ``MotorBus.clear_latched_faults``, torque off); a device
-        that still fails, or a latched fault that persists, keeps FAULT with the new reason."""
+        that still fails, or a latched fault that persists, keeps FAULT with the new reason. The heartbeat
+        is excused for up to RESET_FAULT_MAX_S meanwhile: a slow reconnect is not a stalled loop."""
         if self._mode is not Mode.FAULT:
             raise ModeError(f"reset_fault needs FAULT; the daemon is in {self._mode.value}")
+        self.heartbeat.excuse(time.monotonic() + RESET_FAULT_MAX_S)
         try:
             self._motors.disconnect()
             self._camera.disconnect()
@@ -610,6 +615,8 @@ class ControlLoop:
             self._fault = f"{type(error).__name__}: {error}"
             self._emit(Faulted(self._fault, type(error).__name__))
             return self._mode
+        finally:
+            self.heartbeat.beat(time.monotonic())  # ends the excuse: the devices are done, one way or the other
         self._perception.reset()
         self._fault = None
         self._frame = None

@@ -179,7 +179,11 @@ class Stopping(Event):
 
 
 class Heartbeat:
-    """Real (monotonic) time of the last finished cycle, for the watchdog and status.healthy."""
+    """Real (monotonic) time of the last finished cycle, for the watchdog and status.healthy.
+
+    ``excuse(until)``: the control thread is busy on purpose until at most ``until`` (reset_fault reopening
+    the devices, torque off, can take seconds): the age is 0 until then and counts from ``until`` after it,
+    so a reconnect that hangs past its bound still stops the systemd watchdog. The next beat() ends it."""
 
     def __init__(self):
         self._last: Optional[float] = None  # one float assignment: atomic under the GIL
@@ -187,6 +191,9 @@ class Heartbeat:
     def beat(self, now: float) -> None:
         self._last = now
 
+    def excuse(self, until: float) -> None:
+        self._last = until  # a beat due then: age() reads it as 0 until that time
+
     def age(self, now: float) -> float:
         last = self._last
-        return float("inf") if last is None else now - last
+        return float("inf") if last is None else max(0.0, now - last)

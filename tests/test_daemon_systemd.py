@@ -11,6 +11,10 @@ import numpy as np
 import pytest
 
 from daemon.notify import Notifier, Watchdog, watchdog_interval
+from daemon.records import Heartbeat, Mode
+from drivers.errors import DeviceConnectionError
+from drivers.fake import FakeCamera
+from test_daemon_loop import make_loop
 from test_daemon_support import DaemonProcess, wait_until
 
 WATCHDOG_USEC = 300_000  # pings every 0.15 s
@@ -133,6 +137,76 @@ def test_watchdog_thread_withholds_pings_when_unhealthy(tmp_path):
         time.sleep(0.2)
         assert len(listener.times("WATCHDOG=1")) == count and watchdog.withheld > 0
     finally:
+        watchdog.stop()
+        listener.close()
+
+
+def test_an_excused_heartbeat_is_fresh_until_its_bound_then_ages_from_it():
+    heartbeat = Heartbeat()
+    assert heartbeat.age(5.0) == float("inf")
+    heartbeat.beat(10.0)
+    heartbeat.excuse(until=40.0)
+    assert heartbeat.age(20.0) == 0.0 and heartbeat.age(39.9) == 0.0
+    assert heartbeat.age(41.0) == pytest.approx(1.0)  # hung past its bound: it stalls as usual
+    heartbeat.beat(42.0)
+    assert heartbeat.age(42.5) == pytest.approx(0.5)
+
+
+class SlowToReopenCamera(FakeCamera):
+    """Its reads fail while ``unplugged``; then connect() blocks until ``release`` is set, as a camera that
+    takes seconds to come back (a D435's first frames after a reset)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.unplugged = False
+        self.connecting = threading.Event()
+        self.release = threading.Event()
+
+    def _connect(self):
+        if self.unplugged:
+            self.connecting.set()
+            self.release.wait(30)
+            self.unplugged = False
+        super()._connect()
+
+    def _read(self):
+        if self.unplugged:
+            raise DeviceConnectionError("camera unplugged")
+        return super()._read()
+
+
+def test_the_watchdog_keeps_pinging_while_reset_fault_waits_for_a_slow_camera(tmp_path):
+    stall_s = 0.1  # daemon.watchdog_stall_s: without the excuse the pings stop this long after the last cycle
+    listener = NotifyListener(str(tmp_path / "n.sock"))
+    loop, _, _ = make_loop(camera_cls=SlowToReopenCamera)
+    camera = loop.camera
+    watchdog = Watchdog(Notifier(str(tmp_path / "n.sock")), 0.02,
+                        lambda: loop.heartbeat.age(time.monotonic()) < stall_s).start()
+    resetter = None
+    try:
+        with loop:
+            loop.run(cycles=2)
+            camera.unplugged = True
+            loop.run(cycles=1)
+            assert loop.mode is Mode.FAULT
+            result = []
+            resetter = threading.Thread(target=lambda: result.append(loop.reset_fault()))
+            resetter.start()
+            assert camera.connecting.wait(10)
+            blocked_at = time.monotonic()
+            # A ping when the last cycle is three stall bounds old: the reconnect is not taken for a stall.
+            assert wait_until(lambda: np.any(listener.times("WATCHDOG=1") > blocked_at + 3 * stall_s), 10)
+            assert resetter.is_alive() and not camera.release.is_set()  # still inside connect()
+            camera.release.set()
+            resetter.join(10)
+            assert result == [Mode.IDLE]
+            assert loop.heartbeat.age(time.monotonic() + 1.0) > 0.5  # the excuse ended with the reset
+            loop.run(cycles=2)
+            assert loop.mode is Mode.IDLE
+    finally:
+        camera.release.set()
+        if resetter is not None:
+            resetter.join(10)
         watchdog.stop()
         listener.close()
 

@@ -20,7 +20,9 @@ from daemon.endpoints import ClientCurve, Endpoints, apply_client_curve, client_
 from drivers.errors import DnctlError
 
 # Per-command reply timeouts (s) beyond the default: these do real work before answering.
-SLOW_COMMANDS = {"load_model": 60.0, "record": 10.0, "set_target": 5.0}
+# reset_fault: longer than daemon.loop.RESET_FAULT_MAX_S (30 s), or a slow reconnect would be retried and
+# the retry refused (bad_state) after a reset that worked.
+SLOW_COMMANDS = {"load_model": 60.0, "record": 10.0, "set_target": 5.0, "reset_fault": 35.0}
 
 
 class DaemonUnavailable(DnctlError):
