@@ -4,7 +4,8 @@ A notification is one datagram ("READY=1", "WATCHDOG=1", "STOPPING=1", "STATUS=.
 socket named by $NOTIFY_SOCKET ("@" at the start means the abstract namespace). With $WATCHDOG_USEC set
 (WatchdogSec= in the unit) the Watchdog thread sends WATCHDOG=1 every half period, but only while
 ``healthy()`` says the control loop finished a cycle recently (or is in a bounded reset_fault: see
-``Heartbeat.excuse``): a stalled loop stops the pings and systemd restarts the service. Without $NOTIFY_SOCKET everything here is a no-op.
+``Heartbeat.excuse``): a stalled loop stops the pings and systemd restarts the service. Without
+$NOTIFY_SOCKET everything here is a no-op.
 """
 from __future__ import annotations
 

@@ -89,7 +89,8 @@ def check_motor_bus(make: Callable[[], MotorBus]) -> None:
         _expect_lifecycle_error(lambda: bus.write(np.zeros(m)), "write() while passive raises LifecycleError")
         bus.clear_latched_faults()  # nothing latched on a healthy bus: it must succeed
         bus.activate()
-        _expect_lifecycle_error(bus.clear_latched_faults, "clear_latched_faults() while active raises LifecycleError")
+        _expect_lifecycle_error(bus.clear_latched_faults,
+                                "clear_latched_faults() while active raises LifecycleError")
         applied = bus.write(np.zeros(m))
         _check(isinstance(applied, AppliedCommand), "write() returns an AppliedCommand")
         _check(bool(np.allclose(applied.torque, 0.0, atol=1e-2)), "zero torque is applied as (about) zero")

@@ -18,7 +18,8 @@ tripped bus watchdog, is a MotorFault at once. A serial port error (pyserial rai
 is unplugged) is a DeviceConnectionError at once. On every fault torque off is attempted on all motors
 (one broadcast write, then a confirmed write to each; a motor the port raises for does not stop the others),
 and writes are refused until activate() again (which needs the fault cleared for hardware errors:
-``clear_latched_faults()`` reboots exactly the motors that report one, ``reboot()`` the ones named). disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
+``clear_latched_faults()`` reboots exactly the motors that report one, ``reboot()`` the ones named).
+disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
 
 Threading: one caller at a time. Every bus transaction holds ``self._lock``, so a second thread waits
 instead of corrupting the SDK's shared packet state (the SDK has no lock of its own and answers a
@@ -417,8 +418,8 @@ class DynamixelMotorBus(MotorBus):
             motor_id, status, error = hardware_faults[0]
             self._trip(motor_id, f"hardware error: {describe_hardware_error(status)}"
                                  f"{'' if status else ' (' + describe_packet_error(error) + ')'}; torque is cut "
-                                 "until the motor is rebooted: fix the cause, then `dnctl reset-fault` (the daemon "
-                                 "reboots it), or with no daemon running `dnctl motors reboot --port "
+                                 "until the motor is rebooted: fix the cause, then `dnctl reset-fault` (the "
+                                 "daemon reboots it), or with no daemon running `dnctl motors reboot --port "
                                  f"{self._config.port} --ids {motor_id}`",
                        needs_reboot=True)
         if watchdog_faults:
@@ -605,7 +606,8 @@ def torque_off_confirmed(packet, port, ids: Sequence[int]) -> list[int]:
     did not confirm. A serial error (OSError) is logged, not raised: every motor is still tried, and one the
     port raised for counts as not confirmed. The bus's torque-off and the service's stop hook
     (diagnostics.torque_off) share it."""
-    _attempt(port, "broadcast torque off", lambda: packet.write1ByteTxOnly(port, 0xFE, ct.TORQUE_ENABLE.address, 0))
+    _attempt(port, "broadcast torque off",
+             lambda: packet.write1ByteTxOnly(port, 0xFE, ct.TORQUE_ENABLE.address, 0))
     failed = []
     for motor_id in ids:
         for _ in range(ATTEMPTS):

@@ -7,7 +7,8 @@ torque is on, Goal Current within Current Limit); Return Delay Time; Status Retu
 (1..127 x 20 ms, armed only with torque on, fed by every instruction that concerns the motor; on expiry
 the motor stops, the item reads -1 and goal writes fail with a data range error until 0 is written);
 hardware errors (the alert bit in every status packet, torque cut by the Shutdown mask, cleared only by
-REBOOT, or set again by it while their cause persists). Injected faults per motor: no reply, corrupt CRC, late reply, for N replies or until cleared.
+REBOOT, or set again by it while their cause persists). Injected faults per motor: no reply, corrupt CRC,
+late reply, for N replies or until cleared.
 
 The delivered current (goal current while torque is on, clamped to Current Limit) drives a ``Plant``
 (``plant.PlantSpec``): Present Position/Velocity/Current come from it, quantised to device units.
