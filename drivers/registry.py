@@ -3,27 +3,39 @@
 Backends are named by import path and loaded only when chosen, so the simulation path never imports a
 vendor SDK and no module registers itself as an import side effect. A backend factory takes its config
 section and a ``BackendContext`` (shared state for backends that must share one world, like the sim's
-camera and motors) and returns an unconnected device.
+camera and motors) and returns an unconnected device. A motor bus backend may also name a torque-off hook:
+how to turn torque off with no daemon running (`dnctl torque-off`, systemd's ExecStopPost).
 """
 from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Optional
 
 from drivers.base import Camera, MotorBus
 from drivers.errors import ConfigError
 
-# type -> "module:factory". The factory is called as factory(section_config, context).
-CAMERA_BACKENDS: dict[str, str] = {
-    "sim": "sim_backend.devices:create_camera",
-    "fake": "drivers.fake:create_camera",
-    "realsense": "drivers.realsense:create_camera",
+
+@dataclass(frozen=True)
+class Backend:
+    """factory: "module:function", called as factory(section_config, context).
+    torque_off (motor buses): "module:function" or "", called as torque_off(section_config) -> the ids that
+    did not confirm; for a bus whose connect() could be stopped by one dead motor (a ping, a set-up write).
+    "": connecting and disconnecting is the torque off (connect() ends PASSIVE, torque off by contract)."""
+
+    factory: str
+    torque_off: str = ""
+
+
+CAMERA_BACKENDS: dict[str, Backend] = {
+    "sim": Backend("sim_backend.devices:create_camera"),
+    "fake": Backend("drivers.fake:create_camera"),
+    "realsense": Backend("drivers.realsense:create_camera"),
 }
-MOTOR_BUS_BACKENDS: dict[str, str] = {
-    "sim": "sim_backend.devices:create_motor_bus",
-    "fake": "drivers.fake:create_motor_bus",
-    "dynamixel": "drivers.dynamixel:create_motor_bus",
+MOTOR_BUS_BACKENDS: dict[str, Backend] = {
+    "sim": Backend("sim_backend.devices:create_motor_bus"),
+    "fake": Backend("drivers.fake:create_motor_bus"),
+    "dynamixel": Backend("drivers.dynamixel:create_motor_bus", torque_off="drivers.dynamixel:torque_off"),
 }
 
 
@@ -45,18 +57,27 @@ class BackendContext:
         return self._shared[key]
 
 
-def _load(table: dict[str, str], kind: str, type_name: str) -> Callable:
+def _entry(table: dict[str, Backend], kind: str, type_name: str) -> Backend:
     try:
-        target = table[type_name]
+        return table[type_name]
     except KeyError:
         raise ConfigError(f"{kind}.type", f"unknown backend {type_name!r}; known: {sorted(table)}") from None
+
+
+def _load(target: str) -> Callable:
     module_name, _, attribute = target.partition(":")
     return getattr(importlib.import_module(module_name), attribute)
 
 
 def create_camera(section, context: BackendContext) -> Camera:
-    return _load(CAMERA_BACKENDS, "camera", section.type)(section, context)
+    return _load(_entry(CAMERA_BACKENDS, "camera", section.type).factory)(section, context)
 
 
 def create_motor_bus(section, context: BackendContext) -> MotorBus:
-    return _load(MOTOR_BUS_BACKENDS, "motors", section.type)(section, context)
+    return _load(_entry(MOTOR_BUS_BACKENDS, "motors", section.type).factory)(section, context)
+
+
+def motor_bus_torque_off(section) -> Optional[Callable]:
+    """The torque-off hook of the ``motors`` backend (see Backend), or None when it has none."""
+    target = _entry(MOTOR_BUS_BACKENDS, "motors", section.type).torque_off
+    return _load(target) if target else None

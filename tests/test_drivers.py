@@ -1,3 +1,5 @@
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -44,3 +46,14 @@ def test_values_are_frozen_and_validated():
         state.position[0] = 1.0
     with pytest.raises(ValueError, match="velocity"):
         JointState([0.0, 1.0], [1.0], [0.1, 0.1], [3, 3], 0.0)
+
+
+def test_the_registry_names_each_backends_torque_off_hook():
+    from drivers import dynamixel, registry
+    from drivers.errors import ConfigError
+
+    assert registry.motor_bus_torque_off(MotorsConfig(type="dynamixel")) is dynamixel.torque_off
+    assert registry.motor_bus_torque_off(MotorsConfig(type="fake")) is None  # connect + disconnect is its torque off
+    assert registry.motor_bus_torque_off(MotorsConfig(type="sim")) is None
+    with pytest.raises(ConfigError, match="unknown backend 'nope'"):
+        registry.motor_bus_torque_off(SimpleNamespace(type="nope"))

@@ -341,17 +341,8 @@ def cmd_telemetry(args) -> int:
     return 0
 
 
-def _torque_off_dynamixel(config) -> int:
-    """A broadcast Torque Enable = 0 first (no ping or set-up that one dead motor could stop), then a
-    confirmed write per id: a stop hook must reach every motor it can."""
-    from tools.cmd_hardware import report_torque_off
-
-    motors = config.motors
-    return report_torque_off(motors.port, motors.baudrate, motors.ids, motors.latency_timer_ms)
-
-
 def _torque_off_by_connect(config) -> int:
-    """Any other backend: connect() ends PASSIVE, torque disabled by contract."""
+    """A backend without a torque-off hook: connect() ends PASSIVE, torque disabled by contract."""
     from daemon.assembly import make_clock
     from drivers import registry
 
@@ -365,11 +356,17 @@ def _torque_off_by_connect(config) -> int:
     return 0
 
 
-# motors.type -> how to turn its torque off with no daemon running (systemd ExecStopPost).
-_TORQUE_OFF = {"dynamixel": _torque_off_dynamixel}
-
-
 def cmd_torque_off(args) -> int:
+    """With no daemon running (systemd ExecStopPost): the backend's torque-off hook where the registry names
+    one (Dynamixel: a broadcast first, no ping or set-up that one dead motor could stop), else connect and
+    disconnect."""
+    from drivers import registry
+    from tools.cmd_hardware import report_torque_off
+
     config = _config(args)
-    return _TORQUE_OFF.get(config.motors.type, _torque_off_by_connect)(config)
+    hook = registry.motor_bus_torque_off(config.motors)
+    if hook is None:
+        return _torque_off_by_connect(config)
+    motors = config.motors
+    return report_torque_off(f"{motors.type} {motors.port}", motors.ids, hook(motors))
 

@@ -87,23 +87,23 @@ def motors_reboot(args) -> int:
     return 0
 
 
-def report_torque_off(port: str, baudrate: int, ids, latency_timer_ms: float) -> int:
-    """drivers.dynamixel.diagnostics.torque_off (broadcast, then a confirmed write per id), said plainly:
-    0 when every id confirmed, else 1 with the silent ids on stderr. Shared with `dnctl torque-off`."""
-    from drivers.dynamixel.diagnostics import torque_off
-
-    unconfirmed = torque_off(port, baudrate, ids, latency_timer_ms=latency_timer_ms)
+def report_torque_off(bus: str, ids, unconfirmed) -> int:
+    """What a torque off (a broadcast, then a confirmed write per id) achieved on ``bus`` (e.g. "dynamixel
+    /dev/u2d2"), said plainly: 0 when every id confirmed, else 1 with the silent ids on stderr. Shared with
+    `dnctl torque-off`."""
     if unconfirmed:
-        print(f"torque off sent to all motors on {port}; NOT confirmed by {unconfirmed}: cut the motor power",
-              file=sys.stderr)
+        print(f"torque off sent to all motors on {bus}; NOT confirmed by {list(unconfirmed)}: cut the motor "
+              "power", file=sys.stderr)
         return 1
-    print(f"torque off: {len(ids)} motor(s) on dynamixel {port}, confirmed by {list(ids)}")
+    print(f"torque off: {len(ids)} motor(s) on {bus}, confirmed by {list(ids)}")
     return 0
 
 
 def motors_torque_off(args) -> int:
+    from drivers.dynamixel import torque_off
+
     config = _motors_config(args)
-    return report_torque_off(config.port, config.baudrate, config.ids, config.latency_timer_ms)
+    return report_torque_off(f"dynamixel {config.port}", config.ids, torque_off(config))
 
 
 def camera_list(args) -> int:

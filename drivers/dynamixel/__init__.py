@@ -2,7 +2,7 @@
 
 Modules: ``control_table`` (addresses, sizes, the state block layout), ``units`` (device units <-> SI,
 the torque model), ``faults`` (readable hardware errors and SDK results), ``sdk`` (the lazy SDK import and
-the latency-matched port handler), ``bus`` (the MotorBus backend), ``diagnostics`` (scan, reboot),
+the latency-matched port handler), ``bus`` (the MotorBus backend), ``diagnostics`` (scan, reboot, torque off),
 ``protocol`` + ``emulator`` + ``plant`` (an XM430 bus emulator on a pty, for tests and benchmarks).
 The SDK is imported only when a bus connects; importing this package needs nothing beyond numpy.
 """
@@ -22,3 +22,12 @@ def create_motor_bus(config, context):
     require(bool(config.model), "motors.model", "required for the dynamixel backend (XM430-W350 or XM430-W210): "
             "tau_max depends on it; connect() checks it against the motors (`dnctl motors scan` shows them)")
     return DynamixelMotorBus(config, clock=context.clock.now)
+
+
+def torque_off(config) -> list[int]:
+    """Registry torque-off hook (`dnctl torque-off`, systemd's ExecStopPost): a broadcast Torque Enable = 0
+    first, then a confirmed write per id, with no ping or set-up that one dead motor could stop
+    (``diagnostics.torque_off``). Returns the ids that did not confirm."""
+    from drivers.dynamixel.diagnostics import torque_off as send
+
+    return send(config.port, config.baudrate, config.ids, latency_timer_ms=config.latency_timer_ms)
