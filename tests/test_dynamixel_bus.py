@@ -8,17 +8,21 @@ import time
 
 import numpy as np
 import pytest
+import serial
 
+from drivers.base import Lifecycle
 from drivers.checker import check_motor_bus
 from drivers.clock import RealClock
 from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
+from drivers.dynamixel import bus as bus_module
 from drivers.dynamixel import sdk as dxl_sdk
 from drivers.dynamixel.bus import DynamixelMotorBus
 from drivers.dynamixel.emulator import EmulatorSettings, Fault, Xm430Emulator
 from drivers.dynamixel.faults import HardwareError
 from drivers.dynamixel.units import CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S
-from drivers.errors import ConfigError, DeviceConnectionError, MissingExtraError, MotorFault
+from drivers.errors import (ConfigError, DeviceConnectionError, DeviceError, LifecycleError, MissingExtraError,
+                            MotorFault)
 from drivers.registry import BackendContext, create_motor_bus
 
 W350_KT = 4.1 / 2.3
@@ -41,6 +45,56 @@ def config_for(emulator, **changes) -> MotorsConfig:
 
 def make_bus(emulator, **changes) -> DynamixelMotorBus:
     return DynamixelMotorBus(config_for(emulator, **changes), clock=time.monotonic)
+
+
+class PortTrouble:
+    """Wraps the port handlers the bus creates (the real SDK PortHandler on the emulator's pty).
+    ``short_sync_writes``: that many SYNC WRITE packets write nothing (the SDK then returns COMM_TX_FAIL).
+    ``unplugged``: every read, write and flush raises SerialException (an OSError), as pyserial does once
+    the U2D2 is pulled out; ``port_calls_until_unplugged``: unplug after that many more calls."""
+
+    def __init__(self, monkeypatch):
+        self.short_sync_writes = 0
+        self.unplugged = False
+        self.port_calls_until_unplugged = None
+        real = bus_module.make_port_handler
+
+        def make(sdk, port_name, latency_timer_ms, exclusive=True):
+            handler = real(sdk, port_name, latency_timer_ms, exclusive)
+            write, read, clear = handler.writePort, handler.readPort, handler.clearPort
+
+            def write_port(packet):
+                self._port_call()
+                if self.short_sync_writes and packet[7] == 0x83:  # the instruction byte: SYNC WRITE
+                    self.short_sync_writes -= 1
+                    return 0
+                return write(packet)
+
+            def read_port(length):
+                self._port_call()
+                return read(length)
+
+            def clear_port():
+                self._port_call()
+                return clear()
+
+            handler.writePort, handler.readPort, handler.clearPort = write_port, read_port, clear_port
+            return handler
+
+        monkeypatch.setattr(bus_module, "make_port_handler", make)
+
+    def _port_call(self):
+        if self.port_calls_until_unplugged is not None:
+            self.port_calls_until_unplugged -= 1
+            if self.port_calls_until_unplugged < 0:
+                self.unplugged, self.port_calls_until_unplugged = True, None
+        if self.unplugged:
+            raise serial.SerialException("write failed: [Errno 5] Input/output error")
+
+
+@pytest.fixture
+def port_trouble(monkeypatch):
+    return PortTrouble(monkeypatch)
 
 
 def test_connect_configures_every_motor_for_current_control(emulator):
@@ -166,6 +220,95 @@ def test_corrupt_and_late_replies_within_the_tolerance_are_survived(emulator):
         assert emulator.snapshot(1).torque_enabled
 
 
+def test_a_write_that_does_not_go_out_returns_the_goal_the_motors_keep(emulator, port_trouble):
+    with make_bus(emulator, max_consecutive_errors=3) as bus:
+        bus.activate()
+        port_trouble.short_sync_writes = 1
+        assert bus.write([0.1, -0.1]).current_raw.tolist() == [0, 0]  # still activate()'s goal 0
+        sent = bus.write([0.1, -0.1])
+        assert sent.current_raw.tolist() != [0, 0]
+        port_trouble.short_sync_writes = 2
+        for _ in range(2):
+            kept = bus.write([-0.15, 0.15])
+            assert kept.current_raw.tolist() == sent.current_raw.tolist() and kept.timestamp == sent.timestamp
+            assert emulator.snapshot(1).goal_current == sent.current_raw[0]  # the motor did keep it
+        newer = bus.write([-0.15, 0.15])  # a success resets the count of failures in a row
+        assert newer.current_raw[0] < 0 and emulator.snapshot(1).goal_current == newer.current_raw[0]
+        port_trouble.short_sync_writes = 3
+        for _ in range(2):
+            assert bus.write([0.05, 0.05]).current_raw.tolist() == newer.current_raw.tolist()
+        with pytest.raises(DeviceConnectionError, match="sync write failed 3 times in a row"):
+            bus.write([0.05, 0.05])
+        assert bus.fault is not None and not emulator.snapshot(1).torque_enabled
+
+
+def test_activate_refuses_when_the_zero_goal_does_not_go_out(emulator, port_trouble):
+    with make_bus(emulator) as bus:
+        port_trouble.short_sync_writes = 1
+        with pytest.raises(DeviceConnectionError, match="Goal Current 0 before torque on"):
+            bus.activate()
+        assert bus.lifecycle is Lifecycle.PASSIVE and not emulator.snapshot(1).torque_enabled
+        bus.activate()
+        assert emulator.snapshot(1).torque_enabled
+
+
+def test_an_unplugged_adapter_is_a_bus_fault_and_disconnect_still_closes_the_port(emulator, port_trouble):
+    with make_bus(emulator, watchdog_ms=100) as bus:
+        bus.activate()
+        bus.read()
+        bus.write([0.1, 0.1])
+        port_trouble.unplugged = True
+        with pytest.raises(DeviceConnectionError, match="serial port error during read") as fault:
+            bus.read()
+        assert bus.fault is fault.value
+        assert "torque off NOT confirmed by motor(s) 1, 2" in str(fault.value)  # tried on both, said so
+        with pytest.raises(DeviceConnectionError):
+            bus.write([0.1, 0.1])  # refused: the fault is remembered
+        with pytest.raises(DeviceError, match="torque off not confirmed"):
+            bus.deactivate()  # a DeviceError the loop handles, never a bare OSError
+        bus.disconnect()
+        assert bus.lifecycle is Lifecycle.DISCONNECTED
+    time.sleep(0.15)
+    assert emulator.snapshot(1).delivered_current == 0  # what stopped them: their own bus watchdog
+    port_trouble.unplugged = False
+    with make_bus(emulator) as bus:  # the port was closed: it opens again (exclusively)
+        bus.read()
+
+
+# Port calls before the adapter goes: a sync read flushes (0), writes (1), then reads replies (2); a sync
+# write flushes (0) and writes (1). Each is where pyserial can raise.
+@pytest.mark.parametrize("operation, calls", [("read", 0), ("read", 1), ("read", 2), ("Goal Current write", 0),
+                                              ("Goal Current write", 1)])
+def test_a_serial_error_anywhere_in_a_transaction_is_a_bus_fault(emulator, port_trouble, operation, calls):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        port_trouble.port_calls_until_unplugged = calls
+        with pytest.raises(DeviceConnectionError, match=f"serial port error during {operation}"):
+            bus.read() if operation == "read" else bus.write([0.1, 0.1])
+        assert isinstance(bus.fault, DeviceConnectionError)
+        port_trouble.unplugged = False  # the fake adapter works again: the torque off goes out (not left busy)
+        bus.deactivate()
+    assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+
+
+def test_torque_off_tries_every_motor_when_the_port_raises_for_one(emulator, port_trouble):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        original = bus._packet.write1ByteTxRx
+
+        def refuse_motor_1(port, motor_id, address, value):  # as if the adapter failed on that one packet
+            if motor_id == 1:
+                port.is_using = True
+                raise serial.SerialException("write failed: [Errno 5] Input/output error")
+            return original(port, motor_id, address, value)
+
+        bus._packet.write1ByteTxRx = refuse_motor_1
+        assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == [1]
+        assert not emulator.snapshot(2).torque_enabled  # reached after motor 1 raised
+        bus._packet.write1ByteTxRx = original
+        assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == []  # the port is not left busy
+
+
 def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):
     with make_bus(emulator) as bus:
         bus.activate()
@@ -187,6 +330,34 @@ def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):
         bus.read()
         bus.write([0.05, 0.05])
         assert emulator.snapshot(2).torque_enabled
+
+
+def test_clear_latched_faults_reboots_exactly_the_motors_with_a_hardware_error(emulator):
+    reboots = lambda: [emulator.snapshot(i).reboots for i in (1, 2)]  # noqa: E731
+    with make_bus(emulator) as bus:
+        bus.clear_latched_faults()
+        assert reboots() == [0, 0]  # nothing latched: nothing rebooted
+        bus.activate()
+        bus.read()
+        emulator.set_hardware_error(2, HardwareError.OVERLOAD, cause_persists=True)
+        with pytest.raises(MotorFault, match="dnctl reset-fault"):
+            bus.read()
+        with pytest.raises(LifecycleError):
+            bus.clear_latched_faults()  # only with torque off
+        bus.deactivate()
+        with pytest.raises(MotorFault, match="overload") as fault:
+            bus.clear_latched_faults()  # rebooted, and the error is back: the cause persists
+        assert fault.value.motor_id == 2 and reboots() == [0, 1]
+        with pytest.raises(MotorFault, match="overload"):
+            bus.activate()
+        emulator.set_hardware_error(2, HardwareError.OVERLOAD)  # cause fixed; still latched until a reboot
+        bus.clear_latched_faults()
+        assert reboots() == [0, 2] and emulator.snapshot(2).hardware_error == 0
+        assert emulator.snapshot(2).operating_mode == ct.OPERATING_MODE_CURRENT  # set up again
+        bus.activate()
+        bus.read()
+        bus.write([0.05, 0.05])
+        assert emulator.snapshot(2).torque_enabled and emulator.snapshot(2).goal_current > 0
 
 
 def test_a_motor_with_a_latched_error_can_still_be_connected_to_and_rebooted(emulator, caplog):

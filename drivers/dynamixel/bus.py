@@ -7,14 +7,19 @@ EEPROM items are compared first and written only when different (flash wear). On
 
 Each read() is ONE sync read of the indirect data block: hardware error status, current, velocity,
 position, input voltage, temperature and the bus watchdog for every motor. Each write() is ONE sync write
-of Goal Current. activate(): goal 0, torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead daemon
-stops the motors within that time). deactivate()/disconnect(): goal 0, torque off.
+of Goal Current and returns what the motors hold: a write that fails to go out counts as a bus error
+(``max_consecutive_errors`` in a row are a fault) and returns the previous command, with its own timestamp.
+activate(): goal 0, torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead daemon stops the motors within
+that time). deactivate()/disconnect(): goal 0, torque off.
 
 Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
-tripped bus watchdog, is a MotorFault at once. On every fault torque off is attempted on all motors
-(one broadcast write, then a confirmed write to each), and writes are refused until activate() again
-(which needs the fault cleared: ``reboot()`` for hardware errors).
+tripped bus watchdog, is a MotorFault at once. A serial port error (pyserial raises OSError once the U2D2
+is unplugged) is a DeviceConnectionError at once. On every fault torque off is attempted on all motors
+(one broadcast write, then a confirmed write to each; a motor the port raises for does not stop the others),
+and writes are refused until activate() again (which needs the fault cleared for hardware errors:
+``clear_latched_faults()`` reboots exactly the motors that report one, ``reboot()`` the ones named).
+disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
 
 Threading: one caller at a time. Every bus transaction holds ``self._lock``, so a second thread waits
 instead of corrupting the SDK's shared packet state (the SDK has no lock of its own and answers a
@@ -23,6 +28,7 @@ other processes are kept off the port by the exclusive open.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -110,6 +116,7 @@ class DynamixelMotorBus(MotorBus):
         self._reset_counters()
         self._fault: Optional[DeviceError] = None
         self._fault_needs_reboot = False
+        self._applied: Optional[AppliedCommand] = None  # the last Goal Current that went out (set by activate)
         self.motor_info: tuple[MotorInfo, ...] = ()
 
     # -- properties of the contract
@@ -148,8 +155,10 @@ class DynamixelMotorBus(MotorBus):
 
     def _require_model(self) -> TorqueModel:
         if self._torque_model is None:
-            raise DeviceError("motors.model is empty: the model (and so tau_max) is read from the motors at "
-                              "connect(); connect first or set motors.model")
+            # Only a bus built directly (the diagnostics commands) gets here: the registry factory, which the
+            # daemon uses, refuses an empty motors.model because it needs tau_max before connecting.
+            raise DeviceError("motors.model is empty and the motors have not been read yet: connect() reads the "
+                              "model (and so tau_max) from the motors; connect first or set motors.model")
         return self._torque_model
 
     def _make_torque_model(self, models: Sequence[str]) -> TorqueModel:
@@ -185,6 +194,7 @@ class DynamixelMotorBus(MotorBus):
         self._consecutive = np.zeros(m, dtype=np.int64)
         self._total_errors = np.zeros(m, dtype=np.int64)
         self._last_error = [""] * m
+        self._hardware_status = np.zeros(m, dtype=np.int64)  # Hardware Error Status, from the last good read
         self._transactions = 0
         self._bus_errors = 0
 
@@ -235,18 +245,31 @@ class DynamixelMotorBus(MotorBus):
                 self._reset_counters()
                 self._fault = None
                 self._initial_read(hardware=False)
+        except DeviceError:
+            self._close_port()
+            raise
+        except OSError as error:  # the port failed during set-up (unplugged): pyserial raises OSError
+            self._close_port()
+            raise DeviceConnectionError(f"motor bus {config.port}: serial port error during set-up: {error}") \
+                from error
         except BaseException:
             self._close_port()
             raise
 
     def _activate(self) -> None:
-        with self._lock:
+        with self._lock, self._port_errors("activate"):
             if self._fault is not None and self._fault_needs_reboot:
                 raise self._fault
             self._initial_read()  # every motor answers and reports no hardware error
             self._fault = None
             try:
-                self._send_currents(np.zeros(len(self._ids), dtype=np.int64))
+                zero = np.zeros(len(self._ids), dtype=np.int64)
+                timestamp = self._clock()
+                result = self._send_currents(zero)
+                if result != COMM_SUCCESS:  # write() reports this goal as applied until a new one goes out
+                    raise DeviceConnectionError(f"motor bus {self._config.port}: Goal Current 0 before torque on "
+                                                f"failed ({describe_result(result)})")
+                self._applied = AppliedCommand(self._torque_model.torque(zero), zero, timestamp)
                 for motor_id in self._ids:
                     self._write_item(motor_id, ct.BUS_WATCHDOG, 0)  # clears a trip of an earlier run
                     self._write_item(motor_id, ct.TORQUE_ENABLE, 1)
@@ -273,7 +296,7 @@ class DynamixelMotorBus(MotorBus):
         try:
             if self._port is not None:
                 with self._lock:
-                    failed = self._torque_off_all()
+                    failed = self._torque_off_all()  # never raises a serial error: the port is closed anyway
                 if failed:
                     log.error("motors: torque off not confirmed by motor(s) %s at disconnect", failed)
         finally:
@@ -289,7 +312,7 @@ class DynamixelMotorBus(MotorBus):
 
     # -- reads and writes
     def _read(self) -> JointState:
-        with self._lock:
+        with self._lock, self._port_errors("read"):
             timestamp = self._clock()
             replies = self._sync_read()
         self._check_errors(replies)
@@ -301,7 +324,7 @@ class DynamixelMotorBus(MotorBus):
         if self._fault is not None:
             raise self._fault
         raw = self._torque_model.command(torque)
-        with self._lock:
+        with self._lock, self._port_errors("Goal Current write"):
             timestamp = self._clock()
             result = self._send_currents(raw)
         if result != COMM_SUCCESS:
@@ -309,9 +332,12 @@ class DynamixelMotorBus(MotorBus):
             if self._bus_errors >= self._config.max_consecutive_errors:
                 self._trip(None, f"Goal Current sync write failed {self._bus_errors} times in a row "
                                  f"({describe_result(result)})")
-        else:
-            self._bus_errors = 0
-        return AppliedCommand(self._torque_model.torque(raw), raw, timestamp)
+            # Not sent (a sync write has no reply: a failure here means the packet did not leave the port
+            # whole): the motors keep the last goal that went out, so that is what is applied.
+            return self._applied
+        self._bus_errors = 0
+        self._applied = AppliedCommand(self._torque_model.torque(raw), raw, timestamp)
+        return self._applied
 
     def _send_currents(self, raw: np.ndarray) -> int:
         for motor_id, value in zip(self._ids, raw):
@@ -379,6 +405,7 @@ class DynamixelMotorBus(MotorBus):
             self._temperature[k] = float(temperature)
             self._stale[k] = False
             self._consecutive[k] = 0
+            self._hardware_status[k] = status
             if status or error & ALERT_BIT:
                 hardware_faults.append((motor_id, status, error))
             if to_signed(watchdog, 8) == ct.BUS_WATCHDOG_TRIPPED:
@@ -391,7 +418,9 @@ class DynamixelMotorBus(MotorBus):
             motor_id, status, error = hardware_faults[0]
             self._trip(motor_id, f"hardware error: {describe_hardware_error(status)}"
                                  f"{'' if status else ' (' + describe_packet_error(error) + ')'}; torque is cut "
-                                 f"until a reboot: `dnctl motors reboot --port {self._config.port} --ids {motor_id}`",
+                                 "until the motor is rebooted: fix the cause, then `dnctl reset-fault` (the "
+                                 "daemon reboots it), or with no daemon running `dnctl motors reboot --port "
+                                 f"{self._config.port} --ids {motor_id}`",
                        needs_reboot=True)
         if watchdog_faults:
             self._trip(watchdog_faults[0],
@@ -435,15 +464,32 @@ class DynamixelMotorBus(MotorBus):
 
     def _torque_off_all(self) -> list[int]:
         """Goal 0 and torque off on every motor: one broadcast write (reaches all at once), then a confirmed
-        write per motor (up to ATTEMPTS tries). Returns the ids that did not confirm."""
+        write per motor (up to ATTEMPTS tries). Returns the ids that did not confirm. A serial error is
+        logged, never raised, and the remaining writes are still tried."""
         if self._port is None:
             return list(self._ids)
-        self._port.is_using = False
+        port = self._port
+        port.is_using = False
         if self._writer is not None:
-            self._send_currents(np.zeros(len(self._ids), dtype=np.int64))
-        failed = torque_off_confirmed(self._packet, self._port, self._ids)
-        self._packet.write1ByteTxOnly(self._port, 0xFE, ct.BUS_WATCHDOG.address, 0)  # clears a trip (-1)
+            _attempt(port, "Goal Current 0", lambda: self._send_currents(np.zeros(len(self._ids), dtype=np.int64)))
+        failed = torque_off_confirmed(self._packet, port, self._ids)
+        _attempt(port, "Bus Watchdog clear",  # clears a trip (-1)
+                 lambda: self._packet.write1ByteTxOnly(port, 0xFE, ct.BUS_WATCHDOG.address, 0))
         return failed
+
+    @contextlib.contextmanager
+    def _port_errors(self, what: str):
+        """pyserial raises OSError (SerialException is one) from inside SDK calls once the U2D2 is gone:
+        make it this bus's fault like any other: torque off attempted, the fault remembered,
+        DeviceConnectionError raised."""
+        try:
+            yield
+        except DeviceError:
+            raise  # already ours (DeviceConnectionError and DeviceTimeoutError are OSErrors too)
+        except OSError as error:
+            if self._port is not None:
+                self._port.is_using = False  # the SDK leaves it set when the port raises mid-packet
+            self._trip(None, f"serial port error during {what}: {error} (U2D2 unplugged, or its cable?)")
 
     # -- single-item access (setup, diagnostics)
     def _identify(self, motor_id: int) -> MotorInfo:
@@ -511,8 +557,18 @@ class DynamixelMotorBus(MotorBus):
     def read_item(self, motor_id: int, item: ct.Item) -> int:
         """One control-table item of one motor (diagnostics; not for the control loop)."""
         self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read an item")
-        with self._lock:
+        with self._lock, self._port_errors(f"a read of {item.name}"):
             return self._read_item(motor_id, item)
+
+    def _clear_latched_faults(self) -> None:
+        """REBOOT exactly the motors whose Hardware Error Status is non-zero (``reboot``, which ends with a
+        hardware-checked read): a MotorFault names a motor whose error persists. No error, no reboot."""
+        with self._lock, self._port_errors("clearing hardware errors"):
+            self._initial_read(hardware=False)  # a fresh Hardware Error Status of every motor
+            latched = [motor_id for motor_id, status in zip(self._ids, self._hardware_status) if status]
+            if latched:
+                log.warning("motors: rebooting motor(s) %s to clear their hardware error", latched)
+                self.reboot(latched)
 
     def reboot(self, ids: Optional[Sequence[int]] = None) -> None:
         """REBOOT the given motors (default: all), wait until they answer, set them up again and clear the
@@ -522,7 +578,7 @@ class DynamixelMotorBus(MotorBus):
         unknown = set(targets) - set(self._ids)
         if unknown:
             raise ValueError(f"ids {sorted(unknown)} are not on this bus ({list(self._ids)})")
-        with self._lock:
+        with self._lock, self._port_errors("reboot"):
             for motor_id in targets:
                 result, error = self._packet.reboot(self._port, motor_id)
                 self._check(motor_id, "reboot", result, error & ~ALERT_BIT)
@@ -547,14 +603,32 @@ def torque_off_confirmed(packet, port, ids: Sequence[int]) -> list[int]:
     """Torque off: one broadcast write of Torque Enable = 0 (every motor on the bus at once, known or not),
     then a confirmed write to each of ``ids``, up to ATTEMPTS tries each (one lost status packet is no
     failure). packet, port: the SDK's PacketHandler (protocol 2.0) and open PortHandler. Returns the ids that
-    did not confirm. The bus's torque-off and the service's stop hook (diagnostics.torque_off) share it."""
-    packet.write1ByteTxOnly(port, 0xFE, ct.TORQUE_ENABLE.address, 0)
+    did not confirm. A serial error (OSError) is logged, not raised: every motor is still tried, and one the
+    port raised for counts as not confirmed. The bus's torque-off and the service's stop hook
+    (diagnostics.torque_off) share it."""
+    _attempt(port, "broadcast torque off",
+             lambda: packet.write1ByteTxOnly(port, 0xFE, ct.TORQUE_ENABLE.address, 0))
     failed = []
     for motor_id in ids:
         for _ in range(ATTEMPTS):
-            result, _ = packet.write1ByteTxRx(port, motor_id, ct.TORQUE_ENABLE.address, 0)
-            if result == COMM_SUCCESS:
+            reply = _attempt(port, f"torque off of motor {motor_id}",
+                             lambda: packet.write1ByteTxRx(port, motor_id, ct.TORQUE_ENABLE.address, 0))
+            if reply is None:  # the port itself failed: retrying at once will not help; on to the next
+                failed.append(motor_id)
+                break
+            if reply[0] == COMM_SUCCESS:
                 break
         else:
             failed.append(motor_id)
     return failed
+
+
+def _attempt(port, what: str, transaction):
+    """Run one SDK transaction of a torque off; a serial error (OSError) is logged and gives None, so the
+    caller goes on to the other motors."""
+    try:
+        return transaction()
+    except OSError as error:
+        port.is_using = False  # the SDK leaves it set when the port raises mid-packet
+        log.warning("motors: %s: serial port error: %s", what, error)
+        return None
