@@ -186,6 +186,7 @@ def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
     with make_bus(emulator, max_consecutive_errors=3) as bus:
         bus.activate()
         good = bus.read()
+        assert not good.held
         bus.write([0.1, 0.1])
         emulator.inject(2, Fault("no_reply"))
         for k in range(2):  # tolerated: motor 2 holds its last values, motor 1 stays live
@@ -193,6 +194,7 @@ def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
             state = bus.read()
             assert bus.health.stale == (False, True) and bus.health.consecutive_errors[1] == k + 1
             assert state.position[1] == good.position[1] and state.position[0] != good.position[0]
+            assert state.held  # so RECORD does not record it as a measurement
         with pytest.raises(MotorFault, match="no valid reply in 3 consecutive reads") as fault:
             bus.read()
         assert fault.value.motor_id == 2 and "timeout" in fault.value.reason

@@ -318,7 +318,8 @@ class DynamixelMotorBus(MotorBus):
         self._check_errors(replies)
         model = self._torque_model
         return JointState(position=position_to_rad(self._position_raw), velocity=velocity_to_rad_s(self._velocity_raw),
-                          torque=model.torque(self._current_raw), current_raw=self._current_raw, timestamp=timestamp)
+                          torque=model.torque(self._current_raw), current_raw=self._current_raw, timestamp=timestamp,
+                          held=bool(self._stale.any()))  # a motor whose reply was lost keeps its last values
 
     def _write(self, torque: np.ndarray) -> AppliedCommand:
         if self._fault is not None:
