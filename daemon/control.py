@@ -12,6 +12,7 @@ A plan whose losses are not finite (the model put out NaN or inf) raises UnsafeC
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -94,6 +95,8 @@ def create_planner(model, planner_config, tau_max, seed: int | None = None, warm
     from model.planning_net import planning_net
 
     metadata = model.metadata
+    if planner_config.beta == 0:  # the default: the loss the model was trained with
+        planner_config = dataclasses.replace(planner_config, beta=metadata.beta)
     planner = Planner(planning_net(model.module), planner_config, np.asarray(tau_max, dtype=np.float64),
                       metadata.horizon, seed=planner_config.seed if seed is None else seed)
     if warm_up:

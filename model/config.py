@@ -82,7 +82,9 @@ class PlannerConfig:
     was trained on) or "element" (every element uniform, the literal reading of the paper; docs/method.md).
     random_step: the walk's largest change per step as a fraction of tau_max (0.25: 0.05 Nm at 0.2 Nm, half of
     RECORD's 0.1 Nm per frame; chosen by the evaluation, docs/method.md).
-    beta: blur scale of the target in the loss 1 - tanh(beta * DT) (0.5, as in training).
+    beta: blur scale of the target in the loss 1 - tanh(beta * DT). 0 (the default): the model's own training
+    beta, so the planner's loss is the training loss (a Planner on a bare net, without a model's metadata,
+    takes the paper's 0.5); > 0 overrides it (an experiment).
     budget_ms: per-cycle planning budget in ms; anytime refinement starts no iteration that would end past it.
     anytime: after the paper's single step, spend the rest of the budget on further steps of all N candidates.
     seed: of the planner's random draws (Random, Shift noise); reproducible in lockstep simulation.
@@ -96,7 +98,7 @@ class PlannerConfig:
     shift_noise: str = "sequence"
     random_draw: str = "walk"
     random_step: float = 0.25
-    beta: float = 0.5
+    beta: float = 0.0
     budget_ms: float = 15.0
     anytime: bool = False
     seed: int = 0
@@ -110,7 +112,7 @@ class PlannerConfig:
         require(self.shift_noise in SHIFT_NOISES, "shift_noise", "one of " + ", ".join(SHIFT_NOISES))
         require(self.random_draw in RANDOM_DRAWS, "random_draw", "one of " + ", ".join(RANDOM_DRAWS))
         require(0 < self.random_step <= 2, "random_step", "must be in (0, 2]")
-        require(self.beta > 0, "beta", "must be > 0")
+        require(self.beta >= 0, "beta", "must be >= 0 (0 = the model's training beta)")
         require(0 < self.budget_ms < 33, "budget_ms", "must be in (0, 33) ms")
 
 

@@ -184,6 +184,7 @@ if set(COMPOSITIONS) != set(PLANNER_METHODS) or set(RANDOM_DRAWS) != set(CONFIG_
     raise ImportError("model.planner's tables and model.config's names (methods, random draws) disagree")
 
 LABELS = tuple(INITIALISERS)
+PAPER_BETA = 0.5  # the target blur when the config leaves it to a model's metadata but there is none
 FINISH_S = 0.0003  # s kept back from the anytime budget for choosing and copying out the result
 ITERATION_DECAY = 0.9  # per cycle, of the anytime iteration-time estimate
 
@@ -260,9 +261,14 @@ class Planner:
         if not np.any(mask):
             raise PlannerError("the target image is empty (no object pixel)")
         binary = (mask != 0).astype(np.uint8)
-        self._target = torch.from_numpy(blurred_target(binary, self.config.beta))
+        self._target = torch.from_numpy(blurred_target(binary, self.beta))
         binary.setflags(write=False)
         self._target_mask = binary
+
+    @property
+    def beta(self) -> float:
+        """The target blur of the loss: config.beta, or the paper's 0.5 where that is 0 (no model metadata)."""
+        return self.config.beta or PAPER_BETA
 
     @property
     def has_target(self) -> bool:

@@ -187,3 +187,18 @@ def test_a_model_that_puts_out_nan_faults_instead_of_driving():
     assert np.all(np.isfinite(plan.torque))  # the planner alone would hand out a finite torque ...
     with pytest.raises(UnsafeCommand, match="not finite"):  # ... which the policy refuses
         PlannerPolicy(planner).act(percept(), state())
+
+
+def test_the_planner_blurs_the_target_as_the_model_was_trained_unless_told_otherwise(tmp_path):
+    import dataclasses
+    from model.export import export_untrained
+    from model.loading import load_model
+    from model.perception import blurred_target
+    from daemon.control import create_planner
+    model = load_model(export_untrained(tmp_path / "rod_T5.pt", beta=1.0))
+    planner_config = lockstep_config().planner
+    for beta, expected in ((0.0, 1.0), (0.3, 0.3)):  # 0: the model's; > 0: an override
+        planner = create_planner(model, dataclasses.replace(planner_config, beta=beta), [0.2], warm_up=False)
+        planner.set_target(target_mask())
+        assert planner.beta == expected
+        np.testing.assert_array_equal(planner._target.numpy(), blurred_target(target_mask(), expected))

@@ -33,7 +33,7 @@ def make(method="mixed", tau_max=(0.2,), horizon=10, seed=0, net=None, target=1.
 
 def losses_of(planner: Planner, net, candidates: np.ndarray, position: float = 0.0) -> np.ndarray:
     """The loss of each candidate, computed independently of the planner."""
-    target = torch.from_numpy(blurred_target(planner.target_mask, planner.config.beta))
+    target = torch.from_numpy(blurred_target(planner.target_mask, planner.beta))
     tau = torch.as_tensor(candidates, dtype=torch.float32)
     n, m = tau.shape[0], tau.shape[2]
     with torch.no_grad():
