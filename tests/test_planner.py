@@ -229,8 +229,14 @@ def test_selection_keeps_the_initial_torque_when_the_step_makes_it_worse():
 
 def test_the_chosen_initialiser_is_reported():
     planner = make("mixed", seed=2, target=0.3)
-    seen = {planner.plan(IMAGE, joint(1, 0.3 + 0.1 * k)).initialiser for k in range(30)}
-    assert seen <= {"constant", "shift"} and seen
+    seen = []
+    for k in range(30):
+        position = 0.3 + 0.1 * k
+        plan = planner.plan(IMAGE, joint(1, position))
+        best = int(np.argmin(losses_of(planner, planner.net, planner.candidates, position)))  # found independently
+        assert plan.initialiser == planner.candidate_initialisers[best]
+        seen.append(plan.initialiser)
+    assert set(seen) == {"constant", "shift"}  # both kinds won somewhere: the check above saw each label
 
 
 def test_conv_features_are_computed_once_per_cycle_and_never_back_propagated():
