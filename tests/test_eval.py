@@ -16,12 +16,19 @@ from tools.cli import main
 torch.set_num_threads(1)
 
 
+def export_for(path, scene: str, horizon: int):
+    """An untrained model (plumbing, not quality) whose metadata says it was trained on a ``scene`` recording."""
+    from model.export import export_untrained
+    from model.loading import DatasetIdentity
+    return export_untrained(path, horizon=horizon,
+                            datasets=(DatasetIdentity(f"/data/{scene}", "0" * 64, 100, scene=scene),))
+
+
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    """Untrained exported rod models for T = 5 (plumbing, not quality)."""
-    from model.export import export_untrained
+    """Untrained exported rod models for T = 5."""
     directory = tmp_path_factory.mktemp("models")
-    export_untrained(directory / "rod_T5.pt")
+    export_for(directory / "rod_T5.pt", "rod", 5)
     return directory
 
 
@@ -67,6 +74,40 @@ def test_a_missing_model_is_named_before_any_episode_runs(tmp_path):
                           models=str(tmp_path), out=str(tmp_path / "out"))
     with pytest.raises(EvalError, match=r"rod_T10\.pt is missing.*dnctl train"):
         evaluate(load_config(None, []), options, show_progress=False)
+
+
+@pytest.mark.parametrize("scene, horizon, datasets, message", [
+    ("string", 5, None, r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 5, trained on "
+                        r"recordings of string"),
+    ("rod", 10, None, r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 10, trained on "
+                      r"recordings of rod"),
+    ("rod", 5, ("rod", "string"), r"trained on recordings of rod, string"),
+    ("rod", 5, (), r"trained on no recorded dataset"),
+])
+def test_a_model_whose_metadata_is_not_what_its_file_name_says_is_refused(tmp_path, scene, horizon, datasets,
+                                                                          message):
+    """A string model, or a rod model for another T, copied to rod_T5.pt is refused before any episode."""
+    from model.export import export_untrained
+    from model.loading import DatasetIdentity
+    path = tmp_path / "rod_T5.pt"
+    if datasets is None:
+        export_for(path, scene, horizon)
+    else:
+        export_untrained(path, horizon=horizon, datasets=tuple(
+            DatasetIdentity(f"/data/{name}", "0" * 64, 100, scene=name) for name in datasets))
+    options = EvalOptions(scenes=("rod",), targets=("A1",), horizons=(5,), methods=("mixed",), episodes=1,
+                          seconds=0.2, models=str(tmp_path), out=str(tmp_path / "out"))
+    with pytest.raises(EvalError, match=message):
+        evaluate(load_config(None, []), options, show_progress=False)
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_the_policy_is_refused_when_its_model_is_not_the_setting_s(tmp_path):
+    """The same check where the model is loaded for a setting (run_setting)."""
+    from tools.cmd_eval import _policy_factory
+    export_for(tmp_path / "rod_T5.pt", "rod", 10)
+    with pytest.raises(EvalError, match=r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 10"):
+        _policy_factory(load_config(None, []), "rod", 5, "mixed", tmp_path)
 
 
 def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, capsys):

@@ -12,8 +12,9 @@ Outputs in ``--out``: ``rate_<scene>.png`` (a row per target, a column per T, a 
 paper's figures), ``episode_<scene>_<target>.png`` (current images, chamfer and torque over time of the
 first episode with T = 10 and Mixed, else the first method), ``summary.json``, ``table.md`` and
 ``chamfers.npz`` (every frame's chamfer per setting).
-Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them); a scene is run
-with the perception settings its models were trained with (from their metadata).
+Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them); each one's metadata
+must say the same (its horizon T, and recordings of that scene only), else EvalError before any episode. A
+scene is run with the perception settings its models were trained with (from their metadata).
 """
 from __future__ import annotations
 
@@ -160,6 +161,31 @@ def model_path(models: Path, scene: str, horizon: int) -> Path:
     return models / f"{scene}_T{horizon}.pt"
 
 
+def existing_model_path(models: Path, scene: str, horizon: int) -> Path:
+    """``model_path``; EvalError saying how to make it when there is no file."""
+    path = model_path(models, scene, horizon)
+    if not path.is_file():
+        raise EvalError(f"no model for {scene} with T = {horizon}: {path} is missing (make it with "
+                        f"`dnctl train DATASET --horizon {horizon} --out {path}`, or pass --models DIR)")
+    return path
+
+
+def check_model_identity(path: Path, metadata, scene: str, horizon: int) -> None:
+    """EvalError unless the model's metadata says it is the ``scene`` model with T = ``horizon``: its
+    horizon, and the scenes of the recordings it was trained on (exactly ``scene``). The file name alone
+    proves nothing: a copied or renamed model would run and be reported as another setting."""
+    scenes = sorted({dataset.scene for dataset in metadata.datasets})
+    if metadata.horizon == horizon and scenes == [scene]:
+        return
+    if not scenes:
+        trained = "no recorded dataset (untrained, or its metadata lists none)"
+    else:
+        trained = "recordings of " + ", ".join(s or "no sim scene (hardware or unlabelled)" for s in scenes)
+    raise EvalError(f"{path} is not the {scene} model with T = {horizon}: its metadata says T = "
+                    f"{metadata.horizon}, trained on {trained}; put the {scene} model with T = {horizon} "
+                    f"there (`dnctl model info {path}` shows what a file is)")
+
+
 def _policy_factory(base, scene: str, horizon: Optional[int], method: str, models: Path):
     """(make(seed) -> policy, ModelInfo) for a setting; the model is loaded and prepared once."""
     from daemon.assembly import build_loop, hardware_spec
@@ -175,11 +201,9 @@ def _policy_factory(base, scene: str, horizon: Optional[int], method: str, model
         info = ModelInfo(path="(no optimization)", horizon=0, num_actuators=len(tau_max),
                          channels=4 if loop.camera.has_depth else 3, image_size=config.perception.size)
         return policy, info
-    path = model_path(models, scene, horizon)
-    if not path.is_file():
-        raise EvalError(f"no model for {scene} with T = {horizon}: {path} is missing (make it with "
-                        f"`dnctl train DATASET --horizon {horizon} --out {path}`, or pass --models DIR)")
+    path = existing_model_path(models, scene, horizon)
     loaded = load_model(path, expect=hardware_spec(loop, config))
+    check_model_identity(path, loaded.metadata, scene, horizon)
     planner_config = dataclasses.replace(config.planner, **METHODS[method].planner)
     policy = PlannerPolicy(create_planner(loaded, planner_config, tau_max))
     meta = loaded.metadata
@@ -357,12 +381,11 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
                      for m in options.methods]
     if not plan:
         raise EvalError(f"no target matches {options.targets}")
+    from model.loading import read_metadata
     for scene in options.scenes:  # fail before hours of work, not after
         for horizon in options.horizons:
-            if not model_path(models, scene, horizon).is_file():
-                raise EvalError(f"no model for {scene} with T = {horizon}: {model_path(models, scene, horizon)} "
-                                f"is missing (make it with `dnctl train DATASET --horizon {horizon} --out "
-                                f"{model_path(models, scene, horizon)}`, or pass --models DIR)")
+            path = existing_model_path(models, scene, horizon)
+            check_model_identity(path, read_metadata(path), scene, horizon)
     bases = {scene: with_model_perception(base, models, scene, options.horizons) for scene in options.scenes}
     summary = {"options": dataclasses.asdict(options), "frames_per_episode": cycles, "scenes": {},
                "perception": {scene: dataclasses.asdict(bases[scene].perception) for scene in options.scenes}}
