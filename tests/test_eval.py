@@ -69,6 +69,23 @@ def test_bad_options_are_refused(options, message):
         EvalOptions(**options)
 
 
+@pytest.mark.parametrize("seconds", [0.01, 1 / 60])
+def test_an_episode_shorter_than_one_control_cycle_is_refused(models, tmp_path, seconds):
+    """round(seconds * 30 Hz) = 0 cycles: no frame to score (it crashed in the episode trace)."""
+    options = EvalOptions(scenes=("rod",), targets=("A1",), horizons=(5,), methods=("mixed",), episodes=1,
+                          seconds=seconds, models=str(models), out=str(tmp_path / "out"))
+    with pytest.raises(EvalError, match=r"shorter than one control cycle at 30 Hz: give at least 0\.0333 s"):
+        evaluate(load_config(None, []), options, show_progress=False)
+
+
+def test_one_control_cycle_is_enough_for_an_episode(models, tmp_path):
+    options = EvalOptions(scenes=("rod",), targets=("A1",), horizons=(5,), methods=("mixed",), episodes=1,
+                          seconds=1 / 30, models=str(models), out=str(tmp_path / "out"))
+    summary = evaluate(load_config(None, []), options, show_progress=False)
+    assert summary["frames_per_episode"] == 1
+    assert summary["scenes"]["rod"]["A1"]["horizons"]["5"]["mixed"]["frames"] == 1
+
+
 def test_a_missing_model_is_named_before_any_episode_runs(tmp_path):
     options = EvalOptions(scenes=("rod",), horizons=(10,), methods=("mixed",), episodes=1, seconds=0.2,
                           models=str(tmp_path), out=str(tmp_path / "out"))

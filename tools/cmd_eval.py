@@ -368,10 +368,13 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
     """Run every setting, write the figures, summary.json and table.md to ``options.out``; return the summary."""
     from tqdm import tqdm
 
+    cycles = int(round(options.seconds * base.daemon.rate_hz))
+    if cycles < 1:  # an episode without a CONTROL cycle has no frame to score
+        raise EvalError(f"--seconds {options.seconds:g} is shorter than one control cycle at "
+                        f"{base.daemon.rate_hz:g} Hz: give at least {1 / base.daemon.rate_hz:.3g} s")
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     models = Path(options.models)
-    cycles = int(round(options.seconds * base.daemon.rate_hz))
     plan = []
     for scene in options.scenes:
         targets = [t for t in TARGETS[scene] if not options.targets or t.name in options.targets]
