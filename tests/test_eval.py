@@ -57,6 +57,23 @@ def test_rod_targets_render_through_perception_and_differ():
     assert abs(np.nonzero(a2)[1].mean() - 32) > abs(np.nonzero(a1)[1].mean() - 32) + 1
 
 
+@pytest.mark.parametrize("scene, index, pose, threshold", [
+    ("rod", 0, "angle=0.30", None), ("rod", 0, "angle=0.30", 130), ("string", 1, "arm=0,tilt=0.3", 105)])
+def test_sim_target_and_the_eval_target_of_the_same_pose_are_the_same_image(tmp_path, scene, index, pose,
+                                                                            threshold):
+    """One target renderer (tools.cmd_sim.target_mask), whatever perception the models bring."""
+    import cv2
+    target = TARGETS[scene][index]
+    overrides = [] if threshold is None else [f"perception.threshold={threshold}"]
+    out = tmp_path / "t.png"
+    arguments = ["sim", "target", "--scene", scene, "--seed", "1000", "--pose", pose, "--out", str(out)]
+    assert main(arguments + [part for o in overrides for part in ("--set", o)]) == 0
+    written = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE) // 255
+    evaluated = render_target(scene_config(load_config(None, overrides), scene, 1000), target)
+    assert written.sum() > 20
+    np.testing.assert_array_equal(written, evaluated)
+
+
 @pytest.mark.parametrize("options, message", [
     (dict(scenes=("moon",)), "unknown scene"),
     (dict(methods=("newton",)), "unknown method"),

@@ -36,10 +36,9 @@ def scene_previews(config, out_dir: Path) -> list[str]:
     import cv2
     import numpy as np
     from drivers.clock import LockstepClock
-    from model.perception import Perception
     from sim_backend.preview import contact_sheet, object_contrast, run_preview
     from sim_backend.scenes import SCENE_BUILDERS, make_world
-    from tools.cmd_sim import parse_pose
+    from tools.cmd_sim import frame_target_mask, parse_pose, target_frame
     from tqdm import tqdm
 
     lines = [f"{'scene':<13} {'actuators':<24} {'tau_max Nm':>10} {'frames':>6} {'lockstep f/s':>12} "
@@ -50,12 +49,11 @@ def scene_previews(config, out_dir: Path) -> list[str]:
         path = out_dir / f"sim_{scene}.png"
         cv2.imwrite(str(path), contact_sheet(run))
         world = make_world(sim, LockstepClock())
-        world.set_pose(**parse_pose(DEMO_POSES[scene], world.set_pose))
-        frame = world.render()
+        for_scene = dataclasses.replace(config, sim=sim)
+        frame = target_frame(for_scene, parse_pose(DEMO_POSES[scene], world.set_pose))
         cv2.imwrite(str(out_dir / f"target_{scene}.png"), frame.color)
-        perception = Perception(config.perception, use_depth=False)
-        perception.set_background(world.render_empty())
-        cv2.imwrite(str(out_dir / f"target_{scene}_binary.png"), perception.process(frame).binary * np.uint8(255))
+        cv2.imwrite(str(out_dir / f"target_{scene}_binary.png"),
+                    frame_target_mask(for_scene, frame) * np.uint8(255))
         span = np.degrees(run.angles.max(axis=0) - run.angles.min(axis=0))
         lines.append(f"{scene:<13} {','.join(world.actuator_models):<24} "
                      f"{','.join(f'{t:.2f}' for t in run.tau_max):>10} {run.total_frames:>6} "

@@ -106,16 +106,11 @@ TARGETS: dict[str, tuple[EvalTarget, EvalTarget]] = {
 # --- targets ------------------------------------------------------------------------------------------
 def render_target(config, target: EvalTarget) -> np.ndarray:
     """(S, S) uint8 {0, 1}: the target's pose rendered by the scene's camera through the perception
-    pipeline of live frames. config: the eval config (its sim scene and perception)."""
-    from drivers.clock import LockstepClock
-    from model.perception import Perception
-    from sim_backend.scenes import make_world
+    pipeline of live frames (tools.cmd_sim.target_mask, the same image as `dnctl sim target`).
+    config: the eval config (its sim scene and perception)."""
+    from tools.cmd_sim import target_mask
 
-    world = make_world(config.sim, LockstepClock())
-    world.set_pose(**target.pose)
-    perception = Perception(config.perception, use_depth=world.uses_depth or config.camera.depth)
-    frame = world.render((config.camera.width, config.camera.height))
-    mask = np.array(perception.process(frame).binary, np.uint8)
+    mask = np.array(target_mask(config, target.pose), np.uint8)
     if not mask.any():
         raise EvalError(f"target {target.name} of {config.sim.scene} renders empty: check its pose {target.pose}")
     return mask

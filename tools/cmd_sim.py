@@ -6,13 +6,42 @@ target: puts the scene in a described state (``--pose key=value,...``, keys per 
 docs/simulation.md) and writes the target image: the 64x64 binary image that perception makes of the
 rendered frame (what ``dnctl set-target`` uses as is), or with ``--camera`` the camera-size frame (which
 set-target passes through perception itself). ``--frame FILE`` also writes the rendered camera frame.
+
+``target_frame`` and ``target_mask`` are the one way dnctl renders a target of a described state (this
+command, ``dnctl eval``'s targets, the demo's pictures).
 """
 from __future__ import annotations
 
 import inspect
 from pathlib import Path
+from typing import Mapping
 
 from drivers.errors import ConfigError, DnctlError
+
+
+def target_frame(config, pose: Mapping[str, float]):
+    """The CameraFrame of ``config.sim.scene`` (world seed ``config.sim.seed``) put in ``pose``
+    (``SimWorld.set_pose`` keywords), as the sim camera delivers it: ``config.camera``'s resolution, depth
+    where the camera has it. set_pose's errors (TypeError, ValueError) pass through."""
+    from drivers.clock import LockstepClock
+    from sim_backend.scenes import make_world
+    world = make_world(config.sim, LockstepClock())
+    world.set_pose(**pose)
+    return world.render((config.camera.width, config.camera.height), world.uses_depth or config.camera.depth)
+
+
+def frame_target_mask(config, frame):
+    """(S, S) uint8 {0, 1}: the binary image ``config.perception`` makes of ``frame`` with no captured
+    background (the uniform ``curtain_level`` grey). That is how live frames are processed in `dnctl eval`
+    and in a sim daemon that has not run `dnctl capture-background` (daemon.assembly.build_loop sets no
+    background), and how sim recordings were; docs/simulation.md, "Target images"."""
+    from model.perception import Perception
+    return Perception(config.perception).binarise_image(frame.color)
+
+
+def target_mask(config, pose: Mapping[str, float]):
+    """(S, S) uint8 {0, 1}: the target image of ``pose``, ``frame_target_mask`` of ``target_frame``."""
+    return frame_target_mask(config, target_frame(config, pose))
 
 
 def _config(args):
@@ -68,29 +97,24 @@ def target(args) -> int:
     from drivers.clock import LockstepClock
     from sim_backend.scenes import make_world
     config = _config(args)
-    world = make_world(config.sim, LockstepClock())
+    scene = config.sim.scene
+    pose = parse_pose(args.pose, make_world(config.sim, LockstepClock()).set_pose)  # its keys (a cheap world)
     try:
-        world.set_pose(**parse_pose(args.pose, world.set_pose))
+        frame = target_frame(config, pose)
     except ValueError as error:
         if isinstance(error, DnctlError):
             raise
         raise ConfigError("--pose", str(error)) from None
-    frame = world.render()
     if args.frame:
         _write_png(args.frame, frame.color)
     if args.camera:
         _write_png(args.out, frame.color)
-        print(f"{world.scene_name}: wrote the {frame.color.shape[1]}x{frame.color.shape[0]} camera frame "
-              f"{args.out}")
+        print(f"{scene}: wrote the {frame.color.shape[1]}x{frame.color.shape[0]} camera frame {args.out}")
         return 0
-    from model.perception import Perception
-    perception = Perception(config.perception, use_depth=False)
-    perception.set_background(world.render_empty())
-    binary = perception.process(frame).binary
+    binary = frame_target_mask(config, frame)
     _write_png(args.out, (binary * np.uint8(255)))
     size = binary.shape[0]
-    print(f"{world.scene_name}: wrote the {size}x{size} binary target {args.out} "
-          f"({int(binary.sum())} object pixels)")
+    print(f"{scene}: wrote the {size}x{size} binary target {args.out} ({int(binary.sum())} object pixels)")
     return 0
 
 
