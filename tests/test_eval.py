@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from daemon.config import load_config
-from tools.cmd_eval import (TARGETS, EvalError, EvalOptions, checks, evaluate, rate, render_target, scene_config,
-                            th10)
+from tools.cmd_eval import (TARGETS, EvalError, EvalOptions, SettingSummary, TargetSummary, checks, evaluate, rate,
+                            render_target, scene_config, th10)
 from tools.cli import main
 
 torch.set_num_threads(1)
@@ -99,8 +99,8 @@ def test_one_control_cycle_is_enough_for_an_episode(models, tmp_path):
     options = EvalOptions(scenes=("rod",), targets=("A1",), horizons=(5,), methods=("mixed",), episodes=1,
                           seconds=1 / 30, models=str(models), out=str(tmp_path / "out"))
     summary = evaluate(load_config(None, []), options, show_progress=False)
-    assert summary["frames_per_episode"] == 1
-    assert summary["scenes"]["rod"]["A1"]["horizons"]["5"]["mixed"]["frames"] == 1
+    assert summary.frames_per_episode == 1
+    assert summary.scenes["rod"]["A1"].horizons[5]["mixed"].frames == 1
 
 
 def test_a_missing_model_is_named_before_any_episode_runs(tmp_path):
@@ -157,6 +157,14 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     entry = summary["scenes"]["rod"]["A1"]
     assert entry["no_optimization"]["frames"] == 2 * 15
     assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=0.1)
+    assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks"]
+    assert list(entry) == ["description", "pose", "holdable", "th10", "no_optimization", "horizons"]
+    assert list(entry["no_optimization"]) == [
+        "rate_th10", "rate_th10_per_episode", "chamfer_mean", "chamfer_median", "chamfer_min",
+        "above_no_optimization", "largest_shortfall", "shortfall_at_px", "rate_area_gain", "plan_ms_median",
+        "plan_ms_p99", "step_improved_fraction", "initialisers", "frames"]
+    assert entry["no_optimization"]["step_improved_fraction"] is None
+    assert set(summary["checks"][0]) == {"check", "value", "passed"}
     for method in ("mixed", "constant"):
         result = entry["horizons"]["5"][method]
         assert result["frames"] == 30 and 0.0 <= result["rate_th10"] <= 1.0
@@ -168,12 +176,32 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     assert "| rod | A1 | 5 | Mixed |" in printed and "No Optimization" in printed
 
 
+def _setting(rate_th10: float, above: bool) -> SettingSummary:
+    return SettingSummary(rate_th10=rate_th10, rate_th10_per_episode=(rate_th10,), chamfer_mean=50.0,
+                          chamfer_median=50.0, chamfer_min=10.0, above_no_optimization=above, largest_shortfall=0.0,
+                          shortfall_at_px=0.0, rate_area_gain=0.1, plan_ms_median=2.0, plan_ms_p99=3.0,
+                          step_improved_fraction=0.5, initialisers={"constant": 1}, frames=1)
+
+
+def _target(horizons) -> TargetSummary:
+    return TargetSummary(description="", pose={}, holdable=True, th10=40.0, no_optimization=_setting(0.1, True),
+                         horizons=horizons)
+
+
+def test_a_method_sets_only_its_planner_fields():
+    from model.config import PlannerConfig
+    from tools.cmd_eval import METHODS
+    configured = PlannerConfig(method="random", anytime=False, candidates=7, budget_ms=9.0)
+    assert METHODS["mixed-anytime"].planner.applied_to(configured) == PlannerConfig(
+        method="mixed", anytime=True, candidates=7, budget_ms=9.0)
+    assert METHODS["shift"].planner.applied_to(PlannerConfig(anytime=True)) == PlannerConfig(method="shift")
+    assert METHODS["none"].planner is None
+
+
 def test_checks_follow_the_issue():
-    summary = {"scenes": {
-        "rod": {"A1": {"horizons": {"10": {"mixed": {"rate_th10": 0.8, "above_no_optimization": True}}}}},
-        "string": {"B2": {"horizons": {"10": {"shift": {"rate_th10": 0.4, "above_no_optimization": False}},
-                                        "15": {"shift": {"rate_th10": 0.6, "above_no_optimization": True}}}}}}}
-    found = {c["check"]: c["passed"] for c in checks(summary)}
+    scenes = {"rod": {"A1": _target({10: {"mixed": _setting(0.8, True)}})},
+              "string": {"B2": _target({10: {"shift": _setting(0.4, False)}, 15: {"shift": _setting(0.6, True)}})}}
+    found = {c.check: c.passed for c in checks(scenes)}
     assert found["rod A1: Rate(th10) with T=10, Mixed >= 0.7"] is True
     assert found["string B2: best Rate(th10) >= 0.5 (T=15 shift)"] is True
     assert found["string B2: every optimising curve above No Optimization"] is False

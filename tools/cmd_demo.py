@@ -319,10 +319,10 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
                      f"over the last {options.control_seconds / 2:g} s; plan {np.median(plan_ms):.1f}/"
                      f"{np.percentile(plan_ms, 99):.1f} ms p50/p99; step improved {improved:.0%}; "
                      f"{len(cycles)} CONTROL cycles received")
-    for name, entry in summary["scenes"]["rod"].items():
-        result = entry["horizons"][str(HORIZON)]["mixed"]
-        lines.append(f"eval {name} ({entry['description']}): Rate(th10 = {entry['th10']:.0f} px) Mixed "
-                     f"{result['rate_th10']:.2f} vs No Optimization {entry['no_optimization']['rate_th10']:.2f}, "
+    for name, entry in summary.scenes["rod"].items():
+        result = entry.horizons[HORIZON]["mixed"]
+        lines.append(f"eval {name} ({entry.description}): Rate(th10 = {entry.th10:.0f} px) Mixed "
+                     f"{result.rate_th10:.2f} vs No Optimization {entry.no_optimization.rate_th10:.2f}, "
                      f"{options.eval_episodes} episodes of {options.control_seconds:g} s")
     lines.append(f"daemon    overruns {status['overruns']}, final mode {status['mode']}")
     lines.append("time      " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))

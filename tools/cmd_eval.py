@@ -23,7 +23,7 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Mapping, Optional, Union
 
 import numpy as np
 
@@ -35,20 +35,33 @@ NO_OPTIMIZATION = "none"
 
 
 @dataclass(frozen=True)
+class PlannerChoice:
+    """What a compared method sets in the [planner] config (model.config.PlannerConfig); the rest stays as
+    configured. method: the initialiser. anytime: refine for the rest of the budget."""
+
+    method: str
+    anytime: bool = False
+
+    def applied_to(self, planner):
+        """``planner`` (a PlannerConfig) with this method's fields."""
+        return dataclasses.replace(planner, method=self.method, anytime=self.anytime)
+
+
+@dataclass(frozen=True)
 class EvalMethod:
-    """A compared method: its label in figures and tables, and its changes to the [planner] config (None for
-    No Optimization, the random-torque baseline that needs no model)."""
+    """A compared method: its label in figures and tables, and its planner settings (None for No
+    Optimization, the random-torque baseline that needs no model)."""
 
     label: str
-    planner: Optional[dict]
+    planner: Optional[PlannerChoice]
 
 
 METHODS: dict[str, EvalMethod] = {
-    "random": EvalMethod("Random", {"method": "random", "anytime": False}),
-    "constant": EvalMethod("Constant", {"method": "constant", "anytime": False}),
-    "shift": EvalMethod("Shift", {"method": "shift", "anytime": False}),
-    "mixed": EvalMethod("Mixed", {"method": "mixed", "anytime": False}),
-    "mixed-anytime": EvalMethod("Mixed + anytime", {"method": "mixed", "anytime": True}),
+    "random": EvalMethod("Random", PlannerChoice("random")),
+    "constant": EvalMethod("Constant", PlannerChoice("constant")),
+    "shift": EvalMethod("Shift", PlannerChoice("shift")),
+    "mixed": EvalMethod("Mixed", PlannerChoice("mixed")),
+    "mixed-anytime": EvalMethod("Mixed + anytime", PlannerChoice("mixed", anytime=True)),
     NO_OPTIMIZATION: EvalMethod("No Optimization", None),
 }
 RATE_POINTS = 200
@@ -68,7 +81,9 @@ class EvalTarget:
     keywords, docs/simulation.md), whether the object can stay there with a constant torque, and why."""
 
     name: str
-    pose: dict
+    # Keywords, not a dataclass: each scene's set_pose takes its own keys (rod: angle, velocity; string: arm,
+    # tilt, bend, settle; cloth: unfold, settle), so a type here would only repeat those signatures.
+    pose: Mapping[str, float]
     holdable: bool
     description: str
 
@@ -199,7 +214,7 @@ def _policy_factory(base, scene: str, horizon: Optional[int], method: str, model
     path = existing_model_path(models, scene, horizon)
     loaded = load_model(path, expect=hardware_spec(loop, config))
     check_model_identity(path, loaded.metadata, scene, horizon)
-    planner_config = dataclasses.replace(config.planner, **METHODS[method].planner)
+    planner_config = METHODS[method].planner.applied_to(config.planner)
     policy = PlannerPolicy(create_planner(loaded, planner_config, tau_max))
     meta = loaded.metadata
     info = ModelInfo(path=str(path), horizon=meta.horizon, num_actuators=meta.num_actuators,
@@ -242,27 +257,91 @@ def th10(no_optimization: np.ndarray) -> float:
     return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
 
 
-def setting_summary(result: SettingResult, threshold: float, reference: np.ndarray, grid: np.ndarray) -> dict:
+@dataclass(frozen=True)
+class SettingSummary:
+    """The figures of one setting (all its episodes' frames pooled); a summary.json entry, field by field.
+
+    rate_th10: Rate(th10). chamfer_*: px. above_no_optimization: the Rate curve is nowhere more than
+    ABOVE_TOLERANCE below No Optimization's; largest_shortfall (> 0 where No Optimization's curve is higher)
+    and shortfall_at_px say where it is lowest against it. rate_area_gain: the mean of curve minus No
+    Optimization's over the threshold grid. step_improved_fraction: share of cycles whose step lowered the
+    loss (None for No Optimization). initialisers: how often each initialiser's candidate was chosen.
+    """
+
+    rate_th10: float
+    rate_th10_per_episode: tuple[float, ...]
+    chamfer_mean: float
+    chamfer_median: float
+    chamfer_min: float
+    above_no_optimization: bool
+    largest_shortfall: float
+    shortfall_at_px: float
+    rate_area_gain: float
+    plan_ms_median: float
+    plan_ms_p99: float
+    step_improved_fraction: Optional[float]
+    initialisers: Mapping[str, int]
+    frames: int
+
+
+def setting_summary(result: SettingResult, threshold: float, reference: np.ndarray,
+                    grid: np.ndarray) -> SettingSummary:
     frames = np.concatenate(result.chamfer)
     curve = rate(frames, grid)
     traces = result.traces
     plan_ms = np.concatenate([t.plan_ms for t in traces])
     improved = np.concatenate([t.loss_after < t.loss_before for t in traces])
     names = [name for t in traces for name in t.initialiser if name is not None]
-    return {
-        "rate_th10": float(rate(frames, np.array([threshold]))[0]),
-        "rate_th10_per_episode": [float(rate(c, np.array([threshold]))[0]) for c in result.chamfer],
-        "chamfer_mean": float(frames.mean()), "chamfer_median": float(np.median(frames)),
-        "chamfer_min": float(frames.min()),
-        "above_no_optimization": bool(np.all(curve >= reference - ABOVE_TOLERANCE)),
-        "largest_shortfall": float(np.max(reference - curve)),  # > 0: where No Optimization's curve is higher
-        "shortfall_at_px": float(grid[int(np.argmax(reference - curve))]),
-        "rate_area_gain": float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
-        "plan_ms_median": float(np.median(plan_ms)), "plan_ms_p99": float(np.percentile(plan_ms, 99)),
-        "step_improved_fraction": float(improved.mean()) if result.setting.method != NO_OPTIMIZATION else None,
-        "initialisers": {name: names.count(name) for name in sorted(set(names))},
-        "frames": int(frames.size),
-    }
+    return SettingSummary(
+        rate_th10=float(rate(frames, np.array([threshold]))[0]),
+        rate_th10_per_episode=tuple(float(rate(c, np.array([threshold]))[0]) for c in result.chamfer),
+        chamfer_mean=float(frames.mean()), chamfer_median=float(np.median(frames)),
+        chamfer_min=float(frames.min()),
+        above_no_optimization=bool(np.all(curve >= reference - ABOVE_TOLERANCE)),
+        largest_shortfall=float(np.max(reference - curve)),
+        shortfall_at_px=float(grid[int(np.argmax(reference - curve))]),
+        rate_area_gain=float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
+        plan_ms_median=float(np.median(plan_ms)), plan_ms_p99=float(np.percentile(plan_ms, 99)),
+        step_improved_fraction=float(improved.mean()) if result.setting.method != NO_OPTIMIZATION else None,
+        initialisers={name: names.count(name) for name in sorted(set(names))},
+        frames=int(frames.size))
+
+
+@dataclass(frozen=True)
+class TargetSummary:
+    """One target's results: the target, th10 (px), No Optimization's figures and each setting's by
+    horizons[T][method]."""
+
+    description: str
+    pose: Mapping[str, float]
+    holdable: bool
+    th10: float
+    no_optimization: SettingSummary
+    horizons: Mapping[int, Mapping[str, SettingSummary]]
+
+
+@dataclass(frozen=True)
+class Check:
+    """One of the issue's "Must show" items: what is checked, the value found, whether it passed."""
+
+    check: str
+    value: Union[float, str, list]
+    passed: bool
+
+
+@dataclass(frozen=True)
+class EvalSummary:
+    """What an evaluation found; summary.json is ``dataclasses.asdict`` of it (horizon keys become strings).
+
+    frames_per_episode: CONTROL cycles per episode. scenes: scene -> target name -> TargetSummary.
+    perception: the settings each scene ran with (its models').
+    """
+
+    options: "EvalOptions"
+    frames_per_episode: int
+    scenes: Mapping[str, Mapping[str, TargetSummary]]
+    perception: Mapping[str, object]
+    checks: tuple[Check, ...]
 
 
 # --- figures --------------------------------------------------------------------------------------------
@@ -359,7 +438,7 @@ class EvalOptions:
             raise EvalError("episodes must be >= 1 and seconds in (0, 600]")
 
 
-def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
+def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSummary:
     """Run every setting, write the figures, summary.json and table.md to ``options.out``; return the summary."""
     from tqdm import tqdm
 
@@ -385,8 +464,7 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
             path = existing_model_path(models, scene, horizon)
             check_model_identity(path, read_metadata(path), scene, horizon)
     bases = {scene: with_model_perception(base, models, scene, options.horizons) for scene in options.scenes}
-    summary = {"options": dataclasses.asdict(options), "frames_per_episode": cycles, "scenes": {},
-               "perception": {scene: dataclasses.asdict(bases[scene].perception) for scene in options.scenes}}
+    scenes: dict[str, dict[str, TargetSummary]] = {}
     results: dict[tuple, SettingResult] = {}
     masks: dict[tuple, np.ndarray] = {}
     with tqdm(total=len(plan) * options.episodes, desc="eval episodes", unit="ep", disable=not show_progress,
@@ -400,7 +478,7 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
                                                                 options.episodes, cycles, models, progress)
     for scene in options.scenes:
         per_figure = {}
-        scene_summary = summary["scenes"].setdefault(scene, {})
+        scene_summary = scenes.setdefault(scene, {})
         for target in TARGETS[scene]:
             if (scene, target.name) not in masks:
                 continue
@@ -410,18 +488,16 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
             every = [np.concatenate(r.chamfer) for k, r in results.items() if k[:2] == (scene, target.name)]
             grid = np.linspace(0.0, float(max(f.max() for f in every)) * 1.02 + 1e-9, RATE_POINTS)
             reference = rate(reference_frames, grid)
-            entry = {"description": target.description, "pose": target.pose, "holdable": target.holdable,
-                     "th10": threshold, "no_optimization": setting_summary(reference_result, threshold, reference,
-                                                                          grid),
-                     "horizons": {}}
+            horizons: dict[int, dict[str, SettingSummary]] = {}
             curves: dict = {}
             for horizon in options.horizons:
                 for method in options.methods:
                     result = results[(scene, target.name, horizon, method)]
-                    entry["horizons"].setdefault(str(horizon), {})[method] = setting_summary(
-                        result, threshold, reference, grid)
+                    horizons.setdefault(horizon, {})[method] = setting_summary(result, threshold, reference, grid)
                     curves.setdefault(horizon, {})[method] = rate(np.concatenate(result.chamfer), grid)
-            scene_summary[target.name] = entry
+            scene_summary[target.name] = TargetSummary(
+                description=target.description, pose=target.pose, holdable=target.holdable, th10=threshold,
+                no_optimization=setting_summary(reference_result, threshold, reference, grid), horizons=horizons)
             per_figure[target.name] = (grid, threshold, curves, reference)
             _save_mask(out / f"target_{scene}_{target.name}.png", masks[(scene, target.name)])
             shown_horizon = 10 if 10 in options.horizons else options.horizons[0]
@@ -432,11 +508,13 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> dict:
                            shown.traces[0], _tau_max(base, scene))
         if per_figure:
             rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods)
-    summary["checks"] = checks(summary)
+    summary = EvalSummary(options=options, frames_per_episode=cycles, scenes=scenes,
+                          perception={scene: bases[scene].perception for scene in options.scenes},
+                          checks=checks(scenes))
     np.savez_compressed(out / "chamfers.npz", **{  # every frame's chamfer, (episodes, frames) per setting
         "_".join(str(part) for part in key): np.stack(result.chamfer) for key, result in results.items()})
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=False))
-    (out / "table.md").write_text(table(summary, options))
+    (out / "summary.json").write_text(json.dumps(dataclasses.asdict(summary), indent=1, sort_keys=False))
+    (out / "table.md").write_text(table(summary))
     return summary
 
 
@@ -450,50 +528,49 @@ def _tau_max(base, scene: str) -> np.ndarray:
     return np.asarray(build_loop(scene_config(base, scene, EPISODE_SEED)).motors.tau_max)
 
 
-def checks(summary: dict) -> list:
-    """The issue's "Must show" items, evaluated on what ran (absent settings are skipped)."""
+def checks(scenes: Mapping[str, Mapping[str, TargetSummary]]) -> tuple[Check, ...]:
+    """The issue's "Must show" items, evaluated on what ran (absent settings are skipped).
+    scenes: EvalSummary.scenes."""
     found = []
-    for scene, targets in summary["scenes"].items():
+    for scene, targets in scenes.items():
         for name, entry in targets.items():
-            horizons = entry["horizons"]
-            if scene == "rod" and "10" in horizons and "mixed" in horizons["10"]:
-                value = horizons["10"]["mixed"]["rate_th10"]
-                found.append({"check": f"rod {name}: Rate(th10) with T=10, Mixed >= 0.7", "value": value,
-                              "passed": value >= 0.7})
+            horizons = entry.horizons
+            if scene == "rod" and "mixed" in horizons.get(10, {}):
+                value = horizons[10]["mixed"].rate_th10
+                found.append(Check(f"rod {name}: Rate(th10) with T=10, Mixed >= 0.7", value, value >= 0.7))
             if scene == "string":
-                best = max(((r["rate_th10"], f"T={h} {m}") for h, ms in horizons.items() for m, r in ms.items()),
+                best = max(((r.rate_th10, f"T={h} {m}") for h, ms in horizons.items() for m, r in ms.items()),
                            default=None)
                 if best is not None:
-                    found.append({"check": f"string {name}: best Rate(th10) >= 0.5 ({best[1]})", "value": best[0],
-                                  "passed": best[0] >= 0.5})
+                    found.append(Check(f"string {name}: best Rate(th10) >= 0.5 ({best[1]})", best[0],
+                                       best[0] >= 0.5))
             below = [f"T={h} {m}" for h, ms in horizons.items() for m, r in ms.items()
-                     if not r["above_no_optimization"]]
-            found.append({"check": f"{scene} {name}: every optimising curve above No Optimization",
-                          "value": below or "all", "passed": not below})
-    return found
+                     if not r.above_no_optimization]
+            found.append(Check(f"{scene} {name}: every optimising curve above No Optimization", below or "all",
+                               not below))
+    return tuple(found)
 
 
-def table(summary: dict, options: EvalOptions) -> str:
+def table(summary: EvalSummary) -> str:
     lines = ["| scene | target | T | method | Rate(th10) | mean chamfer px | above No Opt | plan ms p50/p99 |",
              "|---|---|---|---|---|---|---|---|"]
-    for scene, targets in summary["scenes"].items():
+    for scene, targets in summary.scenes.items():
         for name, entry in targets.items():
-            reference = entry["no_optimization"]
-            lines.append(f"| {scene} | {name} (th10 = {entry['th10']:.0f}) | - | No Optimization | "
-                         f"{reference['rate_th10']:.2f} | {reference['chamfer_mean']:.0f} | - | - |")
-            for horizon, methods in entry["horizons"].items():
+            reference = entry.no_optimization
+            lines.append(f"| {scene} | {name} (th10 = {entry.th10:.0f}) | - | No Optimization | "
+                         f"{reference.rate_th10:.2f} | {reference.chamfer_mean:.0f} | - | - |")
+            for horizon, methods in entry.horizons.items():
                 for method, r in methods.items():
-                    above = "yes" if r["above_no_optimization"] else \
-                        f"no (-{r['largest_shortfall']:.3f} at {r['shortfall_at_px']:.0f} px)"
-                    lines.append(f"| {scene} | {name} | {horizon} | {METHODS[method].label} | {r['rate_th10']:.2f} | "
-                                 f"{r['chamfer_mean']:.0f} | {above} | "
-                                 f"{r['plan_ms_median']:.1f}/{r['plan_ms_p99']:.1f} |")
+                    above = "yes" if r.above_no_optimization else \
+                        f"no (-{r.largest_shortfall:.3f} at {r.shortfall_at_px:.0f} px)"
+                    lines.append(f"| {scene} | {name} | {horizon} | {METHODS[method].label} | {r.rate_th10:.2f} | "
+                                 f"{r.chamfer_mean:.0f} | {above} | {r.plan_ms_median:.1f}/{r.plan_ms_p99:.1f} |")
     lines.append("")
     lines.append(f"Rate(th10): share of frames (all episodes) with chamfer below th10, the chamfer below which No "
                  f"Optimization spends 10% of its frames. above No Opt: the Rate curve is nowhere more than "
                  f"{ABOVE_TOLERANCE:g} below No Optimization's (else: the largest shortfall and where).")
     lines.append("")
-    lines += [f"- {'PASS' if c['passed'] else 'FAIL'}: {c['check']}: {c['value']}" for c in summary["checks"]]
+    lines += [f"- {'PASS' if c.passed else 'FAIL'}: {c.check}: {c.value}" for c in summary.checks]
     return "\n".join(lines) + "\n"
 
 
@@ -537,6 +614,6 @@ def run_eval(args) -> int:
     import torch
     torch.set_num_threads(1)
     summary = evaluate(load_config_from(args), options, show_progress=not args.no_progress)
-    print(table(summary, options), end="")
+    print(table(summary), end="")
     print(f"figures, summary.json and table.md in {options.out}")
     return 0
