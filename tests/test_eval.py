@@ -155,8 +155,12 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     entry = summary["scenes"]["rod"]["A1"]
-    assert entry["no_optimization"]["frames"] == 2 * 15
-    assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=0.1)
+    chamfers = np.load(out / "chamfers.npz")
+    reference = chamfers["rod_A1_None_none"]
+    assert reference.shape == (2, 15) and entry["no_optimization"]["frames"] == 2 * 15
+    # th10 is No Optimization's 10th percentile, so its own Rate(th10) is 0.10 up to one frame's share
+    assert entry["th10"] == pytest.approx(np.percentile(reference, 10))
+    assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=1 / reference.size + 1e-9)
     assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks"]
     assert list(entry) == ["description", "pose", "holdable", "th10", "no_optimization", "horizons"]
     assert list(entry["no_optimization"]) == [
@@ -167,11 +171,14 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     assert set(summary["checks"][0]) == {"check", "value", "passed"}
     for method in ("mixed", "constant"):
         result = entry["horizons"]["5"][method]
-        assert result["frames"] == 30 and 0.0 <= result["rate_th10"] <= 1.0
-        assert len(result["rate_th10_per_episode"]) == 2
+        frames = chamfers[f"rod_A1_5_{method}"]
+        assert frames.shape == (2, 15) and result["frames"] == 30
+        # Rate(th10): the share of the method's saved frames below the reported th10, pooled and per episode
+        assert result["rate_th10"] == pytest.approx(np.mean(frames < entry["th10"]))
+        assert result["rate_th10_per_episode"] == pytest.approx(list(np.mean(frames < entry["th10"], axis=1)))
+        assert result["chamfer_mean"] == pytest.approx(frames.mean())
         assert set(result["initialisers"]) <= {"constant", "shift"}
     assert any("every optimising curve" in c["check"] for c in summary["checks"])
-    assert np.load(out / "chamfers.npz")["rod_A1_5_mixed"].shape == (2, 15)
     printed = capsys.readouterr().out
     assert "| rod | A1 | 5 | Mixed |" in printed and "No Optimization" in printed
 
