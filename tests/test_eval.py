@@ -9,19 +9,26 @@ import pytest
 import torch
 
 from daemon.config import load_config
-from tools.cmd_eval import (TARGETS, EvalError, EvalOptions, checks, evaluate, rate, render_target, scene_config,
-                            th10)
+from tools.cmd_eval import (TARGETS, EvalError, EvalOptions, SettingSummary, TargetSummary, checks, evaluate, rate,
+                            render_target, scene_config, th10)
 from tools.cli import main
 
 torch.set_num_threads(1)
 
 
+def export_for(path, scene: str, horizon: int):
+    """An untrained model (plumbing, not quality) whose metadata says it was trained on a ``scene`` recording."""
+    from model.export import export_untrained
+    from model.loading import DatasetIdentity
+    return export_untrained(path, horizon=horizon,
+                            datasets=(DatasetIdentity(f"/data/{scene}", "0" * 64, 100, scene=scene),))
+
+
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    """Untrained exported rod models for T = 5 (plumbing, not quality)."""
-    from model.export import export_untrained
+    """Untrained exported rod models for T = 5."""
     directory = tmp_path_factory.mktemp("models")
-    export_untrained(directory / "rod_T5.pt")
+    export_for(directory / "rod_T5.pt", "rod", 5)
     return directory
 
 
@@ -50,6 +57,23 @@ def test_rod_targets_render_through_perception_and_differ():
     assert abs(np.nonzero(a2)[1].mean() - 32) > abs(np.nonzero(a1)[1].mean() - 32) + 1
 
 
+@pytest.mark.parametrize("scene, index, pose, threshold", [
+    ("rod", 0, "angle=0.30", None), ("rod", 0, "angle=0.30", 130), ("string", 1, "arm=0,tilt=0.3", 105)])
+def test_sim_target_and_the_eval_target_of_the_same_pose_are_the_same_image(tmp_path, scene, index, pose,
+                                                                            threshold):
+    """One target renderer (tools.cmd_sim.target_mask), whatever perception the models bring."""
+    import cv2
+    target = TARGETS[scene][index]
+    overrides = [] if threshold is None else [f"perception.threshold={threshold}"]
+    out = tmp_path / "t.png"
+    arguments = ["sim", "target", "--scene", scene, "--seed", "1000", "--pose", pose, "--out", str(out)]
+    assert main(arguments + [part for o in overrides for part in ("--set", o)]) == 0
+    written = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE) // 255
+    evaluated = render_target(scene_config(load_config(None, overrides), scene, 1000), target)
+    assert written.sum() > 20
+    np.testing.assert_array_equal(written, evaluated)
+
+
 @pytest.mark.parametrize("options, message", [
     (dict(scenes=("moon",)), "unknown scene"),
     (dict(methods=("newton",)), "unknown method"),
@@ -62,11 +86,62 @@ def test_bad_options_are_refused(options, message):
         EvalOptions(**options)
 
 
+@pytest.mark.parametrize("seconds", [0.01, 1 / 60])
+def test_an_episode_shorter_than_one_control_cycle_is_refused(models, tmp_path, seconds):
+    """round(seconds * 30 Hz) = 0 cycles: no frame to score (it crashed in the episode trace)."""
+    options = EvalOptions(scenes=("rod",), targets=("A1",), horizons=(5,), methods=("mixed",), episodes=1,
+                          seconds=seconds, models=str(models), out=str(tmp_path / "out"))
+    with pytest.raises(EvalError, match=r"shorter than one control cycle at 30 Hz: give at least 0\.0333 s"):
+        evaluate(load_config(None, []), options, show_progress=False)
+
+
+def test_one_control_cycle_is_enough_for_an_episode(models, tmp_path):
+    options = EvalOptions(scenes=("rod",), targets=("A1",), horizons=(5,), methods=("mixed",), episodes=1,
+                          seconds=1 / 30, models=str(models), out=str(tmp_path / "out"))
+    summary = evaluate(load_config(None, []), options, show_progress=False)
+    assert summary.frames_per_episode == 1
+    assert summary.scenes["rod"]["A1"].horizons[5]["mixed"].frames == 1
+
+
 def test_a_missing_model_is_named_before_any_episode_runs(tmp_path):
     options = EvalOptions(scenes=("rod",), horizons=(10,), methods=("mixed",), episodes=1, seconds=0.2,
                           models=str(tmp_path), out=str(tmp_path / "out"))
     with pytest.raises(EvalError, match=r"rod_T10\.pt is missing.*dnctl train"):
         evaluate(load_config(None, []), options, show_progress=False)
+
+
+@pytest.mark.parametrize("scene, horizon, datasets, message", [
+    ("string", 5, None, r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 5, trained on "
+                        r"recordings of string"),
+    ("rod", 10, None, r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 10, trained on "
+                      r"recordings of rod"),
+    ("rod", 5, ("rod", "string"), r"trained on recordings of rod, string"),
+    ("rod", 5, (), r"trained on no recorded dataset"),
+])
+def test_a_model_whose_metadata_is_not_what_its_file_name_says_is_refused(tmp_path, scene, horizon, datasets,
+                                                                          message):
+    """A string model, or a rod model for another T, copied to rod_T5.pt is refused before any episode."""
+    from model.export import export_untrained
+    from model.loading import DatasetIdentity
+    path = tmp_path / "rod_T5.pt"
+    if datasets is None:
+        export_for(path, scene, horizon)
+    else:
+        export_untrained(path, horizon=horizon, datasets=tuple(
+            DatasetIdentity(f"/data/{name}", "0" * 64, 100, scene=name) for name in datasets))
+    options = EvalOptions(scenes=("rod",), targets=("A1",), horizons=(5,), methods=("mixed",), episodes=1,
+                          seconds=0.2, models=str(tmp_path), out=str(tmp_path / "out"))
+    with pytest.raises(EvalError, match=message):
+        evaluate(load_config(None, []), options, show_progress=False)
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_the_policy_is_refused_when_its_model_is_not_the_setting_s(tmp_path):
+    """The same check where the model is loaded for a setting (run_setting)."""
+    from tools.cmd_eval import _policy_factory
+    export_for(tmp_path / "rod_T5.pt", "rod", 10)
+    with pytest.raises(EvalError, match=r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 10"):
+        _policy_factory(load_config(None, []), "rod", 5, "mixed", tmp_path)
 
 
 def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, capsys):
@@ -80,25 +155,60 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     entry = summary["scenes"]["rod"]["A1"]
-    assert entry["no_optimization"]["frames"] == 2 * 15
-    assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=0.1)
+    chamfers = np.load(out / "chamfers.npz")
+    reference = chamfers["rod_A1_None_none"]
+    assert reference.shape == (2, 15) and entry["no_optimization"]["frames"] == 2 * 15
+    # th10 is No Optimization's 10th percentile, so its own Rate(th10) is 0.10 up to one frame's share
+    assert entry["th10"] == pytest.approx(np.percentile(reference, 10))
+    assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=1 / reference.size + 1e-9)
+    assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks"]
+    assert list(entry) == ["description", "pose", "holdable", "th10", "no_optimization", "horizons"]
+    assert list(entry["no_optimization"]) == [
+        "rate_th10", "rate_th10_per_episode", "chamfer_mean", "chamfer_median", "chamfer_min",
+        "above_no_optimization", "largest_shortfall", "shortfall_at_px", "rate_area_gain", "plan_ms_median",
+        "plan_ms_p99", "step_improved_fraction", "initialisers", "frames"]
+    assert entry["no_optimization"]["step_improved_fraction"] is None
+    assert set(summary["checks"][0]) == {"check", "value", "passed"}
     for method in ("mixed", "constant"):
         result = entry["horizons"]["5"][method]
-        assert result["frames"] == 30 and 0.0 <= result["rate_th10"] <= 1.0
-        assert len(result["rate_th10_per_episode"]) == 2
+        frames = chamfers[f"rod_A1_5_{method}"]
+        assert frames.shape == (2, 15) and result["frames"] == 30
+        # Rate(th10): the share of the method's saved frames below the reported th10, pooled and per episode
+        assert result["rate_th10"] == pytest.approx(np.mean(frames < entry["th10"]))
+        assert result["rate_th10_per_episode"] == pytest.approx(list(np.mean(frames < entry["th10"], axis=1)))
+        assert result["chamfer_mean"] == pytest.approx(frames.mean())
         assert set(result["initialisers"]) <= {"constant", "shift"}
     assert any("every optimising curve" in c["check"] for c in summary["checks"])
-    assert np.load(out / "chamfers.npz")["rod_A1_5_mixed"].shape == (2, 15)
     printed = capsys.readouterr().out
     assert "| rod | A1 | 5 | Mixed |" in printed and "No Optimization" in printed
 
 
+def _setting(rate_th10: float, above: bool) -> SettingSummary:
+    return SettingSummary(rate_th10=rate_th10, rate_th10_per_episode=(rate_th10,), chamfer_mean=50.0,
+                          chamfer_median=50.0, chamfer_min=10.0, above_no_optimization=above, largest_shortfall=0.0,
+                          shortfall_at_px=0.0, rate_area_gain=0.1, plan_ms_median=2.0, plan_ms_p99=3.0,
+                          step_improved_fraction=0.5, initialisers={"constant": 1}, frames=1)
+
+
+def _target(horizons) -> TargetSummary:
+    return TargetSummary(description="", pose={}, holdable=True, th10=40.0, no_optimization=_setting(0.1, True),
+                         horizons=horizons)
+
+
+def test_a_method_sets_only_its_planner_fields():
+    from model.config import PlannerConfig
+    from tools.cmd_eval import METHODS
+    configured = PlannerConfig(method="random", anytime=False, candidates=7, budget_ms=9.0)
+    assert METHODS["mixed-anytime"].planner.applied_to(configured) == PlannerConfig(
+        method="mixed", anytime=True, candidates=7, budget_ms=9.0)
+    assert METHODS["shift"].planner.applied_to(PlannerConfig(anytime=True)) == PlannerConfig(method="shift")
+    assert METHODS["none"].planner is None
+
+
 def test_checks_follow_the_issue():
-    summary = {"scenes": {
-        "rod": {"A1": {"horizons": {"10": {"mixed": {"rate_th10": 0.8, "above_no_optimization": True}}}}},
-        "string": {"B2": {"horizons": {"10": {"shift": {"rate_th10": 0.4, "above_no_optimization": False}},
-                                        "15": {"shift": {"rate_th10": 0.6, "above_no_optimization": True}}}}}}}
-    found = {c["check"]: c["passed"] for c in checks(summary)}
+    scenes = {"rod": {"A1": _target({10: {"mixed": _setting(0.8, True)}})},
+              "string": {"B2": _target({10: {"shift": _setting(0.4, False)}, 15: {"shift": _setting(0.6, True)}})}}
+    found = {c.check: c.passed for c in checks(scenes)}
     assert found["rod A1: Rate(th10) with T=10, Mixed >= 0.7"] is True
     assert found["string B2: best Rate(th10) >= 0.5 (T=15 shift)"] is True
     assert found["string B2: every optimising curve above No Optimization"] is False

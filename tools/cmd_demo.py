@@ -36,10 +36,9 @@ def scene_previews(config, out_dir: Path) -> list[str]:
     import cv2
     import numpy as np
     from drivers.clock import LockstepClock
-    from model.perception import Perception
     from sim_backend.preview import contact_sheet, object_contrast, run_preview
     from sim_backend.scenes import SCENE_BUILDERS, make_world
-    from tools.cmd_sim import parse_pose
+    from tools.cmd_sim import frame_target_mask, parse_pose, target_frame
     from tqdm import tqdm
 
     lines = [f"{'scene':<13} {'actuators':<24} {'tau_max Nm':>10} {'frames':>6} {'lockstep f/s':>12} "
@@ -50,12 +49,11 @@ def scene_previews(config, out_dir: Path) -> list[str]:
         path = out_dir / f"sim_{scene}.png"
         cv2.imwrite(str(path), contact_sheet(run))
         world = make_world(sim, LockstepClock())
-        world.set_pose(**parse_pose(DEMO_POSES[scene], world.set_pose))
-        frame = world.render()
+        for_scene = dataclasses.replace(config, sim=sim)
+        frame = target_frame(for_scene, parse_pose(DEMO_POSES[scene], world.set_pose))
         cv2.imwrite(str(out_dir / f"target_{scene}.png"), frame.color)
-        perception = Perception(config.perception, use_depth=False)
-        perception.set_background(world.render_empty())
-        cv2.imwrite(str(out_dir / f"target_{scene}_binary.png"), perception.process(frame).binary * np.uint8(255))
+        cv2.imwrite(str(out_dir / f"target_{scene}_binary.png"),
+                    frame_target_mask(for_scene, frame) * np.uint8(255))
         span = np.degrees(run.angles.max(axis=0) - run.angles.min(axis=0))
         lines.append(f"{scene:<13} {','.join(world.actuator_models):<24} "
                      f"{','.join(f'{t:.2f}' for t in run.tau_max):>10} {run.total_frames:>6} "
@@ -321,10 +319,10 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
                      f"over the last {options.control_seconds / 2:g} s; plan {np.median(plan_ms):.1f}/"
                      f"{np.percentile(plan_ms, 99):.1f} ms p50/p99; step improved {improved:.0%}; "
                      f"{len(cycles)} CONTROL cycles received")
-    for name, entry in summary["scenes"]["rod"].items():
-        result = entry["horizons"][str(HORIZON)]["mixed"]
-        lines.append(f"eval {name} ({entry['description']}): Rate(th10 = {entry['th10']:.0f} px) Mixed "
-                     f"{result['rate_th10']:.2f} vs No Optimization {entry['no_optimization']['rate_th10']:.2f}, "
+    for name, entry in summary.scenes["rod"].items():
+        result = entry.horizons[HORIZON]["mixed"]
+        lines.append(f"eval {name} ({entry.description}): Rate(th10 = {entry.th10:.0f} px) Mixed "
+                     f"{result.rate_th10:.2f} vs No Optimization {entry.no_optimization.rate_th10:.2f}, "
                      f"{options.eval_episodes} episodes of {options.control_seconds:g} s")
     lines.append(f"daemon    overruns {status['overruns']}, final mode {status['mode']}")
     lines.append("time      " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
