@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import hashlib
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -117,6 +118,9 @@ def dataset_identity(dataset, path: str) -> DatasetIdentity:
 class TrainingData:
     """The frames of one or more recordings, their samples, and the train/validation split.
 
+    Several recordings must agree in shapes, depth, tau_max, scene, frame rate and perception settings
+    (TrainingError naming the recordings and the field otherwise): ``facts`` are the first one's.
+
     Arrays over all frames F of all recordings (concatenated): binary (F, S, S) uint8, flow (F, 2, S, S)
     float16, depth (F, S, S) float16 or None, joint (F, M, 3) float32, command (F, M) float32, blurred
     (F, S, S) float16 (the loss target made from each frame). ``train_index`` and ``validation_index``:
@@ -162,6 +166,22 @@ class TrainingData:
                 raise TrainingError(f"{path} and {paths[0]}: one has depth, the other not")
             if not np.allclose(fact.tau_max, facts[0].tau_max):
                 raise TrainingError(f"{path}: tau_max {fact.tau_max} differs from {paths[0]}'s {facts[0].tau_max}")
+            # The model's metadata (scene, perception, frame rate) and the validation chunks' length in frames
+            # come from the first recording, so every other one must agree with it.
+            if fact.scene != facts[0].scene:
+                raise TrainingError(f"{path}: scene {fact.scene or 'hardware'!r} differs from {paths[0]}'s "
+                                    f"{facts[0].scene or 'hardware'!r}; train one model per scene")
+            if not math.isclose(fact.rate_hz, facts[0].rate_hz, rel_tol=1e-3):
+                raise TrainingError(f"{path}: rate_hz {fact.rate_hz:g} differs from {paths[0]}'s "
+                                    f"{facts[0].rate_hz:g}")
+            if fact.perception != facts[0].perception:
+                differing = [f"{f.name} {getattr(fact.perception, f.name)!r} vs "
+                             f"{getattr(facts[0].perception, f.name)!r}"
+                             for f in dataclasses.fields(PerceptionConfig)
+                             if getattr(fact.perception, f.name) != getattr(facts[0].perception, f.name)]
+                raise TrainingError(f"{path}: its perception settings differ from {paths[0]}'s "
+                                    f"(perception.{', perception.'.join(differing)}); a model needs images made "
+                                    "one way")
             if len(dataset.binary) == 0:
                 raise TrainingError(f"{path}: the recording is empty")
 

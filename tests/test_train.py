@@ -192,6 +192,20 @@ def test_recordings_that_disagree_are_refused():
         TrainingData([pendulum_dataset(300), other], horizon=5)
 
 
+@pytest.mark.parametrize("change, field", [({"scene": "string"}, "scene"),
+                                           ({"perception": {"threshold": 60}}, "perception.threshold"),
+                                           ({"rate_hz": 15.0}, "rate_hz")])
+def test_recordings_of_another_scene_perception_or_rate_are_refused(change, field):
+    # the model's metadata (scene, perception, rate) would otherwise be the first recording's alone
+    first, other = pendulum_dataset(300), pendulum_dataset(300, seed=1)
+    first.path, other.path = "rec-a", "rec-b"
+    other.metadata = {**other.metadata, **change}
+    with pytest.raises(TrainingError, match="^rec-b: ") as refused:
+        TrainingData([first, other], horizon=5)
+    assert field in str(refused.value) and "rec-a" in str(refused.value)
+    TrainingData([first, pendulum_dataset(300, seed=1)], horizon=5)  # the same settings train together
+
+
 def test_time_budget_cuts_the_running_epoch(data):
     result = train(data, dataclasses.replace(CONFIG, epochs=50, max_minutes=1e-4), progress=False)
     assert result.stopped_because == "time budget"
