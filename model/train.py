@@ -148,11 +148,26 @@ class TrainingData:
         self.command = np.concatenate([np.asarray(d.command, np.float32) for d in datasets])
         self.blurred = np.stack([blurred_target(mask, beta) for mask in self.binary]).astype(np.float16)
         chunk_frames = max(horizon + 2, int(round(validation_chunk_s * self.facts.rate_hz)))
-        self.train_index, self.validation_index = self._split(datasets, horizon, validation_fraction,
-                                                              chunk_frames)
+        chunks = self._chunks(datasets, chunk_frames)
+        self.train_index, self.validation_index = self._split(chunks, horizon, validation_fraction)
         if len(self.train_index) < 2 or len(self.validation_index) < 1:
-            raise TrainingError(f"too little data for T = {horizon}: {len(self.train_index)} training and "
-                                f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
+            message = (f"too little data for T = {horizon}: {len(self.train_index)} training and "
+                       f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
+            if len(chunks) < 2:  # one chunk in all: none can be held out
+                message += self._one_chunk_hint(len(self.binary), horizon, validation_chunk_s)
+            raise TrainingError(message)
+
+    def _one_chunk_hint(self, frames: int, horizon: int, chunk_s: float) -> str:
+        """Why a recording of one validation chunk has no validation samples, and what to do."""
+        rate = self.facts.rate_hz
+        seconds = frames / rate
+        hint = (f": the recording ({seconds:.1f} s) is not longer than one validation chunk ({chunk_s:g} s), so "
+                "no chunk can be held out: record longer")
+        # about ten chunks of at least 4 (T + 1) frames, in half seconds
+        shorter = math.ceil(2 * max(seconds / 10, 4 * (horizon + 1) / rate)) / 2
+        if 2 * shorter < seconds:
+            hint += f" or pass --validation-chunk-s {shorter:g} (train.validation_chunk_s)"
+        return hint
 
     @staticmethod
     def _check_compatible(datasets, facts, paths) -> None:
@@ -186,14 +201,19 @@ class TrainingData:
                 raise TrainingError(f"{path}: the recording is empty")
 
     @staticmethod
-    def _split(datasets, horizon: int, fraction: float, chunk_frames: int):
-        chunks = []  # (start, stop) in concatenated frame numbers; every chunk lies inside one gapless run
+    def _chunks(datasets, chunk_frames: int) -> list[tuple[int, int]]:
+        """(start, stop) in concatenated frame numbers; every chunk lies inside one gapless run."""
+        chunks = []
         offset = 0
         for dataset in datasets:
             for start, stop in dataset.segments():
                 for chunk_start in range(start, stop, chunk_frames):
                     chunks.append((offset + chunk_start, offset + min(stop, chunk_start + chunk_frames)))
             offset += len(dataset.binary)
+        return chunks
+
+    @staticmethod
+    def _split(chunks, horizon: int, fraction: float):
         count = max(1, int(round(fraction * len(chunks)))) if len(chunks) > 1 else 0
         held_out = {int((i + 0.5) * len(chunks) / count) for i in range(count)}
         train, validation = [], []

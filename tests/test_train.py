@@ -110,6 +110,16 @@ def test_too_little_data_is_refused():
         TrainingData([pendulum_dataset(12)], horizon=10)
 
 
+def test_a_recording_of_one_validation_chunk_is_refused_saying_why_and_what_to_do():
+    # 10 s at 30 Hz is one 20 s chunk: nothing can be held out
+    with pytest.raises(TrainingError, match=r"0 validation samples from 300 frames: the recording \(10.0 s\) is "
+                                            r"not longer than one validation chunk \(20 s\).*record longer or "
+                                            r"pass --validation-chunk-s 1 "):
+        TrainingData([pendulum_dataset(300)], horizon=5)
+    data = TrainingData([pendulum_dataset(300)], horizon=5, validation_chunk_s=1.0)  # the advice works
+    assert len(data.validation_index) > 0
+
+
 CONFIG = TrainConfig(horizon=5, epochs=4, batch_size=32, patience=10, threads=1, validation_chunk_s=5.0,
                      validation_fraction=0.25)
 
