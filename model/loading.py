@@ -89,13 +89,24 @@ class DatasetIdentity:
     scene: str = ""
 
 
+HELD_OUT_SETS = {"test": "test set", "selection": "figures on the selection set: no independent test chunks"}
+
+
+def describe_set(held_out_set: str) -> str:
+    """Words for a ``held_out_set`` of ValidationMetrics or HeldOutFigures: "test" or "selection"."""
+    return HELD_OUT_SETS.get(held_out_set, held_out_set)
+
+
 @dataclass(frozen=True)
 class ValidationMetrics:
     """Held-out figures (see model/metrics.py). Chamfer distances in px, mean over samples.
 
     loss: MSE against the blurred target. chamfer: prediction thresholded at ``threshold`` vs actual image
     at t+T. copy_chamfer: the current image as the prediction. mean_chamfer: the mean training image,
-    thresholded. train_loss: the training loss of the kept epoch.
+    thresholded. train_loss: the training loss of the kept epoch. held_out_set: "test" when the samples are
+    from held-out chunks that did not choose the kept epoch, "selection" when they are from the chunks that
+    did (a recording with too few held-out chunks for a test set; also every model exported before dnctl had
+    a test set, hence the default).
     """
 
     samples: int
@@ -105,6 +116,7 @@ class ValidationMetrics:
     mean_chamfer: float
     threshold: float = 0.5
     train_loss: Optional[float] = None
+    held_out_set: str = "selection"
 
 
 @dataclass(frozen=True)
@@ -287,7 +299,8 @@ def _metadata_from_table(t: Mapping[str, Any]) -> ModelMetadata:
         metrics = ValidationMetrics(samples=int(m["samples"]), loss=float(m["loss"]), chamfer=float(m["chamfer"]),
                                     copy_chamfer=float(m["copy_chamfer"]), mean_chamfer=float(m["mean_chamfer"]),
                                     threshold=float(m.get("threshold", 0.5)),
-                                    train_loss=None if m.get("train_loss") is None else float(m["train_loss"]))
+                                    train_loss=None if m.get("train_loss") is None else float(m["train_loss"]),
+                                    held_out_set=str(m.get("held_out_set", "selection")))
     training = None
     if t.get("training") is not None:
         r = t["training"]

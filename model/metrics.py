@@ -10,6 +10,10 @@ For each held-out sample t (frames t .. t+T of one held-out chunk, see model/tra
 - mean: chamfer between the mean training image and binary[t+T]. The mean image is thresholded so that it
   covers as many pixels as the average training image: the best a fixed image can do in area.
 Chamfer distances are in px (the paper's eq. 5: sums over pixels, so they grow with the object's size).
+
+The samples are those of the test set, held-out chunks whose loss did not choose the kept epoch; a recording
+with too few held-out chunks for a test set of its own has its figures from the selection set, and they say so
+(``held_out_set``; ``model.loading.describe_set`` words it).
 """
 from __future__ import annotations
 
@@ -24,17 +28,19 @@ from model.perception import chamfer
 
 @dataclass(frozen=True)
 class HeldOutFigures:
-    """Per-sample figures: loss (N,), chamfer (N,), copy (N,), mean (N,) px; frames (N,) the samples' t."""
+    """Per-sample figures: loss (N,), chamfer (N,), copy (N,), mean (N,) px; frames (N,) the samples' t.
+    held_out_set: "test" or "selection", the set the samples are from (model/train.py)."""
 
     frames: np.ndarray
     loss: np.ndarray
     chamfer: np.ndarray
     copy: np.ndarray
     mean: np.ndarray
+    held_out_set: str
 
     def summary(self) -> dict:
         """Means and medians of every figure, and the prediction's gain over each baseline (0.3 = 30 % lower)."""
-        out = {"samples": int(len(self.frames))}
+        out = {"samples": int(len(self.frames)), "held_out_set": self.held_out_set}
         for name in ("loss", "chamfer", "copy", "mean"):
             values = getattr(self, name)
             out[f"{name}_mean"] = float(values.mean())
@@ -73,9 +79,10 @@ def calibrate_threshold(net, data, frames: np.ndarray, samples: int = 512, batch
     return float(THRESHOLD_CANDIDATES[int(np.argmin(totals))])
 
 
-def held_out_figures(net, data, frames: np.ndarray, threshold: float = 0.5,
-                     batch_size: int = 256) -> HeldOutFigures:
-    """Figures for the samples starting at ``frames`` (net put in eval mode)."""
+def held_out_figures(net, data, frames: np.ndarray, threshold: float = 0.5, batch_size: int = 256, *,
+                     held_out_set: str) -> HeldOutFigures:
+    """Figures for the samples starting at ``frames`` (net put in eval mode), which are from ``held_out_set``
+    ("test" or "selection")."""
     net.eval()
     mean_mask = mean_image_mask(data)
     losses, predicted_chamfer, copy_chamfer, mean_chamfer = [], [], [], []
@@ -92,7 +99,7 @@ def held_out_figures(net, data, frames: np.ndarray, threshold: float = 0.5,
     as_array = np.asarray
     return HeldOutFigures(frames=as_array(frames), loss=np.concatenate(losses) if losses else np.zeros(0),
                           chamfer=as_array(predicted_chamfer), copy=as_array(copy_chamfer),
-                          mean=as_array(mean_chamfer))
+                          mean=as_array(mean_chamfer), held_out_set=held_out_set)
 
 
 def validation_metrics(figures: HeldOutFigures, threshold: float, train_loss=None) -> ValidationMetrics:
@@ -100,4 +107,4 @@ def validation_metrics(figures: HeldOutFigures, threshold: float, train_loss=Non
     return ValidationMetrics(samples=len(figures.frames), loss=float(figures.loss.mean()),
                              chamfer=float(figures.chamfer.mean()), copy_chamfer=float(figures.copy.mean()),
                              mean_chamfer=float(figures.mean.mean()), threshold=threshold,
-                             train_loss=train_loss)
+                             train_loss=train_loss, held_out_set=figures.held_out_set)

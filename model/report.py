@@ -1,13 +1,17 @@
 """The report directory of ``dnctl train --report DIR``: pictures like the paper's Fig. 5 and the figures.
 
+The held-out samples shown and counted are those of the figures (``TrainResult.figures``): the test set, or
+the selection set where the recording had too few held-out chunks for a test set (metrics.json says which).
+
 predictions.png   held-out samples: current image with its optical flow (arrows, thinned out), the predicted
                   image T frames later (the net's output, blurred by the loss), the actual image at t+T, and
                   the thresholded prediction over the actual image (chamfer in the title).
 torque_sweep.png  held-out states: the predictions for the constant torque sequences -tau_max, 0, +tau_max
                   (all actuators alike), beside the current image.
-learning_curve.png  training and validation loss per epoch; the kept (best) epoch marked.
+learning_curve.png  training and validation (selection set) loss per epoch; the kept (best) epoch marked.
 chamfer.png       held-out chamfer distances of the prediction and of the two baselines (copy, mean image).
-metrics.json      ``HeldOutFigures.summary()``, training time and stop reason, the model's metadata.
+metrics.json      ``HeldOutFigures.summary()`` (its ``held_out_set``: "test" or "selection", in words in
+                  ``held_out_note``), training time and stop reason, the model's metadata.
 """
 from __future__ import annotations
 
@@ -16,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from model.loading import describe_set
 
 FLOW_STEP = 4  # draw one flow arrow per 4 x 4 pixels (the paper's "thinning out")
 
@@ -28,7 +34,7 @@ def _pyplot():
 
 
 def pick_samples(frames: np.ndarray, count: int) -> np.ndarray:
-    """``count`` sample frames spread evenly over ``frames`` (the held-out set)."""
+    """``count`` sample frames spread evenly over ``frames`` (a held-out set)."""
     if len(frames) == 0:
         return frames
     return frames[np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)]
@@ -78,7 +84,7 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
     out.mkdir(parents=True, exist_ok=True)
     net, data, figures = result.net, result.data, result.figures
     threshold = result.metadata.metrics.threshold
-    chosen = pick_samples(data.validation_index, samples)
+    chosen = pick_samples(figures.frames, samples)
     written = []
 
     batch = data.batch(chosen)
@@ -118,7 +124,7 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
     fig, axis = plt.subplots(figsize=(5, 3.2))
     epochs = [r.epoch for r in result.history]
     axis.semilogy(epochs, [r.train_loss for r in result.history], label="training")
-    axis.semilogy(epochs, [r.validation_loss for r in result.history], label="validation (held out)")
+    axis.semilogy(epochs, [r.validation_loss for r in result.history], label="validation (selection set)")
     if result.best_epoch >= 0:
         axis.axvline(result.best_epoch, color="grey", linestyle=":", label=f"kept: epoch {result.best_epoch}")
     axis.set_xlabel("epoch")
@@ -134,13 +140,13 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
                           (figures.mean, "mean image")):
         axis.hist(values, bins=bins, histtype="step", label=f"{label} (mean {values.mean():.0f})")
     axis.set_xlabel(f"chamfer to the actual image at t+{data.horizon} [px]")
-    axis.set_ylabel("held-out samples")
+    axis.set_ylabel(f"held-out samples ({describe_set(figures.held_out_set)})", fontsize=8)
     axis.legend(fontsize=8)
     fig.tight_layout()
     written.append(_save(fig, out / "chamfer.png", plt))
 
-    summary = {"held_out": figures.summary(), "training_seconds": result.seconds,
-               "epochs": len(result.history), "best_epoch": result.best_epoch,
+    summary = {"held_out": figures.summary(), "held_out_note": describe_set(figures.held_out_set),
+               "training_seconds": result.seconds, "epochs": len(result.history), "best_epoch": result.best_epoch,
                "stopped_because": result.stopped_because, "threshold": threshold,
                "metadata": json.loads(result.metadata.to_json())}
     summary.update(extra or {})

@@ -6,8 +6,11 @@ loss target ``blurred_target(binary[t+T], beta)``. Frames t .. t+T must lie in o
 recording (``Dataset.segments()``), so no sample spans a dropped frame.
 
 Validation is held out by time: every run is cut into chunks of ``validation_chunk_s`` seconds and whole
-chunks, spread evenly over the recording, are validation; a sample belongs to a chunk only if its frames
-t .. t+T all do, so no frame seen in training is the input or the target of a validation sample.
+chunks, spread evenly over the recording, are held out; a sample belongs to a chunk only if its frames
+t .. t+T all do, so no frame seen in training is the input or the target of a held-out sample. The held-out
+chunks alternate between the selection set (``validation_index``: its loss chooses the kept epoch and stops
+training early) and the test set (``test_index``: the reported figures, from chunks that chose nothing).
+With too few held-out chunks for both, all are selection and the figures say they are from it.
 
 Training is seeded (the shuffling of epoch e uses seed (seed, e)), stops early when the validation loss has
 not improved for ``patience`` epochs (the best epoch's weights are kept) or when ``max_minutes`` is spent
@@ -123,8 +126,9 @@ class TrainingData:
 
     Arrays over all frames F of all recordings (concatenated): binary (F, S, S) uint8, flow (F, 2, S, S)
     float16, depth (F, S, S) float16 or None, joint (F, M, 3) float32, command (F, M) float32, blurred
-    (F, S, S) float16 (the loss target made from each frame). ``train_index`` and ``validation_index``:
-    frame numbers t of the samples, int64.
+    (F, S, S) float16 (the loss target made from each frame). ``train_index``, ``validation_index`` (the
+    selection set) and ``test_index`` (empty where there are too few held-out chunks for it): frame numbers t
+    of the samples, int64.
     """
 
     def __init__(self, datasets: Sequence[Any], horizon: int, beta: float = 0.5,
@@ -149,7 +153,8 @@ class TrainingData:
         self.blurred = np.stack([blurred_target(mask, beta) for mask in self.binary]).astype(np.float16)
         chunk_frames = max(horizon + 2, int(round(validation_chunk_s * self.facts.rate_hz)))
         chunks = self._chunks(datasets, chunk_frames)
-        self.train_index, self.validation_index = self._split(chunks, horizon, validation_fraction)
+        self.train_index, self.validation_index, self.test_index = self._split(chunks, horizon,
+                                                                               validation_fraction)
         if len(self.train_index) < 2 or len(self.validation_index) < 1:
             message = (f"too little data for T = {horizon}: {len(self.train_index)} training and "
                        f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
@@ -215,13 +220,29 @@ class TrainingData:
     @staticmethod
     def _split(chunks, horizon: int, fraction: float):
         count = max(1, int(round(fraction * len(chunks)))) if len(chunks) > 1 else 0
-        held_out = {int((i + 0.5) * len(chunks) / count) for i in range(count)}
-        train, validation = [], []
+        held_out = sorted({int((i + 0.5) * len(chunks) / count) for i in range(count)})
+        # Every second held-out chunk is for testing: the figures must not come from the chunks whose loss
+        # chose the epoch.
+        testing = set(held_out[1::2])
+        train, validation, test = [], [], []
         for number, (start, stop) in enumerate(chunks):
             samples = np.arange(start, max(start, stop - horizon), dtype=np.int64)
-            (validation if number in held_out else train).append(samples)
+            (test if number in testing else validation if number in held_out else train).append(samples)
         empty = np.zeros(0, np.int64)
-        return (np.concatenate(train) if train else empty), (np.concatenate(validation) if validation else empty)
+        train, validation, test = (np.concatenate(part) if part else empty for part in (train, validation, test))
+        if len(validation) == 0 or len(test) == 0:  # too little held out for two sets: all of it selects
+            validation, test = np.sort(np.concatenate([validation, test])), empty
+        return train, validation, test
+
+    @property
+    def figures_set(self) -> str:
+        """Where the reported figures come from: "test", or "selection" where there is no test set."""
+        return "test" if len(self.test_index) else "selection"
+
+    @property
+    def figures_index(self) -> np.ndarray:
+        """The samples of the reported figures: the test set, else the selection set."""
+        return self.test_index if len(self.test_index) else self.validation_index
 
     @property
     def spec(self) -> NetSpec:
@@ -287,7 +308,7 @@ class TrainResult:
     best_epoch: int
     seconds: float
     stopped_because: str
-    figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of the validation samples
+    figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of data.figures_index
     data: TrainingData = field(repr=False)
     compiled: Any = field(default=None, repr=False)  # scripted before training, for export_model(compiled=...)
 
@@ -424,7 +445,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     net.load_state_dict(best["state"])
     net.eval()
     threshold = calibrate_threshold(net, data, data.train_index)
-    figures = held_out_figures(net, data, data.validation_index, threshold=threshold)
+    figures = held_out_figures(net, data, data.figures_index, threshold=threshold, held_out_set=data.figures_set)
     metrics = validation_metrics(figures, threshold,
                                  train_loss=history[best["epoch"]].train_loss if history else None)
     training = TrainingRecord(seed=config.seed, epochs=len(history), best_epoch=best["epoch"],

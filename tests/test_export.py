@@ -48,7 +48,7 @@ def exported(tmp_path_factory):
     net = _trained_looking_net(spec)
     metadata = make_metadata(net, 0.2, datasets=(DatasetIdentity("/data/rod", "ab" * 32, 10800, "rod"),),
                              metrics=ValidationMetrics(samples=100, loss=0.01, chamfer=50.0, copy_chamfer=120.0,
-                                                       mean_chamfer=200.0))
+                                                       mean_chamfer=200.0, held_out_set="test"))
     path = export_model(net, metadata, tmp_path_factory.mktemp("model") / "rod_T10.pt")
     return net, metadata, path
 
@@ -63,6 +63,14 @@ def test_metadata_travels_inside_the_file(exported):
     with zipfile.ZipFile(path) as archive:  # a TorchScript archive with our JSON as an extra file
         name = next(n for n in archive.namelist() if n.endswith("extra/dnctl/metadata.json"))
         assert json.loads(archive.read(name))["horizon"] == 10
+
+
+def test_metrics_of_a_model_from_before_the_test_set_read_as_selection_set_figures(exported):
+    _, metadata, _ = exported
+    assert read_metadata(exported[2]).metrics.held_out_set == "test"
+    table = json.loads(metadata.to_json())
+    del table["metrics"]["held_out_set"]  # as older dnctl wrote it: figures on the epoch-choosing chunks
+    assert ModelMetadata.from_json(json.dumps(table)).metrics.held_out_set == "selection"
 
 
 @pytest.mark.parametrize("spec", [NetSpec(3, 1, 10), NetSpec(4, 2, 5)])

@@ -10,7 +10,7 @@ import torch
 
 from model.metrics import held_out_figures, mean_image_mask
 from model.config import TrainConfig
-from model.train import TrainingData, TrainingError, train
+from model.train import TrainingData, TrainingError, train, validation_loss
 
 torch.set_num_threads(1)
 
@@ -79,14 +79,35 @@ def _windows(frames, horizon):
 
 
 def test_validation_is_held_out_by_time_and_no_sample_crosses_a_gap(data):
-    train_frames = _windows(data.train_index, data.horizon)
-    validation_frames = _windows(data.validation_index, data.horizon)
-    assert not train_frames & validation_frames
-    assert 0.15 < len(data.validation_index) / (len(data.train_index) + len(data.validation_index)) < 0.35
-    for t in np.concatenate([data.train_index, data.validation_index]):
+    held_out = np.concatenate([data.validation_index, data.test_index])
+    assert not _windows(data.train_index, data.horizon) & _windows(held_out, data.horizon)
+    assert 0.15 < len(held_out) / (len(data.train_index) + len(held_out)) < 0.35
+    for t in np.concatenate([data.train_index, held_out]):
         assert not (t < 450 < t + data.horizon + 1 and t != 450), f"sample {t} spans the gap at 450"
     # held-out chunks are spread over the recording, not only its end
-    assert data.validation_index.min() < 450 < data.validation_index.max()
+    assert held_out.min() < 450 < held_out.max()
+
+
+def _chunk_of(frames, chunk=150):  # the fixture's runs (0, 450), (450, 900) cut into 5 s = 150 frame chunks
+    return {int(t) // chunk for t in frames}
+
+
+def test_held_out_chunks_split_into_a_selection_and_a_test_set(data):
+    # 6 chunks, 2 held out (numbers 1 and 4): the first selects the epoch, the second is the test set
+    assert _chunk_of(data.validation_index) == {1} and _chunk_of(data.test_index) == {4}
+    assert not _windows(data.validation_index, data.horizon) & _windows(data.test_index, data.horizon)
+    every_sample = [t for start in range(0, 900, 150) for t in range(start, start + 150 - data.horizon)]
+    assert sorted(np.concatenate([data.train_index, data.validation_index, data.test_index])) == every_sample
+    assert data.figures_set == "test" and data.figures_index is data.test_index
+
+
+def test_too_few_held_out_chunks_give_figures_on_the_selection_set_that_say_so():
+    few = TrainingData([pendulum_dataset(300)], horizon=5, validation_chunk_s=2.0)  # 5 chunks, 1 held out
+    assert len(few.test_index) == 0 and np.array_equal(few.validation_index, np.arange(120, 175))  # chunk 2
+    assert few.figures_set == "selection" and few.figures_index is few.validation_index
+    result = train(few, dataclasses.replace(CONFIG, epochs=1, batch_size=16), progress=False)
+    assert result.figures.held_out_set == "selection" and result.metadata.metrics.held_out_set == "selection"
+    assert np.array_equal(result.figures.frames, few.validation_index)
 
 
 def test_batches_use_the_applied_command_and_the_future_image(data):
@@ -127,7 +148,12 @@ CONFIG = TrainConfig(horizon=5, epochs=4, batch_size=32, patience=10, threads=1,
 def test_training_lowers_the_loss_is_seeded_and_resumes_exactly(data, tmp_path):
     first = train(data, CONFIG, checkpoint=tmp_path / "a.ckpt", progress=False)
     assert first.history[-1].train_loss < first.history[0].train_loss
-    assert first.metadata.metrics.samples == len(data.validation_index)
+    # the kept epoch is the one best on the selection set; the figures are on the test set
+    kept = first.history[first.best_epoch].validation_loss
+    assert validation_loss(first.net, data, data.validation_index) == pytest.approx(kept, rel=1e-5)
+    assert kept == min(r.validation_loss for r in first.history)
+    assert np.array_equal(first.figures.frames, data.test_index)
+    assert first.metadata.metrics.samples == len(data.test_index) and first.metadata.metrics.held_out_set == "test"
     assert first.metadata.training.epochs == 4 and first.metadata.horizon == 5
     # interrupted (Ctrl-C) after two epochs, then resumed: the same weights as the uninterrupted run
     def interrupt(record):
@@ -150,14 +176,14 @@ def test_resume_refuses_a_checkpoint_of_another_run(data, tmp_path):
 
 def test_metrics_and_baselines(data):
     net = train(data, dataclasses.replace(CONFIG, epochs=1), progress=False).net
-    figures = held_out_figures(net, data, data.validation_index)
-    assert figures.chamfer.shape == figures.copy.shape == (len(data.validation_index),)
+    figures = held_out_figures(net, data, data.test_index, held_out_set="test")
+    assert figures.chamfer.shape == figures.copy.shape == (len(data.test_index),)
     assert (figures.copy >= 0).all() and figures.copy.mean() > 0
     mask = mean_image_mask(data)
     area = data.binary[data.train_index].sum(axis=(1, 2)).mean()
     assert abs(int(mask.sum()) - area) <= 0.2 * area
     summary = figures.summary()
-    assert json.loads(json.dumps(summary))["samples"] == len(data.validation_index)
+    assert json.loads(json.dumps(summary))["samples"] == len(data.test_index)
 
 
 def test_report_directory(data, tmp_path):
@@ -171,7 +197,8 @@ def test_report_directory(data, tmp_path):
         if f.suffix == ".png":
             assert f.read_bytes().startswith(b"\x89PNG")
     metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
-    assert metrics["held_out"]["samples"] == len(data.validation_index)
+    assert metrics["held_out"]["samples"] == len(data.test_index) and metrics["held_out"]["held_out_set"] == "test"
+    assert metrics["held_out_note"] == "test set"
     assert metrics["metadata"]["horizon"] == 5 and 0.2 <= metrics["threshold"] <= 0.8
 
 

@@ -39,16 +39,24 @@ def test_train_command_exports_a_loadable_model_and_report(recording, tmp_path, 
     assert status == 0
     printed = capsys.readouterr().out
     assert "held out" in printed and "copy-current" in printed and "trained 2 epochs in" in printed
+    # 12 s in 3 s chunks: one held out, so no test set, and the figures say they are from the selection set
+    assert "selection and 0 test samples" in printed
+    assert "samples, figures on the selection set: no independent test chunks): loss" in printed
     loaded = load_model(out, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), image_size=64))
     assert loaded.metadata.horizon == 5 and loaded.metadata.datasets[0].frames == 360
     assert loaded.metadata.datasets[0].scene == "rod"
     assert loaded.metadata.training.config["lr_decay"] == 0.5 and loaded.metadata.training.config["epochs"] == 2
+    assert loaded.metadata.metrics.held_out_set == "selection"
     assert (report / "predictions.png").exists() and (report / "metrics.json").exists()
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert metrics["held_out"]["held_out_set"] == "selection"
+    assert metrics["held_out_note"] == "figures on the selection set: no independent test chunks"
     assert (tmp_path / "rod_T5.pt.ckpt").exists()
 
     assert main(["model", "info", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "T = 5 frames" in text and "tau_max = [0.2] Nm" in text and "held out" in text
+    assert "T = 5 frames" in text and "tau_max = [0.2] Nm" in text
+    assert "samples (figures on the selection set: no independent test chunks): loss" in text
     assert main(["model", "info", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["horizon"] == 5
 

@@ -49,6 +49,7 @@ def run_train(args) -> int:
 
     from model.dataset import open_dataset
     from model.export import export_model
+    from model.loading import describe_set
     from model.train import TrainingData, train
     from tools.cli import load_config_from
 
@@ -60,9 +61,10 @@ def run_train(args) -> int:
                         config.validation_chunk_s, paths=args.datasets)
     spec = data.spec
     print(f"{len(data.binary)} frames from {len(datasets)} recording(s) ({data.facts.scene or 'hardware'}): "
-          f"{len(data.train_index)} training, {len(data.validation_index)} held-out samples; "
-          f"M = {spec.num_actuators}, C = {spec.channels}, T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm "
-          f"(prepared in {time.monotonic() - started:.1f} s)", flush=True)
+          f"{len(data.train_index)} training, {len(data.validation_index)} selection and "
+          f"{len(data.test_index)} test samples; M = {spec.num_actuators}, C = {spec.channels}, "
+          f"T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm (prepared in {time.monotonic() - started:.1f} s)",
+          flush=True)
     checkpoint = args.checkpoint or f"{args.out}.ckpt"
     try:
         result = train(data, config, checkpoint=checkpoint, resume=args.resume, progress=not args.quiet)
@@ -74,9 +76,10 @@ def run_train(args) -> int:
     summary = result.figures.summary()
     print(f"trained {len(result.history)} epochs in {result.seconds:.1f} s ({result.seconds / 60:.1f} min, "
           f"{result.stopped_because}), kept epoch {result.best_epoch}")
-    print(f"held out ({summary['samples']} samples): loss {summary['loss_mean']:.4f}; chamfer "
-          f"{summary['chamfer_mean']:.1f} px vs copy-current {summary['copy_mean']:.1f} px "
-          f"({100 * summary['gain_over_copy']:.0f} % lower) and mean image {summary['mean_mean']:.1f} px")
+    print(f"held out ({summary['samples']} samples, {describe_set(summary['held_out_set'])}): loss "
+          f"{summary['loss_mean']:.4f}; chamfer {summary['chamfer_mean']:.1f} px vs copy-current "
+          f"{summary['copy_mean']:.1f} px ({100 * summary['gain_over_copy']:.0f} % lower) and mean image "
+          f"{summary['mean_mean']:.1f} px")
     print(f"model: {path}")
     if args.report:
         from model.report import write_report
@@ -86,7 +89,7 @@ def run_train(args) -> int:
 
 
 def run_info(args) -> int:
-    from model.loading import read_metadata
+    from model.loading import describe_set, read_metadata
 
     metadata = read_metadata(args.path)
     if args.json:
@@ -107,8 +110,9 @@ def run_info(args) -> int:
     if metadata.metrics is not None:
         m = metadata.metrics
         gain = 100 * (1 - m.chamfer / m.copy_chamfer) if m.copy_chamfer > 0 else 0.0
-        lines.append(f"held out    {m.samples} samples: loss {m.loss:.4f}, chamfer {m.chamfer:.1f} px "
-                     f"(copy-current {m.copy_chamfer:.1f}, {gain:.0f} % lower; mean image {m.mean_chamfer:.1f})")
+        lines.append(f"held out    {m.samples} samples ({describe_set(m.held_out_set)}): loss {m.loss:.4f}, "
+                     f"chamfer {m.chamfer:.1f} px (copy-current {m.copy_chamfer:.1f}, {gain:.0f} % lower; mean "
+                     f"image {m.mean_chamfer:.1f})")
     if metadata.training is not None:
         t = metadata.training
         lines.append(f"training    {t.epochs} epochs (kept {t.best_epoch}) in {t.duration_s:.0f} s, seed {t.seed}, "
