@@ -14,7 +14,10 @@ With too few held-out chunks for both, all are selection and the figures say the
 
 Training is seeded (the shuffling of epoch e uses seed (seed, e)), stops early when the validation loss has
 not improved for ``patience`` epochs (the best epoch's weights are kept) or when ``max_minutes`` is spent
-(the epoch running then ends after its current batch and is validated), and writes a checkpoint after every epoch from which ``resume`` continues exactly.
+(the epoch running then ends after its current batch and is validated), and writes a checkpoint after every
+epoch from which ``resume`` continues exactly. The checkpoint belongs to the data and to the settings that
+shape the result, not to the run's bounds (``RUN_BOUNDS``), so a run can be resumed with more epochs, time,
+patience or threads; the learning rate of the epochs still to come then follows the new ``epochs``.
 """
 from __future__ import annotations
 
@@ -308,6 +311,7 @@ class TrainResult:
     best_epoch: int
     seconds: float
     stopped_because: str
+    resumed_epochs: int  # epochs taken from the checkpoint (0: a fresh run)
     figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of data.figures_index
     data: TrainingData = field(repr=False)
     compiled: Any = field(default=None, repr=False)  # scripted before training, for export_model(compiled=...)
@@ -326,8 +330,13 @@ def validation_loss(net: DynamicsNet, data: TrainingData, frames: np.ndarray, ba
     return total / max(count, 1)
 
 
+# TrainConfig fields that bound a run rather than shape it: a checkpoint may be resumed with other values.
+RUN_BOUNDS = ("epochs", "max_minutes", "patience", "threads")
+
+
 def _fingerprint(config: TrainConfig, data: TrainingData) -> dict:
-    return {"config": dataclasses.asdict(config), "datasets": [i.sha256 for i in data.identities]}
+    settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in RUN_BOUNDS}
+    return {"config": settings, "datasets": [i.sha256 for i in data.identities]}
 
 
 def _learning_rate(config: TrainConfig, epoch: int) -> float:
@@ -369,7 +378,8 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     """Train a DynamicsNet on ``data`` (built with ``config.horizon``); see the module docstring.
 
     checkpoint: file written after every epoch (None: none). resume: continue from ``checkpoint`` if it
-    exists; it must come from the same config and data (TrainingError otherwise).
+    exists, up to ``config.epochs``; it must come from the same data and config, RUN_BOUNDS aside
+    (TrainingError otherwise).
     """
     from tqdm import tqdm
 
@@ -458,4 +468,4 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                              perception=data.facts.perception, datasets=data.identities, metrics=metrics,
                              training=training)
     return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best["epoch"], seconds=elapsed,
-                       stopped_because=stopped, figures=figures, data=data, compiled=compiled)
+                       stopped_because=stopped, resumed_epochs=start_epoch, figures=figures, data=data, compiled=compiled)

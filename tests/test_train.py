@@ -174,6 +174,16 @@ def test_resume_refuses_a_checkpoint_of_another_run(data, tmp_path):
               resume=True, progress=False)
 
 
+def test_a_run_stopped_by_its_time_budget_resumes_with_more_time(data, tmp_path):
+    cut = train(data, dataclasses.replace(CONFIG, epochs=3, max_minutes=1e-4), checkpoint=tmp_path / "d.ckpt",
+                progress=False)
+    assert cut.stopped_because == "time budget" and len(cut.history) == 1
+    resumed = train(data, dataclasses.replace(CONFIG, epochs=3, max_minutes=60), checkpoint=tmp_path / "d.ckpt",
+                    resume=True, progress=False)
+    assert resumed.resumed_epochs == 1 and resumed.stopped_because == "epochs"
+    assert [r.epoch for r in resumed.history] == [0, 1, 2] and resumed.history[0] == cut.history[0]
+
+
 def test_metrics_and_baselines(data):
     net = train(data, dataclasses.replace(CONFIG, epochs=1), progress=False).net
     figures = held_out_figures(net, data, data.test_index, held_out_set="test")

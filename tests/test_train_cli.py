@@ -61,6 +61,21 @@ def test_train_command_exports_a_loadable_model_and_report(recording, tmp_path, 
     assert json.loads(capsys.readouterr().out)["horizon"] == 5
 
 
+def test_resume_with_more_epochs_continues_the_run(recording, tmp_path, capsys):
+    out = tmp_path / "rod.pt"
+    command = ["train", str(recording), "--horizon", "5", "--out", str(out), "--batch-size", "16", "--threads",
+               "1", "--validation-chunk-s", "3", "--quiet"]
+    assert main(command + ["--epochs", "1"]) == 0
+    assert "trained 1 epochs in" in capsys.readouterr().out
+    assert main(command + ["--epochs", "2", "--resume"]) == 0
+    assert "trained 2 epochs (1 from the checkpoint) in" in capsys.readouterr().out
+    training = load_model(out).metadata.training
+    assert training.epochs == 2 and training.config["epochs"] == 2
+    # settings that shape the result still tie the checkpoint to its run
+    assert main(command + ["--epochs", "3", "--resume", "--seed", "4"]) == 2
+    assert "belongs to another training run" in capsys.readouterr().err
+
+
 def test_model_info_of_a_non_model_is_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"nope")

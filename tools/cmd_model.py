@@ -74,8 +74,12 @@ def run_train(args) -> int:
         raise
     path = export_model(result.net, result.metadata, args.out, compiled=result.compiled)
     summary = result.figures.summary()
-    print(f"trained {len(result.history)} epochs in {result.seconds:.1f} s ({result.seconds / 60:.1f} min, "
-          f"{result.stopped_because}), kept epoch {result.best_epoch}")
+    resumed = f" ({result.resumed_epochs} from the checkpoint)" if result.resumed_epochs else ""
+    print(f"trained {len(result.history)} epochs{resumed} in {result.seconds:.1f} s ({result.seconds / 60:.1f} "
+          f"min, {result.stopped_because}), kept epoch {result.best_epoch}")
+    if result.stopped_because == "time budget":
+        print(f"to train on: the same command with --resume and a larger --max-minutes (the checkpoint "
+              f"{checkpoint} keeps the run)")
     print(f"held out ({summary['samples']} samples, {describe_set(summary['held_out_set'])}): loss "
           f"{summary['loss_mean']:.4f}; chamfer {summary['chamfer_mean']:.1f} px vs copy-current "
           f"{summary['copy_mean']:.1f} px ({100 * summary['gain_over_copy']:.0f} % lower) and mean image "
