@@ -100,6 +100,7 @@ def run(quick: bool) -> None:
     from model.config import TrainConfig
     from model.dataset import open_dataset
     from model.export import export_model
+    from model.loading import describe_set
     from model.report import write_report
     from model.train import TrainingData, train
 
@@ -126,18 +127,18 @@ def run(quick: bool) -> None:
         write_report(result, out / f"report_{scene}_T{HORIZON}", extra=extra)
         summary = result.figures.summary()
         row = {"scene": scene, "recording": how, "train_s": result.seconds, "total_s": total,
-               "epochs": len(result.history), "stopped": result.stopped_because, **summary,
+               "epochs": len(result.history), "stopped": result.stopped_because, **dataclasses.asdict(summary),
                "threshold": result.metadata.metrics.threshold, "direction": extra.get("direction"),
                "model": str(model)}
         rows.append(row)
         print(f"{scene}: {how}; trained {row['epochs']} epochs ({row['stopped']}) in {row['train_s']:.0f} s "
               f"({row['train_s'] / 60:.1f} min; with preparation {total:.0f} s; budget {BUDGET_S} s: "
-              f"{'ok' if total <= BUDGET_S else 'OVER'}); held-out loss {summary['loss_mean']:.4f}; chamfer "
-              f"{summary['chamfer_mean']:.1f} px vs copy-current {summary['copy_mean']:.1f} px: ratio "
-              f"{summary['chamfer_mean'] / summary['copy_mean']:.3f} ({100 * summary['gain_over_copy']:.0f} % "
-              f"lower, target >= {100 * TARGET_GAIN:.0f} %: "
-              f"{'ok' if summary['gain_over_copy'] >= TARGET_GAIN else 'MISSED'}); mean image "
-              f"{summary['mean_mean']:.1f} px", flush=True)
+              f"{'ok' if total <= BUDGET_S else 'OVER'}); held-out ({describe_set(summary.held_out_set)}) loss "
+              f"{summary.loss_mean:.4f}; chamfer {summary.chamfer_mean:.1f} px vs copy-current "
+              f"{summary.copy_mean:.1f} px: ratio {summary.chamfer_mean / summary.copy_mean:.3f} "
+              f"({100 * summary.gain_over_copy:.0f} % lower, target >= {100 * TARGET_GAIN:.0f} %: "
+              f"{'ok' if summary.gain_over_copy >= TARGET_GAIN else 'MISSED'}); mean image "
+              f"{summary.mean_mean:.1f} px", flush=True)
         d = row["direction"]
         print(f"  torque response vs the simulator ({d['states']} fresh states, seed 1): +tau_max vs -tau_max "
               f"shifts the predicted centroid the simulated way in {100 * d['agree']:.0f} % of {d['counted']} "

@@ -27,6 +27,25 @@ from model.perception import chamfer
 
 
 @dataclass(frozen=True)
+class HeldOutSummary:
+    """Means and medians of HeldOutFigures (chamfer distances in px), the prediction's gain over each baseline
+    (0.3 = 30 % lower chamfer mean), and the set the samples are from ("test" or "selection")."""
+
+    samples: int
+    held_out_set: str
+    loss_mean: float
+    loss_median: float
+    chamfer_mean: float
+    chamfer_median: float
+    copy_mean: float
+    copy_median: float
+    mean_mean: float
+    mean_median: float
+    gain_over_copy: float
+    gain_over_mean: float
+
+
+@dataclass(frozen=True)
 class HeldOutFigures:
     """Per-sample figures: loss (N,), chamfer (N,), copy (N,), mean (N,) px; frames (N,) the samples' t.
     held_out_set: "test" or "selection", the set the samples are from (model/train.py)."""
@@ -38,16 +57,18 @@ class HeldOutFigures:
     mean: np.ndarray
     held_out_set: str
 
-    def summary(self) -> dict:
-        """Means and medians of every figure, and the prediction's gain over each baseline (0.3 = 30 % lower)."""
-        out = {"samples": int(len(self.frames)), "held_out_set": self.held_out_set}
-        for name in ("loss", "chamfer", "copy", "mean"):
-            values = getattr(self, name)
-            out[f"{name}_mean"] = float(values.mean())
-            out[f"{name}_median"] = float(np.median(values))
-        out["gain_over_copy"] = 1.0 - out["chamfer_mean"] / out["copy_mean"] if out["copy_mean"] > 0 else 0.0
-        out["gain_over_mean"] = 1.0 - out["chamfer_mean"] / out["mean_mean"] if out["mean_mean"] > 0 else 0.0
-        return out
+    def summary(self) -> HeldOutSummary:
+        """Means and medians of every figure, and the prediction's gain over each baseline."""
+        def gain(baseline: np.ndarray) -> float:
+            return 1.0 - float(self.chamfer.mean()) / float(baseline.mean()) if baseline.mean() > 0 else 0.0
+
+        return HeldOutSummary(
+            samples=int(len(self.frames)), held_out_set=self.held_out_set,
+            loss_mean=float(self.loss.mean()), loss_median=float(np.median(self.loss)),
+            chamfer_mean=float(self.chamfer.mean()), chamfer_median=float(np.median(self.chamfer)),
+            copy_mean=float(self.copy.mean()), copy_median=float(np.median(self.copy)),
+            mean_mean=float(self.mean.mean()), mean_median=float(np.median(self.mean)),
+            gain_over_copy=gain(self.copy), gain_over_mean=gain(self.mean))
 
 
 def mean_image_mask(data) -> np.ndarray:

@@ -15,6 +15,7 @@ metrics.json      ``HeldOutFigures.summary()`` (its ``held_out_set``: "test" or 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -145,7 +146,7 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
     fig.tight_layout()
     written.append(_save(fig, out / "chamfer.png", plt))
 
-    summary = {"held_out": figures.summary(), "held_out_note": describe_set(figures.held_out_set),
+    summary = {"held_out": dataclasses.asdict(figures.summary()), "held_out_note": describe_set(figures.held_out_set),
                "training_seconds": result.seconds, "epochs": len(result.history), "best_epoch": result.best_epoch,
                "stopped_because": result.stopped_because, "threshold": threshold,
                "metadata": json.loads(result.metadata.to_json())}

@@ -301,6 +301,15 @@ class EpochRecord:
     seconds: float
 
 
+@dataclass(frozen=True)
+class BestEpoch:
+    """The epoch with the lowest validation loss so far (epoch -1: none yet) and its weights."""
+
+    loss: float
+    epoch: int
+    state: dict
+
+
 @dataclass
 class TrainResult:
     """The best net (eval mode), its metadata (with held-out metrics), and the per-epoch history."""
@@ -396,7 +405,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     compiled = script(net)
     optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     history: list[EpochRecord] = []
-    best = {"loss": float("inf"), "epoch": -1, "state": copy.deepcopy(net.state_dict())}
+    best = BestEpoch(loss=float("inf"), epoch=-1, state=copy.deepcopy(net.state_dict()))
     elapsed, start_epoch = 0.0, 0
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     fingerprint = _fingerprint(config, data)
@@ -408,7 +417,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
         net.load_state_dict(state["net"])
         optimiser.load_state_dict(state["optimiser"])
         history = [EpochRecord(**r) for r in state["history"]]
-        best = state["best"]
+        best = BestEpoch(**state["best"])
         elapsed, start_epoch = state["elapsed"], len(history)
 
     if len(data.train_index) < config.batch_size:
@@ -419,7 +428,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                disable=not progress, dynamic_ncols=True)
     try:
         for epoch in range(start_epoch, config.epochs):
-            if history and history[-1].epoch - best["epoch"] >= config.patience:
+            if history and history[-1].epoch - best.epoch >= config.patience:
                 stopped = "early stop"
                 break
             if elapsed > config.max_minutes * 60:
@@ -434,16 +443,17 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                                  learning_rate=rate, seconds=time.monotonic() - began)
             history.append(record)
             elapsed += record.seconds
-            if record.validation_loss < best["loss"]:
-                best = {"loss": record.validation_loss, "epoch": epoch, "state": copy.deepcopy(net.state_dict())}
+            if record.validation_loss < best.loss:
+                best = BestEpoch(loss=record.validation_loss, epoch=epoch, state=copy.deepcopy(net.state_dict()))
             if checkpoint is not None:
                 _save_checkpoint(checkpoint, {"format": CHECKPOINT_FORMAT, "fingerprint": fingerprint,
                                               "net": net.state_dict(), "optimiser": optimiser.state_dict(),
-                                              "history": [dataclasses.asdict(r) for r in history], "best": best,
+                                              "history": [dataclasses.asdict(r) for r in history],
+                                              "best": dataclasses.asdict(best),
                                               "elapsed": elapsed})
             bar.update(1)
             bar.set_postfix(train=f"{record.train_loss:.4f}", val=f"{record.validation_loss:.4f}",
-                            best=f"{best['loss']:.4f}@{best['epoch']}")
+                            best=f"{best.loss:.4f}@{best.epoch}")
             if on_epoch is not None:
                 on_epoch(record)
             if not whole:
@@ -452,13 +462,13 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     finally:
         bar.close()
 
-    net.load_state_dict(best["state"])
+    net.load_state_dict(best.state)
     net.eval()
     threshold = calibrate_threshold(net, data, data.train_index)
     figures = held_out_figures(net, data, data.figures_index, threshold=threshold, held_out_set=data.figures_set)
     metrics = validation_metrics(figures, threshold,
-                                 train_loss=history[best["epoch"]].train_loss if history else None)
-    training = TrainingRecord(seed=config.seed, epochs=len(history), best_epoch=best["epoch"],
+                                 train_loss=history[best.epoch].train_loss if history else None)
+    training = TrainingRecord(seed=config.seed, epochs=len(history), best_epoch=best.epoch,
                               train_samples=len(data.train_index), duration_s=elapsed,
                               torch_version=torch.__version__,
                               created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -467,5 +477,6 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     metadata = make_metadata(net, data.facts.tau_max, rate_hz=data.facts.rate_hz, beta=config.beta,
                              perception=data.facts.perception, datasets=data.identities, metrics=metrics,
                              training=training)
-    return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best["epoch"], seconds=elapsed,
-                       stopped_because=stopped, resumed_epochs=start_epoch, figures=figures, data=data, compiled=compiled)
+    return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best.epoch, seconds=elapsed,
+                       stopped_because=stopped, resumed_epochs=start_epoch, figures=figures, data=data,
+                       compiled=compiled)

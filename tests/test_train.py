@@ -193,7 +193,10 @@ def test_metrics_and_baselines(data):
     area = data.binary[data.train_index].sum(axis=(1, 2)).mean()
     assert abs(int(mask.sum()) - area) <= 0.2 * area
     summary = figures.summary()
-    assert json.loads(json.dumps(summary))["samples"] == len(data.test_index)
+    assert summary.samples == len(data.test_index) and summary.held_out_set == "test"
+    assert summary.copy_mean == pytest.approx(float(figures.copy.mean()))
+    assert summary.gain_over_copy == pytest.approx(1 - figures.chamfer.mean() / figures.copy.mean())
+    assert json.loads(json.dumps(dataclasses.asdict(summary)))["samples"] == len(data.test_index)
 
 
 def test_report_directory(data, tmp_path):

@@ -80,10 +80,10 @@ def run_train(args) -> int:
     if result.stopped_because == "time budget":
         print(f"to train on: the same command with --resume and a larger --max-minutes (the checkpoint "
               f"{checkpoint} keeps the run)")
-    print(f"held out ({summary['samples']} samples, {describe_set(summary['held_out_set'])}): loss "
-          f"{summary['loss_mean']:.4f}; chamfer {summary['chamfer_mean']:.1f} px vs copy-current "
-          f"{summary['copy_mean']:.1f} px ({100 * summary['gain_over_copy']:.0f} % lower) and mean image "
-          f"{summary['mean_mean']:.1f} px")
+    print(f"held out ({summary.samples} samples, {describe_set(summary.held_out_set)}): loss "
+          f"{summary.loss_mean:.4f}; chamfer {summary.chamfer_mean:.1f} px vs copy-current "
+          f"{summary.copy_mean:.1f} px ({100 * summary.gain_over_copy:.0f} % lower) and mean image "
+          f"{summary.mean_mean:.1f} px")
     print(f"model: {path}")
     if args.report:
         from model.report import write_report
