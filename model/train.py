@@ -21,6 +21,7 @@ patience or threads; the learning rate of the epochs still to come then follows 
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
@@ -50,7 +51,8 @@ MIN_JOINT_STD = 1e-3
 
 
 class TrainingError(DnctlError, ValueError):
-    """The data cannot train a model (too short, inconsistent recordings, a checkpoint of another run)."""
+    """The data cannot train a model (too short, inconsistent recordings, a checkpoint of another run), or
+    the training's files (checkpoint, model, report) cannot be written."""
 
 
 @dataclass(frozen=True)
@@ -377,8 +379,13 @@ def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainC
 
 def _save_checkpoint(path: Path, state: dict) -> None:
     temporary = path.with_name(f".{path.name}.tmp")
-    torch.save(state, temporary)
-    os.replace(temporary, path)
+    try:
+        torch.save(state, temporary)  # RuntimeError, not OSError, for a missing or unwritable directory
+        os.replace(temporary, path)
+    except (OSError, RuntimeError) as error:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        raise TrainingError(f"cannot write the checkpoint {path}: {error}") from error
 
 
 def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os.PathLike] = None,

@@ -184,6 +184,13 @@ def test_a_run_stopped_by_its_time_budget_resumes_with_more_time(data, tmp_path)
     assert [r.epoch for r in resumed.history] == [0, 1, 2] and resumed.history[0] == cut.history[0]
 
 
+def test_a_checkpoint_that_cannot_be_written_is_a_training_error(data, tmp_path):
+    (tmp_path / "file.txt").write_text("not a directory")
+    with pytest.raises(TrainingError, match="cannot write the checkpoint .*file.txt/c.ckpt"):
+        train(data, dataclasses.replace(CONFIG, epochs=1), checkpoint=tmp_path / "file.txt" / "c.ckpt",
+              progress=False)
+
+
 def test_metrics_and_baselines(data):
     net = train(data, dataclasses.replace(CONFIG, epochs=1), progress=False).net
     figures = held_out_figures(net, data, data.test_index, held_out_set="test")

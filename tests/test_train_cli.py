@@ -76,6 +76,41 @@ def test_resume_with_more_epochs_continues_the_run(recording, tmp_path, capsys):
     assert "belongs to another training run" in capsys.readouterr().err
 
 
+def _train_one_epoch(recording, out):
+    return main(["train", str(recording), "--horizon", "5", "--out", str(out), "--epochs", "1", "--batch-size",
+                 "16", "--threads", "1", "--validation-chunk-s", "3", "--quiet"])
+
+
+def test_train_creates_the_directory_of_its_output(recording, tmp_path):
+    out = tmp_path / "models" / "new" / "rod.pt"
+    assert _train_one_epoch(recording, out) == 0
+    assert out.exists() and (out.parent / "rod.pt.ckpt").exists()
+
+
+def test_an_unwritable_output_is_refused_before_training_without_a_traceback(recording, tmp_path, capsys):
+    (tmp_path / "file.txt").write_text("a file, so nobody (root neither) can make a directory of it")
+    out = tmp_path / "file.txt" / "rod.pt"
+    assert _train_one_epoch(recording, out) == 2
+    captured = capsys.readouterr()
+    assert f"dnctl: error: cannot write the model (--out) {out}: {tmp_path / 'file.txt'}: not a directory" \
+        in captured.err and "Traceback" not in captured.err
+    assert "frames from" not in captured.out  # refused before the data were even prepared
+
+
+def test_a_model_that_cannot_be_written_after_training_is_a_clear_error(recording, tmp_path, capsys,
+                                                                         monkeypatch):
+    import model.export
+
+    def full_disk(*args, **kwargs):  # what torch.jit.save raises when it cannot write
+        raise RuntimeError("[enforce fail at inline_container.cc:747] . open file failed")
+    monkeypatch.setattr(model.export, "export_model", full_disk)
+    out = tmp_path / "rod.pt"
+    assert _train_one_epoch(recording, out) == 2
+    err = capsys.readouterr().err
+    assert f"cannot write the model {out}: [enforce fail" in err and "Traceback" not in err
+    assert f"add --resume --checkpoint {out}.ckpt and another --out" in err
+
+
 def test_model_info_of_a_non_model_is_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"nope")

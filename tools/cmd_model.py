@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from pathlib import Path
 
 
 # TrainConfig fields that have a flag of their own; the others are set with --set train.KEY=VALUE.
@@ -44,17 +45,46 @@ def register(subparsers, common) -> None:
     info.set_defaults(run=run_info)
 
 
+def _check_writable(directory: Path, what: str, path) -> None:
+    """Create ``directory`` and write a file there, so that a training run cannot fail at its first
+    checkpoint or its export after minutes of work; TrainingError naming ``what``, ``path`` and the reason."""
+    import tempfile
+
+    from model.train import TrainingError
+
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        # a real file, not os.access: a read-only file system refuses root too
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as error:
+        if isinstance(error, FileExistsError):  # mkdir's word for a file standing in the path
+            where, reason = error.filename or directory, "not a directory"
+        else:
+            where, reason = directory, error.strerror or str(error)
+        raise TrainingError(f"cannot write {what} {path}: {where}: {reason}; choose a place you can write "
+                            "(your home, for example; docs/install.md)") from error
+
+
 def run_train(args) -> int:
     import dataclasses
 
     from model.dataset import open_dataset
     from model.export import export_model
     from model.loading import describe_set
-    from model.train import TrainingData, train
+    from model.train import TrainingData, TrainingError, train
     from tools.cli import load_config_from
 
     flags = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
     config = dataclasses.replace(load_config_from(args).train, horizon=args.horizon, **flags)
+    checkpoint = args.checkpoint or f"{args.out}.ckpt"
+    if Path(args.out).is_dir():
+        raise TrainingError(f"--out {args.out} is a directory: give the model's file name, e.g. "
+                            f"{Path(args.out) / 'model.pt'}")
+    _check_writable(Path(args.out).absolute().parent, "the model (--out)", args.out)
+    _check_writable(Path(checkpoint).absolute().parent, "the checkpoint", checkpoint)
+    if args.report:
+        _check_writable(Path(args.report).absolute(), "the report (--report)", args.report)
     started = time.monotonic()
     datasets = [open_dataset(path) for path in args.datasets]
     data = TrainingData(datasets, config.horizon, config.beta, config.validation_fraction,
@@ -65,14 +95,17 @@ def run_train(args) -> int:
           f"{len(data.test_index)} test samples; M = {spec.num_actuators}, C = {spec.channels}, "
           f"T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm (prepared in {time.monotonic() - started:.1f} s)",
           flush=True)
-    checkpoint = args.checkpoint or f"{args.out}.ckpt"
     try:
         result = train(data, config, checkpoint=checkpoint, resume=args.resume, progress=not args.quiet)
     except KeyboardInterrupt:
         print(f"training interrupted; the checkpoint {checkpoint} keeps the last finished epoch: run the same "
               "command with --resume to continue", file=sys.stderr)
         raise
-    path = export_model(result.net, result.metadata, args.out, compiled=result.compiled)
+    try:
+        path = export_model(result.net, result.metadata, args.out, compiled=result.compiled)
+    except (OSError, RuntimeError) as error:  # torch.jit.save raises RuntimeError for files it cannot write
+        raise TrainingError(f"cannot write the model {args.out}: {error}; the checkpoint {checkpoint} keeps the "
+                            f"run: add --resume --checkpoint {checkpoint} and another --out") from error
     summary = result.figures.summary()
     resumed = f" ({result.resumed_epochs} from the checkpoint)" if result.resumed_epochs else ""
     print(f"trained {len(result.history)} epochs{resumed} in {result.seconds:.1f} s ({result.seconds / 60:.1f} "
