@@ -6,18 +6,26 @@ loss target ``blurred_target(binary[t+T], beta)``. Frames t .. t+T must lie in o
 recording (``Dataset.segments()``), so no sample spans a dropped frame.
 
 Validation is held out by time: every run is cut into chunks of ``validation_chunk_s`` seconds and whole
-chunks, spread evenly over the recording, are validation; a sample belongs to a chunk only if its frames
-t .. t+T all do, so no frame seen in training is the input or the target of a validation sample.
+chunks, spread evenly over the recording, are held out; a sample belongs to a chunk only if its frames
+t .. t+T all do, so no frame seen in training is the input or the target of a held-out sample. The held-out
+chunks alternate between the selection set (``validation_index``: its loss chooses the kept epoch and stops
+training early) and the test set (``test_index``: the reported figures, from chunks that chose nothing).
+With too few held-out chunks for both, all are selection and the figures say they are from it.
 
 Training is seeded (the shuffling of epoch e uses seed (seed, e)), stops early when the validation loss has
 not improved for ``patience`` epochs (the best epoch's weights are kept) or when ``max_minutes`` is spent
-(the epoch running then ends after its current batch and is validated), and writes a checkpoint after every epoch from which ``resume`` continues exactly.
+(the epoch running then ends after its current batch and is validated), and writes a checkpoint after every
+epoch from which ``resume`` continues exactly. The checkpoint belongs to the data and to the settings that
+shape the result, not to the run's bounds (``RUN_BOUNDS``), so a run can be resumed with more epochs, time,
+patience or threads; the learning rate of the epochs still to come then follows the new ``epochs``.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -43,7 +51,8 @@ MIN_JOINT_STD = 1e-3
 
 
 class TrainingError(DnctlError, ValueError):
-    """The data cannot train a model (too short, inconsistent recordings, a checkpoint of another run)."""
+    """The data cannot train a model (too short, inconsistent recordings, a checkpoint of another run), or
+    the training's files (checkpoint, model, report) cannot be written."""
 
 
 @dataclass(frozen=True)
@@ -117,10 +126,14 @@ def dataset_identity(dataset, path: str) -> DatasetIdentity:
 class TrainingData:
     """The frames of one or more recordings, their samples, and the train/validation split.
 
+    Several recordings must agree in shapes, depth, tau_max, scene, frame rate and perception settings
+    (TrainingError naming the recordings and the field otherwise): ``facts`` are the first one's.
+
     Arrays over all frames F of all recordings (concatenated): binary (F, S, S) uint8, flow (F, 2, S, S)
     float16, depth (F, S, S) float16 or None, joint (F, M, 3) float32, command (F, M) float32, blurred
-    (F, S, S) float16 (the loss target made from each frame). ``train_index`` and ``validation_index``:
-    frame numbers t of the samples, int64.
+    (F, S, S) float16 (the loss target made from each frame). ``train_index``, ``validation_index`` (the
+    selection set) and ``test_index`` (empty where there are too few held-out chunks for it): frame numbers t
+    of the samples, int64.
     """
 
     def __init__(self, datasets: Sequence[Any], horizon: int, beta: float = 0.5,
@@ -144,11 +157,27 @@ class TrainingData:
         self.command = np.concatenate([np.asarray(d.command, np.float32) for d in datasets])
         self.blurred = np.stack([blurred_target(mask, beta) for mask in self.binary]).astype(np.float16)
         chunk_frames = max(horizon + 2, int(round(validation_chunk_s * self.facts.rate_hz)))
-        self.train_index, self.validation_index = self._split(datasets, horizon, validation_fraction,
-                                                              chunk_frames)
+        chunks = self._chunks(datasets, chunk_frames)
+        self.train_index, self.validation_index, self.test_index = self._split(chunks, horizon,
+                                                                               validation_fraction)
         if len(self.train_index) < 2 or len(self.validation_index) < 1:
-            raise TrainingError(f"too little data for T = {horizon}: {len(self.train_index)} training and "
-                                f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
+            message = (f"too little data for T = {horizon}: {len(self.train_index)} training and "
+                       f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
+            if len(chunks) < 2:  # one chunk in all: none can be held out
+                message += self._one_chunk_hint(len(self.binary), horizon, validation_chunk_s)
+            raise TrainingError(message)
+
+    def _one_chunk_hint(self, frames: int, horizon: int, chunk_s: float) -> str:
+        """Why a recording of one validation chunk has no validation samples, and what to do."""
+        rate = self.facts.rate_hz
+        seconds = frames / rate
+        hint = (f": the recording ({seconds:.1f} s) is not longer than one validation chunk ({chunk_s:g} s), so "
+                "no chunk can be held out: record longer")
+        # about ten chunks of at least 4 (T + 1) frames, in half seconds
+        shorter = math.ceil(2 * max(seconds / 10, 4 * (horizon + 1) / rate)) / 2
+        if 2 * shorter < seconds:
+            hint += f" or pass --validation-chunk-s {shorter:g} (train.validation_chunk_s)"
+        return hint
 
     @staticmethod
     def _check_compatible(datasets, facts, paths) -> None:
@@ -162,26 +191,63 @@ class TrainingData:
                 raise TrainingError(f"{path} and {paths[0]}: one has depth, the other not")
             if not np.allclose(fact.tau_max, facts[0].tau_max):
                 raise TrainingError(f"{path}: tau_max {fact.tau_max} differs from {paths[0]}'s {facts[0].tau_max}")
+            # The model's metadata (scene, perception, frame rate) and the validation chunks' length in frames
+            # come from the first recording, so every other one must agree with it.
+            if fact.scene != facts[0].scene:
+                raise TrainingError(f"{path}: scene {fact.scene or 'hardware'!r} differs from {paths[0]}'s "
+                                    f"{facts[0].scene or 'hardware'!r}; train one model per scene")
+            if not math.isclose(fact.rate_hz, facts[0].rate_hz, rel_tol=1e-3):
+                raise TrainingError(f"{path}: rate_hz {fact.rate_hz:g} differs from {paths[0]}'s "
+                                    f"{facts[0].rate_hz:g}")
+            if fact.perception != facts[0].perception:
+                differing = [f"{f.name} {getattr(fact.perception, f.name)!r} vs "
+                             f"{getattr(facts[0].perception, f.name)!r}"
+                             for f in dataclasses.fields(PerceptionConfig)
+                             if getattr(fact.perception, f.name) != getattr(facts[0].perception, f.name)]
+                raise TrainingError(f"{path}: its perception settings differ from {paths[0]}'s "
+                                    f"(perception.{', perception.'.join(differing)}); a model needs images made "
+                                    "one way")
             if len(dataset.binary) == 0:
                 raise TrainingError(f"{path}: the recording is empty")
 
     @staticmethod
-    def _split(datasets, horizon: int, fraction: float, chunk_frames: int):
-        chunks = []  # (start, stop) in concatenated frame numbers; every chunk lies inside one gapless run
+    def _chunks(datasets, chunk_frames: int) -> list[tuple[int, int]]:
+        """(start, stop) in concatenated frame numbers; every chunk lies inside one gapless run."""
+        chunks = []
         offset = 0
         for dataset in datasets:
             for start, stop in dataset.segments():
                 for chunk_start in range(start, stop, chunk_frames):
                     chunks.append((offset + chunk_start, offset + min(stop, chunk_start + chunk_frames)))
             offset += len(dataset.binary)
+        return chunks
+
+    @staticmethod
+    def _split(chunks, horizon: int, fraction: float):
         count = max(1, int(round(fraction * len(chunks)))) if len(chunks) > 1 else 0
-        held_out = {int((i + 0.5) * len(chunks) / count) for i in range(count)}
-        train, validation = [], []
+        held_out = sorted({int((i + 0.5) * len(chunks) / count) for i in range(count)})
+        # Every second held-out chunk is for testing: the figures must not come from the chunks whose loss
+        # chose the epoch.
+        testing = set(held_out[1::2])
+        train, validation, test = [], [], []
         for number, (start, stop) in enumerate(chunks):
             samples = np.arange(start, max(start, stop - horizon), dtype=np.int64)
-            (validation if number in held_out else train).append(samples)
+            (test if number in testing else validation if number in held_out else train).append(samples)
         empty = np.zeros(0, np.int64)
-        return (np.concatenate(train) if train else empty), (np.concatenate(validation) if validation else empty)
+        train, validation, test = (np.concatenate(part) if part else empty for part in (train, validation, test))
+        if len(validation) == 0 or len(test) == 0:  # too little held out for two sets: all of it selects
+            validation, test = np.sort(np.concatenate([validation, test])), empty
+        return train, validation, test
+
+    @property
+    def figures_set(self) -> str:
+        """Where the reported figures come from: "test", or "selection" where there is no test set."""
+        return "test" if len(self.test_index) else "selection"
+
+    @property
+    def figures_index(self) -> np.ndarray:
+        """The samples of the reported figures: the test set, else the selection set."""
+        return self.test_index if len(self.test_index) else self.validation_index
 
     @property
     def spec(self) -> NetSpec:
@@ -237,6 +303,15 @@ class EpochRecord:
     seconds: float
 
 
+@dataclass(frozen=True)
+class BestEpoch:
+    """The epoch with the lowest validation loss so far (epoch -1: none yet) and its weights."""
+
+    loss: float
+    epoch: int
+    state: dict
+
+
 @dataclass
 class TrainResult:
     """The best net (eval mode), its metadata (with held-out metrics), and the per-epoch history."""
@@ -247,7 +322,8 @@ class TrainResult:
     best_epoch: int
     seconds: float
     stopped_because: str
-    figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of the validation samples
+    resumed_epochs: int  # epochs taken from the checkpoint (0: a fresh run)
+    figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of data.figures_index
     data: TrainingData = field(repr=False)
     compiled: Any = field(default=None, repr=False)  # scripted before training, for export_model(compiled=...)
 
@@ -265,8 +341,13 @@ def validation_loss(net: DynamicsNet, data: TrainingData, frames: np.ndarray, ba
     return total / max(count, 1)
 
 
+# TrainConfig fields that bound a run rather than shape it: a checkpoint may be resumed with other values.
+RUN_BOUNDS = ("epochs", "max_minutes", "patience", "threads")
+
+
 def _fingerprint(config: TrainConfig, data: TrainingData) -> dict:
-    return {"config": dataclasses.asdict(config), "datasets": [i.sha256 for i in data.identities]}
+    settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in RUN_BOUNDS}
+    return {"config": settings, "datasets": [i.sha256 for i in data.identities]}
 
 
 def _learning_rate(config: TrainConfig, epoch: int) -> float:
@@ -298,8 +379,13 @@ def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainC
 
 def _save_checkpoint(path: Path, state: dict) -> None:
     temporary = path.with_name(f".{path.name}.tmp")
-    torch.save(state, temporary)
-    os.replace(temporary, path)
+    try:
+        torch.save(state, temporary)  # RuntimeError, not OSError, for a missing or unwritable directory
+        os.replace(temporary, path)
+    except (OSError, RuntimeError) as error:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        raise TrainingError(f"cannot write the checkpoint {path}: {error}") from error
 
 
 def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os.PathLike] = None,
@@ -308,7 +394,8 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     """Train a DynamicsNet on ``data`` (built with ``config.horizon``); see the module docstring.
 
     checkpoint: file written after every epoch (None: none). resume: continue from ``checkpoint`` if it
-    exists; it must come from the same config and data (TrainingError otherwise).
+    exists, up to ``config.epochs``; it must come from the same data and config, RUN_BOUNDS aside
+    (TrainingError otherwise).
     """
     from tqdm import tqdm
 
@@ -325,7 +412,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     compiled = script(net)
     optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     history: list[EpochRecord] = []
-    best = {"loss": float("inf"), "epoch": -1, "state": copy.deepcopy(net.state_dict())}
+    best = BestEpoch(loss=float("inf"), epoch=-1, state=copy.deepcopy(net.state_dict()))
     elapsed, start_epoch = 0.0, 0
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     fingerprint = _fingerprint(config, data)
@@ -337,7 +424,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
         net.load_state_dict(state["net"])
         optimiser.load_state_dict(state["optimiser"])
         history = [EpochRecord(**r) for r in state["history"]]
-        best = state["best"]
+        best = BestEpoch(**state["best"])
         elapsed, start_epoch = state["elapsed"], len(history)
 
     if len(data.train_index) < config.batch_size:
@@ -348,7 +435,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                disable=not progress, dynamic_ncols=True)
     try:
         for epoch in range(start_epoch, config.epochs):
-            if history and history[-1].epoch - best["epoch"] >= config.patience:
+            if history and history[-1].epoch - best.epoch >= config.patience:
                 stopped = "early stop"
                 break
             if elapsed > config.max_minutes * 60:
@@ -363,16 +450,17 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                                  learning_rate=rate, seconds=time.monotonic() - began)
             history.append(record)
             elapsed += record.seconds
-            if record.validation_loss < best["loss"]:
-                best = {"loss": record.validation_loss, "epoch": epoch, "state": copy.deepcopy(net.state_dict())}
+            if record.validation_loss < best.loss:
+                best = BestEpoch(loss=record.validation_loss, epoch=epoch, state=copy.deepcopy(net.state_dict()))
             if checkpoint is not None:
                 _save_checkpoint(checkpoint, {"format": CHECKPOINT_FORMAT, "fingerprint": fingerprint,
                                               "net": net.state_dict(), "optimiser": optimiser.state_dict(),
-                                              "history": [dataclasses.asdict(r) for r in history], "best": best,
+                                              "history": [dataclasses.asdict(r) for r in history],
+                                              "best": dataclasses.asdict(best),
                                               "elapsed": elapsed})
             bar.update(1)
             bar.set_postfix(train=f"{record.train_loss:.4f}", val=f"{record.validation_loss:.4f}",
-                            best=f"{best['loss']:.4f}@{best['epoch']}")
+                            best=f"{best.loss:.4f}@{best.epoch}")
             if on_epoch is not None:
                 on_epoch(record)
             if not whole:
@@ -381,13 +469,13 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     finally:
         bar.close()
 
-    net.load_state_dict(best["state"])
+    net.load_state_dict(best.state)
     net.eval()
     threshold = calibrate_threshold(net, data, data.train_index)
-    figures = held_out_figures(net, data, data.validation_index, threshold=threshold)
+    figures = held_out_figures(net, data, data.figures_index, threshold=threshold, held_out_set=data.figures_set)
     metrics = validation_metrics(figures, threshold,
-                                 train_loss=history[best["epoch"]].train_loss if history else None)
-    training = TrainingRecord(seed=config.seed, epochs=len(history), best_epoch=best["epoch"],
+                                 train_loss=history[best.epoch].train_loss if history else None)
+    training = TrainingRecord(seed=config.seed, epochs=len(history), best_epoch=best.epoch,
                               train_samples=len(data.train_index), duration_s=elapsed,
                               torch_version=torch.__version__,
                               created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -396,5 +484,6 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     metadata = make_metadata(net, data.facts.tau_max, rate_hz=data.facts.rate_hz, beta=config.beta,
                              perception=data.facts.perception, datasets=data.identities, metrics=metrics,
                              training=training)
-    return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best["epoch"], seconds=elapsed,
-                       stopped_because=stopped, figures=figures, data=data, compiled=compiled)
+    return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best.epoch, seconds=elapsed,
+                       stopped_because=stopped, resumed_epochs=start_epoch, figures=figures, data=data,
+                       compiled=compiled)

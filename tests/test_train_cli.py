@@ -39,18 +39,76 @@ def test_train_command_exports_a_loadable_model_and_report(recording, tmp_path, 
     assert status == 0
     printed = capsys.readouterr().out
     assert "held out" in printed and "copy-current" in printed and "trained 2 epochs in" in printed
+    # 12 s in 3 s chunks: one held out, so no test set, and the figures say they are from the selection set
+    assert "selection and 0 test samples" in printed
+    assert "samples, figures on the selection set: no independent test chunks): loss" in printed
     loaded = load_model(out, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), image_size=64))
     assert loaded.metadata.horizon == 5 and loaded.metadata.datasets[0].frames == 360
     assert loaded.metadata.datasets[0].scene == "rod"
     assert loaded.metadata.training.config["lr_decay"] == 0.5 and loaded.metadata.training.config["epochs"] == 2
+    assert loaded.metadata.metrics.held_out_set == "selection"
     assert (report / "predictions.png").exists() and (report / "metrics.json").exists()
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert metrics["held_out"]["held_out_set"] == "selection"
+    assert metrics["held_out_note"] == "figures on the selection set: no independent test chunks"
     assert (tmp_path / "rod_T5.pt.ckpt").exists()
 
     assert main(["model", "info", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "T = 5 frames" in text and "tau_max = [0.2] Nm" in text and "held out" in text
+    assert "T = 5 frames" in text and "tau_max = [0.2] Nm" in text
+    assert "samples (figures on the selection set: no independent test chunks): loss" in text
     assert main(["model", "info", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["horizon"] == 5
+
+
+def test_resume_with_more_epochs_continues_the_run(recording, tmp_path, capsys):
+    out = tmp_path / "rod.pt"
+    command = ["train", str(recording), "--horizon", "5", "--out", str(out), "--batch-size", "16", "--threads",
+               "1", "--validation-chunk-s", "3", "--quiet"]
+    assert main(command + ["--epochs", "1"]) == 0
+    assert "trained 1 epochs in" in capsys.readouterr().out
+    assert main(command + ["--epochs", "2", "--resume"]) == 0
+    assert "trained 2 epochs (1 from the checkpoint) in" in capsys.readouterr().out
+    training = load_model(out).metadata.training
+    assert training.epochs == 2 and training.config["epochs"] == 2
+    # settings that shape the result still tie the checkpoint to its run
+    assert main(command + ["--epochs", "3", "--resume", "--seed", "4"]) == 2
+    assert "belongs to another training run" in capsys.readouterr().err
+
+
+def _train_one_epoch(recording, out):
+    return main(["train", str(recording), "--horizon", "5", "--out", str(out), "--epochs", "1", "--batch-size",
+                 "16", "--threads", "1", "--validation-chunk-s", "3", "--quiet"])
+
+
+def test_train_creates_the_directory_of_its_output(recording, tmp_path):
+    out = tmp_path / "models" / "new" / "rod.pt"
+    assert _train_one_epoch(recording, out) == 0
+    assert out.exists() and (out.parent / "rod.pt.ckpt").exists()
+
+
+def test_an_unwritable_output_is_refused_before_training_without_a_traceback(recording, tmp_path, capsys):
+    (tmp_path / "file.txt").write_text("a file, so nobody (root neither) can make a directory of it")
+    out = tmp_path / "file.txt" / "rod.pt"
+    assert _train_one_epoch(recording, out) == 2
+    captured = capsys.readouterr()
+    assert f"dnctl: error: cannot write the model (--out) {out}: {tmp_path / 'file.txt'}: not a directory" \
+        in captured.err and "Traceback" not in captured.err
+    assert "frames from" not in captured.out  # refused before the data were even prepared
+
+
+def test_a_model_that_cannot_be_written_after_training_is_a_clear_error(recording, tmp_path, capsys,
+                                                                         monkeypatch):
+    import model.export
+
+    def full_disk(*args, **kwargs):  # what torch.jit.save raises when it cannot write
+        raise RuntimeError("[enforce fail at inline_container.cc:747] . open file failed")
+    monkeypatch.setattr(model.export, "export_model", full_disk)
+    out = tmp_path / "rod.pt"
+    assert _train_one_epoch(recording, out) == 2
+    err = capsys.readouterr().err
+    assert f"cannot write the model {out}: [enforce fail" in err and "Traceback" not in err
+    assert f"add --resume --checkpoint {out}.ckpt and another --out" in err
 
 
 def test_model_info_of_a_non_model_is_a_clear_error(tmp_path, capsys):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from pathlib import Path
 
 
 # TrainConfig fields that have a flag of their own; the others are set with --set train.KEY=VALUE.
@@ -44,39 +45,78 @@ def register(subparsers, common) -> None:
     info.set_defaults(run=run_info)
 
 
+def _check_writable(directory: Path, what: str, path) -> None:
+    """Create ``directory`` and write a file there, so that a training run cannot fail at its first
+    checkpoint or its export after minutes of work; TrainingError naming ``what``, ``path`` and the reason."""
+    import tempfile
+
+    from model.train import TrainingError
+
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        # a real file, not os.access: a read-only file system refuses root too
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as error:
+        if isinstance(error, FileExistsError):  # mkdir's word for a file standing in the path
+            where, reason = error.filename or directory, "not a directory"
+        else:
+            where, reason = directory, error.strerror or str(error)
+        raise TrainingError(f"cannot write {what} {path}: {where}: {reason}; choose a place you can write "
+                            "(your home, for example; docs/install.md)") from error
+
+
 def run_train(args) -> int:
     import dataclasses
 
     from model.dataset import open_dataset
     from model.export import export_model
-    from model.train import TrainingData, train
+    from model.loading import describe_set
+    from model.train import TrainingData, TrainingError, train
     from tools.cli import load_config_from
 
     flags = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
     config = dataclasses.replace(load_config_from(args).train, horizon=args.horizon, **flags)
+    checkpoint = args.checkpoint or f"{args.out}.ckpt"
+    if Path(args.out).is_dir():
+        raise TrainingError(f"--out {args.out} is a directory: give the model's file name, e.g. "
+                            f"{Path(args.out) / 'model.pt'}")
+    _check_writable(Path(args.out).absolute().parent, "the model (--out)", args.out)
+    _check_writable(Path(checkpoint).absolute().parent, "the checkpoint", checkpoint)
+    if args.report:
+        _check_writable(Path(args.report).absolute(), "the report (--report)", args.report)
     started = time.monotonic()
     datasets = [open_dataset(path) for path in args.datasets]
     data = TrainingData(datasets, config.horizon, config.beta, config.validation_fraction,
                         config.validation_chunk_s, paths=args.datasets)
     spec = data.spec
     print(f"{len(data.binary)} frames from {len(datasets)} recording(s) ({data.facts.scene or 'hardware'}): "
-          f"{len(data.train_index)} training, {len(data.validation_index)} held-out samples; "
-          f"M = {spec.num_actuators}, C = {spec.channels}, T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm "
-          f"(prepared in {time.monotonic() - started:.1f} s)", flush=True)
-    checkpoint = args.checkpoint or f"{args.out}.ckpt"
+          f"{len(data.train_index)} training, {len(data.validation_index)} selection and "
+          f"{len(data.test_index)} test samples; M = {spec.num_actuators}, C = {spec.channels}, "
+          f"T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm (prepared in {time.monotonic() - started:.1f} s)",
+          flush=True)
     try:
         result = train(data, config, checkpoint=checkpoint, resume=args.resume, progress=not args.quiet)
     except KeyboardInterrupt:
         print(f"training interrupted; the checkpoint {checkpoint} keeps the last finished epoch: run the same "
               "command with --resume to continue", file=sys.stderr)
         raise
-    path = export_model(result.net, result.metadata, args.out, compiled=result.compiled)
+    try:
+        path = export_model(result.net, result.metadata, args.out, compiled=result.compiled)
+    except (OSError, RuntimeError) as error:  # torch.jit.save raises RuntimeError for files it cannot write
+        raise TrainingError(f"cannot write the model {args.out}: {error}; the checkpoint {checkpoint} keeps the "
+                            f"run: add --resume --checkpoint {checkpoint} and another --out") from error
     summary = result.figures.summary()
-    print(f"trained {len(result.history)} epochs in {result.seconds:.1f} s ({result.seconds / 60:.1f} min, "
-          f"{result.stopped_because}), kept epoch {result.best_epoch}")
-    print(f"held out ({summary['samples']} samples): loss {summary['loss_mean']:.4f}; chamfer "
-          f"{summary['chamfer_mean']:.1f} px vs copy-current {summary['copy_mean']:.1f} px "
-          f"({100 * summary['gain_over_copy']:.0f} % lower) and mean image {summary['mean_mean']:.1f} px")
+    resumed = f" ({result.resumed_epochs} from the checkpoint)" if result.resumed_epochs else ""
+    print(f"trained {len(result.history)} epochs{resumed} in {result.seconds:.1f} s ({result.seconds / 60:.1f} "
+          f"min, {result.stopped_because}), kept epoch {result.best_epoch}")
+    if result.stopped_because == "time budget":
+        print(f"to train on: the same command with --resume and a larger --max-minutes (the checkpoint "
+              f"{checkpoint} keeps the run)")
+    print(f"held out ({summary.samples} samples, {describe_set(summary.held_out_set)}): loss "
+          f"{summary.loss_mean:.4f}; chamfer {summary.chamfer_mean:.1f} px vs copy-current "
+          f"{summary.copy_mean:.1f} px ({100 * summary.gain_over_copy:.0f} % lower) and mean image "
+          f"{summary.mean_mean:.1f} px")
     print(f"model: {path}")
     if args.report:
         from model.report import write_report
@@ -86,7 +126,7 @@ def run_train(args) -> int:
 
 
 def run_info(args) -> int:
-    from model.loading import read_metadata
+    from model.loading import describe_set, read_metadata
 
     metadata = read_metadata(args.path)
     if args.json:
@@ -107,8 +147,9 @@ def run_info(args) -> int:
     if metadata.metrics is not None:
         m = metadata.metrics
         gain = 100 * (1 - m.chamfer / m.copy_chamfer) if m.copy_chamfer > 0 else 0.0
-        lines.append(f"held out    {m.samples} samples: loss {m.loss:.4f}, chamfer {m.chamfer:.1f} px "
-                     f"(copy-current {m.copy_chamfer:.1f}, {gain:.0f} % lower; mean image {m.mean_chamfer:.1f})")
+        lines.append(f"held out    {m.samples} samples ({describe_set(m.held_out_set)}): loss {m.loss:.4f}, "
+                     f"chamfer {m.chamfer:.1f} px (copy-current {m.copy_chamfer:.1f}, {gain:.0f} % lower; mean "
+                     f"image {m.mean_chamfer:.1f})")
     if metadata.training is not None:
         t = metadata.training
         lines.append(f"training    {t.epochs} epochs (kept {t.best_epoch}) in {t.duration_s:.0f} s, seed {t.seed}, "
