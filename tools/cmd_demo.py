@@ -308,7 +308,8 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
     if held:
         lines.append(f"training  {metrics.get('epochs')} epochs in {metrics.get('training_seconds', 0):.0f} s "
                      f"({metrics.get('stopped_because')}); held-out chamfer {held['chamfer_mean']:.0f} px vs "
-                     f"copy-current {held['copy_mean']:.0f} px ({held['gain_over_copy']:.0%} lower)")
+                     f"copy-current {held['copy_mean']:.0f} px ({held['gain_over_copy']:.0%} lower; "
+                     f"{metrics.get('held_out_note', 'selection set')})")
     for name, stretch in stretches:
         cycles = stretch["cycles"]
         chamfer = np.array([c["chamfer"] for c in cycles])
