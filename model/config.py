@@ -130,7 +130,7 @@ class TrainConfig:
     """
 
     horizon: int = 10
-    epochs: int = 40
+    epochs: int = 100
     batch_size: int = 64
     learning_rate: float = 2e-3
     weight_decay: float = 0.0
