@@ -57,7 +57,7 @@ def run(quick: bool) -> None:
             client.call("set_target", png=target)
             print(f"CONTROL on the real-time sim rod toward A1: {frames} cycles ({seconds} s) at {rate:g} Hz, "
                   f"daemon process with telemetry to an attached client, model {model} ({kind}), planner "
-                  f"{config.planner.method}, anytime {config.planner.anytime}; load average "
+                  f"{config.planner.method}; load average "
                   f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
             cycles, lost, last_index = [], 0, None
             while len(cycles) < frames:

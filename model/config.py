@@ -85,8 +85,6 @@ class PlannerConfig:
     beta: blur scale of the target in the loss 1 - tanh(beta * DT). 0 (the default): the model's own training
     beta, so the planner's loss is the training loss (a Planner on a bare net, without a model's metadata,
     takes the paper's 0.5); > 0 overrides it (an experiment).
-    budget_ms: per-cycle planning budget in ms; anytime refinement starts no iteration that would end past it.
-    anytime: after the paper's single step, spend the rest of the budget on further steps of all N candidates.
     seed: of the planner's random draws (Random, Shift noise); reproducible in lockstep simulation.
     """
 
@@ -99,8 +97,6 @@ class PlannerConfig:
     random_draw: str = "walk"
     random_step: float = 0.25
     beta: float = 0.0
-    budget_ms: float = 15.0
-    anytime: bool = False
     seed: int = 0
 
     def __post_init__(self):
@@ -113,7 +109,6 @@ class PlannerConfig:
         require(self.random_draw in RANDOM_DRAWS, "random_draw", "one of " + ", ".join(RANDOM_DRAWS))
         require(0 < self.random_step <= 2, "random_step", "must be in (0, 2]")
         require(self.beta >= 0, "beta", "must be >= 0 (0 = the model's training beta)")
-        require(0 < self.budget_ms < 33, "budget_ms", "must be in (0, 33) ms")
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The torque-sequence planner: the paper's Section II-B, plus an optional anytime refinement.
+"""The torque-sequence planner: the paper's Section II-B.
 
 One call of ``Planner.plan`` is one control cycle:
 
@@ -11,17 +11,15 @@ One call of ``Planner.plan`` is one control cycle:
 5. the first torque of the optimised sequence is sent if its loss is lower, else that of the initial one;
    the sequence sent is kept for the next cycle's Shift.
 
-With ``config.anytime`` the rest of the per-cycle budget (``config.budget_ms``) is spent on further
-normalised steps of all N candidates at once; an iteration starts only if the iteration-time estimate (the
-slowest seen, decaying per cycle) still fits, so the budget is not overrun by the planner's own choice (a
-preempted process can still be late). oneDNN is switched off during ``plan``: PyTorch's native kernels are
-faster on these small batches.
+oneDNN is switched off during ``plan``: PyTorch's native kernels are faster on these small batches. (An
+anytime refinement of all candidates over the rest of a cycle budget was built and evaluated; it lost to the
+single step, docs/method.md, and was removed.)
 
 The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
 ``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
 TorchScript export); steps 3-4 then run by autograd. The daemon plans with the net's planning copy
 (model.planning_net), whose ``score`` does steps 3 and 4's gradient in one call with an explicit backward
-pass; which of the two is used is fixed when the planner is built (``scorers``). All buffers are
+pass; which of the two is used is fixed when the planner is built (``scorer``). All buffers are
 allocated in the constructor and in ``set_target``; ``plan`` only fills them. Initialisers are a table
 (``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
 """
@@ -38,7 +36,7 @@ from drivers.errors import DnctlError
 from model.config import PLANNER_METHODS, RANDOM_DRAWS as CONFIG_RANDOM_DRAWS, PlannerConfig
 from model.net import image_losses
 from model.perception import blurred_target
-from model.planning_net import scorers
+from model.planning_net import scorer
 
 
 class PlannerError(DnctlError, ValueError):
@@ -51,11 +49,10 @@ class Plan:
 
     torque: (M,) float64 Nm, the command to send now (first step of ``sequence``).
     sequence: (T, M) float64 Nm, the sequence ``torque`` comes from (kept for the next Shift).
-    loss_before: loss of the best initial candidate. loss_after: loss of the optimised sequence (the best
-    found by the gradient step and any anytime refinement); ``improved`` is ``loss_after < loss_before``,
-    and then ``sequence`` is the optimised one.
+    loss_before: loss of the best initial candidate. loss_after: loss of the optimised sequence (after the
+    gradient step); ``improved`` is ``loss_after < loss_before``, and then ``sequence`` is the optimised one.
     initialiser: which initialiser made the chosen candidate: "random", "constant" or "shift".
-    plan_ms: wall time of the whole call, ms. refinements: anytime iterations run (0 without anytime).
+    plan_ms: wall time of the whole call, ms.
     predicted: (S, S) float32 in [0, 1], the net's image at t+T for ``sequence``.
     """
 
@@ -66,7 +63,6 @@ class Plan:
     initialiser: str
     plan_ms: float
     improved: bool = False
-    refinements: int = 0
     predicted: Optional[np.ndarray] = None
 
 
@@ -185,8 +181,6 @@ if set(COMPOSITIONS) != set(PLANNER_METHODS) or set(RANDOM_DRAWS) != set(CONFIG_
 
 LABELS = tuple(INITIALISERS)
 PAPER_BETA = 0.5  # the target blur when the config leaves it to a model's metadata but there is none
-FINISH_S = 0.0003  # s kept back from the anytime budget for choosing and copying out the result
-ITERATION_DECAY = 0.9  # per cycle, of the anytime iteration-time estimate
 
 
 # --- the planner ----------------------------------------------------------------------------------------
@@ -195,7 +189,7 @@ class Planner:
 
     net: encode/decode as in the module docstring (eval mode; its parameters are not trained here).
     config: PlannerConfig. tau_max: (M,) Nm, positive. horizon: T. seed: of every random draw.
-    timer: seconds, monotonic (injected for tests); the budget and ``plan_ms`` use it.
+    timer: seconds, monotonic (injected for tests); ``plan_ms`` uses it.
     """
 
     def __init__(self, net, config: PlannerConfig, tau_max, horizon: int, seed: int = 0,
@@ -222,14 +216,12 @@ class Planner:
         self.tau_max = torch.from_numpy(tau32)
         self._low, self._high = -self.tau_max, self.tau_max
         self._gamma = config.step * self.tau_max                  # (M,) Nm, the step length per actuator
-        self._budget_s = config.budget_ms / 1000.0
         self._generator = torch.Generator().manual_seed(self._seed)
         self._previous = torch.zeros(t, m)                         # last sequence sent, for Shift
         self._candidates = torch.zeros(n, t, m)                    # (N, T, M) initial sequences
         self._joint = torch.zeros(1, m, 3)
         self._target: Optional[torch.Tensor] = None                # (S, S) blurred target
         self._target_mask: Optional[np.ndarray] = None             # (S, S) uint8 {0, 1}, as given
-        self._iteration_s = 0.0                                    # slowest anytime iteration seen
 
         context = SamplingContext(self.tau_max, self._previous, config.alpha, self._generator, config.shift_noise,
                                   config.random_draw, config.random_step)
@@ -242,8 +234,7 @@ class Planner:
                 labels += [LABELS.index(name)] * count
                 start += count
         self._labels = tuple(labels)
-        self._refine = self._refine_anytime if config.anytime else _no_refinement
-        self._score, self._score_all = scorers(net)
+        self._score = scorer(net)
 
     # -- episode and target ------------------------------------------------------------------------------
     def reset(self, seed: Optional[int] = None) -> None:
@@ -326,47 +317,23 @@ class Planner:
             features = self.net.encode(image[None])                        # (1, F), never back-propagated
             for fill in self._fills:
                 fill()
-            score_began = self._timer()
             predicted, losses, best, gradient = self._score(features, self._joint, self._candidates, self._target)
-            score_s = self._timer() - score_began
             loss_before = float(losses[best])
-            initial = self._candidates[best:best + 1].clone()
+            initial = self._candidates[best:best + 1]
             optimised = self._step(initial, gradient)
             predicted_after = self.net.decode(features, self._joint, optimised)
-            result = _Best(optimised, predicted_after, float(image_losses(predicted_after, self._target)), best)
-            refinements = self._refine(features, best, optimised, result, started, score_s)
-        improved = result.loss < loss_before
-        chosen, shown = ((result.sequence[0], result.predicted[0]) if improved else (initial[0], predicted[best]))
+            loss_after = float(image_losses(predicted_after, self._target))
+        improved = loss_after < loss_before
+        chosen, shown = (optimised[0], predicted_after[0]) if improved else (initial[0], predicted[best])
         self._previous.copy_(chosen)
         sequence = chosen.numpy().astype(np.float64)
-        return Plan(torque=sequence[0].copy(), sequence=sequence, loss_before=loss_before,
-                    loss_after=result.loss, initialiser=LABELS[self._labels[result.index if improved else best]],
-                    plan_ms=(self._timer() - started) * 1000.0, improved=improved, refinements=refinements,
-                    predicted=shown.numpy().copy())
-
-    def _refine_anytime(self, features, best, optimised, result: "_Best", started: float, score_s: float) -> int:
-        """Anytime: normalised steps of all N candidates (the best one already stepped) while the iteration
-        time estimate still fits in the budget. The estimate is the slowest iteration seen, decaying by
-        ITERATION_DECAY per cycle (so one preempted iteration does not switch refinement off for good), and
-        never below this cycle's scoring of the N candidates (a lower bound; warm_up measures the real
-        iteration before the first cycle). Updates ``result`` with the best sequence found."""
-        tau = self._candidates.clone()
-        tau[best] = optimised[0]
-        iterations = 0
-        self._iteration_s = max(self._iteration_s * ITERATION_DECAY, score_s)
-        while self._timer() - started + self._iteration_s + FINISH_S <= self._budget_s:
-            began = self._timer()
-            predicted, losses, gradient = self._score_all(features, self._joint, tau, self._target)
-            index = int(torch.argmin(losses))
-            result.offer(tau[index:index + 1].clone(), predicted[index:index + 1], float(losses[index]), index)
-            tau = self._step(tau, gradient)
-            iterations += 1
-            self._iteration_s = max(self._iteration_s, self._timer() - began)
-        return iterations
+        return Plan(torque=sequence[0].copy(), sequence=sequence, loss_before=loss_before, loss_after=loss_after,
+                    initialiser=LABELS[self._labels[best]], plan_ms=(self._timer() - started) * 1000.0,
+                    improved=improved, predicted=shown.numpy().copy())
 
     def warm_up(self, image_shape: tuple[int, int, int], cycles: int = 4) -> None:
-        """Run ``cycles`` plans on a blank image toward a dummy target so a TorchScript net is compiled and
-        the anytime iteration time is known before the first real cycle; then reset. Call off the loop."""
+        """Run ``cycles`` plans on a blank image toward a dummy target so a TorchScript net is compiled (its
+        first calls are slow) before the first real cycle; then reset. Call off the loop."""
         c, s, _ = image_shape
         saved = self._target, self._target_mask
         mask = np.zeros((s, s), np.uint8)
@@ -377,20 +344,3 @@ class Planner:
         self._target, self._target_mask = saved
         self.reset()
 
-
-def _no_refinement(*_args) -> int:
-    """The paper's planner: one gradient step, no refinement."""
-    return 0
-
-
-class _Best:
-    """The best optimised sequence found in a cycle: (1, T, M) sequence, (1, S, S) prediction, loss, index."""
-
-    __slots__ = ("sequence", "predicted", "loss", "index")
-
-    def __init__(self, sequence, predicted, loss: float, index: int):
-        self.sequence, self.predicted, self.loss, self.index = sequence, predicted, loss, index
-
-    def offer(self, sequence, predicted, loss: float, index: int) -> None:
-        if loss < self.loss:
-            self.sequence, self.predicted, self.loss, self.index = sequence, predicted, loss, index

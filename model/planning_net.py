@@ -14,10 +14,9 @@ Shapes (F features, M actuators, T horizon, S image side, N candidates):
     decode(features (B|1, F), joint (B|1, M, 3), torques (B, T, M)) -> image (B, S, S)
     score(features (1, F), joint (1, M, 3), torques (N, T, M), target (S, S))
         -> predicted (N, S, S), losses (N,), best index, gradient (1, T, M) of losses[best]
-    score_all(same)  -> predicted (N, S, S), losses (N,), gradients (N, T, M) of each loss by its own sequence
 
 The loss is the training loss, the mean over pixels of (predicted - target)^2 against the blurred target.
-``autograd_scorer(net)`` gives the same ``score``/``score_all`` for any net with encode/decode, by autograd:
+``scorer(net)`` gives the same ``score`` for any net with encode/decode, by autograd:
 the planner falls back to it, and the tests check the explicit adjoint against it.
 """
 from __future__ import annotations
@@ -141,20 +140,12 @@ class PlanningNet(torch.nn.Module):
         gradient = self._torque_gradient([a[best:best + 1] for a in out], target)
         return out[-1], losses, best, gradient
 
-    @torch.jit.export
-    def score_all(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor,
-                  target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The N candidates' predictions, losses and torque gradients (N, T, M)."""
-        out = self._activations(features, joint, torques)
-        losses = image_losses(out[-1], target)
-        return out[-1], losses, self._torque_gradient(out, target)
-
 
 def planning_net(net) -> torch.jit.ScriptModule:
     """The frozen TorchScript PlanningNet of ``net``, a DynamicsNet (eager or exported; eval statistics).
 
-    Checked against ``net`` on random inputs (features, predictions, and the torque gradients of ``score``
-    and ``score_all`` against autograd through ``net``). Raises PlanningNetError if ``net`` is not a
+    Checked against ``net`` on random inputs (features, predictions, and the torque gradient of ``score``
+    against autograd through ``net``). Raises PlanningNetError if ``net`` is not a
     DynamicsNet layout or the copy disagrees with it.
     """
     from model.loading import quiet_torchscript
@@ -168,14 +159,13 @@ def planning_net(net) -> torch.jit.ScriptModule:
         raise PlanningNetError(f"not a DynamicsNet, cannot prepare it for planning: {error}") from None
     with quiet_torchscript():
         frozen = torch.jit.freeze(torch.jit.script(PlanningNet(eager.eval()).eval()),
-                                  preserved_attrs=["encode", "decode", "score", "score_all"])
+                                  preserved_attrs=["encode", "decode", "score"])
     _check_agreement(net, frozen, spec)
     return frozen
 
 
 # --- scoring by autograd: any net with encode/decode --------------------------------------------------
 Score = Callable[..., Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]]
-ScoreAll = Callable[..., Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
 def _autograd_score(net, features, joint, torques, target):
@@ -189,21 +179,12 @@ def _autograd_score(net, features, joint, torques, target):
     return predicted, losses, best, gradient
 
 
-def _autograd_score_all(net, features, joint, torques, target):
-    tau = torques.detach().clone().requires_grad_(True)
-    with torch.enable_grad():
-        predicted = net.decode(features, joint, tau)
-        losses = image_losses(predicted, target)
-        (gradient,) = torch.autograd.grad(losses.sum(), tau)
-    return predicted.detach(), losses.detach(), gradient
-
-
-def scorers(net) -> tuple[Score, ScoreAll]:
-    """``net.score`` and ``net.score_all`` where ``net`` has them (a PlanningNet), else the same contract
-    computed by autograd through ``net.decode`` (the second forward of the best candidate included)."""
-    if callable(getattr(net, "score", None)) and callable(getattr(net, "score_all", None)):
-        return net.score, net.score_all
-    return (lambda *args: _autograd_score(net, *args)), (lambda *args: _autograd_score_all(net, *args))
+def scorer(net) -> Score:
+    """``net.score`` where ``net`` has it (a PlanningNet), else the same contract computed by autograd
+    through ``net.decode`` (the second forward of the best candidate included)."""
+    if callable(getattr(net, "score", None)):
+        return net.score
+    return lambda *args: _autograd_score(net, *args)
 
 
 def _check_agreement(reference, candidate, spec) -> None:
@@ -216,17 +197,15 @@ def _check_agreement(reference, candidate, spec) -> None:
     target = torch.rand(s, s, generator=generator)
     results = []
     for module in (reference, candidate):
-        score, score_all = scorers(module)
         with torch.no_grad():
             features = module.encode(image)
-        predicted, losses, best, gradient = score(features, joint, torques, target)
-        gradients = score_all(features, joint, torques, target)[2]
-        results.append((best, features, predicted, losses, gradient, gradients))
+        predicted, losses, best, gradient = scorer(module)(features, joint, torques, target)
+        results.append((best, features, predicted, losses, gradient))
     (best_reference, *reference_values), (best_candidate, *candidate_values) = results
     hint = "(a model exported by an older dnctl, which did not wrap joint positions? train it again)"
     if best_reference != best_candidate:
         raise PlanningNetError(f"the planning copy picks candidate {best_candidate}, the net {best_reference} {hint}")
-    names = ("features", "prediction", "losses", "torque gradient of the best", "torque gradients")
+    names = ("features", "prediction", "losses", "torque gradient of the best")
     for name, a, b_ in zip(names, reference_values, candidate_values):
         # gradients of an untrained net can be ~1e-7: their tolerance scales with them
         scale = max(1e-3, float(a.abs().max())) if "gradient" in name else max(1.0, float(a.abs().max()))

@@ -198,10 +198,9 @@ def _target(horizons) -> TargetSummary:
 def test_a_method_sets_only_its_planner_fields():
     from model.config import PlannerConfig
     from tools.cmd_eval import METHODS
-    configured = PlannerConfig(method="random", anytime=False, candidates=7, budget_ms=9.0)
-    assert METHODS["mixed-anytime"].planner.applied_to(configured) == PlannerConfig(
-        method="mixed", anytime=True, candidates=7, budget_ms=9.0)
-    assert METHODS["shift"].planner.applied_to(PlannerConfig(anytime=True)) == PlannerConfig(method="shift")
+    configured = PlannerConfig(method="random", candidates=7, alpha=0.5)
+    assert METHODS["mixed"].planner.applied_to(configured) == PlannerConfig(method="mixed", candidates=7, alpha=0.5)
+    assert METHODS["shift"].planner.applied_to(PlannerConfig()) == PlannerConfig(method="shift")
     assert METHODS["none"].planner is None
 
 

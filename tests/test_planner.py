@@ -51,45 +51,24 @@ def test_every_configured_method_has_a_composition_of_known_initialisers():
         assert sum(count for _, count in parts) == PlannerConfig().candidates
 
 
-class FakeTimer:
-    """Seconds that advance only when the toy net computes (``cost`` per decode call): deterministic budgets."""
-
-    def __init__(self):
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-class CostlyToy(ToyRod):
-    def __init__(self, timer: FakeTimer, cost_s: float):
-        super().__init__()
-        self.timer, self.cost_s = timer, cost_s
-
-    def decode(self, features, joint, torques):
-        self.timer.now += self.cost_s
-        return super().decode(features, joint, torques)
-
-
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(method=st.sampled_from(PLANNER_METHODS), m=st.integers(1, 2), horizon=st.integers(1, 15),
        candidates=st.integers(1, 12), constant_fraction=st.floats(0, 1), alpha=st.floats(0, 1),
        step=st.floats(0.01, 1), tau=st.lists(st.floats(0.01, 3.0), min_size=2, max_size=2),
-       seed=st.integers(0, 2 ** 31 - 1), anytime=st.booleans(), target=st.floats(-math.pi, math.pi),
+       seed=st.integers(0, 2 ** 31 - 1), target=st.floats(-math.pi, math.pi),
        position=st.floats(-3, 3), noise=st.sampled_from(SHIFT_NOISES), draw=st.sampled_from(RANDOM_DRAWS),
        random_step=st.floats(0.01, 2))
 @example(method="random", m=1, horizon=1, candidates=1, constant_fraction=0.0, alpha=0.0, step=1.0,
-         tau=[2.3113495279720415, 1.0], seed=0, anytime=False, target=0.0, position=1.0,
+         tau=[2.3113495279720415, 1.0], seed=0, target=0.0, position=1.0,
          noise="element", draw="element", random_step=0.5)  # float32 rounding
 def test_candidates_and_outputs_never_leave_the_bounds(method, m, horizon, candidates, constant_fraction, alpha,
-                                                       step, tau, seed, anytime, target, position, noise, draw,
+                                                       step, tau, seed, target, position, noise, draw,
                                                        random_step):
-    timer = FakeTimer()
     tau_max = np.array(tau[:m])
-    planner = Planner(CostlyToy(timer, 0.001), PlannerConfig(
+    planner = Planner(ToyRod(), PlannerConfig(
         method=method, candidates=candidates, constant_candidates=int(constant_fraction * candidates),
-        alpha=alpha, step=step, anytime=anytime, budget_ms=8.0, shift_noise=noise, random_draw=draw,
-        random_step=random_step), tau_max, horizon, seed=seed, timer=timer)
+        alpha=alpha, step=step, shift_noise=noise, random_draw=draw, random_step=random_step), tau_max, horizon,
+        seed=seed)
     planner.set_target(blob_mask(target))
     for cycle in range(4):
         plan = planner.plan(IMAGE, joint(m, position + 0.3 * cycle))
@@ -247,27 +226,9 @@ def test_conv_features_are_computed_once_per_cycle_and_never_back_propagated():
             calls.append(torch.is_grad_enabled())
             return super().encode(image)
 
-    planner = make("mixed", net=Counting(), anytime=False)
+    planner = make("mixed", net=Counting())
     planner.plan(IMAGE, joint(1))
     assert calls == [False]
-
-
-def test_anytime_refines_and_never_runs_past_the_budget():
-    timer = FakeTimer()
-    net = CostlyToy(timer, 0.0016)
-    planner = Planner(net, PlannerConfig(method="mixed", anytime=True, budget_ms=15.0), [0.2], 10, seed=0,
-                      timer=timer)
-    planner.warm_up((3, S, S), cycles=2)
-    planner.set_target(blob_mask(0.8))
-    paper = make("mixed", target=0.8)
-    gains = []
-    for k in range(10):
-        plan = planner.plan(IMAGE, joint(1, 0.2 + 0.05 * k))
-        assert plan.plan_ms <= 15.0 + 1e-9
-        assert plan.refinements >= 3
-        assert plan.loss_after <= plan.loss_before
-        gains.append(plan.loss_after <= paper.plan(IMAGE, joint(1, 0.2 + 0.05 * k)).loss_after + 1e-9)
-    assert all(gains)
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -309,12 +270,6 @@ def _net_with_batch_norm_statistics(m: int, horizon: int):
     return net
 
 
-def ticking_timer(tick_s: float = 0.001):
-    """Seconds advancing by ``tick_s`` per reading: the same budget decisions for any net."""
-    readings = iter(range(10 ** 9))
-    return lambda: next(readings) * tick_s
-
-
 def test_the_planning_copy_of_a_dynamics_net_agrees_with_it_and_plans_the_same():
     from model.export import script
     from model.planning_net import planning_net
@@ -322,23 +277,20 @@ def test_the_planning_copy_of_a_dynamics_net_agrees_with_it_and_plans_the_same()
     copy = planning_net(script(net))
     assert "batch_norm" not in str(copy.decode.graph)
     image = (np.random.default_rng(0).random((3, S, S)) < 0.2).astype(np.float32)
-    for anytime in (False, True):
-        plans = []
-        for module in (net, copy):
-            config = PlannerConfig(method="mixed", anytime=anytime)
-            planner = Planner(module, config, [0.2, 0.3], 5, seed=7, timer=ticking_timer())
-            planner.set_target(blob_mask(0.5))
-            plans.append([planner.plan(image, joint(2, 0.1)) for _ in range(3)])
-        for a, b in zip(*plans):
-            np.testing.assert_allclose(a.sequence, b.sequence, atol=1e-4)
-            assert a.loss_before == pytest.approx(b.loss_before, rel=1e-3)
-            assert a.loss_after == pytest.approx(b.loss_after, rel=1e-3)
-            assert a.refinements == b.refinements and (a.refinements > 0) == anytime
+    plans = []
+    for module in (net, copy):
+        planner = Planner(module, PlannerConfig(method="mixed"), [0.2, 0.3], 5, seed=7)
+        planner.set_target(blob_mask(0.5))
+        plans.append([planner.plan(image, joint(2, 0.1)) for _ in range(3)])
+    for a, b in zip(*plans):
+        np.testing.assert_allclose(a.sequence, b.sequence, atol=1e-4)
+        assert a.loss_before == pytest.approx(b.loss_before, rel=1e-3)
+        assert a.loss_after == pytest.approx(b.loss_after, rel=1e-3)
 
 
 @pytest.mark.parametrize("m", [1, 2])
 def test_the_explicit_backward_pass_gives_autograds_torque_gradients(m):
-    from model.planning_net import planning_net, scorers
+    from model.planning_net import planning_net, scorer
     net = _net_with_batch_norm_statistics(m, 4)
     copy = planning_net(net)
     generator = torch.Generator().manual_seed(3)
@@ -351,14 +303,15 @@ def test_the_explicit_backward_pass_gives_autograds_torque_gradients(m):
     (expected,) = torch.autograd.grad(losses.sum(), tau)
     scale = float(expected.abs().max())
     assert scale > 0
-    for score, score_all in (scorers(copy), scorers(net)):
+    for score in (scorer(copy), scorer(net)):
         with torch.no_grad():
             predicted, got_losses, best, gradient = score(features, joint_state, torques, target)
-            _, _, gradients = score_all(features, joint_state, torques, target)
+            # each candidate alone is the best of its batch: the adjoint pass checked for every sequence
+            alone = [score(features, joint_state, torques[i:i + 1], target)[3][0] for i in range(6)]
         assert best == int(torch.argmin(losses))
         torch.testing.assert_close(got_losses, losses.detach(), rtol=1e-4, atol=1e-7)
         torch.testing.assert_close(gradient[0], expected[best], rtol=1e-3, atol=1e-4 * scale)
-        torch.testing.assert_close(gradients, expected, rtol=1e-3, atol=1e-4 * scale)
+        torch.testing.assert_close(torch.stack(alone), expected, rtol=1e-3, atol=1e-4 * scale)
         assert predicted.shape == (6, S, S)
 
 

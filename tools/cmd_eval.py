@@ -2,7 +2,7 @@
 
 For each scene, each of its two targets (``TARGETS``: one the object can hold still, one it cannot; on the
 cloth's table every shape rests, so both cloth targets can be held), each
-horizon T and each method (an initialiser, the anytime variant, and No Optimization), ``--episodes``
+horizon T and each method (an initialiser, and No Optimization), ``--episodes``
 episodes of ``--seconds`` from rest run in-process through the daemon's own loop
 (daemon.control.run_episode -> daemon.assembly.build_loop). Every frame's chamfer distance to the target is
 kept. Rate(th) is the fraction of a setting's frames (all its episodes pooled) whose chamfer is below th;
@@ -37,14 +37,13 @@ NO_OPTIMIZATION = "none"
 @dataclass(frozen=True)
 class PlannerChoice:
     """What a compared method sets in the [planner] config (model.config.PlannerConfig); the rest stays as
-    configured. method: the initialiser. anytime: refine for the rest of the budget."""
+    configured. method: the initialiser."""
 
     method: str
-    anytime: bool = False
 
     def applied_to(self, planner):
         """``planner`` (a PlannerConfig) with this method's fields."""
-        return dataclasses.replace(planner, method=self.method, anytime=self.anytime)
+        return dataclasses.replace(planner, method=self.method)
 
 
 @dataclass(frozen=True)
@@ -61,7 +60,6 @@ METHODS: dict[str, EvalMethod] = {
     "constant": EvalMethod("Constant", PlannerChoice("constant")),
     "shift": EvalMethod("Shift", PlannerChoice("shift")),
     "mixed": EvalMethod("Mixed", PlannerChoice("mixed")),
-    "mixed-anytime": EvalMethod("Mixed + anytime", PlannerChoice("mixed", anytime=True)),
     NO_OPTIMIZATION: EvalMethod("No Optimization", None),
 }
 RATE_POINTS = 200
@@ -417,7 +415,7 @@ def episode_figure(path: Path, title: str, trace, tau_max) -> None:
 class EvalOptions:
     scenes: tuple[str, ...] = ("rod", "string")
     horizons: tuple[int, ...] = HORIZONS
-    methods: tuple[str, ...] = ("random", "constant", "shift", "mixed", "mixed-anytime")
+    methods: tuple[str, ...] = ("random", "constant", "shift", "mixed")
     targets: tuple[str, ...] = ()      # empty: both targets of each scene
     episodes: int = 5
     seconds: float = 10.0
@@ -595,7 +593,7 @@ def register(subparsers, common) -> None:
     parser.add_argument("--scenes", default="rod,string", help="comma-separated, of: " + ", ".join(TARGETS))
     parser.add_argument("--targets", default="", help="comma-separated target names (default: both per scene)")
     parser.add_argument("--horizons", default="5,10,15", help="comma-separated T values (default 5,10,15)")
-    parser.add_argument("--methods", default="random,constant,shift,mixed,mixed-anytime",
+    parser.add_argument("--methods", default="random,constant,shift,mixed",
                         help="comma-separated, of: " + ", ".join(m for m in METHODS if m != NO_OPTIMIZATION))
     parser.add_argument("--episodes", type=int, default=5, help="episodes per setting (default 5)")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of an episode (default 10 s)")
