@@ -108,6 +108,7 @@ def test_a_missing_model_is_named_before_any_episode_runs(tmp_path):
                           models=str(tmp_path), out=str(tmp_path / "out"))
     with pytest.raises(EvalError, match=r"rod_T10\.pt is missing.*dnctl train"):
         evaluate(load_config(None, []), options, show_progress=False)
+    assert not (tmp_path / "out").exists()  # a refusal leaves no output directory behind
 
 
 @pytest.mark.parametrize("scene, horizon, datasets, message", [
@@ -133,7 +134,7 @@ def test_a_model_whose_metadata_is_not_what_its_file_name_says_is_refused(tmp_pa
                           seconds=0.2, models=str(tmp_path), out=str(tmp_path / "out"))
     with pytest.raises(EvalError, match=message):
         evaluate(load_config(None, []), options, show_progress=False)
-    assert not (tmp_path / "out" / "summary.json").exists()
+    assert not (tmp_path / "out").exists()
 
 
 def test_the_policy_is_refused_when_its_model_is_not_the_setting_s(tmp_path):

@@ -445,7 +445,6 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
         raise EvalError(f"--seconds {options.seconds:g} is shorter than one control cycle at "
                         f"{base.daemon.rate_hz:g} Hz: give at least {1 / base.daemon.rate_hz:.3g} s")
     out = Path(options.out)
-    out.mkdir(parents=True, exist_ok=True)
     models = Path(options.models)
     plan = []
     for scene in options.scenes:
@@ -462,6 +461,7 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
             path = existing_model_path(models, scene, horizon)
             check_model_identity(path, read_metadata(path), scene, horizon)
     bases = {scene: with_model_perception(base, models, scene, options.horizons) for scene in options.scenes}
+    out.mkdir(parents=True, exist_ok=True)  # only once the inputs are known good: a refusal leaves nothing
     scenes: dict[str, dict[str, TargetSummary]] = {}
     results: dict[tuple, SettingResult] = {}
     masks: dict[tuple, np.ndarray] = {}
