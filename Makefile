@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.dnctl-installed
 DEMO_OUT ?= demo-out
 
-.PHONY: demo test bench install clean
+.PHONY: demo test bench eval install clean
 
 install: $(STAMP)
 
@@ -26,5 +26,10 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m bench
 
+# The evaluation of docs/method.md from nothing (record, train without a time budget, dnctl eval): ~1 h.
+EVAL_OUT ?= eval-out
+eval: $(STAMP)
+	$(PY) -m bench.paper_eval --out $(EVAL_OUT)
+
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) build *.egg-info
+	rm -rf $(VENV) $(DEMO_OUT) $(EVAL_OUT) build *.egg-info

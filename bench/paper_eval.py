@@ -1,0 +1,98 @@
+"""``make eval``: the evaluation of docs/method.md from nothing, reproducibly: record, train, `dnctl eval`.
+
+1. Record 10,800 lockstep frames (the paper's 6 minutes at 30 Hz) of random torque per scene, seed 0
+   (bench/sim_recording.py; a finished recording in ``OUT/data`` is reused).
+2. Train ``<scene>_T<T>.pt`` for every T with the default [train] settings except the time budget, which is
+   lifted (``--max-minutes``): a model then ends by its epoch limit or early stopping only, so the same
+   recording and seed give the same model however loaded the machine is (a budget cut would make the epoch
+   count, and so the results, depend on the machine's speed at the time). Two trainings run at once, one torch
+   thread each. A model already in ``OUT/models`` whose checkpoint says it finished is reused.
+3. `dnctl eval --scenes ... --horizons ... --models OUT/models --out OUT/eval`.
+
+About an hour on a 2-core machine. ``python -m bench.paper_eval --help`` lists the options.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+FRAMES = 10800
+NO_BUDGET_MINUTES = 600.0
+
+
+def _dnctl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "tools.cli", *args]
+
+
+def record(scenes: tuple[str, ...], data: Path, frames: int = FRAMES) -> dict[str, Path]:
+    from bench.sim_recording import record_sim
+
+    paths = {}
+    for scene in scenes:
+        path = data / f"{scene}_s0"
+        if not (path / "closed.json").exists():
+            if path.exists():
+                import shutil
+                shutil.rmtree(path)  # an interrupted earlier run
+            run = record_sim(path, scene, frames, seed=0, progress=True)
+            print(f"recorded {scene}: {frames} frames in {run.seconds:.0f} s -> {path}", flush=True)
+        else:
+            print(f"reusing the recording {path}", flush=True)
+        paths[scene] = path
+    return paths
+
+
+def train_one(recording: Path, horizon: int, model: Path, extra: tuple[str, ...] = ()) -> str:
+    """Train (or finish, from its checkpoint) one model without a time budget; returns a line for the log.
+    extra: more `dnctl train` options."""
+    log = model.with_suffix(".log")
+    began = time.monotonic()
+    with log.open("a") as out:
+        done = subprocess.run(_dnctl("train", str(recording), "--horizon", str(horizon), "--out", str(model),
+                                     "--threads", "1", "--max-minutes", str(NO_BUDGET_MINUTES), "--resume",
+                                     "--quiet", *extra), stdout=out, stderr=subprocess.STDOUT)
+    if done.returncode != 0:
+        raise SystemExit(f"training {model.name} failed (exit {done.returncode}); see {log}")
+    last = [line for line in log.read_text().splitlines() if line.startswith(("trained", "held out"))]
+    return f"{model.name} ({time.monotonic() - began:.0f} s): " + "; ".join(last[-2:])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.paper_eval", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default="eval-out", help="output directory (data/, models/, eval/)")
+    parser.add_argument("--scenes", default="rod,string")
+    parser.add_argument("--horizons", default="5,10,15")
+    parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="trainings at once")
+    # smaller runs (a smoke check; the figures of docs/method.md need the defaults)
+    parser.add_argument("--frames", type=int, default=FRAMES, help=f"frames per recording (default {FRAMES})")
+    parser.add_argument("--epochs", type=int, default=None, help="most epochs (default: train.epochs)")
+    parser.add_argument("--validation-chunk-s", type=float, default=None,
+                        help="held-out chunk length, s (default: train.validation_chunk_s)")
+    parser.add_argument("--episodes", type=int, default=5, help="eval episodes per setting (default 5)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="eval episode length (default 10 s)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    scenes = tuple(s for s in args.scenes.split(",") if s)
+    horizons = tuple(int(h) for h in args.horizons.split(",") if h)
+    (out / "models").mkdir(parents=True, exist_ok=True)
+    recordings = record(scenes, out / "data", args.frames)
+    extra = (("--epochs", str(args.epochs)) if args.epochs else ()) + \
+        (("--validation-chunk-s", str(args.validation_chunk_s)) if args.validation_chunk_s else ())
+    jobs = [(recordings[scene], h, out / "models" / f"{scene}_T{h}.pt", extra) for scene in scenes
+            for h in horizons]
+    print(f"training {len(jobs)} models, {args.jobs} at a time, no time budget", flush=True)
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for line in pool.map(lambda job: train_one(*job), jobs):
+            print(line, flush=True)
+    return subprocess.run(_dnctl("eval", "--scenes", ",".join(scenes), "--horizons", ",".join(map(str, horizons)),
+                                 "--models", str(out / "models"), "--out", str(out / "eval"),
+                                 "--episodes", str(args.episodes), "--seconds", str(args.seconds))).returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
