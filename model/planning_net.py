@@ -144,8 +144,8 @@ class PlanningNet(torch.nn.Module):
 def planning_net(net) -> torch.jit.ScriptModule:
     """The frozen TorchScript PlanningNet of ``net``, a DynamicsNet (eager or exported; eval statistics).
 
-    Checked against ``net`` on random inputs (features, predictions, and the torque gradient of ``score``
-    against autograd through ``net``). Raises PlanningNetError if ``net`` is not a
+    Checked against ``net`` on random inputs (features, predictions, and the torque gradients of ``score``,
+    the best candidate's and each one's alone, against autograd through ``net``). Raises PlanningNetError if ``net`` is not a
     DynamicsNet layout or the copy disagrees with it.
     """
     from model.loading import quiet_torchscript
@@ -197,15 +197,18 @@ def _check_agreement(reference, candidate, spec) -> None:
     target = torch.rand(s, s, generator=generator)
     results = []
     for module in (reference, candidate):
+        score = scorer(module)
         with torch.no_grad():
             features = module.encode(image)
-        predicted, losses, best, gradient = scorer(module)(features, joint, torques, target)
-        results.append((best, features, predicted, losses, gradient))
+        predicted, losses, best, gradient = score(features, joint, torques, target)
+        # each candidate alone is the best of its batch: the adjoint pass is checked for every sequence
+        each = torch.cat([score(features, joint, torques[i:i + 1], target)[3] for i in range(b)])
+        results.append((best, features, predicted, losses, gradient, each))
     (best_reference, *reference_values), (best_candidate, *candidate_values) = results
     hint = "(a model exported by an older dnctl, which did not wrap joint positions? train it again)"
     if best_reference != best_candidate:
         raise PlanningNetError(f"the planning copy picks candidate {best_candidate}, the net {best_reference} {hint}")
-    names = ("features", "prediction", "losses", "torque gradient of the best")
+    names = ("features", "prediction", "losses", "torque gradient of the best", "torque gradients")
     for name, a, b_ in zip(names, reference_values, candidate_values):
         # gradients of an untrained net can be ~1e-7: their tolerance scales with them
         scale = max(1e-3, float(a.abs().max())) if "gradient" in name else max(1.0, float(a.abs().max()))
