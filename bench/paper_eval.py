@@ -30,20 +30,13 @@ def _dnctl(*args: str) -> list[str]:
 
 
 def record(scenes: tuple[str, ...], data: Path, frames: int = FRAMES) -> dict[str, Path]:
-    from bench.sim_recording import record_sim
+    from bench.sim_recording import record_or_reuse
 
     paths = {}
     for scene in scenes:
-        path = data / f"{scene}_s0"
-        if not (path / "closed.json").exists():
-            if path.exists():
-                import shutil
-                shutil.rmtree(path)  # an interrupted earlier run
-            run = record_sim(path, scene, frames, seed=0, progress=True)
-            print(f"recorded {scene}: {frames} frames in {run.seconds:.0f} s -> {path}", flush=True)
-        else:
-            print(f"reusing the recording {path}", flush=True)
-        paths[scene] = path
+        paths[scene] = data / f"{scene}_s0"
+        how = record_or_reuse(paths[scene], scene, frames, seed=0, progress=True)
+        print(f"{scene}: {frames} frames, {how} -> {paths[scene]}", flush=True)
     return paths
 
 

@@ -111,6 +111,19 @@ class TorqueProbe:
     outcomes: np.ndarray
 
 
+def record_or_reuse(path: str | Path, scene: str, frames: int, seed: int = 0, progress: bool = True) -> str:
+    """``record_sim`` into ``path`` unless a finished recording (its closed.json) is already there; a
+    directory left by an interrupted run is removed first. Returns what happened, for a log line."""
+    path = Path(path)
+    if (path / "closed.json").exists():
+        return "reused"
+    if path.exists():
+        import shutil
+        shutil.rmtree(path)
+    run = record_sim(path, scene, frames, seed=seed, progress=progress)
+    return f"recorded in {run.seconds:.0f} s"
+
+
 def torque_probes(scene: str, seed: int, frames, horizon: int, fractions=(-1.0, 0.0, 1.0)) -> list[TorqueProbe]:
     """For each t0 in ``frames``: random torque (the RECORD policy, ``seed``) up to t0, then each constant
     sequence ``fraction * tau_max`` for ``horizon`` frames, in a fresh lockstep world per sequence (the

@@ -33,16 +33,10 @@ def _out_dir() -> Path:
 
 
 def _recording(scene: str, frames: int, out: Path) -> tuple[Path, str]:
-    from bench.sim_recording import record_sim
+    from bench.sim_recording import record_or_reuse
 
     path = out / f"{scene}_{frames}"
-    if (path / "closed.json").exists():
-        return path, "reused"
-    if path.exists():
-        import shutil
-        shutil.rmtree(path)  # an interrupted earlier run of this benchmark
-    run = record_sim(path, scene, frames, seed=0, progress=False)
-    return path, f"recorded in {run.seconds:.0f} s"
+    return path, record_or_reuse(path, scene, frames, seed=0, progress=False)
 
 
 def _centroid(image: np.ndarray) -> np.ndarray:

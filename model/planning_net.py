@@ -145,8 +145,8 @@ def planning_net(net) -> torch.jit.ScriptModule:
     """The frozen TorchScript PlanningNet of ``net``, a DynamicsNet (eager or exported; eval statistics).
 
     Checked against ``net`` on random inputs (features, predictions, and the torque gradients of ``score``,
-    the best candidate's and each one's alone, against autograd through ``net``). Raises PlanningNetError if ``net`` is not a
-    DynamicsNet layout or the copy disagrees with it.
+    the best candidate's and each one's alone, against autograd through ``net``). Raises PlanningNetError
+    if ``net`` is not a DynamicsNet layout or the copy disagrees with it.
     """
     from model.loading import quiet_torchscript
     from model.net import DynamicsNet, NetSpec

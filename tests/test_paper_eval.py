@@ -6,8 +6,8 @@ from bench.paper_eval import main
 
 
 def test_a_tiny_paper_evaluation_runs_and_a_second_run_reuses_its_work(tmp_path, capsys):
-    options = ["--out", str(tmp_path), "--scenes", "rod", "--horizons", "5", "--frames", "300", "--epochs", "2", "--validation-chunk-s", "1",
-               "--episodes", "1", "--seconds", "0.3", "--jobs", "1"]
+    options = ["--out", str(tmp_path), "--scenes", "rod", "--horizons", "5", "--frames", "300", "--epochs", "2",
+               "--validation-chunk-s", "1", "--episodes", "1", "--seconds", "0.3", "--jobs", "1"]
     assert main(options) == 0
     summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
     assert summary["options"]["horizons"] == [5] and set(summary["scenes"]["rod"]) == {"A1", "A2"}
@@ -16,7 +16,7 @@ def test_a_tiny_paper_evaluation_runs_and_a_second_run_reuses_its_work(tmp_path,
     assert "trained 2 epochs" in (tmp_path / "models" / "rod_T5.log").read_text()
     capsys.readouterr()
     assert main(options) == 0
-    assert "reusing the recording" in capsys.readouterr().out
+    assert "300 frames, reused" in capsys.readouterr().out
     runs = (tmp_path / "models" / "rod_T5.log").read_text().split("frames from 1 recording")[1:]
     assert len(runs) == 2 and "trained 2 epochs (2 from the checkpoint)" in runs[1]  # nothing trained again
     held_out = [next(line for line in run.splitlines() if line.startswith("held out")) for run in runs]
