@@ -70,8 +70,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="eval episode length (default 10 s)")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    scenes = tuple(s for s in args.scenes.split(",") if s)
-    horizons = tuple(int(h) for h in args.horizons.split(",") if h)
+    # Checked as `dnctl eval` checks them, before an hour of recording and training rather than after.
+    from tools.cmd_eval import EvalError, EvalOptions, comma_ints, comma_names
+    try:
+        options = EvalOptions(scenes=comma_names(args.scenes), horizons=comma_ints(args.horizons),
+                              episodes=args.episodes, seconds=args.seconds)
+    except EvalError as error:
+        parser.error(str(error))
+    scenes, horizons = options.scenes, options.horizons
     (out / "models").mkdir(parents=True, exist_ok=True)
     recordings = record(scenes, out / "data", args.frames)
     extra = (("--epochs", str(args.epochs)) if args.epochs else ()) + \

@@ -2,6 +2,8 @@
 a second run reuses the recording and the finished models."""
 import json
 
+import pytest
+
 from bench.paper_eval import main
 
 
@@ -22,3 +24,13 @@ def test_a_tiny_paper_evaluation_runs_and_a_second_run_reuses_its_work(tmp_path,
     held_out = [next(line for line in run.splitlines() if line.startswith("held out")) for run in runs]
     assert held_out[0] == held_out[1]  # the same model
     assert model.stat().st_mtime_ns >= first
+
+
+@pytest.mark.parametrize("option, value, message", [("--horizons", "5,ten", "comma-separated integers"),
+                                                     ("--scenes", "rod,rope", "unknown scene"),
+                                                     ("--horizons", "0", "horizons must be >= 1")])
+def test_bad_scenes_or_horizons_are_refused_before_any_work(tmp_path, capsys, option, value, message):
+    with pytest.raises(SystemExit) as refused:
+        main(["--out", str(tmp_path / "out"), option, value])
+    assert refused.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # nothing recorded or trained

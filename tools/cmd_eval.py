@@ -573,13 +573,15 @@ def table(summary: EvalSummary) -> str:
 
 
 # --- the command ----------------------------------------------------------------------------------------
-def _names(text: str) -> tuple[str, ...]:
+def comma_names(text: str) -> tuple[str, ...]:
+    """"rod, string," -> ("rod", "string"): the --scenes, --targets and --methods lists."""
     return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
-def _ints(text: str) -> tuple[int, ...]:
+def comma_ints(text: str) -> tuple[int, ...]:
+    """"5,10" -> (5, 10): the --horizons list; EvalError for anything but integers."""
     try:
-        return tuple(int(part) for part in _names(text))
+        return tuple(int(part) for part in comma_names(text))
     except ValueError:
         raise EvalError(f"expected comma-separated integers, got {text!r}") from None
 
@@ -606,9 +608,9 @@ def register(subparsers, common) -> None:
 def run_eval(args) -> int:
     from tools.cli import load_config_from
 
-    options = EvalOptions(scenes=_names(args.scenes), horizons=_ints(args.horizons), methods=_names(args.methods),
-                          targets=_names(args.targets), episodes=args.episodes, seconds=args.seconds,
-                          models=args.models, out=args.out)
+    options = EvalOptions(scenes=comma_names(args.scenes), horizons=comma_ints(args.horizons),
+                          methods=comma_names(args.methods), targets=comma_names(args.targets),
+                          episodes=args.episodes, seconds=args.seconds, models=args.models, out=args.out)
     import torch
     torch.set_num_threads(1)
     summary = evaluate(load_config_from(args), options, show_progress=not args.no_progress)
