@@ -200,9 +200,9 @@ def test_a_method_sets_only_its_planner_fields():
     from model.config import PlannerConfig
     from tools.cmd_eval import METHODS
     configured = PlannerConfig(method="random", candidates=7, alpha=0.5)
-    assert METHODS["mixed"].planner.applied_to(configured) == PlannerConfig(method="mixed", candidates=7, alpha=0.5)
-    assert METHODS["shift"].planner.applied_to(PlannerConfig()) == PlannerConfig(method="shift")
-    assert METHODS["none"].planner is None
+    assert METHODS["mixed"].planner_config(configured) == PlannerConfig(method="mixed", candidates=7, alpha=0.5)
+    assert METHODS["shift"].planner_config(PlannerConfig()) == PlannerConfig(method="shift")
+    assert METHODS["none"].initialiser is None
 
 
 def test_checks_follow_the_issue():

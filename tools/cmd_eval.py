@@ -35,31 +35,23 @@ NO_OPTIMIZATION = "none"
 
 
 @dataclass(frozen=True)
-class PlannerChoice:
-    """What a compared method sets in the [planner] config (model.config.PlannerConfig); the rest stays as
-    configured. method: the initialiser."""
-
-    method: str
-
-    def applied_to(self, planner):
-        """``planner`` (a PlannerConfig) with this method's fields."""
-        return dataclasses.replace(planner, method=self.method)
-
-
-@dataclass(frozen=True)
 class EvalMethod:
-    """A compared method: its label in figures and tables, and its planner settings (None for No
-    Optimization, the random-torque baseline that needs no model)."""
+    """A compared method: its label in figures and tables, and the planner's initialiser (model.planner
+    INITIALISERS) it runs; None for No Optimization, the random-torque baseline that needs no model."""
 
     label: str
-    planner: Optional[PlannerChoice]
+    initialiser: Optional[str]
+
+    def planner_config(self, planner):
+        """``planner`` (the configured PlannerConfig) with this method's initialiser; the rest unchanged."""
+        return dataclasses.replace(planner, method=self.initialiser)
 
 
 METHODS: dict[str, EvalMethod] = {
-    "random": EvalMethod("Random", PlannerChoice("random")),
-    "constant": EvalMethod("Constant", PlannerChoice("constant")),
-    "shift": EvalMethod("Shift", PlannerChoice("shift")),
-    "mixed": EvalMethod("Mixed", PlannerChoice("mixed")),
+    "random": EvalMethod("Random", "random"),
+    "constant": EvalMethod("Constant", "constant"),
+    "shift": EvalMethod("Shift", "shift"),
+    "mixed": EvalMethod("Mixed", "mixed"),
     NO_OPTIMIZATION: EvalMethod("No Optimization", None),
 }
 RATE_POINTS = 200
@@ -212,7 +204,7 @@ def _policy_factory(base, scene: str, horizon: Optional[int], method: str, model
     path = existing_model_path(models, scene, horizon)
     loaded = load_model(path, expect=hardware_spec(loop, config))
     check_model_identity(path, loaded.metadata, scene, horizon)
-    planner_config = METHODS[method].planner.applied_to(config.planner)
+    planner_config = METHODS[method].planner_config(config.planner)
     policy = PlannerPolicy(create_planner(loaded, planner_config, tau_max))
     meta = loaded.metadata
     info = ModelInfo(path=str(path), horizon=meta.horizon, num_actuators=meta.num_actuators,
