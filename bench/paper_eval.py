@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", default="rod,string")
     parser.add_argument("--horizons", default="5,10,15")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="trainings at once")
-    # smaller runs (a smoke check; the figures of docs/method.md need the defaults)
+    # other sizes (a smoke check, a larger recording; the make eval table of docs/method.md uses the defaults)
     parser.add_argument("--frames", type=int, default=FRAMES, help=f"frames per recording (default {FRAMES})")
     parser.add_argument("--epochs", type=int, default=None, help="most epochs (default: train.epochs)")
     parser.add_argument("--validation-chunk-s", type=float, default=None,
