@@ -566,12 +566,12 @@ def table(summary: EvalSummary) -> str:
 
 # --- the command ----------------------------------------------------------------------------------------
 def comma_names(text: str) -> tuple[str, ...]:
-    """"rod, string," -> ("rod", "string"): the --scenes, --targets and --methods lists."""
+    """The --scenes, --targets and --methods lists: 'rod, string,' -> ('rod', 'string')."""
     return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
 def comma_ints(text: str) -> tuple[int, ...]:
-    """"5,10" -> (5, 10): the --horizons list; EvalError for anything but integers."""
+    """The --horizons list: '5,10' -> (5, 10); EvalError for anything but integers."""
     try:
         return tuple(int(part) for part in comma_names(text))
     except ValueError:
