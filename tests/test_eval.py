@@ -41,6 +41,18 @@ def test_rate_is_the_fraction_of_frames_below_the_threshold():
     assert np.all(np.diff(rate(chamfers, grid)) >= 0)
 
 
+def test_the_shortfall_against_no_optimization_is_exact_between_grid_points():
+    from tools.cmd_eval import largest_shortfall
+    reference = np.array([10.5, 10.6, 10.7, 50.0, 60.0])      # No Optimization: 3 of 5 frames just above 10 px
+    chamfers = np.array([11.0, 11.0, 11.0, 12.0, 12.0])       # the setting gets there a little later
+    grid = np.linspace(0.0, 60.0, 7)                          # 0, 10, 20, ...: no point falls in the dip
+    assert np.all(rate(chamfers, grid) >= rate(reference, grid))
+    shortfall, at_px = largest_shortfall(chamfers, reference)
+    assert shortfall == pytest.approx(0.6) and 10.7 < at_px <= 11.0
+    assert largest_shortfall(reference - 1.0, reference) == (0.0, 0.0)  # everywhere at least as high
+    assert largest_shortfall(reference, reference) == (0.0, 0.0)
+
+
 def test_every_scene_has_two_targets_one_holdable_and_one_not_where_the_physics_allows():
     for scene, targets in TARGETS.items():
         assert len({t.name for t in targets}) == 2 and targets[0].holdable, scene

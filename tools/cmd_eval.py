@@ -242,6 +242,21 @@ def rate(chamfers: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     return np.searchsorted(ordered, thresholds, side="left") / max(len(ordered), 1)
 
 
+def largest_shortfall(chamfers: np.ndarray, no_optimization: np.ndarray) -> tuple[float, float]:
+    """(shortfall, at_px): the most by which No Optimization's Rate curve lies above this setting's, over
+    every threshold, and the threshold where (0.0 at 0 px where it is nowhere above).
+
+    Exact, not on a plotting grid: both curves are step functions that change only just above a frame's
+    chamfer, so their difference takes every value it has at 0 and just above each frame's chamfer. (A
+    200-point grid once missed a dip of 0.021 at 11 px between two of its points.)"""
+    frames = np.asarray(chamfers, np.float64)
+    reference = np.asarray(no_optimization, np.float64)
+    points = np.concatenate([[0.0], np.nextafter(np.unique(np.concatenate([frames, reference])), np.inf)])
+    gap = rate(reference, points) - rate(frames, points)
+    at = int(np.argmax(gap))  # gap[0] is 0 (no frame below 0 px), so the maximum is >= 0
+    return float(gap[at]), float(points[at])
+
+
 def th10(no_optimization: np.ndarray) -> float:
     """The chamfer below which No Optimization spends 10% of its frames."""
     return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
@@ -252,10 +267,11 @@ class SettingSummary:
     """The figures of one setting (all its episodes' frames pooled); a summary.json entry, field by field.
 
     rate_th10: Rate(th10). chamfer_*: px. above_no_optimization: the Rate curve is nowhere more than
-    ABOVE_TOLERANCE below No Optimization's; largest_shortfall (> 0 where No Optimization's curve is higher)
-    and shortfall_at_px say where it is lowest against it. rate_area_gain: the mean of curve minus No
-    Optimization's over the threshold grid. step_improved_fraction: share of cycles whose step lowered the
-    loss (None for No Optimization). initialisers: how often each initialiser's candidate was chosen.
+    ABOVE_TOLERANCE below No Optimization's, at any threshold; largest_shortfall (> 0 where No Optimization's
+    curve is higher) and shortfall_at_px say where it is lowest against it (``largest_shortfall``).
+    rate_area_gain: the mean of curve minus No Optimization's over the figures' threshold grid.
+    step_improved_fraction: share of cycles whose step lowered the loss (None for No Optimization).
+    initialisers: how often each initialiser's candidate was chosen.
     """
 
     rate_th10: float
@@ -274,10 +290,12 @@ class SettingSummary:
     frames: int
 
 
-def setting_summary(result: SettingResult, threshold: float, reference: np.ndarray,
+def setting_summary(result: SettingResult, threshold: float, reference_frames: np.ndarray,
                     grid: np.ndarray) -> SettingSummary:
+    """reference_frames: No Optimization's chamfers (all episodes); grid: the figures' thresholds, px."""
     frames = np.concatenate(result.chamfer)
-    curve = rate(frames, grid)
+    curve, reference = rate(frames, grid), rate(reference_frames, grid)
+    shortfall, shortfall_at = largest_shortfall(frames, reference_frames)
     traces = result.traces
     plan_ms = np.concatenate([t.plan_ms for t in traces])
     improved = np.concatenate([t.loss_after < t.loss_before for t in traces])
@@ -287,9 +305,8 @@ def setting_summary(result: SettingResult, threshold: float, reference: np.ndarr
         rate_th10_per_episode=tuple(float(rate(c, np.array([threshold]))[0]) for c in result.chamfer),
         chamfer_mean=float(frames.mean()), chamfer_median=float(np.median(frames)),
         chamfer_min=float(frames.min()),
-        above_no_optimization=bool(np.all(curve >= reference - ABOVE_TOLERANCE)),
-        largest_shortfall=float(np.max(reference - curve)),
-        shortfall_at_px=float(grid[int(np.argmax(reference - curve))]),
+        above_no_optimization=shortfall <= ABOVE_TOLERANCE + 1e-9,  # a count of exactly 1% is within it
+        largest_shortfall=shortfall, shortfall_at_px=shortfall_at,
         rate_area_gain=float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
         plan_ms_median=float(np.median(plan_ms)), plan_ms_p99=float(np.percentile(plan_ms, 99)),
         step_improved_fraction=float(improved.mean()) if result.setting.method != NO_OPTIMIZATION else None,
@@ -483,11 +500,13 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
             for horizon in options.horizons:
                 for method in options.methods:
                     result = results[(scene, target.name, horizon, method)]
-                    horizons.setdefault(horizon, {})[method] = setting_summary(result, threshold, reference, grid)
+                    horizons.setdefault(horizon, {})[method] = setting_summary(result, threshold,
+                                                                               reference_frames, grid)
                     curves.setdefault(horizon, {})[method] = rate(np.concatenate(result.chamfer), grid)
             scene_summary[target.name] = TargetSummary(
                 description=target.description, pose=target.pose, holdable=target.holdable, th10=threshold,
-                no_optimization=setting_summary(reference_result, threshold, reference, grid), horizons=horizons)
+                no_optimization=setting_summary(reference_result, threshold, reference_frames, grid),
+                horizons=horizons)
             per_figure[target.name] = (grid, threshold, curves, reference)
             _save_mask(out / f"target_{scene}_{target.name}.png", masks[(scene, target.name)])
             shown_horizon = 10 if 10 in options.horizons else options.horizons[0]
