@@ -50,11 +50,13 @@ def make_bus(emulator, **changes) -> DynamixelMotorBus:
 class PortTrouble:
     """Wraps the port handlers the bus creates (the real SDK PortHandler on the emulator's pty).
     ``short_sync_writes``: that many SYNC WRITE packets write nothing (the SDK then returns COMM_TX_FAIL).
+    ``lost_goal_writes``: that many single WRITEs of Goal Current never reach the motors (no status reply).
     ``unplugged``: every read, write and flush raises SerialException (an OSError), as pyserial does once
     the U2D2 is pulled out; ``port_calls_until_unplugged``: unplug after that many more calls."""
 
     def __init__(self, monkeypatch):
         self.short_sync_writes = 0
+        self.lost_goal_writes = 0
         self.unplugged = False
         self.port_calls_until_unplugged = None
         real = bus_module.make_port_handler
@@ -68,6 +70,10 @@ class PortTrouble:
                 if self.short_sync_writes and packet[7] == 0x83:  # the instruction byte: SYNC WRITE
                     self.short_sync_writes -= 1
                     return 0
+                is_write = packet[7] == 0x03  # WRITE: the address follows the instruction byte
+                if self.lost_goal_writes and is_write and packet[8] | packet[9] << 8 == ct.GOAL_CURRENT.address:
+                    self.lost_goal_writes -= 1
+                    return len(packet)  # "sent", never arrives
                 return write(packet)
 
             def read_port(length):
@@ -104,10 +110,47 @@ def test_connect_configures_every_motor_for_current_control(emulator):
             snapshot = emulator.snapshot(motor_id)
             assert snapshot.operating_mode == ct.OPERATING_MODE_CURRENT
             assert snapshot.return_delay_time == 0
-            assert snapshot.current_limit == round(1.0 / CURRENT_UNIT_A)
+            # the motor's own limit is tau_max's current (0.2 Nm: 41 units), not the far larger 1 A
+            assert snapshot.current_limit == int(0.2 / (W350_KT * CURRENT_UNIT_A)) == 41
             assert not snapshot.torque_enabled and snapshot.bus_watchdog == 0
             assert snapshot.indirect_addresses[:ct.STATE_LAYOUT.length] == ct.STATE_LAYOUT.indirect_addresses()
         assert bus.health.latency_timer_ms == 16
+
+
+def test_the_hardware_current_limit_is_the_smaller_of_tau_max_and_current_limit_a(emulator):
+    with make_bus(emulator, current_limit_a=0.05, torque_offset=(0.01,)) as bus:
+        assert [emulator.snapshot(i).current_limit for i in (1, 2)] == [round(0.05 / CURRENT_UNIT_A)] * 2
+    with make_bus(emulator, tau_max=0.1, torque_offset=(0.01,)) as bus:
+        low, high = bus.torque_model.command_range
+        # the offset makes the range lopsided: the limit covers its larger side, -(0.1 + 0.01) Nm
+        assert list(low) == [int(-0.11 / (W350_KT * CURRENT_UNIT_A))] * 2 and high[0] < -low[0]
+        assert [emulator.snapshot(i).current_limit for i in (1, 2)] == [-int(low[0])] * 2
+
+
+def test_every_reply_answers_its_own_instruction_on_a_reconnect(emulator):
+    # A motor already at Status Return Level 2 answers the level write too; that reply must not be taken for
+    # the answer to a later read during set-up (which would put every read after it one reply behind).
+    with make_bus(emulator):  # the first set-up writes what differs from the factory values
+        pass
+    for _ in range(3):  # then every read during set-up sees the table as it is
+        bus = make_bus(emulator)
+        seen = []
+        read = bus._read_item
+        bus._read_item = lambda motor_id, item: seen.append((motor_id, item, read(motor_id, item))) or seen[-1][2]
+        with bus:
+            for motor_id, item, value in seen:
+                if item is not ct.FIRMWARE_VERSION:
+                    table = int.from_bytes(emulator.read_table(motor_id, item.address, item.size), "little")
+                    assert value == table, f"motor {motor_id} {item.name}"
+        assert {item for _, item, _ in seen} >= {ct.OPERATING_MODE, ct.CURRENT_LIMIT, ct.SHUTDOWN}
+
+
+def test_connect_restores_the_shutdown_bits_that_cut_torque(emulator):
+    with make_bus(emulator) as bus:
+        bus._write_item(1, ct.SHUTDOWN, 0b000001)  # someone left only Input Voltage set
+    with make_bus(emulator):
+        assert emulator.read_table(1, ct.SHUTDOWN.address, 1)[0] == 0b110101  # theirs kept, the defaults back
+        assert emulator.read_table(2, ct.SHUTDOWN.address, 1)[0] == ct.SHUTDOWN.default
 
 
 def test_model_is_read_from_the_motors_and_checked(emulator):
@@ -178,6 +221,8 @@ def test_watchdog_trips_when_commands_stop(emulator):
         with pytest.raises(MotorFault):
             bus.write([0.1, 0.1])  # refused while faulted
         bus.deactivate()
+        # Torque off leaves the watchdog alone: on a motor that missed the torque off it is the only stop.
+        assert all(emulator.snapshot(i).watchdog_tripped for i in (1, 2))
         bus.activate()  # a watchdog trip needs no reboot: activation clears it and re-arms
         assert not emulator.snapshot(1).watchdog_tripped and emulator.snapshot(1).torque_enabled
 
@@ -244,14 +289,32 @@ def test_a_write_that_does_not_go_out_returns_the_goal_the_motors_keep(emulator,
         assert bus.fault is not None and not emulator.snapshot(1).torque_enabled
 
 
-def test_activate_refuses_when_the_zero_goal_does_not_go_out(emulator, port_trouble):
+def test_activate_refuses_when_the_zero_goal_is_not_confirmed(emulator, port_trouble):
     with make_bus(emulator) as bus:
-        port_trouble.short_sync_writes = 1
-        with pytest.raises(DeviceConnectionError, match="Goal Current 0 before torque on"):
+        port_trouble.lost_goal_writes = bus_module.ATTEMPTS  # every try for motor 1
+        with pytest.raises(DeviceConnectionError, match="motor 1: write Goal Current = 0"):
             bus.activate()
-        assert bus.lifecycle is Lifecycle.PASSIVE and not emulator.snapshot(1).torque_enabled
+        assert bus.lifecycle is Lifecycle.PASSIVE
+        assert not any(emulator.snapshot(i).torque_enabled for i in (1, 2))
         bus.activate()
         assert emulator.snapshot(1).torque_enabled
+
+
+def test_torque_comes_on_with_a_zero_goal_after_a_killed_run(emulator, port_trouble):
+    killed = make_bus(emulator, watchdog_ms=100)
+    killed.connect()
+    killed.activate()
+    killed.write([0.15, 0.15])
+    killed._close_port()  # the process dies: no torque off; the motors keep its goal in RAM
+    time.sleep(0.25)
+    assert emulator.snapshot(1).goal_current > 0 and emulator.snapshot(1).watchdog_tripped
+    port_trouble.short_sync_writes = 10  # even with every sync write of the new run lost
+    with make_bus(emulator, watchdog_ms=100) as bus:
+        bus.activate()
+        for motor_id in (1, 2):
+            snapshot = emulator.snapshot(motor_id)
+            assert snapshot.torque_enabled and not snapshot.watchdog_tripped and snapshot.bus_watchdog == 5
+            assert snapshot.goal_current == 0 and snapshot.delivered_current == 0
 
 
 def test_an_unplugged_adapter_is_a_bus_fault_and_disconnect_still_closes_the_port(emulator, port_trouble):

@@ -66,3 +66,20 @@ def test_torque_off_retries_a_lost_status_packet_instead_of_raising_a_false_alar
     args = ["motors", "torque-off", "--port", emulator.port, "--baud", "57600", "--ids", "3", "7"]
     assert main(args) == 0
     assert "confirmed by [3, 7]" in capsys.readouterr().out
+
+
+def test_the_stop_hook_waits_as_long_as_the_os_latency_timer_holds_replies(monkeypatch):
+    # Without the udev rule the adapter holds each reply up to 16 ms: a hook timing out after the configured
+    # 1 ms would report a confirmed torque off as failed and tell the user to cut power.
+    import drivers.dynamixel as backend
+    from drivers.config import MotorsConfig
+    from drivers.dynamixel import diagnostics, sdk
+
+    sent = {}
+    monkeypatch.setattr(sdk, "usb_latency_timer_ms", lambda port: 16)
+    monkeypatch.setattr(diagnostics, "torque_off", lambda port, baud, ids, latency_timer_ms: sent.update(
+        latency=latency_timer_ms) or [])
+    config = MotorsConfig(type="dynamixel", port="/dev/ttyUSB0", ids=(1,), model="XM430-W350", latency_timer_ms=1)
+    assert backend.torque_off(config) == [] and sent["latency"] == 16
+    monkeypatch.setattr(sdk, "usb_latency_timer_ms", lambda port: None)  # not an FTDI adapter: the config's
+    assert backend.torque_off(config) == [] and sent["latency"] == 1

@@ -27,7 +27,11 @@ def create_motor_bus(config, context):
 def torque_off(config) -> list[int]:
     """Registry torque-off hook (`dnctl torque-off`, systemd's ExecStopPost): a broadcast Torque Enable = 0
     first, then a confirmed write per id, with no ping or set-up that one dead motor could stop
-    (``diagnostics.torque_off``). Returns the ids that did not confirm."""
+    (``diagnostics.torque_off``). Returns the ids that did not confirm. Its replies are awaited as long as
+    the bus awaits them: the larger of the configured and the OS's USB latency timer (without the udev
+    rule the adapter holds every reply up to 16 ms)."""
     from drivers.dynamixel.diagnostics import torque_off as send
+    from drivers.dynamixel.sdk import usb_latency_timer_ms
 
-    return send(config.port, config.baudrate, config.ids, latency_timer_ms=config.latency_timer_ms)
+    latency = max(config.latency_timer_ms, usb_latency_timer_ms(config.port) or 0)
+    return send(config.port, config.baudrate, config.ids, latency_timer_ms=latency)

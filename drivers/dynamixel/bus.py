@@ -1,16 +1,21 @@
 """DynamixelMotorBus: XM430 motors in current control on dynamixel-sdk, Protocol 2.0.
 
 connect(): open the port (exclusively), check the OS latency timer, ping every configured ID and check
-its model, then per motor: torque off, Status Return Level 2, Operating Mode 0 (current), Return Delay
-Time 0, Current Limit from the config, the indirect addresses of ``STATE_LAYOUT``, Bus Watchdog 0 (cleared).
-EEPROM items are compared first and written only when different (flash wear). One initial sync read.
+its model, then per motor: Status Return Level 2 (its reply drained), torque off, Operating Mode 0
+(current), Return Delay Time 0, Current Limit = the largest current a command may ask for (tau_max's, or
+``current_limit_a`` if smaller: the motor itself refuses anything beyond), Shutdown with at least the factory error bits
+(overload, electrical shock, overheating: they cut torque), the indirect addresses of ``STATE_LAYOUT``,
+Bus Watchdog 0 (cleared). EEPROM items are compared first and written only when different (flash wear).
+One initial sync read.
 
 Each read() is ONE sync read of the indirect data block: hardware error status, current, velocity,
 position, input voltage, temperature and the bus watchdog for every motor. Each write() is ONE sync write
 of Goal Current and returns what the motors hold: a write that fails to go out counts as a bus error
 (``max_consecutive_errors`` in a row are a fault) and returns the previous command, with its own timestamp.
-activate(): goal 0, torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead daemon stops the motors within
-that time). deactivate()/disconnect(): goal 0, torque off.
+activate(): torque off and Bus Watchdog 0 confirmed (clears a trip), goal 0 confirmed (not a killed run's
+goal still in RAM), torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead daemon stops the motors within
+that time). deactivate()/disconnect(): goal 0, torque off; the watchdog is left as it is (on a motor that
+missed the torque off it is the last stop).
 
 Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
@@ -51,6 +56,7 @@ from drivers.types import AppliedCommand, JointState
 log = logging.getLogger("dnctl.dynamixel")
 
 PING_ATTEMPTS = 3
+STATUS_PACKET_BYTES = 11  # a status packet without parameters: header 4, id, length 2, instruction, error, CRC 2
 ATTEMPTS = 3  # tries of one set-up or torque-off transaction before it counts as failed
 REBOOT_WAIT_S = 3.0
 # Indices into a status packet as the SDK returns it (protocol2_packet_handler).
@@ -170,18 +176,18 @@ class DynamixelMotorBus(MotorBus):
         kt = _per_actuator(config.torque_constant, m, MODEL_TORQUE_CONSTANT[model])
         offset = _per_actuator(config.torque_offset, m, 0.0)
         tau_max = np.full(m, config.tau_max or MODEL_TAU_MAX[model])
-        limit = np.full(m, self._current_limit_units())
+        configured = np.full(m, int(min(ct.CURRENT_LIMIT.default, round(config.current_limit_a / CURRENT_UNIT_A))))
         if np.any(np.abs(offset) >= tau_max):
             raise ConfigError("motors.torque_offset", f"must be smaller than tau_max ({tau_max.tolist()} Nm)")
-        reachable = kt * limit * CURRENT_UNIT_A + offset
+        reachable = kt * configured * CURRENT_UNIT_A + offset
         if np.any(reachable < tau_max):
             log.warning("motors: Current Limit %.3f A gives at most %s Nm, below tau_max %s Nm: commands are "
                         "clamped by the current limit", config.current_limit_a, np.round(reachable, 3).tolist(),
                         tau_max.tolist())
-        return TorqueModel(kt, offset, tau_max, limit)
-
-    def _current_limit_units(self) -> int:
-        return int(min(ct.CURRENT_LIMIT.default, round(self._config.current_limit_a / CURRENT_UNIT_A)))
+        # The motors' own Current Limit is the largest current a command can ask for (tau_max, or
+        # current_limit_a if smaller): the hardware then refuses any goal beyond tau_max too.
+        low, high = TorqueModel(kt, offset, tau_max, configured).command_range
+        return TorqueModel(kt, offset, tau_max, np.maximum(high, -low))
 
     def _reset_counters(self) -> None:
         m = len(self._ids)
@@ -208,6 +214,9 @@ class DynamixelMotorBus(MotorBus):
             log.warning("motors: the USB latency timer of %s is %d ms, not %d ms: every read waits up to %d ms "
                         "longer. Fix: %s", config.port, os_latency, config.latency_timer_ms, os_latency,
                         latency_fix(config.port))
+        if not config.watchdog_ms:
+            log.warning("motors: the Bus Watchdog is off (motors.watchdog_ms = 0): if the daemon dies, the motors "
+                        "hold their last goal until the service's stop hook turns torque off")
         # Never time out before the OS delivers: match the larger of the configured and the real timer.
         self._latency_ms = float(max(config.latency_timer_ms, os_latency or 0))
         port = make_port_handler(sdk, config.port, self._latency_ms)
@@ -260,18 +269,20 @@ class DynamixelMotorBus(MotorBus):
         with self._lock, self._port_errors("activate"):
             if self._fault is not None and self._fault_needs_reboot:
                 raise self._fault
+            for motor_id in self._ids:  # a trip of an earlier run is cleared only once torque is surely off
+                self._write_item(motor_id, ct.TORQUE_ENABLE, 0)
+                self._write_item(motor_id, ct.BUS_WATCHDOG, 0)
             self._initial_read()  # every motor answers and reports no hardware error
             self._fault = None
             try:
                 zero = np.zeros(len(self._ids), dtype=np.int64)
                 timestamp = self._clock()
-                result = self._send_currents(zero)
-                if result != COMM_SUCCESS:  # write() reports this goal as applied until a new one goes out
-                    raise DeviceConnectionError(f"motor bus {self._config.port}: Goal Current 0 before torque on "
-                                                f"failed ({describe_result(result)})")
+                # Confirmed, before torque on: the goal in RAM is whatever the last run sent (a killed
+                # daemon's), and a sync write has no reply to say it arrived.
+                for motor_id in self._ids:
+                    self._write_item(motor_id, ct.GOAL_CURRENT, 0)
                 self._applied = AppliedCommand(self._torque_model.torque(zero), zero, timestamp)
                 for motor_id in self._ids:
-                    self._write_item(motor_id, ct.BUS_WATCHDOG, 0)  # clears a trip of an earlier run
                     self._write_item(motor_id, ct.TORQUE_ENABLE, 1)
                 watchdog = self._config.watchdog_ms // ct.BUS_WATCHDOG_UNIT_MS
                 for motor_id in self._ids:
@@ -466,17 +477,17 @@ class DynamixelMotorBus(MotorBus):
     def _torque_off_all(self) -> list[int]:
         """Goal 0 and torque off on every motor: one broadcast write (reaches all at once), then a confirmed
         write per motor (up to ATTEMPTS tries). Returns the ids that did not confirm. A serial error is
-        logged, never raised, and the remaining writes are still tried."""
+        logged, never raised, and the remaining writes are still tried.
+
+        The Bus Watchdog is left as it is: a motor that missed the torque off may still hold torque, and its
+        watchdog (tripped or armed) is then the only thing that stops it. ``_activate`` clears it."""
         if self._port is None:
             return list(self._ids)
         port = self._port
         port.is_using = False
         if self._writer is not None:
             _attempt(port, "Goal Current 0", lambda: self._send_currents(np.zeros(len(self._ids), dtype=np.int64)))
-        failed = torque_off_confirmed(self._packet, port, self._ids)
-        _attempt(port, "Bus Watchdog clear",  # clears a trip (-1)
-                 lambda: self._packet.write1ByteTxOnly(port, 0xFE, ct.BUS_WATCHDOG.address, 0))
-        return failed
+        return torque_off_confirmed(self._packet, port, self._ids)
 
     @contextlib.contextmanager
     def _port_errors(self, what: str):
@@ -511,11 +522,14 @@ class DynamixelMotorBus(MotorBus):
         return MotorInfo(motor_id, model_number, model, self._read_item(motor_id, ct.FIRMWARE_VERSION))
 
     def _configure(self, motor_id: int) -> None:
+        self._reply_to_everything(motor_id)
         self._write_item(motor_id, ct.TORQUE_ENABLE, 0)
-        self._packet.write1ByteTxOnly(self._port, motor_id, ct.STATUS_RETURN_LEVEL.address, 2)
         self._ensure_item(motor_id, ct.OPERATING_MODE, ct.OPERATING_MODE_CURRENT)
         self._ensure_item(motor_id, ct.RETURN_DELAY_TIME, 0)
-        self._ensure_item(motor_id, ct.CURRENT_LIMIT, self._current_limit_units())
+        self._ensure_item(motor_id, ct.CURRENT_LIMIT, int(self._torque_model.current_limit[self._ids.index(motor_id)]))
+        shutdown = self._read_item(motor_id, ct.SHUTDOWN)
+        if (shutdown & ct.SHUTDOWN.default) != ct.SHUTDOWN.default:  # someone cleared a bit that cuts torque
+            self._write_item(motor_id, ct.SHUTDOWN, shutdown | ct.SHUTDOWN.default)
         addresses = self._layout.indirect_addresses()
         wanted = b"".join(a.to_bytes(2, "little") for a in addresses)
         data, result, error = self._packet.readTxRx(self._port, motor_id, ct.INDIRECT_ADDRESS_1, len(wanted))
@@ -525,6 +539,20 @@ class DynamixelMotorBus(MotorBus):
                                                    list(wanted))
             self._check(motor_id, "Indirect Address", result, error)
         self._write_item(motor_id, ct.BUS_WATCHDOG, 0)
+
+    def _reply_to_everything(self, motor_id: int) -> None:
+        """Status Return Level 2, so that every write is confirmed. Sent without waiting for a reply (at level
+        0 or 1 a motor sends none), then one reply is awaited and dropped: the one a motor already at level
+        2 sends would otherwise arrive during the next transaction and be taken for its answer (every read
+        after it one reply behind). A read then checks the level."""
+        port = self._port
+        self._packet.write1ByteTxOnly(port, motor_id, ct.STATUS_RETURN_LEVEL.address, 2)
+        port.setPacketTimeout(STATUS_PACKET_BYTES)
+        self._packet.rxPacket(port, False)  # the reply, or a timeout: either way the line is quiet after it
+        port.is_using = False
+        level = self._read_item(motor_id, ct.STATUS_RETURN_LEVEL)
+        if level != 2:
+            raise DeviceConnectionError(f"motor {motor_id}: Status Return Level stays {level} after writing 2")
 
     def _check(self, motor_id: int, what: str, result: int, error: int) -> None:
         if result != COMM_SUCCESS:
