@@ -127,6 +127,14 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
 
+    def __post_init__(self):
+        # Every cycle's read and write feed the Bus Watchdog: shorter than two periods, one late cycle trips it.
+        period_ms = 1000.0 / self.daemon.rate_hz
+        if self.motors.type == "dynamixel" and 0 < self.motors.watchdog_ms < 2 * period_ms:
+            raise ConfigError("motors.watchdog_ms", f"{self.motors.watchdog_ms} ms is shorter than two control "
+                              f"periods ({2 * period_ms:.0f} ms at daemon.rate_hz = {self.daemon.rate_hz:g}): "
+                              "one late cycle would trip it")
+
 
 def _coerce(value: Any, hint: Any, key: str) -> Any:
     """Convert a TOML value to the annotated type, or raise ConfigError naming ``key``."""

@@ -81,13 +81,16 @@ class MotorsConfig:
         require(len(set(self.ids)) == len(self.ids), "ids", "ids must be unique")
         require(all(0 <= i <= 252 for i in self.ids), "ids", "Dynamixel ids are 0..252")
         require(self.model in ("", "XM430-W350", "XM430-W210"), "model", "XM430-W350, XM430-W210 or empty")
-        require(self.tau_max >= 0, "tau_max", "must be >= 0 (0 = model default)")
+        require(math.isfinite(self.tau_max) and self.tau_max >= 0, "tau_max",
+                "must be finite and >= 0 (0 = model default)")
         require(0 < self.current_limit_a <= 3.2, "current_limit_a", "must be in (0, 3.2] A")
         require(self.baudrate > 0, "baudrate", "must be positive")
         for name in ("torque_constant", "torque_offset"):
             values = getattr(self, name)
             require(len(values) in (0, 1, len(self.ids)), name, "give none, one, or one per id")
-        require(all(k > 0 for k in self.torque_constant), "torque_constant", "must be > 0")
+        require(all(math.isfinite(k) and k > 0 for k in self.torque_constant), "torque_constant",
+                "must be finite and > 0")
+        require(all(math.isfinite(b) for b in self.torque_offset), "torque_offset", "must be finite")
         require(self.watchdog_ms == 0 or (20 <= self.watchdog_ms <= 2540 and self.watchdog_ms % 20 == 0),
                 "watchdog_ms", "0 or a multiple of 20 in 20..2540")
         require(self.max_consecutive_errors >= 1, "max_consecutive_errors", "must be >= 1")

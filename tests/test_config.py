@@ -48,3 +48,20 @@ def test_missing_file_and_bad_toml(tmp_path):
     bad.write_text("[sim\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad, [])
+
+
+def test_a_bus_watchdog_shorter_than_two_control_periods_is_refused_on_hardware():
+    hardware = ["motors.type=dynamixel", "motors.model=XM430-W350"]
+    with pytest.raises(ConfigError, match="shorter than two control periods") as error:
+        load_config(None, [*hardware, "motors.watchdog_ms=40"])  # 30 Hz: 67 ms
+    assert error.value.key == "motors.watchdog_ms"
+    assert load_config(None, [*hardware, "motors.watchdog_ms=80"]).motors.watchdog_ms == 80
+    assert load_config(None, [*hardware, "motors.watchdog_ms=40", "daemon.rate_hz=100"]).motors.watchdog_ms == 40
+    assert load_config(None, [*hardware, "motors.watchdog_ms=0"]).motors.watchdog_ms == 0  # off: warned at connect
+
+
+@pytest.mark.parametrize("override", ["motors.tau_max=inf", "motors.torque_offset=[nan]",
+                                      "motors.torque_constant=[inf]"])
+def test_non_finite_motor_calibration_is_refused(override):
+    with pytest.raises(ConfigError, match="finite"):
+        load_config(None, [override])
