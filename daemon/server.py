@@ -68,10 +68,17 @@ class CommandServer:
                 if not poller.poll(POLL_MS):
                     continue
                 try:
-                    data = self._socket.recv(zmq.NOBLOCK)
+                    # Every frame of the message: a REP socket that still holds some cannot send (EFSM).
+                    frames = self._socket.recv_multipart(zmq.NOBLOCK)
                 except zmq.Again:
                     continue
-                self._socket.send(self.handle(data))
+                reply = self.handle(frames[0]) if len(frames) == 1 else pack(Reply.failure(
+                    ErrorCode.BAD_MESSAGE, f"a request is one frame, got {len(frames)}").to_wire())
+                try:
+                    self._socket.send(reply)
+                except zmq.ZMQError as error:  # the peer is gone, or sent garbage: the next one is served
+                    log.warning("command reply not sent: %s", error)
+                    continue
                 self.served += 1
         finally:
             self._socket.close(linger=0)

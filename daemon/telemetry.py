@@ -1,11 +1,14 @@
 """Telemetry: CycleRecords and Events as msgpack on a ZeroMQ PUB socket (docs/protocol.md, Telemetry).
 
 Publishing never blocks the loop: PUB drops at the high-water mark instead of waiting for a slow
-subscriber, and every send is NOBLOCK (a refused send is counted in ``dropped``). Used only from the
+subscriber, and every send is NOBLOCK (a refused send is counted in ``dropped``). Nor does it ever stop
+the loop: a message that cannot be encoded or sent (a closed socket, a value msgpack refuses) is counted
+in ``failed`` and logged, the first time with its traceback, and the robot goes on. Used only from the
 control thread while the loop runs (ZeroMQ sockets are not thread-safe), then from the main thread.
 """
 from __future__ import annotations
 
+import logging
 from typing import Callable, Optional
 
 import numpy as np
@@ -14,6 +17,9 @@ from daemon.protocol import PROTOCOL_VERSION, pack
 from daemon.records import CycleRecord, Event
 
 TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT = b"cycle", b"image", b"event"
+FAILURE_LOG_EVERY = 1000  # after the first failure (logged with its traceback), one line per this many more
+
+log = logging.getLogger("dnctl.telemetry")
 
 
 def float_list(array) -> Optional[list]:
@@ -89,6 +95,7 @@ class TelemetryPublisher:
         self._again = zmq.Again
         self.sent = 0
         self.dropped = 0
+        self.failed = 0
 
     def _send(self, topic: bytes, message: dict) -> None:
         try:
@@ -96,6 +103,13 @@ class TelemetryPublisher:
             self.sent += 1
         except self._again:
             self.dropped += 1
+        except Exception:  # telemetry is for watching: it must never be what stops the robot
+            self.failed += 1
+            if self.failed == 1:
+                log.exception("telemetry: cannot publish a %s message (counted in failed; control goes on)",
+                              topic.decode())
+            elif self.failed % FAILURE_LOG_EVERY == 0:
+                log.error("telemetry: %d messages could not be published", self.failed)
 
     def cycle(self, record: CycleRecord) -> None:
         self._send(TOPIC_CYCLE, cycle_message(record))

@@ -35,14 +35,15 @@ def endpoint(daemon):
     return f"ipc://{daemon.runtime}/command.sock"
 
 
-def send_raw(endpoint: str, data: bytes, timeout_s: float = 3.0):
-    """One raw request on a fresh REQ socket: the decoded reply map, or None when none came."""
+def send_raw(endpoint: str, data, timeout_s: float = 3.0):
+    """One raw request on a fresh REQ socket: the decoded reply map, or None when none came. ``data``:
+    bytes, or a list of frames sent as one multipart message."""
     context = zmq.Context.instance()
     req = context.socket(zmq.REQ)
     req.setsockopt(zmq.LINGER, 0)
     req.connect(endpoint)
     try:
-        req.send(data)
+        req.send_multipart(data if isinstance(data, list) else [data])
         if not req.poll(int(timeout_s * 1000)):
             return None
         return msgpack.unpackb(req.recv(), raw=False)
@@ -161,6 +162,15 @@ def test_oversize_message_disconnects_without_reply(daemon, endpoint):
     big = packed(cmd="set_target", args={"png": b"\x89PNG" + b"\0" * (MAX_BYTES * 2)})
     assert send_raw(endpoint, big, timeout_s=1.5) is None
     assert send_raw(endpoint, packed(cmd="status"))["ok"]  # the next client is served as usual
+    assert_unharmed(daemon, before)
+
+
+def test_a_request_of_several_frames_is_a_bad_message_and_the_server_goes_on(daemon, endpoint):
+    # A REP socket left holding the later frames could not send again: the command thread would die.
+    before = snapshot(daemon)
+    reply = send_raw(endpoint, [packed(cmd="status"), b"more"])
+    assert reply["ok"] is False and reply["error"]["code"] == "bad_message" and "2" in reply["error"]["message"]
+    assert send_raw(endpoint, packed(cmd="status"))["ok"]
     assert_unharmed(daemon, before)
 
 
