@@ -20,7 +20,8 @@ SIMULATED_TYPES = frozenset({"sim", "fake"})
 
 
 def make_clock(config) -> Clock:
-    """LockstepClock when ``sim.clock = "lockstep"`` and no device is real hardware, else RealClock."""
+    """RealClock unless ``sim.clock = "lockstep"``; then LockstepClock, or ConfigError if a device is real
+    hardware (hardware runs in real time)."""
     if config.sim.clock != "lockstep":
         return RealClock()
     real = [f"{section}.type = {kind!r}" for section, kind in

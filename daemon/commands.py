@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from typing import Any, Callable, Optional
+from typing import Any, Callable
 
 import numpy as np
 
@@ -51,9 +51,9 @@ def status_result(status: LoopStatus, static: dict) -> dict:
 
 class Commands:
     """loop: the running ControlLoop. config: the daemon's Config. recordings: RecordingFactory.
-    control_factory(loaded_model) -> ControlPolicy, or None when CONTROL is not available."""
+    control_factory(loaded_model) -> ControlPolicy: builds what CONTROL runs from a loaded model."""
 
-    def __init__(self, loop: ControlLoop, config, recordings, control_factory: Optional[Callable] = None):
+    def __init__(self, loop: ControlLoop, config, recordings, control_factory: Callable):
         from model.perception import Perception
 
         self._loop = loop
@@ -162,10 +162,6 @@ class Commands:
                                                      "stop first; loading stalls the interpreter")
         loaded = load_model(args.path, expect=hardware_spec(self._loop, self._config))
         meta = loaded.metadata
-        if self._control_factory is None:
-            raise ProtocolError(ErrorCode.MODEL_ERROR, f"{args.path} is a valid model for this hardware, but "
-                                                       "CONTROL is not available in this build "
-                                                       "(daemon/control.py is missing)")
         if meta.perception != self._config.perception:
             log.warning("model %s was trained with other perception settings than the daemon's", args.path)
         policy = self._control_factory(loaded)

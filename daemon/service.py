@@ -1,7 +1,7 @@
 """The daemon process: what `dnctl daemon` (and systemd) runs.
 
-Start-up, in order: interpreter and torch set-up (before any torch work), endpoints and the private
-runtime directory (one daemon per directory, held by a lock), CURVE if configured, the telemetry socket,
+Start-up, in order: endpoints, CURVE if configured, and the private runtime directory (one daemon per
+directory, held by a lock); interpreter and torch set-up (before any torch work), the telemetry socket,
 the loop (devices connected, torque off), a few warm-up cycles, ``gc.freeze()``, the command server, the
 control thread (SCHED_FIFO if configured), then READY=1 and the watchdog.
 
@@ -178,12 +178,9 @@ def _lock_runtime_dir(directory: Path) -> int:
 
 
 def _control_factory(config, loop):
-    """create_control_policy from daemon/control.py bound to this daemon, or None until that exists."""
-    try:
-        from daemon.control import create_control_policy
-    except ImportError as error:
-        log.warning("CONTROL unavailable (%s): load_model will be refused", error)
-        return None
+    """daemon.control.create_control_policy bound to this daemon's config and motors."""
+    from daemon.control import create_control_policy
+
     tau_max = loop.motors.tau_max
     return lambda loaded: create_control_policy(loaded, config, tau_max)
 

@@ -19,8 +19,9 @@ The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
 ``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
 TorchScript export); steps 3-4 then run by autograd. The daemon plans with the net's planning copy
 (model.planning_net), whose ``score`` does steps 3 and 4's gradient in one call with an explicit backward
-pass; which of the two is used is fixed when the planner is built (``scorer``). All buffers are
-allocated in the constructor and in ``set_target``; ``plan`` only fills them. Initialisers are a table
+pass; which of the two is used is fixed when the planner is built (``scorer``). The candidate, joint
+and last-sequence buffers are allocated in the constructor (the target in ``set_target``) and only filled
+by ``plan``; the step's and the net's results are new tensors each cycle. Initialisers are a table
 (``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
 """
 from __future__ import annotations
@@ -295,7 +296,8 @@ class Planner:
         """image: (C, S, S) float32 network input; joint: (M, 3) [position rad, velocity rad/s, torque Nm].
 
         oneDNN (mkldnn) is switched off for the duration of the call: for these small batches PyTorch's
-        native convolution kernels are faster, the batched decode about 1.5x (bench/planner.py measures both).
+        native kernels are faster (the decoder's four transposed convolutions at batch 10: 1.1 ms against
+        2.7 ms with oneDNN, timed one by one on the 2-core development machine).
         """
         previous = torch.backends.mkldnn.enabled
         torch.backends.mkldnn.enabled = False

@@ -36,9 +36,9 @@ def test_follow_control_keeps_what_follows_the_target_switch_for_the_asked_loop_
     items += [cycle(0.02 + k * period) for k in range(1, 100)]
     items.insert(10, image(0.2))
     stretch = follow_control(FakeTelemetry(items), seconds=1.0)
-    times = [c["time"] for c in stretch["cycles"]]
-    assert stretch["start"] == 0.02 and times[0] > 0.02 and times[-1] >= 1.02 and times[-2] < 1.02
-    assert len(stretch["images"]) == 1 and stretch["images"][0]["current"].shape == (64, 64)
+    times = [c["time"] for c in stretch.cycles]
+    assert stretch.start == 0.02 and times[0] > 0.02 and times[-1] >= 1.02 and times[-2] < 1.02
+    assert len(stretch.images) == 1 and stretch.images[0].current.shape == (64, 64)
 
 
 def test_follow_control_says_so_when_no_control_telemetry_arrives():

@@ -151,10 +151,10 @@ def test_a_model_whose_metadata_is_not_what_its_file_name_says_is_refused(tmp_pa
 
 def test_the_policy_is_refused_when_its_model_is_not_the_setting_s(tmp_path):
     """The same check where the model is loaded for a setting (run_setting)."""
-    from tools.cmd_eval import _policy_factory
+    from tools.cmd_eval import _policy_for
     export_for(tmp_path / "rod_T5.pt", "rod", 10)
     with pytest.raises(EvalError, match=r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 10"):
-        _policy_factory(load_config(None, []), "rod", 5, "mixed", tmp_path)
+        _policy_for(load_config(None, []), "rod", 5, "mixed", tmp_path)
 
 
 def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, capsys):

@@ -17,6 +17,10 @@ import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Optional
+
+if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
+    import numpy as np
 
 # One target pose per scene for the demo pictures (keys: docs/simulation.md, set_pose).
 DEMO_POSES = {
@@ -161,10 +165,35 @@ class DemoDaemon:
         self._log.close()
 
 
-def follow_control(telemetry, seconds: float, timeout_s: float = 120.0) -> dict:
-    """Collect CONTROL telemetry from the next target_set event until ``seconds`` of loop time later.
-    Returns cycles (list of cycle messages) and images (list of image messages) of that stretch."""
+@dataclass(frozen=True)
+class ControlImage:
+    """One telemetry image message, decoded: time (s, loop clock); current, target: (S, S) uint8 0/255;
+    predicted: (S, S) uint8 or None (no plan yet)."""
+
+    time: float
+    current: np.ndarray
+    target: np.ndarray
+    predicted: Optional[np.ndarray]
+
+
+@dataclass(frozen=True)
+class ControlStretch:
+    """CONTROL telemetry from one target switch: start (s, loop clock, the `target` event), cycles (the
+    `cycle` messages as received, docs/protocol.md), images (decoded)."""
+
+    start: float
+    cycles: list
+    images: list
+
+
+def follow_control(telemetry, seconds: float, timeout_s: float = 120.0) -> ControlStretch:
+    """Collect CONTROL telemetry from the next `target` event until ``seconds`` of loop time later."""
     import numpy as np
+
+    def decoded(message, name):
+        data = message[name]
+        return None if data is None else np.frombuffer(data, np.uint8).reshape(message["height"], message["width"])
+
     start, cycles, images = None, [], []
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -180,13 +209,11 @@ def follow_control(telemetry, seconds: float, timeout_s: float = 120.0) -> dict:
             if message["time"] >= start + seconds:
                 break
         elif start is not None and topic == "image" and message.get("time", -1) > start:
-            images.append({key: message[key] for key in ("time", "height", "width")} | {
-                name: None if message[name] is None else
-                np.frombuffer(message[name], np.uint8).reshape(message["height"], message["width"])
-                for name in ("current", "target", "predicted")})
+            images.append(ControlImage(message["time"], decoded(message, "current"), decoded(message, "target"),
+                                       decoded(message, "predicted")))
     if start is None or not cycles:
         raise DemoError("no CONTROL telemetry arrived after set-target")
-    return {"start": start, "cycles": cycles, "images": images}
+    return ControlStretch(start, cycles, images)
 
 
 def control_figure(path: Path, stretches: list, tau_max: float) -> None:
@@ -201,18 +228,18 @@ def control_figure(path: Path, stretches: list, tau_max: float) -> None:
     columns = per * len(stretches)
     figure = plt.figure(figsize=(14, 2.4 * 14 / columns + 5.2))
     grid = figure.add_gridspec(4, columns, height_ratios=[14 / columns, 14 / columns, 2.6, 2.6])
-    origin = stretches[0][1]["start"]
+    origin = stretches[0][1].start
     for s, (name, stretch) in enumerate(stretches):
-        images = stretch["images"]
+        images = stretch.images
         picks = np.linspace(0, len(images) - 1, min(per, len(images))).round().astype(int)
         for column, k in enumerate(picks):
             image = images[k]
-            contours, _ = cv2.findContours((image["target"] > 127).astype(np.uint8), cv2.RETR_EXTERNAL,
+            contours, _ = cv2.findContours((image.target > 127).astype(np.uint8), cv2.RETR_EXTERNAL,
                                            cv2.CHAIN_APPROX_NONE)
-            for row, key in ((0, "current"), (1, "predicted")):
+            for row, shown in ((0, image.current), (1, image.predicted)):
                 axis = figure.add_subplot(grid[row, s * per + column])
-                if image[key] is not None:
-                    axis.imshow(image[key], cmap="gray", vmin=0, vmax=255)
+                if shown is not None:
+                    axis.imshow(shown, cmap="gray", vmin=0, vmax=255)
                 for contour in contours:
                     points = contour[:, 0, :]
                     axis.plot(np.append(points[:, 0], points[0, 0]), np.append(points[:, 1], points[0, 1]),
@@ -220,16 +247,16 @@ def control_figure(path: Path, stretches: list, tau_max: float) -> None:
                 axis.set_xticks([])
                 axis.set_yticks([])
                 if row == 0:
-                    axis.set_title(f"{name} {image['time'] - stretch['start']:.1f} s", fontsize=8)
+                    axis.set_title(f"{name} {image.time - stretch.start:.1f} s", fontsize=8)
                 if column == 0 and s == 0:
                     axis.set_ylabel("current" if row == 0 else f"predicted t+{HORIZON}", fontsize=8)
     chamfer_axis = figure.add_subplot(grid[2, :])
     torque_axis = figure.add_subplot(grid[3, :], sharex=chamfer_axis)
     for name, stretch in stretches:
-        times = np.array([c["time"] for c in stretch["cycles"]]) - origin
-        chamfer_axis.plot(times, [c["chamfer"] for c in stretch["cycles"]], label=f"toward {name}")
-        torque_axis.plot(times, [c["torque"][0] for c in stretch["cycles"]], color="C0", lw=0.8)
-        chamfer_axis.axvline(stretch["start"] - origin, color="grey", ls=":")
+        times = np.array([c["time"] for c in stretch.cycles]) - origin
+        chamfer_axis.plot(times, [c["chamfer"] for c in stretch.cycles], label=f"toward {name}")
+        torque_axis.plot(times, [c["torque"][0] for c in stretch.cycles], color="C0", lw=0.8)
+        chamfer_axis.axvline(stretch.start - origin, color="grey", ls=":")
     chamfer_axis.set_ylabel("d_chamfer [px]")
     chamfer_axis.legend(fontsize=8)
     chamfer_axis.grid(alpha=0.3)
@@ -311,7 +338,7 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
                      f"copy-current {held['copy_mean']:.0f} px ({held['gain_over_copy']:.0%} lower; "
                      f"{metrics.get('held_out_note', 'selection set')})")
     for name, stretch in stretches:
-        cycles = stretch["cycles"]
+        cycles = stretch.cycles
         chamfer = np.array([c["chamfer"] for c in cycles])
         tail = chamfer[len(chamfer) // 2:]
         plan_ms = np.array([c["plan_ms"] for c in cycles])

@@ -36,8 +36,9 @@ NO_OPTIMIZATION = "none"
 
 @dataclass(frozen=True)
 class EvalMethod:
-    """A compared method: its label in figures and tables, and the planner's initialiser (model.planner
-    INITIALISERS) it runs; None for No Optimization, the random-torque baseline that needs no model."""
+    """A compared method: its label in figures and tables, and the planner method it runs (``initialiser``:
+    a PlannerConfig.method, model.config.PLANNER_METHODS); None for No Optimization, the random-torque
+    baseline that needs no model."""
 
     label: str
     initialiser: Optional[str]
@@ -186,8 +187,9 @@ def check_model_identity(path: Path, metadata, scene: str, horizon: int) -> None
                     f"there (`dnctl model info {path}` shows what a file is)")
 
 
-def _policy_factory(base, scene: str, horizon: Optional[int], method: str, models: Path):
-    """(make(seed) -> policy, ModelInfo) for a setting; the model is loaded and prepared once."""
+def _policy_for(base, scene: str, horizon: Optional[int], method: str, models: Path):
+    """(policy, ModelInfo) for a setting: the model loaded and prepared once; each episode reseeds the
+    policy (``policy.reseed(e)``)."""
     from daemon.assembly import build_loop, hardware_spec
     from daemon.control import PlannerPolicy, create_planner, no_optimization
     from daemon.loop import ModelInfo
@@ -223,7 +225,7 @@ def run_setting(base, setting: Setting, target_mask: np.ndarray, episodes: int, 
                 progress=None) -> SettingResult:
     from daemon.control import run_episode
 
-    policy, info = _policy_factory(base, setting.scene, setting.horizon, setting.method, models)
+    policy, info = _policy_for(base, setting.scene, setting.horizon, setting.method, models)
     traces = []
     for episode in range(episodes):
         policy.reseed(episode)
