@@ -44,7 +44,7 @@ class _Rig:
         context = registry.BackendContext(self.config, self.clock)
         self.camera = registry.create_camera(self.config.camera, context)
         self.bus = registry.create_motor_bus(self.config.motors, context)
-        self.tau_max, self.dtau_max = record_limits(self.config, self.bus.tau_max, scene)
+        self.tau_max, self.dtau_max = record_limits(self.config, self.bus.tau_max)
         self.policy = RandomTorque(self.tau_max, self.dtau_max, seed=self.config.record.seed)
         self.perception = Perception(self.config.perception, use_depth=self.camera.has_depth)
         self.period = 1.0 / self.config.daemon.rate_hz
@@ -160,10 +160,3 @@ def torque_probes(scene: str, seed: int, frames, horizon: int, fractions=(-1.0, 
         probes.append(TorqueProbe(frame=t0, image=image, joint=joint, sequences=np.stack(sequences),
                                   outcomes=np.stack(outcomes)))
     return probes
-
-
-def joint_angle_range(path: str | Path) -> tuple[float, float]:
-    """(min, max) joint position in rad over a recording (a quick look that the object did move)."""
-    from model.dataset import open_dataset
-    position = np.asarray(open_dataset(path).position)
-    return float(position.min()), float(position.max())

@@ -36,7 +36,8 @@ def clock_name(clock: Clock) -> str:
 
 
 def source_name(config) -> str:
-    """What the frames come from: the sim scene's name, or "hardware" (recordings and metadata)."""
+    """What the frames come from: the sim scene's name, "fake" (the in-memory devices), or "hardware"
+    (recordings and metadata)."""
     if config.camera.type == "sim" and config.motors.type == "sim":
         return config.sim.scene
     return "fake" if {config.camera.type, config.motors.type} <= SIMULATED_TYPES else "hardware"

@@ -118,9 +118,10 @@ class EpisodeTrace:
     time: (K,) s since the first cycle. chamfer: (K,) px to the target (the loop's). torque: (K, M) Nm
     applied. position: (K, M) rad. loss_before, loss_after: (K,) planner losses (NaN for a policy without
     them). initialiser: K names (None without). plan_ms: (K,) the policy's call as the loop timed it.
-    cycle_ms: (K,) wake-up to end of the write. images: (k, S, S) uint8, every ``image_every``-th binary
-    image, at ``image_index`` (k,). predicted: (k, S, S) float32 predictions at the same cycles (or None).
-    target: (S, S) uint8. overruns: skipped deadlines (0 in lockstep).
+    cycle_ms: (K,) wake-up to end of the write. lateness_ms: (K,) wake-up after the deadline.
+    images: (k, S, S) uint8, every ``image_every``-th binary image, at ``image_index`` (k,).
+    predicted: (k, S, S) float32 predictions at the same cycles (or None). target: (S, S) uint8.
+    overruns: skipped deadlines (0 in lockstep).
     """
 
     time: np.ndarray
@@ -196,7 +197,8 @@ def run_episode(config, policy, target: np.ndarray, cycles: int, info, clock=Non
     devices, perception and safety filter of the daemon. config: daemon.config.Config (sim devices for a
     simulated episode; lockstep or real time per ``sim.clock``). policy: a ControlPolicy. target: (S, S)
     uint8. cycles: how many CONTROL cycles. info: daemon.loop.ModelInfo of the policy's model.
-    sinks: more per-cycle sinks (progress, telemetry)."""
+    clock: the loop's clock (default: make_clock(config), lockstep or real time per ``sim.clock``).
+    image_every: keep every Nth image (0: none). sinks: more per-cycle sinks (progress, telemetry)."""
     from daemon.assembly import build_loop
 
     trace = TraceSink(image_every)

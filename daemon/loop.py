@@ -103,7 +103,8 @@ class RecordingStatus:
 
 @dataclass(frozen=True)
 class RecordingResult:
-    """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's counts);
+    """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's drops plus
+    the cycles whose motor state was only held, a lost reply);
     ``complete``: it reached its frame count (not stopped or faulted)."""
 
     path: str
@@ -407,9 +408,11 @@ class ControlLoop:
         state, percept, read_done = self._sense()
         chamfer = self._score(percept)
         done = _tick()
-        timing = CycleTiming(lateness, read_done - started, done - read_done, 0.0, 0.0, done - started)
-        return CycleRecord(self._index, deadline, self._mode, state, percept, self._zero, False, None,
-                           chamfer, self._target, self._overruns, timing)
+        timing = CycleTiming(lateness=lateness, read=read_done - started, perception=done - read_done, plan=0.0,
+                             write=0.0, total=done - started)
+        return CycleRecord(index=self._index, time=deadline, mode=self._mode, state=state, percept=percept,
+                           torque=self._zero, torque_on=False, output=None, chamfer=chamfer, target=self._target,
+                           overruns=self._overruns, timing=timing)
 
     def _cycle_active(self, deadline: float, lateness: float, started: float) -> CycleRecord:
         mode = self._mode  # RECORD may end (-> IDLE) inside this cycle
@@ -422,15 +425,18 @@ class ControlLoop:
         written = _tick()
         chamfer = self._score(percept)
         self._after_write(deadline, percept, state, applied)
-        timing = CycleTiming(lateness, read_done - started, perceived - read_done, planned - perceived,
-                             written - planned, written - started)
-        return CycleRecord(self._index, deadline, mode, state, percept, applied.torque, True, output,
-                           chamfer, self._target, self._overruns, timing)
+        timing = CycleTiming(lateness=lateness, read=read_done - started, perception=perceived - read_done,
+                             plan=planned - perceived, write=written - planned, total=written - started)
+        return CycleRecord(index=self._index, time=deadline, mode=mode, state=state, percept=percept,
+                           torque=applied.torque, torque_on=True, output=output, chamfer=chamfer,
+                           target=self._target, overruns=self._overruns, timing=timing)
 
     def _cycle_fault(self, deadline: float, lateness: float, started: float) -> CycleRecord:
-        timing = CycleTiming(lateness, 0.0, 0.0, 0.0, 0.0, _tick() - started)
-        return CycleRecord(self._index, deadline, Mode.FAULT, None, None, self._zero, False, None, None,
-                           self._target, self._overruns, timing)
+        timing = CycleTiming(lateness=lateness, read=0.0, perception=0.0, plan=0.0, write=0.0,
+                             total=_tick() - started)
+        return CycleRecord(index=self._index, time=deadline, mode=Mode.FAULT, state=None, percept=None,
+                           torque=self._zero, torque_on=False, output=None, chamfer=None, target=self._target,
+                           overruns=self._overruns, timing=timing)
 
     def _after_nothing(self, deadline, percept, state, applied) -> None:
         pass

@@ -81,7 +81,8 @@ class NoArgs:
 
 @dataclass(frozen=True)
 class SetTargetArgs:
-    """png: PNG bytes, a 64x64 binary mask or a camera-like image (checked by perception)."""
+    """png: PNG bytes, an S x S binary mask (S = perception.size) or a camera-like image (checked by
+    perception)."""
 
     png: bytes
 

@@ -80,10 +80,9 @@ class RandomTorque:
         return self._torque.copy()
 
 
-def record_limits(config, tau_max_motors, scene: str = "") -> tuple[np.ndarray, float]:
+def record_limits(config, tau_max_motors) -> tuple[np.ndarray, float]:
     """The RECORD limits: (tau_max (M,), dtau_max) Nm from ``config.record``, else the motors' tau_max
-    (0.2 Nm for W350 scenes, 0.3 Nm for cloth's W210) and 0.1 Nm/frame. ``scene`` is not needed (the
-    motors' tau_max already follows the scene's models); it is accepted for existing callers."""
+    (0.2 Nm for W350 scenes, 0.3 Nm for cloth's W210) and 0.1 Nm/frame."""
     motors = np.asarray(tau_max_motors, np.float64).reshape(-1)
     tau = np.full_like(motors, config.record.tau_max) if config.record.tau_max > 0 else motors
     return np.minimum(tau, motors), float(config.record.dtau_max)
@@ -120,7 +119,7 @@ def software_versions() -> dict:
 
 
 def recording_metadata(config, source: str, **extra) -> dict:
-    """The self-description of a recording: source (scene name or "hardware"), the whole config
+    """The self-description of a recording: source (scene name, "fake" or "hardware"), the whole config
     (daemon.config.to_table), the perception settings, software versions, host; ``extra`` is added."""
     return {"source": source, "config": to_table(config), "perception": to_table(config.perception),
             "rate_hz": config.daemon.rate_hz, "versions": software_versions(), "host": platform.node(),

@@ -1,6 +1,6 @@
 """Minimal in-memory devices: the reference implementation of the contracts, for tests and dry runs.
 
-The fake camera draws a bright disc on a dark background that moves with a counter; the fake bus is a
+The fake camera draws a bright square on a dark background that moves with a counter; the fake bus is a
 set of frictionless unit-inertia joints integrated on every read. No physics fidelity is intended.
 """
 from __future__ import annotations

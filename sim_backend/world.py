@@ -106,7 +106,8 @@ class SimWorld(abc.ABC):
 
     @abc.abstractmethod
     def set_pose(self, **pose: float) -> None:
-        """Put the scene in a described state (keys documented per scene); velocities become zero."""
+        """Put the scene in a described state (keys documented per scene); velocities become zero unless
+        the scene takes one (the rod's ``velocity``)."""
 
     # ---- the interface -----------------------------------------------------------------------------
     @property

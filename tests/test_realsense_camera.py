@@ -36,7 +36,7 @@ def square_scene(index):
 
 
 def camera(depth=True, scene=square_scene, source_type=SoftwareD435, **config):
-    source = source_type(W, H, 30, depth=depth, scene=scene, focal_px=600.0, baseline_m=0.015,
+    source = source_type(width=W, height=H, fps=30, depth=depth, scene=scene, focal_px=600.0, baseline_m=0.015,
                          capture_latency_ms=config.pop("latency_ms", 0.0))
     settings = CameraConfig(type="realsense", width=W, height=H, fps=30, depth=depth, **config)
     return RealSenseCamera(settings, clock=time.monotonic, source=source), source

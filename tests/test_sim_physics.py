@@ -150,3 +150,17 @@ def test_set_pose_puts_each_scene_in_the_described_state():
     assert np.abs(string.string_points()[:, 0]).max() < 0.01  # hangs straight down after settling
     with pytest.raises(TypeError):
         string.set_pose(angle=1.0)
+
+
+@pytest.mark.parametrize("scene", sorted(SCENE_BUILDERS))
+def test_render_empty_is_the_workspace_without_the_object(scene):
+    # What `dnctl capture-background` would capture: where the object is, the empty frame shows the dark
+    # background; everywhere else it matches a live frame up to the sensor noise.
+    world = world_of(scene)
+    live, empty = world.render(), world.render_empty()
+    mask = world.true_mask()
+    assert mask.any() and live.color.shape == empty.color.shape
+    grey_live = live.color.astype(np.float64).mean(axis=2)
+    grey_empty = empty.color.astype(np.float64).mean(axis=2)
+    assert grey_live[mask].mean() > grey_empty[mask].mean() + 50
+    assert np.abs(grey_live[~mask] - grey_empty[~mask]).mean() < 10

@@ -10,8 +10,8 @@ th10 is the chamfer below which No Optimization spends 10% of its frames for tha
 
 Outputs in ``--out``: ``rate_<scene>.png`` (a row per target, a column per T, a curve per method, like the
 paper's figures), ``episode_<scene>_<target>.png`` (current images, chamfer and torque over time of the
-first episode with T = 10 and Mixed, else the first method), ``summary.json``, ``table.md`` and
-``chamfers.npz`` (every frame's chamfer per setting).
+first episode with T = 10 and Mixed, else the first method), ``target_<scene>_<target>.png`` (each target
+image), ``summary.json``, ``table.md`` and ``chamfers.npz`` (every frame's chamfer per setting).
 Models are read from ``--models DIR`` as ``<scene>_T<T>.pt`` (``dnctl train`` makes them); each one's metadata
 must say the same (its horizon T, and recordings of that scene only), else EvalError before any episode. A
 scene is run with the perception settings its models were trained with (from their metadata).
@@ -29,7 +29,6 @@ import numpy as np
 
 from drivers.errors import DnctlError
 
-SCENES = ("rod", "string", "string_floor", "cloth")
 HORIZONS = (5, 10, 15)
 NO_OPTIMIZATION = "none"
 

@@ -48,8 +48,8 @@ from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.faults import (ALERT_BIT, COMM_SUCCESS, describe_hardware_error, describe_packet_error,
                                       describe_result)
 from drivers.dynamixel.sdk import import_sdk, latency_fix, make_port_handler, usb_latency_timer_ms
-from drivers.dynamixel.units import (CURRENT_UNIT_A, TorqueModel, position_to_rad, to_signed,
-                                     to_unsigned, velocity_to_rad_s, voltage_to_volts)
+from drivers.dynamixel.units import (CURRENT_UNIT_A, TorqueModel, position_to_rad, temperature_to_celsius,
+                                     to_signed, to_unsigned, velocity_to_rad_s, voltage_to_volts)
 from drivers.errors import ConfigError, DeviceConnectionError, DeviceError, MotorFault
 from drivers.types import AppliedCommand, JointState
 
@@ -317,8 +317,8 @@ class DynamixelMotorBus(MotorBus):
         if self._port is not None:
             try:
                 self._port.closePort()
-            except Exception:  # closing a vanished device must not mask the reason we are closing
-                pass
+            except Exception as error:  # closing a vanished device must not mask the reason we are closing
+                log.warning("motors: closing %s failed: %r", self._config.port, error)
             self._port = None
 
     # -- reads and writes
@@ -414,7 +414,7 @@ class DynamixelMotorBus(MotorBus):
             self._velocity_raw[k] = to_signed(velocity, 32)
             self._position_raw[k] = to_signed(position, 32)
             self._voltage[k] = voltage_to_volts(voltage)
-            self._temperature[k] = float(temperature)
+            self._temperature[k] = float(temperature_to_celsius(temperature))
             self._stale[k] = False
             self._consecutive[k] = 0
             self._hardware_status[k] = status

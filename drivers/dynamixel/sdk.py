@@ -79,11 +79,6 @@ def make_port_handler(sdk, port_name: str, latency_timer_ms: float, exclusive: b
     return _port_handler_class(sdk)(port_name, latency_timer_ms, exclusive)
 
 
-def packet_timeout_ms(tx_bytes: int, baudrate: int, latency_timer_ms: float) -> float:
-    """The SDK's packet timeout formula, for a given latency term (16 = the SDK default)."""
-    return (1000.0 / baudrate) * 10.0 * tx_bytes + 2.0 * latency_timer_ms + 2.0
-
-
 def usb_latency_timer_ms(port: str) -> Optional[int]:
     """The OS latency timer of a USB serial port (FTDI: /sys/bus/usb-serial/devices/ttyUSBn/latency_timer),
     following symlinks such as /dev/serial/by-id/...; None where the port has none (pty, CDC-ACM)."""

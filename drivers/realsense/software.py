@@ -44,7 +44,7 @@ class SoftwareD435:
     """See the module docstring. ``capture_latency_ms``: how old each frame is when pushed (its system_time
     timestamp lies that far in the past), so the backend's age estimate can be checked."""
 
-    def __init__(self, width: int = 640, height: int = 480, fps: int = 30, depth: bool = True,
+    def __init__(self, *, width: int = 640, height: int = 480, fps: int = 30, depth: bool = True,
                  serial: str = "000000000001", scene: Optional[SyntheticScene] = None, baseline_m: float = 0.015,
                  focal_px: float = 600.0, capture_latency_ms: float = 0.0):
         self.width, self.height, self.fps, self.depth = width, height, fps, depth
