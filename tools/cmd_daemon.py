@@ -12,7 +12,9 @@ import math
 import sys
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 
 def register(subparsers, common) -> None:
@@ -207,12 +209,23 @@ def cmd_record(args) -> int:
                 _report_recording(done, path)
                 return 130
     _report_recording(done, path)
-    return 0 if done and done.get("complete") else 1
+    return 0 if done and done.complete else 1
 
 
-def _follow_recording(client, events, path: str, bar) -> dict:
+@dataclass(frozen=True)
+class RecordingOutcome:
+    """How a recording ended, as far as the client learnt: frames written and dropped (None when only the
+    fault is known), whether it completed, and the daemon's fault text ("" if none)."""
+
+    frames: Optional[int]
+    dropped: int
+    complete: bool
+    fault: str = ""
+
+
+def _follow_recording(client, events, path: str, bar) -> RecordingOutcome:
     """Progress until the recording at ``path`` ends: its record_done event, or (if events were lost)
-    the status saying it is no longer recording. Returns what is known about the result."""
+    the status saying it is no longer recording."""
     last_poll = time.monotonic()
     while True:
         item = events.receive(0.5)
@@ -222,7 +235,7 @@ def _follow_recording(client, events, path: str, bar) -> dict:
                 bar.update(message["frames"] - bar.n)
                 bar.set_postfix(dropped=message["dropped"])
                 if message["kind"] == "record_done":
-                    return message
+                    return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]))
         if time.monotonic() - last_poll > 2.0:
             last_poll = time.monotonic()
             status = client.call("status")
@@ -230,17 +243,18 @@ def _follow_recording(client, events, path: str, bar) -> dict:
                 last = status["last_recording"] or {}
                 if last.get("path") == path:
                     bar.update(last["frames"] - bar.n)
-                    return {**last, "fault": status["fault"]}
+                    return RecordingOutcome(last["frames"], last["dropped"], bool(last["complete"]),
+                                            status["fault"] or "")
                 if status["mode"] == "FAULT":
-                    return {"path": path, "complete": False, "fault": status["fault"]}
+                    return RecordingOutcome(None, 0, False, status["fault"] or "")
 
 
-def _report_recording(done: dict, path: str) -> None:
-    if done and done.get("fault"):
-        print(f"the daemon faulted: {done['fault']}", file=sys.stderr)
-    if done and "frames" in done:
-        print(f"{done['frames']} frames, {done.get('dropped', 0)} dropped"
-              f"{'' if done.get('complete') else ' (stopped early)'}", file=sys.stderr)
+def _report_recording(done: Optional[RecordingOutcome], path: str) -> None:
+    if done and done.fault:
+        print(f"the daemon faulted: {done.fault}", file=sys.stderr)
+    if done and done.frames is not None:
+        print(f"{done.frames} frames, {done.dropped} dropped{'' if done.complete else ' (stopped early)'}",
+              file=sys.stderr)
     print(path)
 
 
