@@ -12,6 +12,13 @@ the mode's cycle function:
 
 The cycle function, the pacing and the policy are chosen when the mode changes, never per cycle.
 
+Camera phase: deadlines fall just after a frame's capture time (``restart_schedule``). A real camera's
+clock drifts against ours and delivers each frame some milliseconds after capture, so a cycle can find
+the frame it already had. Such a repeat is not perceived again (the last percept stands: a second look
+at the same image would report the object at rest), RECORD leaves a gap there instead of writing it
+twice, it is counted (``repeated_frames``), and the schedule moves REPHASE_S later until frames are fresh
+again.
+
 Time in simulation (LockstepClock): RECORD and CONTROL run as fast as the machine allows (virtual time
 jumps to each deadline); IDLE and FAULT are paced in real time (one cycle per real period), so an idle
 simulated daemon does not burn a core while virtual time still advances one period per cycle.
@@ -55,6 +62,8 @@ log = logging.getLogger("dnctl.loop")
 
 # Deadlines fall this long after a camera capture time (see restart_schedule).
 FRAME_MARGIN_S = 0.001
+# A cycle that found the frame it already had moves the schedule this much later (the module docstring).
+REPHASE_S = 0.002
 # reset_fault may block the control thread this long (a camera's first frame can take 10 s, motor reboots
 # seconds) before the heartbeat, and with it the systemd watchdog, counts the loop as stalled.
 RESET_FAULT_MAX_S = 30.0
@@ -104,7 +113,7 @@ class RecordingStatus:
 @dataclass(frozen=True)
 class RecordingResult:
     """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's drops plus
-    the cycles whose motor state was only held, a lost reply);
+    the cycles whose motor state was only held, a lost reply, or whose camera frame repeated);
     ``complete``: it reached its frame count (not stopped or faulted)."""
 
     path: str
@@ -122,6 +131,7 @@ class LoopStatus:
     cycle: int
     time: float
     overruns: int
+    repeated_frames: int
     measured_hz: float
     lateness_ms_p99: float
     cycle_ms_p99: float
@@ -159,7 +169,7 @@ class RecordSession:
         self.before_submit = before_submit or _nothing  # set up once: no test per frame
         self.frames = 0
         self.dropped = 0
-        self.held = 0  # of the dropped: cycles whose motor state was held (a lost reply), not submitted
+        self.held = 0  # of the dropped: cycles whose motor state was held (a lost reply) or frame repeated
         self.start_time = 0.0
 
     def status(self) -> RecordingStatus:
@@ -215,6 +225,9 @@ class ControlLoop:
         self._state = None
         self._index = 0
         self._overruns = 0
+        self._repeated = False  # this cycle's frame is the one the last cycle had
+        self._rescheduled = False  # restart_schedule ran during this cycle
+        self._repeated_frames = 0
         self._next_deadline = 0.0
         self._idle_real_next = 0.0
         self._zero = np.zeros(motors.num_actuators)
@@ -236,6 +249,11 @@ class ControlLoop:
     @property
     def overruns(self) -> int:
         return self._overruns
+
+    @property
+    def repeated_frames(self) -> int:
+        """Cycles that found the camera frame the cycle before had (see the module docstring)."""
+        return self._repeated_frames
 
     @property
     def index(self) -> int:
@@ -267,7 +285,8 @@ class ControlLoop:
         recording = self._recording
         return LoopStatus(
             mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
-            overruns=self._overruns, measured_hz=rate, lateness_ms_p99=lateness, cycle_ms_p99=total,
+            overruns=self._overruns, repeated_frames=self._repeated_frames, measured_hz=rate,
+            lateness_ms_p99=lateness, cycle_ms_p99=total,
             heartbeat_age_s=self.heartbeat.age(time.monotonic()),
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=None if recording is None else recording.status(),
@@ -331,6 +350,7 @@ class ControlLoop:
         fresh frame instead of sometimes the previous one again."""
         now = self._clock.now()
         frame = self._frame
+        self._rescheduled = True  # a cycle running now (a command it took) must not count this as missed
         if frame is None:
             self._next_deadline = now
         else:
@@ -347,6 +367,7 @@ class ControlLoop:
         self._pace(deadline)
         lateness = self._clock.now() - deadline
         started = _tick()
+        self._rescheduled = False
         self.mailbox.drain()
         self._drain_events()
         try:
@@ -356,9 +377,10 @@ class ControlLoop:
             record = self._fault_cycle(deadline, lateness, started, error)
         except DeviceError as error:
             record = self._fault_cycle(deadline, lateness, started, error)
-        except Exception as error:  # a bug must not leave torque on: fault, log the traceback
-            log.exception("unexpected error in a %s cycle", self._mode.value)
+        except Exception as error:  # a bug must not leave torque on: fault (torque off first), log the traceback
+            mode = self._mode
             record = self._fault_cycle(deadline, lateness, started, error)
+            log.exception("unexpected error in a %s cycle", mode.value)
         for sink in self._sinks:
             sink(record)
         self._index += 1
@@ -366,8 +388,11 @@ class ControlLoop:
         finished = time.monotonic()
         self._timing.add(record.timing.lateness, record.timing.total, finished)
         self.heartbeat.beat(finished)
-        following = deadline + self._period
-        if end >= following:  # overrun: skip the missed slots, never catch up
+        following = deadline + self._period + (REPHASE_S if self._repeated else 0.0)
+        self._repeated = False
+        if self._rescheduled:  # a command restarted the schedule (reset_fault reopens devices on purpose)
+            following = self._next_deadline
+        elif end >= following:  # overrun: skip the missed slots, never catch up
             missed = int((end - following) // self._period) + 1
             self._overruns += missed
             following += missed * self._period
@@ -396,7 +421,14 @@ class ControlLoop:
                                      f"(limit {self._max_frame_age_s:g} s): the camera stalled")
         state = self._motors.read()
         read_done = _tick()
-        percept = self._perception.process(frame)
+        last = self._frame
+        self._repeated = (last is not None and self._percept is not None
+                          and frame.frame_number == last.frame_number)
+        if self._repeated:
+            self._repeated_frames += 1
+            percept = self._percept
+        else:
+            percept = self._perception.process(frame)
         self._frame, self._percept, self._state = frame, percept, state
         return state, percept, read_done
 
@@ -443,8 +475,8 @@ class ControlLoop:
 
     def _after_record(self, deadline, percept, state, applied) -> None:
         session = self._recording
-        if state.held:  # a repeated motor state is not data: leave a gap (training splits segments there)
-            session.held += 1
+        if state.held or self._repeated:  # a repeated motor state or frame is not data: leave a gap
+            session.held += 1                # (training splits segments there)
             session.dropped += 1
         else:
             record = session.make_record(round((deadline - session.start_time) / self._period), percept, state,
@@ -454,8 +486,8 @@ class ControlLoop:
                 session.dropped += 1
                 failure = session.writer.failure()  # asked on a drop only: drops are rare
                 if failure:  # a dead writer would drop every frame: end the recording, keep what is written
+                    self._end_recording(complete=False, asynchronous=True)  # IDLE: torque off, then the log
                     log.error("recording %s stopped: %s", session.path, failure)
-                    self._end_recording(complete=False, asynchronous=True)
                     return
         session.frames += 1
         if session.frames % session.progress_every == 0 or session.frames >= session.total:
@@ -505,13 +537,13 @@ class ControlLoop:
             raise
 
     def _enter_fault(self, reason: str, error_type: str) -> None:
-        log.error("FAULT: %s", reason)
         self._fault = reason
         self._percept = None
-        try:
+        try:  # torque off before anything that can be slow (a log write waits for journald)
             self._motors.deactivate()  # ends PASSIVE even if the hook raises
         except Exception:
             log.exception("torque off during the fault failed (the motor watchdog stops the motors)")
+        log.error("FAULT: %s", reason)
         if self._recording is not None:
             self._end_recording(complete=False, asynchronous=True, next_mode=None)
         self._emit(Faulted(reason, error_type))

@@ -1,6 +1,7 @@
 """The control loop in-process, in lockstep, on the fake devices: schedule, modes, safety, recording."""
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -245,6 +246,31 @@ def test_device_error_faults_and_reset_fault_recovers():
     assert [e.kind for e in sink.events].count("fault") == 2
 
 
+class SlowToReconnectCamera(FlakyCamera):
+    def _connect(self):
+        time.sleep(0.3)  # a camera's first frame takes time
+        super()._connect()
+
+
+def test_a_reset_fault_command_taken_by_a_cycle_counts_no_overruns():
+    # The daemon's way: the command reaches the loop through the mailbox, inside a cycle; the seconds spent
+    # reopening devices are on purpose, not missed deadlines (10 periods here).
+    from drivers.clock import RealClock
+    loop, motors, sink = make_loop(clock=RealClock(), camera_cls=SlowToReconnectCamera)
+    try:
+        with loop:
+            FlakyCamera.broken = True
+            loop.run(cycles=2)
+            assert loop.mode is Mode.FAULT
+            FlakyCamera.broken = False
+            reset = loop.mailbox.post(loop.reset_fault)
+            loop.run(cycles=3)
+            assert reset.result(0) is Mode.IDLE and loop.mode is Mode.IDLE
+            assert loop.overruns == 0
+    finally:
+        FlakyCamera.broken = False
+
+
 def test_reset_fault_outside_fault_is_refused():
     loop, _, _ = make_loop()
     with loop:
@@ -312,6 +338,44 @@ def test_a_held_motor_state_is_not_recorded_but_left_as_a_gap():
     (done,) = [e for e in sink.events if e.kind == "record_done"]
     assert (done.frames, done.dropped, done.total) == (20, 10, 30)
     assert loop.status().last_recording.dropped == 10
+
+
+class LaggingCamera(FakeCamera):
+    """Every fourth read finds the frame the read before had: a camera whose frames arrive late."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.reads, self.last = 0, None
+
+    def _read(self):
+        self.reads += 1
+        if self.last is None or self.reads % 4:
+            self.last = super()._read()
+        return self.last
+
+
+def test_a_repeated_camera_frame_is_not_perceived_again_nor_recorded_and_moves_the_schedule():
+    from daemon.loop import REPHASE_S
+    loop, motors, sink = make_loop(camera_cls=LaggingCamera)
+    perceived = []
+    process = loop._perception.process
+    loop._perception.process = lambda frame: perceived.append(frame.frame_number) or process(frame)
+    writer = ListWriter()
+    with loop:
+        loop.start_record(record_session(writer, total=40))
+        loop.run(until=lambda r: loop.mode is Mode.IDLE)
+    assert len(perceived) == len(set(perceived))  # each frame perceived once
+    repeats = loop.repeated_frames
+    assert repeats >= 8 and loop.status().repeated_frames == repeats
+    (done,) = [e for e in sink.events if e.kind == "record_done"]
+    assert done.frames + done.dropped == 40 and done.dropped >= 8  # every repeat is a gap, not a record
+    slots = [i for i, _ in writer.records]
+    assert len(slots) == len(set(slots)) == done.frames
+    # the deadlines: one period apart, and REPHASE_S more after each repeat
+    times = np.array([r.time for r in sink.cycles])
+    steps = np.round(np.diff(times) / 1e-4) * 1e-4
+    assert set(np.round(steps, 4)) <= {round(PERIOD, 4), round(PERIOD + REPHASE_S, 4)}
+    assert np.sum(np.isclose(np.diff(times), PERIOD + REPHASE_S, atol=1e-6)) >= 8
 
 
 def test_stop_ends_a_recording_early_and_keeps_what_was_written():
