@@ -14,6 +14,7 @@ import pytest
 from drivers.checker import check_camera
 from drivers.clock import RealClock
 from drivers.config import CameraConfig
+from drivers.base import Lifecycle
 from drivers.errors import DeviceConnectionError, DeviceTimeoutError, MissingExtraError
 from drivers.realsense import source as source_module
 from drivers.realsense import sdk as rs_sdk
@@ -149,6 +150,24 @@ def test_a_failed_reconnection_is_retried_until_frames_flow_again():
         assert stats.resets >= 2 and stats.errors >= 1 and source.starts >= 2
 
 
+def test_an_sdk_error_while_starting_is_a_connection_error_and_leaves_nothing_streaming():
+    class NoSensor(SoftwareD435):
+        stops = 0
+
+        def color_sensor(self):
+            raise RuntimeError("failed to set power state")  # what pyrealsense2 raises
+
+        def stop(self):
+            NoSensor.stops += 1
+            super().stop()
+
+    cam, source = camera(source_type=NoSensor)
+    with pytest.raises(DeviceConnectionError, match="cannot start streaming: failed to set power state"):
+        cam.connect()
+    assert NoSensor.stops == 1 and source.starts == 1 and grabbers() == []
+    assert cam.lifecycle is Lifecycle.DISCONNECTED
+
+
 def test_any_error_from_the_source_is_counted_and_logged_once_per_episode(caplog):
     failures = threading.Semaphore(0)
 
@@ -181,6 +200,18 @@ class HangingReset(SoftwareD435):
         self.resetting.set()
         self.release.wait()
         super().hardware_reset(stop)
+
+
+def test_frame_numbers_keep_rising_across_a_disconnect_and_connect():
+    cam, source = camera()
+    with cam:
+        assert wait_until(lambda: newest_number(cam) >= 5)
+        before = cam.read().frame_number
+    with cam:  # connect returns once the first frame of the new stream (numbered 1 by the device) is in
+        first = cam.read().frame_number
+        assert first > before
+        assert wait_until(lambda: newest_number(cam) > first)  # and they go on rising
+    assert source.starts == 2
 
 
 def test_connect_refuses_while_the_old_grabber_is_stuck_in_a_hardware_reset():

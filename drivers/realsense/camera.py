@@ -111,6 +111,9 @@ class RealSenseCamera(Camera):
         self._latest, self._fatal = None, None
         self._frames = self._timeouts = self._resets = self._errors = 0
         self._failing = False
+        # A reopened stream counts from 1 again: continue after the last number handed out, so numbers keep
+        # rising across a reconnect (a number not above the last one reads as the same frame again).
+        self._number_offset = self._last_number
         self._open_source()
         self._first.clear()
         # a fresh event: an old grabber's is never cleared, so it can never come back to life
@@ -153,8 +156,17 @@ class RealSenseCamera(Camera):
                                     f"SDK (opening or waiting for the camera); try again in {left} s")
 
     def _open_source(self) -> None:
-        self._source.start()
-        self._apply_exposure(self._source.color_sensor())
+        """Start the stream and set the exposure; any failure (pyrealsense2 raises bare RuntimeErrors) stops
+        the stream again and is a DeviceConnectionError, which the loop handles as a device fault."""
+        try:
+            self._source.start()
+            self._apply_exposure(self._source.color_sensor())
+        except DeviceError:
+            self._source.stop()
+            raise
+        except Exception as error:
+            self._source.stop()
+            raise DeviceConnectionError(f"{self._source.description}: cannot start streaming: {error}") from error
 
     def _apply_exposure(self, sensor) -> None:
         rs, exposure_us = self._rs, self._config.exposure_us
@@ -218,7 +230,6 @@ class RealSenseCamera(Camera):
                                 self._config.reset_after_timeouts, self._source.description)
                     streaming = self._recover(stop)
                 continue
-            timeouts_in_a_row = 0
             try:
                 frame = self._convert(frames)
             except Exception as error:  # a malformed frameset is dropped, not fatal
@@ -226,6 +237,7 @@ class RealSenseCamera(Camera):
                 log.warning("camera: %s", self._last_error)
                 continue
             if frame is not None:
+                timeouts_in_a_row = 0  # only a published frame counts: colour without depth is no recovery
                 with self._lock:
                     self._latest = frame
                 self._frames += 1
