@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime
 import fcntl
 import json
+import logging
 import os
 import time
 import zlib
@@ -28,6 +29,8 @@ from typing import Any, Optional
 import numpy as np
 
 from drivers.errors import DnctlError
+
+_log = logging.getLogger("dnctl.dataset")
 
 FORMAT = "dnctl-recording"
 VERSION = 1
@@ -220,13 +223,28 @@ class DatasetWriter:
         row["dropped"] = dropped
         payload = self._buffer.tobytes()
         self._header[0] = (MAGIC, len(payload), zlib.crc32(payload))
+        data = self._header.tobytes() + payload
         try:
-            os.write(self._fd, self._header.tobytes() + payload)
+            written = os.write(self._fd, data)
         except OSError as error:
+            self._cut_to(self.frames * len(data))
             raise DatasetError(f"{self.path / LOG_FILE}: write failed: {error}") from None
+        if written != len(data):  # a full disk first writes part of a record and raises nothing
+            self._cut_to(self.frames * len(data))
+            raise DatasetError(f"{self.path / LOG_FILE}: only {written} of {len(data)} bytes written (disk full?); "
+                               f"the {self.frames} records before it are kept")
         self.frames += 1
         if time.monotonic() - self._last_sync >= self.fsync_s:
             self.sync()
+
+    def _cut_to(self, size: int) -> None:
+        """Back to the last whole record after a failed write: a part-record would shift every later one
+        off the fixed record boundaries a reader relies on. (O_APPEND: the next write goes to the new end.)"""
+        try:
+            os.ftruncate(self._fd, size)
+        except OSError as error:
+            _log.error("dataset: cannot cut %s back to %d bytes after a failed write: %s", self.path / LOG_FILE,
+                      size, error)
 
     def sync(self) -> None:
         """Make everything written so far durable (fsync)."""
@@ -431,6 +449,19 @@ def open_dataset(path, repair: bool = True, verify: bool = True) -> Dataset:
     path = Path(path)
     if not path.is_dir():
         raise DatasetError(f"{path}: no such recording directory")
+    # The lock first, then what the files say: a writer that closes after we looked at the log's size must
+    # not find us cutting the log to that older size.
+    lock = _try_lock(path)
+    try:
+        return _open_under(path, lock, repair, verify)
+    finally:
+        if lock is not None:
+            os.close(lock)
+
+
+def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> Dataset:
+    """open_dataset's work; ``lock``: the recording's lock fd (held by the caller), or None while a writer
+    holds it (then nothing is repaired)."""
     meta = _read_json(path / META_FILE, "metadata")
     layout = _layout_from_meta(meta, path)
     closed = _read_json(path / CLOSED_FILE, "close record") if (path / CLOSED_FILE).exists() else {}
@@ -466,23 +497,18 @@ def open_dataset(path, repair: bool = True, verify: bool = True) -> Dataset:
     corrupt = tuple(int(i) for i in np.nonzero(~valid[:whole])[0])
     previous = tuple(repairs)
     repaired = False
-    lock = _try_lock(path)
     live = lock is None and not closed
-    try:
-        if repair and torn_bytes and lock is not None:
-            records = raw = None  # unmap before truncating
-            try:
-                os.truncate(log, whole * rb)
-                _write_json_atomically(path / REPAIRS_FILE, list(repairs) + [
-                    {"utc": _utc_now(), "torn_bytes": torn_bytes, "torn_records": torn_records,
-                     "frames_kept": int(good.size)}])
-                repaired = True
-            except OSError:
-                pass  # a read-only copy: read it as it is
-            records = _map(log, layout, whole)
-    finally:
-        if lock is not None:
-            os.close(lock)
+    if repair and torn_bytes and lock is not None:
+        records = raw = None  # unmap before truncating
+        try:
+            os.truncate(log, whole * rb)
+            _write_json_atomically(path / REPAIRS_FILE, list(repairs) + [
+                {"utc": _utc_now(), "torn_bytes": torn_bytes, "torn_records": torn_records,
+                 "frames_kept": int(good.size)}])
+            repaired = True
+        except OSError:
+            pass  # a read-only copy: read it as it is
+        records = _map(log, layout, whole)
     kept = records[:whole] if not corrupt else records[good]
     integrity = Integrity(closed_cleanly=bool(closed), live=live, torn_bytes=torn_bytes,
                           torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,

@@ -203,3 +203,49 @@ def test_from_parts_takes_percept_state_and_applied_command():
     assert (record.frame_index, record.timestamp, record.frame_number) == (9, 1.5, 5)
     assert record.state_timestamp == 1.6 and record.command_timestamp == 1.7 and record.command[0] == 0.1
     RecordLayout.of(record).check(record)
+
+
+def test_a_short_write_on_a_full_disk_is_cut_back_and_loses_no_other_record(tmp_path, monkeypatch):
+    # A full disk first writes part of a record and raises nothing: that part must not stay, or every
+    # later record sits off the fixed boundaries and the reader throws them away.
+    import model.dataset as dataset
+    path = tmp_path / "rec"
+    layout = RecordLayout(num_actuators=2, size=S)
+    writer = DatasetWriter(path, layout, {"source": "test"}).open()
+    for i in range(3):
+        writer.append(make_record(i))
+    real_write = os.write
+    monkeypatch.setattr(dataset.os, "write", lambda fd, data: real_write(fd, data[:len(data) // 3]))
+    with pytest.raises(DatasetError, match=r"only \d+ of \d+ bytes written \(disk full\?\)"):
+        writer.append(make_record(3))
+    monkeypatch.setattr(dataset.os, "write", real_write)  # space freed: the next records go on
+    for i in range(4, 8):
+        writer.append(make_record(i))
+    writer.close({"dropped": 1})
+    assert (path / LOG_FILE).stat().st_size == 7 * layout.record_bytes
+    ds = open_dataset(path)
+    assert list(ds.frame_index) == [0, 1, 2, 4, 5, 6, 7] and not ds.integrity.repaired
+
+
+def test_a_reader_takes_the_lock_before_it_looks_at_the_log(tmp_path, monkeypatch):
+    # A reader that sized the log while the writer was mid-record and locked only after the writer closed
+    # would cut the finished recording back to what it had seen.
+    import model.dataset as dataset
+    path = tmp_path / "rec"
+    writer = write(path, range(5), close=False)
+    os.write(writer._fd, b"DNFR partial")  # mid-record, as the reader looks
+    real_lock = dataset._try_lock
+    order = []
+
+    def lock_after_the_writer_finishes(p):
+        order.append("lock")
+        return real_lock(p)
+
+    real_stat = type(path / LOG_FILE).stat
+    monkeypatch.setattr(dataset, "_try_lock", lock_after_the_writer_finishes)
+    monkeypatch.setattr(type(path), "stat", lambda self, **kw: (order.append("size of the log") if self.name == LOG_FILE
+                                                                else None) or real_stat(self, **kw))
+    ds = open_dataset(path)
+    assert order.index("lock") < order.index("size of the log")
+    assert ds.integrity.live and not ds.integrity.repaired
+    writer._release()
