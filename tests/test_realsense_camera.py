@@ -245,8 +245,8 @@ def test_a_stopped_pipeline_source_waits_for_nothing_and_a_stop_ends_its_reset_w
 class PluggableD435:
     """A device handle for FakeRs; once unplugged its calls raise, like the SDK's for a device gone."""
 
-    def __init__(self, serial):
-        self.serial, self.unplugged = serial, False
+    def __init__(self, serial, usb="3.2"):
+        self.serial, self.usb, self.unplugged = serial, usb, False
 
     def supports(self, field):
         return True
@@ -254,7 +254,7 @@ class PluggableD435:
     def get_info(self, field):
         if self.unplugged:
             raise RuntimeError("device disconnected")
-        return self.serial if field == "serial" else field
+        return {"serial": self.serial, "usb": self.usb}.get(field, field)
 
     def hardware_reset(self):
         self.get_info("serial")
@@ -280,6 +280,25 @@ class FakeRs:
     def pipeline(self):
         return SimpleNamespace(start=lambda settings: SimpleNamespace(get_device=lambda: self.devices[0]),
                                stop=lambda: None)
+
+
+def test_a_camera_on_a_usb_2_link_is_named_in_a_warning_and_in_the_error(caplog):
+    sdk = FakeRs(PluggableD435("123", usb="2.1"))
+    source = PipelineSource(CameraConfig(type="realsense", serial=""), sdk)
+    with caplog.at_level(logging.WARNING, logger="dnctl.realsense"):
+        source.start()
+    assert any("USB 2.1 link" in record.getMessage() for record in caplog.records)
+
+    def refuse(settings):
+        raise RuntimeError("Couldn't resolve requests")
+
+    sdk.pipeline = lambda: SimpleNamespace(start=refuse, stop=lambda: None)
+    with pytest.raises(DeviceConnectionError, match=r"Couldn't resolve requests \(it is on a USB 2.1 link"):
+        source.start()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="dnctl.realsense"):
+        PipelineSource(CameraConfig(type="realsense", serial=""), FakeRs(PluggableD435("9"))).start()
+    assert not caplog.records  # USB 3: nothing to say
 
 
 def test_a_reset_after_an_unplug_waits_for_the_camera_it_had(monkeypatch):

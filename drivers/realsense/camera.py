@@ -276,7 +276,7 @@ class RealSenseCamera(Camera):
         log.error("camera: %s (retrying; further errors are not logged until frames flow again)", reason)
 
     def _convert(self, frames) -> Optional[CameraFrame]:
-        arrival = self._clock()
+        arrival, arrival_wall = self._clock(), time.time()  # together: the align and copy below take ms
         if self._align is not None:
             if not frames.get_depth_frame():
                 return None  # the first framesets of a stream can lack one of the two
@@ -298,14 +298,16 @@ class RealSenseCamera(Camera):
         number = self._number_offset + int(color_frame.get_frame_number())
         number = max(number, self._last_number)
         self._last_number = number
-        timestamp = max(self._capture_time(color_frame, arrival), self._last_timestamp)
+        timestamp = max(self._capture_time(color_frame, arrival, arrival_wall), self._last_timestamp)
         self._last_timestamp = timestamp
         return CameraFrame(color, depth, number, timestamp)
 
-    def _capture_time(self, frame, arrival: float) -> float:
+    def _capture_time(self, frame, arrival: float, arrival_wall: float) -> float:
+        """The capture time on our clock: the arrival time less the frame's age at arrival, which the
+        host-synced timestamp domains give in wall-clock ms (the arrival time itself otherwise)."""
         if frame.get_frame_timestamp_domain() not in self._synced_domains:
             return arrival
-        age = time.time() - frame.get_timestamp() / 1000.0
+        age = arrival_wall - frame.get_timestamp() / 1000.0
         return arrival - float(np.clip(age, 0.0, MAX_TIMESTAMP_AGE_S))
 
     # -- the contract

@@ -3,6 +3,7 @@ is the real device through ``rs.pipeline``, chosen by serial number.
 """
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -11,6 +12,8 @@ from typing import Any, Optional, Protocol
 from drivers.config import CameraConfig
 from drivers.errors import DeviceConnectionError
 from drivers.realsense.sdk import import_rs
+
+log = logging.getLogger("dnctl.realsense")
 
 RECONNECT_WAIT_S = 15.0  # a D435 takes a few seconds to re-enumerate after a hardware reset
 RESET_SETTLE_S = 2.0  # a reset device disappears first; do not find the old enumeration
@@ -66,7 +69,7 @@ class PipelineSource:
         self._serial = config.serial  # the one found by start(): a reset must wait for that very camera
         self.description = f"RealSense {config.serial or '(first found)'}"
 
-    def _find_serial(self) -> str:
+    def _find(self) -> DeviceInfo:
         devices = list_devices(self._rs)
         serials = [d.serial for d in devices]
         if not devices:
@@ -75,11 +78,17 @@ class PipelineSource:
         if self._config.serial and self._config.serial not in serials:
             raise DeviceConnectionError(f"no RealSense camera with serial {self._config.serial}; "
                                         f"connected: {', '.join(serials)}")
-        return self._config.serial or serials[0]
+        return devices[serials.index(self._config.serial or serials[0])]
 
     def start(self) -> None:
         rs, config = self._rs, self._config
-        serial = self._serial = self._find_serial()
+        found = self._find()
+        serial = self._serial = found.serial
+        # On a USB 2 link a D435 streams less than it advertises: drops, timeouts, reset loops.
+        usb2 = found.usb_type.startswith("2")
+        if usb2:
+            log.warning("camera: RealSense %s is on a USB %s link: plug it into a USB 3 port with a USB 3 "
+                        "cable (frames will be dropped or refused)", serial, found.usb_type)
         settings = rs.config()
         settings.enable_device(serial)
         settings.enable_stream(rs.stream.color, config.width, config.height, rs.format.bgr8, config.fps)
@@ -89,8 +98,10 @@ class PipelineSource:
         try:
             profile = pipeline.start(settings)
         except RuntimeError as error:
+            link = f" (it is on a USB {found.usb_type} link: use a USB 3 port and cable)" if usb2 else ""
             raise DeviceConnectionError(f"RealSense {serial}: cannot stream {config.width}x{config.height} at "
-                                        f"{config.fps} fps{' with depth' if config.depth else ''}: {error}") from error
+                                        f"{config.fps} fps{' with depth' if config.depth else ''}: {error}{link}") \
+                from error
         self._pipeline, self._device = pipeline, profile.get_device()
         self.description = f"RealSense {self._device.get_info(rs.camera_info.name)} {serial}"
 
