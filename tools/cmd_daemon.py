@@ -109,7 +109,8 @@ def cmd_status(args) -> int:
         return 0
     print(f"mode      {status['mode']}" + (f"  (fault: {status['fault']})" if status["fault"] else ""))
     print(f"loop      {status['measured_hz']:.1f} Hz of {status['rate_hz']:g} ({status['clock']}), "
-          f"{status['overruns']} missed deadlines, lateness p99 {status['lateness_ms_p99']:.2f} ms, "
+          f"{status['overruns']} missed deadlines, {status['repeated_frames']} repeated frames, "
+          f"lateness p99 {status['lateness_ms_p99']:.2f} ms, "
           f"cycle p99 {status['cycle_ms_p99']:.2f} ms, {'healthy' if status['healthy'] else 'STALLED'}")
     print(f"devices   camera {status['camera']}, motors {status['motors']} "
           f"({status['num_actuators']} x {', '.join(status['actuator_models'])}, tau_max "
