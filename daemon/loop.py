@@ -171,6 +171,7 @@ class RecordSession:
         self.dropped = 0
         self.held = 0  # of the dropped: cycles whose motor state was held (a lost reply) or frame repeated
         self.start_time = 0.0
+        self.last_frame_number: Optional[int] = None  # of the last record handed to the writer
 
     def status(self) -> RecordingStatus:
         return RecordingStatus(self.path, self.frames, self.total, self.dropped)
@@ -346,8 +347,8 @@ class ControlLoop:
 
     def restart_schedule(self) -> None:
         """Anchor the schedule at now (nothing counts as missed), phase-locked to the camera: deadlines fall
-        FRAME_MARGIN_S after the newest frame's capture time (plus whole periods), so each cycle reads a
-        fresh frame instead of sometimes the previous one again."""
+        FRAME_MARGIN_S after a capture time, the first one after the newest frame's (which this loop has
+        already seen), so each cycle reads a fresh frame instead of sometimes the previous one again."""
         now = self._clock.now()
         frame = self._frame
         self._rescheduled = True  # a cycle running now (a command it took) must not count this as missed
@@ -355,7 +356,7 @@ class ControlLoop:
             self._next_deadline = now
         else:
             phase = frame.timestamp + FRAME_MARGIN_S
-            self._next_deadline = phase + max(0, math.ceil((now - phase) / self._period)) * self._period
+            self._next_deadline = phase + max(1, math.ceil((now - phase) / self._period)) * self._period
         self._idle_real_next = time.monotonic()
 
     def step(self) -> CycleRecord:
@@ -475,10 +476,13 @@ class ControlLoop:
 
     def _after_record(self, deadline, percept, state, applied) -> None:
         session = self._recording
-        if state.held or self._repeated:  # a repeated motor state or frame is not data: leave a gap
-            session.held += 1                # (training splits segments there)
+        # A repeated motor state, or a frame this recording already has, is not data: leave a gap (training
+        # splits segments there).
+        if state.held or percept.frame_number == session.last_frame_number:
+            session.held += 1
             session.dropped += 1
         else:
+            session.last_frame_number = percept.frame_number
             record = session.make_record(round((deadline - session.start_time) / self._period), percept, state,
                                          applied)
             session.before_submit()
