@@ -3,10 +3,10 @@
 connect(): open the port (exclusively), check the OS latency timer, ping every configured ID and check
 its model, then per motor: Status Return Level 2 (its reply drained), torque off, Operating Mode 0
 (current), Return Delay Time 0, Current Limit = the largest current a command may ask for (tau_max's, or
-``current_limit_a`` if smaller: the motor itself refuses anything beyond), Shutdown with at least the factory error bits
-(overload, electrical shock, overheating: they cut torque), the indirect addresses of ``STATE_LAYOUT``,
-Bus Watchdog 0 (cleared). EEPROM items are compared first and written only when different (flash wear).
-One initial sync read.
+``current_limit_a`` if smaller: the motor itself refuses anything beyond), Shutdown with at least the
+factory error bits (overload, electrical shock, overheating: they cut torque), the indirect addresses of
+``STATE_LAYOUT``, Bus Watchdog 0 (cleared). EEPROM items are compared first and written only when
+different (flash wear). One initial sync read.
 
 Each read() is ONE sync read of the indirect data block: hardware error status, current, velocity,
 position, input voltage, temperature and the bus watchdog for every motor. Each write() is ONE sync write
