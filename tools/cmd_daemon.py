@@ -93,12 +93,23 @@ def _maybe(value, spec: str = ".1f") -> str:
 # --- commands -----------------------------------------------------------------------------------------
 def cmd_daemon(args) -> int:
     import logging
+    import logging.handlers
+    import queue
 
     from daemon.service import Daemon
 
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return Daemon(_config(args)).run()
+    # The control thread only queues its log records; a listener thread writes them to stderr (journald
+    # under systemd), so a slow or stalled log sink never holds up a cycle or a torque off.
+    output = logging.StreamHandler(sys.stderr)
+    output.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    records: queue.SimpleQueue = queue.SimpleQueue()
+    listener = logging.handlers.QueueListener(records, output)
+    logging.basicConfig(level=args.log_level, handlers=[logging.handlers.QueueHandler(records)])
+    listener.start()
+    try:
+        return Daemon(_config(args)).run()
+    finally:
+        listener.stop()  # writes out what is queued
 
 
 def cmd_status(args) -> int:
