@@ -227,10 +227,10 @@ class DatasetWriter:
         try:
             written = os.write(self._fd, data)
         except OSError as error:
-            self._cut_to(self.frames * len(data))
+            self._cut_to(self.frames * self.layout.record_bytes)
             raise DatasetError(f"{self.path / LOG_FILE}: write failed: {error}") from None
         if written != len(data):  # a full disk first writes part of a record and raises nothing
-            self._cut_to(self.frames * len(data))
+            self._cut_to(self.frames * self.layout.record_bytes)
             raise DatasetError(f"{self.path / LOG_FILE}: only {written} of {len(data)} bytes written (disk full?); "
                                f"the {self.frames} records before it are kept")
         self.frames += 1
