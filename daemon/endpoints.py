@@ -20,6 +20,7 @@ from drivers.errors import ConfigError
 
 IPC_PATH_MAX = 107  # sun_path is 108 bytes with the terminating NUL
 ZAP_DOMAIN = b"dnctl"
+LOCAL_ZAP_DOMAIN = b"dnctl-local"
 LOCAL_HOSTS = ("localhost", "::1", "[::1]")
 
 
@@ -155,6 +156,19 @@ def apply_server_curve(socket, curve: ServerCurve) -> None:
     socket.setsockopt(zmq.CURVE_SECRETKEY, curve.secret_key)
     socket.setsockopt(zmq.ZAP_DOMAIN, ZAP_DOMAIN)
     socket.setsockopt(zmq.ZAP_ENFORCE_DOMAIN, 1)
+
+
+def refuse_old_zmtp(socket) -> None:
+    """Make libzmq refuse peers speaking ZMTP 1.0/2.0 (libzmq < 4.0, 2013) on a socket without CURVE.
+
+    Why: raw bytes on the socket file parse as old-style ZMTP frames, and such a peer could leave the REP
+    socket mid-envelope, so that the next real client's reply was lost (on a bare REP socket: 12 of 600
+    random 1 KiB payloads; ``tests/test_daemon_bad_input.py`` has one that does it every time). libzmq refuses ZMTP 1.0
+    and 2.0 on any socket with a ZAP domain set; no ZAP handler runs for it, so ZMTP 3 clients are
+    admitted as before (ZAP_ENFORCE_DOMAIN stays off)."""
+    import zmq
+
+    socket.setsockopt(zmq.ZAP_DOMAIN, LOCAL_ZAP_DOMAIN)
 
 
 def apply_client_curve(socket, curve: ClientCurve) -> None:

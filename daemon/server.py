@@ -22,13 +22,15 @@ POLL_MS = 100
 
 
 def bind_command_socket(context: zmq.Context, endpoint: str, max_message_bytes: int, curve=None) -> zmq.Socket:
-    from daemon.endpoints import apply_server_curve
+    from daemon.endpoints import apply_server_curve, refuse_old_zmtp
 
     socket = context.socket(zmq.REP)
     socket.setsockopt(zmq.LINGER, 0)
     socket.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
     if curve is not None:
-        apply_server_curve(socket, curve)
+        apply_server_curve(socket, curve)  # CURVE needs ZMTP 3: older peers are refused already
+    else:
+        refuse_old_zmtp(socket)
     socket.bind(endpoint)
     return socket
 

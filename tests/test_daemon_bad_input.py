@@ -174,17 +174,34 @@ def test_a_request_of_several_frames_is_a_bad_message_and_the_server_goes_on(dae
     assert_unharmed(daemon, before)
 
 
-def test_raw_bytes_on_the_socket_file_are_shrugged_off(daemon, endpoint):
+def zmtp1_frame(body: bytes, more: bool) -> bytes:
+    """One old-style (ZMTP 1.0) frame: length (flags byte included), flags (bit 0: more), body."""
+    return bytes([len(body) + 1, 1 if more else 0]) + body
+
+
+# Raw bytes that libzmq parses as ZMTP 1.0 unless told to refuse it: an identity frame (flagged "more"), a
+# two-frame message with no envelope delimiter, then a zero length (a protocol error). Before the command
+# socket refused old ZMTP (daemon.endpoints.refuse_old_zmtp), this left the REP socket mid-envelope and the
+# next client's reply was lost, every time; random 1 KiB payloads did it 12 times in 600.
+OLD_ZMTP_ENVELOPE_BREAKER = (zmtp1_frame(b"abc", True) + zmtp1_frame(b"defgh", True) + zmtp1_frame(b"ijklm", False)
+                             + b"\0")
+RAW_PAYLOADS = {
+    "old ZMTP envelope breaker": OLD_ZMTP_ENVELOPE_BREAKER,
+    "random bytes": os.urandom(1024),
+    "0xff + zeros": b"\xff" * 10 + b"\x00" * 100,
+    "HTTP": b"GET / HTTP/1.1\r\n\r\n",
+}
+
+
+@pytest.mark.parametrize("payload", RAW_PAYLOADS.values(), ids=RAW_PAYLOADS.keys())
+def test_raw_bytes_on_the_socket_file_are_shrugged_off(daemon, endpoint, payload):
     before = snapshot(daemon)
-    for payload in (os.urandom(1024), b"\xff" * 10 + b"\x00" * 100, b"GET / HTTP/1.1\r\n\r\n"):
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
-            raw.connect(str(daemon.runtime / "command.sock"))
-            raw.sendall(payload)
-            time.sleep(0.05)
-    # Garbage that parses as old-style ZMTP frames can hold the REP socket for a moment (seen after bursts
-    # of such connections, never for good): a client retries on a fresh socket, as docs/protocol.md says.
-    replies = (send_raw(endpoint, packed(cmd="status")) for _ in range(3))
-    assert any(reply is not None and reply["ok"] for reply in replies)
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
+        raw.connect(str(daemon.runtime / "command.sock"))
+        raw.sendall(payload)
+        time.sleep(0.05)
+    reply = send_raw(endpoint, packed(cmd="status"))  # the next client is answered at once, no retry
+    assert reply is not None and reply["ok"]
     assert_unharmed(daemon, before)
 
 
