@@ -92,8 +92,11 @@ def test_unit_conversions_are_exact_both_ways():
     for value, bits in ((-1, 16), (-41, 16), (-(2 ** 31), 32), (123, 32), (-1, 8)):
         assert to_signed(to_unsigned(value, bits), bits) == value
     assert np.array_equal(to_signed(np.array([0xFFFF, 0x8000, 0x7FFF]), 16), [-1, -32768, 32767])
-    with pytest.raises(ValueError):
-        to_unsigned(70000, 16)
+    assert to_unsigned(255, 8, signed=False) == 255 and to_unsigned(40000, 16, signed=False) == 40000
+    for value, bits, signed in ((70000, 16, True), (40000, 16, True), (-32769, 16, True), (128, 8, True),
+                                (-1, 8, False), (256, 8, False), (70000, 16, False)):
+        with pytest.raises(ValueError, match="does not fit"):
+            to_unsigned(value, bits, signed)
 
 
 def test_torque_model_rounds_clamps_and_inverts_exactly():

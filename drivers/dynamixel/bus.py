@@ -571,7 +571,7 @@ class DynamixelMotorBus(MotorBus):
 
     def _write_item(self, motor_id: int, item: ct.Item, value: int) -> None:
         writers = {1: self._packet.write1ByteTxRx, 2: self._packet.write2ByteTxRx, 4: self._packet.write4ByteTxRx}
-        encoded = to_unsigned(value, 8 * item.size)
+        encoded = to_unsigned(value, 8 * item.size, item.signed)
         for _ in range(ATTEMPTS):
             result, error = writers[item.size](self._port, motor_id, item.address, encoded)
             if result == COMM_SUCCESS:

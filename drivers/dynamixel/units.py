@@ -26,11 +26,14 @@ def to_signed(value, bits: int):
     return value - (1 << bits) if value >= 1 << (bits - 1) else value
 
 
-def to_unsigned(value: int, bits: int) -> int:
-    """The unsigned ``bits``-wide encoding of a signed integer (what goes on the wire)."""
+def to_unsigned(value: int, bits: int, signed: bool = True) -> int:
+    """The ``bits``-wide word that goes on the wire for ``value``: two's complement for a signed item, the
+    value itself for an unsigned one. ValueError outside the item's range (a signed 16-bit item takes
+    -32768..32767: 40000 would be read back by the motor as -25536)."""
     value = int(value)
-    if not -(1 << (bits - 1)) <= value < (1 << bits):
-        raise ValueError(f"{value} does not fit in {bits} bits")
+    low, high = (-(1 << (bits - 1)), 1 << (bits - 1)) if signed else (0, 1 << bits)
+    if not low <= value < high:
+        raise ValueError(f"{value} does not fit in a {'signed' if signed else 'unsigned'} {bits}-bit item")
     return value & ((1 << bits) - 1)
 
 
