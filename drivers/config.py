@@ -13,6 +13,9 @@ def require(condition: bool, key: str, reason: str) -> None:
         raise ConfigError(key, reason)
 
 
+D435_COLOUR_MAX_FPS = 60
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     """``[camera]``: which camera, at which resolution and rate.
@@ -42,6 +45,8 @@ class CameraConfig:
         require(10 <= self.frame_timeout_ms <= 60_000, "frame_timeout_ms", "must be in 10..60000 ms")
         require(self.reset_after_timeouts >= 1, "reset_after_timeouts", "must be >= 1")
         require(0 < self.fps <= 90, "fps", "must be in 1..90")
+        require(self.type != "realsense" or self.fps <= D435_COLOUR_MAX_FPS, "fps",
+                f"a D435's colour stream runs at most {D435_COLOUR_MAX_FPS} fps (90 is depth only)")
         require(self.exposure_us >= 0, "exposure_us", "must be >= 0 (0 = auto)")
         require(self.max_frame_age_s > 0, "max_frame_age_s", "must be > 0")
 

@@ -33,10 +33,11 @@ def test_file_then_overrides(tmp_path, monkeypatch):
     ("motors.ids=[1, 1]", "motors.ids"),
     ("camera.depth=3", "camera.depth"),
     ("record.dtau_max=nan", "record.dtau_max"),
+    (["camera.type=\"realsense\"", "camera.fps=90"], "camera.fps"),  # the D435's colour stops at 60
 ])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(ConfigError) as caught:
-        load_config(None, [override])
+        load_config(None, override if isinstance(override, list) else [override])
     assert caught.value.key == key
     assert key in str(caught.value)
 
