@@ -7,12 +7,17 @@ plain ``backward()`` through everything, conv block and weight gradients include
 Both are measured in the same run, interleaved in rounds so that load from other work on the machine
 hits them alike, on an untrained DynamicsNet (timing does not depend on the weights) as the eager module,
 its TorchScript export, and the planning copy (model.planning_net.planning_net: batch norm folded, frozen,
-the torque gradient by an explicit backward pass; what the daemon runs), also with its gradient taken by
-autograd instead ("planning copy, autograd"), which shows what the explicit pass saves. Each is timed at normal priority and under SCHED_FIFO (the deployed daemon's
-control thread; where not permitted, the second pass says so in a warning and runs at normal priority).
-A fixed pure-Python loop of about 1.5 ms is timed in the same rounds: its p99 / median is the machine's own
-spread, against which the planner's can be read. Target: at least 4x faster than the reference, p99 at
-most 3 ms.
+the torque gradient by an explicit backward pass, the whole step in one call; what the daemon runs), also
+with its gradient taken by autograd instead ("planning copy, autograd"), which shows what the explicit pass
+saves. Each is timed at normal priority and under SCHED_FIFO (the deployed daemon's control thread; where
+not permitted, the second pass says so in a warning and runs at normal priority).
+
+The SCHED_FIFO pass rests FIFO_REST_S every FIFO_RUN_S, outside the timed steps: Linux stops a FIFO thread
+for ~50 ms once it has run 950 ms of a second (sched_rt_runtime_us), which the daemon's thread, asleep most
+of each period, never meets, but back-to-back steps did (the naive reference's p99 was 64 ms under FIFO
+against 18 ms at normal priority, measured here). A fixed pure-Python loop of about 1.5 ms is timed in the
+same rounds: its p99 / median is the machine's own spread, against which the planner's can be read.
+Target: at least 4x faster than the reference, p99 at most 3 ms.
 """
 from __future__ import annotations
 
@@ -27,6 +32,7 @@ TAU_MAX = 0.2
 FIFO_PRIORITY = 50
 MACHINE_REFERENCE = "fixed work (machine reference)"
 MACHINE_REFERENCE_S = 0.0015
+FIFO_RUN_S, FIFO_REST_S = 0.5, 0.06
 
 
 def _naive_step(module, image, joint, candidates, target, gamma, tau_max):
@@ -49,7 +55,7 @@ def _naive_step(module, image, joint, candidates, target, gamma, tau_max):
 
 
 class _DecodeOnly:
-    """The planning copy without its ``score``: the planner then takes the gradient by autograd."""
+    """The planning copy without ``score`` and ``plan_step``: the planner then takes the gradient by autograd."""
 
     def __init__(self, net):
         self.encode, self.decode = net.encode, net.decode
@@ -120,11 +126,15 @@ def measure(m: int, rounds: int, per_round: int, fifo: int = 0) -> dict[str, tup
     gc.collect()
     gc.freeze()
     samples: dict[str, list[float]] = {name: [] for name in steps}
-    realtime_thread(fifo)
+    realtime = realtime_thread(fifo)
+    rest_due = time.perf_counter() + FIFO_RUN_S
     try:
         for _ in range(rounds):
             for name, step in steps.items():
                 for _ in range(per_round):
+                    if realtime and time.perf_counter() > rest_due:  # stay clear of RT throttling
+                        time.sleep(FIFO_REST_S)
+                        rest_due = time.perf_counter() + FIFO_RUN_S
                     began = time.perf_counter()
                     step()
                     samples[name].append(time.perf_counter() - began)

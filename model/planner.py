@@ -17,11 +17,11 @@ single step, docs/method.md, and was removed.)
 
 The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
 ``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
-TorchScript export); steps 3-4 then run by autograd. The daemon plans with the net's planning copy
-(model.planning_net), whose ``score`` does steps 3 and 4's gradient in one call with an explicit backward
-pass; which of the two is used is fixed when the planner is built (``scorer``). The candidate, joint
-and last-sequence buffers are allocated in the constructor (the target in ``set_target``) and only filled
-by ``plan``; the step's and the net's results are new tensors each cycle. Initialisers are a table
+TorchScript export); steps 1 and 3-4 then run by autograd, one call each. The daemon plans with the net's
+planning copy (model.planning_net), whose ``plan_step`` does steps 1 and 3-4 in one call, with an explicit
+backward pass; which of the two is used is fixed when the planner is built (``stepper``). The candidate,
+joint and last-sequence buffers are allocated in the constructor (the target in ``set_target``) and only
+filled by ``plan``; the step's and the net's results are new tensors each cycle. Initialisers are a table
 (``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
 """
 from __future__ import annotations
@@ -35,9 +35,8 @@ import torch
 
 from drivers.errors import DnctlError
 from model.config import PLANNER_METHODS, RANDOM_DRAWS as CONFIG_RANDOM_DRAWS, PlannerConfig
-from model.net import image_losses
 from model.perception import blurred_target
-from model.planning_net import scorer
+from model.planning_net import stepper
 
 
 class PlannerError(DnctlError, ValueError):
@@ -235,7 +234,7 @@ class Planner:
                 labels += [LABELS.index(name)] * count
                 start += count
         self._labels = tuple(labels)
-        self._score = scorer(net)
+        self._plan_step = stepper(net)
 
     # -- episode and target ------------------------------------------------------------------------------
     def reset(self, seed: Optional[int] = None) -> None:
@@ -287,11 +286,6 @@ class Planner:
         return self._previous.numpy().astype(np.float64)
 
     # -- one cycle -------------------------------------------------------------------------------------
-    def _step(self, tau: torch.Tensor, gradient: torch.Tensor) -> torch.Tensor:
-        """(B, T, M) -> (B, T, M): one normalised step per sequence, clipped to the limits."""
-        norm = gradient.flatten(1).norm(dim=1).clamp_min(1e-12)[:, None, None]
-        return (tau - self._gamma * gradient / norm).clamp_(self._low, self._high)
-
     def plan(self, image, joint) -> Plan:
         """image: (C, S, S) float32 network input; joint: (M, 3) [position rad, velocity rad/s, torque Nm].
 
@@ -316,15 +310,13 @@ class Planner:
                                f"got {tuple(image.shape)}")
         self._joint[0].copy_(torch.as_tensor(joint))
         with torch.no_grad():
-            features = self.net.encode(image[None])                        # (1, F), never back-propagated
             for fill in self._fills:
                 fill()
-            predicted, losses, best, gradient = self._score(features, self._joint, self._candidates, self._target)
-            loss_before = float(losses[best])
-            initial = self._candidates[best:best + 1]
-            optimised = self._step(initial, gradient)
-            predicted_after = self.net.decode(features, self._joint, optimised)
-            loss_after = float(image_losses(predicted_after, self._target))
+            # conv features once, never back-propagated; N candidates; one step on the best; decoded again
+            predicted, losses, best, optimised, predicted_after, after = self._plan_step(
+                image[None], self._joint, self._candidates, self._target, self._gamma, self._low, self._high)
+        loss_before, loss_after = float(losses[best]), float(after)
+        initial = self._candidates[best:best + 1]
         improved = loss_after < loss_before
         chosen, shown = (optimised[0], predicted_after[0]) if improved else (initial[0], predicted[best])
         self._previous.copy_(chosen)

@@ -4,9 +4,11 @@
 ``PlanningNet`` with batch norm folded into the preceding layers and the parameters as constants (no weight
 gradient can ever be computed). Besides ``encode`` and ``decode`` (the net's signatures and results) it has
 ``score``: the batched decode of the planner's N candidates, their losses and the torque gradient of the best
-one, by an explicit adjoint (backward) pass through the decoder instead of autograd. For these tiny batches
-PyTorch's per-operation overhead, not arithmetic, sets the time, and the explicit pass saves the second
-forward of the best candidate that autograd needs, and the autograd engine itself (bench/planner.py).
+one, by an explicit adjoint (backward) pass through the decoder instead of autograd; and ``plan_step``, one
+whole planning step in one call (encode, score, the normalised gradient step, the second decode). For these
+tiny batches PyTorch's per-operation overhead, not arithmetic, sets much of the time: the explicit pass saves
+the second forward of the best candidate that autograd needs and the autograd engine itself, and one call
+saves the Python between the steps (bench/planner.py).
 
 Shapes (F features, M actuators, T horizon, S image side, N candidates):
 
@@ -14,10 +16,14 @@ Shapes (F features, M actuators, T horizon, S image side, N candidates):
     decode(features (B|1, F), joint (B|1, M, 3), torques (B, T, M)) -> image (B, S, S)
     score(features (1, F), joint (1, M, 3), torques (N, T, M), target (S, S))
         -> predicted (N, S, S), losses (N,), best index, gradient (1, T, M) of losses[best]
+    plan_step(image (1, C, S, S), joint (1, M, 3), torques (N, T, M), target (S, S),
+              gamma (M,), low (M,), high (M,))
+        -> predicted (N, S, S), losses (N,), best index, optimised (1, T, M), its prediction (1, S, S)
+           and loss (1,); optimised = normalised_step(torques[best], gradient, gamma, low, high)
 
 The loss is the training loss, the mean over pixels of (predicted - target)^2 against the blurred target.
-``scorer(net)`` gives the same ``score`` for any net with encode/decode, by autograd:
-the planner falls back to it, and the tests check the explicit adjoint against it.
+``scorer(net)`` and ``stepper(net)`` give the same ``score`` and ``plan_step`` for any net with encode/decode,
+by autograd: the planner falls back to them, and the tests check the explicit adjoint against them.
 """
 from __future__ import annotations
 
@@ -29,6 +35,14 @@ import torch.nn.functional as F
 
 from drivers.errors import DnctlError
 from model.net import image_losses, wrap_angle
+
+
+def normalised_step(tau: torch.Tensor, gradient: torch.Tensor, gamma: torch.Tensor, low: torch.Tensor,
+                    high: torch.Tensor) -> torch.Tensor:
+    """(B, T, M) -> (B, T, M): ``tau - gamma * g / |g|`` per sequence (gamma (M,) Nm per actuator), clipped
+    to [low, high] (M,)."""
+    norm = torch.linalg.vector_norm(gradient.flatten(1), 2.0, [1]).clamp_min(1e-12)[:, None, None]
+    return torch.clamp(tau - gamma * gradient / norm, low, high)
 
 
 class PlanningNetError(DnctlError, ValueError):
@@ -140,6 +154,17 @@ class PlanningNet(torch.nn.Module):
         gradient = self._torque_gradient([a[best:best + 1] for a in out], target)
         return out[-1], losses, best, gradient
 
+    @torch.jit.export
+    def plan_step(self, image: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor, target: torch.Tensor,
+                  gamma: torch.Tensor, low: torch.Tensor, high: torch.Tensor
+                  ) -> Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One planning step (module docstring): score the candidates, step the best one, decode it again."""
+        features = self.encode(image)
+        predicted, losses, best, gradient = self.score(features, joint, torques, target)
+        optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
+        after = self.decode(features, joint, optimised)
+        return predicted, losses, best, optimised, after, image_losses(after, target)
+
 
 def planning_net(net) -> torch.jit.ScriptModule:
     """The frozen TorchScript PlanningNet of ``net``, a DynamicsNet (eager or exported; eval statistics).
@@ -159,7 +184,7 @@ def planning_net(net) -> torch.jit.ScriptModule:
         raise PlanningNetError(f"not a DynamicsNet, cannot prepare it for planning: {error}") from None
     with quiet_torchscript():
         frozen = torch.jit.freeze(torch.jit.script(PlanningNet(eager.eval()).eval()),
-                                  preserved_attrs=["encode", "decode", "score"])
+                                  preserved_attrs=["encode", "decode", "score", "plan_step"])
     _check_agreement(net, frozen, spec)
     return frozen
 
@@ -187,6 +212,28 @@ def scorer(net) -> Score:
     return lambda *args: _autograd_score(net, *args)
 
 
+PlanStep = Callable[..., Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def _step_by_parts(net, score: Score, image, joint, torques, target, gamma, low, high):
+    with torch.no_grad():
+        features = net.encode(image)
+    predicted, losses, best, gradient = score(features, joint, torques, target)
+    with torch.no_grad():
+        optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
+        after = net.decode(features, joint, optimised)
+    return predicted, losses, best, optimised, after, image_losses(after, target)
+
+
+def stepper(net) -> PlanStep:
+    """``net.plan_step`` where ``net`` has it (a PlanningNet), else the same contract from ``net.encode``,
+    ``scorer(net)`` and ``net.decode``, one call each."""
+    if callable(getattr(net, "plan_step", None)):
+        return net.plan_step
+    score = scorer(net)
+    return lambda *args: _step_by_parts(net, score, *args)
+
+
 def _check_agreement(reference, candidate, spec) -> None:
     generator = torch.Generator().manual_seed(0)
     b, s, m, t = 3, spec.image_size, spec.num_actuators, spec.horizon
@@ -203,15 +250,20 @@ def _check_agreement(reference, candidate, spec) -> None:
         predicted, losses, best, gradient = score(features, joint, torques, target)
         # each candidate alone is the best of its batch: the adjoint pass is checked for every sequence
         each = torch.cat([score(features, joint, torques[i:i + 1], target)[3] for i in range(b)])
-        results.append((best, features, predicted, losses, gradient, each))
+        limit = torch.ones(m)
+        step = stepper(module)(image, joint, torques, target, 0.25 * limit, -limit, limit)
+        results.append((best, features, predicted, losses, gradient, each, step[3], step[5]))
     (best_reference, *reference_values), (best_candidate, *candidate_values) = results
     hint = "(a model exported by an older dnctl, which did not wrap joint positions? train it again)"
     if best_reference != best_candidate:
         raise PlanningNetError(f"the planning copy picks candidate {best_candidate}, the net {best_reference} {hint}")
-    names = ("features", "prediction", "losses", "torque gradient of the best", "torque gradients")
+    names = ("features", "prediction", "losses", "torque gradient of the best", "torque gradients",
+             "optimised sequence", "loss after the step")
     for name, a, b_ in zip(names, reference_values, candidate_values):
-        # gradients of an untrained net can be ~1e-7: their tolerance scales with them
+        # gradients of an untrained net can be ~1e-7: their tolerance scales with them; the step's direction
+        # is the gradient's divided by its norm, so it takes the gradients' relative tolerance as absolute
         scale = max(1e-3, float(a.abs().max())) if "gradient" in name else max(1.0, float(a.abs().max()))
-        if not torch.allclose(a, b_, rtol=1e-3, atol=1e-5 * scale):
+        atol = 1e-3 if name == "optimised sequence" else 1e-5 * scale
+        if not torch.allclose(a, b_, rtol=1e-3, atol=atol):
             raise PlanningNetError(f"the planning copy of the net disagrees with it in its {name} "
                                    f"by {float((a - b_).abs().max()):.3g} {hint}")
