@@ -263,20 +263,21 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
     if not isinstance(message, dict):
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"a request is a map, got {type(message).__name__}")
     _string_keys(message, "request")
-    unknown = sorted(set(message) - _TOP_LEVEL)
-    if unknown:
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {unknown[0]!r} (allowed: "
-                                                   "v, cmd, args, id)")
-    version = message.get("v")
-    if version != PROTOCOL_VERSION or isinstance(version, bool):
-        raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {version!r} is not supported; "
-                                                           f"this daemon speaks version {PROTOCOL_VERSION}")
     request_id = message.get("id")
     if request_id is not None and not (
             (isinstance(request_id, int) and not isinstance(request_id, bool))
             or (isinstance(request_id, str) and len(request_id) <= 64)):
         raise ProtocolError(ErrorCode.BAD_MESSAGE, "id must be an integer or a string of at most 64 characters")
+    cmd = None
     try:  # from here on every refusal echoes the (valid) id, and the command once it is known
+        unknown = sorted(set(message) - _TOP_LEVEL)
+        if unknown:
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {unknown[0]!r} (allowed: "
+                                                       "v, cmd, args, id)")
+        version = message.get("v")
+        if version != PROTOCOL_VERSION or isinstance(version, bool):
+            raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {version!r} is not supported; "
+                                                               f"this daemon speaks version {PROTOCOL_VERSION}")
         cmd = message.get("cmd")
         if not isinstance(cmd, str):
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")

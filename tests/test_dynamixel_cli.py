@@ -17,7 +17,8 @@ def emulator():
 def test_scan_finds_ids_models_and_firmware_at_their_baud_rate(emulator, capsys):
     assert main(["motors", "scan", "--port", emulator.port]) == 1  # nothing at 1 Mbps
     assert "no motor answered" in capsys.readouterr().out
-    assert main(["motors", "scan", "--port", emulator.port, "--baud", "57600"]) == 0
+    # the port from the config when --port is not given (as for the daemon: motors.port)
+    assert main(["motors", "scan", "--set", f"motors.port={emulator.port!r}", "--baud", "57600"]) == 0
     lines = capsys.readouterr().out.splitlines()[1:]
     assert [line.split() for line in lines] == [["3", "57600", "XM430-W350", "1020", "48"],
                                                  ["7", "57600", "XM430-W350", "1020", "48"]]
@@ -25,7 +26,7 @@ def test_scan_finds_ids_models_and_firmware_at_their_baud_rate(emulator, capsys)
 
 def test_read_prints_si_states_and_reboot_clears_a_hardware_error(emulator, capsys):
     emulator.pin_present(7, position=1024, velocity=-10, current=5)
-    common = ["--port", emulator.port, "--baud", "57600", "--ids", "3", "7",
+    common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--ids", "3", "7",
               "--set", "motors.latency_timer_ms=16"]
     assert main(["motors", "read", *common, "--count", "2", "--rate", "50", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]

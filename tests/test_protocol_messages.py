@@ -44,6 +44,18 @@ def test_other_versions_are_refused(version):
     assert refused(data).code == ErrorCode.UNSUPPORTED_VERSION
 
 
+@pytest.mark.parametrize("message, code", [
+    ({"v": 2, "cmd": "status", "id": 5}, ErrorCode.UNSUPPORTED_VERSION),
+    ({"cmd": "status", "id": 5}, ErrorCode.UNSUPPORTED_VERSION),
+    ({"v": 1, "cmd": "status", "id": 5, "sudo": True}, ErrorCode.BAD_MESSAGE),
+    ({"v": 1, "cmd": "launch_missiles", "id": 5}, ErrorCode.UNKNOWN_COMMAND),
+    ({"v": 1, "cmd": "record", "args": {"minutes": "5"}, "id": 5}, ErrorCode.INVALID_ARGUMENT),
+])
+def test_a_valid_id_is_echoed_whatever_else_is_wrong(message, code):
+    error = refused(msgpack.packb(message))
+    assert error.code == code and error.id == 5
+
+
 def test_unknown_commands_are_named():
     error = refused(request(cmd="launch_missiles"))
     assert error.code == ErrorCode.UNKNOWN_COMMAND and "launch_missiles" in error.message

@@ -2,8 +2,8 @@
 ``dnctl camera list|snapshot``.
 
 They open the devices themselves (a running daemon holds the serial port exclusively, so stop it first).
-The motor commands take the rest of ``[motors]`` from the config (ids, model, limits), with --port/--baud/
---ids overriding it; they never turn torque on.
+The motor commands take ``[motors]`` from the config (port, baud rate, ids, model, limits), with --port/
+--baud/--ids overriding it; they never turn torque on.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def _motors_config(args):
     from tools.cli import load_config_from
 
     motors = load_config_from(args).motors
-    changes = {"type": "dynamixel", "port": args.port}
+    changes = {"type": "dynamixel", "port": args.port or motors.port}
     if getattr(args, "baud", None):
         changes["baudrate"] = int(args.baud)
     if getattr(args, "ids", None):
@@ -29,9 +29,12 @@ def _motors_config(args):
 def motors_scan(args) -> int:
     from drivers.dynamixel.diagnostics import SCAN_BAUDRATES, scan
 
+    from tools.cli import load_config_from
+
+    port = args.port or load_config_from(args).motors.port
     bauds = SCAN_BAUDRATES if args.baud == "all" else (int(args.baud),)
-    print(f"scanning {args.port} at {', '.join(map(str, bauds))} baud (about 1 s per rate)...", file=sys.stderr)
-    found = scan(args.port, bauds)
+    print(f"scanning {port} at {', '.join(map(str, bauds))} baud (about 1 s per rate)...", file=sys.stderr)
+    found = scan(port, bauds)
     if not found:
         print("no motor answered (check the 12 V supply, the cable, and try --baud all)")
         return 1
@@ -164,13 +167,14 @@ def register(subparsers, common) -> None:
     motors.required = True
 
     scan_parser = motors.add_parser("scan", parents=[common], help="find motors: ids, models, firmware")
-    scan_parser.add_argument("--port", required=True, help="serial port of the U2D2, e.g. /dev/ttyUSB0")
+    port_help = "serial port of the U2D2 (default: motors.port, /dev/ttyUSB0 unless configured)"
+    scan_parser.add_argument("--port", help=port_help)
     scan_parser.add_argument("--baud", type=_baud_or_all, default=1_000_000,
                              help="baud rate, or 'all' (default 1000000)")
     scan_parser.set_defaults(run=motors_scan)
 
     read_parser = motors.add_parser("read", parents=[common], help="live joint states in SI units (torque off)")
-    read_parser.add_argument("--port", required=True)
+    read_parser.add_argument("--port", help=port_help)
     read_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
     read_parser.add_argument("--ids", type=int, nargs="+", help="default: motors.ids")
     read_parser.add_argument("--count", type=int, default=0, help="reads to print (0: until Ctrl-C)")
@@ -180,14 +184,14 @@ def register(subparsers, common) -> None:
 
     reboot_parser = motors.add_parser("reboot", parents=[common],
                                       help="reboot motors (clears a latched hardware error)")
-    reboot_parser.add_argument("--port", required=True)
+    reboot_parser.add_argument("--port", help=port_help)
     reboot_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
     reboot_parser.add_argument("--ids", type=int, nargs="+", help="default: motors.ids")
     reboot_parser.set_defaults(run=motors_reboot)
 
     off_parser = motors.add_parser("torque-off", parents=[common],
                                    help="torque off on every motor (broadcast), confirmed per id")
-    off_parser.add_argument("--port", required=True)
+    off_parser.add_argument("--port", help=port_help)
     off_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
     off_parser.add_argument("--ids", type=int, nargs="+", help="ids to confirm (default: motors.ids)")
     off_parser.set_defaults(run=motors_torque_off)
