@@ -163,9 +163,11 @@ def refuse_old_zmtp(socket) -> None:
 
     Why: raw bytes on the socket file parse as old-style ZMTP frames, and such a peer could leave the REP
     socket mid-envelope, so that the next real client's reply was lost (on a bare REP socket: 12 of 600
-    random 1 KiB payloads; ``tests/test_daemon_bad_input.py`` has one that does it every time). libzmq refuses ZMTP 1.0
-    and 2.0 on any socket with a ZAP domain set; no ZAP handler runs for it, so ZMTP 3 clients are
-    admitted as before (ZAP_ENFORCE_DOMAIN stays off)."""
+    random 1 KiB payloads; ``tests/test_daemon_bad_input.py`` has one that does it every time). libzmq
+    refuses ZMTP 1.0 and 2.0 on any socket with a ZAP domain set. ZMTP 3 clients are admitted as before
+    while no ZAP handler runs in the context (ZAP_ENFORCE_DOMAIN stays off): the daemon starts one only with
+    CURVE, which replaces this. (A handler would be asked about every NULL peer, and a pyzmq allow/deny list
+    would refuse them.)"""
     import zmq
 
     socket.setsockopt(zmq.ZAP_DOMAIN, LOCAL_ZAP_DOMAIN)

@@ -19,11 +19,12 @@ Shapes (F features, M actuators, T horizon, S image side, N candidates):
     plan_step(image (1, C, S, S), joint (1, M, 3), torques (N, T, M), target (S, S),
               gamma (M,), low (M,), high (M,))
         -> predicted (N, S, S), losses (N,), best index, optimised (1, T, M), its prediction (1, S, S)
-           and loss (1,); optimised = normalised_step(torques[best], gradient, gamma, low, high)
+           and loss (1,); optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
 
 The loss is the training loss, the mean over pixels of (predicted - target)^2 against the blurred target.
 ``scorer(net)`` and ``stepper(net)`` give the same ``score`` and ``plan_step`` for any net with encode/decode,
-by autograd: the planner falls back to them, and the tests check the explicit adjoint against them.
+the gradient by autograd: the planner falls back to them; the tests check the explicit adjoint against
+``scorer``, and ``planning_net`` checks the copy against both.
 """
 from __future__ import annotations
 
@@ -169,9 +170,10 @@ class PlanningNet(torch.nn.Module):
 def planning_net(net) -> torch.jit.ScriptModule:
     """The frozen TorchScript PlanningNet of ``net``, a DynamicsNet (eager or exported; eval statistics).
 
-    Checked against ``net`` on random inputs (features, predictions, and the torque gradients of ``score``,
-    the best candidate's and each one's alone, against autograd through ``net``). Raises PlanningNetError
-    if ``net`` is not a DynamicsNet layout or the copy disagrees with it.
+    Checked against ``net`` on random inputs (features, predictions, the torque gradients of ``score``, the
+    best candidate's and each one's alone, and ``plan_step``'s optimised sequence and loss after the step,
+    against autograd through ``net``). Raises PlanningNetError if ``net`` is not a DynamicsNet layout or the
+    copy disagrees with it.
     """
     from model.loading import quiet_torchscript
     from model.net import DynamicsNet, NetSpec

@@ -276,6 +276,8 @@ def test_the_planning_copy_of_a_dynamics_net_agrees_with_it_and_plans_the_same()
     net = _net_with_batch_norm_statistics(2, 5)
     copy = planning_net(script(net))
     assert "batch_norm" not in str(copy.decode.graph)
+    from model.planning_net import stepper
+    assert stepper(copy) == copy.plan_step  # the one-call step survives freezing (else: the slower by-parts path)
     image = (np.random.default_rng(0).random((3, S, S)) < 0.2).astype(np.float32)
     plans = []
     for module in (net, copy):
