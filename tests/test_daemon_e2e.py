@@ -12,12 +12,16 @@ import pytest
 from test_daemon_support import DNCTL, ROOT, DaemonProcess, png_bytes, wait_until
 
 
-@pytest.fixture(scope="module")
-def daemon():
+def start_daemon():
     # Deprecation warnings as errors: torch's TorchScript notices (load-model below) must never break it.
     process = DaemonProcess(clock="lockstep", env={"PYTHONWARNINGS": "error::DeprecationWarning"}).start()
     yield process
     process.cleanup()
+
+
+daemon = pytest.fixture(scope="module")(start_daemon)
+# A daemon of its own for the test that loads a model: the shared one must keep none, whatever the order.
+model_daemon = pytest.fixture(scope="module")(start_daemon)
 
 
 def idle(daemon) -> bool:
@@ -205,7 +209,8 @@ def rod_model(tmp_path_factory):
     return export_model(net, make_metadata(net, 0.2), tmp_path_factory.mktemp("model") / "rod_T5.pt")
 
 
-def test_load_model_then_set_target_controls_and_stop_idles(daemon, rod_model, tmp_path):
+def test_load_model_then_set_target_controls_and_stop_idles(model_daemon, rod_model, tmp_path):
+    daemon = model_daemon
     result = daemon.dnctl("load-model", str(rod_model), check=True)
     assert "T=5, M=1, 3 channels, 64 px" in result.stdout
     assert daemon.status()["model"]["horizon"] == 5

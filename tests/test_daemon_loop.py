@@ -247,16 +247,18 @@ def test_device_error_faults_and_reset_fault_recovers():
 
 
 class SlowToReconnectCamera(FlakyCamera):
+    clock: LockstepClock  # set by the test: reopening the camera takes 0.3 s of it, 9 periods
+
     def _connect(self):
-        time.sleep(0.3)  # a camera's first frame takes time
+        self.clock.advance(0.3)  # a camera's first frame takes time
         super()._connect()
 
 
 def test_a_reset_fault_command_taken_by_a_cycle_counts_no_overruns():
-    # The daemon's way: the command reaches the loop through the mailbox, inside a cycle; the seconds spent
-    # reopening devices are on purpose, not missed deadlines (10 periods here).
-    from drivers.clock import RealClock
-    loop, motors, sink = make_loop(clock=RealClock(), camera_cls=SlowToReconnectCamera)
+    # The daemon's way: the command reaches the loop through the mailbox, inside a cycle; the time spent
+    # reopening devices is on purpose, not missed deadlines. On the lockstep clock the count is exact.
+    clock = SlowToReconnectCamera.clock = LockstepClock()
+    loop, motors, sink = make_loop(clock=clock, camera_cls=SlowToReconnectCamera)
     try:
         with loop:
             FlakyCamera.broken = True
@@ -264,8 +266,10 @@ def test_a_reset_fault_command_taken_by_a_cycle_counts_no_overruns():
             assert loop.mode is Mode.FAULT
             FlakyCamera.broken = False
             reset = loop.mailbox.post(loop.reset_fault)
+            started = clock.now()
             loop.run(cycles=3)
             assert reset.result(0) is Mode.IDLE and loop.mode is Mode.IDLE
+            assert clock.now() - started >= 0.3  # the reconnect did take its time
             assert loop.overruns == 0
     finally:
         FlakyCamera.broken = False
@@ -467,7 +471,7 @@ def test_record_refused_unless_idle():
             loop.start_record(record_session(ListWriter()))
 
 
-def test_a_full_writer_drops_and_counts_under_a_real_clock_but_waits_in_lockstep():
+def test_a_full_writer_drops_and_counts_unless_the_session_waits_before_submitting():
     loop, _, sink = make_loop()
     with loop:
         loop.start_record(record_session(ListWriter(capacity=5), total=10))
@@ -486,6 +490,26 @@ def test_a_full_writer_drops_and_counts_under_a_real_clock_but_waits_in_lockstep
         loop.run(until=lambda r: loop.mode is Mode.IDLE)
     assert len(writer.records) == 10
     assert [e for e in sink.events if e.kind == "record_done"][0].dropped == 0
+
+
+def test_the_lockstep_wait_holds_while_the_writer_queue_is_full_and_gives_up_at_its_deadline(monkeypatch):
+    """daemon.recording's waiter, the before_submit of a lockstep recording (RecordingFactory.create)."""
+    from daemon import recording
+
+    class DrainingRecorder:  # the queue is full for the first four looks, then one record is written
+        looks = 0
+
+        def status(self):
+            self.looks += 1
+            return SimpleNamespace(queued=4 if self.looks < 5 else 3)
+
+    draining = DrainingRecorder()
+    recording._waiter(draining, capacity=4)()
+    assert draining.looks == 5  # it waited for room, and went on as soon as there was some
+    stuck = DrainingRecorder()
+    stuck.status = lambda: SimpleNamespace(queued=4)
+    monkeypatch.setattr(recording, "LOCKSTEP_WAIT_S", 0.01)
+    recording._waiter(stuck, capacity=4)()  # a writer that never drains does not hang the loop
 
 
 def test_close_while_controlling_turns_torque_off(monkeypatch):

@@ -1,4 +1,5 @@
 """Protocol 2.0 framing, units and fault decoding, checked against the real dynamixel_sdk where it has them."""
+import dynamixel_sdk as sdk  # installed by make install: a broken install fails, never skips
 import numpy as np
 import pytest
 
@@ -8,8 +9,6 @@ from drivers.dynamixel.faults import HardwareError, describe_hardware_error, des
 from drivers.dynamixel.units import (CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, TorqueModel,
                                      amps_to_current, current_to_amps, position_to_rad, rad_s_to_velocity,
                                      rad_to_position, to_signed, to_unsigned, velocity_to_rad_s)
-
-sdk = pytest.importorskip("dynamixel_sdk")
 
 
 def test_crc16_matches_the_sdk():

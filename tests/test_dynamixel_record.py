@@ -16,8 +16,10 @@ def test_record_mode_on_the_emulated_bus_writes_every_frame(tmp_path):
     assert run.frames_planned == 60 and run.frames == 60 and run.dropped == 0
     (path,) = list(tmp_path.iterdir())
     dataset = open_dataset(path)
-    if run.overruns == 0:
-        assert dataset.segments() == [(0, 60)]
+    # every frame in order; a gap only where the loop skipped slots (machine stalls are counted, not failed)
+    segments = dataset.segments()
+    assert np.all(np.diff(dataset.frame_index) > 0) and sum(b - a for a, b in segments) == 60
+    assert len(segments) - 1 <= run.overruns
     assert run.joint_range[1] - run.joint_range[0] > 0.05  # random torque moved the emulated rod
     assert np.max(np.abs(dataset.command)) <= 0.2 + 1e-9
     # the recorded command is what the bus applied: whole Goal Current units of the W350's torque constant

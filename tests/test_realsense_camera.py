@@ -9,6 +9,7 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
+import pyrealsense2 as rs  # installed by make install (with libusb-1.0): a broken install fails, never skips
 import pytest
 
 from drivers.checker import check_camera
@@ -20,10 +21,8 @@ from drivers.realsense import source as source_module
 from drivers.realsense import sdk as rs_sdk
 from drivers.realsense.camera import RealSenseCamera
 from drivers.realsense.source import PipelineSource
+from drivers.realsense.software import SoftwareD435
 from drivers.registry import BackendContext, create_camera
-
-rs = pytest.importorskip("pyrealsense2")
-from drivers.realsense.software import SoftwareD435  # noqa: E402  (needs pyrealsense2)
 
 W, H = 320, 240
 

@@ -1,11 +1,10 @@
 """``dnctl camera list|snapshot`` without a camera."""
 import cv2
 import numpy as np
+import pyrealsense2  # noqa: F401  installed by make install: a broken install fails, never skips
 import pytest
 
 from tools.cli import main
-
-pytest.importorskip("pyrealsense2")
 
 
 def test_camera_list_says_when_there_is_no_camera(capsys):

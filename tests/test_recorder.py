@@ -142,8 +142,9 @@ def test_an_unexpected_writer_error_ends_the_recording_with_its_reason(tmp_path,
 
 
 def test_recorder_refuses_an_existing_recording_and_bad_records(tmp_path):
-    Recorder(tmp_path / "rec", {}, RecordConfig()).start().submit(make_record(0))
-    time.sleep(0.2)
+    first = Recorder(tmp_path / "rec", {}, RecordConfig()).start()
+    first.submit(make_record(0))
+    assert first.stop().frames == 1  # written and closed: its thread and lock gone before the next test
     with pytest.raises(DatasetError, match="never overwritten"):
         Recorder(tmp_path / "rec", {}, RecordConfig()).start()
     recorder = Recorder(tmp_path / "two", {}, RecordConfig()).start()
