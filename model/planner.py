@@ -17,12 +17,12 @@ single step, docs/method.md, and was removed.)
 
 The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
 ``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
-TorchScript export); steps 1 and 3-4 then run one call each, the gradient by autograd. The daemon plans with the net's
-planning copy (model.planning_net), whose ``plan_step`` does steps 1 and 3-4 in one call, with an explicit
-backward pass; which of the two is used is fixed when the planner is built (``stepper``). The candidate,
-joint and last-sequence buffers are allocated in the constructor (the target in ``set_target``) and only
-filled by ``plan``; the step's and the net's results are new tensors each cycle. Initialisers are a table
-(``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
+TorchScript export); steps 1 and 3-4 then run one call each, the gradient by autograd. The daemon plans
+with the net's planning copy (model.planning_net), whose ``plan_step`` does steps 1 and 3-4 in one call,
+with an explicit backward pass; which of the two is used is fixed when the planner is built (``stepper``).
+The candidate, joint and last-sequence buffers are allocated in the constructor (the target in
+``set_target``) and only filled by ``plan``; the step's and the net's results are new tensors each cycle.
+Initialisers are a table (``INITIALISERS``) of factories that bind a slice of the candidate buffer once.
 """
 from __future__ import annotations
 
