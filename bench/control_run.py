@@ -6,7 +6,9 @@ rod's A1 target (`set_target`) and controls toward it with its default planner w
 process (every cycle record, images every third). Figures: deadline misses (skipped slots), cycle time
 p50/p99/max, plan time, wake lateness, telemetry lost, chamfer. Reference in the same run, concurrently: the
 bare absolute-deadline sleep loop (bench/realtime_daemon.py) in its own process at the same priority, and the
-CPU time the hypervisor took (steal), so that a miss can be told from a machine stall. The model is
+CPU time the hypervisor took (steal), so that a miss can be told from a machine stall. Each overrunning
+cycle is listed with its phases, the control thread's CPU time in it (telemetry ``timing.cpu``) and the steal
+sampled around it: a cycle whose work took a fraction of a period of CPU was stalled, not slow. The model is
 $DNCTL_BENCH_MODEL, else bench-out/training/rod_T10.pt (made by ``python -m bench training``) when present,
 else an untrained rod model exported for the run (a cycle's cost does not depend on the weights; the chamfer
 figure then means nothing). Target: 0 misses. ``--quick``: 30 seconds.
@@ -19,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.realtime_daemon import PRIORITY, ROOT, BenchDaemon, percentiles_ms, stall_accounting, steal_s
+from bench.realtime_daemon import (PRIORITY, ROOT, BenchDaemon, StealSampler, percentiles_ms, stall_accounting,
+                                   steal_s)
 
 TRAINED_MODEL = ROOT / "bench-out" / "training" / "rod_T10.pt"
 
@@ -49,7 +52,7 @@ def run(quick: bool) -> None:
         model, kind = _model_path(bench.home)
         client.call("load_model", path=str(model))
         target = _target_png(config, bench.home / "target.png").read_bytes()
-        with bench.telemetry() as telemetry:
+        with bench.telemetry() as telemetry, StealSampler() as sampler:
             time.sleep(0.5)
             frames = int(seconds * rate)
             bench.start_reference(frames)
@@ -73,11 +76,12 @@ def run(quick: bool) -> None:
                 if message["mode"] == "CONTROL":
                     timing = message["timing"]
                     cycles.append((timing["lateness"], timing["total"], timing["plan"], message["overruns"],
-                                   message["time"], message["chamfer"]))
+                                   message["time"], message["chamfer"], timing["cpu"]))
             client.call("stop")
             steal = steal_s() - steal_before
             reference_kind, bare = bench.reference()
             fifo = bench.control_thread_fifo()
+            warnings = [line for line in bench.log().splitlines() if "deadline missed" in line]
     timing = np.array(cycles)
     period = 1.0 / rate
     misses = int(timing[-1, 3] - timing[0, 3])
@@ -89,7 +93,27 @@ def run(quick: bool) -> None:
           f"(machine stalls); hypervisor steal during the run {steal:.2f} s")
     print(f"  cycle time (wake -> write): {percentiles_ms(timing[:, 1])}  (period {1000 * period:.1f} ms)")
     print(f"  plan time                 : {percentiles_ms(timing[:, 2])}")
+    print(f"  on the CPU, to the write  : {percentiles_ms(timing[:, 6])}")
     print(f"  wake lateness, daemon     : {percentiles_ms(timing[:, 0])}")
     print(f"  wake lateness, bare loop  : {percentiles_ms(bare[:, 1] * 1e3)}")
     print(f"  cycle-time p99 / period: {np.percentile(timing[:, 1], 99) / (1000 * period):.2f}; chamfer to A1 "
           f"median {np.median(timing[:, 5]):.0f} px over the run")
+    _print_misses(timing, period, sampler, warnings)
+
+
+def _print_misses(timing: np.ndarray, period: float, sampler: StealSampler, warnings: list[str]) -> None:
+    """Each missed deadline's cycle (the one before the overrun count rose): where its time went, how much of
+    it the control thread was on the CPU, and the steal the hypervisor took around it."""
+    late = np.flatnonzero(np.diff(timing[:, 3]) > 0)
+    if not len(late):
+        return
+    fits = 0
+    print(f"  the {len(late)} cycle(s) that overran (times in ms; off-CPU = to the write minus on the CPU):")
+    for k in late:
+        start, total, plan, cpu = timing[k, 4], timing[k, 1], timing[k, 2], timing[k, 6]
+        steal = sampler.within(start, start + period) * 1e3
+        fits += cpu < 0.75 * period * 1e3
+        print(f"    t={start - timing[0, 4]:7.1f} s  to the write {total:5.1f}  plan {plan:5.1f}  on the CPU "
+              f"{cpu:5.1f}  off-CPU {total - cpu:5.1f}  steal around it {steal:3.0f}")
+    print(f"  {fits} of {len(late)} overrunning cycles used under 3/4 of a period of CPU: the thread was kept off "
+          f"the CPU, not slowed by its work; the daemon logged {len(warnings)} overrun warning(s)")

@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -52,6 +53,39 @@ def steal_s() -> float:
         return int(fields[8]) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return 0.0
+
+
+class StealSampler:
+    """``with StealSampler() as steal:`` samples steal_s() every ``interval_s`` on a thread of this process;
+    ``steal.within(start, end)`` is the steal (s, all CPUs) over that CLOCK_MONOTONIC span, widened to the
+    samples around it (/proc/stat counts in 10 ms ticks, so this is coarse by design)."""
+
+    def __init__(self, interval_s: float = 0.02):
+        self._interval_s = interval_s
+        self._samples: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="steal-sampler", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._samples.append((time.monotonic(), steal_s()))
+            self._stop.wait(self._interval_s)
+
+    def __enter__(self) -> "StealSampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def within(self, start: float, end: float) -> float:
+        samples = np.array(self._samples)
+        if len(samples) < 2:
+            return float("nan")
+        first = max(int(np.searchsorted(samples[:, 0], start, side="right")) - 1, 0)
+        last = min(int(np.searchsorted(samples[:, 0], end, side="left")), len(samples) - 1)
+        return float(samples[last, 1] - samples[first, 1])
 
 
 def percentiles_ms(values_ms) -> str:

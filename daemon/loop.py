@@ -67,7 +67,11 @@ REPHASE_S = 0.002
 # reset_fault may block the control thread this long (a camera's first frame can take 10 s, motor reboots
 # seconds) before the heartbeat, and with it the systemd watchdog, counts the loop as stalled.
 RESET_FAULT_MAX_S = 30.0
+# At most one overrun warning this often (the others are counted into the next one): a machine that stalls
+# often must not also flood the journal from the control thread.
+OVERRUN_LOG_INTERVAL_S = 10.0
 _tick = time.perf_counter  # work durations: real time, whatever the loop clock
+_thread_cpu = time.thread_time  # this thread's CPU time (excludes hypervisor steal): tells stalls from work
 
 
 class ModeError(ProtocolError):
@@ -230,6 +234,9 @@ class ControlLoop:
         self._rescheduled = False  # restart_schedule ran during this cycle
         self._repeated_frames = 0
         self._next_deadline = 0.0
+        self._started_cpu = 0.0
+        self._unreported_overruns = 0
+        self._next_overrun_log = 0.0
         self._idle_real_next = 0.0
         self._zero = np.zeros(motors.num_actuators)
         self._zero.setflags(write=False)
@@ -368,6 +375,7 @@ class ControlLoop:
         self._pace(deadline)
         lateness = self._clock.now() - deadline
         started = _tick()
+        self._started_cpu = _thread_cpu()
         self._rescheduled = False
         self.mailbox.drain()
         self._drain_events()
@@ -397,8 +405,23 @@ class ControlLoop:
             missed = int((end - following) // self._period) + 1
             self._overruns += missed
             following += missed * self._period
+            self._report_overrun(record.timing, _tick() - started, missed, finished)
         self._next_deadline = following
         return record
+
+    def _report_overrun(self, timing: CycleTiming, whole: float, missed: int, now: float) -> None:
+        """Log where an overrunning cycle's time went (rate-limited; ``whole``: wake-up to after the sinks)."""
+        self._unreported_overruns += missed
+        if now < self._next_overrun_log:
+            return
+        self._next_overrun_log = now + OVERRUN_LOG_INTERVAL_S
+        log.warning("deadline missed: %d slot(s) skipped since the last report (%d in all); the cycle: read "
+                    "%.1f, perception %.1f, plan %.1f, write %.1f, after the write %.1f ms; on the CPU %.1f of "
+                    "the %.1f ms to the write (the rest: hypervisor steal, other threads)",
+                    self._unreported_overruns, self._overruns, timing.read * 1e3, timing.perception * 1e3,
+                    timing.plan * 1e3, timing.write * 1e3,
+                    (whole - timing.total) * 1e3, timing.cpu * 1e3, timing.total * 1e3)
+        self._unreported_overruns = 0
 
     # --- pacing -------------------------------------------------------------------------------------
     def _pace_for(self, mode: Mode) -> Callable[[float], None]:
@@ -442,7 +465,7 @@ class ControlLoop:
         chamfer = self._score(percept)
         done = _tick()
         timing = CycleTiming(lateness=lateness, read=read_done - started, perception=done - read_done, plan=0.0,
-                             write=0.0, total=done - started)
+                             write=0.0, total=done - started, cpu=_thread_cpu() - self._started_cpu)
         return CycleRecord(index=self._index, time=deadline, mode=self._mode, state=state, percept=percept,
                            torque=self._zero, torque_on=False, output=None, chamfer=chamfer, target=self._target,
                            overruns=self._overruns, timing=timing)
@@ -459,14 +482,15 @@ class ControlLoop:
         chamfer = self._score(percept)
         self._after_write(deadline, percept, state, applied)
         timing = CycleTiming(lateness=lateness, read=read_done - started, perception=perceived - read_done,
-                             plan=planned - perceived, write=written - planned, total=written - started)
+                             plan=planned - perceived, write=written - planned, total=written - started,
+                             cpu=_thread_cpu() - self._started_cpu)
         return CycleRecord(index=self._index, time=deadline, mode=mode, state=state, percept=percept,
                            torque=applied.torque, torque_on=True, output=output, chamfer=chamfer,
                            target=self._target, overruns=self._overruns, timing=timing)
 
     def _cycle_fault(self, deadline: float, lateness: float, started: float) -> CycleRecord:
         timing = CycleTiming(lateness=lateness, read=0.0, perception=0.0, plan=0.0, write=0.0,
-                             total=_tick() - started)
+                             total=_tick() - started, cpu=_thread_cpu() - self._started_cpu)
         return CycleRecord(index=self._index, time=deadline, mode=Mode.FAULT, state=None, percept=None,
                            torque=self._zero, torque_on=False, output=None, chamfer=None, target=self._target,
                            overruns=self._overruns, timing=timing)

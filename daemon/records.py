@@ -33,7 +33,9 @@ TRANSITIONS: dict[Mode, frozenset] = {
 class CycleTiming:
     """Seconds. lateness: wake-up after the deadline, on the loop clock (0 in lockstep). Work durations
     on the real performance counter: read (camera + motors), perception, plan (the policy), write (safety
-    filter + motor write), total (wake-up to the end of the write, commands included)."""
+    filter + motor write), total (wake-up to the end of the write, commands included). cpu: the control
+    thread's CPU time over ``total``; ``total - cpu`` is time it was off the CPU (hypervisor steal, another
+    thread holding the GIL or the core), which tells a stalled machine from a slow computation."""
 
     lateness: float
     read: float
@@ -41,6 +43,7 @@ class CycleTiming:
     plan: float
     write: float
     total: float
+    cpu: float
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,7 @@ def cycle_message(record: CycleRecord) -> dict:
         "chamfer": record.chamfer, "overruns": record.overruns,
         "timing": {"lateness": _ms(timing.lateness), "read": _ms(timing.read),
                    "perception": _ms(timing.perception), "plan": _ms(timing.plan),
-                   "write": _ms(timing.write), "total": _ms(timing.total)},
+                   "write": _ms(timing.write), "total": _ms(timing.total), "cpu": _ms(timing.cpu)},
     }
 
 

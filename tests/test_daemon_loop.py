@@ -118,6 +118,35 @@ def test_overruns_are_skipped_and_counted_never_caught_up():
     assert sink.cycles[-1].overruns == 2
 
 
+def test_an_overrun_is_logged_with_where_the_time_went_and_the_log_is_rate_limited(caplog):
+    clock = LockstepClock()
+    loop, motors, sink = make_loop(clock)
+    # cycles 3 and 5 each take 1.5 periods: one slot missed each; the second is counted into the next report
+    policy = ScriptedPolicy(lambda n: (clock.advance(1.5 * PERIOD) if n in (3, 5) else None, [0.0, 0.0])[1])
+    with caplog.at_level("WARNING", logger="dnctl.loop"):
+        with loop:
+            loop.load_policy(policy, INFO)
+            loop.set_target(TARGET)
+            loop.run(cycles=8)
+    assert loop.overruns == 2
+    warnings = [r.getMessage() for r in caplog.records if r.getMessage().startswith("deadline missed")]
+    assert len(warnings) == 1
+    assert "1 slot(s) skipped since the last report (1 in all)" in warnings[0]
+    assert "plan" in warnings[0] and "on the CPU" in warnings[0]
+
+
+def test_cycle_timing_tells_time_off_the_cpu_from_work():
+    loop, motors, sink = make_loop()
+    # a policy that sleeps: its time is plan time but not the control thread's CPU time
+    policy = ScriptedPolicy(lambda n: (time.sleep(0.05), [0.0, 0.0])[1])
+    with loop:
+        loop.load_policy(policy, INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=3)
+    timing = [r.timing for r in sink.cycles if r.mode is Mode.CONTROL]
+    assert timing and all(t.plan >= 0.05 and t.cpu < 0.5 * t.plan and t.cpu > 0 for t in timing)
+
+
 def test_no_model_means_the_target_is_stored_and_control_refused():
     loop, motors, sink = make_loop()
     with loop:
