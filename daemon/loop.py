@@ -463,9 +463,9 @@ class ControlLoop:
     def _cycle_idle(self, deadline: float, lateness: float, started: float) -> CycleRecord:
         state, percept, read_done = self._sense()
         chamfer = self._score(percept)
-        done = _tick()
+        done, done_cpu = _tick(), _thread_cpu()
         timing = CycleTiming(lateness=lateness, read=read_done - started, perception=done - read_done, plan=0.0,
-                             write=0.0, total=done - started, cpu=_thread_cpu() - self._started_cpu)
+                             write=0.0, total=done - started, cpu=done_cpu - self._started_cpu)
         return CycleRecord(index=self._index, time=deadline, mode=self._mode, state=state, percept=percept,
                            torque=self._zero, torque_on=False, output=None, chamfer=chamfer, target=self._target,
                            overruns=self._overruns, timing=timing)
@@ -478,12 +478,12 @@ class ControlLoop:
         planned = _tick()
         torque = self._safety.filter(output.torque, percept.timestamp, self._clock.now())
         applied = self._motors.write(torque)
-        written = _tick()
+        written, written_cpu = _tick(), _thread_cpu()
         chamfer = self._score(percept)
         self._after_write(deadline, percept, state, applied)
         timing = CycleTiming(lateness=lateness, read=read_done - started, perception=perceived - read_done,
                              plan=planned - perceived, write=written - planned, total=written - started,
-                             cpu=_thread_cpu() - self._started_cpu)
+                             cpu=written_cpu - self._started_cpu)
         return CycleRecord(index=self._index, time=deadline, mode=mode, state=state, percept=percept,
                            torque=applied.torque, torque_on=True, output=output, chamfer=chamfer,
                            target=self._target, overruns=self._overruns, timing=timing)

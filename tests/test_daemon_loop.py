@@ -59,14 +59,14 @@ class Recorder:
         return [e.kind for e in self.events]
 
 
-def make_loop(clock=None, rate_limit=0.0, stale=0.5, camera_cls=FakeCamera):
+def make_loop(clock=None, rate_limit=0.0, stale=0.5, camera_cls=FakeCamera, chamfer=stub_chamfer):
     clock = clock or LockstepClock()
     camera = camera_cls(CameraConfig(type="fake"), clock=clock.now)
     motors = FakeMotorBus(MotorsConfig(type="fake", ids=(1, 2), tau_max=TAU), clock=clock.now)
     sink = Recorder()
     loop = ControlLoop(clock=clock, camera=camera, motors=motors, perception=StubPerception(),
                        safety=SafetyFilter(motors.tau_max, rate_limit, stale), period=PERIOD,
-                       chamfer=stub_chamfer, max_frame_age_s=0.2, sinks=[sink.cycle], event_sinks=[sink.event])
+                       chamfer=chamfer, max_frame_age_s=0.2, sinks=[sink.cycle], event_sinks=[sink.event])
     return loop, motors, sink
 
 
@@ -145,6 +145,24 @@ def test_cycle_timing_tells_time_off_the_cpu_from_work():
         loop.run(cycles=3)
     timing = [r.timing for r in sink.cycles if r.mode is Mode.CONTROL]
     assert timing and all(t.plan >= 0.05 and t.cpu < 0.5 * t.plan and t.cpu > 0 for t in timing)
+
+
+def burn_cpu(seconds: float) -> None:
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        pass
+
+
+def test_cycle_cpu_time_covers_the_same_span_as_the_cycle_time():
+    # the chamfer runs after the write, outside ``total``: its CPU time must not be counted in ``cpu``
+    loop, motors, sink = make_loop(chamfer=lambda a, b: (burn_cpu(0.03), 0.0)[1])
+    policy = ScriptedPolicy(lambda n: [0.0, 0.0])
+    with loop:
+        loop.load_policy(policy, INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=3)
+    assert len(sink.cycles) == 3
+    assert all(r.timing.cpu <= r.timing.total + 1e-3 for r in sink.cycles)
 
 
 def test_no_model_means_the_target_is_stored_and_control_refused():
