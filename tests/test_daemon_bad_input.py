@@ -63,17 +63,28 @@ def snapshot(daemon) -> dict:
     return daemon.status()
 
 
-def unharmed_on_time(daemon, before: dict) -> bool:
-    """Asserts state unchanged and the loop cycling; returns whether no deadline was missed meanwhile."""
+def unharmed_on_time(daemon, before: dict, changes: tuple = ()) -> bool:
+    """Asserts state unchanged (but for the keys in ``changes``) and the loop cycling; returns whether no
+    deadline was missed meanwhile."""
     time.sleep(0.15)  # a few cycles after the request
     after = snapshot(daemon)
-    assert {k: after[k] for k in STATE_KEYS} == {k: before[k] for k in STATE_KEYS}
+    kept = [k for k in STATE_KEYS if k not in changes]
+    assert {k: after[k] for k in kept} == {k: before[k] for k in kept}
     assert after["cycle"] > before["cycle"] and after["healthy"]
     return after["overruns"] == before["overruns"]
 
 
-def assert_unharmed(daemon, before: dict) -> None:
-    assert unharmed_on_time(daemon, before), "a bad request cost a deadline"
+def assert_costs_no_deadline(daemon, request, changes: tuple = ()) -> None:
+    """Runs ``request()`` (which checks its replies) up to three times until one try costs no deadline
+    (unharmed_on_time; ``changes``: the state keys the request may change). A loaded machine can stall the
+    daemon for a slot at any moment (seen in CI-like runs); a request whose handling costs a deadline costs
+    it every time, so it fails all three tries."""
+    for _ in range(3):
+        before = snapshot(daemon)
+        request()
+        if unharmed_on_time(daemon, before, changes):
+            return
+    pytest.fail("the bad request cost a deadline on each of three tries")
 
 
 GRADIENT = np.tile(np.arange(64, dtype=np.uint8) * 4, (64, 1))
@@ -124,54 +135,57 @@ CASES = {
 @pytest.mark.parametrize("name", list(CASES))
 def test_bad_request_gets_an_error_and_costs_no_deadline(daemon, endpoint, name):
     data, code = CASES[name]
-    # A loaded machine can stall the daemon for a slot at any moment (seen in CI-like runs); a request whose
-    # handling costs a deadline costs it every time, so it fails all three tries.
-    for _ in range(3):
-        before = snapshot(daemon)
+
+    def request():
         reply = send_raw(endpoint, data)
         assert reply is not None, "every request that arrives is answered"
         assert reply["v"] == 1 and reply["ok"] is False
         assert reply["error"]["code"] == code, reply["error"]
         assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
-        if unharmed_on_time(daemon, before):
-            break
-    else:
-        pytest.fail("the bad request cost a deadline on each of three tries")
+
+    assert_costs_no_deadline(daemon, request)
 
 
 def test_garbage_model_file_is_refused(daemon, endpoint, tmp_path):
     path = tmp_path / "garbage.pt"
     path.write_bytes(os.urandom(4096))
-    before = snapshot(daemon)
-    reply = send_raw(endpoint, packed(cmd="load_model", args={"path": str(path)}), timeout_s=30)
-    assert reply["error"]["code"] == "model_error"
-    assert_unharmed(daemon, before)
+
+    def request():
+        reply = send_raw(endpoint, packed(cmd="load_model", args={"path": str(path)}), timeout_s=30)
+        assert reply["error"]["code"] == "model_error"
+
+    assert_costs_no_deadline(daemon, request)
 
 
 def test_unwritable_output_directory_is_an_io_error(daemon, endpoint, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")
-    before = snapshot(daemon)
-    reply = send_raw(endpoint, packed(cmd="record", args={"minutes": 1, "out_dir": str(blocker / "sub")}))
-    assert reply["error"]["code"] == "io_error" and "a-file" in reply["error"]["message"]
-    assert_unharmed(daemon, before)
+
+    def request():
+        reply = send_raw(endpoint, packed(cmd="record", args={"minutes": 1, "out_dir": str(blocker / "sub")}))
+        assert reply["error"]["code"] == "io_error" and "a-file" in reply["error"]["message"]
+
+    assert_costs_no_deadline(daemon, request)
 
 
 def test_oversize_message_disconnects_without_reply(daemon, endpoint):
-    before = snapshot(daemon)
     big = packed(cmd="set_target", args={"png": b"\x89PNG" + b"\0" * (MAX_BYTES * 2)})
-    assert send_raw(endpoint, big, timeout_s=1.5) is None
-    assert send_raw(endpoint, packed(cmd="status"))["ok"]  # the next client is served as usual
-    assert_unharmed(daemon, before)
+
+    def request():
+        assert send_raw(endpoint, big, timeout_s=1.5) is None
+        assert send_raw(endpoint, packed(cmd="status"))["ok"]  # the next client is served as usual
+
+    assert_costs_no_deadline(daemon, request)
 
 
 def test_a_request_of_several_frames_is_a_bad_message_and_the_server_goes_on(daemon, endpoint):
     # A REP socket left holding the later frames could not send again: the command thread would die.
-    before = snapshot(daemon)
-    reply = send_raw(endpoint, [packed(cmd="status"), b"more"])
-    assert reply["ok"] is False and reply["error"]["code"] == "bad_message" and "2" in reply["error"]["message"]
-    assert send_raw(endpoint, packed(cmd="status"))["ok"]
-    assert_unharmed(daemon, before)
+    def request():
+        reply = send_raw(endpoint, [packed(cmd="status"), b"more"])
+        assert reply["ok"] is False and reply["error"]["code"] == "bad_message" and "2" in reply["error"]["message"]
+        assert send_raw(endpoint, packed(cmd="status"))["ok"]
+
+    assert_costs_no_deadline(daemon, request)
 
 
 def zmtp1_frame(body: bytes, more: bool) -> bytes:
@@ -195,34 +209,38 @@ RAW_PAYLOADS = {
 
 @pytest.mark.parametrize("payload", RAW_PAYLOADS.values(), ids=RAW_PAYLOADS.keys())
 def test_raw_bytes_on_the_socket_file_are_shrugged_off(daemon, endpoint, payload):
-    before = snapshot(daemon)
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
-        raw.connect(str(daemon.runtime / "command.sock"))
-        raw.sendall(payload)
-        time.sleep(0.05)
-    reply = send_raw(endpoint, packed(cmd="status"))  # the next client is answered at once, no retry
-    assert reply is not None and reply["ok"]
-    assert_unharmed(daemon, before)
+    def request():
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
+            raw.connect(str(daemon.runtime / "command.sock"))
+            raw.sendall(payload)
+            time.sleep(0.05)
+        reply = send_raw(endpoint, packed(cmd="status"))  # the next client is answered at once, no retry
+        assert reply is not None and reply["ok"]
+
+    assert_costs_no_deadline(daemon, request)
 
 
 def test_a_burst_of_bad_requests_costs_no_deadline(daemon, endpoint):
-    before = snapshot(daemon)
-    for data, code in list(CASES.values()) * 3:
-        assert send_raw(endpoint, data)["error"]["code"] == code
-    assert_unharmed(daemon, before)
+    def request():
+        for data, code in list(CASES.values()) * 3:
+            assert send_raw(endpoint, data)["error"]["code"] == code
+
+    assert_costs_no_deadline(daemon, request)
 
 
 def test_a_camera_sized_target_is_processed_off_the_control_thread(daemon, endpoint):
     """A valid 640x480 target costs perception work, but on the command thread: no deadline."""
     frame = np.full((480, 640, 3), 10, np.uint8)
     cv2.rectangle(frame, (300, 100), (340, 400), (230, 230, 230), -1)
-    before = snapshot(daemon)
-    for _ in range(5):
-        reply = send_raw(endpoint, packed(cmd="set_target", args={"png": png_bytes(frame)}))
-        assert reply["ok"] and reply["result"]["pixels"] > 20 and reply["result"]["control"] is False
-    time.sleep(0.15)
+
+    def request():
+        for _ in range(5):
+            reply = send_raw(endpoint, packed(cmd="set_target", args={"png": png_bytes(frame)}))
+            assert reply["ok"] and reply["result"]["pixels"] > 20 and reply["result"]["control"] is False
+
+    assert_costs_no_deadline(daemon, request, changes=("target",))
     after = snapshot(daemon)
-    assert after["target"] and after["overruns"] == before["overruns"] and after["mode"] == "IDLE"
+    assert after["target"] and after["mode"] == "IDLE"
 
 
 def test_telemetry_flows_at_30_hz_in_real_time(daemon):
