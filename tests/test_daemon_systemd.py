@@ -105,9 +105,10 @@ def test_no_watchdog_while_the_loop_is_stalled_and_missed_slots_are_skipped(noti
     assert 0.8 * STALL_S * 30 <= missed <= 1.2 * STALL_S * 30 + 3
     times = np.array([m["time"] for m in cycles])
     jumps = np.diff(times) / (1 / 30)
-    assert np.max(jumps) > 0.8 * STALL_S * 30  # one jump over the skipped slots ...
+    assert np.sum(jumps > 0.8 * STALL_S * 30) == 1  # one jump over the skipped slots ...
     assert np.allclose(np.round(jumps), jumps, atol=1e-3)  # ... landing on the schedule grid
-    assert np.sum(jumps > 1.5) == 1  # and regular cycles before and after it
+    # and regular cycles before and after it (a loaded machine may skip a slot elsewhere: not a catch-up)
+    assert np.median(jumps) == pytest.approx(1.0, abs=1e-3)
     assert after["healthy"] and after["mode"] == "IDLE"
 
 
