@@ -74,7 +74,8 @@ class Normalisation:
     """Input statistics of the training data; the module subtracts the mean and divides by the scale.
 
     image_mean, image_std: (C,) per input channel. joint_mean, joint_std: (M, 3) per actuator and
-    quantity (wrapped position rad, velocity rad/s, torque Nm). torque_scale: (M,) Nm, the torque sequence is divided by it (tau_max).
+    quantity (wrapped position rad, velocity rad/s, torque Nm). torque_scale: (M,) Nm, the torque sequence is
+    divided by it (tau_max).
     """
 
     image_mean: tuple[float, ...]

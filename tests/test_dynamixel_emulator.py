@@ -1,4 +1,7 @@
-"""The XM430 emulator on a pseudo-terminal, driven through the real dynamixel_sdk PortHandler/PacketHandler."""
+"""The XM430 emulator on a pseudo-terminal, driven through the real dynamixel_sdk PortHandler/PacketHandler.
+
+Timed behaviours are checked exactly on explicit times in test_dynamixel_emulator_core; here they are end to
+end on the real clock, with margins a loaded machine cannot break: polls with a deadline, no tight sleeps."""
 import time
 
 import pytest
@@ -9,6 +12,22 @@ from drivers.dynamixel.faults import HardwareError
 from drivers.dynamixel.sdk import import_sdk, make_port_handler
 
 sdk = import_sdk()
+
+
+def _until(probe, done, timeout_s=5.0, every_s=0.01):
+    """``probe()`` until ``done`` holds for its value or ``timeout_s`` passes; the last value (the caller
+    asserts on it, so an absent behaviour still fails)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = probe()
+        if done(value) or time.monotonic() > deadline:
+            return value
+        time.sleep(every_s)
+
+
+def _read_after_reboot(ph, port, motor_id, address):
+    """(value, result) of the first read the rebooting motor answers: it is silent for reboot_s."""
+    return _until(lambda: ph.read1ByteTxRx(port, motor_id, address), lambda r: r[1] == sdk.COMM_SUCCESS)[:2]
 
 
 @pytest.fixture
@@ -70,21 +89,29 @@ def test_two_motor_sync_write_then_sync_read_through_indirect_addresses(bus):
     assert position - (1 << 32) == -4096
     assert reader.getData(1, ct.INDIRECT_DATA_1 + 2, 4) == 12
     assert reader.getData(2, ct.INDIRECT_DATA_1 + 10, 1) == 51
-    time.sleep(0.05)  # the plant accelerates motor 2 backwards under -40 units
-    assert reader.txRxPacket() == sdk.COMM_SUCCESS
-    assert reader.getData(2, ct.INDIRECT_DATA_1 + 2, 4) >= (1 << 31)  # negative velocity, unsigned on the wire
+
+    def velocity_of_2():
+        assert reader.txRxPacket() == sdk.COMM_SUCCESS
+        return reader.getData(2, ct.INDIRECT_DATA_1 + 2, 4)
+
+    # the plant accelerates motor 2 backwards under -40 units: negative velocity, unsigned on the wire
+    assert _until(velocity_of_2, lambda v: v >= 1 << 31) >= 1 << 31
 
 
 def test_bus_watchdog_trips_when_instructions_stop_and_clears_on_zero(bus):
     emulator, port, ph = bus
     ph.write1ByteTxRx(port, 1, ct.TORQUE_ENABLE.address, 1)
-    ph.write1ByteTxRx(port, 1, ct.BUS_WATCHDOG.address, 5)  # 100 ms
+    ph.write1ByteTxRx(port, 1, ct.BUS_WATCHDOG.address, 50)  # 1 s: 25 feed intervals
     ph.write2ByteTxRx(port, 1, ct.GOAL_CURRENT.address, 30)
-    for _ in range(6):  # fed every 40 ms: holds
+    armed = time.monotonic()
+    while time.monotonic() - armed < 1.2:  # fed every ~40 ms for longer than the period: holds
         time.sleep(0.04)
-        assert ph.read1ByteTxRx(port, 1, ct.BUS_WATCHDOG.address)[0] == 5
-    time.sleep(0.2)
-    snapshot = emulator.snapshot(1)
+        last_fed = time.monotonic()
+        value, result, _ = ph.read1ByteTxRx(port, 1, ct.BUS_WATCHDOG.address)
+        assert result != sdk.COMM_SUCCESS or value == 50  # a reply too late for the SDK still fed it
+    assert not emulator.snapshot(1).watchdog_tripped  # a trip latches: it never tripped
+    snapshot = _until(lambda: emulator.snapshot(1), lambda s: s.watchdog_tripped)  # a snapshot does not feed
+    assert time.monotonic() - last_fed > 1.0  # not before its period
     assert snapshot.watchdog_tripped and snapshot.delivered_current == 0 and snapshot.goal_current == 30
     assert ph.read1ByteTxRx(port, 1, ct.BUS_WATCHDOG.address)[0] == 0xFF  # reads -1
     assert ph.write2ByteTxRx(port, 1, ct.GOAL_CURRENT.address, 10)[1] == 4  # data range error while tripped
@@ -99,10 +126,10 @@ def test_injected_faults(bus):
     emulator.inject(2, Fault("corrupt_crc", count=1))
     assert ph.ping(port, 2)[1] == sdk.COMM_RX_CORRUPT
     assert ph.ping(port, 2)[1] == sdk.COMM_SUCCESS
-    emulator.inject(1, Fault("late_reply", count=1, delay_s=0.08))  # past the 34 ms packet timeout
+    emulator.inject(1, Fault("late_reply", count=1, delay_s=0.5))  # far past the 34 ms packet timeout
     assert ph.ping(port, 1)[1] == sdk.COMM_RX_TIMEOUT
-    time.sleep(0.1)  # the late packet lands in the input buffer; the next request clears it
-    emulator.inject(1, Fault("late_reply", count=1, delay_s=0.002))  # within it
+    assert _until(port.getBytesAvailable, bool)  # the late packet lands in the input buffer...
+    emulator.inject(1, Fault("late_reply", count=1, delay_s=0.002))  # within it (...the next request clears it)
     assert ph.ping(port, 1)[1] == sdk.COMM_SUCCESS
     emulator.set_hardware_error(2, HardwareError.OVERLOAD)
     _, result, error = ph.ping(port, 2)
@@ -110,18 +137,16 @@ def test_injected_faults(bus):
     assert emulator.snapshot(2).hardware_error == HardwareError.OVERLOAD
     assert ph.write1ByteTxRx(port, 2, ct.TORQUE_ENABLE.address, 1)[1] & 0x7F == 1  # refused until reboot
     assert ph.reboot(port, 2)[0] == sdk.COMM_SUCCESS
-    time.sleep(0.25)
-    assert ph.read1ByteTxRx(port, 2, ct.HARDWARE_ERROR_STATUS.address)[:2] == (0, sdk.COMM_SUCCESS)
+    assert _read_after_reboot(ph, port, 2, ct.HARDWARE_ERROR_STATUS.address) == (0, sdk.COMM_SUCCESS)
     assert emulator.snapshot(2).reboots == 1
     emulator.set_hardware_error(2, HardwareError.INPUT_VOLTAGE, cause_persists=True)  # the supply stays low
     assert ph.reboot(port, 2)[0] == sdk.COMM_SUCCESS
-    time.sleep(0.25)
-    assert ph.read1ByteTxRx(port, 2, ct.HARDWARE_ERROR_STATUS.address)[:2] == (HardwareError.INPUT_VOLTAGE,
-                                                                                sdk.COMM_SUCCESS)
+    assert _read_after_reboot(ph, port, 2, ct.HARDWARE_ERROR_STATUS.address) == (HardwareError.INPUT_VOLTAGE,
+                                                                                  sdk.COMM_SUCCESS)
     emulator.set_hardware_error(2, HardwareError.INPUT_VOLTAGE)  # fixed, but latched until the next reboot
     assert ph.reboot(port, 2)[0] == sdk.COMM_SUCCESS
-    time.sleep(0.25)
-    assert ph.read1ByteTxRx(port, 2, ct.HARDWARE_ERROR_STATUS.address)[:2] == (0, sdk.COMM_SUCCESS)
+    assert _read_after_reboot(ph, port, 2, ct.HARDWARE_ERROR_STATUS.address) == (0, sdk.COMM_SUCCESS)
+    assert emulator.snapshot(2).reboots == 3
 
 
 def test_a_motor_at_another_baud_rate_does_not_answer():
@@ -160,11 +185,9 @@ def test_the_emulated_motor_swings_the_simulated_rod():
         ph.write1ByteTxRx(port, 1, ct.OPERATING_MODE.address, 0)
         ph.write1ByteTxRx(port, 1, ct.TORQUE_ENABLE.address, 1)
         ph.write2ByteTxRx(port, 1, ct.GOAL_CURRENT.address, 42)  # ~0.2 Nm: lifts the rod, cannot hold it level
-        time.sleep(0.6)
-        lifted = emulator.snapshot(1).present_position
+        lifted = _until(lambda: emulator.snapshot(1).present_position, lambda q: q > 100)
         assert 100 < lifted < 1024  # up, but below horizontal (1024 counts = 90 degrees)
         ph.write1ByteTxRx(port, 1, ct.TORQUE_ENABLE.address, 0)
-        time.sleep(0.3)
-        assert emulator.snapshot(1).present_position < lifted  # falls back
-        assert emulator.snapshot(1).present_current == 0
+        fallen = _until(lambda: emulator.snapshot(1), lambda s: s.present_position < 0)
+        assert fallen.present_position < 0 and fallen.present_current == 0  # swings back through where it hung
         port.closePort()

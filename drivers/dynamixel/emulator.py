@@ -13,10 +13,11 @@ late reply, for N replies or until cleared.
 The delivered current (goal current while torque is on, clamped to Current Limit) drives a ``Plant``
 (``plant.PlantSpec``): Present Position/Velocity/Current come from it, quantised to device units.
 
-It runs in its own process (``Xm430Emulator`` starts ``python -m drivers.dynamixel.emulator``), like a real bus, so the SDK's busy-polling reader in the
-test process never competes with it for the GIL. The handle's methods (inject, snapshot, ...) are
-forwarded to that process over a pipe. Not emulated: baud-rate transmission time (a pty is as fast as
-the machine), bulk read/write, fast sync read, Reg Write/Action, factory reset.
+It runs in its own process (``Xm430Emulator`` starts ``python -m drivers.dynamixel.emulator``), like a real
+bus, so the SDK's busy-polling reader in the test process never competes with it for the GIL. The handle's
+methods (inject, snapshot, ...) are forwarded to that process over a pipe. Not emulated: baud-rate
+transmission time (a pty is as fast as the machine), bulk read/write, fast sync read, Reg Write/Action,
+factory reset.
 
 Run one by hand (``dnctl motors scan --port <printed path>`` then works without hardware):
 ``python -m drivers.dynamixel.emulator --ids 1 2 --model XM430-W350`` (``--ids 1 --scene rod``: the motor
@@ -585,15 +586,17 @@ def _child_main(settings: EmulatorSettings, conn) -> None:
         except (PermissionError, OSError) as error:
             print(f"xm430 emulator: SCHED_FIFO not permitted ({error}); normal priority", file=sys.stderr)
     master_fd, slave_fd, path = _open_pty()
-    started = time.monotonic()
     try:
         core = EmulatorCore(settings, 0.0)
     except Exception as error:
         conn.send(("error", error))
         return
-    conn.send(("ok", path))
     gc.collect()
     gc.freeze()  # the plant's objects (a pymunk scene) stay out of every later collection: no long pauses
+    # The bus's time 0 and the announcement come after the set-up: a client told the port earlier could
+    # send its first request into the collection above and time out (seen under load: the first of ~500).
+    started = time.monotonic()
+    conn.send(("ok", path))
     try:
         _serve(master_fd, slave_fd, core, conn, started)
     finally:
