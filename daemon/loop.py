@@ -37,6 +37,7 @@ import dataclasses
 import logging
 import math
 import queue
+import resource
 import threading
 import time
 from dataclasses import dataclass
@@ -72,6 +73,11 @@ RESET_FAULT_MAX_S = 30.0
 OVERRUN_LOG_INTERVAL_S = 10.0
 _tick = time.perf_counter  # work durations: real time, whatever the loop clock
 _thread_cpu = time.thread_time  # this thread's CPU time (excludes hypervisor steal): tells stalls from work
+
+
+def _thread_usage() -> resource.struct_rusage:
+    """The calling thread's page faults and context switches so far (Linux; about 1 us)."""
+    return resource.getrusage(resource.RUSAGE_THREAD)
 
 
 class ModeError(ProtocolError):
@@ -235,6 +241,7 @@ class ControlLoop:
         self._repeated_frames = 0
         self._next_deadline = 0.0
         self._started_cpu = 0.0
+        self._started_usage = _thread_usage()
         self._unreported_overruns = 0
         self._next_overrun_log = 0.0
         self._idle_real_next = 0.0
@@ -376,6 +383,7 @@ class ControlLoop:
         lateness = self._clock.now() - deadline
         started = _tick()
         self._started_cpu = _thread_cpu()
+        self._started_usage = _thread_usage()
         self._rescheduled = False
         self.mailbox.drain()
         self._drain_events()
@@ -415,12 +423,16 @@ class ControlLoop:
         if now < self._next_overrun_log:
             return
         self._next_overrun_log = now + OVERRUN_LOG_INTERVAL_S
+        usage, started = _thread_usage(), self._started_usage
         log.warning("deadline missed: %d slot(s) skipped since the last report (%d in all); the cycle: read "
                     "%.1f, perception %.1f, plan %.1f, write %.1f, after the write %.1f ms; on the CPU %.1f of "
-                    "the %.1f ms to the write (the rest: hypervisor steal, other threads)",
+                    "the %.1f ms to the write (the rest: hypervisor steal, other threads); this thread's page "
+                    "faults %d minor, %d major, involuntary context switches %d",
                     self._unreported_overruns, self._overruns, timing.read * 1e3, timing.perception * 1e3,
                     timing.plan * 1e3, timing.write * 1e3,
-                    (whole - timing.total) * 1e3, timing.cpu * 1e3, timing.total * 1e3)
+                    (whole - timing.total) * 1e3, timing.cpu * 1e3, timing.total * 1e3,
+                    usage.ru_minflt - started.ru_minflt, usage.ru_majflt - started.ru_majflt,
+                    usage.ru_nivcsw - started.ru_nivcsw)
         self._unreported_overruns = 0
 
     # --- pacing -------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """The control loop in-process, in lockstep, on the fake devices: schedule, modes, safety, recording."""
 from __future__ import annotations
 
+import re
 import time
 from types import SimpleNamespace
 
@@ -121,8 +122,16 @@ def test_overruns_are_skipped_and_counted_never_caught_up():
 def test_an_overrun_is_logged_with_where_the_time_went_and_the_log_is_rate_limited(caplog):
     clock = LockstepClock()
     loop, motors, sink = make_loop(clock)
-    # cycles 3 and 5 each take 1.5 periods: one slot missed each; the second is counted into the next report
-    policy = ScriptedPolicy(lambda n: (clock.advance(1.5 * PERIOD) if n in (3, 5) else None, [0.0, 0.0])[1])
+    # cycles 3 and 5 each take 1.5 periods: one slot missed each; the second is counted into the next report.
+    # Cycle 3 also touches 32 MB of fresh memory: hundreds of minor page faults in this thread.
+    def act(n):
+        if n == 3:
+            np.ones(4_000_000).sum()
+        if n in (3, 5):
+            clock.advance(1.5 * PERIOD)
+        return [0.0, 0.0]
+
+    policy = ScriptedPolicy(act)
     with caplog.at_level("WARNING", logger="dnctl.loop"):
         with loop:
             loop.load_policy(policy, INFO)
@@ -133,6 +142,9 @@ def test_an_overrun_is_logged_with_where_the_time_went_and_the_log_is_rate_limit
     assert len(warnings) == 1
     assert "1 slot(s) skipped since the last report (1 in all)" in warnings[0]
     assert "plan" in warnings[0] and "on the CPU" in warnings[0]
+    minor = re.search(r"page faults (\d+) minor, (\d+) major, involuntary context switches (\d+)", warnings[0])
+    # 32 MB is 7,800 pages of 4 KiB; the kernel maps several per fault (fault-around, huge pages): 781 here
+    assert minor is not None and int(minor.group(1)) >= 100
 
 
 def test_cycle_timing_tells_time_off_the_cpu_from_work():
