@@ -107,13 +107,13 @@ def _print_misses(timing: np.ndarray, period: float, sampler: StealSampler, warn
     late = np.flatnonzero(np.diff(timing[:, 3]) > 0)
     if not len(late):
         return
-    fits = 0
+    stalled = 0
     print(f"  the {len(late)} cycle(s) that overran (times in ms; off-CPU = to the write minus on the CPU):")
     for k in late:
         start, total, plan, cpu = timing[k, 4], timing[k, 1], timing[k, 2], timing[k, 6]
         steal = sampler.within(start, start + period) * 1e3
-        fits += cpu < 0.75 * period * 1e3
+        stalled += cpu < 0.75 * period * 1e3
         print(f"    t={start - timing[0, 4]:7.1f} s  to the write {total:5.1f}  plan {plan:5.1f}  on the CPU "
               f"{cpu:5.1f}  off-CPU {total - cpu:5.1f}  steal around it {steal:3.0f}")
-    print(f"  {fits} of {len(late)} overrunning cycles used under 3/4 of a period of CPU: the thread was kept off "
+    print(f"  {stalled} of {len(late)} overrunning cycles used under 3/4 of a period of CPU: the thread was kept off "
           f"the CPU, not slowed by its work; the daemon logged {len(warnings)} overrun warning(s)")
