@@ -8,7 +8,9 @@ p50/p99/max, plan time, wake lateness, telemetry lost, chamfer. Reference in the
 bare absolute-deadline sleep loop (bench/realtime_daemon.py) in its own process at the same priority, and the
 CPU time the hypervisor took (steal), so that a miss can be told from a machine stall. Each overrunning
 cycle is listed with its phases, the control thread's CPU time in it (telemetry ``timing.cpu``) and the steal
-sampled around it: a cycle whose work took a fraction of a period of CPU was stalled, not slow. The model is
+sampled around it: a cycle whose work took a fraction of a period of CPU was stalled, not slow; the daemon's
+overrun warnings follow (page faults, involuntary context switches and garbage collections in the cycle). The
+model is
 $DNCTL_BENCH_MODEL, else bench-out/training/rod_T10.pt (made by ``python -m bench training``) when present,
 else an untrained rod model exported for the run (a cycle's cost does not depend on the weights; the chamfer
 figure then means nothing). Target: 0 misses. ``--quick``: 30 seconds.
@@ -23,6 +25,7 @@ import numpy as np
 
 from bench.realtime_daemon import (PRIORITY, ROOT, BenchDaemon, StealSampler, percentiles_ms, stall_accounting,
                                    steal_s)
+from daemon.loop import OVERRUN_LOG_INTERVAL_S
 
 TRAINED_MODEL = ROOT / "bench-out" / "training" / "rod_T10.pt"
 
@@ -116,4 +119,7 @@ def _print_misses(timing: np.ndarray, period: float, sampler: StealSampler, warn
         print(f"    t={start - timing[0, 4]:7.1f} s  to the write {total:5.1f}  plan {plan:5.1f}  on the CPU "
               f"{cpu:5.1f}  off-CPU {total - cpu:5.1f}  steal around it {steal:3.0f}")
     print(f"  {stalled} of {len(late)} overrunning cycles used under 3/4 of a period of CPU: the thread was kept off "
-          f"the CPU, not slowed by its work; the daemon logged {len(warnings)} overrun warning(s)")
+          f"the CPU, not slowed by its work; the daemon logged {len(warnings)} overrun warning(s) (at most one "
+          f"per {OVERRUN_LOG_INTERVAL_S:g} s; each with the cycle's page faults, context switches, collections):")
+    for line in warnings:
+        print("    " + line[line.index("deadline missed"):])

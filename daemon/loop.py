@@ -45,6 +45,7 @@ from typing import Any, Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
+from daemon.collector import CollectorTimer
 from daemon.hygiene import normal_priority
 from daemon.mailbox import Mailbox
 from daemon.policy import ControlPolicy, Policy
@@ -242,6 +243,8 @@ class ControlLoop:
         self._next_deadline = 0.0
         self._started_cpu = 0.0
         self._started_usage = _thread_usage()
+        self._collector = CollectorTimer()  # installed while the loop is open
+        self._started_collector = (0.0, 0)
         self._unreported_overruns = 0
         self._next_overrun_log = 0.0
         self._idle_real_next = 0.0
@@ -321,6 +324,7 @@ class ControlLoop:
         except BaseException:
             self._camera.disconnect()
             raise
+        self._collector.install()
 
     def close(self) -> None:
         """Torque off, end any recording (its dataset closed and readable), disconnect everything."""
@@ -337,6 +341,7 @@ class ControlLoop:
                 for thread in self._finishers:
                     thread.join()
                 self._drain_events()
+                self._collector.remove()
 
     def __enter__(self) -> "ControlLoop":
         self.open()
@@ -384,6 +389,7 @@ class ControlLoop:
         started = _tick()
         self._started_cpu = _thread_cpu()
         self._started_usage = _thread_usage()
+        self._started_collector = self._collector.totals()
         self._rescheduled = False
         self.mailbox.drain()
         self._drain_events()
@@ -424,15 +430,19 @@ class ControlLoop:
             return
         self._next_overrun_log = now + OVERRUN_LOG_INTERVAL_S
         usage, started = _thread_usage(), self._started_usage
+        (collecting, collections), (collecting_before, collections_before) = (self._collector.totals(),
+                                                                             self._started_collector)
         log.warning("deadline missed: %d slot(s) skipped since the last report (%d in all); the cycle: read "
                     "%.1f, perception %.1f, plan %.1f, write %.1f, after the write %.1f ms; on the CPU %.1f of "
                     "the %.1f ms to the write (the rest: hypervisor steal, other threads); this thread's page "
-                    "faults %d minor, %d major, involuntary context switches %d",
+                    "faults %d minor, %d major, involuntary context switches %d; garbage collection %.1f ms "
+                    "in %d collection(s), any thread",
                     self._unreported_overruns, self._overruns, timing.read * 1e3, timing.perception * 1e3,
                     timing.plan * 1e3, timing.write * 1e3,
                     (whole - timing.total) * 1e3, timing.cpu * 1e3, timing.total * 1e3,
                     usage.ru_minflt - started.ru_minflt, usage.ru_majflt - started.ru_majflt,
-                    usage.ru_nivcsw - started.ru_nivcsw)
+                    usage.ru_nivcsw - started.ru_nivcsw, (collecting - collecting_before) * 1e3,
+                    collections - collections_before)
         self._unreported_overruns = 0
 
     # --- pacing -------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """The control loop in-process, in lockstep, on the fake devices: schedule, modes, safety, recording."""
 from __future__ import annotations
 
+import gc
 import re
 import time
 from types import SimpleNamespace
@@ -123,15 +124,23 @@ def test_an_overrun_is_logged_with_where_the_time_went_and_the_log_is_rate_limit
     clock = LockstepClock()
     loop, motors, sink = make_loop(clock)
     # cycles 3 and 5 each take 1.5 periods: one slot missed each; the second is counted into the next report.
-    # Cycle 3 also touches 32 MB of fresh memory: hundreds of minor page faults in this thread.
+    # Cycle 3 also touches 32 MB of fresh memory (hundreds of minor page faults in this thread) and runs
+    # two garbage collections over 20,000 cyclic objects (the collector's time in the cycle).
     def act(n):
         if n == 3:
             np.ones(4_000_000).sum()
+            for _ in range(2):
+                garbage = [[] for _ in range(20_000)]
+                for item in garbage:
+                    item.append(item)
+                del garbage, item
+                gc.collect()
         if n in (3, 5):
             clock.advance(1.5 * PERIOD)
         return [0.0, 0.0]
 
     policy = ScriptedPolicy(act)
+    callbacks_before = list(gc.callbacks)
     with caplog.at_level("WARNING", logger="dnctl.loop"):
         with loop:
             loop.load_policy(policy, INFO)
@@ -145,6 +154,9 @@ def test_an_overrun_is_logged_with_where_the_time_went_and_the_log_is_rate_limit
     minor = re.search(r"page faults (\d+) minor, (\d+) major, involuntary context switches (\d+)", warnings[0])
     # 32 MB is 7,800 pages of 4 KiB; the kernel maps several per fault (fault-around, huge pages): 781 here
     assert minor is not None and int(minor.group(1)) >= 100
+    collector = re.search(r"garbage collection ([\d.]+) ms in (\d+) collection\(s\), any thread", warnings[0])
+    assert collector is not None and int(collector.group(2)) >= 2 and float(collector.group(1)) > 0.0
+    assert gc.callbacks == callbacks_before  # the loop's timer is removed at close
 
 
 def test_cycle_timing_tells_time_off_the_cpu_from_work():
