@@ -5,8 +5,9 @@ systemd/dnctl.toml; bench.realtime_daemon.BenchDaemon) loads a rod model (`load_
 rod's A1 target (`set_target`) and controls toward it with its default planner while telemetry flows to this
 process (every cycle record, images every third). Figures: deadline misses (skipped slots), cycle time
 p50/p99/max, plan time, wake lateness, telemetry lost, chamfer. Reference in the same run, concurrently: the
-bare absolute-deadline sleep loop (bench/realtime_daemon.py) in its own process at the same priority, and the
-CPU time the hypervisor took (steal), so that a miss can be told from a machine stall. Each overrunning
+bare absolute-deadline sleep loop (bench/realtime_daemon.py) in its own process at the same priority, with the
+CPU time of a fixed piece of work it does each cycle, and the CPU time the hypervisor took (steal), so that a
+miss can be told from a machine stall. Each overrunning
 cycle is listed with its phases, the control thread's CPU time in it (telemetry ``timing.cpu``) and the steal
 sampled around it: a cycle whose work took a fraction of a period of CPU was stalled, not slow; the daemon's
 overrun warnings follow (page faults, involuntary context switches and garbage collections in the cycle). The
@@ -23,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.realtime_daemon import (PRIORITY, ROOT, BenchDaemon, StealSampler, percentiles_ms, stall_accounting,
-                                   steal_s)
+from bench.realtime_daemon import (PRIORITY, ROOT, BenchDaemon, StealSampler, cpu_inflation, percentiles_ms,
+                                   stall_accounting, steal_s)
 from daemon.loop import OVERRUN_LOG_INTERVAL_S
 
 TRAINED_MODEL = ROOT / "bench-out" / "training" / "rod_T10.pt"
@@ -99,6 +100,9 @@ def run(quick: bool) -> None:
     print(f"  on the CPU, to the write  : {percentiles_ms(timing[:, 6])}")
     print(f"  wake lateness, daemon     : {percentiles_ms(timing[:, 0])}")
     print(f"  wake lateness, bare loop  : {percentiles_ms(bare[:, 1] * 1e3)}")
+    median, worst, inflated = cpu_inflation(bare)
+    print(f"  bare loop's fixed work on its CPU clock: p50 {median:.3f} ms, max {worst:.1f} ms, {inflated} of "
+          f"{len(bare)} cycles over 10x the median (host stalls the guest counts as running, not as steal)")
     print(f"  cycle-time p99 / period: {np.percentile(timing[:, 1], 99) / (1000 * period):.2f}; chamfer to A1 "
           f"median {np.median(timing[:, 5]):.0f} px over the run")
     _print_misses(timing, period, sampler, warnings)

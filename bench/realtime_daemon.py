@@ -1,6 +1,8 @@
 """What the daemon benches share: a real `dnctl daemon` process with private sockets and state
 (``BenchDaemon``), a bare absolute-deadline sleep loop beside it as the reference, and the accounting that
-tells the loop's own misses from stalls of the machine.
+tells the loop's own misses from stalls of the machine. The reference also times a fixed piece of
+pure-Python work each cycle on its thread's CPU clock: on a VM that clock can count host stalls that the
+hypervisor does not report as steal, and that work's spread shows how far (``cpu_inflation``).
 
 By default the daemon runs the real-time sim rod with its control thread at SCHED_FIFO ``PRIORITY`` where
 permitted, as in systemd/dnctl.toml; the reference runs on the same clock (drivers.clock.RealClock) and
@@ -26,24 +28,44 @@ DNCTL = [sys.executable, "-m", "tools.cli"]
 REALTIME_ROD = '[sim]\nclock = "realtime"\nscene = "rod"\n'
 PRIORITY = 20
 WARMUP = 10
+REFERENCE_WORK = 5000  # additions per reference cycle: a few hundred microseconds, always the same work
 START_TIMEOUT_S = 120.0
 
 
 def bare_loop(cycles: int, rate_hz: float, priority: int, out: str) -> None:
-    """The reference: wake on absolute deadlines with RealClock, do nothing, save (deadline, lateness) s."""
+    """The reference: wake on absolute deadlines with RealClock, do REFERENCE_WORK additions, save
+    (deadline, lateness, the work's CPU time) s per cycle."""
     from daemon.hygiene import realtime_thread
     from drivers.clock import RealClock
 
     fifo = realtime_thread(priority)
     clock, period = RealClock(), 1.0 / rate_hz
-    record = np.empty((cycles + WARMUP, 2))  # CLOCK_MONOTONIC, as the daemon's
+    record = np.empty((cycles + WARMUP, 3))  # CLOCK_MONOTONIC, as the daemon's
     start = clock.now() + period
     for k in range(cycles + WARMUP):
         deadline = start + k * period
         clock.sleep_until(deadline)
-        record[k] = deadline, clock.now() - deadline
+        lateness = clock.now() - deadline
+        started = time.thread_time()
+        _fixed_work(REFERENCE_WORK)
+        record[k] = deadline, lateness, time.thread_time() - started
     np.save(out, record[WARMUP:])  # like the daemon, which runs warm-up cycles before serving
     print("fifo" if fifo else "normal", flush=True)
+
+
+def _fixed_work(additions: int) -> int:
+    total = 0
+    for i in range(additions):
+        total += i
+    return total
+
+
+def cpu_inflation(reference: np.ndarray) -> tuple[float, float, int]:
+    """(median ms, max ms, cycles over 10x the median) of the reference's fixed work on its CPU clock. The
+    work never changes, so a cycle far above the median was stalled while the clock counted it as running."""
+    work_ms = reference[:, 2] * 1e3
+    median = float(np.median(work_ms))
+    return median, float(work_ms.max()), int(np.sum(work_ms > 10.0 * median))
 
 
 def steal_s() -> float:
@@ -99,8 +121,8 @@ class BenchDaemon:
     and its home removed on exit. ``sections``: its TOML config but for [daemon] (default the real-time sim
     rod); ``fifo_priority``: its control thread's SCHED_FIFO priority (0: normal). ``dnctl(...)`` runs the
     client against it; ``record(minutes)`` records through `dnctl record`. ``start_reference(cycles)``
-    starts the bare loop; ``reference()`` waits for it and returns (its scheduling class, (cycles, 2)
-    deadline/lateness s)."""
+    starts the bare loop; ``reference()`` waits for it and returns (its scheduling class, (cycles, 3)
+    deadline, lateness, work CPU time s)."""
 
     def __init__(self, prefix: str, sections: str = REALTIME_ROD, fifo_priority: int = PRIORITY,
                  client_timeout_s: float = 2.0):
@@ -193,7 +215,7 @@ def stall_accounting(times_s: np.ndarray, reference: np.ndarray, period: float) 
     """(miss episodes, bare-loop stalls, miss episodes within 0.5 s of a bare-loop stall).
 
     times_s: the daemon's cycle times (s, CLOCK_MONOTONIC); a gap over 1.5 periods is a miss episode.
-    reference: the bare loop's (deadline, lateness) s; lateness over a period is a stall. A miss beside a
+    reference: the bare loop's (deadline, lateness, ...) s; lateness over a period is a stall. A miss beside a
     stall of a process that only sleeps is the machine's, not the loop's.
     """
     jumps = times_s[1:][np.diff(times_s) > 1.5 * period]
