@@ -115,15 +115,17 @@ def _print_misses(timing: np.ndarray, period: float, sampler: StealSampler, warn
     if not len(late):
         return
     stalled = 0
-    print(f"  the {len(late)} cycle(s) that overran (times in ms; off-CPU = to the write minus on the CPU):")
+    print(f"  the {len(late)} cycle(s) that overran (times in ms; off-CPU = to the write minus on the CPU; a late "
+          f"wake-up leaves less of the period):")
     for k in late:
         start, total, plan, cpu = timing[k, 4], timing[k, 1], timing[k, 2], timing[k, 6]
         steal = sampler.within(start, start + period) * 1e3
         stalled += cpu < 0.75 * period * 1e3
-        print(f"    t={start - timing[0, 4]:7.1f} s  to the write {total:5.1f}  plan {plan:5.1f}  on the CPU "
-              f"{cpu:5.1f}  off-CPU {total - cpu:5.1f}  steal around it {steal:3.0f}")
+        print(f"    t={start - timing[0, 4]:7.1f} s  woke late {timing[k, 0]:5.1f}  to the write {total:5.1f}  plan "
+              f"{plan:5.1f}  on the CPU {cpu:5.1f}  off-CPU {total - cpu:5.1f}  steal around it {steal:3.0f}")
     print(f"  {stalled} of {len(late)} overrunning cycles used under 3/4 of a period of CPU: the thread was kept off "
           f"the CPU, not slowed by its work; the daemon logged {len(warnings)} overrun warning(s) (at most one "
-          f"per {OVERRUN_LOG_INTERVAL_S:g} s; each with the cycle's page faults, context switches, collections):")
+          f"per {OVERRUN_LOG_INTERVAL_S:g} s; each with the cycle's page faults, context switches, collections)"
+          f"{':' if warnings else ''}")
     for line in warnings:
         print("    " + line[line.index("deadline missed"):])
