@@ -7,14 +7,13 @@ process (every cycle record, images every third). Figures: deadline misses (skip
 p50/p99/max, plan time, wake lateness, telemetry lost, chamfer. Reference in the same run, concurrently: the
 bare absolute-deadline sleep loop (bench/realtime_daemon.py) in its own process at the same priority, with the
 CPU time of a fixed piece of work it does each cycle, and the CPU time the hypervisor took (steal), so that a
-miss can be told from a machine stall. Each overrunning
-cycle is listed with its phases, the control thread's CPU time in it (telemetry ``timing.cpu``) and the steal
-sampled around it: a cycle whose work took a fraction of a period of CPU was stalled, not slow; the daemon's
-overrun warnings follow (page faults, involuntary context switches and garbage collections in the cycle). The
-model is
-$DNCTL_BENCH_MODEL, else bench-out/training/rod_T10.pt (made by ``python -m bench training``) when present,
-else an untrained rod model exported for the run (a cycle's cost does not depend on the weights; the chamfer
-figure then means nothing). Target: 0 misses. ``--quick``: 30 seconds.
+miss can be told from a machine stall. Each overrunning cycle is listed with its phases, the control thread's
+CPU time in it (telemetry ``timing.cpu``) and the steal sampled around it, of all CPUs and of the one the
+control thread ran on: a cycle whose work took a fraction of a period of CPU was stalled, not slow. The
+daemon's overrun warnings follow (page faults, involuntary context switches and garbage collections in the
+cycle). The model is $DNCTL_BENCH_MODEL, else bench-out/training/rod_T10.pt (made by ``python -m bench
+training``) when present, else an untrained rod model exported for the run (a cycle's cost does not depend on
+the weights; the chamfer figure then means nothing). Target: 0 misses. ``--quick``: 30 seconds.
 """
 from __future__ import annotations
 
@@ -24,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.realtime_daemon import (PRIORITY, ROOT, BenchDaemon, StealSampler, cpu_inflation, percentiles_ms,
-                                   stall_accounting, steal_s)
+from bench.realtime_daemon import (PRIORITY, ROOT, BenchDaemon, StealSampler, cpu_inflation, fifo_thread,
+                                   percentiles_ms, stall_accounting, steal_s)
 from daemon.loop import OVERRUN_LOG_INTERVAL_S
 
 TRAINED_MODEL = ROOT / "bench-out" / "training" / "rod_T10.pt"
@@ -56,7 +55,8 @@ def run(quick: bool) -> None:
         model, kind = _model_path(bench.home)
         client.call("load_model", path=str(model))
         target = _target_png(config, bench.home / "target.png").read_bytes()
-        with bench.telemetry() as telemetry, StealSampler() as sampler:
+        control_thread = fifo_thread(bench.pid)
+        with bench.telemetry() as telemetry, StealSampler(bench.pid, control_thread) as sampler:
             time.sleep(0.5)
             frames = int(seconds * rate)
             bench.start_reference(frames)
@@ -116,13 +116,15 @@ def _print_misses(timing: np.ndarray, period: float, sampler: StealSampler, warn
         return
     stalled = 0
     print(f"  the {len(late)} cycle(s) that overran (times in ms; off-CPU = to the write minus on the CPU; a late "
-          f"wake-up leaves less of the period):")
+          f"wake-up leaves less of the period; steal around it: all CPUs, and the control thread's CPU alone):")
     for k in late:
         start, total, plan, cpu = timing[k, 4], timing[k, 1], timing[k, 2], timing[k, 6]
         steal = sampler.within(start, start + period) * 1e3
+        own = sampler.on_thread_cpu(start, start + period) * 1e3
         stalled += cpu < 0.75 * period * 1e3
         print(f"    t={start - timing[0, 4]:7.1f} s  woke late {timing[k, 0]:5.1f}  to the write {total:5.1f}  plan "
-              f"{plan:5.1f}  on the CPU {cpu:5.1f}  off-CPU {total - cpu:5.1f}  steal around it {steal:3.0f}")
+              f"{plan:5.1f}  on the CPU {cpu:5.1f}  off-CPU {total - cpu:5.1f}  steal around it {steal:3.0f}, on "
+              f"its CPU {own:3.0f}")
     print(f"  {stalled} of {len(late)} overrunning cycles used under 3/4 of a period of CPU: the thread was kept off "
           f"the CPU, not slowed by its work; the daemon logged {len(warnings)} overrun warning(s) (at most one "
           f"per {OVERRUN_LOG_INTERVAL_S:g} s; each with the cycle's page faults, context switches, collections)"

@@ -77,20 +77,62 @@ def steal_s() -> float:
         return 0.0
 
 
-class StealSampler:
-    """``with StealSampler() as steal:`` samples steal_s() every ``interval_s`` on a thread of this process;
-    ``steal.within(start, end)`` is the steal (s, all CPUs) over that CLOCK_MONOTONIC span, widened to the
-    samples around it (/proc/stat counts in 10 ms ticks, so this is coarse by design)."""
+def _steal_ticks_per_cpu() -> list[int]:
+    """Each CPU's steal so far, in /proc/stat ticks (empty where unreadable)."""
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+        return [int(line.split()[8]) for line in lines[1:] if line.startswith("cpu")]
+    except (OSError, IndexError, ValueError):
+        return []
 
-    def __init__(self, interval_s: float = 0.02):
+
+def _task_fields(path: Path) -> list[str]:
+    """/proc/PID/task/TID/stat from field 3 on (after the command name, which may hold spaces)."""
+    try:
+        return path.read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return []
+
+
+def fifo_thread(pid: int) -> int | None:
+    """The thread of process ``pid`` that runs SCHED_FIFO (the daemon's control thread), or None."""
+    try:
+        tasks = sorted(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return None
+    for task in tasks:
+        fields = _task_fields(task / "stat")
+        if len(fields) > 38 and fields[38] == "1":  # field 41, policy: 1 = SCHED_FIFO
+            return int(task.name)
+    return None
+
+
+class StealSampler:
+    """``with StealSampler(pid, tid) as steal:`` samples the steal every ``interval_s`` on a thread of this
+    process: all CPUs', each CPU's, and which CPU thread ``tid`` of process ``pid`` last ran on (when given).
+    ``steal.within(start, end)`` is the steal (s, all CPUs) over that CLOCK_MONOTONIC span, widened to the
+    samples around it; ``steal.on_thread_cpu(start, end)`` only the steal of the CPU the thread was on at
+    each sample (NaN without a thread). /proc/stat counts in 10 ms ticks, so both are coarse by design."""
+
+    def __init__(self, pid: int | None = None, tid: int | None = None, interval_s: float = 0.02):
         self._interval_s = interval_s
+        self._task = Path(f"/proc/{pid}/task/{tid}/stat") if pid and tid else None
+        self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
         self._samples: list[tuple[float, float]] = []
+        self._on_thread_cpu: list[float] = []  # steal ticks of the thread's CPU since the previous sample
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="steal-sampler", daemon=True)
 
     def _run(self) -> None:
+        previous = _steal_ticks_per_cpu()
         while not self._stop.is_set():
-            self._samples.append((time.monotonic(), steal_s()))
+            now, per_cpu = time.monotonic(), _steal_ticks_per_cpu()
+            self._samples.append((now, sum(per_cpu) * self._tick_s))
+            fields = _task_fields(self._task) if self._task is not None else []
+            cpu = int(fields[36]) if len(fields) > 36 else -1  # field 39, processor
+            known = 0 <= cpu < min(len(per_cpu), len(previous))
+            self._on_thread_cpu.append((per_cpu[cpu] - previous[cpu]) * self._tick_s if known else float("nan"))
+            previous = per_cpu
             self._stop.wait(self._interval_s)
 
     def __enter__(self) -> "StealSampler":
@@ -101,13 +143,23 @@ class StealSampler:
         self._stop.set()
         self._thread.join()
 
+    def _span(self, start: float, end: float) -> tuple[int, int]:
+        times = [t for t, _ in self._samples]
+        first = max(int(np.searchsorted(times, start, side="right")) - 1, 0)
+        last = min(int(np.searchsorted(times, end, side="left")), len(times) - 1)
+        return first, last
+
     def within(self, start: float, end: float) -> float:
-        samples = np.array(self._samples)
-        if len(samples) < 2:
+        if len(self._samples) < 2:
             return float("nan")
-        first = max(int(np.searchsorted(samples[:, 0], start, side="right")) - 1, 0)
-        last = min(int(np.searchsorted(samples[:, 0], end, side="left")), len(samples) - 1)
-        return float(samples[last, 1] - samples[first, 1])
+        first, last = self._span(start, end)
+        return float(self._samples[last][1] - self._samples[first][1])
+
+    def on_thread_cpu(self, start: float, end: float) -> float:
+        if len(self._samples) < 2:
+            return float("nan")
+        first, last = self._span(start, end)
+        return float(np.sum(self._on_thread_cpu[first + 1:last + 1]))
 
 
 def percentiles_ms(values_ms) -> str:
@@ -197,6 +249,10 @@ class BenchDaemon:
         out, cycles, process = self._reference
         kind = process.communicate(timeout=cycles / self.rate_hz + 60)[0].strip()
         return kind, np.load(out)
+
+    @property
+    def pid(self) -> int:
+        return self._process.pid
 
     def control_thread_fifo(self) -> bool:
         return "control thread runs SCHED_FIFO" in self.log()
