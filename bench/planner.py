@@ -27,6 +27,8 @@ import time
 
 import numpy as np
 
+from bench import fixed_work
+
 N, T = 10, 10
 TAU_MAX = 0.2
 FIFO_PRIORITY = 50
@@ -61,22 +63,15 @@ class _DecodeOnly:
         self.encode, self.decode = net.encode, net.decode
 
 
-def _fixed_work(iterations: int) -> int:
-    total = 0
-    for i in range(iterations):
-        total += i
-    return total
-
-
 def _calibrated_work(seconds: float):
     """A CPU-bound step of about ``seconds`` whose work never changes: its spread is the machine's own
     (preemption, frequency, a busy sibling core), the yardstick for the planner's p99."""
     trial = 20000
     began = time.perf_counter()
     for _ in range(5):
-        _fixed_work(trial)
+        fixed_work(trial)
     iterations = max(1, int(trial * seconds / ((time.perf_counter() - began) / 5)))
-    return lambda: _fixed_work(iterations)
+    return lambda: fixed_work(iterations)
 
 
 def _percentiles(samples: list[float]) -> tuple[float, float]:

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import fixed_work
+
 ROOT = Path(__file__).resolve().parents[1]
 DNCTL = [sys.executable, "-m", "tools.cli"]
 REALTIME_ROD = '[sim]\nclock = "realtime"\nscene = "rod"\n'
@@ -47,17 +49,10 @@ def bare_loop(cycles: int, rate_hz: float, priority: int, out: str) -> None:
         clock.sleep_until(deadline)
         lateness = clock.now() - deadline
         started = time.thread_time()
-        _fixed_work(REFERENCE_WORK)
+        fixed_work(REFERENCE_WORK)
         record[k] = deadline, lateness, time.thread_time() - started
     np.save(out, record[WARMUP:])  # like the daemon, which runs warm-up cycles before serving
     print("fifo" if fifo else "normal", flush=True)
-
-
-def _fixed_work(additions: int) -> int:
-    total = 0
-    for i in range(additions):
-        total += i
-    return total
 
 
 def cpu_inflation(reference: np.ndarray) -> tuple[float, float, int]:
@@ -119,7 +114,7 @@ class StealSampler:
         self._task = Path(f"/proc/{pid}/task/{tid}/stat") if pid and tid else None
         self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
         self._samples: list[tuple[float, float]] = []
-        self._on_thread_cpu: list[float] = []  # steal ticks of the thread's CPU since the previous sample
+        self._on_thread_cpu: list[float] = []  # steal (s) of the thread's CPU since the previous sample
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="steal-sampler", daemon=True)
 
