@@ -14,7 +14,8 @@ import time
 
 import numpy as np
 
-from bench.realtime_daemon import PRIORITY, BenchDaemon, percentiles_ms, stall_accounting, steal_s
+from bench.realtime_daemon import PRIORITY, BenchDaemon, percentiles_ms, stall_accounting
+from daemon.machine import steal_s
 
 
 def run(quick: bool) -> None:

@@ -63,15 +63,6 @@ def cpu_inflation(reference: np.ndarray) -> tuple[float, float, int]:
     return median, float(work_ms.max()), int(np.sum(work_ms > 10.0 * median))
 
 
-def steal_s() -> float:
-    """CPU time the hypervisor took from this VM so far, all CPUs (s; /proc/stat "steal", 0 elsewhere)."""
-    try:
-        fields = Path("/proc/stat").read_text().splitlines()[0].split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return 0.0
-
-
 def _steal_ticks_per_cpu() -> list[int]:
     """Each CPU's steal so far, in /proc/stat ticks (empty where unreadable)."""
     try:

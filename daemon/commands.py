@@ -33,6 +33,7 @@ def status_result(status: LoopStatus, static: dict) -> dict:
         "measured_hz": status.measured_hz, "overruns": status.overruns,
         "repeated_frames": status.repeated_frames,
         "lateness_ms_p99": status.lateness_ms_p99, "cycle_ms_p99": status.cycle_ms_p99,
+        "steal_s": status.steal_s,
         "has_background": status.has_background, "target": status.has_target,
         "model": None if status.model is None else {
             "path": status.model.path, "horizon": status.model.horizon,

@@ -47,6 +47,7 @@ import numpy as np
 
 from daemon.collector import CollectorTimer
 from daemon.hygiene import normal_priority
+from daemon.machine import steal_s
 from daemon.mailbox import Mailbox
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
@@ -146,6 +147,7 @@ class LoopStatus:
     measured_hz: float
     lateness_ms_p99: float
     cycle_ms_p99: float
+    steal_s: float  # hypervisor steal since the loop opened, all CPUs (0 on bare metal)
     heartbeat_age_s: float
     has_background: bool
     has_target: bool
@@ -245,6 +247,7 @@ class ControlLoop:
         self._started_usage = _thread_usage()
         self._collector = CollectorTimer()  # installed while the loop is open
         self._started_collector = (0.0, 0)
+        self._steal_at_open = self._steal_at_report = steal_s()
         self._unreported_overruns = 0
         self._next_overrun_log = 0.0
         self._idle_real_next = 0.0
@@ -304,7 +307,7 @@ class ControlLoop:
         return LoopStatus(
             mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
             overruns=self._overruns, repeated_frames=self._repeated_frames, measured_hz=rate,
-            lateness_ms_p99=lateness, cycle_ms_p99=total,
+            lateness_ms_p99=lateness, cycle_ms_p99=total, steal_s=steal_s() - self._steal_at_open,
             heartbeat_age_s=self.heartbeat.age(time.monotonic()),
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=None if recording is None else recording.status(),
@@ -325,6 +328,7 @@ class ControlLoop:
             self._camera.disconnect()
             raise
         self._collector.install()
+        self._steal_at_open = self._steal_at_report = steal_s()
 
     def close(self) -> None:
         """Torque off, end any recording (its dataset closed and readable), disconnect everything."""
@@ -432,17 +436,19 @@ class ControlLoop:
         usage, started = _thread_usage(), self._started_usage
         (collecting, collections), (collecting_before, collections_before) = (self._collector.totals(),
                                                                              self._started_collector)
+        steal, steal_before = steal_s(), self._steal_at_report
+        self._steal_at_report = steal
         log.warning("deadline missed: %d slot(s) skipped since the last report (%d in all); the cycle: read "
                     "%.1f, perception %.1f, plan %.1f, write %.1f, after the write %.1f ms; on the CPU %.1f of "
                     "the %.1f ms to the write (the rest: hypervisor steal, other threads); this thread's page "
                     "faults %d minor, %d major, involuntary context switches %d; garbage collection %.1f ms "
-                    "in %d collection(s), any thread",
+                    "in %d collection(s), any thread; hypervisor steal since the last report %.2f s (all CPUs)",
                     self._unreported_overruns, self._overruns, timing.read * 1e3, timing.perception * 1e3,
                     timing.plan * 1e3, timing.write * 1e3,
                     (whole - timing.total) * 1e3, timing.cpu * 1e3, timing.total * 1e3,
                     usage.ru_minflt - started.ru_minflt, usage.ru_majflt - started.ru_majflt,
                     usage.ru_nivcsw - started.ru_nivcsw, (collecting - collecting_before) * 1e3,
-                    collections - collections_before)
+                    collections - collections_before, steal - steal_before)
         self._unreported_overruns = 0
 
     # --- pacing -------------------------------------------------------------------------------------

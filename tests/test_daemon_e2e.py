@@ -34,6 +34,7 @@ def test_status_text_and_json(daemon):
     status = json.loads(daemon.dnctl("status", "--json", check=True).stdout)
     assert status["mode"] == "IDLE" and status["protocol"] == 1 and status["num_actuators"] == 1
     assert status["clock"] == "lockstep" and status["healthy"] and status["fault"] is None
+    assert isinstance(status["steal_s"], float) and status["steal_s"] >= 0.0
 
 
 def test_no_daemon_gives_a_clear_message(tmp_path):

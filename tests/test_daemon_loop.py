@@ -159,6 +159,25 @@ def test_an_overrun_is_logged_with_where_the_time_went_and_the_log_is_rate_limit
     assert gc.callbacks == callbacks_before  # the loop's timer is removed at close
 
 
+def test_hypervisor_steal_is_in_status_and_in_the_overrun_warning(monkeypatch, caplog):
+    import daemon.loop as loop_module
+
+    steal = iter([5.0, 5.0, 7.5, 8.0])  # at construction, at open, at the overrun report, at status
+    monkeypatch.setattr(loop_module, "steal_s", lambda: next(steal))
+    clock = LockstepClock()
+    loop, motors, sink = make_loop(clock)
+    policy = ScriptedPolicy(lambda n: (clock.advance(1.5 * PERIOD) if n == 2 else None, [0.0, 0.0])[1])
+    with caplog.at_level("WARNING", logger="dnctl.loop"):
+        with loop:
+            loop.load_policy(policy, INFO)
+            loop.set_target(TARGET)
+            loop.run(cycles=4)
+            status = loop.status()
+    warnings = [r.getMessage() for r in caplog.records if r.getMessage().startswith("deadline missed")]
+    assert len(warnings) == 1 and "hypervisor steal since the last report 2.50 s (all CPUs)" in warnings[0]
+    assert status.steal_s == 3.0  # since the loop opened
+
+
 def test_cycle_timing_tells_time_off_the_cpu_from_work():
     loop, motors, sink = make_loop()
     # a policy that sleeps: its time is plan time but not the control thread's CPU time

@@ -61,8 +61,8 @@ def test_status_as_documented(client):
     assert reply["v"] == 1 and reply["ok"] is True and reply["cmd"] == "status" and reply["id"] == "doc-client"
     result = reply["result"]
     documented = ("mode", "fault", "cycle", "time", "clock", "rate_hz", "measured_hz", "overruns",
-                  "lateness_ms_p99", "cycle_ms_p99", "healthy", "num_actuators", "tau_max", "actuator_models",
-                  "camera", "motors", "scene", "has_background", "target", "model", "recording",
+                  "lateness_ms_p99", "cycle_ms_p99", "steal_s", "healthy", "num_actuators", "tau_max",
+                  "actuator_models", "camera", "motors", "scene", "has_background", "target", "model", "recording",
                   "last_recording", "joint", "protocol", "version", "pid")
     assert set(documented) <= set(result)
     assert result["mode"] in ("IDLE", "RECORD", "CONTROL", "FAULT") and result["protocol"] == 1

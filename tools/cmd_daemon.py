@@ -122,7 +122,8 @@ def cmd_status(args) -> int:
     print(f"loop      {status['measured_hz']:.1f} Hz of {status['rate_hz']:g} ({status['clock']}), "
           f"{status['overruns']} missed deadlines, {status['repeated_frames']} repeated frames, "
           f"lateness p99 {status['lateness_ms_p99']:.2f} ms, "
-          f"cycle p99 {status['cycle_ms_p99']:.2f} ms, {'healthy' if status['healthy'] else 'STALLED'}")
+          f"cycle p99 {status['cycle_ms_p99']:.2f} ms, {'healthy' if status['healthy'] else 'STALLED'}"
+          + (f", hypervisor steal {status['steal_s']:.1f} s" if status["steal_s"] else ""))
     print(f"devices   camera {status['camera']}, motors {status['motors']} "
           f"({status['num_actuators']} x {', '.join(status['actuator_models'])}, tau_max "
           f"{_fmt(status['tau_max'])} Nm)" + (f", scene {status['scene']}" if status["scene"] else ""))
