@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import fixed_work
+from daemon.machine import PROC_STAT, STEAL_FIELD
 
 ROOT = Path(__file__).resolve().parents[1]
 DNCTL = [sys.executable, "-m", "tools.cli"]
@@ -66,8 +67,8 @@ def cpu_inflation(reference: np.ndarray) -> tuple[float, float, int]:
 def _steal_ticks_per_cpu() -> list[int]:
     """Each CPU's steal so far, in /proc/stat ticks (empty where unreadable)."""
     try:
-        lines = Path("/proc/stat").read_text().splitlines()
-        return [int(line.split()[8]) for line in lines[1:] if line.startswith("cpu")]
+        lines = Path(PROC_STAT).read_text().splitlines()
+        return [int(line.split()[STEAL_FIELD]) for line in lines[1:] if line.startswith("cpu")]
     except (OSError, IndexError, ValueError):
         return []
 

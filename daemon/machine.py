@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 
 PROC_STAT = "/proc/stat"
+STEAL_FIELD = 8  # in each "cpu" line: the name, then user nice system idle iowait irq softirq steal (ticks)
 
 
 def steal_s(path: str = PROC_STAT) -> float:
@@ -16,6 +17,6 @@ def steal_s(path: str = PROC_STAT) -> float:
     try:
         with open(path) as stat:
             fields = stat.readline().split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+        return int(fields[STEAL_FIELD]) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return 0.0
