@@ -10,6 +10,7 @@ scheduling class, in its own process.
 """
 from __future__ import annotations
 
+import bisect
 import json
 import os
 import shutil
@@ -105,7 +106,8 @@ class StealSampler:
         self._interval_s = interval_s
         self._task = Path(f"/proc/{pid}/task/{tid}/stat") if pid and tid else None
         self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
-        self._samples: list[tuple[float, float]] = []
+        self._times: list[float] = []  # CLOCK_MONOTONIC of each sample
+        self._steal: list[float] = []  # all CPUs' steal so far (s) at each sample
         self._on_thread_cpu: list[float] = []  # steal (s) of the thread's CPU since the previous sample
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="steal-sampler", daemon=True)
@@ -114,7 +116,8 @@ class StealSampler:
         previous = _steal_ticks_per_cpu()
         while not self._stop.is_set():
             now, per_cpu = time.monotonic(), _steal_ticks_per_cpu()
-            self._samples.append((now, sum(per_cpu) * self._tick_s))
+            self._times.append(now)
+            self._steal.append(sum(per_cpu) * self._tick_s)
             fields = _task_fields(self._task) if self._task is not None else []
             cpu = int(fields[36]) if len(fields) > 36 else -1  # field 39, processor
             known = 0 <= cpu < min(len(per_cpu), len(previous))
@@ -131,19 +134,18 @@ class StealSampler:
         self._thread.join()
 
     def _span(self, start: float, end: float) -> tuple[int, int]:
-        times = [t for t, _ in self._samples]
-        first = max(int(np.searchsorted(times, start, side="right")) - 1, 0)
-        last = min(int(np.searchsorted(times, end, side="left")), len(times) - 1)
+        first = max(bisect.bisect_right(self._times, start) - 1, 0)
+        last = min(bisect.bisect_left(self._times, end), len(self._times) - 1)
         return first, last
 
     def within(self, start: float, end: float) -> float:
-        if len(self._samples) < 2:
+        if len(self._times) < 2:
             return float("nan")
         first, last = self._span(start, end)
-        return float(self._samples[last][1] - self._samples[first][1])
+        return float(self._steal[last] - self._steal[first])
 
     def on_thread_cpu(self, start: float, end: float) -> float:
-        if len(self._samples) < 2:
+        if len(self._times) < 2:
             return float("nan")
         first, last = self._span(start, end)
         return float(np.sum(self._on_thread_cpu[first + 1:last + 1]))
