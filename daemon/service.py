@@ -116,7 +116,7 @@ class Daemon:
                 watchdog.stop()
             if server is not None:
                 server.stop()
-            if publisher is not None:
+            if publisher is not None and loop is not None:  # events are stamped with the loop's position
                 publisher.event(Stopping(self._stop_reason))
             if publisher_socket is not None:
                 publisher_socket.close(linger=FINAL_LINGER_MS)  # the last events still go out, boundedly
@@ -146,16 +146,26 @@ class Daemon:
                 log.exception("closing the loop failed")
 
 
+# The largest message a telemetry subscriber may send: a subscription is one flag byte and a topic prefix
+# (the longest topic is b"cycle"). libzmq handles subscriptions inside the control thread's send; one of
+# 10 MB stalled the loop for 3 s and a 300 MB one grew the daemon without bound. Over this, the peer is
+# disconnected.
+SUBSCRIPTION_MAX_BYTES = 64
+
+
 def _bind_publisher(context, endpoint: str, hwm: int, curve):
     import zmq
 
-    from daemon.endpoints import apply_server_curve
+    from daemon.endpoints import apply_server_curve, refuse_old_zmtp
 
     socket = context.socket(zmq.PUB)
     socket.setsockopt(zmq.SNDHWM, hwm)
     socket.setsockopt(zmq.LINGER, 0)
+    socket.setsockopt(zmq.MAXMSGSIZE, SUBSCRIPTION_MAX_BYTES)
     if curve is not None:
         apply_server_curve(socket, curve)
+    else:
+        refuse_old_zmtp(socket)
     socket.bind(endpoint)
     return socket
 

@@ -26,3 +26,16 @@ def test_a_missing_or_unreadable_file_is_an_error_message_not_a_traceback(tmp_pa
     assert "Traceback" not in error
     assert main(["set-target", str(tmp_path)]) == 2
     assert "Is a directory" in capsys.readouterr().err
+
+
+def test_a_daemon_that_cannot_start_says_why_without_a_traceback(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+    # The dynamixel backend without motors.model fails in build_loop, before the loop exists.
+    result = subprocess.run([sys.executable, "-m", "tools.cli", "--set", "motors.type=dynamixel", "--set",
+                             f"daemon.runtime_dir={tmp_path}", "daemon"], cwd=Path(__file__).resolve().parents[1],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert "dnctl: error: motors.model: required for the dynamixel backend" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -269,3 +269,44 @@ def test_telemetry_flows_at_30_hz_in_real_time(daemon):
     latency = arrival - times
     assert np.all(latency >= 0) and np.median(latency) < 1.0, f"not on the real clock: {np.median(latency)} s"
     assert all(m["mode"] == "IDLE" for m in messages)
+
+
+
+def zmtp3_subscriber_greeting() -> bytes:
+    """A ZMTP 3.0 peer's greeting and READY command, NULL mechanism, socket type SUB (RFC 23)."""
+    greeting = b"\xff" + b"\0" * 8 + b"\x7f" + bytes([3, 0]) + b"NULL".ljust(20, b"\0") + b"\0" + b"\0" * 31
+    ready = b"\x05READY" + b"\x0bSocket-Type" + (3).to_bytes(4, "big") + b"SUB"
+    return greeting + bytes([0x04, len(ready)]) + ready
+
+
+def test_an_oversize_subscription_is_refused_and_costs_no_deadline(daemon):
+    """libzmq processes subscriptions inside the control thread's publish: before the publisher limited
+    what a subscriber may send, a 10 MB subscription held a cycle for 3 s (missed deadlines) and a larger
+    one grew the daemon without bound. Sent by hand (a libzmq SUB socket keeps its own subscriptions in a
+    trie one node per byte, which a prefix this long overflows)."""
+    subscription = b"\x01cycle" + b"x" * 2_000_000
+    frame = bytes([0x02]) + len(subscription).to_bytes(8, "big") + subscription  # a long message frame
+
+    def request():
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
+            raw.settimeout(5.0)
+            raw.connect(str(daemon.runtime / "telemetry.sock"))
+            raw.sendall(zmtp3_subscriber_greeting())
+            try:
+                raw.sendall(frame)
+                while raw.recv(65536):  # the daemon's greeting and READY, then it hangs up
+                    pass
+            except ConnectionError:
+                pass  # hung up before all of it was sent
+            except socket.timeout:
+                pytest.fail("the daemon kept a subscriber that sent a 2 MB subscription")
+        with daemon.telemetry(topics=(b"cycle",)) as telemetry:
+            assert telemetry.receive(5.0) is not None  # an ordinary subscriber is served as before
+
+    assert_costs_no_deadline(daemon, request)
+
+
+def test_each_log_line_names_its_level_and_logger_once(daemon):
+    log = daemon.log()
+    assert " INFO dnctl.daemon: serving: commands " in log
+    assert "INFO:dnctl" not in log  # QueueHandler's default format baked into the message

@@ -104,7 +104,11 @@ def cmd_daemon(args) -> int:
     output.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     records: queue.SimpleQueue = queue.SimpleQueue()
     listener = logging.handlers.QueueListener(records, output)
-    logging.basicConfig(level=args.log_level, handlers=[logging.handlers.QueueHandler(records)])
+    queued = logging.handlers.QueueHandler(records)
+    # QueueHandler.prepare bakes its formatter's output into the message; without a formatter of its own
+    # basicConfig gives it the default one, and each line would carry its level and name twice.
+    queued.setFormatter(logging.Formatter("%(message)s"))
+    logging.basicConfig(level=args.log_level, handlers=[queued])
     listener.start()
     try:
         return Daemon(_config(args)).run()
