@@ -35,6 +35,10 @@ from drivers.errors import DnctlError
 from model.config import PerceptionConfig
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# The largest target PNG decoded, per side: above any camera frame (a D435 colour stream is at most
+# 1920x1080). A PNG's size is in its header, and a tiny file can claim gigapixels (20000x20000 grey,
+# 389 KB, took the daemon's memory from 0.3 to 1.9 GB in cv2.imdecode); such a file is refused unread.
+TARGET_MAX_SIDE = 4096
 
 
 class PerceptionError(DnctlError, ValueError):
@@ -326,14 +330,22 @@ def target_from_png(data: bytes, perception: Perception) -> np.ndarray:
     """A target image from PNG bytes: (S, S) uint8 {0, 1}.
 
     An S x S PNG must be binary (every pixel 0/1 or 0/255, grey or colour) and is used as is; a larger one
-    (a camera frame, grey, colour or with alpha, containing the ROI) goes through steps 1-7 with the
-    perception's current background. Anything else raises PerceptionError saying why.
+    (a camera frame, grey, colour or with alpha, containing the ROI; at most TARGET_MAX_SIDE px per side)
+    goes through steps 1-7 with the perception's current background. Anything else raises PerceptionError
+    saying why.
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise PerceptionError(f"target: expected PNG bytes, got {type(data).__name__}")
     data = bytes(data)
     if not data.startswith(PNG_SIGNATURE):
         raise PerceptionError("target: not a PNG file (the PNG signature is missing)")
+    # The first chunk is IHDR: length, type, then width and height as big-endian 32-bit integers.
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise PerceptionError("target: the PNG could not be decoded (truncated or corrupt: no IHDR header)")
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if max(width, height) > TARGET_MAX_SIDE:
+        raise PerceptionError(f"target: a {width}x{height} PNG is larger than any camera frame; at most "
+                              f"{TARGET_MAX_SIDE} px per side is decoded")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise PerceptionError("target: the PNG could not be decoded (truncated or corrupt)")

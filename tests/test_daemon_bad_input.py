@@ -118,6 +118,10 @@ CASES = {
     "not a PNG": (packed(cmd="set_target", args={"png": b"GIF89a" + os.urandom(200)}), "invalid_argument"),
     "truncated PNG": (packed(cmd="set_target", args={"png": png(np.eye(64) * 255)[:60]}), "invalid_argument"),
     "wrong-shaped PNG": (packed(cmd="set_target", args={"png": png(np.zeros((20, 30)))}), "invalid_argument"),
+    "PNG claiming 20000x20000": (packed(cmd="set_target", args={"png": png(np.zeros((480, 640)))[:16]
+                                                                 + (20000).to_bytes(4, "big") * 2
+                                                                 + png(np.zeros((480, 640)))[24:]}),
+                                 "invalid_argument"),
     "64x64 not binary": (packed(cmd="set_target", args={"png": png(GRADIENT)}), "invalid_argument"),
     "64x64 empty mask": (packed(cmd="set_target", args={"png": png(np.zeros((64, 64)))}), "invalid_argument"),
     "64x64 in colour": (packed(cmd="set_target", args={"png": png(np.dstack([np.eye(64) * 255,

@@ -244,6 +244,30 @@ def test_target_from_png_rejects_non_png(data, message):
         target_from_png(data, Perception(PerceptionConfig()))
 
 
+def with_claimed_size(png: bytes, width: int, height: int) -> bytes:
+    """``png`` with its IHDR chunk saying width x height (CRC recomputed): a file that is small but claims
+    any size, as a compressed PNG of a huge blank image does."""
+    import zlib
+    header = bytearray(png[12:29])  # chunk type, width, height and the other 5 fields
+    header[4:8], header[8:12] = width.to_bytes(4, "big"), height.to_bytes(4, "big")
+    return png[:12] + bytes(header) + zlib.crc32(bytes(header)).to_bytes(4, "big") + png[33:]
+
+
+def test_a_png_claiming_a_huge_size_is_refused_before_it_is_decoded():
+    perception = Perception(PerceptionConfig())
+    ok, encoded = cv2.imencode(".png", np.zeros((480, 640), np.uint8))
+    claimed = with_claimed_size(encoded.tobytes(), 20000, 20000)
+    with pytest.raises(PerceptionError, match=r"20000x20000 PNG is larger than any camera frame; at most 4096"):
+        target_from_png(claimed, perception)
+    with pytest.raises(PerceptionError, match="no IHDR"):
+        target_from_png(encoded.tobytes()[:20], perception)
+    # the patch itself is sound: the same file claiming its real size is read as before
+    frame = np.full((480, 640, 3), 10, np.uint8)
+    cv2.rectangle(frame, (300, 100), (340, 400), (230, 230, 230), -1)
+    ok, colour = cv2.imencode(".png", frame)
+    assert target_from_png(with_claimed_size(colour.tobytes(), 640, 480), perception).any()
+
+
 def test_target_from_png_rejects_wrong_shape_grey_levels_colour_and_empty():
     perception = Perception(PerceptionConfig())
     for image, message in [
