@@ -1,6 +1,8 @@
 """The ``dnctl`` entry point: config options on either side of the command, file errors as messages."""
 from __future__ import annotations
 
+import pytest
+
 from tools.cli import main, parse_args
 
 
@@ -39,3 +41,29 @@ def test_a_daemon_that_cannot_start_says_why_without_a_traceback(tmp_path):
     assert result.returncode == 2
     assert "dnctl: error: motors.model: required for the dynamixel backend" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["sim", "preview", "--scene", "rod", "--out", "x.png", "--seconds", "-1"], "--seconds: expected a number > 0"),
+    (["sim", "preview", "--scene", "rod", "--out", "x.png", "--seconds", "nan"], "--seconds: expected a number > 0"),
+    (["sim", "preview", "--scene", "rod", "--out", "x.png", "--frames", "0"], "--frames: expected an integer >= 1"),
+    (["eval", "--episodes", "0"], "--episodes: expected an integer >= 1"),
+    (["eval", "--seconds", "inf"], "--seconds: expected a number > 0"),
+    (["record", "--minutes", "-6"], "--minutes: expected a number > 0"),
+    (["demo", "--record-minutes", "0"], "--record-minutes: expected a number > 0"),
+    (["train", "data", "--out", "m.pt", "--horizon", "0"], "--horizon/-T: expected an integer >= 1"),
+    (["motors", "read", "--rate", "0"], "--rate: expected a number > 0"),
+    (["motors", "read", "--count", "-1"], "--count: expected an integer >= 0"),
+    (["camera", "snapshot", "--out", "x.png", "--warmup", "-1"], "--warmup: expected a number >= 0"),
+])
+def test_a_meaningless_number_is_a_usage_error_naming_the_option(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        parse_args(argv)
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "one"])
+def test_a_pose_value_must_be_a_finite_number(value, tmp_path, capsys):
+    assert main(["sim", "target", "--scene", "rod", "--pose", f"angle={value}", "--out", str(tmp_path / "t.png")]) == 2
+    assert "--pose" in capsys.readouterr().err and not (tmp_path / "t.png").exists()

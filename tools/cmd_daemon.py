@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+from tools.argtypes import positive_float, positive_int
+
 
 def register(subparsers, common) -> None:
     def add(name, function, help_text):
@@ -34,7 +36,7 @@ def register(subparsers, common) -> None:
     add("capture-background", cmd_capture_background, "use the current frame as the perception background "
         "(the empty scene)")
     parser = add("record", cmd_record, "record random-torque data; waits with a progress bar (Ctrl-C stops)")
-    parser.add_argument("--minutes", type=float, required=True, help="recording length in minutes")
+    parser.add_argument("--minutes", type=positive_float, required=True, help="recording length in minutes")
     parser.add_argument("--out", metavar="DIR", default="", help="output directory (default: "
                         "<daemon.state_dir>/recordings on the daemon's side)")
     add("stop", cmd_stop, "stop recording or control: back to IDLE, torque off")
@@ -44,12 +46,13 @@ def register(subparsers, common) -> None:
     add("reset-fault", cmd_reset_fault, "leave FAULT: reopen the devices, reboot motors that report a hardware "
         "error, back to IDLE")
     add("watch", cmd_watch, "live view: mode, rate, misses, torque, chamfer").add_argument(
-        "--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+        "--seconds", type=positive_float, default=None, help="stop after this long (default: until Ctrl-C)")
     parser = add("telemetry", cmd_telemetry, "print telemetry messages as JSON lines")
     parser.add_argument("--json", action="store_true", help="JSON lines (the only format; accepted for clarity)")
-    parser.add_argument("--count", type=int, default=None, help="stop after N messages")
+    parser.add_argument("--count", type=positive_int, default=None, help="stop after N messages")
     parser.add_argument("--topics", default="cycle,event", help="comma-separated: cycle, image, event")
-    parser.add_argument("--timeout", type=float, default=10.0, help="give up after this many seconds of silence")
+    parser.add_argument("--timeout", type=positive_float, default=10.0,
+                        help="give up after this many seconds of silence")
     add("torque-off", cmd_torque_off, "open the configured motor bus directly and turn torque off "
         "(systemd ExecStopPost; the daemon must not be running)")
 

@@ -5,6 +5,8 @@ import argparse
 import json
 from pathlib import Path
 
+from tools.argtypes import positive_int
+
 
 def register(subparsers, common) -> None:
     dataset = subparsers.add_parser("dataset", help="inspect recordings (offline)")
@@ -22,7 +24,7 @@ def register(subparsers, common) -> None:
                                   "torque and joint traces of the whole recording.")
     preview.add_argument("path", metavar="PATH", help="recording directory")
     preview.add_argument("--out", required=True, metavar="SHEET.png")
-    preview.add_argument("--frames", type=int, default=12, help="how many frames to show (default 12)")
+    preview.add_argument("--frames", type=positive_int, default=12, help="how many frames to show (default 12)")
     preview.set_defaults(run=run_preview)
 
 

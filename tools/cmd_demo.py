@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
+from tools.argtypes import positive_float, positive_int
+
 if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
     import numpy as np
 
@@ -394,12 +396,12 @@ def register(subparsers, common) -> None:
     p = subparsers.add_parser("demo", parents=[common], help="run the demo on the simulated robot, write pictures")
     p.add_argument("--out", default="demo-out", metavar="DIR", help="where the pictures go (default demo-out)")
     defaults = RodJobOptions()
-    p.add_argument("--record-minutes", type=float, default=defaults.record_minutes,
+    p.add_argument("--record-minutes", type=positive_float, default=defaults.record_minutes,
                    help=f"rod recording length (default {defaults.record_minutes:g}, the paper's 10,800 frames)")
-    p.add_argument("--train-minutes", type=float, default=defaults.train_minutes,
+    p.add_argument("--train-minutes", type=positive_float, default=defaults.train_minutes,
                    help=f"training time box (default {defaults.train_minutes:g})")
-    p.add_argument("--control-seconds", type=float, default=defaults.control_seconds,
+    p.add_argument("--control-seconds", type=positive_float, default=defaults.control_seconds,
                    help=f"control toward each target, loop seconds (default {defaults.control_seconds:g})")
-    p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes,
+    p.add_argument("--eval-episodes", type=positive_int, default=defaults.eval_episodes,
                    help=f"episodes per setting of the short evaluation (default {defaults.eval_episodes})")
     p.set_defaults(run=demo)

@@ -28,6 +28,7 @@ from typing import Mapping, Optional, Union
 import numpy as np
 
 from drivers.errors import DnctlError
+from tools.argtypes import positive_float, positive_int
 
 HORIZONS = (5, 10, 15)
 NO_OPTIMIZATION = "none"
@@ -609,8 +610,8 @@ def register(subparsers, common) -> None:
     parser.add_argument("--horizons", default="5,10,15", help="comma-separated T values (default 5,10,15)")
     parser.add_argument("--methods", default="random,constant,shift,mixed",
                         help="comma-separated, of: " + ", ".join(m for m in METHODS if m != NO_OPTIMIZATION))
-    parser.add_argument("--episodes", type=int, default=5, help="episodes per setting (default 5)")
-    parser.add_argument("--seconds", type=float, default=10.0, help="length of an episode (default 10 s)")
+    parser.add_argument("--episodes", type=positive_int, default=5, help="episodes per setting (default 5)")
+    parser.add_argument("--seconds", type=positive_float, default=10.0, help="length of an episode (default 10 s)")
     parser.add_argument("--models", default="dnctl-data/models", help="directory of <scene>_T<T>.pt models")
     parser.add_argument("--out", default="eval-out", help="output directory (default eval-out)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

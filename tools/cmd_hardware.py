@@ -13,6 +13,8 @@ import json
 import sys
 import time
 
+from tools.argtypes import nonnegative_float, nonnegative_int, positive_float, positive_int
+
 
 def _motors_config(args):
     from tools.cli import load_config_from
@@ -175,25 +177,25 @@ def register(subparsers, common) -> None:
 
     read_parser = motors.add_parser("read", parents=[common], help="live joint states in SI units (torque off)")
     read_parser.add_argument("--port", help=port_help)
-    read_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
-    read_parser.add_argument("--ids", type=int, nargs="+", help="default: motors.ids")
-    read_parser.add_argument("--count", type=int, default=0, help="reads to print (0: until Ctrl-C)")
-    read_parser.add_argument("--rate", type=float, default=10.0, help="reads per second (default 10)")
+    read_parser.add_argument("--baud", type=positive_int, help="default: motors.baudrate")
+    read_parser.add_argument("--ids", type=nonnegative_int, nargs="+", help="default: motors.ids")
+    read_parser.add_argument("--count", type=nonnegative_int, default=0, help="reads to print (0: until Ctrl-C)")
+    read_parser.add_argument("--rate", type=positive_float, default=10.0, help="reads per second (default 10)")
     read_parser.add_argument("--json", action="store_true", help="JSON lines instead of a table")
     read_parser.set_defaults(run=motors_read)
 
     reboot_parser = motors.add_parser("reboot", parents=[common],
                                       help="reboot motors (clears a latched hardware error)")
     reboot_parser.add_argument("--port", help=port_help)
-    reboot_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
-    reboot_parser.add_argument("--ids", type=int, nargs="+", help="default: motors.ids")
+    reboot_parser.add_argument("--baud", type=positive_int, help="default: motors.baudrate")
+    reboot_parser.add_argument("--ids", type=nonnegative_int, nargs="+", help="default: motors.ids")
     reboot_parser.set_defaults(run=motors_reboot)
 
     off_parser = motors.add_parser("torque-off", parents=[common],
                                    help="torque off on every motor (broadcast), confirmed per id")
     off_parser.add_argument("--port", help=port_help)
-    off_parser.add_argument("--baud", type=int, help="default: motors.baudrate")
-    off_parser.add_argument("--ids", type=int, nargs="+", help="ids to confirm (default: motors.ids)")
+    off_parser.add_argument("--baud", type=positive_int, help="default: motors.baudrate")
+    off_parser.add_argument("--ids", type=nonnegative_int, nargs="+", help="ids to confirm (default: motors.ids)")
     off_parser.set_defaults(run=motors_torque_off)
 
     camera = subparsers.add_parser("camera", help="camera diagnostics (no daemon)").add_subparsers(
@@ -205,5 +207,5 @@ def register(subparsers, common) -> None:
     snapshot.add_argument("--backend", default="realsense", help="camera backend (default realsense; sim works)")
     snapshot.add_argument("--serial", help="RealSense serial (default: camera.serial, else the first found)")
     snapshot.add_argument("--depth", action="store_true", help="also save depth aligned to colour")
-    snapshot.add_argument("--warmup", type=float, default=1.0, help="seconds before the frame is taken")
+    snapshot.add_argument("--warmup", type=nonnegative_float, default=1.0, help="seconds before the frame is taken")
     snapshot.set_defaults(run=camera_snapshot)

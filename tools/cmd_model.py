@@ -6,6 +6,8 @@ import sys
 import time
 from pathlib import Path
 
+from tools.argtypes import positive_int
+
 
 # TrainConfig fields that have a flag of their own; the others are set with --set train.KEY=VALUE.
 TRAIN_FLAGS = (("epochs", int, "most epochs"), ("batch_size", int, "samples per step"),
@@ -25,7 +27,7 @@ def register(subparsers, common) -> None:
                     "chunks of the recording by time for validation, and export the best model with its "
                     "metadata. A checkpoint is written after every epoch (--resume continues from it).")
     parser.add_argument("datasets", nargs="+", metavar="DATASET", help="recording directories")
-    parser.add_argument("--horizon", "-T", type=int, required=True, help="frames ahead T (the paper: 10)")
+    parser.add_argument("--horizon", "-T", type=positive_int, required=True, help="frames ahead T (the paper: 10)")
     parser.add_argument("--out", required=True, metavar="MODEL.pt", help="exported model file")
     parser.add_argument("--report", metavar="DIR", help="write figures and metrics.json here")
     parser.add_argument("--checkpoint", metavar="FILE", help="checkpoint file (default: MODEL.pt.ckpt)")

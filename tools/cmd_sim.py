@@ -13,10 +13,12 @@ command, ``dnctl eval``'s targets, the demo's pictures).
 from __future__ import annotations
 
 import inspect
+import math
 from pathlib import Path
 from typing import Mapping
 
 from drivers.errors import ConfigError, DnctlError
+from tools.argtypes import positive_float, positive_int
 
 
 def target_frame(config, pose: Mapping[str, float]):
@@ -88,7 +90,9 @@ def parse_pose(text: str, set_pose) -> dict[str, float]:
         try:
             pose[key] = float(value)
         except ValueError:
-            raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a number") from None
+            pose[key] = math.nan
+        if not math.isfinite(pose[key]):
+            raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a finite number")
     return pose
 
 
@@ -131,8 +135,8 @@ def register(subparsers, common) -> None:
 
     p = sim.add_parser("preview", parents=[common], help="run a scene under random torque, write a contact sheet")
     scene_options(p)
-    p.add_argument("--seconds", type=float, default=6.0, help="simulated seconds (default 6)")
-    p.add_argument("--frames", type=int, default=12, help="frames on the sheet (default 12)")
+    p.add_argument("--seconds", type=positive_float, default=6.0, help="simulated seconds (default 6)")
+    p.add_argument("--frames", type=positive_int, default=12, help="frames on the sheet (default 12)")
     p.set_defaults(run=preview)
 
     p = sim.add_parser("target", parents=[common], help="render a target image of a described state")

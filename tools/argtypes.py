@@ -1,0 +1,26 @@
+"""argparse ``type=`` checks for the numbers dnctl's commands take: a bad value is a usage error naming
+the option (exit 2), never a traceback or a run on a meaningless value (a NaN length, a negative count)."""
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Callable
+
+
+def _checked(kind: type, accept: Callable[[float], bool], wanted: str) -> Callable[[str], float]:
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and accept(value)):
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {text!r}")
+        return value
+    parse.__name__ = wanted  # argparse names the type in some messages
+    return parse
+
+
+positive_float = _checked(float, lambda v: v > 0, "a number > 0")
+nonnegative_float = _checked(float, lambda v: v >= 0, "a number >= 0")
+positive_int = _checked(int, lambda v: v >= 1, "an integer >= 1")
+nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
