@@ -193,11 +193,26 @@ def unpack(data: bytes) -> Any:
     msgpack bounds every length by ``len(data)`` (a forged length cannot allocate) and limits nesting.
     """
     try:
-        return msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext, timestamp=0)
+        message = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext, timestamp=0)
     except ProtocolError:
         raise
     except Exception as error:  # FormatError, StackError, ExtraData, ValueError, UnicodeDecodeError, ...
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a msgpack message ({type(error).__name__})") from None
+    _refuse_timestamps(message)
+    return message
+
+
+def _refuse_timestamps(message: Any) -> None:
+    """The timestamp extension (type -1) is decoded by msgpack itself, never passed to ext_hook."""
+    pending = [message]
+    while pending:
+        item = pending.pop()
+        if isinstance(item, msgpack.Timestamp):
+            _refuse_ext(-1, b"")
+        if isinstance(item, dict):
+            pending.extend(item.values())
+        elif isinstance(item, list):
+            pending.extend(item)
 
 
 def _string_keys(table: dict, where: str) -> None:
@@ -275,7 +290,7 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {unknown[0]!r} (allowed: "
                                                        "v, cmd, args, id)")
         version = message.get("v")
-        if version != PROTOCOL_VERSION or isinstance(version, bool):
+        if type(version) is not int or version != PROTOCOL_VERSION:  # not 1.0, not true
             raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {version!r} is not supported; "
                                                                f"this daemon speaks version {PROTOCOL_VERSION}")
         cmd = message.get("cmd")

@@ -30,6 +30,8 @@ def test_a_valid_request_decodes_to_its_dataclass():
 @pytest.mark.parametrize("data", [b"", b"\xc1", b"\x93\x01", b"garbage \x00\xff bytes", b"\x91" * 100_000,
                                   msgpack.packb([1, 2]), msgpack.packb("status"), msgpack.packb(None),
                                   msgpack.packb(msgpack.ExtType(3, b"x")),
+                                  msgpack.packb({"v": 1, "cmd": "record", "args": {"minutes": msgpack.Timestamp(6)}}),
+                                  msgpack.packb({"v": 1, "cmd": "status", "args": {"x": [[msgpack.Timestamp(0)]]}}),
                                   msgpack.packb({"v": 1, "cmd": "status"}) + b"trailing",
                                   request(cmd="status", extra=1), request(cmd=5), request(),
                                   request(cmd="status", id=[1]), request(cmd="status", id="x" * 65),
@@ -38,7 +40,7 @@ def test_malformed_messages_are_bad_message(data):
     assert refused(data).code == ErrorCode.BAD_MESSAGE
 
 
-@pytest.mark.parametrize("version", [0, 2, "1", None, True, 1.5])
+@pytest.mark.parametrize("version", [0, 2, "1", None, True, 1.5, 1.0])
 def test_other_versions_are_refused(version):
     data = msgpack.packb({"v": version, "cmd": "status"})
     assert refused(data).code == ErrorCode.UNSUPPORTED_VERSION
