@@ -231,8 +231,10 @@ def load_model(path: str | Path, expect: Optional[HardwareSpec] = None) -> Loade
 
 def _load(path: str | Path):
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise ModelLoadError(f"model file not found: {path}")
+    if not path.is_file():
+        raise ModelLoadError(f"{path} is not a model file: {'a directory' if path.is_dir() else 'not a regular file'}")
     extra = {METADATA_FILE: ""}
     try:
         with quiet_torchscript():

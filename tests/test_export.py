@@ -151,6 +151,10 @@ def test_matching_hardware_is_accepted(exported):
 def test_unloadable_files_give_clear_errors(tmp_path):
     with pytest.raises(ModelLoadError, match="not found"):
         load_model(tmp_path / "missing.pt")
+    with pytest.raises(ModelLoadError, match="is not a model file: a directory"):
+        load_model(tmp_path)
+    with pytest.raises(ModelLoadError, match="is not a model file: not a regular file"):
+        load_model("/dev/null")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"this is not a model")
     with pytest.raises(ModelLoadError, match="not a TorchScript model"):
