@@ -397,6 +397,27 @@ def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):
         assert emulator.snapshot(2).torque_enabled
 
 
+def test_a_supply_outside_the_voltage_limits_is_a_fault_after_consecutive_reads(emulator):
+    # The factory Shutdown mask leaves input voltage out: the emulated motor keeps its torque and reports no
+    # hardware error. dnctl's own check against Min/Max Voltage Limit (9.5-16.0 V).
+    with make_bus(emulator, max_consecutive_errors=3) as bus:
+        bus.activate()
+        bus.write([0.05, 0.05])
+        emulator.set_environment(2, voltage_raw=80)
+        bus.read()
+        emulator.set_environment(2, voltage_raw=120)
+        bus.read()  # a one-read dip is not a failing supply: the count starts again
+        emulator.set_environment(2, voltage_raw=80)
+        bus.read()
+        bus.read()
+        assert emulator.snapshot(2).torque_enabled and emulator.snapshot(2).hardware_error == 0
+        with pytest.raises(MotorFault) as fault:
+            bus.read()
+        assert fault.value.motor_id == 2
+        assert "input voltage 8.0 V outside the motor's limits 9.5-16.0 V" in fault.value.reason
+        assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+
+
 def test_clear_latched_faults_reboots_exactly_the_motors_with_a_hardware_error(emulator):
     reboots = lambda: [emulator.snapshot(i).reboots for i in (1, 2)]  # noqa: E731
     with make_bus(emulator) as bus:

@@ -119,6 +119,7 @@ class DynamixelMotorBus(MotorBus):
             self._make_torque_model(self._models) if self._models else None)
         self._latency_ms = float(config.latency_timer_ms)
         self._layout = ct.STATE_LAYOUT
+        self._voltage_limits = np.zeros((len(self._ids), 2))  # each motor's Min, Max Voltage Limit, V (connect)
         self._reset_counters()
         self._fault: Optional[DeviceError] = None
         self._fault_needs_reboot = False
@@ -201,6 +202,7 @@ class DynamixelMotorBus(MotorBus):
         self._total_errors = np.zeros(m, dtype=np.int64)
         self._last_error = [""] * m
         self._hardware_status = np.zeros(m, dtype=np.int64)  # Hardware Error Status, from the last good read
+        self._voltage_outside = np.zeros(m, dtype=np.int64)  # consecutive good reads outside those limits
         self._transactions = 0
         self._bus_errors = 0
 
@@ -418,6 +420,9 @@ class DynamixelMotorBus(MotorBus):
             self._stale[k] = False
             self._consecutive[k] = 0
             self._hardware_status[k] = status
+            low, high = self._voltage_limits[k]
+            outside = high > 0 and not low <= self._voltage[k] <= high
+            self._voltage_outside[k] = self._voltage_outside[k] + 1 if outside else 0
             if status or error & ALERT_BIT:
                 hardware_faults.append((motor_id, status, error))
             if to_signed(watchdog, 8) == ct.BUS_WATCHDOG_TRIPPED:
@@ -434,6 +439,16 @@ class DynamixelMotorBus(MotorBus):
                                  "daemon reboots it), or with no daemon running `dnctl motors reboot --port "
                                  f"{self._config.port} --ids {motor_id}`",
                        needs_reboot=True)
+        # The factory Shutdown mask leaves the motor's own input-voltage error out (a supply out of range
+        # does not cut its torque), so dnctl checks the voltage it reads against the motor's limits.
+        # Consecutive reads: one sample of a dip under a current peak is not a failing supply.
+        sagging = [k for k in range(len(self._ids)) if self._voltage_outside[k] >= self._config.max_consecutive_errors]
+        if sagging and hardware:
+            k = sagging[0]
+            low, high = self._voltage_limits[k]
+            self._trip(self._ids[k], f"input voltage {self._voltage[k]:.1f} V outside the motor's limits "
+                                     f"{low:.1f}-{high:.1f} V (Min/Max Voltage Limit) in "
+                                     f"{int(self._voltage_outside[k])} consecutive reads: check the supply")
         if watchdog_faults:
             self._trip(watchdog_faults[0],
                        f"bus watchdog expired: no instruction arrived for more than {self._config.watchdog_ms} ms "
@@ -527,6 +542,9 @@ class DynamixelMotorBus(MotorBus):
         self._ensure_item(motor_id, ct.OPERATING_MODE, ct.OPERATING_MODE_CURRENT)
         self._ensure_item(motor_id, ct.RETURN_DELAY_TIME, 0)
         self._ensure_item(motor_id, ct.CURRENT_LIMIT, int(self._torque_model.current_limit[self._ids.index(motor_id)]))
+        k = self._ids.index(motor_id)
+        self._voltage_limits[k] = voltage_to_volts([self._read_item(motor_id, ct.MIN_VOLTAGE_LIMIT),
+                                                    self._read_item(motor_id, ct.MAX_VOLTAGE_LIMIT)])
         shutdown = self._read_item(motor_id, ct.SHUTDOWN)
         if (shutdown & ct.SHUTDOWN.default) != ct.SHUTDOWN.default:  # someone cleared a bit that cuts torque
             self._write_item(motor_id, ct.SHUTDOWN, shutdown | ct.SHUTDOWN.default)
