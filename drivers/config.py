@@ -63,7 +63,8 @@ class MotorsConfig:
     torque_constant: Nm per A, one per actuator or one for all; empty takes the model's stall ratio.
     torque_offset: Nm at zero current (calibration), one per actuator or one for all; empty means 0.
     watchdog_ms: Bus Watchdog period (multiple of 20 ms, 20..2540), 0 disables (not recommended).
-    max_consecutive_errors: failed bus transactions tolerated in a row before a fault.
+    max_consecutive_errors: failed bus transactions tolerated in a row before a fault (also reads of an input
+        voltage outside the motor's Min/Max Voltage Limit).
     latency_timer_ms: (dynamixel) the USB serial latency timer the packet timeout is matched to (1 with the
     udev rule; the SDK assumes 16). If the OS reports a larger one, that one is used and a warning names the fix.
     """
