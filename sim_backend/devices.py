@@ -20,12 +20,12 @@ import math
 import numpy as np
 
 from drivers.base import Camera, MotorBus
-from drivers.config import MODEL_TORQUE_CONSTANT, CameraConfig, MotorsConfig
+from drivers.config import CameraConfig, MotorsConfig
+from drivers.dynamixel.units import torque_model_for
 from drivers.errors import ConfigError
 from drivers.types import AppliedCommand, CameraFrame, JointState
 from sim_backend.scenes import make_world
 from sim_backend.world import SimWorld
-from sim_backend.xm430 import CURRENT_UNIT_A
 
 WORLD_KEY = "sim.world"
 # A camera read this close (s) after a capture time sees that capture (float tolerance of lockstep time).
@@ -77,23 +77,12 @@ class SimCamera(Camera):
         return self._frame
 
 
-def _per_actuator(values: tuple[float, ...], default: float, m: int, key: str) -> np.ndarray:
-    if len(values) == 0:
-        return np.full(m, default)
-    if len(values) == 1:
-        return np.full(m, values[0])
-    if len(values) != m:
-        raise ConfigError(key, f"the scene has {m} actuator(s); give none, one, or {m} values")
-    return np.array(values, dtype=np.float64)
-
-
 class SimMotorBus(MotorBus):
     """config: model (must be the scene's or ""), tau_max (0: the model's), current_limit_a (applied when the
     world is made), torque_constant, torque_offset."""
 
     def __init__(self, config: MotorsConfig, world: SimWorld, clock):
         super().__init__()
-        m = world.num_actuators
         for model in world.actuator_models:
             if config.model and config.model != model:
                 raise ConfigError("motors.model", f"scene {world.scene_name} uses {model}, not {config.model} "
@@ -101,15 +90,8 @@ class SimMotorBus(MotorBus):
         self._config = config
         self._world = world
         self._clock = clock
-        self._tau_max = np.full(m, config.tau_max) if config.tau_max > 0 else world.tau_max
-        self._k = _per_actuator(config.torque_constant, 0.0, m, "motors.torque_constant")
-        if len(config.torque_constant) == 0:
-            self._k = np.array([MODEL_TORQUE_CONSTANT[model] for model in world.actuator_models])
-        self._offset = _per_actuator(config.torque_offset, 0.0, m, "motors.torque_offset")
-        self._newton_metre_per_unit = self._k * CURRENT_UNIT_A
-        # Goal Current range (units) whose torque stays within +-tau_max.
-        self._units_low = np.ceil((-self._tau_max - self._offset) / self._newton_metre_per_unit)
-        self._units_high = np.floor((self._tau_max - self._offset) / self._newton_metre_per_unit)
+        # The hardware bus's torque <-> current model: the same rounding, limits and checks.
+        self._model = torque_model_for(config, world.actuator_models)
 
     @property
     def num_actuators(self) -> int:
@@ -117,7 +99,7 @@ class SimMotorBus(MotorBus):
 
     @property
     def tau_max(self) -> np.ndarray:
-        return self._tau_max.copy()
+        return self._model.tau_max.copy()
 
     @property
     def actuator_models(self) -> tuple[str, ...]:
@@ -143,16 +125,14 @@ class SimMotorBus(MotorBus):
         now = self._clock.now()
         self._world.advance_to(now)
         reading = self._world.read_sensors()
-        torque = reading.current_raw * self._newton_metre_per_unit + self._offset
-        return JointState(reading.position, reading.velocity, torque, reading.current_raw, now)
+        return JointState(reading.position, reading.velocity, self._model.torque(reading.current_raw),
+                          reading.current_raw, now)
 
     def _write(self, torque: np.ndarray) -> AppliedCommand:
         now = self._clock.now()
         self._world.advance_to(now)  # the previous command holds up to now
-        units = np.clip(np.rint((torque - self._offset) / self._newton_metre_per_unit),
-                        self._units_low, self._units_high).astype(np.int32)
-        units = self._world.apply_current(units)
-        return AppliedCommand(units * self._newton_metre_per_unit + self._offset, units, now)
+        units = self._world.apply_current(self._model.command(torque).astype(np.int32))
+        return AppliedCommand(self._model.torque(units), units, now)
 
 
 def create_camera(config: CameraConfig, context) -> SimCamera:

@@ -23,11 +23,12 @@ import pymunk
 import pymunk.batch
 
 from drivers.config import MODEL_TAU_MAX
+from drivers.dynamixel.units import current_limit_units
 from drivers.types import CameraFrame
 from sim_backend.config import SimConfig
 from sim_backend.render import Primitive, Renderer, View, roi_of
-from sim_backend.xm430 import (CURRENT_UNIT_A, DEFAULT_CURRENT_LIMIT_UNITS, POSITION_UNIT_RAD,
-                               VELOCITY_UNIT_RAD_S, SimulatedXM430, spec_for)
+from sim_backend.xm430 import (DEFAULT_CURRENT_LIMIT_UNITS, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, SimulatedXM430,
+                               spec_for)
 
 # Time comparisons tolerate this much float error (s): a read at exactly k/hz must see step k.
 _TIME_EPS = 1e-9
@@ -60,7 +61,7 @@ class SimWorld(abc.ABC):
         self._dt = 1.0 / sim.physics_hz
         self._rng = np.random.default_rng([sim.seed, 0x1417])  # initial-state jitter of the scene
         limit_units = (DEFAULT_CURRENT_LIMIT_UNITS if current_limit_a is None
-                       else max(1, int(current_limit_a / CURRENT_UNIT_A)))
+                       else current_limit_units(current_limit_a))  # as the hardware bus rounds it
         self.space = pymunk.Space()
         self.space.solver_mode = pymunk.SolverMode.BASELINE  # the deterministic, documented solver
         self.space.iterations = self.solver_iterations

@@ -119,6 +119,25 @@ def test_a_motor_model_other_than_the_scenes_is_refused():
         create_motor_bus(ctx.config.motors, ctx)
 
 
+def test_the_sim_bus_converts_and_checks_torque_as_the_hardware_bus_does():
+    from drivers.dynamixel.units import torque_model_for
+    ctx = context("rod", "motors.torque_offset=[0.01]", "motors.current_limit_a=1.0")
+    bus = create_motor_bus(ctx.config.motors, ctx)
+    hardware = torque_model_for(ctx.config.motors, ("XM430-W350",))
+    bus.connect()
+    bus.activate()
+    for tau in (-0.3, -0.2, -0.05, 0.0, 0.0123, 0.19, 0.2, 0.3):
+        applied = bus.write([tau])
+        assert applied.current_raw.tolist() == hardware.command([tau]).tolist()
+        assert applied.torque.tolist() == hardware.torque(applied.current_raw).tolist()
+    bus.disconnect()
+    # 1.0 A is 371.7 units: the motor's Current Limit is rounded to 372 on both
+    assert ctx.shared("sim.world", None).motors[0].current_limit_units == 372
+    refused = context("rod", "motors.torque_offset=[0.5]")
+    with pytest.raises(ConfigError, match="motors.torque_offset"):  # as on hardware: |offset| < tau_max
+        create_motor_bus(refused.config.motors, refused)
+
+
 def test_sensor_latency_delays_the_readings():
     def position_after(latency):
         ctx = context("rod", f"sim.sensor_latency_s={latency}")

@@ -43,14 +43,14 @@ from typing import Optional, Sequence
 import numpy as np
 
 from drivers.base import Lifecycle, MotorBus
-from drivers.config import MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT, MotorsConfig
+from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.faults import (ALERT_BIT, COMM_SUCCESS, describe_hardware_error, describe_packet_error,
                                       describe_result)
 from drivers.dynamixel.sdk import import_sdk, latency_fix, make_port_handler, usb_latency_timer_ms
-from drivers.dynamixel.units import (CURRENT_UNIT_A, TorqueModel, position_to_rad, temperature_to_celsius,
-                                     to_signed, to_unsigned, velocity_to_rad_s, voltage_to_volts)
-from drivers.errors import ConfigError, DeviceConnectionError, DeviceError, MotorFault
+from drivers.dynamixel.units import (TorqueModel, position_to_rad, temperature_to_celsius, to_signed, to_unsigned,
+                                     torque_model_for, velocity_to_rad_s, voltage_to_volts)
+from drivers.errors import DeviceConnectionError, DeviceError, MotorFault
 from drivers.types import AppliedCommand, JointState
 
 log = logging.getLogger("dnctl.dynamixel")
@@ -93,14 +93,6 @@ class MotorInfo:
     firmware: int
 
 
-def _per_actuator(values: Sequence[float], m: int, default: float) -> np.ndarray:
-    if len(values) == 0:
-        return np.full(m, default, dtype=np.float64)
-    if len(values) == 1:
-        return np.full(m, values[0], dtype=np.float64)
-    return np.array(values, dtype=np.float64)
-
-
 class DynamixelMotorBus(MotorBus):
     """See the module docstring. ``clock`` stamps every state; ``sdk`` is for tests (default: import it)."""
 
@@ -116,7 +108,7 @@ class DynamixelMotorBus(MotorBus):
         self._writer = None
         self._models: Optional[tuple[str, ...]] = (config.model,) * len(self._ids) if config.model else None
         self._torque_model: Optional[TorqueModel] = (
-            self._make_torque_model(self._models) if self._models else None)
+            torque_model_for(self._config, self._models) if self._models else None)
         self._latency_ms = float(config.latency_timer_ms)
         self._layout = ct.STATE_LAYOUT
         self._voltage_limits = np.zeros((len(self._ids), 2))  # each motor's Min, Max Voltage Limit, V (connect)
@@ -167,28 +159,6 @@ class DynamixelMotorBus(MotorBus):
             raise DeviceError("motors.model is empty and the motors have not been read yet: connect() reads the "
                               "model (and so tau_max) from the motors; connect first or set motors.model")
         return self._torque_model
-
-    def _make_torque_model(self, models: Sequence[str]) -> TorqueModel:
-        config, m = self._config, len(self._ids)
-        model = models[0]
-        if any(other != model for other in models):
-            raise ConfigError("motors.model", f"mixed models on one bus ({', '.join(sorted(set(models)))}): "
-                              "give torque_constant and tau_max explicitly per actuator")
-        kt = _per_actuator(config.torque_constant, m, MODEL_TORQUE_CONSTANT[model])
-        offset = _per_actuator(config.torque_offset, m, 0.0)
-        tau_max = np.full(m, config.tau_max or MODEL_TAU_MAX[model])
-        configured = np.full(m, int(min(ct.CURRENT_LIMIT.default, round(config.current_limit_a / CURRENT_UNIT_A))))
-        if np.any(np.abs(offset) >= tau_max):
-            raise ConfigError("motors.torque_offset", f"must be smaller than tau_max ({tau_max.tolist()} Nm)")
-        reachable = kt * configured * CURRENT_UNIT_A + offset
-        if np.any(reachable < tau_max):
-            log.warning("motors: Current Limit %.3f A gives at most %s Nm, below tau_max %s Nm: commands are "
-                        "clamped by the current limit", config.current_limit_a, np.round(reachable, 3).tolist(),
-                        tau_max.tolist())
-        # The motors' own Current Limit is the largest current a command can ask for (tau_max, or
-        # current_limit_a if smaller): the hardware then refuses any goal beyond tau_max too.
-        low, high = TorqueModel(kt, offset, tau_max, configured).command_range
-        return TorqueModel(kt, offset, tau_max, np.maximum(high, -low))
 
     def _reset_counters(self) -> None:
         m = len(self._ids)
@@ -242,7 +212,7 @@ class DynamixelMotorBus(MotorBus):
                              if info.model != config.model]
                     raise DeviceConnectionError(f"motors.model is {config.model} but {', '.join(wrong)}")
                 self._models = models
-                self._torque_model = self._make_torque_model(models)
+                self._torque_model = torque_model_for(config, models)
                 for info in self.motor_info:
                     if config.watchdog_ms and info.firmware < 38:
                         raise DeviceConnectionError(

@@ -7,11 +7,18 @@ the two's complement. Every SI value produced here is an exact multiple of its u
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
-from drivers.config import CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S  # noqa: F401 (re-exported)
+from drivers.config import (CURRENT_UNIT_A, MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT,  # noqa: F401 (re-exported)
+                            POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, MotorsConfig)
+from drivers.dynamixel import control_table as ct
+from drivers.errors import ConfigError
+
+log = logging.getLogger("dnctl.motors")
 
 VOLTAGE_UNIT_V = 0.1
 TEMPERATURE_UNIT_C = 1.0
@@ -114,3 +121,44 @@ class TorqueModel:
     def torque(self, raw) -> np.ndarray:
         """(M,) current units -> (M,) Nm."""
         return np.asarray(raw, dtype=np.float64) * self._nm_per_unit + self.torque_offset
+
+
+def per_actuator(values: Sequence[float], m: int, default: float, key: str) -> np.ndarray:
+    """(m,) float64 from a config tuple: none (``default`` for all), one (for all) or m values."""
+    if len(values) == 0:
+        return np.full(m, default, dtype=np.float64)
+    if len(values) == 1:
+        return np.full(m, values[0], dtype=np.float64)
+    if len(values) != m:
+        raise ConfigError(key, f"{m} actuator(s): give none, one, or {m} values")
+    return np.array(values, dtype=np.float64)
+
+
+def current_limit_units(current_limit_a: float) -> int:
+    """The Current Limit (38) in device units for ``current_limit_a``: nearest unit, at most the XM430's
+    default (its largest)."""
+    return int(min(ct.CURRENT_LIMIT.default, max(1, round(current_limit_a / CURRENT_UNIT_A))))
+
+
+def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel:
+    """The TorqueModel of ``config`` for one motor of each model in ``models`` (the same model for all):
+    the model's torque constant and tau_max unless configured, the torque offset, and as current limit
+    that of tau_max (or of ``current_limit_a`` if smaller), so that the motor itself refuses a goal beyond
+    tau_max. The one definition the hardware bus and the simulated one share."""
+    m, model = len(models), models[0]
+    if any(other != model for other in models):
+        raise ConfigError("motors.model", f"mixed models on one bus ({', '.join(sorted(set(models)))}): "
+                          "give torque_constant and tau_max explicitly per actuator")
+    kt = per_actuator(config.torque_constant, m, MODEL_TORQUE_CONSTANT[model], "motors.torque_constant")
+    offset = per_actuator(config.torque_offset, m, 0.0, "motors.torque_offset")
+    tau_max = np.full(m, config.tau_max or MODEL_TAU_MAX[model])
+    configured = np.full(m, current_limit_units(config.current_limit_a))
+    if np.any(np.abs(offset) >= tau_max):
+        raise ConfigError("motors.torque_offset", f"must be smaller than tau_max ({tau_max.tolist()} Nm)")
+    reachable = kt * configured * CURRENT_UNIT_A + offset
+    if np.any(reachable < tau_max):
+        log.warning("motors: Current Limit %.3f A gives at most %s Nm, below tau_max %s Nm: commands are "
+                    "clamped by the current limit", config.current_limit_a, np.round(reachable, 3).tolist(),
+                    tau_max.tolist())
+    low, high = TorqueModel(kt, offset, tau_max, configured).command_range
+    return TorqueModel(kt, offset, tau_max, np.maximum(high, -low))
