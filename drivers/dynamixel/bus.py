@@ -5,8 +5,8 @@ its model, then per motor: Status Return Level 2 (its reply drained), torque off
 (current), Return Delay Time 0, Current Limit = the largest current a command may ask for (tau_max's, or
 ``current_limit_a`` if smaller: the motor itself refuses anything beyond), Shutdown with at least the
 factory error bits (overload, electrical shock, overheating: they cut torque), the indirect addresses of
-``STATE_LAYOUT``, Bus Watchdog 0 (cleared). EEPROM items are compared first and written only when
-different (flash wear). One initial sync read.
+``STATE_LAYOUT``, Bus Watchdog 0 (cleared); its Min and Max Voltage Limit are read. EEPROM items are
+compared first and written only when different (flash wear). One initial sync read.
 
 Each read() is ONE sync read of the indirect data block: hardware error status, current, velocity,
 position, input voltage, temperature and the bus watchdog for every motor. Each write() is ONE sync write
@@ -19,11 +19,13 @@ missed the torque off it is the last stop).
 
 Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
-tripped bus watchdog, is a MotorFault at once. A serial port error (pyserial raises OSError once the U2D2
-is unplugged) is a DeviceConnectionError at once. On every fault torque off is attempted on all motors
-(one broadcast write, then a confirmed write to each; a motor the port raises for does not stop the others),
-and writes are refused until activate() again (which needs the fault cleared for hardware errors:
-``clear_latched_faults()`` reboots exactly the motors that report one, ``reboot()`` the ones named).
+tripped bus watchdog, is a MotorFault at once; an input voltage outside the motor's limits is one after
+``max_consecutive_errors`` reads in a row (the factory Shutdown mask lets the motor run on). A serial port
+error (pyserial raises OSError once the U2D2 is unplugged) is a DeviceConnectionError at once. On every
+fault torque off is attempted on all motors (one broadcast write, then a confirmed write to each; a motor
+the port raises for does not stop the others), and writes are refused until activate() again (which needs
+the fault cleared for hardware errors: ``clear_latched_faults()`` reboots exactly the motors that report
+one, ``reboot()`` the ones named).
 disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
 
 Threading: one caller at a time. Every bus transaction holds ``self._lock``, so a second thread waits
