@@ -147,10 +147,10 @@ class Daemon:
 
 
 # The largest message a telemetry subscriber may send: a subscription is one flag byte and a topic prefix
-# (the longest topic is b"cycle"). libzmq handles subscriptions inside the control thread's send; one of
-# 10 MB stalled the loop for 3 s and a 300 MB one grew the daemon without bound. Over this, the peer is
-# disconnected.
-SUBSCRIPTION_MAX_BYTES = 64
+# (the longest topic is b"cycle"); with CURVE the handshake's INITIATE command, a few hundred bytes, counts
+# too. libzmq handles subscriptions inside the control thread's send; one of 10 MB stalled the loop for 3 s
+# and a 300 MB one grew the daemon without bound. Over this, the peer is disconnected.
+SUBSCRIPTION_MAX_BYTES = 1024
 
 
 def _bind_publisher(context, endpoint: str, hwm: int, curve):

@@ -131,9 +131,11 @@ def test_record_ctrl_c_stops_cleanly(daemon, tmp_path):
 
 
 def test_record_refuses_bad_minutes_from_the_cli(daemon):
-    for minutes in ("nan", "-1", "0", "inf"):
+    for minutes in ("nan", "-1", "0", "inf"):  # refused by the CLI itself, before it asks the daemon
         result = daemon.dnctl("record", "--minutes", minutes)
-        assert result.returncode == 2 and "[invalid_argument]" in result.stderr, result.stderr
+        assert result.returncode == 2 and "--minutes: expected a number > 0" in result.stderr, result.stderr
+    result = daemon.dnctl("record", "--minutes", "1e12")  # a number, but past the daemon's limit
+    assert result.returncode == 2 and "[invalid_argument]" in result.stderr, result.stderr
     assert idle(daemon)
 
 

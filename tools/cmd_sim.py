@@ -90,7 +90,7 @@ def parse_pose(text: str, set_pose) -> dict[str, float]:
         try:
             pose[key] = float(value)
         except ValueError:
-            pose[key] = math.nan
+            raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a number") from None
         if not math.isfinite(pose[key]):
             raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a finite number")
     return pose
