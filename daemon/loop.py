@@ -24,8 +24,8 @@ jumps to each deadline); IDLE and FAULT are paced in real time (one cycle per re
 simulated daemon does not burn a core while virtual time still advances one period per cycle.
 
 Faults: a DeviceError, an UnsafeCommand from the safety filter or any other exception in a cycle turns the
-torque off and enters FAULT with the reason published; ``reset_fault()`` reopens the devices and clears
-the faults the motors latch. ``close()`` (every way out: stop, signals, exceptions) ends any recording and
+torque off and enters FAULT with the reason published, and so does a device that cannot be opened at
+``open()``; ``reset_fault()`` reopens the devices and clears the faults the motors latch. ``close()`` (every way out: stop, signals, exceptions) ends any recording and
 leaves every device disconnected.
 
 Threads: every method that changes state runs on the control thread (through the Mailbox in the daemon,
@@ -319,11 +319,17 @@ class ControlLoop:
 
     # --- lifecycle ----------------------------------------------------------------------------------
     def open(self) -> None:
-        """Connect the devices (torque off) and start in IDLE."""
-        self._camera.connect()
+        """Connect the devices (torque off) and start in IDLE. A device that cannot be opened (a DeviceError:
+        unplugged, not found, not answering) starts the loop in FAULT with the reason instead, as if it had
+        been lost later: a service must not die of a loose cable; ``reset_fault`` connects again."""
         try:
+            self._camera.connect()
             self._camera.activate()
             self._motors.connect()
+        except DeviceError as error:
+            self._motors.disconnect()
+            self._camera.disconnect()
+            self._enter_fault(f"{type(error).__name__} at start-up: {error}", type(error).__name__)
         except BaseException:
             self._camera.disconnect()
             raise

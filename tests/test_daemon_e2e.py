@@ -174,6 +174,21 @@ def test_reset_fault_outside_fault_is_refused(daemon):
     assert result.returncode == 2 and "[bad_state]" in result.stderr
 
 
+def test_a_daemon_whose_motors_cannot_be_opened_serves_in_fault_and_reset_fault_says_why(tmp_path):
+    missing = str(tmp_path / "ttyUSB9")
+    process = DaemonProcess(clock="realtime", sections={"motors": {"type": "dynamixel", "model": "XM430-W350",
+                                                                   "port": missing}}).start()
+    try:
+        status = process.status()
+        assert status["mode"] == "FAULT" and status["fault"].startswith("DeviceConnectionError at start-up")
+        assert f"cannot open {missing}" in status["fault"]
+        result = process.dnctl("reset-fault")  # still unplugged
+        assert result.returncode == 1 and "mode FAULT  (still: DeviceConnectionError" in result.stdout
+        assert process.status()["healthy"]
+    finally:
+        process.cleanup()
+
+
 def test_telemetry_json_lines(daemon):
     result = daemon.dnctl("telemetry", "--json", "--count", "5", "--topics", "cycle", check=True)
     lines = [json.loads(line) for line in result.stdout.splitlines()]

@@ -73,6 +73,24 @@ def test_an_unplugged_adapter_faults_the_loop_which_keeps_running_and_resets_onc
     assert not emulator.snapshot(1).torque_enabled and np.all(sink.cycles[-1].torque != 0)
 
 
+def test_a_bus_that_cannot_be_opened_starts_the_loop_in_fault_until_reset_fault_finds_it(emulator, monkeypatch):
+    trouble = PortTrouble(monkeypatch)
+    trouble.unplugged = True
+    loop, motors, sink = make_loop(emulator)
+    with loop:  # open() does not raise: a service keeps serving with a loose cable
+        assert loop.mode is Mode.FAULT and motors.lifecycle is Lifecycle.DISCONNECTED
+        assert "at start-up" in loop.status().fault and "serial port error" in loop.status().fault
+        assert [e.error for e in sink.events if e.kind == "fault"] == ["DeviceConnectionError"]
+        loop.run(cycles=3)
+        assert [r.mode for r in sink.cycles[-3:]] == [Mode.FAULT] * 3
+        trouble.unplugged = False
+        assert loop.reset_fault() is Mode.IDLE and loop.status().fault is None
+        start_control(loop)
+        loop.run(cycles=3)
+        assert loop.mode is Mode.CONTROL and emulator.snapshot(1).torque_enabled
+    assert not emulator.snapshot(1).torque_enabled
+
+
 def test_reset_fault_reboots_a_motor_with_a_latched_hardware_error_and_keeps_fault_while_it_persists(emulator):
     loop, motors, sink = make_loop(emulator)
     with loop:

@@ -203,7 +203,8 @@ def cmd_load_model(args) -> int:
 def cmd_reset_fault(args) -> int:
     with _client(args) as client:
         result = client.call("reset_fault")
-    print(f"mode {result['mode']}")
+        fault = client.call("status")["fault"] if result["mode"] == "FAULT" else None
+    print(f"mode {result['mode']}" + (f"  (still: {fault})" if fault else ""))
     return 0 if result["mode"] != "FAULT" else 1
 
 
