@@ -15,7 +15,6 @@ even after a kill -9 (`dnctl torque-off`). Exit status: 0 after a signal, 1 when
 """
 from __future__ import annotations
 
-import fcntl
 import logging
 import os
 import signal
@@ -23,9 +22,8 @@ import threading
 from pathlib import Path
 from typing import Optional
 
-from daemon import hygiene
+from daemon import hygiene, runtime_lock
 from daemon.endpoints import prepare_runtime_dir, resolve, server_curve, start_authenticator
-from drivers.errors import ConfigError
 
 log = logging.getLogger("dnctl.daemon")
 
@@ -68,7 +66,7 @@ class Daemon:
         endpoints = resolve(cfg)  # configuration errors first, before the slow imports
         curve = server_curve(cfg, endpoints)
         prepare_runtime_dir(cfg.runtime_dir)
-        lock = _lock_runtime_dir(Path(cfg.runtime_dir))
+        lock = runtime_lock.acquire(Path(cfg.runtime_dir))
         hygiene.configure_interpreter()
         if cfg.sched_fifo_priority > 0:
             hygiene.lock_memory()
@@ -168,23 +166,6 @@ def _bind_publisher(context, endpoint: str, hwm: int, curve):
         refuse_old_zmtp(socket)
     socket.bind(endpoint)
     return socket
-
-
-def _lock_runtime_dir(directory: Path) -> int:
-    """Hold ``directory/daemon.lock`` (flock) for the process lifetime: one daemon per runtime dir. Without
-    it a second daemon's ipc bind would silently take the sockets of the first."""
-    path = directory / "daemon.lock"
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-        os.close(fd)
-        raise ConfigError("daemon.runtime_dir", f"another dnctl daemon (pid {holder}) is running with "
-                                                f"{directory}; stop it or give this one another runtime_dir") from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    return fd
 
 
 def _control_factory(config, loop):

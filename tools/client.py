@@ -15,7 +15,7 @@ from typing import Optional, Sequence
 
 import zmq
 
-from daemon import protocol
+from daemon import protocol, runtime_lock
 from daemon.endpoints import ClientCurve, Endpoints, apply_client_curve, client_curve, resolve
 from drivers.errors import DnctlError
 
@@ -48,8 +48,9 @@ class Client:
     """endpoints: daemon.endpoints.Endpoints. curve: ClientCurve or None. timeout_s: per attempt."""
 
     def __init__(self, endpoints: Endpoints, curve: Optional[ClientCurve] = None, timeout_s: float = 3.0,
-                 attempts: int = 3, context: Optional[zmq.Context] = None):
+                 attempts: int = 3, context: Optional[zmq.Context] = None, runtime_dir: Optional[str] = None):
         self.endpoints = endpoints
+        self._runtime_dir = runtime_dir  # where a local daemon's lock says whether one runs (ipc endpoints)
         self._curve = curve
         self._timeout_s = float(timeout_s)
         self._attempts = max(1, int(attempts))
@@ -61,7 +62,8 @@ class Client:
     @classmethod
     def from_config(cls, config, **kwargs) -> "Client":
         return cls(resolve(config.daemon), client_curve(config.daemon),
-                   timeout_s=kwargs.pop("timeout_s", config.daemon.command_timeout_s + 1.0), **kwargs)
+                   timeout_s=kwargs.pop("timeout_s", config.daemon.command_timeout_s + 1.0),
+                   runtime_dir=config.daemon.runtime_dir, **kwargs)
 
     def _open(self) -> zmq.Socket:
         socket = self._context.socket(zmq.REQ)
@@ -86,14 +88,29 @@ class Client:
         self.close()
 
     def _unavailable(self, detail: str) -> DaemonUnavailable:
+        pid = self._local_daemon()
+        if pid is not None and pid != runtime_lock.UNKNOWN:
+            return DaemonUnavailable(f"the dnctl daemon (pid {pid}) at {self.endpoints.command} does not answer "
+                                     f"({detail}): it is stalled or stopped; its log (`journalctl -u dnctl`) "
+                                     "says more")
         return DaemonUnavailable(f"no dnctl daemon answers at {self.endpoints.command} ({detail}); start one "
                                  "with `dnctl daemon` (or `systemctl start dnctl`), or check --config")
+
+    def _local_daemon(self) -> Optional[str]:
+        """runtime_lock.holder of the runtime dir where the command endpoint is an ipc socket in it; UNKNOWN
+        for any other endpoint (a remote daemon's lock is not ours to see)."""
+        path = _ipc_path(self.endpoints.command)
+        if path is None or self._runtime_dir is None or os.path.dirname(path) != os.path.normpath(self._runtime_dir):
+            return runtime_lock.UNKNOWN
+        return runtime_lock.holder(self._runtime_dir)
 
     def request(self, data: bytes, timeout_s: Optional[float] = None) -> protocol.Reply:
         """Send raw request bytes and return the decoded reply (lazy pirate retries on silence)."""
         path = _ipc_path(self.endpoints.command)
         if path is not None and not os.path.exists(path):
             raise self._unavailable(f"{path} does not exist")
+        if self._local_daemon() is None:  # a killed daemon's socket file: nobody can answer, no retries
+            raise self._unavailable(f"{path} is left from a daemon that ended")
         timeout_ms = int(1000 * (timeout_s or self._timeout_s))
         for attempt in range(self._attempts):
             if self._socket is None:

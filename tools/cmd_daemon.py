@@ -395,10 +395,16 @@ def cmd_torque_off(args) -> int:
     """With no daemon running (systemd ExecStopPost): the backend's torque-off hook where the registry names
     one (Dynamixel: a broadcast first, no ping or set-up that one dead motor could stop), else connect and
     disconnect."""
+    from daemon import runtime_lock
     from drivers import registry
+    from drivers.errors import DnctlError
     from tools.cmd_hardware import report_torque_off
 
     config = _config(args)
+    pid = runtime_lock.holder(Path(config.daemon.runtime_dir))
+    if pid is not None:  # it owns the port: a second opener would fight it over the bus
+        raise DnctlError(f"a dnctl daemon (pid {pid}) is running with {config.daemon.runtime_dir} and holds the "
+                         "motors; `dnctl stop` turns their torque off, or stop the daemon first")
     hook = registry.motor_bus_torque_off(config.motors)
     if hook is None:
         return _torque_off_by_connect(config)
