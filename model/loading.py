@@ -65,12 +65,15 @@ class HardwareSpec:
 
     num_actuators: M. channels: 3, or 4 when the camera delivers depth. tau_max: (M,) Nm torque limits.
     image_size: side of the perception output (PerceptionConfig.size); None skips the check.
+    source: what the frames come from (daemon.assembly.source_name: a sim scene or "hardware"); a model
+    whose recordings name other sources is refused. "" or "fake" skips the check.
     """
 
     num_actuators: int
     channels: int
     tau_max: tuple[float, ...]
     image_size: Optional[int] = None
+    source: str = ""
 
     def __post_init__(self):
         tau = tuple(float(v) for v in self.tau_max)
@@ -196,6 +199,10 @@ class ModelMetadata:
         for model_tau, hardware_tau in zip(self.tau_max, expect.tau_max):
             if not math.isclose(model_tau, hardware_tau, rel_tol=TAU_MAX_RTOL):
                 raise ModelMismatchError(path, "tau_max", list(self.tau_max), list(expect.tau_max), "torque limits")
+        # A rod model has the string's M, channels and tau_max, and would control it blindly.
+        sources = sorted({d.scene for d in self.datasets if d.scene})
+        if expect.source not in ("", "fake") and sources and expect.source not in sources:
+            raise ModelMismatchError(path, "source", ", ".join(sources), expect.source, "recordings of")
 
 
 @dataclass(frozen=True)

@@ -130,6 +130,9 @@ def test_loading_survives_warnings_as_errors(exported):
     (HardwareSpec(num_actuators=1, channels=4, tau_max=(0.2,)), "channels", ("3", "4")),
     (HardwareSpec(num_actuators=1, channels=3, tau_max=(0.3,)), "tau_max", ("0.2", "0.3")),
     (HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), image_size=128), "image_size", ("64", "128")),
+    # the string has the rod's M, channels and tau_max: only the recordings tell them apart
+    (HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), source="string"), "source", ("rod", "string")),
+    (HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), source="hardware"), "source", ("rod", "hardware")),
 ])
 def test_model_for_other_hardware_is_refused_naming_both_values(exported, expect, field, values):
     _, _, path = exported
@@ -144,8 +147,10 @@ def test_model_for_other_hardware_is_refused_naming_both_values(exported, expect
 def test_matching_hardware_is_accepted(exported):
     _, _, path = exported
     loaded = load_model(path, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2000001,),
-                                                  image_size=64))
+                                                  image_size=64, source="rod"))
     assert loaded.path == str(path)
+    for unchecked in ("", "fake"):  # no source, or the in-memory test devices
+        load_model(path, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), source=unchecked))
 
 
 def test_unloadable_files_give_clear_errors(tmp_path):
