@@ -246,37 +246,52 @@ class RecordingOutcome:
 
 def _follow_recording(client, events, path: str, bar) -> RecordingOutcome:
     """Progress until the recording at ``path`` ends: its record_done event, or (if events were lost)
-    the status saying it is no longer recording."""
-    last_poll = time.monotonic()
+    the status saying it is no longer recording, or the daemon no longer answering. A fault or a stop of
+    the daemon on the way is kept as the reason."""
+    from tools.client import DaemonUnavailable
+
+    last_poll, reason = time.monotonic(), ""
     while True:
         item = events.receive(0.5)
         if item is not None:
             message = item[1]
-            if message.get("path") == path and message.get("kind") in ("record_progress", "record_done"):
+            if message.get("kind") == "fault":
+                reason = f"the daemon faulted: {message['reason']}"
+            elif message.get("kind") == "stopping":
+                reason = f"the daemon stopped ({message['reason']})"
+            elif message.get("path") == path and message.get("kind") in ("record_progress", "record_done"):
                 bar.update(message["frames"] - bar.n)
                 bar.set_postfix(dropped=message["dropped"])
                 if message["kind"] == "record_done":
-                    return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]))
+                    return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]),
+                                            reason)
         if time.monotonic() - last_poll > 2.0:
             last_poll = time.monotonic()
-            status = client.call("status")
+            try:
+                status = client.call("status")
+            except DaemonUnavailable:
+                return RecordingOutcome(None, 0, False, reason or "the daemon no longer answers (killed?); what "
+                                        "it wrote is kept, `dnctl dataset info` checks it")
             if status["recording"] is None or status["recording"]["path"] != path:
                 last = status["last_recording"] or {}
+                fault = f"the daemon faulted: {status['fault']}" if status["fault"] else reason
                 if last.get("path") == path:
                     bar.update(last["frames"] - bar.n)
-                    return RecordingOutcome(last["frames"], last["dropped"], bool(last["complete"]),
-                                            status["fault"] or "")
+                    return RecordingOutcome(last["frames"], last["dropped"], bool(last["complete"]), fault)
                 if status["mode"] == "FAULT":
-                    return RecordingOutcome(None, 0, False, status["fault"] or "")
+                    return RecordingOutcome(None, 0, False, fault)
 
 
 def _report_recording(done: Optional[RecordingOutcome], path: str) -> None:
     if done and done.fault:
-        print(f"the daemon faulted: {done.fault}", file=sys.stderr)
+        print(done.fault, file=sys.stderr)
     if done and done.frames is not None:
         print(f"{done.frames} frames, {done.dropped} dropped{'' if done.complete else ' (stopped early)'}",
               file=sys.stderr)
-    print(path)
+    if done and done.frames == 0:
+        print("nothing was recorded", file=sys.stderr)
+    else:
+        print(path)
 
 
 def cmd_watch(args) -> int:

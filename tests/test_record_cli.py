@@ -1,0 +1,72 @@
+"""`dnctl record`'s follow-up of a recording (tools.cmd_daemon): why it ended reaches the user, and no
+path is printed for a recording that holds nothing. Scripted events and status, no daemon."""
+from __future__ import annotations
+
+import pytest
+
+from tools.client import DaemonUnavailable
+from tools.cmd_daemon import _follow_recording, _report_recording
+
+PATH = "/data/rod-20261217-230927"
+
+
+class ScriptedEvents:
+    def __init__(self, *messages):
+        self._messages = list(messages)
+
+    def receive(self, timeout_s):
+        return ("event", self._messages.pop(0)) if self._messages else None
+
+
+class Bar:
+    n = 0
+
+    def update(self, k):
+        self.n += k
+
+    def set_postfix(self, **_):
+        pass
+
+
+class DeadClient:
+    def call(self, cmd, **args):
+        raise DaemonUnavailable("no dnctl daemon answers")
+
+
+def test_a_fault_before_any_frame_is_the_reason_and_no_path_is_printed(capsys):
+    events = ScriptedEvents({"kind": "fault", "reason": "UnsafeCommand: stale command"},
+                            {"kind": "record_done", "path": PATH, "frames": 0, "dropped": 0, "complete": False})
+    done = _follow_recording(DeadClient(), events, PATH, Bar())
+    assert (done.frames, done.complete) == (0, False)
+    _report_recording(done, PATH)
+    out, err = capsys.readouterr()
+    assert "the daemon faulted: UnsafeCommand: stale command" in err and "nothing was recorded" in err
+    assert PATH not in out
+
+
+def test_a_daemon_stopped_mid_recording_says_so_and_names_the_kept_recording(capsys):
+    events = ScriptedEvents({"kind": "record_progress", "path": PATH, "frames": 135, "dropped": 0},
+                            {"kind": "stopping", "reason": "SIGINT"},
+                            {"kind": "record_done", "path": PATH, "frames": 135, "dropped": 0, "complete": False})
+    done = _follow_recording(DeadClient(), events, PATH, Bar())
+    _report_recording(done, PATH)
+    out, err = capsys.readouterr()
+    assert "the daemon stopped (SIGINT)" in err and "135 frames, 0 dropped (stopped early)" in err
+    assert out.strip() == PATH
+
+
+def test_a_daemon_that_vanishes_is_reported_with_where_its_data_is(monkeypatch, capsys):
+    clock = iter(range(0, 1000, 3))  # every poll is due: the status call finds no daemon
+    monkeypatch.setattr("tools.cmd_daemon.time.monotonic", lambda: next(clock))
+    done = _follow_recording(DeadClient(), ScriptedEvents(), PATH, Bar())
+    assert done.frames is None and "no longer answers" in done.fault
+    _report_recording(done, PATH)
+    out, err = capsys.readouterr()
+    assert "dnctl dataset info" in err and out.strip() == PATH
+
+
+@pytest.mark.parametrize("frames", [1, 900])
+def test_a_recording_with_frames_prints_its_path(frames, capsys):
+    events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": frames, "dropped": 0, "complete": True})
+    _report_recording(_follow_recording(DeadClient(), events, PATH, Bar()), PATH)
+    assert capsys.readouterr().out.strip() == PATH
