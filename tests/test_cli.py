@@ -67,3 +67,20 @@ def test_a_meaningless_number_is_a_usage_error_naming_the_option(argv, message, 
 def test_a_pose_value_must_be_a_finite_number(value, tmp_path, capsys):
     assert main(["sim", "target", "--scene", "rod", "--pose", f"angle={value}", "--out", str(tmp_path / "t.png")]) == 2
     assert "--pose" in capsys.readouterr().err and not (tmp_path / "t.png").exists()
+
+
+def test_output_into_a_closed_pipe_ends_quietly():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # `dnctl config show | head -0`: the reader is gone before anything is written
+    try:
+        result = subprocess.run([sys.executable, "-m", "tools.cli", "config", "show"], stdout=write_end,
+                                stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
+                                timeout=60)
+    finally:
+        os.close(write_end)
+    assert result.returncode == 141
+    assert result.stderr == ""  # no "dnctl: error: Broken pipe", no traceback at exit

@@ -211,6 +211,7 @@ def test_images_arrive_in_telemetry(daemon):
 def test_watch_draws_the_live_view(daemon):
     result = daemon.dnctl("watch", "--seconds", "1.5", check=True)
     assert "mode       IDLE" in result.stdout and "missed deadlines" in result.stdout
+    assert "\x1b[" not in result.stdout  # into a pipe: no terminal control codes
 
 
 @pytest.fixture(scope="module")

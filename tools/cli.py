@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 import warnings
 
@@ -80,6 +81,10 @@ def main(argv=None) -> int:
     except DnctlError as error:
         print(f"dnctl: error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `dnctl status | head -2`: the reader has what it wanted
+        # Python flushes stdout again at exit, into the closed pipe; point it at /dev/null first.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a program killed by the signal would report
     except OSError as error:  # a file the user named: missing, a directory, not writable, ...
         where = f": {error.filename}" if error.filename else ""
         print(f"dnctl: error: {error.strerror or error}{where}", file=sys.stderr)

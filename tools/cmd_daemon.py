@@ -302,24 +302,29 @@ def cmd_watch(args) -> int:
     status = client.call("status")  # fails clearly when no daemon runs
     view = WatchView(status)
     deadline = None if args.seconds is None else time.monotonic() + args.seconds
+    # On a terminal the view is redrawn in place; into a pipe or file it is written out once a second.
+    clear, every = ("\x1b[H\x1b[2J", 0.25) if sys.stdout.isatty() else ("\n", 1.0)
     with client, Telemetry.from_config(config, topics=(b"cycle", b"event")) as telemetry:
         try:
             last_draw = 0.0
-            while deadline is None or time.monotonic() < deadline:
+            while (deadline is None or time.monotonic() < deadline) and view.stopped is None:
                 item = telemetry.receive(0.25)
                 if item is not None:
                     view.add(*item)
-                if time.monotonic() - last_draw > 0.25:
+                if time.monotonic() - last_draw > every or view.stopped is not None:
                     last_draw = time.monotonic()
-                    sys.stdout.write("\x1b[H\x1b[2J" + view.render() + "\n")
+                    sys.stdout.write(clear + view.render() + "\n")
                     sys.stdout.flush()
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, BrokenPipeError):
             pass
-    return 0
+    return 0 if view.stopped is None else 1
 
 
 class WatchView:
     """The text of `dnctl watch`, from cycle and event messages."""
+
+    # Cycles come at 30 Hz in every mode: this long without one, the view says the daemon went quiet.
+    SILENCE_S = 1.5
 
     def __init__(self, status: dict):
         self.status = status
@@ -327,8 +332,11 @@ class WatchView:
         self.latency: deque = deque(maxlen=300)
         self.cycle = None
         self.events: deque = deque(maxlen=6)
+        self.stopped: Optional[str] = None  # the reason of the daemon's stopping event, once it came
 
     def add(self, topic: str, message: dict) -> None:
+        if topic == "event" and message.get("kind") == "stopping":
+            self.stopped = str(message.get("reason", ""))
         if topic == "cycle":
             self.cycle = message
             self.arrivals.append((time.monotonic(), message["index"]))
@@ -362,7 +370,13 @@ class WatchView:
             f"{_maybe(c['loss_after'], '.4f')}   {c['initialiser'] or ''}",
             "", "recent events:",
         ]
-        return "\n".join(lines + list(self.events))
+        lines += list(self.events)
+        silent = time.monotonic() - self.arrivals[-1][0]
+        if self.stopped is not None:
+            lines += ["", f"the daemon stopped ({self.stopped}): the view above is its last state"]
+        elif silent > self.SILENCE_S:
+            lines += ["", f"NO TELEMETRY for {silent:.0f} s: the daemon is stalled or gone; the view above is stale"]
+        return "\n".join(lines)
 
 
 def cmd_telemetry(args) -> int:

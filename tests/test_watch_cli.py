@@ -1,0 +1,30 @@
+"""`dnctl watch`'s view (tools.cmd_daemon.WatchView): it says when the daemon stopped or went quiet
+instead of showing its last state as live."""
+from __future__ import annotations
+
+from tools.cmd_daemon import WatchView
+
+STATUS = {"camera": "sim", "motors": "sim", "clock": "realtime", "rate_hz": 30.0}
+CYCLE = {"index": 7, "mode": "CONTROL", "overruns": 0, "timing": {"total": 4.0, "plan": 2.0, "lateness": 0.1},
+         "torque": [0.158], "torque_on": True, "position": [0.3], "chamfer": 12.0, "loss_before": 0.01,
+         "loss_after": 0.009, "initialiser": "shift"}
+
+
+def test_a_stopping_event_ends_the_live_view_with_its_reason():
+    view = WatchView(STATUS)
+    view.add("cycle", CYCLE)
+    assert view.stopped is None and "stopped" not in view.render()
+    view.add("event", {"kind": "stopping", "reason": "SIGTERM", "index": 8, "time": 1.0, "v": 1, "type": "event"})
+    assert view.stopped == "SIGTERM"
+    assert "the daemon stopped (SIGTERM): the view above is its last state" in view.render()
+
+
+def test_silence_marks_the_view_stale(monkeypatch):
+    now = [100.0]
+    monkeypatch.setattr("tools.cmd_daemon.time.monotonic", lambda: now[0])
+    view = WatchView(STATUS)
+    view.add("cycle", CYCLE)
+    now[0] += 1.0
+    assert "NO TELEMETRY" not in view.render()
+    now[0] += 4.0
+    assert "NO TELEMETRY for 5 s: the daemon is stalled or gone; the view above is stale" in view.render()
