@@ -96,7 +96,9 @@ class RecordConfig:
     """``[record]``: random torque for data collection (the paper: 0.2 Nm, 0.1 Nm/frame).
 
     tau_max: Nm, 0 takes the motors' tau_max (0.2 Nm for the W350 scenes, 0.3 Nm for cloth's W210).
-    dtau_max: largest change per frame, Nm. seed: seed of the random torque.
+    dtau_max: largest change per frame, Nm. seed: seed of the random torque; -1 (default) draws a fresh one
+    for every recording (written to its meta.json, so it can be repeated), so that recordings meant to be
+    trained on together do not repeat one excitation.
     quantise: draw torques on the motors' current grid (torque constant x 2.69 mA), so the applied torque,
     which the motor rounds to that grid, keeps tau_max and dtau_max exactly.
     queue_frames: writer queue length (overflow is counted). fsync_s: how often the dataset is made durable.
@@ -104,7 +106,7 @@ class RecordConfig:
 
     tau_max: float = 0.0
     dtau_max: float = 0.1
-    seed: int = 0
+    seed: int = -1
     quantise: bool = True
     queue_frames: int = 256
     fsync_s: float = 1.0
@@ -112,6 +114,7 @@ class RecordConfig:
     def __post_init__(self):
         require(self.tau_max >= 0, "tau_max", "must be >= 0 (0 = motors.tau_max)")
         require(self.dtau_max > 0, "dtau_max", "must be > 0")
+        require(self.seed >= -1, "seed", "must be >= 0, or -1 for a fresh seed per recording")
         require(self.queue_frames >= 8, "queue_frames", "must be >= 8")
         require(0 < self.fsync_s <= 10, "fsync_s", "must be in (0, 10] s")
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib.metadata
 import platform
 import queue
+import secrets
 import sys
 import threading
 import time
@@ -101,10 +102,12 @@ def torque_resolution(motors, actuator_models) -> np.ndarray:
 
 def make_random_torque(config, tau_max_motors, actuator_models) -> RandomTorque:
     """The RECORD policy of ``config`` for motors with ``tau_max_motors`` (M,) Nm and ``actuator_models``:
-    limits from record_limits(), seed ``record.seed``, on the current grid when ``record.quantise``."""
+    limits from record_limits(), seed ``record.seed`` (a fresh one from the OS where it is negative: its
+    ``seed`` says which), on the current grid when ``record.quantise``."""
     tau, dtau = record_limits(config, tau_max_motors)
     resolution = torque_resolution(config.motors, actuator_models) if config.record.quantise else 0.0
-    return RandomTorque(tau, dtau, seed=config.record.seed, resolution=resolution)
+    seed = config.record.seed if config.record.seed >= 0 else secrets.randbits(31)
+    return RandomTorque(tau, dtau, seed=seed, resolution=resolution)
 
 
 def software_versions() -> dict:

@@ -75,7 +75,7 @@ class RecordingFactory:
             self._config, self._source, frames_planned=frames, minutes=minutes,
             tau_max=source.tau_max.tolist(), dtau_max=source.dtau_max.tolist(),
             torque_resolution=source.resolution.tolist(),
-            seed=self._config.record.seed, actuator_models=list(loop.motors.actuator_models),
+            seed=source.seed, actuator_models=list(loop.motors.actuator_models),
             motors_tau_max=loop.motors.tau_max.tolist(), camera=self._config.camera.type,
             camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime")
         recorder = Recorder(path, metadata, self._config.record, background=loop.perception.background)

@@ -85,8 +85,11 @@ def test_planner_policy_hands_the_network_input_and_the_joint_state_to_the_plann
 
 def test_no_optimization_is_the_recording_random_torque():
     from daemon.assembly import build_loop
+    import dataclasses
+
     from daemon.recorder import make_random_torque
     config = lockstep_config()
+    config = dataclasses.replace(config, record=dataclasses.replace(config.record, seed=5))  # not fresh each time
     motors = build_loop(config).motors
     policy = no_optimization(config, motors)
     reference = make_random_torque(config, motors.tau_max, motors.actuator_models)

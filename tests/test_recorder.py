@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from daemon.config import Config, RecordConfig, load_config
+from drivers.errors import ConfigError
 from daemon.recorder import RandomTorque, Recorder, record_limits, recording_metadata
 from model import dataset as dataset_module
 from model.dataset import DatasetError, open_dataset
@@ -203,6 +204,18 @@ def test_sigterm_loses_nothing(tmp_path):
     assert child.returncode == 0 and dropped == 0 and frames == submitted
     ds = open_dataset(tmp_path / "rec")
     assert len(ds) == submitted and ds.info().integrity.closed_cleanly
+
+
+def test_each_recording_draws_a_fresh_seed_unless_one_is_configured():
+    from daemon.recorder import make_random_torque
+    fresh = [make_random_torque(Config(), [0.2], ("XM430-W350",)) for _ in range(2)]
+    assert fresh[0].seed != fresh[1].seed and min(p.seed for p in fresh) >= 0  # 2^-31 to be equal by chance
+    assert not np.array_equal([fresh[0].next() for _ in range(20)], [fresh[1].next() for _ in range(20)])
+    fixed = [make_random_torque(load_config(None, ["record.seed=7"]), [0.2], ("XM430-W350",)) for _ in range(2)]
+    assert fixed[0].seed == fixed[1].seed == 7
+    assert np.array_equal([fixed[0].next() for _ in range(20)], [fixed[1].next() for _ in range(20)])
+    with pytest.raises(ConfigError, match="seed"):
+        load_config(None, ["record.seed=-2"])
 
 
 def test_make_random_torque_from_the_config_keeps_the_applied_limits():

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,6 +37,8 @@ def test_lockstep_six_minutes_is_exactly_10800_frames_within_the_limits(lockstep
     assert max(info["max_abs_tau"]) <= 0.2 and max(info["max_abs_dtau"]) <= 0.1
     assert max(info["max_abs_tau"]) > 0.19  # the policy uses the range
     assert info["integrity"]["closed_cleanly"] and info["source"] == "rod"
+    meta = json.loads((Path(path) / "meta.json").read_text())["metadata"]
+    assert meta["config"]["record"]["seed"] == -1 and meta["seed"] >= 0  # the fresh seed it was drawn with
     text = lockstep.dnctl("dataset", "info", path, check=True).stdout
     assert "frames        10800" in text and "closed cleanly, intact" in text
 

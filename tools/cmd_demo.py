@@ -291,7 +291,9 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
         config, sim=dataclasses.replace(config.sim, scene="rod", clock="lockstep"),
         camera=dataclasses.replace(config.camera, type="sim"), motors=dataclasses.replace(config.motors, type="sim"),
         daemon=dataclasses.replace(config.daemon, runtime_dir=str(job / "run"), state_dir=str(job / "data"),
-                                   command_endpoint="", telemetry_endpoint=""))
+                                   command_endpoint="", telemetry_endpoint=""),
+        # one fixed excitation (seed 0 unless one is configured): the demo's recording is the same every run
+        record=dataclasses.replace(config.record, seed=max(config.record.seed, 0)))
     config_path = job / "dnctl.toml"
     write_config(config, config_path)
     model = job / "models" / f"rod_T{HORIZON}.pt"
