@@ -23,6 +23,8 @@ from daemon.records import Mode
 from daemon.telemetry import float_list
 
 log = logging.getLogger("dnctl.commands")
+# What a user in FAULT does next, appended to refusals there.
+FAULT_HINT = " (`dnctl status` says why; `dnctl reset-fault` once the cause is fixed)"
 
 
 def status_result(status: LoopStatus, static: dict) -> dict:
@@ -121,7 +123,9 @@ class Commands:
 
         percept = self._loop.percept
         if percept is None:
-            raise ProtocolError(ErrorCode.NO_FRAME, "no camera frame has been processed yet")
+            why = ("the daemon is in FAULT" + FAULT_HINT if self._loop.mode is Mode.FAULT
+                   else "no camera frame has been processed yet")
+            raise ProtocolError(ErrorCode.NO_FRAME, f"no current image: {why}")
         ok, png = cv2.imencode(".png", np.asarray(percept.binary, np.uint8) * np.uint8(255))
         if not ok:
             raise ProtocolError(ErrorCode.INTERNAL, "PNG encoding of the current image failed")
@@ -135,7 +139,8 @@ class Commands:
     def record(self, args) -> dict:
         mode = self._loop.mode
         if mode is not Mode.IDLE:
-            raise ProtocolError(ErrorCode.BAD_STATE, f"record needs IDLE; the daemon is in {mode.value}")
+            raise ProtocolError(ErrorCode.BAD_STATE, f"record needs IDLE; the daemon is in {mode.value}"
+                                                     + (FAULT_HINT if mode is Mode.FAULT else " (`dnctl stop` first)"))
         try:
             session = self._recordings.create(args.minutes, args.out_dir)
         except OSError as error:

@@ -185,6 +185,16 @@ def test_a_daemon_whose_motors_cannot_be_opened_serves_in_fault_and_reset_fault_
         result = process.dnctl("reset-fault")  # still unplugged
         assert result.returncode == 1 and "mode FAULT  (still: DeviceConnectionError" in result.stdout
         assert process.status()["healthy"]
+        # what the user is told to do next, in FAULT
+        target = tmp_path / "t.png"
+        target.write_bytes(png_bytes(np.pad(np.ones((20, 4), np.uint8) * 255, ((10, 34), (30, 30)))))
+        result = process.dnctl("set-target", str(target), check=True)
+        assert "stored; no control in FAULT (DeviceConnectionError" in result.stdout and "reset-fault" in result.stdout
+        result = process.dnctl("capture-target", str(tmp_path / "c.png"))
+        assert result.returncode == 2 and "no current image: the daemon is in FAULT" in result.stderr
+        result = process.dnctl("record", "--minutes", "1")
+        assert result.returncode == 2 and "record needs IDLE; the daemon is in FAULT (`dnctl status` says why; " \
+                                          "`dnctl reset-fault` once the cause is fixed)" in result.stderr
     finally:
         process.cleanup()
 

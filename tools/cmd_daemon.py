@@ -157,7 +157,15 @@ def cmd_set_target(args) -> int:
     data = Path(args.png).read_bytes()
     with _client(args) as client:
         result = client.call("set_target", png=data)
-    state = "controlling toward it" if result["control"] else "stored (load a model to control)"
+        status = None if result["control"] else client.call("status")
+    if status is None:
+        state = "controlling toward it"
+    elif status["mode"] == "FAULT":
+        state = f"stored; no control in FAULT ({status['fault']}): `dnctl reset-fault` once fixed"
+    elif status["model"] is None:
+        state = "stored (load a model to control)"
+    else:
+        state = f"stored (control starts from IDLE: `dnctl control` after the {status['mode']} ends)"
     print(f"target: {result['pixels']} object pixels, {state}; mode {result['mode']}")
     return 0
 
