@@ -717,10 +717,11 @@ class ControlLoop:
         return before, self._mode
 
     def capture_background(self) -> Any:
-        """The newest frame becomes the perception background. Returns that CameraFrame."""
-        frame = self._frame
-        if frame is None or self._mode is Mode.FAULT:
+        """The newest frame becomes the perception background (or the camera's ``empty_scene()`` where it
+        has one: the simulation). Returns that CameraFrame."""
+        if self._frame is None or self._mode is Mode.FAULT:
             raise ModeError("no camera frame yet", code=ErrorCode.NO_FRAME)
+        frame = self._camera.empty_scene() or self._frame
         self._perception.set_background(frame)
         self._emit(BackgroundCaptured(int(frame.frame_number)))
         return frame

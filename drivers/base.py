@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import abc
 import enum
+from typing import Optional
 
 import numpy as np
 
@@ -114,6 +115,12 @@ class Camera(Device):
 
     @abc.abstractmethod
     def _read(self) -> CameraFrame: ...
+
+    def empty_scene(self) -> Optional[CameraFrame]:
+        """A frame of the workspace without the object, where the backend can make one (a simulation),
+        for the perception background; None (the default, every real camera): the person at the rig
+        clears the view and the newest frame is taken."""
+        return None
 
 
 class MotorBus(Device):

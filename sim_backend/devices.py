@@ -15,11 +15,12 @@ other than the scene's is refused.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
-from drivers.base import Camera, MotorBus
+from drivers.base import Camera, Lifecycle, MotorBus
 from drivers.config import CameraConfig, MotorsConfig
 from drivers.dynamixel.units import torque_model_for
 from drivers.errors import ConfigError
@@ -57,6 +58,15 @@ class SimCamera(Camera):
     @property
     def resolution(self) -> tuple[int, int]:
         return self._config.width, self._config.height
+
+    def empty_scene(self) -> CameraFrame:
+        """The world rendered without its object: what capture-background takes in the simulation, where
+        nobody can lift the object out of view."""
+        self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="render the empty scene")
+        empty = self._world.render_empty(self.resolution, self.has_depth)
+        latest = self._frame
+        return empty if latest is None else dataclasses.replace(empty, frame_number=latest.frame_number,
+                                                                timestamp=latest.timestamp)
 
     def _connect(self) -> None:
         self._frame = None

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import time
 
 import cv2
 import numpy as np
@@ -71,10 +72,15 @@ def test_set_target_from_a_camera_image(daemon, tmp_path):
     assert pixels > 20
 
 
-def test_capture_background(daemon):
+def test_capture_background(daemon, tmp_path):
     result = daemon.dnctl("capture-background", check=True)
     assert "background captured" in result.stdout
     assert daemon.status()["has_background"]
+    # the simulation captures its empty scene (nobody can lift the rod out): the rod is still seen after it
+    time.sleep(0.2)  # a few cycles perceived against the new background
+    daemon.dnctl("capture-target", str(tmp_path / "after.png"), check=True)
+    image = cv2.imread(str(tmp_path / "after.png"), cv2.IMREAD_UNCHANGED)
+    assert int((image > 0).sum()) > 20
 
 
 def test_record_makes_a_readable_dataset_with_every_frame(daemon, tmp_path):
