@@ -458,9 +458,9 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                                               "history": [dataclasses.asdict(r) for r in history],
                                               "best": dataclasses.asdict(best),
                                               "elapsed": elapsed})
-            bar.update(1)
             bar.set_postfix(train=f"{record.train_loss:.4f}", val=f"{record.validation_loss:.4f}",
-                            best=f"{best.loss:.4f}@{best.epoch}")
+                            best=f"{best.loss:.4f}@{best.epoch}", refresh=False)
+            bar.update(1)  # one redraw per epoch, with the new figures
             if on_epoch is not None:
                 on_epoch(record)
             if not whole:

@@ -24,7 +24,7 @@ class Bar:
     def update(self, k):
         self.n += k
 
-    def set_postfix(self, **_):
+    def set_postfix(self, refresh=True, **_):
         pass
 
 

@@ -268,8 +268,8 @@ def _follow_recording(client, events, path: str, bar) -> RecordingOutcome:
             elif message.get("kind") == "stopping":
                 reason = f"the daemon stopped ({message['reason']})"
             elif message.get("path") == path and message.get("kind") in ("record_progress", "record_done"):
-                bar.update(message["frames"] - bar.n)
-                bar.set_postfix(dropped=message["dropped"])
+                bar.set_postfix(dropped=message["dropped"], refresh=False)
+                bar.update(message["frames"] - bar.n)  # one redraw per message
                 if message["kind"] == "record_done":
                     return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]),
                                             reason)
