@@ -8,6 +8,7 @@ argument dataclass and returns the reply's ``result`` map.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -170,7 +171,11 @@ class Commands:
         loaded = load_model(args.path, expect=hardware_spec(self._loop, self._config))
         meta = loaded.metadata
         if meta.perception != self._config.perception:
-            log.warning("model %s was trained with other perception settings than the daemon's", args.path)
+            pairs = [(f.name, getattr(meta.perception, f.name), getattr(self._config.perception, f.name))
+                     for f in dataclasses.fields(meta.perception)]
+            differ = [f"{name} {model!r} (daemon: {ours!r})" for name, model, ours in pairs if model != ours]
+            log.warning("model %s was trained with other perception settings than the daemon's: %s", args.path,
+                        ", ".join(differ))
         policy = self._control_factory(loaded)
         info = ModelInfo(path=args.path, horizon=meta.horizon, num_actuators=meta.num_actuators,
                          channels=meta.channels, image_size=meta.image_size)

@@ -291,7 +291,8 @@ class Integrity:
         if self.live:
             parts.append("recording in progress (a writer holds the lock): read as is, nothing repaired")
         elif not self.closed_cleanly:
-            parts.append("not closed cleanly (the recorder was killed): truncated at the last whole record")
+            parts.append("not closed cleanly (the recorder was killed): read up to the last whole record"
+                         + ("" if self.torn_bytes else ", which ends the file"))
         if self.torn_bytes:
             parts.append(f"torn tail: {self.torn_bytes} bytes ({self.torn_records} partial or bad records) "
                          + ("cut off" if self.repaired else "ignored (not repaired)"))

@@ -57,3 +57,13 @@ def test_control_toward_a_target_and_back_to_idle(daemon, model_path, tmp_path):
     assert wait_until(lambda: daemon.status()["mode"] == "IDLE", 10)
     idle = cycles(daemon, 3)
     assert all(not r["torque_on"] and r["loss_before"] is None for r in idle)
+
+
+def test_a_model_made_with_other_perception_settings_is_loaded_with_a_warning_naming_them(model_path):
+    process = DaemonProcess(clock="lockstep", sections={"perception": {"threshold": 90}}).start()
+    try:
+        process.dnctl("load-model", str(model_path), check=True)
+        assert wait_until(lambda: "other perception settings" in process.log(), 10.0)
+        assert "other perception settings than the daemon's: threshold 105 (daemon: 90)" in process.log()
+    finally:
+        process.cleanup()

@@ -46,7 +46,7 @@ def test_no_daemon_gives_a_clear_message(tmp_path):
 
 
 def test_capture_target_then_set_target(daemon, tmp_path):
-    out = tmp_path / "target.png"
+    out = tmp_path / "new" / "dir" / "target.png"  # missing folders are made
     assert "wrote" in daemon.dnctl("capture-target", str(out), check=True).stdout
     image = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
     assert image.shape == (64, 64) and set(np.unique(image)) <= {0, 255} and image.any()

@@ -162,7 +162,7 @@ def test_unloadable_files_give_clear_errors(tmp_path):
         load_model("/dev/null")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"this is not a model")
-    with pytest.raises(ModelLoadError, match="not a TorchScript model"):
+    with pytest.raises(ModelLoadError, match=r"not a TorchScript model: not a zip archive \(it starts with b'this'\)"):
         load_model(garbage)
     foreign = tmp_path / "foreign.pt"
     torch.jit.save(torch.jit.script(nn.Linear(2, 2)), str(foreign))

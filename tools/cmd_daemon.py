@@ -173,6 +173,7 @@ def cmd_set_target(args) -> int:
 def cmd_capture_target(args) -> int:
     with _client(args) as client:
         result = client.call("capture_target")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # as sim target and dataset preview do
     Path(args.out).write_bytes(result["png"])
     print(f"wrote {args.out} (frame {result['frame_number']})")
     return 0
