@@ -111,7 +111,7 @@ class Commands:
     def set_target(self, args) -> dict:
         from model.perception import target_from_png
 
-        mask = target_from_png(args.png, self._target_perception)
+        mask = target_from_png(args.png, self._target_perception, camera_size=self._loop.camera.resolution)
         control = self._call(lambda: self._loop.set_target(mask))
         return {"pixels": int(mask.sum()), "control": bool(control), "mode": self._loop.mode.value}
 

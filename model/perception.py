@@ -326,13 +326,14 @@ def chamfer(a, b) -> float:
                  + distance_transform(mask_a)[mask_b].sum(dtype=np.float64))
 
 
-def target_from_png(data: bytes, perception: Perception) -> np.ndarray:
+def target_from_png(data: bytes, perception: Perception,
+                    camera_size: Optional[tuple[int, int]] = None) -> np.ndarray:
     """A target image from PNG bytes: (S, S) uint8 {0, 1}.
 
     An S x S PNG must be binary (every pixel 0/1 or 0/255, grey or colour) and is used as is; a larger one
-    (a camera frame, grey, colour or with alpha, containing the ROI; at most TARGET_MAX_SIDE px per side)
-    goes through steps 1-7 with the perception's current background. Anything else raises PerceptionError
-    saying why.
+    (a camera frame, grey, colour or with alpha, containing the ROI; at most TARGET_MAX_SIDE px per side;
+    exactly ``camera_size`` (width, height) where that is given: the daemon's camera) goes through steps
+    1-7 with the perception's current background. Anything else raises PerceptionError saying why.
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise PerceptionError(f"target: expected PNG bytes, got {type(data).__name__}")
@@ -377,6 +378,9 @@ def target_from_png(data: bytes, perception: Perception) -> np.ndarray:
         if not mask.any():
             raise PerceptionError("target: the mask is empty (no object pixel)")
         return mask
+    if camera_size is not None and (w, h) != tuple(camera_size):
+        raise PerceptionError(f"target: a {w}x{h} PNG is neither a {size}x{size} mask nor a frame of this "
+                              f"camera ({camera_size[0]}x{camera_size[1]}: camera.width x camera.height)")
     x, y, rw, rh = perception.config.roi
     if rw and rh and (w < x + rw or h < y + rh):
         raise PerceptionError(f"target: a {w}x{h} PNG is neither a {size}x{size} mask nor a camera image "

@@ -253,6 +253,19 @@ def with_claimed_size(png: bytes, width: int, height: int) -> bytes:
     return png[:12] + bytes(header) + zlib.crc32(bytes(header)).to_bytes(4, "big") + png[33:]
 
 
+def test_a_camera_like_target_must_have_the_cameras_size_where_that_is_given():
+    perception = Perception(PerceptionConfig())
+    frame = np.full((480, 640, 3), 10, np.uint8)
+    cv2.rectangle(frame, (300, 100), (340, 400), (230, 230, 230), -1)
+    ok, encoded = cv2.imencode(".png", frame)
+    assert target_from_png(encoded.tobytes(), perception, camera_size=(640, 480)).any()
+    sheet = np.full((748, 1716, 3), 10, np.uint8)  # a contact sheet: larger than the ROI, not a camera frame
+    ok, encoded = cv2.imencode(".png", sheet)
+    with pytest.raises(PerceptionError, match=r"1716x748 PNG is neither a 64x64 mask nor a frame of this camera "
+                                              r"\(640x480"):
+        target_from_png(encoded.tobytes(), perception, camera_size=(640, 480))
+
+
 def test_a_png_claiming_a_huge_size_is_refused_before_it_is_decoded():
     perception = Perception(PerceptionConfig())
     ok, encoded = cv2.imencode(".png", np.zeros((480, 640), np.uint8))
