@@ -25,8 +25,8 @@ simulated daemon does not burn a core while virtual time still advances one peri
 
 Faults: a DeviceError, an UnsafeCommand from the safety filter or any other exception in a cycle turns the
 torque off and enters FAULT with the reason published, and so does a device that cannot be opened at
-``open()``; ``reset_fault()`` reopens the devices and clears the faults the motors latch. ``close()`` (every way out: stop, signals, exceptions) ends any recording and
-leaves every device disconnected.
+``open()``; ``reset_fault()`` reopens the devices and clears the faults the motors latch. ``close()``
+(every way out: stop, signals, exceptions) ends any recording and leaves every device disconnected.
 
 Threads: every method that changes state runs on the control thread (through the Mailbox in the daemon,
 directly in-process); ``status()`` and ``post_event()`` may be called from any thread.

@@ -242,8 +242,11 @@ def _load(path: str | Path):
         raise ModelLoadError(f"model file not found: {path}")
     if not path.is_file():
         raise ModelLoadError(f"{path} is not a model file: {'a directory' if path.is_dir() else 'not a regular file'}")
-    with open(path, "rb") as file:
-        magic = file.read(4)
+    try:
+        with open(path, "rb") as file:
+            magic = file.read(4)
+    except OSError as error:
+        raise ModelLoadError(f"{path} cannot be read: {error.strerror or error}") from None
     if magic != b"PK\x03\x04":  # a TorchScript file is a zip archive; torch's own error is a page of miniz
         raise ModelLoadError(f"{path} is not a TorchScript model: not a zip archive (it starts with {magic!r})")
     extra = {METADATA_FILE: ""}

@@ -347,6 +347,12 @@ def target_from_png(data: bytes, perception: Perception,
     if max(width, height) > TARGET_MAX_SIDE:
         raise PerceptionError(f"target: a {width}x{height} PNG is larger than any camera frame; at most "
                               f"{TARGET_MAX_SIDE} px per side is decoded")
+    size = perception.config.size
+    if camera_size is not None and (width, height) not in ((size, size), tuple(camera_size)):
+        raise PerceptionError(f"target: a {width}x{height} PNG is neither a {size}x{size} mask nor a frame of "
+                              f"this camera ({camera_size[0]}x{camera_size[1]}: camera.width x camera.height)")
+    if len(data) > 24 and data[24] > 8:  # IHDR bit depth: 16-bit is refused before it is decoded (1-8 are read)
+        raise PerceptionError(f"target: expected an 8-bit PNG, this one has {data[24]} bits per sample")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise PerceptionError("target: the PNG could not be decoded (truncated or corrupt)")
@@ -358,7 +364,6 @@ def target_from_png(data: bytes, perception: Perception,
         image = image[:, :, 0]
     if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
         raise PerceptionError(f"target: unsupported PNG layout {image.shape}")
-    size = perception.config.size
     h, w = image.shape[:2]
     if (h, w) == (size, size):
         if image.ndim == 3:
@@ -378,9 +383,6 @@ def target_from_png(data: bytes, perception: Perception,
         if not mask.any():
             raise PerceptionError("target: the mask is empty (no object pixel)")
         return mask
-    if camera_size is not None and (w, h) != tuple(camera_size):
-        raise PerceptionError(f"target: a {w}x{h} PNG is neither a {size}x{size} mask nor a frame of this "
-                              f"camera ({camera_size[0]}x{camera_size[1]}: camera.width x camera.height)")
     x, y, rw, rh = perception.config.roi
     if rw and rh and (w < x + rw or h < y + rh):
         raise PerceptionError(f"target: a {w}x{h} PNG is neither a {size}x{size} mask nor a camera image "

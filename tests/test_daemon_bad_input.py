@@ -7,6 +7,7 @@ import math
 import os
 import socket
 import time
+import zlib
 
 import cv2
 import msgpack
@@ -87,6 +88,12 @@ def assert_costs_no_deadline(daemon, request, changes: tuple = ()) -> None:
     pytest.fail("the bad request cost a deadline on each of three tries")
 
 
+def claiming(data: bytes, side: int) -> bytes:
+    """A PNG whose header (CRC recomputed: a valid file) says side x side: small, but it would decode huge."""
+    header = data[12:16] + side.to_bytes(4, "big") * 2 + data[24:29]
+    return data[:12] + header + zlib.crc32(header).to_bytes(4, "big") + data[33:]
+
+
 GRADIENT = np.tile(np.arange(64, dtype=np.uint8) * 4, (64, 1))
 CASES = {
     "garbage bytes": (os.urandom(512), "bad_message"),
@@ -121,9 +128,7 @@ CASES = {
     "not a PNG": (packed(cmd="set_target", args={"png": b"GIF89a" + os.urandom(200)}), "invalid_argument"),
     "truncated PNG": (packed(cmd="set_target", args={"png": png(np.eye(64) * 255)[:60]}), "invalid_argument"),
     "wrong-shaped PNG": (packed(cmd="set_target", args={"png": png(np.zeros((20, 30)))}), "invalid_argument"),
-    "PNG claiming 20000x20000": (packed(cmd="set_target", args={"png": png(np.zeros((480, 640)))[:16]
-                                                                 + (20000).to_bytes(4, "big") * 2
-                                                                 + png(np.zeros((480, 640)))[24:]}),
+    "PNG claiming 20000x20000": (packed(cmd="set_target", args={"png": claiming(png(np.zeros((480, 640))), 20000)}),
                                  "invalid_argument"),
     "64x64 not binary": (packed(cmd="set_target", args={"png": png(GRADIENT)}), "invalid_argument"),
     "64x64 empty mask": (packed(cmd="set_target", args={"png": png(np.zeros((64, 64)))}), "invalid_argument"),

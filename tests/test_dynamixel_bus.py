@@ -401,6 +401,11 @@ def test_a_supply_outside_the_voltage_limits_is_a_fault_after_consecutive_reads(
     # The factory Shutdown mask leaves input voltage out: the emulated motor keeps its torque and reports no
     # hardware error. dnctl's own check against Min/Max Voltage Limit (9.5-16.0 V).
     with make_bus(emulator, max_consecutive_errors=3) as bus:
+        emulator.set_environment(2, voltage_raw=80)
+        for _ in range(4):  # torque off (`dnctl motors read`): shown, nothing to stop
+            assert bus.read() is not None and bus.health.voltage_v[1] == pytest.approx(8.0)
+        emulator.set_environment(2, voltage_raw=120)
+        bus.read()
         bus.activate()
         bus.write([0.05, 0.05])
         emulator.set_environment(2, voltage_raw=80)

@@ -266,6 +266,18 @@ def test_a_camera_like_target_must_have_the_cameras_size_where_that_is_given():
         target_from_png(encoded.tobytes(), perception, camera_size=(640, 480))
 
 
+def test_a_one_bit_mask_is_read_and_a_sixteen_bit_image_refused_from_its_header():
+    perception = Perception(PerceptionConfig())
+    mask = np.zeros((64, 64), np.uint8)
+    mask[10:40, 30:34] = 1
+    ok, one_bit = cv2.imencode(".png", mask * 255, [cv2.IMWRITE_PNG_BILEVEL, 1])
+    assert one_bit.tobytes()[24] == 1  # IHDR bit depth
+    np.testing.assert_array_equal(target_from_png(one_bit.tobytes(), perception), mask)
+    ok, sixteen = cv2.imencode(".png", np.zeros((480, 640), np.uint16))
+    with pytest.raises(PerceptionError, match="8-bit PNG, this one has 16 bits per sample"):
+        target_from_png(sixteen.tobytes(), perception, camera_size=(640, 480))
+
+
 def test_a_png_claiming_a_huge_size_is_refused_before_it_is_decoded():
     perception = Perception(PerceptionConfig())
     ok, encoded = cv2.imencode(".png", np.zeros((480, 640), np.uint8))

@@ -55,10 +55,13 @@ def test_a_daemon_stopped_mid_recording_says_so_and_names_the_kept_recording(cap
     assert out.strip() == PATH
 
 
-def test_a_daemon_that_vanishes_is_reported_with_where_its_data_is(monkeypatch, capsys):
-    clock = iter(range(0, 1000, 3))  # every poll is due: the status call finds no daemon
-    monkeypatch.setattr("tools.cmd_daemon.time.monotonic", lambda: next(clock))
-    done = _follow_recording(DeadClient(), ScriptedEvents(), PATH, Bar())
+def every_poll_due():
+    ticks = iter(range(0, 100000, 3))
+    return lambda: next(ticks)
+
+
+def test_a_daemon_that_vanishes_is_reported_with_where_its_data_is(capsys):
+    done = _follow_recording(DeadClient(), ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "no longer answers" in done.fault
     _report_recording(done, PATH)
     out, err = capsys.readouterr()
@@ -70,3 +73,27 @@ def test_a_recording_with_frames_prints_its_path(frames, capsys):
     events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": frames, "dropped": 0, "complete": True})
     _report_recording(_follow_recording(DeadClient(), events, PATH, Bar()), PATH)
     assert capsys.readouterr().out.strip() == PATH
+
+
+class StatusClient:
+    def __init__(self, *statuses):
+        self._statuses = list(statuses)
+
+    def call(self, cmd, **args):
+        return self._statuses.pop(0)
+
+
+def status(pid, recording=None, last=None, mode="RECORD"):
+    return {"pid": pid, "recording": recording, "last_recording": last, "mode": mode, "fault": None}
+
+
+def test_a_daemon_restarted_between_two_polls_ends_the_wait():
+    client = StatusClient(status(100, recording={"path": PATH, "frames": 10}), status(200, mode="IDLE"))
+    done = _follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
+    assert done.frames is None and "the daemon restarted (pid 100 -> 200)" in done.fault
+
+
+def test_a_recording_the_daemon_no_longer_knows_ends_the_wait():
+    client = StatusClient(status(100, mode="IDLE", last={"path": "/data/another"}))
+    done = _follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
+    assert done.frames is None and "no longer knows this recording" in done.fault

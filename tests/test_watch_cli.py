@@ -19,12 +19,29 @@ def test_a_stopping_event_ends_the_live_view_with_its_reason():
     assert "the daemon stopped (SIGTERM): the view above is its last state" in view.render()
 
 
-def test_silence_marks_the_view_stale(monkeypatch):
+def test_silence_marks_the_view_stale():
     now = [100.0]
-    monkeypatch.setattr("tools.cmd_daemon.time.monotonic", lambda: now[0])
-    view = WatchView(STATUS)
+    view = WatchView(STATUS, clock=lambda: now[0])
+    now[0] += 2.0
+    assert "NO TELEMETRY for 2 s" in view.render()  # nothing at all since the start
     view.add("cycle", CYCLE)
     now[0] += 1.0
     assert "NO TELEMETRY" not in view.render()
     now[0] += 4.0
     assert "NO TELEMETRY for 5 s: the daemon is stalled or gone; the view above is stale" in view.render()
+
+
+def test_silence_is_three_periods_at_a_slow_rate():
+    now = [0.0]
+    view = WatchView({**STATUS, "rate_hz": 1.0}, clock=lambda: now[0])
+    view.add("cycle", CYCLE)
+    now[0] += 2.5
+    assert "NO TELEMETRY" not in view.render()  # a 1 Hz daemon is not silent after 2.5 s
+    now[0] += 1.0
+    assert "NO TELEMETRY" in view.render()
+
+
+def test_a_daemon_that_stops_before_any_cycle_says_so():
+    view = WatchView(STATUS)
+    view.add("event", {"kind": "stopping", "reason": "SIGTERM", "index": 0, "time": 0.0, "v": 1, "type": "event"})
+    assert "waiting for telemetry" in view.render() and "the daemon stopped (SIGTERM)" in view.render()

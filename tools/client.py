@@ -96,20 +96,26 @@ class Client:
         return DaemonUnavailable(f"no dnctl daemon answers at {self.endpoints.command} ({detail}); start one "
                                  "with `dnctl daemon` (or `systemctl start dnctl`), or check --config")
 
-    def _local_daemon(self) -> Optional[str]:
-        """runtime_lock.holder of the runtime dir where the command endpoint is an ipc socket in it; UNKNOWN
-        for any other endpoint (a remote daemon's lock is not ours to see)."""
+    def _local_dir(self) -> Optional[str]:
+        """The runtime dir where the command endpoint is an ipc socket in it, else None (a daemon elsewhere:
+        its lock is not ours to see)."""
         path = _ipc_path(self.endpoints.command)
         if path is None or self._runtime_dir is None or os.path.dirname(path) != os.path.normpath(self._runtime_dir):
-            return runtime_lock.UNKNOWN
-        return runtime_lock.holder(self._runtime_dir)
+            return None
+        return self._runtime_dir
+
+    def _local_daemon(self) -> Optional[str]:
+        """runtime_lock.holder of the local runtime dir; UNKNOWN for a daemon elsewhere."""
+        directory = self._local_dir()
+        return runtime_lock.UNKNOWN if directory is None else runtime_lock.holder(directory)
 
     def request(self, data: bytes, timeout_s: Optional[float] = None) -> protocol.Reply:
         """Send raw request bytes and return the decoded reply (lazy pirate retries on silence)."""
         path = _ipc_path(self.endpoints.command)
         if path is not None and not os.path.exists(path):
             raise self._unavailable(f"{path} does not exist")
-        if self._local_daemon() is None:  # a killed daemon's socket file: nobody can answer, no retries
+        if self._local_dir() is not None and runtime_lock.left_behind(self._local_dir()):
+            # a killed daemon's socket file beside its unheld lock: nobody can answer, no retries
             raise self._unavailable(f"{path} is left from a daemon that ended")
         timeout_ms = int(1000 * (timeout_s or self._timeout_s))
         for attempt in range(self._attempts):

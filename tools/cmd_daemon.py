@@ -253,13 +253,14 @@ class RecordingOutcome:
     fault: str = ""
 
 
-def _follow_recording(client, events, path: str, bar) -> RecordingOutcome:
+def _follow_recording(client, events, path: str, bar, clock=time.monotonic) -> RecordingOutcome:
     """Progress until the recording at ``path`` ends: its record_done event, or (if events were lost)
-    the status saying it is no longer recording, or the daemon no longer answering. A fault or a stop of
-    the daemon on the way is kept as the reason."""
+    the status saying it is no longer recording, or the daemon no longer answering or restarted. A fault
+    or a stop of the daemon on the way is kept as the reason."""
     from tools.client import DaemonUnavailable
 
-    last_poll, reason = time.monotonic(), ""
+    last_poll, reason, pid = clock(), "", None
+    kept = "what it wrote is kept, `dnctl dataset info` checks it"
     while True:
         item = events.receive(0.5)
         if item is not None:
@@ -274,21 +275,22 @@ def _follow_recording(client, events, path: str, bar) -> RecordingOutcome:
                 if message["kind"] == "record_done":
                     return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]),
                                             reason)
-        if time.monotonic() - last_poll > 2.0:
-            last_poll = time.monotonic()
+        if clock() - last_poll > 2.0:
+            last_poll = clock()
             try:
                 status = client.call("status")
             except DaemonUnavailable:
-                return RecordingOutcome(None, 0, False, reason or "the daemon no longer answers (killed?); what "
-                                        "it wrote is kept, `dnctl dataset info` checks it")
+                return RecordingOutcome(None, 0, False, reason or f"the daemon no longer answers (killed?); {kept}")
+            pid = status["pid"] if pid is None else pid
+            if status["pid"] != pid:  # systemd restarted it between two polls
+                return RecordingOutcome(None, 0, False, f"the daemon restarted (pid {pid} -> {status['pid']}); {kept}")
             if status["recording"] is None or status["recording"]["path"] != path:
                 last = status["last_recording"] or {}
                 fault = f"the daemon faulted: {status['fault']}" if status["fault"] else reason
                 if last.get("path") == path:
                     bar.update(last["frames"] - bar.n)
                     return RecordingOutcome(last["frames"], last["dropped"], bool(last["complete"]), fault)
-                if status["mode"] == "FAULT":
-                    return RecordingOutcome(None, 0, False, fault)
+                return RecordingOutcome(None, 0, False, fault or f"the daemon no longer knows this recording; {kept}")
 
 
 def _report_recording(done: Optional[RecordingOutcome], path: str) -> None:
@@ -324,7 +326,7 @@ def cmd_watch(args) -> int:
                     last_draw = time.monotonic()
                     sys.stdout.write(clear + view.render() + "\n")
                     sys.stdout.flush()
-        except (KeyboardInterrupt, BrokenPipeError):
+        except KeyboardInterrupt:
             pass
     return 0 if view.stopped is None else 1
 
@@ -332,23 +334,25 @@ def cmd_watch(args) -> int:
 class WatchView:
     """The text of `dnctl watch`, from cycle and event messages."""
 
-    # Cycles come at 30 Hz in every mode: this long without one, the view says the daemon went quiet.
-    SILENCE_S = 1.5
-
-    def __init__(self, status: dict):
+    def __init__(self, status: dict, clock=time.monotonic):
         self.status = status
         self.arrivals: deque = deque(maxlen=300)
         self.latency: deque = deque(maxlen=300)
         self.cycle = None
         self.events: deque = deque(maxlen=6)
         self.stopped: Optional[str] = None  # the reason of the daemon's stopping event, once it came
+        self._clock = clock
+        self._since = clock()  # the last cycle's arrival, or the start
+        # A cycle comes every period in every mode: three periods (at least 1.5 s) without one is silence.
+        self.silence_s = max(1.5, 3.0 / float(status["rate_hz"]))
 
     def add(self, topic: str, message: dict) -> None:
         if topic == "event" and message.get("kind") == "stopping":
             self.stopped = str(message.get("reason", ""))
         if topic == "cycle":
             self.cycle = message
-            self.arrivals.append((time.monotonic(), message["index"]))
+            self._since = self._clock()
+            self.arrivals.append((self._since, message["index"]))
             self.latency.append(message["timing"]["lateness"])
         elif topic == "event":
             details = {k: v for k, v in message.items() if k not in ("v", "type", "kind", "index", "time")}
@@ -365,7 +369,7 @@ class WatchView:
         lines = [f"dnctl watch  {self.status['camera']}/{self.status['motors']}  "
                  f"{self.status['clock']} {self.status['rate_hz']:g} Hz   (Ctrl-C to quit)", ""]
         if c is None:
-            return "\n".join(lines + ["waiting for telemetry ..."])
+            return "\n".join(lines + ["waiting for telemetry ..."] + self._state_lines())
         late = sorted(self.latency)
         p99 = late[min(len(late) - 1, int(0.99 * len(late)))] if late else 0.0
         lines += [
@@ -379,13 +383,15 @@ class WatchView:
             f"{_maybe(c['loss_after'], '.4f')}   {c['initialiser'] or ''}",
             "", "recent events:",
         ]
-        lines += list(self.events)
-        silent = time.monotonic() - self.arrivals[-1][0]
+        return "\n".join(lines + list(self.events) + self._state_lines())
+
+    def _state_lines(self) -> list[str]:
+        silent = self._clock() - self._since
         if self.stopped is not None:
-            lines += ["", f"the daemon stopped ({self.stopped}): the view above is its last state"]
-        elif silent > self.SILENCE_S:
-            lines += ["", f"NO TELEMETRY for {silent:.0f} s: the daemon is stalled or gone; the view above is stale"]
-        return "\n".join(lines)
+            return ["", f"the daemon stopped ({self.stopped}): the view above is its last state"]
+        if silent > self.silence_s:
+            return ["", f"NO TELEMETRY for {silent:.0f} s: the daemon is stalled or gone; the view above is stale"]
+        return []
 
 
 def cmd_telemetry(args) -> int:
@@ -409,7 +415,7 @@ def cmd_telemetry(args) -> int:
                     return 1
                 print(json.dumps(_json_safe(item[1]), separators=(",", ":")), flush=True)
                 count += 1
-        except (KeyboardInterrupt, BrokenPipeError):
+        except KeyboardInterrupt:
             pass
     return 0
 
@@ -440,6 +446,9 @@ def cmd_torque_off(args) -> int:
 
     config = _config(args)
     pid = runtime_lock.holder(Path(config.daemon.runtime_dir))
+    if pid == runtime_lock.UNKNOWN:
+        raise DnctlError(f"cannot tell whether a dnctl daemon holds {config.daemon.runtime_dir} (its lock is not "
+                         "readable by this user): run torque-off as the daemon's user")
     if pid is not None:  # it owns the port: a second opener would fight it over the bus
         raise DnctlError(f"a dnctl daemon (pid {pid}) is running with {config.daemon.runtime_dir} and holds the "
                          "motors; `dnctl stop` turns their torque off, or stop the daemon first")

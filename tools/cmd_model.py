@@ -142,7 +142,7 @@ def run_info(args) -> int:
              f"input       {metadata.channels} channels ({'with' if metadata.use_depth else 'no'} depth), "
              f"{metadata.image_size}x{metadata.image_size}, {metadata.feature_size} features",
              f"loss        MSE vs 1 - tanh({metadata.beta:g} DT(target))",
-             f"perception  " + ", ".join(f"{k}={v}" for k, v in vars(metadata.perception).items())]
+             "perception  " + ", ".join(f"{k}={v}" for k, v in vars(metadata.perception).items())]
     for dataset in metadata.datasets:
         lines.append(f"dataset     {dataset.path} ({dataset.frames} frames, {dataset.scene or 'hardware'}, "
                      f"sha256 {dataset.sha256[:12]})")

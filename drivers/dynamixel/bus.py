@@ -20,7 +20,8 @@ missed the torque off it is the last stop).
 Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
 tripped bus watchdog, is a MotorFault at once; an input voltage outside the motor's limits is one after
-``max_consecutive_errors`` reads in a row (the factory Shutdown mask lets the motor run on). A serial port
+``max_consecutive_errors`` reads in a row with torque on (the factory Shutdown mask lets the motor run on).
+A serial port
 error (pyserial raises OSError once the U2D2 is unplugged) is a DeviceConnectionError at once. On every
 fault torque off is attempted on all motors (one broadcast write, then a confirmed write to each; a motor
 the port raises for does not stop the others), and writes are refused until activate() again (which needs
@@ -413,9 +414,10 @@ class DynamixelMotorBus(MotorBus):
                        needs_reboot=True)
         # The factory Shutdown mask leaves the motor's own input-voltage error out (a supply out of range
         # does not cut its torque), so dnctl checks the voltage it reads against the motor's limits.
-        # Consecutive reads: one sample of a dip under a current peak is not a failing supply.
+        # Consecutive reads: one sample of a dip under a current peak is not a failing supply. Only with
+        # torque on: with it off there is nothing to stop, and `dnctl motors read` must go on showing it.
         sagging = [k for k in range(len(self._ids)) if self._voltage_outside[k] >= self._config.max_consecutive_errors]
-        if sagging and hardware:
+        if sagging and hardware and self.lifecycle is Lifecycle.ACTIVE:
             k = sagging[0]
             low, high = self._voltage_limits[k]
             self._trip(self._ids[k], f"input voltage {self._voltage[k]:.1f} V outside the motor's limits "

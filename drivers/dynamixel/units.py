@@ -147,8 +147,8 @@ def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel
     tau_max. The one definition the hardware bus and the simulated one share."""
     m, model = len(models), models[0]
     if any(other != model for other in models):
-        raise ConfigError("motors.model", f"mixed models on one bus ({', '.join(sorted(set(models)))}): "
-                          "give torque_constant and tau_max explicitly per actuator")
+        raise ConfigError("motors.model", f"mixed models on one bus ({', '.join(sorted(set(models)))}) are not "
+                          "supported: one model per bus")
     kt = per_actuator(config.torque_constant, m, MODEL_TORQUE_CONSTANT[model], "motors.torque_constant")
     offset = per_actuator(config.torque_offset, m, 0.0, "motors.torque_offset")
     tau_max = np.full(m, config.tau_max or MODEL_TAU_MAX[model])
