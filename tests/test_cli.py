@@ -1,8 +1,12 @@
 """The ``dnctl`` entry point: config options on either side of the command, file errors as messages."""
 from __future__ import annotations
 
+import os
+import subprocess
+
 import pytest
 
+from test_daemon_support import DNCTL, ROOT
 from tools.cli import main, parse_args
 
 
@@ -31,13 +35,9 @@ def test_a_missing_or_unreadable_file_is_an_error_message_not_a_traceback(tmp_pa
 
 
 def test_a_daemon_that_cannot_start_says_why_without_a_traceback(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
     # The dynamixel backend without motors.model fails in build_loop, before the loop exists.
-    result = subprocess.run([sys.executable, "-m", "tools.cli", "--set", "motors.type=dynamixel", "--set",
-                             f"daemon.runtime_dir={tmp_path}", "daemon"], cwd=Path(__file__).resolve().parents[1],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(DNCTL + ["--set", "motors.type=dynamixel", "--set", f"daemon.runtime_dir={tmp_path}",
+                                     "daemon"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert "dnctl: error: motors.model: required for the dynamixel backend" in result.stderr
     assert "Traceback" not in result.stderr
@@ -70,16 +70,11 @@ def test_a_pose_value_must_be_a_finite_number(value, tmp_path, capsys):
 
 
 def test_output_into_a_closed_pipe_ends_quietly():
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
     read_end, write_end = os.pipe()
     os.close(read_end)  # `dnctl config show | head -0`: the reader is gone before anything is written
     try:
-        result = subprocess.run([sys.executable, "-m", "tools.cli", "config", "show"], stdout=write_end,
-                                stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
-                                timeout=60)
+        result = subprocess.run(DNCTL + ["config", "show"], stdout=write_end, stderr=subprocess.PIPE, text=True,
+                                cwd=ROOT, timeout=60)
     finally:
         os.close(write_end)
     assert result.returncode == 141

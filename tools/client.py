@@ -114,7 +114,8 @@ class Client:
         path = _ipc_path(self.endpoints.command)
         if path is not None and not os.path.exists(path):
             raise self._unavailable(f"{path} does not exist")
-        if self._local_dir() is not None and runtime_lock.left_behind(self._local_dir()):
+        local = self._local_dir()
+        if local is not None and runtime_lock.left_behind(local):
             # a killed daemon's socket file beside its unheld lock: nobody can answer, no retries
             raise self._unavailable(f"{path} is left from a daemon that ended")
         timeout_ms = int(1000 * (timeout_s or self._timeout_s))

@@ -21,12 +21,11 @@ Faults. A motor whose reply is missing or corrupt keeps its last good values (``
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
 tripped bus watchdog, is a MotorFault at once; an input voltage outside the motor's limits is one after
 ``max_consecutive_errors`` reads in a row with torque on (the factory Shutdown mask lets the motor run on).
-A serial port
-error (pyserial raises OSError once the U2D2 is unplugged) is a DeviceConnectionError at once. On every
-fault torque off is attempted on all motors (one broadcast write, then a confirmed write to each; a motor
-the port raises for does not stop the others), and writes are refused until activate() again (which needs
-the fault cleared for hardware errors: ``clear_latched_faults()`` reboots exactly the motors that report
-one, ``reboot()`` the ones named).
+A serial port error (pyserial raises OSError once the U2D2 is unplugged) is a DeviceConnectionError at
+once. On every fault torque off is attempted on all motors (one broadcast write, then a confirmed write to
+each; a motor the port raises for does not stop the others), and writes are refused until activate() again
+(which needs the fault cleared for hardware errors: ``clear_latched_faults()`` reboots exactly the motors
+that report one, ``reboot()`` the ones named).
 disconnect() never raises a serial error: it closes the port whatever the torque off achieved.
 
 Threading: one caller at a time. Every bus transaction holds ``self._lock``, so a second thread waits
@@ -515,8 +514,8 @@ class DynamixelMotorBus(MotorBus):
         self._write_item(motor_id, ct.TORQUE_ENABLE, 0)
         self._ensure_item(motor_id, ct.OPERATING_MODE, ct.OPERATING_MODE_CURRENT)
         self._ensure_item(motor_id, ct.RETURN_DELAY_TIME, 0)
-        self._ensure_item(motor_id, ct.CURRENT_LIMIT, int(self._torque_model.current_limit[self._ids.index(motor_id)]))
         k = self._ids.index(motor_id)
+        self._ensure_item(motor_id, ct.CURRENT_LIMIT, int(self._torque_model.current_limit[k]))
         self._voltage_limits[k] = voltage_to_volts([self._read_item(motor_id, ct.MIN_VOLTAGE_LIMIT),
                                                     self._read_item(motor_id, ct.MAX_VOLTAGE_LIMIT)])
         shutdown = self._read_item(motor_id, ct.SHUTDOWN)
