@@ -67,8 +67,8 @@ def run(quick: bool) -> None:
                   f"daemon process with telemetry to an attached client, model {model} ({kind}), planner "
                   f"{config.planner.method}; load average "
                   f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
-            cycles, lost, last_index = [], 0, None
-            while len(cycles) < frames:
+            cycles, lost, last_index, left = [], 0, None, None
+            while len(cycles) < frames and left is None:
                 item = telemetry.receive(5.0)
                 if item is None:
                     raise RuntimeError("telemetry stopped:\n" + bench.log()[-3000:])
@@ -82,15 +82,21 @@ def run(quick: bool) -> None:
                     timing = message["timing"]
                     cycles.append((timing["lateness"], timing["total"], timing["plan"], message["overruns"],
                                    message["time"], message["chamfer"], timing["cpu"]))
+                elif cycles:  # a fault (or anyone's stop) ended CONTROL: report what ran, do not wait forever
+                    status = client.call("status")
+                    left = f"{status['mode']}" + (f" ({status['fault']})" if status.get("fault") else "")
             client.call("stop")
             steal = steal_s() - steal_before
-            reference_kind, bare = bench.reference()
+            reference_kind, bare = bench.reference(stop=left is not None)
             fifo = bench.control_thread_fifo()
             warnings = [line for line in bench.log().splitlines() if "deadline missed" in line]
     timing = np.array(cycles)
     period = 1.0 / rate
     misses = int(timing[-1, 3] - timing[0, 3])
     episodes, stalls, shared = stall_accounting(timing[:, 4], bare, period)
+    if left is not None:
+        print(f"  ENDED EARLY after {len(timing)} of {frames} cycles ({len(timing) / rate:.0f} s): the daemon left "
+              f"CONTROL for {left}")
     print(f"  control thread: {'SCHED_FIFO ' + str(PRIORITY) if fifo else 'normal priority (FIFO refused)'}; "
           f"reference: {reference_kind}; telemetry: {len(timing)} CONTROL cycles, {lost} lost")
     print(f"  deadline misses (skipped slots): {misses} (target 0) in {episodes} episode(s); bare loop late "

@@ -38,22 +38,26 @@ START_TIMEOUT_S = 120.0
 
 def bare_loop(cycles: int, rate_hz: float, priority: int, out: str) -> None:
     """The reference: wake on absolute deadlines with RealClock, do REFERENCE_WORK additions, save
-    (deadline, lateness, the work's CPU time) s per cycle."""
+    (deadline, lateness, the work's CPU time) s per cycle. SIGTERM ends it early, saving the cycles run."""
     from daemon.hygiene import realtime_thread
     from drivers.clock import RealClock
 
+    stopped = []
+    signal.signal(signal.SIGTERM, lambda *_: stopped.append(True))
     fifo = realtime_thread(priority)
     clock, period = RealClock(), 1.0 / rate_hz
     record = np.empty((cycles + WARMUP, 3))  # CLOCK_MONOTONIC, as the daemon's
     start = clock.now() + period
-    for k in range(cycles + WARMUP):
-        deadline = start + k * period
+    done = 0
+    while done < cycles + WARMUP and not stopped:
+        deadline = start + done * period
         clock.sleep_until(deadline)
         lateness = clock.now() - deadline
         started = time.thread_time()
         fixed_work(REFERENCE_WORK)
-        record[k] = deadline, lateness, time.thread_time() - started
-    np.save(out, record[WARMUP:])  # like the daemon, which runs warm-up cycles before serving
+        record[done] = deadline, lateness, time.thread_time() - started
+        done += 1
+    np.save(out, record[WARMUP:max(done, WARMUP)])  # like the daemon, which runs warm-up cycles before serving
     print("fifo" if fifo else "normal", flush=True)
 
 
@@ -234,8 +238,11 @@ class BenchDaemon:
                                    f"bare_loop({cycles}, {self.rate_hz}, {PRIORITY}, {out!r})"],
             cwd=ROOT, stdout=subprocess.PIPE, text=True))
 
-    def reference(self) -> tuple[str, np.ndarray]:
+    def reference(self, stop: bool = False) -> tuple[str, np.ndarray]:
+        """(kind, record) of the reference loop; ``stop`` ends it first (a run that ended early)."""
         out, cycles, process = self._reference
+        if stop:
+            process.send_signal(signal.SIGTERM)
         kind = process.communicate(timeout=cycles / self.rate_hz + 60)[0].strip()
         return kind, np.load(out)
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import time
 
-import numpy as np
 
 from daemon.config import load_config
 from drivers.clock import LockstepClock

@@ -23,6 +23,7 @@ import numpy as np
 
 from daemon.config import RecordConfig, to_table
 from drivers.config import CURRENT_UNIT_A, MODEL_TORQUE_CONSTANT
+from drivers.dynamixel.units import per_actuator
 from drivers.errors import DnctlError, LifecycleError
 from model.dataset import DatasetError, DatasetWriter, FrameRecord, RecordLayout
 
@@ -94,8 +95,8 @@ def torque_resolution(motors, actuator_models) -> np.ndarray:
     the grid RandomTorque draws on when ``record.quantise`` is set."""
     models = tuple(actuator_models)
     if motors.torque_constant:
-        k = np.broadcast_to(np.asarray(motors.torque_constant, np.float64), (len(models),))
-    else:
+        k = per_actuator(motors.torque_constant, len(models), 0.0, "motors.torque_constant")
+    else:  # per model, so that a mixed set gets each its own (the bus refuses mixed models, a recorder need not)
         k = np.array([MODEL_TORQUE_CONSTANT[model] for model in models])
     return k * CURRENT_UNIT_A
 

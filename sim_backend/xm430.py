@@ -26,8 +26,9 @@ from dataclasses import dataclass
 
 from drivers.config import (  # noqa: F401 (units re-exported for the emulator)
     COUNTS_PER_REV, CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S)
+from drivers.dynamixel.control_table import CURRENT_LIMIT
 
-DEFAULT_CURRENT_LIMIT_UNITS = 1193          # control table default, about 3.2 A
+DEFAULT_CURRENT_LIMIT_UNITS = CURRENT_LIMIT.default   # about 3.2 A, the XM430's largest
 NOMINAL_SUPPLY_V = 12.0
 # Default speed (rad/s) below which Coulomb friction is smoothed (tanh), see SimulatedXM430.
 FRICTION_SMOOTHING_RAD_S = 0.01

@@ -198,7 +198,7 @@ class EmulatedMotor:
                 return p2.ERR_DATA_RANGE
             if value == 1 and self.get(ct.HARDWARE_ERROR_STATUS) & self.get(ct.SHUTDOWN):
                 return p2.ERR_RESULT_FAIL  # only REBOOT brings torque back after a shutdown error
-        if ct.CURRENT_LIMIT.name in touched and not 0 <= staged_value(ct.CURRENT_LIMIT) <= 1193:
+        if ct.CURRENT_LIMIT.name in touched and not 0 <= staged_value(ct.CURRENT_LIMIT) <= ct.CURRENT_LIMIT.default:
             return p2.ERR_DATA_LIMIT
         self.table[:] = staged
         return 0
