@@ -13,7 +13,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Optional
 
 try:
     import tomllib
@@ -218,8 +218,11 @@ def _merge(table: dict, path: list[str], value: Any) -> None:
     table[path[-1]] = value
 
 
-def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] = ()) -> Config:
-    """Load the config from ``path`` (or $DNCTL_CONFIG, or the embedded default) plus overrides."""
+def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] = (),
+                sections: Optional[Iterable[str]] = None) -> Config:
+    """Load the config from ``path`` (or $DNCTL_CONFIG, or the embedded default) plus overrides. With
+    ``sections`` ("motors", or "daemon.runtime_dir" for one key), only those are read and checked, the rest
+    keep their defaults: for a command that must work while an unrelated setting is broken (torque-off)."""
     path = path or os.environ.get(CONFIG_ENV) or None
     table: dict = {}
     if path is not None:
@@ -232,7 +235,23 @@ def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] 
             raise ConfigError("", f"{path} is not valid TOML: {error}") from None
     for text in overrides:
         _merge(table, *parse_override(text))
+    if sections is not None:
+        table = _only(table, sections)
     return build(Config, table)
+
+
+def _only(table: dict, sections: Iterable[str]) -> dict:
+    """The parts of ``table`` that ``sections`` names (whole tables, or "table.key")."""
+    kept: dict = {}
+    for name in sections:
+        section, _, key = name.partition(".")
+        value = table.get(section)
+        if not key:
+            if value is not None:
+                kept[section] = value
+        elif isinstance(value, dict) and key in value:
+            kept.setdefault(section, {})[key] = value[key]
+    return kept
 
 
 def to_table(config) -> dict:

@@ -21,9 +21,12 @@ import gc
 import logging
 import os
 import sys
+import threading
 import warnings
+from typing import Callable, TypeVar
 
 log = logging.getLogger("dnctl.hygiene")
+T = TypeVar("T")
 
 SWITCH_INTERVAL_S = 0.001
 HELPER_NICE = -10
@@ -111,6 +114,28 @@ def realtime_thread(priority: int) -> bool:
         return False
     log.info("control thread runs SCHED_FIFO priority %d", priority)
     return True
+
+
+def at_normal_priority(work: Callable[[], T]) -> T:
+    """``work()`` on a short-lived SCHED_OTHER thread, waited for; its result, or its exception re-raised.
+    For the control thread's device (re)connections: a thread inherits its creator's policy, and the threads
+    a device starts (librealsense's, the camera's grabber) must not run at the control thread's FIFO."""
+    outcome: list = []
+
+    def run() -> None:
+        normal_priority()
+        try:
+            outcome.append((True, work()))
+        except BaseException as error:  # handed to the waiting thread, which re-raises it
+            outcome.append((False, error))
+
+    thread = threading.Thread(target=run, name="dnctl-connect")
+    thread.start()
+    thread.join()
+    ok, value = outcome[0]
+    if not ok:
+        raise value
+    return value
 
 
 def normal_priority() -> None:

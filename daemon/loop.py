@@ -46,7 +46,7 @@ from typing import Any, Callable, Optional, Protocol, Sequence
 import numpy as np
 
 from daemon.collector import CollectorTimer
-from daemon.hygiene import normal_priority
+from daemon.hygiene import at_normal_priority, normal_priority
 from daemon.machine import steal_s
 from daemon.mailbox import Mailbox
 from daemon.policy import ControlPolicy, Policy
@@ -575,10 +575,11 @@ class ControlLoop:
             raise ModeError(f"cannot go from {old.value} to {mode.value}")
         torque_on = mode in (Mode.RECORD, Mode.CONTROL)
         if torque_on:
-            self._safety.reset()
+            if self._motors.lifecycle is not Lifecycle.ACTIVE:  # from torque off: the rate limit ramps up from 0
+                self._safety.reset()
             self._activate_motors()
         else:
-            self._motors.deactivate()
+            self._deactivate_motors()
         self._mode = mode
         self._cycle = self._cycles[mode]
         self._after_write = self._afters[mode]
@@ -598,6 +599,15 @@ class ControlLoop:
             self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
             raise
 
+    def _deactivate_motors(self) -> None:
+        """Torque off (ACTIVE -> PASSIVE; the bus is PASSIVE afterwards even if it raises). A motor that does not
+        confirm it is a device fault: FAULT, and the error goes on to the command that asked."""
+        try:
+            self._motors.deactivate()
+        except DeviceError as error:
+            self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
+            raise
+
     def _enter_fault(self, reason: str, error_type: str) -> None:
         self._fault = reason
         self._percept = None
@@ -613,9 +623,13 @@ class ControlLoop:
 
     def _end_recording(self, complete: bool, asynchronous: bool, next_mode: Optional[Mode] = Mode.IDLE) -> None:
         session, self._recording = self._recording, None
-        if next_mode is not None:
-            self._set_mode(next_mode, "recording complete" if complete else "recording stopped")
+        try:
+            if next_mode is not None:
+                self._set_mode(next_mode, "recording complete" if complete else "recording stopped")
+        finally:  # a torque off that failed (now FAULT) still closes the dataset
+            self._finish_recording(session, complete, asynchronous)
 
+    def _finish_recording(self, session, complete: bool, asynchronous: bool) -> None:
         def finish():
             if asynchronous:
                 normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
@@ -735,12 +749,7 @@ class ControlLoop:
             raise ModeError(f"reset_fault needs FAULT; the daemon is in {self._mode.value}")
         self.heartbeat.excuse(time.monotonic() + RESET_FAULT_MAX_S)
         try:
-            self._motors.disconnect()
-            self._camera.disconnect()
-            self._camera.connect()
-            self._camera.activate()
-            self._motors.connect()
-            self._motors.clear_latched_faults()
+            at_normal_priority(self._reconnect)
         except DeviceError as error:
             self._fault = f"{type(error).__name__}: {error}"
             self._emit(Faulted(self._fault, type(error).__name__))
@@ -753,6 +762,15 @@ class ControlLoop:
         self._set_mode(Mode.IDLE, "fault reset")
         self.restart_schedule()  # reconnecting takes time on purpose; it is not a missed deadline
         return self._mode
+
+    def _reconnect(self) -> None:
+        """Disconnect and connect both devices again, then clear the motors' latched faults (torque off)."""
+        self._motors.disconnect()
+        self._camera.disconnect()
+        self._camera.connect()
+        self._camera.activate()
+        self._motors.connect()
+        self._motors.clear_latched_faults()
 
     def stall(self, seconds: float) -> None:
         """Test hook: block the control thread (real time) to exercise watchdogs and overrun counting."""

@@ -66,3 +66,17 @@ def test_a_bus_watchdog_shorter_than_two_control_periods_is_refused_on_hardware(
 def test_non_finite_motor_calibration_is_refused(override):
     with pytest.raises(ConfigError, match="finite"):
         load_config(None, [override])
+
+
+def test_load_config_with_sections_reads_and_checks_only_those(tmp_path):
+    path = tmp_path / "dnctl.toml"
+    path.write_text('[motors]\nids = [4, 5]\n\n[daemon]\nruntime_dir = "/tmp/elsewhere"\nwatchdog_stall_s = "x"\n\n'
+                    '[planner]\nunknown_key = 1\n')
+    with pytest.raises(ConfigError):
+        load_config(path)
+    config = load_config(path, ["camera.fps=15"], sections=("motors", "daemon.runtime_dir"))
+    assert config.motors.ids == (4, 5) and config.daemon.runtime_dir == "/tmp/elsewhere"
+    assert config.daemon.watchdog_stall_s == Config().daemon.watchdog_stall_s  # the rest keep their defaults
+    assert config.camera.fps == Config().camera.fps
+    with pytest.raises(ConfigError, match="motors"):
+        load_config(path, ["motors.ids=oops"], sections=("motors",))  # what is read is still checked

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import gc
+import os
 import re
+import threading
 import time
 from types import SimpleNamespace
 
@@ -365,6 +367,72 @@ def test_a_reset_fault_command_taken_by_a_cycle_counts_no_overruns():
         FlakyCamera.broken = False
 
 
+class PolicyRecordingCamera(FlakyCamera):
+    """Notes the scheduling policy each (re)connection ran under and that of the thread it starts, as a
+    RealSense camera starts its grabber and librealsense its own threads."""
+    seen: list = []
+
+    def _connect(self):
+        started = []
+        helper = threading.Thread(target=lambda: started.append(os.sched_getscheduler(0)))
+        helper.start()
+        helper.join()
+        PolicyRecordingCamera.seen.append((os.sched_getscheduler(0), started[0]))
+        super()._connect()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling policies")
+def test_reset_fault_reconnects_at_normal_priority_not_the_control_threads():
+    # The control thread runs SCHED_FIFO; threads inherit their creator's policy, so devices reconnected on
+    # it would start their threads at FIFO too. SCHED_IDLE stands in for FIFO: it needs no privilege.
+    PolicyRecordingCamera.seen = []
+    loop, motors, sink = make_loop(camera_cls=PolicyRecordingCamera)
+    outcome = []
+
+    def control_thread():
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        try:
+            FlakyCamera.broken = True
+            loop.run(cycles=2)
+            FlakyCamera.broken = False
+            outcome.append((loop.mode, loop.reset_fault(), os.sched_getscheduler(0)))
+        finally:
+            FlakyCamera.broken = False
+
+    with loop:
+        thread = threading.Thread(target=control_thread)
+        thread.start()
+        thread.join()
+    assert outcome == [(Mode.FAULT, Mode.IDLE, os.SCHED_IDLE)]  # the control thread keeps its own policy
+    assert PolicyRecordingCamera.seen[-1] == (os.SCHED_OTHER, os.SCHED_OTHER)
+
+
+def test_at_normal_priority_returns_the_result_and_raises_the_error():
+    from daemon.hygiene import at_normal_priority
+    assert at_normal_priority(lambda: threading.current_thread().name) == "dnctl-connect"
+    with pytest.raises(DeviceConnectionError, match="gone"):
+        at_normal_priority(lambda: (_ for _ in ()).throw(DeviceConnectionError("gone")))
+
+
+def test_a_control_command_in_control_keeps_the_torque_rate_limit():
+    # `dnctl control` again while controlling: the torque is on, so the rate limit goes on from the last
+    # command, not from zero (a drop from 0.2 to 0.05 Nm in one cycle).
+    loop, motors, sink = make_loop(rate_limit=0.05)
+    with loop:
+        loop.load_policy(ScriptedPolicy(lambda n: [0.2, -0.2]), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=6)
+        loop.start_control()
+        loop.run(cycles=2)
+        loop.stop()
+        loop.start_control()  # from torque off: the ramp starts at zero again
+        loop.run(cycles=1)
+    torques = np.array([r.torque for r in sink.cycles if r.torque_on])
+    assert np.allclose(torques[3:8], [[TAU, -TAU]] * 5)
+    assert np.max(np.abs(np.diff(torques[:8], axis=0))) <= 0.05 + 1e-12
+    assert np.allclose(torques[-1], [0.05, -0.05])
+
+
 def test_reset_fault_outside_fault_is_refused():
     loop, _, _ = make_loop()
     with loop:
@@ -396,6 +464,40 @@ def record_session(writer, total=45, wait=None):
     extra = {} if wait is None else {"before_submit": wait}
     return RecordSession("/tmp/x", total, policy, writer, lambda i, p, s, a: (i, a.torque.copy()),
                          progress_every=30, **extra)
+
+
+class UnconfirmedTorqueOff(FakeMotorBus):
+    """Torque goes off, but a motor does not confirm it (the Dynamixel bus raises then)."""
+    fail = False
+
+    def _deactivate(self):
+        super()._deactivate()
+        if self.fail:
+            raise DeviceConnectionError("torque off not confirmed by motor(s) 2")
+
+
+def test_a_stop_whose_torque_off_fails_faults_and_still_closes_the_recording():
+    clock = LockstepClock()
+    camera = FakeCamera(CameraConfig(type="fake"), clock=clock.now)
+    motors = UnconfirmedTorqueOff(MotorsConfig(type="fake", ids=(1, 2), tau_max=TAU), clock=clock.now)
+    sink = Recorder()
+    loop = ControlLoop(clock=clock, camera=camera, motors=motors, perception=StubPerception(),
+                       safety=SafetyFilter(motors.tau_max, 0.0, 0.5), period=PERIOD, chamfer=stub_chamfer,
+                       max_frame_age_s=0.2, sinks=[sink.cycle], event_sinks=[sink.event])
+    writer = ListWriter()
+    with loop:
+        loop.start_record(record_session(writer, total=300))
+        loop.run(cycles=5)
+        motors.fail = True
+        with pytest.raises(DeviceConnectionError, match="not confirmed"):
+            loop.stop()
+        assert loop.mode is Mode.FAULT and "not confirmed" in loop.status().fault
+        assert not motors.torque_enabled
+        loop.run(cycles=3)
+        assert loop.mode is Mode.FAULT
+    assert writer.stopped and len(writer.records) == 5  # the dataset is closed and keeps its frames
+    done = [e for e in sink.events if e.kind == "record_done"]
+    assert len(done) == 1 and not done[0].complete and done[0].frames == 5
 
 
 def test_record_writes_exactly_the_frames_asked_for_then_idles():

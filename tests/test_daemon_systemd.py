@@ -240,6 +240,9 @@ def test_shipped_unit_rule_and_example_config(tmp_path):
         assert forbidden not in settings
     rule = (ROOT / "systemd" / "99-dnctl-ftdi.rules").read_text()
     assert 'DRIVER=="ftdi_sio", ATTR{latency_timer}="1"' in rule
+    rules = [line for line in rule.splitlines() if line and not line.startswith("#")]
+    # `udevadm trigger` (the documented way to apply them without a replug) sends "change", not "add"
+    assert len(rules) == 3 and all(line.startswith('ACTION!="remove", ') for line in rules)
     config = load_config(ROOT / "systemd" / "dnctl.toml")
     assert config.motors.type == "dynamixel" and config.camera.type == "realsense"
     assert config.daemon.runtime_dir == "/run/dnctl" and config.daemon.sched_fifo_priority > 0
@@ -254,6 +257,24 @@ def test_torque_off_command_opens_the_bus_and_leaves_it_passive():
                                      "--set", "motors.ids=[1,2]"],
                             cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and "torque off: 2 motor(s) on fake" in result.stdout
+
+
+def test_torque_off_reads_only_what_it_needs_so_a_broken_section_cannot_stop_it(tmp_path):
+    # ExecStopPost runs with whatever the config file is now: an edit that broke [planner] while the daemon
+    # ran must not keep the motors powered. Every other command still refuses the file.
+    import subprocess
+
+    from test_daemon_support import DNCTL, ROOT
+
+    config = tmp_path / "dnctl.toml"
+    config.write_text(f'[motors]\ntype = "fake"\nids = [1, 2, 3]\n\n[daemon]\nruntime_dir = "{tmp_path / "run"}"\n'
+                      'sched_fifo_priority = "high"\n\n[planner]\nmethod = "mixed"\nbogus = 1\n')
+    result = subprocess.run(DNCTL + ["torque-off", "--config", str(config)], cwd=ROOT, capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 0 and "torque off: 3 motor(s) on fake" in result.stdout, result.stderr
+    refused = subprocess.run(DNCTL + ["--config", str(config), "config", "show"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=60)
+    assert refused.returncode != 0 and "sched_fifo_priority" in refused.stderr
 
 
 def test_torque_off_after_a_crash_disables_torque_on_real_protocol_motors():

@@ -2,7 +2,6 @@
 import cv2
 import numpy as np
 import pyrealsense2  # noqa: F401  installed by make install: a broken install fails, never skips
-import pytest
 
 from tools.cli import main
 

@@ -435,16 +435,21 @@ def _torque_off_by_connect(config) -> int:
     return 0
 
 
+TORQUE_OFF_SECTIONS = ("motors", "daemon.runtime_dir", "sim")
+
+
 def cmd_torque_off(args) -> int:
     """With no daemon running (systemd ExecStopPost): the backend's torque-off hook where the registry names
     one (Dynamixel: a broadcast first, no ping or set-up that one dead motor could stop), else connect and
     disconnect."""
     from daemon import runtime_lock
+    from daemon.config import load_config
     from drivers import registry
     from drivers.errors import DnctlError
     from tools.cmd_hardware import report_torque_off
 
-    config = _config(args)
+    # Only what torque-off uses: a section broken while the daemon ran must not keep the motors powered.
+    config = load_config(args.config, args.overrides, sections=TORQUE_OFF_SECTIONS)
     pid = runtime_lock.holder(Path(config.daemon.runtime_dir))
     if pid == runtime_lock.UNKNOWN:
         raise DnctlError(f"cannot tell whether a dnctl daemon holds {config.daemon.runtime_dir} (its lock is not "
