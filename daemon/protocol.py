@@ -183,6 +183,16 @@ def _refuse_ext(code: int, data: bytes):
     raise ProtocolError(ErrorCode.BAD_MESSAGE, f"msgpack extension types are not accepted (type {code})")
 
 
+@dataclasses.dataclass(frozen=True)
+class _Extension:
+    """An extension value kept in place while a request is decoded, refused once its id is known."""
+    code: int
+
+
+def _keep_ext(code: int, data: bytes) -> _Extension:
+    return _Extension(code)
+
+
 def pack(message: dict) -> bytes:
     return msgpack.packb(message, use_bin_type=True)
 
@@ -192,21 +202,27 @@ def unpack(data: bytes) -> Any:
 
     msgpack bounds every length by ``len(data)`` (a forged length cannot allocate) and limits nesting.
     """
-    try:
-        message = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext, timestamp=0)
-    except ProtocolError:
-        raise
-    except Exception as error:  # FormatError, StackError, ExtraData, ValueError, UnicodeDecodeError, ...
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a msgpack message ({type(error).__name__})") from None
-    _refuse_timestamps(message)
+    message = _decode(data)
+    _refuse_extensions(message)
     return message
 
 
-def _refuse_timestamps(message: Any) -> None:
-    """The timestamp extension (type -1) is decoded by msgpack itself, never passed to ext_hook."""
+def _decode(data: bytes) -> Any:
+    """One msgpack object; extension values are left in it as _Extension / msgpack.Timestamp."""
+    try:
+        return msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_keep_ext, timestamp=0)
+    except Exception as error:  # FormatError, StackError, ExtraData, ValueError, UnicodeDecodeError, ...
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a msgpack message ({type(error).__name__})") from None
+
+
+def _refuse_extensions(message: Any) -> None:
+    """Any extension value in ``message`` is bad_message. The timestamp (type -1) is decoded by msgpack
+    itself, never passed to ext_hook, so the decoded message is walked for both."""
     pending = [message]
     while pending:
         item = pending.pop()
+        if isinstance(item, _Extension):
+            _refuse_ext(item.code, b"")
         if isinstance(item, msgpack.Timestamp):
             _refuse_ext(-1, b"")
         if isinstance(item, dict):
@@ -274,17 +290,18 @@ _TOP_LEVEL = {"v", "cmd", "args", "id"}
 
 def decode_request(data: bytes, commands: dict[str, type]) -> Request:
     """Validate one request. Raises ProtocolError with the first problem found."""
-    message = unpack(data)
+    message = _decode(data)
     if not isinstance(message, dict):
+        _refuse_extensions(message)
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"a request is a map, got {type(message).__name__}")
     _string_keys(message, "request")
-    request_id = message.get("id")
-    if request_id is not None and not (
-            (isinstance(request_id, int) and not isinstance(request_id, bool))
-            or (isinstance(request_id, str) and len(request_id) <= 64)):
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, "id must be an integer or a string of at most 64 characters")
-    cmd = None
-    try:  # from here on every refusal echoes the (valid) id, and the command once it is known
+    cmd, request_id = message.get("cmd"), message.get("id")
+    valid_id = request_id is None or (isinstance(request_id, int) and not isinstance(request_id, bool)) or (
+        isinstance(request_id, str) and len(request_id) <= 64)
+    try:  # from here on every refusal echoes the id if valid, and the command if it names one
+        if not valid_id:
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, "id must be an integer or a string of at most 64 characters")
+        _refuse_extensions(message)
         unknown = sorted(set(message) - _TOP_LEVEL)
         if unknown:
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {unknown[0]!r} (allowed: "
@@ -293,7 +310,6 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
         if type(version) is not int or version != PROTOCOL_VERSION:  # not 1.0, not true
             raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {version!r} is not supported; "
                                                                f"this daemon speaks version {PROTOCOL_VERSION}")
-        cmd = message.get("cmd")
         if not isinstance(cmd, str):
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")
         if cmd not in commands:
@@ -304,7 +320,7 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
         args = build_args(commands[cmd], {} if args is None else args, cmd)
     except ProtocolError as error:
         error.cmd = cmd if isinstance(cmd, str) and cmd in commands else None
-        error.id = request_id
+        error.id = request_id if valid_id else None
         raise
     return Request(cmd=cmd, args=args, id=request_id)
 

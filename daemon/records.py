@@ -170,9 +170,13 @@ class BackgroundCaptured(Event):
 
 @dataclass(frozen=True)
 class Started(Event):
+    """Serving begins. ``mode`` and ``fault`` as in status: a device that failed at start-up is already in
+    FAULT, and its own fault event went out before any subscriber could have been connected."""
     kind: ClassVar[str] = "started"
     pid: int
     clock: str
+    mode: str
+    fault: Optional[str]
 
 
 @dataclass(frozen=True)

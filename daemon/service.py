@@ -91,7 +91,8 @@ class Daemon:
             server = CommandServer(bind_command_socket(context, endpoints.command, cfg.max_message_bytes, curve),
                                    commands.table(), commands.commands(), error_codes())
             hygiene.freeze_gc()
-            loop.post_event(Started(os.getpid(), clock_name(loop.clock)))
+            status = loop.status()
+            loop.post_event(Started(os.getpid(), clock_name(loop.clock), status.mode.value, status.fault))
             control = threading.Thread(target=self._control, args=(loop,), name="dnctl-control")
             control.start()
             server.start()

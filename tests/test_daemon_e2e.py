@@ -183,8 +183,19 @@ def test_reset_fault_outside_fault_is_refused(daemon):
 def test_a_daemon_whose_motors_cannot_be_opened_serves_in_fault_and_reset_fault_says_why(tmp_path):
     missing = str(tmp_path / "ttyUSB9")
     process = DaemonProcess(clock="realtime", sections={"motors": {"type": "dynamixel", "model": "XM430-W350",
-                                                                   "port": missing}}).start()
+                                                                   "port": missing}})
+    # subscribed before the daemon binds: its `started` event (after the warm-up cycles) carries the fault
+    telemetry = process.telemetry(topics=(b"event",))
+    process.start()
     try:
+        started = None
+        deadline = time.monotonic() + 20
+        while started is None and time.monotonic() < deadline:
+            item = telemetry.receive(1.0)
+            if item is not None and item[1]["kind"] == "started":
+                started = item[1]
+        assert started is not None and started["mode"] == "FAULT"
+        assert started["fault"].startswith("DeviceConnectionError at start-up")
         status = process.status()
         assert status["mode"] == "FAULT" and status["fault"].startswith("DeviceConnectionError at start-up")
         assert f"cannot open {missing}" in status["fault"]
@@ -202,6 +213,7 @@ def test_a_daemon_whose_motors_cannot_be_opened_serves_in_fault_and_reset_fault_
         assert result.returncode == 2 and "record needs IDLE; the daemon is in FAULT (`dnctl status` says why; " \
                                           "`dnctl reset-fault` once the cause is fixed)" in result.stderr
     finally:
+        telemetry.close()
         process.cleanup()
 
 

@@ -58,6 +58,27 @@ def test_a_valid_id_is_echoed_whatever_else_is_wrong(message, code):
     assert error.code == code and error.id == 5
 
 
+@pytest.mark.parametrize("message, code", [
+    ({"v": 2, "cmd": "status", "id": 9}, ErrorCode.UNSUPPORTED_VERSION),
+    ({"cmd": "status", "id": 9}, ErrorCode.UNSUPPORTED_VERSION),
+    ({"v": 1, "cmd": "status", "id": 9, "sudo": True}, ErrorCode.BAD_MESSAGE),
+    ({"v": 1, "cmd": "status", "id": 9, "args": {"t": msgpack.Timestamp(0)}}, ErrorCode.BAD_MESSAGE),
+    ({"v": 1, "cmd": "status", "id": 9, "args": {"t": [msgpack.ExtType(3, b"x")]}}, ErrorCode.BAD_MESSAGE),
+    ({"v": 1, "cmd": "record", "id": 9, "args": {"minutes": "5"}}, ErrorCode.INVALID_ARGUMENT),
+])
+def test_envelope_errors_echo_the_known_command_and_the_id(message, code):
+    # The doc's rule: cmd is echoed when it names a known command, id whenever it is valid, whatever else
+    # (the version, an unknown key, an extension value) was wrong.
+    error = refused(msgpack.packb(message))
+    assert (error.code, error.cmd, error.id) == (code, message["cmd"], 9)
+
+
+def test_an_invalid_id_is_not_echoed_but_the_known_command_is():
+    error = refused(msgpack.packb({"v": 1, "cmd": "status", "id": 1.5}))
+    assert (error.code, error.cmd, error.id) == (ErrorCode.BAD_MESSAGE, "status", None)
+    assert refused(msgpack.packb({"v": 1, "cmd": "nosuch", "id": 3})).cmd is None
+
+
 def test_unknown_commands_are_named():
     error = refused(request(cmd="launch_missiles"))
     assert error.code == ErrorCode.UNKNOWN_COMMAND and "launch_missiles" in error.message
