@@ -44,7 +44,8 @@ def status_result(status: LoopStatus, static: dict) -> dict:
             "image_size": status.model.image_size},
         "recording": None if status.recording is None else {
             "path": status.recording.path, "frames": status.recording.frames,
-            "total": status.recording.total, "dropped": status.recording.dropped},
+            "total": status.recording.total, "dropped": status.recording.dropped,
+            "closing": status.recording.closing},
         "last_recording": None if status.last_recording is None else {
             "path": status.last_recording.path, "frames": status.last_recording.frames,
             "dropped": status.last_recording.dropped, "complete": status.last_recording.complete},

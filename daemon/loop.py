@@ -114,12 +114,14 @@ class ModelInfo:
 
 @dataclass(frozen=True)
 class RecordingStatus:
-    """The recording in progress: frames handed to the writer so far of ``total``; ``dropped`` of them."""
+    """The recording in progress: frames handed to the writer so far of ``total``; ``dropped`` of them.
+    ``closing``: it has ended and its dataset is being closed (``last_recording`` follows)."""
 
     path: str
     frames: int
     total: int
     dropped: int
+    closing: bool = False
 
 
 @dataclass(frozen=True)
@@ -186,8 +188,8 @@ class RecordSession:
         self.start_time = 0.0
         self.last_frame_number: Optional[int] = None  # of the last record handed to the writer
 
-    def status(self) -> RecordingStatus:
-        return RecordingStatus(self.path, self.frames, self.total, self.dropped)
+    def status(self, closing: bool = False) -> RecordingStatus:
+        return RecordingStatus(self.path, self.frames, self.total, self.dropped, closing)
 
 
 class ControlLoop:
@@ -218,6 +220,7 @@ class ControlLoop:
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._timing = TimingWindow()
         self._finishers: list[threading.Thread] = []
+        self._closing: Optional[RecordSession] = None  # ended, its dataset still being closed
         self._mode = Mode.IDLE
         self._fault: Optional[str] = None
         # Per mode: the cycle, and what follows the motor write (RECORD hands the frame to the writer).
@@ -303,14 +306,17 @@ class ControlLoop:
 
     def status(self) -> LoopStatus:
         rate, lateness, total = self._timing.summary()
-        recording = self._recording
+        # Read before last_recording: a finisher sets that first, then clears _closing.
+        recording, closing = self._recording, self._closing
+        shown = (recording.status() if recording is not None
+                 else None if closing is None else closing.status(closing=True))
         return LoopStatus(
             mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
             overruns=self._overruns, repeated_frames=self._repeated_frames, measured_hz=rate,
             lateness_ms_p99=lateness, cycle_ms_p99=total, steal_s=steal_s() - self._steal_at_open,
             heartbeat_age_s=self.heartbeat.age(time.monotonic()),
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
-            model=self._model, recording=None if recording is None else recording.status(),
+            model=self._model, recording=shown,
             last_recording=self._last_recording, state=self._state)
 
     def post_event(self, event: Event) -> None:
@@ -643,9 +649,12 @@ class ControlLoop:
                                            0.0, 0, f"{type(error).__name__}: {error}")
             frames, dropped = int(summary.frames), int(summary.dropped) + session.held
             self._last_recording = RecordingResult(session.path, frames, dropped, complete)
+            if self._closing is session:
+                self._closing = None
             self.post_event(RecordDone(session.path, frames, session.total, dropped, complete,
                                        dataclasses.asdict(summary)))
 
+        self._closing = session  # status goes on showing it until it is closed
         if asynchronous:  # closing a dataset flushes and fsyncs: never on the control thread
             thread = threading.Thread(target=finish, name="dnctl-record-finish")
             self._finishers = [t for t in self._finishers if t.is_alive()] + [thread]
@@ -733,6 +742,9 @@ class ControlLoop:
     def capture_background(self) -> Any:
         """The newest frame becomes the perception background (or the camera's ``empty_scene()`` where it
         has one: the simulation). Returns that CameraFrame."""
+        if self._mode in (Mode.RECORD, Mode.CONTROL):  # it changes every image from here on: not mid-run
+            raise ModeError(f"capture_background needs IDLE; the daemon is in {self._mode.value} (stop it first, "
+                            "then take the object out of view)")
         if self._frame is None or self._mode is Mode.FAULT:
             raise ModeError("no camera frame yet", code=ErrorCode.NO_FRAME)
         frame = self._camera.empty_scene() or self._frame

@@ -77,7 +77,8 @@ class RecordingFactory:
             torque_resolution=source.resolution.tolist(),
             seed=source.seed, actuator_models=list(loop.motors.actuator_models),
             motors_tau_max=loop.motors.tau_max.tolist(), camera=self._config.camera.type,
-            camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime")
+            camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime",
+            background_captured=bool(loop.perception.has_background))
         recorder = Recorder(path, metadata, self._config.record, background=loop.perception.background)
         recorder.start()
         before_submit = _waiter(recorder, self._config.record.queue_frames) if self._lockstep else None

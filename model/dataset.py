@@ -20,6 +20,7 @@ import fcntl
 import json
 import logging
 import os
+import shutil
 import time
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -159,6 +160,16 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _free_space(path: Path) -> str:
+    """", N KiB free on its disk" for an error message (empty where it cannot be told)."""
+    for candidate in (path, *path.parents):
+        try:
+            return f", {shutil.disk_usage(candidate).free // 1024} KiB free on its disk"
+        except OSError:
+            continue
+    return ""
+
+
 def _utc_now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
@@ -190,6 +201,7 @@ class DatasetWriter:
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise DatasetError(f"{self.path}: exists and is not an empty directory (a recording is never "
                                "overwritten)")
+        made_dir = not self.path.exists()
         try:
             self.path.mkdir(parents=True, exist_ok=True)
             self._lock_fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
@@ -208,9 +220,25 @@ class DatasetWriter:
             _fsync_dir(self.path)
         except OSError as error:
             self._release()
-            raise DatasetError(f"{self.path}: cannot create the recording: {error}") from None
+            self._remove_partial(made_dir)
+            raise DatasetError(f"{self.path}: cannot create the recording: {error}{_free_space(self.path)}; "
+                               "nothing was left behind") from None
         self._last_sync = time.monotonic()
         return self
+
+    def _remove_partial(self, made_dir: bool) -> None:
+        """After a failed open(): the files it began (a half-written background on a full disk), and the
+        directory if it made it, so that no directory is left that looks like a recording and is not one."""
+        for name in (BACKGROUND_FILE, META_FILE, LOG_FILE, LOCK_FILE):
+            try:
+                (self.path / name).unlink()
+            except OSError:
+                pass
+        if made_dir:
+            try:
+                self.path.rmdir()
+            except OSError:
+                pass
 
     def append(self, record: FrameRecord, dropped: int = 0) -> None:
         """Write one record (one os.write). ``dropped``: records dropped before this one, cumulative."""
@@ -231,8 +259,8 @@ class DatasetWriter:
             raise DatasetError(f"{self.path / LOG_FILE}: write failed: {error}") from None
         if written != len(data):  # a full disk first writes part of a record and raises nothing
             self._cut_to(self.frames * self.layout.record_bytes)
-            raise DatasetError(f"{self.path / LOG_FILE}: only {written} of {len(data)} bytes written (disk full?); "
-                               f"the {self.frames} records before it are kept")
+            raise DatasetError(f"{self.path / LOG_FILE}: only {written} of {len(data)} bytes written (disk full?"
+                               f"{_free_space(self.path)}); the {self.frames} records before it are kept")
         self.frames += 1
         if time.monotonic() - self._last_sync >= self.fsync_s:
             self.sync()
@@ -327,6 +355,7 @@ class DatasetInfo:
     source: str
     integrity: Integrity
     summary: dict = field(default_factory=dict)
+    frames_planned: Optional[int] = None  # what the recording was started for (metadata), if it says
 
     def to_dict(self) -> dict:
         data = asdict(self)
@@ -393,7 +422,11 @@ class Dataset:
                            max_abs_tau=as_tuple(stats[0]), max_abs_dtau=as_tuple(stats[1]),
                            mean_tau=as_tuple(stats[2]), std_tau=as_tuple(stats[3]),
                            source=str(self.metadata.get("source", "")), integrity=self.integrity,
-                           summary=dict(self.closed))
+                           summary=dict(self.closed), frames_planned=_optional_int(self.metadata.get("frames_planned")))
+
+
+def _optional_int(value: Any) -> Optional[int]:
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
 
 
 def _read_json(path: Path, what: str) -> Any:

@@ -466,6 +466,38 @@ def record_session(writer, total=45, wait=None):
                          progress_every=30, **extra)
 
 
+class SlowClosingWriter(ListWriter):
+    """stop() (flush and fsync, on the finisher thread) waits until the test lets it finish."""
+
+    def __init__(self):
+        super().__init__()
+        self.release = threading.Event()
+
+    def stop(self):
+        self.release.wait(10)
+        return super().stop()
+
+
+def test_a_recording_being_closed_stays_in_status_until_last_recording_names_it():
+    # `dnctl record` polls status: between the end of RECORD and the dataset closed, the recording must be
+    # in one of the two, or the client thinks the daemon lost it.
+    loop, motors, sink = make_loop()
+    writer = SlowClosingWriter()
+    with loop:
+        loop.start_record(record_session(writer, total=300))
+        loop.run(cycles=5)
+        loop.stop()
+        status = loop.status()
+        assert loop.mode is Mode.IDLE and status.last_recording is None
+        assert status.recording is not None and status.recording.closing and status.recording.path == "/tmp/x"
+        writer.release.set()
+        for thread in loop._finishers:
+            thread.join(10)
+        status = loop.status()
+        assert status.recording is None and status.last_recording.path == "/tmp/x"
+        assert status.last_recording.frames == 5 and not status.last_recording.complete
+
+
 class UnconfirmedTorqueOff(FakeMotorBus):
     """Torque goes off, but a motor does not confirm it (the Dynamixel bus raises then)."""
     fail = False
@@ -739,6 +771,27 @@ def test_capture_background_needs_a_frame():
         frame = loop.capture_background()
         assert loop.perception.has_background and frame.frame_number >= 1
     assert "background" in sink.kinds()
+
+
+def test_capture_background_is_refused_while_recording_or_controlling():
+    # A recording's frames must all be perceived against one background (the one it saved at its start).
+    loop, _, sink = make_loop()
+    writer = ListWriter()
+    with loop:
+        loop.start_record(record_session(writer, total=300))
+        loop.run(cycles=2)
+        with pytest.raises(ModeError, match="needs IDLE; the daemon is in RECORD") as caught:
+            loop.capture_background()
+        assert caught.value.code == "bad_state" and not loop.perception.has_background
+        loop.stop()
+        loop.load_policy(ScriptedPolicy(lambda n: [0.0, 0.0]), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=1)
+        with pytest.raises(ModeError, match="in CONTROL"):
+            loop.capture_background()
+        loop.stop()
+        loop.capture_background()
+    assert sink.kinds().count("background") == 1
 
 
 def test_the_assembled_sim_loop_faults_on_a_nan_policy_and_recovers():

@@ -216,7 +216,7 @@ def test_a_short_write_on_a_full_disk_is_cut_back_and_loses_no_other_record(tmp_
         writer.append(make_record(i))
     real_write = os.write
     monkeypatch.setattr(dataset.os, "write", lambda fd, data: real_write(fd, data[:len(data) // 3]))
-    with pytest.raises(DatasetError, match=r"only \d+ of \d+ bytes written \(disk full\?\)"):
+    with pytest.raises(DatasetError, match=r"only \d+ of \d+ bytes written \(disk full\?, \d+ KiB free on its disk\)"):
         writer.append(make_record(3))
     monkeypatch.setattr(dataset.os, "write", real_write)  # space freed: the next records go on
     for i in range(4, 8):
@@ -225,6 +225,30 @@ def test_a_short_write_on_a_full_disk_is_cut_back_and_loses_no_other_record(tmp_
     assert (path / LOG_FILE).stat().st_size == 7 * layout.record_bytes
     ds = open_dataset(path)
     assert list(ds.frame_index) == [0, 1, 2, 4, 5, 6, 7] and not ds.integrity.repaired
+
+
+def test_a_recording_that_cannot_be_created_leaves_nothing_behind(tmp_path, monkeypatch):
+    # A full disk at creation: the background is half written and numpy raises. No directory may stay
+    # that holds a lock and part of a background but no meta.json ("not a dnctl recording").
+    import model.dataset as dataset
+    path = tmp_path / "recordings" / "rod-1"
+
+    def half_written(handle, array):
+        handle.write(b"\x93NUMPY" + b"\0" * 100)
+        raise OSError("4096 requested and 3968 written")
+
+    monkeypatch.setattr(dataset.np, "save", half_written)
+    writer = DatasetWriter(path, RecordLayout(num_actuators=1, size=S), {"source": "test"},
+                           background=np.zeros((S, S), np.uint8))
+    with pytest.raises(DatasetError, match=r"cannot create the recording: 4096 requested and 3968 written, "
+                                           r"\d+ KiB free on its disk; nothing was left behind"):
+        writer.open()
+    assert not path.exists() and (tmp_path / "recordings").is_dir()
+    empty = tmp_path / "empty"
+    empty.mkdir()  # a directory the caller made is kept, emptied
+    with pytest.raises(DatasetError):
+        DatasetWriter(empty, RecordLayout(num_actuators=1, size=S), {}, background=np.zeros((S, S), np.uint8)).open()
+    assert empty.is_dir() and not any(empty.iterdir())
 
 
 def test_a_reader_takes_the_lock_before_it_looks_at_the_log(tmp_path, monkeypatch):

@@ -97,3 +97,14 @@ def test_a_recording_the_daemon_no_longer_knows_ends_the_wait():
     client = StatusClient(status(100, mode="IDLE", last={"path": "/data/another"}))
     done = _follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "no longer knows this recording" in done.fault
+
+
+def test_a_recording_the_disk_ended_says_why(capsys):
+    error = f"{PATH}/frames.log: only 8656 of 24668 bytes written (disk full?, 0 KiB free on its disk)"
+    events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": 84, "dropped": 2, "complete": False,
+                             "summary": {"path": PATH, "frames": 84, "dropped": 2, "error": error}})
+    done = _follow_recording(DeadClient(), events, PATH, Bar())
+    _report_recording(done, PATH)
+    out, err = capsys.readouterr()
+    assert f"the recorder stopped writing: {error}" in err and "84 frames, 2 dropped (stopped early)" in err
+    assert out.strip() == PATH

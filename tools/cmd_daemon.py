@@ -144,7 +144,7 @@ def cmd_status(args) -> int:
     recording = status["recording"]
     if recording:
         print(f"recording {recording['path']}: {recording['frames']}/{recording['total']} frames, "
-              f"{recording['dropped']} dropped")
+              f"{recording['dropped']} dropped{' (ended, closing the dataset)' if recording['closing'] else ''}")
     elif status["last_recording"]:
         last = status["last_recording"]
         print(f"last rec. {last['path']}: {last['frames']} frames, {last['dropped']} dropped"
@@ -233,7 +233,7 @@ def cmd_record(args) -> int:
             try:
                 done = _follow_recording(client, events, path, bar)
             except KeyboardInterrupt:
-                bar.write("stopping the recording ...")
+                bar.write("stopping the recording ...", file=sys.stderr)  # stdout carries only the path
                 client.call("stop")
                 done = _follow_recording(client, events, path, bar)
                 _report_recording(done, path)
@@ -245,12 +245,14 @@ def cmd_record(args) -> int:
 @dataclass(frozen=True)
 class RecordingOutcome:
     """How a recording ended, as far as the client learnt: frames written and dropped (None when only the
-    fault is known), whether it completed, and the daemon's fault text ("" if none)."""
+    fault is known), whether it completed, the daemon's fault text and the recorder's error (a write that
+    failed, a full disk; "" if none)."""
 
     frames: Optional[int]
     dropped: int
     complete: bool
     fault: str = ""
+    error: str = ""
 
 
 def _follow_recording(client, events, path: str, bar, clock=time.monotonic) -> RecordingOutcome:
@@ -274,7 +276,7 @@ def _follow_recording(client, events, path: str, bar, clock=time.monotonic) -> R
                 bar.update(message["frames"] - bar.n)  # one redraw per message
                 if message["kind"] == "record_done":
                     return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]),
-                                            reason)
+                                            reason, str((message.get("summary") or {}).get("error") or ""))
         if clock() - last_poll > 2.0:
             last_poll = clock()
             try:
@@ -296,6 +298,8 @@ def _follow_recording(client, events, path: str, bar, clock=time.monotonic) -> R
 def _report_recording(done: Optional[RecordingOutcome], path: str) -> None:
     if done and done.fault:
         print(done.fault, file=sys.stderr)
+    if done and done.error:
+        print(f"the recorder stopped writing: {done.error}", file=sys.stderr)
     if done and done.frames is not None:
         print(f"{done.frames} frames, {done.dropped} dropped{'' if done.complete else ' (stopped early)'}",
               file=sys.stderr)

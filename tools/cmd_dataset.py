@@ -31,17 +31,21 @@ def register(subparsers, common) -> None:
 def _format_info(info) -> str:
     def values(v):
         return ", ".join(f"{x:.4f}" for x in v)
+    planned = f" of {info.frames_planned} planned" if info.frames_planned is not None else ""
     lines = [
         f"recording     {info.path}",
         f"source        {info.source or '?'}   M={info.num_actuators}  S={info.size}  depth={info.use_depth}",
-        f"frames        {info.frames}   duration {info.duration_s:.2f} s   rate {info.rate_hz:.2f} Hz",
+        f"frames        {info.frames}{planned}   duration {info.duration_s:.2f} s   rate {info.rate_hz:.2f} Hz",
         f"gaps          {info.gaps} ({info.missing_frames} frames missing, {info.segments} segments)",
-        f"dropped       {info.dropped} (recorder queue overflow)",
+        f"dropped       {info.dropped} (not written: the writer's queue was full, or after a write error)",
         f"max |tau|     {values(info.max_abs_tau)} Nm",
         f"max |d tau|   {values(info.max_abs_dtau)} Nm/frame (within segments)",
         f"mean, std tau {values(info.mean_tau)} / {values(info.std_tau)} Nm",
         f"integrity     {info.integrity.describe()}",
     ]
+    error = info.summary.get("error")
+    if error:
+        lines.append(f"writer error  {error} (the recording ended there)")
     return "\n".join(lines)
 
 
