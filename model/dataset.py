@@ -201,11 +201,12 @@ class DatasetWriter:
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise DatasetError(f"{self.path}: exists and is not an empty directory (a recording is never "
                                "overwritten)")
-        made_dir = not self.path.exists()
+        made_dir, locked = not self.path.exists(), False
         try:
             self.path.mkdir(parents=True, exist_ok=True)
             self._lock_fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            locked = True  # from here on what is in the directory is this writer's
             if self.background is not None:
                 background = np.ascontiguousarray(self.background, dtype=np.uint8)
                 with open(self.path / BACKGROUND_FILE, "wb") as handle:
@@ -219,10 +220,12 @@ class DatasetWriter:
             self._fd = os.open(self.path / LOG_FILE, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
             _fsync_dir(self.path)
         except OSError as error:
+            if locked:  # never another writer's files
+                self._remove_partial(made_dir)
             self._release()
-            self._remove_partial(made_dir)
-            raise DatasetError(f"{self.path}: cannot create the recording: {error}{_free_space(self.path)}; "
-                               "nothing was left behind") from None
+            left = "; nothing was left behind" if locked else ""
+            raise DatasetError(f"{self.path}: cannot create the recording: {error}{_free_space(self.path)}"
+                               f"{left}") from None
         self._last_sync = time.monotonic()
         return self
 
