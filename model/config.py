@@ -1,6 +1,7 @@
 """Config sections of model/: ``[perception]``, ``[train]`` and ``[planner]``. No heavy imports here."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from drivers.config import require
@@ -109,6 +110,7 @@ class PlannerConfig:
         require(self.random_draw in RANDOM_DRAWS, "random_draw", "one of " + ", ".join(RANDOM_DRAWS))
         require(0 < self.random_step <= 2, "random_step", "must be in (0, 2]")
         require(self.beta >= 0, "beta", "must be >= 0 (0 = the model's training beta)")
+        require(0 <= self.seed < 2 ** 32, "seed", "must be in 0..2^32-1")
 
 
 @dataclass(frozen=True)
@@ -142,7 +144,8 @@ class TrainConfig:
         require(1 <= self.horizon <= 120, "horizon", "must be in 1..120 frames")
         require(self.epochs >= 1, "epochs", "must be >= 1")
         require(self.batch_size >= 2, "batch_size", "must be >= 2 (batch norm)")
-        require(self.learning_rate > 0, "learning_rate", "must be > 0")
+        require(math.isfinite(self.learning_rate) and self.learning_rate > 0, "learning_rate",
+                "must be a finite number > 0")
         require(self.weight_decay >= 0, "weight_decay", "must be >= 0")
         require(0 < self.lr_decay <= 1, "lr_decay", "must be in (0, 1]")
         require(0 < self.validation_fraction < 1, "validation_fraction", "must be in (0, 1)")
@@ -150,4 +153,5 @@ class TrainConfig:
         require(self.patience >= 1, "patience", "must be >= 1")
         require(self.beta > 0, "beta", "must be > 0")
         require(self.threads >= 1, "threads", "must be >= 1")
+        require(0 <= self.seed < 2 ** 32, "seed", "must be in 0..2^32-1")
         require(self.max_minutes > 0, "max_minutes", "must be > 0")

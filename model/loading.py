@@ -254,6 +254,9 @@ def _load(path: str | Path):
         with quiet_torchscript():
             module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
     except (RuntimeError, ValueError, OSError) as error:
+        if _is_torch_save_archive(path):
+            raise ModelLoadError(f"{path} is a training checkpoint (torch.save), not an exported model: load the "
+                                 "MODEL.pt that `dnctl train` wrote beside it") from None
         first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise ModelLoadError(f"{path} is not a TorchScript model: {first_line}") from None
     if not extra[METADATA_FILE]:
@@ -261,6 +264,17 @@ def _load(path: str | Path):
     metadata = ModelMetadata.from_json(extra[METADATA_FILE])
     module.eval()
     return module, metadata
+
+
+def _is_torch_save_archive(path: Path) -> bool:
+    """A torch.save zip (pickled data, no TorchScript code): what a training checkpoint is."""
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
+    return any(n.endswith("/data.pkl") for n in names) and not any("/code/" in n for n in names)
 
 
 def _self_check(module, metadata: ModelMetadata, path: str) -> None:

@@ -110,6 +110,24 @@ def recording_facts(dataset) -> RecordingFacts:
                           perception=perception)
 
 
+FLOAT_FIELDS = ("position", "velocity", "joint_torque", "command", "flow", "depth")
+
+
+def _check_finite(dataset, path: str) -> None:
+    """TrainingError naming the field and the first frame where ``dataset`` holds a NaN or an infinity: one
+    would make every loss NaN, and the run would end with nothing learnt."""
+    for name in FLOAT_FIELDS:
+        values = getattr(dataset, name, None)
+        if values is None:
+            continue
+        finite = np.isfinite(np.asarray(values)).reshape(len(values), -1).all(axis=1)
+        if not finite.all():
+            row = int(np.argmin(finite))
+            raise TrainingError(f"{path}: {name} is not finite (NaN or inf) in {int((~finite).sum())} frame(s), "
+                                f"the first at frame_index {int(dataset.frame_index[row])}: the recording is "
+                                "damaged; train without it")
+
+
 def dataset_identity(dataset, path: str) -> DatasetIdentity:
     """A content hash of what training reads (images, joint states, commands, segments), plus size and scene."""
     digest = hashlib.sha256()
@@ -148,6 +166,12 @@ class TrainingData:
         self.horizon = horizon
         self.facts = facts[0]
         self.identities = tuple(dataset_identity(d, p) for d, p in zip(datasets, paths))
+        first_with: dict[str, str] = {}
+        for identity, path in zip(self.identities, paths):
+            if identity.sha256 in first_with:  # its frames would be trained on and held out at once
+                raise TrainingError(f"{path} and {first_with[identity.sha256]} are the same recording: give each "
+                                    "recording once")
+            first_with[identity.sha256] = path
         self.binary = np.concatenate([np.asarray(d.binary, np.uint8) for d in datasets])
         self.flow = np.concatenate([np.asarray(d.flow, np.float16) for d in datasets])
         depth = [d.depth for d in datasets]
@@ -209,6 +233,7 @@ class TrainingData:
                                     "one way")
             if len(dataset.binary) == 0:
                 raise TrainingError(f"{path}: the recording is empty")
+            _check_finite(dataset, path)
 
     @staticmethod
     def _chunks(datasets, chunk_frames: int) -> list[tuple[int, int]]:
@@ -469,6 +494,10 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     finally:
         bar.close()
 
+    if best.epoch < 0:  # every validation loss was NaN: the initial weights must not be exported as trained
+        last = history[-1].validation_loss if history else float("nan")
+        raise TrainingError(f"no epoch reached a finite validation loss (last {last}): the training diverged "
+                            f"(learning rate {config.learning_rate:g}?); nothing was exported")
     net.load_state_dict(best.state)
     net.eval()
     threshold = calibrate_threshold(net, data, data.train_index)

@@ -27,6 +27,7 @@ class SimConfig:
     def __post_init__(self):
         require(self.scene in SCENES, "scene", f"one of {', '.join(SCENES)}")
         require(self.clock in CLOCKS, "clock", f"one of {', '.join(CLOCKS)}")
+        require(0 <= self.seed < 2 ** 32, "seed", "must be in 0..2^32-1")
         require(60 <= self.physics_hz <= 10_000, "physics_hz", "must be in 60..10000")
         require(0 <= self.sensor_latency_s <= 0.1, "sensor_latency_s", "must be in 0..0.1 s")
         require(0 <= self.camera_noise <= 50, "camera_noise", "must be in 0..50 grey levels")

@@ -39,8 +39,13 @@ def test_sim_target_writes_the_binary_image_of_the_described_state(tmp_path):
     assert cv2.imread(str(camera)).shape == (480, 640, 3)
 
 
-@pytest.mark.parametrize("pose, message", [("angel=1", "angle, velocity"), ("angle=up", "not a number")])
-def test_a_bad_pose_is_refused_with_the_accepted_keys(pose, message, tmp_path, capsys):
-    assert main(["sim", "target", "--scene", "rod", "--pose", pose, "--out", str(tmp_path / "t.png")]) == 2
+@pytest.mark.parametrize("scene, pose, message", [
+    ("rod", "angel=1", "angle, velocity"), ("rod", "angle=up", "not a number"),
+    ("rod", "angle=0.3,angle=0.5", "angle given twice"), ("rod", "angle=1e30", "not a finite number in"),
+    ("string", "settle=1e6", "settle: '1e6' is not a finite number in 0..60"),  # it ran for minutes
+    ("string", "settle=-1", "in 0..60"), ("string", "bend=100", "bend: '100'"),
+])
+def test_a_bad_pose_is_refused_with_the_accepted_keys(scene, pose, message, tmp_path, capsys):
+    assert main(["sim", "target", "--scene", scene, "--pose", pose, "--out", str(tmp_path / "t.png")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "t.png").exists()

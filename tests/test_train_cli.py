@@ -121,3 +121,57 @@ def test_model_info_of_a_non_model_is_a_clear_error(tmp_path, capsys):
 def test_train_refuses_a_missing_dataset(tmp_path, capsys):
     assert main(["train", str(tmp_path / "nothing"), "--horizon", "5", "--out", str(tmp_path / "m.pt")]) == 2
     assert "no such recording" in capsys.readouterr().err
+
+
+def test_outputs_that_would_overwrite_a_recording_or_each_other_are_refused(recording, tmp_path, capsys):
+    before = (recording / "frames.log").stat().st_size
+    assert _train_one_epoch(recording, recording / "frames.log") == 2
+    assert "--out " in capsys.readouterr().err and (recording / "frames.log").stat().st_size == before
+    assert main(["train", str(recording), "-T", "5", "--out", str(tmp_path / "m.pt"), "--report",
+                 str(recording / "report")]) == 2
+    assert "--report" in capsys.readouterr().err and not (recording / "report").exists()
+    assert main(["train", str(recording), "-T", "5", "--out", str(tmp_path / "m.pt"), "--checkpoint",
+                 str(tmp_path / "m.pt")]) == 2
+    assert "--out and --checkpoint are the same file" in capsys.readouterr().err
+    assert len(open_dataset(recording)) == 360
+
+
+def test_the_same_recording_twice_is_refused(recording, tmp_path, capsys):
+    # its frames would be trained on and held out at once: the held-out figures would lie
+    assert main(["train", str(recording), str(recording), "-T", "5", "--out", str(tmp_path / "m.pt"),
+                 "--validation-chunk-s", "3"]) == 2
+    assert "are the same recording" in capsys.readouterr().err
+
+
+def test_a_recording_with_a_nan_is_refused_naming_the_field_and_frame(recording):
+    from model.train import TrainingData, TrainingError
+    dataset = open_dataset(recording)
+    position = np.array(dataset.position)
+    position[100:103, 0] = np.nan
+    dataset.position = position
+    with pytest.raises(TrainingError, match=r"position is not finite \(NaN or inf\) in 3 frame\(s\), the first at "
+                                            r"frame_index 100"):
+        TrainingData([dataset], 5, validation_chunk_s=3.0, paths=[str(recording)])
+
+
+def test_a_run_with_no_finite_validation_loss_exports_nothing(recording, tmp_path, capsys, monkeypatch):
+    import model.train
+    monkeypatch.setattr(model.train, "validation_loss", lambda *args: float("nan"))
+    out = tmp_path / "m.pt"
+    assert _train_one_epoch(recording, out) == 2
+    assert "no epoch reached a finite validation loss" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize("bad", ["-1", "4294967296", "1e3"])
+def test_a_seed_out_of_range_is_a_usage_error(recording, tmp_path, capsys, bad):
+    with pytest.raises(SystemExit) as caught:
+        main(["train", str(recording), "-T", "5", "--out", str(tmp_path / "m.pt"), "--seed", bad])
+    assert caught.value.code == 2 and "a seed in 0..4294967295" in capsys.readouterr().err
+
+
+def test_loading_a_checkpoint_instead_of_the_model_says_so(recording, tmp_path):
+    from model.loading import ModelLoadError
+    out = tmp_path / "rod.pt"
+    assert _train_one_epoch(recording, out) == 0
+    with pytest.raises(ModelLoadError, match=r"is a training checkpoint \(torch.save\), not an exported model"):
+        load_model(f"{out}.ckpt")

@@ -24,3 +24,5 @@ positive_float = _checked(float, lambda v: v > 0, "a number > 0")
 nonnegative_float = _checked(float, lambda v: v >= 0, "a number >= 0")
 positive_int = _checked(int, lambda v: v >= 1, "an integer >= 1")
 nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
+SEED_LIMIT = 2 ** 32  # numpy's and torch's seeds: every value below it
+seed = _checked(int, lambda v: 0 <= v < SEED_LIMIT, f"a seed in 0..{SEED_LIMIT - 1}")

@@ -6,13 +6,15 @@ import sys
 import time
 from pathlib import Path
 
+from tools import argtypes
 from tools.argtypes import positive_int
 
 
 # TrainConfig fields that have a flag of their own; the others are set with --set train.KEY=VALUE.
 TRAIN_FLAGS = (("epochs", int, "most epochs"), ("batch_size", int, "samples per step"),
                ("learning_rate", float, "Adam learning rate"),
-               ("patience", int, "epochs without improvement before stopping"), ("seed", int, "random seed"),
+               ("patience", int, "epochs without improvement before stopping"),
+               ("seed", argtypes.seed, "random seed"),
                ("threads", int, "torch threads"), ("max_minutes", float, "training time budget, minutes"),
                ("validation_fraction", float, "share held out"),
                ("validation_chunk_s", float, "length of held-out chunks, s"))
@@ -68,6 +70,25 @@ def _check_writable(directory: Path, what: str, path) -> None:
                             "(your home, for example; docs/install.md)") from error
 
 
+def _refuse_overwriting(args, checkpoint: str) -> None:
+    """Outputs that would destroy an input or each other: TrainingError before any work."""
+    from model.train import TrainingError
+
+    outputs = {"--out": Path(args.out), "the checkpoint": Path(checkpoint)}
+    if args.report:
+        outputs["--report"] = Path(args.report)
+    if outputs["--out"].resolve() == outputs["the checkpoint"].resolve():
+        raise TrainingError(f"--out and --checkpoint are the same file ({args.out}): the model would replace the "
+                            "checkpoint")
+    for dataset in args.datasets:
+        recording = Path(dataset).resolve()
+        for what, path in outputs.items():
+            resolved = path.resolve()
+            if resolved == recording or recording in resolved.parents:
+                raise TrainingError(f"{what} {path} is inside the recording {dataset}: training would overwrite "
+                                    "it; write outputs elsewhere")
+
+
 def run_train(args) -> int:
     import dataclasses
 
@@ -80,6 +101,7 @@ def run_train(args) -> int:
     flags = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
     config = dataclasses.replace(load_config_from(args).train, horizon=args.horizon, **flags)
     checkpoint = args.checkpoint or f"{args.out}.ckpt"
+    _refuse_overwriting(args, checkpoint)
     if Path(args.out).is_dir():
         raise TrainingError(f"--out {args.out} is a directory: give the model's file name, e.g. "
                             f"{Path(args.out) / 'model.pt'}")
@@ -87,6 +109,9 @@ def run_train(args) -> int:
     _check_writable(Path(checkpoint).absolute().parent, "the checkpoint", checkpoint)
     if args.report:
         _check_writable(Path(args.report).absolute(), "the report (--report)", args.report)
+    if not args.resume and Path(checkpoint).exists():
+        print(f"note: replacing the checkpoint {checkpoint} of an earlier run (--resume would continue it)",
+              file=sys.stderr)
     started = time.monotonic()
     datasets = [open_dataset(path) for path in args.datasets]
     data = TrainingData(datasets, config.horizon, config.beta, config.validation_fraction,
@@ -97,11 +122,16 @@ def run_train(args) -> int:
           f"{len(data.test_index)} test samples; M = {spec.num_actuators}, C = {spec.channels}, "
           f"T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm (prepared in {time.monotonic() - started:.1f} s)",
           flush=True)
+    began = time.time()
     try:
         result = train(data, config, checkpoint=checkpoint, resume=args.resume, progress=not args.quiet)
     except KeyboardInterrupt:
-        print(f"training interrupted; the checkpoint {checkpoint} keeps the last finished epoch: run the same "
-              "command with --resume to continue", file=sys.stderr)
+        saved = Path(checkpoint)
+        if saved.exists() and (args.resume or saved.stat().st_mtime >= began):
+            print(f"training interrupted; the checkpoint {checkpoint} keeps the last finished epoch: run the same "
+                  "command with --resume to continue", file=sys.stderr)
+        else:
+            print("training interrupted before its first epoch finished: nothing was kept", file=sys.stderr)
         raise
     try:
         path = export_model(result.net, result.metadata, args.out, compiled=result.compiled)

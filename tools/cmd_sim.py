@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Mapping
 
 from drivers.errors import ConfigError, DnctlError
-from tools.argtypes import positive_float, positive_int
+from tools.argtypes import positive_float, positive_int, seed
 
 
 def target_frame(config, pose: Mapping[str, float]):
@@ -78,8 +78,16 @@ def preview(args) -> int:
     return 0
 
 
+# What a described pose may ask for: angles within a turn and a half either way, speeds a motor reaches
+# (the XM430's no-load speed is about 5 rad/s), and settling up to a minute of simulated time.
+POSE_LIMITS = {"angle": (-3 * math.pi, 3 * math.pi), "arm": (-3 * math.pi, 3 * math.pi),
+               "tilt": (-math.pi, math.pi), "bend": (-2 * math.pi, 2 * math.pi), "velocity": (-20.0, 20.0),
+               "settle": (0.0, 60.0), "unfold": (0.0, 1.0)}
+
+
 def parse_pose(text: str, set_pose) -> dict[str, float]:
-    """``"angle=1.2,velocity=0"`` -> {"angle": 1.2, "velocity": 0.0}, checked against set_pose's keys."""
+    """``"angle=1.2,velocity=0"`` -> {"angle": 1.2, "velocity": 0.0}, checked against set_pose's keys, each
+    given once and within POSE_LIMITS."""
     known = [name for name in inspect.signature(set_pose).parameters]
     pose: dict[str, float] = {}
     for item in filter(None, (part.strip() for part in text.split(","))):
@@ -87,12 +95,15 @@ def parse_pose(text: str, set_pose) -> dict[str, float]:
         key = key.strip()
         if not sep or key not in known:
             raise ConfigError("--pose", f"{item!r}: expected key=value with key one of {', '.join(known)}")
+        if key in pose:
+            raise ConfigError("--pose", f"{key} given twice")
         try:
             pose[key] = float(value)
         except ValueError:
             raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a number") from None
-        if not math.isfinite(pose[key]):
-            raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a finite number")
+        low, high = POSE_LIMITS.get(key, (-math.inf, math.inf))
+        if not (math.isfinite(pose[key]) and low <= pose[key] <= high):
+            raise ConfigError("--pose", f"{key}: {value.strip()!r} is not a finite number in {low:g}..{high:g}")
     return pose
 
 
@@ -130,7 +141,7 @@ def register(subparsers, common) -> None:
 
     def scene_options(parser):
         parser.add_argument("--scene", required=True, choices=SCENES, help="which simulated world")
-        parser.add_argument("--seed", type=int, default=None, help="world seed (default: sim.seed)")
+        parser.add_argument("--seed", type=seed, default=None, help="world seed (default: sim.seed)")
         parser.add_argument("--out", required=True, metavar="FILE.png", help="the picture to write")
 
     p = sim.add_parser("preview", parents=[common], help="run a scene under random torque, write a contact sheet")
