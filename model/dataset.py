@@ -316,6 +316,7 @@ class Integrity:
     repaired: bool
     corrupt_records: tuple[int, ...]
     previous_repairs: tuple[dict, ...]
+    missing_since_close: int = 0  # records closed.json counts that frames.log no longer holds
 
     def describe(self) -> str:
         parts = []
@@ -332,6 +333,9 @@ class Integrity:
                          f"{list(self.corrupt_records[:10])}")
         for repair in self.previous_repairs:
             parts.append(f"repaired on {repair.get('utc')}: cut {repair.get('torn_bytes')} torn bytes")
+        if self.missing_since_close:
+            parts.append(f"{self.missing_since_close} of the records closed.json counts are missing from the "
+                         "log (it was cut or damaged after the recording closed)")
         return "; ".join(parts) or "closed cleanly, intact"
 
 
@@ -547,9 +551,11 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
             pass  # a read-only copy: read it as it is
         records = _map(log, layout, whole)
     kept = records[:whole] if not corrupt else records[good]
+    closed_frames = closed.get("frames") if isinstance(closed, dict) else None
+    missing = max(0, closed_frames - len(kept)) if isinstance(closed_frames, int) else 0
     integrity = Integrity(closed_cleanly=bool(closed), live=live, torn_bytes=torn_bytes,
                           torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,
-                          previous_repairs=previous)
+                          previous_repairs=previous, missing_since_close=missing)
     return Dataset(path, meta, layout, kept, integrity, closed, background)
 
 

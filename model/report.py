@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +142,8 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
                           (figures.mean, "mean image")):
         axis.hist(values, bins=bins, histtype="step", label=f"{label} (mean {values.mean():.0f})")
     axis.set_xlabel(f"chamfer to the actual image at t+{data.horizon} [px]")
-    axis.set_ylabel(f"held-out samples ({describe_set(figures.held_out_set)})", fontsize=8)
+    axis.set_ylabel("held-out samples")
+    axis.set_title(describe_set(figures.held_out_set), fontsize=8)  # too long for the axis label
     axis.legend(fontsize=8)
     fig.tight_layout()
     written.append(_save(fig, out / "chamfer.png", plt))
@@ -152,7 +154,7 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
                "metadata": json.loads(result.metadata.to_json())}
     summary.update(extra or {})
     path = out / "metrics.json"
-    path.write_text(json.dumps(summary, indent=1, sort_keys=True))
+    path.write_text(json.dumps(_json_safe(summary), indent=1, sort_keys=True, allow_nan=False))
     written.append(path)
     return written
 
@@ -161,3 +163,14 @@ def _save(fig, path: Path, plt) -> Path:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def _json_safe(value):
+    """``value`` with NaN and infinities as null: strict JSON (json.dumps writes a bare NaN otherwise)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {key: _json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(item) for item in value]
+    return value

@@ -81,3 +81,11 @@ def test_perception_debug_strip(tmp_path, capsys):
     assert main(["perception", "debug", str(tmp_path / "bad.png"), "--out", str(out)]) == 2
     assert "not a readable image" in capsys.readouterr().err
     assert np.any(cv2.imread(str(out)))
+
+
+def test_info_reports_records_lost_after_a_clean_close(tmp_path, capsys):
+    write(tmp_path / "rec", range(8))  # closed.json counts 8
+    (tmp_path / "rec" / LOG_FILE).write_bytes(b"")
+    assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
+    text = capsys.readouterr().out
+    assert "8 of the records closed.json counts are missing from the log" in text and "intact" not in text

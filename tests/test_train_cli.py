@@ -175,3 +175,11 @@ def test_loading_a_checkpoint_instead_of_the_model_says_so(recording, tmp_path):
     assert _train_one_epoch(recording, out) == 0
     with pytest.raises(ModelLoadError, match=r"is a training checkpoint \(torch.save\), not an exported model"):
         load_model(f"{out}.ckpt")
+
+
+def test_metrics_json_is_strict_json_even_with_a_nan():
+    import math
+
+    from model.report import _json_safe
+    assert json.loads(json.dumps(_json_safe({"a": [1.0, math.nan], "b": {"c": math.inf}}), allow_nan=False)) == \
+        {"a": [1.0, None], "b": {"c": None}}
