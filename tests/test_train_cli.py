@@ -66,7 +66,7 @@ def test_resume_with_more_epochs_continues_the_run(recording, tmp_path, capsys):
     command = ["train", str(recording), "--horizon", "5", "--out", str(out), "--batch-size", "16", "--threads",
                "1", "--validation-chunk-s", "3", "--quiet"]
     assert main(command + ["--epochs", "1"]) == 0
-    assert "trained 1 epochs in" in capsys.readouterr().out
+    assert "trained 1 epoch in" in capsys.readouterr().out
     assert main(command + ["--epochs", "2", "--resume"]) == 0
     assert "trained 2 epochs (1 from the checkpoint) in" in capsys.readouterr().out
     training = load_model(out).metadata.training
@@ -183,3 +183,8 @@ def test_metrics_json_is_strict_json_even_with_a_nan():
     from model.report import _json_safe
     assert json.loads(json.dumps(_json_safe({"a": [1.0, math.nan], "b": {"c": math.inf}}), allow_nan=False)) == \
         {"a": [1.0, None], "b": {"c": None}}
+
+
+def test_a_model_worse_than_copying_is_called_higher_not_negative_lower():
+    from tools.cmd_model import _lower
+    assert (_lower(42.4), _lower(-2997.0)) == ("42 % lower", "2997 % higher")

@@ -482,7 +482,8 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
             key = (scene, target.name)
             if key not in masks:
                 masks[key] = render_target(scene_config(bases[scene], scene, EPISODE_SEED), target)
-            progress.set_postfix_str(f"{scene} {target.name} T={setting.horizon} {setting.method}", refresh=False)
+            horizon = "" if setting.horizon is None else f" T={setting.horizon}"  # No Optimization has none
+            progress.set_postfix_str(f"{scene} {target.name}{horizon} {setting.method}", refresh=False)
             results[dataclasses.astuple(setting)] = run_setting(bases[scene], setting, masks[key],
                                                                 options.episodes, cycles, models, progress)
     for scene in options.scenes:

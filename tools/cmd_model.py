@@ -70,6 +70,11 @@ def _check_writable(directory: Path, what: str, path) -> None:
                             "(your home, for example; docs/install.md)") from error
 
 
+def _lower(percent: float) -> str:
+    """"42 % lower", or "12 % higher" for a model worse than copying the current image."""
+    return f"{abs(percent):.0f} % {'lower' if percent >= 0 else 'higher'}"
+
+
 def _refuse_overwriting(args, checkpoint: str) -> None:
     """Outputs that would destroy an input or each other: TrainingError before any work."""
     from model.train import TrainingError
@@ -140,14 +145,16 @@ def run_train(args) -> int:
                             f"run: add --resume --checkpoint {checkpoint} and another --out") from error
     summary = result.figures.summary()
     resumed = f" ({result.resumed_epochs} from the checkpoint)" if result.resumed_epochs else ""
-    print(f"trained {len(result.history)} epochs{resumed} in {result.seconds:.1f} s ({result.seconds / 60:.1f} "
-          f"min, {result.stopped_because}), kept epoch {result.best_epoch}")
+    epochs = len(result.history)
+    why = "the epoch limit" if result.stopped_because == "epochs" else result.stopped_because
+    print(f"trained {epochs} epoch{'' if epochs == 1 else 's'}{resumed} in {result.seconds:.1f} s "
+          f"({result.seconds / 60:.1f} min, {why}), kept epoch {result.best_epoch}")
     if result.stopped_because == "time budget":
         print(f"to train on: the same command with --resume and a larger --max-minutes (the checkpoint "
               f"{checkpoint} keeps the run)")
     print(f"held out ({summary.samples} samples, {describe_set(summary.held_out_set)}): loss "
           f"{summary.loss_mean:.4f}; chamfer {summary.chamfer_mean:.1f} px vs copy-current "
-          f"{summary.copy_mean:.1f} px ({100 * summary.gain_over_copy:.0f} % lower) and mean image "
+          f"{summary.copy_mean:.1f} px ({_lower(100 * summary.gain_over_copy)}) and mean image "
           f"{summary.mean_mean:.1f} px")
     print(f"model: {path}")
     if args.report:
@@ -180,7 +187,7 @@ def run_info(args) -> int:
         m = metadata.metrics
         gain = 100 * (1 - m.chamfer / m.copy_chamfer) if m.copy_chamfer > 0 else 0.0
         lines.append(f"held out    {m.samples} samples ({describe_set(m.held_out_set)}): loss {m.loss:.4f}, "
-                     f"chamfer {m.chamfer:.1f} px (copy-current {m.copy_chamfer:.1f}, {gain:.0f} % lower; mean "
+                     f"chamfer {m.chamfer:.1f} px (copy-current {m.copy_chamfer:.1f}, {_lower(gain)}; mean "
                      f"image {m.mean_chamfer:.1f})")
     if metadata.training is not None:
         t = metadata.training
