@@ -195,6 +195,9 @@ def test_two_motor_cycle_is_one_sync_read_and_one_sync_write(emulator):
         after = [emulator.snapshot(i).instructions_seen for i in (1, 2)]
         assert [b - a for a, b in zip(before, after)] == [2 * cycles] * 2  # each motor saw 2 packets a cycle
         assert applied.torque.tolist() == pytest.approx([0.15, -0.15], abs=W350_KT * CURRENT_UNIT_A / 2)
+        # The plant runs on the emulator's clock: 30 back-to-back cycles can take only a few ms on a fast
+        # machine (0.096 rad/s seen), so the torque is held for 50 ms (inside the 100 ms watchdog) first.
+        time.sleep(0.05)
         moved = bus.read()
         assert moved.velocity[0] > 0.1 and moved.velocity[1] < -0.1  # the plant turned both ways
         # A descheduled emulator process on a loaded machine can cost a late reply now and then (seen once in
