@@ -75,7 +75,7 @@ class Commands:
             "clock": clock_name(loop.clock), "rate_hz": config.daemon.rate_hz,
             "num_actuators": motors.num_actuators, "tau_max": float_list(motors.tau_max),
             "actuator_models": list(motors.actuator_models), "camera": config.camera.type,
-            "motors": config.motors.type,
+            "motors": config.motors.type, "image_size": config.perception.size,
             "scene": config.sim.scene if config.camera.type == "sim" else None,
             "protocol": protocol.PROTOCOL_VERSION, "version": _version(), "pid": os.getpid(),
         }

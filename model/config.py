@@ -16,7 +16,7 @@ class PerceptionConfig:
 
     roi: (x, y, width, height) of the crop in camera pixels; (0, 0, 0, 0) takes the whole frame. The default
     is the centred 480x480 square of a 640x480 frame, where every sim scene draws its workspace.
-    size: side of the square binary image (64 in the paper).
+    size: side of the square binary image (64 in the paper), a multiple of 32 in 32..256.
     background: "captured" (subtract a frame captured with `dnctl capture-background`; until one is captured,
     a uniform curtain_level grey) or "running" (starts from the captured frame or the uniform curtain, then
     follows lighting drift). curtain_level: grey level of the dark curtain assumed without a captured frame.
@@ -51,7 +51,8 @@ class PerceptionConfig:
     def __post_init__(self):
         require(len(self.roi) == 4 and all(v >= 0 for v in self.roi), "roi", "(x, y, width, height) >= 0")
         require((self.roi[2] == 0) == (self.roi[3] == 0), "roi", "width and height both 0 or both > 0")
-        require(8 <= self.size <= 256, "size", "must be in 8..256")
+        # Dynamics-Net halves the image five times (model/net.py), so S is a multiple of 32.
+        require(32 <= self.size <= 256 and self.size % 32 == 0, "size", "a multiple of 32 in 32..256")
         require(self.background in ("captured", "running"), "background", "captured or running")
         require(0 < self.background_rate <= 1, "background_rate", "must be in (0, 1]")
         require(0 <= self.curtain_level <= 255, "curtain_level", "must be in 0..255")

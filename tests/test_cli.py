@@ -24,6 +24,17 @@ def test_an_override_before_the_command_reaches_the_config(capsys):
     assert 'scene = "string"' in capsys.readouterr().out
 
 
+def test_config_show_is_a_loadable_file_that_flags_the_per_user_runtime_dir(tmp_path, capsys):
+    assert main(["config", "show"]) == 0
+    text = capsys.readouterr().out
+    line = next(line for line in text.splitlines() if line.startswith("runtime_dir ="))
+    assert "leave it out of your own file" in line
+    copy = tmp_path / "dnctl.toml"
+    copy.write_text(text)
+    assert main(["--config", str(copy), "config", "show"]) == 0
+    assert capsys.readouterr().out == text
+
+
 def test_a_missing_or_unreadable_file_is_an_error_message_not_a_traceback(tmp_path, capsys):
     # set-target reads the PNG before it talks to any daemon
     assert main(["set-target", str(tmp_path / "missing.png")]) == 2
@@ -51,7 +62,10 @@ def test_a_daemon_that_cannot_start_says_why_without_a_traceback(tmp_path):
     (["eval", "--seconds", "inf"], "--seconds: expected a number > 0"),
     (["record", "--minutes", "-6"], "--minutes: expected a number > 0"),
     (["demo", "--record-minutes", "0"], "--record-minutes: expected a number > 0"),
-    (["train", "data", "--out", "m.pt", "--horizon", "0"], "--horizon/-T: expected an integer >= 1"),
+    (["train", "data", "--out", "m.pt", "--horizon", "0"], "--horizon/-T: expected an integer in 1..120"),
+    (["train", "data", "--out", "m.pt", "--epochs", "0"], "--epochs: expected an integer >= 1"),
+    (["train", "data", "--out", "m.pt", "--validation-fraction", "1"],
+     "--validation-fraction: expected a number in (0, 1)"),
     (["motors", "read", "--rate", "0"], "--rate: expected a number > 0"),
     (["motors", "read", "--count", "-1"], "--count: expected an integer >= 0"),
     (["camera", "snapshot", "--out", "x.png", "--warmup", "-1"], "--warmup: expected a number >= 0"),

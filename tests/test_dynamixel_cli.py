@@ -22,6 +22,9 @@ def test_scan_finds_ids_models_and_firmware_at_their_baud_rate(emulator, capsys)
     lines = capsys.readouterr().out.splitlines()[1:]
     assert [line.split() for line in lines] == [["3", "57600", "XM430-W350", "1020", "48"],
                                                  ["7", "57600", "XM430-W350", "1020", "48"]]
+    # without --baud the configured motors.baudrate is scanned, as read, reboot and torque-off use it
+    assert main(["motors", "scan", "--port", emulator.port, "--set", "motors.baudrate=57600"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == 3
 
 
 def test_read_prints_si_states_and_reboot_clears_a_hardware_error(emulator, capsys):

@@ -50,6 +50,11 @@ def test_config_lists_every_flow_method_and_validates():
         PerceptionConfig(depth_near_m=2.0, depth_far_m=1.0)
     with pytest.raises(ConfigError, match="roi"):
         PerceptionConfig(roi=(0, 0, 10, 0))
+    # Dynamics-Net cannot take a side that is not a multiple of 32: refused here, not after recording
+    for size in (48, 16, 288):
+        with pytest.raises(ConfigError, match="size"):
+            PerceptionConfig(size=size)
+    assert PerceptionConfig(size=32).size == 32
 
 
 def test_binary_matches_known_bar_and_percept_contract():

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from tools.client import DaemonUnavailable
-from tools.cmd_daemon import _follow_recording, _report_recording
+from tools.client import CommandFailed, DaemonUnavailable
+from tools.cmd_daemon import _follow_recording, _report_recording, _start_recording
 
 PATH = "/data/rod-20261217-230927"
 
@@ -108,3 +108,30 @@ def test_a_recording_the_disk_ended_says_why(capsys):
     out, err = capsys.readouterr()
     assert f"the recorder stopped writing: {error}" in err and "84 frames, 2 dropped (stopped early)" in err
     assert out.strip() == PATH
+
+
+class RetryingRecordClient:
+    """`record`'s first reply lost (retries + 1) and its retry refused as the started recording runs, or
+    refused at once (retries unchanged)."""
+
+    def __init__(self, lost_first_reply: bool, recording):
+        self.retries = 0
+        self._lost = lost_first_reply
+        self._recording = recording
+
+    def call(self, cmd, **args):
+        if cmd == "status":
+            return status(100, recording=self._recording)
+        self.retries += int(self._lost)
+        raise CommandFailed("bad_state", "record needs IDLE (the daemon is in RECORD)")
+
+
+def test_a_record_retried_after_a_lost_reply_follows_the_recording_it_started():
+    client = RetryingRecordClient(True, {"path": PATH, "frames": 3, "total": 10800})
+    assert _start_recording(client, 6.0, "") == (PATH, 10800)
+
+
+@pytest.mark.parametrize("lost, recording", [(False, {"path": PATH, "frames": 3, "total": 10800}), (True, None)])
+def test_a_record_refused_at_once_or_with_nothing_running_is_an_error(lost, recording):
+    with pytest.raises(CommandFailed, match="bad_state"):
+        _start_recording(RetryingRecordClient(lost, recording), 6.0, "")

@@ -26,3 +26,6 @@ positive_int = _checked(int, lambda v: v >= 1, "an integer >= 1")
 nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
 SEED_LIMIT = 2 ** 32  # numpy's and torch's seeds: every value below it
 seed = _checked(int, lambda v: 0 <= v < SEED_LIMIT, f"a seed in 0..{SEED_LIMIT - 1}")
+horizon = _checked(int, lambda v: 1 <= v <= 120, "an integer in 1..120")  # TrainConfig.horizon's range
+batch_size = _checked(int, lambda v: v >= 2, "an integer >= 2")  # batch norm needs two samples
+fraction = _checked(float, lambda v: 0 < v < 1, "a number in (0, 1)")

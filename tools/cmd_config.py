@@ -12,19 +12,28 @@ def _toml_value(value) -> str:
     return repr(value)
 
 
-def render_toml(table: dict) -> str:
+def render_toml(table: dict, notes: dict = None) -> str:
+    """TOML text of ``table``; ``notes`` maps (section, key) to a comment written after that line."""
+    notes = notes or {}
     lines = []
     for section, values in table.items():
         lines.append(f"[{section}]")
-        lines.extend(f"{key} = {_toml_value(value)}" for key, value in values.items())
+        for key, value in values.items():
+            note = notes.get((section, key))
+            lines.append(f"{key} = {_toml_value(value)}" + (f"  # {note}" if note else ""))
         lines.append("")
     return "\n".join(lines)
 
 
 def show(args) -> int:
-    from daemon.config import to_table
+    from daemon.config import default_runtime_dir, to_table
     from tools.cli import load_config_from
-    print(render_toml(to_table(load_config_from(args))), end="")
+    table = to_table(load_config_from(args))
+    notes = {}
+    if table["daemon"]["runtime_dir"] == default_runtime_dir():
+        # resolved from $XDG_RUNTIME_DIR or the uid: copied into the service's file it would name this user's dir
+        notes[("daemon", "runtime_dir")] = "the default for the user who ran this: leave it out of your own file"
+    print(render_toml(table, notes), end="")
     return 0
 
 

@@ -26,7 +26,8 @@ def register(subparsers, common) -> None:
         return parser
 
     parser = add("daemon", cmd_daemon, "run the daemon in the foreground (what systemd runs)")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                        help="lowest level logged (to stderr: journald under systemd; default INFO)")
     add("status", cmd_status, "the daemon's mode, rate, misses, devices").add_argument(
         "--json", action="store_true", help="print the status as JSON")
     add("set-target", cmd_set_target, "set the target image (PNG); controls toward it when a model is "
@@ -50,9 +51,10 @@ def register(subparsers, common) -> None:
     parser = add("telemetry", cmd_telemetry, "print telemetry messages as JSON lines")
     parser.add_argument("--json", action="store_true", help="JSON lines (the only format; accepted for clarity)")
     parser.add_argument("--count", type=positive_int, default=None, help="stop after N messages")
-    parser.add_argument("--topics", default="cycle,event", help="comma-separated: cycle, image, event")
+    parser.add_argument("--topics", default="cycle,event",
+                        help="comma-separated: cycle, image, event (default cycle,event)")
     parser.add_argument("--timeout", type=positive_float, default=10.0,
-                        help="give up after this many seconds of silence")
+                        help="give up after this many seconds of silence (default 10)")
     add("torque-off", cmd_torque_off, "open the configured motor bus directly and turn torque off "
         "(systemd ExecStopPost; the daemon must not be running)")
 
@@ -225,8 +227,7 @@ def cmd_record(args) -> int:
     config = _config(args)
     with Client.from_config(config) as client, Telemetry.from_config(config, topics=(b"event",)) as events:
         time.sleep(0.2)  # let the subscription reach the daemon before the recording starts
-        started = client.call("record", minutes=args.minutes, out_dir=_absolute(args.out))
-        path, total = started["path"], started["frames"]
+        path, total = _start_recording(client, args.minutes, _absolute(args.out))
         print(f"recording {total} frames to {path}", file=sys.stderr)
         done = None
         with tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True) as bar:
@@ -240,6 +241,24 @@ def cmd_record(args) -> int:
                 return 130
     _report_recording(done, path)
     return 0 if done and done.complete else 1
+
+
+def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
+    """(path, frames) of the recording that ``record`` started. A retried request whose first reply was
+    lost finds its own recording running and is refused (bad_state, not IDLE): that recording is ours."""
+    from tools.client import CommandFailed
+
+    retries = client.retries
+    try:
+        started = client.call("record", minutes=minutes, out_dir=out_dir)
+    except CommandFailed as error:
+        if error.code != "bad_state" or client.retries == retries:
+            raise  # refused at the first attempt: another recording, CONTROL or FAULT
+        running = client.call("status")["recording"]
+        if running is None:
+            raise
+        return running["path"], running["total"]
+    return started["path"], started["frames"]
 
 
 @dataclass(frozen=True)

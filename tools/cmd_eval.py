@@ -605,15 +605,18 @@ def register(subparsers, common) -> None:
         "eval", parents=[common], help="the paper's control experiments in lockstep simulation",
         description="Run the control experiments (scenes x targets x T x methods, No Optimization as the "
                     "baseline) through the daemon's loop in lockstep simulation; write Rate(th) figures, "
-                    "per-episode figures, summary.json and table.md.")
-    parser.add_argument("--scenes", default="rod,string", help="comma-separated, of: " + ", ".join(TARGETS))
+                    "per-episode figures, target images, summary.json, table.md and chamfers.npz.")
+    parser.add_argument("--scenes", default="rod,string",
+                        help="comma-separated, of: " + ", ".join(TARGETS) + " (default rod,string)")
     parser.add_argument("--targets", default="", help="comma-separated target names (default: both per scene)")
     parser.add_argument("--horizons", default="5,10,15", help="comma-separated T values (default 5,10,15)")
     parser.add_argument("--methods", default="random,constant,shift,mixed",
-                        help="comma-separated, of: " + ", ".join(m for m in METHODS if m != NO_OPTIMIZATION))
+                        help="comma-separated, of: " + ", ".join(m for m in METHODS if m != NO_OPTIMIZATION)
+                        + " (default all four; No Optimization always runs)")
     parser.add_argument("--episodes", type=positive_int, default=5, help="episodes per setting (default 5)")
     parser.add_argument("--seconds", type=positive_float, default=10.0, help="length of an episode (default 10 s)")
-    parser.add_argument("--models", default="dnctl-data/models", help="directory of <scene>_T<T>.pt models")
+    parser.add_argument("--models", required=True,
+                        help="directory of <scene>_T<T>.pt models (`make eval` trains them into eval-out/models)")
     parser.add_argument("--out", default="eval-out", help="output directory (default eval-out)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(run=run_eval)

@@ -33,8 +33,12 @@ def motors_scan(args) -> int:
 
     from tools.cli import load_config_from
 
-    port = args.port or load_config_from(args).motors.port
-    bauds = SCAN_BAUDRATES if args.baud == "all" else (int(args.baud),)
+    motors = load_config_from(args).motors
+    port = args.port or motors.port
+    if args.baud == "all":
+        bauds = SCAN_BAUDRATES
+    else:
+        bauds = (int(args.baud or motors.baudrate),)
     print(f"scanning {port} at {', '.join(map(str, bauds))} baud (about 1 s per rate)...", file=sys.stderr)
     found = scan(port, bauds)
     if not found:
@@ -158,9 +162,12 @@ def _baud_or_all(text: str):
     if text == "all":
         return text
     try:
-        return int(text)
+        baud = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a baud rate or 'all', got {text!r}") from None
+        baud = 0
+    if baud <= 0:
+        raise argparse.ArgumentTypeError(f"expected a baud rate or 'all', got {text!r}")
+    return baud
 
 
 def register(subparsers, common) -> None:
@@ -171,8 +178,8 @@ def register(subparsers, common) -> None:
     scan_parser = motors.add_parser("scan", parents=[common], help="find motors: ids, models, firmware")
     port_help = "serial port of the U2D2 (default: motors.port, /dev/ttyUSB0 unless configured)"
     scan_parser.add_argument("--port", help=port_help)
-    scan_parser.add_argument("--baud", type=_baud_or_all, default=1_000_000,
-                             help="baud rate, or 'all' (default 1000000)")
+    scan_parser.add_argument("--baud", type=_baud_or_all,
+                             help="baud rate, or 'all' (default: motors.baudrate, 1000000 unless configured)")
     scan_parser.set_defaults(run=motors_scan)
 
     read_parser = motors.add_parser("read", parents=[common], help="live joint states in SI units (torque off)")
@@ -207,5 +214,5 @@ def register(subparsers, common) -> None:
     snapshot.add_argument("--backend", default="realsense", help="camera backend (default realsense; sim works)")
     snapshot.add_argument("--serial", help="RealSense serial (default: camera.serial, else the first found)")
     snapshot.add_argument("--depth", action="store_true", help="also save depth aligned to colour")
-    snapshot.add_argument("--warmup", type=nonnegative_float, default=1.0, help="seconds before the frame is taken")
+    snapshot.add_argument("--warmup", type=nonnegative_float, default=1.0, help="seconds before the frame is taken (default 1)")
     snapshot.set_defaults(run=camera_snapshot)

@@ -1,4 +1,4 @@
-"""``dnctl train DATASET... --horizon T --out MODEL.pt [--report DIR]`` and ``dnctl model info MODEL.pt``."""
+"""``dnctl train DATASET... [--horizon T] --out MODEL.pt [--report DIR]`` and ``dnctl model info MODEL.pt``."""
 from __future__ import annotations
 
 import json
@@ -11,13 +11,16 @@ from tools.argtypes import positive_int
 
 
 # TrainConfig fields that have a flag of their own; the others are set with --set train.KEY=VALUE.
-TRAIN_FLAGS = (("epochs", int, "most epochs"), ("batch_size", int, "samples per step"),
-               ("learning_rate", float, "Adam learning rate"),
-               ("patience", int, "epochs without improvement before stopping"),
+TRAIN_FLAGS = (("horizon", argtypes.horizon, "frames ahead T, 1..120 (the paper: 10)"),
+               ("epochs", positive_int, "most epochs"), ("batch_size", argtypes.batch_size, "samples per step, >= 2"),
+               ("learning_rate", argtypes.positive_float, "Adam learning rate"),
+               ("patience", positive_int, "epochs without improvement before stopping"),
                ("seed", argtypes.seed, "random seed"),
-               ("threads", int, "torch threads"), ("max_minutes", float, "training time budget, minutes"),
-               ("validation_fraction", float, "share held out"),
-               ("validation_chunk_s", float, "length of held-out chunks, s"))
+               ("threads", positive_int, "torch threads"),
+               ("max_minutes", argtypes.positive_float, "training time budget, minutes"),
+               ("validation_fraction", argtypes.fraction, "share held out, in (0, 1)"),
+               ("validation_chunk_s", argtypes.positive_float, "length of held-out chunks, s"))
+FLAG_ALIASES = {"horizon": ("-T",)}
 
 
 def register(subparsers, common) -> None:
@@ -29,13 +32,12 @@ def register(subparsers, common) -> None:
                     "chunks of the recording by time for validation, and export the best model with its "
                     "metadata. A checkpoint is written after every epoch (--resume continues from it).")
     parser.add_argument("datasets", nargs="+", metavar="DATASET", help="recording directories")
-    parser.add_argument("--horizon", "-T", type=positive_int, required=True, help="frames ahead T (the paper: 10)")
     parser.add_argument("--out", required=True, metavar="MODEL.pt", help="exported model file")
     parser.add_argument("--report", metavar="DIR", help="write figures and metrics.json here")
     parser.add_argument("--checkpoint", metavar="FILE", help="checkpoint file (default: MODEL.pt.ckpt)")
     parser.add_argument("--resume", action="store_true", help="continue from the checkpoint if there is one")
     for name, kind, text in TRAIN_FLAGS:
-        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None,
+        parser.add_argument(f"--{name.replace('_', '-')}", *FLAG_ALIASES.get(name, ()), type=kind, default=None,
                             help=f"{text} (default: train.{name} of the config, {defaults[name].default})")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(run=run_train)
@@ -104,7 +106,7 @@ def run_train(args) -> int:
     from tools.cli import load_config_from
 
     flags = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
-    config = dataclasses.replace(load_config_from(args).train, horizon=args.horizon, **flags)
+    config = dataclasses.replace(load_config_from(args).train, **flags)
     checkpoint = args.checkpoint or f"{args.out}.ckpt"
     _refuse_overwriting(args, checkpoint)
     if Path(args.out).is_dir():
