@@ -52,7 +52,7 @@ class PerceptionConfig:
         require(len(self.roi) == 4 and all(v >= 0 for v in self.roi), "roi", "(x, y, width, height) >= 0")
         require((self.roi[2] == 0) == (self.roi[3] == 0), "roi", "width and height both 0 or both > 0")
         # Dynamics-Net halves the image five times (model/net.py), so S is a multiple of 32.
-        require(32 <= self.size <= 256 and self.size % 32 == 0, "size", "a multiple of 32 in 32..256")
+        require(32 <= self.size <= 256 and self.size % 32 == 0, "size", "must be a multiple of 32 in 32..256")
         require(self.background in ("captured", "running"), "background", "captured or running")
         require(0 < self.background_rate <= 1, "background_rate", "must be in (0, 1]")
         require(0 <= self.curtain_level <= 255, "curtain_level", "must be in 0..255")

@@ -95,7 +95,7 @@ def test_sim_target_and_the_eval_target_of_the_same_pose_are_the_same_image(tmp_
 ])
 def test_bad_options_are_refused(options, message):
     with pytest.raises(EvalError, match=message):
-        EvalOptions(**options)
+        EvalOptions(models="models", **options)
 
 
 @pytest.mark.parametrize("seconds", [0.01, 1 / 60])

@@ -121,17 +121,27 @@ class RetryingRecordClient:
 
     def call(self, cmd, **args):
         if cmd == "status":
-            return status(100, recording=self._recording)
+            return {**status(100, recording=self._recording), "rate_hz": 30.0}
         self.retries += int(self._lost)
         raise CommandFailed("bad_state", "record needs IDLE (the daemon is in RECORD)")
 
 
+def running(total=10800, closing=False, path=PATH):
+    return {"path": path, "frames": 3, "total": total, "dropped": 0, "closing": closing}
+
+
 def test_a_record_retried_after_a_lost_reply_follows_the_recording_it_started():
-    client = RetryingRecordClient(True, {"path": PATH, "frames": 3, "total": 10800})
-    assert _start_recording(client, 6.0, "") == (PATH, 10800)
+    assert _start_recording(RetryingRecordClient(True, running()), 6.0, "") == (PATH, 10800)
+    assert _start_recording(RetryingRecordClient(True, running()), 6.0, "/data/") == (PATH, 10800)
 
 
-@pytest.mark.parametrize("lost, recording", [(False, {"path": PATH, "frames": 3, "total": 10800}), (True, None)])
-def test_a_record_refused_at_once_or_with_nothing_running_is_an_error(lost, recording):
+@pytest.mark.parametrize("lost, recording, out_dir", [
+    (False, running(), ""),                         # refused at the first attempt: not ours
+    (True, None, ""),                               # nothing runs
+    (True, running(total=1800), ""),                # another length: another client's recording
+    (True, running(), "/elsewhere"),                # another place
+    (True, running(closing=True), ""),              # one that is ending
+])
+def test_a_record_refused_for_a_recording_that_is_not_its_own_is_an_error(lost, recording, out_dir):
     with pytest.raises(CommandFailed, match="bad_state"):
-        _start_recording(RetryingRecordClient(lost, recording), 6.0, "")
+        _start_recording(RetryingRecordClient(lost, recording), 6.0, out_dir)

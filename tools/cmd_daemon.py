@@ -245,7 +245,8 @@ def cmd_record(args) -> int:
 
 def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
     """(path, frames) of the recording that ``record`` started. A retried request whose first reply was
-    lost finds its own recording running and is refused (bad_state, not IDLE): that recording is ours."""
+    lost is refused (bad_state, not IDLE) while the recording its first copy started runs: followed when
+    the running recording has the requested length and place, else the refusal stands (it is another's)."""
     from tools.client import CommandFailed
 
     retries = client.retries
@@ -254,8 +255,12 @@ def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
     except CommandFailed as error:
         if error.code != "bad_state" or client.retries == retries:
             raise  # refused at the first attempt: another recording, CONTROL or FAULT
-        running = client.call("status")["recording"]
-        if running is None:
+        status = client.call("status")
+        running = status["recording"]
+        frames = max(1, round(minutes * 60 * status["rate_hz"]))  # as the daemon counts them (docs/protocol.md)
+        if running is None or running["closing"] or running["total"] != frames:
+            raise
+        if out_dir and Path(running["path"]).parent != Path(out_dir):
             raise
         return running["path"], running["total"]
     return started["path"], started["frames"]

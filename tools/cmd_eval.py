@@ -167,7 +167,8 @@ def existing_model_path(models: Path, scene: str, horizon: int) -> Path:
     path = model_path(models, scene, horizon)
     if not path.is_file():
         raise EvalError(f"no model for {scene} with T = {horizon}: {path} is missing (make it with "
-                        f"`dnctl train DATASET --horizon {horizon} --out {path}`, or pass --models DIR)")
+                        f"`dnctl train DATASET --horizon {horizon} --out {path}`, or point --models at the "
+                        "directory that holds it)")
     return path
 
 
@@ -424,13 +425,13 @@ def episode_figure(path: Path, title: str, trace, tau_max) -> None:
 # --- the whole evaluation -------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class EvalOptions:
+    models: str                        # directory of <scene>_T<T>.pt
     scenes: tuple[str, ...] = ("rod", "string")
     horizons: tuple[int, ...] = HORIZONS
     methods: tuple[str, ...] = ("random", "constant", "shift", "mixed")
     targets: tuple[str, ...] = ()      # empty: both targets of each scene
     episodes: int = 5
     seconds: float = 10.0
-    models: str = "dnctl-data/models"
     out: str = "eval-out"
 
     def __post_init__(self):

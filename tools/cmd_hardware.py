@@ -214,5 +214,6 @@ def register(subparsers, common) -> None:
     snapshot.add_argument("--backend", default="realsense", help="camera backend (default realsense; sim works)")
     snapshot.add_argument("--serial", help="RealSense serial (default: camera.serial, else the first found)")
     snapshot.add_argument("--depth", action="store_true", help="also save depth aligned to colour")
-    snapshot.add_argument("--warmup", type=nonnegative_float, default=1.0, help="seconds before the frame is taken (default 1)")
+    snapshot.add_argument("--warmup", type=nonnegative_float, default=1.0,
+                          help="seconds before the frame is taken (default 1)")
     snapshot.set_defaults(run=camera_snapshot)

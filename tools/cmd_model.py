@@ -11,7 +11,7 @@ from tools.argtypes import positive_int
 
 
 # TrainConfig fields that have a flag of their own; the others are set with --set train.KEY=VALUE.
-TRAIN_FLAGS = (("horizon", argtypes.horizon, "frames ahead T, 1..120 (the paper: 10)"),
+TRAIN_FLAGS = (("horizon", argtypes.horizon, "frames ahead T, 1..120; the paper: 10"),
                ("epochs", positive_int, "most epochs"), ("batch_size", argtypes.batch_size, "samples per step, >= 2"),
                ("learning_rate", argtypes.positive_float, "Adam learning rate"),
                ("patience", positive_int, "epochs without improvement before stopping"),
