@@ -73,8 +73,9 @@ def main(argv=None) -> int:
     # Checked as `dnctl eval` checks them, before an hour of recording and training rather than after.
     from tools.cmd_eval import EvalError, EvalOptions, comma_ints, comma_names
     try:
-        options = EvalOptions(scenes=comma_names(args.scenes), horizons=comma_ints(args.horizons),
-                              episodes=args.episodes, seconds=args.seconds)
+        options = EvalOptions(models=str(out / "models"), scenes=comma_names(args.scenes),
+                              horizons=comma_ints(args.horizons), episodes=args.episodes, seconds=args.seconds,
+                              out=str(out / "eval"))
     except EvalError as error:
         parser.error(str(error))
     scenes, horizons = options.scenes, options.horizons
