@@ -181,9 +181,15 @@ class Commands:
         info = ModelInfo(path=args.path, horizon=meta.horizon, num_actuators=meta.num_actuators,
                          channels=meta.channels, image_size=meta.image_size)
         self._call(lambda: self._loop.load_policy(policy, info))
+        held_out = meta.metrics
+        beats_copy = None if held_out is None else bool(held_out.chamfer < held_out.copy_chamfer)
+        if beats_copy is False:  # loaded all the same: the user asked for it, and may want to see it fail
+            log.warning("model %s predicts its held-out images worse than copying the current image "
+                        "(chamfer %.1f px against %.1f px): record or train longer before relying on it",
+                        args.path, held_out.chamfer, held_out.copy_chamfer)
         return {"path": info.path, "horizon": info.horizon, "num_actuators": info.num_actuators,
                 "channels": info.channels, "image_size": info.image_size,
-                "perception_matches": meta.perception == self._config.perception}
+                "perception_matches": meta.perception == self._config.perception, "beats_copy": beats_copy}
 
     def reset_fault(self, args) -> dict:
         return {"mode": self._call(self._loop.reset_fault).value}

@@ -212,7 +212,26 @@ def _decode(data: bytes) -> Any:
     try:
         return msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_keep_ext, timestamp=0)
     except Exception as error:  # FormatError, StackError, ExtraData, ValueError, UnicodeDecodeError, ...
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a msgpack message ({type(error).__name__})") from None
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a msgpack message: {_why_undecodable(error)}") from None
+
+
+def _why_undecodable(error: Exception) -> str:
+    """A client author's reason for msgpack's exception (its type names say little to them)."""
+    from msgpack.exceptions import ExtraData, FormatError, StackError
+
+    if isinstance(error, ExtraData):
+        return "bytes after the first object (one msgpack object per frame)"
+    if isinstance(error, StackError):
+        return "nested too deeply"
+    if isinstance(error, FormatError):
+        return "a byte that starts no msgpack type"
+    if isinstance(error, UnicodeDecodeError):
+        return "a str that is not UTF-8 (send bytes as bin)"
+    if "map key" in str(error):
+        return "a map key that is not a str"
+    if "incomplete" in str(error):
+        return "empty or cut short"
+    return f"malformed ({type(error).__name__})"
 
 
 def _refuse_extensions(message: Any) -> None:

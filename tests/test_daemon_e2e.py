@@ -259,10 +259,27 @@ def rod_model(tmp_path_factory):
     return export_model(net, make_metadata(net, 0.2), tmp_path_factory.mktemp("model") / "rod_T5.pt")
 
 
+def test_a_model_worse_than_copying_loads_with_a_warning(model_daemon, tmp_path):
+    import torch
+
+    from model.export import export_model, make_metadata
+    from model.loading import ValidationMetrics
+    from model.net import DynamicsNet, NetSpec
+
+    net = DynamicsNet(NetSpec(channels=3, num_actuators=1, horizon=5))
+    poor = ValidationMetrics(samples=35, loss=0.26, chamfer=8634.6, copy_chamfer=1911.0, mean_chamfer=1120.9)
+    with torch.no_grad():
+        path = export_model(net, make_metadata(net, 0.2, metrics=poor), tmp_path / "poor_T5.pt")
+    result = model_daemon.dnctl("load-model", str(path), check=True)
+    assert "worse than copying the current image" in result.stderr
+    assert model_daemon.status()["model"]["path"] == str(path)
+
+
 def test_load_model_then_set_target_controls_and_stop_idles(model_daemon, rod_model, tmp_path):
     daemon = model_daemon
     result = daemon.dnctl("load-model", str(rod_model), check=True)
     assert "T=5, M=1, 3 channels, 64 px" in result.stdout
+    assert "worse than copying" not in result.stderr  # no held-out figures: nothing to warn about
     assert daemon.status()["model"]["horizon"] == 5
     target = tmp_path / "target.png"
     mask = np.zeros((64, 64), np.uint8)

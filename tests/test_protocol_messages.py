@@ -40,6 +40,18 @@ def test_malformed_messages_are_bad_message(data):
     assert refused(data).code == ErrorCode.BAD_MESSAGE
 
 
+@pytest.mark.parametrize("data, reason", [
+    (msgpack.packb({1: 2}), "a map key that is not a str"),
+    (b"", "empty or cut short"), (msgpack.packb({"v": 1, "cmd": "status"})[:-2], "empty or cut short"),
+    (msgpack.packb(1) + msgpack.packb(2), "bytes after the first object"),
+    (b"\x91" * 100_000, "nested too deeply"), (b"\xc1", "a byte that starts no msgpack type"),
+    (b"\xa2\xff\xfe", "a str that is not UTF-8"),
+])
+def test_an_undecodable_message_says_why_in_words(data, reason):
+    message = refused(data).message
+    assert message.startswith("not a msgpack message: ") and reason in message
+
+
 @pytest.mark.parametrize("version", [0, 2, "1", None, True, 1.5, 1.0])
 def test_other_versions_are_refused(version):
     data = msgpack.packb({"v": version, "cmd": "status"})

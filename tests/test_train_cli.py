@@ -37,8 +37,12 @@ def test_train_command_exports_a_loadable_model_and_report(recording, tmp_path, 
                    "--epochs", "2", "--batch-size", "16", "--threads", "1", "--validation-chunk-s", "3",
                    "--set", "train.lr_decay=0.5", "--quiet"])
     assert status == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "held out" in printed and "copy-current" in printed and "trained 2 epochs in" in printed
+    # 2 epochs on 12 s predict worse than copying the current image, and the user is told so
+    worse = "higher) and mean image" in printed
+    assert worse and "worse than copying the current image" in captured.err
     # 12 s in 3 s chunks: one held out, so no test set, and the figures say they are from the selection set
     assert "selection and 0 test samples" in printed
     assert "samples, figures on the selection set: no independent test chunks): loss" in printed

@@ -208,6 +208,10 @@ def cmd_load_model(args) -> int:
     note = "" if result.get("perception_matches", True) else " (warning: trained with other perception settings)"
     print(f"loaded {result['path']}: T={result['horizon']}, M={result['num_actuators']}, "
           f"{result['channels']} channels, {result['image_size']} px{note}")
+    if result.get("beats_copy") is False:
+        print("warning: on its held-out data this model predicts worse than copying the current image "
+              "(`dnctl model info` has the figures): record longer or train longer before relying on it",
+              file=sys.stderr)
     return 0
 
 

@@ -158,6 +158,9 @@ def run_train(args) -> int:
           f"{summary.loss_mean:.4f}; chamfer {summary.chamfer_mean:.1f} px vs copy-current "
           f"{summary.copy_mean:.1f} px ({_lower(100 * summary.gain_over_copy)}) and mean image "
           f"{summary.mean_mean:.1f} px")
+    if summary.gain_over_copy < 0:
+        print("warning: this model predicts the held-out images worse than copying the current image: record "
+              "longer (the paper: 6 minutes) or train longer before controlling with it", file=sys.stderr)
     print(f"model: {path}")
     if args.report:
         from model.report import write_report
