@@ -12,7 +12,7 @@ def _toml_value(value) -> str:
     return repr(value)
 
 
-def render_toml(table: dict, notes: dict = None) -> str:
+def render_toml(table: dict, notes: dict | None = None) -> str:
     """TOML text of ``table``; ``notes`` maps (section, key) to a comment written after that line."""
     notes = notes or {}
     lines = []
