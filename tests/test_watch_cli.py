@@ -45,3 +45,14 @@ def test_a_daemon_that_stops_before_any_cycle_says_so():
     view = WatchView(STATUS)
     view.add("event", {"kind": "stopping", "reason": "SIGTERM", "index": 0, "time": 0.0, "v": 1, "type": "event"})
     assert "waiting for telemetry" in view.render() and "the daemon stopped (SIGTERM)" in view.render()
+
+
+def test_rate_and_lateness_say_what_window_they_cover():
+    now = [0.0]
+    view = WatchView(STATUS, clock=lambda: now[0])
+    view.add("cycle", CYCLE)
+    first = view.render()
+    assert "rate - Hz" in first and "(last 1 cycles)" in first  # one cycle gives no rate, not "0.0 Hz"
+    now[0] += 0.1
+    view.add("cycle", {**CYCLE, "index": 10})
+    assert "rate 30.0 Hz" in view.render() and "(last 2 cycles)" in view.render()

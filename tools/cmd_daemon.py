@@ -390,11 +390,12 @@ class WatchView:
             details = {k: v for k, v in message.items() if k not in ("v", "type", "kind", "index", "time")}
             self.events.append(f"{message['index']:>8}  {message['kind']:<16} {json.dumps(_json_safe(details))[:90]}")
 
-    def rate(self) -> float:
+    def rate(self) -> Optional[float]:
+        """Cycles per second over the cycles received (up to the last 300); None before two arrived apart."""
         if len(self.arrivals) < 2:
-            return 0.0
+            return None
         (t0, i0), (t1, i1) = self.arrivals[0], self.arrivals[-1]
-        return (i1 - i0) / (t1 - t0) if t1 > t0 else 0.0
+        return (i1 - i0) / (t1 - t0) if t1 > t0 else None
 
     def render(self) -> str:
         c = self.cycle
@@ -403,12 +404,13 @@ class WatchView:
         if c is None:
             return "\n".join(lines + ["waiting for telemetry ..."] + self._state_lines())
         late = sorted(self.latency)
-        p99 = late[min(len(late) - 1, int(0.99 * len(late)))] if late else 0.0
+        p99 = late[min(len(late) - 1, int(0.99 * len(late)))]
+        # this view's own window (the cycles received since it started, up to 300), not status's
         lines += [
             f"mode       {c['mode']}",
-            f"cycle      {c['index']}   rate {self.rate():.1f} Hz   missed deadlines {c['overruns']}",
+            f"cycle      {c['index']}   rate {_maybe(self.rate(), '.1f')} Hz   missed deadlines {c['overruns']}",
             f"timing ms  total {c['timing']['total']:.2f}  plan {c['timing']['plan']:.2f}  "
-            f"lateness p99 {p99:.2f}",
+            f"lateness p99 {p99:.2f} (last {len(late)} cycles)",
             f"torque Nm  {_fmt(c['torque'])}  ({'on' if c['torque_on'] else 'off'})",
             f"position   {_fmt(c['position'])} rad",
             f"chamfer    {_maybe(c['chamfer'])} px   loss {_maybe(c['loss_before'], '.4f')} -> "
