@@ -90,6 +90,11 @@ class SetTargetArgs:
         _require(len(self.png) > 0, "png", "must not be empty")
 
 
+def recording_frames(minutes: float, rate_hz: float) -> int:
+    """The frames a `record` of ``minutes`` holds at ``rate_hz`` (its reply's ``frames``; docs/protocol.md)."""
+    return max(1, round(minutes * 60.0 * rate_hz))
+
+
 @dataclass(frozen=True)
 class RecordArgs:
     """minutes: recording length (0, 1440]. out_dir: absolute directory, "" = <state_dir>/recordings."""

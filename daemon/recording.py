@@ -3,7 +3,7 @@ RandomTorque (the dataset side is the perception owner's; this module only conne
 
 ``RecordingFactory.create(minutes, out_dir)`` runs on the command thread: it makes the dataset directory
 name, starts the Recorder (file I/O, never on the control thread) and returns the session the loop then
-runs. Frames: ``round(minutes * 60 * rate_hz)``.
+runs. Frames: ``daemon.protocol.recording_frames`` (``max(1, round(minutes * 60 * rate_hz))``).
 """
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from pathlib import Path
 
 from daemon.loop import RecordSession
 from daemon.policy import Policy, PolicyOutput
+from daemon.protocol import recording_frames
 from daemon.recorder import RandomTorque, Recorder, make_random_torque, recording_metadata
 from model.dataset import FrameRecord
 
@@ -60,7 +61,7 @@ class RecordingFactory:
         return Path(self._config.daemon.state_dir).absolute() / "recordings"
 
     def frames_for(self, minutes: float) -> int:
-        return max(1, round(minutes * 60.0 * self._config.daemon.rate_hz))
+        return recording_frames(minutes, self._config.daemon.rate_hz)
 
     def create(self, minutes: float, out_dir: str) -> RecordSession:
         directory = Path(out_dir) if out_dir else self.default_dir

@@ -251,6 +251,7 @@ def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
     """(path, frames) of the recording that ``record`` started. A retried request whose first reply was
     lost is refused (bad_state, not IDLE) while the recording its first copy started runs: followed when
     the running recording has the requested length and place, else the refusal stands (it is another's)."""
+    from daemon.protocol import recording_frames
     from tools.client import CommandFailed
 
     retries = client.retries
@@ -261,7 +262,7 @@ def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
             raise  # refused at the first attempt: another recording, CONTROL or FAULT
         status = client.call("status")
         running = status["recording"]
-        frames = max(1, round(minutes * 60 * status["rate_hz"]))  # as the daemon counts them (docs/protocol.md)
+        frames = recording_frames(minutes, status["rate_hz"])
         if running is None or running["closing"] or running["total"] != frames:
             raise
         if out_dir and Path(running["path"]).parent != Path(out_dir):

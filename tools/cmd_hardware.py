@@ -35,10 +35,7 @@ def motors_scan(args) -> int:
 
     motors = load_config_from(args).motors
     port = args.port or motors.port
-    if args.baud == "all":
-        bauds = SCAN_BAUDRATES
-    else:
-        bauds = (int(args.baud or motors.baudrate),)
+    bauds = SCAN_BAUDRATES if args.baud == "all" else (args.baud or motors.baudrate,)
     print(f"scanning {port} at {', '.join(map(str, bauds))} baud (about 1 s per rate)...", file=sys.stderr)
     found = scan(port, bauds)
     if not found:
