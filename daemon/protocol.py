@@ -7,6 +7,7 @@ replies (errors as data). Nothing here touches sockets or the loop.
 """
 from __future__ import annotations
 
+import base64
 import dataclasses
 import math
 import os
@@ -24,6 +25,20 @@ MAX_RECORD_MINUTES = 24 * 60.0
 MAX_STALL_S = 30.0
 TOPICS = (b"cycle", b"image", b"event")
 
+
+
+def as_json(value):
+    """Wire data (a decoded message) as JSON-able data: bytes as base64 strings, non-finite floats as None
+    (strict JSON has no NaN), maps and lists converted throughout."""
+    if isinstance(value, dict):
+        return {k: as_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [as_json(v) for v in value]
+    if isinstance(value, (bytes, bytearray)):
+        return base64.b64encode(bytes(value)).decode()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 class ErrorCode:
     """The error codes of docs/protocol.md (plain strings on the wire)."""

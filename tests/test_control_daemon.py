@@ -1,12 +1,16 @@
 """CONTROL end to end: the real daemon on the simulated rod (lockstep) driven by `dnctl`: load-model,
-set-target starts control (a new target switches at once), telemetry carries the planner's figures, stop."""
+set-target starts control (a new target switches at once), telemetry carries the planner's figures, stop;
+`dnctl control-report` follows a run and writes it."""
 from __future__ import annotations
 
 import json
+import subprocess
+import time
 
+import numpy as np
 import pytest
 
-from test_daemon_support import DaemonProcess, wait_until
+from test_daemon_support import DNCTL, ROOT, DaemonProcess, wait_until
 
 
 @pytest.fixture(scope="module")
@@ -65,5 +69,62 @@ def test_a_model_made_with_other_perception_settings_is_loaded_with_a_warning_na
         process.dnctl("load-model", str(model_path), check=True)
         assert wait_until(lambda: "other perception settings" in process.log(), 10.0)
         assert "other perception settings than the daemon's: threshold 105 (daemon: 90)" in process.log()
+    finally:
+        process.cleanup()
+
+
+def test_control_report_sets_the_target_follows_the_run_and_writes_it(daemon, model_path, tmp_path):
+    daemon.dnctl("load-model", str(model_path), check=True)
+    out = tmp_path / "report"
+    result = daemon.dnctl("control-report", "--target", str(target(daemon, tmp_path, 0.45)), "--seconds", "2",
+                          "--out", str(out), check=True)
+    assert result.stdout.strip() == str(out / "control.png") and (out / "control.png").stat().st_size > 10_000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ended"] is None and summary["seconds"] >= 2.0 and summary["cycles"] >= 55
+    assert summary["model"]["horizon"] == 5 and summary["scene"] == "rod"
+    cycles = [json.loads(line) for line in (out / "cycles.jsonl").read_text().splitlines()]
+    assert len(cycles) == summary["cycles"] and all(c["mode"] == "CONTROL" for c in cycles)
+    images = np.load(out / "images.npz")
+    assert len(images["time"]) == summary["images"] >= 15 and images["current"].shape[1:] == (64, 64)
+    assert "chamfer" in result.stderr and "cycles in" in result.stderr
+
+    # the run goes on: followed from now, without a target of its own
+    again = daemon.dnctl("control-report", "--seconds", "1", "--out", str(tmp_path / "again"), check=True)
+    assert json.loads((tmp_path / "again" / "summary.json").read_text())["cycles"] >= 25, again.stderr
+    daemon.dnctl("stop", check=True)
+
+
+def test_control_report_ends_early_when_control_stops_and_keeps_what_came(daemon, model_path, tmp_path):
+    daemon.dnctl("load-model", str(model_path), check=True)
+    out = tmp_path / "report"
+    process = subprocess.Popen(DNCTL + ["control-report", "--target", str(target(daemon, tmp_path, 0.45)),
+                                        "--seconds", "600", "--out", str(out)], cwd=ROOT, env=daemon.env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: daemon.status()["mode"] == "CONTROL", 30)
+        assert wait_until(lambda: daemon.status()["cycle"] > 0, 5)
+        time.sleep(1.0)
+        daemon.dnctl("stop", check=True)
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 1, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ended"].startswith("the daemon left CONTROL for IDLE") and summary["cycles"] > 0
+    assert "ended early: the daemon left CONTROL for IDLE" in stderr and (out / "control.png").exists()
+
+
+def test_control_report_says_what_is_missing(daemon, model_path, tmp_path):
+    daemon.dnctl("stop")
+    result = daemon.dnctl("control-report", "--out", str(tmp_path / "r"))
+    assert result.returncode == 2 and "not controlling: pass --target T.png" in result.stderr, result.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_control_report_without_a_model_says_so(tmp_path):
+    process = DaemonProcess(clock="lockstep").start()
+    try:
+        result = process.dnctl("control-report", "--out", str(tmp_path / "r"))
+        assert result.returncode == 2 and "no model is loaded: `dnctl load-model" in result.stderr, result.stderr
     finally:
         process.cleanup()

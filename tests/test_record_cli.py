@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from tools.client import CommandFailed, DaemonUnavailable
-from tools.cmd_daemon import _follow_recording, _report_recording, _start_recording
+from tools.cmd_daemon import _follow_recording, _record, _report_recording, _start_recording
 
 PATH = "/data/rod-20261217-230927"
 
@@ -145,3 +145,70 @@ def test_a_record_retried_after_a_lost_reply_follows_the_recording_it_started():
 def test_a_record_refused_for_a_recording_that_is_not_its_own_is_an_error(lost, recording, out_dir):
     with pytest.raises(CommandFailed, match="bad_state"):
         _start_recording(RetryingRecordClient(lost, recording), 6.0, out_dir)
+
+
+class InterruptedRecordClient:
+    """A Ctrl-C while `record` waits for its reply. ``started``: the recording the daemon began before the
+    interrupt (None: the request never reached it). Counts the stops it is sent."""
+
+    def __init__(self, started):
+        self.retries = 0
+        self.stops = 0
+        self._started = started
+
+    def call(self, cmd, **args):
+        if cmd == "record":
+            raise KeyboardInterrupt
+        if cmd == "stop":
+            self.stops += 1
+            return {"stopped": "RECORD", "mode": "IDLE"}
+        return {**status(100, recording=self._started), "rate_hz": 30.0}
+
+
+def test_ctrl_c_before_the_record_reply_stops_the_recording_the_daemon_started(capsys):
+    client = InterruptedRecordClient(running())
+    events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": 40, "dropped": 0, "complete": False})
+    assert _record(client, events, 6.0, "") == 130
+    out, err = capsys.readouterr()
+    assert client.stops == 1 and out.strip() == PATH and "40 frames, 0 dropped (stopped early)" in err
+
+
+@pytest.mark.parametrize("started", [None, running(total=1800)])  # nothing started; another's recording
+def test_ctrl_c_before_the_record_reply_stops_nothing_that_is_not_its_own(started):
+    client = InterruptedRecordClient(started)
+    with pytest.raises(KeyboardInterrupt):
+        _record(client, ScriptedEvents(), 6.0, "")
+    assert client.stops == 0
+
+
+class FollowInterruptedClient:
+    """The recording starts; the Ctrl-C comes while its progress is followed."""
+
+    retries = 0
+    stops = 0
+
+    def call(self, cmd, **args):
+        if cmd == "record":
+            return {"path": PATH, "frames": 10800}
+        self.stops += cmd == "stop"
+        return {"stopped": "RECORD", "mode": "IDLE"}
+
+
+class InterruptingEvents(ScriptedEvents):
+    def __init__(self, *messages):
+        super().__init__(*messages)
+        self._interrupted = False
+
+    def receive(self, timeout_s):
+        if not self._interrupted:
+            self._interrupted = True
+            raise KeyboardInterrupt
+        return super().receive(timeout_s)
+
+
+def test_ctrl_c_while_following_stops_the_recording_and_prints_its_path(capsys):
+    client = FollowInterruptedClient()
+    events = InterruptingEvents({"kind": "record_done", "path": PATH, "frames": 70, "dropped": 0,
+                                 "complete": False})
+    assert _record(client, events, 6.0, "") == 130
+    assert client.stops == 1 and capsys.readouterr().out.strip() == PATH

@@ -6,9 +6,7 @@ answer; `record`, `watch` and `telemetry` also read the telemetry stream.
 """
 from __future__ import annotations
 
-import base64
 import json
-import math
 import sys
 import time
 from collections import deque
@@ -16,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+from daemon.protocol import as_json
 from tools.argtypes import positive_float, positive_int
 
 
@@ -74,19 +73,6 @@ def _absolute(path: str) -> str:
     return str(Path(path).expanduser().absolute()) if path else ""
 
 
-def _json_safe(value):
-    """Wire data as JSON: bytes as base64 strings, non-finite floats as null."""
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, (bytes, bytearray)):
-        return base64.b64encode(bytes(value)).decode()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def _fmt(values, digits: int = 3) -> str:
     return "-" if values is None else " ".join(f"{v:+.{digits}f}" for v in values)
 
@@ -125,7 +111,7 @@ def cmd_status(args) -> int:
     with _client(args) as client:
         status = client.call("status")
     if args.json:
-        print(json.dumps(_json_safe(status), indent=1, sort_keys=True))
+        print(json.dumps(as_json(status), indent=1, sort_keys=True))
         return 0
     print(f"mode      {status['mode']}" + (f"  (fault: {status['fault']})" if status["fault"] else ""))
     print(f"loop      {status['measured_hz']:.1f} Hz of {status['rate_hz']:g} ({status['clock']}), "
@@ -224,34 +210,60 @@ def cmd_reset_fault(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from tqdm import tqdm
-
     from tools.client import Client, Telemetry
 
     config = _config(args)
     with Client.from_config(config) as client, Telemetry.from_config(config, topics=(b"event",)) as events:
         time.sleep(0.2)  # let the subscription reach the daemon before the recording starts
-        path, total = _start_recording(client, args.minutes, _absolute(args.out))
+        return _record(client, events, args.minutes, _absolute(args.out))
+
+
+def _record(client, events, minutes: float, out_dir: str) -> int:
+    """Start a recording, follow it with a progress bar and report it. A Ctrl-C at any point after the
+    request went out stops the recording it started (also one the daemon started before its reply came
+    back); a recording that is not ours is never stopped."""
+    from tqdm import tqdm
+
+    path, bar, done = None, None, None
+    try:
+        path, total = _start_recording(client, minutes, out_dir)
         print(f"recording {total} frames to {path}", file=sys.stderr)
-        done = None
-        with tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True) as bar:
-            try:
-                done = _follow_recording(client, events, path, bar)
-            except KeyboardInterrupt:
-                bar.write("stopping the recording ...", file=sys.stderr)  # stdout carries only the path
-                client.call("stop")
-                done = _follow_recording(client, events, path, bar)
-                _report_recording(done, path)
-                return 130
+        bar = tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True)
+        done = _follow_recording(client, events, path, bar)
+    except KeyboardInterrupt:
+        path = path or _our_running_recording(client.call("status"), minutes, out_dir)
+        if path is None:
+            raise  # interrupted before the daemon started it: nothing to stop
+        bar = bar or tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True)
+        bar.write("stopping the recording ...", file=sys.stderr)  # stdout carries only the path
+        client.call("stop")
+        done = _follow_recording(client, events, path, bar)
+        _report_recording(done, path)
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
     _report_recording(done, path)
     return 0 if done and done.complete else 1
+
+
+def _our_running_recording(status: dict, minutes: float, out_dir: str) -> Optional[str]:
+    """The path of the recording ``status`` shows running when it has the length and place a ``record``
+    of ``minutes`` into ``out_dir`` asked for and is not closing, else None (it is another client's)."""
+    from daemon.protocol import recording_frames
+
+    running = status["recording"]
+    if running is None or running["closing"] or running["total"] != recording_frames(minutes, status["rate_hz"]):
+        return None
+    if out_dir and Path(running["path"]).parent != Path(out_dir):
+        return None
+    return running["path"]
 
 
 def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
     """(path, frames) of the recording that ``record`` started. A retried request whose first reply was
     lost is refused (bad_state, not IDLE) while the recording its first copy started runs: followed when
     the running recording has the requested length and place, else the refusal stands (it is another's)."""
-    from daemon.protocol import recording_frames
     from tools.client import CommandFailed
 
     retries = client.retries
@@ -261,13 +273,10 @@ def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
         if error.code != "bad_state" or client.retries == retries:
             raise  # refused at the first attempt: another recording, CONTROL or FAULT
         status = client.call("status")
-        running = status["recording"]
-        frames = recording_frames(minutes, status["rate_hz"])
-        if running is None or running["closing"] or running["total"] != frames:
+        path = _our_running_recording(status, minutes, out_dir)
+        if path is None:
             raise
-        if out_dir and Path(running["path"]).parent != Path(out_dir):
-            raise
-        return running["path"], running["total"]
+        return path, status["recording"]["total"]
     return started["path"], started["frames"]
 
 
@@ -389,7 +398,7 @@ class WatchView:
             self.latency.append(message["timing"]["lateness"])
         elif topic == "event":
             details = {k: v for k, v in message.items() if k not in ("v", "type", "kind", "index", "time")}
-            self.events.append(f"{message['index']:>8}  {message['kind']:<16} {json.dumps(_json_safe(details))[:90]}")
+            self.events.append(f"{message['index']:>8}  {message['kind']:<16} {json.dumps(as_json(details))[:90]}")
 
     def rate(self) -> Optional[float]:
         """Cycles per second over the cycles received (up to the last 300); None before two arrived apart."""
@@ -448,7 +457,7 @@ def cmd_telemetry(args) -> int:
                 if item is None:
                     print(f"dnctl: error: no telemetry for {args.timeout:g} s", file=sys.stderr)
                     return 1
-                print(json.dumps(_json_safe(item[1]), separators=(",", ":")), flush=True)
+                print(json.dumps(as_json(item[1]), separators=(",", ":")), flush=True)
                 count += 1
         except KeyboardInterrupt:
             pass

@@ -17,12 +17,8 @@ import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional
 
 from tools.argtypes import positive_float, positive_int
-
-if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
-    import numpy as np
 
 # One target pose per scene for the demo pictures (keys: docs/simulation.md, set_pose).
 DEMO_POSES = {
@@ -167,112 +163,6 @@ class DemoDaemon:
         self._log.close()
 
 
-@dataclass(frozen=True)
-class ControlImage:
-    """One telemetry image message, decoded: time (s, loop clock); current, target: (S, S) uint8 0/255;
-    predicted: (S, S) uint8 or None (no plan yet)."""
-
-    time: float
-    current: np.ndarray
-    target: np.ndarray
-    predicted: Optional[np.ndarray]
-
-
-@dataclass(frozen=True)
-class ControlStretch:
-    """CONTROL telemetry from one target switch: start (s, loop clock, the `target` event), cycles (the
-    `cycle` messages as received, docs/protocol.md), images (decoded)."""
-
-    start: float
-    cycles: list
-    images: list
-
-
-def follow_control(telemetry, seconds: float, timeout_s: float = 120.0) -> ControlStretch:
-    """Collect CONTROL telemetry from the next `target` event until ``seconds`` of loop time later."""
-    import numpy as np
-
-    def decoded(message, name):
-        data = message[name]
-        return None if data is None else np.frombuffer(data, np.uint8).reshape(message["height"], message["width"])
-
-    start, cycles, images = None, [], []
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        item = telemetry.receive(5.0)
-        if item is None:
-            break
-        topic, message = item
-        if topic == "event" and message.get("kind") == "target" and start is None:
-            start = message["time"]
-        elif start is not None and message.get("time", -1) > start and topic == "cycle":
-            if message["mode"] == "CONTROL":
-                cycles.append(message)
-            if message["time"] >= start + seconds:
-                break
-        elif start is not None and topic == "image" and message.get("time", -1) > start:
-            images.append(ControlImage(message["time"], decoded(message, "current"), decoded(message, "target"),
-                                       decoded(message, "predicted")))
-    if start is None or not cycles:
-        raise DemoError("no CONTROL telemetry arrived after set-target")
-    return ControlStretch(start, cycles, images)
-
-
-def control_figure(path: Path, stretches: list, tau_max: float) -> None:
-    """Current images (target outlined in red) and predictions over time, chamfer and torque over time."""
-    import cv2
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    per = 6
-    columns = per * len(stretches)
-    figure = plt.figure(figsize=(14, 2.4 * 14 / columns + 5.2))
-    grid = figure.add_gridspec(4, columns, height_ratios=[14 / columns, 14 / columns, 2.6, 2.6])
-    origin = stretches[0][1].start
-    for s, (name, stretch) in enumerate(stretches):
-        images = stretch.images
-        picks = np.linspace(0, len(images) - 1, min(per, len(images))).round().astype(int)
-        for column, k in enumerate(picks):
-            image = images[k]
-            contours, _ = cv2.findContours((image.target > 127).astype(np.uint8), cv2.RETR_EXTERNAL,
-                                           cv2.CHAIN_APPROX_NONE)
-            for row, shown in ((0, image.current), (1, image.predicted)):
-                axis = figure.add_subplot(grid[row, s * per + column])
-                if shown is not None:
-                    axis.imshow(shown, cmap="gray", vmin=0, vmax=255)
-                for contour in contours:
-                    points = contour[:, 0, :]
-                    axis.plot(np.append(points[:, 0], points[0, 0]), np.append(points[:, 1], points[0, 1]),
-                              "r-", lw=0.6)
-                axis.set_xticks([])
-                axis.set_yticks([])
-                if row == 0:
-                    axis.set_title(f"{name} {image.time - stretch.start:.1f} s", fontsize=8)
-                if column == 0 and s == 0:
-                    axis.set_ylabel("current" if row == 0 else f"predicted t+{HORIZON}", fontsize=8)
-    chamfer_axis = figure.add_subplot(grid[2, :])
-    torque_axis = figure.add_subplot(grid[3, :], sharex=chamfer_axis)
-    for name, stretch in stretches:
-        times = np.array([c["time"] for c in stretch.cycles]) - origin
-        chamfer_axis.plot(times, [c["chamfer"] for c in stretch.cycles], label=f"toward {name}")
-        torque_axis.plot(times, [c["torque"][0] for c in stretch.cycles], color="C0", lw=0.8)
-        chamfer_axis.axvline(stretch.start - origin, color="grey", ls=":")
-    chamfer_axis.set_ylabel("d_chamfer [px]")
-    chamfer_axis.legend(fontsize=8)
-    chamfer_axis.grid(alpha=0.3)
-    for limit in (tau_max, -tau_max):
-        torque_axis.axhline(limit, color="grey", lw=0.6, ls=":")
-    torque_axis.set_ylabel("torque [Nm]")
-    torque_axis.set_xlabel("time since the first target [s]")
-    torque_axis.grid(alpha=0.3)
-    figure.suptitle("CONTROL on the simulated rod through the daemon (telemetry)")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-
-
 def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> list[str]:
     """Daemon, record, train, load, set targets, control, stop; then a short evaluation. See the docstring."""
     import dataclasses
@@ -283,6 +173,7 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
 
     from tools.client import Client, Telemetry
     from tools.cmd_eval import TARGETS, EvalOptions, evaluate, render_target, scene_config
+    from tools.control_run import control_figure, follow_control, summarise, summary_line
 
     job = (out_dir / "rod").absolute()
     for sub in ("data", "models", "train", "eval"):  # run/ is made by the daemon (mode 0700)
@@ -315,18 +206,18 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
             cv2.imwrite(str(path), render_target(scene_config(config, "rod", 0), target) * np.uint8(255))
             targets.append((target.name, path))
         print("demo: control", flush=True)
-        stretches = []
+        runs = []
         with Telemetry.from_config(config) as telemetry:
             time.sleep(0.3)  # the subscription reaches the daemon before the first target
             for name, path in targets:
                 dnctl(config_path, "set-target", str(path))
-                stretches.append((name, follow_control(telemetry, options.control_seconds)))
+                runs.append((name, follow_control(telemetry, options.control_seconds)))
         dnctl(config_path, "stop")
         with Client.from_config(config) as client:
             status = client.call("status")
     times["control"] = time.monotonic() - began - times["record"] - times["train"]
-    tau_max = float(np.max(np.abs(config.motors.tau_max or 0.2)))
-    control_figure(job / "control.png", stretches, tau_max)
+    control_figure(job / "control.png", runs, status["tau_max"], HORIZON,
+                   "CONTROL on the simulated rod through the daemon (telemetry)")
     print("demo: evaluation (short)", flush=True)
     summary = evaluate(config, EvalOptions(scenes=("rod",), horizons=(HORIZON,), methods=("mixed",),
                                            episodes=options.eval_episodes, seconds=options.control_seconds,
@@ -341,16 +232,7 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
                      f"({metrics.get('stopped_because')}); held-out chamfer {held['chamfer_mean']:.0f} px vs "
                      f"copy-current {held['copy_mean']:.0f} px ({held['gain_over_copy']:.0%} lower; "
                      f"{metrics.get('held_out_note', 'selection set')})")
-    for name, stretch in stretches:
-        cycles = stretch.cycles
-        chamfer = np.array([c["chamfer"] for c in cycles])
-        tail = chamfer[len(chamfer) // 2:]
-        plan_ms = np.array([c["plan_ms"] for c in cycles])
-        improved = np.mean([c["loss_after"] < c["loss_before"] for c in cycles])
-        lines.append(f"target {name}: chamfer {chamfer[0]:.0f} px at the switch, median {np.median(tail):.0f} px "
-                     f"over the last {options.control_seconds / 2:g} s; plan {np.median(plan_ms):.1f}/"
-                     f"{np.percentile(plan_ms, 99):.1f} ms p50/p99; step improved {improved:.0%}; "
-                     f"{len(cycles)} CONTROL cycles received")
+    lines += [summary_line(f"target {name}", summarise(run)) for name, run in runs]
     for name, entry in summary.scenes["rod"].items():
         result = entry.horizons[HORIZON]["mixed"]
         lines.append(f"eval {name} ({entry.description}): Rate(th10 = {entry.th10:.0f} px) Mixed "
