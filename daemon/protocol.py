@@ -26,7 +26,6 @@ MAX_STALL_S = 30.0
 TOPICS = (b"cycle", b"image", b"event")
 
 
-
 def as_json(value):
     """Wire data (a decoded message) as JSON-able data: bytes as base64 strings, non-finite floats as None
     (strict JSON has no NaN), maps and lists converted throughout."""
@@ -39,6 +38,7 @@ def as_json(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
 
 class ErrorCode:
     """The error codes of docs/protocol.md (plain strings on the wire)."""

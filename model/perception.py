@@ -326,6 +326,21 @@ def chamfer(a, b) -> float:
                  + distance_transform(mask_a)[mask_b].sum(dtype=np.float64))
 
 
+
+def chamfers_to(target, frames) -> np.ndarray:
+    """(N,) float64: ``chamfer(frame, target)`` for each of ``frames`` (N, S, S), the target's distance
+    transform computed once."""
+    target_mask = _as_mask(target, "target")
+    target_distance = distance_transform(target_mask)
+    out = np.empty(len(frames), np.float64)
+    for k, frame in enumerate(frames):
+        mask = _as_mask(frame, "frame")
+        if mask.shape != target_mask.shape:
+            raise PerceptionError(f"chamfer: shapes differ, {mask.shape} and {target_mask.shape}")
+        out[k] = (target_distance[mask].sum(dtype=np.float64)
+                  + distance_transform(mask)[target_mask].sum(dtype=np.float64))
+    return out
+
 def target_from_png(data: bytes, perception: Perception,
                     camera_size: Optional[tuple[int, int]] = None) -> np.ndarray:
     """A target image from PNG bytes: (S, S) uint8 {0, 1}.

@@ -1,13 +1,15 @@
-"""tools.client.Client against a stand-in daemon (a REP socket in this process): an interrupted call."""
+"""tools.client.Client against a stand-in daemon (a REP socket in this process): an interrupted call, an
+oversize request."""
 from __future__ import annotations
 
 import threading
 
+import pytest
 import zmq
 
 from daemon import protocol
 from daemon.endpoints import Endpoints
-from tools.client import Client
+from tools.client import Client, RequestTooLarge
 
 
 class Interrupting:
@@ -68,3 +70,20 @@ def test_a_call_interrupted_between_request_and_reply_leaves_the_client_usable(t
         client.close()
         context.term()
         thread.join(5)
+
+
+def test_a_request_over_the_daemons_limit_is_refused_before_it_is_sent(tmp_path):
+    context = zmq.Context()
+    server = context.socket(zmq.REP)
+    endpoint = f"ipc://{tmp_path}/command.sock"
+    server.bind(endpoint)
+    try:
+        client = Client(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/t.sock"), context=context,
+                        timeout_s=0.5, attempts=1, max_message_bytes=1024)
+        with pytest.raises(RequestTooLarge, match=r"over daemon.max_message_bytes \(1 KiB\)"):
+            client.call("set_target", png=b"\0" * 2048)
+        assert not server.poll(200)  # nothing reached the daemon
+        client.close()
+    finally:
+        server.close(linger=0)
+        context.term()

@@ -81,7 +81,7 @@ def test_control_report_sets_the_target_follows_the_run_and_writes_it(daemon, mo
     assert result.stdout.strip() == str(out / "control.png") and (out / "control.png").stat().st_size > 10_000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ended"] is None and summary["seconds"] >= 2.0 and summary["cycles"] >= 55
-    assert summary["model"]["horizon"] == 5 and summary["scene"] == "rod"
+    assert summary["horizon"] == 5 and summary["scene"] == "rod" and summary["model_path"] == str(model_path)
     cycles = [json.loads(line) for line in (out / "cycles.jsonl").read_text().splitlines()]
     assert len(cycles) == summary["cycles"] and all(c["mode"] == "CONTROL" for c in cycles)
     images = np.load(out / "images.npz")

@@ -190,6 +190,16 @@ def test_oversize_message_disconnects_without_reply(daemon, endpoint):
     assert_costs_no_deadline(daemon, request)
 
 
+def test_dnctl_refuses_an_oversize_request_itself_instead_of_waiting_for_a_reply(daemon, tmp_path):
+    path = tmp_path / "big.png"
+    path.write_bytes(b"\x89PNG" + b"\0" * (MAX_BYTES * 2))
+    before = snapshot(daemon)
+    result = daemon.dnctl("set-target", str(path))
+    assert result.returncode == 2, result.stderr
+    assert "the request is 128 KiB, over daemon.max_message_bytes (64 KiB): the daemon would drop it" in result.stderr
+    assert snapshot(daemon)["target"] == before["target"]
+
+
 def test_a_request_of_several_frames_is_a_bad_message_and_the_server_goes_on(daemon, endpoint):
     # A REP socket left holding the later frames could not send again: the command thread would die.
     def request():

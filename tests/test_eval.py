@@ -42,7 +42,7 @@ def test_rate_is_the_fraction_of_frames_below_the_threshold():
 
 
 def test_the_shortfall_against_no_optimization_is_exact_between_grid_points():
-    from tools.cmd_eval import largest_shortfall
+    from tools.rate_metrics import largest_shortfall
     reference = np.array([10.5, 10.6, 10.7, 50.0, 60.0])      # No Optimization: 3 of 5 frames just above 10 px
     chamfers = np.array([11.0, 11.0, 11.0, 12.0, 12.0])       # the setting gets there a little later
     grid = np.linspace(0.0, 60.0, 7)                          # 0, 10, 20, ...: no point falls in the dip

@@ -135,6 +135,11 @@ def test_a_record_retried_after_a_lost_reply_follows_the_recording_it_started():
     assert _start_recording(RetryingRecordClient(True, running()), 6.0, "/data/") == (PATH, 10800)
 
 
+def test_a_refused_retry_never_takes_the_recording_that_ran_before_it_asked():
+    with pytest.raises(CommandFailed, match="bad_state"):
+        _start_recording(RetryingRecordClient(True, running()), 6.0, "", other=PATH)
+
+
 @pytest.mark.parametrize("lost, recording, out_dir", [
     (False, running(), ""),                         # refused at the first attempt: not ours
     (True, None, ""),                               # nothing runs
@@ -148,21 +153,24 @@ def test_a_record_refused_for_a_recording_that_is_not_its_own_is_an_error(lost, 
 
 
 class InterruptedRecordClient:
-    """A Ctrl-C while `record` waits for its reply. ``started``: the recording the daemon began before the
-    interrupt (None: the request never reached it). Counts the stops it is sent."""
+    """A Ctrl-C while `record` waits for its reply. ``started``: the recording running once the request
+    went out (None: the request never reached the daemon); ``before``: the one running before it. Counts
+    the stops it is sent."""
 
-    def __init__(self, started):
+    def __init__(self, started, before=None):
         self.retries = 0
         self.stops = 0
+        self._recording = before
         self._started = started
 
     def call(self, cmd, **args):
         if cmd == "record":
+            self._recording = self._started
             raise KeyboardInterrupt
         if cmd == "stop":
             self.stops += 1
             return {"stopped": "RECORD", "mode": "IDLE"}
-        return {**status(100, recording=self._started), "rate_hz": 30.0}
+        return {**status(100, recording=self._recording), "rate_hz": 30.0}
 
 
 def test_ctrl_c_before_the_record_reply_stops_the_recording_the_daemon_started(capsys):
@@ -173,9 +181,13 @@ def test_ctrl_c_before_the_record_reply_stops_the_recording_the_daemon_started(c
     assert client.stops == 1 and out.strip() == PATH and "40 frames, 0 dropped (stopped early)" in err
 
 
-@pytest.mark.parametrize("started", [None, running(total=1800)])  # nothing started; another's recording
-def test_ctrl_c_before_the_record_reply_stops_nothing_that_is_not_its_own(started):
-    client = InterruptedRecordClient(started)
+@pytest.mark.parametrize("started, before", [
+    (None, None),                      # the request never reached the daemon
+    (running(total=1800), None),       # another length: another client's
+    (running(), running()),            # the same length and place, but it ran before we asked: refused us
+])
+def test_ctrl_c_before_the_record_reply_stops_nothing_that_is_not_its_own(started, before):
+    client = InterruptedRecordClient(started, before)
     with pytest.raises(KeyboardInterrupt):
         _record(client, ScriptedEvents(), 6.0, "")
     assert client.stops == 0
@@ -190,6 +202,8 @@ class FollowInterruptedClient:
     def call(self, cmd, **args):
         if cmd == "record":
             return {"path": PATH, "frames": 10800}
+        if cmd == "status":
+            return {**status(100), "rate_hz": 30.0}
         self.stops += cmd == "stop"
         return {"stopped": "RECORD", "mode": "IDLE"}
 

@@ -29,6 +29,11 @@ class DaemonUnavailable(DnctlError):
     """No daemon answered at the endpoint."""
 
 
+class RequestTooLarge(DnctlError):
+    """A request over the daemon's ``max_message_bytes``: ZeroMQ would drop it unread and no reply would
+    come, so it is not sent."""
+
+
 class CommandFailed(DnctlError):
     """The daemon refused a command. ``code`` is the protocol error code."""
 
@@ -38,6 +43,10 @@ class CommandFailed(DnctlError):
         self.message = message
 
 
+def _size(count: int) -> str:
+    return f"{count / 2**20:.1f} MiB" if count >= 2**20 else f"{count / 1024:.0f} KiB"
+
+
 def _ipc_path(endpoint: str) -> Optional[str]:
     if endpoint.startswith("ipc://") and not endpoint.startswith("ipc://@"):
         return endpoint[len("ipc://"):]
@@ -45,11 +54,14 @@ def _ipc_path(endpoint: str) -> Optional[str]:
 
 
 class Client:
-    """endpoints: daemon.endpoints.Endpoints. curve: ClientCurve or None. timeout_s: per attempt."""
+    """endpoints: daemon.endpoints.Endpoints. curve: ClientCurve or None. timeout_s: per attempt.
+    max_message_bytes: the daemon's limit (daemon.max_message_bytes); a larger request is refused here."""
 
     def __init__(self, endpoints: Endpoints, curve: Optional[ClientCurve] = None, timeout_s: float = 3.0,
-                 attempts: int = 3, context: Optional[zmq.Context] = None, runtime_dir: Optional[str] = None):
+                 attempts: int = 3, context: Optional[zmq.Context] = None, runtime_dir: Optional[str] = None,
+                 max_message_bytes: Optional[int] = None):
         self.endpoints = endpoints
+        self._max_message_bytes = max_message_bytes
         self._runtime_dir = runtime_dir  # where a local daemon's lock says whether one runs (ipc endpoints)
         self._curve = curve
         self._timeout_s = float(timeout_s)
@@ -63,7 +75,8 @@ class Client:
     def from_config(cls, config, **kwargs) -> "Client":
         return cls(resolve(config.daemon), client_curve(config.daemon),
                    timeout_s=kwargs.pop("timeout_s", config.daemon.command_timeout_s + 1.0),
-                   runtime_dir=config.daemon.runtime_dir, **kwargs)
+                   runtime_dir=config.daemon.runtime_dir, max_message_bytes=config.daemon.max_message_bytes,
+                   **kwargs)
 
     def _open(self) -> zmq.Socket:
         socket = self._context.socket(zmq.REQ)
@@ -111,6 +124,10 @@ class Client:
 
     def request(self, data: bytes, timeout_s: Optional[float] = None) -> protocol.Reply:
         """Send raw request bytes and return the decoded reply (lazy pirate retries on silence)."""
+        if self._max_message_bytes is not None and len(data) > self._max_message_bytes:
+            raise RequestTooLarge(f"the request is {_size(len(data))}, over daemon.max_message_bytes "
+                                  f"({_size(self._max_message_bytes)}): the daemon would drop it unread. "
+                                  "Send a smaller PNG, or raise the limit in the daemon's config and restart it")
         path = _ipc_path(self.endpoints.command)
         if path is not None and not os.path.exists(path):
             raise self._unavailable(f"{path} does not exist")

@@ -3,11 +3,14 @@ figure and data (tools/control_run.py; the files: docs/data.md).
 
 With ``--target T.png`` it sets that target and reports from the switch; without, it follows the run
 under way (the daemon must be in CONTROL). It ends after ``--seconds`` of loop time, or earlier when the
-daemon leaves CONTROL (a `dnctl stop`, a fault), stops or goes silent; what arrived is written in every
-case, Ctrl-C included. Exit status 0 when the whole time was covered, 1 when the run ended early.
+daemon leaves CONTROL (a `dnctl stop`, a fault), stops, switches target or goes silent; what arrived is
+written in every case, Ctrl-C included (a second Ctrl-C while writing waits for the files). Exit status 0
+when the whole time was covered, 1 when the run ended early, 130 on Ctrl-C.
 """
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
 import time
 from pathlib import Path
@@ -49,46 +52,59 @@ def _ready(status: dict, with_target: bool) -> None:
         raise ControlRunError(f"the daemon is in {status['mode']}: control starts from IDLE (`dnctl stop` first)")
 
 
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Ctrl-C waits until the block is done (the files are whole); yields a list that holds a True if one came."""
+    came = []
+    previous = signal.signal(signal.SIGINT, lambda *_: came.append(True))
+    try:
+        yield came
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def control_report(args) -> int:
     from tqdm import tqdm
 
     from tools.cli import load_config_from
     from tools.client import Client, Telemetry
-    from tools.control_run import ControlFollower, ControlRunError, checked, control_figure, save_run, summary_line
+    from tools.control_run import (ControlFollower, ControlRunError, RunSetting, checked, control_figure, follow,
+                                   save_run, summary_line)
 
     config = load_config_from(args)
     png = Path(args.target).read_bytes() if args.target else None  # a missing file fails before anything
     out = Path(args.out)
-    with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry:
+    follower = ControlFollower(args.seconds, from_target=png is not None)
+    with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry, \
+            tqdm(total=round(args.seconds, 1), unit="s", file=sys.stderr, dynamic_ncols=True,
+                 bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s loop time") as bar:
         status = client.call("status")
         _ready(status, png is not None)
-        follower = ControlFollower(args.seconds, from_target=png is not None)
-        time.sleep(0.3)  # the subscription reaches the daemon before the switch (ZeroMQ's slow joiner)
-        if png is not None and not client.call("set_target", png=png)["control"]:
-            raise ControlRunError("the target was stored but control did not start: `dnctl status` says why")
-        interrupted = False
-        with tqdm(total=round(args.seconds, 1), unit="s", file=sys.stderr, dynamic_ncols=True,
-                  bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s loop time") as bar:
-            try:
-                while not follower.done:
-                    item = telemetry.receive(SILENCE_S)
-                    if item is None:
-                        follower.silence(SILENCE_S)
-                        break
-                    follower.add(*item)
-                    run = follower.run
-                    if run.cycles:
-                        bar.update(round(min(args.seconds, run.cycles[-1]["time"] - run.start), 1) - bar.n)
-            except KeyboardInterrupt:
-                interrupted = True
-                follower.run.ended = "interrupted (Ctrl-C)"
+
+        def progress(run) -> None:
+            bar.update(round(min(args.seconds, run.cycles[-1]["time"] - run.start), 1) - bar.n)
+
+        try:
+            time.sleep(0.3)  # the subscription reaches the daemon before the switch (ZeroMQ's slow joiner)
+            if png is not None:
+                if not client.call("set_target", png=png)["control"]:
+                    raise ControlRunError("the target was stored but control did not start: `dnctl status` "
+                                          "says why")
+                follower.switch_no_later_than(client.call("status")["cycle"])
+            follow(telemetry, follower, silence_s=SILENCE_S, on_cycle=progress)
+        except KeyboardInterrupt:
+            follower.interrupt()
+    interrupted = follower.interrupted
+    if interrupted and not follower.run.cycles:
+        print("interrupted before any CONTROL cycle arrived: nothing written", file=sys.stderr)
+        return 130
     run = checked(follower.run)
-    about = {"model": status["model"], "camera": status["camera"], "motors": status["motors"],
-             "scene": status["scene"], "tau_max": status["tau_max"], "rate_hz": status["rate_hz"],
-             "target_png": str(Path(args.target).absolute()) if args.target else None, "seconds_asked": args.seconds}
-    summary = save_run(out, run, about)
-    control_figure(out / "control.png", [("target" if png is not None else "run", run)], status["tau_max"],
-                   status["model"]["horizon"], _title(status))
+    setting = RunSetting.from_status(status, str(Path(args.target).absolute()) if args.target else None,
+                                     args.seconds)
+    with _sigint_deferred() as came:
+        summary = save_run(out, run, setting)
+        control_figure(out / "control.png", [("target" if png is not None else "run", run)], setting.tau_max,
+                       setting.horizon, _title(status))
     print(summary_line("control", summary), file=sys.stderr)
     print(out / "control.png")
-    return 130 if interrupted else (1 if summary.ended else 0)
+    return 130 if interrupted or came else (1 if summary.ended else 0)

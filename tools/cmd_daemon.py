@@ -224,14 +224,16 @@ def _record(client, events, minutes: float, out_dir: str) -> int:
     back); a recording that is not ours is never stopped."""
     from tqdm import tqdm
 
+    running = client.call("status")["recording"]
+    other = running["path"] if running else None  # already running before our request: never ours
     path, bar, done = None, None, None
     try:
-        path, total = _start_recording(client, minutes, out_dir)
+        path, total = _start_recording(client, minutes, out_dir, other)
         print(f"recording {total} frames to {path}", file=sys.stderr)
         bar = tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True)
         done = _follow_recording(client, events, path, bar)
     except KeyboardInterrupt:
-        path = path or _our_running_recording(client.call("status"), minutes, out_dir)
+        path = path or _our_running_recording(client.call("status"), minutes, out_dir, other)
         if path is None:
             raise  # interrupted before the daemon started it: nothing to stop
         bar = bar or tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True)
@@ -247,23 +249,27 @@ def _record(client, events, minutes: float, out_dir: str) -> int:
     return 0 if done and done.complete else 1
 
 
-def _our_running_recording(status: dict, minutes: float, out_dir: str) -> Optional[str]:
-    """The path of the recording ``status`` shows running when it has the length and place a ``record``
-    of ``minutes`` into ``out_dir`` asked for and is not closing, else None (it is another client's)."""
+def _our_running_recording(status: dict, minutes: float, out_dir: str, other: Optional[str]) -> Optional[str]:
+    """The path of the recording ``status`` shows running when it can be the one our ``record`` of
+    ``minutes`` into ``out_dir`` started: not ``other`` (the one running before we asked), of that length
+    and place, and not closing. Else None: it is another client's."""
     from daemon.protocol import recording_frames
 
     running = status["recording"]
-    if running is None or running["closing"] or running["total"] != recording_frames(minutes, status["rate_hz"]):
+    if running is None or running["closing"] or running["path"] == other:
+        return None
+    if running["total"] != recording_frames(minutes, status["rate_hz"]):
         return None
     if out_dir and Path(running["path"]).parent != Path(out_dir):
         return None
     return running["path"]
 
 
-def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
+def _start_recording(client, minutes: float, out_dir: str, other: Optional[str] = None) -> tuple[str, int]:
     """(path, frames) of the recording that ``record`` started. A retried request whose first reply was
     lost is refused (bad_state, not IDLE) while the recording its first copy started runs: followed when
-    the running recording has the requested length and place, else the refusal stands (it is another's)."""
+    the running recording can be ours (``_our_running_recording``; ``other``: the recording that ran before
+    we asked), else the refusal stands (it is another's)."""
     from tools.client import CommandFailed
 
     retries = client.retries
@@ -273,7 +279,7 @@ def _start_recording(client, minutes: float, out_dir: str) -> tuple[str, int]:
         if error.code != "bad_state" or client.retries == retries:
             raise  # refused at the first attempt: another recording, CONTROL or FAULT
         status = client.call("status")
-        path = _our_running_recording(status, minutes, out_dir)
+        path = _our_running_recording(status, minutes, out_dir, other)
         if path is None:
             raise
         return path, status["recording"]["total"]

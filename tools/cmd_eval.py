@@ -29,6 +29,7 @@ import numpy as np
 
 from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
+from tools.rate_metrics import ABOVE_TOLERANCE, largest_shortfall, rate, th10
 
 HORIZONS = (5, 10, 15)
 NO_OPTIMIZATION = "none"
@@ -56,9 +57,6 @@ METHODS: dict[str, EvalMethod] = {
     NO_OPTIMIZATION: EvalMethod("No Optimization", None),
 }
 RATE_POINTS = 200
-# A Rate curve "lies above" No Optimization's when it is nowhere lower by more than this (1% of the frames:
-# at thresholds near 0 a random swing through the target can give No Optimization a handful of frames).
-ABOVE_TOLERANCE = 0.01
 EPISODE_SEED = 1000  # episode e runs on world seed EPISODE_SEED + e and planner seed e, for every method
 
 
@@ -239,32 +237,6 @@ def run_setting(base, setting: Setting, target_mask: np.ndarray, episodes: int, 
 
 
 # --- metrics --------------------------------------------------------------------------------------------
-def rate(chamfers: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """Rate(th) for each threshold: the fraction of frames whose chamfer is below th (the paper's)."""
-    ordered = np.sort(np.asarray(chamfers, np.float64))
-    return np.searchsorted(ordered, thresholds, side="left") / max(len(ordered), 1)
-
-
-def largest_shortfall(chamfers: np.ndarray, no_optimization: np.ndarray) -> tuple[float, float]:
-    """(shortfall, at_px): the most by which No Optimization's Rate curve lies above this setting's, over
-    every threshold, and the threshold where (0.0 at 0 px where it is nowhere above).
-
-    Exact, not on a plotting grid: both curves are step functions that change only just above a frame's
-    chamfer, so their difference takes every value it has at 0 and just above each frame's chamfer. (A
-    200-point grid once missed a dip of 0.021 at 11 px between two of its points.)"""
-    frames = np.asarray(chamfers, np.float64)
-    reference = np.asarray(no_optimization, np.float64)
-    points = np.concatenate([[0.0], np.nextafter(np.unique(np.concatenate([frames, reference])), np.inf)])
-    gap = rate(reference, points) - rate(frames, points)
-    at = int(np.argmax(gap))  # gap[0] is 0 (no frame below 0 px), so the maximum is >= 0
-    return float(gap[at]), float(points[at])
-
-
-def th10(no_optimization: np.ndarray) -> float:
-    """The chamfer below which No Optimization spends 10% of its frames."""
-    return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
-
-
 @dataclass(frozen=True)
 class SettingSummary:
     """The figures of one setting (all its episodes' frames pooled); a summary.json entry, field by field.

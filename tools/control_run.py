@@ -40,10 +40,12 @@ class ControlImage:
 
 @dataclass
 class ControlRun:
-    """start: s on the loop clock. cycles: the CONTROL `cycle` messages after it, as received. images:
-    ControlImage after it. ended: None while running or when the asked time passed, else why it ended."""
+    """start: s on the loop clock (the target event's time, or the first cycle's). start_index: the first
+    cycle of the run. cycles: its CONTROL `cycle` messages, as received. images: ControlImage of its
+    cycles. ended: None while running or when the asked time passed, else why it ended."""
 
     start: Optional[float] = None
+    start_index: Optional[int] = None
     cycles: list = field(default_factory=list)
     images: list = field(default_factory=list)
     ended: Optional[str] = None
@@ -59,7 +61,9 @@ class ControlFollower:
     """Builds a ControlRun from the telemetry messages given to ``add``; ``done`` once it has ended.
 
     seconds: loop time to cover from the start. from_target: start at the next `target` event (a target
-    switch this client asked for); else at the first CONTROL cycle (a run under way).
+    switch this client asked for): the cycle it names (its `index`) is the first toward the new target.
+    Else start at the first CONTROL cycle (a run under way). Another target event after the start ends the
+    run: its cycles would be toward two targets.
     """
 
     def __init__(self, seconds: float, from_target: bool = True):
@@ -67,55 +71,80 @@ class ControlFollower:
         self.from_target = from_target
         self.run = ControlRun()
         self.done = False
+        self.interrupted = False
         self._reason = ""  # the reason of the last mode event: why the daemon left CONTROL
+        self._switched_by: Optional[int] = None
+
+    @property
+    def started(self) -> bool:
+        return self.run.start_index is not None
+
+    def switch_no_later_than(self, index: int) -> None:
+        """The switch this client asked for happened at cycle ``index`` or before (the daemon's status after
+        its reply): should its target event be missed (a subscription not yet connected), the run starts at
+        that cycle."""
+        self._switched_by = int(index)
 
     def add(self, topic: str, message: dict) -> None:
+        if self.done:
+            return  # what comes after the end is not the run's
         run = self.run
-        moment = message.get("time", float("-inf"))
+        index = message.get("index", -1)
         if topic == "event":
             kind = message.get("kind")
-            if kind == "target" and self.from_target and run.start is None:
-                run.start = moment
+            if kind == "target" and self.started:
+                self._end("the target was switched (by another client?)")
+            elif kind == "target" and self.from_target:
+                self._start(index, message.get("time"))
             elif kind == "mode":
                 self._reason = str(message.get("reason", ""))
-            elif kind == "stopping" and run.start is not None:
+            elif kind == "stopping" and self.started:
                 self._end(f"the daemon is stopping ({message.get('reason', '')})")
             return
-        if run.start is None:
-            if self.from_target or topic != "cycle" or message["mode"] != "CONTROL":
-                return
-            run.start = moment - 1e-9  # this cycle is the run's first
-        if moment <= run.start:
-            return  # computed before the switch
+        if not self.started and topic == "cycle" and message["mode"] == "CONTROL" and (
+                not self.from_target or (self._switched_by is not None and index >= self._switched_by)):
+            self._start(index, message["time"])
+        if not self.started or index < run.start_index:
+            return  # before the switch
         if topic == "image":
-            run.images.append(ControlImage(moment, _decoded(message, "current"), _decoded(message, "target"),
-                                           _decoded(message, "predicted")))
+            run.images.append(ControlImage(message["time"], _decoded(message, "current"),
+                                           _decoded(message, "target"), _decoded(message, "predicted")))
         elif topic == "cycle":
             if message["mode"] != "CONTROL":
                 self._end(f"the daemon left CONTROL for {message['mode']}"
                           + (f" ({self._reason})" if self._reason else ""))
                 return
             run.cycles.append(message)
-            if moment >= run.start + self.seconds:
+            if message["time"] >= run.start + self.seconds:
                 self.done = True
 
     def silence(self, seconds: float) -> None:
         """No telemetry came for ``seconds``: the run ends (the daemon stalled or is gone)."""
         self._end(f"no telemetry for {seconds:g} s")
 
+    def interrupt(self) -> None:
+        self.interrupted = True
+        self._end("interrupted (Ctrl-C)")
+
+    def give_up(self, why: str) -> None:
+        self._end(why)
+
+    def _start(self, index: int, moment: Optional[float]) -> None:
+        self.run.start_index, self.run.start = int(index), float(moment)
+
     def _end(self, why: str) -> None:
-        self.run.ended = why
+        if not self.done:
+            self.run.ended = why
         self.done = True
 
 
-def follow_control(telemetry, seconds: float, *, from_target: bool = True, timeout_s: float = 120.0,
-                   silence_s: float = 5.0, on_cycle: Optional[Callable[[dict], None]] = None) -> ControlRun:
-    """Receive from ``telemetry`` (tools.client.Telemetry) until the run of ``seconds`` has ended (see
-    ControlFollower), or ``timeout_s`` of wall time passed. on_cycle: called with each CONTROL cycle kept.
-    Raises ControlRunError when no CONTROL cycle came."""
-    follower = ControlFollower(seconds, from_target)
-    deadline = time.monotonic() + timeout_s
-    while not follower.done and time.monotonic() < deadline:
+def follow(telemetry, follower: ControlFollower, *, start_timeout_s: float = 10.0, silence_s: float = 5.0,
+           on_cycle: Optional[Callable[[ControlRun], None]] = None) -> None:
+    """Give ``follower`` what ``telemetry`` (tools.client.Telemetry) receives until it is done: the run
+    ended, ``silence_s`` without a message, or no start within ``start_timeout_s`` of wall time. on_cycle:
+    called with the run after each CONTROL cycle kept."""
+    give_up_at = time.monotonic() + start_timeout_s
+    while not follower.done:
         item = telemetry.receive(silence_s)
         if item is None:
             follower.silence(silence_s)
@@ -123,16 +152,51 @@ def follow_control(telemetry, seconds: float, *, from_target: bool = True, timeo
         kept = len(follower.run.cycles)
         follower.add(*item)
         if on_cycle is not None and len(follower.run.cycles) > kept:
-            on_cycle(follower.run.cycles[-1])
+            on_cycle(follower.run)
+        if not follower.started and time.monotonic() > give_up_at:
+            follower.give_up(f"no CONTROL run started within {start_timeout_s:g} s")
+
+
+def follow_control(telemetry, seconds: float, *, from_target: bool = True, start_timeout_s: float = 10.0,
+                   silence_s: float = 5.0) -> ControlRun:
+    """The ControlRun of ``seconds`` that ``telemetry`` shows next (see ControlFollower and follow).
+    Raises ControlRunError when no CONTROL cycle came."""
+    follower = ControlFollower(seconds, from_target)
+    follow(telemetry, follower, start_timeout_s=start_timeout_s, silence_s=silence_s)
     return checked(follower.run)
 
 
 def checked(run: ControlRun) -> ControlRun:
     """``run`` if it holds a CONTROL cycle, else ControlRunError saying what was seen."""
     if not run.cycles:
-        seen = "no target switch was seen" if run.start is None else (run.ended or "it ended at once")
+        seen = run.ended or "no target switch was seen"
         raise ControlRunError(f"no CONTROL telemetry arrived ({seen})")
     return run
+
+
+@dataclass(frozen=True)
+class RunSetting:
+    """What ran (summary.json): the model (path, horizon T), the devices and scene, tau_max (Nm per
+    actuator), the loop rate and image size S from the daemon's status; the target PNG given (None: the
+    run under way) and the seconds asked for."""
+
+    model_path: str
+    horizon: int
+    camera: str
+    motors: str
+    scene: Optional[str]
+    tau_max: tuple
+    rate_hz: float
+    image_size: int
+    target_png: Optional[str]
+    seconds_asked: float
+
+    @classmethod
+    def from_status(cls, status: dict, target_png: Optional[str], seconds: float) -> "RunSetting":
+        return cls(model_path=status["model"]["path"], horizon=int(status["model"]["horizon"]),
+                   camera=status["camera"], motors=status["motors"], scene=status["scene"],
+                   tau_max=tuple(status["tau_max"]), rate_hz=float(status["rate_hz"]),
+                   image_size=int(status["image_size"]), target_png=target_png, seconds_asked=float(seconds))
 
 
 @dataclass(frozen=True)
@@ -204,10 +268,10 @@ def summary_line(name: str, summary: RunSummary) -> str:
     return line + (f"; ended early: {summary.ended}" if summary.ended else "")
 
 
-def save_run(out_dir: Path, run: ControlRun, about: dict) -> RunSummary:
-    """Write DIR/cycles.jsonl (every cycle message as a JSON line), DIR/images.npz (time (K,), current,
-    target, predicted (K, S, S) uint8, has_prediction (K,) bool) and DIR/summary.json (``about``: what ran,
-    e.g. the daemon's model and devices, and the RunSummary). Returns the summary."""
+def save_run(out_dir: Path, run: ControlRun, setting: RunSetting) -> RunSummary:
+    """Write DIR/cycles.jsonl (every cycle message as a JSON line), DIR/summary.json (the RunSetting, the
+    RunSummary) and DIR/images.npz (time (K,), current, target, predicted (K, S, S) uint8, has_prediction
+    (K,) bool; K may be 0). Returns the summary."""
     import numpy as np
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -215,16 +279,20 @@ def save_run(out_dir: Path, run: ControlRun, about: dict) -> RunSummary:
     with open(out_dir / "cycles.jsonl", "w") as stream:
         for cycle in run.cycles:
             stream.write(json.dumps(as_json(cycle), separators=(",", ":")) + "\n")
-    images = run.images
-    if images:
-        blank = np.zeros_like(images[0].current)
-        np.savez_compressed(out_dir / "images.npz", time=np.array([i.time for i in images]),
-                            current=np.stack([i.current for i in images]),
-                            target=np.stack([i.target for i in images]),
-                            predicted=np.stack([blank if i.predicted is None else i.predicted for i in images]),
-                            has_prediction=np.array([i.predicted is not None for i in images]))
-    document = {**as_json(about), "start": run.start, "images": len(images), **asdict(summary)}
+    document = {**as_json(asdict(setting)), "start": run.start, "start_index": run.start_index,
+                "images": len(run.images), **asdict(summary)}
     (out_dir / "summary.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
+    size = setting.image_size
+    images = run.images
+    blank = np.zeros((size, size), np.uint8)
+
+    def stack(pick):
+        return np.stack([pick(i) for i in images]) if images else np.zeros((0, size, size), np.uint8)
+
+    np.savez_compressed(out_dir / "images.npz", time=np.array([i.time for i in images], np.float64),
+                        current=stack(lambda i: i.current), target=stack(lambda i: i.target),
+                        predicted=stack(lambda i: blank if i.predicted is None else i.predicted),
+                        has_prediction=np.array([i.predicted is not None for i in images], bool))
     return summary
 
 

@@ -1,0 +1,177 @@
+"""``dnctl rate-report RUN... --baseline RECORDING --out DIR``: the paper's Rate(th) comparison for control
+runs on any set-up, hardware included (docs/data.md).
+
+No Optimization is random torque exactly as in recording, so a recording of the same set-up (same camera
+placement, perception settings and object) is its baseline: every recorded frame's chamfer distance to
+the runs' target. The paper ran No Optimization as 10 s episodes from rest; a recording is one long
+random-torque run, so its frames also include the swings that build up over minutes. RUN: a directory
+written by `dnctl control-report`; every run must have the same target (the `target` images in its
+images.npz). Writes DIR/rate.png (a curve per run and the baseline's, th10 dotted) and DIR/rate.json.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from drivers.errors import DnctlError
+
+if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
+    import numpy as np
+
+
+class RateReportError(DnctlError):
+    """A run or recording that cannot be compared: missing files, another target, another image size."""
+
+
+@dataclass(frozen=True)
+class RunRate:
+    """One run against the baseline. rate_th10: share of its frames below th10. largest_shortfall: the most
+    by which the baseline's Rate curve lies above the run's, at shortfall_at_px (0 where nowhere above)."""
+
+    name: str
+    frames: int
+    rate_th10: float
+    chamfer_median: float
+    largest_shortfall: float
+    shortfall_at_px: float
+
+
+def register(subparsers, common) -> None:
+    help_text = ("Rate(th) curves of control runs (dnctl control-report directories) against a recording of "
+                 "random torque, the paper's No Optimization")
+    parser = subparsers.add_parser("rate-report", parents=[common], help=help_text, description=help_text)
+    parser.add_argument("runs", nargs="+", metavar="RUN", help="dnctl control-report output directories")
+    parser.add_argument("--baseline", action="append", required=True, metavar="RECORDING",
+                        help="a recording of the same set-up (repeatable: their frames are pooled)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="where rate.png and rate.json go")
+    parser.set_defaults(run=rate_report)
+
+
+def run_chamfers(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(chamfers (K,) px of the run's CONTROL cycles that had one, target (S, S) bool) of a control-report
+    directory."""
+    import numpy as np
+
+    cycles_path, images_path = run_dir / "cycles.jsonl", run_dir / "images.npz"
+    for path in (cycles_path, images_path):
+        if not path.is_file():
+            raise RateReportError(f"{run_dir}: no {path.name} (not a `dnctl control-report` directory?)")
+    chamfers = []
+    with open(cycles_path) as stream:
+        for number, line in enumerate(stream, 1):
+            try:
+                value = json.loads(line).get("chamfer")
+            except (ValueError, AttributeError) as error:
+                raise RateReportError(f"{cycles_path}:{number}: not a cycle record ({error})") from None
+            if isinstance(value, (int, float)) and np.isfinite(value):
+                chamfers.append(float(value))
+    if not chamfers:
+        raise RateReportError(f"{cycles_path}: no cycle with a chamfer")
+    with np.load(images_path) as images:
+        targets = images["target"] > 127
+    if len(targets) == 0:
+        raise RateReportError(f"{run_dir}: the run has no images, so its target is unknown (images come every "
+                              "daemon.image_every cycles: follow the run longer)")
+    if not all(np.array_equal(targets[0], t) for t in targets[1:]):
+        raise RateReportError(f"{run_dir}: the target changed during the run; report each target's runs apart")
+    return np.array(chamfers), targets[0]
+
+
+def baseline_chamfers(recordings, target: np.ndarray) -> np.ndarray:
+    """Every recorded frame's chamfer to ``target`` (the recordings pooled), with a progress bar."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from model.dataset import open_dataset
+    from model.perception import chamfers_to
+
+    datasets = [open_dataset(path, repair=False) for path in recordings]
+    for path, dataset in zip(recordings, datasets):
+        if dataset.binary.shape[1:] != target.shape:
+            raise RateReportError(f"{path}: its images are {dataset.binary.shape[1]} px, the runs' "
+                                  f"{target.shape[0]} px: record with the daemon's perception settings")
+    chamfers = []
+    with tqdm(total=len(datasets), desc="baseline recordings", unit="recording", file=sys.stderr) as bar:
+        for dataset in datasets:
+            chamfers.append(chamfers_to(target, dataset.binary))
+            bar.update(1)
+    chamfers = np.concatenate(chamfers)
+    if not chamfers.size:
+        raise RateReportError("the baseline recordings hold no frame")
+    return chamfers
+
+
+def rate_figure(path: Path, named: dict, baseline: np.ndarray, threshold: float) -> None:
+    """named: run name -> chamfers. Rate(th) per run and the baseline's (dashed), th10 dotted."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from tools.rate_metrics import rate
+    grid = np.linspace(0.0, max(float(np.percentile(baseline, 50)), *(float(c.max()) for c in named.values()))
+                       * 1.02 + 1e-9, 400)
+    figure, axis = plt.subplots(figsize=(6.4, 4.2))
+    for name, chamfers in named.items():
+        axis.plot(grid, rate(chamfers, grid), label=name)
+    axis.plot(grid, rate(baseline, grid), "k--", label="No Optimization (the recording)")
+    axis.axvline(threshold, color="grey", lw=0.8, ls=":")
+    axis.set_title(f"Rate(th) toward the runs' target (th10 = {threshold:.0f} px, dotted)", fontsize=9)
+    axis.set_xlabel("th_chamfer [px]")
+    axis.set_ylabel("Rate(th)")
+    axis.set_ylim(0, 1.02)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7, loc="lower right")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def compare(named: dict, baseline: np.ndarray) -> tuple[float, list[RunRate]]:
+    """(th10, a RunRate per run): th10 is the chamfer below which the baseline spends 10% of its frames."""
+    import numpy as np
+
+    from tools.rate_metrics import largest_shortfall, rate, th10
+    threshold = th10(baseline)
+    rates = []
+    for name, chamfers in named.items():
+        shortfall, at = largest_shortfall(chamfers, baseline)
+        rates.append(RunRate(name, int(chamfers.size), float(rate(chamfers, np.array([threshold]))[0]),
+                             float(np.median(chamfers)), shortfall, at))
+    return threshold, rates
+
+
+def rate_report(args) -> int:
+    import numpy as np
+
+    from tools.rate_metrics import ABOVE_TOLERANCE
+
+    named, target = {}, None
+    for run in args.runs:
+        run_dir = Path(run)
+        name = run_dir.resolve().name
+        if name in named:
+            raise RateReportError(f"two runs are named {name!r}: give them directories of other names")
+        named[name], run_target = run_chamfers(run_dir)
+        if target is not None and not np.array_equal(target, run_target):
+            raise RateReportError(f"{run}: another target than {args.runs[0]}'s; report each target's runs apart")
+        target = run_target
+    baseline = baseline_chamfers(args.baseline, target)
+    threshold, rates = compare(named, baseline)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rate_figure(out / "rate.png", named, baseline, threshold)
+    document = {"th10": threshold, "baseline": [str(Path(p).absolute()) for p in args.baseline],
+                "baseline_frames": int(baseline.size), "runs": [asdict(r) for r in rates]}
+    (out / "rate.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
+    print(f"th10 {threshold:.0f} px (No Optimization: {baseline.size} recorded frames)", file=sys.stderr)
+    for r in rates:
+        side = ("above No Optimization's everywhere" if r.largest_shortfall <= ABOVE_TOLERANCE + 1e-9 else
+                f"{r.largest_shortfall:.3f} below No Optimization's at {r.shortfall_at_px:.0f} px")
+        print(f"{r.name}: Rate(th10) {r.rate_th10:.2f} over {r.frames} frames, median chamfer "
+              f"{r.chamfer_median:.0f} px; its curve is {side}", file=sys.stderr)
+    print(out / "rate.png")
+    return 0

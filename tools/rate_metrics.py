@@ -1,0 +1,39 @@
+"""Rate(th), the paper's measure of how well a target image is realised (its Figs. 8 and 10), and how two
+Rate curves compare: `dnctl eval` and `dnctl rate-report` use it.
+
+Rate(th) is the share of frames whose chamfer distance to the target is below th; th10 is the chamfer below
+which No Optimization (random torque) spends 10% of its frames.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# A Rate curve "lies above" No Optimization's when it is nowhere lower by more than this (1% of the frames:
+# at thresholds near 0 a random swing through the target can give No Optimization a handful of frames).
+ABOVE_TOLERANCE = 0.01
+
+
+def rate(chamfers: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Rate(th) for each threshold: the fraction of frames whose chamfer is below th (the paper's)."""
+    ordered = np.sort(np.asarray(chamfers, np.float64))
+    return np.searchsorted(ordered, thresholds, side="left") / max(len(ordered), 1)
+
+
+def largest_shortfall(chamfers: np.ndarray, no_optimization: np.ndarray) -> tuple[float, float]:
+    """(shortfall, at_px): the most by which No Optimization's Rate curve lies above this setting's, over
+    every threshold, and the threshold where (0.0 at 0 px where it is nowhere above).
+
+    Exact, not on a plotting grid: both curves are step functions that change only just above a frame's
+    chamfer, so their difference takes every value it has at 0 and just above each frame's chamfer. (A
+    200-point grid once missed a dip of 0.021 at 11 px between two of its points.)"""
+    frames = np.asarray(chamfers, np.float64)
+    reference = np.asarray(no_optimization, np.float64)
+    points = np.concatenate([[0.0], np.nextafter(np.unique(np.concatenate([frames, reference])), np.inf)])
+    gap = rate(reference, points) - rate(frames, points)
+    at = int(np.argmax(gap))  # gap[0] is 0 (no frame below 0 px), so the maximum is >= 0
+    return float(gap[at]), float(points[at])
+
+
+def th10(no_optimization: np.ndarray) -> float:
+    """The chamfer below which No Optimization spends 10% of its frames."""
+    return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
