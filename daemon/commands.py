@@ -41,7 +41,7 @@ def status_result(status: LoopStatus, static: dict) -> dict:
         "model": None if status.model is None else {
             "path": status.model.path, "horizon": status.model.horizon,
             "num_actuators": status.model.num_actuators, "channels": status.model.channels,
-            "image_size": status.model.image_size},
+            "image_size": status.model.image_size, "method": status.model.method},
         "recording": None if status.recording is None else {
             "path": status.recording.path, "frames": status.recording.frames,
             "total": status.recording.total, "dropped": status.recording.dropped,
@@ -57,7 +57,8 @@ def status_result(status: LoopStatus, static: dict) -> dict:
 
 class Commands:
     """loop: the running ControlLoop. config: the daemon's Config. recordings: RecordingFactory.
-    control_factory(loaded_model) -> ControlPolicy: builds what CONTROL runs from a loaded model."""
+    control_factory(loaded_model, method) -> ControlPolicy: builds what CONTROL runs from a loaded model,
+    planning with the initialiser ``method``."""
 
     def __init__(self, loop: ControlLoop, config, recordings, control_factory: Callable):
         from model.perception import Perception
@@ -177,9 +178,10 @@ class Commands:
             differ = [f"{name} {model!r} (daemon: {ours!r})" for name, model, ours in pairs if model != ours]
             log.warning("model %s was trained with other perception settings than the daemon's: %s", args.path,
                         ", ".join(differ))
-        policy = self._control_factory(loaded)
+        method = args.method or self._config.planner.method
+        policy = self._control_factory(loaded, method)
         info = ModelInfo(path=args.path, horizon=meta.horizon, num_actuators=meta.num_actuators,
-                         channels=meta.channels, image_size=meta.image_size)
+                         channels=meta.channels, image_size=meta.image_size, method=method)
         self._call(lambda: self._loop.load_policy(policy, info))
         held_out = meta.metrics
         beats_copy = None if held_out is None else bool(held_out.chamfer < held_out.copy_chamfer)
@@ -188,7 +190,7 @@ class Commands:
                         "(chamfer %.1f px against %.1f px): record or train longer before relying on it",
                         args.path, held_out.chamfer, held_out.copy_chamfer)
         return {"path": info.path, "horizon": info.horizon, "num_actuators": info.num_actuators,
-                "channels": info.channels, "image_size": info.image_size,
+                "channels": info.channels, "image_size": info.image_size, "method": info.method,
                 "perception_matches": meta.perception == self._config.perception, "beats_copy": beats_copy}
 
     def reset_fault(self, args) -> dict:

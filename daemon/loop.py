@@ -103,13 +103,15 @@ class FrameWriter(Protocol):
 
 @dataclass(frozen=True)
 class ModelInfo:
-    """The loaded model as `status` reports it: file, T, M, input channels, image side."""
+    """The loaded model as `status` reports it: file, T, M, input channels, image side, and the planner's
+    initialiser (None for a policy without a planner)."""
 
     path: str
     horizon: int
     num_actuators: int
     channels: int
     image_size: int
+    method: Optional[str] = None
 
 
 @dataclass(frozen=True)

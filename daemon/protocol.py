@@ -124,12 +124,17 @@ class RecordArgs:
 
 @dataclass(frozen=True)
 class LoadModelArgs:
-    """path: absolute path of an exported model."""
+    """path: absolute path of an exported model. method: the planner's initialiser for it (one of
+    model.config.PLANNER_METHODS), "" = the daemon's planner.method."""
 
     path: str
+    method: str = ""
 
     def __post_init__(self):
+        from model.config import PLANNER_METHODS
         _absolute_path(self.path, "path", allow_empty=False)
+        _require(self.method in ("",) + PLANNER_METHODS, "method", "one of " + ", ".join(PLANNER_METHODS)
+                 + ', or "" for the daemon\'s planner.method')
 
 
 @dataclass(frozen=True)

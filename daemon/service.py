@@ -15,6 +15,7 @@ even after a kill -9 (`dnctl torque-off`). Exit status: 0 after a signal, 1 when
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import signal
@@ -170,9 +171,14 @@ def _bind_publisher(context, endpoint: str, hwm: int, curve):
 
 
 def _control_factory(config, loop):
-    """daemon.control.create_control_policy bound to this daemon's config and motors."""
+    """daemon.control.create_control_policy bound to this daemon's config and motors; ``method`` replaces
+    planner.method (load_model's)."""
     from daemon.control import create_control_policy
 
     tau_max = loop.motors.tau_max
-    return lambda loaded: create_control_policy(loaded, config, tau_max)
+
+    def factory(loaded, method: str):
+        planner = dataclasses.replace(config.planner, method=method)
+        return create_control_policy(loaded, dataclasses.replace(config, planner=planner), tau_max)
+    return factory
 

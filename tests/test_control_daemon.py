@@ -63,6 +63,18 @@ def test_control_toward_a_target_and_back_to_idle(daemon, model_path, tmp_path):
     assert all(not r["torque_on"] and r["loss_before"] is None for r in idle)
 
 
+def test_load_model_chooses_the_planner_s_initialiser_for_that_model(daemon, model_path, tmp_path):
+    daemon.dnctl("stop")
+    assert "planner random" in daemon.dnctl("load-model", str(model_path), "--method", "random", check=True).stdout
+    assert daemon.status()["model"]["method"] == "random"
+    daemon.dnctl("set-target", str(target(daemon, tmp_path, 0.45)), check=True)
+    records = [r for r in cycles(daemon, 10) if r["mode"] == "CONTROL"]
+    assert records and {r["initialiser"] for r in records} == {"random"}
+    daemon.dnctl("stop", check=True)
+    assert "planner mixed" in daemon.dnctl("load-model", str(model_path), check=True).stdout  # the config's again
+    assert daemon.status()["model"]["method"] == "mixed"
+
+
 def test_a_model_made_with_other_perception_settings_is_loaded_with_a_warning_naming_them(model_path):
     process = DaemonProcess(clock="lockstep", sections={"perception": {"threshold": 90}}).start()
     try:
@@ -128,3 +140,37 @@ def test_control_report_without_a_model_says_so(tmp_path):
         assert result.returncode == 2 and "no model is loaded: `dnctl load-model" in result.stderr, result.stderr
     finally:
         process.cleanup()
+
+
+def test_experiment_runs_episodes_from_rest_per_method_against_no_optimization(daemon, model_path, tmp_path):
+    daemon.dnctl("stop")
+    out = tmp_path / "exp"
+    result = daemon.dnctl("experiment", "--target", str(target(daemon, tmp_path, 0.45)), "--models", str(model_path),
+                          "--methods", "constant,random", "--episodes", "2", "--seconds", "1", "--settle-s", "0.2",
+                          "--out", str(out), check=True)
+    assert result.stdout.strip() == str(out / "rate.png") and (out / "rate.png").stat().st_size > 10_000
+    report = json.loads((out / "rate.json").read_text())
+    assert len(report["baseline"]) == 2 and report["baseline_frames"] == 60  # 2 recordings of 1 s at 30 Hz
+    settings = {(s["model"], s["method"]): s for s in report["settings"]}
+    assert set(settings) == {("rod_T5", "constant"), ("rod_T5", "random")}
+    assert all(s["episodes"] == 2 and s["frames"] >= 58 and s["horizon"] == 5 for s in settings.values())
+    runs = sorted(p.name for p in (out / "runs").iterdir())
+    assert runs == ["rod_T5-constant-0", "rod_T5-constant-1", "rod_T5-random-0", "rod_T5-random-1"]
+    initialisers = {json.loads(line)["initialiser"]
+                    for line in (out / "runs" / "rod_T5-random-0" / "cycles.jsonl").read_text().splitlines()}
+    assert initialisers == {"random"}
+    assert "| rod_T5 | 5 | random |" in (out / "table.md").read_text()
+    assert daemon.status()["mode"] == "IDLE"
+
+
+def test_experiment_refuses_unknown_methods_and_a_daemon_not_idle(daemon, model_path, tmp_path):
+    png = str(target(daemon, tmp_path, 0.45))
+    result = daemon.dnctl("experiment", "--target", png, "--models", str(model_path), "--methods", "greedy",
+                          "--out", str(tmp_path / "e"))
+    assert result.returncode == 2 and "--methods: greedy is not one of random" in result.stderr
+    daemon.dnctl("load-model", str(model_path), check=True)
+    daemon.dnctl("set-target", png, check=True)
+    result = daemon.dnctl("experiment", "--target", png, "--models", str(model_path), "--out", str(tmp_path / "e"))
+    assert result.returncode == 2 and "the daemon is in CONTROL: the experiment starts from IDLE" in result.stderr
+    daemon.dnctl("stop", check=True)
+    assert not (tmp_path / "e").exists()

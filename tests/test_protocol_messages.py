@@ -120,6 +120,8 @@ def test_unknown_commands_are_named():
     ("load_model", {"path": "model.pt"}, "path"),
     ("load_model", {"path": ""}, "path"),
     ("load_model", {"path": 3}, "path"),
+    ("load_model", {"path": "/m.pt", "method": "greedy"}, "method"),
+    ("load_model", {"path": "/m.pt", "method": 1}, "method"),
     ("status", {"verbose": True}, "verbose"),
     ("stop", [], "args"),
     ("stop", "now", "args"),

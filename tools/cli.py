@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "tools.cmd_daemon",      # daemon, status, set-target, capture-target, record, stop, watch, ...
     "tools.cmd_control_report",  # control-report
     "tools.cmd_rate_report",     # rate-report
+    "tools.cmd_experiment",      # experiment
     "tools.cmd_perception",  # perception debug
     "tools.cmd_dataset",     # dataset info, dataset preview
     "tools.cmd_model",       # train, model info

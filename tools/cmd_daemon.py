@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Optional
 
 from daemon.protocol import as_json
+from model.config import PLANNER_METHODS
 from tools.argtypes import positive_float, positive_int
 
 
@@ -41,8 +42,10 @@ def register(subparsers, common) -> None:
                         "<daemon.state_dir>/recordings on the daemon's side)")
     add("stop", cmd_stop, "stop recording or control: back to IDLE, torque off")
     add("control", cmd_control, "start control toward the stored target (needs a model)")
-    add("load-model", cmd_load_model, "load an exported model (checked against the hardware)").add_argument(
-        "path", metavar="PATH")
+    parser = add("load-model", cmd_load_model, "load an exported model (checked against the hardware)")
+    parser.add_argument("path", metavar="PATH")
+    parser.add_argument("--method", choices=PLANNER_METHODS, default="",
+                        help="the planner's initialiser for this model (default: the daemon's planner.method)")
     add("reset-fault", cmd_reset_fault, "leave FAULT: reopen the devices, reboot motors that report a hardware "
         "error, back to IDLE")
     add("watch", cmd_watch, "live view: mode, rate, misses, torque, chamfer").add_argument(
@@ -190,10 +193,10 @@ def cmd_control(args) -> int:
 
 def cmd_load_model(args) -> int:
     with _client(args) as client:
-        result = client.call("load_model", path=_absolute(args.path))
+        result = client.call("load_model", path=_absolute(args.path), method=args.method)
     note = "" if result.get("perception_matches", True) else " (warning: trained with other perception settings)"
     print(f"loaded {result['path']}: T={result['horizon']}, M={result['num_actuators']}, "
-          f"{result['channels']} channels, {result['image_size']} px{note}")
+          f"{result['channels']} channels, {result['image_size']} px, planner {result['method']}{note}")
     if result.get("beats_copy") is False:
         print("warning: on its held-out data this model predicts worse than copying the current image "
               "(`dnctl model info` has the figures): record longer or train longer before relying on it",

@@ -29,7 +29,7 @@ import numpy as np
 
 from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
-from tools.rate_metrics import ABOVE_TOLERANCE, largest_shortfall, rate, th10
+from tools.rate_metrics import ABOVE_TOLERANCE, draw_rates, largest_shortfall, rate, th10
 
 HORIZONS = (5, 10, 15)
 NO_OPTIMIZATION = "none"
@@ -341,17 +341,9 @@ def rate_figure(path: Path, scene: str, per_target: dict, horizons, methods) -> 
     figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
     for r, (target, (grid, threshold, curves, reference)) in enumerate(per_target.items()):
         for c, horizon in enumerate(horizons):
-            axis = axes[r][c]
-            for method in methods:
-                if method in curves.get(horizon, {}):
-                    axis.plot(grid, curves[horizon][method], label=METHODS[method].label)
-            axis.plot(grid, reference, "k--", label=METHODS[NO_OPTIMIZATION].label)
-            axis.axvline(threshold, color="grey", lw=0.8, ls=":")
-            axis.set_title(f"{scene} {target}, T = {horizon}")
-            axis.set_xlabel("th_chamfer [px]")
-            axis.set_ylabel("Rate(th)")
-            axis.set_ylim(0, 1.02)
-            axis.grid(alpha=0.3)
+            shown = {METHODS[m].label: curves[horizon][m] for m in methods if m in curves.get(horizon, {})}
+            draw_rates(axes[r][c], grid, shown, reference, threshold, f"{scene} {target}, T = {horizon}",
+                       METHODS[NO_OPTIMIZATION].label)
     axes[0][0].legend(fontsize=7, loc="lower right")
     figure.tight_layout()
     figure.savefig(path, dpi=110)

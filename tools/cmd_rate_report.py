@@ -111,19 +111,13 @@ def rate_figure(path: Path, named: dict, baseline: np.ndarray, threshold: float)
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from tools.rate_metrics import rate
+    from tools.rate_metrics import draw_rates, rate
     grid = np.linspace(0.0, max(float(np.percentile(baseline, 50)), *(float(c.max()) for c in named.values()))
                        * 1.02 + 1e-9, 400)
     figure, axis = plt.subplots(figsize=(6.4, 4.2))
-    for name, chamfers in named.items():
-        axis.plot(grid, rate(chamfers, grid), label=name)
-    axis.plot(grid, rate(baseline, grid), "k--", label="No Optimization (the recording)")
-    axis.axvline(threshold, color="grey", lw=0.8, ls=":")
-    axis.set_title(f"Rate(th) toward the runs' target (th10 = {threshold:.0f} px, dotted)", fontsize=9)
-    axis.set_xlabel("th_chamfer [px]")
-    axis.set_ylabel("Rate(th)")
-    axis.set_ylim(0, 1.02)
-    axis.grid(alpha=0.3)
+    draw_rates(axis, grid, {name: rate(c, grid) for name, c in named.items()}, rate(baseline, grid), threshold,
+               f"Rate(th) toward the runs' target (th10 = {threshold:.0f} px, dotted)",
+               "No Optimization (the recording)")
     axis.legend(fontsize=7, loc="lower right")
     figure.tight_layout()
     figure.savefig(path, dpi=110)

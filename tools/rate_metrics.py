@@ -1,5 +1,6 @@
 """Rate(th), the paper's measure of how well a target image is realised (its Figs. 8 and 10), and how two
-Rate curves compare: `dnctl eval` and `dnctl rate-report` use it.
+Rate curves compare, and one panel of Rate curves: `dnctl eval`, `dnctl rate-report` and `dnctl experiment`
+use it.
 
 Rate(th) is the share of frames whose chamfer distance to the target is below th; th10 is the chamfer below
 which No Optimization (random torque) spends 10% of its frames.
@@ -37,3 +38,18 @@ def largest_shortfall(chamfers: np.ndarray, no_optimization: np.ndarray) -> tupl
 def th10(no_optimization: np.ndarray) -> float:
     """The chamfer below which No Optimization spends 10% of its frames."""
     return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
+
+
+def draw_rates(axis, grid: np.ndarray, curves: dict, reference: np.ndarray, threshold: float, title: str,
+               reference_label: str = "No Optimization") -> None:
+    """One panel as in the paper's figures: ``curves`` (label -> Rate over ``grid``), No Optimization's
+    ``reference`` dashed, th10 dotted."""
+    for label, curve in curves.items():
+        axis.plot(grid, curve, label=label)
+    axis.plot(grid, reference, "k--", label=reference_label)
+    axis.axvline(threshold, color="grey", lw=0.8, ls=":")
+    axis.set_title(title, fontsize=9)
+    axis.set_xlabel("th_chamfer [px]")
+    axis.set_ylabel("Rate(th)")
+    axis.set_ylim(0, 1.02)
+    axis.grid(alpha=0.3)
