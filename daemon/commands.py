@@ -38,10 +38,7 @@ def status_result(status: LoopStatus, static: dict) -> dict:
         "lateness_ms_p99": status.lateness_ms_p99, "cycle_ms_p99": status.cycle_ms_p99,
         "steal_s": status.steal_s,
         "has_background": status.has_background, "target": status.has_target,
-        "model": None if status.model is None else {
-            "path": status.model.path, "horizon": status.model.horizon,
-            "num_actuators": status.model.num_actuators, "channels": status.model.channels,
-            "image_size": status.model.image_size, "method": status.model.method},
+        "model": None if status.model is None else dataclasses.asdict(status.model),
         "recording": None if status.recording is None else {
             "path": status.recording.path, "frames": status.recording.frames,
             "total": status.recording.total, "dropped": status.recording.dropped,
@@ -189,9 +186,8 @@ class Commands:
             log.warning("model %s predicts its held-out images worse than copying the current image "
                         "(chamfer %.1f px against %.1f px): record or train longer before relying on it",
                         args.path, held_out.chamfer, held_out.copy_chamfer)
-        return {"path": info.path, "horizon": info.horizon, "num_actuators": info.num_actuators,
-                "channels": info.channels, "image_size": info.image_size, "method": info.method,
-                "perception_matches": meta.perception == self._config.perception, "beats_copy": beats_copy}
+        return {**dataclasses.asdict(info), "perception_matches": meta.perception == self._config.perception,
+                "beats_copy": beats_copy}
 
     def reset_fault(self, args) -> dict:
         return {"mode": self._call(self._loop.reset_fault).value}

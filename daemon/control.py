@@ -30,13 +30,17 @@ class PlannerPolicy(ControlPolicy):
     def __init__(self, planner):
         self.planner = planner
         self._joint = np.zeros((planner.num_actuators, 3))
+        self._next_seed = planner.seed
 
     def reset(self) -> None:
-        """A new episode: the planner forgets its kept sequence (Shift starts from zero torque)."""
-        self.planner.reset()
+        """A new episode: the planner forgets its kept sequence (Shift starts from zero torque) and draws from
+        the next seed (planner.seed, then one more per episode), so that repeated episodes are independent."""
+        self.planner.reset(seed=self._next_seed)
+        self._next_seed += 1
 
     def reseed(self, seed: int) -> None:
-        """Seed the draws of the following episodes (evaluation: one seed per episode)."""
+        """The next episode draws from ``seed`` (evaluation: one seed per episode)."""
+        self._next_seed = int(seed)
         self.planner.reset(seed=seed)
 
     def set_target(self, mask: np.ndarray) -> None:

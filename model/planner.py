@@ -237,6 +237,11 @@ class Planner:
         self._plan_step = stepper(net)
 
     # -- episode and target ------------------------------------------------------------------------------
+    @property
+    def seed(self) -> int:
+        """The seed the draws restart from at ``reset``."""
+        return self._seed
+
     def reset(self, seed: Optional[int] = None) -> None:
         """Start a new episode: forget the last sequence (Shift starts from zero torque); reseed if given."""
         self._previous.zero_()

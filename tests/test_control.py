@@ -49,6 +49,7 @@ class RecordingPlanner:
     """Stands in for model.planner.Planner: records what the policy hands it."""
 
     num_actuators = 1
+    seed = 40
 
     def __init__(self):
         self.calls, self.resets, self.targets = [], [], []
@@ -79,8 +80,11 @@ def test_planner_policy_hands_the_network_input_and_the_joint_state_to_the_plann
     assert output.predicted.shape == (S, S)
     policy.set_target(target_mask())
     policy.reset()
+    policy.reset()  # each episode draws from the next seed: repeated episodes are independent
     policy.reseed(7)
-    assert len(planner.targets) == 1 and planner.resets == [None, 7]
+    policy.reset()  # the episode that reseed chose the seed of (evaluation)
+    policy.reset()
+    assert len(planner.targets) == 1 and planner.resets == [40, 41, 7, 7, 8]
 
 
 def test_no_optimization_is_the_recording_random_torque():

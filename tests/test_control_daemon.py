@@ -92,7 +92,8 @@ def test_control_report_sets_the_target_follows_the_run_and_writes_it(daemon, mo
                           "--out", str(out), check=True)
     assert result.stdout.strip() == str(out / "control.png") and (out / "control.png").stat().st_size > 10_000
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["ended"] is None and summary["seconds"] >= 2.0 and summary["cycles"] >= 55
+    # 2 s at 30 Hz: 60 cycles, counted by index (a lost message would not lengthen the run)
+    assert summary["ended"] is None and summary["cycles"] + summary["lost"] == 60 and summary["cycles"] >= 55
     assert summary["horizon"] == 5 and summary["scene"] == "rod" and summary["model_path"] == str(model_path)
     cycles = [json.loads(line) for line in (out / "cycles.jsonl").read_text().splitlines()]
     assert len(cycles) == summary["cycles"] and all(c["mode"] == "CONTROL" for c in cycles)
@@ -161,6 +162,15 @@ def test_experiment_runs_episodes_from_rest_per_method_against_no_optimization(d
     assert initialisers == {"random"}
     assert "| rod_T5 | 5 | random |" in (out / "table.md").read_text()
     assert daemon.status()["mode"] == "IDLE"
+
+    def cycles_of(name):
+        return [json.loads(line) for line in (out / "runs" / name / "cycles.jsonl").read_text().splitlines()]
+    first, second = cycles_of("rod_T5-random-0"), cycles_of("rod_T5-random-1")
+    assert len(first) == len(second) == 30  # 1 s at 30 Hz, as many cycles as a No Optimization recording has frames
+    assert max(abs(v) for v in first[0]["velocity"] + second[0]["velocity"]) < 0.1  # each from rest
+    assert [c["torque"] for c in first] != [c["torque"] for c in second]  # independent draws, not one run twice
+    summary = json.loads((out / "runs" / "rod_T5-random-1" / "summary.json").read_text())
+    assert summary["method"] == "random" and summary["horizon"] == 5
 
 
 def test_experiment_refuses_unknown_methods_and_a_daemon_not_idle(daemon, model_path, tmp_path):

@@ -46,20 +46,19 @@ def test_a_run_from_a_target_switch_starts_with_the_cycle_the_switch_named():
     items = [cycle(0, "IDLE"), image(0), event("mode", 1, old="IDLE", new="CONTROL"), event("target", 1)]
     items += [cycle(k) for k in range(1, 100)]
     items.insert(10, image(9))
-    run = follow_control(FakeTelemetry(items), seconds=1.0)
-    indices = [c["index"] for c in run.cycles]
-    assert run.start_index == 1 and indices[0] == 1  # the cycle that took the new target is the first
-    assert run.cycles[-1]["time"] >= run.start + 1.0 > run.cycles[-2]["time"]
+    run = follow_control(FakeTelemetry(items), seconds=1.0, rate_hz=30)
+    # the cycle that took the new target is the first; 1 s at 30 Hz is 30 cycles, as a recording's frames
+    assert run.start_index == 1 and [c["index"] for c in run.cycles] == list(range(1, 31))
     assert len(run.images) == 1 and run.images[0].current.shape == (64, 64) and run.ended is None
 
 
 def test_no_control_telemetry_is_an_error_saying_what_was_seen():
     with pytest.raises(ControlRunError, match=r"no CONTROL telemetry arrived \(no telemetry for 5 s\)"):
-        follow_control(FakeTelemetry([cycle(0, "IDLE")]), seconds=1.0)
+        follow_control(FakeTelemetry([cycle(0, "IDLE")]), seconds=1.0, rate_hz=30)
 
 
 def test_a_missed_target_event_falls_back_to_the_status_after_the_switch():
-    follower = ControlFollower(1.0)
+    follower = ControlFollower(1.0, 30)
     follower.switch_no_later_than(5)
     for k in range(3, 9):  # the subscription connected late: no target event
         follower.add(*cycle(k))
@@ -71,13 +70,13 @@ def test_without_a_start_the_follower_gives_up_instead_of_waiting_forever():
         def receive(self, timeout_s):
             return cycle(1)  # CONTROL cycles of a run it never saw start
 
-    follower = ControlFollower(1.0)
+    follower = ControlFollower(1.0, 30)
     follow(Endless(), follower, start_timeout_s=0.05)
     assert follower.done and follower.run.ended == "no CONTROL run started within 0.05 s"
 
 
 def test_a_run_under_way_is_followed_from_its_first_control_cycle():
-    follower = ControlFollower(1.0, from_target=False)
+    follower = ControlFollower(1.0, 30, from_target=False)
     for item in [cycle(1, "IDLE"), image(1), cycle(2), image(2), cycle(3)]:
         follower.add(*item)
     assert [c["index"] for c in follower.run.cycles] == [2, 3] and not follower.done
@@ -85,7 +84,7 @@ def test_a_run_under_way_is_followed_from_its_first_control_cycle():
 
 
 def test_a_stop_ends_the_run_early_saying_why():
-    follower = ControlFollower(10.0)
+    follower = ControlFollower(10.0, 30)
     for item in [event("target", 1), cycle(1), cycle(2), event("mode", 3, old="CONTROL", new="IDLE", reason="stop"),
                  cycle(3, "IDLE")]:
         follower.add(*item)
@@ -94,7 +93,7 @@ def test_a_stop_ends_the_run_early_saying_why():
 
 
 def test_another_target_switch_ends_the_run():
-    follower = ControlFollower(10.0)
+    follower = ControlFollower(10.0, 30)
     for item in [event("target", 1), cycle(1), cycle(2), event("target", 3), cycle(3)]:
         follower.add(*item)
     assert follower.done and follower.run.ended.startswith("the target was switched")
@@ -102,9 +101,9 @@ def test_another_target_switch_ends_the_run():
 
 
 def test_silence_and_a_stopping_daemon_end_the_run():
-    run = follow_control(FakeTelemetry([event("target", 1), cycle(1)]), seconds=5.0)
+    run = follow_control(FakeTelemetry([event("target", 1), cycle(1)]), seconds=5.0, rate_hz=30)
     assert run.ended == "no telemetry for 5 s"
-    follower = ControlFollower(5.0)
+    follower = ControlFollower(5.0, 30)
     for item in [event("target", 1), cycle(1), event("stopping", 2, reason="SIGTERM")]:
         follower.add(*item)
     assert follower.done and follower.run.ended == "the daemon is stopping (SIGTERM)"
@@ -113,7 +112,7 @@ def test_silence_and_a_stopping_daemon_end_the_run():
 def test_the_summary_counts_lost_messages_overruns_and_where_the_chamfer_went():
     kept = [k for k in range(1, 31) if k not in (7, 8, 20)]  # three messages lost
     items = [event("target", 1)] + [cycle(k, chamfer=100.0 - k, overruns=k // 4) for k in kept]
-    summary = summarise(follow_control(FakeTelemetry(items), seconds=0.95))
+    summary = summarise(follow_control(FakeTelemetry(items), seconds=1.0, rate_hz=30))
     assert summary.cycles == 27 and summary.lost == 3 and summary.overruns == 7
     assert summary.chamfer_first == 99.0 and summary.chamfer_min == 70.0
     assert summary.chamfer_median_second_half == float(np.median([100.0 - k for k in kept[13:]]))
@@ -121,7 +120,7 @@ def test_the_summary_counts_lost_messages_overruns_and_where_the_chamfer_went():
 
 
 def setting(size=64):
-    return RunSetting(model_path="/m/rod_T10.pt", horizon=10, camera="sim", motors="sim", scene="rod",
+    return RunSetting(model_path="/m/rod_T10.pt", horizon=10, method="mixed", camera="sim", motors="sim", scene="rod",
                       tau_max=(0.2,), rate_hz=30.0, image_size=size, target_png=None, seconds_asked=1.0)
 
 
@@ -131,22 +130,22 @@ def test_a_saved_run_reads_back(tmp_path):
         items.append(cycle(k, chamfer=None if k == 1 else float("nan") if k == 2 else 50.0))
         if k % 3 == 0:
             items.append(image(k, predicted=k > 3))
-    run = follow_control(FakeTelemetry(items), seconds=1.0)
+    run = follow_control(FakeTelemetry(items), seconds=1.0, rate_hz=30)
     summary = save_run(tmp_path, run, setting())
     lines = [json.loads(line) for line in (tmp_path / "cycles.jsonl").read_text().splitlines()]
-    assert len(lines) == 31 and lines[0]["chamfer"] is None and lines[1]["chamfer"] is None
+    assert len(lines) == 30 and lines[0]["chamfer"] is None and lines[1]["chamfer"] is None
     assert lines[5]["chamfer"] == 50.0
     images = np.load(tmp_path / "images.npz")
-    # the last cycle (index 31) ends the run: no image of it is taken
-    assert images["current"].shape == (10, 64, 64) and images["current"].dtype == np.uint8
-    assert images["has_prediction"].tolist() == [False] + [True] * 9 and not images["predicted"][0].any()
+    # the last cycle (index 30) ends the run: its image, which follows it, is not taken
+    assert images["current"].shape == (9, 64, 64) and images["current"].dtype == np.uint8
+    assert images["has_prediction"].tolist() == [False] + [True] * 8 and not images["predicted"][0].any()
     document = json.loads((tmp_path / "summary.json").read_text())
-    assert document["cycles"] == 31 and document["horizon"] == 10 and document["images"] == 10
+    assert document["cycles"] == 30 and document["horizon"] == 10 and document["images"] == 9
     assert document["chamfer_first"] is None and summary.chamfer_min == 50.0 and document["start_index"] == 1
 
 
 def test_a_run_without_images_still_writes_an_empty_images_file(tmp_path):
-    run = follow_control(FakeTelemetry([event("target", 1), cycle(1), cycle(2)]), seconds=1.0)
+    run = follow_control(FakeTelemetry([event("target", 1), cycle(1), cycle(2)]), seconds=1.0, rate_hz=30)
     save_run(tmp_path, run, setting(size=32))
     images = np.load(tmp_path / "images.npz")
     assert images["current"].shape == (0, 32, 32) and images["time"].shape == (0,)
@@ -161,7 +160,7 @@ def test_the_control_figure_is_written(tmp_path, torque, tau_max):
             items.append(cycle(k, chamfer=100.0 / (k - first + 1), torque=torque))
             if k % 3 == 0:
                 items.append(image(k))
-        runs.append((name, follow_control(FakeTelemetry(items), seconds=1.0)))
+        runs.append((name, follow_control(FakeTelemetry(items), seconds=1.0, rate_hz=30)))
     path = tmp_path / "control.png"
     control_figure(path, runs, tau_max, 10, "a title")
     assert path.stat().st_size > 10_000

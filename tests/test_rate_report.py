@@ -27,7 +27,7 @@ def make_run(path, chamfers, target=None, images=True):
                "plan_ms": 1.0, "loss_before": 0.2, "loss_after": 0.1, "initialiser": "constant", "overruns": 0}
               for k, c in enumerate(chamfers)]
     shown = [ControlImage(0.1, target, target, None), ControlImage(0.2, target, target, target)] if images else []
-    setting = RunSetting(model_path="/m.pt", horizon=10, camera="sim", motors="sim", scene="rod", tau_max=(0.2,),
+    setting = RunSetting(model_path="/m.pt", horizon=10, method="mixed", camera="sim", motors="sim", scene="rod", tau_max=(0.2,),
                          rate_hz=30.0, image_size=target.shape[0], target_png=None, seconds_asked=1.0)
     save_run(path, ControlRun(start=0.0, start_index=0, cycles=cycles, images=shown), setting)
     return path

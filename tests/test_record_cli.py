@@ -1,11 +1,11 @@
-"""`dnctl record`'s follow-up of a recording (tools.cmd_daemon): why it ended reaches the user, and no
+"""`dnctl record`'s follow-up of a recording (tools.recording_client): why it ended reaches the user, and no
 path is printed for a recording that holds nothing. Scripted events and status, no daemon."""
 from __future__ import annotations
 
 import pytest
 
 from tools.client import CommandFailed, DaemonUnavailable
-from tools.cmd_daemon import _follow_recording, _record, _report_recording, _start_recording
+from tools.recording_client import follow_recording, record, report_recording, start_recording
 
 PATH = "/data/rod-20261217-230927"
 
@@ -36,9 +36,9 @@ class DeadClient:
 def test_a_fault_before_any_frame_is_the_reason_and_no_path_is_printed(capsys):
     events = ScriptedEvents({"kind": "fault", "reason": "UnsafeCommand: stale command"},
                             {"kind": "record_done", "path": PATH, "frames": 0, "dropped": 0, "complete": False})
-    done = _follow_recording(DeadClient(), events, PATH, Bar())
+    done = follow_recording(DeadClient(), events, PATH, Bar())
     assert (done.frames, done.complete) == (0, False)
-    _report_recording(done, PATH)
+    report_recording(done, PATH)
     out, err = capsys.readouterr()
     assert "the daemon faulted: UnsafeCommand: stale command" in err and "nothing was recorded" in err
     assert PATH not in out
@@ -48,8 +48,8 @@ def test_a_daemon_stopped_mid_recording_says_so_and_names_the_kept_recording(cap
     events = ScriptedEvents({"kind": "record_progress", "path": PATH, "frames": 135, "dropped": 0},
                             {"kind": "stopping", "reason": "SIGINT"},
                             {"kind": "record_done", "path": PATH, "frames": 135, "dropped": 0, "complete": False})
-    done = _follow_recording(DeadClient(), events, PATH, Bar())
-    _report_recording(done, PATH)
+    done = follow_recording(DeadClient(), events, PATH, Bar())
+    report_recording(done, PATH)
     out, err = capsys.readouterr()
     assert "the daemon stopped (SIGINT)" in err and "135 frames, 0 dropped (stopped early)" in err
     assert out.strip() == PATH
@@ -61,9 +61,9 @@ def every_poll_due():
 
 
 def test_a_daemon_that_vanishes_is_reported_with_where_its_data_is(capsys):
-    done = _follow_recording(DeadClient(), ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
+    done = follow_recording(DeadClient(), ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "no longer answers" in done.fault
-    _report_recording(done, PATH)
+    report_recording(done, PATH)
     out, err = capsys.readouterr()
     assert "dnctl dataset info" in err and out.strip() == PATH
 
@@ -71,7 +71,7 @@ def test_a_daemon_that_vanishes_is_reported_with_where_its_data_is(capsys):
 @pytest.mark.parametrize("frames", [1, 900])
 def test_a_recording_with_frames_prints_its_path(frames, capsys):
     events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": frames, "dropped": 0, "complete": True})
-    _report_recording(_follow_recording(DeadClient(), events, PATH, Bar()), PATH)
+    report_recording(follow_recording(DeadClient(), events, PATH, Bar()), PATH)
     assert capsys.readouterr().out.strip() == PATH
 
 
@@ -89,13 +89,13 @@ def status(pid, recording=None, last=None, mode="RECORD"):
 
 def test_a_daemon_restarted_between_two_polls_ends_the_wait():
     client = StatusClient(status(100, recording={"path": PATH, "frames": 10}), status(200, mode="IDLE"))
-    done = _follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
+    done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "the daemon restarted (pid 100 -> 200)" in done.fault
 
 
 def test_a_recording_the_daemon_no_longer_knows_ends_the_wait():
     client = StatusClient(status(100, mode="IDLE", last={"path": "/data/another"}))
-    done = _follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
+    done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "no longer knows this recording" in done.fault
 
 
@@ -103,8 +103,8 @@ def test_a_recording_the_disk_ended_says_why(capsys):
     error = f"{PATH}/frames.log: only 8656 of 24668 bytes written (disk full?, 0 KiB free on its disk)"
     events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": 84, "dropped": 2, "complete": False,
                              "summary": {"path": PATH, "frames": 84, "dropped": 2, "error": error}})
-    done = _follow_recording(DeadClient(), events, PATH, Bar())
-    _report_recording(done, PATH)
+    done = follow_recording(DeadClient(), events, PATH, Bar())
+    report_recording(done, PATH)
     out, err = capsys.readouterr()
     assert f"the recorder stopped writing: {error}" in err and "84 frames, 2 dropped (stopped early)" in err
     assert out.strip() == PATH
@@ -131,13 +131,13 @@ def running(total=10800, closing=False, path=PATH):
 
 
 def test_a_record_retried_after_a_lost_reply_follows_the_recording_it_started():
-    assert _start_recording(RetryingRecordClient(True, running()), 6.0, "") == (PATH, 10800)
-    assert _start_recording(RetryingRecordClient(True, running()), 6.0, "/data/") == (PATH, 10800)
+    assert start_recording(RetryingRecordClient(True, running()), 6.0, "") == (PATH, 10800)
+    assert start_recording(RetryingRecordClient(True, running()), 6.0, "/data/") == (PATH, 10800)
 
 
 def test_a_refused_retry_never_takes_the_recording_that_ran_before_it_asked():
     with pytest.raises(CommandFailed, match="bad_state"):
-        _start_recording(RetryingRecordClient(True, running()), 6.0, "", other=PATH)
+        start_recording(RetryingRecordClient(True, running()), 6.0, "", other=PATH)
 
 
 @pytest.mark.parametrize("lost, recording, out_dir", [
@@ -149,7 +149,7 @@ def test_a_refused_retry_never_takes_the_recording_that_ran_before_it_asked():
 ])
 def test_a_record_refused_for_a_recording_that_is_not_its_own_is_an_error(lost, recording, out_dir):
     with pytest.raises(CommandFailed, match="bad_state"):
-        _start_recording(RetryingRecordClient(lost, recording), 6.0, out_dir)
+        start_recording(RetryingRecordClient(lost, recording), 6.0, out_dir)
 
 
 class InterruptedRecordClient:
@@ -176,7 +176,7 @@ class InterruptedRecordClient:
 def test_ctrl_c_before_the_record_reply_stops_the_recording_the_daemon_started(capsys):
     client = InterruptedRecordClient(running())
     events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": 40, "dropped": 0, "complete": False})
-    assert _record(client, events, 6.0, "") == 130
+    assert record(client, events, 6.0, "") == 130
     out, err = capsys.readouterr()
     assert client.stops == 1 and out.strip() == PATH and "40 frames, 0 dropped (stopped early)" in err
 
@@ -189,7 +189,7 @@ def test_ctrl_c_before_the_record_reply_stops_the_recording_the_daemon_started(c
 def test_ctrl_c_before_the_record_reply_stops_nothing_that_is_not_its_own(started, before):
     client = InterruptedRecordClient(started, before)
     with pytest.raises(KeyboardInterrupt):
-        _record(client, ScriptedEvents(), 6.0, "")
+        record(client, ScriptedEvents(), 6.0, "")
     assert client.stops == 0
 
 
@@ -224,5 +224,5 @@ def test_ctrl_c_while_following_stops_the_recording_and_prints_its_path(capsys):
     client = FollowInterruptedClient()
     events = InterruptingEvents({"kind": "record_done", "path": PATH, "frames": 70, "dropped": 0,
                                  "complete": False})
-    assert _record(client, events, 6.0, "") == 130
+    assert record(client, events, 6.0, "") == 130
     assert client.stops == 1 and capsys.readouterr().out.strip() == PATH

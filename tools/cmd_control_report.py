@@ -9,8 +9,6 @@ when the whole time was covered, 1 when the run ended early, 130 on Ctrl-C.
 """
 from __future__ import annotations
 
-import contextlib
-import signal
 import sys
 import time
 from pathlib import Path
@@ -52,34 +50,23 @@ def _ready(status: dict, with_target: bool) -> None:
         raise ControlRunError(f"the daemon is in {status['mode']}: control starts from IDLE (`dnctl stop` first)")
 
 
-@contextlib.contextmanager
-def _sigint_deferred():
-    """Ctrl-C waits until the block is done (the files are whole); yields a list that holds a True if one came."""
-    came = []
-    previous = signal.signal(signal.SIGINT, lambda *_: came.append(True))
-    try:
-        yield came
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
 def control_report(args) -> int:
     from tqdm import tqdm
 
     from tools.cli import load_config_from
     from tools.client import Client, Telemetry
     from tools.control_run import (ControlFollower, ControlRunError, RunSetting, checked, control_figure, follow,
-                                   save_run, summary_line)
+                                   save_run, sigint_deferred, summary_line)
 
     config = load_config_from(args)
     png = Path(args.target).read_bytes() if args.target else None  # a missing file fails before anything
     out = Path(args.out)
-    follower = ControlFollower(args.seconds, from_target=png is not None)
     with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry, \
             tqdm(total=round(args.seconds, 1), unit="s", file=sys.stderr, dynamic_ncols=True,
                  bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s loop time") as bar:
         status = client.call("status")
         _ready(status, png is not None)
+        follower = ControlFollower(args.seconds, status["rate_hz"], from_target=png is not None)
 
         def progress(run) -> None:
             bar.update(round(min(args.seconds, run.cycles[-1]["time"] - run.start), 1) - bar.n)
@@ -101,7 +88,7 @@ def control_report(args) -> int:
     run = checked(follower.run)
     setting = RunSetting.from_status(status, str(Path(args.target).absolute()) if args.target else None,
                                      args.seconds)
-    with _sigint_deferred() as came:
+    with sigint_deferred() as came:
         summary = save_run(out, run, setting)
         control_figure(out / "control.png", [("target" if png is not None else "run", run)], setting.tau_max,
                        setting.horizon, _title(status))

@@ -10,7 +10,6 @@ import json
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -193,10 +192,12 @@ def cmd_control(args) -> int:
 
 def cmd_load_model(args) -> int:
     with _client(args) as client:
-        result = client.call("load_model", path=_absolute(args.path), method=args.method)
+        # method only when asked for: a daemon of an earlier version takes no such argument
+        chosen = {"method": args.method} if args.method else {}
+        result = client.call("load_model", path=_absolute(args.path), **chosen)
     note = "" if result.get("perception_matches", True) else " (warning: trained with other perception settings)"
     print(f"loaded {result['path']}: T={result['horizon']}, M={result['num_actuators']}, "
-          f"{result['channels']} channels, {result['image_size']} px, planner {result['method']}{note}")
+          f"{result['channels']} channels, {result['image_size']} px, planner {result.get('method', '?')}{note}")
     if result.get("beats_copy") is False:
         print("warning: on its held-out data this model predicts worse than copying the current image "
               "(`dnctl model info` has the figures): record longer or train longer before relying on it",
@@ -214,146 +215,12 @@ def cmd_reset_fault(args) -> int:
 
 def cmd_record(args) -> int:
     from tools.client import Client, Telemetry
+    from tools.recording_client import record
 
     config = _config(args)
     with Client.from_config(config) as client, Telemetry.from_config(config, topics=(b"event",)) as events:
         time.sleep(0.2)  # let the subscription reach the daemon before the recording starts
-        return _record(client, events, args.minutes, _absolute(args.out))
-
-
-def _record(client, events, minutes: float, out_dir: str) -> int:
-    """Start a recording, follow it with a progress bar and report it. A Ctrl-C at any point after the
-    request went out stops the recording it started (also one the daemon started before its reply came
-    back); a recording that is not ours is never stopped."""
-    from tqdm import tqdm
-
-    running = client.call("status")["recording"]
-    other = running["path"] if running else None  # already running before our request: never ours
-    path, bar, done = None, None, None
-    try:
-        path, total = _start_recording(client, minutes, out_dir, other)
-        print(f"recording {total} frames to {path}", file=sys.stderr)
-        bar = tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True)
-        done = _follow_recording(client, events, path, bar)
-    except KeyboardInterrupt:
-        path = path or _our_running_recording(client.call("status"), minutes, out_dir, other)
-        if path is None:
-            raise  # interrupted before the daemon started it: nothing to stop
-        bar = bar or tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True)
-        bar.write("stopping the recording ...", file=sys.stderr)  # stdout carries only the path
-        client.call("stop")
-        done = _follow_recording(client, events, path, bar)
-        _report_recording(done, path)
-        return 130
-    finally:
-        if bar is not None:
-            bar.close()
-    _report_recording(done, path)
-    return 0 if done and done.complete else 1
-
-
-def _our_running_recording(status: dict, minutes: float, out_dir: str, other: Optional[str]) -> Optional[str]:
-    """The path of the recording ``status`` shows running when it can be the one our ``record`` of
-    ``minutes`` into ``out_dir`` started: not ``other`` (the one running before we asked), of that length
-    and place, and not closing. Else None: it is another client's."""
-    from daemon.protocol import recording_frames
-
-    running = status["recording"]
-    if running is None or running["closing"] or running["path"] == other:
-        return None
-    if running["total"] != recording_frames(minutes, status["rate_hz"]):
-        return None
-    if out_dir and Path(running["path"]).parent != Path(out_dir):
-        return None
-    return running["path"]
-
-
-def _start_recording(client, minutes: float, out_dir: str, other: Optional[str] = None) -> tuple[str, int]:
-    """(path, frames) of the recording that ``record`` started. A retried request whose first reply was
-    lost is refused (bad_state, not IDLE) while the recording its first copy started runs: followed when
-    the running recording can be ours (``_our_running_recording``; ``other``: the recording that ran before
-    we asked), else the refusal stands (it is another's)."""
-    from tools.client import CommandFailed
-
-    retries = client.retries
-    try:
-        started = client.call("record", minutes=minutes, out_dir=out_dir)
-    except CommandFailed as error:
-        if error.code != "bad_state" or client.retries == retries:
-            raise  # refused at the first attempt: another recording, CONTROL or FAULT
-        status = client.call("status")
-        path = _our_running_recording(status, minutes, out_dir, other)
-        if path is None:
-            raise
-        return path, status["recording"]["total"]
-    return started["path"], started["frames"]
-
-
-@dataclass(frozen=True)
-class RecordingOutcome:
-    """How a recording ended, as far as the client learnt: frames written and dropped (None when only the
-    fault is known), whether it completed, the daemon's fault text and the recorder's error (a write that
-    failed, a full disk; "" if none)."""
-
-    frames: Optional[int]
-    dropped: int
-    complete: bool
-    fault: str = ""
-    error: str = ""
-
-
-def _follow_recording(client, events, path: str, bar, clock=time.monotonic) -> RecordingOutcome:
-    """Progress until the recording at ``path`` ends: its record_done event, or (if events were lost)
-    the status saying it is no longer recording, or the daemon no longer answering or restarted. A fault
-    or a stop of the daemon on the way is kept as the reason."""
-    from tools.client import DaemonUnavailable
-
-    last_poll, reason, pid = clock(), "", None
-    kept = "what it wrote is kept, `dnctl dataset info` checks it"
-    while True:
-        item = events.receive(0.5)
-        if item is not None:
-            message = item[1]
-            if message.get("kind") == "fault":
-                reason = f"the daemon faulted: {message['reason']}"
-            elif message.get("kind") == "stopping":
-                reason = f"the daemon stopped ({message['reason']})"
-            elif message.get("path") == path and message.get("kind") in ("record_progress", "record_done"):
-                bar.set_postfix(dropped=message["dropped"], refresh=False)
-                bar.update(message["frames"] - bar.n)  # one redraw per message
-                if message["kind"] == "record_done":
-                    return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]),
-                                            reason, str((message.get("summary") or {}).get("error") or ""))
-        if clock() - last_poll > 2.0:
-            last_poll = clock()
-            try:
-                status = client.call("status")
-            except DaemonUnavailable:
-                return RecordingOutcome(None, 0, False, reason or f"the daemon no longer answers (killed?); {kept}")
-            pid = status["pid"] if pid is None else pid
-            if status["pid"] != pid:  # systemd restarted it between two polls
-                return RecordingOutcome(None, 0, False, f"the daemon restarted (pid {pid} -> {status['pid']}); {kept}")
-            if status["recording"] is None or status["recording"]["path"] != path:
-                last = status["last_recording"] or {}
-                fault = f"the daemon faulted: {status['fault']}" if status["fault"] else reason
-                if last.get("path") == path:
-                    bar.update(last["frames"] - bar.n)
-                    return RecordingOutcome(last["frames"], last["dropped"], bool(last["complete"]), fault)
-                return RecordingOutcome(None, 0, False, fault or f"the daemon no longer knows this recording; {kept}")
-
-
-def _report_recording(done: Optional[RecordingOutcome], path: str) -> None:
-    if done and done.fault:
-        print(done.fault, file=sys.stderr)
-    if done and done.error:
-        print(f"the recorder stopped writing: {done.error}", file=sys.stderr)
-    if done and done.frames is not None:
-        print(f"{done.frames} frames, {done.dropped} dropped{'' if done.complete else ' (stopped early)'}",
-              file=sys.stderr)
-    if done and done.frames == 0:
-        print("nothing was recorded", file=sys.stderr)
-    else:
-        print(path)
+        return record(client, events, args.minutes, _absolute(args.out))
 
 
 def cmd_watch(args) -> int:

@@ -211,7 +211,7 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
             time.sleep(0.3)  # the subscription reaches the daemon before the first target
             for name, path in targets:
                 dnctl(config_path, "set-target", str(path))
-                runs.append((name, follow_control(telemetry, options.control_seconds)))
+                runs.append((name, follow_control(telemetry, options.control_seconds, config.daemon.rate_hz)))
         dnctl(config_path, "stop")
         with Client.from_config(config) as client:
             status = client.call("status")

@@ -1,19 +1,21 @@
-"""``dnctl experiment``: the paper's control experiments (its Figs. 8 and 10) through the daemon, on the real
-robot as in simulation.
+"""``dnctl experiment``: the paper's control experiments (its Figs. 8 and 11) through the daemon, on the real
+robot as in simulation (docs/method.md).
 
-For one target: No Optimization episodes (random torque exactly as recorded: `record` for the episode's
-length), then for every model (a horizon T each) and initialiser, episodes of CONTROL toward the target
-(`load_model` with that method, `set_target`, `stop`), each from rest: before every episode the daemon
-idles with torque off for ``--settle-s`` seconds of loop time. Every CONTROL episode is a
-`dnctl control-report` directory and every No Optimization episode a recording, so `dnctl rate-report`
-reads them too. The Rate(th) curves pool each setting's episodes (th10 from No Optimization's frames).
+For one target, in rounds: a No Optimization episode (random torque exactly as recorded: `record` for the
+episode's length), then for every model (a horizon T each) and initialiser a CONTROL episode toward the
+target (`load_model` with that method, `set_target`, `stop`), each from rest (DaemonSteps.settle). Every
+CONTROL episode is a `dnctl control-report` directory and every No Optimization episode a recording, so
+`dnctl rate-report` reads them too. The Rate(th) curves pool each setting's episodes (th10 from No
+Optimization's frames). Anything unexpected stops the experiment with torque off.
 
 Writes DIR/baseline/ (recordings), DIR/runs/<model>-<method>-<e>/ (control reports), DIR/rate.png (a panel
 per model, a curve per method and No Optimization's), DIR/rate.json and DIR/table.md.
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -21,6 +23,7 @@ from pathlib import Path
 
 from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
+from tools.control_run import sigint_deferred
 
 SILENCE_S = 5.0
 
@@ -42,7 +45,6 @@ class SettingRate:
     chamfer_median: float
     largest_shortfall: float
     shortfall_at_px: float
-    ended_early: int
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -63,58 +65,108 @@ def register(subparsers, common) -> None:
     parser.add_argument("--episodes", type=positive_int, default=5, help="episodes per setting (default 5)")
     parser.add_argument("--seconds", type=positive_float, default=10.0, help="loop seconds per episode (default 10)")
     parser.add_argument("--settle-s", type=positive_float, default=5.0,
-                        help="loop seconds with torque off before each episode, so it starts from rest (default 5)")
+                        help="before each episode, at least this many loop seconds with torque off, and until "
+                        "the joints are still: it starts from rest (default 5)")
     parser.add_argument("--out", required=True, metavar="DIR", help="where the episodes and figures go")
     parser.set_defaults(run=experiment)
 
 
-class Daemon:
+REST_RAD_S = 0.05    # every joint slower than this ...
+REST_HOLD_S = 1.0    # ... for this long (loop time): the object is at rest
+REST_LIMIT_S = 60.0  # beyond --settle-s: an object that never comes to rest stops the experiment
+
+
+class DaemonSteps:
     """The steps of an experiment, as requests to the daemon. client: tools.client.Client; telemetry:
-    tools.client.Telemetry subscribed to every topic."""
+    tools.client.Telemetry subscribed to every topic. The daemon must stay the one the experiment began
+    with (its pid) and keep the model the experiment loaded: anything else stops the experiment."""
 
     def __init__(self, client, telemetry):
         self.client, self.telemetry = client, telemetry
+        status = client.call("status")
+        self.pid, self.rate_hz = status["pid"], float(status["rate_hz"])
+        self.model = None  # (path, method) of the model loaded last
+
+    def _checked_status(self) -> dict:
+        status = self.client.call("status")
+        if status["pid"] != self.pid:
+            raise ExperimentError(f"the daemon restarted (pid {self.pid} -> {status['pid']}) during the experiment")
+        model = status["model"]
+        if self.model is not None and (model is None or (model["path"], model["method"]) != self.model):
+            raise ExperimentError(f"the loaded model changed to {model and (model['path'], model['method'])} "
+                                  f"during the experiment (another client?); it had loaded {self.model}")
+        return status
+
+    def load(self, model: Path, method: str) -> dict:
+        """load_model with ``method``; the reply. Warns about a model of other perception settings or one
+        that predicts worse than copying."""
+        result = self.client.call("load_model", path=str(model), method=method)
+        self.model = (str(model), method)
+        if result.get("perception_matches") is False:
+            print(f"warning: {model.name} was trained with other perception settings than the daemon's",
+                  file=sys.stderr)
+        if result.get("beats_copy") is False:
+            print(f"warning: {model.name} predicts its held-out images worse than copying the current image",
+                  file=sys.stderr)
+        return result
 
     def settle(self, seconds: float) -> None:
-        """Wait in IDLE (torque off) for ``seconds`` of loop time: the object comes to rest."""
-        begun = None
+        """Wait in IDLE (torque off) at least ``seconds`` of loop time, and until every joint has turned
+        slower than REST_RAD_S for REST_HOLD_S: the episode starts from rest."""
+        begun = still_since = None
         while True:
-            status = self.client.call("status")
+            status = self._checked_status()
             if status["mode"] != "IDLE":
                 raise ExperimentError(f"the daemon left IDLE for {status['mode']} between episodes"
                                       + (f": {status['fault']}" if status["fault"] else " (another client?)"))
-            begun = status["time"] if begun is None else begun
-            if status["time"] - begun >= seconds:
+            now = status["time"]
+            begun = now if begun is None else begun
+            velocity = (status["joint"] or {}).get("velocity")
+            still = velocity is not None and max(abs(v) for v in velocity) < REST_RAD_S
+            still_since = (still_since if still_since is not None else now) if still else None
+            if now - begun >= seconds and still_since is not None and now - still_since >= REST_HOLD_S:
                 return
+            if now - begun > seconds + REST_LIMIT_S:
+                raise ExperimentError(f"the object did not come to rest within {seconds + REST_LIMIT_S:g} s "
+                                      f"(joint velocity {velocity} rad/s): check the set-up")
             time.sleep(0.05)
 
     def no_optimization(self, seconds: float, out_dir: Path) -> str:
         """One No Optimization episode: a recording of ``seconds`` into ``out_dir``; its path."""
-        from tools.cmd_daemon import _follow_recording, _start_recording
+        from tools.recording_client import follow_recording, start_recording
 
         out_dir.mkdir(parents=True, exist_ok=True)
-        path, _ = _start_recording(self.client, seconds / 60.0, str(out_dir.absolute()))
-        done = _follow_recording(self.client, self.telemetry, path, _NoBar())
+        path, _ = start_recording(self.client, seconds / 60.0, str(out_dir.absolute()))
+        done = follow_recording(self.client, self.telemetry, path, _NoBar())
         if not done or not done.complete:
             raise ExperimentError(f"the No Optimization episode {path} ended early: "
                                   f"{(done.fault if done else '') or 'see dnctl dataset info'}")
         return path
 
-    def control(self, png: bytes, seconds: float, setting, out_dir: Path):
-        """One CONTROL episode toward the target: set it, follow ``seconds``, stop; its RunSummary."""
-        from tools.control_run import ControlFollower, checked, follow, save_run
+    def control(self, png: bytes, seconds: float, setting, out_dir: Path, title: str):
+        """One CONTROL episode toward the target: set it, follow ``seconds``, stop; written as `dnctl
+        control-report` writes a run (its figure titled ``title``). Its RunSummary. An episode that ends
+        early stops the experiment."""
+        from tools.control_run import ControlFollower, checked, control_figure, follow, save_run
 
-        follower = ControlFollower(seconds)
+        self._checked_status()
+        follower = ControlFollower(seconds, self.rate_hz)
         if not self.client.call("set_target", png=png)["control"]:
             raise ExperimentError("the target was stored but control did not start: `dnctl status` says why")
         follower.switch_no_later_than(self.client.call("status")["cycle"])
         follow(self.telemetry, follower, silence_s=SILENCE_S)
         self.client.call("stop")
-        return save_run(out_dir, checked(follower.run), setting)
+        if follower.run.ended:
+            raise ExperimentError(f"a CONTROL episode ended early: {follower.run.ended}")
+        run = checked(follower.run)
+        with sigint_deferred():  # the episode's files are whole, or the episode is not there
+            summary = save_run(out_dir, run, setting)
+            control_figure(out_dir / "control.png", [("target", run)], setting.tau_max, setting.horizon, title)
+        return summary
 
 
 class _NoBar:
-    """What _follow_recording updates, for an episode that shows no bar of its own."""
+    """What follow_recording updates, for an episode that shows no bar of its own."""
 
     n = 0
 
@@ -145,45 +197,55 @@ def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None
     plt.close(figure)
 
 
-def _episodes(args, daemon: Daemon, models, methods, png: bytes, out: Path) -> tuple[list, dict]:
-    """Run every episode: (No Optimization recordings, {(model, method): [(run_dir, RunSummary)]})."""
+def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path) -> tuple[list, dict]:
+    """Run every episode, in rounds (round e: No Optimization, then every model and initialiser), so that a
+    slow drift of the set-up (light, motor temperature) falls on every setting alike. Returns (No
+    Optimization recordings, {(model, method): [(run_dir, RunSummary)]})."""
     from tqdm import tqdm
 
     from tools.control_run import RunSetting
 
     episodes = args.episodes
+    for model in models:  # every model checked against the hardware before any episode
+        daemon.load(model, methods[0])
     baseline_paths, runs = [], {}
     with tqdm(total=episodes * (1 + len(models) * len(methods)), desc="episodes", unit="ep", file=sys.stderr,
               dynamic_ncols=True) as bar:
         for e in range(episodes):
-            bar.set_postfix_str(f"No Optimization {e + 1}/{episodes}", refresh=False)
+            bar.set_postfix_str(f"round {e + 1}/{episodes}: No Optimization", refresh=False)
             daemon.settle(args.settle_s)
             baseline_paths.append(daemon.no_optimization(args.seconds, out / "baseline"))
             bar.update(1)
-        for model in models:
-            for method in methods:
-                daemon.client.call("load_model", path=str(model), method=method)
-                setting = RunSetting.from_status(daemon.client.call("status"), str(Path(args.target).absolute()),
-                                                 args.seconds)
-                for e in range(episodes):
-                    bar.set_postfix_str(f"{model.stem} {method} {e + 1}/{episodes}", refresh=False)
+            for model in models:
+                for method in methods:
+                    bar.set_postfix_str(f"round {e + 1}/{episodes}: {model.stem} {method}", refresh=False)
+                    daemon.load(model, method)
+                    setting = RunSetting.from_status(daemon.client.call("status"),
+                                                     str(Path(args.target).absolute()), args.seconds)
                     daemon.settle(args.settle_s)
                     run_dir = out / "runs" / f"{model.stem}-{method}-{e}"
+                    title = f"{model.stem} (T = {setting.horizon}), {method}, episode {e + 1} of {episodes}"
                     runs.setdefault((model, method), []).append(
-                        (run_dir, daemon.control(png, args.seconds, setting, run_dir)))
+                        (run_dir, daemon.control(png, args.seconds, setting, run_dir, title)))
                     bar.update(1)
     return baseline_paths, runs
+
+
+def _same_seeds(recordings) -> bool:
+    """Whether two of the No Optimization recordings drew the same random torque (record.seed fixed)."""
+    seeds = [json.loads((Path(path) / "meta.json").read_text()).get("metadata", {}).get("seed") for path in recordings]
+    return len(set(seeds)) < len(seeds)
 
 
 def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: dict) -> list[str]:
     """rate.png, rate.json and table.md from the episodes; the table's lines."""
     import numpy as np
 
-    from tools.cmd_rate_report import baseline_chamfers, run_chamfers
-    from tools.rate_metrics import ABOVE_TOLERANCE, largest_shortfall, rate, th10
+    from tools.control_run import run_chamfers
+    from tools.rate_metrics import ABOVE_TOLERANCE, largest_shortfall, rate, recording_chamfers, th10
 
     first_run = next(iter(runs.values()))[0][0]
-    baseline = baseline_chamfers(baseline_paths, run_chamfers(first_run)[1])
+    baseline = recording_chamfers(baseline_paths, run_chamfers(first_run)[1])
     threshold = th10(baseline)
     rates, per_model = [], {}
     for (model, method), episodes_run in runs.items():
@@ -191,7 +253,7 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
         shortfall, at = largest_shortfall(chamfers, baseline)
         rates.append(SettingRate(model.stem, horizons[model], method, len(episodes_run), int(chamfers.size),
                                  float(rate(chamfers, np.array([threshold]))[0]), float(np.median(chamfers)),
-                                 shortfall, at, sum(1 for _, summary in episodes_run if summary.ended)))
+                                 shortfall, at))
         per_model.setdefault(f"{model.stem} (T = {horizons[model]})", {})[method] = chamfers
     rate_figure(out / "rate.png", per_model, baseline, threshold)
     document = {"target_png": str(Path(args.target).absolute()), "th10": threshold, "episodes": args.episodes,
@@ -199,15 +261,29 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
                 "baseline_frames": int(baseline.size), "settings": [asdict(r) for r in rates]}
     (out / "rate.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
     lines = [f"th10 = {threshold:.0f} px (No Optimization, {args.episodes} episodes of {args.seconds:g} s)", "",
-             "| model | T | method | Rate(th10) | median chamfer (px) | below No Optimization's | ended early |",
-             "|---|---|---|---|---|---|---|"]
+             "| model | T | method | Rate(th10) | median chamfer (px) | below No Optimization's |",
+             "|---|---|---|---|---|---|"]
     for r in rates:
         below = ("nowhere" if r.largest_shortfall <= ABOVE_TOLERANCE + 1e-9
                  else f"by {r.largest_shortfall:.3f} at {r.shortfall_at_px:.0f} px")
         lines.append(f"| {r.model} | {r.horizon} | {r.method} | {r.rate_th10:.2f} | {r.chamfer_median:.0f} | "
-                     f"{below} | {r.ended_early} |")
+                     f"{below} |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     return lines
+
+
+@contextlib.contextmanager
+def _signals_interrupt():
+    """SIGTERM and SIGHUP (a closed terminal, an ssh session gone) raise KeyboardInterrupt as Ctrl-C does,
+    so that the experiment stops the daemon's CONTROL before it ends."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def experiment(args) -> int:
@@ -236,11 +312,18 @@ def experiment(args) -> int:
             raise ExperimentError(f"the daemon is in {status['mode']}: the experiment starts from IDLE "
                                   "(`dnctl stop`, or `dnctl reset-fault` after a fault)")
         time.sleep(0.3)  # the subscription reaches the daemon before the first episode
-        try:
-            baseline_paths, runs = _episodes(args, Daemon(client, telemetry), models, methods, png, out)
-        except BaseException:
-            client.call("stop")  # an interrupted or refused episode leaves the motors torque-off (IDLE)
-            raise
+        with _signals_interrupt():
+            try:
+                baseline_paths, runs = _episodes(args, DaemonSteps(client, telemetry), models, methods, png, out)
+            except BaseException:
+                with sigint_deferred():
+                    client.call("stop")  # a refused, failed or interrupted episode: torque off (IDLE)
+                print(f"the experiment stopped; the episodes it finished are in {out} (`dnctl rate-report` reads "
+                      "them)", file=sys.stderr)
+                raise
+    if _same_seeds(baseline_paths):
+        print("warning: the No Optimization episodes drew the same random torque (the daemon's record.seed is "
+              "fixed; -1 draws a fresh one per recording)", file=sys.stderr)
     lines = _write_rates(args, out, baseline_paths, runs, horizons)
     print("\n".join(lines), file=sys.stderr)
     print(out / "rate.png")

@@ -50,60 +50,6 @@ def register(subparsers, common) -> None:
     parser.set_defaults(run=rate_report)
 
 
-def run_chamfers(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(chamfers (K,) px of the run's CONTROL cycles that had one, target (S, S) bool) of a control-report
-    directory."""
-    import numpy as np
-
-    cycles_path, images_path = run_dir / "cycles.jsonl", run_dir / "images.npz"
-    for path in (cycles_path, images_path):
-        if not path.is_file():
-            raise RateReportError(f"{run_dir}: no {path.name} (not a `dnctl control-report` directory?)")
-    chamfers = []
-    with open(cycles_path) as stream:
-        for number, line in enumerate(stream, 1):
-            try:
-                value = json.loads(line).get("chamfer")
-            except (ValueError, AttributeError) as error:
-                raise RateReportError(f"{cycles_path}:{number}: not a cycle record ({error})") from None
-            if isinstance(value, (int, float)) and np.isfinite(value):
-                chamfers.append(float(value))
-    if not chamfers:
-        raise RateReportError(f"{cycles_path}: no cycle with a chamfer")
-    with np.load(images_path) as images:
-        targets = images["target"] > 127
-    if len(targets) == 0:
-        raise RateReportError(f"{run_dir}: the run has no images, so its target is unknown (images come every "
-                              "daemon.image_every cycles: follow the run longer)")
-    if not all(np.array_equal(targets[0], t) for t in targets[1:]):
-        raise RateReportError(f"{run_dir}: the target changed during the run; report each target's runs apart")
-    return np.array(chamfers), targets[0]
-
-
-def baseline_chamfers(recordings, target: np.ndarray) -> np.ndarray:
-    """Every recorded frame's chamfer to ``target`` (the recordings pooled), with a progress bar."""
-    import numpy as np
-    from tqdm import tqdm
-
-    from model.dataset import open_dataset
-    from model.perception import chamfers_to
-
-    datasets = [open_dataset(path, repair=False) for path in recordings]
-    for path, dataset in zip(recordings, datasets):
-        if dataset.binary.shape[1:] != target.shape:
-            raise RateReportError(f"{path}: its images are {dataset.binary.shape[1]} px, the runs' "
-                                  f"{target.shape[0]} px: record with the daemon's perception settings")
-    chamfers = []
-    with tqdm(total=len(datasets), desc="baseline recordings", unit="recording", file=sys.stderr) as bar:
-        for dataset in datasets:
-            chamfers.append(chamfers_to(target, dataset.binary))
-            bar.update(1)
-    chamfers = np.concatenate(chamfers)
-    if not chamfers.size:
-        raise RateReportError("the baseline recordings hold no frame")
-    return chamfers
-
-
 def rate_figure(path: Path, named: dict, baseline: np.ndarray, threshold: float) -> None:
     """named: run name -> chamfers. Rate(th) per run and the baseline's (dashed), th10 dotted."""
     import matplotlib
@@ -141,7 +87,8 @@ def compare(named: dict, baseline: np.ndarray) -> tuple[float, list[RunRate]]:
 def rate_report(args) -> int:
     import numpy as np
 
-    from tools.rate_metrics import ABOVE_TOLERANCE
+    from tools.control_run import run_chamfers
+    from tools.rate_metrics import ABOVE_TOLERANCE, recording_chamfers
 
     named, target = {}, None
     for run in args.runs:
@@ -153,7 +100,7 @@ def rate_report(args) -> int:
         if target is not None and not np.array_equal(target, run_target):
             raise RateReportError(f"{run}: another target than {args.runs[0]}'s; report each target's runs apart")
         target = run_target
-    baseline = baseline_chamfers(args.baseline, target)
+    baseline = recording_chamfers(args.baseline, target)
     threshold, rates = compare(named, baseline)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -6,11 +6,13 @@ time has passed or the run ended early (`ended` says why: the daemon left CONTRO
 silent). It starts at the `target` event of a target switch or, when following a run already under way, at
 the first CONTROL cycle. ``save_run`` writes DIR/cycles.jsonl, DIR/images.npz and DIR/summary.json
 (docs/data.md); ``control_figure`` draws the current images and the predictions over time with the target
-outlined, and the chamfer and torque over time (the paper's Figs. 7 and 9).
+outlined, and the chamfer and torque over time (the paper's Figs. 7 and 10).
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -60,14 +62,17 @@ def _decoded(message: dict, name: str):
 class ControlFollower:
     """Builds a ControlRun from the telemetry messages given to ``add``; ``done`` once it has ended.
 
-    seconds: loop time to cover from the start. from_target: start at the next `target` event (a target
+    seconds: loop time to cover from the start, ``round(seconds * rate_hz)`` cycles (counted by `index`, so a
+    lost message does not lengthen the run; as many as a recording of that length has frames).
+    from_target: start at the next `target` event (a target
     switch this client asked for): the cycle it names (its `index`) is the first toward the new target.
     Else start at the first CONTROL cycle (a run under way). Another target event after the start ends the
     run: its cycles would be toward two targets.
     """
 
-    def __init__(self, seconds: float, from_target: bool = True):
+    def __init__(self, seconds: float, rate_hz: float, from_target: bool = True):
         self.seconds = float(seconds)
+        self.cycles = max(1, round(self.seconds * float(rate_hz)))
         self.from_target = from_target
         self.run = ControlRun()
         self.done = False
@@ -115,7 +120,7 @@ class ControlFollower:
                           + (f" ({self._reason})" if self._reason else ""))
                 return
             run.cycles.append(message)
-            if message["time"] >= run.start + self.seconds:
+            if index >= run.start_index + self.cycles - 1:
                 self.done = True
 
     def silence(self, seconds: float) -> None:
@@ -157,11 +162,11 @@ def follow(telemetry, follower: ControlFollower, *, start_timeout_s: float = 10.
             follower.give_up(f"no CONTROL run started within {start_timeout_s:g} s")
 
 
-def follow_control(telemetry, seconds: float, *, from_target: bool = True, start_timeout_s: float = 10.0,
-                   silence_s: float = 5.0) -> ControlRun:
+def follow_control(telemetry, seconds: float, rate_hz: float, *, from_target: bool = True,
+                   start_timeout_s: float = 10.0, silence_s: float = 5.0) -> ControlRun:
     """The ControlRun of ``seconds`` that ``telemetry`` shows next (see ControlFollower and follow).
     Raises ControlRunError when no CONTROL cycle came."""
-    follower = ControlFollower(seconds, from_target)
+    follower = ControlFollower(seconds, rate_hz, from_target)
     follow(telemetry, follower, start_timeout_s=start_timeout_s, silence_s=silence_s)
     return checked(follower.run)
 
@@ -176,12 +181,13 @@ def checked(run: ControlRun) -> ControlRun:
 
 @dataclass(frozen=True)
 class RunSetting:
-    """What ran (summary.json): the model (path, horizon T), the devices and scene, tau_max (Nm per
-    actuator), the loop rate and image size S from the daemon's status; the target PNG given (None: the
-    run under way) and the seconds asked for."""
+    """What ran (summary.json): the model (path, horizon T, the planner's initialiser), the devices and
+    scene, tau_max (Nm per actuator), the loop rate and image size S from the daemon's status; the target
+    PNG given (None: the run under way) and the seconds asked for."""
 
     model_path: str
     horizon: int
+    method: str
     camera: str
     motors: str
     scene: Optional[str]
@@ -194,6 +200,7 @@ class RunSetting:
     @classmethod
     def from_status(cls, status: dict, target_png: Optional[str], seconds: float) -> "RunSetting":
         return cls(model_path=status["model"]["path"], horizon=int(status["model"]["horizon"]),
+                   method=str(status["model"]["method"]),
                    camera=status["camera"], motors=status["motors"], scene=status["scene"],
                    tau_max=tuple(status["tau_max"]), rate_hz=float(status["rate_hz"]),
                    image_size=int(status["image_size"]), target_png=target_png, seconds_asked=float(seconds))
@@ -261,8 +268,8 @@ def summary_line(name: str, summary: RunSummary) -> str:
     """One printed line: where the chamfer went, planning time, what was lost."""
     plan = ("-" if summary.plan_ms_p50 is None else f"{summary.plan_ms_p50:.1f}/{summary.plan_ms_p99:.1f} ms")
     improved = "-" if summary.improved is None else f"{summary.improved:.0%}"
-    line = (f"{name}: chamfer {_px(summary.chamfer_first)} at the start, median {_px(summary.chamfer_median_second_half)}"
-            f" over the second half, least {_px(summary.chamfer_min)}; plan {plan} p50/p99; step improved "
+    line = (f"{name}: chamfer {_px(summary.chamfer_first)} at the start, median "
+            f"{_px(summary.chamfer_median_second_half)} over the second half, least {_px(summary.chamfer_min)}; plan {plan} p50/p99; step improved "
             f"{improved}; {summary.cycles} cycles in {summary.seconds:.1f} s, {summary.lost} lost, "
             f"{summary.overruns} overruns")
     return line + (f"; ended early: {summary.ended}" if summary.ended else "")
@@ -294,6 +301,36 @@ def save_run(out_dir: Path, run: ControlRun, setting: RunSetting) -> RunSummary:
                         predicted=stack(lambda i: blank if i.predicted is None else i.predicted),
                         has_prediction=np.array([i.predicted is not None for i in images], bool))
     return summary
+
+
+def run_chamfers(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(chamfers (K,) px of the run's CONTROL cycles that had one, target (S, S) bool) of a control-report
+    directory."""
+    import numpy as np
+
+    cycles_path, images_path = run_dir / "cycles.jsonl", run_dir / "images.npz"
+    for path in (cycles_path, images_path):
+        if not path.is_file():
+            raise ControlRunError(f"{run_dir}: no {path.name} (not a `dnctl control-report` directory?)")
+    chamfers = []
+    with open(cycles_path) as stream:
+        for number, line in enumerate(stream, 1):
+            try:
+                value = json.loads(line).get("chamfer")
+            except (ValueError, AttributeError) as error:
+                raise ControlRunError(f"{cycles_path}:{number}: not a cycle record ({error})") from None
+            if isinstance(value, (int, float)) and np.isfinite(value):
+                chamfers.append(float(value))
+    if not chamfers:
+        raise ControlRunError(f"{cycles_path}: no cycle with a chamfer")
+    with np.load(images_path) as images:
+        targets = images["target"] > 127
+    if len(targets) == 0:
+        raise ControlRunError(f"{run_dir}: the run has no images, so its target is unknown (images come every "
+                              "daemon.image_every cycles: follow the run longer)")
+    if not all(np.array_equal(targets[0], t) for t in targets[1:]):
+        raise ControlRunError(f"{run_dir}: the target changed during the run; report each target's runs apart")
+    return np.array(chamfers), targets[0]
 
 
 def control_figure(path: Path, runs: list, tau_max, horizon: int, title: str) -> None:
@@ -358,3 +395,14 @@ def control_figure(path: Path, runs: list, tau_max, horizon: int, title: str) ->
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
+
+
+@contextlib.contextmanager
+def sigint_deferred():
+    """Ctrl-C waits until the block is done (the files are whole); yields a list that holds a True if one came."""
+    came = []
+    previous = signal.signal(signal.SIGINT, lambda *_: came.append(True))
+    try:
+        yield came
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -1,4 +1,4 @@
-"""Rate(th), the paper's measure of how well a target image is realised (its Figs. 8 and 10), and how two
+"""Rate(th), the paper's measure of how well a target image is realised (its Figs. 8 and 11), and how two
 Rate curves compare, and one panel of Rate curves: `dnctl eval`, `dnctl rate-report` and `dnctl experiment`
 use it.
 
@@ -7,11 +7,19 @@ which No Optimization (random torque) spends 10% of its frames.
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
+
+from drivers.errors import DnctlError
 
 # A Rate curve "lies above" No Optimization's when it is nowhere lower by more than this (1% of the frames:
 # at thresholds near 0 a random swing through the target can give No Optimization a handful of frames).
 ABOVE_TOLERANCE = 0.01
+
+
+class RecordingMismatch(DnctlError):
+    """A baseline recording that cannot be compared with the runs (another image size, no frames)."""
 
 
 def rate(chamfers: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
@@ -53,3 +61,26 @@ def draw_rates(axis, grid: np.ndarray, curves: dict, reference: np.ndarray, thre
     axis.set_ylabel("Rate(th)")
     axis.set_ylim(0, 1.02)
     axis.grid(alpha=0.3)
+
+
+def recording_chamfers(recordings, target: np.ndarray) -> np.ndarray:
+    """Every recorded frame's chamfer to ``target`` (the recordings pooled), with a progress bar."""
+    from tqdm import tqdm
+
+    from model.dataset import open_dataset
+    from model.perception import chamfers_to
+
+    datasets = [open_dataset(path, repair=False) for path in recordings]
+    for path, dataset in zip(recordings, datasets):
+        if dataset.binary.shape[1:] != target.shape:
+            raise RecordingMismatch(f"{path}: its images are {dataset.binary.shape[1]} px, the runs' "
+                                  f"{target.shape[0]} px: record with the daemon's perception settings")
+    chamfers = []
+    with tqdm(total=len(datasets), desc="baseline recordings", unit="recording", file=sys.stderr) as bar:
+        for dataset in datasets:
+            chamfers.append(chamfers_to(target, dataset.binary))
+            bar.update(1)
+    chamfers = np.concatenate(chamfers)
+    if not chamfers.size:
+        raise RecordingMismatch("the baseline recordings hold no frame")
+    return chamfers

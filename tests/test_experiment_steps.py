@@ -1,0 +1,56 @@
+"""dnctl experiment's steps against a scripted daemon status (tools/cmd_experiment.DaemonSteps): an episode
+starts only from rest, and a daemon that restarted or changed model stops the experiment."""
+from __future__ import annotations
+
+import pytest
+
+from tools.cmd_experiment import REST_HOLD_S, DaemonSteps, ExperimentError
+
+
+class ScriptedDaemon:
+    """Answers `status` from a list of (time, velocity) and counts the calls; pid and model as given."""
+
+    def __init__(self, samples, pid=7, model=("/m.pt", "mixed"), pids=None):
+        self.samples = list(samples)
+        self.pid, self.pids = pid, list(pids or [])
+        self.model = model
+
+    def call(self, cmd, **args):
+        time, velocity = self.samples.pop(0) if len(self.samples) > 1 else self.samples[0]
+        pid = self.pids.pop(0) if self.pids else self.pid
+        return {"pid": pid, "rate_hz": 30.0, "mode": "IDLE", "fault": None, "time": time,
+                "joint": {"velocity": [velocity]},
+                "model": None if self.model is None else {"path": self.model[0], "method": self.model[1]}}
+
+
+def steps(daemon):
+    s = DaemonSteps(daemon, telemetry=None)
+    s.model = daemon.model
+    return s
+
+
+def test_settle_waits_until_the_joint_has_been_still_for_the_hold_time(monkeypatch):
+    monkeypatch.setattr("time.sleep", lambda s: None)
+    # moving until 6 s, then still: done once the hold time has passed after 6 s (and at least 2 s)
+    samples = [(0.1 * k, 0.8 if 0.1 * k < 6.0 else 0.0) for k in range(200)]
+    daemon = ScriptedDaemon([samples[0]] + samples)
+    steps(daemon).settle(2.0)
+    finished = samples[200 - len(daemon.samples)][0]
+    assert 6.0 + REST_HOLD_S <= finished < 6.0 + REST_HOLD_S + 0.25
+
+
+def test_settle_gives_up_on_an_object_that_never_rests(monkeypatch):
+    monkeypatch.setattr("time.sleep", lambda s: None)
+    daemon = ScriptedDaemon([(0.0, 1.0)] + [(1.0 * k, 1.0) for k in range(200)])
+    with pytest.raises(ExperimentError, match="did not come to rest"):
+        steps(daemon).settle(1.0)
+
+
+def test_a_restarted_daemon_or_another_model_stops_the_experiment(monkeypatch):
+    monkeypatch.setattr("time.sleep", lambda s: None)
+    with pytest.raises(ExperimentError, match=r"the daemon restarted \(pid 7 -> 8\)"):
+        steps(ScriptedDaemon([(0.0, 0.0)], pids=[7, 8])).settle(1.0)
+    changed = steps(ScriptedDaemon([(0.0, 0.0)], model=("/m.pt", "shift")))
+    changed.model = ("/m.pt", "mixed")
+    with pytest.raises(ExperimentError, match="the loaded model changed"):
+        changed.settle(1.0)
