@@ -54,3 +54,15 @@ def test_a_restarted_daemon_or_another_model_stops_the_experiment(monkeypatch):
     changed.model = ("/m.pt", "mixed")
     with pytest.raises(ExperimentError, match="the loaded model changed"):
         changed.settle(1.0)
+
+
+def test_a_stop_that_cannot_be_sent_warns_instead_of_hiding_why_the_experiment_stopped(capsys):
+    from tools.client import DaemonUnavailable
+    from tools.cmd_experiment import _stop
+
+    class Gone:
+        def call(self, cmd, **args):
+            raise DaemonUnavailable("no dnctl daemon answers")
+
+    _stop(Gone())
+    assert "could not stop the daemon (no dnctl daemon answers)" in capsys.readouterr().err

@@ -286,6 +286,16 @@ def _signals_interrupt():
             signal.signal(signum, handler)
 
 
+def _stop(client) -> None:
+    """Send `stop`; when the daemon cannot take it, say what that means for the motors (the original error
+    is what the user sees)."""
+    try:
+        client.call("stop")
+    except DnctlError as error:
+        print(f"warning: could not stop the daemon ({error}): if it still runs, `dnctl stop`; the motors' Bus "
+              "Watchdog turns their torque off once no daemon writes", file=sys.stderr)
+
+
 def experiment(args) -> int:
     from model.config import PLANNER_METHODS
     from model.loading import read_metadata
@@ -317,7 +327,7 @@ def experiment(args) -> int:
                 baseline_paths, runs = _episodes(args, DaemonSteps(client, telemetry), models, methods, png, out)
             except BaseException:
                 with sigint_deferred():
-                    client.call("stop")  # a refused, failed or interrupted episode: torque off (IDLE)
+                    _stop(client)  # a refused, failed or interrupted episode: torque off (IDLE)
                 print(f"the experiment stopped; the episodes it finished are in {out} (`dnctl rate-report` reads "
                       "them)", file=sys.stderr)
                 raise
