@@ -55,8 +55,8 @@ def control_report(args) -> int:
 
     from tools.cli import load_config_from
     from tools.client import Client, Telemetry
-    from tools.control_run import (ControlFollower, ControlRunError, RunSetting, checked, control_figure, follow,
-                                   save_run, sigint_deferred, summary_line)
+    from tools.control_run import (ControlFollower, RunSetting, checked, control_figure, follow,
+                                   save_run, sigint_deferred, summary_line, switch_target)
 
     config = load_config_from(args)
     png = Path(args.target).read_bytes() if args.target else None  # a missing file fails before anything
@@ -74,10 +74,7 @@ def control_report(args) -> int:
         try:
             time.sleep(0.3)  # the subscription reaches the daemon before the switch (ZeroMQ's slow joiner)
             if png is not None:
-                if not client.call("set_target", png=png)["control"]:
-                    raise ControlRunError("the target was stored but control did not start: `dnctl status` "
-                                          "says why")
-                follower.switch_no_later_than(client.call("status")["cycle"])
+                switch_target(client, follower, png)
             follow(telemetry, follower, silence_s=SILENCE_S, on_cycle=progress)
         except KeyboardInterrupt:
             follower.interrupt()

@@ -29,7 +29,7 @@ import numpy as np
 
 from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
-from tools.rate_metrics import ABOVE_TOLERANCE, draw_rates, largest_shortfall, rate, th10
+from tools.rate_metrics import ABOVE_TOLERANCE, draw_rates, largest_shortfall, rate, th10, within_tolerance
 
 HORIZONS = (5, 10, 15)
 NO_OPTIMIZATION = "none"
@@ -280,7 +280,7 @@ def setting_summary(result: SettingResult, threshold: float, reference_frames: n
         rate_th10_per_episode=tuple(float(rate(c, np.array([threshold]))[0]) for c in result.chamfer),
         chamfer_mean=float(frames.mean()), chamfer_median=float(np.median(frames)),
         chamfer_min=float(frames.min()),
-        above_no_optimization=shortfall <= ABOVE_TOLERANCE + 1e-9,  # a count of exactly 1% is within it
+        above_no_optimization=within_tolerance(shortfall),
         largest_shortfall=shortfall, shortfall_at_px=shortfall_at,
         rate_area_gain=float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
         plan_ms_median=float(np.median(plan_ms)), plan_ms_p99=float(np.percentile(plan_ms, 99)),

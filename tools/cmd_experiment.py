@@ -133,11 +133,14 @@ class DaemonSteps:
 
     def no_optimization(self, seconds: float, out_dir: Path) -> str:
         """One No Optimization episode: a recording of ``seconds`` into ``out_dir``; its path."""
+        from tqdm import tqdm
+
         from tools.recording_client import follow_recording, start_recording
 
         out_dir.mkdir(parents=True, exist_ok=True)
         path, _ = start_recording(self.client, seconds / 60.0, str(out_dir.absolute()))
-        done = follow_recording(self.client, self.telemetry, path, _NoBar())
+        with tqdm(disable=True) as no_bar:  # the experiment's own bar counts episodes
+            done = follow_recording(self.client, self.telemetry, path, no_bar)
         if not done or not done.complete:
             raise ExperimentError(f"the No Optimization episode {path} ended early: "
                                   f"{(done.fault if done else '') or 'see dnctl dataset info'}")
@@ -145,36 +148,21 @@ class DaemonSteps:
 
     def control(self, png: bytes, seconds: float, setting, out_dir: Path, title: str):
         """One CONTROL episode toward the target: set it, follow ``seconds``, stop; written as `dnctl
-        control-report` writes a run (its figure titled ``title``). Its RunSummary. An episode that ends
-        early stops the experiment."""
-        from tools.control_run import ControlFollower, checked, control_figure, follow, save_run
+        control-report` writes a run (its figure titled ``title``). An episode that ends early stops the
+        experiment."""
+        from tools.control_run import ControlFollower, checked, control_figure, follow, save_run, switch_target
 
         self._checked_status()
         follower = ControlFollower(seconds, self.rate_hz)
-        if not self.client.call("set_target", png=png)["control"]:
-            raise ExperimentError("the target was stored but control did not start: `dnctl status` says why")
-        follower.switch_no_later_than(self.client.call("status")["cycle"])
+        switch_target(self.client, follower, png)
         follow(self.telemetry, follower, silence_s=SILENCE_S)
         self.client.call("stop")
         if follower.run.ended:
             raise ExperimentError(f"a CONTROL episode ended early: {follower.run.ended}")
         run = checked(follower.run)
         with sigint_deferred():  # the episode's files are whole, or the episode is not there
-            summary = save_run(out_dir, run, setting)
+            save_run(out_dir, run, setting)
             control_figure(out_dir / "control.png", [("target", run)], setting.tau_max, setting.horizon, title)
-        return summary
-
-
-class _NoBar:
-    """What follow_recording updates, for an episode that shows no bar of its own."""
-
-    n = 0
-
-    def update(self, k):
-        self.n += k
-
-    def set_postfix(self, refresh=True, **_):
-        pass
 
 
 def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None:
@@ -200,7 +188,7 @@ def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None
 def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path) -> tuple[list, dict]:
     """Run every episode, in rounds (round e: No Optimization, then every model and initialiser), so that a
     slow drift of the set-up (light, motor temperature) falls on every setting alike. Returns (No
-    Optimization recordings, {(model, method): [(run_dir, RunSummary)]})."""
+    Optimization recordings, {(model, method): [run_dir]})."""
     from tqdm import tqdm
 
     from tools.control_run import RunSetting
@@ -225,8 +213,8 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path)
                     daemon.settle(args.settle_s)
                     run_dir = out / "runs" / f"{model.stem}-{method}-{e}"
                     title = f"{model.stem} (T = {setting.horizon}), {method}, episode {e + 1} of {episodes}"
-                    runs.setdefault((model, method), []).append(
-                        (run_dir, daemon.control(png, args.seconds, setting, run_dir, title)))
+                    daemon.control(png, args.seconds, setting, run_dir, title)
+                    runs.setdefault((model, method), []).append(run_dir)
                     bar.update(1)
     return baseline_paths, runs
 
@@ -242,14 +230,15 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
     import numpy as np
 
     from tools.control_run import run_chamfers
-    from tools.rate_metrics import ABOVE_TOLERANCE, largest_shortfall, rate, recording_chamfers, th10
+    from tools.rate_metrics import largest_shortfall, rate, recording_chamfers, th10, within_tolerance
 
-    first_run = next(iter(runs.values()))[0][0]
-    baseline = recording_chamfers(baseline_paths, run_chamfers(first_run)[1])
+    measured = {setting: [run_chamfers(run_dir) for run_dir in dirs] for setting, dirs in runs.items()}
+    target = next(iter(measured.values()))[0][1]
+    baseline = recording_chamfers(baseline_paths, target)
     threshold = th10(baseline)
     rates, per_model = [], {}
-    for (model, method), episodes_run in runs.items():
-        chamfers = np.concatenate([run_chamfers(run_dir)[0] for run_dir, _ in episodes_run])
+    for (model, method), episodes_run in measured.items():
+        chamfers = np.concatenate([chamfers for chamfers, _ in episodes_run])
         shortfall, at = largest_shortfall(chamfers, baseline)
         rates.append(SettingRate(model.stem, horizons[model], method, len(episodes_run), int(chamfers.size),
                                  float(rate(chamfers, np.array([threshold]))[0]), float(np.median(chamfers)),
@@ -264,7 +253,7 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
              "| model | T | method | Rate(th10) | median chamfer (px) | below No Optimization's |",
              "|---|---|---|---|---|---|"]
     for r in rates:
-        below = ("nowhere" if r.largest_shortfall <= ABOVE_TOLERANCE + 1e-9
+        below = ("nowhere" if within_tolerance(r.largest_shortfall)
                  else f"by {r.largest_shortfall:.3f} at {r.shortfall_at_px:.0f} px")
         lines.append(f"| {r.model} | {r.horizon} | {r.method} | {r.rate_th10:.2f} | {r.chamfer_median:.0f} | "
                      f"{below} |")

@@ -88,7 +88,7 @@ def rate_report(args) -> int:
     import numpy as np
 
     from tools.control_run import run_chamfers
-    from tools.rate_metrics import ABOVE_TOLERANCE, recording_chamfers
+    from tools.rate_metrics import recording_chamfers, within_tolerance
 
     named, target = {}, None
     for run in args.runs:
@@ -110,7 +110,7 @@ def rate_report(args) -> int:
     (out / "rate.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
     print(f"th10 {threshold:.0f} px (No Optimization: {baseline.size} recorded frames)", file=sys.stderr)
     for r in rates:
-        side = ("above No Optimization's everywhere" if r.largest_shortfall <= ABOVE_TOLERANCE + 1e-9 else
+        side = ("above No Optimization's everywhere" if within_tolerance(r.largest_shortfall) else
                 f"{r.largest_shortfall:.3f} below No Optimization's at {r.shortfall_at_px:.0f} px")
         print(f"{r.name}: Rate(th10) {r.rate_th10:.2f} over {r.frames} frames, median chamfer "
               f"{r.chamfer_median:.0f} px; its curve is {side}", file=sys.stderr)

@@ -143,6 +143,15 @@ class ControlFollower:
         self.done = True
 
 
+def switch_target(client, follower: ControlFollower, png: bytes) -> None:
+    """Set the target ``png`` through ``client`` (tools.client.Client) and tell ``follower`` the cycle by
+    which the switch happened (its fallback should the target event be missed). ControlRunError if control
+    did not start."""
+    if not client.call("set_target", png=png)["control"]:
+        raise ControlRunError("the target was stored but control did not start: `dnctl status` says why")
+    follower.switch_no_later_than(client.call("status")["cycle"])
+
+
 def follow(telemetry, follower: ControlFollower, *, start_timeout_s: float = 10.0, silence_s: float = 5.0,
            on_cycle: Optional[Callable[[ControlRun], None]] = None) -> None:
     """Give ``follower`` what ``telemetry`` (tools.client.Telemetry) receives until it is done: the run
@@ -269,9 +278,9 @@ def summary_line(name: str, summary: RunSummary) -> str:
     plan = ("-" if summary.plan_ms_p50 is None else f"{summary.plan_ms_p50:.1f}/{summary.plan_ms_p99:.1f} ms")
     improved = "-" if summary.improved is None else f"{summary.improved:.0%}"
     line = (f"{name}: chamfer {_px(summary.chamfer_first)} at the start, median "
-            f"{_px(summary.chamfer_median_second_half)} over the second half, least {_px(summary.chamfer_min)}; plan {plan} p50/p99; step improved "
-            f"{improved}; {summary.cycles} cycles in {summary.seconds:.1f} s, {summary.lost} lost, "
-            f"{summary.overruns} overruns")
+            f"{_px(summary.chamfer_median_second_half)} over the second half, least {_px(summary.chamfer_min)}; "
+            f"plan {plan} p50/p99; step improved {improved}; {summary.cycles} cycles in {summary.seconds:.1f} s, "
+            f"{summary.lost} lost, {summary.overruns} overruns")
     return line + (f"; ended early: {summary.ended}" if summary.ended else "")
 
 

@@ -22,6 +22,12 @@ class RecordingMismatch(DnctlError):
     """A baseline recording that cannot be compared with the runs (another image size, no frames)."""
 
 
+def within_tolerance(shortfall: float) -> bool:
+    """Whether a curve whose largest shortfall below No Optimization's is ``shortfall`` lies above it
+    (ABOVE_TOLERANCE; a count of exactly 1% is within it)."""
+    return shortfall <= ABOVE_TOLERANCE + 1e-9
+
+
 def rate(chamfers: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     """Rate(th) for each threshold: the fraction of frames whose chamfer is below th (the paper's)."""
     ordered = np.sort(np.asarray(chamfers, np.float64))
