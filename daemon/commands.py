@@ -20,12 +20,10 @@ from daemon import protocol
 from daemon.assembly import clock_name, hardware_spec
 from daemon.loop import ControlLoop, LoopStatus, ModelInfo
 from daemon.protocol import ErrorCode, ProtocolError
-from daemon.records import Mode
+from daemon.records import FAULT_HINT, Mode
 from daemon.telemetry import float_list
 
 log = logging.getLogger("dnctl.commands")
-# What a user in FAULT does next, appended to refusals there.
-FAULT_HINT = " (`dnctl status` says why; `dnctl reset-fault` once the cause is fixed)"
 
 
 def status_result(status: LoopStatus, static: dict) -> dict:

@@ -22,6 +22,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from drivers.config import CameraConfig, MotorsConfig, require
 from drivers.errors import ConfigError
+from drivers.registry import check_backend_types
 from model.config import PerceptionConfig, PlannerConfig, TrainConfig
 from sim_backend.config import SimConfig
 
@@ -131,6 +132,12 @@ class Config:
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
 
     def __post_init__(self):
+        # Checks across sections, so that a config that loads can also start (``dnctl config show``).
+        check_backend_types(self.camera.type, self.motors.type)
+        x, y, width, height = self.perception.roi
+        if width and (x + width > self.camera.width or y + height > self.camera.height):
+            raise ConfigError("perception.roi", f"{self.perception.roi} (x, y, width, height) reaches past the "
+                              f"{self.camera.width}x{self.camera.height} frame of camera.width x camera.height")
         # Every cycle's read and write feed the Bus Watchdog: shorter than two periods, one late cycle trips it.
         period_ms = 1000.0 / self.daemon.rate_hz
         if self.motors.type == "dynamixel" and 0 < self.motors.watchdog_ms < 2 * period_ms:

@@ -53,7 +53,7 @@ from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
 from daemon.recorder import RecordingSummary
 from daemon.records import (
-    TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
+    FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
     ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow,
 )
 from daemon.safety import SafetyFilter, UnsafeCommand
@@ -726,7 +726,8 @@ class ControlLoop:
             raise ModeError("control needs a target: set one first (`dnctl set-target FILE.png`, request set_target)",
                             code=ErrorCode.NO_TARGET)
         if self._mode not in (Mode.IDLE, Mode.CONTROL):
-            raise ModeError(f"control needs IDLE; the daemon is in {self._mode.value}")
+            raise ModeError(f"control needs IDLE; the daemon is in {self._mode.value}"
+                            + (FAULT_HINT if self._mode is Mode.FAULT else " (`dnctl stop` first)"))
         if self._mode is Mode.IDLE:
             self._control_policy.reset()
         self._policy = self._control_policy
@@ -747,7 +748,10 @@ class ControlLoop:
         if self._mode in (Mode.RECORD, Mode.CONTROL):  # it changes every image from here on: not mid-run
             raise ModeError(f"capture_background needs IDLE; the daemon is in {self._mode.value} (stop it first, "
                             "then take the object out of view)")
-        if self._frame is None or self._mode is Mode.FAULT:
+        if self._mode is Mode.FAULT:
+            raise ModeError("capture_background needs a camera frame; the daemon is in FAULT" + FAULT_HINT,
+                            code=ErrorCode.NO_FRAME)
+        if self._frame is None:
             raise ModeError("no camera frame yet", code=ErrorCode.NO_FRAME)
         frame = self._camera.empty_scene() or self._frame
         self._perception.set_background(frame)
@@ -764,7 +768,9 @@ class ControlLoop:
         self.heartbeat.excuse(time.monotonic() + RESET_FAULT_MAX_S)
         try:
             at_normal_priority(self._reconnect)
-        except DeviceError as error:
+        except Exception as error:  # a device that still fails, or a driver's own bug: FAULT stays, with why
+            if not isinstance(error, DeviceError):
+                log.exception("reset_fault: reconnecting the devices raised")
             self._fault = f"{type(error).__name__}: {error}"
             self._emit(Faulted(self._fault, type(error).__name__))
             return self._mode
@@ -779,8 +785,10 @@ class ControlLoop:
 
     def _reconnect(self) -> None:
         """Disconnect and connect both devices again, then clear the motors' latched faults (torque off)."""
-        self._motors.disconnect()
-        self._camera.disconnect()
+        try:
+            self._motors.disconnect()
+        finally:  # the camera is closed even when the motors' disconnect raised
+            self._camera.disconnect()
         self._camera.connect()
         self._camera.activate()
         self._motors.connect()

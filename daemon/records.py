@@ -20,6 +20,9 @@ class Mode(enum.Enum):
     FAULT = "FAULT"        # torque off, devices not used until reset_fault
 
 
+# What a user in FAULT does next, appended to refusals there.
+FAULT_HINT = " (`dnctl status` says why; `dnctl reset-fault` once the cause is fixed)"
+
 # The state machine: which mode may follow which (docs/protocol.md, "Modes").
 TRANSITIONS: dict[Mode, frozenset] = {
     Mode.IDLE: frozenset({Mode.RECORD, Mode.CONTROL, Mode.FAULT}),

@@ -64,6 +64,12 @@ def _entry(table: dict[str, Backend], kind: str, type_name: str) -> Backend:
         raise ConfigError(f"{kind}.type", f"unknown backend {type_name!r}; known: {sorted(table)}") from None
 
 
+def check_backend_types(camera_type: str, motors_type: str) -> None:
+    """ConfigError naming the key if either backend name is unknown."""
+    _entry(CAMERA_BACKENDS, "camera", camera_type)
+    _entry(MOTOR_BUS_BACKENDS, "motors", motors_type)
+
+
 def _load(target: str) -> Callable:
     module_name, _, attribute = target.partition(":")
     return getattr(importlib.import_module(module_name), attribute)

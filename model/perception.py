@@ -374,6 +374,9 @@ def target_from_png(data: bytes, perception: Perception,
     if image.dtype != np.uint8:
         raise PerceptionError(f"target: expected an 8-bit PNG, got {image.dtype}")
     if image.ndim == 3 and image.shape[2] == 4:
+        if np.any(image[:, :, 3] < 255):  # what lies under a transparent pixel is a guess: object or not
+            raise PerceptionError("target: the PNG has transparent pixels, so which pixels are the object is "
+                                  "ambiguous: save it without transparency (flattened, no alpha channel)")
         image = image[:, :, :3]
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
@@ -393,8 +396,9 @@ def target_from_png(data: bytes, perception: Perception,
         elif set(values.tolist()) <= {0, 255}:
             mask = (image // 255).astype(np.uint8)
         else:
+            shown = ", ".join(str(v) for v in values[:6]) + (", ..." if len(values) > 6 else "")
             raise PerceptionError(f"target: a {size}x{size} PNG must be binary (0/1 or 0/255); it has "
-                                  f"{len(values)} grey levels")
+                                  f"{len(values)} grey levels ({shown})")
         if not mask.any():
             raise PerceptionError("target: the mask is empty (no object pixel)")
         return mask

@@ -34,6 +34,12 @@ def test_file_then_overrides(tmp_path, monkeypatch):
     ("camera.depth=3", "camera.depth"),
     ("record.dtau_max=nan", "record.dtau_max"),
     (["camera.type=\"realsense\"", "camera.fps=90"], "camera.fps"),  # the D435's colour stops at 60
+    # across sections: what used to load and then fail at start, or in the first cycle
+    ("camera.type=bogus", "camera.type"),
+    (["motors.type=bogus", "sim.clock=lockstep"], "motors.type"),  # the name first, then the clock's needs
+    (["camera.width=320", "camera.height=240"], "perception.roi"),
+    ("motors.torque_offset=[0.5]", "motors.torque_offset"),  # above every model's tau_max
+    (["motors.model=XM430-W350", "motors.torque_offset=[0.25]"], "motors.torque_offset"),  # W350's: 0.2 Nm
 ])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(ConfigError) as caught:
@@ -80,3 +86,10 @@ def test_load_config_with_sections_reads_and_checks_only_those(tmp_path):
     assert config.camera.fps == Config().camera.fps
     with pytest.raises(ConfigError, match="motors"):
         load_config(path, ["motors.ids=oops"], sections=("motors",))  # what is read is still checked
+
+
+def test_a_roi_inside_the_frame_and_a_small_offset_load():
+    config = load_config(None, ["camera.width=320", "camera.height=240", "perception.roi=[40, 0, 240, 240]",
+                                "motors.torque_offset=[0.01]"])
+    assert config.perception.roi == (40, 0, 240, 240) and config.motors.torque_offset == (0.01,)
+    assert load_config(None, ["camera.width=320", "camera.height=240", "perception.roi=[0, 0, 0, 0]"])

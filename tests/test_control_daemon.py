@@ -184,3 +184,9 @@ def test_experiment_refuses_unknown_methods_and_a_daemon_not_idle(daemon, model_
     assert result.returncode == 2 and "the daemon is in CONTROL: the experiment starts from IDLE" in result.stderr
     daemon.dnctl("stop", check=True)
     assert not (tmp_path / "e").exists()
+    from model.export import export_untrained
+    two_motors = export_untrained(tmp_path / "m2.pt", num_actuators=2)
+    result = daemon.dnctl("experiment", "--target", png, "--models", str(two_motors), "--out", str(tmp_path / "e"))
+    assert result.returncode != 0 and "model_mismatch" in result.stderr
+    assert "the experiment stopped before its first episode" in result.stderr and not (tmp_path / "e").exists()
+    assert daemon.status()["mode"] == "IDLE"

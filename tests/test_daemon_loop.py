@@ -63,10 +63,11 @@ class Recorder:
         return [e.kind for e in self.events]
 
 
-def make_loop(clock=None, rate_limit=0.0, stale=0.5, camera_cls=FakeCamera, chamfer=stub_chamfer):
+def make_loop(clock=None, rate_limit=0.0, stale=0.5, camera_cls=FakeCamera, chamfer=stub_chamfer,
+              motors_cls=FakeMotorBus):
     clock = clock or LockstepClock()
     camera = camera_cls(CameraConfig(type="fake"), clock=clock.now)
-    motors = FakeMotorBus(MotorsConfig(type="fake", ids=(1, 2), tau_max=TAU), clock=clock.now)
+    motors = motors_cls(MotorsConfig(type="fake", ids=(1, 2), tau_max=TAU), clock=clock.now)
     sink = Recorder()
     loop = ControlLoop(clock=clock, camera=camera, motors=motors, perception=StubPerception(),
                        safety=SafetyFilter(motors.tau_max, rate_limit, stale), period=PERIOD,
@@ -336,6 +337,36 @@ def test_device_error_faults_and_reset_fault_recovers():
     finally:
         FlakyCamera.broken = False
     assert [e.kind for e in sink.events].count("fault") == 2
+
+
+class MotorsWhoseCloseRaises(FakeMotorBus):
+    """The first disconnect raises a bare non-DeviceError, as a driver bug (or a library error it missed)."""
+    raised = False
+
+    def _disconnect(self):
+        super()._disconnect()
+        if not self.raised:
+            self.raised = True
+            raise RuntimeError("close failed in the driver")
+
+
+def test_a_reset_fault_whose_disconnect_raises_keeps_fault_with_the_reason_and_the_next_one_recovers():
+    loop, motors, _ = make_loop(camera_cls=FlakyCamera, motors_cls=MotorsWhoseCloseRaises)
+    try:
+        with loop:
+            loop.run(cycles=1)
+            FlakyCamera.broken = True
+            loop.run(cycles=1)
+            FlakyCamera.broken = False
+            assert loop.mode is Mode.FAULT
+            assert loop.reset_fault() is Mode.FAULT  # not an internal error of the command: FAULT, with why
+            assert "RuntimeError: close failed in the driver" in loop.status().fault
+            assert motors.raised and not motors.torque_enabled
+            assert loop.reset_fault() is Mode.IDLE
+            loop.run(cycles=2)
+            assert loop.mode is Mode.IDLE and loop.status().fault is None
+    finally:
+        FlakyCamera.broken = False
 
 
 class SlowToReconnectCamera(FlakyCamera):

@@ -236,7 +236,8 @@ def test_shipped_unit_rule_and_example_config(tmp_path):
     assert float(settings["WatchdogSec"]) >= 2 * load_config(ROOT / "systemd" / "dnctl.toml").daemon.watchdog_stall_s
     assert settings["ExecStopPost"].endswith("dnctl torque-off")
     assert settings["RuntimeDirectoryMode"] == "0750" and settings["NoNewPrivileges"] == "yes"
-    for forbidden in ("CPUSchedulingPolicy", "PrivateDevices", "ProtectKernelTunables", "MemoryDenyWriteExecute"):
+    for forbidden in ("CPUSchedulingPolicy", "PrivateDevices", "ProtectKernelTunables", "MemoryDenyWriteExecute",
+                      "ProtectClock", "DevicePolicy"):  # each breaks the daemon: the unit says how
         assert forbidden not in settings
     rule = (ROOT / "systemd" / "99-dnctl-ftdi.rules").read_text()
     assert 'DRIVER=="ftdi_sio", ATTR{latency_timer}="1"' in rule

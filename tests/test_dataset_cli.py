@@ -56,6 +56,18 @@ def test_info_of_a_non_recording_is_a_clear_error(tmp_path, capsys):
     assert "not a dnctl recording" in capsys.readouterr().err
 
 
+def test_the_folder_record_out_wrote_into_names_its_recordings(tmp_path, capsys):
+    write(tmp_path / "rod-20261223-101500", range(3))
+    assert main(["dataset", "info", str(tmp_path)]) == 2
+    assert "it holds the recording(s) rod-20261223-101500: give one of them" in capsys.readouterr().err
+
+
+def test_train_on_a_folder_that_is_no_recording_says_so_not_that_out_lies_inside_it(tmp_path, capsys):
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "m.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "not a dnctl recording" in err and "inside the recording" not in err
+
+
 def test_preview_writes_a_png(tmp_path, capsys):
     write(tmp_path / "rec", range(30), depth=True)
     out = tmp_path / "sheet.png"

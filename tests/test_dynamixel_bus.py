@@ -3,6 +3,7 @@ read + one sync write per cycle, the bus watchdog, tolerated and fatal communica
 errors, reboot, and the shipped contract checker."""
 import logging
 import sys
+import termios
 import threading
 import time
 
@@ -51,8 +52,9 @@ class PortTrouble:
     """Wraps the port handlers the bus creates (the real SDK PortHandler on the emulator's pty).
     ``short_sync_writes``: that many SYNC WRITE packets write nothing (the SDK then returns COMM_TX_FAIL).
     ``lost_goal_writes``: that many single WRITEs of Goal Current never reach the motors (no status reply).
-    ``unplugged``: every read, write and flush raises SerialException (an OSError), as pyserial does once
-    the U2D2 is pulled out; ``port_calls_until_unplugged``: unplug after that many more calls."""
+    ``unplugged``: the serial port fails as pyserial's does once the U2D2 is pulled out: reads and writes
+    raise SerialException (an OSError), the input flush at the start of each transaction termios.error;
+    ``port_calls_until_unplugged``: unplug after that many more calls."""
 
     def __init__(self, monkeypatch):
         self.short_sync_writes = 0
@@ -81,21 +83,35 @@ class PortTrouble:
                 return read(length)
 
             def clear_port():
-                self._port_call()
-                return clear()
+                if not self._unplug_due():
+                    return clear()
+                tty = handler.ser
+                tty.reset_input_buffer = hung_up_flush  # what tcflush does on the tty of a removed adapter
+                try:
+                    return clear()
+                finally:
+                    del tty.reset_input_buffer
 
             handler.writePort, handler.readPort, handler.clearPort = write_port, read_port, clear_port
             return handler
 
         monkeypatch.setattr(bus_module, "make_port_handler", make)
 
-    def _port_call(self):
+    def _unplug_due(self) -> bool:
+        """Counts one port call; whether the adapter is unplugged for it."""
         if self.port_calls_until_unplugged is not None:
             self.port_calls_until_unplugged -= 1
             if self.port_calls_until_unplugged < 0:
                 self.unplugged, self.port_calls_until_unplugged = True, None
-        if self.unplugged:
+        return self.unplugged
+
+    def _port_call(self):
+        if self._unplug_due():
             raise serial.SerialException("write failed: [Errno 5] Input/output error")
+
+
+def hung_up_flush():
+    raise termios.error(5, "Input/output error")
 
 
 @pytest.fixture

@@ -298,12 +298,22 @@ def test_a_png_claiming_a_huge_size_is_refused_before_it_is_decoded():
     assert target_from_png(with_claimed_size(colour.tobytes(), 640, 480), perception).any()
 
 
+def test_an_opaque_rgba_png_reads_as_its_colour_channels():
+    perception = Perception(PerceptionConfig())
+    mask = np.eye(S, dtype=np.uint8)
+    grey = np.repeat((mask * 255)[:, :, None], 3, axis=2)
+    assert np.array_equal(target_from_png(png(np.dstack([grey, np.full((S, S), 255, np.uint8)])), perception), mask)
+
+
 def test_target_from_png_rejects_wrong_shape_grey_levels_colour_and_empty():
     perception = Perception(PerceptionConfig())
     for image, message in [
         (np.zeros((100, 100), np.uint8), "neither"),
         (np.zeros((S, S + 1), np.uint8), "neither"),
-        ((np.arange(S * S).reshape(S, S) % 7 * 30).astype(np.uint8), "grey levels"),
+        ((np.arange(S * S).reshape(S, S) % 7 * 30).astype(np.uint8),
+         r"7 grey levels \(0, 30, 60, 90, 120, 150, \.\.\.\)"),
+        ((np.arange(S * S).reshape(S, S) % 2 * 127).astype(np.uint8), r"2 grey levels \(0, 127\)"),
+        (np.dstack([np.full((S, S, 3), 255, np.uint8), np.eye(S, dtype=np.uint8) * 255]), "transparent pixels"),
         (np.dstack([np.zeros((S, S), np.uint8), np.full((S, S), 255, np.uint8), np.zeros((S, S), np.uint8)]),
          "colour"),
         (np.zeros((S, S), np.uint8), "empty"),

@@ -105,6 +105,28 @@ def test_repeated_timeouts_lead_to_a_hardware_reset_and_reconnection():
         assert source.hardware_resets >= 1 and source.starts >= 2
 
 
+class SlowToWarmUp(SoftwareD435):
+    """Delivers its first frame only ``WARM_UP_S`` after start(), as a D435 after power-up can."""
+    WARM_UP_S = 0.4
+
+    def start(self):
+        self._started_at = time.monotonic()
+        super().start()
+
+    def wait(self, timeout_ms):
+        frames = super().wait(timeout_ms)
+        return frames if time.monotonic() - self._started_at >= self.WARM_UP_S else None
+
+
+def test_timeouts_during_the_warm_up_do_not_reset_the_camera():
+    cam, source = camera(frame_timeout_ms=50, reset_after_timeouts=2, source_type=SlowToWarmUp)
+    with cam:  # 8 timeouts of 50 ms before the first frame: no reset, connect just waits
+        cam.read()
+        assert cam.stats.timeouts >= 4 and cam.stats.resets == 0 and source.hardware_resets == 0
+        source.stall()  # once frames have come, timeouts in a row do reset it
+        assert wait_until(lambda: cam.stats.resets >= 1)
+
+
 class CameraNotBackYet(SoftwareD435):
     """The first start() after a stop fails (the camera has not re-enumerated yet); wait() while stopped
     raises AttributeError, as PipelineSource once did."""

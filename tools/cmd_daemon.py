@@ -37,8 +37,9 @@ def register(subparsers, common) -> None:
         "(the empty scene)")
     parser = add("record", cmd_record, "record random-torque data; waits with a progress bar (Ctrl-C stops)")
     parser.add_argument("--minutes", type=positive_float, required=True, help="recording length in minutes")
-    parser.add_argument("--out", metavar="DIR", default="", help="output directory (default: "
-                        "<daemon.state_dir>/recordings on the daemon's side)")
+    parser.add_argument("--out", metavar="DIR", default="", help="directory the recording is made in, as "
+                        "DIR/<scene>-<date>-<time> (printed at the end; default: <daemon.state_dir>/recordings "
+                        "on the daemon's side)")
     add("stop", cmd_stop, "stop recording or control: back to IDLE, torque off")
     add("control", cmd_control, "start control toward the stored target (needs a model)")
     parser = add("load-model", cmd_load_model, "load an exported model (checked against the hardware)")

@@ -317,8 +317,11 @@ def experiment(args) -> int:
             except BaseException:
                 with sigint_deferred():
                     _stop(client)  # a refused, failed or interrupted episode: torque off (IDLE)
-                print(f"the experiment stopped; the episodes it finished are in {out} (`dnctl rate-report` reads "
-                      "them)", file=sys.stderr)
+                if any(out.glob("baseline/*")) or any(out.glob("runs/*")):
+                    print(f"the experiment stopped; the episodes it finished are in {out} (`dnctl rate-report` "
+                          "reads them)", file=sys.stderr)
+                else:
+                    print("the experiment stopped before its first episode", file=sys.stderr)
                 raise
     if _same_seeds(baseline_paths):
         print("warning: the No Optimization episodes drew the same random torque (the daemon's record.seed is "

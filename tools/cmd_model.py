@@ -89,6 +89,8 @@ def _refuse_overwriting(args, checkpoint: str) -> None:
                             "checkpoint")
     for dataset in args.datasets:
         recording = Path(dataset).resolve()
+        if not (recording / "meta.json").exists():
+            continue  # not a recording at all: opening it says so
         for what, path in outputs.items():
             resolved = path.resolve()
             if resolved == recording or recording in resolved.parents:

@@ -12,12 +12,15 @@
   wakes about every 0.5 ms instead of spinning a core without pause.
 - exclusive open: a second process (``dnctl motors read`` while the daemon runs) gets a clear "port busy"
   instead of interleaving packets with the daemon.
+- errors: every failure of the port is an OSError (pyserial's SerialException), also the flush at the start of
+  each transaction, which pyserial lets out as termios.error once the U2D2 is unplugged.
 """
 from __future__ import annotations
 
 import functools
 import os
 import select
+import termios
 import time
 from pathlib import Path
 from typing import Optional
@@ -61,13 +64,24 @@ def _port_handler_class(sdk):
                 select.select([self.ser.fileno()], [], [], POLL_WAIT_S)
             return self.ser.read(length)
 
+        def clearPort(self):  # noqa: N802
+            self._flush_input()
+
+        def _flush_input(self):
+            # pyserial flushes with termios.tcflush, which raises termios.error (not an OSError) on the hung-up
+            # tty an unplugged U2D2 leaves; as SerialException it is a port error like a failed read or write.
+            try:
+                self.ser.reset_input_buffer()
+            except termios.error as error:
+                raise serial.SerialException(f"flushing the port failed: {error}") from error
+
         def setupPort(self, cflag_baud):  # noqa: N802
             if self.is_open:
                 self.closePort()
             self.ser = serial.Serial(port=self.port_name, baudrate=self.baudrate, bytesize=serial.EIGHTBITS,
                                      timeout=0, exclusive=self.exclusive)
             self.is_open = True
-            self.ser.reset_input_buffer()
+            self._flush_input()
             self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
             return True
 

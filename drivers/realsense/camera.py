@@ -9,8 +9,8 @@ system_time domain, the D435 default with global time enabled) the capture time 
 ``now - (wall time - frame time)``, clamped to [now - 1 s, now]; otherwise the arrival time is used.
 read() raises DeviceTimeoutError when no frame has arrived yet or the newest one is older than
 ``max_frame_age_s`` (the loop turns that into a fault). After ``reset_after_timeouts`` consecutive wait
-timeouts the grabber hardware-resets the camera and opens it again (``stats.resets``); frame numbers stay
-increasing across the reconnection. A failed reconnection (camera unplugged, not back yet) is retried after
+timeouts (counted from the first frame on: connect() waits out the warm-up) the grabber hardware-resets
+the camera and opens it again (``stats.resets``); frame numbers stay increasing across the reconnection. A failed reconnection (camera unplugged, not back yet) is retried after
 a pause of ``frame_timeout_ms`` (at most 1 s) until it works or the camera is disconnected. Any error from
 the source is counted (``stats.errors``), kept in ``stats.last_error`` and logged once per episode (until
 frames flow again): the grabber does not end while the camera is connected (a bug in it is logged, and
@@ -223,7 +223,9 @@ class RealSenseCamera(Camera):
                 return
             if frames is None:
                 self._timeouts += 1
-                timeouts_in_a_row += 1
+                # Not before the first frame: a D435's warm-up can take seconds, which connect() waits out
+                # (FIRST_FRAME_TIMEOUT_S) and a hardware reset in the middle of it would only prolong.
+                timeouts_in_a_row += self._first.is_set()
                 if timeouts_in_a_row >= self._config.reset_after_timeouts:
                     timeouts_in_a_row = 0
                     log.warning("camera: %d frame timeouts in a row on %s: hardware reset and reconnect",
