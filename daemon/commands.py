@@ -196,10 +196,10 @@ class Commands:
 
 
 def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
     try:
-        from importlib.metadata import version
         return version("dnctl")
-    except Exception:  # not installed (a bare checkout)
+    except PackageNotFoundError:  # not installed (a bare checkout)
         return "unknown"
 
 

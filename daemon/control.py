@@ -20,6 +20,7 @@ from typing import Optional
 import numpy as np
 
 from daemon.policy import ControlPolicy, PolicyOutput
+from daemon.records import Mode
 from daemon.safety import UnsafeCommand
 from model.perception import network_input
 
@@ -159,7 +160,7 @@ class TraceSink:
         self._target: Optional[np.ndarray] = None
 
     def __call__(self, record) -> None:
-        if record.mode.value != "CONTROL" or record.percept is None:
+        if record.mode is not Mode.CONTROL or record.percept is None:
             return
         output = record.output
         loss_before = math.nan if output is None or output.loss_before is None else output.loss_before

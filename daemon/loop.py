@@ -104,7 +104,7 @@ class FrameWriter(Protocol):
 @dataclass(frozen=True)
 class ModelInfo:
     """The loaded model as `status` reports it: file, T, M, input channels, image side, and the planner's
-    initialiser (None for a policy without a planner)."""
+    initialiser (None where the caller does not name one: a policy without a planner, `dnctl eval`)."""
 
     path: str
     horizon: int

@@ -59,7 +59,7 @@ class ControlPolicy(Policy):
 
 
 class ConstantPolicy(ControlPolicy):
-    """Always the same torque; ignores targets. For tests, dry runs and torque-off holding (zeros)."""
+    """Always the same torque; ignores targets (tests drive the loop with it)."""
 
     def __init__(self, torque):
         self._output = PolicyOutput(torque=np.array(torque, dtype=np.float64))

@@ -204,7 +204,7 @@ class Reply:
 
 
 # --- msgpack ------------------------------------------------------------------------------------------
-def _refuse_ext(code: int, data: bytes):
+def _refuse_ext(code: int):
     raise ProtocolError(ErrorCode.BAD_MESSAGE, f"msgpack extension types are not accepted (type {code})")
 
 
@@ -266,9 +266,9 @@ def _refuse_extensions(message: Any) -> None:
     while pending:
         item = pending.pop()
         if isinstance(item, _Extension):
-            _refuse_ext(item.code, b"")
+            _refuse_ext(item.code)
         if isinstance(item, msgpack.Timestamp):
-            _refuse_ext(-1, b"")
+            _refuse_ext(-1)
         if isinstance(item, dict):
             pending.extend(item.values())
         elif isinstance(item, list):

@@ -2,7 +2,8 @@
 
 A recording is a directory (format in docs/data.md, which is the contract):
   meta.json       written once, atomically, before the first frame: format, version, record layout, metadata
-  background.npy  optional: (S, S) uint8, the captured background perception subtracted
+  background.npy  (S, S) uint8, the background perception subtracted: the captured one, or the uniform
+                  curtain (every daemon recording has one; a writer given none writes none)
   frames.log      records, each a 12-byte header (b"DNFR", payload bytes u32, CRC-32 of the payload u32)
                   and a packed little-endian payload whose fields meta.json lists; every record has the same
                   size, so frame i starts at byte i * record_bytes
@@ -376,7 +377,8 @@ class Dataset:
     binary (N, S, S) uint8; grey (N, S, S) uint8; flow (N, 2, S, S) float16 (cast with .astype(np.float32));
     depth (N, S, S) float16 or None; position, velocity, joint_torque, command (N, M) float64;
     timestamp, state_timestamp, command_timestamp (N,) float64 s; frame_index, frame_number (N,) int64;
-    dropped (N,) uint64 (records dropped before each one). Arrays are read-only views of a memory map.
+    dropped (N,) uint64 (records dropped before each one). Arrays are read-only: views of a memory map, or
+    a copy in memory of the good records where some were corrupt.
     """
 
     def __init__(self, path: Path, meta: dict, layout: RecordLayout, records: np.ndarray,

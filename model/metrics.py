@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from model.loading import ValidationMetrics
+from model.net import image_losses
 from model.perception import chamfer
 
 
@@ -111,7 +112,7 @@ def held_out_figures(net, data, frames: np.ndarray, threshold: float = 0.5, batc
         for start in range(0, len(frames), batch_size):
             batch = data.batch(frames[start:start + batch_size])
             predicted = net(batch.image, batch.joint, batch.torques)
-            losses.append(torch.mean((predicted - batch.target) ** 2, dim=(1, 2)).numpy())
+            losses.append(image_losses(predicted, batch.target).numpy())
             masks = (predicted > threshold).numpy()
             for mask, current, future in zip(masks, batch.current.numpy(), batch.future.numpy()):
                 predicted_chamfer.append(chamfer(mask, future))

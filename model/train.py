@@ -393,7 +393,7 @@ def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainC
     for number in range(batches):
         batch = data.batch(order[number * config.batch_size:(number + 1) * config.batch_size])
         optimiser.zero_grad(set_to_none=True)
-        loss = torch.mean((net(batch.image, batch.joint, batch.torques) - batch.target) ** 2)
+        loss = image_losses(net(batch.image, batch.joint, batch.torques), batch.target).mean()
         loss.backward()
         optimiser.step()
         total += float(loss.detach())

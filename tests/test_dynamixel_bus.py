@@ -393,6 +393,21 @@ def test_torque_off_tries_every_motor_when_the_port_raises_for_one(emulator, por
         assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == []  # the port is not left busy
 
 
+def test_a_torque_off_refused_in_its_status_packet_is_not_confirmed_but_the_alert_bit_alone_is(emulator):
+    with make_bus(emulator) as bus:
+        bus.activate()
+        original = bus._packet.write1ByteTxRx
+        status = {1: 0x07, 2: 0x80}  # motor 1: "access error" (write refused); motor 2: only the alert bit
+
+        def answer(port, motor_id, address, value):
+            result, _ = original(port, motor_id, address, value)
+            return result, status[motor_id]
+
+        bus._packet.write1ByteTxRx = answer
+        assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == [1]
+        bus._packet.write1ByteTxRx = original
+
+
 def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):
     with make_bus(emulator) as bus:
         bus.activate()

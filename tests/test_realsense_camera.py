@@ -127,6 +127,18 @@ def test_timeouts_during_the_warm_up_do_not_reset_the_camera():
         assert wait_until(lambda: cam.stats.resets >= 1)
 
 
+def test_frames_that_cannot_be_converted_are_counted_and_named_when_none_comes(monkeypatch, caplog):
+    from drivers.realsense import camera as camera_module
+    monkeypatch.setattr(camera_module, "FIRST_FRAME_TIMEOUT_S", 0.5)
+    source = SoftwareD435(width=W, height=H, fps=30, depth=False, scene=square_scene)
+    cam = RealSenseCamera(CameraConfig(type="realsense", width=2 * W, height=2 * H, fps=30, depth=False),
+                          clock=time.monotonic, source=source)  # the stream is not what the config says
+    with caplog.at_level(logging.WARNING), pytest.raises(DeviceTimeoutError, match="differs from the configured"):
+        cam.connect()
+    assert cam.stats.errors >= 5  # every frame counted, ...
+    assert len([r for r in caplog.records if "conversion failed" in r.getMessage()]) == 1  # ... logged once
+
+
 class CameraNotBackYet(SoftwareD435):
     """The first start() after a stop fails (the camera has not re-enumerated yet); wait() while stopped
     raises AttributeError, as PipelineSource once did."""

@@ -11,8 +11,8 @@ import argparse
 import importlib
 import os
 import sys
-import warnings
 
+from daemon.hygiene import quiet_torch_warnings
 from drivers.errors import DnctlError
 
 COMMAND_MODULES = (
@@ -76,8 +76,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     # TorchScript is deprecated in torch 2.13 and says so; that must never reach (or break) a user's run.
-    warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\..*")
-    warnings.filterwarnings("ignore", message=r".*TorchScript.*")
+    quiet_torch_warnings()
     args = parse_args(argv)
     try:
         return int(args.run(args) or 0)

@@ -1,7 +1,7 @@
 """``dnctl demo --out DIR``: the whole job on the simulated robot, no hardware needed (``make demo``).
 
-The demo is a list of steps (DEMO_STEPS), each a function (config, out_dir) -> list of summary lines that
-writes its pictures into ``out_dir``; they run in order and the summary is printed at the end.
+The demo is a list of steps (DEMO_STEPS), each a function (config, out_dir, options) -> list of summary lines
+that writes its pictures into ``out_dir``; they run in order and the summary is printed at the end.
 
 1. Every scene under random torque: a contact sheet per scene and one target image each.
 2. The whole job on the simulated rod, the way a user runs it: start the daemon (sim, lockstep) in its own
@@ -13,7 +13,6 @@ writes its pictures into ``out_dir``; they run in order and the summary is print
 """
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,9 +29,10 @@ DEMO_POSES = {
 PREVIEW_SECONDS = 8.0
 
 
-def scene_previews(config, out_dir: Path) -> list[str]:
+def scene_previews(config, out_dir: Path, options: RodJobOptions) -> list[str]:
     """Each scene under random torque: DIR/sim_<scene>.png, plus DIR/target_<scene>.png (the camera frame
-    of a described pose) and its 64x64 binary DIR/target_<scene>_binary.png."""
+    of a described pose) and its 64x64 binary DIR/target_<scene>_binary.png. ``options``: the rod job's, not
+    used here (every step takes them)."""
     import dataclasses
 
     import cv2
@@ -84,25 +84,11 @@ class DemoError(RuntimeError):
     """A demo stage failed; the message names the stage and what it printed."""
 
 
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-
-
 def write_config(config, path: Path) -> None:
     """``config`` (daemon.config.Config) as a TOML file every demo process reads."""
     from daemon.config import to_table
-    lines = []
-    for section, values in to_table(config).items():
-        lines.append(f"[{section}]")
-        lines += [f"{key} = {_toml_value(value)}" for key, value in values.items()]
-        lines.append("")
-    path.write_text("\n".join(lines))
+    from tools.cmd_config import render_toml
+    path.write_text(render_toml(to_table(config)))
 
 
 def dnctl(config_path: Path, *args: str) -> str:
@@ -265,12 +251,10 @@ def demo(args) -> int:
     report = []
     options = RodJobOptions(record_minutes=args.record_minutes, train_minutes=args.train_minutes,
                             control_seconds=args.control_seconds, eval_episodes=args.eval_episodes)
-    steps = [(title, functools.partial(step, options=options) if step is rod_job else step)
-             for title, step in DEMO_STEPS]
-    for title, step in steps:
+    for title, step in DEMO_STEPS:
         print(f"demo: {title}", flush=True)
         report.append(f"== {title}")
-        report.extend(step(config, out_dir))
+        report.extend(step(config, out_dir, options))
     print("\n".join(report))
     print(f"demo: done in {time.monotonic() - started:.0f} s; pictures in {out_dir}/")
     return 0

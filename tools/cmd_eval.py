@@ -29,7 +29,8 @@ import numpy as np
 
 from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
-from tools.rate_metrics import ABOVE_TOLERANCE, draw_rates, largest_shortfall, rate, th10, within_tolerance
+from tools.rate_metrics import (ABOVE_TOLERANCE, draw_rates, largest_shortfall, rate, rate_grid, th10,
+                                 within_tolerance)
 
 HORIZONS = (5, 10, 15)
 NO_OPTIMIZATION = "none"
@@ -461,7 +462,7 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
             reference_frames = np.concatenate(reference_result.chamfer)
             threshold = th10(reference_frames)
             every = [np.concatenate(r.chamfer) for k, r in results.items() if k[:2] == (scene, target.name)]
-            grid = np.linspace(0.0, float(max(f.max() for f in every)) * 1.02 + 1e-9, RATE_POINTS)
+            grid = rate_grid(every, RATE_POINTS)
             reference = rate(reference_frames, grid)
             horizons: dict[int, dict[str, SettingSummary]] = {}
             curves: dict = {}

@@ -170,12 +170,10 @@ def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    from tools.rate_metrics import draw_rates, rate
+    from tools.rate_metrics import draw_rates, rate, rate_grid
 
-    every = [baseline] + [c for methods in per_model.values() for c in methods.values()]
-    grid = np.linspace(0.0, float(max(c.max() for c in every)) * 1.02 + 1e-9, 400)
+    grid = rate_grid([baseline] + [c for methods in per_model.values() for c in methods.values()])
     figure, axes = plt.subplots(1, len(per_model), figsize=(4.4 * len(per_model), 3.6), squeeze=False)
     for axis, (label, methods) in zip(axes[0], per_model.items()):
         draw_rates(axis, grid, {m: rate(c, grid) for m, c in methods.items()}, rate(baseline, grid), threshold, label)

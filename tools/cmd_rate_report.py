@@ -57,9 +57,9 @@ def rate_figure(path: Path, named: dict, baseline: np.ndarray, threshold: float)
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from tools.rate_metrics import draw_rates, rate
-    grid = np.linspace(0.0, max(float(np.percentile(baseline, 50)), *(float(c.max()) for c in named.values()))
-                       * 1.02 + 1e-9, 400)
+    from tools.rate_metrics import draw_rates, rate, rate_grid
+    # up to the baseline's median, not its maximum: a random-torque recording's far swings would squash the plot
+    grid = rate_grid([np.percentile(baseline, 50), *named.values()])
     figure, axis = plt.subplots(figsize=(6.4, 4.2))
     draw_rates(axis, grid, {name: rate(c, grid) for name, c in named.items()}, rate(baseline, grid), threshold,
                f"Rate(th) toward the runs' target (th10 = {threshold:.0f} px, dotted)",

@@ -54,6 +54,12 @@ def th10(no_optimization: np.ndarray) -> float:
     return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
 
 
+def rate_grid(chamfer_sets, points: int = 400) -> np.ndarray:
+    """Plotting thresholds from 0 to just past the largest chamfer of any of ``chamfer_sets``."""
+    top = max(float(np.max(chamfers)) for chamfers in chamfer_sets)
+    return np.linspace(0.0, top * 1.02 + 1e-9, points)
+
+
 def draw_rates(axis, grid: np.ndarray, curves: dict, reference: np.ndarray, threshold: float, title: str,
                reference_label: str = "No Optimization") -> None:
     """One panel as in the paper's figures: ``curves`` (label -> Rate over ``grid``), No Optimization's

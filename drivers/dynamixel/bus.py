@@ -67,7 +67,7 @@ _PKT_ID, _PKT_LENGTH_L, _PKT_LENGTH_H, _PKT_ERROR, _PKT_PARAMETER0 = 4, 5, 6, 8,
 
 @dataclass(frozen=True)
 class BusHealth:
-    """The bus after the last read. Arrays are (M,) in the order of ``MotorsConfig.ids``.
+    """The bus after the last read. Per-motor tuples have M entries, in the order of ``MotorsConfig.ids``.
 
     stale: that motor's values are held from an earlier read (its last reply was missing or corrupt).
     consecutive_errors / total_errors: failed reads in a row / since connect. last_error: the SDK result of
@@ -574,12 +574,6 @@ class DynamixelMotorBus(MotorBus):
             self._write_item(motor_id, item, value)
 
     # -- commands
-    def read_item(self, motor_id: int, item: ct.Item) -> int:
-        """One control-table item of one motor (diagnostics; not for the control loop)."""
-        self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read an item")
-        with self._lock, self._port_errors(f"a read of {item.name}"):
-            return self._read_item(motor_id, item)
-
     def _clear_latched_faults(self) -> None:
         """REBOOT exactly the motors whose Hardware Error Status is non-zero (``reboot``, which ends with a
         hardware-checked read): a MotorFault names a motor whose error persists. No error, no reboot."""
@@ -636,7 +630,10 @@ def torque_off_confirmed(packet, port, ids: Sequence[int]) -> list[int]:
             if reply is None:  # the port itself failed: retrying at once will not help; on to the next
                 failed.append(motor_id)
                 break
-            if reply[0] == COMM_SUCCESS:
+            result, error = reply
+            # A status error other than the alert bit (a motor with a hardware error still obeys) means the
+            # write was refused: not confirmed, try again.
+            if result == COMM_SUCCESS and not error & ~ALERT_BIT:
                 break
         else:
             failed.append(motor_id)

@@ -95,8 +95,9 @@ class TorqueModel:
     current_limit: np.ndarray
 
     def __post_init__(self):
-        for name in ("torque_constant", "torque_offset", "tau_max", "current_limit"):
-            array = np.array(getattr(self, name), dtype=np.float64)
+        for name, dtype in (("torque_constant", np.float64), ("torque_offset", np.float64),
+                            ("tau_max", np.float64), ("current_limit", np.int64)):
+            array = np.array(getattr(self, name), dtype=dtype)
             array.setflags(write=False)
             object.__setattr__(self, name, array)
         nm_per_unit = self.torque_constant * CURRENT_UNIT_A

@@ -4,17 +4,17 @@ A grabber thread waits on the source (``frame_timeout_ms`` per wait), aligns dep
 ``rs.align(rs.stream.color)`` when depth is on, copies the pixels out of the SDK's buffers, and publishes
 the newest CameraFrame under a lock; read() only takes that reference, so it never blocks the loop.
 
-Timestamps are on the daemon's clock. With a host-synchronised frame timestamp (global_time or
-system_time domain, the D435 default with global time enabled) the capture time is mapped onto it:
-``now - (wall time - frame time)``, clamped to [now - 1 s, now]; otherwise the arrival time is used.
-read() raises DeviceTimeoutError when no frame has arrived yet or the newest one is older than
-``max_frame_age_s`` (the loop turns that into a fault). After ``reset_after_timeouts`` consecutive wait
-timeouts (counted from the first frame on: connect() waits out the warm-up) the grabber hardware-resets
-the camera and opens it again (``stats.resets``); frame numbers stay increasing across the reconnection. A failed reconnection (camera unplugged, not back yet) is retried after
-a pause of ``frame_timeout_ms`` (at most 1 s) until it works or the camera is disconnected. Any error from
-the source is counted (``stats.errors``), kept in ``stats.last_error`` and logged once per episode (until
-frames flow again): the grabber does not end while the camera is connected (a bug in it is logged, and
-read() raises DeviceError with it).
+Timestamps are on the daemon's clock. With a host-synchronised frame timestamp (global_time or system_time
+domain, the D435 default with global time enabled) the capture time is mapped onto it: ``now - (wall time -
+frame time)``, clamped to [now - 1 s, now]; otherwise the arrival time is used. read() raises
+DeviceTimeoutError when no frame has arrived yet or the newest one is older than ``max_frame_age_s`` (the loop
+turns that into a fault). After ``reset_after_timeouts`` consecutive wait timeouts (counted from the first
+frame on: connect() waits out the warm-up) the grabber hardware-resets the camera and opens it again
+(``stats.resets``); frame numbers stay increasing across the reconnection. A failed reconnection (camera
+unplugged, not back yet) is retried after a pause of ``frame_timeout_ms`` (at most 1 s) until it works or the
+camera is disconnected. Any error from the source is counted (``stats.errors``), kept in ``stats.last_error``
+and logged once per episode (until frames flow again): the grabber does not end while the camera is connected
+(a bug in it is logged, and read() raises DeviceError with it).
 
 Each connect() starts a grabber with its own stop event; disconnect() waits at most ``JOIN_TIMEOUT_S`` for
 it. A grabber that outlives that (stuck inside the SDK, e.g. in a hardware reset) stops the source itself
@@ -234,9 +234,8 @@ class RealSenseCamera(Camera):
                 continue
             try:
                 frame = self._convert(frames)
-            except Exception as error:  # a malformed frameset is dropped, not fatal
-                self._last_error = f"frame conversion failed: {error!r}"
-                log.warning("camera: %s", self._last_error)
+            except Exception as error:  # a malformed frameset is dropped, not fatal; counted, logged once
+                self._failed(f"frame conversion failed: {error!r}")
                 continue
             if frame is not None:
                 timeouts_in_a_row = 0  # only a published frame counts: colour without depth is no recovery
