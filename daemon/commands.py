@@ -12,7 +12,7 @@ import dataclasses
 import logging
 import os
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -47,7 +47,13 @@ def status_result(status: LoopStatus, static: dict) -> dict:
         "joint": None if state is None else {
             "position": float_list(state.position), "velocity": float_list(state.velocity),
             "torque": float_list(state.torque)},
+        "diagnostics": {"camera": _plain(status.camera_diagnostics), "motors": _plain(status.motors_diagnostics)},
     }
+
+
+def _plain(diagnostics) -> Optional[dict]:
+    """A backend's diagnostics dataclass as a wire map (msgpack sends its tuples as arrays), or None."""
+    return None if diagnostics is None else dataclasses.asdict(diagnostics)
 
 
 class Commands:

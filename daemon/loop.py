@@ -159,6 +159,8 @@ class LoopStatus:
     recording: Optional[RecordingStatus]
     last_recording: Optional[RecordingResult]
     state: Any
+    camera_diagnostics: Any = None  # the backends' own health figures (Device.diagnostics), or None
+    motors_diagnostics: Any = None
 
 
 def _nothing() -> None:
@@ -319,7 +321,8 @@ class ControlLoop:
             heartbeat_age_s=self.heartbeat.age(time.monotonic()),
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=shown,
-            last_recording=self._last_recording, state=self._state)
+            last_recording=self._last_recording, state=self._state,
+            camera_diagnostics=self._camera.diagnostics(), motors_diagnostics=self._motors.diagnostics())
 
     def post_event(self, event: Event) -> None:
         """Any thread: publish ``event`` from the control thread at the start of the next cycle."""

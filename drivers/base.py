@@ -35,6 +35,11 @@ class Device(abc.ABC):
     def lifecycle(self) -> Lifecycle:
         return self._lifecycle
 
+    def diagnostics(self) -> Optional[object]:
+        """The backend's own health figures, shown by `status` (a frozen dataclass of plain values, read from
+        any thread), or None where the backend has none. Default: None."""
+        return None
+
     def _require(self, *allowed: Lifecycle, action: str) -> None:
         if self._lifecycle not in allowed:
             names = " or ".join(state.value for state in allowed)

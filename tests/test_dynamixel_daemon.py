@@ -113,3 +113,18 @@ def test_reset_fault_reboots_a_motor_with_a_latched_hardware_error_and_keeps_fau
         loop.run(cycles=3)
         assert loop.mode is Mode.CONTROL and emulator.snapshot(2).torque_enabled
     assert [e.kind for e in sink.events].count("fault") == 2  # the overload, then the failed reset
+
+
+def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator):
+    from daemon.commands import status_result
+    from tools.cmd_daemon import _diagnostics_lines
+    loop, _, _ = make_loop(emulator)
+    with loop:
+        loop.run(cycles=3)
+        health = loop.status().motors_diagnostics
+        assert health.transactions >= 3 and health.total_errors == (0, 0) and health.stale == (False, False)
+        assert all(v > 0 for v in health.voltage_v) and len(health.temperature_c) == 2
+        diagnostics = status_result(loop.status(), {})["diagnostics"]
+        assert diagnostics["camera"] is None and diagnostics["motors"]["transactions"] >= 3
+        (line,) = _diagnostics_lines(diagnostics)
+        assert line.startswith("motor bus 0 failed reads of ") and " V, " in line

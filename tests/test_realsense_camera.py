@@ -380,3 +380,26 @@ def test_a_missing_sdk_names_the_extra(monkeypatch):
 def test_contract_checker_over_a_real_d435():
     settings = CameraConfig(type="realsense", serial=os.environ.get("DNCTL_REALSENSE_SERIAL", ""), depth=True)
     check_camera(lambda: create_camera(settings, BackendContext(None, RealClock())))
+
+
+class EveryOtherFrameLost(SoftwareD435):
+    """Numbers its frames 2, 4, 6, ...: every other frame the camera took never arrives."""
+
+    def _push(self, sensor, profile, pixels, bpp, index, timestamp_ms):
+        super()._push(sensor, profile, pixels, bpp, 2 * index, timestamp_ms)
+
+
+def test_the_camera_s_stats_are_its_diagnostics_and_count_frames_that_never_arrived():
+    cam, _ = camera()
+    with cam:
+        assert wait_until(lambda: cam.stats.frames >= 3)
+        assert cam.diagnostics().frames >= 3 and cam.diagnostics().resets == 0 and cam.diagnostics().skipped == 0
+    cam, _ = camera(depth=False, source_type=EveryOtherFrameLost)
+    with cam:
+        assert wait_until(lambda: cam.stats.frames >= 6)
+        stats = cam.stats
+        assert stats.frames - 2 <= stats.skipped <= stats.frames + 1  # one lost before each published but the first
+    from dataclasses import asdict
+    from tools.cmd_daemon import _diagnostics_lines
+    (line,) = _diagnostics_lines({"camera": asdict(stats), "motors": None})  # as `dnctl status` shows it
+    assert line.startswith(f"camera    {stats.frames} frames ({stats.skipped} never arrived), 0 timeouts")

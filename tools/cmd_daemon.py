@@ -125,6 +125,8 @@ def cmd_status(args) -> int:
     print(f"devices   camera {status['camera']}, motors {status['motors']} "
           f"({status['num_actuators']} x {', '.join(status['actuator_models'])}, tau_max "
           f"{_fmt(status['tau_max'])} Nm)" + (f", scene {status['scene']}" if status["scene"] else ""))
+    for line in _diagnostics_lines(status.get("diagnostics") or {}):
+        print(line)
     joint = status["joint"]
     if joint:
         print(f"joints    position {_fmt(joint['position'])} rad, velocity {_fmt(joint['velocity'])} rad/s")
@@ -142,6 +144,25 @@ def cmd_status(args) -> int:
               f"{'' if last['complete'] else ' (stopped early)'}")
     print(f"daemon    pid {status['pid']}, dnctl {status['version']}, protocol {status['protocol']}")
     return 0
+
+
+def _diagnostics_lines(diagnostics: dict) -> list[str]:
+    """`dnctl status` lines for the backends' own health figures (docs/protocol.md, status.diagnostics)."""
+    lines = []
+    motors, camera = diagnostics.get("motors"), diagnostics.get("camera")
+    if motors:
+        stale = sum(motors["stale"])
+        volts = " ".join(f"{v:.1f}" for v in motors["voltage_v"])
+        celsius = " ".join(f"{t:.0f}" for t in motors["temperature_c"])
+        lines.append(f"motor bus {sum(motors['total_errors'])} failed reads of {motors['transactions']}, "
+                     f"{volts} V, {celsius} C" + (f", {stale} motor(s) stale (last reply lost)" if stale else "")
+                     + (f", last error {'; '.join(e for e in motors['last_error'] if e)}"
+                        if any(motors["last_error"]) else ""))
+    if camera:
+        lines.append(f"camera    {camera['frames']} frames ({camera['skipped']} never arrived), "
+                     f"{camera['timeouts']} timeouts, {camera['resets']} resets, {camera['errors']} errors"
+                     + (f" (last: {camera['last_error']})" if camera["last_error"] else ""))
+    return lines
 
 
 def cmd_set_target(args) -> int:

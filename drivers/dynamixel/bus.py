@@ -147,6 +147,9 @@ class DynamixelMotorBus(MotorBus):
         """The fault that cut torque, until activate() or reboot() clears it."""
         return self._fault
 
+    def diagnostics(self) -> BusHealth:
+        return self.health
+
     @property
     def health(self) -> BusHealth:
         return BusHealth(tuple(bool(s) for s in self._stale), tuple(int(e) for e in self._consecutive),

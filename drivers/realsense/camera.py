@@ -56,14 +56,16 @@ JOIN_TIMEOUT_S = 1.5
 @dataclass(frozen=True)
 class CameraStats:
     """frames: framesets published. timeouts: wait timeouts since connect. resets: hardware resets tried.
-    errors: errors from the source (failed waits and reconnections). last_error: why the grabber last failed
-    ("" if never)."""
+    errors: errors from the source (failed waits, conversions and reconnections). last_error: why the grabber
+    last failed ("" if never). skipped: frames the camera numbered but the grabber never got (gaps in the
+    colour frame numbers within one stream)."""
 
     frames: int
     timeouts: int
     resets: int
     errors: int
     last_error: str
+    skipped: int
 
 
 class RealSenseCamera(Camera):
@@ -81,8 +83,9 @@ class RealSenseCamera(Camera):
         self._stop = threading.Event()  # the current grabber's; a new one per connect
         self._thread: Optional[threading.Thread] = None
         self._resetting_since: Optional[float] = None  # monotonic time the grabber entered hardware_reset
-        self._frames = self._timeouts = self._resets = self._errors = 0
+        self._frames = self._timeouts = self._resets = self._errors = self._skipped = 0
         self._failing = False  # in an episode of source errors (logged once), until frames flow again
+        self._stream_number: Optional[int] = None  # the last colour frame number of the current stream
         self._last_error = ""
         self._fatal: Optional[BaseException] = None
         self._number_offset = 0
@@ -97,9 +100,13 @@ class RealSenseCamera(Camera):
     def resolution(self) -> tuple[int, int]:
         return self._config.width, self._config.height
 
+    def diagnostics(self) -> CameraStats:
+        return self.stats
+
     @property
     def stats(self) -> CameraStats:
-        return CameraStats(self._frames, self._timeouts, self._resets, self._errors, self._last_error)
+        return CameraStats(self._frames, self._timeouts, self._resets, self._errors, self._last_error,
+                           self._skipped)
 
     # -- lifecycle
     def _connect(self) -> None:
@@ -109,7 +116,7 @@ class RealSenseCamera(Camera):
         self._align = self._rs.align(self._rs.stream.color) if self._config.depth else None
         self._synced_domains = (self._rs.timestamp_domain.global_time, self._rs.timestamp_domain.system_time)
         self._latest, self._fatal = None, None
-        self._frames = self._timeouts = self._resets = self._errors = 0
+        self._frames = self._timeouts = self._resets = self._errors = self._skipped = 0
         self._failing = False
         # A reopened stream counts from 1 again: continue after the last number handed out, so numbers keep
         # rising across a reconnect (a number not above the last one reads as the same frame again).
@@ -158,6 +165,7 @@ class RealSenseCamera(Camera):
     def _open_source(self) -> None:
         """Start the stream and set the exposure; any failure (pyrealsense2 raises bare RuntimeErrors) stops
         the stream again and is a DeviceConnectionError, which the loop handles as a device fault."""
+        self._stream_number = None  # a new stream numbers its frames afresh
         try:
             self._source.start()
             self._apply_exposure(self._source.color_sensor())
@@ -296,7 +304,11 @@ class RealSenseCamera(Camera):
         if color.shape != (self._config.height, self._config.width, 3):
             raise DeviceError(f"colour frame {color.shape} differs from the configured "
                               f"{self._config.width}x{self._config.height}")
-        number = self._number_offset + int(color_frame.get_frame_number())
+        raw = int(color_frame.get_frame_number())
+        if self._stream_number is not None and raw > self._stream_number + 1:
+            self._skipped += raw - self._stream_number - 1  # captured, never reached us (USB bandwidth, CPU)
+        self._stream_number = raw if self._stream_number is None else max(raw, self._stream_number)
+        number = self._number_offset + raw
         number = max(number, self._last_number)
         self._last_number = number
         timestamp = max(self._capture_time(color_frame, arrival, arrival_wall), self._last_timestamp)
