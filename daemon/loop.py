@@ -37,7 +37,6 @@ import dataclasses
 import logging
 import math
 import queue
-import resource
 import threading
 import time
 from dataclasses import dataclass
@@ -45,10 +44,10 @@ from typing import Any, Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
-from daemon.collector import CollectorTimer
 from daemon.hygiene import at_normal_priority, normal_priority
 from daemon.machine import steal_s
 from daemon.mailbox import Mailbox
+from daemon.overruns import OverrunReporter
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
 from daemon.recorder import RecordingSummary
@@ -70,16 +69,8 @@ REPHASE_S = 0.002
 # reset_fault may block the control thread this long (a camera's first frame can take 10 s, motor reboots
 # seconds) before the heartbeat, and with it the systemd watchdog, counts the loop as stalled.
 RESET_FAULT_MAX_S = 30.0
-# At most one overrun warning this often (the others are counted into the next one): a machine that stalls
-# often must not also flood the journal from the control thread.
-OVERRUN_LOG_INTERVAL_S = 10.0
 _tick = time.perf_counter  # work durations: real time, whatever the loop clock
 _thread_cpu = time.thread_time  # this thread's CPU time (excludes hypervisor steal): tells stalls from work
-
-
-def _thread_usage() -> resource.struct_rusage:
-    """The calling thread's page faults and context switches so far (Linux; about 1 us)."""
-    return resource.getrusage(resource.RUSAGE_THREAD)
 
 
 class ModeError(ProtocolError):
@@ -251,12 +242,8 @@ class ControlLoop:
         self._repeated_frames = 0
         self._next_deadline = 0.0
         self._started_cpu = 0.0
-        self._started_usage = _thread_usage()
-        self._collector = CollectorTimer()  # installed while the loop is open
-        self._started_collector = (0.0, 0)
-        self._steal_at_open = self._steal_at_report = steal_s()
-        self._unreported_overruns = 0
-        self._next_overrun_log = 0.0
+        self._overrun_reporter = OverrunReporter()
+        self._steal_at_open = steal_s()
         self._idle_real_next = 0.0
         self._zero = np.zeros(motors.num_actuators)
         self._zero.setflags(write=False)
@@ -344,8 +331,8 @@ class ControlLoop:
         except BaseException:
             self._camera.disconnect()
             raise
-        self._collector.install()
-        self._steal_at_open = self._steal_at_report = steal_s()
+        self._overrun_reporter.open()
+        self._steal_at_open = steal_s()
 
     def close(self) -> None:
         """Torque off, end any recording (its dataset closed and readable), disconnect everything."""
@@ -362,7 +349,7 @@ class ControlLoop:
                 for thread in self._finishers:
                     thread.join()
                 self._drain_events()
-                self._collector.remove()
+                self._overrun_reporter.close()
 
     def __enter__(self) -> "ControlLoop":
         self.open()
@@ -409,8 +396,7 @@ class ControlLoop:
         lateness = self._clock.now() - deadline
         started = _tick()
         self._started_cpu = _thread_cpu()
-        self._started_usage = _thread_usage()
-        self._started_collector = self._collector.totals()
+        self._overrun_reporter.cycle_started()
         self._rescheduled = False
         self.mailbox.drain()
         self._drain_events()
@@ -440,33 +426,9 @@ class ControlLoop:
             missed = int((end - following) // self._period) + 1
             self._overruns += missed
             following += missed * self._period
-            self._report_overrun(record.timing, _tick() - started, missed, finished)
+            self._overrun_reporter.report(record.timing, _tick() - started, missed, self._overruns, finished)
         self._next_deadline = following
         return record
-
-    def _report_overrun(self, timing: CycleTiming, whole: float, missed: int, now: float) -> None:
-        """Log where an overrunning cycle's time went (rate-limited; ``whole``: wake-up to after the sinks)."""
-        self._unreported_overruns += missed
-        if now < self._next_overrun_log:
-            return
-        self._next_overrun_log = now + OVERRUN_LOG_INTERVAL_S
-        usage, started = _thread_usage(), self._started_usage
-        (collecting, collections), (collecting_before, collections_before) = (self._collector.totals(),
-                                                                             self._started_collector)
-        steal, steal_before = steal_s(), self._steal_at_report
-        self._steal_at_report = steal
-        log.warning("deadline missed: %d slot(s) skipped since the last report (%d in all); the cycle: read "
-                    "%.1f, perception %.1f, plan %.1f, write %.1f, after the write %.1f ms; on the CPU %.1f of "
-                    "the %.1f ms to the write (the rest: hypervisor steal, other threads); this thread's page "
-                    "faults %d minor, %d major, involuntary context switches %d; garbage collection %.1f ms "
-                    "in %d collection(s), any thread; hypervisor steal since the last report %.2f s (all CPUs)",
-                    self._unreported_overruns, self._overruns, timing.read * 1e3, timing.perception * 1e3,
-                    timing.plan * 1e3, timing.write * 1e3,
-                    (whole - timing.total) * 1e3, timing.cpu * 1e3, timing.total * 1e3,
-                    usage.ru_minflt - started.ru_minflt, usage.ru_majflt - started.ru_majflt,
-                    usage.ru_nivcsw - started.ru_nivcsw, (collecting - collecting_before) * 1e3,
-                    collections - collections_before, steal - steal_before)
-        self._unreported_overruns = 0
 
     # --- pacing -------------------------------------------------------------------------------------
     def _pace_for(self, mode: Mode) -> Callable[[float], None]:

@@ -164,9 +164,12 @@ def test_an_overrun_is_logged_with_where_the_time_went_and_the_log_is_rate_limit
 
 def test_hypervisor_steal_is_in_status_and_in_the_overrun_warning(monkeypatch, caplog):
     import daemon.loop as loop_module
+    import daemon.overruns as overruns_module
 
-    steal = iter([5.0, 5.0, 7.5, 8.0])  # at construction, at open, at the overrun report, at status
+    # at construction; at open (the loop's and the overrun reporter's); at the overrun report; at status
+    steal = iter([5.0, 5.0, 5.0, 7.5, 8.0])
     monkeypatch.setattr(loop_module, "steal_s", lambda: next(steal))
+    monkeypatch.setattr(overruns_module, "steal_s", lambda: next(steal))
     clock = LockstepClock()
     loop, motors, sink = make_loop(clock)
     policy = ScriptedPolicy(lambda n: (clock.advance(1.5 * PERIOD) if n == 2 else None, [0.0, 0.0])[1])
