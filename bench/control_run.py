@@ -25,8 +25,8 @@ import numpy as np
 
 from bench.realtime_daemon import (PRIORITY, ROOT, BenchDaemon, StealSampler, cpu_inflation, fifo_thread,
                                    percentiles_ms, stall_accounting)
-from daemon.overruns import OVERRUN_LOG_INTERVAL_S
 from daemon.machine import steal_s
+from daemon.overruns import OVERRUN_LOG_INTERVAL_S
 
 TRAINED_MODEL = ROOT / "bench-out" / "training" / "rod_T10.pt"
 

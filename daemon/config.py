@@ -137,7 +137,8 @@ class Config:
         x, y, width, height = self.perception.roi
         if width and (x + width > self.camera.width or y + height > self.camera.height):
             raise ConfigError("perception.roi", f"{self.perception.roi} (x, y, width, height) reaches past the "
-                              f"{self.camera.width}x{self.camera.height} frame of camera.width x camera.height")
+                              f"{self.camera.width}x{self.camera.height} frame of camera.width x camera.height; "
+                              "set one inside it, or [0, 0, 0, 0] for the whole frame")
         # Every cycle's read and write feed the Bus Watchdog: shorter than two periods, one late cycle trips it.
         period_ms = 1000.0 / self.daemon.rate_hz
         if self.motors.type == "dynamixel" and 0 < self.motors.watchdog_ms < 2 * period_ms:

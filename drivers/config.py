@@ -97,10 +97,8 @@ class MotorsConfig:
         require(all(math.isfinite(k) and k > 0 for k in self.torque_constant), "torque_constant",
                 "must be finite and > 0")
         require(all(math.isfinite(b) for b in self.torque_offset), "torque_offset", "must be finite")
-        # The model may be known only once the bus is scanned: then no model's tau_max may be exceeded.
-        limit = self.tau_max or MODEL_TAU_MAX.get(self.model) or max(MODEL_TAU_MAX.values())
-        require(all(abs(b) < limit for b in self.torque_offset), "torque_offset",
-                f"must be smaller than tau_max ({limit:g} Nm) in magnitude")
+        # |torque_offset| < tau_max is checked where tau_max is known (units.torque_model_for), not here:
+        # `dnctl torque-off` loads this section too, and must run whatever the calibration says.
         require(self.watchdog_ms == 0 or (20 <= self.watchdog_ms <= 2540 and self.watchdog_ms % 20 == 0),
                 "watchdog_ms", "0 or a multiple of 20 in 20..2540")
         require(self.max_consecutive_errors >= 1, "max_consecutive_errors", "must be >= 1")

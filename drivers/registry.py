@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
-from drivers.base import Camera, MotorBus
 from drivers.errors import ConfigError
+
+if TYPE_CHECKING:  # annotations only: the config checks backend names with this module, without numpy
+    from drivers.base import Camera, MotorBus
 
 
 @dataclass(frozen=True)

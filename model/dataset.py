@@ -443,11 +443,12 @@ def _read_json(path: Path, what: str) -> Any:
         with open(path) as handle:
             return json.load(handle)
     except FileNotFoundError:
-        inside = sorted(meta.parent.name for meta in path.parent.glob(f"*/{META_FILE}"))
         hint = ""
-        if path.name == META_FILE and inside:  # `dnctl record --out DIR` writes DIR/<scene>-<time>/
-            hint = f"; it holds the recording(s) {', '.join(inside[:5])}{', ...' if len(inside) > 5 else ''}: " \
-                   "give one of them"
+        if path.name == META_FILE:  # `dnctl record --out DIR` writes DIR/<scene>-<time>/: name those
+            inside = sorted(meta.parent.name for meta in path.parent.glob(f"*/{META_FILE}"))
+            if inside:
+                listed = ", ".join(inside[:5]) + (", ..." if len(inside) > 5 else "")
+                hint = f"; it holds the recording(s) {listed}: give one of them"
         raise DatasetError(f"{path.parent}: not a dnctl recording ({path.name} is missing){hint}") from None
     except (OSError, json.JSONDecodeError) as error:
         raise DatasetError(f"{path}: cannot read the {what}: {error}") from None

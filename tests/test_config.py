@@ -38,8 +38,6 @@ def test_file_then_overrides(tmp_path, monkeypatch):
     ("camera.type=bogus", "camera.type"),
     (["motors.type=bogus", "sim.clock=lockstep"], "motors.type"),  # the name first, then the clock's needs
     (["camera.width=320", "camera.height=240"], "perception.roi"),
-    ("motors.torque_offset=[0.5]", "motors.torque_offset"),  # above every model's tau_max
-    (["motors.model=XM430-W350", "motors.torque_offset=[0.25]"], "motors.torque_offset"),  # W350's: 0.2 Nm
 ])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(ConfigError) as caught:
@@ -93,3 +91,10 @@ def test_a_roi_inside_the_frame_and_a_small_offset_load():
                                 "motors.torque_offset=[0.01]"])
     assert config.perception.roi == (40, 0, 240, 240) and config.motors.torque_offset == (0.01,)
     assert load_config(None, ["camera.width=320", "camera.height=240", "perception.roi=[0, 0, 0, 0]"])
+
+
+def test_the_torque_off_sections_load_whatever_the_calibration_says():
+    from tools.cmd_daemon import TORQUE_OFF_SECTIONS
+    # an offset the daemon refuses at start (above tau_max) must not keep `dnctl torque-off` from running
+    config = load_config(None, ["motors.torque_offset=[0.5]", "camera.type=bogus"], sections=TORQUE_OFF_SECTIONS)
+    assert config.motors.torque_offset == (0.5,)

@@ -19,6 +19,7 @@ from daemon.records import Mode
 from daemon.safety import SafetyFilter
 from drivers.clock import LockstepClock
 from drivers.config import CameraConfig, MotorsConfig
+from drivers.base import Lifecycle
 from drivers.errors import DeviceConnectionError
 from drivers.fake import FakeCamera, FakeMotorBus
 
@@ -365,6 +366,7 @@ def test_a_reset_fault_whose_disconnect_raises_keeps_fault_with_the_reason_and_t
             assert loop.reset_fault() is Mode.FAULT  # not an internal error of the command: FAULT, with why
             assert "RuntimeError: close failed in the driver" in loop.status().fault
             assert motors.raised and not motors.torque_enabled
+            assert loop.camera.lifecycle is Lifecycle.DISCONNECTED  # closed although the motors' close raised
             assert loop.reset_fault() is Mode.IDLE
             loop.run(cycles=2)
             assert loop.mode is Mode.IDLE and loop.status().fault is None

@@ -404,8 +404,10 @@ def test_a_torque_off_refused_in_its_status_packet_is_not_confirmed_but_the_aler
             return result, status[motor_id]
 
         bus._packet.write1ByteTxRx = answer
-        assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == [1]
-        bus._packet.write1ByteTxRx = original
+        try:
+            assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == [1]
+        finally:
+            bus._packet.write1ByteTxRx = original
 
 
 def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):

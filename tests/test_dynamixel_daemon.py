@@ -127,4 +127,4 @@ def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator):
         diagnostics = status_result(loop.status(), {})["diagnostics"]
         assert diagnostics["camera"] is None and diagnostics["motors"]["transactions"] >= 3
         (line,) = _diagnostics_lines(diagnostics)
-        assert line.startswith("motor bus 0 failed reads of ") and " V, " in line
+        assert line.startswith("motor bus 0 lost replies in ") and " sync reads, " in line and " V, " in line

@@ -120,11 +120,29 @@ class SlowToWarmUp(SoftwareD435):
 
 def test_timeouts_during_the_warm_up_do_not_reset_the_camera():
     cam, source = camera(frame_timeout_ms=50, reset_after_timeouts=2, source_type=SlowToWarmUp)
-    with cam:  # 8 timeouts of 50 ms before the first frame: no reset, connect just waits
+    with cam:  # 8 timeouts of 50 ms before the first frame, within WARM_UP_S: no reset, connect just waits
         cam.read()
         assert cam.stats.timeouts >= 4 and cam.stats.resets == 0 and source.hardware_resets == 0
         source.stall()  # once frames have come, timeouts in a row do reset it
         assert wait_until(lambda: cam.stats.resets >= 1)
+
+
+class NeverDelivers(SoftwareD435):
+    """Starts, and never gives a frame (as a D435 that needs a hardware reset after power-up can)."""
+
+    def wait(self, timeout_ms):
+        time.sleep(timeout_ms / 1000)
+        return None
+
+
+def test_a_camera_that_never_delivers_is_reset_after_the_warm_up_within_connects_wait(monkeypatch):
+    from drivers.realsense import camera as camera_module
+    monkeypatch.setattr(camera_module, "WARM_UP_S", 0.3)
+    monkeypatch.setattr(camera_module, "FIRST_FRAME_TIMEOUT_S", 1.5)
+    cam, source = camera(frame_timeout_ms=50, reset_after_timeouts=2, source_type=NeverDelivers)
+    with pytest.raises(DeviceTimeoutError, match="no frame within 1.5 s"):
+        cam.connect()
+    assert source.hardware_resets >= 1  # so the next reset_fault opens a freshly reset camera
 
 
 def test_frames_that_cannot_be_converted_are_counted_and_named_when_none_comes(monkeypatch, caplog):

@@ -133,9 +133,7 @@ def test_the_sim_bus_converts_and_checks_torque_as_the_hardware_bus_does():
     bus.disconnect()
     # 1.0 A is 371.7 units: the motor's Current Limit is rounded to 372 on both
     assert ctx.shared("sim.world", None).motors[0].current_limit_units == 372
-    with pytest.raises(ConfigError, match="motors.torque_offset"):  # above every model's tau_max: at load
-        context("rod", "motors.torque_offset=[0.5]")
-    refused = context("rod", "motors.torque_offset=[0.25]")  # below the W210's 0.3 Nm, above the rod W350's 0.2
+    refused = context("rod", "motors.torque_offset=[0.5]")
     with pytest.raises(ConfigError, match="motors.torque_offset"):  # as on hardware: |offset| < tau_max
         create_motor_bus(refused.config.motors, refused)
 

@@ -150,12 +150,12 @@ def _diagnostics_lines(diagnostics: dict) -> list[str]:
     """`dnctl status` lines for the backends' own health figures (docs/protocol.md, status.diagnostics)."""
     lines = []
     motors, camera = diagnostics.get("motors"), diagnostics.get("camera")
-    if motors:
+    if motors and motors["transactions"]:  # nothing read yet (FAULT at connect): no figures to show
         stale = sum(motors["stale"])
         volts = " ".join(f"{v:.1f}" for v in motors["voltage_v"])
         celsius = " ".join(f"{t:.0f}" for t in motors["temperature_c"])
-        lines.append(f"motor bus {sum(motors['total_errors'])} failed reads of {motors['transactions']}, "
-                     f"{volts} V, {celsius} C" + (f", {stale} motor(s) stale (last reply lost)" if stale else "")
+        lines.append(f"motor bus {sum(motors['total_errors'])} lost replies in {motors['transactions']} sync "
+                     f"reads, {volts} V, {celsius} C" + (f", {stale} motor(s) stale (last reply lost)" if stale else "")
                      + (f", last error {'; '.join(e for e in motors['last_error'] if e)}"
                         if any(motors["last_error"]) else ""))
     if camera:

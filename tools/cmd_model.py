@@ -79,6 +79,7 @@ def _lower(percent: float) -> str:
 
 def _refuse_overwriting(args, checkpoint: str) -> None:
     """Outputs that would destroy an input or each other: TrainingError before any work."""
+    from model.dataset import META_FILE
     from model.train import TrainingError
 
     outputs = {"--out": Path(args.out), "the checkpoint": Path(checkpoint)}
@@ -89,7 +90,7 @@ def _refuse_overwriting(args, checkpoint: str) -> None:
                             "checkpoint")
     for dataset in args.datasets:
         recording = Path(dataset).resolve()
-        if not (recording / "meta.json").exists():
+        if not (recording / META_FILE).exists():
             continue  # not a recording at all: opening it says so
         for what, path in outputs.items():
             resolved = path.resolve()

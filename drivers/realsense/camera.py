@@ -8,9 +8,9 @@ Timestamps are on the daemon's clock. With a host-synchronised frame timestamp (
 domain, the D435 default with global time enabled) the capture time is mapped onto it: ``now - (wall time -
 frame time)``, clamped to [now - 1 s, now]; otherwise the arrival time is used. read() raises
 DeviceTimeoutError when no frame has arrived yet or the newest one is older than ``max_frame_age_s`` (the loop
-turns that into a fault). After ``reset_after_timeouts`` consecutive wait timeouts (counted from the first
-frame on: connect() waits out the warm-up) the grabber hardware-resets the camera and opens it again
-(``stats.resets``); frame numbers stay increasing across the reconnection. A failed reconnection (camera
+turns that into a fault). After ``reset_after_timeouts`` consecutive wait timeouts (a new stream's once it has
+delivered a frame, or ``WARM_UP_S`` after it started) the grabber hardware-resets the camera and opens it
+again (``stats.resets``); frame numbers stay increasing across the reconnection. A failed reconnection (camera
 unplugged, not back yet) is retried after a pause of ``frame_timeout_ms`` (at most 1 s) until it works or the
 camera is disconnected. Any error from the source is counted (``stats.errors``), kept in ``stats.last_error``
 and logged once per episode (until frames flow again): the grabber does not end while the camera is connected
@@ -46,6 +46,10 @@ from drivers.types import CameraFrame
 log = logging.getLogger("dnctl.realsense")
 
 FIRST_FRAME_TIMEOUT_S = 10.0  # warm-up: the first frames of a D435 can take seconds
+# A stream's frame timeouts count toward a hardware reset only this long after it started, if it has given
+# no frame yet: a warm-up is not a stall, but a camera that never starts delivering still gets its reset
+# (within connect()'s wait, so the next reset_fault finds a freshly reset camera).
+WARM_UP_S = 4.0
 COLOR_EXPOSURE_UNIT_US = 100.0
 MAX_TIMESTAMP_AGE_S = 1.0
 # disconnect() runs on the daemon's control thread (reset_fault; systemd's WatchdogSec is 2 s): it lets the
@@ -57,8 +61,8 @@ JOIN_TIMEOUT_S = 1.5
 class CameraStats:
     """frames: framesets published. timeouts: wait timeouts since connect. resets: hardware resets tried.
     errors: errors from the source (failed waits, conversions and reconnections). last_error: why the grabber
-    last failed ("" if never). skipped: frames the camera numbered but the grabber never got (gaps in the
-    colour frame numbers within one stream)."""
+    last failed ("" if never). skipped: gaps in the colour frame numbers of the published frames within one
+    stream: frames that never reached the grabber, or came without depth where depth is on."""
 
     frames: int
     timeouts: int
@@ -86,6 +90,7 @@ class RealSenseCamera(Camera):
         self._frames = self._timeouts = self._resets = self._errors = self._skipped = 0
         self._failing = False  # in an episode of source errors (logged once), until frames flow again
         self._stream_number: Optional[int] = None  # the last colour frame number of the current stream
+        self._stream_started = 0.0  # time.monotonic() when the current stream started
         self._last_error = ""
         self._fatal: Optional[BaseException] = None
         self._number_offset = 0
@@ -166,6 +171,7 @@ class RealSenseCamera(Camera):
         """Start the stream and set the exposure; any failure (pyrealsense2 raises bare RuntimeErrors) stops
         the stream again and is a DeviceConnectionError, which the loop handles as a device fault."""
         self._stream_number = None  # a new stream numbers its frames afresh
+        self._stream_started = time.monotonic()
         try:
             self._source.start()
             self._apply_exposure(self._source.color_sensor())
@@ -231,9 +237,9 @@ class RealSenseCamera(Camera):
                 return
             if frames is None:
                 self._timeouts += 1
-                # Not before the first frame: a D435's warm-up can take seconds, which connect() waits out
-                # (FIRST_FRAME_TIMEOUT_S) and a hardware reset in the middle of it would only prolong.
-                timeouts_in_a_row += self._first.is_set()
+                warming_up = (self._stream_number is None
+                              and time.monotonic() - self._stream_started < WARM_UP_S)
+                timeouts_in_a_row += not warming_up
                 if timeouts_in_a_row >= self._config.reset_after_timeouts:
                     timeouts_in_a_row = 0
                     log.warning("camera: %d frame timeouts in a row on %s: hardware reset and reconnect",
