@@ -128,3 +128,6 @@ def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator):
         assert diagnostics["camera"] is None and diagnostics["motors"]["transactions"] >= 3
         (line,) = _diagnostics_lines(diagnostics)
         assert line.startswith("motor bus 0 lost replies in ") and " sync reads, " in line and " V, " in line
+        assert "USB latency timer 16 ms (1 ms with the udev rule" in line  # config_for's stock FTDI timer
+        diagnostics["motors"]["latency_timer_ms"] = 1.0
+        assert "latency" not in _diagnostics_lines(diagnostics)[0]  # the udev rule's 1 ms: nothing to say

@@ -420,4 +420,4 @@ def test_the_camera_s_stats_are_its_diagnostics_and_count_frames_that_never_arri
     from dataclasses import asdict
     from tools.cmd_daemon import _diagnostics_lines
     (line,) = _diagnostics_lines({"camera": asdict(stats), "motors": None})  # as `dnctl status` shows it
-    assert line.startswith(f"camera    {stats.frames} frames ({stats.skipped} never arrived), 0 timeouts")
+    assert line.startswith(f"camera    {stats.frames} frames ({stats.skipped} not delivered), 0 timeouts")

@@ -154,12 +154,15 @@ def _diagnostics_lines(diagnostics: dict) -> list[str]:
         stale = sum(motors["stale"])
         volts = " ".join(f"{v:.1f}" for v in motors["voltage_v"])
         celsius = " ".join(f"{t:.0f}" for t in motors["temperature_c"])
+        slow = motors["latency_timer_ms"] > 1  # each silent motor then stalls a read for twice as long
         lines.append(f"motor bus {sum(motors['total_errors'])} lost replies in {motors['transactions']} sync "
                      f"reads, {volts} V, {celsius} C" + (f", {stale} motor(s) stale (last reply lost)" if stale else "")
+                     + (f", USB latency timer {motors['latency_timer_ms']:g} ms (1 ms with the udev rule: "
+                        "docs/hardware.md)" if slow else "")
                      + (f", last error {'; '.join(e for e in motors['last_error'] if e)}"
                         if any(motors["last_error"]) else ""))
     if camera:
-        lines.append(f"camera    {camera['frames']} frames ({camera['skipped']} never arrived), "
+        lines.append(f"camera    {camera['frames']} frames ({camera['skipped']} not delivered), "
                      f"{camera['timeouts']} timeouts, {camera['resets']} resets, {camera['errors']} errors"
                      + (f" (last: {camera['last_error']})" if camera["last_error"] else ""))
     return lines
