@@ -20,7 +20,7 @@ from daemon import protocol
 from daemon.assembly import clock_name, hardware_spec
 from daemon.loop import ControlLoop, LoopStatus, ModelInfo
 from daemon.protocol import ErrorCode, ProtocolError
-from daemon.records import FAULT_HINT, Mode
+from daemon.records import FAULT_HINT, Mode, back_to_idle_hint
 from daemon.telemetry import float_list
 
 log = logging.getLogger("dnctl.commands")
@@ -144,7 +144,7 @@ class Commands:
         mode = self._loop.mode
         if mode is not Mode.IDLE:
             raise ProtocolError(ErrorCode.BAD_STATE, f"record needs IDLE; the daemon is in {mode.value}"
-                                                     + (FAULT_HINT if mode is Mode.FAULT else " (`dnctl stop` first)"))
+                                                     + back_to_idle_hint(mode))
         try:
             session = self._recordings.create(args.minutes, args.out_dir)
         except OSError as error:

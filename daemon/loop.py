@@ -53,7 +53,7 @@ from daemon.protocol import ErrorCode, ProtocolError
 from daemon.recorder import RecordingSummary
 from daemon.records import (
     FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
-    ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow,
+    ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow, back_to_idle_hint,
 )
 from daemon.safety import SafetyFilter, UnsafeCommand
 from drivers.base import Camera, Lifecycle, MotorBus
@@ -692,7 +692,7 @@ class ControlLoop:
                             code=ErrorCode.NO_TARGET)
         if self._mode not in (Mode.IDLE, Mode.CONTROL):
             raise ModeError(f"control needs IDLE; the daemon is in {self._mode.value}"
-                            + (FAULT_HINT if self._mode is Mode.FAULT else " (`dnctl stop` first)"))
+                            + back_to_idle_hint(self._mode))
         if self._mode is Mode.IDLE:
             self._control_policy.reset()
         self._policy = self._control_policy

@@ -23,6 +23,11 @@ class Mode(enum.Enum):
 # What a user in FAULT does next, appended to refusals there.
 FAULT_HINT = " (`dnctl status` says why; `dnctl reset-fault` once the cause is fixed)"
 
+
+def back_to_idle_hint(mode: Mode) -> str:
+    """What to do first when a command needs IDLE and the daemon is in ``mode``, for a refusal's end."""
+    return FAULT_HINT if mode is Mode.FAULT else " (`dnctl stop` first)"
+
 # The state machine: which mode may follow which (docs/protocol.md, "Modes").
 TRANSITIONS: dict[Mode, frozenset] = {
     Mode.IDLE: frozenset({Mode.RECORD, Mode.CONTROL, Mode.FAULT}),
