@@ -71,12 +71,12 @@ def record_sim(path: str | Path, scene: str, frames: int, seed: int = 0, progres
     """
     from tqdm import tqdm
 
-    from daemon.recorder import recording_metadata
+    from daemon.recorder import describe_recording
     from model.dataset import DatasetWriter, FrameRecord, RecordLayout
 
     rig = _Rig(scene, seed, overrides)
-    metadata = recording_metadata(rig.config, source=scene, tau_max=[float(v) for v in rig.tau_max],
-                                  dtau_max=float(rig.dtau_max), generator="bench.sim_recording")
+    metadata = describe_recording(rig.config, source=scene, tau_max=tuple(float(v) for v in rig.tau_max),
+                                  dtau_max=(float(rig.dtau_max),), generator="bench.sim_recording")
     writer = None
     started = time.monotonic()
     try:

@@ -26,6 +26,7 @@ from drivers.config import CURRENT_UNIT_A, MODEL_TORQUE_CONSTANT
 from drivers.dynamixel.units import per_actuator
 from drivers.errors import DnctlError, LifecycleError
 from model.dataset import DatasetError, DatasetWriter, FrameRecord, RecordLayout
+from model.recording_metadata import RecordingMetadata
 
 VERSIONED_PACKAGES = ("dnctl", "numpy", "opencv-python-headless", "pymunk", "torch", "pyzmq", "msgpack",
                       "dynamixel-sdk", "pyrealsense2")
@@ -122,12 +123,13 @@ def software_versions() -> dict:
     return versions
 
 
-def recording_metadata(config, source: str, **extra) -> dict:
-    """The self-description of a recording: source (scene name, "fake" or "hardware"), the whole config
-    (daemon.config.to_table), the perception settings, software versions, host; ``extra`` is added."""
-    return {"source": source, "config": to_table(config), "perception": to_table(config.perception),
-            "rate_hz": config.daemon.rate_hz, "versions": software_versions(), "host": platform.node(),
-            **extra}
+def describe_recording(config, source: str, **fields) -> RecordingMetadata:
+    """The self-description of a recording made under ``config``: source (scene name, "fake" or
+    "hardware"), the whole config, its perception settings and rate, the software versions and the host;
+    ``fields``: the other RecordingMetadata fields (the RECORD limits, seed, devices...)."""
+    return RecordingMetadata(source=source, config=to_table(config), perception=config.perception,
+                             rate_hz=float(config.daemon.rate_hz), versions=software_versions(),
+                             host=platform.node(), **fields)
 
 
 @dataclass(frozen=True)
@@ -163,11 +165,11 @@ _STOP = object()
 class Recorder:
     """Writes FrameRecords to a new recording at ``path`` on its own thread.
 
-    metadata: JSON-able dict (recording_metadata()). background: optional (S, S) uint8 background frame.
+    metadata: what the recording says about itself (describe_recording()). background: optional (S, S) uint8 background frame.
     The recording's files are created with the first record (its layout comes from the record's shapes).
     """
 
-    def __init__(self, path, metadata: dict, config: RecordConfig, background: Optional[np.ndarray] = None):
+    def __init__(self, path, metadata: RecordingMetadata, config: RecordConfig, background: Optional[np.ndarray] = None):
         self.path = Path(path)
         self.metadata = metadata
         self.config = config

@@ -16,7 +16,7 @@ from pathlib import Path
 from daemon.loop import RecordSession
 from daemon.policy import Policy, PolicyOutput
 from daemon.protocol import recording_frames
-from daemon.recorder import RandomTorque, Recorder, make_random_torque, recording_metadata
+from daemon.recorder import RandomTorque, Recorder, describe_recording, make_random_torque
 from model.dataset import FrameRecord
 
 # How long a lockstep recording waits for room in the writer queue before it counts a drop.
@@ -72,12 +72,12 @@ class RecordingFactory:
         frames = self.frames_for(minutes)
         loop = self._loop
         source = make_random_torque(self._config, loop.motors.tau_max, loop.motors.actuator_models)
-        metadata = recording_metadata(
-            self._config, self._source, frames_planned=frames, minutes=minutes,
-            tau_max=source.tau_max.tolist(), dtau_max=source.dtau_max.tolist(),
-            torque_resolution=source.resolution.tolist(),
-            seed=source.seed, actuator_models=list(loop.motors.actuator_models),
-            motors_tau_max=loop.motors.tau_max.tolist(), camera=self._config.camera.type,
+        metadata = describe_recording(
+            self._config, self._source, frames_planned=frames, minutes=float(minutes),
+            tau_max=tuple(source.tau_max.tolist()), dtau_max=tuple(source.dtau_max.tolist()),
+            torque_resolution=tuple(source.resolution.tolist()),
+            seed=source.seed, actuator_models=tuple(loop.motors.actuator_models),
+            motors_tau_max=tuple(loop.motors.tau_max.tolist()), camera=self._config.camera.type,
             camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime",
             background_captured=bool(loop.perception.has_background))
         recorder = Recorder(path, metadata, self._config.record, background=loop.perception.background)

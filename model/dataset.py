@@ -31,6 +31,7 @@ from typing import Any, Optional
 import numpy as np
 
 from drivers.errors import DnctlError
+from model.recording_metadata import RecordingMetadata
 
 _log = logging.getLogger("dnctl.dataset")
 
@@ -182,11 +183,11 @@ class DatasetWriter:
     exist or be empty), writes meta.json and background.npy and takes the recording's lock.
     """
 
-    def __init__(self, path, layout: RecordLayout, metadata: dict, background: Optional[np.ndarray] = None,
-                 fsync_s: float = 1.0):
+    def __init__(self, path, layout: RecordLayout, metadata: RecordingMetadata,
+                 background: Optional[np.ndarray] = None, fsync_s: float = 1.0):
         self.path = Path(path)
         self.layout = layout
-        self.metadata = dict(metadata)
+        self.metadata = metadata
         self.background = background
         self.fsync_s = float(fsync_s)
         self.frames = 0
@@ -215,7 +216,7 @@ class DatasetWriter:
                     handle.flush()
                     os.fsync(handle.fileno())
             meta = {"format": FORMAT, "version": VERSION, "created_utc": _utc_now(),
-                    "layout": self.layout.to_json(), "metadata": self.metadata,
+                    "layout": self.layout.to_json(), "metadata": self.metadata.to_json(),
                     "has_background": self.background is not None}
             _write_json_atomically(self.path / META_FILE, meta)
             self._fd = os.open(self.path / LOG_FILE, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -381,11 +382,11 @@ class Dataset:
     a copy in memory of the good records where some were corrupt.
     """
 
-    def __init__(self, path: Path, meta: dict, layout: RecordLayout, records: np.ndarray,
-                 integrity: Integrity, closed: dict, background: Optional[np.ndarray]):
+    def __init__(self, path: Path, meta: dict, metadata: RecordingMetadata, layout: RecordLayout,
+                 records: np.ndarray, integrity: Integrity, closed: dict, background: Optional[np.ndarray]):
         self.path = path
         self.meta = meta
-        self.metadata: dict = meta.get("metadata", {})
+        self.metadata = metadata
         self.layout = layout
         self.integrity = integrity
         self.closed = closed
@@ -430,12 +431,8 @@ class Dataset:
                            dropped=dropped, num_actuators=m, size=self.layout.size, use_depth=self.layout.use_depth,
                            max_abs_tau=as_tuple(stats[0]), max_abs_dtau=as_tuple(stats[1]),
                            mean_tau=as_tuple(stats[2]), std_tau=as_tuple(stats[3]),
-                           source=str(self.metadata.get("source", "")), integrity=self.integrity,
-                           summary=dict(self.closed), frames_planned=_optional_int(self.metadata.get("frames_planned")))
-
-
-def _optional_int(value: Any) -> Optional[int]:
-    return value if isinstance(value, int) and not isinstance(value, bool) else None
+                           source=self.metadata.source, integrity=self.integrity,
+                           summary=dict(self.closed), frames_planned=self.metadata.frames_planned)
 
 
 def _read_json(path: Path, what: str) -> Any:
@@ -513,6 +510,10 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     holds it (then nothing is repaired)."""
     meta = _read_json(path / META_FILE, "metadata")
     layout = _layout_from_meta(meta, path)
+    try:
+        metadata = RecordingMetadata.from_json(meta.get("metadata", {}))
+    except ValueError as error:
+        raise DatasetError(f"{path / META_FILE}: {error}") from None
     closed = _read_json(path / CLOSED_FILE, "close record") if (path / CLOSED_FILE).exists() else {}
     if not isinstance(closed, dict):
         raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")
@@ -564,7 +565,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     integrity = Integrity(closed_cleanly=bool(closed), live=live, torn_bytes=torn_bytes,
                           torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,
                           previous_repairs=previous, missing_since_close=missing)
-    return Dataset(path, meta, layout, kept, integrity, closed, background)
+    return Dataset(path, meta, metadata, layout, kept, integrity, closed, background)
 
 
 def _map(log: Path, layout: RecordLayout, count: int) -> np.ndarray:

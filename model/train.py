@@ -36,7 +36,6 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 import torch
 
-from drivers.config import MODEL_TAU_MAX
 from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig
 from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord
@@ -79,35 +78,21 @@ class RecordingFacts:
 
 
 def recording_facts(dataset) -> RecordingFacts:
-    """Scene, tau_max, frame rate and perception settings from a recording's metadata.
-
-    The recorder (daemon.recorder.recording_metadata) writes ``source`` (the scene, or "hardware"),
-    ``config`` (the whole config table), ``perception``, ``rate_hz`` and the RECORD limits ``tau_max``. A
-    recording without ``tau_max`` takes it from its config: record.tau_max, else motors.tau_max, else the
-    motor model's default (MODEL_TAU_MAX).
-    """
+    """Scene, tau_max (one per actuator), frame rate and perception settings from a recording's metadata
+    (model.recording_metadata; recordings that do not say their rate get it from their timestamps, those
+    without perception settings the defaults)."""
     meta = dataset.metadata
-    config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
     m = dataset.command.shape[1]
-    tau = meta.get("tau_max")
-    if tau is None:
-        record, motors = config.get("record", {}), config.get("motors", {})
-        tau = record.get("tau_max") or motors.get("tau_max") or MODEL_TAU_MAX.get(motors.get("model", ""))
-    if not tau:
+    if not meta.tau_max:
         raise TrainingError(f"{getattr(dataset, 'path', 'dataset')}: the recording says nothing of its torque "
                             "limit (no tau_max in its metadata or config)")
-    tau = tuple(float(v) for v in np.broadcast_to(np.asarray(tau, dtype=np.float64).reshape(-1), (m,)))
-    rate = meta.get("rate_hz") or config.get("daemon", {}).get("rate_hz")
+    tau = tuple(float(v) for v in np.broadcast_to(np.asarray(meta.tau_max, dtype=np.float64), (m,)))
+    rate = meta.rate_hz
     if not rate:
         steps = np.diff(np.asarray(dataset.timestamp, dtype=np.float64))
         rate = 1.0 / float(np.median(steps)) if steps.size else 30.0
-    table = meta.get("perception") or config.get("perception") or {}
-    known = {f.name for f in dataclasses.fields(PerceptionConfig)}
-    perception = PerceptionConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                     for k, v in table.items() if k in known})
-    source = str(meta.get("source") or meta.get("scene") or "")
-    return RecordingFacts(scene="" if source == "hardware" else source, tau_max=tau, rate_hz=float(rate),
-                          perception=perception)
+    return RecordingFacts(scene="" if meta.source == "hardware" else meta.source, tau_max=tau,
+                          rate_hz=float(rate), perception=meta.perception or PerceptionConfig())
 
 
 FLOAT_FIELDS = ("position", "velocity", "joint_torque", "command", "flow", "depth")

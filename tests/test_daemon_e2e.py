@@ -95,9 +95,9 @@ def test_record_makes_a_readable_dataset_with_every_frame(daemon, tmp_path):
     assert np.max(np.abs(dataset.command)) <= 0.2 + 1e-9
     assert np.max(np.abs(np.diff(dataset.command, axis=0))) <= 0.1 + 1e-9
     assert np.all(np.diff(dataset.frame_index) == 1)
-    assert dataset.metadata["source"] == "rod" and dataset.metadata["frames_planned"] == 360
+    assert dataset.metadata.source == "rod" and dataset.metadata.frames_planned == 360
     # (this module's daemon is shared: test_capture_background may have run first)
-    assert dataset.metadata["background_captured"] is daemon.status()["has_background"]
+    assert dataset.metadata.background_captured is daemon.status()["has_background"]
     assert dataset.background is not None
     assert dataset.integrity.closed_cleanly
     assert wait_until(lambda: idle(daemon), 10)

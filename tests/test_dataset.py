@@ -8,8 +8,10 @@ import zlib
 import numpy as np
 import pytest
 
-from model.dataset import (LOG_FILE, MAGIC, DatasetError, DatasetWriter, FrameRecord, RecordLayout,
+from model.config import PerceptionConfig
+from model.dataset import (LOG_FILE, MAGIC, META_FILE, DatasetError, DatasetWriter, FrameRecord, RecordLayout,
                            open_dataset)
+from model.recording_metadata import RecordingMetadata
 
 S = 16
 
@@ -28,7 +30,7 @@ def make_record(i: int, m: int = 2, depth: bool = False, seed: int = 0) -> Frame
 
 def write(path, indices, m=2, depth=False, close=True, metadata=None, background=None):
     layout = RecordLayout(num_actuators=m, size=S, use_depth=depth)
-    writer = DatasetWriter(path, layout, metadata or {"source": "test"}, background=background).open()
+    writer = DatasetWriter(path, layout, metadata or RecordingMetadata(source="test"), background=background).open()
     for i in indices:
         writer.append(make_record(i, m, depth), dropped=0)
     if close:
@@ -39,11 +41,15 @@ def write(path, indices, m=2, depth=False, close=True, metadata=None, background
 @pytest.mark.parametrize("depth", [False, True])
 def test_round_trip_every_field(tmp_path, depth):
     background = np.full((S, S), 7, np.uint8)
-    write(tmp_path / "rec", range(20), m=3, depth=depth, metadata={"source": "rod", "x": [1, 2]},
-          background=background)
+    metadata = RecordingMetadata(source="rod", config={"daemon": {"rate_hz": 30.0}},
+                                 perception=PerceptionConfig(size=32, roi=(0, 0, 0, 0)), rate_hz=30.0,
+                                 tau_max=(0.2, 0.2, 0.3), dtau_max=(0.1,), seed=7, frames_planned=20,
+                                 minutes=0.01, actuator_models=("XM430-W350",) * 3, camera_has_depth=depth,
+                                 clock="lockstep", background_captured=False, versions={"numpy": "2"})
+    write(tmp_path / "rec", range(20), m=3, depth=depth, metadata=metadata, background=background)
     ds = open_dataset(tmp_path / "rec")
     assert len(ds) == 20
-    assert ds.metadata == {"source": "rod", "x": [1, 2]}
+    assert ds.metadata == metadata
     np.testing.assert_array_equal(ds.background, background)
     for i in (0, 7, 19):
         expected = make_record(i, 3, depth)
@@ -140,11 +146,38 @@ def test_segments_and_torque_statistics(tmp_path):
     json.dumps(info.to_dict())
 
 
+def rewrite_metadata(path, metadata: dict) -> None:
+    meta = json.loads((path / META_FILE).read_text())
+    (path / META_FILE).write_text(json.dumps({**meta, "metadata": metadata}))
+
+
+def test_metadata_of_older_recordings_comes_from_their_config(tmp_path):
+    # Recordings of older versions wrote only source, config, perception and rate: the RECORD limit and
+    # the rest come from the config they saved, the frame rate from the daemon section; unknown keys pass.
+    write(tmp_path / "rec", range(3))
+    rewrite_metadata(tmp_path / "rec", {"scene": "rod", "note": "x", "config": {
+        "daemon": {"rate_hz": 15.0}, "record": {"tau_max": 0.0}, "motors": {"model": "XM430-W210"},
+        "perception": {"size": 32, "roi": [0, 0, 0, 0], "removed_setting": 1}}})
+    metadata = open_dataset(tmp_path / "rec").metadata
+    assert (metadata.source, metadata.rate_hz, metadata.tau_max) == ("rod", 15.0, (0.3,))
+    assert metadata.perception == PerceptionConfig(size=32, roi=(0, 0, 0, 0))
+    assert metadata.seed is None and metadata.frames_planned is None
+
+
+@pytest.mark.parametrize("metadata, named", [({"seed": "7"}, "seed"), ({"tau_max": ["a"]}, "tau_max"),
+                                             ({"perception": {"size": 33}}, "perception"), ([], "list")])
+def test_metadata_of_the_wrong_type_is_a_clear_error(tmp_path, metadata, named):
+    write(tmp_path / "rec", range(3))
+    rewrite_metadata(tmp_path / "rec", metadata)
+    with pytest.raises(DatasetError, match=f"meta.json: .*{named}"):
+        open_dataset(tmp_path / "rec")
+
+
 def test_writer_refuses_existing_recordings_and_bad_records(tmp_path):
     write(tmp_path / "rec", range(2))
     with pytest.raises(DatasetError, match="never overwritten"):
         write(tmp_path / "rec", range(2))
-    writer = DatasetWriter(tmp_path / "other", RecordLayout(2, S), {}).open()
+    writer = DatasetWriter(tmp_path / "other", RecordLayout(2, S), RecordingMetadata()).open()
     with pytest.raises(DatasetError, match="position"):
         writer.append(make_record(0, m=3))
     with pytest.raises(DatasetError, match="depth"):
@@ -211,7 +244,7 @@ def test_a_short_write_on_a_full_disk_is_cut_back_and_loses_no_other_record(tmp_
     import model.dataset as dataset
     path = tmp_path / "rec"
     layout = RecordLayout(num_actuators=2, size=S)
-    writer = DatasetWriter(path, layout, {"source": "test"}).open()
+    writer = DatasetWriter(path, layout, RecordingMetadata(source="test")).open()
     for i in range(3):
         writer.append(make_record(i))
     real_write = os.write
@@ -238,7 +271,7 @@ def test_a_recording_that_cannot_be_created_leaves_nothing_behind(tmp_path, monk
         raise OSError("4096 requested and 3968 written")
 
     monkeypatch.setattr(dataset.np, "save", half_written)
-    writer = DatasetWriter(path, RecordLayout(num_actuators=1, size=S), {"source": "test"},
+    writer = DatasetWriter(path, RecordLayout(num_actuators=1, size=S), RecordingMetadata(source="test"),
                            background=np.zeros((S, S), np.uint8))
     with pytest.raises(DatasetError, match=r"cannot create the recording: 4096 requested and 3968 written, "
                                            r"\d+ KiB free on its disk; nothing was left behind"):
@@ -247,7 +280,8 @@ def test_a_recording_that_cannot_be_created_leaves_nothing_behind(tmp_path, monk
     empty = tmp_path / "empty"
     empty.mkdir()  # a directory the caller made is kept, emptied
     with pytest.raises(DatasetError):
-        DatasetWriter(empty, RecordLayout(num_actuators=1, size=S), {}, background=np.zeros((S, S), np.uint8)).open()
+        DatasetWriter(empty, RecordLayout(num_actuators=1, size=S), RecordingMetadata(),
+                      background=np.zeros((S, S), np.uint8)).open()
     assert empty.is_dir() and not any(empty.iterdir())
 
 

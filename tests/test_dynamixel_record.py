@@ -25,4 +25,4 @@ def test_record_mode_on_the_emulated_bus_writes_every_frame(tmp_path):
     # the recorded command is what the bus applied: whole Goal Current units of the W350's torque constant
     units = dataset.command / (4.1 / 2.3 * 0.00269)
     assert np.allclose(units, np.rint(units), atol=1e-6)
-    assert dataset.metadata.get("clock") == "realtime"
+    assert dataset.metadata.clock == "realtime"

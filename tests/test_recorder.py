@@ -13,7 +13,8 @@ import pytest
 
 from daemon.config import Config, RecordConfig, load_config
 from drivers.errors import ConfigError
-from daemon.recorder import RandomTorque, Recorder, record_limits, recording_metadata
+from daemon.recorder import RandomTorque, Recorder, describe_recording, record_limits
+from model.recording_metadata import RecordingMetadata
 from model import dataset as dataset_module
 from model.dataset import DatasetError, open_dataset
 from tests.test_dataset import make_record
@@ -61,14 +62,14 @@ def test_record_limits_and_metadata():
     assert dtau == pytest.approx(config.record.dtau_max)
     tau, _ = record_limits(load_config(None, ["record.tau_max=0.1"]), [0.2])
     np.testing.assert_array_equal(tau, [0.1])
-    meta = recording_metadata(config, "rod", note="x")
-    assert meta["source"] == "rod" and meta["note"] == "x"
-    assert meta["config"]["perception"]["roi"] == [80, 0, 480, 480]
-    assert meta["perception"]["size"] == 64 and "numpy" in meta["versions"]
+    meta = describe_recording(config, "rod", seed=7, tau_max=(0.2,))
+    assert (meta.source, meta.seed, meta.tau_max, meta.rate_hz) == ("rod", 7, (0.2,), config.daemon.rate_hz)
+    assert meta.config["perception"]["roi"] == [80, 0, 480, 480]
+    assert meta.perception == config.perception and "numpy" in meta.versions
 
 
 def test_recorder_writes_every_submitted_record(tmp_path):
-    recorder = Recorder(tmp_path / "rec", {"source": "test"}, RecordConfig()).start()
+    recorder = Recorder(tmp_path / "rec", RecordingMetadata(source="test"), RecordConfig()).start()
     assert all(recorder.submit(make_record(i)) for i in range(100))
     summary = recorder.stop()
     assert (summary.frames, summary.dropped, summary.gaps, summary.error) == (100, 0, 0, "")
@@ -96,7 +97,7 @@ def gate_the_writer(monkeypatch) -> threading.Event:
 
 def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
     gate = gate_the_writer(monkeypatch)
-    recorder = Recorder(tmp_path / "rec", {}, RecordConfig(queue_frames=8)).start()
+    recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(queue_frames=8)).start()
     accepted = [recorder.submit(make_record(i)) for i in range(50)]
     assert accepted.count(False) >= 50 - 9 and recorder.status().dropped == accepted.count(False)
     gate.set()
@@ -112,7 +113,7 @@ def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
 
 def test_a_writer_hung_at_stop_still_closes_the_recording_once_it_is_released(tmp_path, monkeypatch):
     gate = gate_the_writer(monkeypatch)
-    recorder = Recorder(tmp_path / "rec", {}, RecordConfig(queue_frames=8, fsync_s=0.05)).start()
+    recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(queue_frames=8, fsync_s=0.05)).start()
     accepted = sum(recorder.submit(make_record(i)) for i in range(20))
     summary = recorder.stop(timeout_s=0.3)  # the queue is full and the writer hung: stop() gives up, bounded
     assert "did not finish" in summary.error
@@ -128,7 +129,7 @@ def test_an_unexpected_writer_error_ends_the_recording_with_its_reason(tmp_path,
         raise ValueError("bad array")
 
     monkeypatch.setattr(dataset_module.DatasetWriter, "append", broken_append)
-    recorder = Recorder(tmp_path / "rec", {}, RecordConfig(fsync_s=0.05)).start()
+    recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(fsync_s=0.05)).start()
     assert recorder.submit(make_record(0))
     for _ in range(500):  # the writer thread takes the record and fails
         if recorder.failure():
@@ -143,12 +144,12 @@ def test_an_unexpected_writer_error_ends_the_recording_with_its_reason(tmp_path,
 
 
 def test_recorder_refuses_an_existing_recording_and_bad_records(tmp_path):
-    first = Recorder(tmp_path / "rec", {}, RecordConfig()).start()
+    first = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig()).start()
     first.submit(make_record(0))
     assert first.stop().frames == 1  # written and closed: its thread and lock gone before the next test
     with pytest.raises(DatasetError, match="never overwritten"):
-        Recorder(tmp_path / "rec", {}, RecordConfig()).start()
-    recorder = Recorder(tmp_path / "two", {}, RecordConfig()).start()
+        Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig()).start()
+    recorder = Recorder(tmp_path / "two", RecordingMetadata(), RecordConfig()).start()
     assert recorder.submit(make_record(0, m=2))
     assert not recorder.submit(make_record(1, m=3))  # a different M: refused, reported
     summary = recorder.stop()
@@ -159,10 +160,11 @@ CHILD = textwrap.dedent("""
     import signal, sys, time
     from daemon.config import RecordConfig
     from daemon.recorder import Recorder
+    from model.recording_metadata import RecordingMetadata
     from tests.test_dataset import make_record
     stopping = []
     signal.signal(signal.SIGTERM, lambda *a: stopping.append(1))
-    recorder = Recorder(sys.argv[1], {"source": "child"}, RecordConfig(fsync_s=1.0)).start()
+    recorder = Recorder(sys.argv[1], RecordingMetadata(source="child"), RecordConfig(fsync_s=1.0)).start()
     start, i = time.monotonic(), 0
     while not stopping:
         recorder.submit(make_record(i))

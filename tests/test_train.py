@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from model.metrics import held_out_figures, mean_image_mask
-from model.config import TrainConfig
+from model.config import PerceptionConfig, TrainConfig
+from model.recording_metadata import RecordingMetadata
 from model.train import TrainingData, TrainingError, train, validation_loss
 
 torch.set_num_threads(1)
@@ -24,7 +25,7 @@ class ArrayDataset:
     def __init__(self, arrays: dict, metadata: dict, segments: list, path: str = "synthetic"):
         for name, value in arrays.items():
             setattr(self, name, value)
-        self.metadata = metadata
+        self.metadata = RecordingMetadata.from_json(metadata)
         self._segments = segments
         self.path = path
 
@@ -244,19 +245,19 @@ def test_two_recordings_with_depth_and_two_actuators():
 
 def test_recordings_that_disagree_are_refused():
     other = pendulum_dataset(300)
-    other.metadata = {"tau_max": [0.3], "rate_hz": 30.0}
+    other.metadata = RecordingMetadata(tau_max=(0.3,), rate_hz=30.0)
     with pytest.raises(TrainingError, match="tau_max"):
         TrainingData([pendulum_dataset(300), other], horizon=5)
 
 
-@pytest.mark.parametrize("change, field", [({"scene": "string"}, "scene"),
-                                           ({"perception": {"threshold": 60}}, "perception.threshold"),
+@pytest.mark.parametrize("change, field", [({"source": "string"}, "scene"),
+                                           ({"perception": PerceptionConfig(threshold=60)}, "perception.threshold"),
                                            ({"rate_hz": 15.0}, "rate_hz")])
 def test_recordings_of_another_scene_perception_or_rate_are_refused(change, field):
     # the model's metadata (scene, perception, rate) would otherwise be the first recording's alone
     first, other = pendulum_dataset(300), pendulum_dataset(300, seed=1)
     first.path, other.path = "rec-a", "rec-b"
-    other.metadata = {**other.metadata, **change}
+    other.metadata = dataclasses.replace(other.metadata, **change)
     with pytest.raises(TrainingError, match="^rec-b: ") as refused:
         TrainingData([first, other], horizon=5)
     assert field in str(refused.value) and "rec-a" in str(refused.value)

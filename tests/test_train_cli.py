@@ -23,7 +23,7 @@ def recording(tmp_path_factory):
 def test_offline_recording_is_a_dataset_with_the_applied_command(recording):
     dataset = open_dataset(recording)
     assert len(dataset) == 360 and dataset.segments() == [(0, 360)]
-    assert dataset.metadata["source"] == "rod" and dataset.metadata["tau_max"] == [0.2]
+    assert dataset.metadata.source == "rod" and dataset.metadata.tau_max == (0.2,)
     command = np.asarray(dataset.command)
     assert np.abs(command).max() <= 0.2 + 1e-9 and np.abs(command).max() > 0.05
     # the measured torque follows the applied command one cycle later (zero-order hold in the sim)
