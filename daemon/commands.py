@@ -48,6 +48,7 @@ def status_result(status: LoopStatus, static: dict) -> dict:
             "position": float_list(state.position), "velocity": float_list(state.velocity),
             "torque": float_list(state.torque)},
         "diagnostics": {"camera": _plain(status.camera_diagnostics), "motors": _plain(status.motors_diagnostics)},
+        "warnings": list(status.warnings),
     }
 
 

@@ -47,6 +47,7 @@ import numpy as np
 from daemon.hygiene import at_normal_priority, normal_priority
 from daemon.machine import steal_s
 from daemon.mailbox import Mailbox
+from daemon.health import HealthWatch
 from daemon.overruns import OverrunReporter
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
@@ -152,6 +153,7 @@ class LoopStatus:
     state: Any
     camera_diagnostics: Any = None  # the backends' own health figures (Device.diagnostics), or None
     motors_diagnostics: Any = None
+    warnings: tuple[str, ...] = ()  # the devices' warnings (Device.warnings) now
 
 
 def _nothing() -> None:
@@ -243,6 +245,7 @@ class ControlLoop:
         self._next_deadline = 0.0
         self._started_cpu = 0.0
         self._overrun_reporter = OverrunReporter()
+        self._health = HealthWatch((camera, motors), every=round(1.0 / self._period), emit=self._emit)
         self._steal_at_open = steal_s()
         self._idle_real_next = 0.0
         self._zero = np.zeros(motors.num_actuators)
@@ -309,7 +312,8 @@ class ControlLoop:
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=shown,
             last_recording=self._last_recording, state=self._state,
-            camera_diagnostics=self._camera.diagnostics(), motors_diagnostics=self._motors.diagnostics())
+            camera_diagnostics=self._camera.diagnostics(), motors_diagnostics=self._motors.diagnostics(),
+            warnings=self._camera.warnings() + self._motors.warnings())
 
     def post_event(self, event: Event) -> None:
         """Any thread: publish ``event`` from the control thread at the start of the next cycle."""
@@ -413,6 +417,7 @@ class ControlLoop:
             log.exception("unexpected error in a %s cycle", mode.value)
         for sink in self._sinks:
             sink(record)
+        self._health.check(self._index)  # after the write: it never delays a command
         self._index += 1
         end = self._clock.now()
         finished = time.monotonic()

@@ -188,6 +188,13 @@ class Started(Event):
 
 
 @dataclass(frozen=True)
+class HealthChanged(Event):
+    """The devices' warnings (Device.warnings) changed; ``warnings`` holds all of them now (empty: none)."""
+    kind: ClassVar[str] = "health"
+    warnings: list
+
+
+@dataclass(frozen=True)
 class Stopping(Event):
     kind: ClassVar[str] = "stopping"
     reason: str

@@ -40,6 +40,13 @@ class Device(abc.ABC):
         any thread), or None where the backend has none. Default: None."""
         return None
 
+    def warnings(self) -> tuple[str, ...]:
+        """What a person should look at now, from the diagnostics (a part near a limit, a link that loses
+        data), each a sentence naming the part and what to check. The texts hold no live figure, so they
+        change only when a condition does: the daemon logs each change and publishes a `health` event. Any
+        thread. Default: none."""
+        return ()
+
     def _require(self, *allowed: Lifecycle, action: str) -> None:
         if self._lifecycle not in allowed:
             names = " or ".join(state.value for state in allowed)

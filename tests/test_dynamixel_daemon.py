@@ -118,7 +118,7 @@ def test_reset_fault_reboots_a_motor_with_a_latched_hardware_error_and_keeps_fau
 def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator):
     from daemon.commands import status_result
     from tools.cmd_daemon import _diagnostics_lines
-    loop, _, _ = make_loop(emulator)
+    loop, _, sink = make_loop(emulator)
     with loop:
         loop.run(cycles=3)
         health = loop.status().motors_diagnostics
@@ -128,6 +128,8 @@ def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator):
         assert diagnostics["camera"] is None and diagnostics["motors"]["transactions"] >= 3
         (line,) = _diagnostics_lines(diagnostics)
         assert line.startswith("motor bus 0 lost replies in ") and " sync reads, " in line and " V, " in line
-        assert "USB latency timer 16 ms (1 ms with the udev rule" in line  # config_for's stock FTDI timer
-        diagnostics["motors"]["latency_timer_ms"] = 1.0
-        assert "latency" not in _diagnostics_lines(diagnostics)[0]  # the udev rule's 1 ms: nothing to say
+        # config_for's stock FTDI timer: a warning in status, and a health event from the loop's first check
+        (warning,) = status_result(loop.status(), {})["warnings"]
+        assert warning.startswith("the USB latency timer is 16 ms, not 1 ms") and "udev rule" in warning
+        assert [e.warnings for e in sink.events if e.kind == "health"] == [[warning]]
+        assert diagnostics["motors"]["temperature_limit_c"] == (80.0, 80.0)  # the factory limit, read at connect

@@ -127,6 +127,8 @@ def cmd_status(args) -> int:
           f"{_fmt(status['tau_max'])} Nm)" + (f", scene {status['scene']}" if status["scene"] else ""))
     for line in _diagnostics_lines(status.get("diagnostics") or {}):
         print(line)
+    for warning in status.get("warnings", ()):
+        print(f"WARNING   {warning}")
     joint = status["joint"]
     if joint:
         print(f"joints    position {_fmt(joint['position'])} rad, velocity {_fmt(joint['velocity'])} rad/s")
@@ -154,11 +156,8 @@ def _diagnostics_lines(diagnostics: dict) -> list[str]:
         stale = sum(motors["stale"])
         volts = " ".join(f"{v:.1f}" for v in motors["voltage_v"])
         celsius = " ".join(f"{t:.0f}" for t in motors["temperature_c"])
-        slow = motors["latency_timer_ms"] > 1  # each silent motor then stalls a read for twice as long
         lines.append(f"motor bus {sum(motors['total_errors'])} lost replies in {motors['transactions']} sync "
                      f"reads, {volts} V, {celsius} C" + (f", {stale} motor(s) stale (last reply lost)" if stale else "")
-                     + (f", USB latency timer {motors['latency_timer_ms']:g} ms (1 ms with the udev rule: "
-                        "docs/hardware.md)" if slow else "")
                      + (f", last error {'; '.join(e for e in motors['last_error'] if e)}"
                         if any(motors["last_error"]) else ""))
     if camera:

@@ -61,6 +61,13 @@ PING_ATTEMPTS = 3
 STATUS_PACKET_BYTES = 11  # a status packet without parameters: header 4, id, length 2, instruction, error, CRC 2
 ATTEMPTS = 3  # tries of one set-up or torque-off transaction before it counts as failed
 REBOOT_WAIT_S = 3.0
+# Thresholds of BusHealth.warnings. A motor cuts its own torque at its Temperature Limit (overheating
+# error); one whose supply stays outside Min/Max Voltage Limit makes the daemon fault.
+TEMPERATURE_MARGIN_C = 10.0
+VOLTAGE_MARGIN_V = 0.5
+# A healthy bus loses about no reply; a few in a hundred points at the cable, the termination or the baud rate.
+LOST_REPLY_SHARE = 0.01
+LOST_REPLY_MIN_READS = 300  # 10 s at 30 Hz: a share of fewer reads says little
 # Indices into a status packet as the SDK returns it (protocol2_packet_handler).
 _PKT_ID, _PKT_LENGTH_L, _PKT_LENGTH_H, _PKT_ERROR, _PKT_PARAMETER0 = 4, 5, 6, 8, 8
 
@@ -73,6 +80,8 @@ class BusHealth:
     consecutive_errors / total_errors: failed reads in a row / since connect. last_error: the SDK result of
     the last failure, as text ("" if none). voltage_v, temperature_c: from the last good read.
     transactions: sync reads done. latency_timer_ms: the latency term the packet timeout is matched to.
+    temperature_limit_c, voltage_limits_v: each motor's Temperature Limit and (Min, Max) Voltage Limit,
+    read at connect (0 before).
     """
 
     stale: tuple[bool, ...]
@@ -83,6 +92,33 @@ class BusHealth:
     temperature_c: tuple[float, ...]
     transactions: int
     latency_timer_ms: float
+    temperature_limit_c: tuple[float, ...]
+    voltage_limits_v: tuple[tuple[float, float], ...]
+
+
+def bus_warnings(ids, health: BusHealth) -> tuple[str, ...]:
+    """The bus's Device.warnings from its ``health`` (motors ``ids``): motors near their temperature or
+    voltage limits, a bus that loses replies, a slow USB latency timer. Each names the motor and what to
+    check, and holds no live figure (`status` shows those), so the text changes only when the condition does."""
+    found = []
+    transactions = health.transactions
+    for k, motor_id in enumerate(ids):
+        if transactions and not health.stale[k]:
+            limit = health.temperature_limit_c[k]
+            if limit and health.temperature_c[k] >= limit - TEMPERATURE_MARGIN_C:
+                found.append(f"motor {motor_id} is within {TEMPERATURE_MARGIN_C:g} C of its {limit:g} C "
+                             "Temperature Limit, where it cuts its torque: let it cool, lower the load")
+            low, high = health.voltage_limits_v[k]
+            if high and not low + VOLTAGE_MARGIN_V <= health.voltage_v[k] <= high - VOLTAGE_MARGIN_V:
+                found.append(f"motor {motor_id}'s input voltage is within {VOLTAGE_MARGIN_V:g} V of (or outside) "
+                             f"its limits {low:g}-{high:g} V: check the supply and its cable")
+        if transactions >= LOST_REPLY_MIN_READS and health.total_errors[k] > LOST_REPLY_SHARE * transactions:
+            found.append(f"motor {motor_id} lost more than {LOST_REPLY_SHARE:.0%} of its replies: check the "
+                         "cable, the bus termination and the baud rate")
+    if health.latency_timer_ms > 1:
+        found.append(f"the USB latency timer is {health.latency_timer_ms:g} ms, not 1 ms: every lost reply stalls a "
+                     "read longer (install the udev rule, docs/hardware.md)")
+    return tuple(found)
 
 
 @dataclass(frozen=True)
@@ -114,6 +150,7 @@ class DynamixelMotorBus(MotorBus):
         self._latency_ms = float(config.latency_timer_ms)
         self._layout = ct.STATE_LAYOUT
         self._voltage_limits = np.zeros((len(self._ids), 2))  # each motor's Min, Max Voltage Limit, V (connect)
+        self._temperature_limit = np.zeros(len(self._ids))  # each motor's Temperature Limit, C (connect)
         self._reset_counters()
         self._fault: Optional[DeviceError] = None
         self._fault_needs_reboot = False
@@ -150,12 +187,16 @@ class DynamixelMotorBus(MotorBus):
     def diagnostics(self) -> BusHealth:
         return self.health
 
+    def warnings(self) -> tuple[str, ...]:
+        return bus_warnings(self._ids, self.health)
+
     @property
     def health(self) -> BusHealth:
         return BusHealth(tuple(bool(s) for s in self._stale), tuple(int(e) for e in self._consecutive),
                          tuple(int(e) for e in self._total_errors), tuple(self._last_error),
                          tuple(float(v) for v in self._voltage), tuple(float(t) for t in self._temperature),
-                         self._transactions, self._latency_ms)
+                         self._transactions, self._latency_ms, tuple(float(t) for t in self._temperature_limit),
+                         tuple((float(low), float(high)) for low, high in self._voltage_limits))
 
     def _require_model(self) -> TorqueModel:
         if self._torque_model is None:
@@ -521,6 +562,7 @@ class DynamixelMotorBus(MotorBus):
         self._ensure_item(motor_id, ct.CURRENT_LIMIT, int(self._torque_model.current_limit[k]))
         self._voltage_limits[k] = voltage_to_volts([self._read_item(motor_id, ct.MIN_VOLTAGE_LIMIT),
                                                     self._read_item(motor_id, ct.MAX_VOLTAGE_LIMIT)])
+        self._temperature_limit[k] = temperature_to_celsius(self._read_item(motor_id, ct.TEMPERATURE_LIMIT))
         shutdown = self._read_item(motor_id, ct.SHUTDOWN)
         if (shutdown & ct.SHUTDOWN.default) != ct.SHUTDOWN.default:  # someone cleared a bit that cuts torque
             self._write_item(motor_id, ct.SHUTDOWN, shutdown | ct.SHUTDOWN.default)

@@ -57,6 +57,27 @@ MAX_TIMESTAMP_AGE_S = 1.0
 JOIN_TIMEOUT_S = 1.5
 
 
+# Thresholds of camera_warnings: a D435 on a good USB 3 port delivers every frame.
+SKIPPED_SHARE = 0.01
+SKIPPED_MIN_FRAMES = 300  # 10 s at 30 Hz
+
+
+def camera_warnings(stats: "CameraStats") -> tuple[str, ...]:
+    """What to look at, from ``stats``; each text holds no live figure (`status` shows those), so it
+    changes only when the condition does."""
+    found = []
+    seen = stats.frames + stats.skipped
+    if seen >= SKIPPED_MIN_FRAMES and stats.skipped > SKIPPED_SHARE * seen:
+        found.append(f"the camera loses more than {SKIPPED_SHARE:.0%} of its frames before they reach the "
+                     "daemon: use a USB 3 port and cable, lower the CPU load (docs/hardware.md)")
+    if stats.resets:
+        found.append("the camera stopped delivering frames and was reset since it connected: check its USB "
+                     "cable and port")
+    if stats.errors:
+        found.append("the camera reported errors since it connected (`dnctl status` shows the last)")
+    return tuple(found)
+
+
 @dataclass(frozen=True)
 class CameraStats:
     """frames: framesets published. timeouts: wait timeouts since connect. resets: hardware resets tried.
@@ -107,6 +128,9 @@ class RealSenseCamera(Camera):
 
     def diagnostics(self) -> CameraStats:
         return self.stats
+
+    def warnings(self) -> tuple[str, ...]:
+        return camera_warnings(self.stats)
 
     @property
     def stats(self) -> CameraStats:
