@@ -18,9 +18,10 @@ import numpy as np
 
 from daemon import protocol
 from daemon.assembly import clock_name, hardware_spec
-from daemon.loop import ControlLoop, LoopStatus, ModelInfo
+from daemon.loop import ControlLoop
 from daemon.protocol import ErrorCode, ProtocolError
 from daemon.records import FAULT_HINT, Mode, back_to_idle_hint
+from daemon.status import LoopStatus, ModelInfo
 from daemon.telemetry import float_list
 
 log = logging.getLogger("dnctl.commands")

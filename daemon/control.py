@@ -201,7 +201,7 @@ def run_episode(config, policy, target: np.ndarray, cycles: int, info, clock=Non
     """One CONTROL episode from the world's initial state, through daemon.assembly.build_loop: the loop,
     devices, perception and safety filter of the daemon. config: daemon.config.Config (sim devices for a
     simulated episode; lockstep or real time per ``sim.clock``). policy: a ControlPolicy. target: (S, S)
-    uint8. cycles: how many CONTROL cycles. info: daemon.loop.ModelInfo of the policy's model.
+    uint8. cycles: how many CONTROL cycles. info: daemon.status.ModelInfo of the policy's model.
     clock: the loop's clock (default: make_clock(config), lockstep or real time per ``sim.clock``).
     image_every: keep every Nth image (0: none). sinks: more per-cycle sinks (progress, telemetry)."""
     from daemon.assembly import build_loop

@@ -39,24 +39,24 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass
-from typing import Any, Callable, Optional, Protocol, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
+from daemon.health import HealthWatch
 from daemon.hygiene import at_normal_priority, normal_priority
 from daemon.machine import steal_s
 from daemon.mailbox import Mailbox
-from daemon.health import HealthWatch
 from daemon.overruns import OverrunReporter
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
-from daemon.recorder import RecordingSummary
+from daemon.recording import RecordingResult, RecordSession
 from daemon.records import (
     FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
     ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow, back_to_idle_hint,
 )
 from daemon.safety import SafetyFilter, UnsafeCommand
+from daemon.status import LoopStatus, ModelInfo
 from drivers.base import Camera, Lifecycle, MotorBus
 from drivers.clock import Clock
 from drivers.errors import DeviceError, DeviceTimeoutError
@@ -79,114 +79,6 @@ class ModeError(ProtocolError):
 
     def __init__(self, message: str, code: str = ErrorCode.BAD_STATE):
         super().__init__(code, message)
-
-
-class FrameWriter(Protocol):
-    """What RECORD hands frames to (daemon.recorder.Recorder has this shape): ``submit`` never blocks and
-    returns False when the frame was dropped; ``failure()`` is "" while the writer is healthy, else why it
-    stopped writing (disk full, I/O error); ``stop()`` flushes, closes and returns its RecordingSummary."""
-
-    def submit(self, record) -> bool: ...
-
-    def failure(self) -> str: ...
-
-    def stop(self) -> RecordingSummary: ...
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """The loaded model as `status` reports it: file, T, M, input channels, image side, and the planner's
-    initialiser (None where the caller does not name one: a policy without a planner, `dnctl eval`)."""
-
-    path: str
-    horizon: int
-    num_actuators: int
-    channels: int
-    image_size: int
-    method: Optional[str] = None
-
-
-@dataclass(frozen=True)
-class RecordingStatus:
-    """The recording in progress: frames handed to the writer so far of ``total``; ``dropped`` of them.
-    ``closing``: it has ended and its dataset is being closed (``last_recording`` follows)."""
-
-    path: str
-    frames: int
-    total: int
-    dropped: int
-    closing: bool = False
-
-
-@dataclass(frozen=True)
-class RecordingResult:
-    """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's drops plus
-    the cycles whose motor state was only held, a lost reply, or whose camera frame repeated);
-    ``complete``: it reached its frame count (not stopped or faulted)."""
-
-    path: str
-    frames: int
-    dropped: int
-    complete: bool
-
-
-@dataclass(frozen=True)
-class LoopStatus:
-    """A snapshot for `status` (read from any thread). Times: loop clock s; rates Hz; figures ms."""
-
-    mode: Mode
-    fault: Optional[str]
-    cycle: int
-    time: float
-    overruns: int
-    repeated_frames: int
-    measured_hz: float
-    lateness_ms_p99: float
-    cycle_ms_p99: float
-    steal_s: float  # hypervisor steal since the loop opened, all CPUs (0 on bare metal)
-    heartbeat_age_s: float
-    has_background: bool
-    has_target: bool
-    model: Optional[ModelInfo]
-    recording: Optional[RecordingStatus]
-    last_recording: Optional[RecordingResult]
-    state: Any
-    camera_diagnostics: Any = None  # the backends' own health figures (Device.diagnostics), or None
-    motors_diagnostics: Any = None
-    warnings: tuple[str, ...] = ()  # the devices' warnings (Device.warnings) now
-
-
-def _nothing() -> None:
-    pass
-
-
-class RecordSession:
-    """One recording: the random-torque policy, the writer, how many frames, and how a frame is made.
-
-    make_record(frame_index, percept, state, applied: AppliedCommand) -> what ``writer.submit`` takes;
-    frame_index is the schedule slot since the recording started, so a skipped slot shows as a gap.
-    before_submit: called before every submit; with a virtual clock it waits (real time) until the writer
-    has room, so a lockstep recording drops nothing; under a real clock it is None, a no-op (a full queue
-    then drops the frame and counts it).
-    """
-
-    def __init__(self, path: str, total_frames: int, policy: Policy, writer: FrameWriter,
-                 make_record: Callable, progress_every: int, before_submit: Optional[Callable[[], None]] = None):
-        self.path = path
-        self.total = int(total_frames)
-        self.policy = policy
-        self.writer = writer
-        self.make_record = make_record
-        self.progress_every = max(1, int(progress_every))
-        self.before_submit = before_submit or _nothing  # set up once: no test per frame
-        self.frames = 0
-        self.dropped = 0
-        self.held = 0  # of the dropped: cycles whose motor state was held (a lost reply) or frame repeated
-        self.start_time = 0.0
-        self.last_frame_number: Optional[int] = None  # of the last record handed to the writer
-
-    def status(self, closing: bool = False) -> RecordingStatus:
-        return RecordingStatus(self.path, self.frames, self.total, self.dropped, closing)
 
 
 class ControlLoop:
@@ -512,27 +404,15 @@ class ControlLoop:
 
     def _after_record(self, deadline, percept, state, applied) -> None:
         session = self._recording
-        # A repeated motor state, or a frame this recording already has, is not data: leave a gap (training
-        # splits segments there).
-        if state.held or percept.frame_number == session.last_frame_number:
-            session.held += 1
-            session.dropped += 1
-        else:
-            session.last_frame_number = percept.frame_number
-            record = session.make_record(round((deadline - session.start_time) / self._period), percept, state,
-                                         applied)
-            session.before_submit()
-            if not session.writer.submit(record):
-                session.dropped += 1
-                failure = session.writer.failure()  # asked on a drop only: drops are rare
-                if failure:  # a dead writer would drop every frame: end the recording, keep what is written
-                    self._end_recording(complete=False, asynchronous=True)  # IDLE: torque off, then the log
-                    log.error("recording %s stopped: %s", session.path, failure)
-                    return
-        session.frames += 1
-        if session.frames % session.progress_every == 0 or session.frames >= session.total:
+        slot = round((deadline - session.start_time) / self._period)  # a skipped slot shows as a gap
+        if not session.take(slot, percept, state, applied):
+            # a dead writer would drop every frame: end the recording, keep what is written
+            self._end_recording(complete=False, asynchronous=True)  # IDLE: torque off, then the log
+            log.error("recording %s stopped: %s", session.path, session.writer.failure())
+            return
+        if session.progress_due:
             self._emit(RecordProgress(session.path, session.frames, session.total, session.dropped))
-        if session.frames >= session.total:
+        if session.done:
             self._end_recording(complete=True, asynchronous=True)
 
     def _fault_cycle(self, deadline: float, lateness: float, started: float, error: Exception) -> CycleRecord:
@@ -607,23 +487,15 @@ class ControlLoop:
         finally:  # a torque off that failed (now FAULT) still closes the dataset
             self._finish_recording(session, complete, asynchronous)
 
-    def _finish_recording(self, session, complete: bool, asynchronous: bool) -> None:
+    def _finish_recording(self, session: RecordSession, complete: bool, asynchronous: bool) -> None:
         def finish():
             if asynchronous:
                 normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
-            try:
-                # What is on disk, as the writer counts it (after a writer failure it discards what it had
-                # accepted).
-                summary = session.writer.stop()
-            except Exception as error:  # the loop's own counts, then
-                log.exception("closing the dataset %s failed", session.path)
-                summary = RecordingSummary(str(session.path), session.frames - session.dropped, session.dropped,
-                                           0.0, 0, f"{type(error).__name__}: {error}")
-            frames, dropped = int(summary.frames), int(summary.dropped) + session.held
-            self._last_recording = RecordingResult(session.path, frames, dropped, complete)
+            result, summary = session.close(complete)
+            self._last_recording = result
             if self._closing is session:
                 self._closing = None
-            self.post_event(RecordDone(session.path, frames, session.total, dropped, complete,
+            self.post_event(RecordDone(session.path, result.frames, session.total, result.dropped, complete,
                                        dataclasses.asdict(summary)))
 
         self._closing = session  # status goes on showing it until it is closed

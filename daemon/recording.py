@@ -1,23 +1,141 @@
-"""RECORD wiring: turns a `record` command into a RecordSession around daemon.recorder's Recorder and
-RandomTorque (the dataset side is the perception owner's; this module only connects it to the loop).
+"""RECORD as the loop runs it: a RecordSession (one recording: its policy, its writer and its counts) and
+the wiring that makes one around daemon.recorder's Recorder and RandomTorque (the dataset side is the
+perception owner's; this module only connects it to the loop).
 
 ``RecordingFactory.create(minutes, out_dir)`` runs on the command thread: it makes the dataset directory
 name, starts the Recorder (file I/O, never on the control thread) and returns the session the loop then
 runs. Frames: ``daemon.protocol.recording_frames`` (``max(1, round(minutes * 60 * rate_hz))``).
+The loop hands each RECORD cycle to ``RecordSession.take`` and, once it ends, closes it with
+``RecordSession.close`` off the control thread.
 """
 from __future__ import annotations
 
 import errno
+import logging
 import os
 import time
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Callable, Optional, Protocol
 
-from daemon.loop import RecordSession
 from daemon.policy import Policy, PolicyOutput
 from daemon.protocol import recording_frames
-from daemon.recorder import RandomTorque, Recorder, describe_recording, make_random_torque
+from daemon.recorder import RandomTorque, Recorder, RecordingSummary, describe_recording, make_random_torque
 from model.dataset import FrameRecord
+
+log = logging.getLogger("dnctl.recording")
+
+class FrameWriter(Protocol):
+    """What RECORD hands frames to (daemon.recorder.Recorder has this shape): ``submit`` never blocks and
+    returns False when the frame was dropped; ``failure()`` is "" while the writer is healthy, else why it
+    stopped writing (disk full, I/O error); ``stop()`` flushes, closes and returns its RecordingSummary."""
+
+    def submit(self, record) -> bool: ...
+
+    def failure(self) -> str: ...
+
+    def stop(self) -> RecordingSummary: ...
+
+
+@dataclass(frozen=True)
+class RecordingStatus:
+    """The recording in progress: frames handed to the writer so far of ``total``; ``dropped`` of them.
+    ``closing``: it has ended and its dataset is being closed (``last_recording`` follows)."""
+
+    path: str
+    frames: int
+    total: int
+    dropped: int
+    closing: bool = False
+
+
+@dataclass(frozen=True)
+class RecordingResult:
+    """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's drops plus
+    the cycles whose motor state was only held, a lost reply, or whose camera frame repeated);
+    ``complete``: it reached its frame count (not stopped or faulted)."""
+
+    path: str
+    frames: int
+    dropped: int
+    complete: bool
+
+
+def _nothing() -> None:
+    pass
+
+
+class RecordSession:
+    """One recording: the random-torque policy, the writer, how many frames, and how a frame is made.
+
+    make_record(frame_index, percept, state, applied: AppliedCommand) -> what ``writer.submit`` takes;
+    frame_index is the schedule slot since the recording started, so a skipped slot shows as a gap.
+    before_submit: called before every submit; with a virtual clock it waits (real time) until the writer
+    has room, so a lockstep recording drops nothing; under a real clock it is None, a no-op (a full queue
+    then drops the frame and counts it).
+    """
+
+    def __init__(self, path: str, total_frames: int, policy: Policy, writer: FrameWriter,
+                 make_record: Callable, progress_every: int, before_submit: Optional[Callable[[], None]] = None):
+        self.path = path
+        self.total = int(total_frames)
+        self.policy = policy
+        self.writer = writer
+        self.make_record = make_record
+        self.progress_every = max(1, int(progress_every))
+        self.before_submit = before_submit or _nothing  # set up once: no test per frame
+        self.frames = 0
+        self.dropped = 0
+        self.held = 0  # of the dropped: cycles whose motor state was held (a lost reply) or frame repeated
+        self.start_time = 0.0
+        self.last_frame_number: Optional[int] = None  # of the last record handed to the writer
+
+    def status(self, closing: bool = False) -> RecordingStatus:
+        return RecordingStatus(self.path, self.frames, self.total, self.dropped, closing)
+
+    @property
+    def done(self) -> bool:
+        return self.frames >= self.total
+
+    @property
+    def progress_due(self) -> bool:
+        """A record_progress event is due (about once a second, and at the end)."""
+        return self.frames % self.progress_every == 0 or self.done
+
+    def take(self, slot: int, percept, state, applied) -> bool:
+        """One RECORD cycle (control thread): hand its frame to the writer as schedule slot ``slot``, or count
+        it dropped. A repeated motor state, or a frame this recording already has, is not data: it leaves a
+        gap (training splits segments there). False when the writer has failed (``writer.failure()`` says
+        why): the recording must end, and this cycle does not count."""
+        if state.held or percept.frame_number == self.last_frame_number:
+            self.held += 1
+            self.dropped += 1
+        else:
+            self.last_frame_number = percept.frame_number
+            record = self.make_record(slot, percept, state, applied)
+            self.before_submit()
+            if not self.writer.submit(record):
+                self.dropped += 1
+                if self.writer.failure():  # asked on a drop only: drops are rare
+                    return False
+        self.frames += 1
+        return True
+
+    def close(self, complete: bool) -> tuple[RecordingResult, RecordingSummary]:
+        """Stop the writer (flush, fsync, closed.json: never on the control thread) and return the result and
+        the writer's summary. What is on disk is as the writer counts it (after a writer failure it discards
+        what it had accepted); a writer that fails to close leaves the session's own counts."""
+        try:
+            summary = self.writer.stop()
+        except Exception as error:
+            log.exception("closing the dataset %s failed", self.path)
+            summary = RecordingSummary(str(self.path), self.frames - self.dropped, self.dropped, 0.0, 0,
+                                       f"{type(error).__name__}: {error}")
+        result = RecordingResult(self.path, int(summary.frames), int(summary.dropped) + self.held, complete)
+        return result, summary
+
+
 
 # How long a lockstep recording waits for room in the writer queue before it counts a drop.
 LOCKSTEP_WAIT_S = 10.0

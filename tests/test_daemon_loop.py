@@ -11,11 +11,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from daemon.loop import ControlLoop, ModeError, ModelInfo, RecordSession
+from daemon.loop import ControlLoop, ModeError
 from daemon.policy import ConstantPolicy, ControlPolicy, PolicyOutput
 from daemon.recorder import RandomTorque, RecordingSummary
-from daemon.recording import RandomTorquePolicy
+from daemon.recording import RandomTorquePolicy, RecordSession
 from daemon.records import Mode
+from daemon.status import ModelInfo
 from daemon.safety import SafetyFilter
 from drivers.clock import LockstepClock
 from drivers.config import CameraConfig, MotorsConfig

@@ -192,7 +192,7 @@ def _policy_for(base, scene: str, horizon: Optional[int], method: str, models: P
     policy (``policy.reseed(e)``)."""
     from daemon.assembly import build_loop, hardware_spec
     from daemon.control import PlannerPolicy, create_planner, no_optimization
-    from daemon.loop import ModelInfo
+    from daemon.status import ModelInfo
     from model.loading import load_model
 
     config = scene_config(base, scene, EPISODE_SEED)
