@@ -56,3 +56,14 @@ def test_rate_and_lateness_say_what_window_they_cover():
     now[0] += 0.1
     view.add("cycle", {**CYCLE, "index": 10})
     assert "rate 30.0 Hz" in view.render() and "(last 2 cycles)" in view.render()
+
+
+def test_the_devices_warnings_show_in_full_until_a_health_event_clears_them():
+    warning = ("motor 2 is within 10 C of its 80 C Temperature Limit, where it cuts its torque: let it cool, lower "
+               "the load")
+    view = WatchView({**STATUS, "warnings": [warning]})
+    assert f"WARNING    {warning}" in view.render()  # before any cycle: as status gave it
+    view.add("cycle", CYCLE)
+    assert f"WARNING    {warning}" in view.render()  # in full: not cut like an event line
+    view.add("event", {"kind": "health", "warnings": [], "index": 9, "time": 1.0, "v": 1, "type": "event"})
+    assert "WARNING" not in view.render() and "health" in view.render()  # cleared; the event is listed

@@ -274,7 +274,8 @@ def cmd_watch(args) -> int:
 
 
 class WatchView:
-    """The text of `dnctl watch`, from cycle and event messages."""
+    """The text of `dnctl watch`, from cycle and event messages. The devices' warnings start as status gave
+    them and follow the health events."""
 
     def __init__(self, status: dict, clock=time.monotonic):
         self.status = status
@@ -283,6 +284,7 @@ class WatchView:
         self.cycle = None
         self.events: deque = deque(maxlen=6)
         self.stopped: Optional[str] = None  # the reason of the daemon's stopping event, once it came
+        self.warnings: list[str] = list(status.get("warnings", ()))
         self._clock = clock
         self._since = clock()  # the last cycle's arrival, or the start
         # A cycle comes every period in every mode: three periods (at least 1.5 s) without one is silence.
@@ -291,6 +293,8 @@ class WatchView:
     def add(self, topic: str, message: dict) -> None:
         if topic == "event" and message.get("kind") == "stopping":
             self.stopped = str(message.get("reason", ""))
+        if topic == "event" and message.get("kind") == "health":
+            self.warnings = [str(w) for w in message.get("warnings", ())]
         if topic == "cycle":
             self.cycle = message
             self._since = self._clock()
@@ -311,8 +315,9 @@ class WatchView:
         c = self.cycle
         lines = [f"dnctl watch  {self.status['camera']}/{self.status['motors']}  "
                  f"{self.status['clock']} {self.status['rate_hz']:g} Hz   (Ctrl-C to quit)", ""]
+        warnings = [f"WARNING    {w}" for w in self.warnings]
         if c is None:
-            return "\n".join(lines + ["waiting for telemetry ..."] + self._state_lines())
+            return "\n".join(lines + warnings + ["waiting for telemetry ..."] + self._state_lines())
         late = sorted(self.latency)
         p99 = late[min(len(late) - 1, int(0.99 * len(late)))]
         # this view's own window (the cycles received since it started, up to 300), not status's
@@ -325,8 +330,7 @@ class WatchView:
             f"position   {_fmt(c['position'])} rad",
             f"chamfer    {_maybe(c['chamfer'])} px   loss {_maybe(c['loss_before'], '.4f')} -> "
             f"{_maybe(c['loss_after'], '.4f')}   {c['initialiser'] or ''}",
-            "", "recent events:",
-        ]
+        ] + warnings + ["", "recent events:"]
         return "\n".join(lines + list(self.events) + self._state_lines())
 
     def _state_lines(self) -> list[str]:
