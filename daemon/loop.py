@@ -205,7 +205,7 @@ class ControlLoop:
             model=self._model, recording=shown,
             last_recording=self._last_recording, state=self._state,
             camera_diagnostics=self._camera.diagnostics(), motors_diagnostics=self._motors.diagnostics(),
-            warnings=self._camera.warnings() + self._motors.warnings())
+            warnings=self._health.current)
 
     def post_event(self, event: Event) -> None:
         """Any thread: publish ``event`` from the control thread at the start of the next cycle."""
@@ -405,10 +405,10 @@ class ControlLoop:
     def _after_record(self, deadline, percept, state, applied) -> None:
         session = self._recording
         slot = round((deadline - session.start_time) / self._period)  # a skipped slot shows as a gap
-        if not session.take(slot, percept, state, applied):
-            # a dead writer would drop every frame: end the recording, keep what is written
+        failure = session.take(slot, percept, state, applied)
+        if failure:  # a dead writer would drop every frame: end the recording, keep what is written
             self._end_recording(complete=False, asynchronous=True)  # IDLE: torque off, then the log
-            log.error("recording %s stopped: %s", session.path, session.writer.failure())
+            log.error("recording %s stopped: %s", session.path, failure)
             return
         if session.progress_due:
             self._emit(RecordProgress(session.path, session.frames, session.total, session.dropped))

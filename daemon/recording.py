@@ -103,11 +103,11 @@ class RecordSession:
         """A record_progress event is due (about once a second, and at the end)."""
         return self.frames % self.progress_every == 0 or self.done
 
-    def take(self, slot: int, percept, state, applied) -> bool:
+    def take(self, slot: int, percept, state, applied) -> str:
         """One RECORD cycle (control thread): hand its frame to the writer as schedule slot ``slot``, or count
         it dropped. A repeated motor state, or a frame this recording already has, is not data: it leaves a
-        gap (training splits segments there). False when the writer has failed (``writer.failure()`` says
-        why): the recording must end, and this cycle does not count."""
+        gap (training splits segments there). Returns "" or, when the writer has failed, why (its
+        ``failure()``): the recording must end, and this cycle does not count."""
         if state.held or percept.frame_number == self.last_frame_number:
             self.held += 1
             self.dropped += 1
@@ -117,10 +117,11 @@ class RecordSession:
             self.before_submit()
             if not self.writer.submit(record):
                 self.dropped += 1
-                if self.writer.failure():  # asked on a drop only: drops are rare
-                    return False
+                failure = self.writer.failure()  # asked on a drop only: drops are rare
+                if failure:
+                    return failure
         self.frames += 1
-        return True
+        return ""
 
     def close(self, complete: bool) -> tuple[RecordingResult, RecordingSummary]:
         """Stop the writer (flush, fsync, closed.json: never on the control thread) and return the result and

@@ -45,4 +45,4 @@ class LoopStatus:
     state: Any
     camera_diagnostics: Any = None  # the backends' own health figures (Device.diagnostics), or None
     motors_diagnostics: Any = None
-    warnings: tuple[str, ...] = ()  # the devices' warnings (Device.warnings) now
+    warnings: tuple[str, ...] = ()  # the devices' warnings at the last check (daemon.health, once a second)

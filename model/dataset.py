@@ -365,6 +365,7 @@ class DatasetInfo:
     integrity: Integrity
     summary: dict = field(default_factory=dict)
     frames_planned: Optional[int] = None  # what the recording was started for (metadata), if it says
+    metadata_problems: tuple[str, ...] = ()  # metadata values this version could not take (RecordingMetadata)
 
     def to_dict(self) -> dict:
         data = asdict(self)
@@ -432,7 +433,8 @@ class Dataset:
                            max_abs_tau=as_tuple(stats[0]), max_abs_dtau=as_tuple(stats[1]),
                            mean_tau=as_tuple(stats[2]), std_tau=as_tuple(stats[3]),
                            source=self.metadata.source, integrity=self.integrity,
-                           summary=dict(self.closed), frames_planned=self.metadata.frames_planned)
+                           summary=dict(self.closed), frames_planned=self.metadata.frames_planned,
+                           metadata_problems=self.metadata.problems)
 
 
 def _read_json(path: Path, what: str) -> Any:
@@ -510,10 +512,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     holds it (then nothing is repaired)."""
     meta = _read_json(path / META_FILE, "metadata")
     layout = _layout_from_meta(meta, path)
-    try:
-        metadata = RecordingMetadata.from_json(meta.get("metadata", {}))
-    except ValueError as error:
-        raise DatasetError(f"{path / META_FILE}: {error}") from None
+    metadata = RecordingMetadata.from_json(meta.get("metadata", {}))  # never raises: problems are listed
     closed = _read_json(path / CLOSED_FILE, "close record") if (path / CLOSED_FILE).exists() else {}
     if not isinstance(closed, dict):
         raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")

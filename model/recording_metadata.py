@@ -1,9 +1,11 @@
 """What a recording says about itself: the "metadata" object of its meta.json (docs/data.md).
 
 The recorders build a ``RecordingMetadata`` (``daemon.recorder.describe_recording``), the writer stores its
-``to_json()``, and ``Dataset.metadata`` is ``RecordingMetadata.from_json`` of what is on disk. Reading is
-lenient with recordings of older dnctl versions, which wrote fewer keys: the RECORD limits, the rate and the
-perception settings then come from the config they saved. No heavy imports here.
+``to_json()``, and ``Dataset.metadata`` is ``RecordingMetadata.from_json`` of what is on disk. Reading never
+makes a recording unreadable: recordings of older dnctl versions wrote fewer keys (the RECORD limits, the
+rate and the perception settings then come from the config they saved), and a value this version cannot
+take (the wrong type, perception settings it no longer accepts) is left unset and named in ``problems``,
+which training refuses (model.train.recording_facts). No heavy imports here.
 """
 from __future__ import annotations
 
@@ -29,10 +31,11 @@ class RecordingMetadata:
     captured (else background.npy is the uniform curtain). generator: the program that wrote a recording
     outside the daemon (e.g. "bench.sim_recording"). versions: Python's and the shaping packages' versions.
     host: the machine's name. Every field but source may be absent (None, 0, empty) in older recordings.
+    problems: read side only, never written: the values from_json could not take, each naming its key.
     """
 
     source: str = ""
-    config: Mapping[str, Any] = field(default_factory=dict)
+    config: Mapping[str, Any] = field(default_factory=dict, hash=False)
     perception: Optional[PerceptionConfig] = None
     rate_hz: float = 0.0
     tau_max: tuple[float, ...] = ()
@@ -48,15 +51,16 @@ class RecordingMetadata:
     clock: str = ""
     background_captured: Optional[bool] = None
     generator: str = ""
-    versions: Mapping[str, str] = field(default_factory=dict)
+    versions: Mapping[str, str] = field(default_factory=dict, hash=False)
     host: str = ""
+    problems: tuple[str, ...] = ()
 
     def to_json(self) -> dict:
         """JSON-able data; fields that say nothing (None, "", empty) are left out."""
         data = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if value is None or (not isinstance(value, (bool, int, float)) and not value):
+            if f.name == "problems" or value is None or (not isinstance(value, (bool, int, float)) and not value):
                 continue
             if isinstance(value, PerceptionConfig):
                 value = {p.name: _plain(getattr(value, p.name)) for p in dataclasses.fields(value)}
@@ -65,39 +69,51 @@ class RecordingMetadata:
 
     @classmethod
     def from_json(cls, data: Any) -> "RecordingMetadata":
-        """The metadata of ``data`` (meta.json's "metadata"). Unknown keys are ignored; ValueError names
-        the key whose value has the wrong type."""
+        """The metadata of ``data`` (meta.json's "metadata"). Unknown keys are ignored. Never raises: a value
+        of the wrong type is left unset and named in ``problems``."""
         if not isinstance(data, Mapping):
-            raise ValueError(f"metadata is a {type(data).__name__}, not a JSON object")
+            return cls(problems=(f"metadata is a {type(data).__name__}, not a JSON object",))
+        problems: list[str] = []
+
+        def read(parse, *args, default=None):
+            try:
+                return parse(*args)
+            except ValueError as error:
+                problems.append(str(error))
+                return default
+
         config = data.get("config")
         config = config if isinstance(config, Mapping) else {}
         record, motors = _section(config, "record"), _section(config, "motors")
-        tau = data.get("tau_max")
-        if tau is None:  # older recordings: the limit RECORD used, from their config
-            tau = record.get("tau_max") or motors.get("tau_max") or MODEL_TAU_MAX.get(str(motors.get("model", "")))
-        perception = data.get("perception")
-        if perception is None:
-            perception = config.get("perception")
+        tau = read(_numbers, data.get("tau_max"), "tau_max", default=())
+        if not any(v > 0 for v in tau):  # older recordings: the limit RECORD used, from their config
+            model_limit = MODEL_TAU_MAX.get(str(motors.get("model", "")))
+            tau = read(_numbers, record.get("tau_max") or motors.get("tau_max") or model_limit, "config tau_max",
+                       default=())
+            tau = tau if any(v > 0 for v in tau) else ()
+        perception = data.get("perception") or config.get("perception")
+        rate = data.get("rate_hz") or _section(config, "daemon").get("rate_hz") or 0.0
         return cls(
-            source=_text(data, "source") or _text(data, "scene"),
+            source=read(_text, data, "source", default="") or read(_text, data, "scene", default=""),
             config=config,
-            perception=None if perception is None else _perception(perception),
-            rate_hz=_number(data.get("rate_hz") or _section(config, "daemon").get("rate_hz") or 0.0, "rate_hz"),
-            tau_max=_numbers(tau, "tau_max"),
-            dtau_max=_numbers(data.get("dtau_max"), "dtau_max"),
-            torque_resolution=_numbers(data.get("torque_resolution"), "torque_resolution"),
-            seed=_optional_int(data, "seed"),
-            frames_planned=_optional_int(data, "frames_planned"),
-            minutes=None if data.get("minutes") is None else _number(data["minutes"], "minutes"),
-            actuator_models=tuple(str(v) for v in _list(data.get("actuator_models"), "actuator_models")),
-            motors_tau_max=_numbers(data.get("motors_tau_max"), "motors_tau_max"),
-            camera=_text(data, "camera"),
-            camera_has_depth=_optional_bool(data, "camera_has_depth"),
-            clock=_text(data, "clock"),
-            background_captured=_optional_bool(data, "background_captured"),
-            generator=_text(data, "generator"),
-            versions={str(k): str(v) for k, v in _mapping(data.get("versions"), "versions").items()},
-            host=_text(data, "host"))
+            perception=None if not perception else read(_perception, perception),
+            rate_hz=read(_number, rate, "rate_hz", default=0.0),
+            tau_max=tau,
+            dtau_max=read(_numbers, data.get("dtau_max"), "dtau_max", default=()),
+            torque_resolution=read(_numbers, data.get("torque_resolution"), "torque_resolution", default=()),
+            seed=read(_optional_int, data, "seed"),
+            frames_planned=read(_optional_int, data, "frames_planned"),
+            minutes=None if data.get("minutes") is None else read(_number, data["minutes"], "minutes"),
+            actuator_models=tuple(str(v) for v in _list(data.get("actuator_models"))),
+            motors_tau_max=read(_numbers, data.get("motors_tau_max"), "motors_tau_max", default=()),
+            camera=read(_text, data, "camera", default=""),
+            camera_has_depth=read(_optional_bool, data, "camera_has_depth"),
+            clock=read(_text, data, "clock", default=""),
+            background_captured=read(_optional_bool, data, "background_captured"),
+            generator=read(_text, data, "generator", default=""),
+            versions={str(k): str(v) for k, v in read(_mapping, data.get("versions"), "versions", default={}).items()},
+            host=read(_text, data, "host", default=""),
+            problems=tuple(problems))
 
 
 def _plain(value):
@@ -125,7 +141,7 @@ def _number(value: Any, key: str) -> float:
     return float(value)
 
 
-def _list(value: Any, key: str) -> list:
+def _list(value: Any) -> list:
     if value is None:
         return []
     return list(value) if isinstance(value, (list, tuple)) else [value]
@@ -133,7 +149,7 @@ def _list(value: Any, key: str) -> list:
 
 def _numbers(value: Any, key: str) -> tuple[float, ...]:
     """A number or a list of numbers as a tuple (empty for None)."""
-    return tuple(_number(v, key) for v in _list(value, key))
+    return tuple(_number(v, key) for v in _list(value))
 
 
 def _mapping(value: Any, key: str) -> Mapping:

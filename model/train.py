@@ -80,9 +80,12 @@ class RecordingFacts:
 def recording_facts(dataset) -> RecordingFacts:
     """Scene, tau_max (one per actuator), frame rate and perception settings from a recording's metadata
     (model.recording_metadata; recordings that do not say their rate get it from their timestamps, those
-    without perception settings the defaults)."""
+    without perception settings the defaults). TrainingError for metadata with problems or no torque limit."""
     meta = dataset.metadata
     m = dataset.command.shape[1]
+    if meta.problems:  # a value left unset might be the scene, limit or perception the model would record
+        raise TrainingError(f"{getattr(dataset, 'path', 'dataset')}: its metadata (meta.json) cannot be read "
+                            f"in full: {'; '.join(meta.problems)}")
     if not meta.tau_max:
         raise TrainingError(f"{getattr(dataset, 'path', 'dataset')}: the recording says nothing of its torque "
                             "limit (no tau_max in its metadata or config)")

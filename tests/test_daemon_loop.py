@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import gc
+import logging
 import os
 import re
 import threading
@@ -658,7 +659,7 @@ def test_stop_ends_a_recording_early_and_keeps_what_was_written():
     assert not done.complete and done.frames == 10
 
 
-def test_a_failed_writer_ends_the_recording_and_keeps_what_it_wrote():
+def test_a_failed_writer_ends_the_recording_and_keeps_what_it_wrote(caplog):
     class FailingWriter(ListWriter):  # the disk fills after 5 frames
         def submit(self, record):
             return len(self.records) < 5 and super().submit(record)
@@ -668,11 +669,12 @@ def test_a_failed_writer_ends_the_recording_and_keeps_what_it_wrote():
 
     loop, motors, sink = make_loop()
     writer = FailingWriter()
-    with loop:
+    with loop, caplog.at_level(logging.ERROR, logger="dnctl.loop"):
         loop.start_record(record_session(writer, total=1000))
         loop.run(cycles=20)
         assert loop.mode is Mode.IDLE and not motors.torque_enabled
     assert writer.stopped and len(writer.records) == 5
+    assert [r.getMessage() for r in caplog.records] == ["recording /tmp/x stopped: No space left on device"]
     done = [e for e in sink.events if e.kind == "record_done"]
     assert len(done) == 1 and not done[0].complete and done[0].frames == 5
 

@@ -1,6 +1,7 @@
 """Recordings: round trip, numpy-only reading, torn-tail repair, corrupt records, segments and info."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import zlib
@@ -166,11 +167,25 @@ def test_metadata_of_older_recordings_comes_from_their_config(tmp_path):
 
 @pytest.mark.parametrize("metadata, named", [({"seed": "7"}, "seed"), ({"tau_max": ["a"]}, "tau_max"),
                                              ({"perception": {"size": 33}}, "perception"), ([], "list")])
-def test_metadata_of_the_wrong_type_is_a_clear_error(tmp_path, metadata, named):
+def test_metadata_this_version_cannot_take_is_named_and_the_recording_stays_readable(tmp_path, metadata, named):
+    # e.g. perception settings a later version no longer accepts (size 33): the frames are still there
+    from model.train import TrainingError, recording_facts
     write(tmp_path / "rec", range(3))
     rewrite_metadata(tmp_path / "rec", metadata)
-    with pytest.raises(DatasetError, match=f"meta.json: .*{named}"):
-        open_dataset(tmp_path / "rec")
+    dataset = open_dataset(tmp_path / "rec")
+    assert len(dataset) == 3 and any(named in problem for problem in dataset.metadata.problems)
+    assert dataset.info().metadata_problems == dataset.metadata.problems
+    with pytest.raises(TrainingError, match=f"cannot be read in full: .*{named}"):
+        recording_facts(dataset)
+
+
+def test_a_zero_or_empty_value_falls_back_to_the_saved_config(tmp_path):
+    write(tmp_path / "rec", range(3))
+    rewrite_metadata(tmp_path / "rec", {"tau_max": 0, "perception": {}, "config": {
+        "motors": {"tau_max": 0.15}, "perception": {"threshold": 60}}})
+    metadata = open_dataset(tmp_path / "rec").metadata
+    assert metadata.tau_max == (0.15,) and metadata.perception == PerceptionConfig(threshold=60)
+    assert hash(metadata) == hash(dataclasses.replace(metadata, config={}))  # hashable; config is not hashed
 
 
 def test_writer_refuses_existing_recordings_and_bad_records(tmp_path):

@@ -38,6 +38,11 @@ def test_info_shows_the_planned_frames_and_the_error_that_ended_a_recording(tmp_
     assert main(["dataset", "info", str(tmp_path / "old")]) == 0
     text = capsys.readouterr().out
     assert "frames        3   duration" in text and "writer error" not in text
+    meta = json.loads((tmp_path / "old" / "meta.json").read_text())
+    (tmp_path / "old" / "meta.json").write_text(json.dumps({**meta, "metadata": {"source": "rod", "seed": "x"}}))
+    assert main(["dataset", "info", str(tmp_path / "old")]) == 0
+    assert "metadata      metadata seed is 'x', not an integer (left unset; `dnctl train` refuses the recording)" \
+        in capsys.readouterr().out
 
 
 def test_info_reports_a_truncation(tmp_path, capsys):

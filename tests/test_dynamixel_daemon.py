@@ -115,9 +115,10 @@ def test_reset_fault_reboots_a_motor_with_a_latched_hardware_error_and_keeps_fau
     assert [e.kind for e in sink.events].count("fault") == 2  # the overload, then the failed reset
 
 
-def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator):
+def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator, monkeypatch):
     from daemon.commands import status_result
     from tools.cmd_daemon import _diagnostics_lines
+    monkeypatch.setattr("drivers.dynamixel.bus.usb_latency_timer_ms", lambda port: 16)  # the stock FTDI timer
     loop, _, sink = make_loop(emulator)
     with loop:
         loop.run(cycles=3)
@@ -128,8 +129,16 @@ def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator):
         assert diagnostics["camera"] is None and diagnostics["motors"]["transactions"] >= 3
         (line,) = _diagnostics_lines(diagnostics)
         assert line.startswith("motor bus 0 lost replies in ") and " sync reads, " in line and " V, " in line
-        # config_for's stock FTDI timer: a warning in status, and a health event from the loop's first check
+        # a warning in status, and a health event from the loop's first check
         (warning,) = status_result(loop.status(), {})["warnings"]
         assert warning.startswith("the USB latency timer is 16 ms, not 1 ms") and "udev rule" in warning
         assert [e.warnings for e in sink.events if e.kind == "health"] == [[warning]]
         assert diagnostics["motors"]["temperature_limit_c"] == (80.0, 80.0)  # the factory limit, read at connect
+
+
+def test_a_port_without_a_usb_latency_timer_gets_no_latency_warning(emulator):
+    # the emulator's pty has no FTDI timer: config_for's 16 ms is the packet timeout's, nothing to fix
+    loop, _, sink = make_loop(emulator)
+    with loop:
+        loop.run(cycles=3)
+        assert loop.status().warnings == () and not [e for e in sink.events if e.kind == "health"]

@@ -11,11 +11,12 @@ from drivers.dynamixel.bus import LOST_REPLY_MIN_READS, BusHealth, bus_warnings
 from drivers.realsense.camera import CameraStats, camera_warnings
 
 
-def motor_warnings(temperature=40.0, voltage=12.0, stale=False, lost=0, reads=1000, latency=1.0):
+def motor_warnings(temperature=40.0, voltage=12.0, stale=False, read=True, lost=0, reads=1000, usb_latency=1.0):
     health = BusHealth(stale=(False, stale), consecutive_errors=(0, 0), total_errors=(0, lost), last_error=("", ""),
                        voltage_v=(12.0, voltage), temperature_c=(35.0, temperature), transactions=reads,
-                       latency_timer_ms=latency, temperature_limit_c=(80.0, 80.0),
-                       voltage_limits_v=((9.5, 16.0), (9.5, 16.0)))
+                       latency_timer_ms=16.0, temperature_limit_c=(80.0, 80.0),
+                       voltage_limits_v=((9.5, 16.0), (9.5, 16.0)), read=(True, read),
+                       usb_latency_timer_ms=usb_latency)
     return bus_warnings((1, 2), health)
 
 
@@ -28,8 +29,8 @@ def test_a_motor_near_its_temperature_limit_is_named(temperature, warned):
     found = motor_warnings(temperature=temperature)
     assert bool(found) is warned
     if warned:
-        assert found == ("motor 2 is within 10 C of its 80 C Temperature Limit, where it cuts its torque: let it "
-                         "cool, lower the load",)
+        assert found == ("motor 2 is within 10 C of its 80 C Temperature Limit, where it cuts its torque until "
+                         "rebooted: let it cool, lower the load",)
 
 
 @pytest.mark.parametrize("voltage, warned", [(10.0, False), (9.9, True), (15.5, False), (15.6, True), (8.0, True)])
@@ -38,12 +39,10 @@ def test_a_supply_near_the_voltage_limits_is_named(voltage, warned):
     assert bool(found) is warned and all(w.startswith("motor 2's input voltage is within 0.5 V") for w in found)
 
 
-def test_held_values_and_a_bus_not_read_yet_say_nothing_of_temperature_or_voltage():
-    assert motor_warnings(temperature=90.0, voltage=5.0, stale=True) == ()  # values held from an earlier read
-    connected = BusHealth(stale=(True,), consecutive_errors=(0,), total_errors=(0,), last_error=("",),
-                          voltage_v=(0.0,), temperature_c=(0.0,), transactions=0, latency_timer_ms=1.0,
-                          temperature_limit_c=(80.0,), voltage_limits_v=((9.5, 16.0),))
-    assert bus_warnings((1,), connected) == ()  # connected, nothing read yet
+def test_a_motor_never_read_says_nothing_and_a_lost_reply_does_not_clear_a_warning():
+    assert motor_warnings(temperature=0.0, voltage=0.0, stale=True, read=False) == ()  # connected, not read yet
+    hot = motor_warnings(temperature=75.0)
+    assert hot and motor_warnings(temperature=75.0, stale=True) == hot  # the last good read's figures, held
 
 
 def test_lost_replies_count_once_there_are_enough_reads():
@@ -54,8 +53,9 @@ def test_lost_replies_count_once_there_are_enough_reads():
 
 
 def test_a_slow_usb_latency_timer_is_named_once_for_the_bus():
-    (found,) = motor_warnings(latency=16.0)
+    (found,) = motor_warnings(usb_latency=16.0)
     assert found.startswith("the USB latency timer is 16 ms, not 1 ms")
+    assert motor_warnings(usb_latency=None) == ()  # a port without one (the emulator's pty): the config's 16 ms
 
 
 def stats(frames=1000, skipped=0, resets=0, errors=0):

@@ -46,6 +46,8 @@ def _format_info(info) -> str:
     error = info.summary.get("error")
     if error:
         lines.append(f"writer error  {error} (the recording ended there)")
+    for problem in info.metadata_problems:
+        lines.append(f"metadata      {problem} (left unset; `dnctl train` refuses the recording)")
     return "\n".join(lines)
 
 

@@ -219,7 +219,9 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path)
 
 def _same_seeds(recordings) -> bool:
     """Whether two of the No Optimization recordings drew the same random torque (record.seed fixed)."""
-    seeds = [json.loads((Path(path) / "meta.json").read_text()).get("metadata", {}).get("seed") for path in recordings]
+    from model.dataset import open_dataset
+
+    seeds = [open_dataset(path, repair=False, verify=False).metadata.seed for path in recordings]
     return len(set(seeds)) < len(seeds)
 
 

@@ -81,7 +81,8 @@ class BusHealth:
     the last failure, as text ("" if none). voltage_v, temperature_c: from the last good read.
     transactions: sync reads done. latency_timer_ms: the latency term the packet timeout is matched to.
     temperature_limit_c, voltage_limits_v: each motor's Temperature Limit and (Min, Max) Voltage Limit,
-    read at connect (0 before).
+    read at connect (0 before). read: a good read of that motor since connect (voltage and temperature are
+    from one). usb_latency_timer_ms: the adapter's own FTDI latency timer, None where the port has none.
     """
 
     stale: tuple[bool, ...]
@@ -94,6 +95,8 @@ class BusHealth:
     latency_timer_ms: float
     temperature_limit_c: tuple[float, ...]
     voltage_limits_v: tuple[tuple[float, float], ...]
+    read: tuple[bool, ...]
+    usb_latency_timer_ms: Optional[float]
 
 
 def bus_warnings(ids, health: BusHealth) -> tuple[str, ...]:
@@ -103,11 +106,12 @@ def bus_warnings(ids, health: BusHealth) -> tuple[str, ...]:
     found = []
     transactions = health.transactions
     for k, motor_id in enumerate(ids):
-        if transactions and not health.stale[k]:
+        if health.read[k]:  # the last good read's figures, held while replies are lost: no flapping
             limit = health.temperature_limit_c[k]
             if limit and health.temperature_c[k] >= limit - TEMPERATURE_MARGIN_C:
                 found.append(f"motor {motor_id} is within {TEMPERATURE_MARGIN_C:g} C of its {limit:g} C "
-                             "Temperature Limit, where it cuts its torque: let it cool, lower the load")
+                             "Temperature Limit, where it cuts its torque until rebooted: let it cool, lower "
+                             "the load")
             low, high = health.voltage_limits_v[k]
             if high and not low + VOLTAGE_MARGIN_V <= health.voltage_v[k] <= high - VOLTAGE_MARGIN_V:
                 found.append(f"motor {motor_id}'s input voltage is within {VOLTAGE_MARGIN_V:g} V of (or outside) "
@@ -115,8 +119,8 @@ def bus_warnings(ids, health: BusHealth) -> tuple[str, ...]:
         if transactions >= LOST_REPLY_MIN_READS and health.total_errors[k] > LOST_REPLY_SHARE * transactions:
             found.append(f"motor {motor_id} lost more than {LOST_REPLY_SHARE:.0%} of its replies: check the "
                          "cable, the bus termination and the baud rate")
-    if health.latency_timer_ms > 1:
-        found.append(f"the USB latency timer is {health.latency_timer_ms:g} ms, not 1 ms: every lost reply stalls a "
+    if health.usb_latency_timer_ms is not None and health.usb_latency_timer_ms > 1:
+        found.append(f"the USB latency timer is {health.usb_latency_timer_ms:g} ms, not 1 ms: every lost reply stalls a "
                      "read longer (install the udev rule, docs/hardware.md)")
     return tuple(found)
 
@@ -151,6 +155,7 @@ class DynamixelMotorBus(MotorBus):
         self._layout = ct.STATE_LAYOUT
         self._voltage_limits = np.zeros((len(self._ids), 2))  # each motor's Min, Max Voltage Limit, V (connect)
         self._temperature_limit = np.zeros(len(self._ids))  # each motor's Temperature Limit, C (connect)
+        self._usb_latency_ms: Optional[float] = None  # the adapter's FTDI latency timer (connect; None: none)
         self._reset_counters()
         self._fault: Optional[DeviceError] = None
         self._fault_needs_reboot = False
@@ -196,7 +201,8 @@ class DynamixelMotorBus(MotorBus):
                          tuple(int(e) for e in self._total_errors), tuple(self._last_error),
                          tuple(float(v) for v in self._voltage), tuple(float(t) for t in self._temperature),
                          self._transactions, self._latency_ms, tuple(float(t) for t in self._temperature_limit),
-                         tuple((float(low), float(high)) for low, high in self._voltage_limits))
+                         tuple((float(low), float(high)) for low, high in self._voltage_limits),
+                         tuple(bool(r) for r in self._read_once), self._usb_latency_ms)
 
     def _require_model(self) -> TorqueModel:
         if self._torque_model is None:
@@ -214,6 +220,7 @@ class DynamixelMotorBus(MotorBus):
         self._voltage = np.zeros(m)
         self._temperature = np.zeros(m)
         self._stale = np.ones(m, dtype=bool)
+        self._read_once = np.zeros(m, dtype=bool)  # a good read since connect
         self._consecutive = np.zeros(m, dtype=np.int64)
         self._total_errors = np.zeros(m, dtype=np.int64)
         self._last_error = [""] * m
@@ -237,6 +244,7 @@ class DynamixelMotorBus(MotorBus):
                         "hold their last goal until the service's stop hook turns torque off")
         # Never time out before the OS delivers: match the larger of the configured and the real timer.
         self._latency_ms = float(max(config.latency_timer_ms, os_latency or 0))
+        self._usb_latency_ms = None if os_latency is None else float(os_latency)
         port = make_port_handler(sdk, config.port, self._latency_ms)
         try:
             opened = port.openPort()
@@ -434,6 +442,7 @@ class DynamixelMotorBus(MotorBus):
             self._voltage[k] = voltage_to_volts(voltage)
             self._temperature[k] = float(temperature_to_celsius(temperature))
             self._stale[k] = False
+            self._read_once[k] = True
             self._consecutive[k] = 0
             self._hardware_status[k] = status
             low, high = self._voltage_limits[k]
