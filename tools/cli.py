@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "tools.cmd_eval",        # eval
     "tools.cmd_demo",        # demo
     "tools.cmd_hardware",    # motors scan/read, camera list/snapshot
+    "tools.cmd_check",       # check (the set-up, before the daemon starts)
 )
 
 

@@ -48,7 +48,7 @@ def register(subparsers, common) -> None:
                         help="the planner's initialiser for this model (default: the daemon's planner.method)")
     add("reset-fault", cmd_reset_fault, "leave FAULT: reopen the devices, reboot motors that report a hardware "
         "error, back to IDLE")
-    add("watch", cmd_watch, "live view: mode, rate, misses, torque, chamfer").add_argument(
+    add("watch", cmd_watch, "live view: mode, rate, misses, torque, chamfer, warnings").add_argument(
         "--seconds", type=positive_float, default=None, help="stop after this long (default: until Ctrl-C)")
     parser = add("telemetry", cmd_telemetry, "print telemetry messages as JSON lines")
     parser.add_argument("--json", action="store_true", help="JSON lines (the only format; accepted for clarity)")
