@@ -47,6 +47,12 @@ class Device(abc.ABC):
         thread. Default: none."""
         return ()
 
+    def settings_changed(self) -> tuple[str, ...]:
+        """What the last connect() wrote into the device's own settings because they differed from what dnctl
+        needs (e.g. a motor's Operating Mode in its EEPROM), one line each; `dnctl check` lists them. Default:
+        none."""
+        return ()
+
     def _require(self, *allowed: Lifecycle, action: str) -> None:
         if self._lifecycle not in allowed:
             names = " or ".join(state.value for state in allowed)

@@ -1,13 +1,15 @@
 """`dnctl check`: the set-up checked from the config before the daemon starts (the simulation, the XM430
-emulator, a missing camera, a running daemon, storage that cannot be written)."""
+emulator, the camera's listing, a running daemon, real-time limits, storage)."""
 from __future__ import annotations
 
 import os
+from collections import namedtuple
 
 import pytest
 
 from daemon import runtime_lock
 from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
+from drivers.realsense.source import DeviceInfo
 from tools.cli import main
 
 
@@ -17,74 +19,148 @@ def emulator():
         yield running
 
 
+@pytest.fixture(autouse=True)
+def no_udev_rule(tmp_path, monkeypatch):
+    monkeypatch.setattr("tools.cmd_check.UDEV_RULE", tmp_path / "absent.rules")  # the same on every machine
+
+
+def check(capsys, *settings: str) -> tuple[int, str]:
+    code = main([arg for setting in settings for arg in ("--set", setting)] + ["check"])
+    out = capsys.readouterr().out
+    assert out.startswith("dnctl check as user ")  # the header names whose permissions were checked
+    return code, out
+
+
 def levels(output: str) -> list[tuple[str, str]]:
-    """(level, topic) of every line `dnctl check` printed."""
-    return [tuple(line.split()[:2]) for line in output.splitlines()]
+    """(level, topic) of every finding `dnctl check` printed."""
+    return [tuple(line.split()[:2]) for line in output.splitlines()[1:]]
 
 
 def dynamixel(port: str, *more: str) -> list[str]:
     # the emulator's 2-motor bus with the fake camera; the SDK's 16 ms latency term and 5 tolerated errors, as
     # the other emulator tests use on this shared machine
-    settings = [f"motors.port={port!r}", "motors.type=dynamixel", "motors.ids=[1, 2]", "motors.model=XM430-W350",
-                "motors.latency_timer_ms=16", "motors.max_consecutive_errors=5", "camera.type=fake",
-                "sim.clock=realtime", *more]
-    return [arg for setting in settings for arg in ("--set", setting)]
+    return [f"motors.port={port!r}", "motors.type=dynamixel", "motors.ids=[1, 2]", "motors.model=XM430-W350",
+            "motors.latency_timer_ms=16", "motors.max_consecutive_errors=5", "camera.type=fake",
+            "sim.clock=realtime", *more]
 
 
 def test_the_simulated_robot_passes(tmp_path, capsys):
-    assert main(["--set", f"daemon.state_dir={str(tmp_path)!r}", "check"]) == 0
-    out = capsys.readouterr().out
+    code, out = check(capsys, f"daemon.state_dir={str(tmp_path)!r}", "sim.clock=realtime")
+    assert code == 0
     assert levels(out) == [("ok", "daemon"), ("ok", "realtime"), ("ok", "motors"), ("ok", "camera"), ("ok", "storage")]
-    assert "sim: 1 actuator(s) (XM430-W350, tau_max 0.2 Nm)" in out and "sim: 640x480" in out
+    assert "sim: 1 actuator(s) (XM430-W350, tau_max 0.2 Nm)" in out and "sim: 640x480, " in out
     assert "a 6-minute recording takes 0.27 GB" in out  # 10,800 records of one actuator at S = 64
 
 
-def test_the_emulated_bus_opens_and_is_read_with_torque_off(emulator, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("tools.cmd_check.UDEV_RULE", tmp_path / "absent.rules")
-    assert main([*dynamixel(emulator.port), "check"]) == 0  # warnings do not fail the check
-    out = capsys.readouterr().out
-    assert levels(out) == [("ok", "daemon"), ("ok", "realtime"), ("ok", "port"), ("ok", "latency"), ("warn", "udev"),
-                           ("ok", "motors"), ("ok", "camera"), ("ok", "storage")]
-    assert "has no FTDI latency timer" in out  # a pty: nothing to set
+def test_a_lockstep_camera_has_no_rate_to_check_and_a_new_state_dir_is_made_on_first_use(tmp_path, capsys):
+    code, out = check(capsys, f"daemon.state_dir={str(tmp_path / 'new' / 'dnctl')!r}", "sim.clock=lockstep")
+    assert code == 0 and "no rate to check" in out
+    assert f"ok    storage   {tmp_path / 'new' / 'dnctl'} is made on first use; {tmp_path}: " in out
+
+
+def test_the_emulated_bus_is_set_up_as_the_daemon_does_and_each_write_is_listed(emulator, capsys):
+    assert emulator.snapshot(1).operating_mode != 0  # the emulator starts outside current control
+    code, out = check(capsys, *dynamixel(emulator.port))
+    assert code == 0  # warnings do not fail the check
+    assert ("warn", "udev") in levels(out) and "has no FTDI latency timer" in out  # a pty: nothing to set
+    assert "ok    motors    set for dnctl (as at every daemon start): motor 1 Operating Mode 3 -> 0" in out
     assert "dynamixel: 2 actuator(s) (XM430-W350, XM430-W350, tau_max 0.2 0.2 Nm) read" in out
-    assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+    assert emulator.snapshot(1).operating_mode == 0 and not emulator.snapshot(1).torque_enabled
+    code, again = check(capsys, *dynamixel(emulator.port))
+    assert code == 0 and "set for dnctl" not in again  # set up already: nothing written the second time
 
 
-def test_a_slow_latency_timer_is_a_warning_with_the_fix(emulator, capsys, monkeypatch):
+def test_a_hot_motor_and_a_slow_latency_timer_are_warnings_given_once(emulator, capsys, monkeypatch):
     monkeypatch.setattr("drivers.dynamixel.sdk.usb_latency_timer_ms", lambda port: 16)
     monkeypatch.setattr("drivers.dynamixel.bus.usb_latency_timer_ms", lambda port: 16)
-    assert main([*dynamixel(emulator.port), "check"]) == 0
-    out = capsys.readouterr().out
-    assert "warn  latency   USB latency timer 16 ms, not 1 ms" in out and "latency_timer  (now)" in out
-    assert "warn  motors    the USB latency timer is 16 ms" in out  # the bus's own warning, as status shows it
+    emulator.set_environment(2, temperature_raw=75)
+    code, out = check(capsys, *dynamixel(emulator.port))
+    assert code == 0
+    assert f"warn  latency   the USB latency timer of {emulator.port} is 16 ms, not 1 ms" in out
+    assert out.count("USB latency timer of") == 1  # the bus's own copy of it is not repeated
+    assert "warn  motors    motor 2 is within 10 C of its 80 C Temperature Limit" in out
 
 
 def test_motors_that_do_not_answer_fail_and_the_rest_is_still_checked(emulator, capsys):
-    assert main([*dynamixel(emulator.port, "motors.ids=[1, 5]"), "check"]) == 1
-    out = capsys.readouterr().out
-    assert "FAIL  motors    dynamixel: cannot open: motor 5 does not answer a ping" in out
-    assert ("ok", "camera") in levels(out) and ("ok", "storage") in levels(out)
+    code, out = check(capsys, *dynamixel(emulator.port, "motors.ids=[1, 5]"))
+    assert code == 1 and "FAIL  motors    dynamixel: cannot open: motor 5 does not answer a ping" in out
+    assert ("ok", "camera") in levels(out) and levels(out)[-1][1] == "storage"
 
 
-def test_a_missing_port_and_a_missing_camera_name_the_fix_without_opening_them(capsys):
-    assert main([*dynamixel("/dev/ttyUSB-absent", "camera.type=realsense"), "check"]) == 1
-    out = capsys.readouterr().out
+def test_a_missing_port_and_camera_name_the_fix_without_trying_to_open_them(capsys, monkeypatch):
+    monkeypatch.setattr("drivers.realsense.source.list_devices", lambda: [])
+    code, out = check(capsys, *dynamixel("/dev/ttyUSB-absent", "camera.type=realsense"))
+    assert code == 1
     assert levels(out)[2:4] == [("FAIL", "port"), ("FAIL", "camera")]  # no second, longer failure to open
     assert "is the U2D2 plugged in" in out and "no RealSense camera found (connected: none)" in out
 
 
-def test_a_running_daemon_holds_the_devices(tmp_path, capsys):
+def test_a_camera_on_usb_2_is_a_warning_and_a_failing_sdk_a_failure(capsys, monkeypatch):
+    usb2 = DeviceInfo("Intel RealSense D435", "123", "5.16.0.1", "2.1")
+    monkeypatch.setattr("drivers.realsense.source.list_devices", lambda: [usb2])
+    monkeypatch.setattr("drivers.registry.create_camera", lambda section, context: pytest.fail("opened"))
+    code, out = check(capsys, "camera.type=realsense", "sim.clock=realtime", "camera.serial='999'")
+    assert code == 1 and "no RealSense camera with serial 999 found (connected: 123)" in out
+
+    def broken():
+        raise RuntimeError("failed to set power state")
+
+    monkeypatch.setattr("drivers.realsense.source.list_devices", broken)
+    code, out = check(capsys, "camera.type=realsense", "sim.clock=realtime")
+    assert code == 1 and "FAIL  camera    cannot list RealSense cameras: RuntimeError: failed to set power state" in out
+    monkeypatch.setattr("drivers.realsense.source.list_devices", lambda: [usb2])
+    monkeypatch.setattr("tools.cmd_check.camera_check", lambda config, run: iter(()))  # nothing to open here
+    code, out = check(capsys, "camera.type=realsense", "sim.clock=realtime")
+    assert code == 0 and "warn  camera    Intel RealSense D435 123, firmware 5.16.0.1, USB 2.1: not a USB 3 link" in out
+
+
+def test_a_running_daemon_holds_the_devices_and_an_unreadable_lock_is_said(tmp_path, capsys, monkeypatch):
     fd = runtime_lock.acquire(tmp_path)
     try:
-        assert main(["--set", f"daemon.runtime_dir={str(tmp_path)!r}", "check"]) == 1
+        code, out = check(capsys, f"daemon.runtime_dir={str(tmp_path)!r}")
     finally:
         os.close(fd)
-    out = capsys.readouterr().out
-    assert levels(out) == [("FAIL", "daemon")] and f"(pid {os.getpid()}) is running" in out
+    assert code == 1 and levels(out) == [("FAIL", "daemon")] and f"(pid {os.getpid()}) is running" in out
+    monkeypatch.setattr(runtime_lock, "holder", lambda directory: runtime_lock.UNKNOWN)
+    code, out = check(capsys, "sim.clock=realtime")
+    assert levels(out)[0] == ("warn", "daemon") and "cannot tell whether a daemon runs" in out
+    assert ("ok", "motors") in levels(out)  # and the devices are checked
 
 
-def test_storage_that_cannot_be_written_fails(tmp_path, capsys):
+def test_a_refused_sched_fifo_is_a_warning(capsys, monkeypatch):
+    def refuse(pid, policy, param):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    code, out = check(capsys, "daemon.sched_fifo_priority=20", "sim.clock=realtime")
+    assert code == 0 and "warn  realtime  SCHED_FIFO 20 is refused here (Operation not permitted" in out
+
+
+Usage = namedtuple("Usage", "total used free")
+
+
+@pytest.mark.parametrize("free, level", [(10e9, "ok"), (0.4e9, "warn"), (0.1e9, "FAIL")])
+def test_storage_needs_room_for_a_recording(free, level, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("shutil.disk_usage", lambda path: Usage(100e9, 100e9 - free, free))
+    code, out = check(capsys, f"daemon.state_dir={str(tmp_path)!r}", "sim.clock=lockstep")
+    assert levels(out)[-1] == (level, "storage") and code == (1 if level == "FAIL" else 0)
+
+
+def test_storage_that_is_not_a_directory_fails(tmp_path, capsys):
     (tmp_path / "file").write_text("")
-    assert main(["--set", f"daemon.state_dir={str(tmp_path / 'file' / 'dnctl')!r}", "check"]) == 1
-    out = capsys.readouterr().out
-    assert "FAIL  storage" in out and "/file is not a writable directory" in out
+    code, out = check(capsys, f"daemon.state_dir={str(tmp_path / 'file')!r}", "sim.clock=lockstep")
+    assert code == 1 and "FAIL  storage" in out and "/file is not a writable directory" in out
+
+
+def test_a_device_that_fails_once_open_is_a_failure_and_is_closed(capsys, monkeypatch):
+    closed = []
+    real_close = __import__("tools.cmd_check", fromlist=["_close"])._close
+
+    def failing_read(bus):
+        raise RuntimeError("the bus went away")
+
+    monkeypatch.setattr("tools.cmd_check._read_motors", failing_read)
+    monkeypatch.setattr("tools.cmd_check._close", lambda device, topic: closed.append(topic) or real_close(device, topic))
+    code, out = check(capsys, "sim.clock=realtime")
+    assert code == 1 and "FAIL  motors    sim: opened, then reading failed: RuntimeError: the bus went away" in out
+    assert closed == ["motors", "camera"] and ("ok", "camera") in levels(out)

@@ -17,7 +17,7 @@ def motor_warnings(temperature=40.0, voltage=12.0, stale=False, read=True, lost=
                        latency_timer_ms=16.0, temperature_limit_c=(80.0, 80.0),
                        voltage_limits_v=((9.5, 16.0), (9.5, 16.0)), read=(True, read),
                        usb_latency_timer_ms=usb_latency)
-    return bus_warnings((1, 2), health)
+    return bus_warnings((1, 2), health, "/dev/u2d2")
 
 
 def test_a_healthy_bus_has_no_warning():
@@ -54,7 +54,7 @@ def test_lost_replies_count_once_there_are_enough_reads():
 
 def test_a_slow_usb_latency_timer_is_named_once_for_the_bus():
     (found,) = motor_warnings(usb_latency=16.0)
-    assert found.startswith("the USB latency timer is 16 ms, not 1 ms")
+    assert found.startswith("the USB latency timer of /dev/u2d2 is 16 ms, not 1 ms") and "udevadm" in found
     assert motor_warnings(usb_latency=None) == ()  # a port without one (the emulator's pty): the config's 16 ms
 
 

@@ -1,35 +1,58 @@
 """``dnctl check``: the set-up checked before the daemon starts, from the same config.
 
 Each check prints one line, ``ok``, ``warn`` or ``FAIL``, with what it found and, where something is wrong,
-the fix. The devices are opened as the daemon opens them (torque stays off), read for a second, and their
-own warnings (Device.warnings) reported; a running daemon holds them, so then only its status is pointed
-at. Checks that only some backends need (the Dynamixel port, the camera's USB link) come from
-``BACKEND_CHECKS``. Exit status 1 when any check failed, else 0.
+the fix. The devices are opened as the daemon opens them (one backend context and the daemon's clock; a
+Dynamixel bus is set up as at every daemon start, which may write the motors' EEPROM: each write is
+listed), read for a second with torque off, and their own warnings (Device.warnings) listed. A running
+daemon holds the devices, so then only its status is pointed at. The checks run as the user who runs
+them: run them as the service's user to check what the service may do. Checks that only some backends
+need (the Dynamixel port, the camera's USB link) come from ``BACKEND_CHECKS``. Exit status 1 when any
+check failed, else 0.
 """
 from __future__ import annotations
 
+import enum
 import os
+import pwd
 import resource
 import shutil
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Optional
 
-OK, WARN, FAIL = "ok", "warn", "FAIL"
 READ_S = 1.0  # how long each device is read
 RECORDING_MINUTES = 6.0  # the paper's recording: the storage check asks for room for one
 UDEV_RULE = Path("/etc/udev/rules.d/99-dnctl-ftdi.rules")
+SLOW_CAMERA = 0.8  # of camera.fps: fewer new frames per second than this is a warning
+
+
+class Level(enum.Enum):
+    OK = "ok"
+    WARN = "warn"
+    FAIL = "FAIL"
 
 
 @dataclass(frozen=True)
 class Finding:
-    level: str  # OK, WARN or FAIL
+    level: Level
     topic: str
     text: str
 
     def line(self) -> str:
-        return f"{self.level:<5} {self.topic:<9} {self.text}"
+        return f"{self.level.value:<5} {self.topic:<9} {self.text}"
+
+
+@dataclass
+class CheckRun:
+    """What the checks pass on: the devices' shared backend context, the actuator count once the motors
+    opened (the storage check sizes a recording with it), and the warnings already printed (a bus warning
+    the port check gave already is not repeated)."""
+
+    context: object
+    actuators: int
+    said: set[str] = field(default_factory=set)
 
 
 def register(subparsers, common) -> None:
@@ -43,72 +66,123 @@ def cmd_check(args) -> int:
     from tools.cli import load_config_from
 
     config = load_config_from(args)
+    user = pwd.getpwuid(os.geteuid()).pw_name
+    print(f"dnctl check as user {user} (the service runs as its own user: `sudo -u dnctl dnctl check` checks "
+          "what it may do)", flush=True)
     failed = False
     for finding in run_checks(config):
         print(finding.line(), flush=True)
-        failed = failed or finding.level == FAIL
+        failed = failed or finding.level is Level.FAIL
     return 1 if failed else 0
 
 
 def run_checks(config) -> Iterator[Finding]:
     """Every check of ``config``'s set-up, in order; devices only when no daemon holds them."""
     from daemon import runtime_lock
+    from daemon.assembly import make_clock
+    from drivers.registry import BackendContext
 
     pid = runtime_lock.holder(Path(config.daemon.runtime_dir))
-    if pid is not None:
-        yield Finding(FAIL, "daemon", f"a daemon (pid {pid}) is running and holds the devices: `dnctl status` "
-                                      "shows their health; stop it (sudo systemctl stop dnctl) to check them here")
+    if pid == runtime_lock.UNKNOWN:
+        yield Finding(Level.WARN, "daemon", f"cannot tell whether a daemon runs with {config.daemon.runtime_dir} "
+                                            "(its lock is not readable by this user): run as the daemon's user")
+    elif pid is not None:
+        yield Finding(Level.FAIL, "daemon", f"a daemon (pid {pid}) is running and holds the devices: `dnctl "
+                                            "status` shows their health; stop it (sudo systemctl stop dnctl) "
+                                            "to check them here")
         return
-    yield Finding(OK, "daemon", f"none running with {config.daemon.runtime_dir}: the devices are free")
+    else:
+        yield Finding(Level.OK, "daemon", f"none running with {config.daemon.runtime_dir}: the devices are free")
     yield from realtime_check(config.daemon.sched_fifo_priority)
-    actuators = len(config.motors.ids) or 1
-    for kind in ("motors", "camera"):
-        backend_ok = yield from _passing(BACKEND_CHECKS.get((kind, getattr(config, kind).type), _nothing)(config))
-        if backend_ok:  # else opening the device fails for the reason just given
-            opened = yield from device_check(config, kind)
-            actuators = opened or actuators
-    yield from storage_check(config, actuators)
+    run = CheckRun(BackendContext(config, make_clock(config)), actuators=len(config.motors.ids) or 1)
+    for kind, device_check in (("motors", motors_check), ("camera", camera_check)):
+        backend_checks = BACKEND_CHECKS.get((kind, getattr(config, kind).type), _nothing)
+        failed = False
+        for finding in backend_checks(config):
+            failed = failed or finding.level is Level.FAIL
+            run.said.add(finding.text)
+            yield finding
+        if not failed:  # else opening the device fails for the reason just given
+            yield from device_check(config, run)
+    yield from storage_check(config, run.actuators)
 
 
 def _nothing(config) -> Iterator[Finding]:
     return iter(())
 
 
-def _passing(findings: Iterator[Finding]):
-    """Yield ``findings``; return whether none failed."""
-    passed = True
-    for finding in findings:
-        passed = passed and finding.level != FAIL
-        yield finding
-    return passed
+# -- the devices
+def motors_check(config, run: CheckRun) -> Iterator[Finding]:
+    from drivers.registry import create_motor_bus
+
+    section = config.motors
+
+    def findings(bus) -> Iterator[Finding]:
+        run.actuators = bus.num_actuators
+        for change in bus.settings_changed():
+            yield Finding(Level.OK, "motors", f"set for dnctl (as at every daemon start): {change}")
+        reads, lost, position = _read_motors(bus)
+        models = ", ".join(bus.actuator_models)
+        limits = " ".join(f"{t:g}" for t in bus.tau_max)
+        yield Finding(Level.OK, "motors", f"{section.type}: {bus.num_actuators} actuator(s) ({models}, tau_max "
+                                          f"{limits} Nm) read {reads} times, torque off; position {position} rad")
+        if lost:
+            yield Finding(Level.WARN, "motors", f"{lost} of {reads} reads lost a reply in {READ_S:g} s: check the "
+                                                "cable, the bus termination and the baud rate")
+        yield from _warnings(bus, "motors", run)
+
+    yield from _with_device(lambda: create_motor_bus(section, run.context), "motors", section.type, findings)
 
 
-def device_check(config, kind: str):
-    """Open the ``kind`` ("motors" or "camera") device as the daemon would, read it for READ_S, report it
-    and its warnings, close it. Returns the actuator count for motors that opened, else None."""
-    from drivers.clock import RealClock
-    from drivers.registry import BackendContext, create_camera, create_motor_bus
+def camera_check(config, run: CheckRun) -> Iterator[Finding]:
+    from drivers.registry import create_camera
 
-    section = getattr(config, kind)
-    create = create_motor_bus if kind == "motors" else create_camera
-    context = BackendContext(config, RealClock())
-    # Any exception is a finding here: a check reports what it met (a vendor SDK's own error types too)
+    section = config.camera
+
+    def findings(camera) -> Iterator[Finding]:
+        rate, size = _read_camera(camera)
+        if run.context.clock.is_virtual:  # lockstep simulation: a frame per loop step, none in between
+            yield Finding(Level.OK, "camera", f"{section.type}: {size} (lockstep clock: frames come as the loop "
+                                              "steps, no rate to check)")
+        else:
+            level = Level.OK if rate >= SLOW_CAMERA * section.fps else Level.WARN
+            yield Finding(level, "camera", f"{section.type}: {size}, {rate:.0f} new frames/s in {READ_S:g} s "
+                                           f"(camera.fps {section.fps})")
+        yield from _warnings(camera, "camera", run)
+
+    yield from _with_device(lambda: create_camera(section, run.context), "camera", section.type, findings)
+
+
+# Any exception is a finding in these helpers: a check reports what it met, a vendor SDK's errors too.
+def _with_device(create: Callable, topic: str, backend: str,
+                 findings: Callable[..., Iterator[Finding]]) -> Iterator[Finding]:
+    """Open the device ``create()`` makes, yield ``findings(device)``, close it; a failure at any step is a
+    FAIL finding, and a device that opened is always closed."""
     try:
-        device = create(section, context)
+        device = create()
         device.connect()
     except Exception as error:
-        yield Finding(FAIL, kind, f"{section.type}: cannot open: {_described(error)}")
-        return None
+        yield Finding(Level.FAIL, topic, f"{backend}: cannot open: {_described(error)}")
+        return
     try:
-        summary = _read_motors(device) if kind == "motors" else _read_camera(device, config.daemon.rate_hz)
-        yield Finding(OK, kind, f"{section.type}: {summary}")
-        for warning in device.warnings():
-            yield Finding(WARN, kind, warning)
+        yield from findings(device)
     except Exception as error:
-        yield Finding(FAIL, kind, f"{section.type}: opened, then reading failed: {_described(error)}")
-    finally:
+        yield Finding(Level.FAIL, topic, f"{backend}: opened, then reading failed: {_described(error)}")
+    yield from _close(device, topic)
+
+
+def _close(device, topic: str) -> Iterator[Finding]:
+    try:
         device.disconnect()
-    return device.num_actuators if kind == "motors" else None
+    except Exception as error:
+        yield Finding(Level.FAIL, topic, f"closing it failed: {_described(error)}")
+
+
+def _warnings(device, topic: str, run: CheckRun) -> Iterator[Finding]:
+    for warning in device.warnings():
+        if warning not in run.said:
+            run.said.add(warning)
+            yield Finding(Level.WARN, topic, warning)
 
 
 def _described(error: Exception) -> str:
@@ -117,20 +191,20 @@ def _described(error: Exception) -> str:
     return str(error) if isinstance(error, DnctlError) else f"{type(error).__name__}: {error}"
 
 
-def _read_motors(bus) -> str:
-    reads, deadline = 0, time.monotonic() + READ_S
+def _read_motors(bus) -> tuple[int, int, str]:
+    """(reads, reads with a lost reply, the last positions) over READ_S at 30 Hz."""
+    reads, lost, deadline = 0, 0, time.monotonic() + READ_S
     state = None
     while time.monotonic() < deadline:
         state = bus.read()
         reads += 1
+        lost += bool(state.held)
         time.sleep(1 / 30)
-    angles = " ".join(f"{v:+.3f}" for v in state.position)
-    models = ", ".join(bus.actuator_models)
-    return (f"{bus.num_actuators} actuator(s) ({models}, tau_max {' '.join(f'{t:g}' for t in bus.tau_max)} Nm) "
-            f"read {reads} times, torque off; position {angles} rad")
+    return reads, lost, " ".join(f"{v:+.3f}" for v in state.position)
 
 
-def _read_camera(camera, rate_hz: float) -> str:
+def _read_camera(camera) -> tuple[float, str]:
+    """(new frames per second over READ_S, the frame's size and streams)."""
     numbers, deadline = set(), time.monotonic() + READ_S
     frame = None
     while time.monotonic() < deadline:
@@ -138,23 +212,41 @@ def _read_camera(camera, rate_hz: float) -> str:
         numbers.add(frame.frame_number)
         time.sleep(0.005)
     height, width = frame.color.shape[:2]
-    depth = ", depth" if frame.depth is not None else ""
-    return (f"{width}x{height}{depth}, {len(numbers) / READ_S:.0f} new frames/s in {READ_S:g} s "
-            f"(the loop runs at {rate_hz:g} Hz)")
+    return len(numbers) / READ_S, f"{width}x{height}" + (", depth" if frame.depth is not None else "")
 
 
+# -- the machine
 def realtime_check(priority: int) -> Iterator[Finding]:
     if not priority:
-        yield Finding(OK, "realtime", "daemon.sched_fifo_priority is 0: the control thread runs at normal "
-                                      "priority")
+        yield Finding(Level.OK, "realtime", "daemon.sched_fifo_priority is 0: the control thread runs at normal "
+                                            "priority")
         return
-    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
-    if os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= priority:
-        yield Finding(OK, "realtime", f"SCHED_FIFO {priority} is allowed here")
+    refused = _try_sched_fifo(priority)
+    if refused is None:
+        yield Finding(Level.OK, "realtime", f"SCHED_FIFO {priority} is allowed (tried on a short-lived thread)")
     else:
-        yield Finding(WARN, "realtime", f"SCHED_FIFO {priority} is not allowed in this shell (RLIMIT_RTPRIO "
-                                        f"{soft}): the systemd unit grants it (LimitRTPRIO=), so this matters "
-                                        "only for `dnctl daemon` run by hand")
+        soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+        yield Finding(Level.WARN, "realtime", f"SCHED_FIFO {priority} is refused here ({refused}; RLIMIT_RTPRIO "
+                                              f"{soft}): the systemd unit grants it (LimitRTPRIO=), so this matters "
+                                              "only for `dnctl daemon` run by hand")
+
+
+def _try_sched_fifo(priority: int) -> Optional[str]:
+    """None when this process may run a thread at SCHED_FIFO ``priority``, else why not. A thread of its own
+    asks, as the daemon's control thread does, so the caller keeps its own policy."""
+    outcome: list[Optional[str]] = ["the probe thread did not finish"]
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            outcome[0] = None
+        except OSError as error:
+            outcome[0] = error.strerror or str(error)
+
+    thread = threading.Thread(target=probe, name="dnctl-check-fifo")
+    thread.start()
+    thread.join(timeout=2.0)
+    return outcome[0]
 
 
 def storage_check(config, actuators: int) -> Iterator[Finding]:
@@ -163,67 +255,82 @@ def storage_check(config, actuators: int) -> Iterator[Finding]:
 
     state = Path(config.daemon.state_dir).absolute()
     existing = next(p for p in (state, *state.parents) if p.exists())
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        yield Finding(FAIL, "storage", f"{state}: {existing} is not a writable directory, so recordings and "
-                                       "models cannot be written there (daemon.state_dir)")
+    if existing == state and (not state.is_dir() or not os.access(state, os.W_OK | os.X_OK)):
+        yield Finding(Level.FAIL, "storage", f"{state} is not a writable directory: recordings and models cannot "
+                                             "be written there (daemon.state_dir)")
         return
     layout = RecordLayout(actuators, config.perception.size, config.camera.depth)
     need = layout.record_bytes * recording_frames(RECORDING_MINUTES, config.daemon.rate_hz)
     free = shutil.disk_usage(existing).free
-    text = (f"{state}: {free / 1e9:.1f} GB free; a {RECORDING_MINUTES:g}-minute recording takes "
-            f"{need / 1e9:.2f} GB")
-    yield Finding(OK if free > 2 * need else WARN if free > need else FAIL, "storage", text)
+    sizes = f"{free / 1e9:.1f} GB free; a {RECORDING_MINUTES:g}-minute recording takes {need / 1e9:.2f} GB"
+    if existing != state:  # the daemon makes it on first use where it can; the service's StateDirectory= does
+        if existing.is_dir() and os.access(existing, os.W_OK | os.X_OK):
+            yield Finding(Level.OK, "storage", f"{state} is made on first use; {existing}: {sizes}")
+        else:
+            yield Finding(Level.WARN, "storage", f"{state} does not exist and this user cannot make it (the "
+                                                 f"service's StateDirectory= does); {existing}: {sizes}")
+        return
+    yield Finding(Level.OK if free > 2 * need else Level.WARN if free > need else Level.FAIL, "storage",
+                  f"{state}: {sizes}")
 
 
+# -- what only some backends need
 def dynamixel_port_checks(config) -> Iterator[Finding]:
     """The U2D2's port: there, ours to open, its FTDI latency timer at 1 ms, the udev rule installed."""
-    from drivers.dynamixel.sdk import latency_fix, usb_latency_timer_ms
+    from drivers.dynamixel.sdk import latency_warning, usb_latency_timer_ms
 
     port = config.motors.port
     if not os.path.exists(port):
-        yield Finding(FAIL, "port", f"{port} does not exist: is the U2D2 plugged in (ls /dev/serial/by-id)? "
-                                    "/dev/u2d2 is the udev rule's name for it (docs/hardware.md)")
+        yield Finding(Level.FAIL, "port", f"{port} does not exist: is the U2D2 plugged in (ls /dev/serial/by-id)? "
+                                          "/dev/u2d2 is the udev rule's name for it (docs/hardware.md)")
         return
     real = os.path.realpath(port)
     named = port if real == port else f"{port} -> {real}"
     if not os.access(port, os.R_OK | os.W_OK):
-        yield Finding(FAIL, "port", f"{named}: no read/write access: add the user to the dialout group "
-                                    "(sudo usermod -aG dialout $USER, then log in again)")
+        yield Finding(Level.FAIL, "port", f"{named}: no read/write access for this user: the service's user needs "
+                                          "the dialout group (docs/install.md); by hand: sudo usermod -aG "
+                                          "dialout $USER, then log in again")
         return
-    yield Finding(OK, "port", f"{named}: readable and writable")
+    yield Finding(Level.OK, "port", f"{named}: readable and writable")
     timer = usb_latency_timer_ms(port)
     if timer is None:
-        yield Finding(OK, "latency", f"{named} has no FTDI latency timer (not a USB FTDI adapter)")
+        yield Finding(Level.OK, "latency", f"{named} has no FTDI latency timer (not a USB FTDI adapter)")
     elif timer > 1:
-        yield Finding(WARN, "latency", f"USB latency timer {timer} ms, not 1 ms: every lost reply stalls a read "
-                                       f"longer. Fix: {latency_fix(port)}")
+        yield Finding(Level.WARN, "latency", latency_warning(port, timer))
     else:
-        yield Finding(OK, "latency", f"USB latency timer {timer} ms")
+        yield Finding(Level.OK, "latency", f"USB latency timer {timer} ms")
     if not UDEV_RULE.exists():
-        yield Finding(WARN, "udev", f"{UDEV_RULE} is not installed: the latency timer and the /dev/u2d2 name "
-                                    "are lost at the next replug (docs/install.md)")
+        yield Finding(Level.WARN, "udev", f"{UDEV_RULE} is not installed: the latency timer and the /dev/u2d2 name "
+                                          "are lost at the next replug (docs/install.md)")
 
 
 def realsense_link_checks(config) -> Iterator[Finding]:
     """The camera is there and on a USB 3 link (at USB 2 a D435 drops and refuses streams)."""
     from drivers.realsense.source import list_devices
 
-    devices = list_devices()
+    try:
+        devices = list_devices()
+    except Exception as error:  # pyrealsense2 missing (its pip extra) or its library failing
+        yield Finding(Level.FAIL, "camera", f"cannot list RealSense cameras: {_described(error)}")
+        return
     wanted = [d for d in devices if not config.camera.serial or d.serial == config.camera.serial]
     if not wanted:
         found = ", ".join(d.serial for d in devices) or "none"
         serial = f" with serial {config.camera.serial}" if config.camera.serial else ""
-        yield Finding(FAIL, "camera", f"no RealSense camera{serial} found (connected: {found}): check the USB 3 "
-                                      "cable and port, and camera.serial")
+        yield Finding(Level.FAIL, "camera", f"no RealSense camera{serial} found (connected: {found}): check the "
+                                            "USB 3 cable and port, and camera.serial")
         return
     device = wanted[0]
-    link = f"{device.name} {device.serial}, firmware {device.firmware}, USB {device.usb_type}"
-    if device.usb_type.startswith("2"):
-        yield Finding(WARN, "camera", f"{link}: a USB 2 link; use a USB 3 port and cable")
+    link = f"{device.name} {device.serial}, firmware {device.firmware}, USB {device.usb_type or '?'}"
+    if not device.usb_type.startswith("3"):
+        yield Finding(Level.WARN, "camera", f"{link}: not a USB 3 link; use a USB 3 port and cable (at USB 2 a "
+                                            "D435 drops and refuses streams)")
     else:
-        yield Finding(OK, "camera", link)
+        yield Finding(Level.OK, "camera", link)
 
 
+# Extra checks by (device kind, backend type): only the hardware backends have any. The registry names the
+# backends; this table names what can be checked of them before they are opened.
 BACKEND_CHECKS: dict[tuple[str, str], Callable[..., Iterator[Finding]]] = {
     ("motors", "dynamixel"): dynamixel_port_checks,
     ("camera", "realsense"): realsense_link_checks,

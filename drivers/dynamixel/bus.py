@@ -49,7 +49,7 @@ from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.faults import (ALERT_BIT, COMM_SUCCESS, describe_hardware_error, describe_packet_error,
                                       describe_result)
-from drivers.dynamixel.sdk import import_sdk, latency_fix, make_port_handler, usb_latency_timer_ms
+from drivers.dynamixel.sdk import import_sdk, latency_fix, latency_warning, make_port_handler, usb_latency_timer_ms
 from drivers.dynamixel.units import (TorqueModel, position_to_rad, temperature_to_celsius, to_signed, to_unsigned,
                                      torque_model_for, velocity_to_rad_s, voltage_to_volts)
 from drivers.errors import DeviceConnectionError, DeviceError, MotorFault
@@ -99,9 +99,9 @@ class BusHealth:
     usb_latency_timer_ms: Optional[float]
 
 
-def bus_warnings(ids, health: BusHealth) -> tuple[str, ...]:
-    """The bus's Device.warnings from its ``health`` (motors ``ids``): motors near their temperature or
-    voltage limits, a bus that loses replies, a slow USB latency timer. Each names the motor and what to
+def bus_warnings(ids, health: BusHealth, port: str) -> tuple[str, ...]:
+    """The bus's Device.warnings from its ``health`` (motors ``ids`` on ``port``): motors near their temperature
+    or voltage limits, a bus that loses replies, a slow USB latency timer. Each names the motor and what to
     check, and holds no live figure (`status` shows those), so the text changes only when the condition does."""
     found = []
     transactions = health.transactions
@@ -120,8 +120,7 @@ def bus_warnings(ids, health: BusHealth) -> tuple[str, ...]:
             found.append(f"motor {motor_id} lost more than {LOST_REPLY_SHARE:.0%} of its replies: check the "
                          "cable, the bus termination and the baud rate")
     if health.usb_latency_timer_ms is not None and health.usb_latency_timer_ms > 1:
-        found.append(f"the USB latency timer is {health.usb_latency_timer_ms:g} ms, not 1 ms: every lost reply stalls a "
-                     "read longer (install the udev rule, docs/hardware.md)")
+        found.append(latency_warning(port, health.usb_latency_timer_ms))
     return tuple(found)
 
 
@@ -155,6 +154,7 @@ class DynamixelMotorBus(MotorBus):
         self._layout = ct.STATE_LAYOUT
         self._voltage_limits = np.zeros((len(self._ids), 2))  # each motor's Min, Max Voltage Limit, V (connect)
         self._temperature_limit = np.zeros(len(self._ids))  # each motor's Temperature Limit, C (connect)
+        self._settings_changed: list[str] = []  # what the last connect wrote because it differed
         self._usb_latency_ms: Optional[float] = None  # the adapter's FTDI latency timer (connect; None: none)
         self._reset_counters()
         self._fault: Optional[DeviceError] = None
@@ -193,7 +193,10 @@ class DynamixelMotorBus(MotorBus):
         return self.health
 
     def warnings(self) -> tuple[str, ...]:
-        return bus_warnings(self._ids, self.health)
+        return bus_warnings(self._ids, self.health, self._config.port)
+
+    def settings_changed(self) -> tuple[str, ...]:
+        return tuple(self._settings_changed)
 
     @property
     def health(self) -> BusHealth:
@@ -232,6 +235,7 @@ class DynamixelMotorBus(MotorBus):
     # -- lifecycle hooks
     def _connect(self) -> None:
         config = self._config
+        self._settings_changed = []
         sdk = self._sdk_module or import_sdk()
         self._sdk = sdk
         os_latency = usb_latency_timer_ms(config.port)
@@ -574,7 +578,7 @@ class DynamixelMotorBus(MotorBus):
         self._temperature_limit[k] = temperature_to_celsius(self._read_item(motor_id, ct.TEMPERATURE_LIMIT))
         shutdown = self._read_item(motor_id, ct.SHUTDOWN)
         if (shutdown & ct.SHUTDOWN.default) != ct.SHUTDOWN.default:  # someone cleared a bit that cuts torque
-            self._write_item(motor_id, ct.SHUTDOWN, shutdown | ct.SHUTDOWN.default)
+            self._ensure_item(motor_id, ct.SHUTDOWN, shutdown | ct.SHUTDOWN.default)
         addresses = self._layout.indirect_addresses()
         wanted = b"".join(a.to_bytes(2, "little") for a in addresses)
         data, result, error = self._packet.readTxRx(self._port, motor_id, ct.INDIRECT_ADDRESS_1, len(wanted))
@@ -583,6 +587,8 @@ class DynamixelMotorBus(MotorBus):
             result, error = self._packet.writeTxRx(self._port, motor_id, ct.INDIRECT_ADDRESS_1, len(wanted),
                                                    list(wanted))
             self._check(motor_id, "Indirect Address", result, error)
+            self._settings_changed.append(f"motor {motor_id} Indirect Address 1..{len(addresses)}: mapped to "
+                                          "the state dnctl reads in one sync read")
         self._write_item(motor_id, ct.BUS_WATCHDOG, 0)
 
     def _reply_to_everything(self, motor_id: int) -> None:
@@ -624,8 +630,12 @@ class DynamixelMotorBus(MotorBus):
         self._check(motor_id, f"write {item.name} = {value}", result, error)
 
     def _ensure_item(self, motor_id: int, item: ct.Item, value: int) -> None:
-        if self._read_item(motor_id, item) != value:
+        old = self._read_item(motor_id, item)
+        if old != value:
             self._write_item(motor_id, item, value)
+            change = f"motor {motor_id} {item.name} {old} -> {value}"
+            self._settings_changed.append(change)
+            log.info("motors: set %s%s", change, " (EEPROM)" if item.eeprom else "")
 
     # -- commands
     def _clear_latched_faults(self) -> None:

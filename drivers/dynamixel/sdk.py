@@ -103,6 +103,12 @@ def usb_latency_timer_ms(port: str) -> Optional[int]:
         return None
 
 
+def latency_warning(port: str, timer_ms: float) -> str:
+    """The warning for an FTDI latency timer above 1 ms on ``port`` (`status`, `dnctl check`), with its fix."""
+    return (f"the USB latency timer of {port} is {timer_ms:g} ms, not 1 ms: every lost reply stalls a read "
+            f"longer. Fix: {latency_fix(port)}")
+
+
 def latency_fix(port: str) -> str:
     """The exact commands that set the latency timer of ``port`` to 1 ms, now and permanently."""
     name = Path(os.path.realpath(port)).name
