@@ -165,11 +165,13 @@ _STOP = object()
 class Recorder:
     """Writes FrameRecords to a new recording at ``path`` on its own thread.
 
-    metadata: what the recording says about itself (describe_recording()). background: optional (S, S) uint8 background frame.
+    metadata: what the recording says about itself (describe_recording()). background: optional (S, S) uint8
+    background frame.
     The recording's files are created with the first record (its layout comes from the record's shapes).
     """
 
-    def __init__(self, path, metadata: RecordingMetadata, config: RecordConfig, background: Optional[np.ndarray] = None):
+    def __init__(self, path, metadata: RecordingMetadata, config: RecordConfig,
+                 background: Optional[np.ndarray] = None):
         self.path = Path(path)
         self.metadata = metadata
         self.config = config

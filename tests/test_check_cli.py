@@ -10,6 +10,7 @@ import pytest
 from daemon import runtime_lock
 from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
 from drivers.realsense.source import DeviceInfo
+from tools import cmd_check
 from tools.cli import main
 
 
@@ -154,13 +155,14 @@ def test_storage_that_is_not_a_directory_fails(tmp_path, capsys):
 
 def test_a_device_that_fails_once_open_is_a_failure_and_is_closed(capsys, monkeypatch):
     closed = []
-    real_close = __import__("tools.cmd_check", fromlist=["_close"])._close
+    real_close = cmd_check._close
 
     def failing_read(bus):
         raise RuntimeError("the bus went away")
 
     monkeypatch.setattr("tools.cmd_check._read_motors", failing_read)
-    monkeypatch.setattr("tools.cmd_check._close", lambda device, topic: closed.append(topic) or real_close(device, topic))
+    monkeypatch.setattr("tools.cmd_check._close",
+                        lambda device, topic: closed.append(topic) or real_close(device, topic))
     code, out = check(capsys, "sim.clock=realtime")
     assert code == 1 and "FAIL  motors    sim: opened, then reading failed: RuntimeError: the bus went away" in out
     assert closed == ["motors", "camera"] and ("ok", "camera") in levels(out)

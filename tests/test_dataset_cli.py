@@ -27,14 +27,16 @@ def test_info_text_and_json(tmp_path, capsys):
 
 
 def test_info_shows_the_planned_frames_and_the_error_that_ended_a_recording(tmp_path, capsys):
-    writer = write(tmp_path / "rec", range(84), metadata=RecordingMetadata(source="rod", frames_planned=1800), close=False)
+    writer = write(tmp_path / "rec", range(84), metadata=RecordingMetadata(source="rod", frames_planned=1800),
+                   close=False)
     writer.close({"dropped": 2, "error": "frames.log: only 8656 of 24668 bytes written (disk full?)"})
     assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
     text = capsys.readouterr().out
     assert "frames        84 of 1800 planned" in text and "closed cleanly, intact" in text
     assert "writer error  frames.log: only 8656 of 24668 bytes written (disk full?)" in text
     assert "dropped       2 (not written" in text
-    write(tmp_path / "old", range(3), metadata=RecordingMetadata(source="rod"))  # older recordings say nothing of a plan
+    # older recordings say nothing of a plan
+    write(tmp_path / "old", range(3), metadata=RecordingMetadata(source="rod"))
     assert main(["dataset", "info", str(tmp_path / "old")]) == 0
     text = capsys.readouterr().out
     assert "frames        3   duration" in text and "writer error" not in text

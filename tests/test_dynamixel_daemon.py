@@ -131,7 +131,8 @@ def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator, monke
         assert line.startswith("motor bus 0 lost replies in ") and " sync reads, " in line and " V, " in line
         # a warning in status, and a health event from the loop's first check
         (warning,) = status_result(loop.status(), {})["warnings"]
-        assert warning.startswith(f"the USB latency timer of {emulator.port} is 16 ms, not 1 ms") and "udevadm" in warning
+        assert warning.startswith(f"the USB latency timer of {emulator.port} is 16 ms, not 1 ms")
+        assert "udevadm" in warning
         assert [e.warnings for e in sink.events if e.kind == "health"] == [[warning]]
         assert diagnostics["motors"]["temperature_limit_c"] == (80.0, 80.0)  # the factory limit, read at connect
 
