@@ -23,7 +23,7 @@ import os
 import sys
 import threading
 import warnings
-from typing import Callable, TypeVar
+from typing import Callable, Optional, TypeVar
 
 log = logging.getLogger("dnctl.hygiene")
 T = TypeVar("T")
@@ -101,14 +101,28 @@ def favour_helper_threads(nice: int = HELPER_NICE) -> bool:
     return True
 
 
+def _sched_fifo(priority: int) -> Optional[OSError]:
+    """SCHED_FIFO at ``priority`` for the calling thread: None when done, else the refusal."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as error:
+        return error
+    return None
+
+
+def sched_fifo_refusal(priority: int) -> Optional[OSError]:
+    """Whether this process may run a thread at SCHED_FIFO ``priority`` (None) or why not: asked on a
+    short-lived thread, as the control thread asks for itself, so the caller keeps its own policy."""
+    return at_normal_priority(lambda: _sched_fifo(priority))
+
+
 def realtime_thread(priority: int) -> bool:
     """SCHED_FIFO at ``priority`` for the calling thread only (other threads keep normal priority). False
     (with a warning) where not permitted; ``priority`` 0 does nothing."""
     if priority <= 0:
         return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError) as error:
+    error = _sched_fifo(priority)
+    if error is not None:
         log.warning("SCHED_FIFO %d not permitted (%s): the control thread runs at normal priority; "
                     "allow it with LimitRTPRIO= in the unit (docs/install.md)", priority, error)
         return False
@@ -119,7 +133,8 @@ def realtime_thread(priority: int) -> bool:
 def at_normal_priority(work: Callable[[], T]) -> T:
     """``work()`` on a short-lived SCHED_OTHER thread, waited for; its result, or its exception re-raised.
     For the control thread's device (re)connections: a thread inherits its creator's policy, and the threads
-    a device starts (librealsense's, the camera's grabber) must not run at the control thread's FIFO."""
+    a device starts (librealsense's, the camera's grabber) must not run at the control thread's FIFO. Also
+    for work that changes its own thread's policy (sched_fifo_refusal)."""
     outcome: list = []
 
     def run() -> None:

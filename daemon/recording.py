@@ -26,6 +26,7 @@ from model.dataset import FrameRecord
 
 log = logging.getLogger("dnctl.recording")
 
+
 class FrameWriter(Protocol):
     """What RECORD hands frames to (daemon.recorder.Recorder has this shape): ``submit`` never blocks and
     returns False when the frame was dropped; ``failure()`` is "" while the writer is healthy, else why it

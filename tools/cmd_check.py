@@ -16,11 +16,10 @@ import os
 import pwd
 import resource
 import shutil
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Callable, Iterator
 
 READ_S = 1.0  # how long each device is read
 RECORDING_MINUTES = 6.0  # the paper's recording: the storage check asks for room for one
@@ -221,32 +220,17 @@ def realtime_check(priority: int) -> Iterator[Finding]:
         yield Finding(Level.OK, "realtime", "daemon.sched_fifo_priority is 0: the control thread runs at normal "
                                             "priority")
         return
-    refused = _try_sched_fifo(priority)
-    if refused is None:
+    from daemon.hygiene import sched_fifo_refusal
+
+    refusal = sched_fifo_refusal(priority)
+    if refusal is None:
         yield Finding(Level.OK, "realtime", f"SCHED_FIFO {priority} is allowed (tried on a short-lived thread)")
     else:
         soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
-        yield Finding(Level.WARN, "realtime", f"SCHED_FIFO {priority} is refused here ({refused}; RLIMIT_RTPRIO "
+        reason = refusal.strerror or str(refusal)
+        yield Finding(Level.WARN, "realtime", f"SCHED_FIFO {priority} is refused here ({reason}; RLIMIT_RTPRIO "
                                               f"{soft}): the systemd unit grants it (LimitRTPRIO=), so this matters "
                                               "only for `dnctl daemon` run by hand")
-
-
-def _try_sched_fifo(priority: int) -> Optional[str]:
-    """None when this process may run a thread at SCHED_FIFO ``priority``, else why not. A thread of its own
-    asks, as the daemon's control thread does, so the caller keeps its own policy."""
-    outcome: list[Optional[str]] = ["the probe thread did not finish"]
-
-    def probe() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            outcome[0] = None
-        except OSError as error:
-            outcome[0] = error.strerror or str(error)
-
-    thread = threading.Thread(target=probe, name="dnctl-check-fifo")
-    thread.start()
-    thread.join(timeout=2.0)
-    return outcome[0]
 
 
 def storage_check(config, actuators: int) -> Iterator[Finding]:
