@@ -161,6 +161,25 @@ def test_every_reply_answers_its_own_instruction_on_a_reconnect(emulator):
         assert {item for _, item, _ in seen} >= {ct.OPERATING_MODE, ct.CURRENT_LIMIT, ct.SHUTDOWN}
 
 
+@pytest.mark.parametrize("level", [0, 1])
+def test_a_motor_left_at_a_low_status_return_level_is_set_up(emulator, level):
+    # Status Return Level is RAM: another tool can leave it at 0 (a motor then answers pings only) or 1 (no
+    # write is confirmed) until a power cycle. The bus must raise it before its first read.
+    sdk = dxl_sdk.import_sdk()
+    port = sdk.PortHandler(emulator.port)
+    assert port.openPort() and port.setBaudRate(1_000_000)
+    try:
+        sdk.PacketHandler(2.0).write1ByteTxOnly(port, 2, ct.STATUS_RETURN_LEVEL.address, level)
+    finally:
+        port.closePort()
+    assert emulator.read_table(2, ct.STATUS_RETURN_LEVEL.address, 1)[0] == level
+    with make_bus(emulator) as bus:
+        assert [info.firmware for info in bus.motor_info] == [
+            emulator.read_table(i, ct.FIRMWARE_VERSION.address, 1)[0] for i in (1, 2)]
+        assert emulator.read_table(2, ct.STATUS_RETURN_LEVEL.address, 1)[0] == 2
+        assert emulator.snapshot(2).operating_mode == ct.OPERATING_MODE_CURRENT
+
+
 def test_connect_restores_the_shutdown_bits_that_cut_torque(emulator):
     with make_bus(emulator) as bus:
         bus._write_item(1, ct.SHUTDOWN, 0b000001)  # someone left only Input Voltage set

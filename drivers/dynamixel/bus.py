@@ -1,7 +1,7 @@
 """DynamixelMotorBus: XM430 motors in current control on dynamixel-sdk, Protocol 2.0.
 
-connect(): open the port (exclusively), check the OS latency timer, ping every configured ID and check
-its model, then per motor: Status Return Level 2 (its reply drained), torque off, Operating Mode 0
+connect(): open the port (exclusively), check the OS latency timer, ping every configured ID, set its
+Status Return Level to 2 (its reply drained) and check its model, then per motor: torque off, Operating Mode 0
 (current), Return Delay Time 0, Current Limit = the largest current a command may ask for (tau_max's, or
 ``current_limit_a`` if smaller: the motor itself refuses anything beyond), Shutdown with at least the
 factory error bits (overload, electrical shock, overheating: they cut torque), the indirect addresses of
@@ -564,10 +564,11 @@ class DynamixelMotorBus(MotorBus):
         if model is None:
             raise DeviceConnectionError(f"motor {motor_id} has model number {model_number}, not an XM430 "
                                         f"({', '.join(f'{n} {m}' for n, m in ct.MODEL_NUMBERS.items())})")
+        # Before the first read: at Status Return Level 0 (left in RAM by another tool) a motor answers pings only.
+        self._reply_to_everything(motor_id)
         return MotorInfo(motor_id, model_number, model, self._read_item(motor_id, ct.FIRMWARE_VERSION))
 
     def _configure(self, motor_id: int) -> None:
-        self._reply_to_everything(motor_id)
         self._write_item(motor_id, ct.TORQUE_ENABLE, 0)
         self._ensure_item(motor_id, ct.OPERATING_MODE, ct.OPERATING_MODE_CURRENT)
         self._ensure_item(motor_id, ct.RETURN_DELAY_TIME, 0)
