@@ -1,16 +1,18 @@
 """The shipped contract checker: run it over any Camera or MotorBus backend (the tests do, for all).
 
 ``check_camera(make)`` and ``check_motor_bus(make)`` take a zero-argument factory returning a fresh,
-unconnected device, exercise the lifecycle and the value types, and raise ContractViolation naming the
+unconnected device, exercise the lifecycle, the value types and the reports (diagnostics, warnings, settings
+changed), and raise ContractViolation naming the
 first broken rule. They leave the device disconnected.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import numpy as np
 
-from drivers.base import Camera, Lifecycle, MotorBus
+from drivers.base import Camera, Device, Lifecycle, MotorBus
 from drivers.errors import DnctlError, LifecycleError
 from drivers.types import AppliedCommand, CameraFrame, JointState
 
@@ -30,6 +32,28 @@ def _expect_lifecycle_error(action: Callable[[], object], rule: str) -> None:
     except LifecycleError:
         return
     raise ContractViolation(rule)
+
+
+def _plain(value) -> bool:
+    """What `status` can send as it is: None, bool, int, float, str, and tuples or lists of them."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return True
+    return isinstance(value, (tuple, list)) and all(_plain(item) for item in value)
+
+
+def _check_reports(device: Device) -> None:
+    """diagnostics(), warnings() and settings_changed(), which the daemon and `dnctl check` rely on."""
+    diagnostics = device.diagnostics()
+    if diagnostics is not None:
+        _check(dataclasses.is_dataclass(diagnostics) and not isinstance(diagnostics, type),
+               "diagnostics() is None or a dataclass instance")
+        _check(type(diagnostics).__dataclass_params__.frozen, "diagnostics() is frozen (read from any thread)")
+        _check(all(_plain(value) for value in dataclasses.asdict(diagnostics).values()),
+               "diagnostics() holds plain values only (numbers, strings, tuples of them)")
+    for name in ("warnings", "settings_changed"):
+        lines = getattr(device, name)()
+        _check(isinstance(lines, tuple) and all(isinstance(line, str) and line for line in lines),
+               f"{name}() is a tuple of non-empty strings")
 
 
 def check_camera(make: Callable[[], Camera], frames: int = 3) -> None:
@@ -58,6 +82,10 @@ def check_camera(make: Callable[[], Camera], frames: int = 3) -> None:
                 _check(frame.frame_number >= last_number, "frame numbers never decrease")
                 _check(frame.timestamp >= last_time, "timestamps never decrease")
             last_number, last_time = frame.frame_number, frame.timestamp
+        _check_reports(camera)
+        empty = camera.empty_scene()
+        _check(empty is None or (isinstance(empty, CameraFrame) and empty.color.shape == (height, width, 3)),
+               "empty_scene() is None or a CameraFrame of the camera's resolution")
         camera.activate()
         _check(camera.lifecycle is Lifecycle.ACTIVE, "activate() makes the camera active")
         _check(isinstance(camera.read(), CameraFrame), "an active camera reads")
@@ -108,6 +136,7 @@ def check_motor_bus(make: Callable[[], MotorBus]) -> None:
                 raise ContractViolation("write() of a non-finite or wrongly shaped torque raises ValueError")
         later = bus.read()
         _check(later.timestamp >= state.timestamp, "timestamps never decrease")
+        _check_reports(bus)
         bus.deactivate()
         _check(bus.lifecycle is Lifecycle.PASSIVE, "deactivate() returns to passive")
         _expect_lifecycle_error(lambda: bus.write(np.zeros(m)), "write() after deactivate() raises LifecycleError")

@@ -1,5 +1,7 @@
+import dataclasses
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from drivers.base import Lifecycle
@@ -37,6 +39,33 @@ def test_checker_catches_a_backend_that_does_not_clamp():
 
     with pytest.raises(ContractViolation, match="clamped"):
         check_motor_bus(lambda: Unclamped(MotorsConfig(type="fake")))
+
+
+@dataclasses.dataclass
+class MutableFigures:
+    reads: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ArrayFigures:
+    currents: object = None
+
+
+@pytest.mark.parametrize("hook, report, rule", [
+    ("diagnostics", MutableFigures(), "frozen"),
+    ("diagnostics", ArrayFigures(np.zeros(2)), "plain values"),
+    ("diagnostics", {"reads": 1}, "dataclass instance"),
+    ("warnings", ["motor 1 is hot"], "tuple of non-empty strings"),
+    ("settings_changed", ("",), "tuple of non-empty strings"),
+])
+def test_checker_catches_reports_the_daemon_cannot_use(hook, report, rule):
+    # status sends diagnostics() as a map from another thread; the health watch compares warnings() tuples
+    class BadReports(FakeMotorBus):
+        pass
+
+    setattr(BadReports, hook, lambda self: report)
+    with pytest.raises(ContractViolation, match=rule):
+        check_motor_bus(lambda: BadReports(MotorsConfig(type="fake")))
 
 
 def test_values_are_frozen_and_validated():
