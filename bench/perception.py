@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from daemon.recorder import RandomTorque
+from drivers.excitation import RandomTorque
 from drivers.clock import LockstepClock
 from model.config import FLOW_METHOD_NAMES, PerceptionConfig
 from model.perception import Perception
@@ -38,7 +38,7 @@ def rod_sequence(frames: int, seed: int = 0):
     return rendered, np.array(angles), world
 
 
-def true_flows(world, angles: np.ndarray, masks: list, config: PerceptionConfig) -> list:
+def true_flows(world, angles: np.ndarray, config: PerceptionConfig) -> list:
     """(2, S, S) px/frame flow of a rigid rotation about the axis, for each consecutive pair."""
     s = config.size
     renderer = world.renderer()
@@ -48,8 +48,7 @@ def true_flows(world, angles: np.ndarray, masks: list, config: PerceptionConfig)
     # 64x64 pixel centres -> camera pixels -> world metres (y up)
     px = x0 + (cols + 0.5) * k
     py = y0 + (rows + 0.5) * k
-    wx = (px - renderer._origin[0]) / renderer.scale + renderer._centre[0]
-    wy = -(py - renderer._origin[1]) / renderer.scale + renderer._centre[1]
+    wx, wy = renderer.to_world(px, py)
     flows = []
     for a in range(len(angles) - 1):
         d = angles[a + 1] - angles[a]
@@ -80,7 +79,7 @@ def run(quick: bool) -> None:
         masks.append(world.true_mask())
     base = PerceptionConfig()
     truths = truth_masks(masks, base)
-    flows = true_flows(world, angles, masks, base)
+    flows = true_flows(world, angles, base)
     speed = np.array([np.abs(f[0][t]).mean() + np.abs(f[1][t]).mean() for f, t in zip(flows, truths)])
     print(f"{n} frames of the sim rod under RandomTorque(0.2 Nm, 0.1 Nm/frame); true object motion "
           f"mean {speed.mean():.2f}, p99 {np.percentile(speed, 99):.2f} px/frame at 64x64")

@@ -32,7 +32,8 @@ class _Rig:
 
     def __init__(self, scene: str, seed: int, overrides: tuple[str, ...] = ()):
         from daemon.config import load_config
-        from daemon.recorder import RandomTorque, record_limits
+        from daemon.recorder import record_limits
+        from drivers.excitation import RandomTorque
         from drivers import registry
         from drivers.clock import LockstepClock
         from model.perception import Perception

@@ -16,7 +16,7 @@ import time
 from daemon.config import load_config
 from drivers.clock import LockstepClock
 from drivers.registry import BackendContext, create_camera, create_motor_bus
-from sim_backend.excitation import RandomWalkTorque
+from drivers.excitation import RandomTorque
 from sim_backend.scenes import SCENE_BUILDERS
 
 FPS = 30
@@ -37,7 +37,7 @@ def with_camera(scene: str, frames: int, seed: int = 0) -> tuple[float, float]:
     camera.connect()
     bus.connect()
     bus.activate()
-    policy = RandomWalkTorque(bus.tau_max, 0.1, seed=seed)
+    policy = RandomTorque(bus.tau_max, 0.1, seed=seed)
 
     def run():
         for k in range(1, frames + 1):
@@ -59,7 +59,7 @@ def physics_only(scene: str, frames: int, seed: int = 0) -> tuple[float, float]:
     clock = LockstepClock()
     world = SCENE_BUILDERS[scene](config.sim, clock)
     world.set_torque_enabled(True)
-    policy = RandomWalkTorque(world.tau_max, 0.1, seed=seed)
+    policy = RandomTorque(world.tau_max, 0.1, seed=seed)
 
     def run():
         for k in range(1, frames + 1):

@@ -63,7 +63,7 @@ class PlannerPolicy(ControlPolicy):
 
 
 class NoOptimization(ControlPolicy):
-    """The paper's baseline: random torque exactly as in recording (a daemon.recorder.RandomTorque, made by
+    """The paper's baseline: random torque exactly as in recording (a drivers.excitation.RandomTorque, made by
     ``no_optimization(config, motors)`` with the RECORD limits and grid); the target is ignored."""
 
     def __init__(self, random_torque):

@@ -1,6 +1,6 @@
 """RECORD as the loop runs it: a RecordSession (one recording: its policy, its writer and its counts) and
-the wiring that makes one around daemon.recorder's Recorder and RandomTorque (the dataset side is the
-perception owner's; this module only connects it to the loop).
+the wiring that makes one around daemon.recorder's Recorder and drivers.excitation's RandomTorque (the
+dataset side is the perception owner's; this module only connects it to the loop).
 
 ``RecordingFactory.create(minutes, out_dir)`` runs on the command thread: it makes the dataset directory
 name, starts the Recorder (file I/O, never on the control thread) and returns the session the loop then
@@ -21,7 +21,8 @@ from typing import Callable, Optional, Protocol
 
 from daemon.policy import Policy, PolicyOutput
 from daemon.protocol import recording_frames
-from daemon.recorder import RandomTorque, Recorder, RecordingSummary, describe_recording, make_random_torque
+from daemon.recorder import Recorder, RecordingSummary, describe_recording, make_random_torque
+from drivers.excitation import RandomTorque
 from model.dataset import FrameRecord
 
 log = logging.getLogger("dnctl.recording")

@@ -10,7 +10,7 @@ import numpy as np
 
 from drivers.clock import LockstepClock
 from sim_backend.config import SimConfig
-from sim_backend.excitation import RandomWalkTorque
+from drivers.excitation import RandomTorque
 from sim_backend.scenes import make_world
 from sim_backend.world import SimWorld
 
@@ -49,7 +49,7 @@ def run_preview(sim: SimConfig, seconds: float, keep: int = 12, tau_max=None, dt
     clock = LockstepClock()
     world = world or make_world(sim, clock)
     limit = world.tau_max if tau_max is None else np.broadcast_to(np.asarray(tau_max, float), (world.num_actuators,))
-    policy = RandomWalkTorque(limit, dtau_max, seed=sim.seed)
+    policy = RandomTorque(limit, dtau_max, seed=sim.seed)
     world.set_torque_enabled(True)
     total = max(1, int(round(seconds * FPS)))
     kept = set(np.linspace(0, total - 1, min(keep, total)).round().astype(int).tolist())

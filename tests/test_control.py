@@ -9,7 +9,7 @@ import torch
 from daemon.config import load_config
 from daemon.control import PlannerPolicy, create_control_policy, no_optimization, run_episode
 from daemon.status import ModelInfo
-from daemon.recorder import RandomTorque
+from drivers.excitation import RandomTorque
 from drivers.types import JointState
 from model.perception import Percept, network_input
 

@@ -14,7 +14,7 @@ import pytest
 
 from daemon.loop import ControlLoop, ModeError
 from daemon.policy import ConstantPolicy, ControlPolicy, PolicyOutput
-from daemon.recorder import RandomTorque, RecordingSummary
+from daemon.recorder import RecordingSummary
 from daemon.recording import RandomTorquePolicy, RecordSession
 from daemon.records import Mode
 from daemon.status import ModelInfo
@@ -23,6 +23,7 @@ from drivers.clock import LockstepClock
 from drivers.config import CameraConfig, MotorsConfig
 from drivers.base import Lifecycle
 from drivers.errors import DeviceConnectionError
+from drivers.excitation import RandomTorque
 from drivers.fake import FakeCamera, FakeMotorBus
 
 PERIOD = 1 / 30

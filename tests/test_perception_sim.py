@@ -92,7 +92,7 @@ def test_flow_follows_the_swinging_rod(velocity):
 def test_flexible_scenes_under_random_torque_match_their_truth(scene):
     """The flexible scenes while the RECORD policy moves them: mean IoU >= 0.9 over 20 sampled frames; the
     cloth's depth channel is in [0, 1] and reads the sheet nearer (higher) than the table around it."""
-    from daemon.recorder import RandomTorque
+    from drivers.excitation import RandomTorque
     clock = LockstepClock()
     world = make_world(SimConfig(scene=scene, clock="lockstep", seed=1), clock)
     world.set_torque_enabled(True)

@@ -13,7 +13,8 @@ import pytest
 
 from daemon.config import Config, RecordConfig, load_config
 from drivers.errors import ConfigError
-from daemon.recorder import RandomTorque, Recorder, describe_recording, record_limits
+from daemon.recorder import Recorder, describe_recording, record_limits
+from drivers.excitation import RandomTorque
 from model.recording_metadata import RecordingMetadata
 from model import dataset as dataset_module
 from model.dataset import DatasetError, open_dataset

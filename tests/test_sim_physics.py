@@ -6,7 +6,7 @@ import pytest
 
 from drivers.clock import LockstepClock
 from sim_backend.config import SimConfig
-from sim_backend.excitation import RandomWalkTorque
+from drivers.excitation import RandomTorque
 from sim_backend.rod import ROD
 from sim_backend.scenes import SCENE_BUILDERS, make_world
 
@@ -73,7 +73,7 @@ def test_the_string_bends_while_it_moves(scene):
 def test_on_the_floor_the_string_comes_to_rest_sooner_than_in_the_air():
     def time_to_rest(scene):
         world = world_of(scene)
-        excite = RandomWalkTorque(world.tau_max, 0.1, seed=5)
+        excite = RandomTorque(world.tau_max, 0.1, seed=5)
         drive(world, lambda w: excite.next(), 2.0)
         previous = world.string_points()
         for frame in range(20 * FPS):
@@ -93,7 +93,7 @@ def test_on_the_floor_the_string_comes_to_rest_sooner_than_in_the_air():
 def test_the_whole_scene_stays_inside_the_roi(scene):
     world = world_of(scene, seed=2)
     x, y, w, h = world.roi()
-    policy = RandomWalkTorque(world.tau_max, 0.1, seed=2)
+    policy = RandomTorque(world.tau_max, 0.1, seed=2)
     for frame in range(12 * FPS):
         world.apply_torque(policy.next())
         world.advance_to(world.time + 1 / FPS)
@@ -124,7 +124,7 @@ def test_the_cloth_starts_folded_and_depth_shows_the_layers():
 
 def test_the_cloth_arm_keeps_hold_and_the_sheet_does_not_tear():
     world = world_of("cloth", seed=1)
-    policy = RandomWalkTorque(world.tau_max, 0.1, seed=1)
+    policy = RandomTorque(world.tau_max, 0.1, seed=1)
     p = world.params
     for _ in range(6 * FPS):
         world.apply_torque(policy.next())
@@ -164,3 +164,12 @@ def test_render_empty_is_the_workspace_without_the_object(scene):
     grey_empty = empty.color.astype(np.float64).mean(axis=2)
     assert grey_live[mask].mean() > grey_empty[mask].mean() + 50
     assert np.abs(grey_live[~mask] - grey_empty[~mask]).mean() < 10
+
+
+@pytest.mark.parametrize("scene", ["rod", "cloth"])
+def test_renderer_to_world_inverts_to_pixels(scene):
+    renderer = world_of(scene).renderer()
+    points = np.array([[0.0, 0.0], [0.1, -0.2], [-0.25, 0.05]])
+    fixed = renderer.to_pixels(points).astype(np.float64) / 16  # SHIFT = 4 fractional bits
+    x, y = renderer.to_world(fixed[:, 0], fixed[:, 1])
+    assert np.allclose(np.stack([x, y], axis=1), points, atol=1 / 16 / renderer.scale)
