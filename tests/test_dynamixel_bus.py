@@ -557,6 +557,14 @@ def test_latency_timer_warning_names_the_fix(emulator, monkeypatch, caplog):
     assert "99-dnctl-ftdi.rules" in caplog.text and "echo 1 | sudo tee" in caplog.text
 
 
+def test_a_latency_timer_below_the_configured_one_is_not_reported(emulator, monkeypatch, caplog):
+    monkeypatch.setattr("drivers.dynamixel.bus.usb_latency_timer_ms", lambda port: 1)
+    with caplog.at_level(logging.WARNING, logger="dnctl.dynamixel"):
+        with make_bus(emulator, latency_timer_ms=16) as bus:
+            assert bus.health.latency_timer_ms == 16 and bus.warnings() == ()
+    assert "latency timer" not in caplog.text
+
+
 def test_the_port_is_held_exclusively(emulator):
     with make_bus(emulator):
         with pytest.raises(DeviceConnectionError, match="cannot open"):

@@ -72,7 +72,7 @@ LOST_REPLY_MIN_READS = 300  # 10 s at 30 Hz: a share of fewer reads says little
 _PKT_ID, _PKT_LENGTH_L, _PKT_LENGTH_H, _PKT_ERROR, _PKT_PARAMETER0 = 4, 5, 6, 8, 8
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class BusHealth:
     """The bus after the last read. Per-motor tuples have M entries, in the order of ``MotorsConfig.ids``.
 
@@ -200,12 +200,14 @@ class DynamixelMotorBus(MotorBus):
 
     @property
     def health(self) -> BusHealth:
-        return BusHealth(tuple(bool(s) for s in self._stale), tuple(int(e) for e in self._consecutive),
-                         tuple(int(e) for e in self._total_errors), tuple(self._last_error),
-                         tuple(float(v) for v in self._voltage), tuple(float(t) for t in self._temperature),
-                         self._transactions, self._latency_ms, tuple(float(t) for t in self._temperature_limit),
-                         tuple((float(low), float(high)) for low, high in self._voltage_limits),
-                         tuple(bool(r) for r in self._read_once), self._usb_latency_ms)
+        return BusHealth(
+            stale=tuple(bool(s) for s in self._stale), consecutive_errors=tuple(int(e) for e in self._consecutive),
+            total_errors=tuple(int(e) for e in self._total_errors), last_error=tuple(self._last_error),
+            voltage_v=tuple(float(v) for v in self._voltage), temperature_c=tuple(float(t) for t in self._temperature),
+            transactions=self._transactions, latency_timer_ms=self._latency_ms,
+            temperature_limit_c=tuple(float(t) for t in self._temperature_limit),
+            voltage_limits_v=tuple((float(low), float(high)) for low, high in self._voltage_limits),
+            read=tuple(bool(r) for r in self._read_once), usb_latency_timer_ms=self._usb_latency_ms)
 
     def _require_model(self) -> TorqueModel:
         if self._torque_model is None:
@@ -239,9 +241,10 @@ class DynamixelMotorBus(MotorBus):
         sdk = self._sdk_module or import_sdk()
         self._sdk = sdk
         os_latency = usb_latency_timer_ms(config.port)
-        if os_latency is not None and os_latency != config.latency_timer_ms:
-            log.warning("motors: the USB latency timer of %s is %d ms, not %d ms: every read waits up to %d ms "
-                        "longer. Fix: %s", config.port, os_latency, config.latency_timer_ms, os_latency,
+        if os_latency is not None and os_latency > config.latency_timer_ms:  # a lower one costs nothing
+            log.warning("motors: the USB latency timer of %s is %d ms, above motors.latency_timer_ms = %d: every "
+                        "reply may wait up to %d ms in the adapter, and the packet timeout is lengthened to match. "
+                        "Fix: %s", config.port, os_latency, config.latency_timer_ms, os_latency,
                         latency_fix(config.port))
         if not config.watchdog_ms:
             log.warning("motors: the Bus Watchdog is off (motors.watchdog_ms = 0): if the daemon dies, the motors "
