@@ -90,7 +90,7 @@ def _stock_sdk(port_name: str, cycles: int) -> list[float]:
     return times
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RecordRun:
     """What a RECORD run on the emulator measured. Times in ms; joint_range: (min, max) rad recorded."""
 
@@ -160,11 +160,12 @@ def record_on_emulator(seconds: float, out_dir: str, motors: str = "dynamixel", 
         lateness = np.array([t.lateness for t in timings]) * 1000.0
         total = np.array([t.total for t in timings]) * 1000.0
         position = dataset.position
-        return RecordRun(session.total, len(dataset), session.dropped, overruns, dataset.segments(),
-                         float(np.median(lateness)), float(np.percentile(lateness, 99)),
-                         float(np.median(total)), float(np.percentile(total, 99)), fault,
-                         (float(position.min()), float(position.max())),
-                         health.total_errors if health is not None else ())
+        return RecordRun(frames_planned=session.total, frames=len(dataset), dropped=session.dropped,
+                         overruns=overruns, segments=dataset.segments(),
+                         lateness_p50=float(np.median(lateness)), lateness_p99=float(np.percentile(lateness, 99)),
+                         cycle_p50=float(np.median(total)), cycle_p99=float(np.percentile(total, 99)), fault=fault,
+                         joint_range=(float(position.min()), float(position.max())),
+                         bus_errors=health.total_errors if health is not None else ())
 
 
 def emulated_robot_daemon(port: Optional[str], fifo_priority: int, motors_extra: str = "") -> BenchDaemon:

@@ -86,7 +86,8 @@ class ControlLoop:
 
     clock: drivers.clock.Clock. camera, motors: unconnected devices. perception: model.perception
     Perception (process(frame) -> Percept). period: s. chamfer(a, b) -> float px (model.perception.chamfer).
-    max_frame_age_s: a newer frame is required every cycle (camera stall -> FAULT).
+    max_frame_age_s: the newest frame may be at most this old (a camera stall -> FAULT); a repeated frame
+    is counted in ``repeated_frames``, not perceived again.
     sinks: called with every CycleRecord; event_sinks: with every Event (control thread).
     """
 
@@ -153,10 +154,6 @@ class ControlLoop:
         return self._clock
 
     @property
-    def period(self) -> float:
-        return self._period
-
-    @property
     def overruns(self) -> int:
         return self._overruns
 
@@ -200,7 +197,6 @@ class ControlLoop:
             mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
             overruns=self._overruns, repeated_frames=self._repeated_frames, measured_hz=rate,
             lateness_ms_p99=lateness, cycle_ms_p99=total, steal_s=steal_s() - self._steal_at_open,
-            heartbeat_age_s=self.heartbeat.age(time.monotonic()),
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=shown,
             last_recording=self._last_recording, state=self._state,

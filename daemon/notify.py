@@ -75,7 +75,6 @@ class Watchdog:
         self._healthy = healthy
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="dnctl-watchdog", daemon=True)
-        self.sent = 0
         self.withheld = 0
 
     def start(self) -> "Watchdog":
@@ -92,7 +91,6 @@ class Watchdog:
             healthy = self._healthy()
             if healthy:
                 self._notifier.notify("WATCHDOG=1")
-                self.sent += 1
             else:
                 self.withheld += 1
             if healthy != was_healthy:

@@ -223,7 +223,8 @@ def pack(message: dict) -> bytes:
 
 
 def unpack(data: bytes) -> Any:
-    """Decode one msgpack object, refusing extension types, non-string map keys and trailing bytes.
+    """Decode one msgpack object, refusing extension types, trailing bytes and map keys that are neither str
+    nor bin (msgpack's strict_map_key; the request and args parsers then require str keys).
 
     msgpack bounds every length by ``len(data)`` (a forged length cannot allocate) and limits nesting.
     """

@@ -49,7 +49,6 @@ class CommandServer:
         self._error_codes = tuple(error_codes)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="dnctl-commands", daemon=True)
-        self.served = 0
 
     def start(self) -> "CommandServer":
         self._thread.start()
@@ -81,7 +80,6 @@ class CommandServer:
                 except zmq.ZMQError as error:  # the peer is gone, or sent garbage: the next one is served
                     log.warning("command reply not sent: %s", error)
                     continue
-                self.served += 1
         finally:
             self._socket.close(linger=0)
 

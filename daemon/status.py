@@ -36,7 +36,6 @@ class LoopStatus:
     lateness_ms_p99: float
     cycle_ms_p99: float
     steal_s: float  # hypervisor steal since the loop opened, all CPUs (0 on bare metal)
-    heartbeat_age_s: float
     has_background: bool
     has_target: bool
     model: Optional[ModelInfo]

@@ -59,7 +59,8 @@ class MotorsConfig:
     ids: Dynamixel IDs, one per actuator, in the order of the model's actuator axis.
     model: XM430-W350 or XM430-W210 (the sim takes the scene's model when left at "").
     tau_max: torque limit in Nm (positive); 0 takes the default of the model (0.2 W350, 0.3 W210, the paper's).
-    current_limit_a: hardware Current Limit written to the motor, in amperes.
+    current_limit_a: upper bound of the motors' Current Limit, in amperes: dynamixel writes the smaller of this
+        and the current tau_max needs; the sim uses it as given.
     torque_constant: Nm per A, one per actuator or one for all; empty takes the model's stall ratio.
     torque_offset: Nm at zero current (calibration), one per actuator or one for all; empty means 0.
     watchdog_ms: Bus Watchdog period (multiple of 20 ms, 20..2540), 0 disables (not recommended).

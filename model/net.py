@@ -7,12 +7,13 @@ Shapes (B batch, C input channels 3 or 4, S image side, M actuators, T horizon, 
     decode(features (B, F), joint (B, M, 3), torques (B, T, M))  -> image (B, S, S) in [0, 1]
     forward(image, joint, torques) = decode(encode(image), joint, torques)
 
-``image`` channels: binary object mask {0, 1}, optical flow x, flow y (px/frame, as model.perception
-makes them), depth in [0, 1] (cloth only). ``joint[..., 0:3]``: position rad, velocity rad/s, torque Nm.
-``torques``: the command at t .. t+T-1 in Nm. Callers pass raw SI values: the normalisation (statistics of
-the training data) lives in the module's buffers and is exported with it. The position is first wrapped to
-[-pi, pi) (``wrap_angle``): a revolute joint's pose repeats every turn, and a joint that spins freely (the
-string's light arm turns many times under random torque) would otherwise reach values never seen in training.
+``image`` channels: binary object mask {0, 1}, optical flow x, flow y (S-pixels per frame / flow_scale,
+clipped to [-1, 1], as model.perception makes them), depth in [0, 1] (cloth only). ``joint[..., 0:3]``:
+position rad, velocity rad/s, torque Nm. ``torques``: the command at t .. t+T-1 in Nm. Callers pass raw SI
+values: the normalisation (statistics of the training data) lives in the module's buffers and is exported
+with it. The position is first wrapped to [-pi, pi) (``wrap_angle``): a revolute joint's pose repeats every
+turn, and a joint that spins freely (the string's light arm turns many times under random torque) would
+otherwise reach values never seen in training.
 
 Layers, as the paper gives them:
 - Conv block: five 3x3 convolutions, stride 2, padding 1, with 4, 8, 16, 32, 64 channels (64 -> 2 px), each

@@ -67,7 +67,7 @@ class Plan:
 
 
 # --- initialisers -------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SamplingContext:
     """What initialisers draw from. tau_max: (M,) Nm. previous: (T, M) Nm, the last sequence sent (zeros after
     ``reset``). alpha: Shift noise as a fraction of tau_max. generator: the planner's seeded generator.
@@ -223,8 +223,9 @@ class Planner:
         self._target: Optional[torch.Tensor] = None                # (S, S) blurred target
         self._target_mask: Optional[np.ndarray] = None             # (S, S) uint8 {0, 1}, as given
 
-        context = SamplingContext(self.tau_max, self._previous, config.alpha, self._generator, config.shift_noise,
-                                  config.random_draw, config.random_step)
+        context = SamplingContext(tau_max=self.tau_max, previous=self._previous, alpha=config.alpha,
+                                  generator=self._generator, shift_noise=config.shift_noise,
+                                  random_draw=config.random_draw, random_step=config.random_step)
         self._fills: list[Callable[[], None]] = []
         labels: list[int] = []
         start = 0

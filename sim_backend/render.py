@@ -146,6 +146,11 @@ class Renderer:
         pixels += self._origin * _ONE
         return np.rint(pixels).astype(np.int32)
 
+    def to_world(self, x_px: np.ndarray, y_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frame pixel coordinates (float, any shape) -> world metres (x, y up): the inverse of to_pixels."""
+        return ((np.asarray(x_px, np.float64) - self._origin[0]) / self.scale + self._centre[0],
+                -(np.asarray(y_px, np.float64) - self._origin[1]) / self.scale + self._centre[1])
+
     def pixels_of_length(self, metres: float) -> int:
         return max(1, int(round(metres * self.scale)))
 

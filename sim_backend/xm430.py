@@ -24,8 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drivers.config import (  # noqa: F401 (units re-exported for the emulator)
-    COUNTS_PER_REV, CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S)
+from drivers.config import (  # noqa: F401 (the position and velocity units re-exported for sim_backend.world)
+    CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S)
 from drivers.dynamixel.control_table import CURRENT_LIMIT
 
 DEFAULT_CURRENT_LIMIT_UNITS = CURRENT_LIMIT.default   # about 3.2 A, the XM430's largest
@@ -34,7 +34,7 @@ NOMINAL_SUPPLY_V = 12.0
 FRICTION_SMOOTHING_RAD_S = 0.01
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class XM430Spec:
     """Datasheet figures of one XM430 model at 12 V, plus the estimated mechanical parameters.
 
@@ -72,8 +72,12 @@ class XM430Spec:
 # The rotor inertia (9.6e-8 kg m^2) is an estimate for the XM430's coreless motor; it gives about
 # 0.012 kg m^2 at the W350 output and 0.0043 at the W210 output, dominating light loads as on hardware.
 SPECS: dict[str, XM430Spec] = {
-    "XM430-W350": XM430Spec("XM430-W350", 1020, 4.1, 2.3, 353.5, 46.0, 9.6e-8, 0.015, 0.005),
-    "XM430-W210": XM430Spec("XM430-W210", 1030, 3.0, 2.3, 212.6, 77.0, 9.6e-8, 0.010, 0.003),
+    "XM430-W350": XM430Spec(model="XM430-W350", model_number=1020, stall_torque_nm=4.1, stall_current_a=2.3,
+                            gear_ratio=353.5, no_load_rpm=46.0, rotor_inertia_kgm2=9.6e-8,
+                            coulomb_friction_nm=0.015, viscous_friction_nms=0.005),
+    "XM430-W210": XM430Spec(model="XM430-W210", model_number=1030, stall_torque_nm=3.0, stall_current_a=2.3,
+                            gear_ratio=212.6, no_load_rpm=77.0, rotor_inertia_kgm2=9.6e-8,
+                            coulomb_friction_nm=0.010, viscous_friction_nms=0.003),
 }
 
 

@@ -32,7 +32,7 @@ class ExperimentError(DnctlError):
     """The experiment cannot go on: the daemon refused a step or left the expected mode."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SettingRate:
     """One model and method against No Optimization, its episodes pooled (see tools.rate_metrics)."""
 
@@ -240,9 +240,11 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
     for (model, method), episodes_run in measured.items():
         chamfers = np.concatenate([chamfers for chamfers, _ in episodes_run])
         shortfall, at = largest_shortfall(chamfers, baseline)
-        rates.append(SettingRate(model.stem, horizons[model], method, len(episodes_run), int(chamfers.size),
-                                 float(rate(chamfers, np.array([threshold]))[0]), float(np.median(chamfers)),
-                                 shortfall, at))
+        rates.append(SettingRate(model=model.stem, horizon=horizons[model], method=method,
+                                 episodes=len(episodes_run), frames=int(chamfers.size),
+                                 rate_th10=float(rate(chamfers, np.array([threshold]))[0]),
+                                 chamfer_median=float(np.median(chamfers)), largest_shortfall=shortfall,
+                                 shortfall_at_px=at))
         per_model.setdefault(f"{model.stem} (T = {horizons[model]})", {})[method] = chamfers
     rate_figure(out / "rate.png", per_model, baseline, threshold)
     document = {"target_png": str(Path(args.target).absolute()), "th10": threshold, "episodes": args.episodes,
