@@ -33,6 +33,7 @@ from typing import Optional
 import numpy as np
 
 from bench.realtime_daemon import BenchDaemon
+from daemon import hygiene
 from drivers.config import MotorsConfig
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.bus import DynamixelMotorBus
@@ -117,7 +118,6 @@ def record_on_emulator(seconds: float, out_dir: str, motors: str = "dynamixel", 
     switch interval and gc.freeze after warm-up (daemon.hygiene), SCHED_FIFO for this thread (restored
     after), and the emulator process one step above it (real motors have their own processors).
     overrides: extra ``section.key=value`` config overrides."""
-    from daemon import hygiene
     from daemon.assembly import build_loop, source_name
     from daemon.config import load_config
     from daemon.records import Mode
@@ -150,7 +150,7 @@ def record_on_emulator(seconds: float, out_dir: str, motors: str = "dynamixel", 
                 loop.run(until=lambda record: loop.mode is not Mode.RECORD)
             finally:
                 if realtime:
-                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                    hygiene.normal_priority()
                 sys.setswitchinterval(switch_interval)
                 gc.unfreeze()
             overruns = loop.overruns
@@ -227,12 +227,7 @@ def pty_echo(seconds: float, fifo_priority: int) -> tuple[float, float, float]:
     times = []
     try:
         time.sleep(0.3)
-        if fifo_priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
-                realtime = True
-            except OSError:
-                pass
+        realtime = hygiene.realtime_thread(fifo_priority)
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             started = time.perf_counter()
@@ -246,7 +241,7 @@ def pty_echo(seconds: float, fifo_priority: int) -> tuple[float, float, float]:
             time.sleep(1 / 30)
     finally:
         if realtime:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            hygiene.normal_priority()
         try:
             os.write(master, b"q")
             echo.wait(5)

@@ -305,7 +305,7 @@ class TargetSummary:
 
 @dataclass(frozen=True)
 class Check:
-    """One of the issue's "Must show" items: what is checked, the value found, whether it passed."""
+    """One of the paper's results, checked on this run (docs/method.md): what, the value found, whether it held."""
 
     check: str
     value: Union[float, str, list]
@@ -507,8 +507,9 @@ def _tau_max(base, scene: str) -> np.ndarray:
 
 
 def checks(scenes: Mapping[str, Mapping[str, TargetSummary]]) -> tuple[Check, ...]:
-    """The issue's "Must show" items, evaluated on what ran (absent settings are skipped).
-    scenes: EvalSummary.scenes."""
+    """The paper's results as checks on what ran (absent settings are skipped): on the rod, T = 10 with Mixed
+    reaches Rate(th10) >= 0.7 on each target; on the string the best method reaches 0.5; every optimising
+    curve lies above No Optimization's. scenes: EvalSummary.scenes."""
     found = []
     for scene, targets in scenes.items():
         for name, entry in targets.items():
