@@ -24,15 +24,9 @@ import numpy as np
 import torch
 
 from model.loading import describe_set
+from model.plotting import headless_pyplot
 
 FLOW_STEP = 4  # draw one flow arrow per 4 x 4 pixels (the paper's "thinning out")
-
-
-def _pyplot():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
 
 
 def pick_samples(frames: np.ndarray, count: int) -> np.ndarray:
@@ -81,7 +75,7 @@ def sweep_predictions(net, data, frames: np.ndarray) -> np.ndarray:
 
 def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | None = None) -> list[Path]:
     """Write the report of a TrainResult (model/train.py) to ``out_dir``; returns the files written."""
-    plt = _pyplot()
+    plt = headless_pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     net, data, figures = result.net, result.data, result.figures

@@ -59,9 +59,8 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def run_preview(args: argparse.Namespace) -> int:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from model.plotting import headless_pyplot
+    plt = headless_pyplot()
     import numpy as np
 
     from model.dataset import DatasetError, open_dataset

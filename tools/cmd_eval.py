@@ -28,6 +28,7 @@ from typing import Mapping, Optional, Union
 import numpy as np
 
 from drivers.errors import DnctlError
+from model.plotting import headless_pyplot
 from tools.argtypes import positive_float, positive_int
 from tools.rate_metrics import (ABOVE_TOLERANCE, draw_rates, largest_shortfall, rate, rate_grid, th10,
                                  within_tolerance)
@@ -328,16 +329,9 @@ class EvalSummary:
 
 
 # --- figures --------------------------------------------------------------------------------------------
-def _pyplot():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def rate_figure(path: Path, scene: str, per_target: dict, horizons, methods) -> None:
     """per_target: target name -> (grid, th10, {horizon: {method: curve}}, no-optimisation curve)."""
-    plt = _pyplot()
+    plt = headless_pyplot()
     rows, cols = len(per_target), len(horizons)
     figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
     for r, (target, (grid, threshold, curves, reference)) in enumerate(per_target.items()):
@@ -354,7 +348,7 @@ def rate_figure(path: Path, scene: str, per_target: dict, horizons, methods) -> 
 def episode_figure(path: Path, title: str, trace, tau_max) -> None:
     """Current images over time (target outlined), chamfer over time, torque over time."""
     import cv2
-    plt = _pyplot()
+    plt = headless_pyplot()
     shown = min(len(trace.images), 10)
     picks = np.linspace(0, len(trace.images) - 1, shown).round().astype(int) if shown else []
     figure = plt.figure(figsize=(max(10, 1.3 * shown), 6.5))

@@ -167,9 +167,8 @@ class DaemonSteps:
 
 def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None:
     """per_model: label -> {method: chamfers}. A panel per model, a curve per method and No Optimization's."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from model.plotting import headless_pyplot
+    plt = headless_pyplot()
 
     from tools.rate_metrics import draw_rates, rate, rate_grid
 

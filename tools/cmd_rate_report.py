@@ -52,9 +52,8 @@ def register(subparsers, common) -> None:
 
 def rate_figure(path: Path, named: dict, baseline: np.ndarray, threshold: float) -> None:
     """named: run name -> chamfers. Rate(th) per run and the baseline's (dashed), th10 dotted."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from model.plotting import headless_pyplot
+    plt = headless_pyplot()
     import numpy as np
 
     from tools.rate_metrics import draw_rates, rate, rate_grid

@@ -346,9 +346,8 @@ def control_figure(path: Path, runs: list, tau_max, horizon: int, title: str) ->
     """runs: (name, ControlRun) in time order. tau_max: Nm per actuator (the dotted limits). Current images
     (target outlined in red) and predictions at t+``horizon`` over time, then chamfer and torque over time."""
     import cv2
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from model.plotting import headless_pyplot
+    plt = headless_pyplot()
     import numpy as np
 
     per = 6
