@@ -7,7 +7,7 @@ import logging
 import pytest
 
 from daemon.health import HealthWatch
-from drivers.dynamixel.bus import LOST_REPLY_MIN_READS, BusHealth, bus_warnings
+from drivers.dynamixel.health import LOST_REPLY_MIN_READS, BusHealth, bus_warnings
 from drivers.realsense.camera import CameraStats, camera_warnings
 
 
