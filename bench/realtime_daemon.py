@@ -21,14 +21,13 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
 from bench import fixed_work
 from daemon.machine import PROC_STAT, STEAL_FIELD
-
-ROOT = Path(__file__).resolve().parents[1]
-DNCTL = [sys.executable, "-m", "tools.cli"]
+from tools.daemon_process import DNCTL, ROOT, DaemonProcess
 REALTIME_ROD = '[sim]\nclock = "realtime"\nscene = "rod"\n'
 PRIORITY = 20
 WARMUP = 10
@@ -175,38 +174,32 @@ class BenchDaemon:
         self._sections = sections
         self._fifo_priority = fifo_priority
         self._client_timeout_s = client_timeout_s
-        self._process = None
+        self._daemon: Optional[DaemonProcess] = None
         self._reference = None
 
     def __enter__(self) -> "BenchDaemon":
         from daemon.config import load_config
-        from tools.client import Client, DaemonUnavailable
+        from tools.client import Client
 
         config_path = self.home / "dnctl.toml"
         config_path.write_text(
             f'{self._sections}\n[daemon]\nruntime_dir = "{self.home}/run"\nstate_dir = "{self.home}/state"\n'
             f'sched_fifo_priority = {self._fifo_priority}\n')
         self.env = {**os.environ, "DNCTL_CONFIG": str(config_path), "PYTHONUNBUFFERED": "1"}
-        with open(self.home / "daemon.log", "wb") as log:
-            self._process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=log,
-                                             stderr=subprocess.STDOUT)
         self.config = load_config(str(config_path))
         self.rate_hz = self.config.daemon.rate_hz
+        self._daemon = DaemonProcess(config_path, self.home / "daemon.log", env=self.env,
+                                     start_timeout_s=START_TIMEOUT_S)
+        try:
+            self._daemon.start().wait_ready()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
         self.client = Client.from_config(self.config, timeout_s=self._client_timeout_s, attempts=1)
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            try:
-                self.client.call("status")
-                return self
-            except DaemonUnavailable:
-                if time.monotonic() > deadline or self._process.poll() is not None:
-                    log = self.log()[-3000:]
-                    self.__exit__(None, None, None)
-                    raise RuntimeError("the daemon did not start:\n" + log)
-                time.sleep(0.3)
+        return self
 
     def log(self) -> str:
-        return (self.home / "daemon.log").read_text(errors="replace")
+        return self._daemon.log()
 
     def dnctl(self, *args, timeout: float = 900) -> subprocess.CompletedProcess:
         return subprocess.run(DNCTL + list(args), cwd=ROOT, env=self.env, capture_output=True, text=True,
@@ -248,7 +241,7 @@ class BenchDaemon:
 
     @property
     def pid(self) -> int:
-        return self._process.pid
+        return self._daemon.process.pid
 
     def control_thread_fifo(self) -> bool:
         return "control thread runs SCHED_FIFO" in self.log()
@@ -257,9 +250,8 @@ class BenchDaemon:
         client = getattr(self, "client", None)
         if client is not None:
             client.close()
-        if self._process is not None and self._process.poll() is None:
-            self._process.send_signal(signal.SIGTERM)
-            self._process.wait(60)
+        if self._daemon is not None:
+            self._daemon.stop()
         shutil.rmtree(self.home, ignore_errors=True)
 
 

@@ -1,8 +1,9 @@
 """Helpers for the tests that run the real daemon process (no tests here).
 
 ``DaemonProcess`` writes a TOML config into a private directory (short /tmp path: ipc socket paths are
-limited to 107 bytes), starts `python -m tools.cli daemon` with DNCTL_CONFIG pointing at it, and waits
-until it answers `status`. ``dnctl(...)`` runs the real command-line client against it.
+limited to 107 bytes), starts the daemon on it (tools.daemon_process, as the demo and the benchmarks do;
+DNCTL_CONFIG points at it for the clients) and waits until its `status` is healthy. ``dnctl(...)`` runs
+the real command-line client against it.
 """
 from __future__ import annotations
 
@@ -10,14 +11,14 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Optional
 
-ROOT = Path(__file__).resolve().parents[1]
-DNCTL = [sys.executable, "-m", "tools.cli"]
+from tools.daemon_process import DNCTL, ROOT
+from tools.daemon_process import DaemonProcess as ShippedDaemonProcess
+
 START_TIMEOUT_S = 90.0
 
 
@@ -56,6 +57,7 @@ class DaemonProcess:
         self.env = {**os.environ, "DNCTL_CONFIG": str(self.config_path), "PYTHONUNBUFFERED": "1", **(env or {})}
         self.log_path = self.home / "daemon.log"
         self.process: Optional[subprocess.Popen] = None
+        self._daemon: Optional[ShippedDaemonProcess] = None
 
     @property
     def config(self):
@@ -63,28 +65,16 @@ class DaemonProcess:
         return load_config(self.config_path)
 
     def start(self, wait: bool = True) -> "DaemonProcess":
-        self._log = open(self.log_path, "wb")
-        self.process = subprocess.Popen(DNCTL + ["daemon"], cwd=ROOT, env=self.env, stdout=self._log,
-                                        stderr=subprocess.STDOUT)
+        self._daemon = ShippedDaemonProcess(self.config_path, self.log_path, env=self.env,
+                                            start_timeout_s=START_TIMEOUT_S, stop_timeout_s=30.0, healthy=True)
+        self.process = self._daemon.start().process
         if wait:
             self.wait_ready()
         return self
 
     def wait_ready(self) -> None:
-        from tools.client import Client, DaemonUnavailable
-
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(f"the daemon exited with {self.process.returncode}:\n{self.log()}")
-            try:
-                with Client.from_config(self.config, timeout_s=1.0, attempts=1) as client:
-                    if client.call("status")["healthy"]:  # serving, and the control thread cycling
-                        return
-            except DaemonUnavailable:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"the daemon did not answer within {START_TIMEOUT_S} s:\n{self.log()}")
+        """Until it serves and the control thread cycles (`status` healthy)."""
+        self._daemon.wait_ready()
 
     def client(self, **kwargs):
         from tools.client import Client
@@ -114,15 +104,8 @@ class DaemonProcess:
         return self.process.wait(timeout)
 
     def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(30)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-        if getattr(self, "_log", None):
-            self._log.close()
+        if self._daemon is not None:
+            self._daemon.stop()
 
     def cleanup(self) -> None:
         exited_early = self.process is not None and self.process.poll() is not None

@@ -17,7 +17,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
+from tools.daemon_process import DaemonProcess
 
 # One target pose per scene for the demo pictures (keys: docs/simulation.md, set_pose).
 DEMO_POSES = {
@@ -80,8 +82,8 @@ class RodJobOptions:
     eval_episodes: int = 2
 
 
-class DemoError(RuntimeError):
-    """A demo stage failed; the message names the stage and what it printed."""
+class DemoError(DnctlError, RuntimeError):
+    """A demo stage failed; the message names the stage and what it printed (`dnctl: error: ...`)."""
 
 
 def write_config(config, path: Path) -> None:
@@ -105,48 +107,6 @@ def dnctl(config_path: Path, *args: str) -> str:
     if status != 0:
         raise DemoError(f"`dnctl {' '.join(args)}` failed with status {status}:\n{output}")
     return output
-
-
-class DemoDaemon:
-    """`dnctl daemon` in its own process on ``config_path``; SIGTERM on exit (torque off, as systemd does)."""
-
-    def __init__(self, config_path: Path, log_path: Path):
-        self.config_path, self.log_path = config_path, log_path
-        self.process = None
-
-    def __enter__(self) -> "DemoDaemon":
-        import subprocess
-        import sys
-
-        from daemon.config import load_config
-        from tools.client import Client, DaemonUnavailable
-        self._log = open(self.log_path, "wb")
-        self.process = subprocess.Popen([sys.executable, "-m", "tools.cli", "daemon", "--config",
-                                         str(self.config_path)], stdout=self._log, stderr=subprocess.STDOUT)
-        config = load_config(self.config_path)
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise DemoError(f"the daemon exited with {self.process.returncode}; see {self.log_path}")
-            try:
-                with Client.from_config(config, timeout_s=1.0, attempts=1) as client:
-                    client.call("status")
-                return self
-            except DaemonUnavailable:
-                time.sleep(0.2)
-        raise DemoError(f"the daemon did not answer within 120 s; see {self.log_path}")
-
-    def __exit__(self, *exc_info) -> None:
-        import signal
-        import subprocess
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(60)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-        self._log.close()
 
 
 def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> list[str]:
@@ -176,7 +136,8 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
     model = job / "models" / f"rod_T{HORIZON}.pt"
     times = {}
     began = time.monotonic()
-    with DemoDaemon(config_path, job / "daemon.log"):
+    # the daemon's log goes to its own file: its lines would interleave with the demo's progress
+    with DaemonProcess(config_path, job / "daemon.log"):
         print("demo: recording", flush=True)
         dataset = dnctl(config_path, "record", "--minutes", str(options.record_minutes), "--out",
                         str(job / "data")).strip().splitlines()[-1]
