@@ -146,6 +146,22 @@ class EpisodeTrace:
     overruns: int
 
 
+@dataclass(frozen=True)
+class _TraceRow:
+    """One CONTROL cycle's figures, as TraceSink keeps them (times in loop s, durations in ms)."""
+
+    time: float
+    chamfer: float
+    torque: np.ndarray
+    position: np.ndarray
+    loss_before: float
+    loss_after: float
+    initialiser: Optional[str]
+    plan_ms: float
+    cycle_ms: float
+    lateness_ms: float
+
+
 class TraceSink:
     """A loop sink that keeps what an EpisodeTrace needs from CONTROL cycles (other modes are skipped).
 
@@ -153,7 +169,7 @@ class TraceSink:
 
     def __init__(self, image_every: int = 0):
         self.image_every = int(image_every)
-        self._rows: list[tuple] = []
+        self._rows: list[_TraceRow] = []
         self._images: list[np.ndarray] = []
         self._predicted: list[Optional[np.ndarray]] = []
         self._image_index: list[int] = []
@@ -167,9 +183,11 @@ class TraceSink:
         loss_after = math.nan if output is None or output.loss_after is None else output.loss_after
         chamfer = math.nan if record.chamfer is None else record.chamfer
         k = len(self._rows)
-        self._rows.append((record.time, chamfer, record.torque, record.state.position, loss_before, loss_after,
-                           None if output is None else output.initialiser, record.timing.plan * 1e3,
-                           record.timing.total * 1e3, record.timing.lateness * 1e3))
+        self._rows.append(_TraceRow(
+            time=record.time, chamfer=chamfer, torque=record.torque, position=record.state.position,
+            loss_before=loss_before, loss_after=loss_after,
+            initialiser=None if output is None else output.initialiser, plan_ms=record.timing.plan * 1e3,
+            cycle_ms=record.timing.total * 1e3, lateness_ms=record.timing.lateness * 1e3))
         self._target = record.target
         if self.image_every and k % self.image_every == 0:
             self._images.append(np.array(record.percept.binary, np.uint8))
@@ -180,17 +198,20 @@ class TraceSink:
     def trace(self, overruns: int) -> EpisodeTrace:
         if not self._rows:
             raise RuntimeError("no CONTROL cycle was recorded")
-        columns = list(zip(*self._rows))
-        time = np.array(columns[0], np.float64)
+        rows = self._rows
+
+        def column(name: str) -> np.ndarray:
+            return np.array([getattr(row, name) for row in rows], np.float64)
+
+        time = column("time")
         s = self._target.shape[0]
         predicted = (np.stack(self._predicted) if self._predicted and all(p is not None for p in self._predicted)
                      else None)
         return EpisodeTrace(
-            time=time - time[0], chamfer=np.array(columns[1], np.float64), torque=np.stack(columns[2]),
-            position=np.stack(columns[3]), loss_before=np.array(columns[4], np.float64),
-            loss_after=np.array(columns[5], np.float64), initialiser=tuple(columns[6]),
-            plan_ms=np.array(columns[7], np.float64), cycle_ms=np.array(columns[8], np.float64),
-            lateness_ms=np.array(columns[9], np.float64),
+            time=time - time[0], chamfer=column("chamfer"), torque=np.stack([row.torque for row in rows]),
+            position=np.stack([row.position for row in rows]), loss_before=column("loss_before"),
+            loss_after=column("loss_after"), initialiser=tuple(row.initialiser for row in rows),
+            plan_ms=column("plan_ms"), cycle_ms=column("cycle_ms"), lateness_ms=column("lateness_ms"),
             images=np.stack(self._images) if self._images else np.zeros((0, s, s), np.uint8),
             image_index=np.array(self._image_index, np.int64), predicted=predicted,
             target=np.array(self._target, np.uint8), overruns=int(overruns))

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from drivers.errors import DnctlError
-from model.config import PLANNER_METHODS, RANDOM_DRAWS as CONFIG_RANDOM_DRAWS, PlannerConfig
+from model.config import PLANNER_METHODS, RANDOM_DRAWS, SHIFT_NOISES, PlannerConfig
 from model.perception import blurred_target
 from model.planning_net import stepper
 
@@ -72,7 +72,7 @@ class SamplingContext:
     """What initialisers draw from. tau_max: (M,) Nm. previous: (T, M) Nm, the last sequence sent (zeros after
     ``reset``). alpha: Shift noise as a fraction of tau_max. generator: the planner's seeded generator.
     shift_noise: "sequence" or "element" (SHIFT_NOISE_SHAPES). random_draw: "walk" or "element"
-    (RANDOM_DRAWS). random_step: the walk's largest change per step, as a fraction of tau_max."""
+    (RANDOM_DRAW_FILLS). random_step: the walk's largest change per step, as a fraction of tau_max."""
 
     tau_max: torch.Tensor
     previous: torch.Tensor
@@ -110,7 +110,7 @@ def _random_walks(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], None]
 # How Random draws an (n, T, M) slice, per PlannerConfig.random_draw. "walk" keeps the candidates in the
 # distribution the net was trained on (RECORD's excitation changes torque by at most dtau_max per frame);
 # "element" is the literal reading of the paper, every element independent (jumps of up to 2 tau_max).
-RANDOM_DRAWS: dict[str, InitialiserFactory] = {
+RANDOM_DRAW_FILLS: dict[str, InitialiserFactory] = {
     "walk": _random_walks,
     "element": _uniform_elements,
 }
@@ -120,7 +120,7 @@ def random_initialiser(out: torch.Tensor, ctx: SamplingContext) -> Callable[[], 
     """Random(n): n random sequences within [-tau_max, tau_max]: per ``ctx.random_draw`` random walks like
     RECORD's excitation (first step uniform in the limits, each next one a uniform change within
     +-random_step tau_max, clipped), or every element uniform."""
-    return RANDOM_DRAWS[ctx.random_draw](out, ctx)
+    return RANDOM_DRAW_FILLS[ctx.random_draw](out, ctx)
 
 
 def constant_levels(n: int) -> torch.Tensor:
@@ -176,8 +176,10 @@ COMPOSITIONS: dict[str, Callable[[PlannerConfig], tuple[tuple[str, int], ...]]] 
     "shift": lambda c: (("shift", c.candidates),),
     "mixed": lambda c: (("constant", c.constant_candidates), ("shift", c.candidates - c.constant_candidates)),
 }
-if set(COMPOSITIONS) != set(PLANNER_METHODS) or set(RANDOM_DRAWS) != set(CONFIG_RANDOM_DRAWS):
-    raise ImportError("model.planner's tables and model.config's names (methods, random draws) disagree")
+if (set(COMPOSITIONS) != set(PLANNER_METHODS) or set(RANDOM_DRAW_FILLS) != set(RANDOM_DRAWS)
+        or set(SHIFT_NOISE_SHAPES) != set(SHIFT_NOISES)):
+    raise ImportError("model.planner's tables and model.config's names (methods, random draws, shift noises) "
+                      "disagree")
 
 LABELS = tuple(INITIALISERS)
 PAPER_BETA = 0.5  # the target blur when the config leaves it to a model's metadata but there is none
