@@ -1,7 +1,7 @@
 """Offline random-torque recordings of a sim scene, without the daemon: for the training benchmark and tests.
 
 The same pieces as RECORD mode, in one thread on a lockstep clock: the sim camera and motor bus (through
-the driver registry, like the daemon), model.perception, the RECORD policy (daemon.recorder.RandomTorque)
+the driver registry, like the daemon), model.perception, the RECORD policy (drivers.excitation.RandomTorque)
 and model.dataset.DatasetWriter, at ``daemon.rate_hz`` (30 Hz). Each cycle k: sleep until k / rate, read
 the camera and the motors, perceive, draw the next random torque, write it, record what the bus applied.
 The result is a recording ``model.dataset.open_dataset`` reads like one made by ``dnctl record``.

@@ -15,7 +15,7 @@ from tools.cli import build_parser
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 # What may stand before the program on a documented line: a prompt, another user, environment variables.
-PREFIX = re.compile(r"^(\$ )?(sudo -u \S+ )?(env (\S+=\S+ )+)?")
+PREFIX = re.compile(r"^(\$ )?(sudo -u \S+ )?(env )?([A-Z_]+=\S+ )*")
 
 
 def code_blocks(text: str):

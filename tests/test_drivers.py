@@ -10,7 +10,7 @@ from drivers.clock import LockstepClock
 from drivers.config import CameraConfig, MotorsConfig
 from drivers.errors import LifecycleError
 from drivers.fake import FakeCamera, FakeMotorBus
-from drivers.types import JointState
+from drivers.types import CameraFrame, JointState
 
 
 def test_checker_passes_over_the_fake_backends():
@@ -66,6 +66,22 @@ def test_checker_catches_reports_the_daemon_cannot_use(hook, report, rule):
     setattr(BadReports, hook, lambda self: report)
     with pytest.raises(ContractViolation, match=rule):
         check_motor_bus(lambda: BadReports(MotorsConfig(type="fake")))
+
+
+@pytest.mark.parametrize("hook, report, rule", [
+    ("empty_scene", CameraFrame(color=np.zeros((2, 2, 3), np.uint8), depth=None, frame_number=0, timestamp=0.0),
+     "empty_scene"),
+    ("warnings", ["the camera is slow"], "tuple of non-empty strings"),
+    ("diagnostics", MutableFigures(), "frozen"),
+])
+def test_checker_catches_camera_reports_the_daemon_cannot_use(hook, report, rule):
+    # capture-background takes empty_scene() as the perception background: it must be the camera's size
+    class BadReports(FakeCamera):
+        pass
+
+    setattr(BadReports, hook, lambda self: report)
+    with pytest.raises(ContractViolation, match=rule):
+        check_camera(lambda: BadReports(CameraConfig(type="fake")))
 
 
 def test_values_are_frozen_and_validated():

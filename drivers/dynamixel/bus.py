@@ -1,7 +1,7 @@
 """DynamixelMotorBus: XM430 motors in current control on dynamixel-sdk, Protocol 2.0.
 
-connect(): open the port (exclusively), check the OS latency timer, ping every configured ID, set its
-Status Return Level to 2 (its reply drained) and check its model, then per motor: torque off, Operating Mode 0
+connect(): open the port (exclusively), check the OS latency timer, ping every configured ID, check its
+model and set its Status Return Level to 2 (its reply drained), then per motor: torque off, Operating Mode 0
 (current), Return Delay Time 0, Current Limit = the largest current a command may ask for (tau_max's, or
 ``current_limit_a`` if smaller: the motor itself refuses anything beyond), Shutdown with at least the
 factory error bits (overload, electrical shock, overheating: they cut torque), the indirect addresses of
