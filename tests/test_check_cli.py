@@ -22,7 +22,7 @@ def emulator():
 
 @pytest.fixture(autouse=True)
 def no_udev_rule(tmp_path, monkeypatch):
-    monkeypatch.setattr("tools.cmd_check.UDEV_RULE", tmp_path / "absent.rules")  # the same on every machine
+    monkeypatch.setattr("drivers.dynamixel.preflight.UDEV_RULE", tmp_path / "absent.rules")  # the same on every machine
 
 
 def check(capsys, *settings: str) -> tuple[int, str]:

@@ -101,3 +101,17 @@ def test_the_registry_names_each_backends_torque_off_hook():
     assert registry.motor_bus_torque_off(MotorsConfig(type="sim")) is None
     with pytest.raises(ConfigError, match="unknown backend 'nope'"):
         registry.motor_bus_torque_off(SimpleNamespace(type="nope"))
+
+
+def test_the_registry_names_each_backends_preflight_hook():
+    from drivers import registry
+    from drivers.dynamixel.preflight import port_checks
+    from drivers.errors import ConfigError
+    from drivers.realsense.preflight import link_checks
+
+    assert registry.preflight("motors", MotorsConfig(type="dynamixel")) is port_checks
+    assert registry.preflight("camera", CameraConfig(type="realsense")) is link_checks
+    for kind, section in (("motors", MotorsConfig(type="sim")), ("camera", CameraConfig(type="fake"))):
+        assert registry.preflight(kind, section) is None  # opening it is the whole check
+    with pytest.raises(ConfigError, match="unknown backend 'nope'"):
+        registry.preflight("camera", SimpleNamespace(type="nope"))

@@ -6,12 +6,11 @@ Dynamixel bus is set up as at every daemon start, which may write the motors' EE
 listed), read for a second with torque off, and their own warnings (Device.warnings) listed. A running
 daemon holds the devices, so then only its status is pointed at. The checks run as the user who runs
 them: run them as the service's user to check what the service may do. Checks that only some backends
-need (the Dynamixel port, the camera's USB link) come from ``BACKEND_CHECKS``. Exit status 1 when any
+need (the Dynamixel port, the camera's USB link) are the backends' own preflight hooks (drivers.registry). Exit status 1 when any
 check failed, else 0.
 """
 from __future__ import annotations
 
-import enum
 import os
 import pwd
 import resource
@@ -21,26 +20,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
 
+from drivers.preflight import Finding, Level, described
+
 READ_S = 1.0  # how long each device is read
 RECORDING_MINUTES = 6.0  # the paper's recording: the storage check asks for room for one
-UDEV_RULE = Path("/etc/udev/rules.d/99-dnctl-ftdi.rules")
 SLOW_CAMERA = 0.8  # of camera.fps: fewer new frames per second than this is a warning
-
-
-class Level(enum.Enum):
-    OK = "ok"
-    WARN = "warn"
-    FAIL = "FAIL"
-
-
-@dataclass(frozen=True)
-class Finding:
-    level: Level
-    topic: str
-    text: str
-
-    def line(self) -> str:
-        return f"{self.level.value:<5} {self.topic:<9} {self.text}"
 
 
 @dataclass
@@ -79,6 +63,7 @@ def run_checks(config) -> Iterator[Finding]:
     """Every check of ``config``'s set-up, in order; devices only when no daemon holds them."""
     from daemon import runtime_lock
     from daemon.assembly import make_clock
+    from drivers import registry
     from drivers.registry import BackendContext
 
     pid = runtime_lock.holder(Path(config.daemon.runtime_dir))
@@ -95,19 +80,16 @@ def run_checks(config) -> Iterator[Finding]:
     yield from realtime_check(config.daemon.sched_fifo_priority)
     run = CheckRun(BackendContext(config, make_clock(config)), actuators=len(config.motors.ids) or 1)
     for kind, device_check in (("motors", motors_check), ("camera", camera_check)):
-        backend_checks = BACKEND_CHECKS.get((kind, getattr(config, kind).type), _nothing)
+        section = getattr(config, kind)
+        backend_checks = registry.preflight(kind, section)
         failed = False
-        for finding in backend_checks(config):
+        for finding in backend_checks(section) if backend_checks else ():
             failed = failed or finding.level is Level.FAIL
             run.said.add(finding.text)
             yield finding
         if not failed:  # else opening the device fails for the reason just given
             yield from device_check(config, run)
     yield from storage_check(config, run.actuators)
-
-
-def _nothing(config) -> Iterator[Finding]:
-    return iter(())
 
 
 # -- the devices
@@ -161,12 +143,12 @@ def _with_device(create: Callable, topic: str, backend: str,
         device = create()
         device.connect()
     except Exception as error:
-        yield Finding(Level.FAIL, topic, f"{backend}: cannot open: {_described(error)}")
+        yield Finding(Level.FAIL, topic, f"{backend}: cannot open: {described(error)}")
         return
     try:
         yield from findings(device)
     except Exception as error:
-        yield Finding(Level.FAIL, topic, f"{backend}: opened, then reading failed: {_described(error)}")
+        yield Finding(Level.FAIL, topic, f"{backend}: opened, then reading failed: {described(error)}")
     yield from _close(device, topic)
 
 
@@ -174,7 +156,7 @@ def _close(device, topic: str) -> Iterator[Finding]:
     try:
         device.disconnect()
     except Exception as error:
-        yield Finding(Level.FAIL, topic, f"closing it failed: {_described(error)}")
+        yield Finding(Level.FAIL, topic, f"closing it failed: {described(error)}")
 
 
 def _warnings(device, topic: str, run: CheckRun) -> Iterator[Finding]:
@@ -182,12 +164,6 @@ def _warnings(device, topic: str, run: CheckRun) -> Iterator[Finding]:
         if warning not in run.said:
             run.said.add(warning)
             yield Finding(Level.WARN, topic, warning)
-
-
-def _described(error: Exception) -> str:
-    """dnctl's own errors say what to do; any other names its type too."""
-    from drivers.errors import DnctlError
-    return str(error) if isinstance(error, DnctlError) else f"{type(error).__name__}: {error}"
 
 
 def _read_motors(bus) -> tuple[int, int, str]:
@@ -256,66 +232,3 @@ def storage_check(config, actuators: int) -> Iterator[Finding]:
         return
     yield Finding(Level.OK if free > 2 * need else Level.WARN if free > need else Level.FAIL, "storage",
                   f"{state}: {sizes}")
-
-
-# -- what only some backends need
-def dynamixel_port_checks(config) -> Iterator[Finding]:
-    """The U2D2's port: there, ours to open, its FTDI latency timer at 1 ms, the udev rule installed."""
-    from drivers.dynamixel.sdk import latency_warning, usb_latency_timer_ms
-
-    port = config.motors.port
-    if not os.path.exists(port):
-        yield Finding(Level.FAIL, "port", f"{port} does not exist: is the U2D2 plugged in (ls /dev/serial/by-id)? "
-                                          "/dev/u2d2 is the udev rule's name for it (docs/hardware.md)")
-        return
-    real = os.path.realpath(port)
-    named = port if real == port else f"{port} -> {real}"
-    if not os.access(port, os.R_OK | os.W_OK):
-        yield Finding(Level.FAIL, "port", f"{named}: no read/write access for this user: the service's user needs "
-                                          "the dialout group (docs/install.md); by hand: sudo usermod -aG "
-                                          "dialout $USER, then log in again")
-        return
-    yield Finding(Level.OK, "port", f"{named}: readable and writable")
-    timer = usb_latency_timer_ms(port)
-    if timer is None:
-        yield Finding(Level.OK, "latency", f"{named} has no FTDI latency timer (not a USB FTDI adapter)")
-    elif timer > 1:
-        yield Finding(Level.WARN, "latency", latency_warning(port, timer))
-    else:
-        yield Finding(Level.OK, "latency", f"USB latency timer {timer} ms")
-    if not UDEV_RULE.exists():
-        yield Finding(Level.WARN, "udev", f"{UDEV_RULE} is not installed: the latency timer and the /dev/u2d2 name "
-                                          "are lost at the next replug (docs/install.md)")
-
-
-def realsense_link_checks(config) -> Iterator[Finding]:
-    """The camera is there and on a USB 3 link (at USB 2 a D435 drops and refuses streams)."""
-    from drivers.realsense.source import list_devices
-
-    try:
-        devices = list_devices()
-    except Exception as error:  # pyrealsense2 missing (its pip extra) or its library failing
-        yield Finding(Level.FAIL, "camera", f"cannot list RealSense cameras: {_described(error)}")
-        return
-    wanted = [d for d in devices if not config.camera.serial or d.serial == config.camera.serial]
-    if not wanted:
-        found = ", ".join(d.serial for d in devices) or "none"
-        serial = f" with serial {config.camera.serial}" if config.camera.serial else ""
-        yield Finding(Level.FAIL, "camera", f"no RealSense camera{serial} found (connected: {found}): check the "
-                                            "USB 3 cable and port, and camera.serial")
-        return
-    device = wanted[0]
-    link = f"{device.name} {device.serial}, firmware {device.firmware}, USB {device.usb_type or '?'}"
-    if not device.usb_type.startswith("3"):
-        yield Finding(Level.WARN, "camera", f"{link}: not a USB 3 link; use a USB 3 port and cable (at USB 2 a "
-                                            "D435 drops and refuses streams)")
-    else:
-        yield Finding(Level.OK, "camera", link)
-
-
-# Extra checks by (device kind, backend type): only the hardware backends have any. The registry names the
-# backends; this table names what can be checked of them before they are opened.
-BACKEND_CHECKS: dict[tuple[str, str], Callable[..., Iterator[Finding]]] = {
-    ("motors", "dynamixel"): dynamixel_port_checks,
-    ("camera", "realsense"): realsense_link_checks,
-}
