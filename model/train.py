@@ -412,8 +412,6 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     """
     from tqdm import tqdm
 
-    from model.metrics import calibrate_threshold, held_out_figures, validation_metrics
-
     if data.horizon != config.horizon:
         raise TrainingError(f"data prepared for T = {data.horizon}, config has T = {config.horizon}")
     torch.set_num_threads(config.threads)
@@ -430,15 +428,8 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     fingerprint = _fingerprint(config, data)
     if resume and checkpoint is not None and checkpoint.exists():
-        state = torch.load(checkpoint, weights_only=False)
-        if state.get("format") != CHECKPOINT_FORMAT or state.get("fingerprint") != fingerprint:
-            raise TrainingError(f"checkpoint {checkpoint} belongs to another training run (other data or "
-                                f"settings); delete it or train without --resume")
-        net.load_state_dict(state["net"])
-        optimiser.load_state_dict(state["optimiser"])
-        history = [EpochRecord(**r) for r in state["history"]]
-        best = BestEpoch(**state["best"])
-        elapsed, start_epoch = state["elapsed"], len(history)
+        history, best, elapsed = _resume(checkpoint, fingerprint, net, optimiser)
+        start_epoch = len(history)
 
     if len(data.train_index) < config.batch_size:
         raise TrainingError(f"{len(data.train_index)} training samples, fewer than one batch of "
@@ -488,6 +479,31 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                             f"(learning rate {config.learning_rate:g}?); nothing was exported")
     net.load_state_dict(best.state)
     net.eval()
+    figures, metadata = _evaluate_and_describe(net, data, config, history, best, elapsed)
+    return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best.epoch, seconds=elapsed,
+                       stopped_because=stopped, resumed_epochs=start_epoch, figures=figures, data=data,
+                       compiled=compiled)
+
+
+def _resume(checkpoint: Path, fingerprint: dict, net, optimiser) -> tuple[list[EpochRecord], BestEpoch, float]:
+    """Load ``checkpoint`` into ``net`` and ``optimiser``: (history, best epoch, seconds trained), or
+    TrainingError where it comes from another run (other data or settings)."""
+    state = torch.load(checkpoint, weights_only=False)
+    if state.get("format") != CHECKPOINT_FORMAT or state.get("fingerprint") != fingerprint:
+        raise TrainingError(f"checkpoint {checkpoint} belongs to another training run (other data or "
+                            f"settings); delete it or train without --resume")
+    net.load_state_dict(state["net"])
+    optimiser.load_state_dict(state["optimiser"])
+    return [EpochRecord(**r) for r in state["history"]], BestEpoch(**state["best"]), state["elapsed"]
+
+
+def _evaluate_and_describe(net, data: TrainingData, config: TrainConfig, history: list[EpochRecord],
+                           best: BestEpoch, elapsed: float):
+    """The trained (best-epoch, eval-mode) net's held-out figures and its export metadata: (figures,
+    metadata), with the binarisation threshold calibrated on the training samples."""
+    from model.export import make_metadata
+    from model.metrics import calibrate_threshold, held_out_figures, validation_metrics
+
     threshold = calibrate_threshold(net, data, data.train_index)
     figures = held_out_figures(net, data, data.figures_index, threshold=threshold, held_out_set=data.figures_set)
     metrics = validation_metrics(figures, threshold,
@@ -497,10 +513,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
                               torch_version=torch.__version__,
                               created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                               config=dataclasses.asdict(config))
-    from model.export import make_metadata
     metadata = make_metadata(net, data.facts.tau_max, rate_hz=data.facts.rate_hz, beta=config.beta,
                              perception=data.facts.perception, datasets=data.identities, metrics=metrics,
                              training=training)
-    return TrainResult(net=net, metadata=metadata, history=history, best_epoch=best.epoch, seconds=elapsed,
-                       stopped_because=stopped, resumed_epochs=start_epoch, figures=figures, data=data,
-                       compiled=compiled)
+    return figures, metadata
