@@ -51,7 +51,12 @@ MIN_JOINT_STD = 1e-3
 
 class TrainingError(DnctlError, ValueError):
     """The data cannot train a model (too short, inconsistent recordings, a checkpoint of another run), or
-    the training's files (checkpoint, model, report) cannot be written."""
+    the training's files (checkpoint, model, report) cannot be written. ``shorter_chunk_s``: where the
+    recordings are no longer than one validation chunk, a chunk length that holds some out (else None)."""
+
+    def __init__(self, message: str, shorter_chunk_s: Optional[float] = None):
+        super().__init__(message)
+        self.shorter_chunk_s = shorter_chunk_s
 
 
 @dataclass(frozen=True)
@@ -175,19 +180,26 @@ class TrainingData:
         if len(self.train_index) < 2 or len(self.validation_index) < 1:
             message = (f"too little data for T = {horizon}: {len(self.train_index)} training and "
                        f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
+            shorter = None
             if len(chunks) < 2:  # one chunk in all: none can be held out
-                message += self._one_chunk_hint(len(self.binary), horizon, validation_chunk_s)
-            raise TrainingError(message)
+                shorter = self._shorter_chunk_s(len(self.binary), horizon)
+                message += self._one_chunk_hint(len(self.binary), validation_chunk_s, shorter)
+            raise TrainingError(message, shorter_chunk_s=shorter)
 
-    def _one_chunk_hint(self, frames: int, horizon: int, chunk_s: float) -> str:
-        """Why a recording of one validation chunk has no validation samples, and what to do."""
+    def _shorter_chunk_s(self, frames: int, horizon: int) -> Optional[float]:
+        """About ten chunks of at least 4 (T + 1) frames, in half seconds; None where even that leaves fewer
+        than two."""
         rate = self.facts.rate_hz
         seconds = frames / rate
+        shorter = math.ceil(2 * max(seconds / 10, 4 * (horizon + 1) / rate)) / 2
+        return shorter if 2 * shorter < seconds else None
+
+    def _one_chunk_hint(self, frames: int, chunk_s: float, shorter: Optional[float]) -> str:
+        """Why a recording of one validation chunk has no validation samples, and what to do."""
+        seconds = frames / self.facts.rate_hz
         hint = (f": the recording ({seconds:.1f} s) is not longer than one validation chunk ({chunk_s:g} s), so "
                 "no chunk can be held out: record longer")
-        # about ten chunks of at least 4 (T + 1) frames, in half seconds
-        shorter = math.ceil(2 * max(seconds / 10, 4 * (horizon + 1) / rate)) / 2
-        if 2 * shorter < seconds:
+        if shorter is not None:
             hint += f" or pass --validation-chunk-s {shorter:g} (train.validation_chunk_s)"
         return hint
 

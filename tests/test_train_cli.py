@@ -85,6 +85,20 @@ def _train_one_epoch(recording, out):
                  "16", "--threads", "1", "--validation-chunk-s", "3", "--quiet"])
 
 
+def test_a_recording_of_one_default_chunk_trains_on_shorter_chunks_and_says_so(recording, tmp_path, capsys):
+    # 12 s is not longer than the default 20 s chunk: a first try must not need to know the setting
+    out = tmp_path / "rod.pt"
+    assert main(["train", str(recording), "--horizon", "5", "--out", str(out), "--epochs", "1", "--batch-size",
+                 "16", "--threads", "1", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "not longer than one validation chunk (20 s" in err and "holding out chunks of 1.5 s instead" in err
+    assert load_model(out).metadata.training.config["validation_chunk_s"] == 1.5  # what was used, recorded
+    # asked for on the command line, the length is kept, and the refusal says what to pass
+    assert main(["train", str(recording), "--horizon", "5", "--out", str(tmp_path / "other.pt"),
+                 "--validation-chunk-s", "20", "--quiet"]) == 2
+    assert "pass --validation-chunk-s 1.5" in capsys.readouterr().err
+
+
 def test_train_creates_the_directory_of_its_output(recording, tmp_path):
     out = tmp_path / "models" / "new" / "rod.pt"
     assert _train_one_epoch(recording, out) == 0
