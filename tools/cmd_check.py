@@ -6,8 +6,8 @@ Dynamixel bus is set up as at every daemon start, which may write the motors' EE
 listed), read for a second with torque off, and their own warnings (Device.warnings) listed. A running
 daemon holds the devices, so then only its status is pointed at. The checks run as the user who runs
 them: run them as the service's user to check what the service may do. Checks that only some backends
-need (the Dynamixel port, the camera's USB link) are the backends' own preflight hooks (drivers.registry). Exit status 1 when any
-check failed, else 0.
+need (the Dynamixel port, the camera's USB link) are the backends' own preflight hooks (drivers.registry).
+Exit status 1 when any check failed, else 0.
 """
 from __future__ import annotations
 
