@@ -429,8 +429,6 @@ class ControlLoop:
             raise ModeError(f"cannot go from {old.value} to {mode.value}")
         torque_on = mode in (Mode.RECORD, Mode.CONTROL)
         if torque_on:
-            if self._motors.lifecycle is not Lifecycle.ACTIVE:  # from torque off: the rate limit ramps up from 0
-                self._safety.reset()
             self._activate_motors()
         else:
             self._deactivate_motors()
@@ -452,6 +450,9 @@ class ControlLoop:
         except DeviceError as error:
             self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
             raise
+        # From torque off, whichever command asked (record activates before its mode is set): the rate limit
+        # ramps up from 0 Nm, not from the last command of an earlier run.
+        self._safety.reset()
 
     def _deactivate_motors(self) -> None:
         """Torque off (ACTIVE -> PASSIVE; the bus is PASSIVE afterwards even if it raises). A motor that does not

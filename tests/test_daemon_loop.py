@@ -472,6 +472,42 @@ def test_a_control_command_in_control_keeps_the_torque_rate_limit():
     assert np.allclose(torques[-1], [0.05, -0.05])
 
 
+def test_record_after_control_ramps_up_from_zero_torque():
+    # RECORD turns torque on before its mode is set: the rate limit must still start from 0 Nm, not from the
+    # last CONTROL command (0.2 Nm), or the first recorded torque jumps 0.15 Nm from torque off.
+    loop, motors, sink = make_loop(rate_limit=0.05)
+    with loop:
+        loop.load_policy(ScriptedPolicy(lambda n: [0.2, -0.2]), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=6)
+        loop.stop()
+        loop.run(cycles=1)
+        loop.start_record(record_session(ListWriter(), total=5))
+        loop.run(cycles=1)
+    first = [r for r in sink.cycles if r.mode is Mode.RECORD][0]
+    assert np.all(np.abs(first.torque) <= 0.05 + 1e-12)
+
+
+class StalledCamera(FakeCamera):
+    """Delivers one frame, then keeps returning it: a backend that does not notice its own stall."""
+
+    def _read(self):
+        if not hasattr(self, "_only"):
+            self._only = super()._read()
+        return self._only
+
+
+def test_a_camera_whose_newest_frame_grows_old_is_a_fault_with_torque_off():
+    loop, motors, sink = make_loop(rate_limit=0.0, camera_cls=StalledCamera)
+    with loop:
+        loop.load_policy(ScriptedPolicy(lambda n: [0.1, 0.1]), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=10)  # 0.33 s: past max_frame_age_s 0.2
+        assert loop.mode is Mode.FAULT and "camera stalled" in loop.status().fault
+        assert not motors.torque_enabled
+    assert any(r.torque_on for r in sink.cycles)  # it did control before the frame grew old
+
+
 def test_reset_fault_outside_fault_is_refused():
     loop, _, _ = make_loop()
     with loop:
