@@ -63,6 +63,8 @@ def test_record_limits_and_metadata():
     assert dtau == pytest.approx(config.record.dtau_max)
     tau, _ = record_limits(load_config(None, ["record.tau_max=0.1"]), [0.2])
     np.testing.assert_array_equal(tau, [0.1])
+    tau, _ = record_limits(load_config(None, ["record.tau_max=0.5"]), [0.2])  # never past the motors' limit
+    np.testing.assert_array_equal(tau, [0.2])
     meta = describe_recording(config, "rod", seed=7, tau_max=(0.2,))
     assert (meta.source, meta.seed, meta.tau_max, meta.rate_hz) == ("rod", 7, (0.2,), config.daemon.rate_hz)
     assert meta.config["perception"]["roi"] == [80, 0, 480, 480]
@@ -228,8 +230,11 @@ def test_make_random_torque_from_the_config_keeps_the_applied_limits():
     assert q[0] == pytest.approx(4.1 / 2.3 * 0.00269)
     policy = make_random_torque(config, [0.2], ("XM430-W350",))
     torques = np.array([policy.next() for _ in range(3000)])[:, 0]
-    applied = np.clip(np.rint(torques / q[0]), -np.floor(0.2 / q[0]), np.floor(0.2 / q[0])) * q[0]
-    assert np.abs(applied).max() <= 0.2 and np.abs(np.diff(applied)).max() <= 0.1
+    np.testing.assert_array_equal(policy.tau_max, [0.2])
+    assert np.abs(torques).max() <= 0.2 and np.abs(torques).max() > 0.19  # the draws themselves, unclipped
+    applied = np.rint(torques / q[0]) * q[0]  # on the grid already: rounding changes nothing
+    np.testing.assert_allclose(applied, torques, atol=1e-12)
+    assert np.abs(np.diff(applied)).max() <= 0.1 + 1e-12
     continuous = make_random_torque(load_config(None, ["record.quantise=false"]), [0.3, 0.3],
                                     ("XM430-W210", "XM430-W210"))
     assert continuous.num_actuators == 2 and not np.any(continuous.resolution)
