@@ -1,6 +1,8 @@
 """CONTROL mode: the planner policy, the No Optimization baseline, episodes through the daemon's loop."""
 from __future__ import annotations
 
+import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -194,6 +196,19 @@ def test_a_model_that_puts_out_nan_faults_instead_of_driving():
     assert np.all(np.isfinite(plan.torque))  # the planner alone would hand out a finite torque ...
     with pytest.raises(UnsafeCommand, match="not finite"):  # ... which the policy refuses
         PlannerPolicy(planner).act(percept(), state())
+
+
+@pytest.mark.parametrize("before, after", [(0.2, math.inf), (math.nan, 0.1)])
+def test_either_loss_not_finite_is_refused(before, after):
+    # a guard on one of the two losses only would pass a plan scored by a broken model half the time
+    from daemon.safety import UnsafeCommand
+
+    class OneBadLoss(RecordingPlanner):
+        def plan(self, image, joint):
+            return dataclasses.replace(super().plan(image, joint), loss_before=before, loss_after=after)
+
+    with pytest.raises(UnsafeCommand, match="not finite"):
+        PlannerPolicy(OneBadLoss()).act(percept(), state())
 
 
 def test_the_planner_blurs_the_target_as_the_model_was_trained_unless_told_otherwise(tmp_path):

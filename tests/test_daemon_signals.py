@@ -37,3 +37,24 @@ def test_signal_while_recording_turns_torque_off_and_keeps_the_dataset(signum, t
         assert np.all(np.diff(dataset.frame_index) == 1)
     finally:
         daemon.cleanup()
+
+
+def test_sigterm_while_recording_on_protocol_motors_leaves_their_torque_off(tmp_path):
+    # the motors' own state, not the daemon's word for it: XM430s emulated on a pty, the real dynamixel-sdk
+    from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
+
+    with Xm430Emulator(EmulatorSettings(ids=(1,))) as emulator:
+        daemon = DaemonProcess(clock="realtime", sections={
+            "camera": {"type": "sim"},
+            "motors": {"type": "dynamixel", "port": emulator.port, "ids": [1], "model": "XM430-W350",
+                       "latency_timer_ms": 16, "max_consecutive_errors": 10, "watchdog_ms": 500}}).start()
+        try:
+            with daemon.client() as client:
+                client.call("record", minutes=30.0, out_dir=str(tmp_path))
+            assert wait_until(lambda: emulator.snapshot(1).torque_enabled, 10), daemon.log()
+            assert wait_until(lambda: daemon.status()["recording"]["frames"] >= 30, 30), daemon.log()
+            assert daemon.signal(signal.SIGTERM) == 0, daemon.log()
+            snapshot = emulator.snapshot(1)
+            assert not snapshot.torque_enabled and not snapshot.watchdog_tripped  # turned off, not timed out
+        finally:
+            daemon.cleanup()

@@ -121,6 +121,26 @@ def test_bad_crc_in_the_tail_and_in_the_middle(tmp_path):
     assert ds.integrity.corrupt_records == (4,) and ds.integrity.torn_records == 1
     assert ds.segments() == [(0, 4), (4, 8)]
     assert ds.info().gaps == 1 and ds.info().missing_frames == 1
+    # the bad tail record is cut from the file, once: the next open finds nothing to repair
+    assert ds.integrity.repaired and log.stat().st_size == 9 * n
+    again = open_dataset(path)
+    assert list(again.frame_index) == [0, 1, 2, 3, 5, 6, 7, 8]
+    assert again.integrity.torn_bytes == 0 and not again.integrity.repaired
+    assert len(again.integrity.previous_repairs) == 1
+
+
+@pytest.mark.parametrize("verify", [True, False])
+def test_a_tail_of_whole_zero_records_is_cut_not_read_as_frames(tmp_path, verify):
+    # a power loss can leave the file longer with its last blocks never written: zeros, record-sized
+    path = tmp_path / "rec"
+    write(path, range(5), close=False)._release()
+    log = path / LOG_FILE
+    n = RecordLayout(2, S).record_bytes
+    with open(log, "ab") as handle:
+        handle.write(b"\0" * (2 * n))
+    ds = open_dataset(path, verify=verify)
+    assert list(ds.frame_index) == [0, 1, 2, 3, 4]
+    assert ds.integrity.torn_records == 2 and log.stat().st_size == 5 * n
 
 
 def test_live_recording_is_not_repaired(tmp_path):

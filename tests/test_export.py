@@ -187,6 +187,32 @@ def test_export_refuses_metadata_of_another_net(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def _saved_bypassing_export(net, metadata, path):
+    """``net`` saved with ``metadata`` as export_model would, but without its checks (a hand-edited file or
+    an export bug): what load_model's own check of the module against its metadata must catch."""
+    from model.loading import METADATA_FILE
+    torch.jit.save(script(net), str(path), _extra_files={METADATA_FILE: metadata.to_json().encode()})
+    return path
+
+
+def test_a_file_whose_metadata_misstates_its_module_is_refused(tmp_path):
+    # the hardware check reads the metadata: a metadata that lies about the module must not pass it
+    two = _trained_looking_net(NetSpec(3, 2, 10))
+    one = _trained_looking_net(NetSpec(3, 1, 10))
+    path = _saved_bypassing_export(two, make_metadata(one, 0.2), tmp_path / "m.pt")
+    with pytest.raises(ModelLoadError, match=r"module num_actuators = 2 disagrees with its metadata \(1\)"):
+        load_model(path, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,)))
+
+
+def test_a_model_with_a_non_finite_weight_is_refused_at_load(tmp_path):
+    net = _trained_looking_net(NetSpec(3, 1, 10))
+    with torch.no_grad():
+        next(net.parameters()).view(-1)[0] = float("nan")
+    path = _saved_bypassing_export(net, make_metadata(net, 0.2), tmp_path / "m.pt")
+    with pytest.raises(ModelLoadError, match="non-finite or mis-shaped output on a zero input"):
+        load_model(path)
+
+
 def test_export_of_a_net_scripted_before_training_carries_the_trained_weights(tmp_path):
     spec = NetSpec(3, 1, 10)
     before = _trained_looking_net(spec, seed=1)

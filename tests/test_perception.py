@@ -241,12 +241,29 @@ def test_target_from_png_accepts_camera_image_and_binary_masks():
 
 @pytest.mark.parametrize("data,message", [
     (b"GIF89a not a png", "not a PNG"),
-    (b"\x89PNG\r\n\x1a\n truncated", "decoded"),
+    (b"\x89PNG\r\n\x1a\n truncated", "no IHDR header"),
     ("a string", "bytes"),
 ])
 def test_target_from_png_rejects_non_png(data, message):
     with pytest.raises(PerceptionError, match=message):
         target_from_png(data, Perception(PerceptionConfig()))
+
+
+def corrupt_idat(data: bytes) -> bytes:
+    """``data`` with one byte of its first IDAT chunk's compressed stream flipped (the CRC left stale)."""
+    at = data.index(b"IDAT") + 8
+    return data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1:]
+
+
+@pytest.mark.parametrize("damage", [lambda d: d[:40], corrupt_idat], ids=["cut after its header", "corrupt body"])
+def test_a_png_with_a_good_header_but_a_bad_body_is_refused(damage):
+    # past the header checks: the decoder itself must fail, and say so in a sentence
+    mask = np.zeros((64, 64), np.uint8)
+    mask[20:40, 20:40] = 1
+    ok, encoded = cv2.imencode(".png", mask * 255)
+    assert ok
+    with pytest.raises(PerceptionError, match=r"could not be decoded \(truncated or corrupt\)$"):
+        target_from_png(damage(encoded.tobytes()), Perception(PerceptionConfig()))
 
 
 def with_claimed_size(png: bytes, width: int, height: int) -> bytes:
