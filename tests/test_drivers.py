@@ -51,37 +51,28 @@ class ArrayFigures:
     currents: object = None
 
 
-@pytest.mark.parametrize("hook, report, rule", [
-    ("diagnostics", MutableFigures(), "frozen"),
-    ("diagnostics", ArrayFigures(np.zeros(2)), "plain values"),
-    ("diagnostics", {"reads": 1}, "dataclass instance"),
-    ("warnings", ["motor 1 is hot"], "tuple of non-empty strings"),
-    ("settings_changed", ("",), "tuple of non-empty strings"),
+# A fake backend of each kind, its config and its checker.
+DEVICES = {"motors": (FakeMotorBus, MotorsConfig, check_motor_bus), "camera": (FakeCamera, CameraConfig, check_camera)}
+
+
+# status sends diagnostics() as a map from another thread; the health watch compares warnings() tuples;
+# capture-background takes empty_scene() as the perception background, so it must be the camera's size
+@pytest.mark.parametrize("kind, hook, report, rule", [
+    ("motors", "diagnostics", MutableFigures(), "frozen"),
+    ("motors", "diagnostics", ArrayFigures(np.zeros(2)), "plain values"),
+    ("motors", "diagnostics", {"reads": 1}, "dataclass instance"),
+    ("motors", "warnings", ["motor 1 is hot"], "tuple of non-empty strings"),
+    ("motors", "settings_changed", ("",), "tuple of non-empty strings"),
+    ("camera", "empty_scene",
+     CameraFrame(color=np.zeros((2, 2, 3), np.uint8), depth=None, frame_number=0, timestamp=0.0), "empty_scene"),
+    ("camera", "warnings", ["the camera is slow"], "tuple of non-empty strings"),
+    ("camera", "diagnostics", MutableFigures(), "frozen"),
 ])
-def test_checker_catches_reports_the_daemon_cannot_use(hook, report, rule):
-    # status sends diagnostics() as a map from another thread; the health watch compares warnings() tuples
-    class BadReports(FakeMotorBus):
-        pass
-
-    setattr(BadReports, hook, lambda self: report)
+def test_checker_catches_reports_the_daemon_cannot_use(kind, hook, report, rule):
+    fake, config, check = DEVICES[kind]
+    bad = type("BadReports", (fake,), {hook: lambda self: report})
     with pytest.raises(ContractViolation, match=rule):
-        check_motor_bus(lambda: BadReports(MotorsConfig(type="fake")))
-
-
-@pytest.mark.parametrize("hook, report, rule", [
-    ("empty_scene", CameraFrame(color=np.zeros((2, 2, 3), np.uint8), depth=None, frame_number=0, timestamp=0.0),
-     "empty_scene"),
-    ("warnings", ["the camera is slow"], "tuple of non-empty strings"),
-    ("diagnostics", MutableFigures(), "frozen"),
-])
-def test_checker_catches_camera_reports_the_daemon_cannot_use(hook, report, rule):
-    # capture-background takes empty_scene() as the perception background: it must be the camera's size
-    class BadReports(FakeCamera):
-        pass
-
-    setattr(BadReports, hook, lambda self: report)
-    with pytest.raises(ContractViolation, match=rule):
-        check_camera(lambda: BadReports(CameraConfig(type="fake")))
+        check(lambda: bad(config(type="fake")))
 
 
 def test_values_are_frozen_and_validated():
