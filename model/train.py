@@ -51,12 +51,7 @@ MIN_JOINT_STD = 1e-3
 
 class TrainingError(DnctlError, ValueError):
     """The data cannot train a model (too short, inconsistent recordings, a checkpoint of another run), or
-    the training's files (checkpoint, model, report) cannot be written. ``shorter_chunk_s``: where the
-    recordings are no longer than one validation chunk, a chunk length that holds some out (else None)."""
-
-    def __init__(self, message: str, shorter_chunk_s: Optional[float] = None):
-        super().__init__(message)
-        self.shorter_chunk_s = shorter_chunk_s
+    the training's files (checkpoint, model, report) cannot be written."""
 
 
 @dataclass(frozen=True)
@@ -144,12 +139,14 @@ class TrainingData:
     float16, depth (F, S, S) float16 or None, joint (F, M, 3) float32, command (F, M) float32, blurred
     (F, S, S) float16 (the loss target made from each frame). ``train_index``, ``validation_index`` (the
     selection set) and ``test_index`` (empty where there are too few held-out chunks for it): frame numbers t
-    of the samples, int64.
+    of the samples, int64. ``validation_chunk_s``: the chunk length used; with ``shorten_chunks``, recordings
+    no longer than one chunk of the given length are cut into shorter ones (about ten chunks of at least
+    4 (T + 1) frames) instead of being refused.
     """
 
     def __init__(self, datasets: Sequence[Any], horizon: int, beta: float = 0.5,
                  validation_fraction: float = 0.15, validation_chunk_s: float = 20.0,
-                 paths: Optional[Sequence[str]] = None):
+                 paths: Optional[Sequence[str]] = None, shorten_chunks: bool = False):
         if not datasets:
             raise TrainingError("no dataset given")
         paths = list(paths) if paths is not None else [getattr(d, "path", f"dataset{i}") for i, d in
@@ -173,18 +170,23 @@ class TrainingData:
                                      .astype(np.float32) for d in datasets])
         self.command = np.concatenate([np.asarray(d.command, np.float32) for d in datasets])
         self.blurred = np.stack([blurred_target(mask, beta) for mask in self.binary]).astype(np.float16)
-        chunk_frames = max(horizon + 2, int(round(validation_chunk_s * self.facts.rate_hz)))
-        chunks = self._chunks(datasets, chunk_frames)
+        chunks = self._chunks(datasets, self._chunk_frames(validation_chunk_s, horizon))
+        shorter = self._shorter_chunk_s(len(self.binary), horizon) if len(chunks) < 2 else None
+        if shorten_chunks and shorter is not None:  # one chunk in all: hold out shorter ones instead
+            validation_chunk_s = shorter
+            chunks = self._chunks(datasets, self._chunk_frames(validation_chunk_s, horizon))
+        self.validation_chunk_s = validation_chunk_s
         self.train_index, self.validation_index, self.test_index = self._split(chunks, horizon,
                                                                                validation_fraction)
         if len(self.train_index) < 2 or len(self.validation_index) < 1:
             message = (f"too little data for T = {horizon}: {len(self.train_index)} training and "
                        f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
-            shorter = None
             if len(chunks) < 2:  # one chunk in all: none can be held out
-                shorter = self._shorter_chunk_s(len(self.binary), horizon)
                 message += self._one_chunk_hint(len(self.binary), validation_chunk_s, shorter)
-            raise TrainingError(message, shorter_chunk_s=shorter)
+            raise TrainingError(message)
+
+    def _chunk_frames(self, chunk_s: float, horizon: int) -> int:
+        return max(horizon + 2, int(round(chunk_s * self.facts.rate_hz)))
 
     def _shorter_chunk_s(self, frames: int, horizon: int) -> Optional[float]:
         """About ten chunks of at least 4 (T + 1) frames, in half seconds; None where even that leaves fewer
