@@ -44,7 +44,7 @@ def _model_path(directory: Path) -> tuple[Path, str]:
 def _target_png(config, path: Path) -> Path:
     import cv2
 
-    from tools.cmd_eval import TARGETS, render_target, scene_config
+    from tools.eval_scenes import TARGETS, render_target, scene_config
     cv2.imwrite(str(path), render_target(scene_config(config, "rod", 1000), TARGETS["rod"][0]) * np.uint8(255))
     return path
 

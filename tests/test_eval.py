@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from daemon.config import load_config
-from tools.cmd_eval import (TARGETS, EvalError, EvalOptions, SettingSummary, TargetSummary, checks, evaluate, rate,
-                            render_target, scene_config, th10)
+from tools.cmd_eval import EvalOptions, evaluate
+from tools.eval_scenes import TARGETS, EvalError, render_target, scene_config
+from tools.eval_summary import SettingSummary, TargetSummary, checks
+from tools.rate_metrics import rate, th10
 from tools.cli import main
 
 torch.set_num_threads(1)
@@ -151,10 +153,10 @@ def test_a_model_whose_metadata_is_not_what_its_file_name_says_is_refused(tmp_pa
 
 def test_the_policy_is_refused_when_its_model_is_not_the_setting_s(tmp_path):
     """The same check where the model is loaded for a setting (run_setting)."""
-    from tools.cmd_eval import _policy_for
+    from tools.eval_methods import policy_for
     export_for(tmp_path / "rod_T5.pt", "rod", 10)
     with pytest.raises(EvalError, match=r"rod_T5\.pt is not the rod model with T = 5: its metadata says T = 10"):
-        _policy_for(load_config(None, []), "rod", 5, "mixed", tmp_path)
+        policy_for(load_config(None, []), "rod", 5, "mixed", tmp_path)
 
 
 def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, capsys):
@@ -210,7 +212,7 @@ def _target(horizons) -> TargetSummary:
 
 def test_a_method_sets_only_its_planner_fields():
     from model.config import PlannerConfig
-    from tools.cmd_eval import METHODS
+    from tools.eval_methods import METHODS
     configured = PlannerConfig(method="random", candidates=7, alpha=0.5)
     assert METHODS["mixed"].planner_config(configured) == PlannerConfig(method="mixed", candidates=7, alpha=0.5)
     assert METHODS["shift"].planner_config(PlannerConfig()) == PlannerConfig(method="shift")
@@ -230,7 +232,7 @@ def test_a_scene_runs_with_the_perception_its_models_were_trained_with(tmp_path)
     from model.config import PerceptionConfig
     from model.export import export_model, make_metadata
     from model.net import DynamicsNet, NetSpec
-    from tools.cmd_eval import with_model_perception
+    from tools.eval_methods import with_model_perception
     for horizon, threshold in ((5, 90), (10, 90), (15, 120)):
         net = DynamicsNet(NetSpec(3, 1, horizon)).eval()
         with warnings.catch_warnings():

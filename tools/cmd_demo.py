@@ -118,7 +118,8 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
     import numpy as np
 
     from tools.client import Client, Telemetry
-    from tools.cmd_eval import TARGETS, EvalOptions, evaluate, render_target, scene_config
+    from tools.cmd_eval import EvalOptions, evaluate
+    from tools.eval_scenes import TARGETS, render_target, scene_config
     from tools.control_run import control_figure, follow_control, summarise, summary_line
 
     job = (out_dir / "rod").absolute()
