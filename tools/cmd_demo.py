@@ -130,7 +130,9 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
         camera=dataclasses.replace(config.camera, type="sim"), motors=dataclasses.replace(config.motors, type="sim"),
         daemon=dataclasses.replace(config.daemon, runtime_dir=str(job / "run"), state_dir=str(job / "data"),
                                    command_endpoint="", telemetry_endpoint=""),
-        # one fixed excitation (seed 0 unless one is configured): the demo's recording is the same every run
+        # One fixed excitation (seed 0 unless one is configured): every run sends the same random torques.
+        # The rod's state when recording starts depends on how long the daemon idled, so the data (and the
+        # training's epochs) vary a little between runs (docs/simulation.md, Determinism).
         record=dataclasses.replace(config.record, seed=max(config.record.seed, 0)))
     config_path = job / "dnctl.toml"
     write_config(config, config_path)
