@@ -110,7 +110,12 @@ class ControlLoop:
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._timing = TimingWindow()
         self._finishers: list[threading.Thread] = []
-        self._closing: Optional[RecordSession] = None  # ended, its dataset still being closed
+        # Ended recordings whose datasets are still being closed, oldest first, each with its end order;
+        # replaced whole (status reads it from other threads), changed under _closing_lock.
+        self._closing: tuple[tuple[int, RecordSession], ...] = ()
+        self._closing_lock = threading.Lock()
+        self._ended = 0  # recordings ended so far: the end order of the next
+        self._last_order = 0  # the end order of _last_recording: an older one closing later does not replace it
         self._mode = Mode.IDLE
         self._fault: Optional[str] = None
         # Per mode: the cycle, and what follows the motor write (RECORD hands the frame to the writer).
@@ -189,10 +194,11 @@ class ControlLoop:
 
     def status(self) -> LoopStatus:
         rate, lateness, total = self._timing.summary()
-        # Read before last_recording: a finisher sets that first, then clears _closing.
+        # In this order: an ending recording joins _closing before _recording is cleared, and a finisher sets
+        # _last_recording before it leaves _closing, so a recording is always in one of the three.
         recording, closing = self._recording, self._closing
         shown = (recording.status() if recording is not None
-                 else None if closing is None else closing.status(closing=True))
+                 else closing[-1][1].status(closing=True) if closing else None)
         return LoopStatus(
             mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
             overruns=self._overruns, repeated_frames=self._repeated_frames, measured_hz=rate,
@@ -412,7 +418,10 @@ class ControlLoop:
             self._end_recording(complete=True, asynchronous=True)
 
     def _fault_cycle(self, deadline: float, lateness: float, started: float, error: Exception) -> CycleRecord:
-        self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
+        # A FAULT cycle touches no device, so an error while in FAULT was raised after the cycle entered it
+        # (a failed torque off enters FAULT, then re-raises for its caller): it is published once.
+        if self._mode is not Mode.FAULT:
+            self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
         return self._cycle_fault(deadline, lateness, started)
 
     def _write_zero(self) -> None:
@@ -477,25 +486,32 @@ class ControlLoop:
         self._set_mode(Mode.FAULT, reason)
 
     def _end_recording(self, complete: bool, asynchronous: bool, next_mode: Optional[Mode] = Mode.IDLE) -> None:
-        session, self._recording = self._recording, None
+        session = self._recording
+        self._ended += 1
+        order = self._ended
+        with self._closing_lock:  # status shows it as closing from now on, through the torque off below
+            self._closing = self._closing + ((order, session),)
+        self._recording = None
         try:
             if next_mode is not None:
                 self._set_mode(next_mode, "recording complete" if complete else "recording stopped")
         finally:  # a torque off that failed (now FAULT) still closes the dataset
-            self._finish_recording(session, complete, asynchronous)
+            self._finish_recording(order, session, complete, asynchronous)
 
-    def _finish_recording(self, session: RecordSession, complete: bool, asynchronous: bool) -> None:
+    def _finish_recording(self, order: int, session: RecordSession, complete: bool, asynchronous: bool) -> None:
+        """Close ``session``'s dataset (on its own thread if ``asynchronous``); then it is ``last_recording``
+        unless a recording that ended after it (a higher ``order``) closed first."""
         def finish():
             if asynchronous:
                 normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
             result, summary = session.close(complete)
-            self._last_recording = result
-            if self._closing is session:
-                self._closing = None
+            with self._closing_lock:
+                if order > self._last_order:
+                    self._last_recording, self._last_order = result, order
+                self._closing = tuple(entry for entry in self._closing if entry[1] is not session)
             self.post_event(RecordDone(session.path, result.frames, session.total, result.dropped, complete,
                                        dataclasses.asdict(summary)))
 
-        self._closing = session  # status goes on showing it until it is closed
         if asynchronous:  # closing a dataset flushes and fsyncs: never on the control thread
             thread = threading.Thread(target=finish, name="dnctl-record-finish")
             self._finishers = [t for t in self._finishers if t.is_alive()] + [thread]
@@ -615,11 +631,13 @@ class ControlLoop:
             return self._mode
         finally:
             self.heartbeat.beat(time.monotonic())  # ends the excuse: the devices are done, one way or the other
+            # Reconnecting takes time on purpose, whether it worked or not: it is not a missed deadline. The
+            # schedule starts from now: the last frame is from the camera as it was before the reconnect.
+            self._frame = None
+            self.restart_schedule()
         self._perception.reset()
         self._fault = None
-        self._frame = None
         self._set_mode(Mode.IDLE, "fault reset")
-        self.restart_schedule()  # reconnecting takes time on purpose; it is not a missed deadline
         return self._mode
 
     def _reconnect(self) -> None:

@@ -406,6 +406,38 @@ def test_a_reset_fault_command_taken_by_a_cycle_counts_no_overruns():
         FlakyCamera.broken = False
 
 
+class StillUnpluggedCamera(FlakyCamera):
+    clock: LockstepClock  # set by the test: while broken, each reopening takes 0.3 s of it, then fails
+
+    def _connect(self):
+        if FlakyCamera.broken:
+            self.clock.advance(0.3)  # looking for a camera that is not there takes time too
+            raise DeviceConnectionError("camera unplugged")
+        super()._connect()
+
+
+def test_a_reset_fault_that_fails_counts_no_overruns_either():
+    # docs/protocol.md: the schedule restarts, so the reconnection counts no overruns. A failed one too:
+    # each retry against an unplugged device would otherwise add its seconds to `overruns`.
+    clock = StillUnpluggedCamera.clock = LockstepClock()
+    loop, motors, sink = make_loop(clock=clock, camera_cls=StillUnpluggedCamera)
+    try:
+        with loop:
+            loop.run(cycles=2)
+            FlakyCamera.broken = True
+            loop.run(cycles=2)
+            assert loop.mode is Mode.FAULT
+            for attempt in range(2):
+                reset = loop.mailbox.post(loop.reset_fault)
+                started = clock.now()
+                loop.run(cycles=3)
+                assert reset.result(0) is Mode.FAULT and "unplugged" in loop.status().fault
+                assert clock.now() - started >= 0.3  # the failed reconnect did take its time
+            assert loop.overruns == 0
+    finally:
+        FlakyCamera.broken = False
+
+
 class PolicyRecordingCamera(FlakyCamera):
     """Notes the scheduling policy each (re)connection ran under and that of the thread it starts, as a
     RealSense camera starts its grabber and librealsense its own threads."""
@@ -573,6 +605,65 @@ def test_a_recording_being_closed_stays_in_status_until_last_recording_names_it(
         assert status.last_recording.frames == 5 and not status.last_recording.complete
 
 
+class StatusDuringTorqueOff(FakeMotorBus):
+    """Takes a status snapshot while torque goes off, as the server thread can (a Dynamixel torque off is a
+    bus write and a confirmation per motor, long enough for a `status` to come in)."""
+    loop: ControlLoop
+    seen: list
+
+    def _deactivate(self):
+        if self.loop.mode is Mode.RECORD:
+            self.seen.append(self.loop.status())
+        super()._deactivate()
+
+
+def test_a_recording_is_in_status_while_its_torque_goes_off():
+    loop, motors, sink = make_loop(motors_cls=StatusDuringTorqueOff)
+    motors.loop, motors.seen = loop, []
+    with loop:
+        loop.start_record(record_session(ListWriter(), total=300))
+        loop.run(cycles=5)
+        loop.stop()
+        for thread in loop._finishers:
+            thread.join(10)
+    assert len(motors.seen) == 1
+    shown = motors.seen[0].recording
+    assert shown is not None and shown.path == "/tmp/x" and shown.closing
+
+
+def test_the_newest_recording_is_last_recording_whichever_closes_first():
+    # A stopped recording may still be flushing when the next one starts and ends: last_recording is the
+    # one that ended last, not the one whose dataset happened to close last.
+    loop, motors, sink = make_loop()
+    first, second = SlowClosingWriter(), SlowClosingWriter()
+
+    def session(path, writer, total):
+        policy = RandomTorquePolicy(RandomTorque([0.2, 0.2], 0.1, seed=0))
+        return RecordSession(path, total, policy, writer, lambda i, p, s, a: i, progress_every=30)
+
+    with loop:
+        loop.start_record(session("/rec/A", first, 300))
+        loop.run(cycles=5)
+        loop.stop()  # A: closing
+        loop.start_record(session("/rec/B", second, 3))
+        loop.run(cycles=5)  # B: complete, closing too
+        shown = loop.status().recording
+        assert loop.mode is Mode.IDLE and shown.path == "/rec/B" and shown.closing
+        second.release.set()
+        loop._finishers[-1].join(10)  # B's dataset closed, A's not yet
+        status = loop.status()
+        assert status.last_recording.path == "/rec/B"
+        assert status.recording.path == "/rec/A" and status.recording.closing  # A is still shown meanwhile
+        first.release.set()
+        for thread in loop._finishers:
+            thread.join(10)
+        loop.run(cycles=1)  # the RecordDone events
+    status = loop.status()
+    assert status.recording is None and status.last_recording.path == "/rec/B"
+    assert status.last_recording.frames == 3 and status.last_recording.complete
+    assert sorted(e.path for e in sink.events if e.kind == "record_done") == ["/rec/A", "/rec/B"]
+
+
 class UnconfirmedTorqueOff(FakeMotorBus):
     """Torque goes off, but a motor does not confirm it (the Dynamixel bus raises then)."""
     fail = False
@@ -605,6 +696,20 @@ def test_a_stop_whose_torque_off_fails_faults_and_still_closes_the_recording():
     assert writer.stopped and len(writer.records) == 5  # the dataset is closed and keeps its frames
     done = [e for e in sink.events if e.kind == "record_done"]
     assert len(done) == 1 and not done[0].complete and done[0].frames == 5
+
+
+def test_a_recording_that_completes_with_a_torque_off_that_fails_publishes_one_fault():
+    loop, motors, sink = make_loop(motors_cls=UnconfirmedTorqueOff)
+    with loop:
+        loop.start_record(record_session(ListWriter(), total=5))
+        motors.fail = True
+        loop.run(cycles=8)
+        for thread in loop._finishers:
+            thread.join(10)
+        assert loop.mode is Mode.FAULT and "not confirmed" in loop.status().fault
+    faults = [e for e in sink.events if e.kind == "fault"]
+    assert len(faults) == 1 and "not confirmed" in faults[0].reason
+    assert [e.kind for e in sink.events].count("record_done") == 1
 
 
 def test_record_writes_exactly_the_frames_asked_for_then_idles():
