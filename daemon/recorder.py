@@ -30,6 +30,10 @@ from drivers.excitation import RandomTorque
 from model.dataset import DatasetError, DatasetWriter, FrameRecord, RecordLayout
 from model.recording_metadata import RecordingMetadata
 
+# stop() gives a hung writer (a stalled disk) this long. Under the unit's TimeoutStopSec=30: a stop by
+# systemd still writes the summary (the error names the hung writer) before its SIGKILL would come.
+STOP_TIMEOUT_S = 20.0
+
 VERSIONED_PACKAGES = ("dnctl", "numpy", "opencv-python-headless", "pymunk", "torch", "pyzmq", "msgpack",
                       "dynamixel-sdk", "pyrealsense2")
 
@@ -183,7 +187,7 @@ class Recorder:
         """Records not written: refused by submit() plus those discarded after a writer failure."""
         return self._dropped + self._discarded
 
-    def stop(self, timeout_s: float = 30.0) -> RecordingSummary:
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> RecordingSummary:
         """Write everything queued, close the recording and return its summary. Idempotent."""
         if self._summary is not None:
             return self._summary

@@ -217,9 +217,12 @@ class Perception:
         return cv2.dilate(cv2.erode(binary, kernel, anchor=first), kernel, anchor=second)
 
     def _current_background(self) -> Optional[np.ndarray]:
-        if self._running is not None:
-            return cv2.convertScaleAbs(self._running)
-        return self._curtain if self._captured is None else self._captured
+        # Read once: `background` is also read from the command thread (a recording's background.npy) while
+        # the loop thread may reset the running model to None.
+        running, captured = self._running, self._captured
+        if running is not None:
+            return cv2.convertScaleAbs(running)
+        return self._curtain if captured is None else captured
 
     def _update_running(self, grey: np.ndarray, binary: np.ndarray) -> None:
         if self.config.background != "running":

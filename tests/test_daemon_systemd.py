@@ -235,6 +235,8 @@ def test_shipped_unit_rule_and_example_config(tmp_path):
     assert settings["Type"] == "notify" and settings["Restart"] == "on-failure"
     assert float(settings["WatchdogSec"]) >= 2 * load_config(ROOT / "systemd" / "dnctl.toml").daemon.watchdog_stall_s
     assert settings["ExecStopPost"].endswith("dnctl torque-off")
+    from daemon.recorder import STOP_TIMEOUT_S  # a hung writer is given up, its summary written, before SIGKILL
+    assert float(settings["TimeoutStopSec"]) >= STOP_TIMEOUT_S + 5
     assert settings["RuntimeDirectoryMode"] == "0750" and settings["NoNewPrivileges"] == "yes"
     for forbidden in ("CPUSchedulingPolicy", "PrivateDevices", "ProtectKernelTunables", "MemoryDenyWriteExecute",
                       "ProtectClock", "DevicePolicy"):  # each breaks the daemon: the unit says how
