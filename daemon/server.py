@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import zmq
 
@@ -49,10 +49,16 @@ class CommandServer:
         self._error_codes = tuple(error_codes)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="dnctl-commands", daemon=True)
+        self.error: Optional[BaseException] = None  # what ended the thread before stop(), if anything
 
     def start(self) -> "CommandServer":
         self._thread.start()
         return self
+
+    def is_serving(self) -> bool:
+        """Whether the thread runs (started and not ended). The daemon supervises it: a daemon that can no
+        longer be commanded exits (status 1; systemd restarts it) rather than run on unreachable."""
+        return self._thread.is_alive()
 
     def stop(self) -> None:
         self._stop.set()
@@ -80,6 +86,9 @@ class CommandServer:
                 except zmq.ZMQError as error:  # the peer is gone, or sent garbage: the next one is served
                     log.warning("command reply not sent: %s", error)
                     continue
+        except BaseException as error:  # the socket itself failed (handle() never raises)
+            self.error = error
+            log.exception("the command server failed")
         finally:
             self._socket.close(linger=0)
 

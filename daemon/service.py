@@ -11,7 +11,9 @@ recorder's writer while recording.
 
 Every way out ends with torque off and any dataset closed: SIGTERM/SIGINT stop the loop between cycles;
 an exception in the control thread still runs ``loop.close()``; systemd's ExecStopPost turns torque off
-even after a kill -9 (`dnctl torque-off`). Exit status: 0 after a signal, 1 when the control thread died.
+even after a kill -9 (`dnctl torque-off`). The main thread supervises the control thread and the command
+server: if either ends, the daemon stops. Exit status: 0 after a signal, 1 when the control thread or the
+command server died (the unit's Restart=on-failure starts it again).
 """
 from __future__ import annotations
 
@@ -103,11 +105,12 @@ class Daemon:
             interval = watchdog_interval()
             if interval is not None:
                 watchdog = Watchdog(notifier, interval, commands.healthy).start()
-            while not self._stop.wait(SUPERVISE_S) and control.is_alive():
+            while not self._stop.wait(SUPERVISE_S) and control.is_alive() and server.is_serving():
                 pass
         finally:
             notifier.notify("STOPPING=1")
-            self.request_stop("control thread ended")
+            self.request_stop("command server ended" if server is not None and server.error is not None
+                              else "control thread ended")
             if control is not None:
                 control.join()  # the control thread closes the loop: torque off, dataset closed
             elif loop is not None:
@@ -127,6 +130,9 @@ class Daemon:
             os.close(lock)
         if self._control_error is not None:
             log.error("the control thread failed: %r", self._control_error)
+            return 1
+        if server is not None and server.error is not None:
+            log.error("the command server failed: %r; stopped so that systemd restarts the daemon", server.error)
             return 1
         log.info("stopped (%s), torque off", self._stop_reason)
         return 0

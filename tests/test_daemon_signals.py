@@ -58,3 +58,63 @@ def test_sigterm_while_recording_on_protocol_motors_leaves_their_torque_off(tmp_
             assert not snapshot.torque_enabled and not snapshot.watchdog_tripped  # turned off, not timed out
         finally:
             daemon.cleanup()
+
+
+# Loaded by the daemon's interpreter through PYTHONPATH: a command server whose thread dies, as it would if
+# its socket failed (handle() itself never raises an Exception).
+BREAK_THE_SERVER = '''
+import sys
+sys.path.insert(0, {root!r})
+import daemon.server
+
+
+class ServerBroke(BaseException):
+    pass
+
+
+_handle = daemon.server.CommandServer.handle
+
+
+def handle(self, data):
+    if data == b"break the server":
+        raise ServerBroke("injected by the test")
+    return _handle(self, data)
+
+
+daemon.server.CommandServer.handle = handle
+'''
+
+
+def test_a_daemon_whose_command_server_dies_exits_with_1_and_torque_off(tmp_path):
+    # It can no longer be commanded, so it must not run on (the systemd watchdog would still be fed by the
+    # loop): it stops, torque off and dataset closed, with status 1 for the unit's Restart=on-failure.
+    import zmq
+
+    from daemon.endpoints import resolve
+    from model.dataset import open_dataset
+    from test_daemon_support import ROOT
+
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(BREAK_THE_SERVER.format(root=str(ROOT)))
+    daemon = DaemonProcess(clock="lockstep", env={"PYTHONPATH": str(hook)}).start()
+    try:
+        with daemon.client() as client:
+            path = client.call("record", minutes=30.0, out_dir=str(tmp_path))["path"]
+        assert wait_until(lambda: daemon.status()["recording"]["frames"] >= 30, 60)
+        context = zmq.Context()
+        try:
+            raw = context.socket(zmq.REQ)
+            raw.connect(resolve(daemon.config.daemon).command)
+            raw.send(b"break the server")  # not a request: only the hook above reacts to it
+            exited = wait_until(lambda: daemon.process.poll() is not None, 30)
+        finally:
+            context.destroy(linger=0)
+        assert exited and daemon.process.returncode == 1, daemon.log()
+        log = daemon.log()
+        assert "the command server failed" in log and "ServerBroke: injected by the test" in log
+        assert "mode RECORD -> IDLE" in log  # torque off, through the loop's own close
+        dataset = open_dataset(path)
+        assert dataset.integrity.closed_cleanly and len(dataset) >= 30
+    finally:
+        daemon.cleanup()
