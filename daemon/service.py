@@ -111,6 +111,8 @@ class Daemon:
             notifier.notify("STOPPING=1")
             self.request_stop("command server ended" if server is not None and server.error is not None
                               else "control thread ended")
+            if loop is not None:  # commands from now on are refused at once, not after command_timeout_s
+                loop.mailbox.close("stopping")
             if control is not None:
                 control.join()  # the control thread closes the loop: torque off, dataset closed
             elif loop is not None:

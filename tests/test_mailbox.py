@@ -1,0 +1,74 @@
+"""The mailbox between the command thread and the control thread: a command runs once or is refused."""
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from daemon.mailbox import LoopBusy, Mailbox
+
+
+def call_in_thread(mailbox: Mailbox, action, timeout: float):
+    """Start mailbox.call(action, timeout) on another thread; returns (thread, outcome list)."""
+    outcome = []
+
+    def caller():
+        try:
+            outcome.append(("result", mailbox.call(action, timeout)))
+        except LoopBusy as error:
+            outcome.append(("busy", str(error)))
+
+    thread = threading.Thread(target=caller)
+    thread.start()
+    return thread, outcome
+
+
+def test_a_command_the_loop_does_not_take_in_time_is_refused_and_never_runs():
+    mailbox, ran = Mailbox(), []
+    with pytest.raises(LoopBusy, match="within 0.05 s"):
+        mailbox.call(lambda: ran.append(1), 0.05)
+    mailbox.drain()
+    assert ran == []
+
+
+def test_a_closed_mailbox_refuses_at_once_and_says_why():
+    mailbox = Mailbox()
+    mailbox.close("stopping")
+    with pytest.raises(LoopBusy, match="the daemon is stopping"):
+        mailbox.call(lambda: 1, 10.0)
+
+
+def test_a_command_waiting_when_the_mailbox_closes_is_refused_then_not_after_its_timeout():
+    mailbox, ran = Mailbox(), []
+    thread, outcome = call_in_thread(mailbox, lambda: ran.append(1), 30.0)
+    while mailbox._queue.empty():  # queued, waiting for a drain that will not come
+        time.sleep(0.01)
+    mailbox.close("stopping")
+    thread.join(5.0)  # far below the call's own 30 s
+    assert not thread.is_alive()
+    assert outcome == [("busy", "the daemon is stopping: it takes no more commands")]
+    mailbox.drain()
+    assert ran == []
+
+
+def test_a_command_the_loop_has_started_still_completes_after_close():
+    mailbox = Mailbox()
+    started, release = threading.Event(), threading.Event()
+
+    def action():
+        started.set()
+        release.wait(5.0)
+        return "done"
+
+    thread, outcome = call_in_thread(mailbox, action, 30.0)
+    while mailbox._queue.empty():
+        time.sleep(0.01)
+    control = threading.Thread(target=mailbox.drain)
+    control.start()
+    assert started.wait(5.0)
+    mailbox.close("stopping")
+    release.set()
+    control.join(5.0)
+    thread.join(5.0)
+    assert outcome == [("result", "done")]
