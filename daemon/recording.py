@@ -139,7 +139,6 @@ class RecordSession:
         return result, summary
 
 
-
 # How long a lockstep recording waits for room in the writer queue before it counts a drop.
 LOCKSTEP_WAIT_S = 10.0
 
