@@ -188,5 +188,8 @@ def test_experiment_refuses_unknown_methods_and_a_daemon_not_idle(daemon, model_
     two_motors = export_untrained(tmp_path / "m2.pt", num_actuators=2)
     result = daemon.dnctl("experiment", "--target", png, "--models", str(two_motors), "--out", str(tmp_path / "e"))
     assert result.returncode != 0 and "model_mismatch" in result.stderr
-    assert "the experiment stopped before its first episode" in result.stderr and not (tmp_path / "e").exists()
+    assert "the experiment stopped before it finished an episode" in result.stderr and not (tmp_path / "e").exists()
     assert daemon.status()["mode"] == "IDLE"
+    (tmp_path / "used" / "runs" / "rod_T5-constant-0").mkdir(parents=True)  # an earlier experiment's
+    result = daemon.dnctl("experiment", "--target", png, "--models", str(model_path), "--out", str(tmp_path / "used"))
+    assert result.returncode == 2 and "already holds an experiment's episodes: give another --out" in result.stderr

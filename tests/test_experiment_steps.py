@@ -66,3 +66,79 @@ def test_a_stop_that_cannot_be_sent_warns_instead_of_hiding_why_the_experiment_s
 
     _stop(Gone())
     assert "could not stop the daemon (no dnctl daemon answers)" in capsys.readouterr().err
+
+
+def test_a_signal_while_an_episodes_files_are_written_waits_for_them_then_is_reported():
+    import os
+    import signal
+
+    from tools.control_run import sigint_deferred
+
+    written = []
+    before = signal.getsignal(signal.SIGTERM)
+    with sigint_deferred(signal.SIGTERM, signal.SIGHUP) as came:
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered at once, between two bytecodes of this block
+        written.append("control.png")
+    assert written == ["control.png"] and came == [signal.SIGTERM]
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+class FakeSteps:
+    """DaemonSteps' interface without a daemon: every episode succeeds; the CONTROL episode number
+    ``interrupt_at`` reports a signal that came while its files were written."""
+
+    def __init__(self, interrupt_at=None):
+        self.interrupt_at, self.controlled = interrupt_at, 0
+        self.client = self
+        self.episode_running = False
+
+    def call(self, cmd, **args):  # status, as RunSetting.from_status reads it
+        return {"model": {"path": "/m.pt", "horizon": 5, "method": "constant"}, "camera": "sim", "motors": "sim",
+                "scene": "rod", "tau_max": [0.2], "rate_hz": 30.0, "image_size": 64}
+
+    def load(self, model, method):
+        pass
+
+    def settle(self, seconds):
+        pass
+
+    def no_optimization(self, seconds, out_dir):
+        return str(out_dir / "recording")
+
+    def control(self, png, seconds, setting, out_dir, title):
+        self.controlled += 1
+        return self.controlled == self.interrupt_at
+
+
+def test_an_interrupt_after_an_episodes_files_counts_that_episode_then_stops_the_experiment(tmp_path):
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from tools.cmd_experiment import Finished, _episodes
+
+    args = SimpleNamespace(episodes=3, settle_s=0.0, seconds=1.0, target=str(tmp_path / "t.png"))
+    finished = Finished()
+    steps = FakeSteps(interrupt_at=2)
+    with pytest.raises(KeyboardInterrupt):
+        _episodes(args, steps, [Path("/m/rod_T5.pt")], ["constant"], b"", tmp_path, finished)
+    assert steps.controlled == 2  # no episode after the interrupted one
+    assert len(finished.baseline) == 2 and [len(d) for d in finished.runs.values()] == [2]
+    message = finished.describe(tmp_path)
+    assert message.startswith("the experiment stopped after 2 No Optimization and 2 CONTROL episodes")
+    assert Finished().describe(tmp_path) == "the experiment stopped before it finished an episode"
+
+
+def test_a_refused_episode_start_leaves_nothing_of_ours_to_stop():
+    from tools.client import CommandFailed
+
+    steps = DaemonSteps(ScriptedDaemon([(0.0, 0.0)]), telemetry=None)
+
+    def refused():
+        raise CommandFailed("bad_state", "record needs IDLE; the daemon is in RECORD")
+
+    with pytest.raises(CommandFailed):
+        steps._start_episode(refused)
+    assert not steps.episode_running  # the running recording is another client's: the experiment leaves it
+    with pytest.raises(KeyboardInterrupt):
+        steps._start_episode(lambda: (_ for _ in ()).throw(KeyboardInterrupt))
+    assert steps.episode_running  # interrupted while asking: it may have started, so it is stopped

@@ -18,8 +18,9 @@ import json
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
@@ -86,6 +87,25 @@ class DaemonSteps:
         status = client.call("status")
         self.pid, self.rate_hz = status["pid"], float(status["rate_hz"])
         self.model = None  # (path, method) of the model loaded last
+        # From asking for an episode's recording or target until its stop: what an interrupted or failed
+        # experiment must stop. Outside it the daemon's RECORD or CONTROL is another client's.
+        self.episode_running = False
+
+    def _start_episode(self, start: Callable[[], object]) -> object:
+        """``start()`` (the request that starts an episode) with ``episode_running`` set; a refusal leaves it
+        unset (the daemon runs nothing of ours)."""
+        from tools.client import CommandFailed
+
+        self.episode_running = True
+        try:
+            return start()
+        except CommandFailed:
+            self.episode_running = False
+            raise
+
+    def _stop_episode(self) -> None:
+        self.client.call("stop")
+        self.episode_running = False
 
     def _checked_status(self) -> dict:
         status = self.client.call("status")
@@ -138,31 +158,35 @@ class DaemonSteps:
         from tools.recording_client import follow_recording, start_recording
 
         out_dir.mkdir(parents=True, exist_ok=True)
-        path, _ = start_recording(self.client, seconds / 60.0, str(out_dir.absolute()))
+        path, _ = self._start_episode(lambda: start_recording(self.client, seconds / 60.0, str(out_dir.absolute())))
         with tqdm(disable=True) as no_bar:  # the experiment's own bar counts episodes
             done = follow_recording(self.client, self.telemetry, path, no_bar)
+        self.episode_running = False  # the recording ended (it stops itself)
         if not done or not done.complete:
             raise ExperimentError(f"the No Optimization episode {path} ended early: "
                                   f"{(done.fault if done else '') or 'see dnctl dataset info'}")
         return path
 
-    def control(self, png: bytes, seconds: float, setting, out_dir: Path, title: str):
+    def control(self, png: bytes, seconds: float, setting, out_dir: Path, title: str) -> bool:
         """One CONTROL episode toward the target: set it, follow ``seconds``, stop; written as `dnctl
         control-report` writes a run (its figure titled ``title``). An episode that ends early stops the
-        experiment."""
+        experiment. Returns whether a Ctrl-C, SIGTERM or SIGHUP came while the files were written (they
+        were finished first; the caller stops the experiment after counting the episode)."""
         from tools.control_run import ControlFollower, checked, control_figure, follow, save_run, switch_target
 
         self._checked_status()
         follower = ControlFollower(seconds, self.rate_hz)
-        switch_target(self.client, follower, png)
+        self._start_episode(lambda: switch_target(self.client, follower, png))
         follow(self.telemetry, follower, silence_s=SILENCE_S)
-        self.client.call("stop")
+        self._stop_episode()
         if follower.run.ended:
             raise ExperimentError(f"a CONTROL episode ended early: {follower.run.ended}")
         run = checked(follower.run)
-        with sigint_deferred():  # the episode's files are whole, or the episode is not there
+        # The episode's files are whole, or the episode is not there.
+        with sigint_deferred(signal.SIGTERM, signal.SIGHUP) as came:
             save_run(out_dir, run, setting)
             control_figure(out_dir / "control.png", [("target", run)], setting.tau_max, setting.horizon, title)
+        return bool(came)
 
 
 def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None:
@@ -182,10 +206,26 @@ def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None
     plt.close(figure)
 
 
-def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path) -> tuple[list, dict]:
+@dataclass
+class Finished:
+    """The episodes finished so far, their files whole: No Optimization recordings (paths) and CONTROL runs
+    by (model, method). Filled as the experiment goes, so that one that stops still says what it has."""
+
+    baseline: list = field(default_factory=list)
+    runs: dict = field(default_factory=dict)
+
+    def describe(self, out: Path) -> str:
+        controlled = sum(len(dirs) for dirs in self.runs.values())
+        if not self.baseline and not controlled:
+            return "the experiment stopped before it finished an episode"
+        return (f"the experiment stopped after {len(self.baseline)} No Optimization and {controlled} CONTROL "
+                f"episodes, finished in {out} (baseline/, runs/; `dnctl rate-report` reads them; an episode "
+                "cut short may have left a directory of its own there)")
+
+
+def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path, finished: Finished) -> None:
     """Run every episode, in rounds (round e: No Optimization, then every model and initialiser), so that a
-    slow drift of the set-up (light, motor temperature) falls on every setting alike. Returns (No
-    Optimization recordings, {(model, method): [run_dir]})."""
+    slow drift of the set-up (light, motor temperature) falls on every setting alike, into ``finished``."""
     from tqdm import tqdm
 
     from tools.control_run import RunSetting
@@ -193,7 +233,7 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path)
     episodes = args.episodes
     for model in models:  # every model checked against the hardware before any episode
         daemon.load(model, methods[0])
-    baseline_paths, runs = [], {}
+    baseline_paths, runs = finished.baseline, finished.runs
     with tqdm(total=episodes * (1 + len(models) * len(methods)), desc="episodes", unit="ep", file=sys.stderr,
               dynamic_ncols=True) as bar:
         for e in range(episodes):
@@ -210,10 +250,11 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path)
                     daemon.settle(args.settle_s)
                     run_dir = out / "runs" / f"{model.stem}-{method}-{e}"
                     title = f"{model.stem} (T = {setting.horizon}), {method}, episode {e + 1} of {episodes}"
-                    daemon.control(png, args.seconds, setting, run_dir, title)
+                    interrupted = daemon.control(png, args.seconds, setting, run_dir, title)
                     runs.setdefault((model, method), []).append(run_dir)
                     bar.update(1)
-    return baseline_paths, runs
+                    if interrupted:
+                        raise KeyboardInterrupt
 
 
 def _same_seeds(recordings) -> bool:
@@ -305,6 +346,9 @@ def experiment(args) -> int:
     horizons = {m: read_metadata(m).horizon for m in models}  # a bad file fails before any episode
     png = Path(args.target).read_bytes()
     out = Path(args.out)
+    if any(out.glob("baseline/*")) or any(out.glob("runs/*")):  # a rate over two experiments would mix them
+        raise ExperimentError(f"{out} already holds an experiment's episodes: give another --out (or remove "
+                              "its baseline/ and runs/)")
     config = load_config_from(args)
     with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry:
         status = client.call("status")
@@ -312,18 +356,18 @@ def experiment(args) -> int:
             raise ExperimentError(f"the daemon is in {status['mode']}: the experiment starts from IDLE "
                                   "(`dnctl stop`, or `dnctl reset-fault` after a fault)")
         time.sleep(0.3)  # the subscription reaches the daemon before the first episode
+        finished = Finished()
         with _signals_interrupt():
+            steps = DaemonSteps(client, telemetry)
             try:
-                baseline_paths, runs = _episodes(args, DaemonSteps(client, telemetry), models, methods, png, out)
+                _episodes(args, steps, models, methods, png, out, finished)
             except BaseException:
-                with sigint_deferred():
-                    _stop(client)  # a refused, failed or interrupted episode: torque off (IDLE)
-                if any(out.glob("baseline/*")) or any(out.glob("runs/*")):
-                    print(f"the experiment stopped; the episodes it finished are in {out} (`dnctl rate-report` "
-                          "reads them)", file=sys.stderr)
-                else:
-                    print("the experiment stopped before its first episode", file=sys.stderr)
+                if steps.episode_running:  # ours, refused, failed or interrupted: torque off (IDLE)
+                    with sigint_deferred(signal.SIGTERM, signal.SIGHUP):
+                        _stop(client)
+                print(finished.describe(out), file=sys.stderr)
                 raise
+    baseline_paths, runs = finished.baseline, finished.runs
     if _same_seeds(baseline_paths):
         print("warning: the No Optimization episodes drew the same random torque (the daemon's record.seed is "
               "fixed; -1 draws a fresh one per recording)", file=sys.stderr)

@@ -406,11 +406,14 @@ def control_figure(path: Path, runs: list, tau_max, horizon: int, title: str) ->
 
 
 @contextlib.contextmanager
-def sigint_deferred():
-    """Ctrl-C waits until the block is done (the files are whole); yields a list that holds a True if one came."""
-    came = []
-    previous = signal.signal(signal.SIGINT, lambda *_: came.append(True))
+def sigint_deferred(*also: int):
+    """Ctrl-C (and the signals ``also`` names) waits until the block is done (the files are whole); yields a
+    list that holds the number of each signal that came meanwhile."""
+    came: list[int] = []
+    previous = {signum: signal.signal(signum, lambda signum, frame: came.append(signum))
+                for signum in (signal.SIGINT, *also)}
     try:
         yield came
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
