@@ -87,3 +87,54 @@ def test_a_request_over_the_daemons_limit_is_refused_before_it_is_sent(tmp_path)
     finally:
         server.close(linger=0)
         context.term()
+
+
+CLOSED_SOCKET_CHILD = """
+import os, sys
+from daemon.endpoints import Endpoints
+from tools.client import Client, DaemonUnavailable
+# nobody, not in the directory's group; after the imports (the interpreter's files may be closed to nobody)
+os.setgid(65534); os.setgroups([]); os.setuid(65534)
+client = Client(Endpoints(command=sys.argv[1], telemetry=sys.argv[2]), timeout_s=0.5, attempts=1)
+try:
+    client.call("status")
+except DaemonUnavailable as error:
+    print(error)
+"""
+
+
+def test_a_socket_closed_to_this_user_is_reported_as_a_permission_not_as_no_daemon():
+    # As the unit runs it: the socket in a 0750 directory of the daemon's group. A user outside the group
+    # cannot even see the socket; "no daemon answers, start one" would send them to start a second one.
+    import os
+    import subprocess
+    import sys
+
+    from tools.daemon_process import ROOT
+
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    if os.geteuid() != 0:
+        pytest.skip("needs root to run a client as another user")
+    home = Path(tempfile.mkdtemp(prefix="dnt", dir="/tmp"))  # searchable by all, as /run is
+    os.chmod(home, 0o755)
+    runtime = home / "run"
+    runtime.mkdir(mode=0o750)  # root:root, as /run/dnctl is dnctl:dnctl
+    context = zmq.Context()
+    server = context.socket(zmq.REP)
+    endpoint = f"ipc://{runtime}/command.sock"
+    server.bind(endpoint)
+    try:
+        done = subprocess.run([sys.executable, "-c", CLOSED_SOCKET_CHILD, endpoint, f"ipc://{runtime}/t.sock"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+    finally:
+        server.close(linger=0)
+        context.term()
+        shutil.rmtree(home, ignore_errors=True)
+    assert done.returncode == 0, done.stderr
+    message = done.stdout.strip()
+    assert message.startswith(f"{runtime} is not open to you (permission denied)"), message
+    assert "group (root) only" in message and "usermod -aG root" in message
+    assert "start one" not in message

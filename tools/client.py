@@ -10,6 +10,7 @@ fast.
 """
 from __future__ import annotations
 
+import grp
 import os
 from typing import Optional, Sequence
 
@@ -45,6 +46,32 @@ class CommandFailed(DnctlError):
 
 def _size(count: int) -> str:
     return f"{count / 2**20:.1f} MiB" if count >= 2**20 else f"{count / 1024:.0f} KiB"
+
+
+def _unreachable_socket(path: str) -> Optional[str]:
+    """Why this user cannot reach the daemon's ipc socket ``path``: "missing" when there is none, a sentence
+    when it is there but closed to us (a socket must be writable to connect; the unit's runtime directory
+    is open to the daemon's group only), None when it can be tried."""
+    try:
+        os.stat(path)
+    except FileNotFoundError:
+        return "missing"
+    except PermissionError:
+        denied = os.path.dirname(path)  # the directory cannot be searched
+    else:
+        if os.access(path, os.W_OK):
+            return None
+        denied = path
+    try:
+        gid = os.stat(denied).st_gid
+    except OSError:
+        return f"{denied} is not open to you (permission denied): run as a member of the daemon's group"
+    try:
+        group = grp.getgrgid(gid).gr_name
+    except KeyError:
+        group = str(gid)
+    return (f"{denied} is not open to you (permission denied): a daemon's socket is reachable by its group "
+            f"({group}) only; join it (`sudo usermod -aG {group} $USER`, then log in again) or run as that user")
 
 
 def _ipc_path(endpoint: str) -> Optional[str]:
@@ -129,8 +156,12 @@ class Client:
                                   f"({_size(self._max_message_bytes)}): the daemon would drop it unread. "
                                   "Send a smaller PNG, or raise the limit in the daemon's config and restart it")
         path = _ipc_path(self.endpoints.command)
-        if path is not None and not os.path.exists(path):
-            raise self._unavailable(f"{path} does not exist")
+        if path is not None:
+            unreachable = _unreachable_socket(path)
+            if unreachable == "missing":
+                raise self._unavailable(f"{path} does not exist")
+            if unreachable is not None:
+                raise DaemonUnavailable(unreachable)
         local = self._local_dir()
         if local is not None and runtime_lock.left_behind(local):
             # a killed daemon's socket file beside its unheld lock: nobody can answer, no retries
