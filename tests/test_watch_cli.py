@@ -67,3 +67,24 @@ def test_the_devices_warnings_show_in_full_until_a_health_event_clears_them():
     assert f"WARNING    {warning}" in view.render()  # in full: not cut like an event line
     view.add("event", {"kind": "health", "warnings": [], "index": 9, "time": 1.0, "v": 1, "type": "event"})
     assert "WARNING" not in view.render() and "health" in view.render()  # cleared; the event is listed
+
+
+def test_a_restarted_daemon_restarts_the_view_instead_of_mixing_two_daemons_cycles():
+    now = [0.0]
+    view = WatchView({**STATUS, "pid": 10}, clock=lambda: now[0])
+    for k in range(30):  # the first daemon, at cycle 5000 and up
+        now[0] += 1 / 30
+        view.add("cycle", {**CYCLE, "index": 5000 + k})
+    assert abs(view.rate() - 30.0) < 0.5
+    now[0] += 10.0  # killed; systemd starts a new one, which numbers its cycles from 0
+    view.add("cycle", {**CYCLE, "index": 0})
+    assert view.restarted and view.rate() is None  # not (0 - 5000) / 10 s
+    view.restart({**STATUS, "pid": 11, "clock": "lockstep"})
+    for k in range(1, 30):
+        now[0] += 1 / 30
+        view.add("cycle", {**CYCLE, "index": k})
+    assert not view.restarted and abs(view.rate() - 30.0) < 0.5
+    assert "lockstep" in view.render() and "(restarted)" in view.render() and "pid 11" in view.render()
+    view.add("event", {"kind": "started", "pid": 12, "clock": "realtime", "mode": "IDLE", "fault": None,
+                       "index": 0, "time": 0.0, "v": 1, "type": "event"})
+    assert view.restarted  # its started event, should its first cycles be missed

@@ -248,6 +248,7 @@ def cmd_record(args) -> int:
 
 
 def cmd_watch(args) -> int:
+    from drivers.errors import DnctlError
     from tools.client import Client, Telemetry
 
     config = _config(args)
@@ -264,6 +265,11 @@ def cmd_watch(args) -> int:
                 item = telemetry.receive(0.25)
                 if item is not None:
                     view.add(*item)
+                if view.restarted:  # another daemon now (systemd restarted it): its devices, clock, rate
+                    try:
+                        view.restart(client.call("status"))
+                    except DnctlError:
+                        pass  # not answering yet: asked again after the next message
                 if time.monotonic() - last_draw > every or view.stopped is not None:
                     last_draw = time.monotonic()
                     sys.stdout.write(clear + view.render() + "\n")
@@ -284,13 +290,30 @@ class WatchView:
         self.cycle = None
         self.events: deque = deque(maxlen=6)
         self.stopped: Optional[str] = None  # the reason of the daemon's stopping event, once it came
+        self.restarted = False  # a new daemon publishes now: restart() with its status
         self.warnings: list[str] = list(status.get("warnings", ()))
         self._clock = clock
         self._since = clock()  # the last cycle's arrival, or the start
         # A cycle comes every period in every mode: three periods (at least 1.5 s) without one is silence.
         self.silence_s = max(1.5, 3.0 / float(status["rate_hz"]))
 
+    def restart(self, status: dict) -> None:
+        """Follow a daemon that started since (a new pid): its status, and windows of its own cycles only
+        (a rate over two daemons' cycle numbers means nothing)."""
+        self.status, self.restarted = status, False
+        self.arrivals.clear()
+        self.latency.clear()
+        self.warnings = list(status.get("warnings", ()))
+        self.events.append(f"{'':>8}  {'(restarted)':<16} pid {status.get('pid')}")
+
     def add(self, topic: str, message: dict) -> None:
+        started = topic == "event" and message.get("kind") == "started" and message.get("pid") != self.status.get("pid")
+        # a cycle numbered below the last one: a new daemon, whose started event this view missed
+        renumbered = topic == "cycle" and self.cycle is not None and message["index"] < self.cycle["index"]
+        if started or renumbered:
+            self.restarted = True
+            self.arrivals.clear()
+            self.latency.clear()
         if topic == "event" and message.get("kind") == "stopping":
             self.stopped = str(message.get("reason", ""))
         if topic == "event" and message.get("kind") == "health":
