@@ -168,6 +168,7 @@ class Request:
     cmd: str
     args: Any
     id: Optional[Union[int, str]] = None
+    retry_key: Optional[str] = None  # the same on every copy of one request that a client retries
 
 
 @dataclass(frozen=True)
@@ -330,7 +331,8 @@ def build_args(cls: type, table: Any, command: str) -> Any:
     return cls(**values)
 
 
-_TOP_LEVEL = {"v", "cmd", "args", "id"}
+_TOP_LEVEL = {"v", "cmd", "args", "id", "retry_key"}
+RETRY_KEY_CHARS = (16, 64)  # long enough to be unique per request (a client draws it at random)
 
 
 def decode_request(data: bytes, commands: dict[str, type]) -> Request:
@@ -350,7 +352,12 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
         unknown = sorted(set(message) - _TOP_LEVEL)
         if unknown:
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {unknown[0]!r} (allowed: "
-                                                       "v, cmd, args, id)")
+                                                       "v, cmd, args, id, retry_key)")
+        retry_key = message.get("retry_key")
+        if retry_key is not None and not (isinstance(retry_key, str)
+                                          and RETRY_KEY_CHARS[0] <= len(retry_key) <= RETRY_KEY_CHARS[1]):
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, f"retry_key must be a string of {RETRY_KEY_CHARS[0]} to "
+                                                       f"{RETRY_KEY_CHARS[1]} characters")
         version = message.get("v")
         if type(version) is not int or version != PROTOCOL_VERSION:  # not 1.0, not true
             raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {version!r} is not supported; "
@@ -367,15 +374,17 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
         error.cmd = cmd if isinstance(cmd, str) and cmd in commands else None
         error.id = request_id if valid_id else None
         raise
-    return Request(cmd=cmd, args=args, id=request_id)
+    return Request(cmd=cmd, args=args, id=request_id, retry_key=retry_key)
 
 
-def encode_request(cmd: str, args: Optional[dict] = None, request_id=None) -> bytes:
+def encode_request(cmd: str, args: Optional[dict] = None, request_id=None, retry_key: Optional[str] = None) -> bytes:
     message: dict = {"v": PROTOCOL_VERSION, "cmd": cmd}
     if args:
         message["args"] = args
     if request_id is not None:
         message["id"] = request_id
+    if retry_key is not None:
+        message["retry_key"] = retry_key
     return pack(message)
 
 

@@ -138,3 +138,35 @@ def test_a_socket_closed_to_this_user_is_reported_as_a_permission_not_as_no_daem
     assert message.startswith(f"{runtime} is not open to you (permission denied)"), message
     assert "group (root) only" in message and "usermod -aG root" in message
     assert "start one" not in message
+
+
+def test_a_request_retried_while_its_first_copy_waits_runs_once(tmp_path):
+    # The daemon's server is busy (another client's slow load_model): the client gives up on the first
+    # copy and sends another on a new socket; both reach the server, which runs the command once.
+    from daemon.protocol import COMMANDS
+    from daemon.server import CommandServer
+
+    context = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/command.sock"
+    socket = context.socket(zmq.REP)
+    socket.bind(endpoint)
+    runs = []
+
+    def control(args):
+        runs.append(args)
+        if len(runs) == 1:
+            threading.Event().wait(1.2)  # longer than the client's 0.5 s timeout: it retries meanwhile
+        return {"mode": "CONTROL"}
+
+    server = CommandServer(socket, {name: control for name in COMMANDS}, COMMANDS, ()).start()
+    client = Client(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/t.sock"), context=context,
+                    timeout_s=0.5, attempts=4)
+    try:
+        assert client.call("control") == {"mode": "CONTROL"}
+        assert client.retries >= 1
+        client.call("status")
+    finally:
+        client.close()
+        server.stop()
+        context.term()
+    assert len(runs) == 2, runs  # control once (its copies answered from the first run), then status

@@ -183,3 +183,48 @@ def test_a_valid_id_is_echoed_by_every_refusal(request_id):
                     dict(cmd="status")):
         reply = msgpack.unpackb(server.handle(request(id=request_id, **message)))
         assert reply["ok"] is False and reply["id"] == request_id, (message, reply)
+
+
+def test_a_copy_of_a_request_that_ran_gets_its_reply_without_running_again():
+    # A client retries on silence with the same retry_key; the first copy may still be queued and run.
+    from daemon.server import CommandServer
+
+    runs = []
+
+    def start(args):
+        runs.append(args)
+        return {"path": f"/rec/{len(runs)}"}
+
+    server = CommandServer(None, {name: start for name in COMMANDS}, COMMANDS, ())
+    copy = request(cmd="record", args={"minutes": 1.0}, id=1, retry_key="k" * 32)
+    first = msgpack.unpackb(server.handle(copy))
+    second = msgpack.unpackb(server.handle(request(cmd="record", args={"minutes": 1.0}, id=2, retry_key="k" * 32)))
+    assert len(runs) == 1
+    assert first["result"] == second["result"] == {"path": "/rec/1"} and second["id"] == 2
+    msgpack.unpackb(server.handle(request(cmd="record", args={"minutes": 1.0}, retry_key="m" * 32)))
+    msgpack.unpackb(server.handle(request(cmd="record", args={"minutes": 1.0})))  # no key: runs every time
+    assert len(runs) == 3
+
+
+def test_a_refused_request_is_decided_again_when_retried():
+    from daemon.server import CommandServer
+
+    answers = [ProtocolError(ErrorCode.BUSY, "the control loop did not take the command within 2 s"), {"mode": "IDLE"}]
+
+    def stop(args):
+        answer = answers.pop(0)
+        if isinstance(answer, Exception):
+            raise answer
+        return answer
+
+    server = CommandServer(None, {name: stop for name in COMMANDS}, COMMANDS, ())
+    copy = request(cmd="stop", retry_key="r" * 16)
+    assert msgpack.unpackb(server.handle(copy))["error"]["code"] == "busy"
+    assert msgpack.unpackb(server.handle(copy))["result"] == {"mode": "IDLE"} and not answers
+
+
+@pytest.mark.parametrize("key", ["short", "x" * 65, 12345678901234567, b"k" * 32])
+def test_a_retry_key_that_is_not_a_string_of_16_to_64_characters_is_refused(key):
+    error = refused(request(cmd="status", id=3, retry_key=key))
+    assert error.code == ErrorCode.BAD_MESSAGE and "retry_key must be a string of 16 to 64" in error.message
+    assert error.id == 3

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import grp
 import os
+import secrets
 from typing import Optional, Sequence
 
 import zmq
@@ -185,7 +186,9 @@ class Client:
     def call(self, cmd: str, **args) -> dict:
         """Run ``cmd`` with ``args``; the reply's result map, or CommandFailed / DaemonUnavailable."""
         self._next_id += 1
-        data = protocol.encode_request(cmd, args, request_id=self._next_id)
+        # Every copy of this request that a retry sends carries the same key: a copy that reaches the daemon
+        # after one that ran (queued behind a slow command) is answered with that one's reply, not run again.
+        data = protocol.encode_request(cmd, args, request_id=self._next_id, retry_key=secrets.token_hex(16))
         reply = self.request(data, timeout_s=max(self._timeout_s, SLOW_COMMANDS.get(cmd, 0.0)))
         if not reply.ok:
             raise CommandFailed(reply.error.code, reply.error.message)
