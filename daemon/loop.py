@@ -535,12 +535,14 @@ class ControlLoop:
             raise
 
     def load_policy(self, policy: ControlPolicy, info: ModelInfo) -> None:
-        """Install the control policy (a loaded model); it takes over at once when in CONTROL."""
+        """Install the control policy (a loaded model); it takes over at once when in CONTROL, a new episode
+        for it, else its episode begins at the next start_control. (Reset once per episode: each reset
+        draws the next planner seed, so a reset here as well made episode e of `dnctl eval` draw seed e + 1.)"""
         if self._target is not None:
             policy.set_target(self._target)
-        policy.reset()
         self._control_policy, self._model = policy, info
         if self._mode is Mode.CONTROL:
+            policy.reset()
             self._policy = policy
         self._emit(ModelLoaded(info.path, info.horizon))
 

@@ -89,6 +89,21 @@ def test_planner_policy_hands_the_network_input_and_the_joint_state_to_the_plann
     assert len(planner.targets) == 1 and planner.resets == [40, 41, 7, 7, 8]
 
 
+def test_an_episode_draws_from_the_seed_it_was_given_once():
+    # `dnctl eval` runs episode e on planner seed e; a daemon's first episode after load_model on planner.seed.
+    # Every reset draws the next seed, so the loop resets a policy once per episode, when control starts.
+    planner = RecordingPlanner()
+    policy = PlannerPolicy(planner)
+    policy.reseed(3)
+    run_episode(lockstep_config(), policy, target_mask(), cycles=2,
+                info=ModelInfo(path="/m.pt", horizon=5, num_actuators=1, channels=3, image_size=S))
+    assert planner.resets == [3, 3]  # reseed, then the episode's start: not 4
+    planner = RecordingPlanner()
+    run_episode(lockstep_config(), PlannerPolicy(planner), target_mask(), cycles=2,
+                info=ModelInfo(path="/m.pt", horizon=5, num_actuators=1, channels=3, image_size=S))
+    assert planner.resets == [40]
+
+
 def test_no_optimization_is_the_recording_random_torque():
     from daemon.assembly import build_loop
     import dataclasses
