@@ -55,10 +55,10 @@ def _unreachable_socket(path: str) -> Optional[str]:
     is open to the daemon's group only), None when it can be tried."""
     try:
         os.stat(path)
-    except FileNotFoundError:
-        return "missing"
     except PermissionError:
         denied = os.path.dirname(path)  # the directory cannot be searched
+    except OSError:  # no such file, or a file where a directory of the path should be
+        return "missing"
     else:
         if os.access(path, os.W_OK):
             return None
