@@ -139,6 +139,23 @@ class RecordSession:
         return result, summary
 
 
+def _not_writable(directory: Path) -> PermissionError:
+    """The daemon may run as another user than the client's (systemd's ``dnctl``): say which, and how to
+    give it the directory."""
+    import grp
+    import pwd
+
+    try:
+        user = pwd.getpwuid(os.geteuid()).pw_name
+        group = grp.getgrgid(os.getegid()).gr_name
+    except KeyError:
+        user, group = str(os.geteuid()), str(os.getegid())
+    return PermissionError(errno.EACCES, f"not writable by the daemon, which runs as user {user}: give it to "
+                                         f"the daemon's group (`chgrp {group} {directory} && chmod g+rwxs "
+                                         f"{directory}`), or leave out the directory for the daemon's own",
+                           str(directory))
+
+
 # How long a lockstep recording waits for room in the writer queue before it counts a drop.
 LOCKSTEP_WAIT_S = 10.0
 
@@ -185,9 +202,12 @@ class RecordingFactory:
 
     def create(self, minutes: float, out_dir: str) -> RecordSession:
         directory = Path(out_dir) if out_dir else self.default_dir
-        directory.mkdir(parents=True, exist_ok=True)
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except PermissionError:
+            raise _not_writable(directory.parent if not directory.exists() else directory) from None
         if not os.access(directory, os.W_OK | os.X_OK):
-            raise PermissionError(errno.EACCES, "not writable", str(directory))
+            raise _not_writable(directory)
         path = dataset_path(directory, self._source)
         frames = self.frames_for(minutes)
         loop = self._loop

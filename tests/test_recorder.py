@@ -238,3 +238,23 @@ def test_make_random_torque_from_the_config_keeps_the_applied_limits():
     continuous = make_random_torque(load_config(None, ["record.quantise=false"]), [0.3, 0.3],
                                     ("XM430-W210", "XM430-W210"))
     assert continuous.num_actuators == 2 and not np.any(continuous.resolution)
+
+
+def test_a_directory_the_daemon_cannot_write_is_refused_naming_its_user_and_the_fix(tmp_path, monkeypatch):
+    # Under systemd the daemon is user dnctl; a directory the operator made is theirs (dnctl experiment --out).
+    import grp
+    import os
+    import pwd
+    from types import SimpleNamespace
+
+    from daemon.recording import RecordingFactory
+
+    loop = SimpleNamespace(clock=SimpleNamespace(is_virtual=True))
+    factory = RecordingFactory(load_config(None, []), loop, "sim")
+    monkeypatch.setattr(os, "access", lambda path, mode: False)  # as for another user (the suite may be root)
+    with pytest.raises(PermissionError) as refused:
+        factory.create(1.0, str(tmp_path / "mine"))
+    message = str(refused.value)
+    user, group = pwd.getpwuid(os.geteuid()).pw_name, grp.getgrgid(os.getegid()).gr_name
+    assert f"not writable by the daemon, which runs as user {user}" in message
+    assert f"`chgrp {group} {tmp_path / 'mine'} && chmod g+rwxs {tmp_path / 'mine'}`" in message

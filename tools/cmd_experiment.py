@@ -157,7 +157,7 @@ class DaemonSteps:
 
         from tools.recording_client import follow_recording, start_recording
 
-        out_dir.mkdir(parents=True, exist_ok=True)
+        # The daemon makes out_dir (it may run as another user: a directory of ours could be closed to it).
         path, _ = self._start_episode(lambda: start_recording(self.client, seconds / 60.0, str(out_dir.absolute())))
         with tqdm(disable=True) as no_bar:  # the experiment's own bar counts episodes
             done = follow_recording(self.client, self.telemetry, path, no_bar)
