@@ -42,15 +42,18 @@ def status_result(status: LoopStatus, static: dict) -> dict:
             "path": status.recording.path, "frames": status.recording.frames,
             "total": status.recording.total, "dropped": status.recording.dropped,
             "closing": status.recording.closing},
-        "last_recording": None if status.last_recording is None else {
-            "path": status.last_recording.path, "frames": status.last_recording.frames,
-            "dropped": status.last_recording.dropped, "complete": status.last_recording.complete},
+        "last_recording": None if status.last_recording is None else _recording_result(status.last_recording),
+        "recent_recordings": [_recording_result(result) for result in status.recent_recordings],
         "joint": None if state is None else {
             "position": float_list(state.position), "velocity": float_list(state.velocity),
             "torque": float_list(state.torque)},
         "diagnostics": {"camera": _plain(status.camera_diagnostics), "motors": _plain(status.motors_diagnostics)},
         "warnings": list(status.warnings),
     }
+
+
+def _recording_result(result) -> dict:
+    return {"path": result.path, "frames": result.frames, "dropped": result.dropped, "complete": result.complete}
 
 
 def _plain(diagnostics) -> Optional[dict]:

@@ -67,6 +67,9 @@ log = logging.getLogger("dnctl.loop")
 FRAME_MARGIN_S = 0.001
 # A cycle that found the frame it already had moves the schedule this much later (the module docstring).
 REPHASE_S = 0.002
+# status keeps this many closed recordings (recent_recordings): a client that lost its events finds its own
+# there even after others have ended since.
+RECENT_RECORDINGS = 8
 # reset_fault may block the control thread this long (a camera's first frame can take 10 s, motor reboots
 # seconds) before the heartbeat, and with it the systemd watchdog, counts the loop as stalled.
 RESET_FAULT_MAX_S = 30.0
@@ -116,6 +119,7 @@ class ControlLoop:
         self._closing_lock = threading.Lock()
         self._ended = 0  # recordings ended so far: the end order of the next
         self._last_order = 0  # the end order of _last_recording: an older one closing later does not replace it
+        self._recent: tuple[RecordingResult, ...] = ()  # closed recordings, the last closed first
         self._mode = Mode.IDLE
         self._fault: Optional[str] = None
         # Per mode: the cycle, and what follows the motor write (RECORD hands the frame to the writer).
@@ -205,7 +209,7 @@ class ControlLoop:
             lateness_ms_p99=lateness, cycle_ms_p99=total, steal_s=steal_s() - self._steal_at_open,
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=shown,
-            last_recording=self._last_recording, state=self._state,
+            last_recording=self._last_recording, recent_recordings=self._recent, state=self._state,
             camera_diagnostics=self._camera.diagnostics(), motors_diagnostics=self._motors.diagnostics(),
             warnings=self._health.current)
 
@@ -508,6 +512,7 @@ class ControlLoop:
             with self._closing_lock:
                 if order > self._last_order:
                     self._last_recording, self._last_order = result, order
+                self._recent = (result,) + self._recent[:RECENT_RECORDINGS - 1]
                 self._closing = tuple(entry for entry in self._closing if entry[1] is not session)
             self.post_event(RecordDone(session.path, result.frames, session.total, result.dropped, complete,
                                        dataclasses.asdict(summary)))

@@ -661,6 +661,7 @@ def test_the_newest_recording_is_last_recording_whichever_closes_first():
     status = loop.status()
     assert status.recording is None and status.last_recording.path == "/rec/B"
     assert status.last_recording.frames == 3 and status.last_recording.complete
+    assert [r.path for r in status.recent_recordings] == ["/rec/A", "/rec/B"]  # A's client finds it there
     assert sorted(e.path for e in sink.events if e.kind == "record_done") == ["/rec/A", "/rec/B"]
 
 

@@ -63,8 +63,8 @@ def test_status_as_documented(client):
     documented = ("mode", "fault", "cycle", "time", "clock", "rate_hz", "measured_hz", "overruns",
                   "lateness_ms_p99", "cycle_ms_p99", "steal_s", "healthy", "num_actuators", "tau_max",
                   "actuator_models", "camera", "motors", "scene", "has_background", "target", "model", "recording",
-                  "last_recording", "joint", "protocol", "version", "pid", "image_size", "diagnostics",
-                  "warnings")
+                  "last_recording", "recent_recordings", "joint", "protocol", "version", "pid", "image_size",
+                  "diagnostics", "warnings")
     assert set(documented) <= set(result)
     assert result["diagnostics"] == {"camera": None, "motors": None}  # the simulation reports none
     assert result["warnings"] == []

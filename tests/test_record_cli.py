@@ -99,6 +99,28 @@ def test_a_recording_the_daemon_no_longer_knows_ends_the_wait():
     assert done.frames is None and "no longer knows this recording" in done.fault
 
 
+def test_a_recording_closing_behind_another_clients_is_waited_for_then_found_in_recent_recordings():
+    # Ours ended and is being closed when another client starts one: status shows theirs, and the other
+    # one may end (and become last_recording) before ours is closed. Ours is in recent_recordings then.
+    theirs = {"path": "/data/theirs", "frames": 3, "total": 300, "closing": False}
+    ours = {"path": PATH, "frames": 90, "dropped": 0, "complete": False}
+    client = StatusClient(status(100, recording=theirs), status(100, recording=theirs),
+                          {**status(100, mode="IDLE", last={"path": "/data/theirs", "frames": 3}),
+                           "recent_recordings": [ours, {"path": "/data/theirs", "frames": 3}]})
+    done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
+    assert (done.frames, done.complete, done.fault) == (90, False, "")
+
+
+def test_a_recording_hidden_behind_another_for_longer_than_a_close_takes_is_given_up():
+    from tools.recording_client import HIDDEN_CLOSE_S
+
+    theirs = {"path": "/data/theirs", "frames": 3, "total": 300, "closing": False}
+    client = StatusClient(*[status(100, recording=theirs)] * 100)
+    done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
+    assert done.frames is None and "no longer knows this recording" in done.fault
+    assert len(client._statuses) > 100 - HIDDEN_CLOSE_S  # gave up after about HIDDEN_CLOSE_S of polls
+
+
 def test_a_recording_the_disk_ended_says_why(capsys):
     error = f"{PATH}/frames.log: only 8656 of 24668 bytes written (disk full?, 0 KiB free on its disk)"
     events = ScriptedEvents({"kind": "record_done", "path": PATH, "frames": 84, "dropped": 2, "complete": False,

@@ -91,13 +91,18 @@ class RecordingOutcome:
     error: str = ""
 
 
+# How long a recording may stay out of status behind another one that started while it was being closed:
+# the daemon gives a hung writer 20 s (daemon.recorder.STOP_TIMEOUT_S).
+HIDDEN_CLOSE_S = 30.0
+
+
 def follow_recording(client, events, path: str, bar, clock=time.monotonic) -> RecordingOutcome:
     """Progress until the recording at ``path`` ends: its record_done event, or (if events were lost)
     the status saying it is no longer recording, or the daemon no longer answering or restarted. A fault
     or a stop of the daemon on the way is kept as the reason."""
     from tools.client import DaemonUnavailable
 
-    last_poll, reason, pid = clock(), "", None
+    last_poll, reason, pid, hidden_since = clock(), "", None, None
     kept = "what it wrote is kept, `dnctl dataset info` checks it"
     while True:
         item = events.receive(0.5)
@@ -123,11 +128,18 @@ def follow_recording(client, events, path: str, bar, clock=time.monotonic) -> Re
             if status["pid"] != pid:  # systemd restarted it between two polls
                 return RecordingOutcome(None, 0, False, f"the daemon restarted (pid {pid} -> {status['pid']}); {kept}")
             if status["recording"] is None or status["recording"]["path"] != path:
-                last = status["last_recording"] or {}
+                closed = [r for r in [status["last_recording"], *status.get("recent_recordings", ())]
+                          if r and r["path"] == path]
                 fault = f"the daemon faulted: {status['fault']}" if status["fault"] else reason
-                if last.get("path") == path:
-                    bar.update(last["frames"] - bar.n)
-                    return RecordingOutcome(last["frames"], last["dropped"], bool(last["complete"]), fault)
+                if closed:
+                    bar.update(closed[0]["frames"] - bar.n)
+                    return RecordingOutcome(closed[0]["frames"], closed[0]["dropped"], bool(closed[0]["complete"]),
+                                            fault)
+                # Another client's recording began while ours was still being closed (status shows the
+                # newer one): ours is listed once its dataset is closed.
+                hidden_since = clock() if hidden_since is None else hidden_since
+                if status["recording"] is not None and clock() - hidden_since < HIDDEN_CLOSE_S:
+                    continue
                 return RecordingOutcome(None, 0, False, fault or f"the daemon no longer knows this recording; {kept}")
 
 
