@@ -199,7 +199,8 @@ class ControlLoop:
     def status(self) -> LoopStatus:
         rate, lateness, total = self._timing.summary()
         # In this order: an ending recording joins _closing before _recording is cleared, and a finisher sets
-        # _last_recording before it leaves _closing, so a recording is always in one of the three.
+        # _last_recording and _recent before it leaves _closing, so a recording is always in one of the four
+        # (shown: the running one, else the newest closing; last_recording: the one that ended last).
         recording, closing = self._recording, self._closing
         shown = (recording.status() if recording is not None
                  else closing[-1][1].status(closing=True) if closing else None)
@@ -545,9 +546,10 @@ class ControlLoop:
         draws the next planner seed, so a reset here as well made episode e of `dnctl eval` draw seed e + 1.)"""
         if self._target is not None:
             policy.set_target(self._target)
+        if self._mode is Mode.CONTROL:
+            policy.reset()  # before it is installed: one that fails leaves the running policy and its status
         self._control_policy, self._model = policy, info
         if self._mode is Mode.CONTROL:
-            policy.reset()
             self._policy = policy
         self._emit(ModelLoaded(info.path, info.horizon))
 

@@ -204,8 +204,9 @@ class RecordingFactory:
         directory = Path(out_dir) if out_dir else self.default_dir
         try:
             directory.mkdir(parents=True, exist_ok=True)
-        except PermissionError:
-            raise _not_writable(directory.parent if not directory.exists() else directory) from None
+        except PermissionError:  # name the directory that refused: the nearest one that exists
+            refused = next(parent for parent in directory.parents if parent.exists())
+            raise _not_writable(refused) from None
         if not os.access(directory, os.W_OK | os.X_OK):
             raise _not_writable(directory)
         path = dataset_path(directory, self._source)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections import OrderedDict
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import zmq
 
@@ -21,9 +21,18 @@ log = logging.getLogger("dnctl.server")
 
 POLL_MS = 100
 # Replies kept for a retried request (retry_key): as many as a few clients' retries can need, each small
-# (a capture_target PNG is not kept: its retry is harmless, and it would hold megabytes).
+# (a capture_target PNG is not kept: its retry is harmless, and it would hold megabytes). status changes
+# nothing, so it is not kept either: pollers would push out the replies that matter.
 RETRY_REPLIES = 64
 RETRY_REPLY_MAX_BYTES = 64 * 1024
+NOT_KEPT = frozenset({"status"})
+
+
+class _Ran(NamedTuple):
+    """A request that ran, kept under its retry_key."""
+
+    cmd: str
+    result: dict
 
 
 def bind_command_socket(context: zmq.Context, endpoint: str, max_message_bytes: int, curve=None) -> zmq.Socket:
@@ -55,8 +64,8 @@ class CommandServer:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="dnctl-commands", daemon=True)
         self.error: Optional[BaseException] = None  # what ended the thread before stop(), if anything
-        # retry_key -> (cmd, result) of requests that ran, newest last: a retried copy is not run again
-        self._ran: OrderedDict[str, tuple[str, dict]] = OrderedDict()
+        # retry_key -> a request that ran, newest last: a retried copy is not run again
+        self._ran: OrderedDict[str, _Ran] = OrderedDict()
 
     def start(self) -> "CommandServer":
         self._thread.start()
@@ -101,41 +110,33 @@ class CommandServer:
 
     def handle(self, data: bytes) -> bytes:
         """One request's bytes -> one reply's bytes. Never raises."""
-        cmd = request_id = None
+        cmd = request_id = keep = None
         try:
             request = decode_request(data, self._commands)
             cmd, request_id = request.cmd, request.id
             ran = self._ran.get(request.retry_key) if request.retry_key is not None else None
-            if ran is not None and ran[0] == cmd:  # a copy of a request that ran: its reply, not a second run
-                reply = Reply.success(request, ran[1])
+            if ran is not None and ran.cmd == cmd:  # a copy of a request that ran: its reply, not a second run
+                reply = Reply.success(request, ran.result)
             else:
                 reply = Reply.success(request, self._handlers[cmd](request.args))
-                self._remember(request.retry_key, reply)
+                keep = request.retry_key if cmd not in NOT_KEPT else None
         except ProtocolError as error:  # ModeError included: refused with its own code
             reply = Reply.failure(error.code, error.message, cmd=cmd or error.cmd,
                                   id=request_id if request_id is not None else error.id)
         except Exception as error:
             reply = Reply.failure(*self._classify(error), cmd=cmd, id=request_id)
         try:
-            return pack(reply.to_wire())
+            packed = pack(reply.to_wire())
         except Exception as error:  # a result that msgpack cannot carry is a bug: still answer
             log.exception("reply to %s could not be encoded", reply.cmd)
             return pack(Reply.failure(ErrorCode.INTERNAL, f"reply could not be encoded: {error}",
                                       cmd=reply.cmd, id=reply.id).to_wire())
-
-    def _remember(self, retry_key: Optional[str], reply: Reply) -> None:
-        """Keep a reply that ran, for a copy of its request (only successes: a refusal ran nothing, and its
-        retry is decided again)."""
-        if retry_key is None:
-            return
-        try:
-            size = len(pack(reply.result))
-        except Exception:  # answered as INTERNAL by handle(); nothing worth keeping
-            return
-        if size <= RETRY_REPLY_MAX_BYTES:
-            self._ran[retry_key] = (reply.cmd, reply.result)
+        # Only successes are kept: a refusal ran nothing, and its retry is decided again.
+        if keep is not None and len(packed) <= RETRY_REPLY_MAX_BYTES:
+            self._ran[keep] = _Ran(cmd, reply.result)
             while len(self._ran) > RETRY_REPLIES:
                 self._ran.popitem(last=False)
+        return packed
 
     def _classify(self, error: Exception) -> tuple[str, str]:
         for kind, mapped in self._error_codes:

@@ -170,3 +170,40 @@ def test_a_request_retried_while_its_first_copy_waits_runs_once(tmp_path):
         server.stop()
         context.term()
     assert len(runs) == 2, runs  # control once (its copies answered from the first run), then status
+
+
+def test_a_daemon_from_before_retry_key_is_asked_again_without_it(tmp_path):
+    # An installed daemon older than the client refuses the key as an unknown top-level key, unread.
+    import msgpack
+
+    context = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/command.sock"
+    socket = context.socket(zmq.REP)
+    socket.bind(endpoint)
+    seen = []
+
+    def old_daemon():
+        for _ in range(3):
+            message = msgpack.unpackb(socket.recv())
+            seen.append(sorted(message))
+            if "retry_key" in message:
+                reply = {"v": 1, "ok": False, "cmd": message["cmd"], "id": message.get("id"), "error": {
+                    "code": "bad_message",
+                    "message": "unknown top-level key 'retry_key' (allowed: v, cmd, args, id)"}}
+            else:
+                reply = {"v": 1, "ok": True, "cmd": message["cmd"], "id": message.get("id"), "result": {"mode": "IDLE"}}
+            socket.send(msgpack.packb(reply))
+
+    server = threading.Thread(target=old_daemon)
+    server.start()
+    client = Client(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/t.sock"), context=context,
+                    timeout_s=2.0, attempts=1)
+    try:
+        assert client.call("stop") == {"mode": "IDLE"}
+        assert client.call("control") == {"mode": "IDLE"}  # no key from then on
+    finally:
+        server.join(5)
+        client.close()
+        socket.close(linger=0)
+        context.term()
+    assert seen == [["cmd", "id", "retry_key", "v"], ["cmd", "id", "v"], ["cmd", "id", "v"]]

@@ -142,3 +142,18 @@ def test_a_refused_episode_start_leaves_nothing_of_ours_to_stop():
     with pytest.raises(KeyboardInterrupt):
         steps._start_episode(lambda: (_ for _ in ()).throw(KeyboardInterrupt))
     assert steps.episode_running  # interrupted while asking: it may have started, so it is stopped
+
+
+def test_a_target_stored_without_control_starting_leaves_nothing_of_ours_to_stop():
+    # Another client's RECORD began between the settle and set_target: the daemon stores the target but does
+    # not control; the experiment must not then stop that recording.
+    from tools.control_run import ControlRunError, switch_target
+
+    class RecordingElsewhere(ScriptedDaemon):
+        def call(self, cmd, **args):
+            return {"pixels": 10, "control": False, "mode": "RECORD"} if cmd == "set_target" else super().call(cmd)
+
+    steps = DaemonSteps(RecordingElsewhere([(0.0, 0.0)]), telemetry=None)
+    with pytest.raises(ControlRunError, match="control did not start"):
+        steps._start_episode(lambda: switch_target(steps.client, None, b"png"))
+    assert not steps.episode_running

@@ -228,3 +228,26 @@ def test_a_retry_key_that_is_not_a_string_of_16_to_64_characters_is_refused(key)
     error = refused(request(cmd="status", id=3, retry_key=key))
     assert error.code == ErrorCode.BAD_MESSAGE and "retry_key must be a string of 16 to 64" in error.message
     assert error.id == 3
+
+
+def test_status_large_replies_and_another_command_under_the_same_key_are_not_answered_from_the_cache():
+    from daemon.server import RETRY_REPLY_MAX_BYTES, CommandServer
+
+    runs = []
+
+    def handler(args):
+        runs.append(args)
+        return {"png": b"\0" * (RETRY_REPLY_MAX_BYTES + 1)} if len(runs) == 3 else {"n": len(runs)}
+
+    server = CommandServer(None, {name: handler for name in COMMANDS}, COMMANDS, ())
+    status = request(cmd="status", retry_key="s" * 16)
+    server.handle(status)
+    server.handle(status)  # status changes nothing: not kept, so pollers cannot push the others out
+    assert len(runs) == 2
+    big = request(cmd="capture_target", retry_key="b" * 16)
+    server.handle(big)
+    server.handle(big)  # over RETRY_REPLY_MAX_BYTES: not kept, runs again
+    assert len(runs) == 4
+    server.handle(request(cmd="stop", retry_key="c" * 16))
+    reply = msgpack.unpackb(server.handle(request(cmd="control", retry_key="c" * 16)))
+    assert len(runs) == 6 and reply["result"] == {"n": 6}  # the key of a stop does not answer a control

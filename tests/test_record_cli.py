@@ -118,7 +118,10 @@ def test_a_recording_hidden_behind_another_for_longer_than_a_close_takes_is_give
     client = StatusClient(*[status(100, recording=theirs)] * 100)
     done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "no longer knows this recording" in done.fault
-    assert len(client._statuses) > 100 - HIDDEN_CLOSE_S  # gave up after about HIDDEN_CLOSE_S of polls
+    polls = 100 - len(client._statuses)
+    # it waited (several polls, not the first one's verdict), and gave up within its bound: the clock moves
+    # 3 s per reading, so HIDDEN_CLOSE_S passes within HIDDEN_CLOSE_S / 3 polls
+    assert 2 <= polls <= HIDDEN_CLOSE_S / 3
 
 
 def test_a_recording_the_disk_ended_says_why(capsys):

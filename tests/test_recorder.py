@@ -258,3 +258,20 @@ def test_a_directory_the_daemon_cannot_write_is_refused_naming_its_user_and_the_
     user, group = pwd.getpwuid(os.geteuid()).pw_name, grp.getgrgid(os.getegid()).gr_name
     assert f"not writable by the daemon, which runs as user {user}" in message
     assert f"`chgrp {group} {tmp_path / 'mine'} && chmod g+rwxs {tmp_path / 'mine'}`" in message
+
+
+def test_a_directory_that_cannot_be_made_names_the_nearest_one_that_exists(tmp_path, monkeypatch):
+    import pathlib
+    from types import SimpleNamespace
+
+    from daemon.recording import RecordingFactory
+
+    def refuse(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    loop = SimpleNamespace(clock=SimpleNamespace(is_virtual=True))
+    factory = RecordingFactory(load_config(None, []), loop, "sim")
+    monkeypatch.setattr(pathlib.Path, "mkdir", refuse)
+    with pytest.raises(PermissionError) as refused:
+        factory.create(1.0, str(tmp_path / "a" / "b" / "c"))
+    assert refused.value.filename == str(tmp_path) and "chgrp" in str(refused.value)

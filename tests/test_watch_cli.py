@@ -79,7 +79,8 @@ def test_a_restarted_daemon_restarts_the_view_instead_of_mixing_two_daemons_cycl
     now[0] += 10.0  # killed; systemd starts a new one, which numbers its cycles from 0
     view.add("cycle", {**CYCLE, "index": 0})
     assert view.restarted and view.rate() is None  # not (0 - 5000) / 10 s
-    view.restart({**STATUS, "pid": 11, "clock": "lockstep"})
+    view.restart({**STATUS, "pid": 11, "clock": "lockstep", "rate_hz": 1.0})
+    assert view.silence_s == 3.0  # the new daemon's rate
     for k in range(1, 30):
         now[0] += 1 / 30
         view.add("cycle", {**CYCLE, "index": k})

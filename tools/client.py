@@ -49,16 +49,16 @@ def _size(count: int) -> str:
     return f"{count / 2**20:.1f} MiB" if count >= 2**20 else f"{count / 1024:.0f} KiB"
 
 
-def _unreachable_socket(path: str) -> Optional[str]:
-    """Why this user cannot reach the daemon's ipc socket ``path``: "missing" when there is none, a sentence
-    when it is there but closed to us (a socket must be writable to connect; the unit's runtime directory
-    is open to the daemon's group only), None when it can be tried."""
+def _closed_to_us(path: str) -> Optional[str]:
+    """Why this user cannot reach the daemon's ipc socket ``path`` though it may be there (a socket must be
+    writable to connect; the unit's runtime directory is open to the daemon's group only); None when it can
+    be tried, or is simply missing."""
     try:
         os.stat(path)
     except PermissionError:
         denied = os.path.dirname(path)  # the directory cannot be searched
-    except OSError:  # no such file, or a file where a directory of the path should be
-        return "missing"
+    except OSError:  # no such file, or a file where a directory of the path should be: not a permission
+        return None
     else:
         if os.access(path, os.W_OK):
             return None
@@ -97,6 +97,7 @@ class Client:
         self._context = context or zmq.Context.instance()
         self._socket: Optional[zmq.Socket] = None
         self._next_id = 0
+        self._retry_keys = True  # off once a daemon from before retry_key refuses it
         self.retries = 0  # attempts that timed out and were retried on a new socket
 
     @classmethod
@@ -158,11 +159,11 @@ class Client:
                                   "Send a smaller PNG, or raise the limit in the daemon's config and restart it")
         path = _ipc_path(self.endpoints.command)
         if path is not None:
-            unreachable = _unreachable_socket(path)
-            if unreachable == "missing":
+            closed = _closed_to_us(path)
+            if closed is not None:
+                raise DaemonUnavailable(closed)
+            if not os.path.exists(path):
                 raise self._unavailable(f"{path} does not exist")
-            if unreachable is not None:
-                raise DaemonUnavailable(unreachable)
         local = self._local_dir()
         if local is not None and runtime_lock.left_behind(local):
             # a killed daemon's socket file beside its unheld lock: nobody can answer, no retries
@@ -188,8 +189,15 @@ class Client:
         self._next_id += 1
         # Every copy of this request that a retry sends carries the same key: a copy that reaches the daemon
         # after one that ran (queued behind a slow command) is answered with that one's reply, not run again.
-        data = protocol.encode_request(cmd, args, request_id=self._next_id, retry_key=secrets.token_hex(16))
+        # status changes nothing and needs none.
+        keyed = self._retry_keys and cmd != "status"
+        data = protocol.encode_request(cmd, args, request_id=self._next_id,
+                                       retry_key=secrets.token_hex(16) if keyed else None)
         reply = self.request(data, timeout_s=max(self._timeout_s, SLOW_COMMANDS.get(cmd, 0.0)))
+        if keyed and not reply.ok and reply.error.code == protocol.ErrorCode.BAD_MESSAGE \
+                and "'retry_key'" in reply.error.message:
+            self._retry_keys = False  # a daemon from before retry_key: it refused the request unread
+            return self.call(cmd, **args)
         if not reply.ok:
             raise CommandFailed(reply.error.code, reply.error.message)
         return reply.result

@@ -260,16 +260,18 @@ def cmd_watch(args) -> int:
     clear, every = ("\x1b[H\x1b[2J", 0.25) if sys.stdout.isatty() else ("\n", 1.0)
     with client, Telemetry.from_config(config, topics=(b"cycle", b"event")) as telemetry:
         try:
-            last_draw = 0.0
+            last_draw = asked = 0.0
             while (deadline is None or time.monotonic() < deadline) and view.stopped is None:
                 item = telemetry.receive(0.25)
                 if item is not None:
                     view.add(*item)
-                if view.restarted:  # another daemon now (systemd restarted it): its devices, clock, rate
+                # another daemon now (systemd restarted it): its devices, clock, rate
+                if view.restarted and time.monotonic() - asked > 1.0:
+                    asked = time.monotonic()
                     try:
                         view.restart(client.call("status"))
                     except DnctlError:
-                        pass  # not answering yet: asked again after the next message
+                        pass  # not answering yet: asked again in a second (the view meanwhile says silence)
                 if time.monotonic() - last_draw > every or view.stopped is not None:
                     last_draw = time.monotonic()
                     sys.stdout.write(clear + view.render() + "\n")
@@ -300,10 +302,11 @@ class WatchView:
     def restart(self, status: dict) -> None:
         """Follow a daemon that started since (a new pid): its status, and windows of its own cycles only
         (a rate over two daemons' cycle numbers means nothing)."""
-        self.status, self.restarted = status, False
+        self.status, self.restarted, self.cycle = status, False, None
         self.arrivals.clear()
         self.latency.clear()
         self.warnings = list(status.get("warnings", ()))
+        self.silence_s = max(1.5, 3.0 / float(status["rate_hz"]))
         self.events.append(f"{'':>8}  {'(restarted)':<16} pid {status.get('pid')}")
 
     def add(self, topic: str, message: dict) -> None:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from tools.argtypes import positive_float, positive_int
-from tools.eval_figures import episode_figure, rate_figure, save_mask
+from tools.eval_figures import RatePanels, episode_figure, rate_figure, save_mask
 from tools.eval_methods import METHODS, NO_OPTIMIZATION, check_model_identity, existing_model_path, policy_for, \
     with_model_perception
 from tools.eval_scenes import EPISODE_SEED, TARGETS, EvalError, EvalTarget, render_target, scene_config
@@ -97,14 +97,15 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
             method = SHOWN_METHOD if SHOWN_METHOD in options.methods else options.methods[0]
             episode_figure(out / f"episode_{scene}_{target.name}.png",
                            f"{scene} {target.name}, T = {horizon}, {METHODS[method].label}, episode 0",
-                           results[(scene, target.name, horizon, method)].traces[0], _tau_max(base, scene))
+                           results[Setting(scene, target.name, horizon, method)].traces[0], _tau_max(base, scene))
         if per_figure:
             rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods)
     summary = EvalSummary(options=options, frames_per_episode=cycles, scenes=scenes,
                           perception={scene: bases[scene].perception for scene in options.scenes},
                           checks=checks(scenes))
     np.savez_compressed(out / "chamfers.npz", **{  # every frame's chamfer, (episodes, frames) per setting
-        "_".join(str(part) for part in key): np.stack(result.chamfer) for key, result in results.items()})
+        "_".join(str(part) for part in dataclasses.astuple(setting)): np.stack(result.chamfer)
+        for setting, result in results.items()})
     (out / "summary.json").write_text(json.dumps(dataclasses.asdict(summary), indent=1, sort_keys=False))
     (out / "table.md").write_text(table(summary))
     return summary
@@ -135,8 +136,9 @@ def _check_models(models: Path, options: EvalOptions) -> None:
             check_model_identity(path, read_metadata(path), scene, horizon)
 
 
-def _run_plan(bases, plan, masks, options: EvalOptions, cycles: int, show_progress: bool) -> dict[tuple, SettingResult]:
-    """Every setting's episodes, keyed by ``dataclasses.astuple(setting)``, under one progress bar."""
+def _run_plan(bases, plan, masks, options: EvalOptions, cycles: int,
+              show_progress: bool) -> dict[Setting, SettingResult]:
+    """Every setting's episodes, by setting, under one progress bar."""
     from tqdm import tqdm
 
     results = {}
@@ -145,31 +147,31 @@ def _run_plan(bases, plan, masks, options: EvalOptions, cycles: int, show_progre
         for scene, target, setting in plan:
             horizon = "" if setting.horizon is None else f" T={setting.horizon}"  # No Optimization has none
             progress.set_postfix_str(f"{scene} {target.name}{horizon} {setting.method}", refresh=False)
-            results[dataclasses.astuple(setting)] = run_setting(bases[scene], setting, masks[(scene, target.name)],
-                                                                options.episodes, cycles, Path(options.models),
-                                                                progress)
+            results[setting] = run_setting(bases[scene], setting, masks[(scene, target.name)], options.episodes,
+                                           cycles, Path(options.models), progress)
     return results
 
 
-def _summarise_target(scene: str, target: EvalTarget, results: dict[tuple, SettingResult], options: EvalOptions):
-    """(TargetSummary, the rate figure's entry: (grid, th10, {horizon: {method: curve}}, No Optimization's))."""
-    reference_result = results[(scene, target.name, None, NO_OPTIMIZATION)]
+def _summarise_target(scene: str, target: EvalTarget, results: dict[Setting, SettingResult],
+                      options: EvalOptions) -> tuple[TargetSummary, RatePanels]:
+    """The target's summary and its row of the rate figure."""
+    reference_result = results[Setting(scene, target.name, None, NO_OPTIMIZATION)]
     reference_frames = np.concatenate(reference_result.chamfer)
     threshold = th10(reference_frames)
-    grid = rate_grid([np.concatenate(r.chamfer) for k, r in results.items() if k[:2] == (scene, target.name)],
-                     RATE_POINTS)
+    grid = rate_grid([np.concatenate(r.chamfer) for s, r in results.items()
+                      if (s.scene, s.target) == (scene, target.name)], RATE_POINTS)
     horizons: dict[int, dict[str, SettingSummary]] = {}
     curves: dict[int, dict[str, np.ndarray]] = {}
     for horizon in options.horizons:
         for method in options.methods:
-            result = results[(scene, target.name, horizon, method)]
+            result = results[Setting(scene, target.name, horizon, method)]
             horizons.setdefault(horizon, {})[method] = setting_summary(result, threshold, reference_frames, grid)
             curves.setdefault(horizon, {})[method] = rate(np.concatenate(result.chamfer), grid)
     summary = TargetSummary(description=target.description, pose=target.pose, holdable=target.holdable,
                             th10=threshold,
                             no_optimization=setting_summary(reference_result, threshold, reference_frames, grid),
                             horizons=horizons)
-    return summary, (grid, threshold, curves, rate(reference_frames, grid))
+    return summary, RatePanels(grid, threshold, curves, rate(reference_frames, grid))
 
 
 def run_setting(base, setting: Setting, target_mask: np.ndarray, episodes: int, cycles: int, models: Path,

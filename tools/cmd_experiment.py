@@ -92,14 +92,16 @@ class DaemonSteps:
         self.episode_running = False
 
     def _start_episode(self, start: Callable[[], object]) -> object:
-        """``start()`` (the request that starts an episode) with ``episode_running`` set; a refusal leaves it
-        unset (the daemon runs nothing of ours)."""
+        """``start()`` (the request that starts an episode) with ``episode_running`` set; a refusal, or a
+        target stored without control starting (another client's RECORD came first), leaves it unset: the
+        daemon runs nothing of ours."""
         from tools.client import CommandFailed
+        from tools.control_run import ControlRunError
 
         self.episode_running = True
         try:
             return start()
-        except CommandFailed:
+        except (CommandFailed, ControlRunError):
             self.episode_running = False
             raise
 
@@ -211,8 +213,8 @@ class Finished:
     """The episodes finished so far, their files whole: No Optimization recordings (paths) and CONTROL runs
     by (model, method). Filled as the experiment goes, so that one that stops still says what it has."""
 
-    baseline: list = field(default_factory=list)
-    runs: dict = field(default_factory=dict)
+    baseline: list[str] = field(default_factory=list)
+    runs: dict[tuple[Path, str], list[Path]] = field(default_factory=dict)
 
     def describe(self, out: Path) -> str:
         controlled = sum(len(dirs) for dirs in self.runs.values())
@@ -233,6 +235,9 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path,
     episodes = args.episodes
     for model in models:  # every model checked against the hardware before any episode
         daemon.load(model, methods[0])
+    # Ours (the CONTROL runs are written into it); the daemon makes baseline/ inside, so under systemd it
+    # must be the daemon's group's too (docs/install.md), as the first recording's refusal would say.
+    out.mkdir(parents=True, exist_ok=True)
     baseline_paths, runs = finished.baseline, finished.runs
     with tqdm(total=episodes * (1 + len(models) * len(methods)), desc="episodes", unit="ep", file=sys.stderr,
               dynamic_ncols=True) as bar:

@@ -3,6 +3,7 @@ and the target images."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Mapping, NamedTuple
 
 import numpy as np
 
@@ -11,8 +12,18 @@ from tools.eval_methods import METHODS, NO_OPTIMIZATION
 from tools.rate_metrics import draw_rates
 
 
-def rate_figure(path: Path, scene: str, per_target: dict, horizons, methods) -> None:
-    """per_target: target name -> (grid, th10, {horizon: {method: curve}}, no-optimisation curve)."""
+class RatePanels(NamedTuple):
+    """One target's row of the rate figure: the thresholds (px), th10, each setting's Rate curve over the
+    grid by curves[horizon][method], and No Optimization's."""
+
+    grid: np.ndarray
+    th10: float
+    curves: Mapping[int, Mapping[str, np.ndarray]]
+    reference: np.ndarray
+
+
+def rate_figure(path: Path, scene: str, per_target: Mapping[str, RatePanels], horizons, methods) -> None:
+    """A row per target, a column per horizon, a curve per method and No Optimization's."""
     plt = headless_pyplot()
     rows, cols = len(per_target), len(horizons)
     figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)

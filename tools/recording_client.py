@@ -58,10 +58,11 @@ def _our_running_recording(status: dict, minutes: float, out_dir: str, other: Op
 
 
 def start_recording(client, minutes: float, out_dir: str, other: Optional[str] = None) -> tuple[str, int]:
-    """(path, frames) of the recording that ``record`` started. A retried request whose first reply was
-    lost is refused (bad_state, not IDLE) while the recording its first copy started runs: followed when
-    the running recording can be ours (``_our_running_recording``; ``other``: the recording that ran before
-    we asked), else the refusal stands (it is another's)."""
+    """(path, frames) of the recording that ``record`` started. A retried request whose first copy ran is
+    answered from that run (retry_key, tools.client). Where the daemon does not have that reply (an older
+    daemon, or one restarted in between) the retry is refused (bad_state, not IDLE) while the recording its
+    first copy started runs: followed when the running recording can be ours (``_our_running_recording``;
+    ``other``: the recording that ran before we asked), else the refusal stands (it is another's)."""
     from tools.client import CommandFailed
 
     retries = client.retries
