@@ -50,7 +50,7 @@ from daemon.mailbox import Mailbox
 from daemon.overruns import OverrunReporter
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
-from daemon.recording import RecordingResult, RecordSession
+from daemon.recording import RecordingLedger, RecordSession
 from daemon.records import (
     FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
     ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow, back_to_idle_hint,
@@ -67,9 +67,6 @@ log = logging.getLogger("dnctl.loop")
 FRAME_MARGIN_S = 0.001
 # A cycle that found the frame it already had moves the schedule this much later (the module docstring).
 REPHASE_S = 0.002
-# status keeps this many closed recordings (recent_recordings): a client that lost its events finds its own
-# there even after others have ended since.
-RECENT_RECORDINGS = 8
 # reset_fault may block the control thread this long (a camera's first frame can take 10 s, motor reboots
 # seconds) before the heartbeat, and with it the systemd watchdog, counts the loop as stalled.
 RESET_FAULT_MAX_S = 30.0
@@ -113,13 +110,7 @@ class ControlLoop:
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._timing = TimingWindow()
         self._finishers: list[threading.Thread] = []
-        # Ended recordings whose datasets are still being closed, oldest first, each with its end order;
-        # replaced whole (status reads it from other threads), changed under _closing_lock.
-        self._closing: tuple[tuple[int, RecordSession], ...] = ()
-        self._closing_lock = threading.Lock()
-        self._ended = 0  # recordings ended so far: the end order of the next
-        self._last_order = 0  # the end order of _last_recording: an older one closing later does not replace it
-        self._recent: tuple[RecordingResult, ...] = ()  # closed recordings, the last closed first
+        self._ledger = RecordingLedger()  # the recordings ended: closing, closed
         self._mode = Mode.IDLE
         self._fault: Optional[str] = None
         # Per mode: the cycle, and what follows the motor write (RECORD hands the frame to the writer).
@@ -134,7 +125,6 @@ class ControlLoop:
         self._control_policy: Optional[ControlPolicy] = None
         self._model: Optional[ModelInfo] = None
         self._recording: Optional[RecordSession] = None
-        self._last_recording: Optional[RecordingResult] = None
         self._target: Optional[np.ndarray] = None
         self._frame = None
         self._percept = None
@@ -198,19 +188,18 @@ class ControlLoop:
 
     def status(self) -> LoopStatus:
         rate, lateness, total = self._timing.summary()
-        # In this order: an ending recording joins _closing before _recording is cleared, and a finisher sets
-        # _last_recording and _recent before it leaves _closing, so a recording is always in one of the four
-        # (shown: the running one, else the newest closing; last_recording: the one that ended last).
-        recording, closing = self._recording, self._closing
+        # In this order: an ending recording is in the ledger before _recording is cleared, and the ledger
+        # lists it as closed before it stops listing it as closing (RecordingLedger).
+        recording, closing = self._recording, self._ledger.closing()
         shown = (recording.status() if recording is not None
-                 else closing[-1][1].status(closing=True) if closing else None)
+                 else closing.status(closing=True) if closing is not None else None)
         return LoopStatus(
             mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
             overruns=self._overruns, repeated_frames=self._repeated_frames, measured_hz=rate,
             lateness_ms_p99=lateness, cycle_ms_p99=total, steal_s=steal_s() - self._steal_at_open,
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=shown,
-            last_recording=self._last_recording, recent_recordings=self._recent, state=self._state,
+            last_recording=self._ledger.last, recent_recordings=self._ledger.recent, state=self._state,
             camera_diagnostics=self._camera.diagnostics(), motors_diagnostics=self._motors.diagnostics(),
             warnings=self._health.current)
 
@@ -492,10 +481,7 @@ class ControlLoop:
 
     def _end_recording(self, complete: bool, asynchronous: bool, next_mode: Optional[Mode] = Mode.IDLE) -> None:
         session = self._recording
-        self._ended += 1
-        order = self._ended
-        with self._closing_lock:  # status shows it as closing from now on, through the torque off below
-            self._closing = self._closing + ((order, session),)
+        order = self._ledger.ended(session)  # status shows it as closing from now on, through the torque off
         self._recording = None
         try:
             if next_mode is not None:
@@ -510,11 +496,7 @@ class ControlLoop:
             if asynchronous:
                 normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
             result, summary = session.close(complete)
-            with self._closing_lock:
-                if order > self._last_order:
-                    self._last_recording, self._last_order = result, order
-                self._recent = (result,) + self._recent[:RECENT_RECORDINGS - 1]
-                self._closing = tuple(entry for entry in self._closing if entry[1] is not session)
+            self._ledger.closed(order, session, result)
             self.post_event(RecordDone(session.path, result.frames, session.total, result.dropped, complete,
                                        dataclasses.asdict(summary)))
 

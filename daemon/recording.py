@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import threading
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -154,6 +155,49 @@ def _not_writable(directory: Path) -> PermissionError:
                                          f"the daemon's group (`chgrp {group} {directory} && chmod g+rwxs "
                                          f"{directory}`), or leave out the directory for the daemon's own",
                            str(directory))
+
+
+# status keeps this many closed recordings (recent_recordings): a client that lost its events finds its own
+# there even after others have ended since.
+RECENT_RECORDINGS = 8
+
+
+class RecordingLedger:
+    """The recordings that have ended, for status: those whose datasets are still being closed, the one that
+    ended last once closed (``last``), and the last RECENT_RECORDINGS closed, the last closed first
+    (``recent``). The control thread ends recordings, finisher threads close them, the command thread
+    reads status: each change happens under one lock and replaces what it changes whole, so a reader
+    without the lock sees before or after, never between. A recording is listed as closed before it stops
+    being listed as closing."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._closing: tuple[tuple[int, RecordSession], ...] = ()  # (end order, session), oldest first
+        self._ended = 0
+        self._last_order = 0  # the end order of ``last``: an older one closing later does not replace it
+        self.last: Optional[RecordingResult] = None
+        self.recent: tuple[RecordingResult, ...] = ()
+
+    def ended(self, session: RecordSession) -> int:
+        """``session`` has ended and is being closed; returns its end order (for ``closed``)."""
+        with self._lock:
+            self._ended += 1
+            self._closing = self._closing + ((self._ended, session),)
+            return self._ended
+
+    def closed(self, order: int, session: RecordSession, result: RecordingResult) -> None:
+        """``session``'s dataset is closed, with ``result``: ``last`` unless one that ended after it (a
+        higher ``order``) closed first."""
+        with self._lock:
+            if order > self._last_order:
+                self.last, self._last_order = result, order
+            self.recent = (result,) + self.recent[:RECENT_RECORDINGS - 1]
+            self._closing = tuple(entry for entry in self._closing if entry[1] is not session)
+
+    def closing(self) -> Optional[RecordSession]:
+        """The newest recording still being closed, or None."""
+        closing = self._closing
+        return closing[-1][1] if closing else None
 
 
 # How long a lockstep recording waits for room in the writer queue before it counts a drop.

@@ -41,7 +41,7 @@ class LoopStatus:
     model: Optional[ModelInfo]
     recording: Optional[RecordingStatus]
     last_recording: Optional[RecordingResult]
-    recent_recordings: tuple[RecordingResult, ...]  # the last closed first, up to loop.RECENT_RECORDINGS
+    recent_recordings: tuple[RecordingResult, ...]  # the last closed first, up to recording.RECENT_RECORDINGS
     state: Any
     camera_diagnostics: Any = None  # the backends' own health figures (Device.diagnostics), or None
     motors_diagnostics: Any = None

@@ -1008,3 +1008,22 @@ def test_lockstep_needs_simulated_devices():
     with pytest.raises(ConfigError, match="sim.clock"):
         make_clock(load_config(overrides=["sim.clock=lockstep", "motors.type=dynamixel"]))
     assert make_clock(load_config(overrides=["sim.clock=lockstep", "motors.type=fake", "camera.type=fake"])).is_virtual
+
+
+def test_the_recording_ledger_keeps_the_last_ended_and_the_recent_closed_in_order():
+    from daemon.recording import RECENT_RECORDINGS, RecordingLedger, RecordingResult
+
+    ledger = RecordingLedger()
+    a, b = object(), object()  # the sessions: the ledger only tells them apart
+    order_a, order_b = ledger.ended(a), ledger.ended(b)
+    assert ledger.closing() is b and ledger.last is None
+    ledger.closed(order_b, b, RecordingResult("/b", 3, 0, True))
+    assert ledger.closing() is a and ledger.last.path == "/b"
+    ledger.closed(order_a, a, RecordingResult("/a", 9, 0, False))  # older, closed later: not the last one
+    assert ledger.closing() is None and ledger.last.path == "/b"
+    assert [r.path for r in ledger.recent] == ["/a", "/b"]
+    for k in range(RECENT_RECORDINGS):
+        session = object()
+        ledger.closed(ledger.ended(session), session, RecordingResult(f"/{k}", 1, 0, True))
+    assert len(ledger.recent) == RECENT_RECORDINGS and ledger.recent[0].path == f"/{RECENT_RECORDINGS - 1}"
+    assert ledger.last.path == f"/{RECENT_RECORDINGS - 1}"
