@@ -29,6 +29,16 @@ class Interrupting:
         return getattr(self._socket, name)
 
 
+def stand_in_daemon(directory):
+    """(context, endpoint, REP socket bound at DIRECTORY/command.sock): a daemon's command socket, served
+    by the test itself."""
+    context = zmq.Context()
+    endpoint = f"ipc://{directory}/command.sock"
+    socket = context.socket(zmq.REP)
+    socket.bind(endpoint)
+    return context, endpoint, socket
+
+
 def test_a_call_interrupted_between_request_and_reply_leaves_the_client_usable(tmp_path):
     context = zmq.Context()
     server = context.socket(zmq.REP)
@@ -73,10 +83,7 @@ def test_a_call_interrupted_between_request_and_reply_leaves_the_client_usable(t
 
 
 def test_a_request_over_the_daemons_limit_is_refused_before_it_is_sent(tmp_path):
-    context = zmq.Context()
-    server = context.socket(zmq.REP)
-    endpoint = f"ipc://{tmp_path}/command.sock"
-    server.bind(endpoint)
+    context, endpoint, server = stand_in_daemon(tmp_path)
     try:
         client = Client(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/t.sock"), context=context,
                         timeout_s=0.5, attempts=1, max_message_bytes=1024)
@@ -122,10 +129,7 @@ def test_a_socket_closed_to_this_user_is_reported_as_a_permission_not_as_no_daem
     os.chmod(home, 0o755)
     runtime = home / "run"
     runtime.mkdir(mode=0o750)  # root:root, as /run/dnctl is dnctl:dnctl
-    context = zmq.Context()
-    server = context.socket(zmq.REP)
-    endpoint = f"ipc://{runtime}/command.sock"
-    server.bind(endpoint)
+    context, endpoint, server = stand_in_daemon(runtime)
     try:
         done = subprocess.run([sys.executable, "-c", CLOSED_SOCKET_CHILD, endpoint, f"ipc://{runtime}/t.sock"],
                               cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -146,10 +150,7 @@ def test_a_request_retried_while_its_first_copy_waits_runs_once(tmp_path):
     from daemon.protocol import COMMANDS
     from daemon.server import CommandServer
 
-    context = zmq.Context()
-    endpoint = f"ipc://{tmp_path}/command.sock"
-    socket = context.socket(zmq.REP)
-    socket.bind(endpoint)
+    context, endpoint, socket = stand_in_daemon(tmp_path)
     runs = []
 
     def control(args):
@@ -176,10 +177,7 @@ def test_a_daemon_from_before_retry_key_is_asked_again_without_it(tmp_path):
     # An installed daemon older than the client refuses the key as an unknown top-level key, unread.
     import msgpack
 
-    context = zmq.Context()
-    endpoint = f"ipc://{tmp_path}/command.sock"
-    socket = context.socket(zmq.REP)
-    socket.bind(endpoint)
+    context, endpoint, socket = stand_in_daemon(tmp_path)
     seen = []
 
     def old_daemon():
