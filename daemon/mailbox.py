@@ -31,7 +31,7 @@ class Mailbox:
     def post(self, action: Callable[[], T]) -> Future:
         """Queue ``action``; LoopBusy once closed."""
         if self._closed is not None:
-            raise LoopBusy(f"the daemon is {self._closed}: it takes no more commands")
+            raise self._refusal()
         future: Future = Future()
         self._queue.put((action, future))
         return future
@@ -43,9 +43,12 @@ class Mailbox:
         except (FutureTimeout, CancelledError):
             if future.cancel():
                 if self._closed is not None:
-                    raise LoopBusy(f"the daemon is {self._closed}: it takes no more commands") from None
+                    raise self._refusal() from None
                 raise LoopBusy(f"the control loop did not take the command within {timeout:g} s") from None
             return future.result()  # it started just now: wait for it to finish
+
+    def _refusal(self) -> LoopBusy:
+        return LoopBusy(f"the daemon is {self._closed}: it takes no more commands")
 
     def close(self, reason: str) -> None:
         """Any thread: take no more commands (``reason``, e.g. "stopping", goes into the refusal) and

@@ -109,8 +109,8 @@ class Daemon:
                 pass
         finally:
             notifier.notify("STOPPING=1")
-            self.request_stop("command server ended" if server is not None and server.error is not None
-                              else "control thread ended")
+            server_failed = server is not None and server.error is not None
+            self.request_stop("command server ended" if server_failed else "control thread ended")
             if loop is not None:  # commands from now on are refused at once, not after command_timeout_s
                 loop.mailbox.close("stopping")
             if control is not None:
@@ -133,7 +133,7 @@ class Daemon:
         if self._control_error is not None:
             log.error("the control thread failed: %r", self._control_error)
             return 1
-        if server is not None and server.error is not None:
+        if server_failed:
             log.error("the command server failed: %r; stopped so that systemd restarts the daemon", server.error)
             return 1
         log.info("stopped (%s), torque off", self._stop_reason)

@@ -378,61 +378,39 @@ def test_a_reset_fault_whose_disconnect_raises_keeps_fault_with_the_reason_and_t
 
 
 class SlowToReconnectCamera(FlakyCamera):
-    clock: LockstepClock  # set by the test: reopening the camera takes 0.3 s of it, 9 periods
+    clock: LockstepClock  # set by the test: each (re)opening takes 0.3 s of it, and fails while broken
 
     def _connect(self):
-        self.clock.advance(0.3)  # a camera's first frame takes time
-        super()._connect()
-
-
-def test_a_reset_fault_command_taken_by_a_cycle_counts_no_overruns():
-    # The daemon's way: the command reaches the loop through the mailbox, inside a cycle; the time spent
-    # reopening devices is on purpose, not missed deadlines. On the lockstep clock the count is exact.
-    clock = SlowToReconnectCamera.clock = LockstepClock()
-    loop, motors, sink = make_loop(clock=clock, camera_cls=SlowToReconnectCamera)
-    try:
-        with loop:
-            FlakyCamera.broken = True
-            loop.run(cycles=2)
-            assert loop.mode is Mode.FAULT
-            FlakyCamera.broken = False
-            reset = loop.mailbox.post(loop.reset_fault)
-            started = clock.now()
-            loop.run(cycles=3)
-            assert reset.result(0) is Mode.IDLE and loop.mode is Mode.IDLE
-            assert clock.now() - started >= 0.3  # the reconnect did take its time
-            assert loop.overruns == 0
-    finally:
-        FlakyCamera.broken = False
-
-
-class StillUnpluggedCamera(FlakyCamera):
-    clock: LockstepClock  # set by the test: while broken, each reopening takes 0.3 s of it, then fails
-
-    def _connect(self):
+        self.clock.advance(0.3)  # a camera's first frame takes time, and so does looking for a missing one
         if FlakyCamera.broken:
-            self.clock.advance(0.3)  # looking for a camera that is not there takes time too
             raise DeviceConnectionError("camera unplugged")
         super()._connect()
 
 
-def test_a_reset_fault_that_fails_counts_no_overruns_either():
-    # docs/protocol.md: the schedule restarts, so the reconnection counts no overruns. A failed one too:
-    # each retry against an unplugged device would otherwise add its seconds to `overruns`.
-    clock = StillUnpluggedCamera.clock = LockstepClock()
-    loop, motors, sink = make_loop(clock=clock, camera_cls=StillUnpluggedCamera)
+@pytest.mark.parametrize("still_unplugged", [False, True], ids=["reconnects", "still-unplugged"])
+def test_a_reset_fault_command_taken_by_a_cycle_counts_no_overruns(still_unplugged):
+    # The daemon's way: the command reaches the loop through the mailbox, inside a cycle; the time spent
+    # reopening devices is on purpose, not missed deadlines (docs/protocol.md: the schedule restarts), and
+    # so is a reconnect that fails: each retry against an unplugged device would otherwise add its seconds
+    # to `overruns`. On the lockstep clock the count is exact.
+    clock = SlowToReconnectCamera.clock = LockstepClock()
+    loop, motors, sink = make_loop(clock=clock, camera_cls=SlowToReconnectCamera)
     try:
         with loop:
             loop.run(cycles=2)
             FlakyCamera.broken = True
             loop.run(cycles=2)
             assert loop.mode is Mode.FAULT
-            for attempt in range(2):
+            FlakyCamera.broken = still_unplugged
+            for attempt in range(2 if still_unplugged else 1):
                 reset = loop.mailbox.post(loop.reset_fault)
                 started = clock.now()
                 loop.run(cycles=3)
-                assert reset.result(0) is Mode.FAULT and "unplugged" in loop.status().fault
-                assert clock.now() - started >= 0.3  # the failed reconnect did take its time
+                if still_unplugged:
+                    assert reset.result(0) is Mode.FAULT and "unplugged" in loop.status().fault
+                else:
+                    assert reset.result(0) is Mode.IDLE and loop.mode is Mode.IDLE
+                assert clock.now() - started >= 0.3  # the reconnect did take its time
             assert loop.overruns == 0
     finally:
         FlakyCamera.broken = False

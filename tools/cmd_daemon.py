@@ -286,27 +286,28 @@ class WatchView:
     them and follow the health events."""
 
     def __init__(self, status: dict, clock=time.monotonic):
-        self.status = status
         self.arrivals: deque = deque(maxlen=300)
         self.latency: deque = deque(maxlen=300)
-        self.cycle = None
         self.events: deque = deque(maxlen=6)
         self.stopped: Optional[str] = None  # the reason of the daemon's stopping event, once it came
-        self.restarted = False  # a new daemon publishes now: restart() with its status
-        self.warnings: list[str] = list(status.get("warnings", ()))
         self._clock = clock
         self._since = clock()  # the last cycle's arrival, or the start
+        self._follow(status)
+
+    def _follow(self, status: dict) -> None:
+        """Show the daemon ``status`` describes, from its own cycles only (a rate over two daemons' cycle
+        numbers means nothing)."""
+        self.status, self.cycle = status, None
+        self.restarted = False  # set when a new daemon publishes: restart() with its status
+        self.arrivals.clear()
+        self.latency.clear()
+        self.warnings: list[str] = list(status.get("warnings", ()))
         # A cycle comes every period in every mode: three periods (at least 1.5 s) without one is silence.
         self.silence_s = max(1.5, 3.0 / float(status["rate_hz"]))
 
     def restart(self, status: dict) -> None:
-        """Follow a daemon that started since (a new pid): its status, and windows of its own cycles only
-        (a rate over two daemons' cycle numbers means nothing)."""
-        self.status, self.restarted, self.cycle = status, False, None
-        self.arrivals.clear()
-        self.latency.clear()
-        self.warnings = list(status.get("warnings", ()))
-        self.silence_s = max(1.5, 3.0 / float(status["rate_hz"]))
+        """Follow a daemon that started since (a new pid)."""
+        self._follow(status)
         self.events.append(f"{'':>8}  {'(restarted)':<16} pid {status.get('pid')}")
 
     def add(self, topic: str, message: dict) -> None:
