@@ -69,13 +69,20 @@ def watchdog_interval() -> Optional[float]:
 
 
 class Watchdog:
-    """Sends WATCHDOG=1 every ``interval`` seconds while ``healthy()`` is true, on its own thread."""
+    """Sends WATCHDOG=1 every ``interval`` seconds while ``healthy()`` is true, on its own thread.
 
-    def __init__(self, notifier: Notifier, interval: float, healthy: Callable[[], bool]):
+    ``wait(seconds) -> bool`` is how the thread waits before each check: True means stop. The default is
+    the stop event's wait, so ``stop()`` ends a wait at once. A test injects its own (one that advances a
+    fake clock and returns True after so many checks) to see exactly which checks pinged and which were
+    withheld, without real time; ``stop()`` then just joins the thread, which ends when ``wait`` says so."""
+
+    def __init__(self, notifier: Notifier, interval: float, healthy: Callable[[], bool],
+                 wait: Optional[Callable[[float], bool]] = None):
         self._notifier = notifier
         self._interval = interval
         self._healthy = healthy
         self._stop = threading.Event()
+        self._wait = wait if wait is not None else self._stop.wait
         self._thread = threading.Thread(target=self._run, name="dnctl-watchdog", daemon=True)
         self.withheld = 0
 
@@ -89,7 +96,7 @@ class Watchdog:
 
     def _run(self) -> None:
         was_healthy = True
-        while not self._stop.wait(self._interval):
+        while not self._wait(self._interval):
             healthy = self._healthy()
             if healthy:
                 self._notifier.notify("WATCHDOG=1")

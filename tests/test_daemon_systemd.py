@@ -1,11 +1,14 @@
 """systemd integration with a fake NOTIFY_SOCKET (a datagram socket this test binds): READY=1 once
 serving, WATCHDOG=1 periodically while the loop is healthy, none while it is stalled (test hook), and the
-stall's missed slots skipped and counted, not caught up."""
+stall's missed slots skipped and counted, not caught up. Which checks ping and which are withheld, and the
+gaps that leaves, are asserted on the Watchdog with an injected wait (a fake clock): no wall-clock bound."""
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 import time
+from typing import Optional
 
 import numpy as np
 import pytest
@@ -17,7 +20,7 @@ from drivers.fake import FakeCamera
 from test_daemon_loop import make_loop
 from test_daemon_support import DaemonProcess, wait_until
 
-WATCHDOG_USEC = 300_000  # pings every 0.15 s
+WATCHDOG_USEC = 300_000  # pings every 0.075 s (a quarter: watchdog_interval)
 STALL_S = 1.5
 
 
@@ -70,69 +73,118 @@ def test_ready_once_serving_then_periodic_watchdog(notified):
     ready = listener.times("READY=1")[0]
     assert wait_until(lambda: len(listener.times("WATCHDOG=1")) >= 5, 10)
     pings = listener.times("WATCHDOG=1")
-    assert pings[0] > ready
-    gaps = np.diff(pings)
-    assert np.all(gaps < WATCHDOG_USEC / 1e6), "a ping within every WatchdogSec"
+    assert pings[0] > ready  # the watchdog starts once serving
+    # How far apart they are is the Watchdog's schedule, asserted on a fake clock below (the real gaps
+    # depend on the machine's load).
     assert any(m.startswith("STATUS=serving") for _, m in listener.messages)
+
+
+def receive_until(telemetry, messages: list, condition, timeout: float) -> bool:
+    """Append the cycle messages received to ``messages`` until ``condition(messages)``, or ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while not condition(messages):
+        if time.monotonic() > deadline:
+            return False
+        item = telemetry.receive(0.5)
+        if item is not None:
+            messages.append(item[1])
+    return True
+
+
+def stall_jump(messages: list) -> Optional[int]:
+    """The position in ``messages`` of the cycle whose deadline is followed by one at least 0.8 of the stall
+    later (the cycle that ran the stall), or None."""
+    times = np.array([m["time"] for m in messages])
+    (found,) = np.nonzero(np.diff(times) > 0.8 * STALL_S)
+    return int(found[0]) if found.size else None
 
 
 def test_no_watchdog_while_the_loop_is_stalled_and_missed_slots_are_skipped(notified):
     daemon, listener = notified
     assert wait_until(lambda: len(listener.times("WATCHDOG=1")) >= 3, 10)
     before = daemon.status()
+    cycles = []
     with daemon.telemetry(topics=(b"cycle",)) as telemetry:
         assert telemetry.receive(5.0) is not None
         with daemon.client() as client:
             assert client.call("debug_stall", seconds=STALL_S) == {}
-            asked = time.monotonic()
-            status_during = None
-            time.sleep(0.6)
-            status_during = client.call("status")  # answered by the server thread during the stall
-        cycles = []
-        while time.monotonic() < asked + STALL_S + 1.0:
-            item = telemetry.receive(0.5)
-            if item is not None:
-                cycles.append(item[1])
-    assert status_during["healthy"] is False
-    # No ping from shortly after the stall began (the health bound) until it ended.
+            # answered by the server thread during the stall (which starts when the loop takes the post)
+            assert wait_until(lambda: client.call("status")["healthy"] is False, 10), "never unhealthy"
+
+        def stalled_and_going_again(messages):  # the stall's cycle and ten after it
+            jump = stall_jump(messages)
+            return jump is not None and len(messages) > jump + 10
+
+        assert receive_until(telemetry, cycles, stalled_and_going_again, 30), "no stall seen in the telemetry"
+    jump = stall_jump(cycles)
+    # The stall began when the loop took the post, inside the cycle at cycles[jump] (after its lateness):
+    # no ping from the health bound after that (0.3 s, plus a ping interval and delivery) until it ended.
+    stalled_at = cycles[jump]["time"] + cycles[jump]["timing"]["lateness"] / 1e3
     pings = listener.times("WATCHDOG=1")
-    quiet = pings[(pings > asked + 0.3 + 0.15 + 0.1) & (pings < asked + STALL_S - 0.05)]
-    assert quiet.size == 0, f"WATCHDOG=1 sent while stalled at {quiet - asked}"
-    assert wait_until(lambda: listener.times("WATCHDOG=1").max() > asked + STALL_S, 5), "pings resume"
-    # The stall skipped ~45 slots: counted as overruns, and the loop did not run catch-up cycles.
-    after = daemon.status()
-    missed = after["overruns"] - before["overruns"]
-    assert 0.8 * STALL_S * 30 <= missed <= 1.2 * STALL_S * 30 + 3
+    quiet = pings[(pings > stalled_at + 0.3 + 0.15) & (pings < stalled_at + STALL_S - 0.05)]
+    assert quiet.size == 0, f"WATCHDOG=1 sent while stalled at {quiet - stalled_at}"
+    assert wait_until(lambda: listener.times("WATCHDOG=1").max() > stalled_at + STALL_S, 10), "pings resume"
+    # The stall skipped its ~45 slots: each skipped slot counted as an overrun, no catch-up cycles.
+    indices = np.array([m["index"] for m in cycles])
     times = np.array([m["time"] for m in cycles])
+    overruns = np.array([m["overruns"] for m in cycles])
+    assert np.all(np.diff(indices) == 1), "telemetry lost"
     jumps = np.diff(times) / (1 / 30)
+    assert np.allclose(np.round(jumps), jumps, atol=1e-3)  # every cycle on the schedule grid
+    slots = np.rint(jumps).astype(int)
     assert np.sum(jumps > 0.8 * STALL_S * 30) == 1  # one jump over the skipped slots ...
-    assert np.allclose(np.round(jumps), jumps, atol=1e-3)  # ... landing on the schedule grid
-    # and regular cycles before and after it (a loaded machine may skip a slot elsewhere: not a catch-up)
+    assert slots[jump] - 1 >= STALL_S * 30 - 1  # ... of at least the slots the stall covered (more under load)
+    # a cycle's record carries the overruns counted before it: each jump's skipped slots are in the next one
+    assert np.array_equal(np.diff(overruns), slots - 1), "a skipped slot not counted, or counted unskipped"
+    # regular cycles before and after it (a loaded machine may skip a slot elsewhere: not a catch-up)
     assert np.median(jumps) == pytest.approx(1.0, abs=1e-3)
-    assert after["healthy"] and after["mode"] == "IDLE"
+    assert wait_until(lambda: daemon.status()["healthy"], 10)
+    after = daemon.status()
+    assert after["overruns"] - before["overruns"] >= slots[jump] - 1 and after["mode"] == "IDLE"
+
+
+class FakeWaits:
+    """A Watchdog ``wait`` on a fake clock: each wait advances ``now`` by its seconds; after ``checks`` waits
+    it says stop, so the watchdog thread makes exactly that many health checks and ends by itself."""
+
+    def __init__(self, checks: int):
+        self.now = 0.0
+        self._left = checks
+
+    def wait(self, seconds: float) -> bool:
+        if self._left == 0:
+            return True
+        self._left -= 1
+        self.now += seconds
+        return False
 
 
 def test_one_withheld_ping_leaves_no_gap_as_long_as_watchdogsec(monkeypatch):
     # A short stall (past watchdog_stall_s, then over) withholds one ping; systemd kills the service when
-    # no ping comes for WatchdogSec, so that one gap must stay well inside it.
+    # no ping comes for WatchdogSec, so that one gap must stay well inside it: two intervals, half of it.
     watchdog_sec = 0.4
     monkeypatch.setenv("WATCHDOG_USEC", str(int(watchdog_sec * 1e6)))
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    interval = watchdog_interval()
+    fake = FakeWaits(checks=6)
     pings, checks = [], []
 
     class Recording:
         def notify(self, message):
-            pings.append(time.monotonic())
+            pings.append((fake.now, message))
 
     def healthy():
-        checks.append(None)
+        checks.append(fake.now)
         return len(checks) != 3  # the stall covers the third check only
 
-    watchdog = Watchdog(Recording(), watchdog_interval(), healthy).start()
-    time.sleep(6 * watchdog_sec)
+    watchdog = Watchdog(Recording(), interval, healthy, wait=fake.wait).start()
     watchdog.stop()
-    assert watchdog.withheld == 1
-    assert max(np.diff(pings)) < 0.75 * watchdog_sec
+    assert checks == pytest.approx([k * interval for k in range(1, 7)])  # one check per interval
+    assert [m for _, m in pings] == ["WATCHDOG=1"] * 5 and watchdog.withheld == 1
+    times = [t for t, _ in pings]
+    assert times == pytest.approx([k * interval for k in (1, 2, 4, 5, 6)])  # exactly the third withheld
+    gaps = np.diff([0.0] + times)
+    assert max(gaps) == pytest.approx(2 * interval) and 2 * interval == pytest.approx(watchdog_sec / 2)
 
 
 def test_watchdog_interval_follows_the_environment(monkeypatch):
@@ -148,20 +200,29 @@ def test_watchdog_interval_follows_the_environment(monkeypatch):
     assert watchdog_interval() is None
 
 
-def test_watchdog_thread_withholds_pings_when_unhealthy(tmp_path):
+def test_watchdog_thread_withholds_pings_when_unhealthy(tmp_path, caplog):
+    # Over the real notify socket, on a fake clock: healthy for checks 1-3, stalled for 4-8, healthy again.
     listener = NotifyListener(str(tmp_path / "n.sock"))
-    healthy = threading.Event()
-    healthy.set()
-    watchdog = Watchdog(Notifier(str(tmp_path / "n.sock")), 0.02, healthy.is_set).start()
+    notifier = Notifier(str(tmp_path / "n.sock"))
+    fake = FakeWaits(checks=10)
+    checks = []
+
+    def healthy():
+        checks.append(fake.now)
+        return not 4 <= len(checks) <= 8
+
     try:
-        assert wait_until(lambda: len(listener.times("WATCHDOG=1")) >= 3, 5)
-        healthy.clear()
-        time.sleep(0.05)
-        count = len(listener.times("WATCHDOG=1"))
-        time.sleep(0.2)
-        assert len(listener.times("WATCHDOG=1")) == count and watchdog.withheld > 0
+        with caplog.at_level(logging.INFO, logger="dnctl.notify"):
+            watchdog = Watchdog(notifier, 0.02, healthy, wait=fake.wait).start()
+            watchdog.stop()  # the thread ends after its 10 checks
+        assert len(checks) == 10 and watchdog.withheld == 5
+        # Datagrams from one socket arrive in order: once the marker is in, every ping sent before it is too.
+        assert notifier.notify("MARKER=1")
+        assert wait_until(lambda: any(m == "MARKER=1" for _, m in list(listener.messages)), 10)
+        assert [m for _, m in listener.messages] == ["WATCHDOG=1"] * 5 + ["MARKER=1"]
+        assert "stalled: withholding WATCHDOG=1" in caplog.text and "healthy again" in caplog.text
     finally:
-        watchdog.stop()
+        notifier.close()
         listener.close()
 
 
