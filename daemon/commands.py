@@ -35,7 +35,7 @@ def status_result(status: LoopStatus, static: dict) -> dict:
         **static,
         "mode": status.mode.value, "fault": status.fault, "cycle": status.cycle, "time": status.time,
         "measured_hz": status.measured_hz, "overruns": status.overruns,
-        "repeated_frames": status.repeated_frames,
+        "repeated_frames": status.repeated_frames, "loop_commands": status.commands,
         "lateness_ms_p99": status.lateness_ms_p99, "cycle_ms_p99": status.cycle_ms_p99,
         "steal_s": status.steal_s,
         "has_background": status.has_background, "target": status.has_target,

@@ -196,8 +196,8 @@ class ControlLoop:
                  else closing.status(closing=True) if closing is not None else None)
         return LoopStatus(
             mode=self._mode, fault=self._fault, cycle=self._index, time=self._clock.now(),
-            overruns=self._overruns, repeated_frames=self._repeated_frames, measured_hz=rate,
-            lateness_ms_p99=lateness, cycle_ms_p99=total, steal_s=steal_s() - self._steal_at_open,
+            overruns=self._overruns, repeated_frames=self._repeated_frames, commands=self.mailbox.posted,
+            measured_hz=rate, lateness_ms_p99=lateness, cycle_ms_p99=total, steal_s=steal_s() - self._steal_at_open,
             has_background=bool(self._perception.has_background), has_target=self._target is not None,
             model=self._model, recording=shown,
             last_recording=self._ledger.last, recent_recordings=self._ledger.recent, state=self._state,

@@ -5,6 +5,8 @@ actions in ``drain()`` at the start of a cycle (non-blocking: it takes only what
 ``call(action, timeout)`` posts and waits; if the loop does not take the action in time it is cancelled,
 so a timed-out command can never run later, and LoopBusy is raised. ``close(reason)``, when the daemon
 stops, refuses every command from then on, those already waiting included, at once and saying why.
+``posted`` counts the actions queued since the mailbox was made (`status` reports it as loop_commands):
+a request that never reaches the control thread leaves it unchanged.
 """
 from __future__ import annotations
 
@@ -27,12 +29,14 @@ class Mailbox:
     def __init__(self):
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed: Optional[str] = None  # why no more commands are taken
+        self.posted = 0  # actions queued so far (refused ones not); written by the posting thread only
 
     def post(self, action: Callable[[], T]) -> Future:
         """Queue ``action``; LoopBusy once closed."""
         if self._closed is not None:
             raise self._refusal()
         future: Future = Future()
+        self.posted += 1
         self._queue.put((action, future))
         return future
 

@@ -32,6 +32,7 @@ class LoopStatus:
     time: float
     overruns: int
     repeated_frames: int
+    commands: int  # actions handed to the control thread through its Mailbox since the loop was made
     measured_hz: float
     lateness_ms_p99: float
     cycle_ms_p99: float

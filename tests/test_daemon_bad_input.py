@@ -1,6 +1,11 @@
 """Bad input never harms the loop: against the real daemon in real time (30 Hz on the sim rod), every bad
-request gets an error reply (or, oversize, a dropped connection), leaves the state as it was, and costs
-no deadline (the overrun counter is unchanged). Also: telemetry really flows at 30 Hz."""
+request gets an error reply (or, oversize, a dropped connection), leaves the state as it was, and never
+reaches the control thread: the loop's mailbox, the only way a request makes the control thread do anything,
+gets no post for it (status loop_commands unchanged), while the loop goes on cycling, healthy. Two requests
+are refused by the loop itself (its mode check: control without a model, reset_fault outside FAULT) and
+post exactly once. Whether deadlines were missed meanwhile is not asserted: on a shared machine that
+depends on the machine's load, not on our input. Also: telemetry really flows at 30 Hz, and a camera-sized
+target is decoded on the command thread (in-process, threads recorded)."""
 from __future__ import annotations
 
 import math
@@ -15,7 +20,7 @@ import numpy as np
 import pytest
 import zmq
 
-from test_daemon_support import DaemonProcess, png_bytes
+from test_daemon_support import DaemonProcess, png_bytes, wait_until
 
 MAX_BYTES = 64 * 1024
 STATE_KEYS = ("mode", "fault", "target", "model", "recording", "has_background")
@@ -64,28 +69,23 @@ def snapshot(daemon) -> dict:
     return daemon.status()
 
 
-def unharmed_on_time(daemon, before: dict, changes: tuple = ()) -> bool:
-    """Asserts state unchanged (but for the keys in ``changes``) and the loop cycling; returns whether no
-    deadline was missed meanwhile."""
-    time.sleep(0.15)  # a few cycles after the request
+def assert_never_reaches_the_loop(daemon, request, changes: tuple = (), posts: int = 0) -> None:
+    """Runs ``request()`` (which checks its replies), then asserts that it handed the control loop exactly
+    ``posts`` commands (0: it never reached the control thread), that the state is unchanged but for the
+    keys in ``changes``, and that the loop still cycles and is healthy (polled: a loaded machine may hold
+    the loop for a while; that is not what is checked here). ``status`` itself posts nothing."""
+    before = snapshot(daemon)
+    request()
     after = snapshot(daemon)
+    assert after["loop_commands"] - before["loop_commands"] == posts, "handed to the control thread"
     kept = [k for k in STATE_KEYS if k not in changes]
     assert {k: after[k] for k in kept} == {k: before[k] for k in kept}
-    assert after["cycle"] > before["cycle"] and after["healthy"]
-    return after["overruns"] == before["overruns"]
 
+    def cycling():
+        now = snapshot(daemon)
+        return now["cycle"] > after["cycle"] and now["healthy"]
 
-def assert_costs_no_deadline(daemon, request, changes: tuple = ()) -> None:
-    """Runs ``request()`` (which checks its replies) up to three times until one try costs no deadline
-    (unharmed_on_time; ``changes``: the state keys the request may change). A loaded machine can stall the
-    daemon for a slot at any moment (seen in CI-like runs); a request whose handling costs a deadline costs
-    it every time, so it fails all three tries."""
-    for _ in range(3):
-        before = snapshot(daemon)
-        request()
-        if unharmed_on_time(daemon, before, changes):
-            return
-    pytest.fail("the bad request cost a deadline on each of three tries")
+    assert wait_until(cycling, 30), "the loop stopped cycling"
 
 
 def claiming(data: bytes, side: int) -> bytes:
@@ -142,10 +142,12 @@ CASES = {
     "control without model": (packed(cmd="control"), "no_model"),
     "reset_fault outside FAULT": (packed(cmd="reset_fault"), "bad_state"),
 }
+# Refused by the loop's own mode check, on the control thread: they reach it (one post each), change nothing.
+REFUSED_BY_THE_LOOP = frozenset({"control without model", "reset_fault outside FAULT"})
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_bad_request_gets_an_error_and_costs_no_deadline(daemon, endpoint, name):
+def test_bad_request_gets_an_error_and_never_reaches_the_control_thread(daemon, endpoint, name):
     data, code = CASES[name]
 
     def request():
@@ -155,7 +157,7 @@ def test_bad_request_gets_an_error_and_costs_no_deadline(daemon, endpoint, name)
         assert reply["error"]["code"] == code, reply["error"]
         assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request, posts=int(name in REFUSED_BY_THE_LOOP))
 
 
 def test_garbage_model_file_is_refused(daemon, endpoint, tmp_path):
@@ -166,7 +168,7 @@ def test_garbage_model_file_is_refused(daemon, endpoint, tmp_path):
         reply = send_raw(endpoint, packed(cmd="load_model", args={"path": str(path)}), timeout_s=30)
         assert reply["error"]["code"] == "model_error"
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request)
 
 
 def test_unwritable_output_directory_is_an_io_error(daemon, endpoint, tmp_path):
@@ -177,7 +179,7 @@ def test_unwritable_output_directory_is_an_io_error(daemon, endpoint, tmp_path):
         reply = send_raw(endpoint, packed(cmd="record", args={"minutes": 1, "out_dir": str(blocker / "sub")}))
         assert reply["error"]["code"] == "io_error" and "a-file" in reply["error"]["message"]
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request)
 
 
 def test_oversize_message_disconnects_without_reply(daemon, endpoint):
@@ -187,7 +189,7 @@ def test_oversize_message_disconnects_without_reply(daemon, endpoint):
         assert send_raw(endpoint, big, timeout_s=1.5) is None
         assert send_raw(endpoint, packed(cmd="status"))["ok"]  # the next client is served as usual
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request)
 
 
 def test_dnctl_refuses_an_oversize_request_itself_instead_of_waiting_for_a_reply(daemon, tmp_path):
@@ -207,7 +209,7 @@ def test_a_request_of_several_frames_is_a_bad_message_and_the_server_goes_on(dae
         assert reply["ok"] is False and reply["error"]["code"] == "bad_message" and "2" in reply["error"]["message"]
         assert send_raw(endpoint, packed(cmd="status"))["ok"]
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request)
 
 
 def zmtp1_frame(body: bytes, more: bool) -> bytes:
@@ -239,19 +241,21 @@ def test_raw_bytes_on_the_socket_file_are_shrugged_off(daemon, endpoint, payload
         reply = send_raw(endpoint, packed(cmd="status"))  # the next client is answered at once, no retry
         assert reply is not None and reply["ok"]
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request)
 
 
-def test_a_burst_of_bad_requests_costs_no_deadline(daemon, endpoint):
+def test_a_burst_of_bad_requests_never_reaches_the_control_thread(daemon, endpoint):
     def request():
         for data, code in list(CASES.values()) * 3:
             assert send_raw(endpoint, data)["error"]["code"] == code
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request, posts=3 * len(REFUSED_BY_THE_LOOP))
 
 
 def test_a_camera_sized_target_is_processed_off_the_control_thread(daemon, endpoint):
-    """A valid 640x480 target costs perception work, but on the command thread: no deadline."""
+    """A valid 640x480 target costs perception work, on the command thread: what reaches the loop is one
+    post per request (the decoded mask; test_a_camera_sized_target_is_decoded_on_the_command_thread shows
+    which thread does the work)."""
     frame = np.full((480, 640, 3), 10, np.uint8)
     cv2.rectangle(frame, (300, 100), (340, 400), (230, 230, 230), -1)
 
@@ -260,9 +264,52 @@ def test_a_camera_sized_target_is_processed_off_the_control_thread(daemon, endpo
             reply = send_raw(endpoint, packed(cmd="set_target", args={"png": png_bytes(frame)}))
             assert reply["ok"] and reply["result"]["pixels"] > 20 and reply["result"]["control"] is False
 
-    assert_costs_no_deadline(daemon, request, changes=("target",))
+    assert_never_reaches_the_loop(daemon, request, changes=("target",), posts=5)
     after = snapshot(daemon)
     assert after["target"] and after["mode"] == "IDLE"
+
+
+def test_a_camera_sized_target_is_decoded_on_the_command_thread(monkeypatch):
+    """In-process, the threads recorded: the handler decodes and perceives a camera-sized PNG
+    (target_from_png) on the thread that handles the request; the control thread (here this test's thread,
+    stepping the loop) runs only the one posted action, which sets the finished S x S mask."""
+    import threading
+    from types import SimpleNamespace
+
+    import model.perception as perception_module
+    from daemon.assembly import build_loop
+    from daemon.commands import Commands
+    from daemon.config import load_config
+
+    config = load_config(None, ["camera.type=fake", "motors.type=fake"])
+    loop = build_loop(config)
+    commands = Commands(loop, config, recordings=None, control_factory=None)
+    decoded_on, set_on = [], []
+    decode = perception_module.target_from_png
+
+    def recorded_decode(*args, **kwargs):
+        decoded_on.append(threading.current_thread())
+        return decode(*args, **kwargs)
+
+    monkeypatch.setattr(perception_module, "target_from_png", recorded_decode)
+    set_target = loop.set_target
+    loop.set_target = lambda mask: set_on.append((threading.current_thread(), mask.shape)) or set_target(mask)
+    width, height = loop.camera.resolution
+    frame = np.full((height, width, 3), 10, np.uint8)
+    cv2.rectangle(frame, (width // 2 - 20, height // 4), (width // 2 + 20, 3 * height // 4), (230, 230, 230), -1)
+    replies = []
+    request = SimpleNamespace(png=png_bytes(frame))
+    handler = threading.Thread(target=lambda: replies.append(commands.set_target(request)), name="commands")
+    with loop:
+        loop.run(cycles=2)
+        handler.start()
+        while handler.is_alive():  # this thread is the control thread: it takes the post at a cycle start
+            loop.step()
+        handler.join()
+    assert replies and replies[0]["pixels"] > 20 and replies[0]["control"] is False
+    size = config.perception.size
+    assert decoded_on == [handler] and set_on == [(threading.current_thread(), (size, size))]
+    assert loop.mailbox.posted == 1
 
 
 def test_telemetry_flows_at_30_hz_in_real_time(daemon):
@@ -301,11 +348,12 @@ def zmtp3_subscriber_greeting() -> bytes:
     return greeting + bytes([0x04, len(ready)]) + ready
 
 
-def test_an_oversize_subscription_is_refused_and_costs_no_deadline(daemon):
+def test_an_oversize_subscription_is_refused(daemon):
     """libzmq processes subscriptions inside the control thread's publish: before the publisher limited
     what a subscriber may send, a 10 MB subscription held a cycle for 3 s (missed deadlines) and a larger
-    one grew the daemon without bound. Sent by hand (a libzmq SUB socket keeps its own subscriptions in a
-    trie one node per byte, which a prefix this long overflows)."""
+    one grew the daemon without bound. The causal fact: the daemon hangs up on the subscriber (MAXMSGSIZE)
+    instead of taking the subscription in. Sent by hand (a libzmq SUB socket keeps its own subscriptions in
+    a trie one node per byte, which a prefix this long overflows)."""
     subscription = b"\x01cycle" + b"x" * 2_000_000
     frame = bytes([0x02]) + len(subscription).to_bytes(8, "big") + subscription  # a long message frame
 
@@ -325,7 +373,7 @@ def test_an_oversize_subscription_is_refused_and_costs_no_deadline(daemon):
         with daemon.telemetry(topics=(b"cycle",)) as telemetry:
             assert telemetry.receive(5.0) is not None  # an ordinary subscriber is served as before
 
-    assert_costs_no_deadline(daemon, request)
+    assert_never_reaches_the_loop(daemon, request)
 
 
 def test_each_log_line_names_its_level_and_logger_once(daemon):

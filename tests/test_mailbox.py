@@ -72,3 +72,18 @@ def test_a_command_the_loop_has_started_still_completes_after_close():
     control.join(5.0)
     thread.join(5.0)
     assert outcome == [("result", "done")]
+
+
+def test_posted_counts_the_actions_queued_and_not_those_refused():
+    # status reports it (loop_commands): the bad-input tests read "never reached the control thread" off it
+    mailbox = Mailbox()
+    assert mailbox.posted == 0
+    mailbox.post(lambda: 1)
+    with pytest.raises(LoopBusy):
+        mailbox.call(lambda: 2, 0.01)  # queued, then cancelled: it was handed over all the same
+    assert mailbox.posted == 2
+    mailbox.drain()
+    mailbox.close("stopping")
+    with pytest.raises(LoopBusy, match="stopping"):
+        mailbox.post(lambda: 3)
+    assert mailbox.posted == 2

@@ -60,7 +60,7 @@ def test_status_as_documented(client):
     reply = client.call("status")
     assert reply["v"] == 1 and reply["ok"] is True and reply["cmd"] == "status" and reply["id"] == "doc-client"
     result = reply["result"]
-    documented = ("mode", "fault", "cycle", "time", "clock", "rate_hz", "measured_hz", "overruns",
+    documented = ("mode", "fault", "cycle", "time", "clock", "rate_hz", "measured_hz", "overruns", "loop_commands",
                   "lateness_ms_p99", "cycle_ms_p99", "steal_s", "healthy", "num_actuators", "tau_max",
                   "actuator_models", "camera", "motors", "scene", "has_background", "target", "model", "recording",
                   "last_recording", "recent_recordings", "joint", "protocol", "version", "pid", "image_size",
