@@ -25,8 +25,21 @@ from drivers.dynamixel.units import CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_
 from drivers.errors import (ConfigError, DeviceConnectionError, DeviceError, LifecycleError, MissingExtraError,
                             MotorFault)
 from drivers.registry import BackendContext, create_motor_bus
+from test_daemon_support import wait_until
 
 W350_KT = 4.1 / 2.3
+# A Bus Watchdog the tests' own pauses never reach: this test thread sleeps and the emulator process can be
+# descheduled on the shared machine, so a 100 ms one (the default) fed from here could trip with nothing
+# wrong. 500 ms = 25 units of 20 ms. Where the watchdog plays no part, 0 (off).
+WATCHDOG_MS = 500
+WATCHDOG_UNITS = WATCHDOG_MS // ct.BUS_WATCHDOG_UNIT_MS
+TRIP_TIMEOUT_S = 10.0  # how long a test waits for a watchdog that must trip (generous: polled)
+
+
+def tripped(emulator, ids=(1, 2)) -> bool:
+    """Whether every motor in ``ids`` has its Bus Watchdog tripped and delivers no current. The emulator
+    judges its watchdogs only on an idle tick, so a snapshot can be behind: poll this, never sleep-then-look."""
+    return all(s.watchdog_tripped and s.delivered_current == 0 for s in map(emulator.snapshot, ids))
 
 
 @pytest.fixture
@@ -242,7 +255,7 @@ def test_health_read_from_another_thread_is_one_read_whole(emulator, monkeypatch
 
 
 def test_two_motor_cycle_is_one_sync_read_and_one_sync_write(emulator):
-    with make_bus(emulator) as bus:
+    with make_bus(emulator, watchdog_ms=0) as bus:  # the pause below must not trip a watchdog
         bus.activate()
         before = [emulator.snapshot(i).instructions_seen for i in (1, 2)]
         cycles = 30
@@ -253,28 +266,27 @@ def test_two_motor_cycle_is_one_sync_read_and_one_sync_write(emulator):
         assert [b - a for a, b in zip(before, after)] == [2 * cycles] * 2  # each motor saw 2 packets a cycle
         assert applied.torque.tolist() == pytest.approx([0.15, -0.15], abs=W350_KT * CURRENT_UNIT_A / 2)
         # The plant runs on the emulator's clock: 30 back-to-back cycles can take only a few ms on a fast
-        # machine (0.096 rad/s seen), so the torque is held for 50 ms (inside the 100 ms watchdog) first.
-        time.sleep(0.05)
-        moved = bus.read()
-        assert moved.velocity[0] > 0.1 and moved.velocity[1] < -0.1  # the plant turned both ways
+        # machine (0.096 rad/s seen), so the torque is held (no watchdog to cut it) until it has moved.
+        moved = []
+        assert wait_until(lambda: moved.append(bus.read()) or (moved[-1].velocity[0] > 0.1
+                                                                and moved[-1].velocity[1] < -0.1), 10)
         # A descheduled emulator process on a loaded machine can cost a late reply now and then (seen once in
         # 30 cycles); the tolerance absorbs it, and the packet count above stays exact.
         assert max(bus.health.total_errors) <= 2
 
 
 def test_watchdog_trips_when_commands_stop(emulator):
-    with make_bus(emulator, watchdog_ms=100) as bus:
+    with make_bus(emulator, watchdog_ms=WATCHDOG_MS) as bus:
         bus.activate()
-        assert emulator.snapshot(1).bus_watchdog == 5
+        assert emulator.snapshot(1).bus_watchdog == WATCHDOG_UNITS
         for _ in range(10):  # a healthy 30 Hz loop keeps it fed
             bus.read()
             bus.write([0.1, 0.1])
             time.sleep(1 / 30)
         assert not emulator.snapshot(1).watchdog_tripped
-        time.sleep(0.25)  # the daemon "dies"
-        for motor_id in (1, 2):
-            snapshot = emulator.snapshot(motor_id)
-            assert snapshot.watchdog_tripped and snapshot.delivered_current == 0
+        assert emulator.snapshot(1).delivered_current > 0 and emulator.snapshot(2).delivered_current > 0
+        # the daemon "dies": nothing more is sent, and both motors stop by themselves
+        assert wait_until(lambda: tripped(emulator), TRIP_TIMEOUT_S)
         with pytest.raises(MotorFault, match="bus watchdog expired") as fault:
             bus.read()
         assert fault.value.motor_id == 1
@@ -291,13 +303,14 @@ def test_a_motor_that_resets_with_torque_on_is_a_fault(emulator):
     # A dip in a motor's supply resets it: RAM back at defaults (torque off, watchdog disarmed), EEPROM kept.
     # Silent for 0.2 s (the emulator's reboot_s) it is within the read tolerance; once it answers again it
     # must not pass for a motor that takes the goals written to it.
-    with make_bus(emulator, watchdog_ms=100) as bus:
+    with make_bus(emulator, watchdog_ms=WATCHDOG_MS) as bus:  # motor 2's must not trip while motor 1 is silent
         bus.activate()
         bus.read()
         bus.write([0.15, 0.15])
         with bus._lock:  # the reset, made by the REBOOT instruction, which restores RAM as a power-on does
             bus._packet.reboot(bus._port, 1)
-        with pytest.raises(MotorFault, match=r"Torque Enable 0 \(1 set\), Bus Watchdog 0 \(5 set\)") as fault:
+        reset = rf"Torque Enable 0 \(1 set\), Bus Watchdog 0 \({WATCHDOG_UNITS} set\)"
+        with pytest.raises(MotorFault, match=reset) as fault:
             for _ in range(60):
                 time.sleep(1 / 30)
                 bus.read()
@@ -306,7 +319,7 @@ def test_a_motor_that_resets_with_torque_on_is_a_fault(emulator):
         assert not emulator.snapshot(2).torque_enabled  # every fault turns torque off everywhere
         bus.deactivate()
         bus.activate()  # set up again: torque on and the watchdog armed
-        assert emulator.snapshot(1).torque_enabled and emulator.snapshot(1).bus_watchdog == 5
+        assert emulator.snapshot(1).torque_enabled and emulator.snapshot(1).bus_watchdog == WATCHDOG_UNITS
         bus.read()
 
 
@@ -326,7 +339,7 @@ def test_a_connect_that_fails_half_way_still_turns_torque_off(emulator):
 
 
 def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
-    with make_bus(emulator, max_consecutive_errors=3) as bus:
+    with make_bus(emulator, max_consecutive_errors=3, watchdog_ms=0) as bus:  # the pauses must not trip one
         bus.activate()
         good = bus.read()
         assert not good.held
@@ -399,24 +412,25 @@ def test_activate_refuses_when_the_zero_goal_is_not_confirmed(emulator, port_tro
 
 
 def test_torque_comes_on_with_a_zero_goal_after_a_killed_run(emulator, port_trouble):
-    killed = make_bus(emulator, watchdog_ms=100)
+    killed = make_bus(emulator, watchdog_ms=WATCHDOG_MS)
     killed.connect()
     killed.activate()
     killed.write([0.15, 0.15])
     killed._close_port()  # the process dies: no torque off; the motors keep its goal in RAM
-    time.sleep(0.25)
-    assert emulator.snapshot(1).goal_current > 0 and emulator.snapshot(1).watchdog_tripped
+    assert wait_until(lambda: tripped(emulator), TRIP_TIMEOUT_S)
+    assert emulator.snapshot(1).goal_current > 0 and emulator.snapshot(1).torque_enabled
     port_trouble.short_sync_writes = 10  # even with every sync write of the new run lost
-    with make_bus(emulator, watchdog_ms=100) as bus:
+    with make_bus(emulator, watchdog_ms=WATCHDOG_MS) as bus:
         bus.activate()
         for motor_id in (1, 2):
             snapshot = emulator.snapshot(motor_id)
-            assert snapshot.torque_enabled and not snapshot.watchdog_tripped and snapshot.bus_watchdog == 5
+            assert snapshot.torque_enabled and not snapshot.watchdog_tripped
+            assert snapshot.bus_watchdog == WATCHDOG_UNITS
             assert snapshot.goal_current == 0 and snapshot.delivered_current == 0
 
 
 def test_an_unplugged_adapter_is_a_bus_fault_and_disconnect_still_closes_the_port(emulator, port_trouble):
-    with make_bus(emulator, watchdog_ms=100) as bus:
+    with make_bus(emulator, watchdog_ms=WATCHDOG_MS) as bus:
         bus.activate()
         bus.read()
         bus.write([0.1, 0.1])
@@ -439,8 +453,9 @@ def test_an_unplugged_adapter_is_a_bus_fault_and_disconnect_still_closes_the_por
         other.closePort()
         bus.disconnect()
         assert bus.lifecycle is Lifecycle.DISCONNECTED
-    time.sleep(0.15)
-    assert emulator.snapshot(1).delivered_current == 0  # what stopped them: their own bus watchdog
+    # What stops them: their own bus watchdog (the torque off never reached them: torque is still enabled).
+    assert wait_until(lambda: tripped(emulator), TRIP_TIMEOUT_S)
+    assert emulator.snapshot(1).torque_enabled and emulator.snapshot(2).torque_enabled
     port_trouble.unplugged = False
     with make_bus(emulator) as bus:  # the port was closed: it opens again (exclusively)
         bus.read()

@@ -1,7 +1,6 @@
 """The daemon's control loop on the Dynamixel backend (real dynamixel-sdk, XM430 emulator on a pty) with a fake
 camera, on the real clock: bus failures become FAULT with torque off, and reset_fault brings the loop back."""
 import logging
-import time
 
 import numpy as np
 import pytest
@@ -18,7 +17,8 @@ from drivers.dynamixel.emulator import EmulatorSettings, Xm430Emulator
 from drivers.dynamixel.faults import HardwareError
 from drivers.fake import FakeCamera
 from test_daemon_loop import INFO, TARGET, Recorder, StubPerception, stub_chamfer
-from test_dynamixel_bus import PortTrouble, config_for
+from test_daemon_support import wait_until
+from test_dynamixel_bus import TRIP_TIMEOUT_S, WATCHDOG_MS, PortTrouble, config_for, tripped
 
 
 @pytest.fixture
@@ -29,7 +29,8 @@ def emulator():
 
 def make_loop(emulator):
     clock = RealClock()
-    motors = DynamixelMotorBus(config_for(emulator), clock=clock.now)
+    # a 100 ms Bus Watchdog could trip between two cycles of a loop descheduled on the shared machine
+    motors = DynamixelMotorBus(config_for(emulator, watchdog_ms=WATCHDOG_MS), clock=clock.now)
     sink = Recorder()
     loop = ControlLoop(clock=clock, camera=FakeCamera(CameraConfig(type="fake"), clock=clock.now), motors=motors,
                        perception=StubPerception(), safety=SafetyFilter(motors.tau_max, 0.0, 0.5), period=1 / 30,
@@ -58,8 +59,9 @@ def test_an_unplugged_adapter_faults_the_loop_which_keeps_running_and_resets_onc
         assert [e.error for e in sink.events if e.kind == "fault"][0] == "DeviceConnectionError"
         assert [r.mode for r in sink.cycles[-4:]] == [Mode.FAULT] * 4
         assert "unexpected error" not in caplog.text
-        time.sleep(0.15)  # past the 100 ms Bus Watchdog: what stops motors the daemon can no longer reach
-        assert emulator.snapshot(1).delivered_current == 0 and emulator.snapshot(2).delivered_current == 0
+        # what stops motors the daemon can no longer reach: their Bus Watchdog (polled: it trips once the
+        # emulator judges it, WATCHDOG_MS after the last packet)
+        assert wait_until(lambda: tripped(emulator), TRIP_TIMEOUT_S)
         assert loop.reset_fault() is Mode.FAULT  # still unplugged: the old port closed, a new one fails to open
         assert "serial port error" in loop.status().fault
         trouble.unplugged = False
