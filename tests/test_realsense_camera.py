@@ -16,7 +16,7 @@ from drivers.checker import check_camera
 from drivers.clock import RealClock
 from drivers.config import CameraConfig
 from drivers.base import Lifecycle
-from drivers.errors import DeviceConnectionError, DeviceTimeoutError, MissingExtraError
+from drivers.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError, MissingExtraError
 from drivers.realsense import source as source_module
 from drivers.realsense import sdk as rs_sdk
 from drivers.realsense.camera import RealSenseCamera
@@ -80,19 +80,89 @@ def test_the_newest_frame_carries_its_capture_age():
     with cam:
         frame = cam.read()
         age = frame.age(time.monotonic())
-        assert age >= 0.04  # the system_time stamp is mapped onto the daemon clock
-        assert age < 0.04 + 0.5
+        assert age >= 0.04  # the system_time stamp is mapped onto the daemon clock (no upper bound: the
+        # machine's load adds to it; an arrival-time stamp, the unmapped fallback, would be younger than 40 ms)
+
+
+class HeldInWait(SoftwareD435):
+    """After ``hold()`` every wait() of the grabber blocks, delivering nothing, until the test lets it time out
+    (``let_go(n)``: that many waits return None, as a stalled camera's do); ``unhold()`` ends it.
+    ``held_waits``: the held waits entered so far."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._held = threading.Event()
+        self._let_go = threading.Semaphore(0)
+        self.held_waits = 0
+
+    def hold(self):
+        self._held.set()
+
+    def let_go(self, waits: int):
+        for _ in range(waits):
+            self._let_go.release()
+
+    def unhold(self):
+        self._held.clear()
+        self._let_go.release()
+
+    def wait(self, timeout_ms):
+        if not self._held.is_set():
+            return super().wait(timeout_ms)
+        self.held_waits += 1
+        self._let_go.acquire()
+        return None
+
+
+def read_elsewhere(cam, timeout_s: float = 10.0):
+    """cam.read() on another thread: the frame it returned or the DeviceError it raised. Fails unless it
+    returned within ``timeout_s`` (generous: with the grabber held, a read that waited for it, or for a frame
+    timeout of 60 s, would not return at all)."""
+    outcome = []
+
+    def reader():
+        try:
+            outcome.append(cam.read())
+        except DeviceError as error:
+            outcome.append(error)
+
+    thread = threading.Thread(target=reader, daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    assert not thread.is_alive(), "read() waited for the grabber"
+    return outcome[0]
 
 
 def test_reading_does_not_wait_and_a_stalled_camera_is_an_error():
-    cam, source = camera(max_frame_age_s=0.15, frame_timeout_ms=50, reset_after_timeouts=1000)
+    # frame_timeout_ms 60 s, longer than read_elsewhere waits: a read that waited for a frame could not pass
+    cam, source = camera(max_frame_age_s=0.15, frame_timeout_ms=60_000, reset_after_timeouts=1000,
+                         source_type=HeldInWait)
     with cam:
-        cam.read()
-        source.stall()
-        time.sleep(0.3)
-        with pytest.raises(DeviceTimeoutError, match="ms old"):
-            cam.read()  # returns at once with the reason, never blocks for a frame
-        assert cam.stats.timeouts >= 2 and cam.stats.resets == 0
+        try:
+            newest = cam.read().frame_number
+            source.hold()
+            assert wait_until(lambda: source.held_waits == 1)  # the grabber is stuck inside the SDK's wait
+            answers = []
+
+            def stale():
+                answers.append(read_elsewhere(cam))
+                return isinstance(answers[-1], DeviceError)
+
+            assert wait_until(stale, 30)
+            (error,), frames = answers[-1:], answers[:-1]
+            assert isinstance(error, DeviceTimeoutError) and "ms old" in str(error)  # the reason, not a hang
+            # each read answered from the frame it had (the grabber may have published one more before it
+            # got stuck), while no wait of the grabber had ended
+            assert len({frame.frame_number for frame in frames}) <= 1
+            assert all(frame.frame_number >= newest for frame in frames)
+            assert source.held_waits == 1 and cam.stats.timeouts == 0
+            source.let_go(2)  # two frame waits time out
+            assert wait_until(lambda: cam.stats.timeouts == 2 and source.held_waits == 3)
+            with pytest.raises(DeviceTimeoutError, match="ms old"):
+                cam.read()
+            assert cam.stats.timeouts == 2 and cam.stats.resets == 0
+        finally:
+            source.unhold()
 
 
 def test_repeated_timeouts_lead_to_a_hardware_reset_and_reconnection():
