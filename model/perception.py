@@ -358,6 +358,73 @@ def chamfers_to(target, frames) -> np.ndarray:
                   + distance_transform(mask)[target_mask].sum(dtype=np.float64))
     return out
 
+def _grey_transparent_level(data: bytes) -> Optional[int]:
+    """The 8-bit grey level a grey PNG's tRNS chunk declares transparent, or None (no such chunk, or not a
+    grey PNG). OpenCV decodes grey PNGs without it, so it is read here from the chunks before IDAT."""
+    if data[25] != 0:  # IHDR colour type 0 = grey; palette and RGB tRNS come back from OpenCV as alpha
+        return None
+    depth, offset = data[24], 8
+    while offset + 8 <= len(data):
+        length, kind = int.from_bytes(data[offset:offset + 4], "big"), data[offset + 4:offset + 8]
+        if kind in (b"IDAT", b"IEND"):
+            return None
+        if kind == b"tRNS" and length >= 2:
+            level = int.from_bytes(data[offset + 8:offset + 10], "big")
+            return level * 255 // ((1 << depth) - 1)  # 1-, 2- and 4-bit grey are decoded scaled to 0-255
+        offset += 12 + length
+    return None
+
+
+def png_size(data: bytes, what: str = "target") -> tuple[int, int]:
+    """(width, height) from a PNG's header, refused (PerceptionError starting with ``what``) unless the bytes
+    start like a PNG with a size of at most TARGET_MAX_SIDE px per side: a tiny file can claim gigapixels."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise PerceptionError(f"{what}: expected PNG bytes, got {type(data).__name__}")
+    data = bytes(data[:26])
+    if not data.startswith(PNG_SIGNATURE):
+        raise PerceptionError(f"{what}: not a PNG file (the PNG signature is missing)")
+    # The first chunk is IHDR: length, type, then width and height as big-endian 32-bit integers.
+    if len(data) < 26 or data[12:16] != b"IHDR":
+        raise PerceptionError(f"{what}: the PNG could not be decoded (truncated or corrupt: no IHDR header)")
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if max(width, height) > TARGET_MAX_SIDE:
+        raise PerceptionError(f"{what}: a {width}x{height} PNG is larger than any camera frame; at most "
+                              f"{TARGET_MAX_SIDE} px per side is decoded")
+    return width, height
+
+
+def decode_png(data: bytes, what: str = "target") -> np.ndarray:
+    """PNG bytes -> uint8 (H, W) grey or (H, W, 3) BGR, as set_target and `dnctl perception debug` read them.
+
+    Refused with a PerceptionError that starts with ``what``: what ``png_size`` refuses, 16 bits per sample,
+    and any transparent pixel (alpha below 255, or a grey level that a tRNS chunk declares transparent):
+    what lies under it is a guess, object or not.
+    """
+    png_size(data, what)
+    data = bytes(data)
+    if data[24] > 8:  # IHDR bit depth: 16-bit is refused before it is decoded (1-8 are read)
+        raise PerceptionError(f"{what}: expected an 8-bit PNG, this one has {data[24]} bits per sample")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise PerceptionError(f"{what}: the PNG could not be decoded (truncated or corrupt)")
+    if image.dtype != np.uint8:
+        raise PerceptionError(f"{what}: expected an 8-bit PNG, got {image.dtype}")
+    transparent = ("the PNG has transparent pixels, so which pixels are the object is ambiguous: save it "
+                   "without transparency (flattened, no alpha channel)")
+    if image.ndim == 3 and image.shape[2] == 4:
+        if np.any(image[:, :, 3] < 255):
+            raise PerceptionError(f"{what}: {transparent}")
+        image = image[:, :, :3]
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise PerceptionError(f"{what}: unsupported PNG layout {image.shape}")
+    level = _grey_transparent_level(data) if image.ndim == 2 else None
+    if level is not None and np.any(image == level):
+        raise PerceptionError(f"{what}: {transparent} (grey level {level} is declared transparent)")
+    return image
+
+
 def target_from_png(data: bytes, perception: Perception,
                     camera_size: Optional[tuple[int, int]] = None) -> np.ndarray:
     """A target image from PNG bytes: (S, S) uint8 {0, 1}.
@@ -365,40 +432,15 @@ def target_from_png(data: bytes, perception: Perception,
     An S x S PNG must be binary (every pixel 0/1 or 0/255, grey or colour) and is used as is; a larger one
     (a camera frame, grey, colour or with alpha, containing the ROI; at most TARGET_MAX_SIDE px per side;
     exactly ``camera_size`` (width, height) where that is given: the daemon's camera) goes through steps
-    1-7 with the perception's current background. Anything else raises PerceptionError saying why.
+    1-7 with the perception's current background. Anything else raises PerceptionError saying why
+    (``decode_png`` for what any PNG must be).
     """
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise PerceptionError(f"target: expected PNG bytes, got {type(data).__name__}")
-    data = bytes(data)
-    if not data.startswith(PNG_SIGNATURE):
-        raise PerceptionError("target: not a PNG file (the PNG signature is missing)")
-    # The first chunk is IHDR: length, type, then width and height as big-endian 32-bit integers.
-    if len(data) < 24 or data[12:16] != b"IHDR":
-        raise PerceptionError("target: the PNG could not be decoded (truncated or corrupt: no IHDR header)")
-    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-    if max(width, height) > TARGET_MAX_SIDE:
-        raise PerceptionError(f"target: a {width}x{height} PNG is larger than any camera frame; at most "
-                              f"{TARGET_MAX_SIDE} px per side is decoded")
     size = perception.config.size
+    width, height = png_size(data, "target")
     if camera_size is not None and (width, height) not in ((size, size), tuple(camera_size)):
         raise PerceptionError(f"target: a {width}x{height} PNG is neither a {size}x{size} mask nor a frame of "
                               f"this camera ({camera_size[0]}x{camera_size[1]}: camera.width x camera.height)")
-    if len(data) > 24 and data[24] > 8:  # IHDR bit depth: 16-bit is refused before it is decoded (1-8 are read)
-        raise PerceptionError(f"target: expected an 8-bit PNG, this one has {data[24]} bits per sample")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise PerceptionError("target: the PNG could not be decoded (truncated or corrupt)")
-    if image.dtype != np.uint8:
-        raise PerceptionError(f"target: expected an 8-bit PNG, got {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 4:
-        if np.any(image[:, :, 3] < 255):  # what lies under a transparent pixel is a guess: object or not
-            raise PerceptionError("target: the PNG has transparent pixels, so which pixels are the object is "
-                                  "ambiguous: save it without transparency (flattened, no alpha channel)")
-        image = image[:, :, :3]
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
-        raise PerceptionError(f"target: unsupported PNG layout {image.shape}")
+    image = decode_png(data, "target")
     h, w = image.shape[:2]
     if (h, w) == (size, size):
         if image.ndim == 3:

@@ -99,8 +99,27 @@ def test_perception_debug_strip(tmp_path, capsys):
     assert "background: captured" in capsys.readouterr().out
     (tmp_path / "bad.png").write_bytes(b"not an image")
     assert main(["perception", "debug", str(tmp_path / "bad.png"), "--out", str(out)]) == 2
-    assert "not a readable image" in capsys.readouterr().err
+    assert "bad.png: not a PNG file" in capsys.readouterr().err
     assert np.any(cv2.imread(str(out)))
+
+
+def test_perception_debug_reads_images_as_set_target_does(tmp_path, capsys):
+    """A PNG set_target refuses is refused here too, with its reason, and nothing is written."""
+    out = tmp_path / "strip.png"
+    rgba = np.dstack([camera_image(disc=(32, 30, 6)), np.full((480, 640), 255, np.uint8)])
+    rgba[0, 0, 3] = 0
+    ok, sixteen = cv2.imencode(".png", np.zeros((480, 640), np.uint16))
+    ok, jpeg = cv2.imencode(".jpg", camera_image(disc=(32, 30, 6)))
+    for name, data, reason in [("rgba.png", cv2.imencode(".png", rgba)[1].tobytes(), "transparent pixels"),
+                               ("deep.png", sixteen.tobytes(), "16 bits per sample"),
+                               ("photo.jpg", jpeg.tobytes(), "not a PNG file")]:
+        (tmp_path / name).write_bytes(data)
+        assert main(["perception", "debug", str(tmp_path / name), "--out", str(out)]) == 2
+        assert f"{name}: " in (err := capsys.readouterr().err) and reason in err
+        assert not out.exists()
+    grey = tmp_path / "grey.png"  # a grey camera frame is read as the set_target path reads it
+    cv2.imwrite(str(grey), cv2.cvtColor(camera_image(disc=(32, 30, 6)), cv2.COLOR_BGR2GRAY))
+    assert main(["perception", "debug", str(grey), "--out", str(out)]) == 0 and out.exists()
 
 
 def test_info_reports_records_lost_after_a_clean_close(tmp_path, capsys):

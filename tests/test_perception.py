@@ -356,6 +356,31 @@ def test_a_png_claiming_a_huge_size_is_refused_before_it_is_decoded():
     assert target_from_png(with_claimed_size(colour.tobytes(), 640, 480), perception).any()
 
 
+def with_grey_transparency(encoded: bytes, level: int) -> bytes:
+    """A grey PNG with a tRNS chunk (declaring ``level`` transparent) inserted after IHDR."""
+    import struct
+    import zlib
+    body = b"tRNS" + struct.pack(">H", level)
+    chunk = struct.pack(">I", 2) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    return encoded[:33] + chunk + encoded[33:]  # signature (8) + IHDR (25)
+
+
+def test_a_grey_png_whose_trns_chunk_makes_pixels_transparent_is_refused():
+    """OpenCV decodes a grey PNG without its tRNS transparency; the pixels it covers are a guess."""
+    perception = Perception(PerceptionConfig())
+    mask = np.zeros((S, S), np.uint8)
+    mask[10:40, 30:34] = 1
+    ok, encoded = cv2.imencode(".png", mask * 255)
+    assert encoded.tobytes()[25] == 0  # IHDR colour type: grey
+    with pytest.raises(PerceptionError, match="transparent pixels.*grey level 0 is declared transparent"):
+        target_from_png(with_grey_transparency(encoded.tobytes(), 0), perception)
+    # a transparent level that no pixel has changes nothing
+    np.testing.assert_array_equal(target_from_png(with_grey_transparency(encoded.tobytes(), 7), perception), mask)
+    ok, one_bit = cv2.imencode(".png", mask * 255, [cv2.IMWRITE_PNG_BILEVEL, 1])
+    with pytest.raises(PerceptionError, match="grey level 255 is declared transparent"):  # 1-bit level 1 = 255
+        target_from_png(with_grey_transparency(one_bit.tobytes(), 1), perception)
+
+
 def test_an_opaque_rgba_png_reads_as_its_colour_channels():
     perception = Perception(PerceptionConfig())
     mask = np.eye(S, dtype=np.uint8)

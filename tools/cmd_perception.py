@@ -24,18 +24,16 @@ def register(subparsers, common) -> None:
 
 
 def _read_png(path: str):
+    """A PNG file as BGR, decoded and refused exactly as `dnctl set-target` decodes and refuses it."""
     import cv2
-    import numpy as np
 
-    from model.perception import PerceptionError
+    from model.perception import PerceptionError, decode_png
     try:
         data = Path(path).read_bytes()
     except OSError as error:
         raise PerceptionError(f"{path}: {error.strerror or error}") from None
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        raise PerceptionError(f"{path}: not a readable image")
-    return image
+    image = decode_png(data, path)
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
 
 
 def _panel(name: str, image):
