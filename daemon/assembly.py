@@ -51,10 +51,11 @@ def build_loop(config, clock: Optional[Clock] = None, sinks: Sequence[Callable[[
     context = registry.BackendContext(config, clock)
     camera = registry.create_camera(config.camera, context)
     motors = registry.create_motor_bus(config.motors, context)
-    perception = Perception(config.perception, use_depth=camera.has_depth)
+    period = 1.0 / config.daemon.rate_hz
+    perception = Perception(config.perception, use_depth=camera.has_depth, frame_period_s=period)
     safety = SafetyFilter(motors.tau_max, config.daemon.torque_rate_limit, config.daemon.stale_command_s)
     return ControlLoop(clock=clock, camera=camera, motors=motors, perception=perception, safety=safety,
-                       period=1.0 / config.daemon.rate_hz, chamfer=chamfer,
+                       period=period, chamfer=chamfer,
                        max_frame_age_s=config.camera.max_frame_age_s, sinks=sinks, event_sinks=event_sinks)
 
 

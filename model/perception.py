@@ -11,7 +11,8 @@ Scales (documented contract, also in docs/perception.md):
   binary: (S, S) uint8 in {0, 1}, 1 = object.
   flow:   (2, S, S) float32, channel 0 = x (right), 1 = y (down), in S-pixels per frame divided by
           ``flow_scale`` and clipped to [-1, 1]; 0 outside the object when ``flow_mask``; all 0 on the first
-          frame after construction or reset().
+          frame after construction or reset(). With ``frame_period_s`` given, flow over a gap (a frame more
+          than 1.5 periods after the one before, i.e. one or more frames missed) is scaled to one period.
   depth:  (S, S) float32 in [0, 1], (far - d) / (far - near) clipped: 1 = at or nearer than depth_near_m,
           0 = at or beyond depth_far_m or unknown (d == 0 or NaN).
   grey:   (S, S) uint8, the resized grey ROI before background subtraction.
@@ -114,11 +115,13 @@ def _kernel(side: int):
 class Perception:
     """The seven-step pipeline with state: background, previous grey frame (for flow), running model.
 
-    ``Perception(config, use_depth)`` does no I/O; ``process(frame)`` is the hot path (about 0.5 ms with
-    flow on a 640x480 frame, see docs/perception.md).
+    ``Perception(config, use_depth, frame_period_s)`` does no I/O; ``process(frame)`` is the hot path (about
+    0.5 ms with flow on a 640x480 frame, see docs/perception.md). ``frame_period_s``: the period between the
+    frames it is given (the loop's), so that flow stays per period after a missed frame; None: flow is per
+    frame given, whatever their timestamps.
     """
 
-    def __init__(self, config: PerceptionConfig, use_depth: bool = False):
+    def __init__(self, config: PerceptionConfig, use_depth: bool = False, frame_period_s: Optional[float] = None):
         if config.flow_method not in FLOW_METHODS:
             raise PerceptionError(f"perception.flow_method: unknown {config.flow_method!r} "
                                   f"(known: {', '.join(FLOW_METHODS)})")
@@ -130,6 +133,9 @@ class Perception:
         self._blur = (config.blur_kernel, config.blur_kernel)
         self._flow = FLOW_METHODS[config.flow_method]()
         self._flow_gain = np.float32(1.0 / config.flow_scale)
+        if frame_period_s is not None and not frame_period_s > 0:
+            raise PerceptionError(f"frame_period_s must be > 0, got {frame_period_s!r}")
+        self._period = frame_period_s
         self._depth_near = np.float32(config.depth_near_m)
         self._depth_span = np.float32(config.depth_far_m - config.depth_near_m)
         self._curtain = np.full(self._size, config.curtain_level, np.uint8)
@@ -137,6 +143,7 @@ class Perception:
         self._running: Optional[np.ndarray] = None
         self._previous: Optional[np.ndarray] = None
         self._previous_binary: Optional[np.ndarray] = None
+        self._previous_timestamp = 0.0
 
     # --- background ---------------------------------------------------------------------------------
     @property
@@ -265,15 +272,25 @@ class Perception:
             flow = np.zeros((2,) + self._size, np.float32)
         else:
             raw = self._flow(self._previous, grey)
-            flow = np.multiply(raw.transpose(2, 0, 1), self._flow_gain)
+            flow = np.multiply(raw.transpose(2, 0, 1), self._gain_since(frame.timestamp))
             np.clip(flow, -1.0, 1.0, out=flow)
             if self.config.flow_mask:
                 flow *= (binary | self._previous_binary)
         self._update_running(grey, binary)
         self._previous = grey
         self._previous_binary = binary
+        self._previous_timestamp = float(frame.timestamp)
         return Percept(binary=binary, flow=flow, depth=self._depth(frame.depth), grey=grey,
                        frame_number=int(frame.frame_number), timestamp=float(frame.timestamp))
+
+    def _gain_since(self, timestamp: float) -> np.float32:
+        """Flow gain for a frame at ``timestamp``: 1/flow_scale, divided by the periods since the previous
+        frame when one or more were missed. The model learnt flow over one period; over two the motion is
+        about twice as large, and without this the first cycle after a dropped camera frame would plan on it."""
+        if self._period is None:
+            return self._flow_gain
+        periods = (float(timestamp) - self._previous_timestamp) / self._period
+        return self._flow_gain if periods <= 1.5 else np.float32(self._flow_gain / periods)
 
     def binarise_image(self, color: np.ndarray) -> np.ndarray:
         """Steps 1-7 on one BGR image, without touching the flow state: (S, S) uint8 {0, 1}."""

@@ -1004,6 +1004,28 @@ def test_the_assembled_sim_loop_faults_on_a_nan_policy_and_recovers():
     assert [e.kind for e in sink.events].count("fault") == 1
 
 
+def test_the_assembled_loop_scales_flow_after_a_missed_camera_frame_to_one_period():
+    """The flow of the first frame after a dropped one spans two loop periods; build_loop gives perception
+    the loop's period, so the percept the policy plans on (and RECORD stores) is per period again."""
+    from daemon.assembly import build_loop, make_clock
+    from daemon.config import load_config
+    from drivers.types import CameraFrame
+    from tests.test_perception import camera_image
+
+    config = load_config(overrides=["sim.clock=lockstep", "daemon.rate_hz=20"])
+    loop = build_loop(config, clock=make_clock(config))
+    first = CameraFrame(color=camera_image(disc=(30, 30, 8), seed=1), depth=None, frame_number=0, timestamp=1.0)
+    moved = camera_image(disc=(34, 30, 8), seed=2)
+    flows = []
+    for periods in (1, 2):
+        loop.perception.reset()
+        loop.perception.process(first)
+        percept = loop.perception.process(CameraFrame(color=moved, depth=None, frame_number=periods,
+                                                      timestamp=1.0 + periods / 20))
+        flows.append(float(percept.flow[0][percept.binary.astype(bool)].mean()))
+    assert flows[1] == pytest.approx(flows[0] / 2, rel=1e-5) and flows[0] > 0.3
+
+
 def test_lockstep_needs_simulated_devices():
     from daemon.assembly import make_clock
     from daemon.config import load_config

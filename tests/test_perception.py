@@ -184,6 +184,31 @@ def test_flow_scale_clip_and_reset():
     assert not perception.process(frame(camera_image(disc=(36, 30, 8)), 2)).flow.any()
 
 
+def test_flow_after_missed_frames_is_per_period():
+    """A frame two periods after the one before (a frame dropped) has flow over two periods; with the loop's
+    period given it is scaled back to one, as the model learnt it; jitter under 1.5 periods is left alone."""
+    config = PerceptionConfig(flow_method="dis")
+    moved = camera_image(disc=(34, 30, 8), seed=2)
+
+    def mean_dx(perception, n):
+        perception.process(frame(camera_image(disc=(30, 30, 8), seed=1), 0))
+        percept = perception.process(frame(moved, n))
+        return float(percept.flow[0][percept.binary.astype(bool)].mean()) * config.flow_scale
+
+    unscaled = mean_dx(Perception(config), 2)
+    assert unscaled == pytest.approx(4.0, abs=0.4)  # the 4 px moved over the gap
+    assert mean_dx(Perception(config, frame_period_s=1 / 30), 2) == pytest.approx(unscaled / 2, rel=1e-5)
+    assert mean_dx(Perception(config, frame_period_s=1 / 30), 4) == pytest.approx(unscaled / 4, rel=1e-5)
+    assert mean_dx(Perception(config, frame_period_s=1 / 30), 1) == pytest.approx(unscaled, rel=1e-5)
+    jitter = Perception(config, frame_period_s=1 / 30)
+    jitter.process(frame(camera_image(disc=(30, 30, 8), seed=1), 0))
+    percept = jitter.process(CameraFrame(color=moved, depth=None, frame_number=1, timestamp=1.4 / 30))
+    assert float(percept.flow[0][percept.binary.astype(bool)].mean()) * config.flow_scale == \
+        pytest.approx(unscaled, rel=1e-5)
+    with pytest.raises(PerceptionError, match="frame_period_s"):
+        Perception(config, frame_period_s=0.0)
+
+
 def test_depth_cropped_and_normalised():
     config = PerceptionConfig(depth_near_m=0.5, depth_far_m=1.5)
     depth = np.full((480, 640), 1.0, np.float32)
