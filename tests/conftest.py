@@ -2,6 +2,13 @@
 import os
 
 import pytest
+from hypothesis import settings
+
+# Property tests draw the same examples on every run and machine (seeded tests; a failure in CI reproduces
+# here). HYPOTHESIS_PROFILE=explore draws new ones, for a local search for counterexamples.
+settings.register_profile("seeded", derandomize=True, database=None)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "seeded"))
 
 
 def pytest_collection_modifyitems(config, items):

@@ -96,6 +96,35 @@ def test_a_request_over_the_daemons_limit_is_refused_before_it_is_sent(tmp_path)
         context.term()
 
 
+def test_a_socket_whose_directory_this_user_cannot_search_names_the_directory_and_its_group(tmp_path,
+                                                                                            monkeypatch):
+    """What the root-only test below checks through the kernel, for any user: os.stat of the socket fails
+    with EACCES (the 0750 runtime directory of another group), and the message names that directory and
+    its group, not a missing daemon."""
+    import grp
+    import os
+
+    import tools.client as client_module
+
+    runtime = tmp_path / "run"
+    runtime.mkdir()
+    socket_path = str(runtime / "cmd.sock")
+    real_stat = os.stat
+
+    def stat(path, *args, **kwargs):
+        if str(path) == socket_path:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_stat(path, *args, **kwargs)
+
+    monkeypatch.setattr(client_module.os, "stat", stat)
+    message = client_module._closed_to_us(socket_path)
+    group = grp.getgrgid(real_stat(runtime).st_gid).gr_name
+    assert message.startswith(f"{runtime} is not open to you (permission denied)"), message
+    assert f"group ({group}) only" in message and f"usermod -aG {group}" in message
+    monkeypatch.setattr(client_module.os, "stat", real_stat)
+    assert client_module._closed_to_us(socket_path) is None  # missing, not closed: "no daemon" is right
+
+
 CLOSED_SOCKET_CHILD = """
 import os, sys
 from daemon.endpoints import Endpoints

@@ -52,10 +52,20 @@ def test_control_toward_a_target_and_back_to_idle(daemon, model_path, tmp_path):
         assert record["plan_ms"] > 0 and record["chamfer"] >= 0
     first_chamfer = records[-1]["chamfer"]
 
-    daemon.dnctl("set-target", str(target(daemon, tmp_path, 2.5)), check=True)  # switches at once
+    second = target(daemon, tmp_path, 2.5)
+    daemon.dnctl("set-target", str(second), check=True)  # switches at once
     assert daemon.status()["mode"] == "CONTROL"
     after = [r for r in cycles(daemon, 5) if r["mode"] == "CONTROL"]
     assert after and all(abs(r["chamfer"] - first_chamfer) > 1.0 for r in after)
+    # the new target is the one controlled toward: telemetry's target image is the second PNG's mask
+    import base64
+
+    import cv2
+    expected = (cv2.imread(str(second), cv2.IMREAD_GRAYSCALE) > 0).astype(np.uint8) * 255
+    shown = daemon.dnctl("telemetry", "--json", "--count", "1", "--topics", "image", check=True)
+    message = json.loads(shown.stdout.splitlines()[0])
+    image = np.frombuffer(base64.b64decode(message["target"]), np.uint8).reshape(message["height"], -1)
+    assert expected.shape == image.shape and np.array_equal(image, expected)
 
     assert "CONTROL -> IDLE" in daemon.dnctl("stop", check=True).stdout
     assert wait_until(lambda: daemon.status()["mode"] == "IDLE", 10)

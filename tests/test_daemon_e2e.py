@@ -73,14 +73,17 @@ def test_set_target_from_a_camera_image(daemon, tmp_path):
 
 
 def test_capture_background(daemon, tmp_path):
-    result = daemon.dnctl("capture-background", check=True)
+    with daemon.client() as client:
+        captured = client.call("capture_background")
+        assert daemon.status()["has_background"]
+        # the simulation captures its empty scene (nobody can lift the rod out): the rod is still seen in
+        # a frame perceived after the capture, against the new background
+        assert wait_until(lambda: client.call("capture_target")["frame_number"] > captured["frame_number"], 30)
+        target = client.call("capture_target")
+    image = cv2.imdecode(np.frombuffer(target["png"], np.uint8), cv2.IMREAD_UNCHANGED)
+    assert target["frame_number"] > captured["frame_number"] and int((image > 0).sum()) > 20
+    result = daemon.dnctl("capture-background", check=True)  # the CLI's wording
     assert "background captured" in result.stdout
-    assert daemon.status()["has_background"]
-    # the simulation captures its empty scene (nobody can lift the rod out): the rod is still seen after it
-    time.sleep(0.2)  # a few cycles perceived against the new background
-    daemon.dnctl("capture-target", str(tmp_path / "after.png"), check=True)
-    image = cv2.imread(str(tmp_path / "after.png"), cv2.IMREAD_UNCHANGED)
-    assert int((image > 0).sum()) > 20
 
 
 def test_record_makes_a_readable_dataset_with_every_frame(daemon, tmp_path):

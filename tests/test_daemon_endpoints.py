@@ -117,7 +117,7 @@ def test_an_allowed_key_gets_commands_and_telemetry(curve_daemon):
 def test_no_key_or_an_unknown_key_gets_nothing(curve_daemon):
     from dataclasses import replace
 
-    from tools.client import Client, DaemonUnavailable
+    from tools.client import Client, DaemonUnavailable, Telemetry
 
     daemon, keys = curve_daemon
     config = daemon.config
@@ -127,4 +127,8 @@ def test_no_key_or_an_unknown_key_gets_nothing(curve_daemon):
         with Client.from_config(replace(config, daemon=daemon_config), timeout_s=1.0, attempts=2) as client:
             with pytest.raises(DaemonUnavailable):
                 client.call("status")
+        # telemetry too: a cycle goes out every period, and none reaches them in 2 s (the allowed key
+        # gets one within 10 s above, typically at once)
+        with Telemetry.from_config(replace(config, daemon=daemon_config), topics=(b"cycle", b"event")) as sub:
+            assert sub.receive(2.0) is None
     assert daemon.status()["mode"] == "IDLE"

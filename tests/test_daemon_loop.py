@@ -916,10 +916,20 @@ def test_the_lockstep_wait_holds_while_the_writer_queue_is_full_and_gives_up_at_
     draining = DrainingRecorder()
     recording._waiter(draining, capacity=4)()
     assert draining.looks == 5  # it waited for room, and went on as soon as there was some
-    stuck = DrainingRecorder()
-    stuck.status = lambda: SimpleNamespace(queued=4)
-    monkeypatch.setattr(recording, "LOCKSTEP_WAIT_S", 0.01)
-    recording._waiter(stuck, capacity=4)()  # a writer that never drains does not hang the loop
+    looks = []
+
+    class StuckRecorder:  # a writer that never drains
+        def status(self):
+            looks.append(time.monotonic())
+            return SimpleNamespace(queued=4)
+
+    monkeypatch.setattr(recording, "LOCKSTEP_WAIT_S", 0.05)
+    waiting = threading.Thread(target=recording._waiter(StuckRecorder(), capacity=4), daemon=True)
+    began = time.monotonic()
+    waiting.start()
+    waiting.join(30)  # generous: a waiter that never gave up fails here instead of hanging the suite
+    assert not waiting.is_alive(), "the lockstep wait never gave up on a writer that does not drain"
+    assert len(looks) >= 2 and looks[-1] - began >= 0.04  # it did wait, about to its deadline, then went on
 
 
 def test_close_while_controlling_turns_torque_off(monkeypatch):

@@ -15,15 +15,16 @@ def test_signal_while_recording_turns_torque_off_and_keeps_the_dataset(signum, t
 
     daemon = DaemonProcess(clock="lockstep").start()
     try:
-        with daemon.telemetry(topics=(b"event",)) as events:
-            events.receive(0.3)  # let the subscription settle
+        with daemon.telemetry(topics=(b"event", b"cycle")) as events:
+            assert events.receive(30) is not None  # the first message: the subscription is live
             with daemon.client() as client:
                 path = client.call("record", minutes=30.0, out_dir=str(tmp_path))["path"]
             assert wait_until(lambda: daemon.status()["recording"]["frames"] >= 90, 60)
             assert daemon.signal(signum) == 0, daemon.log()
             received = []
             while (item := events.receive(1.0)) is not None:
-                received.append(item[1])
+                if item[0] == "event":
+                    received.append(item[1])
         kinds = [m["kind"] for m in received]
         # The loop went to IDLE (torque off) before the daemon said it was stopping.
         torque_off = next(i for i, m in enumerate(received) if m["kind"] == "mode" and m["new"] == "IDLE")
@@ -116,5 +117,34 @@ def test_a_daemon_whose_command_server_dies_exits_with_1_and_torque_off(tmp_path
         assert "mode RECORD -> IDLE" in log  # torque off, through the loop's own close
         dataset = open_dataset(path)
         assert dataset.integrity.closed_cleanly and len(dataset) >= 30
+    finally:
+        daemon.cleanup()
+
+
+def test_sigterm_while_controlling_turns_torque_off_before_the_daemon_stops(tmp_path):
+    """The planner running and torque on: the loop leaves CONTROL (torque off) before `stopping`."""
+    from model.export import export_untrained
+
+    model = export_untrained(tmp_path / "rod_T5.pt")
+    daemon = DaemonProcess(clock="lockstep").start()
+    try:
+        target = tmp_path / "target.png"
+        daemon.dnctl("sim", "target", "--scene", "rod", "--pose", "angle=0.4", "--out", str(target), check=True)
+        daemon.dnctl("load-model", str(model), check=True)
+        with daemon.telemetry(topics=(b"event", b"cycle")) as telemetry:
+            assert telemetry.receive(30) is not None  # the first message: the subscription is live
+            daemon.dnctl("set-target", str(target), check=True)
+            assert wait_until(lambda: daemon.status()["mode"] == "CONTROL", 30)
+            assert daemon.signal(signal.SIGTERM) == 0, daemon.log()
+            received = []
+            while (item := telemetry.receive(1.0)) is not None:
+                received.append(item)
+        events = [m for topic, m in received if topic == "event"]
+        kinds = [m["kind"] for m in events]
+        torque_off = next(i for i, m in enumerate(events) if m["kind"] == "mode" and m["new"] == "IDLE")
+        assert events[torque_off]["old"] == "CONTROL" and kinds.index("stopping") > torque_off
+        controlled = [m for topic, m in received if topic == "cycle" and m["mode"] == "CONTROL"]
+        assert controlled and all(m["torque_on"] for m in controlled)
+        assert "torque off" in daemon.log()
     finally:
         daemon.cleanup()

@@ -14,7 +14,6 @@ def test_a_tiny_paper_evaluation_runs_and_a_second_run_reuses_its_work(tmp_path,
     summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
     assert summary["options"]["horizons"] == [5] and set(summary["scenes"]["rod"]) == {"A1", "A2"}
     model = tmp_path / "models" / "rod_T5.pt"
-    first = model.stat().st_mtime_ns
     assert "trained 2 epochs" in (tmp_path / "models" / "rod_T5.log").read_text()
     capsys.readouterr()
     assert main(options) == 0
@@ -22,8 +21,7 @@ def test_a_tiny_paper_evaluation_runs_and_a_second_run_reuses_its_work(tmp_path,
     runs = (tmp_path / "models" / "rod_T5.log").read_text().split("frames from 1 recording")[1:]
     assert len(runs) == 2 and "trained 2 epochs (2 from the checkpoint)" in runs[1]  # nothing trained again
     held_out = [next(line for line in run.splitlines() if line.startswith("held out")) for run in runs]
-    assert held_out[0] == held_out[1]  # the same model
-    assert model.stat().st_mtime_ns >= first
+    assert held_out[0] == held_out[1] and model.exists()  # the same model, from the finished checkpoint
 
 
 @pytest.mark.parametrize("option, value, message", [("--horizons", "5,ten", "comma-separated integers"),

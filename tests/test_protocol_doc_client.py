@@ -94,8 +94,9 @@ def test_record_events_and_stop_as_documented(client, tmp_path):
     sub.setsockopt(zmq.SUBSCRIBE, b"event")
     sub.setsockopt(zmq.SUBSCRIBE, b"cycle")
     sub.connect(client.telemetry_endpoint)
-    time.sleep(0.3)  # the documented slow-joiner wait
     try:
+        # the documented slow-joiner wait: the first cycle message says the subscription is live
+        assert sub.poll(30000) and sub.recv_multipart()[0] == b"cycle"
         started = client.call("record", {"minutes": 0.1, "out_dir": str(tmp_path)})["result"]
         assert started["frames"] == 180 and started["path"].startswith(str(tmp_path))
         kinds, cycle_keys, done = [], None, None

@@ -1,4 +1,4 @@
-"""``dnctl camera list|snapshot`` without a camera."""
+"""``dnctl camera list|snapshot`` without a camera (the SDK's device list emptied: these run on the lab rig too)."""
 import cv2
 import numpy as np
 import pyrealsense2  # noqa: F401  installed by make install: a broken install fails, never skips
@@ -6,7 +6,13 @@ import pyrealsense2  # noqa: F401  installed by make install: a broken install f
 from tools.cli import main
 
 
-def test_camera_list_says_when_there_is_no_camera(capsys):
+def no_camera(monkeypatch):
+    """The real SDK, seeing no device, whether or not a D435 is plugged in."""
+    monkeypatch.setattr("drivers.realsense.source.list_devices", lambda rs=None: [])
+
+
+def test_camera_list_says_when_there_is_no_camera(capsys, monkeypatch):
+    no_camera(monkeypatch)
     assert main(["camera", "list"]) == 1
     assert "no RealSense camera found" in capsys.readouterr().out
 
@@ -20,6 +26,7 @@ def test_snapshot_writes_colour_and_depth_pngs(tmp_path, capsys):
     assert "depth aligned to colour" in capsys.readouterr().out
 
 
-def test_snapshot_without_a_camera_is_a_clear_error(tmp_path, capsys):
+def test_snapshot_without_a_camera_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    no_camera(monkeypatch)
     assert main(["camera", "snapshot", "--out", str(tmp_path / "x.png"), "--warmup", "0"]) == 2
     assert "no RealSense camera found" in capsys.readouterr().err
