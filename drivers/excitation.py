@@ -1,5 +1,6 @@
 """The RECORD policy's random torque, shared by the daemon (recording), the simulation's preview and the
-benchmarks: one rule, so that what a scene is looked at under is what a model is trained from.
+benchmarks: one rule, so that what a scene is looked at under is what a model is trained from. The daemon
+and `dnctl sim preview` make it from ``[record]`` with daemon.recorder.make_random_torque.
 """
 from __future__ import annotations
 

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 
 from drivers.clock import LockstepClock
-from sim_backend.config import SimConfig
 from drivers.excitation import RandomTorque
+from sim_backend.config import SimConfig
 from sim_backend.scenes import make_world
 from sim_backend.world import SimWorld
 
@@ -22,12 +22,14 @@ TILE = 240  # side of one tile of the sheet, pixels
 class PreviewRun:
     """frames: (K, H, W, 3) uint8 BGR at ``times`` (K,) s; depth: (K, H, W) float32 m or None;
     masks: (K, H, W) bool ground truth; torque: (K, M) Nm applied up to each frame; angles: (K, M) rad.
+    tau_max, dtau_max: (M,) Nm and Nm per frame, the excitation's limits. seed: the world's.
     roi: (x, y, w, h). fps_wall: frames per wall-clock second achieved (physics + rendering of every frame).
     """
 
     scene: str
     seed: int
     tau_max: np.ndarray
+    dtau_max: np.ndarray
     frames: np.ndarray
     depth: Optional[np.ndarray]
     masks: np.ndarray
@@ -39,17 +41,18 @@ class PreviewRun:
     total_frames: int
 
 
-def run_preview(sim: SimConfig, seconds: float, keep: int = 12, tau_max=None, dtau_max: float = 0.1,
+def run_preview(sim: SimConfig, seconds: float, excitation: RandomTorque, keep: int = 12,
                 world: Optional[SimWorld] = None) -> PreviewRun:
-    """Lockstep run of ``sim.scene`` for ``seconds`` at 30 frames/s under random torque (within
-    ``tau_max``, default the scene's, changing by at most ``dtau_max`` per frame); keeps ``keep`` frames
-    spread evenly (the first is the initial state)."""
+    """Lockstep run of ``sim.scene`` for ``seconds`` at 30 frames/s under the random torque ``excitation``
+    (one per actuator; the caller makes it: `dnctl sim preview` takes RECORD's, see
+    tools.cmd_sim.preview_run); keeps ``keep`` frames spread evenly (the first is the initial state)."""
     if seconds <= 0:
         raise ValueError(f"seconds: must be > 0, got {seconds}")
     clock = LockstepClock()
     world = world or make_world(sim, clock)
-    limit = world.tau_max if tau_max is None else np.broadcast_to(np.asarray(tau_max, float), (world.num_actuators,))
-    policy = RandomTorque(limit, dtau_max, seed=sim.seed)
+    if excitation.num_actuators != world.num_actuators:
+        raise ValueError(f"excitation: {excitation.num_actuators} actuator(s), the scene has {world.num_actuators}")
+    excitation.reset()  # from 0 Nm and the start of its seeded sequence
     world.set_torque_enabled(True)
     total = max(1, int(round(seconds * FPS)))
     kept = set(np.linspace(0, total - 1, min(keep, total)).round().astype(int).tolist())
@@ -68,12 +71,14 @@ def run_preview(sim: SimConfig, seconds: float, keep: int = 12, tau_max=None, dt
             times.append(k / FPS)
             torques.append(torque.copy())
             angles.append(world.joint_angles)
-        torque = world.apply_torque(policy.next())
+        torque = world.apply_torque(excitation.next())
     fps = total / max(time.perf_counter() - started, 1e-9)
     world.set_torque_enabled(False)
-    return PreviewRun(sim.scene, sim.seed, np.asarray(limit), np.stack(frames),
-                      np.stack(depths) if world.uses_depth else None, np.stack(masks), np.array(times),
-                      np.stack(torques), np.stack(angles), world.roi(), fps, total)
+    return PreviewRun(scene=sim.scene, seed=sim.seed, tau_max=excitation.tau_max.copy(),
+                      dtau_max=excitation.dtau_max.copy(), frames=np.stack(frames),
+                      depth=np.stack(depths) if world.uses_depth else None, masks=np.stack(masks),
+                      times=np.array(times), torque=np.stack(torques), angles=np.stack(angles), roi=world.roi(),
+                      fps_wall=fps, total_frames=total)
 
 
 def _label(tile: np.ndarray, lines: list[str]) -> None:
@@ -120,7 +125,8 @@ def contact_sheet(run: PreviewRun, columns: int = 4) -> np.ndarray:
     sheet = np.concatenate(rows, axis=0)
     title = np.full((28, sheet.shape[1], 3), 60, np.uint8)
     limits = " ".join(f"{t:.2f}" for t in run.tau_max)
-    cv2.putText(title, f"{run.scene}  seed {run.seed}  random torque within +-{limits} Nm, 0.1 Nm/frame  "
+    steps = " ".join(f"{d:g}" for d in dict.fromkeys(run.dtau_max.tolist()))  # one value when all agree
+    cv2.putText(title, f"{run.scene}  seed {run.seed}  random torque within +-{limits} Nm, {steps} Nm/frame  "
                 f"(ROI {w}x{h} of the camera frame)", (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                 (255, 255, 255), 1, cv2.LINE_AA)
     return np.concatenate([title, sheet], axis=0)

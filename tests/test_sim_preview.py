@@ -3,10 +3,12 @@ import cv2
 import numpy as np
 import pytest
 
-from sim_backend.config import SimConfig
-from sim_backend.preview import TILE, object_contrast, run_preview
+from daemon.config import load_config
+from daemon.recorder import torque_resolution
+from sim_backend.preview import TILE, object_contrast
 from sim_backend.scenes import SCENE_BUILDERS
 from tools.cli import main
+from tools.cmd_sim import preview_run
 
 
 @pytest.mark.parametrize("scene", sorted(SCENE_BUILDERS))
@@ -21,8 +23,26 @@ def test_preview_writes_a_png_in_which_the_object_is_clearly_visible(scene, tmp_
     for tile in tiles:
         assert np.median(tile) < 45  # the dark curtain
         assert (tile > 150).mean() > 0.01  # the bright object
-    run = run_preview(SimConfig(scene=scene, clock="lockstep"), 1.0, keep=4)
+    run = preview_run(load_config(None, [f"sim.scene={scene}", "sim.clock=lockstep"]), 1.0, keep=4)
     assert object_contrast(run) > 100  # object vs background grey levels inside the ROI, after noise
+
+
+@pytest.mark.parametrize("scene", ["rod", "cloth"])
+def test_the_preview_runs_under_the_record_excitation(scene):
+    """What a scene is looked at under is what `dnctl record` trains from: record.tau_max, record.dtau_max
+    and the current grid (it used 0.1 Nm/frame within the motors' tau_max, off the grid)."""
+    config = load_config(None, [f"sim.scene={scene}", "sim.clock=lockstep", "record.tau_max=0.15",
+                                "record.dtau_max=0.02"])
+    run = preview_run(config, 2.0, keep=60)  # every frame: 2 s at 30 frames/s
+    assert len(run.torque) == 60 and run.tau_max.tolist() == [0.15] * run.torque.shape[1]
+    assert run.dtau_max.tolist() == [0.02] * run.torque.shape[1]
+    assert np.abs(run.torque).max() <= 0.15 + 1e-9
+    assert np.abs(np.diff(run.torque, axis=0)).max() <= 0.02 + 1e-9
+    assert np.abs(run.torque).max() > 0.05  # it did move
+    grid = torque_resolution(config.motors, SCENE_BUILDERS[scene].actuator_models)
+    assert np.allclose(run.torque / grid, np.rint(run.torque / grid), atol=1e-6)
+    again = preview_run(config, 2.0, keep=60)
+    assert np.array_equal(run.torque, again.torque)  # seeded with sim.seed where record.seed is -1
 
 
 def test_sim_target_writes_the_binary_image_of_the_described_state(tmp_path):

@@ -40,20 +40,20 @@ def scene_previews(config, out_dir: Path, options: RodJobOptions) -> list[str]:
     import cv2
     import numpy as np
     from drivers.clock import LockstepClock
-    from sim_backend.preview import contact_sheet, object_contrast, run_preview
+    from sim_backend.preview import contact_sheet, object_contrast
     from sim_backend.scenes import SCENE_BUILDERS, make_world
-    from tools.cmd_sim import frame_target_mask, parse_pose, target_frame
+    from tools.cmd_sim import frame_target_mask, parse_pose, preview_run, target_frame
     from tqdm import tqdm
 
     lines = [f"{'scene':<13} {'actuators':<24} {'tau_max Nm':>10} {'frames':>6} {'lockstep f/s':>12} "
              f"{'joint range deg':>16} {'contrast':>8}  picture"]
     for scene in tqdm(SCENE_BUILDERS, desc="scenes", unit="scene"):
         sim = dataclasses.replace(config.sim, scene=scene, clock="lockstep")
-        run = run_preview(sim, PREVIEW_SECONDS, keep=12, tau_max=config.motors.tau_max or None)
+        for_scene = dataclasses.replace(config, sim=sim)
+        run = preview_run(for_scene, PREVIEW_SECONDS, keep=12)
         path = out_dir / f"sim_{scene}.png"
         cv2.imwrite(str(path), contact_sheet(run))
         world = make_world(sim, LockstepClock())
-        for_scene = dataclasses.replace(config, sim=sim)
         frame = target_frame(for_scene, parse_pose(DEMO_POSES[scene], world.set_pose))
         cv2.imwrite(str(out_dir / f"target_{scene}.png"), frame.color)
         cv2.imwrite(str(out_dir / f"target_{scene}_binary.png"),

@@ -1,7 +1,8 @@
 """``dnctl sim preview`` and ``dnctl sim target``: look at a simulated scene, render a target image.
 
-preview: runs the scene in lockstep under random torque (within tau_max, at most 0.1 Nm change per frame)
-and writes a contact sheet of camera frames (and depth where the scene uses it) with labels.
+preview: runs the scene in lockstep under RECORD's random torque (``[record]``: within record.tau_max, at
+most record.dtau_max change per frame, on the current grid; seeded with record.seed, or sim.seed where that
+is -1) and writes a contact sheet of camera frames (and depth where the scene uses it) with labels.
 target: puts the scene in a described state (``--pose key=value,...``, keys per scene in
 docs/simulation.md) and writes the target image: the 64x64 binary image that perception makes of the
 rendered frame (what ``dnctl set-target`` uses as is), or with ``--camera`` the camera-size frame (which
@@ -66,11 +67,29 @@ def _write_png(path: str, image) -> None:
         raise DnctlError(f"could not write {path}")
 
 
+def preview_run(config, seconds: float, keep: int = 12):
+    """sim_backend.preview.run_preview of ``config.sim.scene`` under the excitation `dnctl record` would
+    send the sim's motors (daemon.recorder.make_random_torque of ``config``, for the tau_max the sim motor
+    bus has), seeded with ``record.seed``, or ``sim.seed`` where that is -1 so that a preview repeats."""
+    import dataclasses
+
+    from daemon.recorder import make_random_torque
+    from drivers.clock import LockstepClock
+    from drivers.dynamixel.units import torque_model_for
+    from sim_backend.preview import run_preview
+    from sim_backend.scenes import make_world
+    world = make_world(config.sim, LockstepClock())
+    if config.record.seed < 0:
+        config = dataclasses.replace(config, record=dataclasses.replace(config.record, seed=config.sim.seed))
+    motors_tau_max = torque_model_for(config.motors, world.actuator_models).tau_max
+    excitation = make_random_torque(config, motors_tau_max, world.actuator_models)
+    return run_preview(config.sim, seconds, excitation, keep=keep, world=world)
+
+
 def preview(args) -> int:
-    from sim_backend.preview import contact_sheet, object_contrast, run_preview
+    from sim_backend.preview import contact_sheet, object_contrast
     config = _config(args)
-    tau_max = config.motors.tau_max or None
-    run = run_preview(config.sim, args.seconds, keep=args.frames, tau_max=tau_max)
+    run = preview_run(config, args.seconds, keep=args.frames)
     _write_png(args.out, contact_sheet(run))
     print(f"{run.scene}: {run.total_frames} frames ({args.seconds:g} s at 30 fps) in lockstep at "
           f"{run.fps_wall:.0f} frames/s; object/background margin {object_contrast(run):.0f} grey levels; "
