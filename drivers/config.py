@@ -134,9 +134,30 @@ class MotorsConfig:
                        torque_offset=calibration("torque_offset"))
 
 
-# Paper defaults per model: tau_max (Nm) and the stall torque/stall current ratio (Nm/A) at 12 V.
+@dataclass(frozen=True, kw_only=True)
+class XM430Datasheet:
+    """e-Manual figures of one XM430 model at 12 V: stall torque (Nm) and stall current (A), no-load speed
+    (rpm) and gear (reduction) ratio N. The one table of them: the motor buses' default torque constant
+    (MODEL_TORQUE_CONSTANT) and the simulated XM430 (sim_backend.xm430.SPECS) are derived from it."""
+
+    stall_torque_nm: float
+    stall_current_a: float
+    no_load_rpm: float
+    gear_ratio: float
+
+    @property
+    def torque_constant(self) -> float:
+        """k_t in Nm/A at the output: stall torque / stall current (the ratio includes the gearbox)."""
+        return self.stall_torque_nm / self.stall_current_a
+
+
+XM430_DATASHEET = {
+    "XM430-W350": XM430Datasheet(stall_torque_nm=4.1, stall_current_a=2.3, no_load_rpm=46.0, gear_ratio=353.5),
+    "XM430-W210": XM430Datasheet(stall_torque_nm=3.0, stall_current_a=2.3, no_load_rpm=77.0, gear_ratio=212.6),
+}
+# Paper defaults per model: tau_max (Nm); and the stall torque/stall current ratio (Nm/A) at 12 V.
 MODEL_TAU_MAX = {"XM430-W350": 0.2, "XM430-W210": 0.3}
-MODEL_TORQUE_CONSTANT = {"XM430-W350": 4.1 / 2.3, "XM430-W210": 3.0 / 2.3}
+MODEL_TORQUE_CONSTANT = {model: sheet.torque_constant for model, sheet in XM430_DATASHEET.items()}
 # XM430 control-table units (e-Manual): the one definition the backends, the emulator and RECORD share.
 CURRENT_UNIT_A = 0.00269                              # Goal/Present Current, A per unit
 VELOCITY_UNIT_RAD_S = 0.229 * 2.0 * math.pi / 60.0    # Present Velocity: 0.229 rpm = 0.0239808 rad/s

@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 
 from drivers.config import (  # noqa: F401 (the position and velocity units re-exported for sim_backend.world)
-    CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S)
+    CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, XM430_DATASHEET, XM430Datasheet)
 from drivers.dynamixel.control_table import CURRENT_LIMIT
 
 DEFAULT_CURRENT_LIMIT_UNITS = CURRENT_LIMIT.default   # about 3.2 A, the XM430's largest
@@ -36,19 +36,15 @@ FRICTION_SMOOTHING_RAD_S = 0.01
 
 @dataclass(frozen=True, kw_only=True)
 class XM430Spec:
-    """Datasheet figures of one XM430 model at 12 V, plus the estimated mechanical parameters.
+    """One XM430 model: its datasheet figures at 12 V (drivers.config.XM430_DATASHEET, the table the motor
+    buses' torque constant comes from too), plus the estimated mechanical parameters.
 
-    stall_torque_nm, stall_current_a, no_load_rpm: e-manual, at 12 V. gear_ratio: N.
     rotor_inertia_kgm2: motor-side rotor inertia (estimate); the output sees rotor_inertia * N^2.
     coulomb_friction_nm, viscous_friction_nms: gear friction at the output (estimates; Nm and Nm/(rad/s)).
     """
 
     model: str
-    model_number: int
-    stall_torque_nm: float
-    stall_current_a: float
-    gear_ratio: float
-    no_load_rpm: float
+    datasheet: XM430Datasheet
     rotor_inertia_kgm2: float
     coulomb_friction_nm: float
     viscous_friction_nms: float
@@ -56,27 +52,25 @@ class XM430Spec:
     @property
     def torque_constant(self) -> float:
         """k_t in Nm/A at the output (stall torque / stall current)."""
-        return self.stall_torque_nm / self.stall_current_a
+        return self.datasheet.torque_constant
 
     @property
     def no_load_speed(self) -> float:
         """No-load output speed at 12 V, rad/s."""
-        return self.no_load_rpm * 2 * math.pi / 60
+        return self.datasheet.no_load_rpm * 2 * math.pi / 60
 
     @property
     def reflected_inertia(self) -> float:
         """Rotor inertia seen at the output, kg m^2."""
-        return self.rotor_inertia_kgm2 * self.gear_ratio ** 2
+        return self.rotor_inertia_kgm2 * self.datasheet.gear_ratio ** 2
 
 
 # The rotor inertia (9.6e-8 kg m^2) is an estimate for the XM430's coreless motor; it gives about
 # 0.012 kg m^2 at the W350 output and 0.0043 at the W210 output, dominating light loads as on hardware.
 SPECS: dict[str, XM430Spec] = {
-    "XM430-W350": XM430Spec(model="XM430-W350", model_number=1020, stall_torque_nm=4.1, stall_current_a=2.3,
-                            gear_ratio=353.5, no_load_rpm=46.0, rotor_inertia_kgm2=9.6e-8,
+    "XM430-W350": XM430Spec(model="XM430-W350", datasheet=XM430_DATASHEET["XM430-W350"], rotor_inertia_kgm2=9.6e-8,
                             coulomb_friction_nm=0.015, viscous_friction_nms=0.005),
-    "XM430-W210": XM430Spec(model="XM430-W210", model_number=1030, stall_torque_nm=3.0, stall_current_a=2.3,
-                            gear_ratio=212.6, no_load_rpm=77.0, rotor_inertia_kgm2=9.6e-8,
+    "XM430-W210": XM430Spec(model="XM430-W210", datasheet=XM430_DATASHEET["XM430-W210"], rotor_inertia_kgm2=9.6e-8,
                             coulomb_friction_nm=0.010, viscous_friction_nms=0.003),
 }
 
@@ -111,7 +105,7 @@ class SimulatedXM430:
         self.supply_v = float(supply_v)
         self._k_t = spec.torque_constant
         self._limit_a = self.current_limit_units * CURRENT_UNIT_A
-        self._stall_a = spec.stall_current_a * supply_v / NOMINAL_SUPPLY_V
+        self._stall_a = spec.datasheet.stall_current_a * supply_v / NOMINAL_SUPPLY_V
         self._w0 = spec.no_load_speed * supply_v / NOMINAL_SUPPLY_V
         self._coulomb = spec.coulomb_friction_nm
         self._viscous = spec.viscous_friction_nms

@@ -4,6 +4,8 @@ import math
 import numpy as np
 import pytest
 
+from drivers.config import MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT, XM430_DATASHEET, MotorsConfig
+from drivers.dynamixel.units import torque_model_for
 from sim_backend.xm430 import (CURRENT_UNIT_A, POSITION_UNIT_RAD, SPECS, VELOCITY_UNIT_RAD_S, SimulatedXM430,
                                spec_for)
 
@@ -14,8 +16,22 @@ def test_torque_and_current_units_convert_both_ways(model):
     for torque in np.linspace(-1.0, 1.0, 41):
         units = motor.torque_to_units(torque)
         assert abs(motor.units_to_torque(units) - torque) <= motor.units_to_torque(1) / 2 + 1e-12
-    assert motor.units_to_torque(1) == pytest.approx(CURRENT_UNIT_A * motor.spec.stall_torque_nm
-                                                     / motor.spec.stall_current_a)
+    assert motor.units_to_torque(1) == pytest.approx(CURRENT_UNIT_A * motor.spec.datasheet.stall_torque_nm
+                                                     / motor.spec.datasheet.stall_current_a)
+
+
+@pytest.mark.parametrize("model", sorted(XM430_DATASHEET))
+def test_the_sim_physics_and_the_motor_buses_use_one_datasheet(model):
+    """The sim bus converts torque to current with MODEL_TORQUE_CONSTANT and its physics turns current into
+    torque with the spec's: both come from XM430_DATASHEET, so they cannot disagree."""
+    assert set(SPECS) == set(XM430_DATASHEET) == set(MODEL_TORQUE_CONSTANT) == set(MODEL_TAU_MAX)
+    sheet = XM430_DATASHEET[model]
+    assert spec_for(model).datasheet is sheet
+    assert MODEL_TORQUE_CONSTANT[model] == spec_for(model).torque_constant == sheet.torque_constant
+    assert SimulatedXM430(spec_for(model)).torque_constant == sheet.stall_torque_nm / sheet.stall_current_a
+    bus_model = torque_model_for(MotorsConfig(model=model), (model,))
+    expected = pytest.approx(7 * CURRENT_UNIT_A * sheet.torque_constant, rel=1e-12)  # up to float rounding
+    assert bus_model.torque(7)[0] == expected and SimulatedXM430(spec_for(model)).units_to_torque(7) == expected
 
 
 def test_spec_figures_match_the_datasheet():
