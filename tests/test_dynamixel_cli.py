@@ -147,3 +147,21 @@ def test_hold_turns_torque_on_at_the_goal_only_while_it_runs(emulator, capsys):
     assert seen[1][1] == 41 and "Goal Current 500 is outside tau_max's" in err  # 0.2 Nm on a W350: 41 units
     assert not emulator.snapshot(7).torque_enabled and "motor 7: torque off" in err
     assert not emulator.snapshot(7).watchdog_tripped  # fed every cycle while it held
+
+
+def test_scan_baud_all_tries_every_rate_of_the_control_table(emulator, capsys):
+    """--baud all missed 4.5 Mbaud (Baud Rate code 7): SCAN_BAUDRATES listed 7 of the 8 rates by hand, and
+    the SDK cannot open a port at 4.5 Mbaud (dnctl's port handler can)."""
+    from drivers.dynamixel.control_table import BAUD_RATES
+    from drivers.dynamixel.diagnostics import SCAN_BAUDRATES
+    assert sorted(SCAN_BAUDRATES) == sorted(BAUD_RATES.values())  # each once
+    assert SCAN_BAUDRATES[:2] == (1_000_000, 57_600)  # dnctl's, then the factory default
+    with Xm430Emulator(EmulatorSettings(ids=(5,), baudrate=4_500_000)) as fast:
+        assert main(["motors", "scan", "--port", fast.port, "--baud", "all"]) == 0
+        lines = capsys.readouterr().out.splitlines()[1:]
+        assert [line.split()[:3] for line in lines] == [["5", "4500000", "XM430-W350"]]
+        # and the bus connects at that rate (motors.baudrate = 4500000)
+        assert main(["motors", "read", "--set", f"motors.port={fast.port!r}", "--baud", "4500000", "--ids", "5",
+                     "--set", "motors.latency_timer_ms=16", "--count", "1", "--json"]) == 0
+        assert [json.loads(line)["id"] for line in capsys.readouterr().out.splitlines()] == [5]
+    assert main(["motors", "scan", "--port", emulator.port, "--baud", "4500000"]) == 1  # those are at 57600

@@ -15,9 +15,12 @@ from drivers.dynamixel.bus import DynamixelMotorBus, torque_off_confirmed
 from drivers.dynamixel.sdk import import_sdk, make_port_handler
 from drivers.errors import DeviceConnectionError
 
-# The rates an XM430 can be set to (Baud Rate item codes 0..7), most likely first (1M is dnctl's, 57600 the
-# factory default).
-SCAN_BAUDRATES = (1_000_000, 57_600, 115_200, 2_000_000, 3_000_000, 4_000_000, 9_600)
+# Every rate an XM430 can be set to (the control table's Baud Rate codes 0..7), most likely first: 1M (dnctl's)
+# and 57600 (the factory default), then the others from 115200 upwards, and the rates below the factory
+# default last.
+_LIKELY_BAUDRATES = (1_000_000, 57_600)
+SCAN_BAUDRATES = _LIKELY_BAUDRATES + tuple(sorted(
+    (rate for rate in ct.BAUD_RATES.values() if rate not in _LIKELY_BAUDRATES), key=lambda rate: (rate < 57_600, rate)))
 
 
 @dataclass(frozen=True)

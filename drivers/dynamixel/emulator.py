@@ -26,7 +26,9 @@ swings the simulated rod).
 from __future__ import annotations
 
 import argparse
+import array
 import collections
+import fcntl
 import gc
 import os
 import select
@@ -513,11 +515,21 @@ _TERMIOS_SPEEDS = {getattr(termios, f"B{rate}"): rate for rate in ct.BAUD_RATES.
                    if hasattr(termios, f"B{rate}")}
 
 
+# Linux termios2 (pyserial's custom speeds, such as 4.5 Mbaud): speed BOTHER, the rate in c_ospeed.
+_BOTHER = 0o010000
+_TCGETS2 = 0x802C542A
+
+
 def _line_baud(slave_fd: int) -> Optional[int]:
-    """The baud rate the client set on the pty (None if it used a speed termios cannot name)."""
+    """The baud rate the client set on the pty (None if it used a speed that is no XM430 rate)."""
     try:
-        return _TERMIOS_SPEEDS.get(termios.tcgetattr(slave_fd)[5])
-    except termios.error:
+        speed = termios.tcgetattr(slave_fd)[5]
+        if speed != _BOTHER:
+            return _TERMIOS_SPEEDS.get(speed)
+        termios2 = array.array("i", [0] * 64)
+        fcntl.ioctl(slave_fd, _TCGETS2, termios2)
+        return termios2[10] if termios2[10] in ct.BAUD_RATES.values() else None  # c_ospeed
+    except (termios.error, OSError):
         return None
 
 

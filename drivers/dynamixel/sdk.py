@@ -14,6 +14,9 @@
   instead of interleaving packets with the daemon.
 - errors: every failure of the port is an OSError (pyserial's SerialException), also the flush at the start of
   each transaction, which pyserial lets out as termios.error once the U2D2 is unplugged.
+- baud rates: every rate of the XM430's Baud Rate item opens, also 4.5 Mbaud, which the SDK's setBaudRate
+  refuses (its list stops at 4 Mbaud); pyserial sets such a rate as a custom speed (Linux termios2), which
+  the U2D2's FTDI chip takes.
 """
 from __future__ import annotations
 
@@ -25,9 +28,11 @@ import time
 from pathlib import Path
 from typing import Optional
 
+from drivers.dynamixel.control_table import BAUD_RATES
 from drivers.errors import MissingExtraError
 
 EXTRA = "dynamixel"
+_XM430_BAUDRATES = frozenset(BAUD_RATES.values())
 POLL_WAIT_S = 0.0005  # longest single wait for the first byte; the packet timeout still bounds the total
 
 
@@ -58,6 +63,9 @@ def _port_handler_class(sdk):
 
         def getCurrentTime(self):  # noqa: N802
             return time.monotonic() * 1000.0
+
+        def getCFlagBaud(self, baudrate):  # noqa: N802
+            return baudrate if baudrate in _XM430_BAUDRATES else super().getCFlagBaud(baudrate)
 
         def readPort(self, length):  # noqa: N802
             if not self.ser.in_waiting:
