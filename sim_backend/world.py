@@ -23,12 +23,12 @@ import pymunk
 import pymunk.batch
 
 from drivers.config import MODEL_TAU_MAX
-from drivers.dynamixel.units import current_limit_units
+from drivers.dynamixel.units import (current_limit_units, position_to_rad, rad_s_to_velocity, rad_to_position,
+                                     velocity_to_rad_s)
 from drivers.types import CameraFrame
 from sim_backend.config import SimConfig
 from sim_backend.render import Primitive, Renderer, View, roi_of
-from sim_backend.xm430 import (DEFAULT_CURRENT_LIMIT_UNITS, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, SimulatedXM430,
-                               spec_for)
+from sim_backend.xm430 import DEFAULT_CURRENT_LIMIT_UNITS, SimulatedXM430, spec_for
 
 # Time comparisons tolerate this much float error (s): a read at exactly k/hz must see step k.
 _TIME_EPS = 1e-9
@@ -182,9 +182,8 @@ class SimWorld(abc.ABC):
     def read_sensors(self) -> SensorReading:
         """The motors' readings, ``sim.sensor_latency_s`` old, quantised like the device."""
         time, angles, velocities, currents = self._history[0] if self._history is not None else self._sample()
-        counts = np.rint((np.array(angles) - self._zero) / POSITION_UNIT_RAD)
-        velocity_units = np.rint(np.array(velocities) / VELOCITY_UNIT_RAD_S)
-        return SensorReading(counts * POSITION_UNIT_RAD, velocity_units * VELOCITY_UNIT_RAD_S,
+        counts = rad_to_position(np.array(angles) - self._zero)
+        return SensorReading(position_to_rad(counts), velocity_to_rad_s(rad_s_to_velocity(velocities)),
                              np.array(currents, np.int32), time)
 
     def renderer(self, resolution: tuple[int, int] = (640, 480), depth: Optional[bool] = None) -> Renderer:

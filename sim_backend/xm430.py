@@ -12,9 +12,10 @@ The model, all at the output shaft (after the gearbox):
 - Gear friction opposes motion: Coulomb c * tanh(w / w_eps) (smoothed so an explicit step stays stable)
   plus viscous b * w.
 - Reflected rotor inertia J_rotor * N^2 is added to the load by whoever integrates the joint.
-- Sensors: Present Position in encoder counts (4096 per revolution, multi-turn), Present Velocity in
-  0.229 rpm units, Present Current in 2.69 mA units. Sensor latency (``sim.sensor_latency_s``) is applied
-  by ``SimWorld.read_sensors``, which keeps the readings of the last substeps.
+- Sensors: Present Current in 2.69 mA units here; Present Position in encoder counts (4096 per revolution,
+  multi-turn) and Present Velocity in 0.229 rpm units are quantised by ``SimWorld.read_sensors`` with
+  drivers.dynamixel.units, as the emulator does. Sensor latency (``sim.sensor_latency_s``) is applied there
+  too: it keeps the readings of the last substeps.
 
 The Protocol 2.0 emulator of the hardware tests drives this class directly; the sim worlds (``world.py``)
 call ``shaft_torque`` once per physics substep.
@@ -24,8 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drivers.config import (  # noqa: F401 (the position and velocity units re-exported for sim_backend.world)
-    CURRENT_UNIT_A, POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, XM430_DATASHEET, XM430Datasheet)
+from drivers.config import CURRENT_UNIT_A, XM430_DATASHEET, XM430Datasheet
 from drivers.dynamixel.control_table import CURRENT_LIMIT
 
 DEFAULT_CURRENT_LIMIT_UNITS = CURRENT_LIMIT.default   # about 3.2 A, the XM430's largest
@@ -164,16 +164,6 @@ class SimulatedXM430:
     @property
     def present_current_units(self) -> int:
         return round(self.present_current_a / CURRENT_UNIT_A)
-
-    @staticmethod
-    def position_counts(angle_rad: float) -> int:
-        """Present Position (multi-turn counts) of an output angle."""
-        return round(angle_rad / POSITION_UNIT_RAD)
-
-    @staticmethod
-    def velocity_units(velocity_rad_s: float) -> int:
-        """Present Velocity (0.229 rpm units) of an output speed."""
-        return round(velocity_rad_s / VELOCITY_UNIT_RAD_S)
 
     # ---- the physics -------------------------------------------------------------------------------
     def motor_current(self, velocity: float) -> float:

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from drivers.config import MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT, XM430_DATASHEET, MotorsConfig
-from drivers.dynamixel.units import torque_model_for
-from sim_backend.xm430 import (CURRENT_UNIT_A, POSITION_UNIT_RAD, SPECS, VELOCITY_UNIT_RAD_S, SimulatedXM430,
-                               spec_for)
+from drivers.dynamixel.units import (POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, rad_s_to_velocity, rad_to_position,
+                                     torque_model_for)
+from sim_backend.xm430 import CURRENT_UNIT_A, SPECS, SimulatedXM430, spec_for
 
 
 @pytest.mark.parametrize("model", sorted(SPECS))
@@ -39,8 +39,8 @@ def test_spec_figures_match_the_datasheet():
     assert w350.torque_constant == pytest.approx(4.1 / 2.3) and w210.torque_constant == pytest.approx(3.0 / 2.3)
     assert w350.no_load_speed == pytest.approx(46 * 2 * math.pi / 60)
     assert w350.reflected_inertia > w210.reflected_inertia  # N^2: 353.5 vs 212.6
-    assert SimulatedXM430.position_counts(2 * math.pi) == 4096
-    assert SimulatedXM430.velocity_units(VELOCITY_UNIT_RAD_S * 10) == 10
+    assert rad_to_position(2 * math.pi) == 4096  # the sim's and the emulator's quantisation (units)
+    assert rad_s_to_velocity(VELOCITY_UNIT_RAD_S * 10) == 10
     assert POSITION_UNIT_RAD == pytest.approx(0.0015340, rel=1e-4)
     with pytest.raises(ValueError, match="unknown XM430"):
         spec_for("XM540")

@@ -49,7 +49,7 @@ import numpy as np
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel import protocol as p2
 from drivers.dynamixel.plant import PlantSpec
-from drivers.dynamixel.units import POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, to_signed
+from drivers.dynamixel.units import rad_s_to_velocity, rad_to_position, to_signed
 
 
 @dataclass(frozen=True)
@@ -231,8 +231,8 @@ class EmulatedMotor:
         return int(np.clip(self.get(ct.GOAL_CURRENT), -limit, limit))
 
     def set_present(self, position_rad: float, velocity_rad_s: float, current_units: int) -> None:
-        self._put(ct.PRESENT_POSITION, self.pinned.get("position", round(position_rad / POSITION_UNIT_RAD)))
-        self._put(ct.PRESENT_VELOCITY, self.pinned.get("velocity", round(velocity_rad_s / VELOCITY_UNIT_RAD_S)))
+        self._put(ct.PRESENT_POSITION, self.pinned.get("position", int(rad_to_position(position_rad))))
+        self._put(ct.PRESENT_VELOCITY, self.pinned.get("velocity", int(rad_s_to_velocity(velocity_rad_s))))
         self._put(ct.PRESENT_CURRENT, self.pinned.get("current", int(current_units)))
 
     def set_hardware_error(self, bits: int, cause_persists: bool = False) -> None:
