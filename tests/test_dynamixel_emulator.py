@@ -126,6 +126,10 @@ def test_injected_faults(bus):
     emulator.inject(2, Fault("corrupt_crc", count=1))
     assert ph.ping(port, 2)[1] == sdk.COMM_RX_CORRUPT
     assert ph.ping(port, 2)[1] == sdk.COMM_SUCCESS
+    emulator.inject(2, Fault("no_reply"))  # until cleared: the handle's clear_faults is what ends it
+    assert [ph.ping(port, 2)[1] for _ in range(2)] == [sdk.COMM_RX_TIMEOUT] * 2
+    emulator.clear_faults(2)
+    assert ph.ping(port, 2)[1] == sdk.COMM_SUCCESS
     emulator.inject(1, Fault("late_reply", count=1, delay_s=0.5))  # far past the 34 ms packet timeout
     assert ph.ping(port, 1)[1] == sdk.COMM_RX_TIMEOUT
     assert _until(port.getBytesAvailable, bool)  # the late packet lands in the input buffer...

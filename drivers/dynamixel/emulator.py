@@ -334,7 +334,6 @@ class EmulatorCore:
         self._listen(None)
         self.plant = settings.plant.build(len(settings.ids), models[0])
         self.plant_ids = tuple(settings.ids)
-        self.bad_packets = 0
         self.tick(now)
 
     # -- time
@@ -368,7 +367,6 @@ class EmulatorCore:
         for motor_id in concerned:
             self.motors[motor_id].feed(now)
         if not packet.crc_ok:
-            self.bad_packets += 1
             if packet.packet_id in self.motors:
                 return self._reply(self.motors[packet.packet_id], now, p2.ERR_CRC)
             return []

@@ -55,7 +55,6 @@ class SoftwareD435:
         self.description = f"software D435 {serial}"
         self.hardware_resets = 0
         self.starts = 0
-        self.frames_pushed = 0
         self._rs = import_rs()
         self._stalled = threading.Event()
         self._stop = threading.Event()
@@ -154,7 +153,6 @@ class SoftwareD435:
                 self._push(self._depth_sensor, self._depth_profile, raw, 2, index, timestamp_ms)
             self._push(self._color_sensor, self._color_profile, color, 3, index, timestamp_ms)
             self._alive.append(buffers)
-            self.frames_pushed += 1
 
     # -- the FrameSource protocol
     def wait(self, timeout_ms: int):
