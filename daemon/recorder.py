@@ -205,8 +205,8 @@ class Recorder:
             if self._thread.is_alive():
                 self._error = self._error or f"the writer did not finish within {timeout_s} s"
         duration = (self._last_time - self._first_time) if self._first_time is not None else 0.0
-        self._summary = RecordingSummary(str(self.path), self._written, self.dropped, round(duration, 4),
-                                         self._gaps, self._error)
+        self._summary = RecordingSummary(path=str(self.path), frames=self._written, dropped=self.dropped,
+                                         duration_s=round(duration, 4), gaps=self._gaps, error=self._error)
         return self._summary
 
     # --- the writer thread ----------------------------------------------------------------------------

@@ -137,8 +137,8 @@ class RecordSession:
             summary = self.writer.stop()
         except Exception as error:
             log.exception("closing the dataset %s failed", self.path)
-            summary = RecordingSummary(str(self.path), self.frames - self.dropped, self.dropped, 0.0, 0,
-                                       f"{type(error).__name__}: {error}")
+            summary = RecordingSummary(path=str(self.path), frames=self.frames - self.dropped, dropped=self.dropped,
+                                       duration_s=0.0, gaps=0, error=f"{type(error).__name__}: {error}")
         # Complete: it ran to its end and the writer wrote everything it was given (a writer that failed on
         # the frames still queued when the last one was handed over has an error).
         result = RecordingResult(self.path, int(summary.frames), int(summary.dropped) + self.held,

@@ -191,8 +191,9 @@ class SimWorld(abc.ABC):
         with_depth = self.uses_depth if depth is None else bool(depth)
         key = (int(resolution[0]), int(resolution[1]), with_depth)
         if key not in self._renderers:
-            self._renderers[key] = Renderer(key[0], key[1], self.view, self.sim.seed, self.sim.camera_noise,
-                                            with_depth, self._static_primitives())
+            self._renderers[key] = Renderer(width=key[0], height=key[1], view=self.view, seed=self.sim.seed,
+                                            noise_std=self.sim.camera_noise, with_depth=with_depth,
+                                            static=self._static_primitives())
         return self._renderers[key]
 
     def render(self, resolution: tuple[int, int] = (640, 480), depth: Optional[bool] = None,

@@ -145,8 +145,8 @@ class RealSenseCamera(Camera):
 
     @property
     def stats(self) -> CameraStats:
-        return CameraStats(self._frames, self._timeouts, self._resets, self._errors, self._last_error,
-                           self._skipped)
+        return CameraStats(frames=self._frames, timeouts=self._timeouts, resets=self._resets, errors=self._errors,
+                           last_error=self._last_error, skipped=self._skipped)
 
     # -- lifecycle
     def _connect(self) -> None:
