@@ -10,7 +10,7 @@ from sim_backend.rod import RodWorld
 from sim_backend.string import StringFloorWorld, StringWorld
 from sim_backend.world import SimWorld
 
-# scene name -> SimWorld subclass; SimConfig.SCENES lists the same names (a test checks it).
+# scene name -> SimWorld subclass; sim_backend.config.SCENES lists the same names (a test checks it).
 SCENE_BUILDERS: dict[str, type[SimWorld]] = {
     "rod": RodWorld,
     "string": StringWorld,

@@ -27,7 +27,7 @@ COMMAND_MODULES = (
     "tools.cmd_model",       # train, model info
     "tools.cmd_eval",        # eval
     "tools.cmd_demo",        # demo
-    "tools.cmd_hardware",    # motors scan/read, camera list/snapshot
+    "tools.cmd_hardware",    # motors scan/read/hold/reboot/torque-off, camera list/snapshot
     "tools.cmd_check",       # check (the set-up, before the daemon starts)
 )
 

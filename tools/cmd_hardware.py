@@ -1,4 +1,4 @@
-"""Hardware diagnostics, without a daemon: ``dnctl motors scan|read|reboot|torque-off`` and
+"""Hardware diagnostics, without a daemon: ``dnctl motors scan|read|hold|reboot|torque-off`` and
 ``dnctl camera list|snapshot``.
 
 They open the devices themselves (a running daemon holds the serial port exclusively, so stop it first).

@@ -2,8 +2,10 @@
 
 Modules: ``control_table`` (addresses, sizes, the state block layout), ``units`` (device units <-> SI,
 the torque model), ``faults`` (readable hardware errors and SDK results), ``sdk`` (the lazy SDK import and
-the latency-matched port handler), ``bus`` (the MotorBus backend), ``diagnostics`` (scan, reboot, torque off),
-``protocol`` + ``emulator`` + ``plant`` (an XM430 bus emulator on a pty, for tests and benchmarks).
+the latency-matched port handler), ``bus`` (the MotorBus backend), ``health`` (the bus's BusHealth and its
+warnings), ``diagnostics`` (scan, reboot, torque off), ``preflight`` (`dnctl check` of the port, its
+latency timer and udev rule), ``protocol`` + ``emulator`` + ``plant`` (an XM430 bus emulator on a pty, for
+tests and benchmarks).
 The SDK is imported only when a bus connects; importing this package needs nothing beyond numpy.
 """
 from __future__ import annotations
