@@ -31,10 +31,6 @@ def make_clock(config) -> Clock:
     return LockstepClock()
 
 
-def clock_name(clock: Clock) -> str:
-    return "lockstep" if clock.is_virtual else "realtime"
-
-
 def source_name(config) -> str:
     """What the frames come from: the sim scene's name, "fake" (the in-memory devices), or "hardware"
     (recordings and metadata)."""

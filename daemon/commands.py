@@ -18,7 +18,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from daemon import protocol
-from daemon.assembly import clock_name, hardware_spec
+from daemon.assembly import hardware_spec
 from daemon.loop import ControlLoop
 from daemon.protocol import ErrorCode, ProtocolError
 from daemon.records import FAULT_HINT, Mode, back_to_idle_hint
@@ -40,10 +40,7 @@ def status_result(status: LoopStatus, static: dict) -> dict:
         "steal_s": status.steal_s,
         "has_background": status.has_background, "target": status.has_target,
         "model": None if status.model is None else dataclasses.asdict(status.model),
-        "recording": None if status.recording is None else {
-            "path": status.recording.path, "frames": status.recording.frames,
-            "total": status.recording.total, "dropped": status.recording.dropped,
-            "closing": status.recording.closing},
+        "recording": None if status.recording is None else dataclasses.asdict(status.recording),
         "last_recording": None if status.last_recording is None else dataclasses.asdict(status.last_recording),
         "recent_recordings": [dataclasses.asdict(result) for result in status.recent_recordings],
         "joint": None if state is None else {
@@ -77,7 +74,7 @@ class Commands:
         self._target_perception = Perception(config.perception, use_depth=loop.camera.has_depth)
         motors = loop.motors
         self._static = {
-            "clock": clock_name(loop.clock), "rate_hz": config.daemon.rate_hz,
+            "clock": loop.clock.name, "rate_hz": config.daemon.rate_hz,
             "num_actuators": motors.num_actuators, "tau_max": float_list(motors.tau_max),
             "actuator_models": list(motors.actuator_models), "camera": config.camera.type,
             "motors": config.motors.type, "image_size": config.perception.size,

@@ -9,7 +9,9 @@ CONTROL seam (for the planner): ``daemon/control.py`` provides
 ``create_control_policy(model: model.loading.LoadedModel, config: daemon.config.Config, tau_max: (M,)
 np.ndarray) -> ControlPolicy``. The daemon calls it off the control thread when `load_model` succeeds and
 hands the result to the loop; ``set_target(mask)`` is called on the control thread whenever a target is
-set, ``reset()`` whenever CONTROL is entered from another mode (a new episode).
+set. ``reset()`` starts an episode, once per episode: when CONTROL is entered from IDLE, when a model is
+loaded while in CONTROL (the new policy's episode begins at once), and for the RECORD policy when a
+recording starts.
 """
 from __future__ import annotations
 
@@ -43,7 +45,8 @@ class Policy(abc.ABC):
     """Maps (Percept, JointState) to a PolicyOutput. Called only on the control thread."""
 
     def reset(self) -> None:
-        """Start a new episode (forget kept sequences, reseed nothing). Default: nothing to forget."""
+        """Start a new episode: forget what the last one kept (e.g. the planner's sequence); an implementation
+        may move on to its next seed (PlannerPolicy does). Called once per episode. Default: nothing."""
 
     @abc.abstractmethod
     def act(self, percept, state) -> PolicyOutput:

@@ -23,7 +23,8 @@ PROTOCOL_VERSION = 1
 MAX_STRING = 4096
 MAX_RECORD_MINUTES = 24 * 60.0
 MAX_STALL_S = 30.0
-TOPICS = (b"cycle", b"image", b"event")
+TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT = b"cycle", b"image", b"event"
+TOPICS = (TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT)
 
 
 def as_json(value):

@@ -291,7 +291,7 @@ class RecordingFactory:
             torque_resolution=tuple(source.resolution.tolist()),
             seed=source.seed, actuator_models=tuple(loop.motors.actuator_models),
             motors_tau_max=tuple(loop.motors.tau_max.tolist()), camera=self._config.camera.type,
-            camera_has_depth=bool(loop.camera.has_depth), clock="lockstep" if self._lockstep else "realtime",
+            camera_has_depth=bool(loop.camera.has_depth), clock=loop.clock.name,
             background_captured=bool(loop.perception.has_background))
         recorder = Recorder(path, metadata, self._config.record, background=loop.perception.background)
         recorder.start()

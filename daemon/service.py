@@ -55,7 +55,7 @@ class Daemon:
     def run(self) -> int:
         import zmq
 
-        from daemon.assembly import build_loop, clock_name, source_name
+        from daemon.assembly import build_loop, source_name
         from daemon.commands import Commands, error_codes
         from daemon.notify import Notifier, Watchdog, watchdog_interval
         from daemon.recording import RecordingFactory
@@ -95,12 +95,12 @@ class Daemon:
                                    commands.table(), commands.commands(), error_codes())
             hygiene.freeze_gc()
             status = loop.status()
-            loop.post_event(Started(os.getpid(), clock_name(loop.clock), status.mode.value, status.fault))
+            loop.post_event(Started(os.getpid(), loop.clock.name, status.mode.value, status.fault))
             control = threading.Thread(target=self._control, args=(loop,), name="dnctl-control")
             control.start()
             server.start()
             log.info("serving: commands %s, telemetry %s, %s clock, %s", endpoints.command,
-                     endpoints.telemetry, clock_name(loop.clock), source_name(config))
+                     endpoints.telemetry, loop.clock.name, source_name(config))
             notifier.notify(f"READY=1\nSTATUS=serving on {endpoints.command}\nMAINPID={os.getpid()}")
             interval = watchdog_interval()
             if interval is not None:

@@ -13,10 +13,9 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from daemon.protocol import PROTOCOL_VERSION, pack
+from daemon.protocol import PROTOCOL_VERSION, TOPIC_CYCLE, TOPIC_EVENT, TOPIC_IMAGE, pack
 from daemon.records import CycleRecord, Event
 
-TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT = b"cycle", b"image", b"event"
 FAILURE_LOG_EVERY = 1000  # after the first failure (logged with its traceback), one line per this many more
 
 log = logging.getLogger("dnctl.telemetry")

@@ -24,6 +24,11 @@ class Clock(abc.ABC):
     @abc.abstractmethod
     def is_virtual(self) -> bool: ...
 
+    @property
+    def name(self) -> str:
+        """"lockstep" or "realtime", as `sim.clock` names them (status, recordings' metadata, the log)."""
+        return "lockstep" if self.is_virtual else "realtime"
+
 
 class RealClock(Clock):
     # Sleep to within this margin of the deadline, then spin: time.sleep overshoots by up to ~0.1 ms.

@@ -64,7 +64,8 @@ class DatasetError(DnctlError, ValueError):
 class FrameRecord:
     """One control cycle as recorded. Arrays are used as given (not copied): pass read-only ones.
 
-    frame_index: the loop's cycle index (consecutive while no slot is skipped or record dropped).
+    frame_index: the slot since the recording started (0 for the first; consecutive while no slot is skipped
+    or record dropped: docs/data.md).
     timestamp: camera capture time, s (daemon clock). frame_number: the camera's counter.
     binary (S, S) uint8 {0, 1}; flow (2, S, S) float32; depth (S, S) float32 [0, 1] or None;
     grey (S, S) uint8: the Percept fields (model/perception.py).
