@@ -8,6 +8,8 @@ handler (daemon.commands) run here; an exception becomes an error reply through 
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import logging
 import threading
 from collections import OrderedDict
@@ -29,10 +31,17 @@ NOT_KEPT = frozenset({"status"})
 
 
 class _Ran(NamedTuple):
-    """A request that ran, kept under its retry_key."""
+    """A request that ran, kept under its retry_key: its command, a digest of its arguments (a copy has the
+    same; a PNG is not kept whole), and its result."""
 
     cmd: str
+    args: bytes
     result: dict
+
+
+def _digest(args) -> bytes:
+    plain = dataclasses.asdict(args) if dataclasses.is_dataclass(args) else args
+    return hashlib.blake2b(pack(plain), digest_size=16).digest()
 
 
 def bind_command_socket(context: zmq.Context, endpoint: str, max_message_bytes: int, curve=None) -> zmq.Socket:
@@ -115,6 +124,12 @@ class CommandServer:
             request = decode_request(data, self._commands)
             cmd, request_id = request.cmd, request.id
             ran = self._ran.get(request.retry_key) if request.retry_key is not None else None
+            digest = _digest(request.args) if request.retry_key is not None else b""
+            if ran is not None and ran.cmd == cmd and ran.args != digest:
+                # A client that reuses a key would otherwise get another request's result and run nothing.
+                raise ProtocolError(ErrorCode.INVALID_ARGUMENT,
+                                    f"retry_key {request.retry_key!r} belongs to an earlier {cmd} with other "
+                                    "arguments: draw a new key for every request")
             if ran is not None and ran.cmd == cmd:  # a copy of a request that ran: its reply, not a second run
                 reply = Reply.success(request, ran.result)
             else:
@@ -133,7 +148,7 @@ class CommandServer:
                                       cmd=reply.cmd, id=reply.id).to_wire())
         # Only successes are kept: a refusal ran nothing, and its retry is decided again.
         if keep is not None and len(packed) <= RETRY_REPLY_MAX_BYTES:
-            self._ran[keep] = _Ran(cmd, reply.result)
+            self._ran[keep] = _Ran(cmd, digest, reply.result)
             while len(self._ran) > RETRY_REPLIES:
                 self._ran.popitem(last=False)
         return packed

@@ -204,6 +204,10 @@ def test_a_copy_of_a_request_that_ran_gets_its_reply_without_running_again():
     msgpack.unpackb(server.handle(request(cmd="record", args={"minutes": 1.0}, retry_key="m" * 32)))
     msgpack.unpackb(server.handle(request(cmd="record", args={"minutes": 1.0})))  # no key: runs every time
     assert len(runs) == 3
+    # the key reused for another request: refused, not answered with the earlier request's result
+    reused = msgpack.unpackb(server.handle(request(cmd="record", args={"minutes": 0.5}, id=3, retry_key="k" * 32)))
+    assert reused["ok"] is False and reused["error"]["code"] == "invalid_argument" and reused["id"] == 3
+    assert "other arguments" in reused["error"]["message"] and len(runs) == 3
 
 
 def test_a_refused_request_is_decided_again_when_retried():
