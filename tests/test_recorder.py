@@ -12,6 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from drivers.clock import LockstepClock
 from daemon.config import Config, RecordConfig, load_config
 from drivers.errors import ConfigError
 from daemon.recorder import Recorder, describe_recording, record_limits
@@ -250,7 +251,7 @@ def test_a_directory_the_daemon_cannot_write_is_refused_naming_its_user_and_the_
 
     from daemon.recording import RecordingFactory
 
-    loop = SimpleNamespace(clock=SimpleNamespace(is_virtual=True))
+    loop = SimpleNamespace(clock=LockstepClock())
     factory = RecordingFactory(load_config(None, []), loop, "sim")
     monkeypatch.setattr(os, "access", lambda path, mode: False)  # as for another user (the suite may be root)
     with pytest.raises(PermissionError) as refused:
@@ -270,7 +271,7 @@ def test_a_directory_that_cannot_be_made_names_the_nearest_one_that_exists(tmp_p
     def refuse(self, *args, **kwargs):
         raise PermissionError(13, "Permission denied", str(self))
 
-    loop = SimpleNamespace(clock=SimpleNamespace(is_virtual=True))
+    loop = SimpleNamespace(clock=LockstepClock())
     factory = RecordingFactory(load_config(None, []), loop, "sim")
     monkeypatch.setattr(pathlib.Path, "mkdir", refuse)
     with pytest.raises(PermissionError) as refused:

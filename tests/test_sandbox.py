@@ -10,6 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from drivers.clock import LockstepClock
 from daemon import commands as commands_module
 from daemon import recording as recording_module
 from daemon import sandbox
@@ -52,7 +53,7 @@ def test_private_tmp_is_read_from_mountinfo():
 
 
 def factory(**loop_parts) -> RecordingFactory:
-    loop = SimpleNamespace(clock=SimpleNamespace(is_virtual=True), **loop_parts)
+    loop = SimpleNamespace(clock=LockstepClock(), **loop_parts)
     return RecordingFactory(load_config(None, []), loop, "sim")
 
 
@@ -115,7 +116,7 @@ def test_a_recording_the_disk_has_no_room_for_is_refused_before_it_starts(tmp_pa
 
 def test_load_model_from_the_services_private_tmp_is_an_io_error(tmp_path, monkeypatch):
     loop = SimpleNamespace(
-        mode=Mode.IDLE, clock=SimpleNamespace(is_virtual=True), camera=SimpleNamespace(has_depth=False),
+        mode=Mode.IDLE, clock=LockstepClock(), camera=SimpleNamespace(has_depth=False),
         motors=SimpleNamespace(num_actuators=1, tau_max=np.array([0.2]), actuator_models=("XM430-W350",)))
     commands = commands_module.Commands(loop, load_config(None, []), recordings=None, control_factory=None)
     monkeypatch.setattr(sandbox, "private_temporary_dirs", lambda: (str(tmp_path),))
