@@ -5,6 +5,7 @@ import logging
 import math
 from dataclasses import dataclass, replace
 
+from drivers.dynamixel.control_table import BAUD_RATES
 from drivers.errors import ConfigError
 
 _log = logging.getLogger("dnctl.config")
@@ -98,7 +99,9 @@ class MotorsConfig:
         require(math.isfinite(self.tau_max) and self.tau_max >= 0, "tau_max",
                 "must be finite and >= 0 (0 = model default)")
         require(0 < self.current_limit_a <= 3.2, "current_limit_a", "must be in (0, 3.2] A")
-        require(self.baudrate > 0, "baudrate", "must be positive")
+        rates = sorted(BAUD_RATES.values())
+        require(self.baudrate in rates, "baudrate", "must be one an XM430 can be set to: "
+                + ", ".join(str(rate) for rate in rates))
         for name in ("torque_constant", "torque_offset"):
             values = getattr(self, name)
             require(len(values) in (0, 1, len(self.ids)), name, "give none, one, or one per id")

@@ -31,6 +31,7 @@ def test_file_then_overrides(tmp_path, monkeypatch):
     ("sim.bogus=1", "sim.bogus"),
     ("daemon.rate_hz=\"fast\"", "daemon.rate_hz"),
     ("motors.ids=[1, 1]", "motors.ids"),
+    ("motors.baudrate=1000001", "motors.baudrate"),  # not a rate of the Baud Rate item: connect would fail
     ("camera.depth=3", "camera.depth"),
     ("record.dtau_max=nan", "record.dtau_max"),
     (["camera.type=\"realsense\"", "camera.fps=90"], "camera.fps"),  # the D435's colour stops at 60
