@@ -73,7 +73,7 @@ def record_sim(path: str | Path, scene: str, frames: int, seed: int = 0, progres
     from tqdm import tqdm
 
     from daemon.recorder import describe_recording
-    from model.dataset import DatasetWriter, FrameRecord, RecordLayout
+    from model.dataset import CloseSummary, DatasetWriter, FrameRecord, RecordLayout
 
     rig = _Rig(scene, seed, overrides)
     metadata = describe_recording(rig.config, source=scene, tau_max=tuple(float(v) for v in rig.tau_max),
@@ -93,7 +93,8 @@ def record_sim(path: str | Path, scene: str, frames: int, seed: int = 0, progres
     finally:
         rig.close()
         if writer is not None:
-            writer.close({"dropped": 0})
+            # lockstep: every record is written, none dropped and no gap
+            writer.close(CloseSummary(dropped=0, gaps=0, error="", submitted=writer.frames))
     return RecordingRun(path=str(path), scene=scene, frames=frames, seconds=time.monotonic() - started)
 
 

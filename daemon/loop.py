@@ -34,7 +34,6 @@ directly in-process); ``status()`` and ``post_event()`` may be called from any t
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import queue
@@ -501,7 +500,7 @@ class ControlLoop:
             result, summary = session.close(complete)
             self._ledger.closed(order, session, result)
             self.post_event(RecordDone(session.path, result.frames, session.total, result.dropped, complete,
-                                       dataclasses.asdict(summary)))
+                                       summary))
 
         if asynchronous:  # closing a dataset flushes and fsyncs: never on the control thread
             thread = threading.Thread(target=finish, name="dnctl-record-finish")

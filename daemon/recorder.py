@@ -28,7 +28,7 @@ from drivers.config import CURRENT_UNIT_A, MODEL_TORQUE_CONSTANT
 from drivers.dynamixel.units import per_actuator
 from drivers.errors import DnctlError, LifecycleError
 from drivers.excitation import RandomTorque
-from model.dataset import DatasetError, DatasetWriter, FrameRecord, RecordLayout
+from model.dataset import CloseSummary, DatasetError, DatasetWriter, FrameRecord, RecordLayout
 from model.recording_metadata import RecordingMetadata
 
 log = logging.getLogger("dnctl.recorder")
@@ -248,8 +248,8 @@ class Recorder:
         finally:
             if writer is not None:
                 try:
-                    writer.close({"dropped": self.dropped, "gaps": self._gaps, "error": self._error,
-                                  "submitted": self._submitted})
+                    writer.close(CloseSummary(dropped=self.dropped, gaps=self._gaps, error=self._error,
+                                              submitted=self._submitted))
                 except OSError as error:  # after an error of its own too: say that closed.json is missing
                     log.error("recording %s: closing it failed (%s); closed.json is missing, the frames written "
                               "stay readable", self.path, error)

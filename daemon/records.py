@@ -8,9 +8,12 @@ from __future__ import annotations
 import dataclasses
 import enum
 from dataclasses import dataclass
-from typing import Any, ClassVar, Optional
+from typing import TYPE_CHECKING, Any, ClassVar, Optional
 
 import numpy as np
+
+if TYPE_CHECKING:  # the loop's values stay free of the recorder's imports (drivers, model)
+    from daemon.recorder import RecordingSummary
 
 
 class Mode(enum.Enum):
@@ -154,7 +157,10 @@ class RecordDone(Event):
     total: int
     dropped: int
     complete: bool
-    summary: dict
+    summary: RecordingSummary  # the writer's (daemon.recorder); a map on the wire
+
+    def fields(self) -> dict:
+        return {**super().fields(), "summary": dataclasses.asdict(self.summary)}
 
 
 @dataclass(frozen=True)

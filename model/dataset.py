@@ -61,6 +61,32 @@ class DatasetError(DnctlError, ValueError):
 
 
 @dataclass(frozen=True)
+class CloseSummary:
+    """What the owner of a recording says of it at a clean close: DatasetWriter.close() writes it into
+    closed.json beside the writer's ``frames`` and ``closed_utc`` (docs/data.md). dropped: records not
+    written (refused, or discarded after a writer failure); gaps: jumps in frame_index among those written;
+    error: why the writer stopped, "" if it did not; submitted: records accepted for writing."""
+
+    dropped: int
+    gaps: int
+    error: str
+    submitted: int
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, closed: dict) -> Optional["CloseSummary"]:
+        """The summary in ``closed`` (closed.json as read); None where it has none (no closed.json, or a
+        writer closed without one). A field an older or other writer left out reads as 0 (error "").
+        TypeError, ValueError: a count that is not a number."""
+        if not any(name in closed for name in ("dropped", "gaps", "error", "submitted")):
+            return None
+        return cls(dropped=int(closed.get("dropped", 0)), gaps=int(closed.get("gaps", 0)),
+                   error=str(closed.get("error") or ""), submitted=int(closed.get("submitted", 0)))
+
+
+@dataclass(frozen=True)
 class FrameRecord:
     """One control cycle as recorded. Arrays are used as given (not copied): pass read-only ones.
 
@@ -323,7 +349,7 @@ class DatasetWriter:
             os.fsync(self._fd)
             self._last_sync = time.monotonic()
 
-    def close(self, summary: Optional[dict] = None) -> None:
+    def close(self, summary: Optional[CloseSummary] = None) -> None:
         """fsync and write closed.json (``summary`` is added to it). Idempotent."""
         if self._fd is None:
             return
@@ -332,7 +358,8 @@ class DatasetWriter:
             os.close(self._fd)
             self._fd = None
             _write_json_atomically(self.path / CLOSED_FILE,
-                                   {"frames": self.frames, "closed_utc": _utc_now(), **(summary or {})})
+                                   {"frames": self.frames, "closed_utc": _utc_now(),
+                                    **(summary.to_json() if summary is not None else {})})
         finally:
             self._release()
 
@@ -401,13 +428,15 @@ class DatasetInfo:
     std_tau: tuple[float, ...]
     source: str
     integrity: Integrity
-    summary: dict = field(default_factory=dict)
+    summary: Optional[CloseSummary] = None  # closed.json's close summary; None: it has none
     frames_planned: Optional[int] = None  # what the recording was started for (metadata), if it says
     metadata_problems: tuple[str, ...] = ()  # metadata values this version could not take (RecordingMetadata)
+    closed: dict = field(default_factory=dict)  # closed.json as read ({}: none): to_dict()'s ``summary``
 
     def to_dict(self) -> dict:
         data = asdict(self)
         data["integrity"]["description"] = self.integrity.describe()
+        data["summary"] = data.pop("closed")  # the file as it is, whatever wrote it
         return data
 
 
@@ -422,13 +451,15 @@ class Dataset:
     """
 
     def __init__(self, path: Path, meta: dict, metadata: RecordingMetadata, layout: RecordLayout,
-                 records: np.ndarray, integrity: Integrity, closed: dict, background: Optional[np.ndarray]):
+                 records: np.ndarray, integrity: Integrity, closed: dict, summary: Optional[CloseSummary],
+                 background: Optional[np.ndarray]):
         self.path = path
         self.meta = meta
         self.metadata = metadata
         self.layout = layout
         self.integrity = integrity
         self.closed = closed
+        self.summary = summary
         self.background = background
         self._records = records
         for name, _, _ in layout.fields():
@@ -462,7 +493,7 @@ class Dataset:
         else:
             duration, missing = 0.0, 0
             stats = (np.zeros(m),) * 4
-        dropped = int(self.closed.get("dropped", self.dropped[-1] if n else 0))
+        dropped = self.summary.dropped if self.summary is not None else int(self.dropped[-1] if n else 0)
         rate = (n - 1) / float(self.timestamp[-1] - self.timestamp[0]) if n > 1 and duration > 0 else 0.0
         as_tuple = lambda a: tuple(round(float(v), 6) for v in a)  # noqa: E731
         return DatasetInfo(path=str(self.path), frames=n, duration_s=round(duration, 4), rate_hz=round(rate, 3),
@@ -471,8 +502,8 @@ class Dataset:
                            max_abs_tau=as_tuple(stats[0]), max_abs_dtau=as_tuple(stats[1]),
                            mean_tau=as_tuple(stats[2]), std_tau=as_tuple(stats[3]),
                            source=self.metadata.source, integrity=self.integrity,
-                           summary=dict(self.closed), frames_planned=self.metadata.frames_planned,
-                           metadata_problems=self.metadata.problems)
+                           summary=self.summary, frames_planned=self.metadata.frames_planned,
+                           metadata_problems=self.metadata.problems, closed=dict(self.closed))
 
 
 def _read_json(path: Path, what: str) -> Any:
@@ -554,6 +585,10 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     closed = _read_json(path / CLOSED_FILE, "close record") if (path / CLOSED_FILE).exists() else {}
     if not isinstance(closed, dict):
         raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")
+    try:
+        summary = CloseSummary.from_json(closed)
+    except (TypeError, ValueError) as error:
+        raise DatasetError(f"{path / CLOSED_FILE}: the close summary is not valid ({error})") from None
     repairs = _read_json(path / REPAIRS_FILE, "repair log") if (path / REPAIRS_FILE).exists() else []
     if not isinstance(repairs, list) or not all(isinstance(entry, dict) for entry in repairs):
         raise DatasetError(f"{path / REPAIRS_FILE}: not a JSON list of repair records")
@@ -596,7 +631,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     integrity = Integrity(closed_cleanly=bool(closed), live=live, torn_bytes=torn_bytes,
                           torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,
                           previous_repairs=previous, missing_since_close=missing)
-    return Dataset(path, meta, metadata, layout, kept, integrity, closed, background)
+    return Dataset(path, meta, metadata, layout, kept, integrity, closed, summary, background)
 
 
 def _cut_and_log(path: Path, log: Path, size: int, repairs: list, repair: dict) -> bool:

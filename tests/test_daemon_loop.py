@@ -18,6 +18,7 @@ from daemon.recorder import RecordingSummary
 from daemon.recording import RandomTorquePolicy, RecordSession
 from daemon.records import Mode
 from daemon.status import ModelInfo
+from daemon.telemetry import event_message
 from daemon.safety import SafetyFilter
 from drivers.clock import LockstepClock
 from drivers.config import CameraConfig, MotorsConfig
@@ -706,7 +707,10 @@ def test_record_writes_exactly_the_frames_asked_for_then_idles():
     torques = np.array([a for _, a in writer.records])
     assert np.max(np.abs(torques)) <= 0.2 + 1e-9 and np.max(np.abs(np.diff(torques, axis=0))) <= 0.1 + 1e-9
     done = [e for e in sink.events if e.kind == "record_done"]
-    assert len(done) == 1 and done[0].complete and done[0].frames == 45 and done[0].summary["frames"] == 45
+    assert len(done) == 1 and done[0].complete and done[0].frames == 45 and done[0].summary.frames == 45
+    # on the wire the summary is a map (docs/protocol.md)
+    assert event_message(done[0], 0, 0.0)["summary"] == {"path": "/rec", "frames": 45, "dropped": 0,
+                                                         "duration_s": 0.0, "gaps": 0, "error": ""}
     assert [e.frames for e in sink.events if e.kind == "record_progress"] == [30, 45]
     assert loop.status().last_recording.complete
 
@@ -843,7 +847,7 @@ def test_record_done_reports_what_the_writer_wrote_not_what_it_accepted():
         loop.start_record(record_session(DiscardingWriter(), total=1000))
         loop.run(cycles=20)
     (done,) = [e for e in sink.events if e.kind == "record_done"]
-    assert (done.frames, done.dropped, done.summary["error"]) == (3, 3, "I/O error")
+    assert (done.frames, done.dropped, done.summary.error) == (3, 3, "I/O error")
     last = loop.status().last_recording
     assert (last.frames, last.dropped, last.complete) == (3, 3, False)
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from model.config import PerceptionConfig
-from model.dataset import (LOG_FILE, MAGIC, META_FILE, DatasetError, DatasetWriter, FrameRecord, RecordLayout,
-                           open_dataset)
+from model.dataset import (LOG_FILE, MAGIC, META_FILE, CloseSummary, DatasetError, DatasetWriter, FrameRecord,
+                           RecordLayout, open_dataset)
 from model.recording_metadata import RecordingMetadata
 
 S = 16
@@ -35,7 +35,7 @@ def write(path, indices, m=2, depth=False, close=True, metadata=None, background
     for i in indices:
         writer.append(make_record(i, m, depth), dropped=0)
     if close:
-        writer.close({"dropped": 0})
+        writer.close(CloseSummary(dropped=0, gaps=0, error="", submitted=len(indices)))
     return writer
 
 
@@ -289,7 +289,7 @@ def test_a_short_write_on_a_full_disk_is_cut_back_and_loses_no_other_record(tmp_
     monkeypatch.setattr(dataset.os, "write", real_write)  # space freed: the next records go on
     for i in range(4, 8):
         writer.append(make_record(i))
-    writer.close({"dropped": 1})
+    writer.close(CloseSummary(dropped=1, gaps=0, error="", submitted=8))
     assert (path / LOG_FILE).stat().st_size == 7 * layout.record_bytes
     ds = open_dataset(path)
     assert list(ds.frame_index) == [0, 1, 2, 4, 5, 6, 7] and not ds.integrity.repaired
@@ -353,7 +353,7 @@ def test_room_for_closed_json_is_kept_from_the_start(tmp_path):
     reserve = tmp_path / "rec" / (CLOSED_FILE + ".tmp")
     assert reserve.stat().st_size == CLOSED_RESERVE_BYTES and reserve.stat().st_blocks * 512 >= CLOSED_RESERVE_BYTES
     inode = reserve.stat().st_ino
-    writer.close({"dropped": 0, "error": "x" * 500})
+    writer.close(CloseSummary(dropped=0, gaps=0, error="x" * 500, submitted=3))
     closed = tmp_path / "rec" / CLOSED_FILE
     assert closed.stat().st_ino == inode and not reserve.exists()  # the reserved file itself, renamed
     assert json.loads(closed.read_text())["frames"] == 3 and closed.stat().st_size < CLOSED_RESERVE_BYTES
@@ -405,3 +405,24 @@ def test_a_reader_killed_between_logging_and_cutting_is_not_logged_twice(tmp_pat
     ds = open_dataset(path)
     assert ds.integrity.repaired and (path / LOG_FILE).stat().st_size == 10 * RecordLayout(2, S).record_bytes
     assert len(json.loads((path / "repairs.json").read_text())) == 1
+
+
+def test_close_summary_round_trips_and_old_close_records_still_read(tmp_path):
+    # closed.json keeps its shape (the writer's frames and closed_utc, then the summary's four counts); one
+    # written without a summary, or by an older writer that left counts out, still reads.
+    summary = CloseSummary(dropped=2, gaps=1, error="disk full", submitted=7)
+    writer = write(tmp_path / "rec", range(5), close=False)
+    writer.close(summary)
+    closed = json.loads((tmp_path / "rec" / "closed.json").read_text())
+    assert sorted(closed) == ["closed_utc", "dropped", "error", "frames", "gaps", "submitted"]
+    ds = open_dataset(tmp_path / "rec")
+    assert ds.summary == summary and ds.info().summary == summary and ds.info().dropped == 2
+    assert ds.info().to_dict()["summary"] == closed  # `dataset info --json` shows closed.json as it is
+    write(tmp_path / "bare", range(3), close=False).close()
+    bare = open_dataset(tmp_path / "bare")
+    assert bare.summary is None and bare.info().to_dict()["summary"] == bare.closed and "frames" in bare.closed
+    (tmp_path / "bare" / "closed.json").write_text(json.dumps({"frames": 3, "closed_utc": "x", "dropped": 1}))
+    assert open_dataset(tmp_path / "bare").summary == CloseSummary(dropped=1, gaps=0, error="", submitted=0)
+    (tmp_path / "bare" / "closed.json").write_text(json.dumps({"frames": 3, "dropped": "many"}))
+    with pytest.raises(DatasetError, match="closed.json: the close summary is not valid"):
+        open_dataset(tmp_path / "bare")

@@ -6,7 +6,7 @@ import json
 import cv2
 import numpy as np
 
-from model.dataset import LOG_FILE, MAGIC
+from model.dataset import LOG_FILE, MAGIC, CloseSummary
 from model.recording_metadata import RecordingMetadata
 from tests.test_dataset import write
 from tests.test_perception import camera_image
@@ -29,7 +29,8 @@ def test_info_text_and_json(tmp_path, capsys):
 def test_info_shows_the_planned_frames_and_the_error_that_ended_a_recording(tmp_path, capsys):
     writer = write(tmp_path / "rec", range(84), metadata=RecordingMetadata(source="rod", frames_planned=1800),
                    close=False)
-    writer.close({"dropped": 2, "error": "frames.log: only 8656 of 24668 bytes written (disk full?)"})
+    writer.close(CloseSummary(dropped=2, gaps=0, error="frames.log: only 8656 of 24668 bytes written (disk full?)",
+                              submitted=86))
     assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
     text = capsys.readouterr().out
     assert "frames        84 of 1800 planned" in text and "closed cleanly, intact" in text

@@ -82,7 +82,7 @@ def test_recorder_writes_every_submitted_record(tmp_path):
     assert recorder.stop() is summary  # idempotent
     ds = open_dataset(tmp_path / "rec")
     assert len(ds) == 100 and list(ds.frame_index) == list(range(100))
-    assert ds.info().integrity.closed_cleanly and ds.closed["submitted"] == 100
+    assert ds.info().integrity.closed_cleanly and ds.summary.submitted == 100
     assert not recorder.submit(make_record(100))  # after stop: refused and counted
     assert recorder.dropped == 1
 

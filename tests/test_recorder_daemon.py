@@ -89,5 +89,5 @@ def test_sigterm_mid_recording_loses_nothing(tmp_path):
     dataset = open_dataset(path)
     info = dataset_info(daemon, path)
     assert info["integrity"]["closed_cleanly"] and info["integrity"]["torn_bytes"] == 0
-    assert dataset.closed["frames"] == len(dataset) == dataset.closed["submitted"] >= made
+    assert dataset.closed["frames"] == len(dataset) == dataset.summary.submitted >= made
     assert info["dropped"] == 0  # a gap here would be a skipped slot (overrun), which is timing, not loss

@@ -43,9 +43,8 @@ def _format_info(info) -> str:
         f"mean, std tau {values(info.mean_tau)} / {values(info.std_tau)} Nm",
         f"integrity     {info.integrity.describe()}",
     ]
-    error = info.summary.get("error")
-    if error:
-        lines.append(f"writer error  {error} (the recording ended there)")
+    if info.summary is not None and info.summary.error:
+        lines.append(f"writer error  {info.summary.error} (the recording ended there)")
     for problem in info.metadata_problems:
         lines.append(f"metadata      {problem} (left unset; `dnctl train` refuses the recording)")
     return "\n".join(lines)
