@@ -25,6 +25,7 @@ from daemon.records import FAULT_HINT, Mode, back_to_idle_hint
 from daemon.sandbox import private_tmp_refusal
 from daemon.status import LoopStatus, ModelInfo
 from daemon.telemetry import float_list
+from model.config import perception_differences
 
 log = logging.getLogger("dnctl.commands")
 
@@ -178,9 +179,8 @@ class Commands:
         loaded = load_model(args.path, expect=hardware_spec(self._loop, self._config))
         meta = loaded.metadata
         if meta.perception != self._config.perception:
-            pairs = [(f.name, getattr(meta.perception, f.name), getattr(self._config.perception, f.name))
-                     for f in dataclasses.fields(meta.perception)]
-            differ = [f"{name} {model!r} (daemon: {ours!r})" for name, model, ours in pairs if model != ours]
+            differ = [f"{name} {getattr(meta.perception, name)!r} (daemon: {getattr(self._config.perception, name)!r})"
+                      for name in perception_differences(meta.perception, self._config.perception)]
             log.warning("model %s was trained with other perception settings than the daemon's: %s", args.path,
                         ", ".join(differ))
         method = args.method or self._config.planner.method

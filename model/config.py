@@ -1,8 +1,10 @@
 """Config sections of model/: ``[perception]``, ``[train]`` and ``[planner]``. No heavy imports here."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 from drivers.config import require
 
@@ -64,6 +66,19 @@ class PerceptionConfig:
         require(self.flow_method in FLOW_METHOD_NAMES, "flow_method", f"one of {', '.join(FLOW_METHOD_NAMES)}")
         require(self.flow_scale > 0, "flow_scale", "must be > 0 (pixels per frame)")
         require(0 <= self.depth_near_m < self.depth_far_m, "depth_near_m", "must be >= 0 and < depth_far_m")
+
+
+def perception_from_table(table: Mapping[str, Any]) -> PerceptionConfig:
+    """The PerceptionConfig a JSON table stores (a model's metadata, a recording's): keys this dnctl does not
+    know are ignored (a newer one may store more; one it lacks takes its default), lists become tuples.
+    TypeError, ValueError: a value PerceptionConfig refuses."""
+    known = {f.name for f in dataclasses.fields(PerceptionConfig)}
+    return PerceptionConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in table.items() if k in known})
+
+
+def perception_differences(a: PerceptionConfig, b: PerceptionConfig) -> list[str]:
+    """The names of the fields in which ``a`` and ``b`` differ, in field order ([] when they are equal)."""
+    return [f.name for f in dataclasses.fields(PerceptionConfig) if getattr(a, f.name) != getattr(b, f.name)]
 
 
 PLANNER_METHODS = ("random", "constant", "shift", "mixed")

@@ -25,7 +25,7 @@ from typing import Any, Mapping, Optional
 import torch
 
 from drivers.errors import DnctlError
-from model.config import PerceptionConfig
+from model.config import PerceptionConfig, perception_from_table
 from model.net import Normalisation
 
 METADATA_FILE = "dnctl/metadata.json"
@@ -315,13 +315,6 @@ def _tuple(values, depth: int = 1) -> tuple:
     return tuple(_tuple(v, depth - 1) for v in values)
 
 
-def _perception_from_table(table: Mapping[str, Any]) -> PerceptionConfig:
-    # Fields this dnctl knows; a model from a newer one may carry more, an older one fewer (defaults).
-    known = {f.name for f in dataclasses.fields(PerceptionConfig)}
-    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items() if k in known}
-    return PerceptionConfig(**kwargs)
-
-
 def _metadata_from_table(t: Mapping[str, Any]) -> ModelMetadata:
     n = t["normalisation"]
     normalisation = Normalisation(image_mean=_tuple(n["image_mean"]), image_std=_tuple(n["image_std"]),
@@ -348,7 +341,7 @@ def _metadata_from_table(t: Mapping[str, Any]) -> ModelMetadata:
         horizon=int(t["horizon"]), num_actuators=int(t["num_actuators"]), channels=int(t["channels"]),
         image_size=int(t["image_size"]), feature_size=int(t["feature_size"]), tau_max=_tuple(t["tau_max"]),
         rate_hz=float(t["rate_hz"]), beta=float(t["beta"]), use_depth=bool(t["use_depth"]),
-        perception=_perception_from_table(t["perception"]), normalisation=normalisation, datasets=datasets,
+        perception=perception_from_table(t["perception"]), normalisation=normalisation, datasets=datasets,
         metrics=metrics, training=training)
     if len(metadata.tau_max) != metadata.num_actuators:
         raise ValueError(f"tau_max has {len(metadata.tau_max)} values for {metadata.num_actuators} actuators")

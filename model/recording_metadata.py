@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional
 
 from drivers.config import MODEL_TAU_MAX
-from model.config import PerceptionConfig
+from model.config import PerceptionConfig, perception_from_table
 
 
 @dataclass(frozen=True)
@@ -178,9 +178,7 @@ def _optional_bool(data: Mapping, key: str) -> Optional[bool]:
 
 def _perception(table: Any) -> PerceptionConfig:
     """The [perception] settings of ``table``; keys this dnctl does not know are ignored."""
-    known = {f.name for f in dataclasses.fields(PerceptionConfig)}
     try:
-        return PerceptionConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                   for k, v in _mapping(table, "perception").items() if k in known})
+        return perception_from_table(_mapping(table, "perception"))
     except (TypeError, ValueError) as error:
         raise ValueError(f"metadata perception: {error}") from None

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from drivers.errors import DnctlError
-from model.config import PerceptionConfig, TrainConfig
+from model.config import PerceptionConfig, TrainConfig, perception_differences
 from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord
 from model.net import DynamicsNet, NetSpec, Normalisation, image_losses, wrap_angle
 from model.perception import blurred_target
@@ -226,10 +226,8 @@ class TrainingData:
                 raise TrainingError(f"{path}: rate_hz {fact.rate_hz:g} differs from {paths[0]}'s "
                                     f"{facts[0].rate_hz:g}")
             if fact.perception != facts[0].perception:
-                differing = [f"{f.name} {getattr(fact.perception, f.name)!r} vs "
-                             f"{getattr(facts[0].perception, f.name)!r}"
-                             for f in dataclasses.fields(PerceptionConfig)
-                             if getattr(fact.perception, f.name) != getattr(facts[0].perception, f.name)]
+                differing = [f"{name} {getattr(fact.perception, name)!r} vs {getattr(facts[0].perception, name)!r}"
+                             for name in perception_differences(fact.perception, facts[0].perception)]
                 raise TrainingError(f"{path}: its perception settings differ from {paths[0]}'s "
                                     f"(perception.{', perception.'.join(differing)}); a model needs images made "
                                     "one way")

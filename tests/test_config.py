@@ -114,3 +114,14 @@ def test_a_manual_exposure_longer_than_a_frame_is_refused():
     with pytest.raises(ConfigError, match="at most one frame period .33333 us at 30 fps."):
         load_config(None, ["camera.type=realsense", "camera.exposure_us=40000"])
     assert load_config(None, ["camera.type=realsense", "camera.exposure_us=30000"]).camera.exposure_us == 30000
+
+
+def test_perception_from_a_json_table_and_its_differences():
+    from model.config import PerceptionConfig, perception_differences, perception_from_table
+
+    stored = perception_from_table({"roi": [0, 0, 640, 480], "threshold": 90, "from_a_newer_dnctl": 1})
+    assert stored == PerceptionConfig(roi=(0, 0, 640, 480), threshold=90)  # lists are tuples, unknown keys go
+    assert perception_differences(stored, PerceptionConfig()) == ["roi", "threshold"]  # in field order
+    assert perception_differences(stored, stored) == []
+    with pytest.raises(ValueError, match="size"):
+        perception_from_table({"size": 50})

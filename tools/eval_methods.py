@@ -41,16 +41,18 @@ def with_model_perception(base, models: Path, scene: str, horizons) -> object:
     """``base`` with the perception settings the scene's models were trained with, so that every method,
     No Optimization and the targets see frames as the models do (the daemon would be configured so).
     EvalError when the scene's models disagree about them."""
+    from model.config import perception_differences
     from model.loading import read_metadata
 
     found = {h: read_metadata(model_path(models, scene, h)).perception for h in horizons}
     settings = set(found.values())
     if len(settings) > 1:
-        values = {h: dataclasses.asdict(p) for h, p in found.items()}
-        differing = [f for f in next(iter(values.values())) if len({repr(v[f]) for v in values.values()}) > 1]
+        first = next(iter(found.values()))
+        differ = {name for p in found.values() for name in perception_differences(first, p)}
+        differing = [f.name for f in dataclasses.fields(first) if f.name in differ]
         raise EvalError(f"the {scene} models were trained with different perception settings ("
-                        + "; ".join(f"T={h}: " + ", ".join(f"{f} {v[f]}" for f in differing)
-                                    for h, v in values.items())
+                        + "; ".join(f"T={h}: " + ", ".join(f"{f} {getattr(p, f)}" for f in differing)
+                                    for h, p in found.items())
                         + "): evaluate them separately (--horizons)")
     return dataclasses.replace(base, perception=settings.pop())
 
