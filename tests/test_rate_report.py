@@ -55,6 +55,7 @@ def test_th10_and_rates_come_from_the_recorded_frames_chamfers(tmp_path, capsys)
     report = json.loads((out / "rate.json").read_text())
     assert report["th10"] == pytest.approx(th10) and report["baseline_frames"] == 60
     by_name = {r["name"]: r for r in report["runs"]}
+    assert [list(r) for r in report["runs"]] == [FIGURE_KEYS] * 2  # rate.json entries as before
     assert by_name["good"]["rate_th10"] == 1.0 and by_name["good"]["largest_shortfall"] == 0.0
     assert by_name["poor"]["rate_th10"] == 0.0 and by_name["poor"]["frames"] == 29
     assert by_name["poor"]["largest_shortfall"] > 0.5  # the baseline's curve is far above it
@@ -79,3 +80,19 @@ def test_runs_toward_other_targets_or_sizes_are_refused_saying_why(tmp_path, cap
     assert main(["rate-report", str(blind), "--baseline", str(recording), "--out", str(tmp_path / "o")]) == 2
     assert "the run has no images, so its target is unknown" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+FIGURE_KEYS = ["name", "frames", "rate_th10", "chamfer_median", "largest_shortfall", "shortfall_at_px"]
+
+
+def test_rate_report_and_experiment_share_the_figures_and_keep_their_json_entries():
+    from tools.cmd_experiment import SettingRate
+    from tools.rate_metrics import RateFigures, rate_figures
+
+    baseline = np.arange(100, dtype=np.float64)
+    figures = rate_figures(np.array([1.0, 2.0, 50.0]), baseline, 10.0)
+    assert (figures.frames, figures.rate_th10, figures.chamfer_median) == (3, 2 / 3, 2.0)
+    assert isinstance(figures, RateFigures) and figures.largest_shortfall > 0
+    entry = SettingRate(model="rod_T5", horizon=5, method="mixed", episodes=2, figures=figures).to_json()
+    assert list(entry) == ["model", "horizon", "method", "episodes", *FIGURE_KEYS[1:]]
+    assert entry["rate_th10"] == figures.rate_th10

@@ -20,11 +20,14 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from drivers.errors import DnctlError
 from tools.argtypes import positive_float, positive_int
 from tools.control_run import sigint_deferred
+
+if TYPE_CHECKING:  # tools.rate_metrics imports numpy: `dnctl --help` stays quick
+    from tools.rate_metrics import RateFigures
 
 SILENCE_S = 5.0
 
@@ -41,11 +44,13 @@ class SettingRate:
     horizon: int
     method: str
     episodes: int
-    frames: int
-    rate_th10: float
-    chamfer_median: float
-    largest_shortfall: float
-    shortfall_at_px: float
+    figures: RateFigures
+
+    def to_json(self) -> dict:
+        """rate.json's entry: the setting, then its figures (one flat map)."""
+        data = asdict(self)
+        figures = data.pop("figures")
+        return {**data, **figures}
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -276,7 +281,7 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
     import numpy as np
 
     from tools.control_run import run_chamfers
-    from tools.rate_metrics import largest_shortfall, rate, recording_chamfers, th10, within_tolerance
+    from tools.rate_metrics import rate_figures, recording_chamfers, th10, within_tolerance
 
     measured = {setting: [run_chamfers(run_dir) for run_dir in dirs] for setting, dirs in runs.items()}
     target = next(iter(measured.values()))[0][1]
@@ -285,26 +290,23 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
     rates, per_model = [], {}
     for (model, method), episodes_run in measured.items():
         chamfers = np.concatenate([chamfers for chamfers, _ in episodes_run])
-        shortfall, at = largest_shortfall(chamfers, baseline)
         rates.append(SettingRate(model=model.stem, horizon=horizons[model], method=method,
-                                 episodes=len(episodes_run), frames=int(chamfers.size),
-                                 rate_th10=float(rate(chamfers, np.array([threshold]))[0]),
-                                 chamfer_median=float(np.median(chamfers)), largest_shortfall=shortfall,
-                                 shortfall_at_px=at))
+                                 episodes=len(episodes_run), figures=rate_figures(chamfers, baseline, threshold)))
         per_model.setdefault(f"{model.stem} (T = {horizons[model]})", {})[method] = chamfers
     rate_figure(out / "rate.png", per_model, baseline, threshold)
     document = {"target_png": str(Path(args.target).absolute()), "th10": threshold, "episodes": args.episodes,
                 "seconds": args.seconds, "settle_s": args.settle_s, "baseline": baseline_paths,
-                "baseline_frames": int(baseline.size), "settings": [asdict(r) for r in rates]}
+                "baseline_frames": int(baseline.size), "settings": [r.to_json() for r in rates]}
     (out / "rate.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
     lines = [f"th10 = {threshold:.0f} px (No Optimization, {args.episodes} episodes of {args.seconds:g} s)", "",
              "| model | T | method | Rate(th10) | median chamfer (px) | below No Optimization's |",
              "|---|---|---|---|---|---|"]
-    for r in rates:
+    for setting in rates:
+        r = setting.figures
         below = ("nowhere" if within_tolerance(r.largest_shortfall)
                  else f"by {r.largest_shortfall:.3f} at {r.shortfall_at_px:.0f} px")
-        lines.append(f"| {r.model} | {r.horizon} | {r.method} | {r.rate_th10:.2f} | {r.chamfer_median:.0f} | "
-                     f"{below} |")
+        lines.append(f"| {setting.model} | {setting.horizon} | {setting.method} | {r.rate_th10:.2f} | "
+                     f"{r.chamfer_median:.0f} | {below} |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     return lines
 

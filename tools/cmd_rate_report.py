@@ -21,6 +21,8 @@ from drivers.errors import DnctlError
 if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
     import numpy as np
 
+    from tools.rate_metrics import RateFigures
+
 
 class RateReportError(DnctlError):
     """A run or recording that cannot be compared: missing files, another target, another image size."""
@@ -28,15 +30,14 @@ class RateReportError(DnctlError):
 
 @dataclass(frozen=True)
 class RunRate:
-    """One run against the baseline. rate_th10: share of its frames below th10. largest_shortfall: the most
-    by which the baseline's Rate curve lies above the run's, at shortfall_at_px (0 where nowhere above)."""
+    """One run (``name``: its directory's) against the baseline, the recording as No Optimization."""
 
     name: str
-    frames: int
-    rate_th10: float
-    chamfer_median: float
-    largest_shortfall: float
-    shortfall_at_px: float
+    figures: RateFigures
+
+    def to_json(self) -> dict:
+        """rate.json's entry: the name, then the figures (docs/data.md)."""
+        return {"name": self.name, **asdict(self.figures)}
 
 
 def register(subparsers, common) -> None:
@@ -71,16 +72,9 @@ def rate_figure(path: Path, named: dict, baseline: np.ndarray, threshold: float)
 
 def compare(named: dict, baseline: np.ndarray) -> tuple[float, list[RunRate]]:
     """(th10, a RunRate per run): th10 is the chamfer below which the baseline spends 10% of its frames."""
-    import numpy as np
-
-    from tools.rate_metrics import largest_shortfall, rate, th10
+    from tools.rate_metrics import rate_figures, th10
     threshold = th10(baseline)
-    rates = []
-    for name, chamfers in named.items():
-        shortfall, at = largest_shortfall(chamfers, baseline)
-        rates.append(RunRate(name, int(chamfers.size), float(rate(chamfers, np.array([threshold]))[0]),
-                             float(np.median(chamfers)), shortfall, at))
-    return threshold, rates
+    return threshold, [RunRate(name, rate_figures(chamfers, baseline, threshold)) for name, chamfers in named.items()]
 
 
 def rate_report(args) -> int:
@@ -105,13 +99,13 @@ def rate_report(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rate_figure(out / "rate.png", named, baseline, threshold)
     document = {"th10": threshold, "baseline": [str(Path(p).absolute()) for p in args.baseline],
-                "baseline_frames": int(baseline.size), "runs": [asdict(r) for r in rates]}
+                "baseline_frames": int(baseline.size), "runs": [r.to_json() for r in rates]}
     (out / "rate.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
     print(f"th10 {threshold:.0f} px (No Optimization: {baseline.size} recorded frames)", file=sys.stderr)
-    for r in rates:
+    for name, r in ((run.name, run.figures) for run in rates):
         side = ("above No Optimization's everywhere" if within_tolerance(r.largest_shortfall) else
                 f"{r.largest_shortfall:.3f} below No Optimization's at {r.shortfall_at_px:.0f} px")
-        print(f"{r.name}: Rate(th10) {r.rate_th10:.2f} over {r.frames} frames, median chamfer "
+        print(f"{name}: Rate(th10) {r.rate_th10:.2f} over {r.frames} frames, median chamfer "
               f"{r.chamfer_median:.0f} px; its curve is {side}", file=sys.stderr)
     print(out / "rate.png")
     return 0

@@ -8,6 +8,7 @@ which No Optimization (random torque) spends 10% of its frames.
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -52,6 +53,27 @@ def largest_shortfall(chamfers: np.ndarray, no_optimization: np.ndarray) -> tupl
 def th10(no_optimization: np.ndarray) -> float:
     """The chamfer below which No Optimization spends 10% of its frames."""
     return float(np.percentile(np.asarray(no_optimization, np.float64), 10))
+
+
+@dataclass(frozen=True)
+class RateFigures:
+    """Frames of one setting (a run, or a setting's episodes pooled) against No Optimization's. frames: how
+    many; rate_th10: share of them below th10; chamfer_median, px; largest_shortfall: the most by which No
+    Optimization's Rate curve lies above theirs, at shortfall_at_px (0 where nowhere above)."""
+
+    frames: int
+    rate_th10: float
+    chamfer_median: float
+    largest_shortfall: float
+    shortfall_at_px: float
+
+
+def rate_figures(chamfers: np.ndarray, no_optimization: np.ndarray, threshold: float) -> RateFigures:
+    """RateFigures of the frames' ``chamfers`` against ``no_optimization``'s; ``threshold``: its th10()."""
+    chamfers = np.asarray(chamfers, np.float64)
+    shortfall, at = largest_shortfall(chamfers, no_optimization)
+    return RateFigures(frames=int(chamfers.size), rate_th10=float(rate(chamfers, np.array([threshold]))[0]),
+                       chamfer_median=float(np.median(chamfers)), largest_shortfall=shortfall, shortfall_at_px=at)
 
 
 def rate_grid(chamfer_sets, points: int = 400) -> np.ndarray:
