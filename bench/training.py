@@ -109,8 +109,7 @@ def run(quick: bool) -> None:
     for scene in SCENES:
         recording, how = _recording(scene, frames, out)
         started = time.monotonic()
-        data = TrainingData([open_dataset(recording)], HORIZON, config.beta, config.validation_fraction,
-                            config.validation_chunk_s, paths=[str(recording)])
+        data = TrainingData([open_dataset(recording)], config, paths=[str(recording)])
         prepared = time.monotonic() - started
         result = train(data, config, progress=True)
         total = time.monotonic() - started

@@ -129,6 +129,10 @@ def dataset_identity(dataset, path: str) -> DatasetIdentity:
                            scene=recording_facts(dataset).scene)
 
 
+# The TrainConfig fields TrainingData is made with: a config given to train() must agree with the data's in these.
+DATA_FIELDS = ("horizon", "beta", "validation_fraction", "validation_chunk_s")
+
+
 class TrainingData:
     """The frames of one or more recordings, their samples, and the train/validation split.
 
@@ -139,21 +143,21 @@ class TrainingData:
     float16, depth (F, S, S) float16 or None, joint (F, M, 3) float32, command (F, M) float32, blurred
     (F, S, S) float16 (the loss target made from each frame). ``train_index``, ``validation_index`` (the
     selection set) and ``test_index`` (empty where there are too few held-out chunks for it): frame numbers t
-    of the samples, int64. ``validation_chunk_s``: the chunk length used; with ``shorten_chunks``, recordings
-    no longer than one chunk of the given length are cut into shorter ones (about ten chunks of at least
-    4 (T + 1) frames) instead of being refused.
+    of the samples, int64. Made for ``config``'s horizon, beta (the loss target's blur), validation_fraction
+    and validation_chunk_s (DATA_FIELDS); ``config`` is the one to train with, validation_chunk_s being the
+    chunk length used: with ``shorten_chunks``, recordings no longer than one chunk of the given length are cut
+    into shorter ones (about ten chunks of at least 4 (T + 1) frames) instead of being refused.
     """
 
-    def __init__(self, datasets: Sequence[Any], horizon: int, beta: float = 0.5,
-                 validation_fraction: float = 0.15, validation_chunk_s: float = 20.0,
-                 paths: Optional[Sequence[str]] = None, shorten_chunks: bool = False):
+    def __init__(self, datasets: Sequence[Any], config: TrainConfig, paths: Optional[Sequence[str]] = None,
+                 shorten_chunks: bool = False):
         if not datasets:
             raise TrainingError("no dataset given")
         paths = list(paths) if paths is not None else [getattr(d, "path", f"dataset{i}") for i, d in
                                                        enumerate(datasets)]
         facts = [recording_facts(d) for d in datasets]
         self._check_compatible(datasets, facts, paths)
-        self.horizon = horizon
+        horizon, validation_chunk_s = config.horizon, config.validation_chunk_s
         self.facts = facts[0]
         self.identities = tuple(dataset_identity(d, p) for d, p in zip(datasets, paths))
         first_with: dict[str, str] = {}
@@ -169,21 +173,25 @@ class TrainingData:
         self.joint = np.concatenate([np.stack([d.position, d.velocity, d.joint_torque], axis=-1)
                                      .astype(np.float32) for d in datasets])
         self.command = np.concatenate([np.asarray(d.command, np.float32) for d in datasets])
-        self.blurred = np.stack([blurred_target(mask, beta) for mask in self.binary]).astype(np.float16)
+        self.blurred = np.stack([blurred_target(mask, config.beta) for mask in self.binary]).astype(np.float16)
         chunks = self._chunks(datasets, self._chunk_frames(validation_chunk_s, horizon))
         shorter = self._shorter_chunk_s(len(self.binary), horizon) if len(chunks) < 2 else None
         if shorten_chunks and shorter is not None:  # one chunk in all: hold out shorter ones instead
             validation_chunk_s = shorter
             chunks = self._chunks(datasets, self._chunk_frames(validation_chunk_s, horizon))
-        self.validation_chunk_s = validation_chunk_s
+        self.config = dataclasses.replace(config, validation_chunk_s=validation_chunk_s)
         self.train_index, self.validation_index, self.test_index = self._split(chunks, horizon,
-                                                                               validation_fraction)
+                                                                               config.validation_fraction)
         if len(self.train_index) < 2 or len(self.validation_index) < 1:
             message = (f"too little data for T = {horizon}: {len(self.train_index)} training and "
                        f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
             if len(chunks) < 2:  # one chunk in all: none can be held out
                 message += self._one_chunk_hint(len(self.binary), validation_chunk_s, shorter)
             raise TrainingError(message)
+
+    @property
+    def horizon(self) -> int:
+        return self.config.horizon
 
     def _chunk_frames(self, chunk_s: float, horizon: int) -> int:
         return max(horizon + 2, int(round(chunk_s * self.facts.rate_hz)))
@@ -420,7 +428,8 @@ def _save_checkpoint(path: Path, state: dict) -> None:
 def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os.PathLike] = None,
           resume: bool = False, progress: bool = True,
           on_epoch: Optional[Callable[[EpochRecord], None]] = None) -> TrainResult:
-    """Train a DynamicsNet on ``data`` (built with ``config.horizon``); see the module docstring.
+    """Train a DynamicsNet on ``data``; see the module docstring. ``config`` may differ from ``data.config``
+    in how training runs, not in what made the data (DATA_FIELDS: TrainingError).
 
     checkpoint: file written after every epoch (None: none). resume: continue from ``checkpoint`` if it
     exists, up to ``config.epochs``; it must come from the same data and config, RUN_BOUNDS aside
@@ -428,8 +437,11 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     """
     from tqdm import tqdm
 
-    if data.horizon != config.horizon:
-        raise TrainingError(f"data prepared for T = {data.horizon}, config has T = {config.horizon}")
+    differ = [f"{name} {getattr(data.config, name)!r} (config: {getattr(config, name)!r})" for name in DATA_FIELDS
+              if getattr(data.config, name) != getattr(config, name)]
+    if differ:
+        raise TrainingError(f"the training data was prepared with other settings than the config's: "
+                            f"{', '.join(differ)}; prepare it with this config (TrainingData(datasets, config))")
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     net = DynamicsNet(data.spec, data.normalisation())

@@ -71,8 +71,7 @@ def pendulum_dataset(frames: int, seed: int = 0, gap_at: int | None = None) -> A
 
 @pytest.fixture(scope="module")
 def data():
-    return TrainingData([pendulum_dataset(900, gap_at=450)], horizon=5, validation_fraction=0.25,
-                        validation_chunk_s=5.0)
+    return TrainingData([pendulum_dataset(900, gap_at=450)], CONFIG)
 
 
 def _windows(frames, horizon):
@@ -106,10 +105,11 @@ def test_held_out_chunks_split_into_a_selection_and_a_test_set(data):
 
 
 def test_too_few_held_out_chunks_give_figures_on_the_selection_set_that_say_so():
-    few = TrainingData([pendulum_dataset(300)], horizon=5, validation_chunk_s=2.0)  # 5 chunks, 1 held out
+    short = dataclasses.replace(CONFIG, validation_chunk_s=2.0, validation_fraction=0.15)
+    few = TrainingData([pendulum_dataset(300)], short)  # 5 chunks, 1 held out
     assert len(few.test_index) == 0 and np.array_equal(few.validation_index, np.arange(120, 175))  # chunk 2
     assert few.figures_set == "selection" and few.figures_index is few.validation_index
-    result = train(few, dataclasses.replace(CONFIG, epochs=1, batch_size=16), progress=False)
+    result = train(few, dataclasses.replace(short, epochs=1, batch_size=16), progress=False)
     assert result.figures.held_out_set == "selection" and result.metadata.metrics.held_out_set == "selection"
     assert np.array_equal(result.figures.frames, few.validation_index)
 
@@ -132,7 +132,7 @@ def test_normalisation_comes_from_the_data(data):
 
 def test_too_little_data_is_refused():
     with pytest.raises(TrainingError, match="too little data"):
-        TrainingData([pendulum_dataset(12)], horizon=10)
+        TrainingData([pendulum_dataset(12)], TrainConfig(horizon=10))
 
 
 def test_a_recording_of_one_validation_chunk_is_refused_saying_why_and_what_to_do():
@@ -140,8 +140,8 @@ def test_a_recording_of_one_validation_chunk_is_refused_saying_why_and_what_to_d
     with pytest.raises(TrainingError, match=r"0 validation samples from 300 frames: the recording \(10.0 s\) is "
                                             r"not longer than one validation chunk \(20 s\).*record longer or "
                                             r"pass --validation-chunk-s 1 "):
-        TrainingData([pendulum_dataset(300)], horizon=5)
-    data = TrainingData([pendulum_dataset(300)], horizon=5, validation_chunk_s=1.0)  # the advice works
+        TrainingData([pendulum_dataset(300)], TrainConfig(horizon=5))
+    data = TrainingData([pendulum_dataset(300)], TrainConfig(horizon=5, validation_chunk_s=1.0))  # the advice works
     assert len(data.validation_index) > 0
 
 
@@ -176,6 +176,13 @@ def test_resume_refuses_a_checkpoint_of_another_run(data, tmp_path):
     with pytest.raises(TrainingError, match="another training run"):
         train(data, dataclasses.replace(CONFIG, epochs=1, seed=5), checkpoint=tmp_path / "c.ckpt",
               resume=True, progress=False)
+
+
+def test_training_refuses_a_config_other_than_the_one_its_data_was_prepared_with(data):
+    assert data.config == CONFIG and data.horizon == 5
+    with pytest.raises(TrainingError, match=r"prepared with other settings than the config's: horizon 5 \(config: "
+                                            r"10\), beta 0.5 \(config: 0.7\)"):
+        train(data, dataclasses.replace(CONFIG, horizon=10, beta=0.7), progress=False)
 
 
 def test_a_run_stopped_by_its_time_budget_resumes_with_more_time(data, tmp_path):
@@ -236,13 +243,14 @@ def test_two_recordings_with_depth_and_two_actuators():
         arrays["depth"] = (base.binary * 0.5).astype(np.float16)
         return ArrayDataset(arrays, {"tau_max": [TAU_MAX, 0.3], "rate_hz": 30.0, "source": "cloth"}, [(0, 300)])
 
-    data = TrainingData([two_actuator_depth(1), two_actuator_depth(2)], horizon=5, validation_chunk_s=2.0)
+    short = dataclasses.replace(CONFIG, validation_chunk_s=2.0, validation_fraction=0.15)
+    data = TrainingData([two_actuator_depth(1), two_actuator_depth(2)], short)
     assert data.spec.channels == 4 and data.spec.num_actuators == 2
     assert data.facts.tau_max == (TAU_MAX, 0.3) and data.facts.scene == "cloth"
     samples = np.concatenate([data.train_index, data.validation_index])
     assert not np.any((samples < 300) & (samples + 5 >= 300)), "a sample spans the two recordings"
     assert len(data.normalisation().image_mean) == 4
-    result = train(data, dataclasses.replace(CONFIG, epochs=1), progress=False)
+    result = train(data, dataclasses.replace(short, epochs=1), progress=False)
     assert result.metadata.channels == 4 and result.metadata.use_depth and result.metadata.tau_max == (TAU_MAX, 0.3)
 
 
@@ -250,7 +258,7 @@ def test_recordings_that_disagree_are_refused():
     other = pendulum_dataset(300)
     other.metadata = RecordingMetadata(tau_max=(0.3,), rate_hz=30.0)
     with pytest.raises(TrainingError, match="tau_max"):
-        TrainingData([pendulum_dataset(300), other], horizon=5)
+        TrainingData([pendulum_dataset(300), other], TrainConfig(horizon=5))
 
 
 @pytest.mark.parametrize("change, field", [({"source": "string"}, "scene"),
@@ -262,9 +270,9 @@ def test_recordings_of_another_scene_perception_or_rate_are_refused(change, fiel
     first.path, other.path = "rec-a", "rec-b"
     other.metadata = dataclasses.replace(other.metadata, **change)
     with pytest.raises(TrainingError, match="^rec-b: ") as refused:
-        TrainingData([first, other], horizon=5)
+        TrainingData([first, other], TrainConfig(horizon=5))
     assert field in str(refused.value) and "rec-a" in str(refused.value)
-    TrainingData([first, pendulum_dataset(300, seed=1)], horizon=5)  # the same settings train together
+    TrainingData([first, pendulum_dataset(300, seed=1)], TrainConfig(horizon=5))  # the same settings train together
 
 
 def test_time_budget_cuts_the_running_epoch(data):

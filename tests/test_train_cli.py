@@ -162,6 +162,7 @@ def test_the_same_recording_twice_is_refused(recording, tmp_path, capsys):
 
 
 def test_a_recording_with_a_nan_is_refused_naming_the_field_and_frame(recording):
+    from model.config import TrainConfig
     from model.train import TrainingData, TrainingError
     dataset = open_dataset(recording)
     position = np.array(dataset.position)
@@ -169,7 +170,7 @@ def test_a_recording_with_a_nan_is_refused_naming_the_field_and_frame(recording)
     dataset.position = position
     with pytest.raises(TrainingError, match=r"position is not finite \(NaN or inf\) in 3 frame\(s\), the first at "
                                             r"frame_index 100"):
-        TrainingData([dataset], 5, validation_chunk_s=3.0, paths=[str(recording)])
+        TrainingData([dataset], TrainConfig(horizon=5, validation_chunk_s=3.0), paths=[str(recording)])
 
 
 def test_a_run_with_no_finite_validation_loss_exports_nothing(recording, tmp_path, capsys, monkeypatch):

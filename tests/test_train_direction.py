@@ -30,9 +30,8 @@ def rod_angle(image: np.ndarray, pivot: tuple[float, float]) -> float:
 def trained(tmp_path_factory):
     path = tmp_path_factory.mktemp("rod") / "rec"
     record_sim(path, "rod", 2400, seed=7, progress=False)
-    data = TrainingData([open_dataset(path)], horizon=HORIZON, validation_chunk_s=10.0)
     config = TrainConfig(horizon=HORIZON, epochs=6, batch_size=32, threads=1, validation_chunk_s=10.0)
-    return train(data, config, progress=False)
+    return train(TrainingData([open_dataset(path)], config), config, progress=False)
 
 
 def test_angle_measure_follows_the_joint(trained):

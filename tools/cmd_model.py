@@ -132,14 +132,12 @@ def run_train(args) -> int:
             print(f"note: {path}: {integrity.describe()}; training on its {len(dataset)} frames", file=sys.stderr)
     # A short recording (a first try) may be no longer than one chunk of the configured length: unless the
     # length was asked for on this command line, shorter chunks are held out, and the user is told.
-    data = TrainingData(datasets, config.horizon, config.beta, config.validation_fraction,
-                        config.validation_chunk_s, paths=args.datasets,
-                        shorten_chunks=args.validation_chunk_s is None)
-    if data.validation_chunk_s != config.validation_chunk_s:
+    data = TrainingData(datasets, config, paths=args.datasets, shorten_chunks=args.validation_chunk_s is None)
+    if data.config.validation_chunk_s != config.validation_chunk_s:
         print(f"note: the recording is not longer than one validation chunk ({config.validation_chunk_s:g} s, "
-              f"train.validation_chunk_s): holding out chunks of {data.validation_chunk_s:g} s instead "
+              f"train.validation_chunk_s): holding out chunks of {data.config.validation_chunk_s:g} s instead "
               "(--validation-chunk-s sets it)", file=sys.stderr)
-        config = dataclasses.replace(config, validation_chunk_s=data.validation_chunk_s)
+        config = data.config
     spec = data.spec
     print(f"{len(data.binary)} frames from {len(datasets)} recording(s) ({data.facts.scene or 'hardware'}): "
           f"{len(data.train_index)} training, {len(data.validation_index)} selection and "
