@@ -71,7 +71,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     out = Path(args.out)
     # Checked as `dnctl eval` checks them, before an hour of recording and training rather than after.
-    from tools.cmd_eval import EvalOptions, comma_ints, comma_names
+    from tools.argtypes import comma_names
+    from tools.cmd_eval import EvalOptions, comma_ints
     from tools.eval_scenes import EvalError
     try:
         options = EvalOptions(models=str(out / "models"), scenes=comma_names(args.scenes),

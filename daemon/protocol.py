@@ -7,7 +7,6 @@ replies (errors as data). Nothing here touches sockets or the loop.
 """
 from __future__ import annotations
 
-import base64
 import dataclasses
 import math
 import os
@@ -18,6 +17,7 @@ from typing import Any, Optional, Union
 import msgpack
 
 from drivers.errors import DnctlError
+from model import jsonable
 
 PROTOCOL_VERSION = 1
 MAX_STRING = 4096
@@ -27,18 +27,8 @@ TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT = b"cycle", b"image", b"event"
 TOPICS = (TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT)
 
 
-def as_json(value):
-    """Wire data (a decoded message) as JSON-able data: bytes as base64 strings, non-finite floats as None
-    (strict JSON has no NaN), maps and lists converted throughout."""
-    if isinstance(value, dict):
-        return {k: as_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [as_json(v) for v in value]
-    if isinstance(value, (bytes, bytearray)):
-        return base64.b64encode(bytes(value)).decode()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+# Wire data (a decoded message) as JSON-able data: images (bytes) as base64 strings, non-finite floats as None.
+as_json = jsonable.as_json
 
 
 class ErrorCode:

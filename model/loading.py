@@ -104,6 +104,12 @@ def describe_set(held_out_set: str) -> str:
     return HELD_OUT_SETS.get(held_out_set, held_out_set)
 
 
+def chamfer_gain(chamfer: float, baseline: float) -> float:
+    """The prediction's gain over a baseline (copy-current, mean image): 0.3 = a 30 % lower mean chamfer
+    distance; 0 where the baseline's is 0."""
+    return 1.0 - chamfer / baseline if baseline > 0 else 0.0
+
+
 @dataclass(frozen=True)
 class ValidationMetrics:
     """Held-out figures (see model/metrics.py). Chamfer distances in px, mean over samples.

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from model.loading import ValidationMetrics
+from model.loading import ValidationMetrics, chamfer_gain
 from model.net import image_losses
 from model.perception import chamfer
 
@@ -61,7 +61,7 @@ class HeldOutFigures:
     def summary(self) -> HeldOutSummary:
         """Means and medians of every figure, and the prediction's gain over each baseline."""
         def gain(baseline: np.ndarray) -> float:
-            return 1.0 - float(self.chamfer.mean()) / float(baseline.mean()) if baseline.mean() > 0 else 0.0
+            return chamfer_gain(float(self.chamfer.mean()), float(baseline.mean()))
 
         return HeldOutSummary(
             samples=int(len(self.frames)), held_out_set=self.held_out_set,
@@ -85,10 +85,17 @@ def mean_image_mask(data) -> np.ndarray:
 THRESHOLD_CANDIDATES = tuple(np.round(np.linspace(0.2, 0.8, 13), 3))
 
 
+def pick_samples(frames: np.ndarray, count: int) -> np.ndarray:
+    """``count`` sample frames spread evenly over ``frames`` (all of them where there are fewer)."""
+    if len(frames) == 0:
+        return frames
+    return frames[np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)]
+
+
 def calibrate_threshold(net, data, frames: np.ndarray, samples: int = 512, batch_size: int = 256) -> float:
     """The threshold in THRESHOLD_CANDIDATES with the lowest mean chamfer over (up to ``samples`` of)
     ``frames``, which should be training samples."""
-    chosen = frames[np.linspace(0, len(frames) - 1, min(samples, len(frames))).round().astype(int)]
+    chosen = pick_samples(frames, samples)
     totals = np.zeros(len(THRESHOLD_CANDIDATES))
     net.eval()
     with torch.no_grad():

@@ -17,23 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from model.jsonable import as_json
 from model.loading import describe_set
+from model.metrics import pick_samples
 from model.plotting import headless_pyplot
 
 FLOW_STEP = 4  # draw one flow arrow per 4 x 4 pixels (the paper's "thinning out")
-
-
-def pick_samples(frames: np.ndarray, count: int) -> np.ndarray:
-    """``count`` sample frames spread evenly over ``frames`` (a held-out set)."""
-    if len(frames) == 0:
-        return frames
-    return frames[np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)]
 
 
 def _current_with_flow(axis, image: np.ndarray) -> None:
@@ -148,7 +142,7 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
                "metadata": json.loads(result.metadata.to_json())}
     summary.update(extra or {})
     path = out / "metrics.json"
-    path.write_text(json.dumps(_json_safe(summary), indent=1, sort_keys=True, allow_nan=False))
+    path.write_text(json.dumps(as_json(summary), indent=1, sort_keys=True, allow_nan=False))
     written.append(path)
     return written
 
@@ -159,12 +153,3 @@ def _save(fig, path: Path, plt) -> Path:
     return path
 
 
-def _json_safe(value):
-    """``value`` with NaN and infinities as null: strict JSON (json.dumps writes a bare NaN otherwise)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {key: _json_safe(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(item) for item in value]
-    return value

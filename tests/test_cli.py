@@ -69,6 +69,11 @@ def test_a_daemon_that_cannot_start_says_why_without_a_traceback(tmp_path):
     (["motors", "read", "--rate", "0"], "--rate: expected a number > 0"),
     (["motors", "read", "--count", "-1"], "--count: expected an integer >= 0"),
     (["camera", "snapshot", "--out", "x.png", "--warmup", "-1"], "--warmup: expected a number >= 0"),
+    # the pictures: refused before anything runs, as every command that writes one does
+    (["sim", "preview", "--scene", "rod", "--out", "x.jpg"], "--out: expected a file name ending in .png"),
+    (["sim", "target", "--scene", "rod", "--out", "t.png", "--frame", "f.tif"],
+     "--frame: expected a file name ending in .png"),
+    (["camera", "snapshot", "--out", "x.jpg"], "--out: expected a file name ending in .png"),
 ])
 def test_a_meaningless_number_is_a_usage_error_naming_the_option(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_:
@@ -93,3 +98,8 @@ def test_output_into_a_closed_pipe_ends_quietly():
         os.close(write_end)
     assert result.returncode == 141
     assert result.stderr == ""  # no "dnctl: error: Broken pipe", no traceback at exit
+
+
+def test_comma_separated_lists_drop_blanks():
+    from tools.argtypes import comma_names
+    assert comma_names(" rod, string,,cloth , ") == ("rod", "string", "cloth") and comma_names("") == ()

@@ -199,14 +199,19 @@ def test_loading_a_checkpoint_instead_of_the_model_says_so(recording, tmp_path):
 def test_metrics_json_is_strict_json_even_with_a_nan():
     import math
 
-    from model.report import _json_safe
-    assert json.loads(json.dumps(_json_safe({"a": [1.0, math.nan], "b": {"c": math.inf}}), allow_nan=False)) == \
+    from daemon.protocol import as_json as wire_as_json
+    from model.jsonable import as_json
+    assert json.loads(json.dumps(as_json({"a": [1.0, math.nan], "b": {"c": math.inf}}), allow_nan=False)) == \
         {"a": [1.0, None], "b": {"c": None}}
+    assert wire_as_json is as_json and as_json({"image": b"\x00\xff", "t": (1, -math.inf)}) == \
+        {"image": "AP8=", "t": [1, None]}  # the wire's: images as base64
 
 
 def test_a_model_worse_than_copying_is_called_higher_not_negative_lower():
+    from model.loading import chamfer_gain
     from tools.cmd_model import _lower
     assert (_lower(42.4), _lower(-2997.0)) == ("42 % lower", "2997 % higher")
+    assert (chamfer_gain(3.0, 4.0), chamfer_gain(8.0, 4.0), chamfer_gain(1.0, 0.0)) == (0.25, -1.0, 0.0)
 
 
 def test_training_on_a_recording_that_was_not_closed_says_so_first(recording, tmp_path, capsys):

@@ -9,7 +9,8 @@ import torch
 from bench.sim_recording import record_sim
 from model.config import TrainConfig
 from model.dataset import open_dataset
-from model.report import pick_samples, sweep_predictions
+from model.metrics import pick_samples
+from model.report import sweep_predictions
 from model.train import TrainingData, train
 
 torch.set_num_threads(1)

@@ -1,5 +1,6 @@
 """argparse ``type=`` checks for the numbers dnctl's commands take: a bad value is a usage error naming
-the option (exit 2), never a traceback or a run on a meaningless value (a NaN length, a negative count)."""
+the option (exit 2), never a traceback or a run on a meaningless value (a NaN length, a negative count).
+Also the file names they write (png_path) and their comma-separated lists (comma_names)."""
 from __future__ import annotations
 
 import argparse
@@ -29,6 +30,11 @@ seed = _checked(int, lambda v: 0 <= v < SEED_LIMIT, f"a seed in 0..{SEED_LIMIT -
 horizon = _checked(int, lambda v: 1 <= v <= 120, "an integer in 1..120")  # TrainConfig.horizon's range
 batch_size = _checked(int, lambda v: v >= 2, "an integer >= 2")  # batch norm needs two samples
 fraction = _checked(float, lambda v: 0 < v < 1, "a number in (0, 1)")
+
+
+def comma_names(text: str) -> tuple[str, ...]:
+    """A comma-separated list option (--scenes, --methods, --models...): 'rod, string,' -> ('rod', 'string')."""
+    return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
 def png_path(text: str) -> str:

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.argtypes import positive_float, positive_int
+from tools.argtypes import comma_names, positive_float, positive_int
 from tools.eval_figures import RatePanels, episode_figure, rate_figure, save_mask
 from tools.eval_methods import METHODS, NO_OPTIMIZATION, check_model_identity, existing_model_path, policy_for, \
     with_model_perception
@@ -198,11 +198,6 @@ def _tau_max(base, scene: str) -> np.ndarray:
 
 
 # --- the command ----------------------------------------------------------------------------------------
-def comma_names(text: str) -> tuple[str, ...]:
-    """The --scenes, --targets and --methods lists: 'rod, string,' -> ('rod', 'string')."""
-    return tuple(part.strip() for part in text.split(",") if part.strip())
-
-
 def comma_ints(text: str) -> tuple[int, ...]:
     """The --horizons list: '5,10' -> (5, 10); EvalError for anything but integers."""
     try:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 from drivers.errors import DnctlError
-from tools.argtypes import positive_float, positive_int
+from tools.argtypes import comma_names, positive_float, positive_int
 from tools.control_run import sigint_deferred
 
 if TYPE_CHECKING:  # tools.rate_metrics imports numpy: `dnctl --help` stays quick
@@ -51,10 +51,6 @@ class SettingRate:
         data = asdict(self)
         figures = data.pop("figures")
         return {**data, **figures}
-
-
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
 def register(subparsers, common) -> None:
@@ -341,12 +337,12 @@ def experiment(args) -> int:
     from tools.cli import load_config_from
     from tools.client import Client, Telemetry
 
-    methods = _names(args.methods)
+    methods = comma_names(args.methods)
     unknown = [m for m in methods if m not in PLANNER_METHODS]
     if unknown or not methods:
         raise ExperimentError(f"--methods: {unknown[0] if unknown else '(none)'} is not one of "
                               f"{', '.join(PLANNER_METHODS)}")
-    models = [Path(m).absolute() for m in _names(args.models)]
+    models = [Path(m).absolute() for m in comma_names(args.models)]
     if not models:
         raise ExperimentError("--models: no model named")
     if len({m.stem for m in models}) != len(models):

@@ -185,7 +185,7 @@ def run_train(args) -> int:
 
 
 def run_info(args) -> int:
-    from model.loading import describe_set, read_metadata
+    from model.loading import chamfer_gain, describe_set, read_metadata
 
     metadata = read_metadata(args.path)
     if args.json:
@@ -205,7 +205,7 @@ def run_info(args) -> int:
                      f"sha256 {dataset.sha256[:12]})")
     if metadata.metrics is not None:
         m = metadata.metrics
-        gain = 100 * (1 - m.chamfer / m.copy_chamfer) if m.copy_chamfer > 0 else 0.0
+        gain = 100 * chamfer_gain(m.chamfer, m.copy_chamfer)
         lines.append(f"held out    {m.samples} samples ({describe_set(m.held_out_set)}): loss {m.loss:.4f}, "
                      f"chamfer {m.chamfer:.1f} px (copy-current {m.copy_chamfer:.1f}, {_lower(gain)}; mean "
                      f"image {m.mean_chamfer:.1f})")

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Mapping
 
 from drivers.errors import ConfigError, DnctlError
-from tools.argtypes import positive_float, positive_int, seed
+from tools.argtypes import png_path, positive_float, positive_int, seed
 
 
 def target_frame(config, pose: Mapping[str, float]):
@@ -58,10 +58,9 @@ def _config(args):
 
 
 def _write_png(path: str, image) -> None:
+    """``path``: a png_path (--out, --frame)."""
     import cv2
     target = Path(path)
-    if target.suffix.lower() != ".png":
-        raise ConfigError("--out", f"{path}: the file name must end in .png")
     target.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(target), image):
         raise DnctlError(f"could not write {path}")
@@ -161,7 +160,7 @@ def register(subparsers, common) -> None:
     def scene_options(parser):
         parser.add_argument("--scene", required=True, choices=SCENES, help="which simulated world")
         parser.add_argument("--seed", type=seed, default=None, help="world seed (default: sim.seed)")
-        parser.add_argument("--out", required=True, metavar="FILE.png", help="the picture to write")
+        parser.add_argument("--out", required=True, metavar="FILE.png", type=png_path, help="the picture to write")
 
     p = sim.add_parser("preview", parents=[common], help="run a scene under random torque, write a contact sheet")
     scene_options(p)
@@ -174,5 +173,5 @@ def register(subparsers, common) -> None:
     p.add_argument("--pose", default="", metavar="KEY=VALUE,...",
                    help="the state, e.g. angle=2.0 (rod), arm=1.0,bend=2 (string), unfold=1 (cloth)")
     p.add_argument("--camera", action="store_true", help="write the camera-size frame instead of the binary")
-    p.add_argument("--frame", metavar="FILE.png", help="also write the rendered camera frame")
+    p.add_argument("--frame", metavar="FILE.png", type=png_path, help="also write the rendered camera frame")
     p.set_defaults(run=target)
