@@ -83,8 +83,8 @@ def run(quick: bool) -> None:
                     cycles.append((timing["lateness"], timing["total"], timing["plan"], message["overruns"],
                                    message["time"], message["chamfer"], timing["cpu"]))
                 elif cycles:  # a fault (or anyone's stop) ended CONTROL: report what ran, do not wait forever
-                    status = client.call("status")
-                    left = f"{status['mode']}" + (f" ({status['fault']})" if status.get("fault") else "")
+                    status = client.status()
+                    left = f"{status.mode.value}" + (f" ({status.fault})" if status.fault else "")
             client.call("stop")
             steal = steal_s() - steal_before
             reference_kind, bare = bench.reference(stop=left is not None)

@@ -16,6 +16,7 @@ import numpy as np
 
 from bench.realtime_daemon import PRIORITY, BenchDaemon, percentiles_ms, stall_accounting
 from daemon.machine import steal_s
+from daemon.records import RecordDone
 
 
 def run(quick: bool) -> None:
@@ -46,13 +47,13 @@ def run(quick: bool) -> None:
                                        message["overruns"], message["time"]))
                 elif topic == "image":
                     images += 1
-                elif message["kind"] == "record_done" and message["path"] == started["path"]:
+                elif message["kind"] == RecordDone.kind and message["path"] == started["path"]:
                     done = message
                 if time.monotonic() - last_poll >= 1.0:
                     last_poll = time.monotonic()
                     client.call("status")
                     polls += 1
-            status = client.call("status")
+            status = client.status()
             steal = steal_s() - steal_before
             reference_kind, reference = bench.reference()
             fifo = bench.control_thread_fifo()
@@ -67,7 +68,7 @@ def run(quick: bool) -> None:
           f"{done['dropped']} dropped; telemetry: {len(timing)} cycle + {images} image messages, {lost} lost; "
           f"{polls} status polls")
     print(f"  deadline misses (skipped slots): {misses} (target 0) in {episodes} episode(s); daemon total "
-          f"overruns {status['overruns']}")
+          f"overruns {status.overruns}")
     print(f"  bare loop late by more than a period: {stalls} time(s); daemon miss episodes within 0.5 s of "
           f"one: {shared} of {episodes} (machine stalls the loop could not avoid); CPU time taken by the "
           f"hypervisor (steal) during the run: {steal:.2f} s")

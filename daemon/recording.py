@@ -16,7 +16,6 @@ import os
 import shutil
 import threading
 import time
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Optional, Protocol
@@ -25,6 +24,7 @@ from daemon.policy import Policy, PolicyOutput
 from daemon.protocol import recording_frames
 from daemon.recorder import Recorder, RecordingSummary, describe_recording, make_random_torque
 from daemon.sandbox import private_tmp_refusal, read_only_refusal
+from daemon.status import RecordingResult, RecordingStatus  # what status reports of a recording
 from drivers.excitation import RandomTorque
 from model.dataset import FrameRecord, RecordLayout, recording_bytes
 
@@ -41,31 +41,6 @@ class FrameWriter(Protocol):
     def failure(self) -> str: ...
 
     def stop(self) -> RecordingSummary: ...
-
-
-@dataclass(frozen=True)
-class RecordingStatus:
-    """The recording in progress: frames handed to the writer so far of ``total``; ``dropped`` of them.
-    ``closing``: it has ended and its dataset is being closed (``last_recording`` follows)."""
-
-    path: str
-    frames: int
-    total: int
-    dropped: int
-    closing: bool = False
-
-
-@dataclass(frozen=True)
-class RecordingResult:
-    """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's drops plus
-    the cycles whose motor state was only held, a lost reply, or whose camera frame repeated);
-    ``complete``: it reached its frame count (not stopped or faulted) and the writer wrote everything it
-    was given without an error."""
-
-    path: str
-    frames: int
-    dropped: int
-    complete: bool
 
 
 def _nothing() -> None:

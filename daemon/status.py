@@ -1,11 +1,13 @@
-"""What the control loop reports: the loaded model (ModelInfo) and the snapshot `status` is made from
-(LoopStatus, read from any thread; daemon.commands.status_result turns it into the wire map)."""
+"""What the control loop reports: the loaded model (ModelInfo), the recording running or closing
+(RecordingStatus) and those that ended (RecordingResult), and the snapshot `status` is made from (LoopStatus,
+read from any thread; daemon.commands.status_result turns it into the wire map). Light to import (no
+recorder, dataset or driver modules): the client decodes its `status` replies into these
+(tools.status_reply)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Optional
 
-from daemon.recording import RecordingResult, RecordingStatus
 from daemon.records import Mode
 
 
@@ -20,6 +22,31 @@ class ModelInfo:
     channels: int
     image_size: int
     method: Optional[str] = None
+
+
+@dataclass(frozen=True)
+class RecordingStatus:
+    """The recording in progress: frames handed to the writer so far of ``total``; ``dropped`` of them.
+    ``closing``: it has ended and its dataset is being closed (``last_recording`` follows)."""
+
+    path: str
+    frames: int
+    total: int
+    dropped: int
+    closing: bool = False
+
+
+@dataclass(frozen=True)
+class RecordingResult:
+    """A finished recording: ``frames`` written to disk, ``dropped`` not written (the writer's drops plus
+    the cycles whose motor state was only held, a lost reply, or whose camera frame repeated);
+    ``complete``: it reached its frame count (not stopped or faulted) and the writer wrote everything it
+    was given without an error."""
+
+    path: str
+    frames: int
+    dropped: int
+    complete: bool
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,20 @@ def test_status_text_and_json(daemon):
     assert isinstance(status["steal_s"], float) and status["steal_s"] >= 0.0
 
 
+def test_the_typed_status_reads_every_key_the_daemon_sends(daemon):
+    from tests.test_status_reply import wire_names, wire_status
+    from tools.status_reply import JointReading
+
+    with daemon.client() as client:
+        wire = client.call("status")
+        status = client.status()
+    # every key typed (a new one of the daemon's wants its field), and the tests' scripted daemons answer the same
+    assert set(wire) == wire_names() == set(wire_status())
+    assert status.pid == wire["pid"] and status.rate_hz == wire["rate_hz"] and status.scene == "rod"
+    assert isinstance(status.joint, JointReading) and len(status.joint.position) == status.num_actuators
+    assert status.tau_max == tuple(wire["tau_max"]) and status.image_size == 64
+
+
 def test_no_daemon_gives_a_clear_message(tmp_path):
     process = subprocess.run(DNCTL + ["status", "--set", f"daemon.runtime_dir={tmp_path}/none"], cwd=ROOT,
                              capture_output=True, text=True, timeout=60)

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import pytest
 
+from tests.test_status_reply import AnswersStatus, joint_map, model_map, wire_status
 from tools.cmd_experiment import REST_HOLD_S, DaemonSteps, ExperimentError
 
 
-class ScriptedDaemon:
+class ScriptedDaemon(AnswersStatus):
     """Answers `status` from a list of (time, velocity) and counts the calls; pid and model as given."""
 
     def __init__(self, samples, pid=7, model=("/m.pt", "mixed"), pids=None):
@@ -18,9 +19,9 @@ class ScriptedDaemon:
     def call(self, cmd, **args):
         time, velocity = self.samples.pop(0) if len(self.samples) > 1 else self.samples[0]
         pid = self.pids.pop(0) if self.pids else self.pid
-        return {"pid": pid, "rate_hz": 30.0, "mode": "IDLE", "fault": None, "time": time,
-                "joint": {"velocity": [velocity]},
-                "model": None if self.model is None else {"path": self.model[0], "method": self.model[1]}}
+        return wire_status(pid=pid, rate_hz=30.0, mode="IDLE", fault=None, time=time,
+                           joint=joint_map(velocity=[velocity]),
+                           model=None if self.model is None else model_map(path=self.model[0], method=self.model[1]))
 
 
 def steps(daemon):
@@ -83,7 +84,7 @@ def test_a_signal_while_an_episodes_files_are_written_waits_for_them_then_is_rep
     assert signal.getsignal(signal.SIGTERM) is before
 
 
-class FakeSteps:
+class FakeSteps(AnswersStatus):
     """DaemonSteps' interface without a daemon: every episode succeeds; the CONTROL episode number
     ``interrupt_at`` reports a signal that came while its files were written."""
 
@@ -93,8 +94,8 @@ class FakeSteps:
         self.episode_running = False
 
     def call(self, cmd, **args):  # status, as RunSetting.from_status reads it
-        return {"model": {"path": "/m.pt", "horizon": 5, "method": "constant"}, "camera": "sim", "motors": "sim",
-                "scene": "rod", "tau_max": [0.2], "rate_hz": 30.0, "image_size": 64}
+        return wire_status(model=model_map(path="/m.pt", horizon=5, method="constant"), camera="sim", motors="sim",
+                           scene="rod", tau_max=[0.2], rate_hz=30.0, image_size=64)
 
     def load(self, model, method):
         pass

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from tests.test_status_reply import AnswersStatus, recording_map, result_map, wire_status
 from tools.client import CommandFailed, DaemonUnavailable
 from tools.recording_client import follow_recording, record, report_recording, start_recording
 
@@ -28,7 +29,7 @@ class Bar:
         pass
 
 
-class DeadClient:
+class DeadClient(AnswersStatus):
     def call(self, cmd, **args):
         raise DaemonUnavailable("no dnctl daemon answers")
 
@@ -75,7 +76,7 @@ def test_a_recording_with_frames_prints_its_path(frames, capsys):
     assert capsys.readouterr().out.strip() == PATH
 
 
-class StatusClient:
+class StatusClient(AnswersStatus):
     def __init__(self, *statuses):
         self._statuses = list(statuses)
 
@@ -84,17 +85,17 @@ class StatusClient:
 
 
 def status(pid, recording=None, last=None, mode="RECORD"):
-    return {"pid": pid, "recording": recording, "last_recording": last, "mode": mode, "fault": None}
+    return wire_status(pid=pid, recording=recording, last_recording=last, mode=mode, fault=None)
 
 
 def test_a_daemon_restarted_between_two_polls_ends_the_wait():
-    client = StatusClient(status(100, recording={"path": PATH, "frames": 10}), status(200, mode="IDLE"))
+    client = StatusClient(status(100, recording=recording_map(PATH, frames=10)), status(200, mode="IDLE"))
     done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "the daemon restarted (pid 100 -> 200)" in done.fault
 
 
 def test_a_recording_the_daemon_no_longer_knows_ends_the_wait():
-    client = StatusClient(status(100, mode="IDLE", last={"path": "/data/another"}))
+    client = StatusClient(status(100, mode="IDLE", last=result_map("/data/another")))
     done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "no longer knows this recording" in done.fault
 
@@ -102,11 +103,11 @@ def test_a_recording_the_daemon_no_longer_knows_ends_the_wait():
 def test_a_recording_closing_behind_another_clients_is_waited_for_then_found_in_recent_recordings():
     # Ours ended and is being closed when another client starts one: status shows theirs, and the other
     # one may end (and become last_recording) before ours is closed. Ours is in recent_recordings then.
-    theirs = {"path": "/data/theirs", "frames": 3, "total": 300, "closing": False}
-    ours = {"path": PATH, "frames": 90, "dropped": 0, "complete": False}
+    theirs = recording_map("/data/theirs", frames=3, total=300)
+    ours = result_map(PATH, frames=90, dropped=0, complete=False)
     client = StatusClient(status(100, recording=theirs), status(100, recording=theirs),
-                          {**status(100, mode="IDLE", last={"path": "/data/theirs", "frames": 3}),
-                           "recent_recordings": [ours, {"path": "/data/theirs", "frames": 3}]})
+                          {**status(100, mode="IDLE", last=result_map("/data/theirs", frames=3)),
+                           "recent_recordings": [ours, result_map("/data/theirs", frames=3)]})
     done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert (done.frames, done.complete, done.fault) == (90, False, "")
 
@@ -114,7 +115,7 @@ def test_a_recording_closing_behind_another_clients_is_waited_for_then_found_in_
 def test_a_recording_hidden_behind_another_for_longer_than_a_close_takes_is_given_up():
     from tools.recording_client import HIDDEN_CLOSE_S
 
-    theirs = {"path": "/data/theirs", "frames": 3, "total": 300, "closing": False}
+    theirs = recording_map("/data/theirs", frames=3, total=300)
     client = StatusClient(*[status(100, recording=theirs)] * 100)
     done = follow_recording(client, ScriptedEvents(), PATH, Bar(), clock=every_poll_due())
     assert done.frames is None and "no longer knows this recording" in done.fault
@@ -135,7 +136,7 @@ def test_a_recording_the_disk_ended_says_why(capsys):
     assert out.strip() == PATH
 
 
-class RetryingRecordClient:
+class RetryingRecordClient(AnswersStatus):
     """`record`'s first reply lost (retries + 1) and its retry refused as the started recording runs, or
     refused at once (retries unchanged)."""
 
@@ -152,7 +153,7 @@ class RetryingRecordClient:
 
 
 def running(total=10800, closing=False, path=PATH):
-    return {"path": path, "frames": 3, "total": total, "dropped": 0, "closing": closing}
+    return recording_map(path, frames=3, total=total, dropped=0, closing=closing)
 
 
 def test_a_record_retried_after_a_lost_reply_follows_the_recording_it_started():
@@ -177,7 +178,7 @@ def test_a_record_refused_for_a_recording_that_is_not_its_own_is_an_error(lost, 
         start_recording(RetryingRecordClient(lost, recording), 6.0, out_dir)
 
 
-class InterruptedRecordClient:
+class InterruptedRecordClient(AnswersStatus):
     """A Ctrl-C while `record` waits for its reply. ``started``: the recording running once the request
     went out (None: the request never reached the daemon); ``before``: the one running before it. Counts
     the stops it is sent."""
@@ -218,7 +219,7 @@ def test_ctrl_c_before_the_record_reply_stops_nothing_that_is_not_its_own(starte
     assert client.stops == 0
 
 
-class FollowInterruptedClient:
+class FollowInterruptedClient(AnswersStatus):
     """The recording starts; the Ctrl-C comes while its progress is followed."""
 
     retries = 0

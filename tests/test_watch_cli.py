@@ -2,9 +2,17 @@
 instead of showing its last state as live."""
 from __future__ import annotations
 
+from tests.test_status_reply import wire_status
 from tools.cmd_daemon import WatchView
+from tools.status_reply import StatusReply
 
-STATUS = {"camera": "sim", "motors": "sim", "clock": "realtime", "rate_hz": 30.0}
+
+def status(**changes) -> StatusReply:
+    return StatusReply.from_wire(wire_status(**{"camera": "sim", "motors": "sim", "clock": "realtime", "rate_hz": 30.0,
+                                                **changes}))
+
+
+STATUS = status()
 CYCLE = {"index": 7, "mode": "CONTROL", "overruns": 0, "timing": {"total": 4.0, "plan": 2.0, "lateness": 0.1},
          "torque": [0.158], "torque_on": True, "position": [0.3], "chamfer": 12.0, "loss_before": 0.01,
          "loss_after": 0.009, "initialiser": "shift"}
@@ -33,7 +41,7 @@ def test_silence_marks_the_view_stale():
 
 def test_silence_is_three_periods_at_a_slow_rate():
     now = [0.0]
-    view = WatchView({**STATUS, "rate_hz": 1.0}, clock=lambda: now[0])
+    view = WatchView(status(rate_hz=1.0), clock=lambda: now[0])
     view.add("cycle", CYCLE)
     now[0] += 2.5
     assert "NO TELEMETRY" not in view.render()  # a 1 Hz daemon is not silent after 2.5 s
@@ -61,7 +69,7 @@ def test_rate_and_lateness_say_what_window_they_cover():
 def test_the_devices_warnings_show_in_full_until_a_health_event_clears_them():
     warning = ("motor 2 is within 10 C of its 80 C Temperature Limit, where it cuts its torque: let it cool, lower "
                "the load")
-    view = WatchView({**STATUS, "warnings": [warning]})
+    view = WatchView(status(warnings=[warning]))
     assert f"WARNING    {warning}" in view.render()  # before any cycle: as status gave it
     view.add("cycle", CYCLE)
     assert f"WARNING    {warning}" in view.render()  # in full: not cut like an event line
@@ -71,7 +79,7 @@ def test_the_devices_warnings_show_in_full_until_a_health_event_clears_them():
 
 def test_a_restarted_daemon_restarts_the_view_instead_of_mixing_two_daemons_cycles():
     now = [0.0]
-    view = WatchView({**STATUS, "pid": 10}, clock=lambda: now[0])
+    view = WatchView(status(pid=10), clock=lambda: now[0])
     for k in range(30):  # the first daemon, at cycle 5000 and up
         now[0] += 1 / 30
         view.add("cycle", {**CYCLE, "index": 5000 + k})
@@ -79,7 +87,7 @@ def test_a_restarted_daemon_restarts_the_view_instead_of_mixing_two_daemons_cycl
     now[0] += 10.0  # killed; systemd starts a new one, which numbers its cycles from 0
     view.add("cycle", {**CYCLE, "index": 0})
     assert view.restarted and view.rate() is None  # not (0 - 5000) / 10 s
-    view.restart({**STATUS, "pid": 11, "clock": "lockstep", "rate_hz": 1.0})
+    view.restart(status(pid=11, clock="lockstep", rate_hz=1.0))
     assert view.silence_s == 3.0  # the new daemon's rate
     for k in range(1, 30):
         now[0] += 1 / 30

@@ -3,23 +3,27 @@
 ``Client.call(cmd, **args)`` sends one request on a REQ socket and waits ``timeout_s``; on silence it
 closes the socket (LINGER 0), opens a new one and tries again, ``attempts`` times in all, then raises
 DaemonUnavailable naming the endpoint. An error reply raises CommandFailed with the daemon's code and
-message. ``Telemetry`` subscribes to topics and yields decoded messages.
+message. ``Client.status()`` is the `status` reply, typed (tools.status_reply.StatusReply). ``Telemetry``
+subscribes to topics and yields decoded messages.
 
 Only pyzmq, msgpack and the pure protocol and endpoint modules are imported here: `dnctl status` starts
-fast.
+fast (``status()`` imports tools.status_reply, with the modes and the values `status` reports).
 """
 from __future__ import annotations
 
 import grp
 import os
 import secrets
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
 import zmq
 
 from daemon import protocol, runtime_lock
 from daemon.endpoints import ClientCurve, Endpoints, apply_client_curve, client_curve, resolve
 from drivers.errors import DnctlError
+
+if TYPE_CHECKING:
+    from tools.status_reply import StatusReply
 
 # Per-command reply timeouts (s) beyond the default: these do real work before answering.
 # reset_fault: longer than daemon.loop.RESET_FAULT_MAX_S (30 s), or a slow reconnect would be retried and
@@ -201,6 +205,13 @@ class Client:
         if not reply.ok:
             raise CommandFailed(reply.error.code, reply.error.message)
         return reply.result
+
+    def status(self) -> StatusReply:
+        """The daemon's `status`, typed (StatusReplyError for a reply without a key every daemon sends).
+        ``call("status")`` gives the map as sent."""
+        from tools.status_reply import StatusReply
+
+        return StatusReply.from_wire(self.call("status"))
 
 
 class Telemetry:

@@ -12,8 +12,12 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tools.argtypes import positive_float
+
+if TYPE_CHECKING:
+    from tools.status_reply import StatusReply
 
 SILENCE_S = 5.0  # a cycle comes every period in every mode: this long without one, the daemon is gone
 
@@ -31,23 +35,25 @@ def register(subparsers, common) -> None:
     parser.set_defaults(run=control_report)
 
 
-def _title(status: dict) -> str:
-    where = f"the simulated {status['scene']}" if status.get("scene") else f"{status['camera']}/{status['motors']}"
+def _title(status: StatusReply) -> str:
+    where = f"the simulated {status.scene}" if status.scene else f"{status.camera}/{status.motors}"
     return f"CONTROL on {where} through the daemon (telemetry)"
 
 
-def _ready(status: dict, with_target: bool) -> None:
+def _ready(status: StatusReply, with_target: bool) -> None:
     """ControlRunError unless the daemon can give a run to follow."""
+    from daemon.records import Mode
     from tools.control_run import ControlRunError
-    if status["model"] is None:
+    if status.model is None:
         raise ControlRunError("no model is loaded: `dnctl load-model MODEL.pt` first")
-    if status["mode"] == "FAULT":
-        raise ControlRunError(f"the daemon is in FAULT ({status['fault']}): `dnctl reset-fault` once fixed")
-    if not with_target and status["mode"] != "CONTROL":
-        raise ControlRunError(f"the daemon is in {status['mode']}, not controlling: pass --target T.png, or "
+    if status.mode is Mode.FAULT:
+        raise ControlRunError(f"the daemon is in FAULT ({status.fault}): `dnctl reset-fault` once fixed")
+    if not with_target and status.mode is not Mode.CONTROL:
+        raise ControlRunError(f"the daemon is in {status.mode.value}, not controlling: pass --target T.png, or "
                               "start control first (`dnctl set-target T.png`)")
-    if with_target and status["mode"] not in ("IDLE", "CONTROL"):
-        raise ControlRunError(f"the daemon is in {status['mode']}: control starts from IDLE (`dnctl stop` first)")
+    if with_target and status.mode not in (Mode.IDLE, Mode.CONTROL):
+        raise ControlRunError(f"the daemon is in {status.mode.value}: control starts from IDLE (`dnctl stop` "
+                              "first)")
 
 
 def control_report(args) -> int:
@@ -64,9 +70,9 @@ def control_report(args) -> int:
     with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry, \
             tqdm(total=round(args.seconds, 1), unit="s", file=sys.stderr, dynamic_ncols=True,
                  bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s loop time") as bar:
-        status = client.call("status")
+        status = client.status()
         _ready(status, png is not None)
-        follower = ControlFollower(args.seconds, status["rate_hz"], from_target=png is not None)
+        follower = ControlFollower(args.seconds, status.rate_hz, from_target=png is not None)
 
         def progress(run) -> None:
             bar.update(round(min(args.seconds, run.cycles[-1]["time"] - run.start), 1) - bar.n)

@@ -11,11 +11,14 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 from daemon.protocol import as_json
 from model.config import PLANNER_METHODS
 from tools.argtypes import positive_float, positive_int
+
+if TYPE_CHECKING:
+    from tools.status_reply import StatusReply
 
 
 def register(subparsers, common) -> None:
@@ -111,40 +114,44 @@ def cmd_daemon(args) -> int:
 
 
 def cmd_status(args) -> int:
+    from tools.status_reply import StatusReply
+
     with _client(args) as client:
-        status = client.call("status")
+        wire = client.call("status")
     if args.json:
-        print(json.dumps(as_json(status), indent=1, sort_keys=True))
+        print(json.dumps(as_json(wire), indent=1, sort_keys=True))  # the map as sent, keys we do not know too
         return 0
-    print(f"mode      {status['mode']}" + (f"  (fault: {status['fault']})" if status["fault"] else ""))
-    print(f"loop      {status['measured_hz']:.1f} Hz of {status['rate_hz']:g} ({status['clock']}), "
-          f"{status['overruns']} missed deadlines, {status['repeated_frames']} repeated frames, "
-          f"lateness p99 {status['lateness_ms_p99']:.2f} ms, "
-          f"cycle p99 {status['cycle_ms_p99']:.2f} ms, {'healthy' if status['healthy'] else 'STALLED'}"
-          + (f", hypervisor steal {status['steal_s']:.1f} s" if status["steal_s"] else ""))
-    print(f"devices   camera {status['camera']}, motors {status['motors']} "
-          f"({status['num_actuators']} x {', '.join(status['actuator_models'])}, tau_max "
-          f"{_fmt(status['tau_max'])} Nm)" + (f", scene {status['scene']}" if status["scene"] else ""))
-    for line in _diagnostics_lines(status.get("diagnostics") or {}):
+    status = StatusReply.from_wire(wire)
+    repeated = "" if status.repeated_frames is None else f"{status.repeated_frames} repeated frames, "
+    print(f"mode      {status.mode.value}" + (f"  (fault: {status.fault})" if status.fault else ""))
+    print(f"loop      {status.measured_hz:.1f} Hz of {status.rate_hz:g} ({status.clock}), "
+          f"{status.overruns} missed deadlines, {repeated}"
+          f"lateness p99 {status.lateness_ms_p99:.2f} ms, "
+          f"cycle p99 {status.cycle_ms_p99:.2f} ms, {'healthy' if status.healthy else 'STALLED'}"
+          + (f", hypervisor steal {status.steal_s:.1f} s" if status.steal_s else ""))
+    print(f"devices   camera {status.camera}, motors {status.motors} "
+          f"({status.num_actuators} x {', '.join(status.actuator_models)}, tau_max "
+          f"{_fmt(status.tau_max)} Nm)" + (f", scene {status.scene}" if status.scene else ""))
+    for line in _diagnostics_lines(status.diagnostics or {}):
         print(line)
-    for warning in status.get("warnings", ()):
+    for warning in status.warnings:
         print(f"WARNING   {warning}")
-    joint = status["joint"]
+    joint = status.joint
     if joint:
-        print(f"joints    position {_fmt(joint['position'])} rad, velocity {_fmt(joint['velocity'])} rad/s")
-    model = status["model"]
-    print(f"model     {model['path']} (T={model['horizon']})" if model else "model     none")
-    print(f"target    {'set' if status['target'] else 'none'}, background "
-          f"{'captured' if status['has_background'] else 'none'}")
-    recording = status["recording"]
+        print(f"joints    position {_fmt(joint.position)} rad, velocity {_fmt(joint.velocity)} rad/s")
+    model = status.model
+    print(f"model     {model.path} (T={model.horizon})" if model else "model     none")
+    print(f"target    {'set' if status.has_target else 'none'}, background "
+          f"{'captured' if status.has_background else 'none'}")
+    recording = status.recording
     if recording:
-        print(f"recording {recording['path']}: {recording['frames']}/{recording['total']} frames, "
-              f"{recording['dropped']} dropped{' (ended, closing the dataset)' if recording['closing'] else ''}")
-    elif status["last_recording"]:
-        last = status["last_recording"]
-        print(f"last rec. {last['path']}: {last['frames']} frames, {last['dropped']} dropped"
-              f"{'' if last['complete'] else ' (incomplete: stopped early, or the writer failed)'}")
-    print(f"daemon    pid {status['pid']}, dnctl {status['version']}, protocol {status['protocol']}")
+        print(f"recording {recording.path}: {recording.frames}/{recording.total} frames, "
+              f"{recording.dropped} dropped{' (ended, closing the dataset)' if recording.closing else ''}")
+    elif status.last_recording:
+        last = status.last_recording
+        print(f"last rec. {last.path}: {last.frames} frames, {last.dropped} dropped"
+              f"{'' if last.complete else ' (incomplete: stopped early, or the writer failed)'}")
+    print(f"daemon    pid {status.pid}, dnctl {status.version}, protocol {status.protocol}")
     return 0
 
 
@@ -168,18 +175,20 @@ def _diagnostics_lines(diagnostics: dict) -> list[str]:
 
 
 def cmd_set_target(args) -> int:
+    from daemon.records import Mode
+
     data = Path(args.png).read_bytes()
     with _client(args) as client:
         result = client.call("set_target", png=data)
-        status = None if result["control"] else client.call("status")
+        status = None if result["control"] else client.status()
     if status is None:
         state = "controlling toward it"
-    elif status["mode"] == "FAULT":
-        state = f"stored; no control in FAULT ({status['fault']}): `dnctl reset-fault` once fixed"
-    elif status["model"] is None:
+    elif status.mode is Mode.FAULT:
+        state = f"stored; no control in FAULT ({status.fault}): `dnctl reset-fault` once fixed"
+    elif status.model is None:
         state = "stored (load a model to control)"
     else:
-        state = f"stored (control starts from IDLE: `dnctl control` after the {status['mode']} ends)"
+        state = f"stored (control starts from IDLE: `dnctl control` after the {status.mode.value} ends)"
     print(f"target: {result['pixels']} object pixels, {state}; mode {result['mode']}")
     return 0
 
@@ -232,7 +241,7 @@ def cmd_load_model(args) -> int:
 def cmd_reset_fault(args) -> int:
     with _client(args) as client:
         result = client.call("reset_fault")
-        fault = client.call("status")["fault"] if result["mode"] == "FAULT" else None
+        fault = client.status().fault if result["mode"] == "FAULT" else None
     print(f"mode {result['mode']}" + (f"  (still: {fault})" if fault else ""))
     return 0 if result["mode"] != "FAULT" else 1
 
@@ -253,7 +262,7 @@ def cmd_watch(args) -> int:
 
     config = _config(args)
     client = Client.from_config(config)
-    status = client.call("status")  # fails clearly when no daemon runs
+    status = client.status()  # fails clearly when no daemon runs
     view = WatchView(status)
     deadline = None if args.seconds is None else time.monotonic() + args.seconds
     # On a terminal the view is redrawn in place; into a pipe or file it is written out once a second.
@@ -269,7 +278,7 @@ def cmd_watch(args) -> int:
                 if view.restarted and time.monotonic() - asked > 1.0:
                     asked = time.monotonic()
                     try:
-                        view.restart(client.call("status"))
+                        view.restart(client.status())
                     except DnctlError:
                         pass  # not answering yet: asked again in a second (the view meanwhile says silence)
                 if time.monotonic() - last_draw > every or view.stopped is not None:
@@ -285,7 +294,7 @@ class WatchView:
     """The text of `dnctl watch`, from cycle and event messages. The devices' warnings start as status gave
     them and follow the health events."""
 
-    def __init__(self, status: dict, clock=time.monotonic):
+    def __init__(self, status: StatusReply, clock=time.monotonic):
         self.arrivals: deque = deque(maxlen=300)
         self.latency: deque = deque(maxlen=300)
         self.events: deque = deque(maxlen=6)
@@ -294,33 +303,36 @@ class WatchView:
         self._since = clock()  # the last cycle's arrival, or the start
         self._follow(status)
 
-    def _follow(self, status: dict) -> None:
+    def _follow(self, status: StatusReply) -> None:
         """Show the daemon ``status`` describes, from its own cycles only (a rate over two daemons' cycle
         numbers means nothing)."""
         self.status, self.cycle = status, None
         self.restarted = False  # set when a new daemon publishes: restart() with its status
         self.arrivals.clear()
         self.latency.clear()
-        self.warnings: list[str] = list(status.get("warnings", ()))
+        self.warnings: list[str] = list(status.warnings)
         # A cycle comes every period in every mode: three periods (at least 1.5 s) without one is silence.
-        self.silence_s = max(1.5, 3.0 / float(status["rate_hz"]))
+        self.silence_s = max(1.5, 3.0 / float(status.rate_hz))
 
-    def restart(self, status: dict) -> None:
+    def restart(self, status: StatusReply) -> None:
         """Follow a daemon that started since (a new pid)."""
         self._follow(status)
-        self.events.append(f"{'':>8}  {'(restarted)':<16} pid {status.get('pid')}")
+        self.events.append(f"{'':>8}  {'(restarted)':<16} pid {status.pid}")
 
     def add(self, topic: str, message: dict) -> None:
-        started = topic == "event" and message.get("kind") == "started" and message.get("pid") != self.status.get("pid")
+        from daemon.records import HealthChanged, Started, Stopping  # numpy: not on every `dnctl` start
+
+        kind = message.get("kind") if topic == "event" else None
+        started = kind == Started.kind and message.get("pid") != self.status.pid
         # a cycle numbered below the last one: a new daemon, whose started event this view missed
         renumbered = topic == "cycle" and self.cycle is not None and message["index"] < self.cycle["index"]
         if started or renumbered:
             self.restarted = True
             self.arrivals.clear()
             self.latency.clear()
-        if topic == "event" and message.get("kind") == "stopping":
+        if kind == Stopping.kind:
             self.stopped = str(message.get("reason", ""))
-        if topic == "event" and message.get("kind") == "health":
+        if kind == HealthChanged.kind:
             self.warnings = [str(w) for w in message.get("warnings", ())]
         if topic == "cycle":
             self.cycle = message
@@ -340,8 +352,8 @@ class WatchView:
 
     def render(self) -> str:
         c = self.cycle
-        lines = [f"dnctl watch  {self.status['camera']}/{self.status['motors']}  "
-                 f"{self.status['clock']} {self.status['rate_hz']:g} Hz   (Ctrl-C to quit)", ""]
+        lines = [f"dnctl watch  {self.status.camera}/{self.status.motors}  "
+                 f"{self.status.clock} {self.status.rate_hz:g} Hz   (Ctrl-C to quit)", ""]
         warnings = [f"WARNING    {w}" for w in self.warnings]
         if c is None:
             return "\n".join(lines + warnings + ["waiting for telemetry ..."] + self._state_lines())

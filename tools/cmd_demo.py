@@ -164,9 +164,9 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
                 runs.append((name, follow_control(telemetry, options.control_seconds, config.daemon.rate_hz)))
         dnctl(config_path, "stop")
         with Client.from_config(config) as client:
-            status = client.call("status")
+            status = client.status()
     times["control"] = time.monotonic() - began - times["record"] - times["train"]
-    control_figure(job / "control.png", runs, status["tau_max"], HORIZON,
+    control_figure(job / "control.png", runs, status.tau_max, HORIZON,
                    "CONTROL on the simulated rod through the daemon (telemetry)")
     print("demo: evaluation (short)", flush=True)
     summary = evaluate(config, EvalOptions(scenes=("rod",), horizons=(HORIZON,), methods=("mixed",),
@@ -188,7 +188,7 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
         lines.append(f"eval {name} ({entry.description}): Rate(th10 = {entry.th10:.0f} px) Mixed "
                      f"{result.rate_th10:.2f} vs No Optimization {entry.no_optimization.rate_th10:.2f}, "
                      f"{options.eval_episodes} episodes of {options.control_seconds:g} s")
-    lines.append(f"daemon    overruns {status['overruns']}, final mode {status['mode']}")
+    lines.append(f"daemon    overruns {status.overruns}, final mode {status.mode.value}")
     lines.append("time      " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
     pictures = [job / "control.png", job / "eval" / "rate_rod.png", job / "eval" / "episode_rod_A1.png",
                 *sorted((job / "train").glob("*.png"))]

@@ -28,6 +28,7 @@ from tools.control_run import sigint_deferred
 
 if TYPE_CHECKING:  # tools.rate_metrics imports numpy: `dnctl --help` stays quick
     from tools.rate_metrics import RateFigures
+    from tools.status_reply import StatusReply
 
 SILENCE_S = 5.0
 
@@ -85,8 +86,8 @@ class DaemonSteps:
 
     def __init__(self, client, telemetry):
         self.client, self.telemetry = client, telemetry
-        status = client.call("status")
-        self.pid, self.rate_hz = status["pid"], float(status["rate_hz"])
+        status = client.status()
+        self.pid, self.rate_hz = status.pid, float(status.rate_hz)
         self.model = None  # (path, method) of the model loaded last
         # From asking for an episode's recording or target until its stop: what an interrupted or failed
         # experiment must stop. Outside it the daemon's RECORD or CONTROL is another client's.
@@ -110,13 +111,13 @@ class DaemonSteps:
         self.client.call("stop")
         self.episode_running = False
 
-    def _checked_status(self) -> dict:
-        status = self.client.call("status")
-        if status["pid"] != self.pid:
-            raise ExperimentError(f"the daemon restarted (pid {self.pid} -> {status['pid']}) during the experiment")
-        model = status["model"]
-        if self.model is not None and (model is None or (model["path"], model["method"]) != self.model):
-            raise ExperimentError(f"the loaded model changed to {model and (model['path'], model['method'])} "
+    def _checked_status(self) -> StatusReply:
+        status = self.client.status()
+        if status.pid != self.pid:
+            raise ExperimentError(f"the daemon restarted (pid {self.pid} -> {status.pid}) during the experiment")
+        model = status.model
+        if self.model is not None and (model is None or (model.path, model.method) != self.model):
+            raise ExperimentError(f"the loaded model changed to {model and (model.path, model.method)} "
                                   f"during the experiment (another client?); it had loaded {self.model}")
         return status
 
@@ -136,15 +137,17 @@ class DaemonSteps:
     def settle(self, seconds: float) -> None:
         """Wait in IDLE (torque off) at least ``seconds`` of loop time, and until every joint has turned
         slower than REST_RAD_S for REST_HOLD_S: the episode starts from rest."""
+        from daemon.records import Mode
+
         begun = still_since = None
         while True:
             status = self._checked_status()
-            if status["mode"] != "IDLE":
-                raise ExperimentError(f"the daemon left IDLE for {status['mode']} between episodes"
-                                      + (f": {status['fault']}" if status["fault"] else " (another client?)"))
-            now = status["time"]
+            if status.mode is not Mode.IDLE:
+                raise ExperimentError(f"the daemon left IDLE for {status.mode.value} between episodes"
+                                      + (f": {status.fault}" if status.fault else " (another client?)"))
+            now = status.time
             begun = now if begun is None else begun
-            velocity = (status["joint"] or {}).get("velocity")
+            velocity = None if status.joint is None else list(status.joint.velocity)
             still = velocity is not None and max(abs(v) for v in velocity) < REST_RAD_S
             still_since = (still_since if still_since is not None else now) if still else None
             if now - begun >= seconds and still_since is not None and now - still_since >= REST_HOLD_S:
@@ -252,7 +255,7 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path,
                 for method in methods:
                     bar.set_postfix_str(f"round {e + 1}/{episodes}: {model.stem} {method}", refresh=False)
                     daemon.load(model, method)
-                    setting = RunSetting.from_status(daemon.client.call("status"),
+                    setting = RunSetting.from_status(daemon.client.status(),
                                                      str(Path(args.target).absolute()), args.seconds)
                     daemon.settle(args.settle_s)
                     run_dir = out / "runs" / f"{model.stem}-{method}-{e}"
@@ -332,6 +335,7 @@ def _stop(client) -> None:
 
 
 def experiment(args) -> int:
+    from daemon.records import Mode
     from model.config import PLANNER_METHODS
     from model.loading import read_metadata
     from tools.cli import load_config_from
@@ -355,9 +359,9 @@ def experiment(args) -> int:
                               "its baseline/ and runs/)")
     config = load_config_from(args)
     with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry:
-        status = client.call("status")
-        if status["mode"] != "IDLE":
-            raise ExperimentError(f"the daemon is in {status['mode']}: the experiment starts from IDLE "
+        status = client.status()
+        if status.mode is not Mode.IDLE:
+            raise ExperimentError(f"the daemon is in {status.mode.value}: the experiment starts from IDLE "
                                   "(`dnctl stop`, or `dnctl reset-fault` after a fault)")
         time.sleep(0.3)  # the subscription reaches the daemon before the first episode
         finished = Finished()

@@ -24,6 +24,8 @@ from drivers.errors import DnctlError
 if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
     import numpy as np
 
+    from tools.status_reply import StatusReply
+
 
 class ControlRunError(DnctlError):
     """No CONTROL telemetry to report: the run never started, or the telemetry never came."""
@@ -96,14 +98,16 @@ class ControlFollower:
         run = self.run
         index = message.get("index", -1)
         if topic == "event":
+            from daemon.records import ModeChanged, Stopping, TargetSet  # numpy: not at `dnctl` start-up
+
             kind = message.get("kind")
-            if kind == "target" and self.started:
+            if kind == TargetSet.kind and self.started:
                 self._end("the target was switched (by another client?)")
-            elif kind == "target" and self.from_target:
+            elif kind == TargetSet.kind and self.from_target:
                 self._start(index, message.get("time"))
-            elif kind == "mode":
+            elif kind == ModeChanged.kind:
                 self._reason = str(message.get("reason", ""))
-            elif kind == "stopping" and self.started:
+            elif kind == Stopping.kind and self.started:
                 self._end(f"the daemon is stopping ({message.get('reason', '')})")
             return
         if not self.started and topic == "cycle" and message["mode"] == "CONTROL" and (
@@ -149,7 +153,7 @@ def switch_target(client, follower: ControlFollower, png: bytes) -> None:
     did not start."""
     if not client.call("set_target", png=png)["control"]:
         raise ControlRunError("the target was stored but control did not start: `dnctl status` says why")
-    follower.switch_no_later_than(client.call("status")["cycle"])
+    follower.switch_no_later_than(client.status().cycle)
 
 
 def follow(telemetry, follower: ControlFollower, *, start_timeout_s: float = 10.0, silence_s: float = 5.0,
@@ -207,12 +211,12 @@ class RunSetting:
     seconds_asked: float
 
     @classmethod
-    def from_status(cls, status: dict, target_png: Optional[str], seconds: float) -> "RunSetting":
-        return cls(model_path=status["model"]["path"], horizon=int(status["model"]["horizon"]),
-                   method=str(status["model"]["method"]),
-                   camera=status["camera"], motors=status["motors"], scene=status["scene"],
-                   tau_max=tuple(status["tau_max"]), rate_hz=float(status["rate_hz"]),
-                   image_size=int(status["image_size"]), target_png=target_png, seconds_asked=float(seconds))
+    def from_status(cls, status: StatusReply, target_png: Optional[str], seconds: float) -> "RunSetting":
+        model = status.model
+        return cls(model_path=model.path, horizon=int(model.horizon), method=str(model.method),
+                   camera=status.camera, motors=status.motors, scene=status.scene,
+                   tau_max=status.tau_max, rate_hz=float(status.rate_hz),
+                   image_size=int(status.image_size), target_png=target_png, seconds_asked=float(seconds))
 
 
 @dataclass(frozen=True)

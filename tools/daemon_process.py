@@ -58,8 +58,8 @@ class DaemonProcess:
                                        f"{self.log_path}:\n{self.log_tail()}")
             try:
                 with Client.from_config(config, timeout_s=1.0, attempts=1) as client:
-                    status = client.call("status")  # raises DaemonUnavailable until it serves
-                if status["healthy"] or not self.healthy:
+                    status = client.status()  # raises DaemonUnavailable until it serves
+                if status.healthy or not self.healthy:
                     return
             except DaemonUnavailable:
                 pass

@@ -7,7 +7,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
+
+from daemon.records import Faulted, RecordDone, RecordProgress, Stopping
+
+if TYPE_CHECKING:
+    from tools.status_reply import StatusReply
 
 
 def record(client, events, minutes: float, out_dir: str) -> int:
@@ -16,8 +21,8 @@ def record(client, events, minutes: float, out_dir: str) -> int:
     back); a recording that is not ours is never stopped."""
     from tqdm import tqdm
 
-    running = client.call("status")["recording"]
-    other = running["path"] if running else None  # already running before our request: never ours
+    running = client.status().recording
+    other = running.path if running else None  # already running before our request: never ours
     path, bar, done = None, None, None
     try:
         path, total = start_recording(client, minutes, out_dir, other)
@@ -25,7 +30,7 @@ def record(client, events, minutes: float, out_dir: str) -> int:
         bar = tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True)
         done = follow_recording(client, events, path, bar)
     except KeyboardInterrupt:
-        path = path or _our_running_recording(client.call("status"), minutes, out_dir, other)
+        path = path or _our_running_recording(client.status(), minutes, out_dir, other)
         if path is None:
             raise  # interrupted before the daemon started it: nothing to stop
         bar = bar or tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True)
@@ -41,20 +46,20 @@ def record(client, events, minutes: float, out_dir: str) -> int:
     return 0 if done and done.complete else 1
 
 
-def _our_running_recording(status: dict, minutes: float, out_dir: str, other: Optional[str]) -> Optional[str]:
+def _our_running_recording(status: StatusReply, minutes: float, out_dir: str, other: Optional[str]) -> Optional[str]:
     """The path of the recording ``status`` shows running when it can be the one our ``record`` of
     ``minutes`` into ``out_dir`` started: not ``other`` (the one running before we asked), of that length
     and place, and not closing. Else None: it is another client's."""
     from daemon.protocol import recording_frames
 
-    running = status["recording"]
-    if running is None or running["closing"] or running["path"] == other:
+    running = status.recording
+    if running is None or running.closing or running.path == other:
         return None
-    if running["total"] != recording_frames(minutes, status["rate_hz"]):
+    if running.total != recording_frames(minutes, status.rate_hz):
         return None
-    if out_dir and Path(running["path"]).parent != Path(out_dir):
+    if out_dir and Path(running.path).parent != Path(out_dir):
         return None
-    return running["path"]
+    return running.path
 
 
 def start_recording(client, minutes: float, out_dir: str, other: Optional[str] = None) -> tuple[str, int]:
@@ -71,11 +76,11 @@ def start_recording(client, minutes: float, out_dir: str, other: Optional[str] =
     except CommandFailed as error:
         if error.code != "bad_state" or client.retries == retries:
             raise  # refused at the first attempt: another recording, CONTROL or FAULT
-        status = client.call("status")
+        status = client.status()
         path = _our_running_recording(status, minutes, out_dir, other)
         if path is None:
             raise
-        return path, status["recording"]["total"]
+        return path, status.recording.total
     return started["path"], started["frames"]
 
 
@@ -109,37 +114,37 @@ def follow_recording(client, events, path: str, bar, clock=time.monotonic) -> Re
         item = events.receive(0.5)
         if item is not None:
             message = item[1]
-            if message.get("kind") == "fault":
+            kind = message.get("kind")
+            if kind == Faulted.kind:
                 reason = f"the daemon faulted: {message['reason']}"
-            elif message.get("kind") == "stopping":
+            elif kind == Stopping.kind:
                 reason = f"the daemon stopped ({message['reason']})"
-            elif message.get("path") == path and message.get("kind") in ("record_progress", "record_done"):
+            elif message.get("path") == path and kind in (RecordProgress.kind, RecordDone.kind):
                 bar.set_postfix(dropped=message["dropped"], refresh=False)
                 bar.update(message["frames"] - bar.n)  # one redraw per message
-                if message["kind"] == "record_done":
+                if kind == RecordDone.kind:
                     return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]),
                                             reason, str((message.get("summary") or {}).get("error") or ""))
         if clock() - last_poll > 2.0:
             last_poll = clock()
             try:
-                status = client.call("status")
+                status = client.status()
             except DaemonUnavailable:
                 return RecordingOutcome(None, 0, False, reason or f"the daemon no longer answers (killed?); {kept}")
-            pid = status["pid"] if pid is None else pid
-            if status["pid"] != pid:  # systemd restarted it between two polls
-                return RecordingOutcome(None, 0, False, f"the daemon restarted (pid {pid} -> {status['pid']}); {kept}")
-            if status["recording"] is None or status["recording"]["path"] != path:
-                closed = [r for r in [status["last_recording"], *status.get("recent_recordings", ())]
-                          if r and r["path"] == path]
-                fault = f"the daemon faulted: {status['fault']}" if status["fault"] else reason
+            pid = status.pid if pid is None else pid
+            if status.pid != pid:  # systemd restarted it between two polls
+                return RecordingOutcome(None, 0, False, f"the daemon restarted (pid {pid} -> {status.pid}); {kept}")
+            if status.recording is None or status.recording.path != path:
+                closed = [r for r in [status.last_recording, *status.recent_recordings] if r and r.path == path]
+                fault = f"the daemon faulted: {status.fault}" if status.fault else reason
                 if closed:
                     ours = closed[0]
-                    bar.update(ours["frames"] - bar.n)
-                    return RecordingOutcome(ours["frames"], ours["dropped"], bool(ours["complete"]), fault)
+                    bar.update(ours.frames - bar.n)
+                    return RecordingOutcome(ours.frames, ours.dropped, bool(ours.complete), fault)
                 # Another client's recording began while ours was still being closed (status shows the
                 # newer one): ours is listed once its dataset is closed.
                 hidden_since = clock() if hidden_since is None else hidden_since
-                if status["recording"] is not None and clock() - hidden_since < HIDDEN_CLOSE_S:
+                if status.recording is not None and clock() - hidden_since < HIDDEN_CLOSE_S:
                     continue
                 return RecordingOutcome(None, 0, False, fault or f"the daemon no longer knows this recording; {kept}")
 
