@@ -50,13 +50,14 @@ class StatusReply:
     to other guests since the loop opened (0 on bare metal). healthy: a cycle finished within
     ``daemon.watchdog_stall_s`` (or a reset_fault is reopening the devices).
     num_actuators: M; tau_max: (M,) Nm; actuator_models: M names. camera, motors: backend types; scene: the
-    simulated scene (None off the simulation). image_size: S, the side of the binary images.
-    has_background, has_target (``target`` on the wire): captured, stored. model: the loaded model or
-    None. recording: the recording running, else the newest one still closing, or None. last_recording:
-    the recording that ended last once its dataset is closed, or None; recent_recordings: the last 8
-    closed, the last closed first. joint: the last joint reading (None in FAULT). diagnostics: ``camera``
-    and ``motors``, each its backend's own figures as a map, or None where it has none. warnings: what
-    needs a look, as of the daemon's last check. protocol: 1; version: dnctl's; pid: the daemon's.
+    simulated scene (None off the simulation). image_size: S, the side of the binary images. has_background,
+    has_target (``target`` on the wire): captured, stored. model: the loaded model or None. recording: the
+    recording running, else the newest one still closing, or None. last_recording: the recording that ended
+    last once its dataset is closed, or None; recent_recordings: the last few closed
+    (daemon.recording.RECENT_RECORDINGS), the last closed first. joint: the last joint reading (None in
+    FAULT). diagnostics: ``camera`` and ``motors``, each its backend's own figures as a map, or None where
+    it has none. warnings: what needs a look, as of the daemon's last check. protocol: 1; version: dnctl's;
+    pid: the daemon's.
     """
 
     mode: Mode
