@@ -1,6 +1,7 @@
 """RealSenseCamera on pyrealsense2's software device: synthetic colour + depth through the real SDK frames,
 the syncer's matcher and rs.align; the grabber thread, frame age, stall recovery (also when a reconnection
 fails or hangs), exposure, the checker."""
+import functools
 import logging
 import os
 import sys
@@ -175,26 +176,52 @@ def test_repeated_timeouts_lead_to_a_hardware_reset_and_reconnection():
         assert source.hardware_resets >= 1 and source.starts >= 2
 
 
-class SlowToWarmUp(SoftwareD435):
-    """Delivers its first frame only ``WARM_UP_S`` after start(), as a D435 after power-up can."""
-    WARM_UP_S = 0.4
+class TimesOutOnCue(SoftwareD435):
+    """Each wait() returns None at once (a frame timeout, as a camera warming up or stalled gives) while
+    ``time_out(n)`` has waits left to spoil, then delivers again: the test says how many timeouts there are,
+    not the machine's speed. ``before_first``: that many spoilt waits from start() on, before any frame."""
 
-    def start(self):
-        self._started_at = time.monotonic()
-        super().start()
+    def __init__(self, before_first: int = 0, **kwargs):
+        super().__init__(**kwargs)
+        self._lock = threading.Lock()
+        self._spoil = before_first
+
+    def time_out(self, waits: int):
+        with self._lock:
+            self._spoil += waits
+
+    @property
+    def left(self) -> int:
+        with self._lock:
+            return self._spoil
 
     def wait(self, timeout_ms):
-        frames = super().wait(timeout_ms)
-        return frames if time.monotonic() - self._started_at >= self.WARM_UP_S else None
+        with self._lock:
+            if self._spoil:
+                self._spoil -= 1
+                return None
+        return super().wait(timeout_ms)
 
 
-def test_timeouts_during_the_warm_up_do_not_reset_the_camera():
-    cam, source = camera(frame_timeout_ms=50, reset_after_timeouts=2, source_type=SlowToWarmUp)
-    with cam:  # 8 timeouts of 50 ms before the first frame, within WARM_UP_S: no reset, connect just waits
+def test_timeouts_during_the_warm_up_do_not_reset_the_camera(monkeypatch):
+    from drivers.realsense import camera as camera_module
+    # No deadline on the warm-up here (a stream that never delivers is reset after WARM_UP_S: the test
+    # after this one), so the rule is seen whatever the machine's speed: before the first frame a stream's
+    # timeouts do not count toward a reset, after it the same number in a row does.
+    monkeypatch.setattr(camera_module, "WARM_UP_S", 3600.0)
+    limit = 3
+    factory = functools.partial(TimesOutOnCue, before_first=limit)
+    # frame_timeout_ms 2 s: the software device's own waits (a frame every 33 ms) never time out, only the
+    # spoilt ones (which return at once) do
+    cam, source = camera(frame_timeout_ms=2_000, reset_after_timeouts=limit, source_type=factory)
+    with cam:  # connect returns with the first frame, after `limit` timeouts in a row
         cam.read()
-        assert cam.stats.timeouts >= 4 and cam.stats.resets == 0 and source.hardware_resets == 0
-        source.stall()  # once frames have come, timeouts in a row do reset it
-        assert wait_until(lambda: cam.stats.resets >= 1)
+        assert source.left == 0 and cam.stats.timeouts >= limit
+        assert cam.stats.resets == 0 and source.hardware_resets == 0
+        source.time_out(limit)  # once frames have come, the same timeouts in a row do reset it
+        assert wait_until(lambda: cam.stats.resets == 1)
+        assert wait_until(lambda: source.hardware_resets == 1 and source.starts == 2)
+        assert cam.stats.timeouts >= 2 * limit
 
 
 class NeverDelivers(SoftwareD435):
