@@ -254,7 +254,13 @@ def test_health_read_from_another_thread_is_one_read_whole(emulator, monkeypatch
         assert bus.health.transactions == before.transactions + 1
 
 
-def test_two_motor_cycle_is_one_sync_read_and_one_sync_write(emulator):
+def test_two_motor_cycle_is_one_sync_read_and_one_sync_write(emulator, monkeypatch):
+    # Every reply comes in this test, so a long packet timeout costs nothing, and a reply that the emulator
+    # process was descheduled for (tens of ms on a loaded machine, past the 34 ms one) is not a lost one:
+    # an error counted below is the bus's or the emulator's, never the machine's load.
+    real = bus_module.make_port_handler
+    monkeypatch.setattr(bus_module, "make_port_handler",  # a 2 s packet timeout (setPacketTimeout)
+                        lambda sdk, port, latency_ms, exclusive=True: real(sdk, port, 1000.0, exclusive))
     with make_bus(emulator, watchdog_ms=0) as bus:  # the pause below must not trip a watchdog
         bus.activate()
         before = [emulator.snapshot(i).instructions_seen for i in (1, 2)]
@@ -270,9 +276,9 @@ def test_two_motor_cycle_is_one_sync_read_and_one_sync_write(emulator):
         moved = []
         assert wait_until(lambda: moved.append(bus.read()) or (moved[-1].velocity[0] > 0.1
                                                                 and moved[-1].velocity[1] < -0.1), 10)
-        # A descheduled emulator process on a loaded machine can cost a late reply now and then (seen once in
-        # 30 cycles); the tolerance absorbs it, and the packet count above stays exact.
-        assert max(bus.health.total_errors) <= 2
+        # Every read answered by both motors, from connect on: a fault the tolerance would hide (a reply lost
+        # or taken for corrupt now and then) still fails here.
+        assert bus.health.total_errors == (0, 0)
 
 
 def test_watchdog_trips_when_commands_stop(emulator):
