@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import struct
 import threading
 import time
 from typing import Optional
@@ -24,14 +25,22 @@ WATCHDOG_USEC = 300_000  # pings every 0.075 s (a quarter: watchdog_interval)
 STALL_S = 1.5
 
 
+# Linux's SO_TIMESTAMPNS (asm-generic; the socket module has no name for it): each datagram then carries
+# the CLOCK_REALTIME at which its sender's sendto() queued it, whenever this process gets round to reading it.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+
+
 class NotifyListener:
-    """Collects (monotonic time, message) of every datagram sent to ``path``."""
+    """Collects (monotonic time it was sent, message) of every datagram sent to ``path``: the kernel's send
+    stamp, so a datagram this (loaded) test process read late is not taken for one sent late."""
 
     def __init__(self, path: str):
         self.socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.socket.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         self.socket.bind(path)
         self.socket.settimeout(0.1)
         self.messages: list[tuple[float, str]] = []
+        self.unstamped = 0  # datagrams without a send stamp (their time is when they were read)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -39,12 +48,21 @@ class NotifyListener:
     def _run(self):
         while not self._stop.is_set():
             try:
-                data = self.socket.recv(4096)
+                data, ancillary, _, _ = self.socket.recvmsg(4096, socket.CMSG_SPACE(struct.calcsize("@ll")))
             except socket.timeout:
                 continue
-            now = time.monotonic()
+            now, now_real = time.monotonic(), time.time()
+            sent = now
+            for level, kind, stamp in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                    seconds, nanoseconds = struct.unpack("@ll", stamp)
+                    # how long ago it was sent, onto the monotonic clock (read now: no drift in between)
+                    sent = now - max(0.0, now_real - (seconds + nanoseconds * 1e-9))
+                    break
+            else:
+                self.unstamped += 1
             for line in data.decode().splitlines():
-                self.messages.append((now, line))
+                self.messages.append((sent, line))
 
     def times(self, message: str) -> np.ndarray:
         return np.array([t for t, m in list(self.messages) if m == message])
@@ -103,9 +121,10 @@ def test_no_watchdog_while_the_loop_is_stalled_and_missed_slots_are_skipped(noti
     daemon, listener = notified
     assert wait_until(lambda: len(listener.times("WATCHDOG=1")) >= 3, 10)
     before = daemon.status()
-    cycles = []
     with daemon.telemetry(topics=(b"cycle",)) as telemetry:
-        assert telemetry.receive(5.0) is not None
+        first = telemetry.receive(5.0)
+        assert first is not None
+        cycles = [first[1]]  # from before the post: with it, the stall's jump shows even if the next are lost
         with daemon.client() as client:
             assert client.call("debug_stall", seconds=STALL_S) == {}
             # answered by the server thread during the stall (which starts when the loop takes the post)
@@ -117,30 +136,38 @@ def test_no_watchdog_while_the_loop_is_stalled_and_missed_slots_are_skipped(noti
 
         assert receive_until(telemetry, cycles, stalled_and_going_again, 30), "no stall seen in the telemetry"
     jump = stall_jump(cycles)
-    # The stall began when the loop took the post, inside the cycle at cycles[jump] (after its lateness):
-    # no ping from the health bound after that (0.3 s, plus a ping interval and delivery) until it ended.
-    stalled_at = cycles[jump]["time"] + cycles[jump]["timing"]["lateness"] / 1e3
+    indices = np.array([m["index"] for m in cycles])
+    times = np.array([m["time"] for m in cycles])
+    overruns = np.array([m["overruns"] for m in cycles])
+    ran = np.diff(indices)  # cycles run between two received records: 1, more where telemetry was dropped
+    assert np.all(ran >= 1)
+    # When the loop last beat before the stall (the health bound counts from it), bounded by the record of
+    # the cycle that took the post: the stall began in it, after its lateness, and the beat came before it.
+    # With that record dropped, the next one's deadline bounds it too: it fell after the stall had ended.
+    if ran[jump] == 1:
+        stalled_at = cycles[jump]["time"] + cycles[jump]["timing"]["lateness"] / 1e3
+    else:
+        stalled_at = times[jump + 1] - STALL_S
+    # No ping sent (the kernel's stamp: not when this process read it) from the health bound on (0.3 s,
+    # plus the watchdog thread's own step from its check to its send) until the stall ended.
+    assert listener.unstamped == 0
     pings = listener.times("WATCHDOG=1")
     quiet = pings[(pings > stalled_at + 0.3 + 0.15) & (pings < stalled_at + STALL_S - 0.05)]
     assert quiet.size == 0, f"WATCHDOG=1 sent while stalled at {quiet - stalled_at}"
     assert wait_until(lambda: listener.times("WATCHDOG=1").max() > stalled_at + STALL_S, 10), "pings resume"
     # The stall skipped its ~45 slots: each skipped slot counted as an overrun, no catch-up cycles.
-    indices = np.array([m["index"] for m in cycles])
-    times = np.array([m["time"] for m in cycles])
-    overruns = np.array([m["overruns"] for m in cycles])
-    assert np.all(np.diff(indices) == 1), "telemetry lost"
     jumps = np.diff(times) / (1 / 30)
     assert np.allclose(np.round(jumps), jumps, atol=1e-3)  # every cycle on the schedule grid
-    slots = np.rint(jumps).astype(int)
+    skipped = np.rint(jumps).astype(int) - ran  # slots between two records that no cycle ran
     assert np.sum(jumps > 0.8 * STALL_S * 30) == 1  # one jump over the skipped slots ...
-    assert slots[jump] - 1 >= STALL_S * 30 - 1  # ... of at least the slots the stall covered (more under load)
+    assert skipped[jump] >= STALL_S * 30 - 1  # ... of at least the slots the stall covered (more under load)
     # a cycle's record carries the overruns counted before it: each jump's skipped slots are in the next one
-    assert np.array_equal(np.diff(overruns), slots - 1), "a skipped slot not counted, or counted unskipped"
+    assert np.array_equal(np.diff(overruns), skipped), "a skipped slot not counted, or counted unskipped"
     # regular cycles before and after it (a loaded machine may skip a slot elsewhere: not a catch-up)
     assert np.median(jumps) == pytest.approx(1.0, abs=1e-3)
     assert wait_until(lambda: daemon.status()["healthy"], 10)
     after = daemon.status()
-    assert after["overruns"] - before["overruns"] >= slots[jump] - 1 and after["mode"] == "IDLE"
+    assert after["overruns"] - before["overruns"] >= skipped[jump] and after["mode"] == "IDLE"
 
 
 class FakeWaits:
