@@ -315,19 +315,21 @@ def test_a_camera_sized_target_is_decoded_on_the_command_thread(monkeypatch):
 def test_telemetry_flows_at_30_hz_in_real_time(daemon):
     """Cycle records stamped with their deadlines on the daemon's clock (CLOCK_MONOTONIC in real time, the
     same clock as time.monotonic here): on the 1/30 s grid, none lost, a slot skipped only where the loop
-    counted an overrun, each received after its deadline and on the same clock (a virtual clock's stamps
-    would be hours away). No timing threshold beyond that: the machine is shared."""
+    counted an overrun, each cycle begun after this test subscribed and received after it began, on this
+    clock (a virtual clock's stamps would be hours away). No timing threshold beyond that: the machine is
+    shared."""
     received = []
+    before = time.monotonic()  # a message published to this subscription was published after it
     with daemon.telemetry(topics=(b"cycle",)) as telemetry:
-        assert telemetry.receive(5.0) is not None  # subscribed
-        started = time.monotonic()
-        while time.monotonic() - started < 3.0:
+        assert telemetry.receive(5.0) is not None  # subscribed; every cycle after it began after it was sent
+        give_up = time.monotonic() + 60  # a count, not a rate: a loaded machine skips slots, no failure here
+        while len(received) < 40 and time.monotonic() < give_up:
             item = telemetry.receive(1.0)
             if item is not None:
                 received.append((time.monotonic(), item[1]))
     arrival = np.array([r for r, _ in received])
     messages = [m for _, m in received]
-    assert len(messages) >= 30
+    assert len(messages) == 40
     indices = np.array([m["index"] for m in messages])
     times = np.array([m["time"] for m in messages])
     assert np.all(np.diff(indices) == 1), "telemetry lost"
@@ -335,8 +337,9 @@ def test_telemetry_flows_at_30_hz_in_real_time(daemon):
     assert np.allclose(slots, np.rint(slots), atol=1e-4) and np.all(np.rint(slots) >= 1), "off the 30 Hz grid"
     skipped = int(np.sum(np.rint(slots) - 1))
     assert skipped == messages[-1]["overruns"] - messages[0]["overruns"], "a skipped slot the loop did not count"
-    latency = arrival - times
-    assert np.all(latency >= 0) and np.median(latency) < 1.0, f"not on the real clock: {np.median(latency)} s"
+    began = times + np.array([m["timing"]["lateness"] for m in messages]) / 1e3  # daemon clock at the start
+    assert np.all(times <= began) and np.all(began <= arrival), "received before its cycle began"
+    assert np.all(before < began), f"not on this clock: cycles began {np.min(began - before):.3g} s from it"
     assert all(m["mode"] == "IDLE" for m in messages)
 
 
