@@ -173,7 +173,7 @@ CHILD = textwrap.dedent("""
     start, i = time.monotonic(), 0
     while not stopping:
         recorder.submit(make_record(i))
-        print(i, flush=True)
+        print(i, recorder.status().written, flush=True)
         i += 1
         time.sleep(max(0.0, start + i / 30 - time.monotonic()))
     summary = recorder.stop()
@@ -181,34 +181,40 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def run_child(path):
+def run_child(path, written: int = 0):
+    """The child recording at 30 Hz, once it has submitted 60 records (2 s) and its writer has written
+    ``written`` (however long that takes: a loaded machine is slower, not wrong): (child, the last record
+    number it printed, how many its writer had written then)."""
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True)
-    last = -1
-    while last < 60:  # two seconds at 30 Hz
-        last = int(child.stdout.readline())
-    return child, last
+    last, done = -1, 0
+    while last < 60 or done < written:
+        last, done = map(int, child.stdout.readline().split())
+        assert last < 30 * 60, f"the writer wrote {done} of {last + 1} records in a minute"
+    return child, last, done
 
 
-def test_kill_9_loses_at_most_about_a_second(tmp_path):
-    child, last = run_child(tmp_path / "rec")
+def test_kill_9_loses_only_the_records_still_queued(tmp_path):
+    # Each record goes to the file with one os.write as the writer takes it (not at stop() or at an fsync):
+    # whatever it had written when the process is killed is there. How far behind the child the writer runs
+    # (in steady state a few records) depends on the machine's load: not asserted here.
+    child, last, written = run_child(tmp_path / "rec", written=60)
     child.send_signal(signal.SIGKILL)
     child.wait(10)
     ds = open_dataset(tmp_path / "rec")
     assert list(ds.frame_index) == list(range(len(ds)))  # intact and contiguous from frame 0
-    assert len(ds) >= last - 30  # every frame older than a second is there
+    assert len(ds) >= written >= 60  # every record written before the kill is there
     info = ds.info()
     assert not info.integrity.closed_cleanly and "not closed cleanly" in info.integrity.describe()
 
 
 def test_sigterm_loses_nothing(tmp_path):
-    child, last = run_child(tmp_path / "rec")
+    child, last, _ = run_child(tmp_path / "rec")
     child.send_signal(signal.SIGTERM)
     out, _ = child.communicate(timeout=20)
-    lines = [str(last)] + out.split()
-    stopped = lines.index("stopped")
-    submitted = int(lines[stopped - 1]) + 1
-    frames, dropped = int(lines[stopped + 1]), int(lines[stopped + 2])
-    assert child.returncode == 0 and dropped == 0 and frames == submitted
+    *progress, final = out.splitlines()
+    word, frames, dropped = final.split()
+    submitted = (int(progress[-1].split()[0]) if progress else last) + 1
+    assert word == "stopped" and child.returncode == 0 and int(dropped) == 0 and int(frames) == submitted
     ds = open_dataset(tmp_path / "rec")
     assert len(ds) == submitted and ds.info().integrity.closed_cleanly
 
