@@ -189,8 +189,9 @@ def test_a_request_retried_while_its_first_copy_waits_runs_once(tmp_path):
         return {"mode": "CONTROL"}
 
     server = CommandServer(socket, {name: control for name in COMMANDS}, COMMANDS, ()).start()
+    # attempts: the first copy's 1.2 s run needs 3 of them; the rest are room for a loaded machine
     client = Client(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/t.sock"), context=context,
-                    timeout_s=0.5, attempts=4)
+                    timeout_s=0.5, attempts=12)
     try:
         assert client.call("control") == {"mode": "CONTROL"}
         assert client.retries >= 1

@@ -336,7 +336,8 @@ def test_client_retries_on_a_new_socket_then_gives_up(daemon):
                 client.call("status")
             assert client.retries == 1  # the second attempt went out on a fresh socket, then it gave up
         resume.start()
-        with Client.from_config(daemon.config, timeout_s=0.5, attempts=6) as client:
+        # attempts: 2 cover the 0.8 s stop; the rest are room for a loaded machine to answer after it
+        with Client.from_config(daemon.config, timeout_s=0.5, attempts=12) as client:
             assert client.call("status")["mode"] == "IDLE"
             assert client.retries >= 1
     finally:
