@@ -48,7 +48,10 @@ def build_loop(config, clock: Optional[Clock] = None, sinks: Sequence[Callable[[
     camera = registry.create_camera(config.camera, context)
     motors = registry.create_motor_bus(config.motors, context)
     period = 1.0 / config.daemon.rate_hz
-    perception = Perception(config.perception, use_depth=camera.has_depth, frame_period_s=period)
+    # Consecutive frames perceived are one loop period apart, or one camera period where the camera is the
+    # slower: flow over a longer interval than that means frames were missed (Perception scales it back).
+    frame_period = max(period, 1.0 / config.camera.fps)
+    perception = Perception(config.perception, use_depth=camera.has_depth, frame_period_s=frame_period)
     safety = SafetyFilter(motors.tau_max, config.daemon.torque_rate_limit, config.daemon.stale_command_s)
     return ControlLoop(clock=clock, camera=camera, motors=motors, perception=perception, safety=safety,
                        period=period, chamfer=chamfer,

@@ -53,10 +53,11 @@ from daemon.protocol import ErrorCode, ProtocolError
 from daemon.recording import RecordingLedger, RecordSession
 from daemon.records import (
     FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
-    ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, TimingWindow, back_to_idle_hint,
+    ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, back_to_idle_hint,
 )
 from daemon.safety import SafetyFilter, UnsafeCommand
 from daemon.status import LoopStatus, ModelInfo
+from daemon.timing_window import TimingWindow
 from drivers.base import Camera, Lifecycle, MotorBus
 from drivers.clock import Clock
 from drivers.errors import DeviceError, DeviceTimeoutError

@@ -17,7 +17,6 @@ from typing import Any, Optional, Union
 import msgpack
 
 from drivers.errors import DnctlError
-from model import jsonable
 
 PROTOCOL_VERSION = 1
 MAX_STRING = 4096
@@ -25,10 +24,6 @@ MAX_RECORD_MINUTES = 24 * 60.0
 MAX_STALL_S = 30.0
 TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT = b"cycle", b"image", b"event"
 TOPICS = (TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT)
-
-
-# Wire data (a decoded message) as JSON-able data: images (bytes) as base64 strings, non-finite floats as None.
-as_json = jsonable.as_json
 
 
 class ErrorCode:

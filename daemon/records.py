@@ -1,7 +1,8 @@
-"""Values the loop produces: modes, per-cycle timing and records, events, and a rolling timing window.
+"""Values the loop produces: modes, per-cycle timing and records, and events.
 
 A CycleRecord is handed to every sink (telemetry, `dnctl eval`, tests) once per cycle; events are handed to
 every event sink when they happen. All are frozen; arrays inside are the read-only ones of the frame.
+No numpy at import: the client tools read Mode and the event kinds from here (`dnctl status` starts fast).
 """
 from __future__ import annotations
 
@@ -10,9 +11,9 @@ import enum
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Optional
 
-import numpy as np
+if TYPE_CHECKING:  # the loop's values stay free of the recorder's imports (drivers, model) and numpy
+    import numpy as np
 
-if TYPE_CHECKING:  # the loop's values stay free of the recorder's imports (drivers, model)
     from daemon.recorder import RecordingSummary
 
 
@@ -82,39 +83,6 @@ class CycleRecord:
     timing: CycleTiming
 
 
-class TimingWindow:
-    """The last ``size`` cycles' lateness, total and end time (real seconds), for status figures.
-
-    Written by the control thread, read by the server thread; a torn read costs at most one sample.
-    """
-
-    def __init__(self, size: int = 300):
-        self._lateness = np.zeros(size)
-        self._total = np.zeros(size)
-        self._ended = np.zeros(size)
-        self._size = size
-        self._count = 0
-
-    def add(self, lateness: float, total: float, ended: float) -> None:
-        slot = self._count % self._size
-        self._lateness[slot] = lateness
-        self._total[slot] = total
-        self._ended[slot] = ended
-        self._count += 1
-
-    def summary(self) -> tuple[float, float, float]:
-        """(measured rate Hz, lateness p99 ms, cycle time p99 ms) over the window; zeros when empty."""
-        n = min(self._count, self._size)
-        if n < 2:
-            return 0.0, 0.0, 0.0
-        ended = np.sort(self._ended[:n])
-        span = ended[-1] - ended[0]
-        rate = (n - 1) / span if span > 0 else 0.0
-        return (float(rate), float(np.percentile(self._lateness[:n], 99) * 1e3),
-                float(np.percentile(self._total[:n], 99) * 1e3))
-
-
-# --- events -------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Event:
     """Base of all events; ``kind`` is the wire name (docs/protocol.md, telemetry events)."""

@@ -125,12 +125,12 @@ class CommandServer:
             cmd, request_id = request.cmd, request.id
             ran = self._ran.get(request.retry_key) if request.retry_key is not None else None
             digest = _digest(request.args) if request.retry_key is not None else b""
-            if ran is not None and ran.cmd == cmd and ran.args != digest:
+            if ran is not None and (ran.cmd, ran.args) != (cmd, digest):
                 # A client that reuses a key would otherwise get another request's result and run nothing.
                 raise ProtocolError(ErrorCode.INVALID_ARGUMENT,
-                                    f"retry_key {request.retry_key!r} belongs to an earlier {cmd} with other "
+                                    f"retry_key {request.retry_key!r} belongs to an earlier {ran.cmd} with other "
                                     "arguments: draw a new key for every request")
-            if ran is not None and ran.cmd == cmd:  # a copy of a request that ran: its reply, not a second run
+            if ran is not None:  # a copy of a request that ran: its reply, not a second run
                 reply = Reply.success(request, ran.result)
             else:
                 reply = Reply.success(request, self._handlers[cmd](request.args))

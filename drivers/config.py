@@ -5,7 +5,6 @@ import logging
 import math
 from dataclasses import dataclass, replace
 
-from drivers.dynamixel.control_table import BAUD_RATES
 from drivers.errors import ConfigError
 
 _log = logging.getLogger("dnctl.config")
@@ -99,7 +98,7 @@ class MotorsConfig:
         require(math.isfinite(self.tau_max) and self.tau_max >= 0, "tau_max",
                 "must be finite and >= 0 (0 = model default)")
         require(0 < self.current_limit_a <= 3.2, "current_limit_a", "must be in (0, 3.2] A")
-        rates = sorted(BAUD_RATES.values())
+        rates = sorted(XM430_BAUD_RATES.values())
         require(self.baudrate in rates, "baudrate", "must be one an XM430 can be set to: "
                 + ", ".join(str(rate) for rate in rates))
         for name in ("torque_constant", "torque_offset"):
@@ -158,6 +157,9 @@ XM430_DATASHEET = {
     "XM430-W350": XM430Datasheet(stall_torque_nm=4.1, stall_current_a=2.3, no_load_rpm=46.0, gear_ratio=353.5),
     "XM430-W210": XM430Datasheet(stall_torque_nm=3.0, stall_current_a=2.3, no_load_rpm=77.0, gear_ratio=212.6),
 }
+# The XM430's Baud Rate item (address 8): code -> bits per second (e-Manual).
+XM430_BAUD_RATES: dict[int, int] = {0: 9600, 1: 57600, 2: 115200, 3: 1_000_000, 4: 2_000_000, 5: 3_000_000,
+                                    6: 4_000_000, 7: 4_500_000}
 # Paper defaults per model: tau_max (Nm); and the stall torque/stall current ratio (Nm/A) at 12 V.
 MODEL_TAU_MAX = {"XM430-W350": 0.2, "XM430-W210": 0.3}
 MODEL_TORQUE_CONSTANT = {model: sheet.torque_constant for model, sheet in XM430_DATASHEET.items()}

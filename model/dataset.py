@@ -493,7 +493,8 @@ class Dataset:
         else:
             duration, missing = 0.0, 0
             stats = (np.zeros(m),) * 4
-        dropped = self.summary.dropped if self.summary is not None else int(self.dropped[-1] if n else 0)
+        dropped = (self.summary.dropped if self.summary is not None and "dropped" in self.closed
+                   else int(self.dropped[-1] if n else 0))  # else the writer's own count, in the last record
         rate = (n - 1) / float(self.timestamp[-1] - self.timestamp[0]) if n > 1 and duration > 0 else 0.0
         as_tuple = lambda a: tuple(round(float(v), 6) for v in a)  # noqa: E731
         return DatasetInfo(path=str(self.path), frames=n, duration_s=round(duration, 4), rate_hz=round(rate, 3),
@@ -587,8 +588,9 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
         raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")
     try:
         summary = CloseSummary.from_json(closed)
-    except (TypeError, ValueError) as error:
-        raise DatasetError(f"{path / CLOSED_FILE}: the close summary is not valid ({error})") from None
+    except (TypeError, ValueError) as error:  # the frames stay readable: only the owner's summary is lost
+        _log.warning("%s: the close summary is not valid (%s); read without it", path / CLOSED_FILE, error)
+        summary = None
     repairs = _read_json(path / REPAIRS_FILE, "repair log") if (path / REPAIRS_FILE).exists() else []
     if not isinstance(repairs, list) or not all(isinstance(entry, dict) for entry in repairs):
         raise DatasetError(f"{path / REPAIRS_FILE}: not a JSON list of repair records")

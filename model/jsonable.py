@@ -1,4 +1,5 @@
-"""Data as strict JSON takes it (no heavy imports: the wire protocol uses it on both sides)."""
+"""Data as strict JSON takes it: non-finite floats as None, bytes as base64 (no heavy imports: `dnctl` prints
+wire data with it, model reports write their figures with it)."""
 from __future__ import annotations
 
 import base64

@@ -116,9 +116,9 @@ class Perception:
     """The seven-step pipeline with state: background, previous grey frame (for flow), running model.
 
     ``Perception(config, use_depth, frame_period_s)`` does no I/O; ``process(frame)`` is the hot path (about
-    0.5 ms with flow on a 640x480 frame, see docs/perception.md). ``frame_period_s``: the period between the
-    frames it is given (the loop's), so that flow stays per period after a missed frame; None: flow is per
-    frame given, whatever their timestamps.
+    0.5 ms with flow on a 640x480 frame, see docs/perception.md). ``frame_period_s``: the usual period between the
+    frames it is given (the loop's, or the camera's where that is slower), so that flow stays per period after
+    a missed frame; None: flow is per frame given, whatever their timestamps.
     """
 
     def __init__(self, config: PerceptionConfig, use_depth: bool = False, frame_period_s: Optional[float] = None):

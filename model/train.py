@@ -248,7 +248,8 @@ class TrainingData:
         """(start, stop) in concatenated frame numbers; every chunk lies inside one gapless run. A run after a
         gap loses its first frame as a sample input: where the gap was a missed cycle or a repeated camera
         frame, perception did not run in it, so that frame's flow spans the whole gap (twice a period or more)
-        where every other sample's spans one."""
+        where every other sample's spans one; the daemon's perception scales it to one period by the frames'
+        timestamps, an estimate, not a measurement."""
         chunks = []
         offset = 0
         for dataset in datasets:

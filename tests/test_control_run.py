@@ -164,3 +164,20 @@ def test_the_control_figure_is_written(tmp_path, torque, tau_max):
     path = tmp_path / "control.png"
     control_figure(path, runs, tau_max, 10, "a title")
     assert path.stat().st_size > 10_000
+
+
+def test_the_run_setting_of_an_older_daemon_says_what_it_lacks():
+    """A daemon without model.method in status gives a setting whose method is None (not the text "None");
+    one without image_size cannot be followed, and says so instead of failing on int(None)."""
+    from tests.test_status_reply import model_map, wire_status
+    from tools.control_run import ControlRunError, RunSetting
+    from tools.status_reply import StatusReply
+
+    model = model_map()
+    del model["method"]
+    setting = RunSetting.from_status(StatusReply.from_wire(wire_status(model=model)), None, 5.0)
+    assert setting.method is None and setting.image_size == 64 and setting.horizon == 5
+    older = wire_status(model=model_map())
+    del older["image_size"]
+    with pytest.raises(ControlRunError, match="no image_size"):
+        RunSetting.from_status(StatusReply.from_wire(older), None, 5.0)

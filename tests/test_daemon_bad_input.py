@@ -252,10 +252,10 @@ def test_a_burst_of_bad_requests_never_reaches_the_control_thread(daemon, endpoi
     assert_never_reaches_the_loop(daemon, request, posts=3 * len(REFUSED_BY_THE_LOOP))
 
 
-def test_a_camera_sized_target_is_processed_off_the_control_thread(daemon, endpoint):
-    """A valid 640x480 target costs perception work, on the command thread: what reaches the loop is one
-    post per request (the decoded mask; test_a_camera_sized_target_is_decoded_on_the_command_thread shows
-    which thread does the work)."""
+def test_camera_sized_targets_are_stored_with_one_loop_post_each(daemon, endpoint):
+    """Five valid 640x480 targets against the real daemon: each is stored, and each reaches the loop as one
+    post (the decoded mask). Which thread decodes it is shown in-process by
+    test_a_camera_sized_target_is_decoded_on_the_command_thread."""
     frame = np.full((480, 640, 3), 10, np.uint8)
     cv2.rectangle(frame, (300, 100), (340, 400), (230, 230, 230), -1)
 

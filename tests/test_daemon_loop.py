@@ -1038,6 +1038,11 @@ def test_the_assembled_loop_scales_flow_after_a_missed_camera_frame_to_one_perio
                                                       timestamp=1.0 + periods / 20))
         flows.append(float(percept.flow[0][percept.binary.astype(bool)].mean()))
     assert flows[1] == pytest.approx(flows[0] / 2, rel=1e-5) and flows[0] > 0.3
+    # a camera slower than the loop (15 fps at 30 Hz): frames two loop periods apart are its usual spacing
+    slow = build_loop(load_config(overrides=["sim.clock=lockstep", "camera.fps=15"]), clock=make_clock(config))
+    slow.perception.process(first)
+    percept = slow.perception.process(CameraFrame(color=moved, depth=None, frame_number=1, timestamp=1.0 + 2 / 30))
+    assert float(percept.flow[0][percept.binary.astype(bool)].mean()) == pytest.approx(flows[0], rel=1e-5)
 
 
 def test_lockstep_needs_simulated_devices():

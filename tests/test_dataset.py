@@ -423,6 +423,15 @@ def test_close_summary_round_trips_and_old_close_records_still_read(tmp_path):
     assert bare.summary is None and bare.info().to_dict()["summary"] == bare.closed and "frames" in bare.closed
     (tmp_path / "bare" / "closed.json").write_text(json.dumps({"frames": 3, "closed_utc": "x", "dropped": 1}))
     assert open_dataset(tmp_path / "bare").summary == CloseSummary(dropped=1, gaps=0, error="", submitted=0)
+    # a summary without dropped: the writer's own count (the last record's) stands, as before the summary
+    counted = DatasetWriter(tmp_path / "counted", RecordLayout(num_actuators=2, size=S),
+                            RecordingMetadata(source="test")).open()
+    for i in range(3):
+        counted.append(make_record(i, 2, False), dropped=4)
+    counted.close()
+    (tmp_path / "counted" / "closed.json").write_text(json.dumps({"frames": 3, "closed_utc": "x", "gaps": 0}))
+    assert open_dataset(tmp_path / "counted").info().dropped == 4
+    # a count that is not a number loses the summary, not the recording: its frames stay readable
     (tmp_path / "bare" / "closed.json").write_text(json.dumps({"frames": 3, "dropped": "many"}))
-    with pytest.raises(DatasetError, match="closed.json: the close summary is not valid"):
-        open_dataset(tmp_path / "bare")
+    damaged = open_dataset(tmp_path / "bare")
+    assert damaged.summary is None and len(damaged) == 3

@@ -165,3 +165,12 @@ def test_scan_baud_all_tries_every_rate_of_the_control_table(emulator, capsys):
                      "--set", "motors.latency_timer_ms=16", "--count", "1", "--json"]) == 0
         assert [json.loads(line)["id"] for line in capsys.readouterr().out.splitlines()] == [5]
     assert main(["motors", "scan", "--port", emulator.port, "--baud", "4500000"]) == 1  # those are at 57600
+
+
+@pytest.mark.parametrize("command", ["scan", "read", "hold", "reboot", "torque-off"])
+def test_a_baud_rate_no_xm430_has_is_a_usage_error_naming_the_option(command, capsys):
+    extra = {"hold": ["--id", "1", "--units", "0", "--seconds", "1"], "reboot": ["--ids", "1"]}.get(command, [])
+    with pytest.raises(SystemExit) as refused:
+        main(["motors", command, "--port", "/dev/ttyUSB-absent", "--baud", "38400", *extra])
+    assert refused.value.code == 2
+    assert "argument --baud: expected a rate an XM430 can be set to" in capsys.readouterr().err

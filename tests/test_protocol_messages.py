@@ -208,6 +208,9 @@ def test_a_copy_of_a_request_that_ran_gets_its_reply_without_running_again():
     reused = msgpack.unpackb(server.handle(request(cmd="record", args={"minutes": 0.5}, id=3, retry_key="k" * 32)))
     assert reused["ok"] is False and reused["error"]["code"] == "invalid_argument" and reused["id"] == 3
     assert "other arguments" in reused["error"]["message"] and len(runs) == 3
+    other = msgpack.unpackb(server.handle(request(cmd="stop", retry_key="k" * 32)))  # and for another command
+    assert other["error"]["code"] == "invalid_argument" and "earlier record" in other["error"]["message"]
+    assert len(runs) == 3
 
 
 def test_a_refused_request_is_decided_again_when_retried():
@@ -254,7 +257,8 @@ def test_status_large_replies_and_another_command_under_the_same_key_are_not_ans
     assert len(runs) == 4
     server.handle(request(cmd="stop", retry_key="c" * 16))
     reply = msgpack.unpackb(server.handle(request(cmd="control", retry_key="c" * 16)))
-    assert len(runs) == 6 and reply["result"] == {"n": 6}  # the key of a stop does not answer a control
+    # the key of a stop does not answer a control: the reuse is refused and nothing runs
+    assert len(runs) == 5 and reply["error"]["code"] == "invalid_argument"
 
 
 def test_a_reply_nested_too_deeply_says_so():  # replies and telemetry are decoded without the value budget

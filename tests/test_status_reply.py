@@ -113,7 +113,7 @@ def test_the_typed_reply_imports_none_of_the_recorder_dataset_or_drivers():
     import sys
     from pathlib import Path
 
-    heavy = ("daemon.recording", "daemon.recorder", "model.dataset", "drivers.excitation", "torch", "cv2")
+    heavy = ("daemon.recording", "daemon.recorder", "model.dataset", "drivers.excitation", "numpy", "torch", "cv2")
     code = f"import sys, tools.status_reply; print([m for m in {heavy!r} if m in sys.modules])"
     loaded = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
                             text=True, check=True).stdout

@@ -199,12 +199,11 @@ def test_loading_a_checkpoint_instead_of_the_model_says_so(recording, tmp_path):
 def test_metrics_json_is_strict_json_even_with_a_nan():
     import math
 
-    from daemon.protocol import as_json as wire_as_json
     from model.jsonable import as_json
     assert json.loads(json.dumps(as_json({"a": [1.0, math.nan], "b": {"c": math.inf}}), allow_nan=False)) == \
         {"a": [1.0, None], "b": {"c": None}}
-    assert wire_as_json is as_json and as_json({"image": b"\x00\xff", "t": (1, -math.inf)}) == \
-        {"image": "AP8=", "t": [1, None]}  # the wire's: images as base64
+    assert as_json({"image": b"\x00\xff", "t": (1, -math.inf)}) == \
+        {"image": "AP8=", "t": [1, None]}  # as the tools print wire data: images as base64
 
 
 def test_a_model_worse_than_copying_is_called_higher_not_negative_lower():

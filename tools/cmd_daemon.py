@@ -13,8 +13,8 @@ from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
-from daemon.protocol import as_json
 from model.config import PLANNER_METHODS
+from model.jsonable import as_json
 from tools.argtypes import positive_float, positive_int
 
 if TYPE_CHECKING:

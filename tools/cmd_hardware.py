@@ -14,7 +14,7 @@ import json
 import sys
 import time
 
-from tools.argtypes import nonnegative_float, nonnegative_int, png_path, positive_float, positive_int
+from tools.argtypes import nonnegative_float, nonnegative_int, png_path, positive_float
 
 
 def _motors_config(args):
@@ -204,16 +204,23 @@ def camera_snapshot(args) -> int:
     return 0
 
 
-def _baud_or_all(text: str):
-    if text == "all":
-        return text
+def _baud(text: str) -> int:
+    """--baud: one of the rates the XM430's Baud Rate item has (as motors.baudrate must be)."""
+    from drivers.config import XM430_BAUD_RATES
+
+    rates = sorted(XM430_BAUD_RATES.values())
     try:
         baud = int(text)
     except ValueError:
         baud = 0
-    if baud <= 0:
-        raise argparse.ArgumentTypeError(f"expected a baud rate or 'all', got {text!r}")
+    if baud not in rates:
+        raise argparse.ArgumentTypeError(f"expected a rate an XM430 can be set to ({', '.join(map(str, rates))})"
+                                         f", got {text!r}")
     return baud
+
+
+def _baud_or_all(text: str):
+    return text if text == "all" else _baud(text)
 
 
 def register(subparsers, common) -> None:
@@ -230,7 +237,7 @@ def register(subparsers, common) -> None:
 
     read_parser = motors.add_parser("read", parents=[common], help="live joint states in SI units (torque off)")
     read_parser.add_argument("--port", help=port_help)
-    read_parser.add_argument("--baud", type=positive_int, help="default: motors.baudrate")
+    read_parser.add_argument("--baud", type=_baud, help="default: motors.baudrate")
     read_parser.add_argument("--ids", type=nonnegative_int, nargs="+", help="default: motors.ids")
     read_parser.add_argument("--count", type=nonnegative_int, default=0, help="reads to print (0: until Ctrl-C)")
     read_parser.add_argument("--rate", type=positive_float, default=10.0, help="reads per second (default 10)")
@@ -244,7 +251,7 @@ def register(subparsers, common) -> None:
                                     "off (also on Ctrl-C). The Bus Watchdog is armed. For the calibration of "
                                     "docs/hardware.md.")
     hold_parser.add_argument("--port", help=port_help)
-    hold_parser.add_argument("--baud", type=positive_int, help="default: motors.baudrate")
+    hold_parser.add_argument("--baud", type=_baud, help="default: motors.baudrate")
     hold_parser.add_argument("--id", type=nonnegative_int, required=True, help="the motor")
     hold_parser.add_argument("--units", type=int, required=True, help="Goal Current in 2.69 mA units (signed)")
     hold_parser.add_argument("--seconds", type=positive_float, default=3.0, help="how long (default 3)")
@@ -254,14 +261,14 @@ def register(subparsers, common) -> None:
     reboot_parser = motors.add_parser("reboot", parents=[common],
                                       help="reboot motors (clears a latched hardware error)")
     reboot_parser.add_argument("--port", help=port_help)
-    reboot_parser.add_argument("--baud", type=positive_int, help="default: motors.baudrate")
+    reboot_parser.add_argument("--baud", type=_baud, help="default: motors.baudrate")
     reboot_parser.add_argument("--ids", type=nonnegative_int, nargs="+", help="default: motors.ids")
     reboot_parser.set_defaults(run=motors_reboot)
 
     off_parser = motors.add_parser("torque-off", parents=[common],
                                    help="torque off on every motor (broadcast), confirmed per id")
     off_parser.add_argument("--port", help=port_help)
-    off_parser.add_argument("--baud", type=positive_int, help="default: motors.baudrate")
+    off_parser.add_argument("--baud", type=_baud, help="default: motors.baudrate")
     off_parser.add_argument("--ids", type=nonnegative_int, nargs="+", help="ids to confirm (default: motors.ids)")
     off_parser.set_defaults(run=motors_torque_off)
 

@@ -18,8 +18,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Optional
 
-from daemon.protocol import as_json
 from drivers.errors import DnctlError
+from model.jsonable import as_json
 
 if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
     import numpy as np
@@ -200,7 +200,7 @@ class RunSetting:
 
     model_path: str
     horizon: int
-    method: str
+    method: Optional[str]  # None: a daemon older than the initialiser in status
     camera: str
     motors: str
     scene: Optional[str]
@@ -213,7 +213,10 @@ class RunSetting:
     @classmethod
     def from_status(cls, status: StatusReply, target_png: Optional[str], seconds: float) -> "RunSetting":
         model = status.model
-        return cls(model_path=model.path, horizon=int(model.horizon), method=str(model.method),
+        if status.image_size is None:  # a daemon older than the image size in status: images cannot be read
+            raise ControlRunError("the daemon's status has no image_size (a daemon older than this client): "
+                                  "update the daemon to follow a run")
+        return cls(model_path=model.path, horizon=int(model.horizon), method=model.method,
                    camera=status.camera, motors=status.motors, scene=status.scene,
                    tau_max=status.tau_max, rate_hz=float(status.rate_hz),
                    image_size=int(status.image_size), target_png=target_png, seconds_asked=float(seconds))

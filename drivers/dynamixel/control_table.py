@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from drivers.config import XM430_BAUD_RATES
+
 
 @dataclass(frozen=True)
 class Item:
@@ -103,9 +105,9 @@ ITEMS: tuple[Item, ...] = (
     PRESENT_TEMPERATURE, BACKUP_READY,
 )
 
-# Baud Rate (8) codes.
-BAUD_RATES: dict[int, int] = {0: 9600, 1: 57600, 2: 115200, 3: 1_000_000, 4: 2_000_000, 5: 3_000_000,
-                              6: 4_000_000, 7: 4_500_000}
+# Baud Rate (8) codes: drivers.config's table (the config checks motors.baudrate against it without importing
+# this backend package).
+BAUD_RATES = XM430_BAUD_RATES
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+from serial import serialposix
 
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel import protocol as p2
@@ -513,9 +514,9 @@ _TERMIOS_SPEEDS = {getattr(termios, f"B{rate}"): rate for rate in ct.BAUD_RATES.
                    if hasattr(termios, f"B{rate}")}
 
 
-# Linux termios2 (pyserial's custom speeds, such as 4.5 Mbaud): speed BOTHER, the rate in c_ospeed.
-_BOTHER = 0o010000
-_TCGETS2 = 0x802C542A
+# Linux termios2 (pyserial's custom speeds, such as 4.5 Mbaud): speed BOTHER, the rate in c_ospeed. The
+# constants differ between architectures; pyserial, which sets such a speed, has them for this one.
+_BOTHER, _TCGETS2 = serialposix.BOTHER, serialposix.TCGETS2
 
 
 def _line_baud(slave_fd: int) -> Optional[int]:
