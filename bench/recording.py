@@ -6,11 +6,17 @@
    camera + motors, perception, RandomTorque): the floor the recording path adds to.
 2. Real time: `dnctl record --minutes 1` -> 1,800 frames and 0 gaps (skipped slots) at 30 Hz, with the
    control thread at SCHED_FIFO (as the systemd unit runs it) and, for reference, at normal priority.
+   Beside it, how far the writer lags the loop: every 0.1 s, the frames the loop has handed over (status)
+   minus the whole records in frames.log. What a kill -9 can lose is at most that (and the page cache's
+   share at a power cut: record.fsync_s). Reference: the loop's own progress in one period, 1 frame.
 ``--quick``: 0.5 lockstep minutes and 0.1 real-time minutes (a smoke check, not figures).
 """
 from __future__ import annotations
 
+import json
+import threading
 import time
+from pathlib import Path
 
 from bench.realtime_daemon import BenchDaemon
 
@@ -53,6 +59,59 @@ def in_process_floor(frames: int) -> float:
     return seconds
 
 
+class WriterLag:
+    """Samples, every ``interval_s`` while a recording runs, handed-over frames minus frames on disk."""
+
+    def __init__(self, daemon: BenchDaemon, interval_s: float = 0.1):
+        self._daemon, self._interval_s = daemon, interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self.lags: list[int] = []
+
+    def __enter__(self) -> "WriterLag":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        from model.dataset import LOG_FILE, META_FILE
+
+        record_bytes, path = None, None
+        while not self._stop.wait(self._interval_s):
+            # The file first, then the status: the sample can only overstate the lag (the loop hands over
+            # more in between), never hide one.
+            try:
+                written = (path / LOG_FILE).stat().st_size // record_bytes if record_bytes else None
+            except OSError:
+                written = None
+            try:
+                recording = self._daemon.client.status().recording
+            except Exception:  # a slow reply: this sample is skipped, the run goes on
+                continue
+            if recording is None or recording.closing:
+                continue
+            if path != Path(recording.path) or record_bytes is None:
+                path = Path(recording.path)
+                try:
+                    record_bytes = json.loads((path / META_FILE).read_text())["layout"]["record_bytes"]
+                except (OSError, ValueError, KeyError):  # not created yet
+                    record_bytes = None
+                continue
+            if written is not None:
+                self.lags.append(max(0, recording.frames - written))
+
+    def describe(self, rate_hz: float) -> str:
+        if not self.lags:
+            return "writer lag: no samples"
+        lags = sorted(self.lags)
+        p50, p99 = lags[len(lags) // 2], lags[min(len(lags) - 1, int(0.99 * len(lags)))]
+        return (f"writer lag behind the loop ({len(lags)} samples): p50 {p50}, p99 {p99}, max {lags[-1]} frames "
+                f"(max {lags[-1] / rate_hz * 1e3:.0f} ms; reference: 1 frame = one period)")
+
+
 def summary(info: dict) -> str:
     return (f"{info['frames']} frames, {info['duration_s']:.1f} s recorded, {info['gaps']} gaps, "
             f"{info['dropped']} dropped, max|tau| {max(info['max_abs_tau']):.4f} Nm, max|d tau| "
@@ -77,7 +136,7 @@ def run(quick: bool) -> None:
     # As deployed (systemd grants LimitRTPRIO): the control thread asks for SCHED_FIFO; without it, on a
     # machine shared with other work, overruns skip slots. Both are measured, FIFO first.
     for label, priority in (("SCHED_FIFO 20", 20), ("normal priority", 0)):
-        with sim_daemon("realtime", fifo_priority=priority) as daemon:
+        with sim_daemon("realtime", fifo_priority=priority) as daemon, WriterLag(daemon) as lag:
             seconds, _, info = daemon.record(realtime_minutes)
             granted = not daemon.fifo_refused()
         verdict = "ok" if info["frames"] == expected and info["gaps"] == 0 else "NOT"
@@ -86,3 +145,4 @@ def run(quick: bool) -> None:
               f"{realtime_minutes * 60:.0f} s of real time, ratio {seconds / (realtime_minutes * 60):.3f}); "
               f"{verdict} {expected} frames with 0 gaps")
         print(f"  {summary(info)}")
+        print(f"  {lag.describe(daemon.rate_hz)}")
