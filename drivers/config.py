@@ -98,9 +98,8 @@ class MotorsConfig:
         require(math.isfinite(self.tau_max) and self.tau_max >= 0, "tau_max",
                 "must be finite and >= 0 (0 = model default)")
         require(0 < self.current_limit_a <= 3.2, "current_limit_a", "must be in (0, 3.2] A")
-        rates = sorted(XM430_BAUD_RATES.values())
-        require(self.baudrate in rates, "baudrate", "must be one an XM430 can be set to: "
-                + ", ".join(str(rate) for rate in rates))
+        require(self.baudrate in XM430_RATES, "baudrate", "must be one an XM430 can be set to: "
+                + ", ".join(map(str, XM430_RATES)))
         for name in ("torque_constant", "torque_offset"):
             values = getattr(self, name)
             require(len(values) in (0, 1, len(self.ids)), name, "give none, one, or one per id")
@@ -160,6 +159,7 @@ XM430_DATASHEET = {
 # The XM430's Baud Rate item (address 8): code -> bits per second (e-Manual).
 XM430_BAUD_RATES: dict[int, int] = {0: 9600, 1: 57600, 2: 115200, 3: 1_000_000, 4: 2_000_000, 5: 3_000_000,
                                     6: 4_000_000, 7: 4_500_000}
+XM430_RATES: tuple[int, ...] = tuple(sorted(XM430_BAUD_RATES.values()))  # the rates alone, slowest first
 # Paper defaults per model: tau_max (Nm); and the stall torque/stall current ratio (Nm/A) at 12 V.
 MODEL_TAU_MAX = {"XM430-W350": 0.2, "XM430-W210": 0.3}
 MODEL_TORQUE_CONSTANT = {model: sheet.torque_constant for model, sheet in XM430_DATASHEET.items()}

@@ -25,7 +25,7 @@ import os
 import shutil
 import time
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Optional
 
@@ -80,7 +80,7 @@ class CloseSummary:
         """The summary in ``closed`` (closed.json as read); None where it has none (no closed.json, or a
         writer closed without one). A field an older or other writer left out reads as 0 (error "").
         TypeError, ValueError: a count that is not a number."""
-        if not any(name in closed for name in ("dropped", "gaps", "error", "submitted")):
+        if not any(f.name in closed for f in fields(cls)):
             return None
         return cls(dropped=int(closed.get("dropped", 0)), gaps=int(closed.get("gaps", 0)),
                    error=str(closed.get("error") or ""), submitted=int(closed.get("submitted", 0)))

@@ -442,6 +442,11 @@ def decode_png(data: bytes, what: str = "target") -> np.ndarray:
     return image
 
 
+def as_bgr(image: np.ndarray) -> np.ndarray:
+    """A ``decode_png`` image as the (H, W, 3) BGR that the pipeline takes (grey repeated into 3 channels)."""
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else np.ascontiguousarray(image)
+
+
 def target_from_png(data: bytes, perception: Perception,
                     camera_size: Optional[tuple[int, int]] = None) -> np.ndarray:
     """A target image from PNG bytes: (S, S) uint8 {0, 1}.
@@ -482,8 +487,7 @@ def target_from_png(data: bytes, perception: Perception,
     if rw and rh and (w < x + rw or h < y + rh):
         raise PerceptionError(f"target: a {w}x{h} PNG is neither a {size}x{size} mask nor a camera image "
                               f"containing the ROI {perception.config.roi}")
-    color = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else np.ascontiguousarray(image)
-    mask = perception.binarise_image(color)
+    mask = perception.binarise_image(as_bgr(image))
     if not mask.any():
         raise PerceptionError("target: perception found no object in the image (empty mask)")
     return mask

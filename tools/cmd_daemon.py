@@ -320,7 +320,7 @@ class WatchView:
         self.events.append(f"{'':>8}  {'(restarted)':<16} pid {status.pid}")
 
     def add(self, topic: str, message: dict) -> None:
-        from daemon.records import HealthChanged, Started, Stopping  # numpy: not on every `dnctl` start
+        from daemon.records import HealthChanged, Started, Stopping  # here, not when `dnctl` builds its parser
 
         kind = message.get("kind") if topic == "event" else None
         started = kind == Started.kind and message.get("pid") != self.status.pid

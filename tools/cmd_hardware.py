@@ -206,15 +206,14 @@ def camera_snapshot(args) -> int:
 
 def _baud(text: str) -> int:
     """--baud: one of the rates the XM430's Baud Rate item has (as motors.baudrate must be)."""
-    from drivers.config import XM430_BAUD_RATES
+    from drivers.config import XM430_RATES
 
-    rates = sorted(XM430_BAUD_RATES.values())
     try:
         baud = int(text)
     except ValueError:
         baud = 0
-    if baud not in rates:
-        raise argparse.ArgumentTypeError(f"expected a rate an XM430 can be set to ({', '.join(map(str, rates))})"
+    if baud not in XM430_RATES:
+        raise argparse.ArgumentTypeError(f"expected a rate an XM430 can be set to ({', '.join(map(str, XM430_RATES))})"
                                          f", got {text!r}")
     return baud
 

@@ -25,15 +25,12 @@ def register(subparsers, common) -> None:
 
 def _read_png(path: str):
     """A PNG file as BGR, decoded and refused exactly as `dnctl set-target` decodes and refuses it."""
-    import cv2
-
-    from model.perception import PerceptionError, decode_png
+    from model.perception import PerceptionError, as_bgr, decode_png
     try:
         data = Path(path).read_bytes()
     except OSError as error:
         raise PerceptionError(f"{path}: {error.strerror or error}") from None
-    image = decode_png(data, path)
-    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+    return as_bgr(decode_png(data, path))
 
 
 def _panel(name: str, image):

@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
 
-from drivers.config import MotorsConfig
+from drivers.config import XM430_RATES, MotorsConfig
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel.bus import DynamixelMotorBus, torque_off_confirmed
 from drivers.dynamixel.sdk import import_sdk, make_port_handler
@@ -20,7 +20,7 @@ from drivers.errors import DeviceConnectionError
 # default last.
 _LIKELY_BAUDRATES = (1_000_000, 57_600)
 SCAN_BAUDRATES = _LIKELY_BAUDRATES + tuple(sorted(
-    (rate for rate in ct.BAUD_RATES.values() if rate not in _LIKELY_BAUDRATES), key=lambda rate: (rate < 57_600, rate)))
+    (rate for rate in XM430_RATES if rate not in _LIKELY_BAUDRATES), key=lambda rate: (rate < 57_600, rate)))
 
 
 @dataclass(frozen=True)

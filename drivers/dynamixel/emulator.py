@@ -47,6 +47,7 @@ from typing import Optional
 import numpy as np
 from serial import serialposix
 
+from drivers.config import XM430_RATES
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel import protocol as p2
 from drivers.dynamixel.plant import PlantSpec
@@ -329,7 +330,7 @@ class EmulatorCore:
                            for i, m in zip(settings.ids, models)}
         baud_code = {rate: code for code, rate in ct.BAUD_RATES.items()}.get(settings.baudrate)
         if baud_code is None:
-            raise ValueError(f"baudrate {settings.baudrate} is not an XM430 rate ({sorted(ct.BAUD_RATES.values())})")
+            raise ValueError(f"baudrate {settings.baudrate} is not an XM430 rate ({list(XM430_RATES)})")
         for motor in self.all_motors.values():
             motor.write(ct.BAUD_RATE.address, bytes([baud_code]))
         self._listen(None)
@@ -510,7 +511,7 @@ class EmulatorCore:
         return bytes(self.all_motors[motor_id].table[address:address + length])
 
 
-_TERMIOS_SPEEDS = {getattr(termios, f"B{rate}"): rate for rate in ct.BAUD_RATES.values()
+_TERMIOS_SPEEDS = {getattr(termios, f"B{rate}"): rate for rate in XM430_RATES
                    if hasattr(termios, f"B{rate}")}
 
 
@@ -527,7 +528,7 @@ def _line_baud(slave_fd: int) -> Optional[int]:
             return _TERMIOS_SPEEDS.get(speed)
         termios2 = array.array("i", [0] * 64)
         fcntl.ioctl(slave_fd, _TCGETS2, termios2)
-        return termios2[10] if termios2[10] in ct.BAUD_RATES.values() else None  # c_ospeed
+        return termios2[10] if termios2[10] in XM430_RATES else None  # c_ospeed
     except (termios.error, OSError):
         return None
 

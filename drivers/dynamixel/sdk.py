@@ -28,11 +28,10 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from drivers.dynamixel.control_table import BAUD_RATES
+from drivers.config import XM430_RATES
 from drivers.errors import MissingExtraError
 
 EXTRA = "dynamixel"
-_XM430_BAUDRATES = frozenset(BAUD_RATES.values())
 POLL_WAIT_S = 0.0005  # longest single wait for the first byte; the packet timeout still bounds the total
 
 
@@ -65,7 +64,7 @@ def _port_handler_class(sdk):
             return time.monotonic() * 1000.0
 
         def getCFlagBaud(self, baudrate):  # noqa: N802
-            return baudrate if baudrate in _XM430_BAUDRATES else super().getCFlagBaud(baudrate)
+            return baudrate if baudrate in XM430_RATES else super().getCFlagBaud(baudrate)
 
         def readPort(self, length):  # noqa: N802
             if not self.ser.in_waiting:
