@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Mapping, Optional, Union
 import numpy as np
 
 from tools.eval_methods import METHODS, NO_OPTIMIZATION
-from tools.rate_metrics import ABOVE_TOLERANCE, largest_shortfall, rate, within_tolerance
+from tools.rate_metrics import ABOVE_TOLERANCE, rate, rate_figures, within_tolerance
 
 if TYPE_CHECKING:
     from tools.cmd_eval import EvalOptions
@@ -66,23 +66,23 @@ def setting_summary(result: SettingResult, threshold: float, reference_frames: n
     """reference_frames: No Optimization's chamfers (all episodes); grid: the figures' thresholds, px."""
     frames = np.concatenate(result.chamfer)
     curve, reference = rate(frames, grid), rate(reference_frames, grid)
-    shortfall, shortfall_at = largest_shortfall(frames, reference_frames)
+    figures = rate_figures(frames, reference_frames, threshold)  # as rate-report and experiment compute them
     traces = result.traces
     plan_ms = np.concatenate([t.plan_ms for t in traces])
     improved = np.concatenate([t.loss_after < t.loss_before for t in traces])
     names = [name for t in traces for name in t.initialiser if name is not None]
     return SettingSummary(
-        rate_th10=float(rate(frames, np.array([threshold]))[0]),
+        rate_th10=figures.rate_th10,
         rate_th10_per_episode=tuple(float(rate(c, np.array([threshold]))[0]) for c in result.chamfer),
-        chamfer_mean=float(frames.mean()), chamfer_median=float(np.median(frames)),
+        chamfer_mean=float(frames.mean()), chamfer_median=figures.chamfer_median,
         chamfer_min=float(frames.min()),
-        above_no_optimization=within_tolerance(shortfall),
-        largest_shortfall=shortfall, shortfall_at_px=shortfall_at,
+        above_no_optimization=within_tolerance(figures.largest_shortfall),
+        largest_shortfall=figures.largest_shortfall, shortfall_at_px=figures.shortfall_at_px,
         rate_area_gain=float(np.trapezoid(curve - reference, grid) / (grid[-1] - grid[0])),
         plan_ms_median=float(np.median(plan_ms)), plan_ms_p99=float(np.percentile(plan_ms, 99)),
         step_improved_fraction=float(improved.mean()) if result.setting.method != NO_OPTIMIZATION else None,
         initialisers={name: names.count(name) for name in sorted(set(names))},
-        frames=int(frames.size))
+        frames=figures.frames)
 
 
 @dataclass(frozen=True)
