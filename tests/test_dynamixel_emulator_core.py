@@ -7,6 +7,7 @@ from drivers.dynamixel import protocol as p2
 from drivers.dynamixel.emulator import EmulatorCore, EmulatorSettings, Fault
 from drivers.dynamixel.faults import HardwareError
 from drivers.dynamixel.plant import PlantSpec
+from drivers.dynamixel.units import to_signed
 
 RETURN_DELAY_S = 250 * 2e-6  # factory Return Delay Time: 250 x 2 us
 
@@ -129,6 +130,32 @@ def test_reboot_silences_the_motor_then_clears_the_error_unless_its_cause_persis
     assert _reboot(core, 3.0, 2) == p2.ERR_ALERT
     assert _read(core, 3.2, 2, ct.HARDWARE_ERROR_STATUS) == (0, 0)
     assert core.rpc_snapshot(2, 3.2).reboots == 3
+
+
+def _present_position(core, now, motor_id):
+    error, value = _read(core, now, motor_id, ct.PRESENT_POSITION)
+    assert error == 0
+    return to_signed(value, 32)
+
+
+@pytest.mark.parametrize("rest_encoder, homing_offset, angle, after_reboot", [
+    (2048, -2048, 4096 + 100, 100),  # a zeroed rig one turn round: the turn is forgotten
+    (2048, -2048, -4096 - 100, -100),
+    (0, 0, -100, 3996),  # a factory motor resting just below the wrap: a whole turn appears
+    (0, 0, 100, 100),
+])
+def test_the_count_runs_on_across_turns_and_restarts_within_one_turn_after_reboot(rest_encoder, homing_offset,
+                                                                                   angle, after_reboot):
+    core = EmulatorCore(EmulatorSettings(ids=(1,), rest_encoder=rest_encoder, homing_offset=homing_offset,
+                                         reboot_s=0.2))
+    assert _present_position(core, 0.0, 1) == rest_encoder + homing_offset  # at rest, at power-on
+    core.rpc_pin_present(1, position=angle)
+    assert _present_position(core, 1.0, 1) == angle + rest_encoder + homing_offset
+    assert _reboot(core, 1.0, 1) == 0
+    assert _present_position(core, 1.2, 1) == after_reboot
+    assert _present_position(core, 2.0, 1) == after_reboot  # and stays there: the joint did not move
+    assert _write(core, 2.0, 1, ct.HOMING_OFFSET, homing_offset + 10) == 0  # takes effect at once
+    assert _present_position(core, 2.0, 1) == after_reboot + 10
 
 
 def test_injected_faults_shape_the_replies():

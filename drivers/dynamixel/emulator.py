@@ -11,7 +11,9 @@ REBOOT, or set again by it while their cause persists). Injected faults per moto
 late reply, for N replies or until cleared.
 
 The delivered current (goal current while torque is on, clamped to Current Limit) drives a ``Plant``
-(``plant.PlantSpec``): Present Position/Velocity/Current come from it, quantised to device units.
+(``plant.PlantSpec``): Present Position/Velocity/Current come from it, quantised to device units. Present
+Position is the encoder plus Homing Offset; it counts on across turns while powered and starts again within
+one turn of the encoder (0..4095 plus Homing Offset) at start-up and after REBOOT, as an XM430 does.
 
 It runs in its own process (``Xm430Emulator`` starts ``python -m drivers.dynamixel.emulator``), like a real
 bus, so the SDK's busy-polling reader in the test process never competes with it for the GIL. The handle's
@@ -47,7 +49,7 @@ from typing import Optional
 import numpy as np
 from serial import serialposix
 
-from drivers.config import XM430_RATES
+from drivers.config import COUNTS_PER_REV, XM430_RATES
 from drivers.dynamixel import control_table as ct
 from drivers.dynamixel import protocol as p2
 from drivers.dynamixel.plant import PlantSpec
@@ -123,6 +125,8 @@ class EmulatedMotor:
                  homing_offset: int = 0):
         self.motor_id = motor_id
         self.rest_encoder = int(rest_encoder)
+        self.angle = 0  # the joint's angle (device units from rest), as the plant or a pin last set it
+        self.turns_dropped = self.rest_encoder // COUNTS_PER_REV  # whole turns a power-on or REBOOT left behind
         self.table = bytearray(ct.TABLE_SIZE)
         for item in ct.ITEMS:
             self._put(item, item.default)
@@ -238,10 +242,15 @@ class EmulatedMotor:
     def set_present(self, position_rad: float, velocity_rad_s: float, current_units: int) -> None:
         # a pinned position, like the plant's, is the joint's angle: rest_encoder counts from the encoder's
         # zero; the motor reports the encoder plus Homing Offset
-        angle = self.pinned.get("position", int(rad_to_position(position_rad)))
-        self._put(ct.PRESENT_POSITION, angle + self.rest_encoder + self.get(ct.HOMING_OFFSET))
+        self.angle = self.pinned.get("position", int(rad_to_position(position_rad)))
+        self._put(ct.PRESENT_POSITION, self._count() + self.get(ct.HOMING_OFFSET))
         self._put(ct.PRESENT_VELOCITY, self.pinned.get("velocity", int(rad_s_to_velocity(velocity_rad_s))))
         self._put(ct.PRESENT_CURRENT, self.pinned.get("current", int(current_units)))
+
+    def _count(self) -> int:
+        # While powered the count runs on across turns; at power-on (and after REBOOT) it starts within one
+        # turn of the encoder, 0..4095, whatever turn the joint is on.
+        return self.angle + self.rest_encoder - COUNTS_PER_REV * self.turns_dropped
 
     def set_hardware_error(self, bits: int, cause_persists: bool = False) -> None:
         self.error_cause = bits if cause_persists else 0
@@ -267,6 +276,8 @@ class EmulatedMotor:
         self.set_environment(*environment)
         if self.error_cause:  # e.g. a supply still out of range: detected again at start-up
             self.set_hardware_error(self.error_cause, cause_persists=True)
+        self.turns_dropped += self._count() // COUNTS_PER_REV
+        self._put(ct.PRESENT_POSITION, self._count() + self.get(ct.HOMING_OFFSET))
         self.silent_until = now + duration_s
         self.reboots += 1
 
