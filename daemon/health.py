@@ -1,10 +1,10 @@
-"""The devices' warnings (Device.warnings) watched once a second on the control thread: each change is
-logged (the daemon's journal) and published as a `health` event, so a lab sees a hot motor or a camera
-losing frames without asking `status`."""
+"""The devices' warnings (Device.warnings, and the loop's own about the joints) watched once a second on the
+control thread: each change is logged (the daemon's journal) and published as a `health` event, so a lab
+sees a hot motor or a camera losing frames without asking `status`."""
 from __future__ import annotations
 
 import logging
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 from daemon.records import Event, HealthChanged
 
@@ -12,11 +12,12 @@ log = logging.getLogger("dnctl.health")
 
 
 class HealthWatch:
-    """devices: the Devices whose warnings are watched; every: cycles between checks; emit: publishes an
-    Event (the loop's event sinks). ``check(index)`` is called every cycle and costs nothing between checks."""
+    """sources: what is watched, each a callable giving its current warnings (a Device's ``warnings``);
+    every: cycles between checks; emit: publishes an Event (the loop's event sinks). ``check(index)`` is
+    called every cycle and costs nothing between checks."""
 
-    def __init__(self, devices: Sequence, every: int, emit: Callable[[Event], None]):
-        self._devices = tuple(devices)
+    def __init__(self, sources: Sequence[Callable[[], Iterable[str]]], every: int, emit: Callable[[Event], None]):
+        self._sources = tuple(sources)
         self._every = max(1, int(every))
         self._emit = emit
         self._current: tuple[str, ...] = ()
@@ -31,7 +32,7 @@ class HealthWatch:
         if index % self._every:
             return
         try:
-            now = tuple(warning for device in self._devices for warning in device.warnings())
+            now = tuple(warning for source in self._sources for warning in source())
         except Exception:  # a backend's bug here must not stop the loop that keeps the motors safe
             if not self._failed:
                 log.exception("reading the devices' warnings failed; they are not watched until it works")

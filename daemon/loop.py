@@ -26,7 +26,9 @@ simulated daemon does not burn a core while virtual time still advances one peri
 
 Faults: a DeviceError, an UnsafeCommand from the safety filter or any other exception in a cycle turns the
 torque off and enters FAULT with the reason published, and so does a device that cannot be opened at
-``open()``; ``reset_fault()`` reopens the devices and clears the faults the motors latch. ``close()``
+``open()``; ``reset_fault()`` reopens the devices, clears the faults the motors latch and reads the joints
+(one still beyond its position limit's margin keeps FAULT; RECORD and CONTROL are refused from IDLE for the
+same reason). ``close()``
 (every way out: stop, signals, exceptions) ends any recording and leaves every device disconnected.
 
 Threads: every method that changes state runs on the control thread (through the Mailbox in the daemon,
@@ -55,7 +57,7 @@ from daemon.records import (
     FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
     ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, back_to_idle_hint,
 )
-from daemon.safety import SafetyFilter, UnsafeCommand
+from daemon.safety import PositionLimitExceeded, SafetyFilter, UnsafeCommand
 from daemon.status import LoopStatus, ModelInfo
 from daemon.timing_window import TimingWindow
 from drivers.base import Camera, Lifecycle, MotorBus
@@ -138,7 +140,8 @@ class ControlLoop:
         self._next_deadline = 0.0
         self._started_cpu = 0.0
         self._overrun_reporter = OverrunReporter()
-        self._health = HealthWatch((camera, motors), every=round(1.0 / self._period), emit=self._emit)
+        self._health = HealthWatch((camera.warnings, motors.warnings, self._joint_warnings),
+                                   every=round(1.0 / self._period), emit=self._emit)
         self._steal_at_open = steal_s()
         self._idle_real_next = 0.0
         self._zero = np.zeros(motors.num_actuators)
@@ -471,7 +474,7 @@ class ControlLoop:
 
     def _enter_fault(self, reason: str, error_type: str) -> None:
         self._fault = reason
-        self._percept = None
+        self._percept = self._state = None  # FAULT reads no device: status shows no stale joints or image
         try:  # torque off before anything that can be slow (a log write waits for journald)
             self._motors.deactivate()  # ends PASSIVE even if the hook raises
         except Exception:
@@ -514,6 +517,7 @@ class ControlLoop:
     def start_record(self, session: RecordSession) -> None:
         if self._mode is not Mode.IDLE:
             raise ModeError(f"record needs IDLE; the daemon is in {self._mode.value} (stop it first)")
+        self._refuse_joints_beyond_margin("record")
         self._activate_motors()  # before the session is installed: a refusal leaves no recording behind
         session.policy.reset()
         session.start_time = self._next_deadline  # this cycle's deadline: commands run at its start
@@ -578,9 +582,26 @@ class ControlLoop:
             raise ModeError(f"control needs IDLE; the daemon is in {self._mode.value}"
                             + back_to_idle_hint(self._mode))
         if self._mode is Mode.IDLE:
+            self._refuse_joints_beyond_margin("control")
             self._control_policy.reset()
         self._policy = self._control_policy
         self._set_mode(Mode.CONTROL, "control toward the target")
+
+    def _refuse_joints_beyond_margin(self, command: str) -> None:
+        # A joint moved (by hand, torque off) further past its limit than the margin: the first cycle with
+        # torque would fault at once, and a recording would end with nothing in it.
+        state = self._state
+        where = None if state is None else self._safety.position_limits.beyond_margin(state.position)
+        if where is not None:
+            raise ModeError(f"{command} refused: {where}. Move it back into the range by hand first")
+
+    def _joint_warnings(self) -> tuple[str, ...]:
+        # In IDLE only: while torque is on the safety filter logs its own withholding, and a fault says why.
+        state = self._state
+        if self._mode is not Mode.IDLE or state is None:
+            return ()
+        where = self._safety.position_limits.beyond_margin(state.position, with_position=False)  # a stable text
+        return () if where is None else (f"{where}: record and control are refused until it is moved back",)
 
     def stop(self) -> tuple[Mode, Mode]:
         """RECORD or CONTROL -> IDLE, torque off. Returns (mode before, mode after)."""
@@ -617,8 +638,9 @@ class ControlLoop:
         self.heartbeat.excuse(time.monotonic() + RESET_FAULT_MAX_S)
         try:
             at_normal_priority(self._reconnect)
+            self._require_joints_within_margin()
         except Exception as error:  # a device that still fails, or a driver's own bug: FAULT stays, with why
-            if not isinstance(error, DeviceError):
+            if not isinstance(error, (DeviceError, PositionLimitExceeded)):
                 log.exception("reset_fault: reconnecting the devices raised")
             self._fault = f"{type(error).__name__}: {error}"
             self._emit(Faulted(self._fault, type(error).__name__))
@@ -644,6 +666,14 @@ class ControlLoop:
         self._camera.activate()
         self._motors.connect()
         self._motors.clear_latched_faults()
+
+    def _require_joints_within_margin(self) -> None:
+        """After the reconnect, one read: a joint still further past its limit than the margin keeps FAULT
+        (RECORD and CONTROL would fault again at their first cycle), with where it is now."""
+        where = self._safety.position_limits.beyond_margin(self._motors.read().position)
+        if where is not None:
+            raise PositionLimitExceeded(f"not reset: {where}. Move it back into the range by hand, then "
+                                        "dnctl reset-fault again")
 
     def stall(self, seconds: float) -> None:
         """Test hook: block the control thread (real time) to exercise watchdogs and overrun counting."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -82,16 +83,25 @@ class PositionLimits:
         """(M,) bool: the joints past a limit."""
         return (position > self.high) | (position < self.low)
 
+    def beyond_margin(self, position: np.ndarray, with_position: bool = True) -> Optional[str]:
+        """Where the first joint further than ``margin`` past its range is ("actuator 0 is at +0.400 rad, more
+        than ..."; without the position, "actuator 0 is more than ...", a text that stays the same while the
+        joint moves), or None when every joint is within the margin."""
+        beyond = (position > self._fault_high) | (position < self._fault_low)
+        if not beyond.any():
+            return None
+        k = int(np.flatnonzero(beyond)[0])
+        limit = self.high[k] if position[k] > self.high[k] else self.low[k]
+        return (f"actuator {k} is" + (f" at {position[k]:+.3f} rad," if with_position else "")
+                + f" more than {self.margin:g} rad (motors.position_margin_rad) past its position limit "
+                f"{limit:+.3f} rad; its range is [{self.low[k]:+.3f}, {self.high[k]:+.3f}] rad")
+
     def check_inside_margin(self, position: np.ndarray) -> None:
         """PositionLimitExceeded unless every joint is within ``margin`` of its range."""
-        beyond = (position > self._fault_high) | (position < self._fault_low)
-        if beyond.any():
-            k = int(np.flatnonzero(beyond)[0])
-            limit = self.high[k] if position[k] > self.high[k] else self.low[k]
-            raise PositionLimitExceeded(
-                f"actuator {k} is at {position[k]:+.3f} rad, more than {self.margin:g} rad "
-                f"(motors.position_margin_rad) past its position limit {limit:+.3f} rad: torque off. Move it back "
-                f"into [{self.low[k]:+.3f}, {self.high[k]:+.3f}] rad by hand, then dnctl reset-fault")
+        where = self.beyond_margin(position)
+        if where is not None:
+            raise PositionLimitExceeded(f"{where}: torque off. Move it back into the range by hand, then "
+                                        "dnctl reset-fault")
 
 
 class SafetyFilter:

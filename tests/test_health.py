@@ -83,7 +83,7 @@ class Device:
 
 def test_the_watch_publishes_each_change_once_and_logs_it(caplog):
     camera, motors, events = Device(), Device(), []
-    watch = HealthWatch((camera, motors), every=30, emit=events.append)
+    watch = HealthWatch((camera.warnings, motors.warnings), every=30, emit=events.append)
     with caplog.at_level(logging.INFO, logger="dnctl.health"):
         for index in range(90):
             motors.now = ("motor 1 is hot",) if index >= 10 else ()
@@ -102,7 +102,7 @@ def test_the_watch_publishes_each_change_once_and_logs_it(caplog):
 
 def test_a_backend_that_raises_is_logged_once_and_the_watch_goes_on(caplog):
     device, events = Device(), []
-    watch = HealthWatch((device,), every=1, emit=events.append)
+    watch = HealthWatch((device.warnings,), every=1, emit=events.append)
     device.now = None
     with caplog.at_level(logging.ERROR, logger="dnctl.health"):
         for index in range(3):
