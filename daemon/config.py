@@ -38,7 +38,7 @@ class DaemonConfig:
     rate_hz: control rate. runtime_dir: where ipc sockets live (created with mode 0700).
     command_endpoint, telemetry_endpoint: ZeroMQ endpoints; "" puts ipc sockets in runtime_dir.
     curve_server_secret_key: path of the server's CURVE secret key file; curve_clients_dir: directory of
-    allowed client public keys. Both are required to bind beyond localhost.
+    allowed client public keys. Both are required for a tcp endpoint (loopback too) or an abstract ipc one.
     curve_client_secret_key, curve_server_public_key: the client side of CURVE (what `dnctl` uses to reach a
     daemon configured with the two keys above).
     max_message_bytes: larger requests disconnect the peer. image_every: publish images every Nth cycle.

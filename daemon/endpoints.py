@@ -2,13 +2,13 @@
 CURVE keys (daemon and client side). Pure functions of the config, shared by the daemon and `dnctl`.
 
 Local by default: ipc sockets in a runtime directory only this user (or, at mode 0750, this group) can
-enter. A socket reachable from other machines (tcp on a non-loopback address) or by any local user (an
-abstract ``ipc://@name``) is refused unless CURVE is configured; then every connection must present a
-client key from ``curve_clients_dir`` (Ironhouse), enforced through a ZAP handler on domain "dnctl".
+enter. A socket that file permissions do not guard is refused unless CURVE is configured: any tcp endpoint
+(a loopback address too: every local user can connect to it) and an abstract ``ipc://@name``. With CURVE
+every connection must present a client key from ``curve_clients_dir`` (Ironhouse), enforced through a ZAP
+handler on domain "dnctl".
 """
 from __future__ import annotations
 
-import ipaddress
 import os
 import stat
 from dataclasses import dataclass
@@ -21,7 +21,6 @@ from drivers.errors import ConfigError
 IPC_PATH_MAX = 107  # sun_path is 108 bytes with the terminating NUL
 ZAP_DOMAIN = b"dnctl"
 LOCAL_ZAP_DOMAIN = b"dnctl-local"
-LOCAL_HOSTS = ("localhost", "::1", "[::1]")
 
 
 @dataclass(frozen=True)
@@ -46,21 +45,12 @@ def resolve(config: DaemonConfig) -> Endpoints:
 
 
 def is_local(endpoint: str) -> bool:
-    """True for a filesystem ipc path, inproc, or tcp on a loopback address."""
+    """True where file permissions decide who connects: a filesystem ipc path, or inproc. Not tcp, loopback
+    included (any local user can connect to 127.0.0.1), nor an abstract ``ipc://@name``."""
     scheme, _, rest = endpoint.partition("://")
     if scheme == "ipc":
         return not rest.startswith("@")
-    if scheme == "inproc":
-        return True
-    if scheme != "tcp":
-        return False
-    host = rest.rsplit(":", 1)[0]
-    if host in LOCAL_HOSTS:
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False  # a name or an interface ("*", "eth0"): may be reachable from outside
+    return scheme == "inproc"
 
 
 def prepare_runtime_dir(path: str) -> Path:
@@ -119,8 +109,8 @@ def server_curve(config: DaemonConfig, endpoints: Endpoints) -> Optional[ServerC
                           "CURVE needs both curve_server_secret_key and curve_clients_dir")
     if configured == 0:
         if exposed:
-            raise ConfigError("daemon.command_endpoint", f"{exposed[0]} is reachable beyond this user on this "
-                                                         "machine; that needs CURVE keys "
+            raise ConfigError("daemon.command_endpoint", f"{exposed[0]} is reachable by other users or "
+                                                         "machines; that needs CURVE keys "
                                                          "(daemon.curve_server_secret_key, "
                                                          "daemon.curve_clients_dir; see docs/protocol.md)")
         return None

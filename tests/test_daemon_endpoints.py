@@ -1,4 +1,4 @@
-"""Where the daemon listens and who may connect: local by default, CURVE (zmq.auth) beyond localhost."""
+"""Where the daemon listens and who may connect: local by default, CURVE (zmq.auth) for tcp and abstract ipc."""
 from __future__ import annotations
 
 import os
@@ -30,8 +30,10 @@ def test_too_long_ipc_paths_and_non_endpoints_are_config_errors():
 
 
 @pytest.mark.parametrize("endpoint,local", [
-    ("ipc:///run/dnctl/command.sock", True), ("ipc://@dnctl", False), ("tcp://127.0.0.1:5555", True),
-    ("tcp://127.8.9.1:5555", True), ("tcp://localhost:5555", True), ("tcp://[::1]:5555", True),
+    ("ipc:///run/dnctl/command.sock", True), ("inproc://dnctl", True), ("ipc://@dnctl", False),
+    # loopback tcp: any local user can connect, as to an abstract ipc socket
+    ("tcp://127.0.0.1:5555", False), ("tcp://127.8.9.1:5555", False), ("tcp://localhost:5555", False),
+    ("tcp://[::1]:5555", False),
     ("tcp://0.0.0.0:5555", False), ("tcp://*:5555", False), ("tcp://192.168.1.5:5555", False),
     ("tcp://eth0:5555", False), ("tcp://lab-pc:5555", False), ("pgm://eth0;239.0.0.1:5555", False),
 ])
@@ -57,16 +59,22 @@ def test_binding_beyond_localhost_needs_curve(tmp_path):
     config = DaemonConfig(command_endpoint="tcp://0.0.0.0:5999", telemetry_endpoint="tcp://0.0.0.0:5998")
     with pytest.raises(ConfigError, match="CURVE"):
         server_curve(config, resolve(config))
+    loopback = DaemonConfig(runtime_dir=str(tmp_path), command_endpoint="tcp://127.0.0.1:5999")
+    with pytest.raises(ConfigError, match="^daemon.command_endpoint: tcp://127.0.0.1:5999 is reachable by other "
+                                          "users"):
+        server_curve(loopback, resolve(loopback))
     with pytest.raises(ConfigError, match="both"):
         server_curve(DaemonConfig(curve_clients_dir=str(tmp_path)), resolve(config))
     assert server_curve(DaemonConfig(), resolve(DaemonConfig(runtime_dir=str(tmp_path)))) is None
 
 
-def test_the_daemon_refuses_to_start_exposed_without_keys(tmp_path):
+@pytest.mark.parametrize("key,endpoint", [("command_endpoint", "tcp://0.0.0.0:5997")])
+def test_the_daemon_refuses_to_start_exposed_without_keys(tmp_path, key, endpoint):
     process = subprocess.run(DNCTL + ["daemon", "--set", f"daemon.runtime_dir={tmp_path}/run",
-                                      "--set", "daemon.command_endpoint=tcp://0.0.0.0:5997"],
+                                      "--set", f"daemon.{key}={endpoint}"],
                              cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert process.returncode == 2 and "needs CURVE keys" in process.stderr
+    assert f"daemon.{key}: {endpoint} is reachable" in process.stderr
 
 
 def test_a_second_daemon_on_the_same_runtime_dir_is_refused():
@@ -96,8 +104,9 @@ def curve_daemon(tmp_path_factory):
     _, stranger_secret = zmq.auth.create_certificates(str(keys), "stranger")
     os.replace(allowed_public, clients / "allowed.key")
     command, telemetry = free_port(), free_port()
+    # loopback: the test needs no other machine, and loopback tcp needs CURVE like any other
     daemon = DaemonProcess(sections={"daemon": {
-        "command_endpoint": f"tcp://0.0.0.0:{command}", "telemetry_endpoint": f"tcp://0.0.0.0:{telemetry}",
+        "command_endpoint": f"tcp://127.0.0.1:{command}", "telemetry_endpoint": f"tcp://127.0.0.1:{telemetry}",
         "curve_server_secret_key": server_secret, "curve_clients_dir": str(clients),
         "curve_client_secret_key": allowed_secret, "curve_server_public_key": server_public,
         "command_timeout_s": 1.0}})
