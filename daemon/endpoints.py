@@ -101,7 +101,9 @@ def _load_secret(path: str, key: str) -> tuple[bytes, bytes]:
 def server_curve(config: DaemonConfig, endpoints: Endpoints) -> Optional[ServerCurve]:
     """The CURVE keys to serve with, or None when both endpoints are local and none are configured.
     Raises ConfigError for a non-local endpoint without keys, or half a configuration."""
-    exposed = [e for e in (endpoints.command, endpoints.telemetry) if not is_local(e)]
+    exposed = [(key, endpoint) for key, endpoint in (("daemon.command_endpoint", endpoints.command),
+                                                     ("daemon.telemetry_endpoint", endpoints.telemetry))
+               if not is_local(endpoint)]
     configured = bool(config.curve_server_secret_key) + bool(config.curve_clients_dir)
     if configured == 1:
         raise ConfigError("daemon.curve_clients_dir" if config.curve_server_secret_key
@@ -109,10 +111,10 @@ def server_curve(config: DaemonConfig, endpoints: Endpoints) -> Optional[ServerC
                           "CURVE needs both curve_server_secret_key and curve_clients_dir")
     if configured == 0:
         if exposed:
-            raise ConfigError("daemon.command_endpoint", f"{exposed[0]} is reachable by other users or "
-                                                         "machines; that needs CURVE keys "
-                                                         "(daemon.curve_server_secret_key, "
-                                                         "daemon.curve_clients_dir; see docs/protocol.md)")
+            key, endpoint = exposed[0]
+            raise ConfigError(key, f"{endpoint} is reachable by other users or machines; that needs CURVE keys "
+                                   "(daemon.curve_server_secret_key, daemon.curve_clients_dir; see "
+                                   "docs/protocol.md)")
         return None
     if not Path(config.curve_clients_dir).is_dir():
         raise ConfigError("daemon.curve_clients_dir", f"{config.curve_clients_dir} is not a directory")

@@ -68,13 +68,14 @@ def test_binding_beyond_localhost_needs_curve(tmp_path):
     assert server_curve(DaemonConfig(), resolve(DaemonConfig(runtime_dir=str(tmp_path)))) is None
 
 
-@pytest.mark.parametrize("key,endpoint", [("command_endpoint", "tcp://0.0.0.0:5997")])
+@pytest.mark.parametrize("key,endpoint", [("command_endpoint", "tcp://0.0.0.0:5997"),
+                                          ("telemetry_endpoint", "tcp://0.0.0.0:57240")])
 def test_the_daemon_refuses_to_start_exposed_without_keys(tmp_path, key, endpoint):
     process = subprocess.run(DNCTL + ["daemon", "--set", f"daemon.runtime_dir={tmp_path}/run",
                                       "--set", f"daemon.{key}={endpoint}"],
                              cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert process.returncode == 2 and "needs CURVE keys" in process.stderr
-    assert f"daemon.{key}: {endpoint} is reachable" in process.stderr
+    assert f"daemon.{key}: {endpoint} is reachable" in process.stderr  # the key that was set, not the other
 
 
 def test_a_second_daemon_on_the_same_runtime_dir_is_refused():
