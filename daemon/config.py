@@ -23,6 +23,7 @@ from model.config import PerceptionConfig, PlannerConfig, TrainConfig
 from sim_backend.config import SimConfig
 
 CONFIG_ENV = "DNCTL_CONFIG"
+DEFAULT_MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # a client tells a request over it may have been dropped
 
 
 def default_runtime_dir() -> str:
@@ -63,7 +64,7 @@ class DaemonConfig:
     curve_clients_dir: str = ""
     curve_client_secret_key: str = ""
     curve_server_public_key: str = ""
-    max_message_bytes: int = 4 * 1024 * 1024
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
     image_every: int = 3
     telemetry_hwm: int = 1000
     command_timeout_s: float = 2.0

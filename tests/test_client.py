@@ -235,3 +235,55 @@ def test_a_daemon_from_before_retry_key_is_asked_again_without_it(tmp_path):
         socket.close(linger=0)
         context.term()
     assert seen == [["cmd", "id", "retry_key", "v"], ["cmd", "id", "v"], ["cmd", "id", "v"]]
+
+
+def test_an_unanswered_request_over_the_daemons_default_limit_is_said_to_be_maybe_dropped(tmp_path):
+    # This client's own limit (256 MiB) lets a 5 MiB PNG go; a daemon at the default 4 MiB drops it unread.
+    import os
+
+    from daemon import runtime_lock
+    from daemon.config import DEFAULT_MAX_MESSAGE_BYTES
+    from tools.client import DaemonUnavailable
+
+    os.chmod(tmp_path, 0o700)
+    context, endpoint, server = stand_in_daemon(tmp_path)
+    server.setsockopt(zmq.MAXMSGSIZE, DEFAULT_MAX_MESSAGE_BYTES)
+    fd = runtime_lock.acquire(tmp_path)  # a local daemon whose pid the client can name
+    client = Client(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/t.sock"), context=context,
+                    timeout_s=0.3, attempts=1, runtime_dir=str(tmp_path), max_message_bytes=256 * 2**20)
+    try:
+        with pytest.raises(DaemonUnavailable) as big:
+            client.request(b"\0" * (5 * 2**20))
+        with pytest.raises(DaemonUnavailable) as small:
+            client.request(b"\0" * 1024)  # queued, never answered: as by a stalled daemon
+    finally:
+        client.close()
+        os.close(fd)
+        server.close(linger=0)
+        context.term()
+    assert f"(pid {os.getpid()})" in str(big.value)
+    assert ("it may have dropped this 5.0 MiB request unread (one over its daemon.max_message_bytes, default "
+            "4.0 MiB, gets no answer), or it is stalled or stopped") in str(big.value)
+    assert "does not answer (no reply after 1 attempts of 0.3 s): it is stalled or stopped;" in str(small.value)
+
+
+def test_an_unanswered_curve_client_is_told_its_key_may_be_refused(tmp_path):
+    import socket
+
+    from daemon.endpoints import ClientCurve
+    from tools.client import DaemonUnavailable
+
+    with socket.socket() as probe:  # a port nobody listens on: as silent as a CURVE server refusing the key
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    server_public, _ = zmq.curve_keypair()
+    public, secret = zmq.curve_keypair()
+    endpoints = Endpoints(command=f"tcp://127.0.0.1:{port}", telemetry=f"tcp://127.0.0.1:{port + 1}")
+    for curve, refused in ((ClientCurve(public, secret, server_public), True), (None, False)):
+        with Client(endpoints, curve, timeout_s=0.2, attempts=1) as client, \
+                pytest.raises(DaemonUnavailable) as unavailable:
+            client.call("status")
+        message = str(unavailable.value)
+        assert message.startswith(f"no dnctl daemon answers at tcp://127.0.0.1:{port}"), message
+        assert ("if one runs there, it may have refused this client's CURVE key (not in its "
+                "daemon.curve_clients_dir)" in message) is refused, message

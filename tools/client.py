@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Optional, Sequence
 import zmq
 
 from daemon import protocol, runtime_lock
+from daemon.config import DEFAULT_MAX_MESSAGE_BYTES
 from daemon.endpoints import ClientCurve, Endpoints, apply_client_curve, client_curve, resolve
 from drivers.errors import DnctlError
 
@@ -133,14 +134,25 @@ class Client:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    def _unavailable(self, detail: str) -> DaemonUnavailable:
+    def _unavailable(self, detail: str, size: Optional[int] = None) -> DaemonUnavailable:
+        """size: the bytes of the request that went unanswered, where one was sent."""
+        # Silence besides a daemon that is not there or stalled: ZeroMQ drops an oversize request unread (this
+        # client's limit may be above the daemon's), and a CURVE server ignores a key it does not know.
+        causes = []
+        if size is not None and size > DEFAULT_MAX_MESSAGE_BYTES:
+            causes.append(f"dropped this {_size(size)} request unread (one over its daemon.max_message_bytes, "
+                          f"default {_size(DEFAULT_MAX_MESSAGE_BYTES)}, gets no answer)")
+        if self._curve is not None:
+            causes.append("refused this client's CURVE key (not in its daemon.curve_clients_dir)")
+        maybe = f"it may have {' or '.join(causes)}" if causes else ""
         pid = self._local_daemon()
         if pid is not None and pid != runtime_lock.UNKNOWN:
             return DaemonUnavailable(f"the dnctl daemon (pid {pid}) at {self.endpoints.command} does not answer "
-                                     f"({detail}): it is stalled or stopped; its log (`journalctl -u dnctl`) "
-                                     "says more")
+                                     f"({detail}): {maybe + ', or ' if maybe else ''}it is stalled or stopped; its "
+                                     "log (`journalctl -u dnctl`) says more")
         return DaemonUnavailable(f"no dnctl daemon answers at {self.endpoints.command} ({detail}); start one "
-                                 "with `dnctl daemon` (or `systemctl start dnctl`), or check --config")
+                                 "with `dnctl daemon` (or `systemctl start dnctl`), or check --config"
+                                 + (f"; if one runs there, {maybe}" if maybe else ""))
 
     def _local_dir(self) -> Optional[str]:
         """The runtime dir where the command endpoint is an ipc socket in it, else None (a daemon elsewhere:
@@ -186,7 +198,7 @@ class Client:
             self._reset()  # a REQ socket that lost its reply cannot send again: make a new one
             if attempt + 1 < self._attempts:
                 self.retries += 1
-        raise self._unavailable(f"no reply after {self._attempts} attempts of {timeout_ms / 1000:g} s")
+        raise self._unavailable(f"no reply after {self._attempts} attempts of {timeout_ms / 1000:g} s", len(data))
 
     def call(self, cmd: str, **args) -> dict:
         """Run ``cmd`` with ``args``; the reply's result map, or CommandFailed / DaemonUnavailable."""
