@@ -10,6 +10,12 @@ class DnctlError(Exception):
     """Root of every error dnctl raises on purpose."""
 
 
+def shortened(text: str, limit: int) -> str:
+    """``text`` cut to its first ``limit`` characters, marked, for a message that quotes what a client sent
+    (a name or path can be kilobytes long)."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 class ConfigError(DnctlError, ValueError):
     """A configuration value is wrong. ``key`` is the dotted name of the offending field."""
 

@@ -24,7 +24,7 @@ from typing import Any, Mapping, Optional
 
 import torch
 
-from drivers.errors import DnctlError
+from drivers.errors import DnctlError, shortened
 from model.config import PerceptionConfig, perception_from_table
 from model.net import Normalisation
 
@@ -34,6 +34,7 @@ FORMAT_VERSION = 1
 # Relative tolerance when comparing a model's tau_max with the hardware's (config values written by hand).
 TAU_MAX_RTOL = 1e-3
 RATE_RTOL = 1e-3  # as training compares the rates of its recordings
+MAX_PATH_SHOWN = 200  # characters of a path quoted in an error (a client may send 4096)
 
 
 class ModelLoadError(DnctlError, ValueError):
@@ -250,29 +251,31 @@ def load_model(path: str | Path, expect: Optional[HardwareSpec] = None) -> Loade
 
 def _load(path: str | Path):
     path = Path(path)
-    if not path.exists():
-        raise ModelLoadError(f"model file not found: {path}")
-    if not path.is_file():
-        raise ModelLoadError(f"{path} is not a model file: {'a directory' if path.is_dir() else 'not a regular file'}")
-    try:
+    shown = shortened(str(path), MAX_PATH_SHOWN)
+    try:  # exists() raises where stat fails otherwise than "not there": a name too long, a closed directory
+        if not path.exists():
+            raise ModelLoadError(f"model file not found: {shown}")
+        if not path.is_file():
+            raise ModelLoadError(f"{shown} is not a model file: "
+                                 f"{'a directory' if path.is_dir() else 'not a regular file'}")
         with open(path, "rb") as file:
             magic = file.read(4)
     except OSError as error:
-        raise ModelLoadError(f"{path} cannot be read: {error.strerror or error}") from None
+        raise ModelLoadError(f"{shown} cannot be read: {error.strerror or error}") from None
     if magic != b"PK\x03\x04":  # a TorchScript file is a zip archive; torch's own error is a page of miniz
-        raise ModelLoadError(f"{path} is not a TorchScript model: not a zip archive (it starts with {magic!r})")
+        raise ModelLoadError(f"{shown} is not a TorchScript model: not a zip archive (it starts with {magic!r})")
     extra = {METADATA_FILE: ""}
     try:
         with quiet_torchscript():
             module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
     except (RuntimeError, ValueError, OSError) as error:
         if _is_torch_save_archive(path):
-            raise ModelLoadError(f"{path} is a training checkpoint (torch.save), not an exported model: load the "
+            raise ModelLoadError(f"{shown} is a training checkpoint (torch.save), not an exported model: load the "
                                  "MODEL.pt that `dnctl train` wrote beside it") from None
         first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise ModelLoadError(f"{path} is not a TorchScript model: {first_line}") from None
+        raise ModelLoadError(f"{shown} is not a TorchScript model: {first_line}") from None
     if not extra[METADATA_FILE]:
-        raise ModelLoadError(f"{path} is TorchScript but not a dnctl model (no {METADATA_FILE} inside)")
+        raise ModelLoadError(f"{shown} is TorchScript but not a dnctl model (no {METADATA_FILE} inside)")
     metadata = ModelMetadata.from_json(extra[METADATA_FILE])
     module.eval()
     return module, metadata

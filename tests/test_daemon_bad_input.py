@@ -171,6 +171,16 @@ def test_garbage_model_file_is_refused(daemon, endpoint, tmp_path):
     assert_never_reaches_the_loop(daemon, request)
 
 
+def test_an_over_long_model_path_is_a_model_error_that_quotes_it_short(daemon, endpoint):
+    def request():
+        reply = send_raw(endpoint, packed(cmd="load_model", args={"path": "/" + "a" * 4095}))
+        assert reply["error"]["code"] == "model_error", reply["error"]
+        assert reply["error"]["message"].endswith("... (4096 characters) cannot be read: File name too long")
+        assert len(reply["error"]["message"]) < 300
+
+    assert_never_reaches_the_loop(daemon, request)
+
+
 def test_unwritable_output_directory_is_an_io_error(daemon, endpoint, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")

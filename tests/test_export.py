@@ -162,6 +162,8 @@ def test_unloadable_files_give_clear_errors(tmp_path):
         load_model(tmp_path)
     with pytest.raises(ModelLoadError, match="is not a model file: not a regular file"):
         load_model("/dev/null")
+    with pytest.raises(ModelLoadError, match=r"^/a{199}\.\.\. \(4096 characters\) cannot be read: File name too long$"):
+        load_model("/" + "a" * 4095)  # stat fails with ENAMETOOLONG: an OSError, not "not found"
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"this is not a model")
     with pytest.raises(ModelLoadError, match=r"not a TorchScript model: not a zip archive \(it starts with b'this'\)"):
