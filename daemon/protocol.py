@@ -16,10 +16,12 @@ from typing import Any, Optional, Union
 
 import msgpack
 
-from drivers.errors import DnctlError
+from drivers.errors import DnctlError, shortened
 
 PROTOCOL_VERSION = 1
 MAX_STRING = 4096
+# Characters of what a client sent quoted in a refusal: a key or a version can be megabytes, a path 4096.
+SHOWN_NAME, SHOWN_PATH = 40, 200
 MAX_RECORD_MINUTES = 24 * 60.0
 MAX_STALL_S = 30.0
 TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_EVENT = b"cycle", b"image", b"event"
@@ -70,8 +72,8 @@ def _absolute_path(value: str, name: str, allow_empty: bool) -> None:
         return
     _require(value != "", name, "must not be empty")
     _require("\x00" not in value, name, "must not contain NUL")
-    _require(os.path.isabs(value), name, f"must be an absolute path (got {value!r}); the daemon's working "
-                                         "directory is not the client's")
+    _require(os.path.isabs(value), name, f"must be an absolute path (got {shortened(value, SHOWN_PATH)!r}); "
+                                         "the daemon's working directory is not the client's")
 
 
 # --- command arguments (one frozen dataclass per command) --------------------------------------------
@@ -355,7 +357,7 @@ def build_args(cls: type, table: Any, command: str) -> Any:
     unknown = sorted(set(table) - set(fields))
     if unknown:
         known = ", ".join(fields) or "none"
-        raise _invalid(unknown[0], f"unknown argument of {command} (known: {known})")
+        raise _invalid(shortened(unknown[0], SHOWN_NAME), f"unknown argument of {command} (known: {known})")
     table = {key: value for key, value in table.items() if value is not None}  # nil: the argument is absent
     hints = typing.get_type_hints(cls)
     values = {}
@@ -390,8 +392,8 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
         _refuse_extensions(message)
         unknown = sorted(set(message) - _TOP_LEVEL)
         if unknown:
-            raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {unknown[0]!r} (allowed: "
-                                                       "v, cmd, args, id, retry_key)")
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, f"unknown top-level key {shortened(unknown[0], SHOWN_NAME)!r} "
+                                                       "(allowed: v, cmd, args, id, retry_key)")
         retry_key = message.get("retry_key")
         if retry_key is not None and not (isinstance(retry_key, str)
                                           and RETRY_KEY_CHARS[0] <= len(retry_key) <= RETRY_KEY_CHARS[1]):
@@ -399,13 +401,13 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
                                                        f"{RETRY_KEY_CHARS[1]} characters")
         version = message.get("v")
         if type(version) is not int or version != PROTOCOL_VERSION:  # not 1.0, not true
-            raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {version!r} is not supported; "
+            shown = shortened(repr(version), SHOWN_NAME)
+            raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {shown} is not supported; "
                                                                f"this daemon speaks version {PROTOCOL_VERSION}")
         if not isinstance(cmd, str):
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")
         if cmd not in commands:
-            shown = cmd if len(cmd) <= 40 else cmd[:40] + "..."
-            raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {shown!r} (known: "
+            raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {shortened(cmd, SHOWN_NAME)!r} (known: "
                                                            f"{', '.join(sorted(commands))})")
         args = message.get("args")
         args = build_args(commands[cmd], {} if args is None else args, cmd)

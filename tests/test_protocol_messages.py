@@ -98,6 +98,23 @@ def test_unknown_commands_are_named():
     assert refused(request(cmd="debug_stall", args={"seconds": 1})).code == ErrorCode.UNKNOWN_COMMAND
 
 
+LONG = "k" * 5000
+
+
+@pytest.mark.parametrize("message, code", [
+    ({"cmd": "status", LONG: 1}, ErrorCode.BAD_MESSAGE),  # an unknown top-level key
+    ({"cmd": LONG}, ErrorCode.UNKNOWN_COMMAND),
+    ({"cmd": "stop", "args": {LONG: 1}}, ErrorCode.INVALID_ARGUMENT),  # an unknown argument
+    ({"cmd": "record", "args": {"minutes": 1, "out_dir": LONG[:4000]}}, ErrorCode.INVALID_ARGUMENT),  # relative
+    ({"cmd": "status", "v": LONG}, ErrorCode.UNSUPPORTED_VERSION),
+])
+def test_a_long_name_or_value_is_quoted_cut_in_the_refusal(message, code):
+    error = refused(request(**message))
+    assert error.code == code
+    assert "k" * 39 in error.message and "k" * 201 not in error.message and "... (" in error.message
+    assert len(error.message) < 400, error.message
+
+
 @pytest.mark.parametrize("cmd,args,field", [
     ("record", {}, "minutes"),
     ("record", {"minutes": "5"}, "minutes"),
