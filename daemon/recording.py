@@ -247,6 +247,11 @@ class RecordingFactory:
         try:
             directory.mkdir(parents=True, exist_ok=True)
         except OSError as error:
+            if error.errno in (errno.EEXIST, errno.ENOTDIR):  # mkdir says only "File exists": say what is wrong
+                blocker = next(p for p in (directory, *directory.parents) if p.exists())
+                if not blocker.is_dir():
+                    raise NotADirectoryError(errno.ENOTDIR, "it is a file, not a directory" if blocker == directory
+                                             else f"{blocker} is a file, not a directory", str(blocker)) from None
             if error.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
                 raise
             # Name the directory that refused: the nearest one that exists.

@@ -285,6 +285,22 @@ def test_a_directory_that_cannot_be_made_names_the_nearest_one_that_exists(tmp_p
     assert refused.value.filename == str(tmp_path) and "chgrp" in str(refused.value)
 
 
+def test_a_file_where_the_directory_goes_is_named_a_file_not_a_directory(tmp_path):
+    from types import SimpleNamespace
+
+    from daemon.recording import RecordingFactory
+
+    factory = RecordingFactory(load_config(None, []), SimpleNamespace(clock=LockstepClock()), "sim")
+    blocker = tmp_path / "passwd"
+    blocker.write_text("root:x:0:0")
+    with pytest.raises(NotADirectoryError) as itself:  # mkdir says "File exists"
+        factory.create(1.0, str(blocker))
+    assert itself.value.strerror == "it is a file, not a directory" and itself.value.filename == str(blocker)
+    with pytest.raises(NotADirectoryError) as above:  # mkdir says "Not a directory", naming neither
+        factory.create(1.0, str(blocker / "sub"))
+    assert above.value.strerror == f"{blocker} is a file, not a directory"
+
+
 def test_a_failed_fsync_does_not_count_a_record_already_written_as_lost(tmp_path, monkeypatch):
     calls = []
     real_sync = dataset_module.DatasetWriter.sync
