@@ -199,3 +199,10 @@ def test_a_device_that_fails_once_open_is_a_failure_and_is_closed(capsys, monkey
     code, out = check(capsys, "sim.clock=realtime")
     assert code == 1 and "FAIL  motors    sim: opened, then reading failed: RuntimeError: the bus went away" in out
     assert closed == ["motors", "camera"] and ("ok", "camera") in levels(out)
+
+
+def test_check_help_says_what_it_checks(capsys):
+    with pytest.raises(SystemExit):
+        main(["check", "--help"])
+    usage, _, rest = capsys.readouterr().out.partition("\n\n")
+    assert usage.startswith("usage: dnctl check") and rest.startswith("check the set-up before starting the daemon")
