@@ -301,3 +301,15 @@ def test_a_zero_plan_takes_the_pose_s_angle_within_the_turn(present, offset, new
     from drivers.dynamixel.diagnostics import ZeroPlan
     plan = ZeroPlan.for_pose(1, present, offset)
     assert (plan.new_offset, (plan.wrap_low, plan.wrap_high), plan.near_wrap) == (new, wrap, near)
+
+
+def test_a_port_in_use_is_said_to_be_maybe_the_daemons_and_a_missing_one_is_not(emulator, capsys):
+    import serial
+
+    with serial.Serial(emulator.port, exclusive=True):  # as the daemon's bus holds it (pyserial's flock)
+        assert main(["motors", "scan", "--port", emulator.port, "--baud", "57600"]) == 2
+    err = capsys.readouterr().err
+    assert "Could not exclusively lock port" in err and err.rstrip().endswith("(is a daemon using it?)"), err
+    assert main(["motors", "scan", "--port", "/dev/nonexistent", "--baud", "57600"]) == 2
+    err = capsys.readouterr().err
+    assert "No such file or directory" in err and "daemon" not in err

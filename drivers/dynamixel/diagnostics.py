@@ -5,6 +5,7 @@ These open the port themselves, so they fail with a clear "port busy" while a da
 """
 from __future__ import annotations
 
+import errno
 import time
 from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
@@ -42,7 +43,10 @@ def _open_port(sdk, port: str, baudrate: int, latency_timer_ms: float):
     try:
         handler.openPort()
     except Exception as error:
-        raise DeviceConnectionError(f"cannot open {port}: {error} (is a daemon using it?)") from error
+        # EBUSY: held open exclusively (TIOCEXCL); EAGAIN: pyserial's exclusive flock held by another process
+        busy = getattr(error, "errno", None) in (errno.EBUSY, errno.EAGAIN)
+        raise DeviceConnectionError(f"cannot open {port}: {error}" + (" (is a daemon using it?)" if busy else "")
+                                    ) from error
     if not handler.setBaudRate(baudrate):
         handler.closePort()
         raise DeviceConnectionError(f"{port}: baud rate {baudrate} is not supported")
