@@ -52,3 +52,36 @@ def test_a_full_queue_is_a_drop_not_a_failure():
     publisher = publisher_on(Full())
     publisher.event(ModeChanged("idle", "record", "record"))
     assert publisher.dropped == 1 and publisher.failed == 0
+
+
+def test_index_per_topic_is_as_docs_protocol_says():
+    # cycle: every cycle's number; image: only multiples of image_every with a frame; event: the cycle's
+    # number where it was published, shared by events of one cycle (docs/protocol.md, Telemetry).
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from daemon.records import CycleRecord, CycleTiming, Mode
+
+    class Recording:
+        def __init__(self):
+            self.sent = []
+
+        def send_multipart(self, parts, flags=0):
+            self.sent.append((parts[0].decode(), msgpack.unpackb(parts[1])))
+
+    socket, position = Recording(), [0]
+    publisher = TelemetryPublisher(socket, image_every=3, position=lambda: (position[0], 0.0))
+    frame = SimpleNamespace(frame_number=1, binary=np.zeros((4, 4), np.uint8))
+    for index in range(10):
+        position[0] = index
+        percept = None if index == 6 else frame  # a cycle without a camera frame (FAULT) sends no image
+        publisher.cycle(CycleRecord(index, index / 30, Mode.IDLE, None, percept, np.zeros(1), False, None, None,
+                                    None, 0, CycleTiming(0, 0, 0, 0, 0, 0, 0)))
+        if index == 4:
+            publisher.event(ModeChanged("IDLE", "RECORD", "record"))
+            publisher.event(ModeChanged("RECORD", "IDLE", "stop"))
+    indexes = {topic: [m["index"] for t, m in socket.sent if t == topic] for topic in ("cycle", "image", "event")}
+    assert indexes == {"cycle": list(range(10)), "image": [0, 3, 9], "event": [4, 4]}
+    cycles = [m for t, m in socket.sent if t == "cycle"]
+    assert cycles[6]["frame_number"] is None and cycles[3]["frame_number"] == 1  # how a lost image is told
