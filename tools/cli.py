@@ -56,7 +56,20 @@ def build_parser() -> argparse.ArgumentParser:
     common = common_options()
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(subparsers, common)
+    _describe_by_help(parser)
     return parser
+
+
+def _describe_by_help(parser: argparse.ArgumentParser) -> None:
+    """Every (sub)command's `--help` opens with its one-line help from the list above it, unless it has a
+    description of its own: argparse shows ``help`` only in the parent's list."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for listed in action._choices_actions:
+                command = action.choices[listed.dest]
+                if command.description is None:
+                    command.description = listed.help
+                _describe_by_help(command)
 
 
 def load_config_from(args):

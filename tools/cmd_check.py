@@ -39,9 +39,9 @@ class CheckRun:
 
 
 def register(subparsers, common) -> None:
-    help_text = ("check the set-up before starting the daemon: devices, port access, USB latency, storage, "
-                 "real-time limits (the daemon must not run)")
-    parser = subparsers.add_parser("check", parents=[common], help=help_text, description=help_text)
+    parser = subparsers.add_parser("check", parents=[common],
+                                   help="check the set-up before starting the daemon: devices, port access, "
+                                        "USB latency, storage, real-time limits (the daemon must not run)")
     parser.set_defaults(run=cmd_check)
 
 
