@@ -17,7 +17,7 @@ import torch
 
 from model.config import PerceptionConfig
 from model.loading import (METADATA_FILE, DatasetIdentity, ModelMetadata, TrainingRecord, ValidationMetrics,
-                           load_model, quiet_torchscript)
+                           load_model, quiet_torchscript, replace_refusal)
 from model.net import DynamicsNet
 
 
@@ -68,6 +68,9 @@ def export_model(net: DynamicsNet, metadata: ModelMetadata, path: str | os.PathL
     With ``verify`` the file is loaded back through load_model and must reproduce the eager outputs on a
     random batch (to 1e-5); ValueError otherwise, and nothing is left at ``path``.
     """
+    refusal = replace_refusal(path, "model")
+    if refusal:
+        raise FileExistsError(refusal)
     problems = metadata_mismatch(net, metadata)
     if problems:
         raise ValueError("metadata does not describe this net: " + "; ".join(problems))

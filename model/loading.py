@@ -17,7 +17,9 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -264,6 +266,7 @@ def _load(path: str | Path):
         raise ModelLoadError(f"{shown} cannot be read: {error.strerror or error}") from None
     if magic != b"PK\x03\x04":  # a TorchScript file is a zip archive; torch's own error is a page of miniz
         raise ModelLoadError(f"{shown} is not a TorchScript model: not a zip archive (it starts with {magic!r})")
+    _check_archive(path, shown)
     extra = {METADATA_FILE: ""}
     try:
         with quiet_torchscript():
@@ -283,13 +286,52 @@ def _load(path: str | Path):
 
 def _is_torch_save_archive(path: Path) -> bool:
     """A torch.save zip (pickled data, no TorchScript code): what a training checkpoint is."""
-    import zipfile
+    names = _archive_names(path)
+    return any(n.endswith("/data.pkl") for n in names) and not any("/code/" in n for n in names)
+
+
+def _is_dnctl_model(path: Path) -> bool:
+    return any(n.endswith("/extra/" + METADATA_FILE) for n in _archive_names(path))
+
+
+def _archive_names(path: Path) -> list[str]:
     try:
         with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
+            return archive.namelist()
     except (OSError, zipfile.BadZipFile):
-        return False
-    return any(n.endswith("/data.pkl") for n in names) and not any("/code/" in n for n in names)
+        return []
+
+
+def _check_archive(path: Path, shown: str) -> None:
+    # torch checks no CRC: a copy with flipped or zeroed bytes in its weights loads as a model with other
+    # weights (and passes a finite-output check). Reading every entry costs milliseconds for a model.
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+    except (zipfile.BadZipFile, EOFError) as error:
+        raise ModelLoadError(f"{shown} is not a TorchScript model: its zip archive is incomplete or damaged "
+                             f"({error}; a truncated copy?)") from None
+    except OSError as error:
+        raise ModelLoadError(f"{shown} cannot be read: {error.strerror or error}") from None
+    if damaged is not None:
+        raise ModelLoadError(f"{shown} is damaged: {damaged} inside it fails its CRC check (copy the model again)")
+
+
+def replace_refusal(path: str | os.PathLike, kind: str) -> Optional[str]:
+    """Why an output of ``kind`` ("model": an exported dnctl model; "checkpoint": a training checkpoint,
+    a torch.save archive) must not be written at ``path``, or None. Outputs are written to a temporary file
+    that then replaces ``path`` (os.replace), which would swap out whatever is there: a device node
+    (/dev/null, as root), or a file that is not an earlier output of the same kind."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return None
+    if not path.is_file():
+        what = "a directory" if path.is_dir() else "a device, socket, pipe or broken link"
+        return f"{path} exists and is not a regular file ({what}): the {kind} would replace it; give another path"
+    if not (_is_dnctl_model(path) if kind == "model" else _is_torch_save_archive(path)):
+        return (f"{path} exists and is not a dnctl {kind}: writing the {kind} would replace it; remove it or "
+                "give another path")
+    return None
 
 
 def _self_check(module, metadata: ModelMetadata, path: str) -> None:

@@ -38,7 +38,7 @@ import torch
 
 from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig, perception_differences
-from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord
+from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord, replace_refusal
 from model.net import DynamicsNet, NetSpec, Normalisation, image_losses, wrap_angle
 from model.perception import blurred_target
 
@@ -417,6 +417,9 @@ def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainC
 
 def _save_checkpoint(path: Path, state: dict) -> None:
     temporary = path.with_name(f".{path.name}.tmp")
+    refusal = replace_refusal(path, "checkpoint")
+    if refusal:
+        raise TrainingError(f"cannot write the checkpoint: {refusal}")
     try:
         torch.save(state, temporary)  # RuntimeError, not OSError, for a missing or unwritable directory
         os.replace(temporary, path)
@@ -517,13 +520,35 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
 def _resume(checkpoint: Path, fingerprint: dict, net, optimiser) -> tuple[list[EpochRecord], BestEpoch, float]:
     """Load ``checkpoint`` into ``net`` and ``optimiser``: (history, best epoch, seconds trained), or
     TrainingError where it comes from another run (other data or settings)."""
-    state = torch.load(checkpoint, weights_only=False)
-    if state.get("format") != CHECKPOINT_FORMAT or state.get("fingerprint") != fingerprint:
-        raise TrainingError(f"checkpoint {checkpoint} belongs to another training run (other data or "
-                            f"settings); delete it or train without --resume")
+    try:
+        state = torch.load(checkpoint, weights_only=False)
+    except Exception as error:  # torch raises RuntimeError, pickle's own errors, EOFError, ... for a damaged file
+        first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise TrainingError(f"the checkpoint {checkpoint} cannot be read ({first_line}): a damaged or "
+                            "truncated file; delete it and train without --resume") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise TrainingError(f"{checkpoint} is not a dnctl training checkpoint; delete it or train without "
+                            "--resume")
+    if state.get("fingerprint") != fingerprint:
+        raise TrainingError(f"checkpoint {checkpoint} belongs to another training run "
+                            f"({_fingerprint_differences(state.get('fingerprint'), fingerprint)}); delete it "
+                            f"or train without --resume")
     net.load_state_dict(state["net"])
     optimiser.load_state_dict(state["optimiser"])
     return [EpochRecord(**r) for r in state["history"]], BestEpoch(**state["best"]), state["elapsed"]
+
+
+def _fingerprint_differences(saved, now: dict) -> str:
+    """What differs between a checkpoint's fingerprint and this run's, in words."""
+    if not isinstance(saved, dict):
+        return "no fingerprint of its run"
+    parts = []
+    if saved.get("datasets") != now["datasets"]:
+        parts.append("other recordings")
+    before, after = saved.get("config") or {}, now["config"]
+    changed = [f"{key} {before.get(key)!r} then, {after.get(key)!r} now"
+               for key in sorted(set(before) | set(after)) if before.get(key) != after.get(key)]
+    return "; ".join(parts + changed) or "other settings"
 
 
 def _evaluate_and_describe(net, data: TrainingData, config: TrainConfig, history: list[EpochRecord],

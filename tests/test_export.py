@@ -1,6 +1,7 @@
 """Export and loading: TorchScript with metadata inside, eager/scripted agreement (outputs and gradients),
 a fresh process with plain torch.jit.load, refusal of a model for other hardware, clear load errors."""
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -172,6 +173,42 @@ def test_unloadable_files_give_clear_errors(tmp_path):
     torch.jit.save(torch.jit.script(nn.Linear(2, 2)), str(foreign))
     with pytest.raises(ModelLoadError, match="not a dnctl model"):
         load_model(foreign)
+
+
+def test_a_model_damaged_inside_its_weights_is_refused(exported, tmp_path):
+    """Zeroed bytes in a weight tensor: torch loads such a file (its CRCs unchecked), and a finite output
+    on a zero input passes; the archive's own CRC names the entry."""
+    _, _, path = exported
+    with zipfile.ZipFile(path) as archive:
+        entry = next(i for i in archive.infolist() if "/data/" in i.filename and i.file_size > 1000)
+    raw = bytearray(path.read_bytes())
+    start = entry.header_offset + 30 + len(entry.filename.encode()) + len(entry.extra)  # past the local header
+    raw[start:start + entry.file_size] = bytes(entry.file_size)
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes(bytes(raw))
+    with pytest.raises(ModelLoadError, match=rf"damaged\.pt is damaged: {entry.filename} inside it fails its CRC"):
+        load_model(damaged)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(path.read_bytes()[:100_000])
+    with pytest.raises(ModelLoadError, match=r"truncated\.pt is not a TorchScript model: its zip archive is "
+                                             r"incomplete or damaged"):
+        load_model(truncated)
+
+
+def test_an_export_never_replaces_what_is_not_an_earlier_model(exported, tmp_path):
+    net, metadata, path = exported
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)  # like /dev/null: os.replace would swap the node for a file
+    with pytest.raises(FileExistsError, match="pipe exists and is not a regular file"):
+        export_model(net, metadata, pipe)
+    notes = tmp_path / "notes.json"
+    notes.write_text("{}")
+    with pytest.raises(FileExistsError, match="notes.json exists and is not a dnctl model"):
+        export_model(net, metadata, notes)
+    assert pipe.is_fifo() and notes.read_text() == "{}"
+    again = tmp_path / "again.pt"
+    again.write_bytes(path.read_bytes())
+    assert export_model(net, metadata, again) == again  # an earlier model is replaced, as a retrain does
 
 
 def test_bad_metadata_is_named():

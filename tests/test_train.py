@@ -173,9 +173,20 @@ def test_training_lowers_the_loss_is_seeded_and_resumes_exactly(data, tmp_path):
 
 def test_resume_refuses_a_checkpoint_of_another_run(data, tmp_path):
     train(data, dataclasses.replace(CONFIG, epochs=1), checkpoint=tmp_path / "c.ckpt", progress=False)
-    with pytest.raises(TrainingError, match="another training run"):
+    with pytest.raises(TrainingError, match=r"another training run \(seed 0 then, 5 now\); delete it"):
         train(data, dataclasses.replace(CONFIG, epochs=1, seed=5), checkpoint=tmp_path / "c.ckpt",
               resume=True, progress=False)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "junk"])
+def test_resume_from_a_damaged_checkpoint_is_a_training_error_naming_it(data, tmp_path, damage):
+    checkpoint = tmp_path / "c.ckpt"
+    train(data, dataclasses.replace(CONFIG, epochs=1), checkpoint=checkpoint, progress=False)
+    raw = checkpoint.read_bytes()
+    checkpoint.write_bytes(raw[:len(raw) // 2] if damage == "truncated" else b"\x80\x04junk" * 100)
+    with pytest.raises(TrainingError, match=rf"the checkpoint {checkpoint} cannot be read \(.+\): a damaged or "
+                                            r"truncated file; delete it"):
+        train(data, dataclasses.replace(CONFIG, epochs=1), checkpoint=checkpoint, resume=True, progress=False)
 
 
 def test_training_refuses_a_config_other_than_the_one_its_data_was_prepared_with(data):

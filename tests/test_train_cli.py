@@ -1,5 +1,6 @@
 """``dnctl train`` on a short lockstep sim recording, ``dnctl model info``, and the offline recorder."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -152,6 +153,22 @@ def test_outputs_that_would_overwrite_a_recording_or_each_other_are_refused(reco
                  str(tmp_path / "m.pt")]) == 2
     assert "--out and --checkpoint are the same file" in capsys.readouterr().err
     assert len(open_dataset(recording)) == 360
+
+
+def test_an_output_path_holding_something_else_is_refused_before_training(recording, tmp_path, capsys):
+    # as root `--out /dev/null` replaced the device node with a file; a pipe shows the same without root
+    pipe, notes = tmp_path / "pipe", tmp_path / "metrics.json"
+    os.mkfifo(pipe)
+    notes.write_text("{}")
+    assert _train_one_epoch(recording, pipe) == 2
+    err = capsys.readouterr().err
+    assert f"--out: {pipe} exists and is not a regular file (a device, socket, pipe or broken link)" in err
+    assert _train_one_epoch(recording, notes) == 2
+    assert f"--out: {notes} exists and is not a dnctl model" in capsys.readouterr().err
+    assert main(["train", str(recording), "-T", "5", "--out", str(tmp_path / "m.pt"), "--checkpoint",
+                 str(notes)]) == 2
+    assert f"the checkpoint: {notes} exists and is not a dnctl checkpoint" in capsys.readouterr().err
+    assert pipe.is_fifo() and notes.read_text() == "{}" and not (tmp_path / "m.pt").exists()
 
 
 def test_the_same_recording_twice_is_refused(recording, tmp_path, capsys):

@@ -104,7 +104,7 @@ def run_train(args) -> int:
 
     from model.dataset import open_dataset
     from model.export import export_model
-    from model.loading import describe_set
+    from model.loading import describe_set, replace_refusal
     from model.train import TrainingData, TrainingError, train
     from tools.cli import load_config_from
 
@@ -115,6 +115,10 @@ def run_train(args) -> int:
     if Path(args.out).is_dir():
         raise TrainingError(f"--out {args.out} is a directory: give the model's file name, e.g. "
                             f"{Path(args.out) / 'model.pt'}")
+    for option, path, kind in (("--out", args.out, "model"), ("the checkpoint", checkpoint, "checkpoint")):
+        refusal = replace_refusal(path, kind)
+        if refusal:  # before the minutes of training, not at their end
+            raise TrainingError(f"{option}: {refusal}")
     _check_writable(Path(args.out).absolute().parent, "the model (--out)", args.out)
     _check_writable(Path(checkpoint).absolute().parent, "the checkpoint", checkpoint)
     if args.report:
