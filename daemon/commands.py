@@ -18,7 +18,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from daemon import protocol
-from daemon.assembly import hardware_spec
+from daemon.assembly import hardware_spec, source_name
 from daemon.loop import ControlLoop
 from daemon.protocol import ErrorCode, ProtocolError
 from daemon.records import FAULT_HINT, Mode, back_to_idle_hint
@@ -79,7 +79,8 @@ class Commands:
             "num_actuators": motors.num_actuators, "tau_max": float_list(motors.tau_max),
             "actuator_models": list(motors.actuator_models), "camera": config.camera.type,
             "motors": config.motors.type, "image_size": config.perception.size,
-            "scene": config.sim.scene if config.camera.type == "sim" else None,
+            "scene": config.sim.scene if config.camera.type == "sim" else None, "source": source_name(config),
+            "perception": dataclasses.asdict(config.perception),
             "protocol": protocol.PROTOCOL_VERSION, "version": _version(), "pid": os.getpid(),
         }
 

@@ -20,15 +20,17 @@ def target_mask(row: int = 4) -> np.ndarray:
     return mask
 
 
-def make_run(path, chamfers, target=None, images=True):
-    """A control-report directory whose cycles have these chamfers and whose images show ``target``."""
+def make_run(path, chamfers, target=None, images=True, source=None, perception=None):
+    """A control-report directory whose cycles have these chamfers and whose images show ``target``; source,
+    perception: the set-up it ran on (None: a run of a daemon that did not say)."""
     target = target_mask() if target is None else target
     cycles = [{"time": 0.1 * (k + 1), "index": k, "mode": "CONTROL", "chamfer": c, "torque": [0.0],
                "plan_ms": 1.0, "loss_before": 0.2, "loss_after": 0.1, "initialiser": "constant", "overruns": 0}
               for k, c in enumerate(chamfers)]
     shown = [ControlImage(0.1, target, target, None), ControlImage(0.2, target, target, target)] if images else []
-    setting = RunSetting(model_path="/m.pt", horizon=10, method="mixed", camera="sim", motors="sim", scene="rod", tau_max=(0.2,),
-                         rate_hz=30.0, image_size=target.shape[0], target_png=None, seconds_asked=1.0)
+    setting = RunSetting(model_path="/m.pt", horizon=10, method="mixed", camera="sim", motors="sim", scene="rod",
+                         tau_max=(0.2,), rate_hz=30.0, image_size=target.shape[0], target_png=None, seconds_asked=1.0,
+                         source=source, perception=perception)
     save_run(path, ControlRun(start=0.0, start_index=0, cycles=cycles, images=shown), setting)
     return path
 
@@ -80,6 +82,33 @@ def test_runs_toward_other_targets_or_sizes_are_refused_saying_why(tmp_path, cap
     assert main(["rate-report", str(blind), "--baseline", str(recording), "--out", str(tmp_path / "o")]) == 2
     assert "the run has no images, so its target is unknown" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_a_baseline_of_another_set_up_is_refused_and_a_short_one_noted(tmp_path, capsys):
+    """The runs' summary.json says what they ran on (the daemon's status): a recording of another scene, or
+    with other perception settings (another threshold: other images), is no baseline for them."""
+    import dataclasses
+
+    from model.config import PerceptionConfig
+    from model.recording_metadata import RecordingMetadata
+
+    recording = tmp_path / "rec"
+    write(recording, range(10), m=1, metadata=RecordingMetadata(source="rod", perception=PerceptionConfig()))
+    same = dataclasses.asdict(PerceptionConfig())
+    out = str(tmp_path / "o")
+    ok = make_run(tmp_path / "ok", [10.0], source="rod", perception=same)
+    assert main(["rate-report", str(ok), "--baseline", str(recording), "--out", out]) == 0
+    assert "note: the baseline holds 10 frames: th10 from so few random-torque frames is noisy" in \
+        capsys.readouterr().err
+    string = make_run(tmp_path / "string", [10.0], source="string", perception=same)
+    assert main(["rate-report", str(string), "--baseline", str(recording), "--out", out]) == 2
+    assert f"{recording}: recorded from rod, the runs from string" in capsys.readouterr().err
+    other = make_run(tmp_path / "other", [10.0], source="rod", perception={**same, "threshold": 60, "flow_scale": 2.0})
+    assert main(["rate-report", str(other), "--baseline", str(recording), "--out", out]) == 2
+    assert ("recorded with other perception settings than the runs' daemon had: threshold 105 (runs: 60), "
+            "flow_scale 8.0 (runs: 2.0)") in capsys.readouterr().err
+    assert main(["rate-report", str(ok), str(other), "--baseline", str(recording), "--out", out]) == 2
+    assert "other: run on another set-up" in capsys.readouterr().err
 
 
 FIGURE_KEYS = ["name", "frames", "rate_th10", "chamfer_median", "largest_shortfall", "shortfall_at_px"]

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING
 
 from drivers.errors import DnctlError
 
+SHORT_BASELINE_FRAMES = 1800  # a minute at 30 Hz; the paper's No Optimization recording has 10,800
+
 if TYPE_CHECKING:  # numpy is imported where it is used: `dnctl --help` stays quick
     import numpy as np
 
@@ -77,13 +79,27 @@ def compare(named: dict, baseline: np.ndarray) -> tuple[float, list[RunRate]]:
     return threshold, [RunRate(name, rate_figures(chamfers, baseline, threshold)) for name, chamfers in named.items()]
 
 
+def _one_setup(origins: dict) -> tuple:
+    """The runs' common (source, perception map), None where no run says; RateReportError where two differ
+    (a baseline can be of one set-up only)."""
+    source = perception = None
+    for run, (run_source, run_perception) in origins.items():
+        other_source = bool(run_source and source and run_source != source)
+        other_perception = None not in (run_perception, perception) and run_perception != perception
+        if other_source or other_perception:
+            raise RateReportError(f"{run}: run on another set-up (source or perception settings) than the runs "
+                                  "before it; report each set-up's runs apart")
+        source, perception = source or run_source, perception if perception is not None else run_perception
+    return source, perception
+
+
 def rate_report(args) -> int:
     import numpy as np
 
-    from tools.control_run import run_chamfers
+    from tools.control_run import run_chamfers, run_origin
     from tools.rate_metrics import recording_chamfers, within_tolerance
 
-    named, target = {}, None
+    named, target, origins = {}, None, {}
     for run in args.runs:
         run_dir = Path(run)
         name = run_dir.resolve().name
@@ -93,7 +109,13 @@ def rate_report(args) -> int:
         if target is not None and not np.array_equal(target, run_target):
             raise RateReportError(f"{run}: another target than {args.runs[0]}'s; report each target's runs apart")
         target = run_target
-    baseline = recording_chamfers(args.baseline, target)
+        origins[run] = run_origin(run_dir)
+    source, perception = _one_setup(origins)
+    baseline = recording_chamfers(args.baseline, target, source, perception)
+    if baseline.size < SHORT_BASELINE_FRAMES:
+        print(f"note: the baseline holds {baseline.size} frames: th10 from so few random-torque frames is "
+              f"noisy; the recording the model was trained on (minutes of frames) is the paper's baseline",
+              file=sys.stderr)
     threshold, rates = compare(named, baseline)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

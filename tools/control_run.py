@@ -16,7 +16,7 @@ import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Optional
 
 from drivers.errors import DnctlError
 from model.jsonable import as_json
@@ -196,7 +196,9 @@ def checked(run: ControlRun) -> ControlRun:
 class RunSetting:
     """What ran (summary.json): the model (path, horizon T, the planner's initialiser), the devices and
     scene, tau_max (Nm per actuator), the loop rate and image size S from the daemon's status; the target
-    PNG given (None: the run under way) and the seconds asked for."""
+    PNG given (None: the run under way) and the seconds asked for; the source of the frames and the
+    perception settings (a map), which a baseline recording must share (rate-report; None from an older
+    daemon or summary)."""
 
     model_path: str
     horizon: int
@@ -209,6 +211,8 @@ class RunSetting:
     image_size: int
     target_png: Optional[str]
     seconds_asked: float
+    source: Optional[str] = None
+    perception: Optional[Mapping[str, Any]] = field(default=None, hash=False)
 
     @classmethod
     def from_status(cls, status: StatusReply, target_png: Optional[str], seconds: float) -> "RunSetting":
@@ -219,7 +223,8 @@ class RunSetting:
         return cls(model_path=model.path, horizon=int(model.horizon), method=model.method,
                    camera=status.camera, motors=status.motors, scene=status.scene,
                    tau_max=status.tau_max, rate_hz=float(status.rate_hz),
-                   image_size=int(status.image_size), target_png=target_png, seconds_asked=float(seconds))
+                   image_size=int(status.image_size), target_png=target_png, seconds_asked=float(seconds),
+                   source=status.source, perception=status.perception)
 
 
 @dataclass(frozen=True)
@@ -347,6 +352,18 @@ def run_chamfers(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     if not all(np.array_equal(targets[0], t) for t in targets[1:]):
         raise ControlRunError(f"{run_dir}: the target changed during the run; report each target's runs apart")
     return np.array(chamfers), targets[0]
+
+
+def run_origin(run_dir: Path) -> tuple[Optional[str], Optional[dict]]:
+    """(source, perception settings as a map) of a control-report directory, from its summary.json; None
+    for what it does not say (a run of an older daemon or dnctl)."""
+    try:
+        document = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None, None
+    if not isinstance(document, dict):
+        return None, None
+    return document.get("source"), document.get("perception")
 
 
 def control_figure(path: Path, runs: list, tau_max, horizon: int, title: str) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from typing import Any, Mapping, Optional
 
 import numpy as np
 
@@ -97,8 +98,11 @@ def draw_rates(axis, grid: np.ndarray, curves: dict, reference: np.ndarray, thre
     axis.grid(alpha=0.3)
 
 
-def recording_chamfers(recordings, target: np.ndarray) -> np.ndarray:
-    """Every recorded frame's chamfer to ``target`` (the recordings pooled), with a progress bar."""
+def recording_chamfers(recordings, target: np.ndarray, source: Optional[str] = None,
+                       perception: Optional[Mapping[str, Any]] = None) -> np.ndarray:
+    """Every recorded frame's chamfer to ``target`` (the recordings pooled), with a progress bar.
+    source, perception: the runs' (tools.control_run.run_origin; None: not known); a recording of another
+    source or other perception settings is refused: its images are not comparable."""
     from tqdm import tqdm
 
     from model.dataset import open_dataset
@@ -109,6 +113,7 @@ def recording_chamfers(recordings, target: np.ndarray) -> np.ndarray:
         if dataset.binary.shape[1:] != target.shape:
             raise RecordingMismatch(f"{path}: its images are {dataset.binary.shape[1]} px, the runs' "
                                   f"{target.shape[0]} px: record with the daemon's perception settings")
+        _check_same_setup(path, dataset.metadata, source, perception)
     chamfers = []
     with tqdm(total=len(datasets), desc="baseline recordings", unit="recording", file=sys.stderr) as bar:
         for dataset in datasets:
@@ -118,3 +123,20 @@ def recording_chamfers(recordings, target: np.ndarray) -> np.ndarray:
     if not chamfers.size:
         raise RecordingMismatch("the baseline recordings hold no frame")
     return chamfers
+
+
+def _check_same_setup(path, metadata, source: Optional[str], perception: Optional[Mapping[str, Any]]) -> None:
+    from model.config import perception_differences, perception_from_table
+
+    if source and metadata.source and metadata.source != source:
+        raise RecordingMismatch(f"{path}: recorded from {metadata.source}, the runs from {source}: the baseline "
+                                "must be a recording of the runs' set-up")
+    if perception is None or metadata.perception is None:
+        return
+    runs = perception_from_table(perception)
+    differ = perception_differences(metadata.perception, runs)
+    if differ:
+        named = ", ".join(f"{name} {getattr(metadata.perception, name)!r} (runs: {getattr(runs, name)!r})"
+                          for name in differ)
+        raise RecordingMismatch(f"{path}: recorded with other perception settings than the runs' daemon had: "
+                                f"{named}; its images are not comparable to the runs'")

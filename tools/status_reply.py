@@ -56,7 +56,9 @@ class StatusReply:
     last once its dataset is closed, or None; recent_recordings: the last few closed
     (daemon.recording.RECENT_RECORDINGS), the last closed first. joint: the last joint reading (None in
     FAULT). diagnostics: ``camera`` and ``motors``, each its backend's own figures as a map, or None where
-    it has none. warnings: what needs a look, as of the daemon's last check. protocol: 1; version: dnctl's;
+    it has none. warnings: what needs a look, as of the daemon's last check. source: what the frames come
+    from, as a recording's metadata says it (the sim scene, "fake" or "hardware"); perception: the daemon's
+    ``[perception]`` settings as a map (both None from a daemon before them). protocol: 1; version: dnctl's;
     pid: the daemon's.
     """
 
@@ -94,6 +96,8 @@ class StatusReply:
     recent_recordings: tuple[RecordingResult, ...] = ()
     diagnostics: Optional[Mapping[str, Any]] = None
     warnings: tuple[str, ...] = ()
+    source: Optional[str] = None
+    perception: Optional[Mapping[str, Any]] = None
 
     @classmethod
     def from_wire(cls, result: Mapping[str, Any]) -> "StatusReply":
@@ -116,7 +120,8 @@ class StatusReply:
                 loop_commands=result.get("loop_commands"), steal_s=result.get("steal_s"),
                 recent_recordings=tuple(_nested(RecordingResult, entry, "recent_recordings")
                                         for entry in result.get("recent_recordings", ())),
-                diagnostics=result.get("diagnostics"), warnings=tuple(result.get("warnings", ())))
+                diagnostics=result.get("diagnostics"), warnings=tuple(result.get("warnings", ())),
+                source=result.get("source"), perception=result.get("perception"))
         except KeyError as missing:
             raise StatusReplyError(f"the daemon's status reply has no {missing}") from None
 
