@@ -83,6 +83,10 @@ def test_preview_writes_a_png(tmp_path, capsys):
     assert main(["dataset", "preview", str(tmp_path / "rec"), "--out", str(out), "--frames", "5"]) == 0
     image = cv2.imread(str(out))
     assert image is not None and image.shape[0] > 200 and image.shape[1] > 400
+    capsys.readouterr()
+    assert main(["dataset", "preview", str(tmp_path / "rec"), "--out", str(tmp_path / "sheet2")]) == 0
+    assert capsys.readouterr().out.startswith(f"wrote {tmp_path / 'sheet2.png'}: ")  # the name matplotlib gives it
+    assert (tmp_path / "sheet2.png").is_file() and not (tmp_path / "sheet2").exists()
 
 
 def test_perception_debug_strip(tmp_path, capsys):

@@ -105,6 +105,8 @@ def run_preview(args: argparse.Namespace) -> int:
     figure.suptitle(f"{Path(args.path).name}: {info.frames} frames, {info.duration_s:.1f} s, {info.gaps} gaps, "
                     f"{info.dropped} dropped, max|tau| {max(info.max_abs_tau):.3f} Nm", fontsize=9)
     out = Path(args.out)
+    if not out.suffix:  # matplotlib would add .png itself: say the name it writes
+        out = out.with_name(out.name + ".png")
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out)
     plt.close(figure)
