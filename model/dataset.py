@@ -396,7 +396,7 @@ class Integrity:
             parts.append(f"torn tail: {self.torn_bytes} bytes ({self.torn_records} partial or bad records) "
                          + ("cut off" if self.repaired else "ignored (not repaired)"))
         if self.corrupt_records:
-            parts.append(f"{len(self.corrupt_records)} corrupt records skipped (bad CRC) at "
+            parts.append(f"{len(self.corrupt_records)} corrupt records skipped (bad header or CRC) at "
                          f"{list(self.corrupt_records[:10])}")
         for repair in self.previous_repairs:
             parts.append(f"repaired on {repair.get('utc')}: cut {repair.get('torn_bytes')} torn bytes")
