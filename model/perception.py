@@ -26,6 +26,7 @@ Importable without torch; OpenCV is imported here because perception is useless 
 """
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from typing import Optional
 
@@ -410,6 +411,27 @@ def png_size(data: bytes, what: str = "target") -> tuple[int, int]:
     return width, height
 
 
+def _check_chunks(data: bytes, what: str) -> None:
+    """Every chunk whole and matching its CRC, up to IEND: what libpng would refuse, said here instead of on
+    the daemon's stderr (libpng prints its errors there) and naming the chunk."""
+    offset = len(PNG_SIGNATURE)
+    while True:
+        if offset + 12 > len(data):
+            raise PerceptionError(f"{what}: the PNG is truncated (it ends before its IEND chunk)")
+        length = int.from_bytes(data[offset:offset + 4], "big")
+        kind = data[offset + 4:offset + 8]
+        end = offset + 8 + length
+        if end + 4 > len(data):
+            raise PerceptionError(f"{what}: the PNG is truncated (it ends inside its {kind.decode('latin-1')} "
+                                  "chunk)")
+        if zlib.crc32(data[offset + 4:end]) != int.from_bytes(data[end:end + 4], "big"):
+            raise PerceptionError(f"{what}: the PNG is corrupt (its {kind.decode('latin-1')} chunk fails its "
+                                  "CRC check)")
+        if kind == b"IEND":
+            return
+        offset = end + 4
+
+
 def decode_png(data: bytes, what: str = "target") -> np.ndarray:
     """PNG bytes -> uint8 (H, W) grey or (H, W, 3) BGR, as set_target and `dnctl perception debug` read them.
 
@@ -419,6 +441,7 @@ def decode_png(data: bytes, what: str = "target") -> np.ndarray:
     """
     png_size(data, what)
     data = bytes(data)
+    _check_chunks(data, what)
     if data[24] > 8:  # IHDR bit depth: 16-bit is refused before it is decoded (1-8 are read)
         raise PerceptionError(f"{what}: expected an 8-bit PNG, this one has {data[24]} bits per sample")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)

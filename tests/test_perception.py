@@ -321,15 +321,31 @@ def corrupt_idat(data: bytes) -> bytes:
     return data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1:]
 
 
-@pytest.mark.parametrize("damage", [lambda d: d[:40], corrupt_idat], ids=["cut after its header", "corrupt body"])
-def test_a_png_with_a_good_header_but_a_bad_body_is_refused(damage):
-    # past the header checks: the decoder itself must fail, and say so in a sentence
+def with_fresh_crc(data: bytes, kind: bytes = b"IDAT") -> bytes:
+    """``data`` with the CRC of its first ``kind`` chunk recomputed: damage only the decoder can find."""
+    import zlib
+    start = data.index(kind) - 4
+    end = start + 8 + int.from_bytes(data[start:start + 4], "big")
+    return data[:end] + zlib.crc32(data[start + 4:end]).to_bytes(4, "big") + data[end + 4:]
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda d: d[:50], r"the PNG is truncated \(it ends inside its IDAT chunk\)$"),
+    (lambda d: d[:-12], r"the PNG is truncated \(it ends before its IEND chunk\)$"),
+    (corrupt_idat, r"the PNG is corrupt \(its IDAT chunk fails its CRC check\)$"),
+    (lambda d: with_fresh_crc(corrupt_idat(d)), r"could not be decoded \(truncated or corrupt\)$"),
+], ids=["cut after its header", "cut before IEND", "corrupt body", "corrupt body, CRC matching"])
+def test_a_png_with_a_good_header_but_a_bad_body_is_refused(damage, message, capfd):
+    # past the header checks: a sentence naming what is wrong, and nothing from libpng on stderr where the
+    # chunks give it away (the daemon's journal would get a bare "libpng error: ..." line)
     mask = np.zeros((64, 64), np.uint8)
     mask[20:40, 20:40] = 1
     ok, encoded = cv2.imencode(".png", mask * 255)
     assert ok
-    with pytest.raises(PerceptionError, match=r"could not be decoded \(truncated or corrupt\)$"):
+    with pytest.raises(PerceptionError, match=message):
         target_from_png(damage(encoded.tobytes()), Perception(PerceptionConfig()))
+    if "decoded" not in message:
+        assert "libpng" not in capfd.readouterr().err
 
 
 def with_claimed_size(png: bytes, width: int, height: int) -> bytes:
