@@ -64,8 +64,9 @@ class JointState:
 
     position: (M,) float64 rad, velocity: (M,) float64 rad/s, torque: (M,) float64 Nm (estimated from current),
     current_raw: (M,) int32 device units (2.69 mA for XM430), timestamp: seconds on the daemon's clock.
-    held: True when some motor's reply was lost in this read and its last values are repeated (a bus
-    tolerates a few lost replies before it faults): good enough to plan with, not a measurement to record.
+    held: True when some motor's reply was lost in this read and its last values are repeated, its position
+    advanced at its last velocity (a bus tolerates a few lost replies before it faults): good enough to plan
+    with, not a measurement to record.
     """
 
     position: np.ndarray

@@ -348,15 +348,20 @@ def test_a_connect_that_fails_half_way_still_turns_torque_off(emulator):
 def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
     with make_bus(emulator, max_consecutive_errors=3, watchdog_ms=0) as bus:  # the pauses must not trip one
         bus.activate()
-        good = bus.read()
-        assert not good.held
+        assert not bus.read().held
         bus.write([0.1, 0.1])
+        time.sleep(0.1)
+        good = bus.read()
+        assert abs(good.velocity[1]) > 0.05  # on its way: where it is when silent is not where it was
         emulator.inject(2, Fault("no_reply"))
         for k in range(2):  # tolerated: motor 2 holds its last values, motor 1 stays live
             time.sleep(0.05)
             state = bus.read()
             assert bus.health.stale == (False, True) and bus.health.consecutive_errors[1] == k + 1
-            assert state.position[1] == good.position[1] and state.position[0] != good.position[0]
+            assert state.velocity[1] == good.velocity[1] and state.position[0] != good.position[0]
+            # its joint moved on: the held position is where the last velocity took it since that reply
+            moved = good.velocity[1] * (state.timestamp - good.timestamp)
+            assert state.position[1] == pytest.approx(good.position[1] + moved, abs=1e-12)
             assert state.held  # so RECORD does not record it as a measurement
         with pytest.raises(MotorFault, match="no valid reply in 3 consecutive reads") as fault:
             bus.read()

@@ -17,7 +17,9 @@ goal still in RAM), torque on, Bus Watchdog armed at ``watchdog_ms`` (a dead dae
 that time). deactivate()/disconnect(): goal 0, torque off; the watchdog is left as it is (on a motor that
 missed the torque off it is the last stop).
 
-Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``) until
+Faults. A motor whose reply is missing or corrupt keeps its last good values (``health.stale``), its
+position advanced at its last velocity (the joint went on moving: the safety filter's position limits
+look at it), until
 ``max_consecutive_errors`` failed reads in a row, then MotorFault names it. A hardware error bit, or a
 tripped bus watchdog, or (with torque on) a motor whose Torque Enable or Bus Watchdog no longer reads
 what activate() wrote (it reset: RAM back at its defaults), is a MotorFault at once; an input voltage
@@ -178,6 +180,7 @@ class DynamixelMotorBus(MotorBus):
         self._voltage = np.zeros(m)
         self._temperature = np.zeros(m)
         self._stale = np.ones(m, dtype=bool)
+        self._good_at = np.full(m, np.nan)  # when each motor last answered (its held values are from then)
         self._read_once = np.zeros(m, dtype=bool)  # a good read since connect
         self._consecutive = np.zeros(m, dtype=np.int64)
         self._total_errors = np.zeros(m, dtype=np.int64)
@@ -353,9 +356,14 @@ class DynamixelMotorBus(MotorBus):
             replies = self._sync_read()
         self._check_errors(replies, hardware=hardware)
         model = self._torque_model
-        return JointState(position=position_to_rad(self._position_raw), velocity=velocity_to_rad_s(self._velocity_raw),
-                          torque=model.torque(self._current_raw), current_raw=self._current_raw, timestamp=timestamp,
-                          held=bool(self._stale.any()))  # a motor whose reply was lost keeps its last values
+        position, velocity = position_to_rad(self._position_raw), velocity_to_rad_s(self._velocity_raw)
+        held = bool(self._stale.any())
+        if held:  # a silent motor's joint moved on meanwhile: where its last velocity took it, not where it was
+            since = np.nan_to_num(timestamp - self._good_at) * self._stale
+            position = position + velocity * since
+        self._good_at[~self._stale] = timestamp
+        return JointState(position=position, velocity=velocity, torque=model.torque(self._current_raw),
+                          current_raw=self._current_raw, timestamp=timestamp, held=held)
 
     def _write(self, torque: np.ndarray) -> AppliedCommand:
         if self._fault is not None:
