@@ -10,7 +10,9 @@ chunks, spread evenly over the recording, are held out; a sample belongs to a ch
 t .. t+T all do, so no frame seen in training is the input or the target of a held-out sample. The held-out
 chunks alternate between the selection set (``validation_index``: its loss chooses the kept epoch and stops
 training early) and the test set (``test_index``: the reported figures, from chunks that chose nothing).
-With too few held-out chunks for both, all are selection and the figures say they are from it.
+With too few held-out chunks for both, all are selection and the figures say they are from it. ``dnctl train``
+holds out shorter chunks where the configured ones are too few for about ``validation_fraction`` with a test set
+(``TrainingData(shorten_chunks=True)``).
 
 Training is seeded (the shuffling of epoch e uses seed (seed, e)), stops early when the validation loss has
 not improved for ``patience`` epochs (the best epoch's weights are kept) or when ``max_minutes`` is spent
@@ -47,6 +49,10 @@ CHECKPOINT_FORMAT = "dnctl-train-checkpoint-1"
 # must not be divided by ~0.
 MIN_IMAGE_STD = 1e-2
 MIN_JOINT_STD = 1e-3
+# How far (a share of validation_fraction) the held-out share of the samples may be from validation_fraction
+# before `dnctl train` holds out shorter chunks than train.validation_chunk_s (0.15 of 15 %: 12.75 .. 17.25 %);
+# the shorter ones are chosen to come within a third of that (14.25 .. 15.75 %).
+SPLIT_TOLERANCE = 0.15
 
 
 class TrainingError(DnctlError, ValueError):
@@ -145,8 +151,9 @@ class TrainingData:
     selection set) and ``test_index`` (empty where there are too few held-out chunks for it): frame numbers t
     of the samples, int64. Made for ``config``'s horizon, beta (the loss target's blur), validation_fraction
     and validation_chunk_s (DATA_FIELDS); ``config`` is the one to train with, validation_chunk_s being the
-    chunk length used: with ``shorten_chunks``, recordings no longer than one chunk of the given length are cut
-    into shorter ones (about ten chunks of at least 4 (T + 1) frames) instead of being refused.
+    chunk length used: with ``shorten_chunks`` the given length is the longest, and shorter chunks (in steps of
+    0.1 s, of at least 4 (T + 1) frames) are held out where the given length would hold out a share of the
+    samples more than SPLIT_TOLERANCE (of it) away from validation_fraction, or no test set (``_fitting_chunk_s``).
     """
 
     def __init__(self, datasets: Sequence[Any], config: TrainConfig, paths: Optional[Sequence[str]] = None,
@@ -174,19 +181,19 @@ class TrainingData:
                                      .astype(np.float32) for d in datasets])
         self.command = np.concatenate([np.asarray(d.command, np.float32) for d in datasets])
         self.blurred = np.stack([blurred_target(mask, config.beta) for mask in self.binary]).astype(np.float16)
+        fraction = config.validation_fraction
+        if shorten_chunks:  # the configured length is the longest: shorter where the share needs it
+            validation_chunk_s = self._fitting_chunk_s(datasets, validation_chunk_s, horizon, fraction)
         chunks = self._chunks(datasets, self._chunk_frames(validation_chunk_s, horizon))
-        shorter = self._shorter_chunk_s(len(self.binary), horizon) if len(chunks) < 2 else None
-        if shorten_chunks and shorter is not None:  # one chunk in all: hold out shorter ones instead
-            validation_chunk_s = shorter
-            chunks = self._chunks(datasets, self._chunk_frames(validation_chunk_s, horizon))
         self.config = dataclasses.replace(config, validation_chunk_s=validation_chunk_s)
-        self.train_index, self.validation_index, self.test_index = self._split(chunks, horizon,
-                                                                               config.validation_fraction)
+        self.train_index, self.validation_index, self.test_index = self._split(chunks, horizon, fraction)
         if len(self.train_index) < 2 or len(self.validation_index) < 1:
             message = (f"too little data for T = {horizon}: {len(self.train_index)} training and "
                        f"{len(self.validation_index)} validation samples from {len(self.binary)} frames")
             if len(chunks) < 2:  # one chunk in all: none can be held out
-                message += self._one_chunk_hint(len(self.binary), validation_chunk_s, shorter)
+                fitting = self._fitting_chunk_s(datasets, validation_chunk_s, horizon, fraction)
+                message += self._one_chunk_hint(len(self.binary), validation_chunk_s,
+                                                fitting if fitting != validation_chunk_s else None)
             raise TrainingError(message)
 
     @property
@@ -196,13 +203,28 @@ class TrainingData:
     def _chunk_frames(self, chunk_s: float, horizon: int) -> int:
         return max(horizon + 2, int(round(chunk_s * self.facts.rate_hz)))
 
-    def _shorter_chunk_s(self, frames: int, horizon: int) -> Optional[float]:
-        """About ten chunks of at least 4 (T + 1) frames, in half seconds; None where even that leaves fewer
-        than two."""
-        rate = self.facts.rate_hz
-        seconds = frames / rate
-        shorter = math.ceil(2 * max(seconds / 10, 4 * (horizon + 1) / rate)) / 2
-        return shorter if 2 * shorter < seconds else None
+    def _fitting_chunk_s(self, datasets, chunk_s: float, horizon: int, fraction: float) -> float:
+        """``chunk_s`` where its split has a test set and holds out a share of the samples within SPLIT_TOLERANCE
+        of ``fraction``; else the longest of 0.1 s, 0.2 s, ... below it (chunks of at least 4 (T + 1) frames)
+        whose split has a test set and a share within a third of that, or, where none has, the one closest to
+        ``fraction`` among those with a test set (with none, at all)."""
+        floor = 4 * (horizon + 1)
+        candidates = [chunk_s] + [k / 10 for k in range(math.ceil(chunk_s * 10) - 1, 0, -1)]
+        best, best_key, seen = chunk_s, None, set()
+        for seconds in candidates:
+            frames = self._chunk_frames(seconds, horizon)
+            if frames in seen or (seen and frames < floor):
+                continue
+            train, validation, test = self._split(self._chunks(datasets, frames), horizon, fraction)
+            held = len(validation) + len(test)
+            error = abs(held / max(1, held + len(train)) - fraction)
+            if len(test) and error <= SPLIT_TOLERANCE * fraction / (3 if seen else 1):
+                return seconds
+            seen.add(frames)
+            key = (not len(test), error)
+            if best_key is None or key < best_key:
+                best, best_key = seconds, key
+        return best
 
     def _one_chunk_hint(self, frames: int, chunk_s: float, shorter: Optional[float]) -> str:
         """Why a recording of one validation chunk has no validation samples, and what to do."""

@@ -139,10 +139,40 @@ def test_a_recording_of_one_validation_chunk_is_refused_saying_why_and_what_to_d
     # 10 s at 30 Hz is one 20 s chunk: nothing can be held out
     with pytest.raises(TrainingError, match=r"0 validation samples from 300 frames: the recording \(10.0 s\) is "
                                             r"not longer than one validation chunk \(20 s\).*record longer or "
-                                            r"pass --validation-chunk-s 1 "):
+                                            r"pass --validation-chunk-s 0.8 "):
         TrainingData([pendulum_dataset(300)], TrainConfig(horizon=5))
-    data = TrainingData([pendulum_dataset(300)], TrainConfig(horizon=5, validation_chunk_s=1.0))  # the advice works
-    assert len(data.validation_index) > 0
+    data = TrainingData([pendulum_dataset(300)], TrainConfig(horizon=5, validation_chunk_s=0.8))  # the advice works
+    assert len(data.validation_index) > 0 and len(data.test_index) > 0
+
+
+def light_dataset(frames: int) -> ArrayDataset:
+    """``frames`` frames at 30 Hz of 8 x 8 images and random joint values: enough for the split, cheap at
+    10,800 frames."""
+    rng = np.random.default_rng(frames)
+    binary = np.zeros((frames, 8, 8), np.uint8)
+    binary[:, 2:5, 3:5] = 1
+    arrays = {"binary": binary, "flow": np.zeros((frames, 2, 8, 8), np.float16), "depth": None,
+              "timestamp": np.arange(frames) / 30.0, "frame_index": np.arange(frames)}
+    arrays.update({name: rng.normal(size=(frames, 1)) for name in ("position", "velocity", "joint_torque",
+                                                                     "command")})
+    return ArrayDataset(arrays, {"tau_max": [TAU_MAX], "rate_hz": 30.0, "scene": "pendulum"}, [(0, frames)])
+
+
+@pytest.mark.parametrize("frames", [570, 1170, 1350, 1800, 4800, 10800])
+def test_dnctl_train_holds_out_about_the_fraction_with_a_test_set_at_any_length(frames):
+    # 19, 39, 45, 60, 160 s, 6 minutes: with 20 s chunks 39 s held out 49 % and no test set, 160 s 12.5 %
+    data = TrainingData([light_dataset(frames)], TrainConfig(horizon=10), shorten_chunks=True)
+    held = len(data.validation_index) + len(data.test_index)
+    assert abs(held / (held + len(data.train_index)) - 0.15) <= 0.0225  # 12.75 .. 17.25 % (SPLIT_TOLERANCE)
+    assert len(data.test_index) > 0 and data.figures_set == "test"
+    windows = [_windows(part, 10) for part in (data.train_index, data.validation_index, data.test_index)]
+    assert not (windows[0] & windows[1] or windows[0] & windows[2] or windows[1] & windows[2])
+    if frames == 10800:  # the documented demo: split as ever, 18 chunks of 20 s, 3, 9 and 15 held out
+        assert data.config.validation_chunk_s == 20.0
+        assert np.array_equal(data.validation_index, np.r_[1800:2390, 9000:9590])
+        assert np.array_equal(data.test_index, np.arange(5400, 5990))
+    else:
+        assert data.config.validation_chunk_s < 20.0
 
 
 CONFIG = TrainConfig(horizon=5, epochs=4, batch_size=32, patience=10, threads=1, validation_chunk_s=5.0,

@@ -87,17 +87,20 @@ def _train_one_epoch(recording, out):
 
 
 def test_a_recording_of_one_default_chunk_trains_on_shorter_chunks_and_says_so(recording, tmp_path, capsys):
-    # 12 s is not longer than the default 20 s chunk: a first try must not need to know the setting
+    # 12 s is not longer than the default 20 s chunk: a first try must not need to know the setting. 0.9 s
+    # chunks: 14, 2 held out (15 % of the samples), one selection, one test
     out = tmp_path / "rod.pt"
     assert main(["train", str(recording), "--horizon", "5", "--out", str(out), "--epochs", "1", "--batch-size",
                  "16", "--threads", "1", "--quiet"]) == 0
-    err = capsys.readouterr().err
-    assert "not longer than one validation chunk (20 s" in err and "holding out chunks of 1.5 s instead" in err
-    assert load_model(out).metadata.training.config["validation_chunk_s"] == 1.5  # what was used, recorded
+    captured = capsys.readouterr()
+    assert ("12.0 s of recording are too few chunks of 20 s (train.validation_chunk_s) to hold out about 15% in a "
+            "selection and a test set: holding out chunks of 0.9 s instead") in captured.err
+    assert "246 training, 22 selection and 22 test samples" in captured.out
+    assert load_model(out).metadata.training.config["validation_chunk_s"] == 0.9  # what was used, recorded
     # asked for on the command line, the length is kept, and the refusal says what to pass
     assert main(["train", str(recording), "--horizon", "5", "--out", str(tmp_path / "other.pt"),
                  "--validation-chunk-s", "20", "--quiet"]) == 2
-    assert "pass --validation-chunk-s 1.5" in capsys.readouterr().err
+    assert "pass --validation-chunk-s 0.9" in capsys.readouterr().err
 
 
 def test_train_creates_the_directory_of_its_output(recording, tmp_path):

@@ -134,13 +134,15 @@ def run_train(args) -> int:
             # Said before the minutes of training: a live recording trains on its frames so far only, and
             # grows later (its hash changes, so --resume refuses it then).
             print(f"note: {path}: {integrity.describe()}; training on its {len(dataset)} frames", file=sys.stderr)
-    # A short recording (a first try) may be no longer than one chunk of the configured length: unless the
-    # length was asked for on this command line, shorter chunks are held out, and the user is told.
+    # A short recording (a first try) has too few chunks of the configured length to hold out about
+    # validation_fraction of it with a test set: unless the length was asked for on this command line, shorter
+    # chunks are held out, and the user is told.
     data = TrainingData(datasets, config, paths=args.datasets, shorten_chunks=args.validation_chunk_s is None)
     if data.config.validation_chunk_s != config.validation_chunk_s:
-        print(f"note: the recording is not longer than one validation chunk ({config.validation_chunk_s:g} s, "
-              f"train.validation_chunk_s): holding out chunks of {data.config.validation_chunk_s:g} s instead "
-              "(--validation-chunk-s sets it)", file=sys.stderr)
+        print(f"note: {len(data.binary) / data.facts.rate_hz:.1f} s of recording are too few chunks of "
+              f"{config.validation_chunk_s:g} s (train.validation_chunk_s) to hold out about "
+              f"{config.validation_fraction:.0%} in a selection and a test set: holding out chunks of "
+              f"{data.config.validation_chunk_s:g} s instead (--validation-chunk-s sets it)", file=sys.stderr)
         config = data.config
     spec = data.spec
     print(f"{len(data.binary)} frames from {len(datasets)} recording(s) ({data.facts.scene or 'hardware'}): "
