@@ -135,6 +135,44 @@ def dataset_identity(dataset, path: str) -> DatasetIdentity:
                            scene=recording_facts(dataset).scene)
 
 
+# What makes a frame that frame (frame_digests): its times, joint state, applied command and binary image.
+FRAME_FIELDS = ("timestamp", "state_timestamp", "command_timestamp", "position", "velocity", "joint_torque",
+                "command", "binary")
+
+
+def frame_digests(dataset) -> list[bytes]:
+    """One digest per frame of its FRAME_FIELDS (those the dataset has): two recordings with frames of equal
+    digests hold the same frames (a copy of a part of one is in the other)."""
+    columns = [np.ascontiguousarray(np.asarray(values).reshape(len(values), -1)) for values in
+               (getattr(dataset, name, None) for name in FRAME_FIELDS) if values is not None]
+    return [hashlib.blake2b(b"".join(column[row].tobytes() for column in columns), digest_size=16).digest()
+            for row in range(len(dataset.binary))]
+
+
+def _check_overlap(datasets, paths, horizon: int) -> None:
+    """TrainingError naming both recordings where one holds more than ``horizon`` frames of another (a part of
+    it copied, a recording cut short and given beside the whole): those frames would be trained on and held out
+    at once. Fewer than T + 1 frames make no sample in both."""
+    first_seen: dict[bytes, int] = {}
+    for number, dataset in enumerate(datasets):
+        digests = frame_digests(dataset)
+        shared: dict[int, list[int]] = {}
+        for row, digest in enumerate(digests):
+            other = first_seen.get(digest)
+            if other is not None and other != number:
+                shared.setdefault(other, []).append(row)
+        for other, rows in shared.items():
+            if len(rows) > horizon:
+                index = np.asarray(dataset.frame_index)[rows] if hasattr(dataset, "frame_index") else rows
+                raise TrainingError(f"{paths[number]} and {paths[other]} overlap: {len(rows)} of the "
+                                    f"{len(digests)} frames of {paths[number]} (frame_index {int(index[0])} .. "
+                                    f"{int(index[-1])}) are also in {paths[other]}: one holds a copy of (a part "
+                                    "of) the other, and those frames would be trained on and held out at once; "
+                                    "give each frame once")
+        for row, digest in enumerate(digests):
+            first_seen.setdefault(digest, number)
+
+
 # The TrainConfig fields TrainingData is made with: a config given to train() must agree with the data's in these.
 DATA_FIELDS = ("horizon", "beta", "validation_fraction", "validation_chunk_s")
 
@@ -173,6 +211,7 @@ class TrainingData:
                 raise TrainingError(f"{path} and {first_with[identity.sha256]} are the same recording: give each "
                                     "recording once")
             first_with[identity.sha256] = path
+        _check_overlap(datasets, paths, horizon)
         self.binary = np.concatenate([np.asarray(d.binary, np.uint8) for d in datasets])
         self.flow = np.concatenate([np.asarray(d.flow, np.float16) for d in datasets])
         depth = [d.depth for d in datasets]

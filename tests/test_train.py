@@ -295,6 +295,33 @@ def test_two_recordings_with_depth_and_two_actuators():
     assert result.metadata.channels == 4 and result.metadata.use_depth and result.metadata.tau_max == (TAU_MAX, 0.3)
 
 
+def _part(dataset: ArrayDataset, start: int, stop: int, path: str) -> ArrayDataset:
+    names = ("binary", "flow", "timestamp", "position", "velocity", "joint_torque", "command")
+    arrays = {name: getattr(dataset, name)[start:stop] for name in names}
+    arrays.update(depth=None, frame_index=np.arange(start, stop))
+    return ArrayDataset(arrays, {"tau_max": [TAU_MAX], "rate_hz": 30.0, "scene": "pendulum"},
+                        [(0, stop - start)], path=path)
+
+
+def test_a_recording_that_overlaps_another_is_refused_naming_both():
+    # a copy of the first 100 frames (a recording cut short) or of the middle, beside the whole: its frames
+    # would be trained on and held out at once, as with a whole copy
+    whole = pendulum_dataset(300)
+    whole.path = "rec"
+    for start, stop in ((0, 100), (120, 280)):
+        part = _part(whole, start, stop, "trunc")
+        for datasets, first in (([whole, part], "trunc"), ([part, whole], "rec")):
+            with pytest.raises(TrainingError, match=rf"{first} and {'rec' if first == 'trunc' else 'trunc'} "
+                                                    rf"overlap: {stop - start} of the"):
+                TrainingData(datasets, TrainConfig(horizon=5))
+    with pytest.raises(TrainingError, match=r"trunc and rec overlap: 100 of the 100 frames of trunc \(frame_index "
+                                            r"0 \.\. 99\) are also in rec: .*give each frame once"):
+        TrainingData([whole, _part(whole, 0, 100, "trunc")], TrainConfig(horizon=5))
+    # T frames in common make no sample in both; another recording of the rod trains beside it
+    TrainingData([whole, _part(whole, 0, 5, "few")], TrainConfig(horizon=5, validation_chunk_s=2.0))
+    TrainingData([whole, pendulum_dataset(300, seed=1)], TrainConfig(horizon=5, validation_chunk_s=2.0))
+
+
 def test_recordings_that_disagree_are_refused():
     other = pendulum_dataset(300)
     other.metadata = RecordingMetadata(tau_max=(0.3,), rate_hz=30.0)

@@ -181,6 +181,22 @@ def test_the_same_recording_twice_is_refused(recording, tmp_path, capsys):
     assert "are the same recording" in capsys.readouterr().err
 
 
+def test_a_copy_of_the_first_frames_of_a_recording_beside_it_is_refused(recording, tmp_path, capsys):
+    import shutil
+    trunc = tmp_path / "trunc"
+    shutil.copytree(recording, trunc)
+    (trunc / "closed.json").unlink()
+    record_bytes = open_dataset(recording).layout.record_bytes
+    with open(trunc / "frames.log", "r+b") as log:
+        log.truncate(200 * record_bytes)
+    assert len(open_dataset(trunc)) == 200
+    assert main(["train", str(recording), str(trunc), "-T", "5", "--out", str(tmp_path / "m.pt"), "--epochs", "1",
+                 "--batch-size", "16", "--threads", "1", "--quiet"]) == 2
+    assert (f"{trunc} and {recording} overlap: 200 of the 200 frames of {trunc} (frame_index 0 .. 199) are also "
+            f"in {recording}") in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists()
+
+
 def test_a_recording_with_a_nan_is_refused_naming_the_field_and_frame(recording):
     from model.config import TrainConfig
     from model.train import TrainingData, TrainingError
