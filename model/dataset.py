@@ -406,6 +406,40 @@ class Integrity:
         return "; ".join(parts) or "closed cleanly, intact"
 
 
+# The float fields of a record. A NaN or an infinity in one is written so (its CRC is valid): no reader repairs it,
+# `dnctl dataset info` names it and `dnctl train` refuses the recording.
+FLOAT_FIELDS = ("timestamp", "state_timestamp", "command_timestamp", "position", "velocity", "joint_torque",
+                "command", "flow", "depth")
+
+
+@dataclass(frozen=True)
+class NonFinite:
+    """A float field that holds a NaN or an infinity: in how many frames, the first one's frame_index."""
+
+    field: str
+    frames: int
+    first_frame_index: int
+
+    def describe(self) -> str:
+        return (f"{self.field} is not finite (NaN or inf) in {self.frames} frame(s), the first at frame_index "
+                f"{self.first_frame_index}")
+
+
+def non_finite(dataset) -> tuple[NonFinite, ...]:
+    """The FLOAT_FIELDS of ``dataset`` (those it has) that hold a NaN or an infinity, in FLOAT_FIELDS' order."""
+    found = []
+    for name in FLOAT_FIELDS:
+        values = getattr(dataset, name, None)
+        if values is None or len(values) == 0:
+            continue
+        finite = np.isfinite(np.asarray(values)).reshape(len(values), -1).all(axis=1)
+        if not finite.all():
+            row = int(np.argmin(finite))
+            index = getattr(dataset, "frame_index", None)
+            found.append(NonFinite(name, int((~finite).sum()), int(index[row]) if index is not None else row))
+    return tuple(found)
+
+
 @dataclass(frozen=True)
 class DatasetInfo:
     """Summary of a recording (``dnctl dataset info``). Torque figures are over the applied command, Nm;
@@ -432,12 +466,24 @@ class DatasetInfo:
     frames_planned: Optional[int] = None  # what the recording was started for (metadata), if it says
     metadata_problems: tuple[str, ...] = ()  # metadata values this version could not take (RecordingMetadata)
     closed: dict = field(default_factory=dict)  # closed.json as read ({}: none): to_dict()'s ``summary``
+    non_finite: tuple[NonFinite, ...] = ()  # float fields holding a NaN or an infinity (whole records, valid CRC)
+
+    def describe_integrity(self) -> str:
+        """Integrity.describe(), and the values no CRC checks: the float fields with a NaN or an infinity."""
+        text = self.integrity.describe()
+        if self.non_finite:
+            damaged = ", ".join(f"{n.field} ({n.frames} frame(s))" for n in self.non_finite)
+            text = (text.replace("closed cleanly, intact", "closed cleanly, every record whole")
+                    + f"; NaN or inf in {damaged}: `dnctl train` refuses the recording")
+        return text
 
     def to_dict(self) -> dict:
+        """As JSON takes it: non-finite figures (a duration from NaN timestamps) are None."""
+        from model.jsonable import as_json
         data = asdict(self)
-        data["integrity"]["description"] = self.integrity.describe()
+        data["integrity"]["description"] = self.describe_integrity()
         data["summary"] = data.pop("closed")  # the file as it is, whatever wrote it
-        return data
+        return as_json(data)
 
 
 class Dataset:
@@ -482,9 +528,11 @@ class Dataset:
         n, m = len(self), self.layout.num_actuators
         segments = self.segments()
         command = np.asarray(self.command)
+        rows = np.nonzero(np.isfinite(self.timestamp))[0]  # a NaN time is named (non_finite), not summed
+        times = np.asarray(self.timestamp)[rows]
         if n:
-            duration = float(self.timestamp[-1] - self.timestamp[0]) + (
-                float(np.median(np.diff(self.timestamp))) if n > 1 else 0.0)
+            duration = float(times[-1] - times[0]) + (float(np.median(np.diff(times))) if len(times) > 1 else 0.0) \
+                if len(times) else 0.0
             steps = [np.abs(np.diff(command[a:b], axis=0)) for a, b in segments if b - a > 1]
             dtau = np.max(np.concatenate(steps), axis=0) if steps else np.zeros(m)
             jumps = np.diff(self.frame_index)
@@ -495,7 +543,8 @@ class Dataset:
             stats = (np.zeros(m),) * 4
         dropped = (self.summary.dropped if self.summary is not None and "dropped" in self.closed
                    else int(self.dropped[-1] if n else 0))  # else the writer's own count, in the last record
-        rate = (n - 1) / float(self.timestamp[-1] - self.timestamp[0]) if n > 1 and duration > 0 else 0.0
+        rate = float(rows[-1] - rows[0]) / float(times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] \
+            else 0.0
         as_tuple = lambda a: tuple(round(float(v), 6) for v in a)  # noqa: E731
         return DatasetInfo(path=str(self.path), frames=n, duration_s=round(duration, 4), rate_hz=round(rate, 3),
                            segments=len(segments), gaps=max(0, len(segments) - 1), missing_frames=missing,
@@ -504,7 +553,8 @@ class Dataset:
                            mean_tau=as_tuple(stats[2]), std_tau=as_tuple(stats[3]),
                            source=self.metadata.source, integrity=self.integrity,
                            summary=self.summary, frames_planned=self.metadata.frames_planned,
-                           metadata_problems=self.metadata.problems, closed=dict(self.closed))
+                           metadata_problems=self.metadata.problems, closed=dict(self.closed),
+                           non_finite=non_finite(self))
 
 
 def _read_json(path: Path, what: str) -> Any:

@@ -40,6 +40,7 @@ import torch
 
 from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig, perception_differences
+from model.dataset import non_finite
 from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord, replace_refusal
 from model.net import DynamicsNet, NetSpec, Normalisation, image_losses, wrap_angle
 from model.perception import blurred_target
@@ -104,22 +105,13 @@ def recording_facts(dataset) -> RecordingFacts:
                           rate_hz=float(rate), perception=meta.perception or PerceptionConfig())
 
 
-FLOAT_FIELDS = ("position", "velocity", "joint_torque", "command", "flow", "depth")
-
-
 def _check_finite(dataset, path: str) -> None:
-    """TrainingError naming the field and the first frame where ``dataset`` holds a NaN or an infinity: one
-    would make every loss NaN, and the run would end with nothing learnt."""
-    for name in FLOAT_FIELDS:
-        values = getattr(dataset, name, None)
-        if values is None:
-            continue
-        finite = np.isfinite(np.asarray(values)).reshape(len(values), -1).all(axis=1)
-        if not finite.all():
-            row = int(np.argmin(finite))
-            raise TrainingError(f"{path}: {name} is not finite (NaN or inf) in {int((~finite).sum())} frame(s), "
-                                f"the first at frame_index {int(dataset.frame_index[row])}: the recording is "
-                                "damaged; train without it")
+    """TrainingError naming the field and the first frame where ``dataset`` holds a NaN or an infinity (any of
+    model.dataset.FLOAT_FIELDS, the timestamps too): one would make every loss NaN, and the run would end with
+    nothing learnt; a NaN time is a damaged record as much."""
+    damaged = non_finite(dataset)
+    if damaged:
+        raise TrainingError(f"{path}: {damaged[0].describe()}: the recording is damaged; train without it")
 
 
 def dataset_identity(dataset, path: str) -> DatasetIdentity:

@@ -6,9 +6,13 @@ import json
 import cv2
 import numpy as np
 
-from model.dataset import LOG_FILE, MAGIC, CloseSummary
+import dataclasses
+
+import pytest
+
+from model.dataset import LOG_FILE, MAGIC, CloseSummary, DatasetWriter, RecordLayout
 from model.recording_metadata import RecordingMetadata
-from tests.test_dataset import write
+from tests.test_dataset import S, make_record, write
 from tests.test_perception import camera_image
 from tools.cli import main
 
@@ -133,3 +137,38 @@ def test_info_reports_records_lost_after_a_clean_close(tmp_path, capsys):
     assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
     text = capsys.readouterr().out
     assert "8 of the records closed.json counts are missing from the log" in text and "intact" not in text
+
+
+def _strict_json(text: str):
+    def refuse(constant):
+        pytest.fail(f"not JSON: a bare {constant}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_info_names_nan_values_that_train_refuses_and_json_stays_json(tmp_path, capsys):
+    # whole records with a valid CRC, written with a NaN time (frame 3) and a NaN command (frames 4, 5)
+    writer = DatasetWriter(tmp_path / "rec", RecordLayout(num_actuators=2, size=S, use_depth=False),
+                           RecordingMetadata(source="rod", tau_max=(0.2, 0.2), rate_hz=30.0)).open()
+    for i in range(8):
+        record = make_record(i)
+        if i == 3:
+            record = dataclasses.replace(record, timestamp=float("nan"))
+        if i in (4, 5):
+            record = dataclasses.replace(record, command=np.array([np.nan, 0.0]))
+        writer.append(record, dropped=0)
+    writer.close(CloseSummary(dropped=0, gaps=0, error="", submitted=8))
+    assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
+    text = capsys.readouterr().out
+    assert "not finite    timestamp is not finite (NaN or inf) in 1 frame(s), the first at frame_index 3" in text
+    assert "not finite    command is not finite (NaN or inf) in 2 frame(s), the first at frame_index 4" in text
+    assert "intact" not in text and "NaN or inf in timestamp (1 frame(s)), command (2 frame(s))" in text
+    assert "duration 0.27 s   rate 30.00 Hz" in text  # from the finite times, 0 .. 7/30 s
+    assert main(["dataset", "info", str(tmp_path / "rec"), "--json"]) == 0
+    info = _strict_json(capsys.readouterr().out)
+    assert info["non_finite"] == [{"field": "timestamp", "frames": 1, "first_frame_index": 3},
+                                  {"field": "command", "frames": 2, "first_frame_index": 4}]
+    assert info["max_abs_tau"][0] is None and info["max_abs_tau"][1] == 0.06  # NaN is null
+    assert "dnctl train` refuses" in info["integrity"]["description"]
+    assert main(["train", str(tmp_path / "rec"), "--out", str(tmp_path / "m.pt")]) == 2
+    assert "timestamp is not finite (NaN or inf) in 1 frame(s), the first at frame_index 3" in \
+        capsys.readouterr().err

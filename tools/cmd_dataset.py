@@ -41,8 +41,10 @@ def _format_info(info) -> str:
         f"max |tau|     {values(info.max_abs_tau)} Nm",
         f"max |d tau|   {values(info.max_abs_dtau)} Nm/frame (within segments)",
         f"mean, std tau {values(info.mean_tau)} / {values(info.std_tau)} Nm",
-        f"integrity     {info.integrity.describe()}",
+        f"integrity     {info.describe_integrity()}",
     ]
+    for damaged in info.non_finite:
+        lines.append(f"not finite    {damaged.describe()} (`dnctl train` refuses the recording)")
     if info.summary is not None and info.summary.error:
         lines.append(f"writer error  {info.summary.error} (the recording ended there)")
     for problem in info.metadata_problems:
@@ -53,7 +55,7 @@ def _format_info(info) -> str:
 def run_info(args: argparse.Namespace) -> int:
     from model.dataset import open_dataset
     info = open_dataset(args.path, repair=not args.no_repair).info()
-    print(json.dumps(info.to_dict(), indent=1) if args.json else _format_info(info))
+    print(json.dumps(info.to_dict(), indent=1, allow_nan=False) if args.json else _format_info(info))
     return 0
 
 
