@@ -384,13 +384,16 @@ class Integrity:
     corrupt_records: tuple[int, ...]
     previous_repairs: tuple[dict, ...]
     missing_since_close: int = 0  # records closed.json counts that frames.log no longer holds
+    problems: tuple[str, ...] = ()  # side files (closed.json, background.npy) that cannot be read, and how read
 
     def describe(self) -> str:
         parts = []
         if self.live:
             parts.append("recording in progress (a writer holds the lock): read as is, nothing repaired")
         elif not self.closed_cleanly:
-            parts.append("not closed cleanly (the recorder was killed): read up to the last whole record"
+            why = ("its closed.json cannot be read" if any(CLOSED_FILE in problem for problem in self.problems)
+                   else "the recorder was killed")
+            parts.append(f"not closed cleanly ({why}): read up to the last whole record"
                          + ("" if self.torn_bytes else ", which ends the file"))
         if self.torn_bytes:
             parts.append(f"torn tail: {self.torn_bytes} bytes ({self.torn_records} partial or bad records) "
@@ -403,6 +406,7 @@ class Integrity:
         if self.missing_since_close:
             parts.append(f"{self.missing_since_close} of the records closed.json counts are missing from the "
                          "log (it was cut or damaged after the recording closed)")
+        parts.extend(self.problems)
         return "; ".join(parts) or "closed cleanly, intact"
 
 
@@ -633,9 +637,16 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     meta = _read_json(path / META_FILE, "metadata")
     layout = _layout_from_meta(meta, path)
     metadata = RecordingMetadata.from_json(meta.get("metadata", {}))  # never raises: problems are listed
-    closed = _read_json(path / CLOSED_FILE, "close record") if (path / CLOSED_FILE).exists() else {}
-    if not isinstance(closed, dict):
-        raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")
+    problems = []  # side files that cannot be read: the frames stay readable without them
+    closed = {}
+    if (path / CLOSED_FILE).exists():  # the writer closed; one that cannot be read says nothing of how
+        try:
+            closed = _read_json(path / CLOSED_FILE, "close record")
+            if not isinstance(closed, dict):
+                raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")
+        except DatasetError as error:
+            problems.append(f"{error}: read as not closed cleanly")
+            closed = {}
     try:
         summary = CloseSummary.from_json(closed)
     except (TypeError, ValueError) as error:  # the frames stay readable: only the owner's summary is lost
@@ -649,8 +660,10 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
         try:
             background = np.load(path / BACKGROUND_FILE, allow_pickle=False)
         except (OSError, ValueError, EOFError) as error:  # EOFError: an empty file
-            raise DatasetError(f"{path / BACKGROUND_FILE}: cannot read the background: {error or 'empty file'}") \
-                from None
+            problems.append(f"{path / BACKGROUND_FILE}: cannot read the background ({error or 'empty file'}): "
+                            "read without it (training does not use it; the frames hold the images made with it)")
+    for problem in problems:
+        _log.warning("%s", problem)
     log = path / LOG_FILE
     size = log.stat().st_size if log.exists() else 0
     rb = layout.record_bytes
@@ -671,7 +684,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     corrupt = tuple(int(i) for i in np.nonzero(~valid[:whole])[0])
     previous = tuple(repairs)
     repaired = False
-    live = lock is None and not closed
+    live = lock is None and not (path / CLOSED_FILE).exists()
     if repair and torn_bytes and lock is not None:
         records = raw = None  # unmap before truncating
         repaired = _cut_and_log(path, log, whole * rb, list(repairs), {
@@ -682,7 +695,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     missing = max(0, closed_frames - len(kept)) if isinstance(closed_frames, int) else 0
     integrity = Integrity(closed_cleanly=bool(closed), live=live, torn_bytes=torn_bytes,
                           torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,
-                          previous_repairs=previous, missing_since_close=missing)
+                          previous_repairs=previous, missing_since_close=missing, problems=tuple(problems))
     return Dataset(path, meta, metadata, layout, kept, integrity, closed, summary, background)
 
 

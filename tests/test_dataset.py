@@ -246,15 +246,6 @@ def test_open_reports_malformed_files_clearly(tmp_path):
     with pytest.raises(DatasetError, match="no valid record layout"):
         open_dataset(tmp_path / "rec")
     meta_path.write_text(json.dumps(meta))
-    for broken in (b"not numpy", b""):  # garbage, and an empty file (numpy raises EOFError for it)
-        (tmp_path / "rec" / "background.npy").write_bytes(broken)
-        with pytest.raises(DatasetError, match="cannot read the background"):
-            open_dataset(tmp_path / "rec")
-    (tmp_path / "rec" / "background.npy").unlink()
-    (tmp_path / "rec" / "closed.json").write_text('"done"')
-    with pytest.raises(DatasetError, match="closed.json: holds a str, not a JSON object"):
-        open_dataset(tmp_path / "rec")
-    (tmp_path / "rec" / "closed.json").unlink()
     (tmp_path / "rec" / "repairs.json").write_text('[{"utc": "x"}, 3]')
     with pytest.raises(DatasetError, match="repairs.json: not a JSON list of repair records"):
         open_dataset(tmp_path / "rec")
@@ -435,3 +426,27 @@ def test_close_summary_round_trips_and_old_close_records_still_read(tmp_path):
     (tmp_path / "bare" / "closed.json").write_text(json.dumps({"frames": 3, "dropped": "many"}))
     damaged = open_dataset(tmp_path / "bare")
     assert damaged.summary is None and len(damaged) == 3
+
+
+@pytest.mark.parametrize("closed", [b'{"frames": 8, "dro', b"", b'"done"'])
+def test_a_damaged_close_record_reads_as_not_closed_cleanly_and_names_the_file(tmp_path, closed):
+    # garbage, 0 bytes, no object: the frames do not depend on closed.json; a damaged one says nothing of the close
+    write(tmp_path / "rec", range(8))
+    (tmp_path / "rec" / "closed.json").write_bytes(closed)
+    ds = open_dataset(tmp_path / "rec")
+    assert len(ds) == 8 and ds.closed == {} and ds.summary is None
+    assert not ds.integrity.closed_cleanly and not ds.integrity.live
+    text = ds.integrity.describe()
+    assert "not closed cleanly (its closed.json cannot be read)" in text
+    assert "closed.json: " in text and "read as not closed cleanly" in text
+
+
+@pytest.mark.parametrize("cut", [b"not numpy", b"", None])
+def test_a_damaged_background_is_a_warning_and_the_frames_stay_readable(tmp_path, cut):
+    write(tmp_path / "rec", range(8), background=np.full((S, S), 30, np.uint8))
+    path = tmp_path / "rec" / "background.npy"
+    path.write_bytes(path.read_bytes()[:-40] if cut is None else cut)  # None: truncated
+    ds = open_dataset(tmp_path / "rec")
+    assert len(ds) == 8 and ds.background is None and ds.integrity.closed_cleanly
+    assert "background.npy: cannot read the background" in ds.integrity.describe()
+    assert "intact" not in ds.integrity.describe()

@@ -261,3 +261,24 @@ def test_training_on_a_recording_that_was_not_closed_says_so_first(recording, tm
     assert main(["train", str(recording), "--horizon", "5", "--out", str(tmp_path / "n.pt"), "--epochs", "1",
                  "--batch-size", "16", "--threads", "1", "--quiet"]) == 0
     assert "note: " + str(recording) not in capsys.readouterr().err  # an intact one is not mentioned
+
+
+def test_a_damaged_close_record_or_background_does_not_stop_info_or_train(recording, tmp_path, capsys):
+    # every record in frames.log is whole: closed.json (garbage) and background.npy (cut short) are side files
+    import shutil
+    damaged = tmp_path / "damaged"
+    shutil.copytree(recording, damaged)
+    (damaged / "closed.json").write_text("garbage")
+    background = damaged / "background.npy"
+    np.save(background, np.full((64, 64), 30, np.uint8))
+    background.write_bytes(background.read_bytes()[:1000])  # cut short, as by a full disk or a bad copy
+    assert main(["dataset", "info", str(damaged)]) == 0
+    text = capsys.readouterr().out
+    assert "frames        360" in text and "not closed cleanly (its closed.json cannot be read)" in text
+    assert f"{damaged / 'closed.json'}: cannot read the close record" in text
+    assert f"{damaged / 'background.npy'}: cannot read the background" in text and "intact" not in text
+    assert main(["train", str(damaged), "--horizon", "5", "--out", str(tmp_path / "m.pt"), "--epochs", "1",
+                 "--batch-size", "16", "--threads", "1", "--validation-chunk-s", "3", "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert "training on its 360 frames" in captured.err and "cannot read the background" in captured.err
+    assert (tmp_path / "m.pt").exists()

@@ -130,7 +130,8 @@ def run_train(args) -> int:
     datasets = [open_dataset(path) for path in args.datasets]
     for path, dataset in zip(args.datasets, datasets):
         integrity = dataset.integrity
-        if integrity.live or not integrity.closed_cleanly or integrity.corrupt_records or integrity.torn_bytes:
+        if (integrity.live or not integrity.closed_cleanly or integrity.corrupt_records or integrity.torn_bytes
+                or integrity.problems):
             # Said before the minutes of training: a live recording trains on its frames so far only, and
             # grows later (its hash changes, so --resume refuses it then).
             print(f"note: {path}: {integrity.describe()}; training on its {len(dataset)} frames", file=sys.stderr)
