@@ -652,9 +652,15 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     except (TypeError, ValueError) as error:  # the frames stay readable: only the owner's summary is lost
         _log.warning("%s: the close summary is not valid (%s); read without it", path / CLOSED_FILE, error)
         summary = None
-    repairs = _read_json(path / REPAIRS_FILE, "repair log") if (path / REPAIRS_FILE).exists() else []
-    if not isinstance(repairs, list) or not all(isinstance(entry, dict) for entry in repairs):
-        raise DatasetError(f"{path / REPAIRS_FILE}: not a JSON list of repair records")
+    repairs = []
+    if (path / REPAIRS_FILE).exists():
+        try:
+            repairs = _read_json(path / REPAIRS_FILE, "repair log")
+            if not isinstance(repairs, list) or not all(isinstance(entry, dict) for entry in repairs):
+                raise DatasetError(f"{path / REPAIRS_FILE}: not a JSON list of repair records")
+        except DatasetError as error:  # a cut must be logged before it is made: with no log, none is made
+            problems.append(f"{error}: read without it, and a torn tail is left as it is (not cut)")
+            repairs, repair = [], False
     background = None
     if (path / BACKGROUND_FILE).exists():
         try:

@@ -246,9 +246,24 @@ def test_open_reports_malformed_files_clearly(tmp_path):
     with pytest.raises(DatasetError, match="no valid record layout"):
         open_dataset(tmp_path / "rec")
     meta_path.write_text(json.dumps(meta))
-    (tmp_path / "rec" / "repairs.json").write_text('[{"utc": "x"}, 3]')
-    with pytest.raises(DatasetError, match="repairs.json: not a JSON list of repair records"):
-        open_dataset(tmp_path / "rec")
+
+
+@pytest.mark.parametrize("damage", ['[{"utc": "x"}, 3]', "", '{"utc'])
+def test_a_damaged_repair_log_leaves_the_frames_readable_and_cuts_nothing(tmp_path, damage):
+    """A cut is logged before it is made; with a log that cannot be read, a torn tail is read past, not cut."""
+    path = tmp_path / "rec"
+    write(path, range(10), close=False)._release()
+    log = path / LOG_FILE
+    with open(log, "ab") as handle:
+        handle.write(MAGIC + b"\x00" * 9)  # a torn record
+    size = log.stat().st_size
+    (path / "repairs.json").write_text(damage)
+    ds = open_dataset(path)
+    assert len(ds) == 10 and not ds.integrity.repaired and log.stat().st_size == size
+    problem, = ds.integrity.problems
+    assert problem.startswith(f"{path / 'repairs.json'}: ") and problem.endswith(
+        "read without it, and a torn tail is left as it is (not cut)")
+    assert (path / "repairs.json").read_text() == damage
 
 
 def test_from_parts_takes_percept_state_and_applied_command():
