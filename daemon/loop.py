@@ -26,9 +26,9 @@ simulated daemon does not burn a core while virtual time still advances one peri
 
 Faults: a DeviceError, an UnsafeCommand from the safety filter or any other exception in a cycle turns the
 torque off and enters FAULT with the reason published, and so does a device that cannot be opened at
-``open()``; ``reset_fault()`` reopens the devices, clears the faults the motors latch and reads the joints
-(one still beyond its position limit's margin keeps FAULT; RECORD and CONTROL are refused from IDLE for the
-same reason). ``close()``
+``open()``; ``reset_fault()`` reopens the devices and clears the faults the motors latch. From IDLE, RECORD
+and CONTROL are refused while a joint is further past its position limit than the margin (their first
+cycle would fault; IDLE shows the joints live and warns meanwhile). ``close()``
 (every way out: stop, signals, exceptions) ends any recording and leaves every device disconnected.
 
 Threads: every method that changes state runs on the control thread (through the Mailbox in the daemon,
@@ -57,7 +57,7 @@ from daemon.records import (
     FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
     ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, back_to_idle_hint,
 )
-from daemon.safety import PositionLimitExceeded, SafetyFilter, UnsafeCommand
+from daemon.safety import SafetyFilter, UnsafeCommand
 from daemon.status import LoopStatus, ModelInfo
 from daemon.timing_window import TimingWindow
 from drivers.base import Camera, Lifecycle, MotorBus
@@ -638,9 +638,8 @@ class ControlLoop:
         self.heartbeat.excuse(time.monotonic() + RESET_FAULT_MAX_S)
         try:
             at_normal_priority(self._reconnect)
-            self._require_joints_within_margin()
         except Exception as error:  # a device that still fails, or a driver's own bug: FAULT stays, with why
-            if not isinstance(error, (DeviceError, PositionLimitExceeded)):
+            if not isinstance(error, DeviceError):
                 log.exception("reset_fault: reconnecting the devices raised")
             self._fault = f"{type(error).__name__}: {error}"
             self._emit(Faulted(self._fault, type(error).__name__))
@@ -666,14 +665,6 @@ class ControlLoop:
         self._camera.activate()
         self._motors.connect()
         self._motors.clear_latched_faults()
-
-    def _require_joints_within_margin(self) -> None:
-        """After the reconnect, one read: a joint still further past its limit than the margin keeps FAULT
-        (RECORD and CONTROL would fault again at their first cycle), with where it is now."""
-        where = self._safety.position_limits.beyond_margin(self._motors.read().position)
-        if where is not None:
-            raise PositionLimitExceeded(f"not reset: {where}. Move it back into the range by hand, then "
-                                        "dnctl reset-fault again")
 
     def stall(self, seconds: float) -> None:
         """Test hook: block the control thread (real time) to exercise watchdogs and overrun counting."""

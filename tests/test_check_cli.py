@@ -88,7 +88,7 @@ def test_a_joint_outside_its_position_limits_is_a_warning_and_past_the_margin_a_
     assert code == 0 and "warn  motors    actuator 1 is at +1.074 rad, outside its position limits [-inf, " \
                          "+1.000] rad: RECORD and CONTROL send it only torque back into the range" in out
     code, out = check(capsys, *dynamixel(emulator.port, "motors.position_max_rad=[0.7]"))
-    assert code == 1 and "FAIL  motors    RECORD and CONTROL would fault at once: actuator 1 is at +1.074 rad, " \
+    assert code == 1 and "FAIL  motors    RECORD and CONTROL would be refused: actuator 1 is at +1.074 rad, " \
                          "more than 0.3 rad (motors.position_margin_rad) past its position limit +0.700 rad" in out
     code, out = check(capsys, *dynamixel(emulator.port))
     assert code == 0 and "position limits" not in out  # none configured

@@ -326,11 +326,12 @@ def test_a_joint_past_its_limit_gets_no_outward_torque_and_past_the_margin_fault
     assert all(r.torque.tolist() == [0.0, 0.02] for r in coasting)
 
 
-def test_after_a_limit_fault_status_shows_no_joints_and_reset_waits_for_the_joint_to_be_back():
+def test_after_a_limit_fault_status_shows_no_joints_and_from_idle_record_and_control_wait_for_the_joint():
     """The joint coasts on past its limit after the fault (the fake bus has no friction): status must not show
-    the reading from before the fault as if live, and reset_fault reads the joints and keeps FAULT, saying
-    where the joint is now, until it is moved back within the margin. From IDLE, record and control are
-    refused while a joint is out that far (their first cycle would fault), the recording never started."""
+    the reading from before the fault as if live. reset_fault goes to IDLE (torque off: the camera can be
+    used, and the joints are read and shown live while the joint is moved back by hand); while a joint is
+    further out than the margin, status warns, and record and control are refused (their first cycle would
+    fault), the recording never started."""
     from daemon.safety import PositionLimits
 
     limits = PositionLimits(low=np.array([-1.0, -1.0]), high=np.array([0.05, 1.0]), margin=0.1)
@@ -340,19 +341,22 @@ def test_after_a_limit_fault_status_shows_no_joints_and_reset_waits_for_the_join
         loop.set_target(TARGET)
         loop.run(cycles=120)
         assert loop.mode is Mode.FAULT and loop.status().state is None
-        assert loop.reset_fault() is Mode.FAULT
-        fault = loop.status().fault
-        assert fault.startswith("PositionLimitExceeded: not reset: actuator 0 is at +0.")
-        assert "reset-fault again" in fault and sink.kinds()[-1] == "fault"
-        motors._position[:], motors._velocity[:] = 0.12, 0.0  # moved back by hand: past the limit, within margin
+        motors._velocity[:] = 0.0  # stopped by hand, out where it coasted to
         assert loop.reset_fault() is Mode.IDLE and loop.status().fault is None
-        loop.run(cycles=2)
-        assert loop.status().state.position[0] == pytest.approx(0.12)
-
-        motors._position[0] = -1.2  # moved out again, torque off
         loop.run(cycles=31)  # the warnings are checked once a second
+        out = loop.status().state.position[0]
+        assert out > 0.15
         warning, = loop.status().warnings
         assert warning.startswith("actuator 0 is more than 0.1 rad") and "record and control are refused" in warning
+        with pytest.raises(ModeError, match=rf"control refused: actuator 0 is at \+{out:.3f} rad.*by hand first"):
+            loop.set_target(TARGET)  # control starts from IDLE this way too
+        motors._position[:] = 0.12  # moved back by hand: past the limit, within the margin
+        loop.run(cycles=31)
+        assert loop.status().state.position[0] == pytest.approx(0.12) and loop.status().warnings == ()
+
+        motors._position[0] = -1.2  # moved out again, torque off
+        loop.run(cycles=31)
+        warning, = loop.status().warnings
         motors._position[0] = -1.3
         loop.run(cycles=31)
         assert loop.status().warnings == (warning,)  # no live figure in it: it changes with the condition only

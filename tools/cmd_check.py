@@ -120,15 +120,13 @@ def motors_check(config, run: CheckRun) -> Iterator[Finding]:
 
 def _position_findings(limits, position) -> Iterator[Finding]:
     """Where the joints are against motors.position_min_rad/max_rad: outside, RECORD and CONTROL withhold
-    the outward torque; past the margin too, their first cycle faults."""
+    the outward torque; past the margin too, the daemon refuses them."""
     import numpy as np
 
-    from daemon.safety import PositionLimitExceeded
-
-    try:
-        limits.check_inside_margin(position)
-    except PositionLimitExceeded as error:
-        yield Finding(Level.FAIL, "motors", f"RECORD and CONTROL would fault at once: {error}")
+    where = limits.beyond_margin(position)
+    if where is not None:
+        yield Finding(Level.FAIL, "motors", f"RECORD and CONTROL would be refused: {where}. Move it back into "
+                                            "the range by hand")
         return
     for k in np.flatnonzero(limits.outside(position)):
         yield Finding(Level.WARN, "motors", f"actuator {k} is at {position[k]:+.3f} rad, outside its position limits "
