@@ -20,6 +20,7 @@ import math
 import os
 import warnings
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -308,11 +309,12 @@ def _check_archive(path: Path, shown: str) -> None:
     try:
         with zipfile.ZipFile(path) as archive:
             damaged = archive.testzip()
-    except (zipfile.BadZipFile, EOFError) as error:
-        raise ModelLoadError(f"{shown} is not a TorchScript model: its zip archive is incomplete or damaged "
-                             f"({error}; a truncated copy?)") from None
     except OSError as error:
         raise ModelLoadError(f"{shown} cannot be read: {error.strerror or error}") from None
+    except (zipfile.BadZipFile, EOFError, NotImplementedError, RuntimeError, ValueError, zlib.error) as error:
+        # RuntimeError: an encrypted entry; NotImplementedError: a compression torch never writes
+        raise ModelLoadError(f"{shown} is not a TorchScript model: its zip archive is incomplete or damaged "
+                             f"({error or type(error).__name__}; a truncated copy?)") from None
     if damaged is not None:
         raise ModelLoadError(f"{shown} is damaged: {damaged} inside it fails its CRC check (copy the model again)")
 

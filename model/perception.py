@@ -412,8 +412,10 @@ def png_size(data: bytes, what: str = "target") -> tuple[int, int]:
 
 
 def _check_chunks(data: bytes, what: str) -> None:
-    """Every chunk whole and matching its CRC, up to IEND: what libpng would refuse, said here instead of on
-    the daemon's stderr (libpng prints its errors there) and naming the chunk."""
+    """Every chunk whole, and every critical one (IHDR, PLTE, IDAT, IEND: an upper-case first letter)
+    matching its CRC, up to IEND: what libpng refuses, said here instead of on the daemon's stderr (libpng
+    prints its errors there) and naming the chunk. An ancillary chunk (text, gamma, ...) with a bad CRC is
+    left to libpng, which skips it with a warning, as every viewer does."""
     offset = len(PNG_SIGNATURE)
     while True:
         if offset + 12 > len(data):
@@ -424,7 +426,8 @@ def _check_chunks(data: bytes, what: str) -> None:
         if end + 4 > len(data):
             raise PerceptionError(f"{what}: the PNG is truncated (it ends inside its {kind.decode('latin-1')} "
                                   "chunk)")
-        if zlib.crc32(data[offset + 4:end]) != int.from_bytes(data[end:end + 4], "big"):
+        critical = kind[:1].isupper()
+        if critical and zlib.crc32(data[offset + 4:end]) != int.from_bytes(data[end:end + 4], "big"):
             raise PerceptionError(f"{what}: the PNG is corrupt (its {kind.decode('latin-1')} chunk fails its "
                                   "CRC check)")
         if kind == b"IEND":

@@ -188,6 +188,14 @@ def test_a_model_damaged_inside_its_weights_is_refused(exported, tmp_path):
     damaged.write_bytes(bytes(raw))
     with pytest.raises(ModelLoadError, match=rf"damaged\.pt is damaged: {entry.filename} inside it fails its CRC"):
         load_model(damaged)
+    odd = bytearray(path.read_bytes())
+    central = odd.index(b"PK\x01\x02")  # the first entry's central directory record: its compression method
+    odd[central + 10:central + 12] = (99).to_bytes(2, "little")  # one zipfile cannot read (NotImplementedError)
+    unsupported = tmp_path / "unsupported.pt"
+    unsupported.write_bytes(bytes(odd))
+    with pytest.raises(ModelLoadError, match=r"unsupported\.pt is not a TorchScript model: its zip archive is "
+                                             r"incomplete or damaged"):
+        load_model(unsupported)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(path.read_bytes()[:100_000])
     with pytest.raises(ModelLoadError, match=r"truncated\.pt is not a TorchScript model: its zip archive is "

@@ -357,6 +357,18 @@ def with_claimed_size(png: bytes, width: int, height: int) -> bytes:
     return png[:12] + bytes(header) + zlib.crc32(bytes(header)).to_bytes(4, "big") + png[33:]
 
 
+def test_an_ancillary_chunk_with_a_bad_crc_is_left_to_libpng_which_skips_it():
+    mask = np.zeros((64, 64), np.uint8)
+    mask[20:40, 20:40] = 1
+    ok, encoded = cv2.imencode(".png", mask * 255)
+    data = encoded.tobytes()
+    text = b"tEXtComment\x00hello"
+    chunk = (len(text) - 4).to_bytes(4, "big") + text + b"\x00\x00\x00\x00"  # a CRC of 0: wrong
+    at = data.index(b"IDAT") - 4
+    np.testing.assert_array_equal(target_from_png(data[:at] + chunk + data[at:], Perception(PerceptionConfig())),
+                                  mask)
+
+
 def test_a_camera_like_target_must_have_the_cameras_size_where_that_is_given():
     perception = Perception(PerceptionConfig())
     frame = np.full((480, 640, 3), 10, np.uint8)

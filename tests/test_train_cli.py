@@ -174,6 +174,19 @@ def test_an_output_path_holding_something_else_is_refused_before_training(record
     assert pipe.is_fifo() and notes.read_text() == "{}" and not (tmp_path / "m.pt").exists()
 
 
+def test_resuming_from_a_damaged_checkpoint_says_it_is_damaged(recording, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert _train_one_epoch(recording, out) == 0
+    checkpoint = tmp_path / "m.pt.ckpt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:2000])  # cut short, as by a full disk or a bad copy
+    capsys.readouterr()
+    assert main(["train", str(recording), "--horizon", "5", "--out", str(out), "--epochs", "2", "--batch-size",
+                 "16", "--threads", "1", "--validation-chunk-s", "3", "--quiet", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"the checkpoint {checkpoint} cannot be read (" in err and "a damaged or truncated file" in err
+    assert "Traceback" not in err
+
+
 def test_the_same_recording_twice_is_refused(recording, tmp_path, capsys):
     # its frames would be trained on and held out at once: the held-out figures would lie
     assert main(["train", str(recording), str(recording), "-T", "5", "--out", str(tmp_path / "m.pt"),

@@ -115,7 +115,10 @@ def run_train(args) -> int:
     if Path(args.out).is_dir():
         raise TrainingError(f"--out {args.out} is a directory: give the model's file name, e.g. "
                             f"{Path(args.out) / 'model.pt'}")
-    for option, path, kind in (("--out", args.out, "model"), ("the checkpoint", checkpoint, "checkpoint")):
+    outputs = [("--out", args.out, "model")]
+    if not (args.resume and Path(checkpoint).exists()):  # one to resume from is read first, and judged then
+        outputs.append(("the checkpoint", checkpoint, "checkpoint"))
+    for option, path, kind in outputs:
         refusal = replace_refusal(path, kind)
         if refusal:  # before the minutes of training, not at their end
             raise TrainingError(f"{option}: {refusal}")
