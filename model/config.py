@@ -81,6 +81,17 @@ def perception_differences(a: PerceptionConfig, b: PerceptionConfig) -> list[str
     return [f.name for f in dataclasses.fields(PerceptionConfig) if getattr(a, f.name) != getattr(b, f.name)]
 
 
+# The settings that make the binary image (crop, size, background, blur, threshold, morphology): the flow and
+# depth settings change other channels only, so recordings that differ in them alone have the same images.
+BINARY_IMAGE_FIELDS = ("roi", "size", "background", "background_rate", "curtain_level", "blur_kernel",
+                       "blur_sigma", "threshold", "closing_kernel", "opening_kernel")
+
+
+def binary_image_differences(a: PerceptionConfig, b: PerceptionConfig) -> list[str]:
+    """perception_differences of ``a`` and ``b`` among BINARY_IMAGE_FIELDS."""
+    return [name for name in perception_differences(a, b) if name in BINARY_IMAGE_FIELDS]
+
+
 PLANNER_METHODS = ("random", "constant", "shift", "mixed")
 SHIFT_NOISES = ("sequence", "element")
 RANDOM_DRAWS = ("walk", "element")

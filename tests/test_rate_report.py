@@ -103,10 +103,14 @@ def test_a_baseline_of_another_set_up_is_refused_and_a_short_one_noted(tmp_path,
     string = make_run(tmp_path / "string", [10.0], source="string", perception=same)
     assert main(["rate-report", str(string), "--baseline", str(recording), "--out", out]) == 2
     assert f"{recording}: recorded from rod, the runs from string" in capsys.readouterr().err
-    other = make_run(tmp_path / "other", [10.0], source="rod", perception={**same, "threshold": 60, "flow_scale": 2.0})
+    flow = make_run(tmp_path / "flow", [10.0], source="rod", perception={**same, "flow_scale": 2.0, "extra": 1})
+    assert main(["rate-report", str(ok), str(flow), "--baseline", str(recording), "--out", out]) == 0  # same images
+    capsys.readouterr()
+    other = make_run(tmp_path / "other", [10.0], source="rod", perception={**same, "threshold": 60, "flow_scale": 2.0,
+                                                                           "blur_kernel": 5})
     assert main(["rate-report", str(other), "--baseline", str(recording), "--out", out]) == 2
-    assert ("recorded with other perception settings than the runs' daemon had: threshold 105 (runs: 60), "
-            "flow_scale 8.0 (runs: 2.0)") in capsys.readouterr().err
+    assert ("recorded with other perception settings than the runs' daemon had: blur_kernel 3 (runs: 5), "
+            "threshold 105 (runs: 60); its binary images") in capsys.readouterr().err
     assert main(["rate-report", str(ok), str(other), "--baseline", str(recording), "--out", out]) == 2
     assert "other: run on another set-up" in capsys.readouterr().err
 

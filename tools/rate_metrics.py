@@ -126,7 +126,7 @@ def recording_chamfers(recordings, target: np.ndarray, source: Optional[str] = N
 
 
 def _check_same_setup(path, metadata, source: Optional[str], perception: Optional[Mapping[str, Any]]) -> None:
-    from model.config import perception_differences, perception_from_table
+    from model.config import binary_image_differences, perception_from_table
 
     if source and metadata.source and metadata.source != source:
         raise RecordingMismatch(f"{path}: recorded from {metadata.source}, the runs from {source}: the baseline "
@@ -134,9 +134,9 @@ def _check_same_setup(path, metadata, source: Optional[str], perception: Optiona
     if perception is None or metadata.perception is None:
         return
     runs = perception_from_table(perception)
-    differ = perception_differences(metadata.perception, runs)
+    differ = binary_image_differences(metadata.perception, runs)  # the chamfer sees the binary images only
     if differ:
         named = ", ".join(f"{name} {getattr(metadata.perception, name)!r} (runs: {getattr(runs, name)!r})"
                           for name in differ)
         raise RecordingMismatch(f"{path}: recorded with other perception settings than the runs' daemon had: "
-                                f"{named}; its images are not comparable to the runs'")
+                                f"{named}; its binary images are not comparable to the runs'")
