@@ -181,6 +181,7 @@ class DynamixelMotorBus(MotorBus):
         self._temperature = np.zeros(m)
         self._stale = np.ones(m, dtype=bool)
         self._good_at = np.full(m, np.nan)  # when each motor last answered (its held values are from then)
+        self._read_at = np.nan  # when the last sync read went out
         self._read_once = np.zeros(m, dtype=bool)  # a good read since connect
         self._consecutive = np.zeros(m, dtype=np.int64)
         self._total_errors = np.zeros(m, dtype=np.int64)
@@ -352,8 +353,8 @@ class DynamixelMotorBus(MotorBus):
         if self._port is None:  # let go after a lost adapter (_deactivate): nothing to read until connect()
             raise self._fault or DeviceConnectionError(f"motor bus {self._config.port}: the port is closed")
         with self._lock, self._port_errors("read"):
-            timestamp = self._clock()
             replies = self._sync_read()
+        timestamp = self._read_at
         self._check_errors(replies, hardware=hardware)
         model = self._torque_model
         position, velocity = position_to_rad(self._position_raw), velocity_to_rad_s(self._velocity_raw)
@@ -361,7 +362,6 @@ class DynamixelMotorBus(MotorBus):
         if held:  # a silent motor's joint moved on meanwhile: where its last velocity took it, not where it was
             since = np.nan_to_num(timestamp - self._good_at) * self._stale
             position = position + velocity * since
-        self._good_at[~self._stale] = timestamp
         return JointState(position=position, velocity=velocity, torque=model.torque(self._current_raw),
                           current_raw=self._current_raw, timestamp=timestamp, held=held)
 
@@ -400,6 +400,7 @@ class DynamixelMotorBus(MotorBus):
         sdk, port, packet = self._sdk, self._port, self._packet
         length = self._layout.length
         self._transactions += 1
+        self._read_at = self._clock()  # the time of the values the good replies carry
         result = packet.syncReadTx(port, ct.INDIRECT_DATA_1, length, list(self._ids), len(self._ids), False)
         if result != COMM_SUCCESS:
             port.is_using = False
@@ -453,6 +454,7 @@ class DynamixelMotorBus(MotorBus):
             self._voltage[k] = voltage_to_volts(voltage)
             self._temperature[k] = float(temperature_to_celsius(temperature))
             self._stale[k] = False
+            self._good_at[k] = self._read_at
             self._read_once[k] = True
             self._consecutive[k] = 0
             self._hardware_status[k] = status
