@@ -25,7 +25,7 @@ SILENCE_S = 5.0  # a cycle comes every period in every mode: this long without o
 def register(subparsers, common) -> None:
     help_text = ("follow a CONTROL run through telemetry; write its figure (current and predicted images, "
                  "chamfer, torque), its cycles and a summary")
-    parser = subparsers.add_parser("control-report", parents=[common], help=help_text, description=help_text)
+    parser = subparsers.add_parser("control-report", parents=[common], help=help_text)
     parser.add_argument("--out", required=True, metavar="DIR", help="where control.png, cycles.jsonl, "
                         "images.npz and summary.json go")
     parser.add_argument("--seconds", type=positive_float, default=20.0,

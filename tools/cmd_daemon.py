@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 
 def register(subparsers, common) -> None:
     def add(name, function, help_text):
-        parser = subparsers.add_parser(name, parents=[common], help=help_text, description=help_text)
+        parser = subparsers.add_parser(name, parents=[common], help=help_text)
         parser.set_defaults(run=function)
         return parser
 

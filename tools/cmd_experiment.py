@@ -59,7 +59,7 @@ def register(subparsers, common) -> None:
 
     help_text = ("the paper's control experiments through the daemon (hardware or sim): episodes from rest "
                  "per model and initialiser against No Optimization; Rate(th) curves")
-    parser = subparsers.add_parser("experiment", parents=[common], help=help_text, description=help_text)
+    parser = subparsers.add_parser("experiment", parents=[common], help=help_text)
     parser.add_argument("--target", required=True, metavar="T.png", help="the target image (as set-target takes)")
     parser.add_argument("--models", required=True, metavar="M.pt,...", help="exported models, comma-separated "
                         "(one per horizon T)")

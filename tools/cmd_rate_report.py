@@ -45,7 +45,7 @@ class RunRate:
 def register(subparsers, common) -> None:
     help_text = ("Rate(th) curves of control runs (dnctl control-report directories) against a recording of "
                  "random torque, the paper's No Optimization")
-    parser = subparsers.add_parser("rate-report", parents=[common], help=help_text, description=help_text)
+    parser = subparsers.add_parser("rate-report", parents=[common], help=help_text)
     parser.add_argument("runs", nargs="+", metavar="RUN", help="dnctl control-report output directories")
     parser.add_argument("--baseline", action="append", required=True, metavar="RECORDING",
                         help="a recording of the same set-up (repeatable: their frames are pooled)")
