@@ -246,9 +246,10 @@ def load_model(path: str | Path, expect: Optional[HardwareSpec] = None) -> Loade
     metadata (sizes, a finite output on a zero input) before it is returned.
     """
     module, metadata = _load(path)
+    shown = shortened(str(path), MAX_PATH_SHOWN)
     if expect is not None:
-        metadata.check(expect, str(path))
-    _self_check(module, metadata, str(path))
+        metadata.check(expect, shown)
+    _self_check(module, metadata, shown)
     return LoadedModel(module=module, metadata=metadata, path=str(path))
 
 
