@@ -80,7 +80,7 @@ class Commands:
             "actuator_models": list(motors.actuator_models), "camera": config.camera.type,
             "motors": config.motors.type, "image_size": config.perception.size,
             "scene": config.sim.scene if config.camera.type == "sim" else None, "source": source_name(config),
-            "perception": dataclasses.asdict(config.perception),
+            "perception": dataclasses.asdict(config.perception), "max_message_bytes": config.daemon.max_message_bytes,
             "protocol": protocol.PROTOCOL_VERSION, "version": _version(), "pid": os.getpid(),
         }
 

@@ -287,3 +287,29 @@ def test_an_unanswered_curve_client_is_told_its_key_may_be_refused(tmp_path):
         assert message.startswith(f"no dnctl daemon answers at tcp://127.0.0.1:{port}"), message
         assert ("if one runs there, it may have refused this client's CURVE key (not in its "
                 "daemon.curve_clients_dir)" in message) is refused, message
+
+
+def test_a_large_request_the_daemon_dropped_for_its_size_is_told_so_at_once(tmp_path):
+    # This client's limit (256 MiB) lets a 2 MiB request go; the daemon's (1 MiB) drops it unread. Instead of
+    # retrying and then blaming a stalled daemon, the client asks the daemon's status for its limit.
+    from daemon.protocol import COMMANDS
+    from daemon.server import CommandServer
+
+    context, endpoint, socket = stand_in_daemon(tmp_path)
+    socket.close(linger=0)
+    socket = context.socket(zmq.REP)
+    socket.setsockopt(zmq.MAXMSGSIZE, 2**20)
+    socket.bind(endpoint)
+    answers = {name: (lambda args: {"max_message_bytes": 2**20}) for name in COMMANDS}  # status is what is asked
+    server = CommandServer(socket, answers, COMMANDS, ()).start()
+    client = Client(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/t.sock"), context=context,
+                    timeout_s=0.5, attempts=3, max_message_bytes=256 * 2**20)
+    try:
+        with pytest.raises(RequestTooLarge, match=r"answers, but dropped this 2\.0 MiB request unread: its "
+                                                  r"daemon\.max_message_bytes is 1\.0 MiB"):
+            client.request(b"\0" * (2 * 2**20))
+        assert client.retries == 0  # a retry could not have helped
+    finally:
+        client.close()
+        server.stop()
+        context.term()

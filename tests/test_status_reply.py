@@ -38,7 +38,8 @@ def wire_status(**changes) -> dict:
             "actuator_models": ["XM430-W350"], "camera": "sim", "motors": "sim", "scene": "rod", "image_size": 64,
             "has_background": False, "target": False, "model": None, "recording": None, "last_recording": None,
             "recent_recordings": [], "joint": joint_map(), "diagnostics": {"camera": None, "motors": None},
-            "warnings": [], "source": "rod", "perception": {"size": 64, "threshold": 105}, "protocol": 1,
+            "warnings": [], "source": "rod", "perception": {"size": 64, "threshold": 105}, "max_message_bytes": 4194304,
+            "protocol": 1,
             "version": "0.1.0", "pid": 4242, **changes}
 
 

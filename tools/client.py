@@ -50,6 +50,12 @@ class CommandFailed(DnctlError):
         self.message = message
 
 
+# A request this large that goes unanswered may have been over the daemon's daemon.max_message_bytes (this
+# client's may be higher): it asks the daemon's status, within PROBE_TIMEOUT_S, for the limit.
+PROBE_ABOVE_BYTES = 64 * 1024
+PROBE_TIMEOUT_S = 2.0
+
+
 def _size(count: int) -> str:
     return f"{count / 2**20:.1f} MiB" if count >= 2**20 else f"{count / 1024:.0f} KiB"
 
@@ -196,9 +202,28 @@ class Client:
                 self._reset()  # interrupted (Ctrl-C) between send and reply: the next call needs a new socket
                 raise
             self._reset()  # a REQ socket that lost its reply cannot send again: make a new one
+            if attempt == 0 and len(data) > PROBE_ABOVE_BYTES:
+                self._refuse_if_over_the_daemons_limit(len(data))
             if attempt + 1 < self._attempts:
                 self.retries += 1
         raise self._unavailable(f"no reply after {self._attempts} attempts of {timeout_ms / 1000:g} s", len(data))
+
+    def _refuse_if_over_the_daemons_limit(self, size: int) -> None:
+        """A large request went unanswered: ask the daemon's own limit (status, on a fresh socket) and raise
+        RequestTooLarge where the request was over it (ZeroMQ dropped it unread: retrying cannot help)."""
+        socket = self._open()
+        try:
+            socket.send(protocol.encode_request("status", {}, request_id=0))
+            if not socket.poll(int(1000 * PROBE_TIMEOUT_S), zmq.POLLIN):
+                return  # stalled, gone, or a CURVE key refused: the usual message says so
+            reply = protocol.decode_reply(socket.recv())
+        finally:
+            socket.close(linger=0)
+        limit = reply.result.get("max_message_bytes") if reply.ok else None
+        if isinstance(limit, int) and size > limit:
+            raise RequestTooLarge(f"the daemon at {self.endpoints.command} answers, but dropped this {_size(size)} "
+                                  f"request unread: its daemon.max_message_bytes is {_size(limit)}. Send a smaller "
+                                  "PNG, or raise the limit in the daemon's config and restart it")
 
     def call(self, cmd: str, **args) -> dict:
         """Run ``cmd`` with ``args``; the reply's result map, or CommandFailed / DaemonUnavailable."""

@@ -58,8 +58,8 @@ class StatusReply:
     FAULT). diagnostics: ``camera`` and ``motors``, each its backend's own figures as a map, or None where
     it has none. warnings: what needs a look, as of the daemon's last check. source: what the frames come
     from, as a recording's metadata says it (the sim scene, "fake" or "hardware"); perception: the daemon's
-    ``[perception]`` settings as a map (both None from a daemon before them). protocol: 1; version: dnctl's;
-    pid: the daemon's.
+    ``[perception]`` settings as a map; max_message_bytes: its daemon.max_message_bytes (each None from a
+    daemon before them). protocol: 1; version: dnctl's; pid: the daemon's.
     """
 
     mode: Mode
@@ -98,6 +98,7 @@ class StatusReply:
     warnings: tuple[str, ...] = ()
     source: Optional[str] = None
     perception: Optional[Mapping[str, Any]] = None
+    max_message_bytes: Optional[int] = None
 
     @classmethod
     def from_wire(cls, result: Mapping[str, Any]) -> "StatusReply":
@@ -121,7 +122,8 @@ class StatusReply:
                 recent_recordings=tuple(_nested(RecordingResult, entry, "recent_recordings")
                                         for entry in result.get("recent_recordings", ())),
                 diagnostics=result.get("diagnostics"), warnings=tuple(result.get("warnings", ())),
-                source=result.get("source"), perception=result.get("perception"))
+                source=result.get("source"), perception=result.get("perception"),
+                max_message_bytes=result.get("max_message_bytes"))
         except KeyError as missing:
             raise StatusReplyError(f"the daemon's status reply has no {missing}") from None
 
