@@ -32,14 +32,20 @@ def test_read_prints_si_states_and_reboot_clears_a_hardware_error(emulator, caps
     common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--ids", "3", "7",
               "--set", "motors.latency_timer_ms=16"]
     assert main(["motors", "read", *common, "--count", "2", "--rate", "50", "--json"]) == 0
-    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    captured = capsys.readouterr()
+    rows = [json.loads(line) for line in captured.out.splitlines()]
+    # what connecting writes into a factory motor is said, EEPROM included (once: the next read finds it set)
+    assert "set for dnctl (as at every daemon start): motor 3 Operating Mode 3 -> 0" in captured.err
+    assert "set for dnctl (as at every daemon start): motor 7 Current Limit" in captured.err
     assert len(rows) == 4 and [row["id"] for row in rows] == [3, 7, 3, 7]
     assert rows[1]["position_rad"] == pytest.approx(3.14159265 / 2) and rows[1]["velocity_rad_s"] < 0
     assert rows[1]["voltage_v"] == pytest.approx(12.0)
     emulator.set_hardware_error(3, HardwareError.OVERLOAD)
     # a latched error is shown, not a stop: an overheated motor can be watched cooling down (torque stays off)
     assert main(["motors", "read", *common, "--count", "3", "--rate", "50", "--json"]) == 0
-    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    captured = capsys.readouterr()
+    assert "set for dnctl" not in captured.err
+    rows = [json.loads(line) for line in captured.out.splitlines()]
     errors = [row["hardware_error"] for row in rows if row["id"] == 3]
     assert len(errors) == 3 and all(error.startswith("overload") for error in errors)
     assert {row["hardware_error"] for row in rows if row["id"] == 7} == {""}

@@ -48,11 +48,16 @@ def motors_scan(args) -> int:
     return 0
 
 
+def _report(line: str) -> None:
+    print(line, file=sys.stderr)
+
+
 def motors_read(args) -> int:
     from drivers.dynamixel.bus import DynamixelMotorBus
+    from drivers.dynamixel.diagnostics import connect_reporting
 
     bus = DynamixelMotorBus(_motors_config(args), clock=time.monotonic)
-    bus.connect()
+    connect_reporting(bus, _report)
     try:
         print(f"{bus.num_actuators} motor(s) {list(bus.ids)}: {', '.join(bus.actuator_models)}; torque off",
               file=sys.stderr)
@@ -74,12 +79,13 @@ def motors_hold(args) -> int:
 
     from daemon.safety import PositionLimits
     from drivers.dynamixel.bus import DynamixelMotorBus
+    from drivers.dynamixel.diagnostics import connect_reporting
     from drivers.dynamixel.units import CURRENT_UNIT_A
 
     config = _motors_config(args).for_ids([args.id])
     limits = PositionLimits.from_config(config, 1)
     bus = DynamixelMotorBus(config, clock=time.monotonic)
-    bus.connect()
+    connect_reporting(bus, _report)
     try:
         low, high = bus.torque_model.command_range
         units = int(np.clip(args.units, low[0], high[0]))  # within tau_max: the motor's Current Limit is that too
@@ -155,7 +161,8 @@ def motors_zero(args) -> int:
     def rad(counts: int) -> str:
         return f"{float(position_to_rad(counts)):+.3f} rad"
 
-    plan, after = zero_joint(_motors_config(args), args.id, write=args.write, force=args.force)
+    plan, after = zero_joint(_motors_config(args), args.id, write=args.write, force=args.force,
+                             report=_report)
     print(f"motor {plan.motor_id}: Present Position {plan.present} counts ({rad(plan.present)}) with Homing Offset "
           f"{plan.homing_offset}")
     print(f"Homing Offset {plan.new_offset} makes this pose read 0 after every power-on; the count then starts "
@@ -183,7 +190,7 @@ def motors_reboot(args) -> int:
     from drivers.dynamixel.diagnostics import reboot
 
     config = _motors_config(args)
-    reboot(config)
+    reboot(config, report=_report)
     print(f"rebooted motor(s) {list(config.ids)} on {config.port}: hardware errors cleared, torque off")
     return 0
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import errno
 import time
 from dataclasses import dataclass
-from typing import Iterable, Optional, Sequence
+from typing import Callable, Iterable, Optional, Sequence
 
 from drivers.config import XM430_RATES, MotorsConfig
 from drivers.dynamixel import control_table as ct
@@ -73,11 +73,21 @@ def scan(port: str, baudrates: Iterable[int] = (1_000_000,), latency_timer_ms: f
     return found
 
 
-def reboot(config: MotorsConfig, ids: Optional[Sequence[int]] = None) -> None:
-    """Connect to the bus of ``config`` (torque off), REBOOT ``ids`` (default: all configured), wait for them
-    to answer again, disconnect. Clears latched hardware errors once their cause is fixed."""
-    bus = DynamixelMotorBus(config.for_ids(ids) if ids else config, clock=time.monotonic)
+def connect_reporting(bus: DynamixelMotorBus, report: Optional[Callable[[str], None]]) -> None:
+    """``bus.connect()``, then ``report`` each setting it wrote into a motor (Operating Mode, Current Limit,
+    ... EEPROM among them, as at every daemon start): a diagnostics command that writes must say so."""
     bus.connect()
+    for change in bus.settings_changed() if report is not None else ():
+        report(f"set for dnctl (as at every daemon start): {change}")
+
+
+def reboot(config: MotorsConfig, ids: Optional[Sequence[int]] = None,
+           report: Optional[Callable[[str], None]] = None) -> None:
+    """Connect to the bus of ``config`` (torque off; ``report``: as for connect_reporting), REBOOT ``ids``
+    (default: all configured), wait for them to answer again, disconnect. Clears latched hardware errors once
+    their cause is fixed."""
+    bus = DynamixelMotorBus(config.for_ids(ids) if ids else config, clock=time.monotonic)
+    connect_reporting(bus, report)
     try:
         bus.reboot()
     finally:
@@ -96,14 +106,14 @@ def torque_off(port: str, baudrate: int, ids: Sequence[int], latency_timer_ms: f
         handler.closePort()
 
 
-def zero_joint(config: MotorsConfig, motor_id: int, write: bool,
-               force: bool = False) -> tuple[ZeroPlan, Optional[int]]:
-    """Connect (torque off), plan the Homing Offset that makes ``motor_id``'s present pose read 0 and, with
-    ``write``, write it (EEPROM) and read it back. Returns the plan and, when written, Present Position read
-    afterwards. A pose within a quarter turn of the wrap (``ZeroPlan.near_wrap``) is not written unless
-    ``force``: DeviceError."""
+def zero_joint(config: MotorsConfig, motor_id: int, write: bool, force: bool = False,
+               report: Optional[Callable[[str], None]] = None) -> tuple[ZeroPlan, Optional[int]]:
+    """Connect (torque off; ``report``: as for connect_reporting), plan the Homing Offset that makes
+    ``motor_id``'s present pose read 0 and, with ``write``, write it (EEPROM) and read it back. Returns the
+    plan and, when written, Present Position read afterwards. A pose within a quarter turn of the wrap
+    (``ZeroPlan.near_wrap``) is not written unless ``force``: DeviceError."""
     bus = DynamixelMotorBus(config.for_ids([motor_id]), clock=time.monotonic)
-    bus.connect()
+    connect_reporting(bus, report)
 
     def present() -> int:
         return int(rad_to_position(bus.read_with_torque_off().position[0]))

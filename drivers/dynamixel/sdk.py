@@ -120,5 +120,10 @@ def latency_fix(port: str) -> str:
     """The exact commands that set the latency timer of ``port`` to 1 ms, now and permanently."""
     name = Path(os.path.realpath(port)).name
     return (f"echo 1 | sudo tee /sys/bus/usb-serial/devices/{name}/latency_timer  (now), and permanently: "
-            f"sudo cp systemd/99-dnctl-ftdi.rules /etc/udev/rules.d/ && sudo udevadm control --reload "
+            f"sudo cp {UDEV_RULE_SOURCE} /etc/udev/rules.d/ && sudo udevadm control --reload "
             f"&& sudo udevadm trigger  (see docs/hardware.md)")
+
+
+# The rule in this installation (e.g. /opt/dnctl/systemd/...): the fix is run from anywhere (the journal's
+# reader is not in the source tree).
+UDEV_RULE_SOURCE = Path(__file__).resolve().parents[2] / "systemd" / "99-dnctl-ftdi.rules"
