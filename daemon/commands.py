@@ -140,8 +140,15 @@ class Commands:
         return {"png": png.tobytes(), "frame_number": int(percept.frame_number)}
 
     def capture_background(self, args) -> dict:
+        from daemon import background_store
+
         frame = self._call(self._loop.capture_background)
-        return {"frame_number": int(frame.frame_number)}
+        try:  # here, not on the control thread: an fsync can take long
+            kept = str(background_store.save(self._config.daemon.state_dir, frame.color))
+        except OSError as error:  # the background is in use anyway: only a restart would lose it
+            log.warning("the background is in use but not kept for a restart: %s", error)
+            kept = None
+        return {"frame_number": int(frame.frame_number), "kept": kept}
 
     def record(self, args) -> dict:
         mode = self._loop.mode

@@ -88,6 +88,7 @@ class Daemon:
                                            position=lambda: (loop.index, loop.clock.now()))
             loop = build_loop(config, sinks=[publisher.cycle], event_sinks=[publisher.event])
             loop.open()
+            _restore_background(loop, cfg.state_dir)
             loop.run(cycles=WARMUP_CYCLES)  # first frames, caches, lazy imports: before anything is timed
             commands = Commands(loop, config, RecordingFactory(config, loop, source_name(config)),
                                 control_factory=_control_factory(config, loop))
@@ -159,6 +160,17 @@ class Daemon:
 # too. libzmq handles subscriptions inside the control thread's send; one of 10 MB stalled the loop for 3 s
 # and a 300 MB one grew the daemon without bound. Over this, the peer is disconnected.
 SUBSCRIPTION_MAX_BYTES = 1024
+
+
+def _restore_background(loop, state_dir: str) -> None:
+    """The background captured before this start (daemon.background_store), before the loop runs."""
+    from daemon import background_store
+
+    color = background_store.load(state_dir, loop.camera.resolution)
+    if color is not None:
+        loop.perception.set_background(color)
+        log.info("perception background restored from %s (dnctl capture-background replaces it)",
+                 Path(state_dir) / background_store.FILE)
 
 
 def _bind_publisher(context, endpoint: str, hwm: int, curve):

@@ -5,6 +5,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -343,3 +344,27 @@ def test_client_retries_on_a_new_socket_then_gives_up(daemon):
     finally:
         resume.cancel()
         daemon.process.send_signal(signal.SIGCONT)
+
+
+def test_a_captured_background_is_kept_for_the_next_start_of_the_same_camera():
+    # A restart (watchdog, Restart=on-failure, reboot) must not fall back to the curtain grey without a word.
+    first = DaemonProcess().start()
+    try:
+        with first.client() as client:
+            kept = client.call("capture_background")["kept"]
+        assert kept == str(first.state / "background.png") and Path(kept).is_file()
+    finally:
+        first.stop()
+    again = DaemonProcess(sections={"daemon": {"state_dir": str(first.state)}}).start()
+    other = DaemonProcess(sections={"daemon": {"state_dir": str(first.state)}, "camera": {"width": 848}})
+    try:
+        assert again.status()["has_background"]
+        assert "perception background restored from" in again.log()
+        again.stop()
+        other.start()  # another frame size: not its background
+        assert not other.status()["has_background"]
+        assert "is 640x480, the camera gives 848x480: no background restored" in other.log()
+    finally:
+        for process in (again, other, first):
+            process.stop()
+            process.cleanup()
