@@ -384,7 +384,7 @@ class Integrity:
     corrupt_records: tuple[int, ...]
     previous_repairs: tuple[dict, ...]
     missing_since_close: int = 0  # records closed.json counts that frames.log no longer holds
-    problems: tuple[str, ...] = ()  # side files (closed.json, background.npy) that cannot be read, and how read
+    problems: tuple[str, ...] = ()  # side files (closed.json, repairs.json, background.npy) not readable, how read
 
     def describe(self) -> str:
         parts = []

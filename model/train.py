@@ -470,9 +470,6 @@ def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainC
 
 def _save_checkpoint(path: Path, state: dict) -> None:
     temporary = path.with_name(f".{path.name}.tmp")
-    refusal = replace_refusal(path, "checkpoint")
-    if refusal:
-        raise TrainingError(f"cannot write the checkpoint: {refusal}")
     try:
         torch.save(state, temporary)  # RuntimeError, not OSError, for a missing or unwritable directory
         os.replace(temporary, path)
@@ -515,6 +512,10 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     if resume and checkpoint is not None and checkpoint.exists():
         history, best, elapsed = _resume(checkpoint, fingerprint, net, optimiser)
         start_epoch = len(history)
+    elif checkpoint is not None:  # once: each epoch's save then replaces this run's own checkpoint
+        refusal = replace_refusal(checkpoint, "checkpoint")
+        if refusal:
+            raise TrainingError(f"cannot write the checkpoint: {refusal}")
 
     if len(data.train_index) < config.batch_size:
         raise TrainingError(f"{len(data.train_index)} training samples, fewer than one batch of "

@@ -80,15 +80,16 @@ def compare(named: dict, baseline: np.ndarray) -> tuple[float, list[RunRate]]:
 
 
 def _one_setup(origins: dict) -> tuple:
-    """The runs' common (source, perception map), None where no run says; RateReportError where two differ
+    """The runs' common (source, PerceptionConfig), None where no run says; RateReportError where two differ
     in the source or in the settings of the binary image (a baseline can be of one set-up only)."""
     from model.config import binary_image_differences, perception_from_table
 
     source = perception = None
-    for run, (run_source, run_perception) in origins.items():
+    for run, (run_source, run_table) in origins.items():
+        run_perception = None if run_table is None else perception_from_table(run_table)
         other_source = bool(run_source and source and run_source != source)
-        other_perception = None not in (run_perception, perception) and bool(binary_image_differences(
-            perception_from_table(run_perception), perception_from_table(perception)))
+        other_perception = None not in (run_perception, perception) and bool(
+            binary_image_differences(run_perception, perception))
         if other_source or other_perception:
             raise RateReportError(f"{run}: run on another set-up (source or perception settings) than the runs "
                                   "before it; report each set-up's runs apart")

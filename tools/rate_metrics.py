@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
-from typing import Any, Mapping, Optional
+from typing import Optional
 
 import numpy as np
 
@@ -99,10 +99,10 @@ def draw_rates(axis, grid: np.ndarray, curves: dict, reference: np.ndarray, thre
 
 
 def recording_chamfers(recordings, target: np.ndarray, source: Optional[str] = None,
-                       perception: Optional[Mapping[str, Any]] = None) -> np.ndarray:
+                       perception=None) -> np.ndarray:
     """Every recorded frame's chamfer to ``target`` (the recordings pooled), with a progress bar.
-    source, perception: the runs' (tools.control_run.run_origin; None: not known); a recording of another
-    source or other perception settings is refused: its images are not comparable."""
+    source, perception (a PerceptionConfig): the runs' (None: not known); a recording of another source or
+    other settings of the binary image is refused: its images are not comparable."""
     from tqdm import tqdm
 
     from model.dataset import open_dataset
@@ -125,18 +125,17 @@ def recording_chamfers(recordings, target: np.ndarray, source: Optional[str] = N
     return chamfers
 
 
-def _check_same_setup(path, metadata, source: Optional[str], perception: Optional[Mapping[str, Any]]) -> None:
-    from model.config import binary_image_differences, perception_from_table
+def _check_same_setup(path, metadata, source: Optional[str], perception) -> None:
+    from model.config import binary_image_differences
 
     if source and metadata.source and metadata.source != source:
         raise RecordingMismatch(f"{path}: recorded from {metadata.source}, the runs from {source}: the baseline "
                                 "must be a recording of the runs' set-up")
     if perception is None or metadata.perception is None:
         return
-    runs = perception_from_table(perception)
-    differ = binary_image_differences(metadata.perception, runs)  # the chamfer sees the binary images only
+    differ = binary_image_differences(metadata.perception, perception)  # the chamfer sees the binary images only
     if differ:
-        named = ", ".join(f"{name} {getattr(metadata.perception, name)!r} (runs: {getattr(runs, name)!r})"
+        named = ", ".join(f"{name} {getattr(metadata.perception, name)!r} (runs: {getattr(perception, name)!r})"
                           for name in differ)
         raise RecordingMismatch(f"{path}: recorded with other perception settings than the runs' daemon had: "
                                 f"{named}; its binary images are not comparable to the runs'")
