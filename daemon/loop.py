@@ -382,7 +382,8 @@ class ControlLoop:
         perceived = _tick()
         output = self._policy.act(percept, state)
         planned = _tick()
-        torque = self._safety.filter(output.torque, state.position, percept.timestamp, self._clock.now())
+        torque = self._safety.filter(output.torque, state.position, percept.timestamp, self._clock.now(),
+                                     state.held)
         applied = self._motors.write(torque)
         written, written_cpu = _tick(), _thread_cpu()
         chamfer = self._score(percept)

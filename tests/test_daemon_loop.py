@@ -326,6 +326,25 @@ def test_a_joint_past_its_limit_gets_no_outward_torque_and_past_the_margin_fault
     assert all(r.torque.tolist() == [0.0, 0.02] for r in coasting)
 
 
+def test_a_limit_fault_from_a_held_reading_says_the_position_is_estimated():
+    """A lost reply's position is extrapolated by the bus (JointState.held): the fault must not quote it as
+    measured."""
+    import dataclasses
+
+    from daemon.safety import PositionLimits
+
+    limits = PositionLimits(low=np.array([-1.0, -1.0]), high=np.array([0.05, 1.0]), margin=0.1)
+    loop, motors, sink = make_loop(position_limits=limits)
+    read = motors._read
+    motors._read = lambda: dataclasses.replace(read(), held=True)
+    with loop:
+        loop.load_policy(ConstantPolicy([0.2, 0.02]), INFO)
+        loop.set_target(TARGET)
+        loop.run(cycles=120)
+        assert loop.mode is Mode.FAULT
+        assert "actuator 0 is at about +0.1" in loop.status().fault and "(estimated: " in loop.status().fault
+
+
 def test_after_a_limit_fault_status_shows_no_joints_and_from_idle_record_and_control_wait_for_the_joint():
     """The joint coasts on past its limit after the fault (the fake bus has no friction): status must not show
     the reading from before the fault as if live. reset_fault goes to IDLE (torque off: the camera can be

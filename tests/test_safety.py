@@ -85,6 +85,11 @@ def test_a_joint_carried_past_the_margin_faults(position, match):
     SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], inside, 0.0, 0.0)
 
 
+def test_a_fault_from_an_extrapolated_position_says_so():
+    with pytest.raises(PositionLimitExceeded, match=r"actuator 0 is at about \+0.810 rad \(estimated: .*lost"):
+        SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], [0.81, 0.0], 0.0, 0.0, estimated=True)
+
+
 def test_the_rate_limit_ramps_up_again_from_the_withheld_zero():
     safety = SafetyFilter(TAU, 0.05, 0.5, LIMITS)
     for _ in range(5):
