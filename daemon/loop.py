@@ -657,7 +657,8 @@ class ControlLoop:
         return self._mode
 
     def _reconnect(self) -> None:
-        """Disconnect and connect both devices again, then clear the motors' latched faults (torque off)."""
+        """Disconnect and connect both devices again, clear the motors' latched faults (torque off), and read
+        the joints."""
         try:
             self._motors.disconnect()
         finally:  # the camera is closed even when the motors' disconnect raised
@@ -666,6 +667,9 @@ class ControlLoop:
         self._camera.activate()
         self._motors.connect()
         self._motors.clear_latched_faults()
+        # Read once now: a record or control taken before the first IDLE cycle is refused while a joint is
+        # still past its limit, and status shows the joints from the reply on.
+        self._state = self._motors.read()
 
     def stall(self, seconds: float) -> None:
         """Test hook: block the control thread (real time) to exercise watchdogs and overrun counting."""

@@ -362,6 +362,10 @@ def test_after_a_limit_fault_status_shows_no_joints_and_from_idle_record_and_con
         assert loop.mode is Mode.FAULT and loop.status().state is None
         motors._velocity[:] = 0.0  # stopped by hand, out where it coasted to
         assert loop.reset_fault() is Mode.IDLE and loop.status().fault is None
+        # before any cycle: the reset read the joints, so status shows them and a record is refused
+        assert loop.status().state.position[0] > 0.15
+        with pytest.raises(ModeError, match=r"record refused: actuator 0 is at"):
+            loop.start_record(record_session(ListWriter()))
         loop.run(cycles=31)  # the warnings are checked once a second
         out = loop.status().state.position[0]
         assert out > 0.15
