@@ -440,6 +440,23 @@ def test_device_error_faults_and_reset_fault_recovers():
     assert [e.kind for e in sink.events].count("fault") == 2
 
 
+def test_a_reset_fault_whose_first_read_fails_keeps_fault_with_the_reason():
+    loop, motors, sink = make_loop(camera_cls=FlakyCamera)
+    try:
+        with loop:
+            FlakyCamera.broken = True
+            loop.run(cycles=1)
+            assert loop.mode is Mode.FAULT
+            FlakyCamera.broken = False
+            read = motors._read
+            motors._read = lambda: (_ for _ in ()).throw(DeviceConnectionError("motor 1: no status packet"))
+            assert loop.reset_fault() is Mode.FAULT and "no status packet" in loop.status().fault
+            motors._read = read
+            assert loop.reset_fault() is Mode.IDLE and loop.status().state is not None
+    finally:
+        FlakyCamera.broken = False
+
+
 class MotorsWhoseCloseRaises(FakeMotorBus):
     """The first disconnect raises a bare non-DeviceError, as a driver bug (or a library error it missed)."""
     raised = False
