@@ -385,14 +385,15 @@ class Integrity:
     previous_repairs: tuple[dict, ...]
     missing_since_close: int = 0  # records closed.json counts that frames.log no longer holds
     problems: tuple[str, ...] = ()  # side files (closed.json, repairs.json, background.npy) not readable, how read
+    close_record_unreadable: bool = False  # closed.json is there but cannot be read (one of the problems)
 
-    def describe(self) -> str:
+    def describe(self, intact: str = "closed cleanly, intact") -> str:
+        """What was found, or ``intact`` when nothing was (DatasetInfo says less where a value is not finite)."""
         parts = []
         if self.live:
             parts.append("recording in progress (a writer holds the lock): read as is, nothing repaired")
         elif not self.closed_cleanly:
-            why = ("its closed.json cannot be read" if any(CLOSED_FILE in problem for problem in self.problems)
-                   else "the recorder was killed")
+            why = "its closed.json cannot be read" if self.close_record_unreadable else "the recorder was killed"
             parts.append(f"not closed cleanly ({why}): read up to the last whole record"
                          + ("" if self.torn_bytes else ", which ends the file"))
         if self.torn_bytes:
@@ -407,7 +408,7 @@ class Integrity:
             parts.append(f"{self.missing_since_close} of the records closed.json counts are missing from the "
                          "log (it was cut or damaged after the recording closed)")
         parts.extend(self.problems)
-        return "; ".join(parts) or "closed cleanly, intact"
+        return "; ".join(parts) or intact
 
 
 # The float fields of a record. A NaN or an infinity in one is written so (its CRC is valid): no reader repairs it,
@@ -474,12 +475,11 @@ class DatasetInfo:
 
     def describe_integrity(self) -> str:
         """Integrity.describe(), and the values no CRC checks: the float fields with a NaN or an infinity."""
-        text = self.integrity.describe()
-        if self.non_finite:
-            damaged = ", ".join(f"{n.field} ({n.frames} frame(s))" for n in self.non_finite)
-            text = (text.replace("closed cleanly, intact", "closed cleanly, every record whole")
-                    + f"; NaN or inf in {damaged}: `dnctl train` refuses the recording")
-        return text
+        if not self.non_finite:
+            return self.integrity.describe()
+        damaged = ", ".join(f"{n.field} ({n.frames} frame(s))" for n in self.non_finite)
+        return (self.integrity.describe(intact="closed cleanly, every record whole")
+                + f"; NaN or inf in {damaged}: `dnctl train` refuses the recording")
 
     def to_dict(self) -> dict:
         """As JSON takes it: non-finite figures (a duration from NaN timestamps) are None."""
@@ -638,7 +638,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     layout = _layout_from_meta(meta, path)
     metadata = RecordingMetadata.from_json(meta.get("metadata", {}))  # never raises: problems are listed
     problems = []  # side files that cannot be read: the frames stay readable without them
-    closed = {}
+    closed, close_record_unreadable = {}, False
     if (path / CLOSED_FILE).exists():  # the writer closed; one that cannot be read says nothing of how
         try:
             closed = _read_json(path / CLOSED_FILE, "close record")
@@ -646,7 +646,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
                 raise DatasetError(f"{path / CLOSED_FILE}: holds a {type(closed).__name__}, not a JSON object")
         except DatasetError as error:
             problems.append(f"{error}: read as not closed cleanly")
-            closed = {}
+            closed, close_record_unreadable = {}, True
     try:
         summary = CloseSummary.from_json(closed)
     except (TypeError, ValueError) as error:  # the frames stay readable: only the owner's summary is lost
@@ -701,7 +701,8 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     missing = max(0, closed_frames - len(kept)) if isinstance(closed_frames, int) else 0
     integrity = Integrity(closed_cleanly=bool(closed), live=live, torn_bytes=torn_bytes,
                           torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,
-                          previous_repairs=previous, missing_since_close=missing, problems=tuple(problems))
+                          previous_repairs=previous, missing_since_close=missing, problems=tuple(problems),
+                          close_record_unreadable=close_record_unreadable)
     return Dataset(path, meta, metadata, layout, kept, integrity, closed, summary, background)
 
 
