@@ -76,64 +76,71 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
     threshold = result.metadata.metrics.threshold
     chosen = pick_samples(figures.frames, samples)
     written = []
+    scenes = ", ".join(sorted({d.scene or "?" for d in result.metadata.datasets}))
+    heading = (f"{scenes}, T = {data.horizon}: {len(result.history)} epochs, epoch {result.best_epoch} kept; "
+               f"held-out samples ({describe_set(figures.held_out_set)})")
 
     batch = data.batch(chosen)
     net.eval()
     with torch.no_grad():
         predicted = net(batch.image, batch.joint, batch.torques).numpy()
     from model.perception import chamfer
-    fig, axes = plt.subplots(len(chosen), 4, figsize=(8, 2.1 * len(chosen)), squeeze=False)
+    fig, axes = plt.subplots(len(chosen), 4, figsize=(8, 2.1 * len(chosen) + 0.4), squeeze=False,
+                             layout="constrained")
     for row, t in enumerate(chosen):
         _current_with_flow(axes[row, 0], batch.image[row].numpy())
-        _blank(axes[row, 0], f"t = {t} (current, flow)")
+        _blank(axes[row, 0], f"frame {t}: current, flow")
         axes[row, 1].imshow(predicted[row], cmap="gray", vmin=0, vmax=1)
         _blank(axes[row, 1], f"predicted t+{data.horizon}")
         actual = batch.future[row].numpy()
         axes[row, 2].imshow(actual, cmap="gray", vmin=0, vmax=1)
         _blank(axes[row, 2], f"actual t+{data.horizon}")
         mask = predicted[row] > threshold
-        overlay = np.stack([mask, actual > 0.5, np.zeros_like(mask)], axis=-1).astype(np.float32)
+        # magenta and green (not red and green: colour-blind readers), white where they overlap
+        overlay = np.stack([mask, actual > 0.5, mask], axis=-1).astype(np.float32)
         axes[row, 3].imshow(overlay)
-        _blank(axes[row, 3], f"pred (red) / actual (green)\nchamfer {chamfer(mask, actual):.0f} px, "
-                             f"copy {chamfer(batch.current[row].numpy(), actual):.0f}")
-    fig.tight_layout()
+        _blank(axes[row, 3], f"pred magenta, actual green\nchamfer {chamfer(mask, actual):.0f} px "
+                             f"(copying: {chamfer(batch.current[row].numpy(), actual):.0f})")
+    fig.suptitle(heading, fontsize=8)
     written.append(_save(fig, out / "predictions.png", plt))
 
     sweep = sweep_predictions(net, data, chosen)
     labels = ("-tau_max", "0", "+tau_max")
-    fig, axes = plt.subplots(len(chosen), 4, figsize=(8, 2.1 * len(chosen)), squeeze=False)
+    fig, axes = plt.subplots(len(chosen), 4, figsize=(8, 2.1 * len(chosen) + 0.4), squeeze=False,
+                             layout="constrained")
     for row, t in enumerate(chosen):
         _current_with_flow(axes[row, 0], batch.image[row].numpy())
-        _blank(axes[row, 0], f"t = {t} (current, flow)")
+        _blank(axes[row, 0], f"frame {t}: current, flow")
         for column in range(3):
             axes[row, column + 1].imshow(sweep[row, column], cmap="gray", vmin=0, vmax=1)
-            _blank(axes[row, column + 1], f"t+{data.horizon}, torque {labels[column]}")
-    fig.tight_layout()
+            _blank(axes[row, column + 1], f"predicted t+{data.horizon}, torque {labels[column]}")
+    fig.suptitle(f"{heading}\nconstant torque for T frames, every motor alike", fontsize=8)
     written.append(_save(fig, out / "torque_sweep.png", plt))
 
-    fig, axis = plt.subplots(figsize=(5, 3.2))
+    from matplotlib.ticker import MaxNLocator
+    fig, axis = plt.subplots(figsize=(5, 3.4), layout="constrained")
     epochs = [r.epoch for r in result.history]
     axis.semilogy(epochs, [r.train_loss for r in result.history], label="training")
     axis.semilogy(epochs, [r.validation_loss for r in result.history], label="validation (selection set)")
     if result.best_epoch >= 0:
         axis.axvline(result.best_epoch, color="grey", linestyle=":", label=f"kept: epoch {result.best_epoch}")
     axis.set_xlabel("epoch")
+    axis.xaxis.set_major_locator(MaxNLocator(integer=True))
     axis.set_ylabel("MSE vs blurred target")
+    axis.set_title(f"{scenes}, T = {data.horizon}", fontsize=8)
     axis.legend(fontsize=8)
-    fig.tight_layout()
     written.append(_save(fig, out / "learning_curve.png", plt))
 
-    fig, axis = plt.subplots(figsize=(5, 3.2))
+    fig, axis = plt.subplots(figsize=(5, 3.4), layout="constrained")
     top = float(np.percentile(np.concatenate([figures.chamfer, figures.copy, figures.mean]), 98))
     bins = np.linspace(0, max(top, 1.0), 40)
     for values, label in ((figures.chamfer, "Dynamics-Net"), (figures.copy, "copy current"),
                           (figures.mean, "mean image")):
-        axis.hist(values, bins=bins, histtype="step", label=f"{label} (mean {values.mean():.0f})")
+        axis.hist(values, bins=bins, histtype="step", label=f"{label} (mean {values.mean():.0f} px)")
     axis.set_xlabel(f"chamfer to the actual image at t+{data.horizon} [px]")
     axis.set_ylabel("held-out samples")
-    axis.set_title(describe_set(figures.held_out_set), fontsize=8)  # too long for the axis label
+    axis.set_title(f"{scenes}, T = {data.horizon}, {describe_set(figures.held_out_set)}", fontsize=8)
     axis.legend(fontsize=8)
-    fig.tight_layout()
     written.append(_save(fig, out / "chamfer.png", plt))
 
     summary = {"held_out": dataclasses.asdict(figures.summary()), "held_out_note": describe_set(figures.held_out_set),

@@ -36,10 +36,10 @@ from tools.eval_methods import METHODS, NO_OPTIMIZATION, check_model_identity, e
 from tools.eval_scenes import EPISODE_SEED, TARGETS, EvalError, EvalTarget, render_target, scene_config
 from tools.eval_summary import (EvalSummary, Setting, SettingResult, SettingSummary, TargetSummary, checks,
                                 setting_summary, table)
-from tools.rate_metrics import rate, rate_grid, th10
+from tools.rate_metrics import rate_grid, th10
 
 HORIZONS = (5, 10, 15)
-RATE_POINTS = 200
+RATE_POINTS = 200  # thresholds of summary.json's rate_area_gain (the figures draw the exact curves)
 SHOWN_HORIZON, SHOWN_METHOD = 10, "mixed"  # the episode figure's setting where it ran (the paper's Fig. 7)
 
 
@@ -96,10 +96,14 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
             horizon = SHOWN_HORIZON if SHOWN_HORIZON in options.horizons else options.horizons[0]
             method = SHOWN_METHOD if SHOWN_METHOD in options.methods else options.methods[0]
             episode_figure(out / f"episode_{scene}_{target.name}.png",
-                           f"{scene} {target.name}, T = {horizon}, {METHODS[method].label}, episode 0",
-                           results[Setting(scene, target.name, horizon, method)].traces[0], _tau_max(base, scene))
+                           f"{scene} {target.name}, T = {horizon}, {METHODS[method].label}, "
+                           f"episode 1 of {options.episodes}",
+                           results[Setting(scene, target.name, horizon, method)].traces[0], _tau_max(base, scene),
+                           scene_summary[target.name].th10)
         if per_figure:
-            rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods)
+            rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods,
+                        f"models {Path(options.models).name}/{scene}_T*.pt, {options.episodes} episodes of "
+                        f"{options.seconds:g} s from rest per setting")
     summary = EvalSummary(options=options, frames_per_episode=cycles, scenes=scenes,
                           perception={scene: bases[scene].perception for scene in options.scenes},
                           checks=checks(scenes))
@@ -161,17 +165,17 @@ def _summarise_target(scene: str, target: EvalTarget, results: dict[Setting, Set
     grid = rate_grid([np.concatenate(r.chamfer) for s, r in results.items()
                       if (s.scene, s.target) == (scene, target.name)], RATE_POINTS)
     horizons: dict[int, dict[str, SettingSummary]] = {}
-    curves: dict[int, dict[str, np.ndarray]] = {}
+    chamfers: dict[int, dict[str, np.ndarray]] = {}
     for horizon in options.horizons:
         for method in options.methods:
             result = results[Setting(scene, target.name, horizon, method)]
             horizons.setdefault(horizon, {})[method] = setting_summary(result, threshold, reference_frames, grid)
-            curves.setdefault(horizon, {})[method] = rate(np.concatenate(result.chamfer), grid)
+            chamfers.setdefault(horizon, {})[method] = np.concatenate(result.chamfer)
     summary = TargetSummary(description=target.description, pose=target.pose, holdable=target.holdable,
                             th10=threshold,
                             no_optimization=setting_summary(reference_result, threshold, reference_frames, grid),
                             horizons=horizons)
-    return summary, RatePanels(grid, threshold, curves, rate(reference_frames, grid))
+    return summary, RatePanels(threshold, chamfers, reference_frames)
 
 
 def run_setting(base, setting: Setting, target_mask: np.ndarray, episodes: int, cycles: int, models: Path,

@@ -196,19 +196,21 @@ class DaemonSteps:
         return bool(came)
 
 
-def rate_figure(path: Path, per_model: dict, baseline, threshold: float) -> None:
-    """per_model: label -> {method: chamfers}. A panel per model, a curve per method and No Optimization's."""
+def rate_figure(path: Path, per_model: dict, baseline, threshold: float, title: str) -> None:
+    """per_model: label -> {method: chamfers}. A panel per model, a curve per method and No Optimization's;
+    ``title`` names the target and the episodes."""
     from model.plotting import headless_pyplot
     plt = headless_pyplot()
 
-    from tools.rate_metrics import draw_rates, rate, rate_grid
+    from tools.eval_methods import METHODS, method_colors
+    from tools.rate_metrics import draw_rates
 
-    grid = rate_grid([baseline] + [c for methods in per_model.values() for c in methods.values()])
-    figure, axes = plt.subplots(1, len(per_model), figsize=(4.4 * len(per_model), 3.6), squeeze=False)
+    figure, axes = plt.subplots(1, len(per_model), figsize=(4.6 * len(per_model), 3.9), squeeze=False,
+                                layout="constrained")
     for axis, (label, methods) in zip(axes[0], per_model.items()):
-        draw_rates(axis, grid, {m: rate(c, grid) for m, c in methods.items()}, rate(baseline, grid), threshold, label)
-    axes[0][0].legend(fontsize=7, loc="lower right")
-    figure.tight_layout()
+        draw_rates(axis, {METHODS[m].label: c for m, c in methods.items()}, baseline, threshold, label,
+                   colors=method_colors())
+    figure.suptitle(title, fontsize=10)
     figure.savefig(path, dpi=110)
     plt.close(figure)
 
@@ -236,6 +238,7 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path,
     from tqdm import tqdm
 
     from tools.control_run import RunSetting
+    from tools.eval_methods import METHODS
 
     episodes = args.episodes
     for model in models:  # every model checked against the hardware before any episode
@@ -259,7 +262,8 @@ def _episodes(args, daemon: DaemonSteps, models, methods, png: bytes, out: Path,
                                                      str(Path(args.target).absolute()), args.seconds)
                     daemon.settle(args.settle_s)
                     run_dir = out / "runs" / f"{model.stem}-{method}-{e}"
-                    title = f"{model.stem} (T = {setting.horizon}), {method}, episode {e + 1} of {episodes}"
+                    title = (f"{model.stem} (T = {setting.horizon}), {METHODS[method].label}, toward "
+                             f"{Path(args.target).name}, episode {e + 1} of {episodes}")
                     interrupted = daemon.control(png, args.seconds, setting, run_dir, title)
                     runs.setdefault((model, method), []).append(run_dir)
                     bar.update(1)
@@ -292,7 +296,9 @@ def _write_rates(args, out: Path, baseline_paths: list, runs: dict, horizons: di
         rates.append(SettingRate(model=model.stem, horizon=horizons[model], method=method,
                                  episodes=len(episodes_run), figures=rate_figures(chamfers, baseline, threshold)))
         per_model.setdefault(f"{model.stem} (T = {horizons[model]})", {})[method] = chamfers
-    rate_figure(out / "rate.png", per_model, baseline, threshold)
+    rate_figure(out / "rate.png", per_model, baseline, threshold,
+                f"target {Path(args.target).name}: {args.episodes} episodes of {args.seconds:g} s per setting "
+                f"(No Optimization: {baseline.size} frames)")
     document = {"target_png": str(Path(args.target).absolute()), "th10": threshold, "episodes": args.episodes,
                 "seconds": args.seconds, "settle_s": args.settle_s, "baseline": baseline_paths,
                 "baseline_frames": int(baseline.size), "settings": [r.to_json() for r in rates]}

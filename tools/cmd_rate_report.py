@@ -57,17 +57,12 @@ def rate_figure(path: Path, named: dict, baseline: np.ndarray, threshold: float)
     """named: run name -> chamfers. Rate(th) per run and the baseline's (dashed), th10 dotted."""
     from model.plotting import headless_pyplot
     plt = headless_pyplot()
-    import numpy as np
 
-    from tools.rate_metrics import draw_rates, rate, rate_grid
-    # up to the baseline's median, not its maximum: a random-torque recording's far swings would squash the plot
-    grid = rate_grid([np.percentile(baseline, 50), *named.values()])
-    figure, axis = plt.subplots(figsize=(6.4, 4.2))
-    draw_rates(axis, grid, {name: rate(c, grid) for name, c in named.items()}, rate(baseline, grid), threshold,
-               f"Rate(th) toward the runs' target (th10 = {threshold:.0f} px, dotted)",
+    from tools.rate_metrics import draw_rates
+    figure, axis = plt.subplots(figsize=(6.4, 4.4), layout="constrained")
+    draw_rates(axis, named, baseline, threshold,
+               f"Rate(th) toward the runs' target (No Optimization: {baseline.size} recorded frames)",
                "No Optimization (the recording)")
-    axis.legend(fontsize=7, loc="lower right")
-    figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
 

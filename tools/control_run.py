@@ -396,8 +396,9 @@ def control_figure(path: Path, runs: list, tau_max, horizon: int, title: str) ->
                               "r-", lw=0.6)
                 axis.set_xticks([])
                 axis.set_yticks([])
-                if row == 0:
-                    axis.set_title(f"{name} {image.time - run.start:.1f} s", fontsize=8)
+                if row == 0:  # the run's name only where there are several: the image is the current frame
+                    named = f"{name} " if len(runs) > 1 else ""
+                    axis.set_title(f"{named}{image.time - run.start:.1f} s", fontsize=8)
                 if column == 0 and r == 0:
                     axis.set_ylabel("current" if row == 0 else f"predicted t+{horizon}", fontsize=8)
     chamfer_axis = figure.add_subplot(grid[2, :])
@@ -413,11 +414,12 @@ def control_figure(path: Path, runs: list, tau_max, horizon: int, title: str) ->
                              label=f"motor {m + 1}" if name == runs[0][0] and torque.shape[1] > 1 else None)
         chamfer_axis.axvline(run.start - origin, color="grey", ls=":")
     chamfer_axis.set_ylabel("d_chamfer [px]")
-    chamfer_axis.legend(fontsize=8)
+    if len(runs) > 1:
+        chamfer_axis.legend(fontsize=8)
     chamfer_axis.grid(alpha=0.3)
     for limit in sorted(set(np.abs(limits).tolist())):
         for sign in (1, -1):
-            torque_axis.axhline(sign * limit, color="grey", lw=0.6, ls=":")
+            torque_axis.axhline(sign * limit, color="k", lw=0.8, ls=":", zorder=3)  # seen over a saturated torque
     if len(limits) > 1:
         torque_axis.legend(fontsize=8)
     torque_axis.set_ylabel("torque [Nm]")

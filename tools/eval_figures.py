@@ -8,68 +8,71 @@ from typing import Mapping, NamedTuple
 import numpy as np
 
 from model.plotting import headless_pyplot
-from tools.eval_methods import METHODS, NO_OPTIMIZATION
+from tools.eval_methods import METHODS, NO_OPTIMIZATION, method_colors
 from tools.rate_metrics import draw_rates
 
 
 class RatePanels(NamedTuple):
-    """One target's row of the rate figure: the thresholds (px), th10, each setting's Rate curve over the
-    grid by curves[horizon][method], and No Optimization's."""
+    """One target's row of the rate figure: th10 (px), each setting's frames' chamfers (px) by
+    chamfers[horizon][method], and No Optimization's."""
 
-    grid: np.ndarray
     th10: float
-    curves: Mapping[int, Mapping[str, np.ndarray]]
+    chamfers: Mapping[int, Mapping[str, np.ndarray]]
     reference: np.ndarray
 
 
-def rate_figure(path: Path, scene: str, per_target: Mapping[str, RatePanels], horizons, methods) -> None:
-    """A row per target, a column per horizon, a curve per method and No Optimization's."""
+def rate_figure(path: Path, scene: str, per_target: Mapping[str, RatePanels], horizons, methods,
+                subtitle: str) -> None:
+    """A row per target, a column per horizon, a curve per method and No Optimization's; ``subtitle``
+    says what ran (the models, episodes and their length)."""
     plt = headless_pyplot()
     rows, cols = len(per_target), len(horizons)
-    figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
-    for r, (target, (grid, threshold, curves, reference)) in enumerate(per_target.items()):
+    figure, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False, layout="constrained")
+    for r, (target, (threshold, chamfers, reference)) in enumerate(per_target.items()):
         for c, horizon in enumerate(horizons):
-            shown = {METHODS[m].label: curves[horizon][m] for m in methods if m in curves.get(horizon, {})}
-            draw_rates(axes[r][c], grid, shown, reference, threshold, f"{scene} {target}, T = {horizon}",
-                       METHODS[NO_OPTIMIZATION].label)
-    axes[0][0].legend(fontsize=7, loc="lower right")
-    figure.tight_layout()
+            shown = {METHODS[m].label: chamfers[horizon][m] for m in methods if m in chamfers.get(horizon, {})}
+            draw_rates(axes[r][c], shown, reference, threshold, f"{scene} {target}, T = {horizon}",
+                       METHODS[NO_OPTIMIZATION].label, method_colors())
+    figure.suptitle(f"Rate(th) on the simulated {scene}: {subtitle}", fontsize=10)
     figure.savefig(path, dpi=110)
     plt.close(figure)
 
 
-def episode_figure(path: Path, title: str, trace, tau_max) -> None:
-    """Current images over time (target outlined), chamfer over time, torque over time."""
-    import cv2
+def episode_figure(path: Path, title: str, trace, tau_max, th10: float) -> None:
+    """Current images over time (the target tinted red beneath the object: white where they overlap),
+    chamfer over time against th10, torque over time against the limits."""
     plt = headless_pyplot()
     shown = min(len(trace.images), 10)
     picks = np.linspace(0, len(trace.images) - 1, shown).round().astype(int) if shown else []
-    figure = plt.figure(figsize=(max(10, 1.3 * shown), 6.5))
-    grid = figure.add_gridspec(3, max(shown, 1), height_ratios=[1.1, 1, 1])
-    contours, _ = cv2.findContours(trace.target.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    # The image row as high as a column is wide: square frames, no blank band under them.
+    width = 13.0
+    figure = plt.figure(figsize=(width, 6.0), layout="constrained")
+    grid = figure.add_gridspec(3, max(shown, 1), height_ratios=[width / max(shown, 8) / 1.1, 1.6, 1.6])
+    target = trace.target.astype(np.float64) > 0
     for column, k in enumerate(picks):
         axis = figure.add_subplot(grid[0, column])
-        axis.imshow(trace.images[k], cmap="gray", vmin=0, vmax=1)
-        for contour in contours:
-            points = contour[:, 0, :]
-            axis.plot(np.append(points[:, 0], points[0, 0]), np.append(points[:, 1], points[0, 1]), "r-", lw=0.7)
+        image = np.clip(np.asarray(trace.images[k], np.float64), 0, 1)
+        axis.imshow(np.dstack([np.maximum(image, 0.8 * target), image, image]), vmin=0, vmax=1)
         axis.set_title(f"{trace.time[trace.image_index[k]]:.1f} s", fontsize=8)
         axis.axis("off")
     axis = figure.add_subplot(grid[1, :])
-    axis.plot(trace.time, trace.chamfer)
+    axis.plot(trace.time, trace.chamfer, label="chamfer to the target")
+    axis.axhline(th10, color="0.35", lw=1.1, ls=":", label=f"th10 = {th10:.0f} px (No Optimization)")
     axis.set_ylabel("d_chamfer [px]")
+    axis.legend(fontsize=8, loc="upper right")
     axis.grid(alpha=0.3)
     axis = figure.add_subplot(grid[2, :])
     for m in range(trace.torque.shape[1]):
-        axis.plot(trace.time, trace.torque[:, m], label=f"actuator {m}")
+        axis.plot(trace.time, trace.torque[:, m], label=f"motor {m + 1}")
     for limit in np.atleast_1d(tau_max):
-        axis.axhline(limit, color="grey", lw=0.6, ls=":")
-        axis.axhline(-limit, color="grey", lw=0.6, ls=":")
+        axis.axhline(limit, color="k", lw=0.8, ls=":", zorder=3)  # seen over a saturated torque
+        axis.axhline(-limit, color="k", lw=0.8, ls=":", zorder=3)
+    if trace.torque.shape[1] > 1:
+        axis.legend(fontsize=8, loc="upper right")
     axis.set_ylabel("torque [Nm]")
     axis.set_xlabel("time [s]")
     axis.grid(alpha=0.3)
     figure.suptitle(title)
-    figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
 

@@ -16,12 +16,13 @@ NO_OPTIMIZATION = "none"
 
 @dataclass(frozen=True)
 class EvalMethod:
-    """A compared method: its label in figures and tables, and the planner method it runs (``initialiser``:
-    a PlannerConfig.method, model.config.PLANNER_METHODS); None for No Optimization, the random-torque
-    baseline that needs no model."""
+    """A compared method: its label in figures and tables, the planner method it runs (``initialiser``:
+    a PlannerConfig.method, model.config.PLANNER_METHODS; None for No Optimization, the random-torque
+    baseline that needs no model), and its colour in every figure (a matplotlib colour)."""
 
     label: str
     initialiser: Optional[str]
+    color: str
 
     def planner_config(self, planner):
         """``planner`` (the configured PlannerConfig) with this method's initialiser; the rest unchanged."""
@@ -29,12 +30,17 @@ class EvalMethod:
 
 
 METHODS: dict[str, EvalMethod] = {
-    "random": EvalMethod("Random", "random"),
-    "constant": EvalMethod("Constant", "constant"),
-    "shift": EvalMethod("Shift", "shift"),
-    "mixed": EvalMethod("Mixed", "mixed"),
-    NO_OPTIMIZATION: EvalMethod("No Optimization", None),
+    "random": EvalMethod("Random", "random", "tab:blue"),
+    "constant": EvalMethod("Constant", "constant", "tab:orange"),
+    "shift": EvalMethod("Shift", "shift", "tab:green"),
+    "mixed": EvalMethod("Mixed", "mixed", "tab:red"),
+    NO_OPTIMIZATION: EvalMethod("No Optimization", None, "black"),
 }
+
+
+def method_colors() -> dict[str, str]:
+    """label -> colour of every method, for draw_rates."""
+    return {method.label: method.color for method in METHODS.values()}
 
 
 def with_model_perception(base, models: Path, scene: str, horizons) -> object:

@@ -78,24 +78,49 @@ def rate_figures(chamfers: np.ndarray, no_optimization: np.ndarray, threshold: f
 
 
 def rate_grid(chamfer_sets, points: int = 400) -> np.ndarray:
-    """Plotting thresholds from 0 to just past the largest chamfer of any of ``chamfer_sets``."""
+    """Thresholds from 0 to just past the largest chamfer of any of ``chamfer_sets`` (the summaries' area
+    between two curves is taken over it)."""
     top = max(float(np.max(chamfers)) for chamfers in chamfer_sets)
     return np.linspace(0.0, top * 1.02 + 1e-9, points)
 
 
-def draw_rates(axis, grid: np.ndarray, curves: dict, reference: np.ndarray, threshold: float, title: str,
-               reference_label: str = "No Optimization") -> None:
-    """One panel as in the paper's figures: ``curves`` (label -> Rate over ``grid``), No Optimization's
-    ``reference`` dashed, th10 dotted."""
-    for label, curve in curves.items():
-        axis.plot(grid, curve, label=label)
-    axis.plot(grid, reference, "k--", label=reference_label)
-    axis.axvline(threshold, color="grey", lw=0.8, ls=":")
+# The smallest threshold the figures show, px: the x axis is logarithmic (Rate curves rise from a few px
+# for a controlled setting to thousands for random torque), and a frame below it is drawn at it.
+SHOWN_FROM_PX = 1.0
+
+
+def rate_steps(chamfers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(thresholds, Rate) to draw with ``step(..., where="post")``: the exact curve, which rises by 1/N just
+    above each frame's chamfer (no plotting grid to miss a dip between its points)."""
+    ordered = np.maximum(np.sort(np.asarray(chamfers, np.float64)), SHOWN_FROM_PX)
+    return np.concatenate([[SHOWN_FROM_PX], ordered]), np.arange(ordered.size + 1) / max(ordered.size, 1)
+
+
+def draw_rates(axis, curves: dict, reference: np.ndarray, threshold: float, title: str,
+               reference_label: str = "No Optimization", colors: Optional[dict] = None) -> None:
+    """One panel as in the paper's figures, drawn exactly: ``curves`` (label -> the frames' chamfers, px),
+    No Optimization's ``reference`` chamfers dashed black, th10 dotted; the legend gives each curve's
+    Rate(th10). ``colors``: label -> a matplotlib colour, so that a method has its colour in every figure
+    (the colour cycle where a label has none)."""
+    colors = colors or {}
+    top = max([float(np.max(reference))] + [float(np.max(c)) for c in curves.values()])
+    for label, chamfers in curves.items():
+        x, y = rate_steps(chamfers)
+        share = float(rate(chamfers, np.array([threshold]))[0])
+        axis.step(np.append(x, top * 1.1), np.append(y, 1.0), where="post", label=f"{label} {share:.2f}",
+                  color=colors.get(label), lw=1.3)
+    x, y = rate_steps(reference)
+    axis.step(np.append(x, top * 1.1), np.append(y, 1.0), "k--", where="post", lw=1.1,
+              label=f"{reference_label} {float(rate(reference, np.array([threshold]))[0]):.2f}")
+    axis.axvline(threshold, color="0.35", lw=1.1, ls=":", label=f"th10 = {threshold:.0f} px")
+    axis.set_xscale("log")
+    axis.set_xlim(SHOWN_FROM_PX, top * 1.1)
     axis.set_title(title, fontsize=9)
-    axis.set_xlabel("th_chamfer [px]")
+    axis.set_xlabel("th_chamfer [px] (log)")
     axis.set_ylabel("Rate(th)")
     axis.set_ylim(0, 1.02)
-    axis.grid(alpha=0.3)
+    axis.grid(alpha=0.3, which="both")
+    axis.legend(fontsize=7, loc="best", title="Rate(th10)", title_fontsize=7, framealpha=0.85)
 
 
 def recording_chamfers(recordings, target: np.ndarray, source: Optional[str] = None,
