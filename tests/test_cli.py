@@ -103,3 +103,18 @@ def test_output_into_a_closed_pipe_ends_quietly():
 def test_comma_separated_lists_drop_blanks():
     from tools.argtypes import comma_names
     assert comma_names(" rod, string,,cloth , ") == ("rod", "string", "cloth") and comma_names("") == ()
+
+
+@pytest.mark.parametrize("command", [["record", "--minutes", "1"], ["status"], ["stop"], ["watch", "--seconds", "1"],
+                                     ["control-report", "--seconds", "1", "--out", "o"]])
+def test_a_client_command_refuses_a_set_the_daemon_would_not_see(command, capsys, tmp_path):
+    # Before, `dnctl record --set record.tau_max=0.05` recorded with the daemon's own limit, without a word.
+    code = main(command + ["--set", "record.tau_max=0.05", "--set", f"daemon.runtime_dir={tmp_path}"])
+    err = capsys.readouterr().err
+    assert code == 2 and "record.tau_max: `--set record.tau_max=0.05` would not reach the daemon" in err
+    assert f"`dnctl {command[0]}` asks the running daemon" in err and "restart the daemon" in err
+
+
+def test_a_client_command_takes_the_settings_that_say_how_to_reach_the_daemon(capsys, tmp_path):
+    assert main(["status", "--set", f"daemon.runtime_dir={tmp_path}", "--set", "daemon.command_timeout_s=1"]) == 2
+    assert "no dnctl daemon answers" in capsys.readouterr().err  # it got as far as asking

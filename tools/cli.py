@@ -13,7 +13,7 @@ import os
 import sys
 
 from daemon.hygiene import quiet_torch_warnings
-from drivers.errors import DnctlError
+from drivers.errors import DnctlError, shortened
 
 COMMAND_MODULES = (
     "tools.cmd_config",      # config show
@@ -76,6 +76,32 @@ def load_config_from(args):
     """The config named by ``--config``/``--set`` (shared by every command that needs one)."""
     from daemon.config import load_config
     return load_config(args.config, args.overrides)
+
+
+# What a command that asks the running daemon reads of the config: how to reach it. Everything else (torque
+# limits, the recording's excitation, the planner, the scene) is the daemon's, from the config it started with.
+CLIENT_KEYS = frozenset({"daemon.command_endpoint", "daemon.telemetry_endpoint", "daemon.runtime_dir",
+                         "daemon.curve_client_secret_key", "daemon.curve_server_public_key",
+                         "daemon.command_timeout_s", "daemon.max_message_bytes"})
+
+
+def load_client_config(args):
+    """load_config_from for a command that asks the running daemon; a ``--set`` of another key is refused
+    (ConfigError): it would be silently ignored, and an operator who lowered ``record.tau_max`` for a first
+    test would get the daemon's full torque."""
+    from daemon.config import parse_override
+    from drivers.errors import ConfigError
+    for text in args.overrides:
+        key = ".".join(parse_override(text)[0])
+        if key not in CLIENT_KEYS:
+            raise ConfigError(key, f"`--set {shortened(text, 80)}` would not reach the daemon: `dnctl {args.command}` "
+                                   "asks the running daemon, which keeps the config it was started with; here "
+                                   "only the settings that say how to reach it apply (daemon.command_endpoint, "
+                                   "telemetry_endpoint, runtime_dir, the client's CURVE keys, command_timeout_s, "
+                                   "max_message_bytes). Change it in the daemon's config file and restart the "
+                                   "daemon (systemd: /etc/dnctl/dnctl.toml, then `sudo systemctl restart dnctl`), "
+                                   "or start one with `dnctl daemon --set ...`")
+    return load_config_from(args)
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -59,12 +59,12 @@ def _ready(status: StatusReply, with_target: bool) -> None:
 def control_report(args) -> int:
     from tqdm import tqdm
 
-    from tools.cli import load_config_from
+    from tools.cli import load_client_config
     from tools.client import Client, Telemetry
     from tools.control_run import (ControlFollower, RunSetting, checked, control_figure, follow,
                                    save_run, sigint_deferred, summary_line, switch_target)
 
-    config = load_config_from(args)
+    config = load_client_config(args)
     png = Path(args.target).read_bytes() if args.target else None  # a missing file fails before anything
     out = Path(args.out)
     with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry, \

@@ -70,9 +70,15 @@ def _config(args):
     return load_config_from(args)
 
 
+def _client_config(args):
+    """The config of a command that asks the running daemon: a --set it would ignore is refused."""
+    from tools.cli import load_client_config
+    return load_client_config(args)
+
+
 def _client(args):
     from tools.client import Client
-    return Client.from_config(_config(args))
+    return Client.from_config(_client_config(args))
 
 
 def _absolute(path: str) -> str:
@@ -250,7 +256,7 @@ def cmd_record(args) -> int:
     from tools.client import Client, Telemetry
     from tools.recording_client import record
 
-    config = _config(args)
+    config = _client_config(args)
     with Client.from_config(config) as client, Telemetry.from_config(config, topics=(b"event",)) as events:
         time.sleep(0.2)  # let the subscription reach the daemon before the recording starts
         return record(client, events, args.minutes, _absolute(args.out))
@@ -260,7 +266,7 @@ def cmd_watch(args) -> int:
     from drivers.errors import DnctlError
     from tools.client import Client, Telemetry
 
-    config = _config(args)
+    config = _client_config(args)
     client = Client.from_config(config)
     status = client.status()  # fails clearly when no daemon runs
     view = WatchView(status)
@@ -390,7 +396,7 @@ def cmd_telemetry(args) -> int:
     if unknown:
         print(f"dnctl: error: unknown topic {unknown[0]!r} (known: cycle, image, event)", file=sys.stderr)
         return 2
-    config = _config(args)
+    config = _client_config(args)
     _client(args).call("status")  # a clear error when no daemon runs
     count = 0
     with Telemetry.from_config(config, topics=topics) as telemetry:

@@ -344,7 +344,7 @@ def experiment(args) -> int:
     from daemon.records import Mode
     from model.config import PLANNER_METHODS
     from model.loading import read_metadata
-    from tools.cli import load_config_from
+    from tools.cli import load_client_config
     from tools.client import Client, Telemetry
 
     methods = comma_names(args.methods)
@@ -363,7 +363,7 @@ def experiment(args) -> int:
     if any(out.glob("baseline/*")) or any(out.glob("runs/*")):  # a rate over two experiments would mix them
         raise ExperimentError(f"{out} already holds an experiment's episodes: give another --out (or remove "
                               "its baseline/ and runs/)")
-    config = load_config_from(args)
+    config = load_client_config(args)
     with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry:
         status = client.status()
         if status.mode is not Mode.IDLE:
