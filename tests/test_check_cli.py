@@ -91,7 +91,13 @@ def test_a_joint_outside_its_position_limits_is_a_warning_and_past_the_margin_a_
     assert code == 1 and "FAIL  motors    RECORD and CONTROL would be refused: actuator 1 is at +1.074 rad, " \
                          "more than 0.3 rad (motors.position_margin_rad) past its position limit +0.700 rad" in out
     code, out = check(capsys, *dynamixel(emulator.port))
-    assert code == 0 and "position limits" not in out  # none configured
+    assert code == 0 and "outside its position limits" not in out  # none configured: nothing to be outside of
+    # but on real motors that is itself worth a word: the XM430 enforces none in current control
+    assert "warn  limits    motors.position_min_rad and motors.position_max_rad not set: in current control" in out
+    code, out = check(capsys, *dynamixel(emulator.port, "motors.position_max_rad=[2.0]"))
+    assert "warn  limits    motors.position_min_rad not set" in out
+    code, out = check(capsys, *dynamixel(emulator.port, "motors.position_max_rad=[2.0]", "motors.position_min_rad=[-2]"))
+    assert "limits" not in [topic for _, topic in levels(out)]
 
 
 def test_a_joint_that_a_power_cycle_can_put_a_turn_off_is_a_warning(emulator, capsys):

@@ -38,3 +38,9 @@ def port_checks(motors) -> Iterator[Finding]:
     if not UDEV_RULE.exists():
         yield Finding(Level.WARN, "udev", f"{UDEV_RULE} is not installed: the latency timer and the /dev/u2d2 name "
                                           "are lost at the next replug (docs/install.md)")
+    unset = [name for name in ("position_min_rad", "position_max_rad") if not getattr(motors, name)]
+    if unset:  # the XM430 itself enforces none in current control
+        yield Finding(Level.WARN, "limits", f"motors.{' and motors.'.join(unset)} not set: in current control "
+                                            "nothing keeps a joint from swinging round into a cable, a stop or "
+                                            "the camera; set the range each joint may move in (docs/hardware.md, "
+                                            "Position limits)")
