@@ -472,6 +472,7 @@ class DatasetInfo:
     metadata_problems: tuple[str, ...] = ()  # metadata values this version could not take (RecordingMetadata)
     closed: dict = field(default_factory=dict)  # closed.json as read ({}: none): to_dict()'s ``summary``
     non_finite: tuple[NonFinite, ...] = ()  # float fields holding a NaN or an infinity (whole records, valid CRC)
+    background_captured: Optional[bool] = None  # the metadata's: a captured background (None: it does not say)
 
     def describe_integrity(self) -> str:
         """Integrity.describe(), and the values no CRC checks: the float fields with a NaN or an infinity."""
@@ -558,7 +559,7 @@ class Dataset:
                            source=self.metadata.source, integrity=self.integrity,
                            summary=self.summary, frames_planned=self.metadata.frames_planned,
                            metadata_problems=self.metadata.problems, closed=dict(self.closed),
-                           non_finite=non_finite(self))
+                           non_finite=non_finite(self), background_captured=self.metadata.background_captured)
 
 
 def _read_json(path: Path, what: str) -> Any:

@@ -30,6 +30,17 @@ def test_info_text_and_json(tmp_path, capsys):
     assert info["integrity"]["closed_cleanly"] is True
 
 
+@pytest.mark.parametrize("captured, shown", [(True, "captured (dnctl capture-background)"),
+                                             (False, "none captured: the images were made against a uniform"),
+                                             (None, "not said")])
+def test_info_says_whether_a_background_was_captured(tmp_path, capsys, captured, shown):
+    write(tmp_path / "rec", range(4), metadata=RecordingMetadata(source="hardware", background_captured=captured))
+    assert main(["dataset", "info", str(tmp_path / "rec")]) == 0
+    assert f"background    {shown}" in capsys.readouterr().out
+    assert main(["dataset", "info", str(tmp_path / "rec"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["background_captured"] is captured
+
+
 def test_info_shows_the_planned_frames_and_the_error_that_ended_a_recording(tmp_path, capsys):
     writer = write(tmp_path / "rec", range(84), metadata=RecordingMetadata(source="rod", frames_planned=1800),
                    close=False)

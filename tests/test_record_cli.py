@@ -252,3 +252,32 @@ def test_ctrl_c_while_following_stops_the_recording_and_prints_its_path(capsys):
                                  "complete": False})
     assert record(client, events, 6.0, "") == 130
     assert client.stops == 1 and capsys.readouterr().out.strip() == PATH
+
+
+@pytest.mark.parametrize("changes, warned", [
+    ({"source": "hardware", "perception": {"background": "captured"}}, True),
+    ({"source": "hardware", "perception": {"background": "captured"}, "has_background": True}, False),
+    ({"source": "hardware", "perception": {"background": "running"}}, False),  # follows the frames itself
+    ({"source": "rod", "perception": {"background": "captured"}}, False),  # the simulated curtain is uniform
+])
+def test_recording_from_a_real_camera_without_a_captured_background_is_warned(changes, warned):
+    from tests.test_status_reply import wire_status
+    from tools.recording_client import background_warning
+    from tools.status_reply import StatusReply
+
+    warning = background_warning(StatusReply.from_wire(wire_status(**changes)))
+    assert bool(warning) == warned
+    if warned:
+        assert warning.startswith("no background has been captured") and "dnctl capture-background" in warning
+
+
+def test_record_says_the_background_warning_before_it_starts(capsys):
+    class Hardware(InterruptedRecordClient):
+        def call(self, cmd, **args):
+            reply = super().call(cmd, **args)
+            return {**reply, "source": "hardware", "perception": {"background": "captured"}} if cmd == "status" \
+                else reply
+
+    with pytest.raises(KeyboardInterrupt):
+        record(Hardware(None), ScriptedEvents(), 6.0, "")
+    assert "warning: no background has been captured" in capsys.readouterr().err

@@ -59,6 +59,12 @@ def test_sim_target_writes_the_binary_image_of_the_described_state(tmp_path):
     assert cv2.imread(str(camera)).shape == (480, 640, 3)
 
 
+def test_sim_target_takes_the_scene_of_the_config_without_scene(tmp_path, capsys):
+    out = tmp_path / "t.png"
+    assert main(["--set", "sim.scene=string", "sim", "target", "--pose", "arm=1.0", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.startswith("string: wrote the 64x64 binary target")
+
+
 @pytest.mark.parametrize("scene, pose, message", [
     ("rod", "angel=1", "angle, velocity"), ("rod", "angle=up", "not a number"),
     ("rod", "angle=0.3,angle=0.5", "angle given twice"), ("rod", "angle=1e30", "not a finite number in"),

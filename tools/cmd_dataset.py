@@ -28,6 +28,11 @@ def register(subparsers, common) -> None:
     preview.set_defaults(run=run_preview)
 
 
+BACKGROUNDS = {True: "captured (dnctl capture-background) before the recording",
+               False: "none captured: the images were made against a uniform grey (perception.curtain_level)",
+               None: "not said (an older recording)"}
+
+
 def _format_info(info) -> str:
     def values(v):
         return ", ".join(f"{x:.4f}" for x in v)
@@ -42,6 +47,7 @@ def _format_info(info) -> str:
         f"max |d tau|   {values(info.max_abs_dtau)} Nm/frame (within segments)",
         f"mean, std tau {values(info.mean_tau)} / {values(info.std_tau)} Nm",
         f"integrity     {info.describe_integrity()}",
+        f"background    {BACKGROUNDS[info.background_captured]}",
     ]
     for damaged in info.non_finite:
         lines.append(f"not finite    {damaged.describe()} (`dnctl train` refuses the recording)")

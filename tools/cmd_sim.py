@@ -50,7 +50,8 @@ def target_mask(config, pose: Mapping[str, float]):
 def _config(args):
     from tools.cli import load_config_from
     overrides = list(args.overrides)
-    overrides.append(f"sim.scene={args.scene}")
+    if args.scene is not None:  # else the config's sim.scene (--set sim.scene=... included)
+        overrides.append(f"sim.scene={args.scene}")
     if args.seed is not None:
         overrides.append(f"sim.seed={args.seed}")
     args.overrides = overrides
@@ -158,7 +159,8 @@ def register(subparsers, common) -> None:
     from sim_backend.config import SCENES
 
     def scene_options(parser):
-        parser.add_argument("--scene", required=True, choices=SCENES, help="which simulated world")
+        parser.add_argument("--scene", default=None, choices=SCENES,
+                            help="which simulated world (default: sim.scene of the config)")
         parser.add_argument("--seed", type=seed, default=None, help="world seed (default: sim.seed)")
         parser.add_argument("--out", required=True, metavar="FILE.png", type=png_path, help="the picture to write")
 

@@ -21,7 +21,11 @@ def record(client, events, minutes: float, out_dir: str) -> int:
     back); a recording that is not ours is never stopped."""
     from tqdm import tqdm
 
-    running = client.status().recording
+    status = client.status()
+    warning = background_warning(status)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    running = status.recording
     other = running.path if running else None  # already running before our request: never ours
     path, bar, done = None, None, None
     try:
@@ -44,6 +48,20 @@ def record(client, events, minutes: float, out_dir: str) -> int:
             bar.close()
     report_recording(done, path)
     return 0 if done and done.complete else 1
+
+
+def background_warning(status: StatusReply) -> Optional[str]:
+    """What to say before recording from a real camera with no captured background, where perception
+    subtracts one (``perception.background = "captured"``): the binary images are then made against a
+    uniform grey, and a real curtain is not uniform (None otherwise: the simulation's curtain is)."""
+    if status.source != "hardware" or status.has_background:
+        return None
+    if (status.perception or {}).get("background") != "captured":
+        return None
+    return ("no background has been captured: the binary images are made against a uniform grey "
+            "(perception.curtain_level), and a model trained on them may see the curtain as the object. With "
+            "the object out of view, run `dnctl capture-background` first (Ctrl-C stops this recording; "
+            "`dnctl capture-target now.png` saves the binary image the camera gives now)")
 
 
 def _our_running_recording(status: StatusReply, minutes: float, out_dir: str, other: Optional[str]) -> Optional[str]:
