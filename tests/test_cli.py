@@ -118,3 +118,16 @@ def test_a_client_command_refuses_a_set_the_daemon_would_not_see(command, capsys
 def test_a_client_command_takes_the_settings_that_say_how_to_reach_the_daemon(capsys, tmp_path):
     assert main(["status", "--set", f"daemon.runtime_dir={tmp_path}", "--set", "daemon.command_timeout_s=1"]) == 2
     assert "no dnctl daemon answers" in capsys.readouterr().err  # it got as far as asking
+
+
+@pytest.mark.parametrize("settings, message", [
+    (["motors.type=dynamixel"], "motors.model: required for the dynamixel backend"),
+    (["sim.clock=lockstep", "camera.type=realsense"], "sim.clock: lockstep time needs simulated devices"),
+    # one per id, but the simulated rod has one actuator whatever ids says
+    (["motors.ids=[1, 2]", "motors.position_max_rad=[1.0, 2.0]"], "motors.position_max_rad"),
+])
+def test_config_show_prints_the_config_and_names_what_the_daemon_would_refuse_at_start(settings, message, capsys):
+    # Each value alone was fine, so `config show` said nothing; the daemon then failed at start.
+    assert main([part for s in settings for part in ("--set", s)] + ["config", "show"]) == 2
+    out, err = capsys.readouterr()
+    assert "[motors]" in out and message in err and "the daemon would not start with this config" in err

@@ -34,6 +34,21 @@ def show(args) -> int:
         # resolved from $XDG_RUNTIME_DIR or the uid: copied into the service's file it would name this user's dir
         notes[("daemon", "runtime_dir")] = "the default for the user who ran this: leave it out of your own file"
     print(render_toml(table, notes), end="")
+    return _check_assembly(load_config_from(args))
+
+
+def _check_assembly(config) -> int:
+    """What the daemon checks at start before it opens a device (daemon.assembly.build_loop: the clock, each
+    backend's settings taken together, the position limits per actuator): 0, or 2 with the error on stderr."""
+    import sys
+
+    from daemon.assembly import build_loop
+    from drivers.errors import DnctlError
+    try:
+        build_loop(config)
+    except DnctlError as error:
+        print(f"dnctl: error: {error} (the daemon would not start with this config)", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -41,4 +56,5 @@ def register(subparsers, common) -> None:
     config = subparsers.add_parser("config", help="configuration").add_subparsers(dest="config_command",
                                                                                   metavar="ACTION")
     config.required = True
-    config.add_parser("show", parents=[common], help="print the effective config as TOML").set_defaults(run=show)
+    config.add_parser("show", parents=[common], help="print the effective config as TOML and check it as the daemon "
+                      "does at start, before it opens a device").set_defaults(run=show)
