@@ -100,8 +100,10 @@ class Daemon:
             control = threading.Thread(target=self._control, args=(loop,), name="dnctl-control")
             control.start()
             server.start()
-            log.info("serving: commands %s, telemetry %s, %s clock, %s", endpoints.command,
-                     endpoints.telemetry, loop.clock.name, source_name(config))
+            # state_dir may be relative (the default is): the log says which directory it is
+            log.info("serving: commands %s, telemetry %s, %s clock, %s; recordings and the background under %s",
+                     endpoints.command, endpoints.telemetry, loop.clock.name, source_name(config),
+                     Path(cfg.state_dir).absolute())
             notifier.notify(f"READY=1\nSTATUS=serving on {endpoints.command}\nMAINPID={os.getpid()}")
             interval = watchdog_interval()
             if interval is not None:

@@ -392,4 +392,5 @@ def test_an_oversize_subscription_is_refused(daemon):
 def test_each_log_line_names_its_level_and_logger_once(daemon):
     log = daemon.log()
     assert " INFO dnctl.daemon: serving: commands " in log
+    assert f"recordings and the background under {daemon.state}" in log  # state_dir may be relative: say which
     assert "INFO:dnctl" not in log  # QueueHandler's default format baked into the message
