@@ -1,7 +1,7 @@
 """The `status` reply as the client types it (tools.status_reply): nested values typed, unknown keys ignored,
 the keys an older daemon lacks defaulted. ``wire_status`` and its nested maps are what the tests' scripted
 daemons answer (test_daemon_e2e checks them against a real daemon's keys); ``AnswersStatus`` gives a fake
-client that answers ``call("status")`` the ``status()`` of tools.client.Client."""
+client that answers ``call(cmd, **args)`` the typed methods of tools.client.Client (``status()`` and the rest)."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,6 +10,7 @@ import pytest
 
 from daemon.records import Mode
 from daemon.status import ModelInfo, RecordingResult, RecordingStatus
+from tools.client import TypedCommands
 from tools.status_reply import JointReading, StatusReply, StatusReplyError
 
 
@@ -48,11 +49,9 @@ def wire_names() -> set:
     return {field.name for field in dataclasses.fields(StatusReply)} - {"has_target"} | {"target"}
 
 
-class AnswersStatus:
-    """For a fake client whose ``call("status")`` answers a map: ``status()`` as tools.client.Client's."""
-
-    def status(self) -> StatusReply:
-        return StatusReply.from_wire(self.call("status"))
+class AnswersStatus(TypedCommands):
+    """For a fake client whose ``call(cmd, **args)`` answers maps: ``status()`` and the other typed methods
+    (``stop()``, ``set_target(png)``, ...) as tools.client.Client's, built on that ``call``."""
 
 
 def test_nested_maps_are_the_daemons_values_and_lists_are_tuples():

@@ -3,11 +3,14 @@
 ``Client.call(cmd, **args)`` sends one request on a REQ socket and waits ``timeout_s``; on silence it
 closes the socket (LINGER 0), opens a new one and tries again, ``attempts`` times in all, then raises
 DaemonUnavailable naming the endpoint. An error reply raises CommandFailed with the daemon's code and
-message. ``Client.status()`` is the `status` reply, typed (tools.status_reply.StatusReply). ``Telemetry``
-subscribes to topics and yields decoded messages.
+message. Every command has a typed method (TypedCommands, built on ``call``): ``Client.status()`` gives a
+tools.status_reply.StatusReply, ``load_model(path)`` a tools.replies.LoadModelReply and so on, each reply a
+frozen dataclass (a tools.replies.ReplyError for a reply without a key every daemon sends); ``call`` stays
+the low-level way, its result the map as sent. ``Telemetry`` subscribes to topics and yields decoded messages.
 
 Only pyzmq, msgpack and the pure protocol and endpoint modules are imported here: `dnctl status` starts
-fast (``status()`` imports tools.status_reply, with the modes and the values `status` reports).
+fast (the typed methods import tools.status_reply or tools.replies, with the modes and the values the
+replies carry).
 """
 from __future__ import annotations
 
@@ -24,6 +27,8 @@ from daemon.endpoints import ClientCurve, Endpoints, apply_client_curve, client_
 from drivers.errors import DnctlError
 
 if TYPE_CHECKING:
+    from tools.replies import (CaptureBackgroundReply, CaptureTargetReply, ControlReply, LoadModelReply,
+                               RecordReply, ResetFaultReply, SetTargetReply, StopReply)
     from tools.status_reply import StatusReply
 
 # Per-command reply timeouts (s) beyond the default: these do real work before answering.
@@ -92,9 +97,89 @@ def _ipc_path(endpoint: str) -> Optional[str]:
     return None
 
 
-class Client:
+class TypedCommands:
+    """One typed method per command of docs/protocol.md, each sending it through ``self.call(cmd, **args)``
+    (CommandFailed for a refusal) and typing the result map; a reply without a key every daemon sends is a
+    tools.replies.ReplyError naming the command and the key. Client has them, and so has any class with them
+    as a base that implements ``call`` alone (a test's scripted daemon)."""
+
+    def call(self, cmd: str, **args) -> dict:
+        raise NotImplementedError
+
+    def status(self) -> StatusReply:
+        """The daemon's `status`, typed (StatusReplyError for a reply without a key every daemon sends).
+        ``call("status")`` gives the map as sent."""
+        from tools.status_reply import StatusReply
+
+        return StatusReply.from_wire(self.call("status"))
+
+    def set_target(self, png: bytes) -> SetTargetReply:
+        """`set_target` with the PNG ``png`` (an S x S mask or a frame of the daemon's camera): a
+        SetTargetReply (pixels, control, mode). Control starts toward it where a model is loaded and the
+        daemon is in IDLE or CONTROL."""
+        from tools.replies import SetTargetReply
+
+        return SetTargetReply.from_wire(self.call("set_target", png=png))
+
+    def control(self) -> ControlReply:
+        """`control`: CONTROL toward the stored target; a ControlReply (mode)."""
+        from tools.replies import ControlReply
+
+        return ControlReply.from_wire(self.call("control"))
+
+    def capture_target(self) -> CaptureTargetReply:
+        """`capture_target`: a CaptureTargetReply (png: the current binary image; frame_number)."""
+        from tools.replies import CaptureTargetReply
+
+        return CaptureTargetReply.from_wire(self.call("capture_target"))
+
+    def capture_background(self) -> CaptureBackgroundReply:
+        """`capture_background`: the newest frame becomes the perception background; a
+        CaptureBackgroundReply (frame_number, kept)."""
+        from tools.replies import CaptureBackgroundReply
+
+        return CaptureBackgroundReply.from_wire(self.call("capture_background"))
+
+    def record(self, minutes: float, out_dir: str = "") -> RecordReply:
+        """`record` for ``minutes`` into ``out_dir`` (absolute; "" for the daemon's
+        ``<state_dir>/recordings``): a RecordReply (path, frames). It answers at once; the recording runs in
+        the loop, its end a `record_done` event."""
+        from tools.replies import RecordReply
+
+        return RecordReply.from_wire(self.call("record", minutes=minutes, out_dir=out_dir))
+
+    def stop(self) -> StopReply:
+        """`stop`: RECORD or CONTROL -> IDLE, torque off; a StopReply (mode after, stopped: the mode before)."""
+        from tools.replies import StopReply
+
+        return StopReply.from_wire(self.call("stop"))
+
+    def load_model(self, path: str, method: Optional[str] = None) -> LoadModelReply:
+        """`load_model` of the exported model at ``path`` (absolute), planning with the initialiser ``method``
+        (None or "": the daemon's planner.method; then not sent, as a daemon before ``method`` takes no such
+        argument): a LoadModelReply (model: daemon.status.ModelInfo, perception_matches, beats_copy)."""
+        from tools.replies import LoadModelReply
+
+        chosen = {"method": method} if method else {}
+        return LoadModelReply.from_wire(self.call("load_model", path=path, **chosen))
+
+    def reset_fault(self) -> ResetFaultReply:
+        """`reset_fault`: FAULT -> IDLE once the devices reopen; a ResetFaultReply (mode: IDLE, or FAULT where
+        a device still fails: `status`'s fault says why). It can take seconds."""
+        from tools.replies import ResetFaultReply
+
+        return ResetFaultReply.from_wire(self.call("reset_fault"))
+
+    def debug_stall(self, seconds: float) -> None:
+        """`debug_stall` (a daemon with ``daemon.test_hooks = true`` only): the control thread stalls
+        ``seconds``. Its result is ``{}``: nothing to return."""
+        self.call("debug_stall", seconds=seconds)
+
+
+class Client(TypedCommands):
     """endpoints: daemon.endpoints.Endpoints. curve: ClientCurve or None. timeout_s: per attempt.
-    max_message_bytes: the daemon's limit (daemon.max_message_bytes); a larger request is refused here."""
+    max_message_bytes: the daemon's limit (daemon.max_message_bytes); a larger request is refused here.
+    The typed methods (status, set_target, ..., reset_fault) are TypedCommands'."""
 
     def __init__(self, endpoints: Endpoints, curve: Optional[ClientCurve] = None, timeout_s: float = 3.0,
                  attempts: int = 3, context: Optional[zmq.Context] = None, runtime_dir: Optional[str] = None,
@@ -242,13 +327,6 @@ class Client:
         if not reply.ok:
             raise CommandFailed(reply.error.code, reply.error.message)
         return reply.result
-
-    def status(self) -> StatusReply:
-        """The daemon's `status`, typed (StatusReplyError for a reply without a key every daemon sends).
-        ``call("status")`` gives the map as sent."""
-        from tools.status_reply import StatusReply
-
-        return StatusReply.from_wire(self.call("status"))
 
 
 class Telemetry:

@@ -185,8 +185,8 @@ def cmd_set_target(args) -> int:
 
     data = Path(args.png).read_bytes()
     with _client(args) as client:
-        result = client.call("set_target", png=data)
-        status = None if result["control"] else client.status()
+        result = client.set_target(data)
+        status = None if result.control else client.status()
     if status is None:
         state = "controlling toward it"
     elif status.mode is Mode.FAULT:
@@ -195,49 +195,49 @@ def cmd_set_target(args) -> int:
         state = "stored (load a model to control)"
     else:
         state = f"stored (control starts from IDLE: `dnctl control` after the {status.mode.value} ends)"
-    print(f"target: {result['pixels']} object pixels, {state}; mode {result['mode']}")
+    print(f"target: {result.pixels} object pixels, {state}; mode {result.mode.value}")
     return 0
 
 
 def cmd_capture_target(args) -> int:
     with _client(args) as client:
-        result = client.call("capture_target")
+        result = client.capture_target()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # as sim target and dataset preview do
-    Path(args.out).write_bytes(result["png"])
-    print(f"wrote {args.out} (frame {result['frame_number']})")
+    Path(args.out).write_bytes(result.png)
+    print(f"wrote {args.out} (frame {result.frame_number})")
     return 0
 
 
 def cmd_capture_background(args) -> int:
     with _client(args) as client:
-        result = client.call("capture_background")
-    print(f"background captured (frame {result['frame_number']})")
+        result = client.capture_background()
+    print(f"background captured (frame {result.frame_number})")
     return 0
 
 
 def cmd_stop(args) -> int:
     with _client(args) as client:
-        result = client.call("stop")
-    print(f"{result['stopped']} -> {result['mode']}")
+        result = client.stop()
+    print(f"{result.stopped.value} -> {result.mode.value}")
     return 0
 
 
 def cmd_control(args) -> int:
     with _client(args) as client:
-        result = client.call("control")
-    print(f"mode {result['mode']}")
+        result = client.control()
+    print(f"mode {result.mode.value}")
     return 0
 
 
 def cmd_load_model(args) -> int:
     with _client(args) as client:
-        # method only when asked for: a daemon of an earlier version takes no such argument
-        chosen = {"method": args.method} if args.method else {}
-        result = client.call("load_model", path=_absolute(args.path), **chosen)
-    note = "" if result.get("perception_matches", True) else " (warning: trained with other perception settings)"
-    print(f"loaded {result['path']}: T={result['horizon']}, M={result['num_actuators']}, "
-          f"{result['channels']} channels, {result['image_size']} px, planner {result.get('method', '?')}{note}")
-    if result.get("beats_copy") is False:
+        # method sent only when asked for: a daemon of an earlier version takes no such argument
+        result = client.load_model(_absolute(args.path), method=args.method)
+    model = result.model
+    note = "" if result.perception_matches else " (warning: trained with other perception settings)"
+    print(f"loaded {model.path}: T={model.horizon}, M={model.num_actuators}, {model.channels} channels, "
+          f"{model.image_size} px, planner {'?' if model.method is None else model.method}{note}")
+    if result.beats_copy is False:
         print("warning: on its held-out data this model predicts worse than copying the current image "
               "(`dnctl model info` has the figures): record longer or train longer before relying on it",
               file=sys.stderr)
@@ -245,11 +245,13 @@ def cmd_load_model(args) -> int:
 
 
 def cmd_reset_fault(args) -> int:
+    from daemon.records import Mode
+
     with _client(args) as client:
-        result = client.call("reset_fault")
-        fault = client.status().fault if result["mode"] == "FAULT" else None
-    print(f"mode {result['mode']}" + (f"  (still: {fault})" if fault else ""))
-    return 0 if result["mode"] != "FAULT" else 1
+        result = client.reset_fault()
+        fault = client.status().fault if result.mode is Mode.FAULT else None
+    print(f"mode {result.mode.value}" + (f"  (still: {fault})" if fault else ""))
+    return 0 if result.mode is not Mode.FAULT else 1
 
 
 def cmd_record(args) -> int:

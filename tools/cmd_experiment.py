@@ -28,6 +28,7 @@ from tools.control_run import sigint_deferred
 
 if TYPE_CHECKING:  # tools.rate_metrics imports numpy: `dnctl --help` stays quick
     from tools.rate_metrics import RateFigures
+    from tools.replies import LoadModelReply
     from tools.status_reply import StatusReply
 
 SILENCE_S = 5.0
@@ -121,15 +122,15 @@ class DaemonSteps:
                                   f"during the experiment (another client?); it had loaded {self.model}")
         return status
 
-    def load(self, model: Path, method: str) -> dict:
+    def load(self, model: Path, method: str) -> LoadModelReply:
         """load_model with ``method``; the reply. Warns about a model of other perception settings or one
         that predicts worse than copying."""
-        result = self.client.call("load_model", path=str(model), method=method)
+        result = self.client.load_model(str(model), method=method)
         self.model = (str(model), method)
-        if result.get("perception_matches") is False:
+        if result.perception_matches is False:
             print(f"warning: {model.name} was trained with other perception settings than the daemon's",
                   file=sys.stderr)
-        if result.get("beats_copy") is False:
+        if result.beats_copy is False:
             print(f"warning: {model.name} predicts its held-out images worse than copying the current image",
                   file=sys.stderr)
         return result

@@ -151,7 +151,7 @@ def switch_target(client, follower: ControlFollower, png: bytes) -> None:
     """Set the target ``png`` through ``client`` (tools.client.Client) and tell ``follower`` the cycle by
     which the switch happened (its fallback should the target event be missed). ControlRunError if control
     did not start."""
-    if not client.call("set_target", png=png)["control"]:
+    if not client.set_target(png).control:
         raise ControlRunError("the target was stored but control did not start: `dnctl status` says why")
     follower.switch_no_later_than(client.status().cycle)
 

@@ -90,7 +90,7 @@ def start_recording(client, minutes: float, out_dir: str, other: Optional[str] =
 
     retries = client.retries
     try:
-        started = client.call("record", minutes=minutes, out_dir=out_dir)
+        started = client.record(minutes, out_dir=out_dir)
     except CommandFailed as error:
         if error.code != "bad_state" or client.retries == retries:
             raise  # refused at the first attempt: another recording, CONTROL or FAULT
@@ -99,7 +99,7 @@ def start_recording(client, minutes: float, out_dir: str, other: Optional[str] =
         if path is None:
             raise
         return path, status.recording.total
-    return started["path"], started["frames"]
+    return started.path, started.frames
 
 
 @dataclass(frozen=True)

@@ -21,11 +21,12 @@ from typing import Any, Mapping, Optional
 
 from daemon.records import Mode
 from daemon.status import ModelInfo, RecordingResult, RecordingStatus
-from drivers.errors import DnctlError
+from tools.replies import ReplyError
 
 
-class StatusReplyError(DnctlError):
-    """A `status` reply without a key every daemon sends, or with a value of another kind."""
+class StatusReplyError(ReplyError):
+    """A `status` reply without a key every daemon sends, or with a value of another kind (the ReplyError of
+    `status`: tools.replies types the other commands' replies)."""
 
 
 @dataclass(frozen=True)
