@@ -84,6 +84,12 @@ class ModeError(ProtocolError):
         super().__init__(code, message)
 
 
+
+def fault_reason(error: BaseException, when: str = "") -> str:
+    """The fault text of ``error``: its type, then what it says ("PositionLimitExceeded: actuator 0 ...";
+    with ``when``, "DeviceConnectionError at start-up: ...")."""
+    return f"{type(error).__name__}{' ' + when if when else ''}: {error}"
+
 class ControlLoop:
     """See the module docstring. Constructors do no I/O: ``open()`` connects the devices.
 
@@ -223,7 +229,7 @@ class ControlLoop:
         except DeviceError as error:
             self._motors.disconnect()
             self._camera.disconnect()
-            self._enter_fault(f"{type(error).__name__} at start-up: {error}", type(error).__name__)
+            self._enter_fault(error, "at start-up")
         except BaseException:
             self._camera.disconnect()
             raise
@@ -422,7 +428,7 @@ class ControlLoop:
         # A FAULT cycle touches no device, so an error while in FAULT was raised after the cycle entered it
         # (a failed torque off enters FAULT, then re-raises for its caller): it is published once.
         if self._mode is not Mode.FAULT:
-            self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
+            self._enter_fault(error)
         return self._cycle_fault(deadline, lateness, started)
 
     def _write_zero(self) -> None:
@@ -435,7 +441,7 @@ class ControlLoop:
     def _set_mode(self, mode: Mode, reason: str) -> None:
         """Switch the cycle function, pacing and torque for ``mode``; publish the change."""
         old = self._mode
-        if mode is not old and mode not in TRANSITIONS[old]:
+        if mode not in TRANSITIONS[old]:
             raise ModeError(f"cannot go from {old.value} to {mode.value}")
         torque_on = mode in (Mode.RECORD, Mode.CONTROL)
         if torque_on:
@@ -458,7 +464,7 @@ class ControlLoop:
         try:
             self._motors.activate()
         except DeviceError as error:
-            self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
+            self._enter_fault(error)
             raise
         # From torque off, whichever command asked (record activates before its mode is set): the rate limit
         # ramps up from 0 Nm, not from the last command of an earlier run.
@@ -470,10 +476,12 @@ class ControlLoop:
         try:
             self._motors.deactivate()
         except DeviceError as error:
-            self._enter_fault(f"{type(error).__name__}: {error}", type(error).__name__)
+            self._enter_fault(error)
             raise
 
-    def _enter_fault(self, reason: str, error_type: str) -> None:
+    def _enter_fault(self, error: BaseException, when: str = "") -> None:
+        """FAULT for ``error`` (its reason: fault_reason; ``when``: where it came, as "at start-up")."""
+        reason, error_type = fault_reason(error, when), type(error).__name__
         self._fault = reason
         self._percept = self._state = None  # FAULT reads no device: status shows no stale joints or image
         try:  # torque off before anything that can be slow (a log write waits for journald)
@@ -642,7 +650,7 @@ class ControlLoop:
         except Exception as error:  # a device that still fails, or a driver's own bug: FAULT stays, with why
             if not isinstance(error, DeviceError):
                 log.exception("reset_fault: reconnecting the devices raised")
-            self._fault = f"{type(error).__name__}: {error}"
+            self._fault = fault_reason(error)
             self._emit(Faulted(self._fault, type(error).__name__))
             return self._mode
         finally:

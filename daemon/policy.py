@@ -5,6 +5,8 @@ returns a PolicyOutput. The loop puts the safety filter (daemon/safety.py) betwe
 motors, so a policy may return anything of shape (M,): out-of-range values are clamped, a non-finite one
 faults the loop with the torque off.
 
+daemon/policy_checker.py checks an implementation against this contract (the tests run it over every policy).
+
 CONTROL seam (for the planner): ``daemon/control.py`` provides
 ``create_control_policy(model: model.loading.LoadedModel, config: daemon.config.Config, tau_max: (M,)
 np.ndarray) -> ControlPolicy``. The daemon calls it off the control thread when `load_model` succeeds and
@@ -47,6 +49,10 @@ class Policy(abc.ABC):
     def reset(self) -> None:
         """Start a new episode: forget what the last one kept (e.g. the planner's sequence); an implementation
         may move on to its next seed (PlannerPolicy does). Called once per episode. Default: nothing."""
+
+    def reseed(self, seed: int) -> None:
+        """The next episode (after the next ``reset``) draws from ``seed``: the same seed, the same outputs for
+        the same inputs (evaluation runs one seed per episode). Default: nothing (a policy without draws)."""
 
     @abc.abstractmethod
     def act(self, percept, state) -> PolicyOutput:

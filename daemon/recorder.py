@@ -28,7 +28,8 @@ from drivers.config import CURRENT_UNIT_A, MODEL_TORQUE_CONSTANT
 from drivers.dynamixel.units import per_actuator
 from drivers.errors import DnctlError, LifecycleError
 from drivers.excitation import RandomTorque
-from model.dataset import CloseSummary, DatasetError, DatasetWriter, FrameRecord, RecordLayout
+from model.dataset import (CloseSummary, DatasetError, DatasetWriter, FrameRecord, RecordLayout,
+                           require_new_recording_dir)
 from model.recording_metadata import RecordingMetadata
 
 log = logging.getLogger("dnctl.recorder")
@@ -152,9 +153,7 @@ class Recorder:
         """Check the path and start the writer thread. Raises DatasetError if ``path`` is not new."""
         if self._thread is not None:
             raise LifecycleError("Recorder.start: already started")
-        if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
-            raise DatasetError(f"{self.path}: exists and is not an empty directory (a recording is never "
-                               "overwritten)")
+        require_new_recording_dir(self.path)  # here too: the writer opens on its own thread, too late to refuse
         self._thread = threading.Thread(target=self._run, name="dnctl-recorder", daemon=True)
         self._thread.start()
         return self

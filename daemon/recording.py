@@ -208,6 +208,9 @@ class RandomTorquePolicy(Policy):
     def reset(self) -> None:
         self._source.reset()
 
+    def reseed(self, seed: int) -> None:
+        self._source.seed = int(seed)
+
     def act(self, percept, state) -> PolicyOutput:
         return PolicyOutput(torque=self._source.next())
 

@@ -32,7 +32,9 @@ def back_to_idle_hint(mode: Mode) -> str:
     """What to do first when a command needs IDLE and the daemon is in ``mode``, for a refusal's end."""
     return FAULT_HINT if mode is Mode.FAULT else " (`dnctl stop` first)"
 
-# The state machine: which mode may follow which (docs/protocol.md, "Modes").
+# The state machine: which mode may follow which, a mode itself included where it may (CONTROL -> CONTROL: a
+# new target; FAULT -> FAULT: a fault while faulted); ControlLoop._set_mode refuses any other change
+# (docs/protocol.md, "Modes").
 TRANSITIONS: dict[Mode, frozenset] = {
     Mode.IDLE: frozenset({Mode.RECORD, Mode.CONTROL, Mode.FAULT}),
     Mode.RECORD: frozenset({Mode.IDLE, Mode.FAULT}),

@@ -2,8 +2,9 @@
 
 Start-up, in order: endpoints, CURVE if configured, and the private runtime directory (one daemon per
 directory, held by a lock); interpreter and torch set-up (before any torch work), the telemetry socket,
-the loop (devices connected, torque off), a few warm-up cycles, ``gc.freeze()``, the command server, the
-control thread (SCHED_FIFO if configured), then READY=1 and the watchdog.
+the loop (devices connected, torque off), the captured background restored from the state directory, a few
+warm-up cycles, the command socket bound, ``gc.freeze()``, the control thread (SCHED_FIFO if configured), the
+command server's thread, then READY=1 and the watchdog.
 
 Threads: main (signals, supervision, shutdown), control (the loop; the only user of the devices and of
 the telemetry socket while it runs), commands (the REP socket), watchdog, ZeroMQ's I/O thread, and the

@@ -93,11 +93,13 @@ class JointState:
 
 @dataclass(frozen=True)
 class AppliedCommand:
-    """What a motor bus actually sent, after its own clamping and quantisation.
+    """What a motor bus actually sent, after its own clamping and quantisation: the command the motors
+    apply. After a write that did not go out (a bus may tolerate a few), that is the last one that did, its
+    timestamp included: the motors keep the last goal they received.
 
     torque: (M,) float64 Nm, the torque the sent current corresponds to.
     current_raw: (M,) int32 device units written as Goal Current.
-    timestamp: seconds on the daemon's clock.
+    timestamp: seconds on the daemon's clock, when it was sent.
     """
 
     torque: np.ndarray

@@ -234,6 +234,12 @@ def _utc_now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
+
+def require_new_recording_dir(path: Path) -> None:
+    """DatasetError unless ``path`` is absent or an empty directory: a recording is never overwritten."""
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise DatasetError(f"{path}: exists and is not an empty directory (a recording is never overwritten)")
+
 class DatasetWriter:
     """Appends FrameRecords to a new recording. Not thread-safe: one writer thread owns it.
 
@@ -258,9 +264,7 @@ class DatasetWriter:
         self._last_sync = 0.0
 
     def open(self) -> "DatasetWriter":
-        if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
-            raise DatasetError(f"{self.path}: exists and is not an empty directory (a recording is never "
-                               "overwritten)")
+        require_new_recording_dir(self.path)
         made_dir, locked = not self.path.exists(), False
         try:
             self.path.mkdir(parents=True, exist_ok=True)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import enum
 import hashlib
 import math
 import os
@@ -403,6 +404,17 @@ class BestEpoch:
     state: dict
 
 
+class StopReason(str, enum.Enum):
+    """Why training ended; its value is what metrics.json and the CLI say."""
+
+    EPOCHS = "epochs"  # the epoch limit
+    EARLY_STOP = "early stop"  # no better validation loss for ``patience`` epochs
+    TIME_BUDGET = "time budget"  # ``max_minutes`` spent: --resume with more goes on
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass
 class TrainResult:
     """The best net (eval mode), its metadata (with held-out metrics), and the per-epoch history."""
@@ -412,7 +424,7 @@ class TrainResult:
     history: list[EpochRecord]
     best_epoch: int
     seconds: float
-    stopped_because: str
+    stopped_because: StopReason
     resumed_epochs: int  # epochs taken from the checkpoint (0: a fresh run)
     figures: Any = field(repr=False)  # model.metrics.HeldOutFigures of data.figures_index
     data: TrainingData = field(repr=False)
@@ -520,16 +532,16 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
     if len(data.train_index) < config.batch_size:
         raise TrainingError(f"{len(data.train_index)} training samples, fewer than one batch of "
                             f"{config.batch_size}")
-    stopped = "epochs"
+    stopped = StopReason.EPOCHS
     bar = tqdm(total=config.epochs, initial=start_epoch, desc=f"train T={config.horizon}", unit="epoch",
                disable=not progress, dynamic_ncols=True)
     try:
         for epoch in range(start_epoch, config.epochs):
             if history and history[-1].epoch - best.epoch >= config.patience:
-                stopped = "early stop"
+                stopped = StopReason.EARLY_STOP
                 break
             if elapsed > config.max_minutes * 60:
-                stopped = "time budget"
+                stopped = StopReason.TIME_BUDGET
                 break
             began = time.monotonic()
             rate = _learning_rate(config, epoch)
@@ -554,7 +566,7 @@ def train(data: TrainingData, config: TrainConfig, checkpoint: Optional[str | os
             if on_epoch is not None:
                 on_epoch(record)
             if not whole:
-                stopped = "time budget"
+                stopped = StopReason.TIME_BUDGET
                 break
     finally:
         bar.close()

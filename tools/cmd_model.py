@@ -105,7 +105,7 @@ def run_train(args) -> int:
     from model.dataset import open_dataset
     from model.export import export_model
     from model.loading import describe_set, replace_refusal
-    from model.train import TrainingData, TrainingError, train
+    from model.train import StopReason, TrainingData, TrainingError, train
     from tools.cli import load_config_from
 
     flags = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
@@ -173,10 +173,10 @@ def run_train(args) -> int:
     summary = result.figures.summary()
     resumed = f" ({result.resumed_epochs} from the checkpoint)" if result.resumed_epochs else ""
     epochs = len(result.history)
-    why = "the epoch limit" if result.stopped_because == "epochs" else result.stopped_because
+    why = "the epoch limit" if result.stopped_because is StopReason.EPOCHS else result.stopped_because.value
     print(f"trained {epochs} epoch{'' if epochs == 1 else 's'}{resumed} in {result.seconds:.1f} s "
           f"({result.seconds / 60:.1f} min, {why}), kept epoch {result.best_epoch}")
-    if result.stopped_because == "time budget":
+    if result.stopped_because is StopReason.TIME_BUDGET:
         print(f"to train on: the same command with --resume and a larger --max-minutes (the checkpoint "
               f"{checkpoint} keeps the run)")
     print(f"held out ({summary.samples} samples, {describe_set(summary.held_out_set)}): loss "
