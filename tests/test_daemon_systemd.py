@@ -391,9 +391,12 @@ def test_torque_off_reads_only_what_it_needs_so_a_broken_section_cannot_stop_it(
     assert refused.returncode != 0 and "sched_fifo_priority" in refused.stderr
 
 
-def test_torque_off_after_a_crash_disables_torque_on_real_protocol_motors():
+@pytest.mark.parametrize("broken", [None, "motors.tau_max=-0.1", "motors.watchdog_ms=50"])
+def test_torque_off_after_a_crash_disables_torque_on_real_protocol_motors(broken):
     """ExecStopPost's job: a daemon died with torque on (port closed without torque off); `dnctl torque-off`
-    opens the bus directly (real dynamixel-sdk, emulated XM430s on a pty) and every motor ends torque off."""
+    opens the bus directly (real dynamixel-sdk, emulated XM430s on a pty) and every motor ends torque off.
+    ``broken``: a key of [motors] the hook does not use made invalid (an edit while the daemon ran): it
+    still runs, with the port, baud rate and ids, and says so."""
     import subprocess
     import time as clock
 
@@ -413,8 +416,9 @@ def test_torque_off_after_a_crash_disables_torque_on_real_protocol_motors():
         result = subprocess.run(
             DNCTL + ["torque-off", "--set", "motors.type=dynamixel", "--set", f"motors.port={emulator.port}",
                      "--set", "motors.ids=[1,2]", "--set", "motors.model=XM430-W350", "--set", "camera.type=fake",
-                     "--set", "motors.latency_timer_ms=16", "--set", "motors.watchdog_ms=0"],
+                     "--set", "motors.latency_timer_ms=16", "--set", broken or "motors.watchdog_ms=0"],
             cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert result.returncode == 0, result.stderr
+        assert ("torque off with the port, baud rate and ids alone" in result.stderr) == (broken is not None)
         assert "torque off: 2 motor(s) on dynamixel" in result.stdout
         assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled

@@ -94,3 +94,23 @@ def test_torque_off_means_no_current():
     motor.set_torque_enabled(False)
     assert motor.goal_current_units == 0 and motor.motor_current(0.0) == 0.0
     assert motor.shaft_torque(0.0) == 0.0 and motor.shaft_torque(1.0) < 0  # friction remains
+
+
+@pytest.mark.parametrize("settings, key, message", [
+    ({"tau_max": 10.0}, "motors.tau_max", "10 Nm is above the XM430-W350's stall torque 4.1 Nm"),
+    ({"torque_constant": (0.171,)}, "motors.torque_constant", "0.171 Nm/A (actuator 0) is outside 0.89..3.57"),
+    ({"torque_constant": (1.71, 17.4), "ids": (1, 2)}, "motors.torque_constant", "(actuator 1)"),
+])
+def test_a_torque_the_motor_cannot_give_or_a_calibration_typo_is_refused(settings, key, message):
+    # Before: tau_max 10 Nm on a W350 was taken (the safety filter clamped at a meaningless 10 Nm), and a
+    # torque constant of 0.171 for 1.71 sent about ten times the torque the software believed.
+    from drivers.errors import ConfigError
+    config = MotorsConfig(model="XM430-W350", **settings)
+    with pytest.raises(ConfigError) as refused:
+        torque_model_for(config, ("XM430-W350",) * len(config.ids))
+    assert refused.value.key == key and message in str(refused.value)
+
+
+def test_a_calibrated_torque_constant_near_the_datasheets_is_taken():
+    model = torque_model_for(MotorsConfig(model="XM430-W210", torque_constant=(1.0,), tau_max=3.0), ("XM430-W210",))
+    assert model.tau_max.tolist() == [3.0]

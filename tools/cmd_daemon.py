@@ -431,6 +431,10 @@ def _torque_off_by_connect(config) -> int:
 
 
 TORQUE_OFF_SECTIONS = ("motors", "daemon.runtime_dir", "sim")
+# What a torque-off hook reads of [motors]: with these alone it still runs when another key of [motors] is
+# broken (an edit while the daemon ran: the stop hook after a crash must still reach the motors).
+TORQUE_OFF_HOOK_SECTIONS = ("motors.type", "motors.port", "motors.baudrate", "motors.ids", "motors.latency_timer_ms",
+                            "daemon.runtime_dir")
 
 
 def cmd_torque_off(args) -> int:
@@ -440,18 +444,25 @@ def cmd_torque_off(args) -> int:
     from daemon import runtime_lock
     from daemon.config import load_config
     from drivers import registry
-    from drivers.errors import DnctlError
+    from drivers.errors import ConfigError, DnctlError
     from tools.cmd_hardware import report_torque_off
 
     # Only what torque-off uses: a section broken while the daemon ran must not keep the motors powered.
-    config = load_config(args.config, args.overrides, sections=TORQUE_OFF_SECTIONS)
+    try:
+        config = load_config(args.config, args.overrides, sections=TORQUE_OFF_SECTIONS)
+    except ConfigError as error:
+        config = load_config(args.config, args.overrides, sections=TORQUE_OFF_HOOK_SECTIONS)
+        if registry.motor_bus_torque_off(config.motors) is None:
+            raise  # the bus is turned off by connecting it, which needs the whole section
+        print(f"dnctl: warning: {error}; torque off with the port, baud rate and ids alone", file=sys.stderr)
     pid = runtime_lock.holder(Path(config.daemon.runtime_dir))
     if pid == runtime_lock.UNKNOWN:
         raise DnctlError(f"cannot tell whether a dnctl daemon holds {config.daemon.runtime_dir} (its lock is not "
                          "readable by this user): run torque-off as the daemon's user")
     if pid is not None:  # it owns the port: a second opener would fight it over the bus
         raise DnctlError(f"a dnctl daemon (pid {pid}) is running with {config.daemon.runtime_dir} and holds the "
-                         "motors; `dnctl stop` turns their torque off, or stop the daemon first")
+                         "motors; `dnctl stop` turns their torque off, or stop the daemon first (one that does not "
+                         "answer, stopped or hung: `sudo systemctl stop dnctl`, or kill it; then torque-off runs)")
     hook = registry.motor_bus_torque_off(config.motors)
     if hook is None:
         return _torque_off_by_connect(config)

@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from drivers.config import (CURRENT_UNIT_A, MODEL_TAU_MAX, MODEL_TORQUE_CONSTANT,  # noqa: F401 (re-exported)
-                            POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, MotorsConfig)
+                            POSITION_UNIT_RAD, VELOCITY_UNIT_RAD_S, XM430_DATASHEET, MotorsConfig)
 from drivers.dynamixel import control_table as ct
 from drivers.errors import ConfigError
 
@@ -144,6 +144,28 @@ def current_limit_units(current_limit_a: float) -> int:
     return int(min(ct.CURRENT_LIMIT.default, max(1, units)))
 
 
+# A calibrated torque constant this far from the datasheet's stall ratio is a typo (1.71 written 0.171 sends
+# ten times the torque the software believes), not friction: refused.
+PLAUSIBLE_TORQUE_CONSTANT = (0.5, 2.0)
+
+
+def _check_plausible(model: str, kt: np.ndarray, tau_max: float) -> None:
+    """ConfigError for a tau_max above what the model can give (its stall torque) or a torque constant
+    outside PLAUSIBLE_TORQUE_CONSTANT times its stall ratio: with either, the software's torque is not the
+    motor's."""
+    sheet = XM430_DATASHEET[model]
+    if tau_max > sheet.stall_torque_nm:
+        raise ConfigError("motors.tau_max", f"{tau_max:g} Nm is above the {model}'s stall torque "
+                                            f"{sheet.stall_torque_nm:g} Nm (the paper's is {MODEL_TAU_MAX[model]:g})")
+    low, high = (factor * sheet.torque_constant for factor in PLAUSIBLE_TORQUE_CONSTANT)
+    odd = [k for k, value in enumerate(kt) if not low <= value <= high]
+    if odd:
+        raise ConfigError("motors.torque_constant", f"{kt[odd[0]]:g} Nm/A (actuator {odd[0]}) is outside "
+                          f"{low:.2f}..{high:.2f} Nm/A, {PLAUSIBLE_TORQUE_CONSTANT[0]:g}-"
+                          f"{PLAUSIBLE_TORQUE_CONSTANT[1]:g} times the {model}'s stall ratio "
+                          f"{sheet.torque_constant:.2f} Nm/A: a typo? (docs/hardware.md, Torque calibration)")
+
+
 def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel:
     """The TorqueModel of ``config`` for one motor of each model in ``models`` (the same model for all):
     the model's torque constant and tau_max unless configured, the torque offset, and as current limit
@@ -156,6 +178,7 @@ def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel
     kt = per_actuator(config.torque_constant, m, MODEL_TORQUE_CONSTANT[model], "motors.torque_constant")
     offset = per_actuator(config.torque_offset, m, 0.0, "motors.torque_offset")
     tau_max = np.full(m, config.tau_max or MODEL_TAU_MAX[model])
+    _check_plausible(model, kt, float(tau_max[0]))
     configured = np.full(m, current_limit_units(config.current_limit_a))
     if np.any(np.abs(offset) >= tau_max):
         raise ConfigError("motors.torque_offset", f"must be smaller than tau_max ({tau_max.tolist()} Nm)")
