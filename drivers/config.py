@@ -117,7 +117,9 @@ class MotorsConfig:
         # `dnctl torque-off` loads this section too, and must run whatever the calibration says.
         require(self.watchdog_ms == 0 or (20 <= self.watchdog_ms <= 2540 and self.watchdog_ms % 20 == 0),
                 "watchdog_ms", "0 or a multiple of 20 in 20..2540")
-        require(self.max_consecutive_errors >= 1, "max_consecutive_errors", "must be >= 1")
+        # at most 10: a silent motor's position is carried on from its last velocity meanwhile (a third of
+        # a second at 30 Hz), so the limits still see where the joint likely is
+        require(1 <= self.max_consecutive_errors <= 10, "max_consecutive_errors", "must be 1..10")
         require(1 <= self.latency_timer_ms <= 255, "latency_timer_ms", "must be in 1..255 ms")
         for name in ("position_min_rad", "position_max_rad"):
             values = getattr(self, name)

@@ -32,6 +32,7 @@ def test_file_then_overrides(tmp_path, monkeypatch):
     ("daemon.rate_hz=\"fast\"", "daemon.rate_hz"),
     ("motors.ids=[1, 1]", "motors.ids"),
     ("motors.baudrate=1000001", "motors.baudrate"),  # not a rate of the Baud Rate item: connect would fail
+    ("motors.max_consecutive_errors=50", "motors.max_consecutive_errors"),  # blind for 1.7 s at 30 Hz
     ("camera.depth=3", "camera.depth"),
     ("record.dtau_max=nan", "record.dtau_max"),
     (["camera.type=\"realsense\"", "camera.fps=90"], "camera.fps"),  # the D435's colour stops at 60
