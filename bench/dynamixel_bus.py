@@ -56,6 +56,10 @@ def _stats_ms(samples: list[float]) -> tuple[float, float, float]:
     return float(np.median(values)), float(np.percentile(values, 99)), float(values.max())
 
 
+# Silent reads in a row per run (motors.max_consecutive_errors allows at most 10 before a fault).
+TOLERATED = 9
+
+
 def _bus_cycles(bus: DynamixelMotorBus, cycles: int) -> list[float]:
     times = []
     torque = np.array([0.05, -0.05])
@@ -261,7 +265,7 @@ def run(quick: bool) -> None:
           f"{os.cpu_count()} cores at the start", flush=True)
     with Xm430Emulator(EmulatorSettings(ids=IDS)) as emulator:
         config = MotorsConfig(type="dynamixel", port=emulator.port, ids=IDS, model="XM430-W350",
-                              latency_timer_ms=1, max_consecutive_errors=10 ** 9, watchdog_ms=0)
+                              latency_timer_ms=1, max_consecutive_errors=TOLERATED + 1, watchdog_ms=0)
         bus = DynamixelMotorBus(config, clock=time.monotonic)
         bus.connect()
         try:
@@ -280,14 +284,19 @@ def run(quick: bool) -> None:
         bus.connect()
         try:
             bus.activate()
-            emulator.inject(2, Fault("no_reply"))
-            matched = _stats_ms(_bus_cycles(bus, silent_cycles))
-            stale = bus.health.stale
+            silent = []
+            while len(silent) < silent_cycles:  # in runs the bus tolerates, each ended by one answered read
+                emulator.inject(2, Fault("no_reply", count=TOLERATED))
+                silent += _bus_cycles(bus, TOLERATED)
+                stale = bus.health.stale
+                _bus_cycles(bus, 1)  # motor 2 answers again: the bus's count of lost replies starts over
+            matched = _stats_ms(silent[:silent_cycles])
         finally:
             try:
                 bus.disconnect()  # the port is closed whatever happens
             except DeviceError:
                 pass  # expected: motor 2 cannot confirm its torque off
+        emulator.inject(2, Fault("no_reply"))  # silent for the stock SDK's reads throughout (it tolerates all)
         default = _stats_ms(_stock_sdk(emulator.port, silent_cycles))
         print(f"motor 2 silent, {silent_cycles} cycles: matched timeout (1 ms latency) median {matched[0]:.2f} ms, "
               f"p99 {matched[1]:.2f} ms; SDK default (LATENCY_TIMER 16) median {default[0]:.2f} ms, p99 "
