@@ -100,7 +100,18 @@ def _load_secret(path: str, key: str) -> tuple[bytes, bytes]:
 
 def server_curve(config: DaemonConfig, endpoints: Endpoints) -> Optional[ServerCurve]:
     """The CURVE keys to serve with, or None when both endpoints are local and none are configured.
-    Raises ConfigError for a non-local endpoint without keys, or half a configuration."""
+    Raises ConfigError for a non-local endpoint without keys, half a configuration, or keys it cannot read."""
+    if not check_curve_settings(config, endpoints):
+        return None
+    if not Path(config.curve_clients_dir).is_dir():
+        raise ConfigError("daemon.curve_clients_dir", f"{config.curve_clients_dir} is not a directory")
+    public, secret = _load_secret(config.curve_server_secret_key, "daemon.curve_server_secret_key")
+    return ServerCurve(public, secret, config.curve_clients_dir)
+
+
+def check_curve_settings(config: DaemonConfig, endpoints: Endpoints) -> bool:
+    """Whether CURVE is configured (both keys named); ConfigError for a non-local endpoint without keys or
+    half a configuration. Reads no file (`dnctl config show` runs it as any user)."""
     exposed = [(key, endpoint) for key, endpoint in (("daemon.command_endpoint", endpoints.command),
                                                      ("daemon.telemetry_endpoint", endpoints.telemetry))
                if not is_local(endpoint)]
@@ -115,11 +126,8 @@ def server_curve(config: DaemonConfig, endpoints: Endpoints) -> Optional[ServerC
             raise ConfigError(key, f"{endpoint} is reachable by other users or machines; that needs CURVE keys "
                                    "(daemon.curve_server_secret_key, daemon.curve_clients_dir; see "
                                    "docs/protocol.md)")
-        return None
-    if not Path(config.curve_clients_dir).is_dir():
-        raise ConfigError("daemon.curve_clients_dir", f"{config.curve_clients_dir} is not a directory")
-    public, secret = _load_secret(config.curve_server_secret_key, "daemon.curve_server_secret_key")
-    return ServerCurve(public, secret, config.curve_clients_dir)
+        return False
+    return True
 
 
 def client_curve(config: DaemonConfig) -> Optional[ClientCurve]:

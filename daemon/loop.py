@@ -84,11 +84,11 @@ class ModeError(ProtocolError):
         super().__init__(code, message)
 
 
-
 def fault_reason(error: BaseException, when: str = "") -> str:
     """The fault text of ``error``: its type, then what it says ("PositionLimitExceeded: actuator 0 ...";
     with ``when``, "DeviceConnectionError at start-up: ...")."""
     return f"{type(error).__name__}{' ' + when if when else ''}: {error}"
+
 
 class ControlLoop:
     """See the module docstring. Constructors do no I/O: ``open()`` connects the devices.
@@ -389,7 +389,7 @@ class ControlLoop:
         output = self._policy.act(percept, state)
         planned = _tick()
         torque = self._safety.filter(output.torque, state.position, percept.timestamp, self._clock.now(),
-                                     state.held)
+                                     state.held_joints)
         applied = self._motors.write(torque)
         written, written_cpu = _tick(), _thread_cpu()
         chamfer = self._score(percept)
@@ -600,7 +600,8 @@ class ControlLoop:
         # A joint moved (by hand, torque off) further past its limit than the margin: the first cycle with
         # torque would fault at once, and a recording would end with nothing in it.
         state = self._state
-        where = None if state is None else self._safety.position_limits.beyond_margin(state.position)
+        where = (None if state is None
+                 else self._safety.position_limits.beyond_margin(state.position, estimated=state.held_joints))
         if where is not None:
             raise ModeError(f"{command} refused: {where}. Move it back into the range by hand first")
 

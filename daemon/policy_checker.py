@@ -3,8 +3,8 @@ over every one the daemon and the evaluation use).
 
 ``check_policy(policy, num_actuators, size)`` drives the policy as the loop does (a target first for a
 ControlPolicy, then reset and a few act calls) and raises ContractViolation naming the first broken rule:
-the output's types and shapes, and that ``reseed(s)`` then ``reset()`` repeats the same outputs for the
-same inputs.
+the output's types and shapes, that ``reseed(s)`` then ``reset()`` repeats the same outputs for the
+same inputs, and for a policy that draws, that another seed changes them.
 """
 from __future__ import annotations
 
@@ -62,9 +62,10 @@ def _check_output(output, num_actuators: int, size: int) -> None:
         _check(bool(np.all((predicted >= 0) & (predicted <= 1))), "PolicyOutput.predicted is within [0, 1]")
 
 
-def check_policy(policy: Policy, num_actuators: int, size: int) -> None:
+def check_policy(policy: Policy, num_actuators: int, size: int, draws: bool = False) -> None:
     """ContractViolation unless ``policy`` (for M = ``num_actuators`` motors and S x S = ``size`` images)
-    keeps the Policy contract."""
+    keeps the Policy contract. ``draws``: the policy draws random numbers, so another seed must give other
+    torques (a reseed that does nothing would pass the same-seed rule)."""
     _check(isinstance(policy, Policy), "a policy is a daemon.policy.Policy")
     if isinstance(policy, ControlPolicy):
         target = np.zeros((size, size), np.uint8)
@@ -76,3 +77,7 @@ def check_policy(policy: Policy, num_actuators: int, size: int) -> None:
     again = _episode(policy, num_actuators, size, seed=3)
     _check(all(np.array_equal(a.torque, b.torque) for a, b in zip(first, again)),
            "reseed(s) then reset() repeats the same torques for the same inputs")
+    if draws:
+        other = _episode(policy, num_actuators, size, seed=4)
+        _check(not all(np.array_equal(a.torque, b.torque) for a, b in zip(first, other)),
+               "another seed gives other torques (reseed reaches the policy's draws)")

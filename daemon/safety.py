@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -83,26 +83,26 @@ class PositionLimits:
         """(M,) bool: the joints past a limit."""
         return (position > self.high) | (position < self.low)
 
-    def beyond_margin(self, position: np.ndarray, with_position: bool = True, estimated: bool = False
+    def beyond_margin(self, position: np.ndarray, with_position: bool = True, estimated: Sequence[int] = ()
                       ) -> Optional[str]:
         """Where the first joint further than ``margin`` past its range is ("actuator 0 is at +0.400 rad, more
         than ..."; without the position, "actuator 0 is more than ...", a text that stays the same while the
-        joint moves), or None when every joint is within the margin. ``estimated``: the positions are partly
-        extrapolated (JointState.held), and the text says so instead of quoting them as measured."""
+        joint moves), or None when every joint is within the margin. ``estimated``: the joints whose positions are
+        extrapolated (JointState.held_joints): the text says so instead of quoting one as measured."""
         beyond = (position > self._fault_high) | (position < self._fault_low)
         if not beyond.any():
             return None
         k = int(np.flatnonzero(beyond)[0])
         limit = self.high[k] if position[k] > self.high[k] else self.low[k]
         at = f" at {position[k]:+.3f} rad," if with_position else ""
-        if with_position and estimated:
+        if with_position and k in estimated:
             at = (f" at about {position[k]:+.3f} rad (estimated: a motor's reply was lost, and its last position "
                   "read was carried on at its last velocity),")
         return (f"actuator {k} is{at}"
                 + f" more than {self.margin:g} rad (motors.position_margin_rad) past its position limit "
                 f"{limit:+.3f} rad; its range is [{self.low[k]:+.3f}, {self.high[k]:+.3f}] rad")
 
-    def check_inside_margin(self, position: np.ndarray, estimated: bool = False) -> None:
+    def check_inside_margin(self, position: np.ndarray, estimated: Sequence[int] = ()) -> None:
         """PositionLimitExceeded unless every joint is within ``margin`` of its range (``estimated``: as in
         beyond_margin)."""
         where = self.beyond_margin(position, estimated=estimated)
@@ -146,10 +146,12 @@ class SafetyFilter:
         self._previous = np.zeros(self._shape)
         self._withheld = np.zeros(self._shape, dtype=bool)
 
-    def filter(self, torque, position, observed_at: float, now: float, estimated: bool = False) -> np.ndarray:
+    def filter(self, torque, position, observed_at: float, now: float, estimated: Sequence[int] = ()
+               ) -> np.ndarray:
         """(M,) float64 Nm safe to send, or UnsafeCommand. ``position``: (M,) rad, the joints as last read;
         ``observed_at``: timestamp of the frame the command was computed from; ``now``: the clock at the
-        write; ``estimated``: some of the positions are extrapolated (JointState.held), said in a fault."""
+        write; ``estimated``: the joints whose positions are extrapolated (JointState.held_joints), said in a
+        fault."""
         command = np.asarray(torque, dtype=np.float64)
         if command.shape != self._shape:
             raise UnsafeCommand(f"policy returned torque of shape {command.shape}, expected {self._shape}")

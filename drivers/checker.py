@@ -116,6 +116,8 @@ def check_motor_bus(make: Callable[[], MotorBus]) -> None:
         _check(state.num_actuators == m, "the state has M actuators")
         _check(bool(np.all(np.isfinite(state.position))) and bool(np.all(np.isfinite(state.velocity))),
                "position and velocity are finite")
+        _check(all(0 <= k < m for k in state.held_joints) and (state.held or not state.held_joints),
+               "held_joints are actuator indices, and only in a held state")
         _expect_lifecycle_error(lambda: bus.write(np.zeros(m)), "write() while passive raises LifecycleError")
         bus.clear_latched_faults()  # nothing latched on a healthy bus: it must succeed
         bus.activate()

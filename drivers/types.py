@@ -66,7 +66,8 @@ class JointState:
     current_raw: (M,) int32 device units (2.69 mA for XM430), timestamp: seconds on the daemon's clock.
     held: True when some motor's reply was lost in this read and its last values are repeated, its position
     advanced at its last velocity (a bus tolerates a few lost replies before it faults): good enough to plan
-    with, not a measurement to record.
+    with, not a measurement to record. held_joints: which actuators (indices) those are; () where the bus
+    does not say.
     """
 
     position: np.ndarray
@@ -75,6 +76,7 @@ class JointState:
     current_raw: np.ndarray
     timestamp: float
     held: bool = False
+    held_joints: tuple[int, ...] = ()
 
     def __post_init__(self):
         position = _frozen_array(self.position, np.float64, "position", 1)

@@ -234,11 +234,11 @@ def _utc_now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
-
 def require_new_recording_dir(path: Path) -> None:
     """DatasetError unless ``path`` is absent or an empty directory: a recording is never overwritten."""
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise DatasetError(f"{path}: exists and is not an empty directory (a recording is never overwritten)")
+
 
 class DatasetWriter:
     """Appends FrameRecords to a new recording. Not thread-safe: one writer thread owns it.

@@ -76,7 +76,7 @@ def write_report(result, out_dir: str | Path, samples: int = 6, extra: dict | No
     threshold = result.metadata.metrics.threshold
     chosen = pick_samples(figures.frames, samples)
     written = []
-    scenes = ", ".join(sorted({d.scene or "?" for d in result.metadata.datasets}))
+    scenes = ", ".join(sorted({d.scene or "hardware" for d in result.metadata.datasets}))  # "": a real robot's
     heading = (f"{scenes}, T = {data.horizon}: {len(result.history)} epochs, epoch {result.best_epoch} kept; "
                f"held-out samples ({describe_set(figures.held_out_set)})")
 

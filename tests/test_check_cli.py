@@ -131,7 +131,8 @@ def test_a_missing_port_and_camera_name_the_fix_without_trying_to_open_them(caps
     monkeypatch.setattr("drivers.realsense.source.list_devices", lambda: [])
     code, out = check(capsys, *dynamixel("/dev/ttyUSB-absent", "camera.type=realsense"))
     assert code == 1
-    assert levels(out)[2:4] == [("FAIL", "port"), ("FAIL", "camera")]  # no second, longer failure to open
+    # no second, longer failure to open; the missing limits are still said though the port checks stop early
+    assert levels(out)[2:5] == [("warn", "limits"), ("FAIL", "port"), ("FAIL", "camera")]
     assert "is the U2D2 plugged in" in out and "no RealSense camera found (connected: none)" in out
 
 

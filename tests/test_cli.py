@@ -123,6 +123,8 @@ def test_a_client_command_takes_the_settings_that_say_how_to_reach_the_daemon(ca
 @pytest.mark.parametrize("settings, message", [
     (["motors.type=dynamixel"], "motors.model: required for the dynamixel backend"),
     (["sim.clock=lockstep", "camera.type=realsense"], "sim.clock: lockstep time needs simulated devices"),
+    (["daemon.command_endpoint=foo"], "daemon.command_endpoint: 'foo' is not a ZeroMQ endpoint"),
+    (["daemon.command_endpoint=tcp://127.0.0.1:5555"], "that needs CURVE keys"),
     # one per id, but the simulated rod has one actuator whatever ids says
     (["motors.ids=[1, 2]", "motors.position_max_rad=[1.0, 2.0]"], "motors.position_max_rad"),
 ])

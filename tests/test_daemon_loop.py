@@ -336,7 +336,7 @@ def test_a_limit_fault_from_a_held_reading_says_the_position_is_estimated():
     limits = PositionLimits(low=np.array([-1.0, -1.0]), high=np.array([0.05, 1.0]), margin=0.1)
     loop, motors, sink = make_loop(position_limits=limits)
     read = motors._read
-    motors._read = lambda: dataclasses.replace(read(), held=True)
+    motors._read = lambda: dataclasses.replace(read(), held=True, held_joints=(0,))
     with loop:
         loop.load_policy(ConstantPolicy([0.2, 0.02]), INFO)
         loop.set_target(TARGET)

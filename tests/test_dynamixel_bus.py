@@ -362,7 +362,7 @@ def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
             # its joint moved on: the held position is where the last velocity took it since that reply
             moved = good.velocity[1] * (state.timestamp - good.timestamp)
             assert state.position[1] == pytest.approx(good.position[1] + moved, abs=1e-12)
-            assert state.held  # so RECORD does not record it as a measurement
+            assert state.held and state.held_joints == (1,)  # motor 2: so RECORD does not record it as measured
         with pytest.raises(MotorFault, match="no valid reply in 3 consecutive reads") as fault:
             bus.read()
         assert fault.value.motor_id == 2 and "timeout" in fault.value.reason

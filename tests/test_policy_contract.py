@@ -23,7 +23,9 @@ def planner_policy(tmp_path_factory):
     from model.export import export_untrained
     from model.loading import load_model
     model = load_model(export_untrained(tmp_path_factory.mktemp("models") / "m.pt", num_actuators=M))
-    return create_control_policy(model, load_config(None, ["sim.scene=cloth"]), np.array([0.2, 0.2]))
+    # Random: every candidate is drawn (with Mixed, an untrained net may pick a Constant candidate every time)
+    config = load_config(None, ["sim.scene=cloth", "planner.method=random"])
+    return create_control_policy(model, config, np.array([0.2, 0.2]))
 
 
 def the_policies():
@@ -36,11 +38,18 @@ def the_policies():
 
 @pytest.mark.parametrize("name", list(the_policies()))
 def test_every_simple_policy_keeps_the_contract(name):
-    check_policy(the_policies()[name](), M, S)
+    check_policy(the_policies()[name](), M, S, draws=name != "constant")
 
 
 def test_the_planner_keeps_the_contract(planner_policy):
-    check_policy(planner_policy, M, S)
+    check_policy(planner_policy, M, S, draws=True)
+
+
+def test_a_reseed_that_does_nothing_is_caught():
+    policy = the_policies()["record"]()
+    policy.reseed = lambda seed: None  # its RandomTorque restarts its own seed at every reset
+    with pytest.raises(ContractViolation, match="another seed gives other torques"):
+        check_policy(policy, M, S, draws=True)
 
 
 class WrongShape(Policy):

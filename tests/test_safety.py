@@ -85,9 +85,12 @@ def test_a_joint_carried_past_the_margin_faults(position, match):
     SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], inside, 0.0, 0.0)
 
 
-def test_a_fault_from_an_extrapolated_position_says_so():
+def test_a_fault_from_an_extrapolated_position_says_so_and_only_for_that_joint():
     with pytest.raises(PositionLimitExceeded, match=r"actuator 0 is at about \+0.810 rad \(estimated: .*lost"):
-        SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], [0.81, 0.0], 0.0, 0.0, estimated=True)
+        SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], [0.81, 0.0], 0.0, 0.0, estimated=(0,))
+    # actuator 1's reply was lost, actuator 0 was measured past its limit: quoted as measured
+    with pytest.raises(PositionLimitExceeded, match=r"actuator 0 is at \+0.810 rad, more than"):
+        SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], [0.81, 0.0], 0.0, 0.0, estimated=(1,))
 
 
 def test_the_rate_limit_ramps_up_again_from_the_withheld_zero():

@@ -36,7 +36,8 @@ def _add_config_options(parser: argparse.ArgumentParser, prefix: str = "") -> No
     parser.add_argument("--config", metavar="FILE", dest=prefix + "config",
                         help="TOML config (default: $DNCTL_CONFIG, else the embedded default: the simulated rod)")
     parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest=prefix + "overrides",
-                        help="override one config value, e.g. --set sim.scene=string (repeatable)")
+                        help="override one config value, e.g. --set sim.scene=string (repeatable; a command "
+                        "that asks the running daemon takes only daemon.* keys that say how to reach it)")
 
 
 def common_options() -> argparse.ArgumentParser:
@@ -48,7 +49,7 @@ def common_options() -> argparse.ArgumentParser:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dnctl", description="Dynamics-Net controller for flexible objects")
-    # Also before the command (`dnctl --set sim.scene=string record`). Own names: a subparser's defaults
+    # Also before the command (`dnctl --set sim.scene=string daemon`). Own names: a subparser's defaults
     # would overwrite the same names; parse_args merges them.
     _add_config_options(parser, prefix="global_")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -96,9 +97,9 @@ def load_client_config(args):
         if key not in CLIENT_KEYS:
             raise ConfigError(key, f"`--set {shortened(text, 80)}` would not reach the daemon: `dnctl {args.command}` "
                                    "asks the running daemon, which keeps the config it was started with; here "
-                                   "only the settings that say how to reach it apply (daemon.command_endpoint, "
-                                   "telemetry_endpoint, runtime_dir, the client's CURVE keys, command_timeout_s, "
-                                   "max_message_bytes). Change it in the daemon's config file and restart the "
+                                   "only the settings that say how to reach it apply ("
+                                   + ", ".join(sorted(CLIENT_KEYS)) + "). Change it in the daemon's config file "
+                                   "and restart the "
                                    "daemon (systemd: /etc/dnctl/dnctl.toml, then `sudo systemctl restart dnctl`), "
                                    "or start one with `dnctl daemon --set ...`")
     return load_config_from(args)

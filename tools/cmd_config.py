@@ -28,23 +28,27 @@ def render_toml(table: dict, notes: dict | None = None) -> str:
 def show(args) -> int:
     from daemon.config import default_runtime_dir, to_table
     from tools.cli import load_config_from
-    table = to_table(load_config_from(args))
+    config = load_config_from(args)
+    table = to_table(config)
     notes = {}
     if table["daemon"]["runtime_dir"] == default_runtime_dir():
         # resolved from $XDG_RUNTIME_DIR or the uid: copied into the service's file it would name this user's dir
         notes[("daemon", "runtime_dir")] = "the default for the user who ran this: leave it out of your own file"
     print(render_toml(table, notes), end="")
-    return _check_assembly(load_config_from(args))
+    return _check_assembly(config)
 
 
 def _check_assembly(config) -> int:
-    """What the daemon checks at start before it opens a device (daemon.assembly.build_loop: the clock, each
-    backend's settings taken together, the position limits per actuator): 0, or 2 with the error on stderr."""
+    """What the daemon checks at start before it opens a device, short of reading key files: its endpoints
+    and whether they need CURVE (daemon.endpoints), then daemon.assembly.build_loop (the clock, each backend's
+    settings taken together, the position limits per actuator). 0, or 2 with the error on stderr."""
     import sys
 
     from daemon.assembly import build_loop
+    from daemon.endpoints import check_curve_settings, resolve
     from drivers.errors import DnctlError
     try:
+        check_curve_settings(config.daemon, resolve(config.daemon))
         build_loop(config)
     except DnctlError as error:
         print(f"dnctl: error: {error} (the daemon would not start with this config)", file=sys.stderr)

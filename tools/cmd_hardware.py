@@ -17,10 +17,12 @@ import time
 from tools.argtypes import nonnegative_float, nonnegative_int, png_path, positive_float
 
 
-def _motors_config(args):
-    from tools.cli import load_config_from
+def _motors_config(args, sections=None):
+    """[motors] of the config with the command's --port, --baud and --ids; ``sections``: only those keys
+    (daemon.config.load_config), so that a broken other key cannot stop the command."""
+    from daemon.config import load_config
 
-    motors = load_config_from(args).motors
+    motors = load_config(args.config, args.overrides, sections=sections).motors
     changes = {"type": "dynamixel", "port": args.port or motors.port}
     if getattr(args, "baud", None):
         changes["baudrate"] = int(args.baud)
@@ -210,7 +212,11 @@ def report_torque_off(bus: str, ids, unconfirmed) -> int:
 def motors_torque_off(args) -> int:
     from drivers.dynamixel import torque_off
 
-    config = _motors_config(args)
+    from tools.cmd_daemon import TORQUE_OFF_HOOK_SECTIONS
+
+    # the keys torque_off reads, alone: the way to stop the motors without the daemon must not fail on a
+    # broken position limit or calibration elsewhere in [motors]
+    config = _motors_config(args, TORQUE_OFF_HOOK_SECTIONS)
     return report_torque_off(f"dynamixel {config.port}", config.ids, torque_off(config))
 
 

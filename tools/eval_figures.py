@@ -39,7 +39,8 @@ def rate_figure(path: Path, scene: str, per_target: Mapping[str, RatePanels], ho
 
 
 def episode_figure(path: Path, title: str, trace, tau_max, th10: float) -> None:
-    """Current images over time (the target tinted red beneath the object: white where they overlap),
+    """Current images over time (the object green, the target magenta, white where they overlap, as in the
+    training report),
     chamfer over time against th10, torque over time against the limits."""
     plt = headless_pyplot()
     shown = min(len(trace.images), 10)
@@ -52,7 +53,7 @@ def episode_figure(path: Path, title: str, trace, tau_max, th10: float) -> None:
     for column, k in enumerate(picks):
         axis = figure.add_subplot(grid[0, column])
         image = np.clip(np.asarray(trace.images[k], np.float64), 0, 1)
-        axis.imshow(np.dstack([np.maximum(image, 0.8 * target), image, image]), vmin=0, vmax=1)
+        axis.imshow(np.dstack([target, image, target]).astype(np.float64), vmin=0, vmax=1)
         axis.set_title(f"{trace.time[trace.image_index[k]]:.1f} s", fontsize=8)
         axis.axis("off")
     axis = figure.add_subplot(grid[1, :])

@@ -21,8 +21,8 @@ from drivers.errors import DnctlError
 
 
 class ReplyError(DnctlError):
-    """A command's reply without a key every daemon sends, or with a value of another kind
-    (tools.status_reply.StatusReplyError is this for `status`)."""
+    """A command's reply without a key every daemon sends, not a map, or with a mode outside the four
+    (tools.status_reply.StatusReplyError is this for `status`). Values are taken as sent."""
 
 
 class _Reply:

@@ -363,7 +363,8 @@ class DynamixelMotorBus(MotorBus):
             since = np.nan_to_num(timestamp - self._good_at) * self._stale
             position = position + velocity * since
         return JointState(position=position, velocity=velocity, torque=model.torque(self._current_raw),
-                          current_raw=self._current_raw, timestamp=timestamp, held=held)
+                          current_raw=self._current_raw, timestamp=timestamp, held=held,
+                          held_joints=tuple(int(k) for k in np.flatnonzero(self._stale)))
 
     def _write(self, torque: np.ndarray) -> AppliedCommand:
         if self._fault is not None:
@@ -517,7 +518,7 @@ class DynamixelMotorBus(MotorBus):
     def _initial_read(self, hardware: bool = True, after_reboot: bool = False) -> None:
         """Sync reads until every motor has answered (up to the tolerance); then a silent one is a fault.
         ``hardware``, ``after_reboot``: as for _check_errors."""
-        for _ in range(min(self._config.max_consecutive_errors, 10)):
+        for _ in range(self._config.max_consecutive_errors):
             replies = self._sync_read()
             self._check_errors(replies, tolerate=True, hardware=hardware, after_reboot=after_reboot)
             if not self._stale.any():

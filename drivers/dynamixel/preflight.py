@@ -15,6 +15,12 @@ def port_checks(motors) -> Iterator[Finding]:
     """motors: the [motors] section (drivers.config.MotorsConfig)."""
     from drivers.dynamixel.sdk import latency_warning, usb_latency_timer_ms
 
+    unset = [name for name in ("position_min_rad", "position_max_rad") if not getattr(motors, name)]
+    if unset:  # the XM430 itself enforces none in current control (said first: the port checks may stop early)
+        yield Finding(Level.WARN, "limits", f"motors.{' and motors.'.join(unset)} not set: in current control "
+                                            "nothing keeps a joint from swinging round into a cable, a stop or "
+                                            "the camera; set the range each joint may move in (docs/hardware.md, "
+                                            "Position limits)")
     port = motors.port
     if not os.path.exists(port):
         yield Finding(Level.FAIL, "port", f"{port} does not exist: is the U2D2 plugged in (ls /dev/serial/by-id)? "
@@ -38,9 +44,3 @@ def port_checks(motors) -> Iterator[Finding]:
     if not UDEV_RULE.exists():
         yield Finding(Level.WARN, "udev", f"{UDEV_RULE} is not installed: the latency timer and the /dev/u2d2 name "
                                           "are lost at the next replug (docs/install.md)")
-    unset = [name for name in ("position_min_rad", "position_max_rad") if not getattr(motors, name)]
-    if unset:  # the XM430 itself enforces none in current control
-        yield Finding(Level.WARN, "limits", f"motors.{' and motors.'.join(unset)} not set: in current control "
-                                            "nothing keeps a joint from swinging round into a cable, a stop or "
-                                            "the camera; set the range each joint may move in (docs/hardware.md, "
-                                            "Position limits)")
