@@ -195,13 +195,18 @@ class Commands:
         policy = self._control_factory(loaded, method)
         info = ModelInfo(path=args.path, horizon=meta.horizon, num_actuators=meta.num_actuators,
                          channels=meta.channels, image_size=meta.image_size, method=method)
-        self._call(lambda: self._loop.load_policy(policy, info))
         held_out = meta.metrics
         beats_copy = None if held_out is None else bool(held_out.chamfer < held_out.copy_chamfer)
+        warnings = ()
         if beats_copy is False:  # loaded all the same: the user asked for it, and may want to see it fail
+            # said while it stays loaded too (status, watch): set-target starts control with it
+            warnings = (f"the loaded model predicts its held-out images worse than copying the current image "
+                        f"(chamfer {held_out.chamfer:.0f} px against {held_out.copy_chamfer:.0f} px): control "
+                        "with it is unlikely to reach a target; record or train longer",)
             log.warning("model %s predicts its held-out images worse than copying the current image "
                         "(chamfer %.1f px against %.1f px): record or train longer before relying on it",
                         args.path, held_out.chamfer, held_out.copy_chamfer)
+        self._call(lambda: self._loop.load_policy(policy, info, warnings))
         return {**dataclasses.asdict(info), "perception_matches": meta.perception == self._config.perception,
                 "beats_copy": beats_copy}
 

@@ -146,7 +146,9 @@ class ControlLoop:
         self._next_deadline = 0.0
         self._started_cpu = 0.0
         self._overrun_reporter = OverrunReporter()
-        self._health = HealthWatch((camera.warnings, motors.warnings, self._joint_warnings),
+        self._model_warnings: tuple[str, ...] = ()  # what load_policy was told about the loaded model
+        self._health = HealthWatch((camera.warnings, motors.warnings, self._joint_warnings,
+                                    lambda: self._model_warnings),
                                    every=round(1.0 / self._period), emit=self._emit)
         self._steal_at_open = steal_s()
         self._idle_real_next = 0.0
@@ -538,15 +540,16 @@ class ControlLoop:
             self._recording = None
             raise
 
-    def load_policy(self, policy: ControlPolicy, info: ModelInfo) -> None:
+    def load_policy(self, policy: ControlPolicy, info: ModelInfo, warnings: tuple[str, ...] = ()) -> None:
         """Install the control policy (a loaded model); it takes over at once when in CONTROL, a new episode
         for it, else its episode begins at the next start_control. (Reset once per episode: each reset
-        draws the next planner seed, so a reset here as well made episode e of `dnctl eval` draw seed e + 1.)"""
+        draws the next planner seed, so a reset here as well made episode e of `dnctl eval` draw seed e + 1.)
+        ``warnings``: what status and the health event say about the model while it is loaded."""
         if self._target is not None:
             policy.set_target(self._target)
         if self._mode is Mode.CONTROL:
             policy.reset()  # before it is installed: one that fails leaves the running policy and its status
-        self._control_policy, self._model = policy, info
+        self._control_policy, self._model, self._model_warnings = policy, info, tuple(warnings)
         if self._mode is Mode.CONTROL:
             self._policy = policy
         self._emit(ModelLoaded(info.path, info.horizon))

@@ -291,6 +291,11 @@ def test_a_model_worse_than_copying_loads_with_a_warning(model_daemon, tmp_path)
     result = model_daemon.dnctl("load-model", str(path), check=True)
     assert "worse than copying the current image" in result.stderr
     assert model_daemon.status()["model"]["path"] == str(path)
+    # and while it stays loaded, status (and watch) say so: set-target would start control with it
+    deadline = time.monotonic() + 10
+    while not any("the loaded model predicts" in w for w in model_daemon.status()["warnings"]):
+        assert time.monotonic() < deadline, model_daemon.status()["warnings"]
+        time.sleep(0.2)
 
 
 def test_load_model_then_set_target_controls_and_stop_idles(model_daemon, rod_model, tmp_path):
