@@ -102,7 +102,7 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
                            scene_summary[target.name].th10)
         if per_figure:
             rate_figure(out / f"rate_{scene}.png", scene, per_figure, options.horizons, options.methods,
-                        f"models {Path(options.models).name}/{scene}_T*.pt, {options.episodes} episodes of "
+                        f"{Path(options.models).name}/{scene}_T*.pt, {options.episodes} episodes of "
                         f"{options.seconds:g} s from rest per setting")
     summary = EvalSummary(options=options, frames_per_episode=cycles, scenes=scenes,
                           perception={scene: bases[scene].perception for scene in options.scenes},

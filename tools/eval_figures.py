@@ -33,7 +33,7 @@ def rate_figure(path: Path, scene: str, per_target: Mapping[str, RatePanels], ho
             shown = {METHODS[m].label: chamfers[horizon][m] for m in methods if m in chamfers.get(horizon, {})}
             draw_rates(axes[r][c], shown, reference, threshold, f"{scene} {target}, T = {horizon}",
                        METHODS[NO_OPTIMIZATION].label, method_colors())
-    figure.suptitle(f"Rate(th) on the simulated {scene}: {subtitle}", fontsize=10)
+    figure.suptitle(f"Rate(th) on the simulated {scene}\n{subtitle}", fontsize=9)  # 2 lines: fits one column
     figure.savefig(path, dpi=110)
     plt.close(figure)
 
