@@ -187,15 +187,3 @@ def test_a_status_reply_error_is_a_reply_error_and_refusals_still_raise_command_
 
     with pytest.raises(CommandFailed, match=r"\[no_model\]"):
         Refusing().control()
-
-
-def test_the_replies_import_none_of_the_recorder_dataset_or_drivers():
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    heavy = ("daemon.recording", "daemon.recorder", "model.dataset", "drivers.excitation", "numpy", "torch", "cv2")
-    code = f"import sys, tools.replies; print([m for m in {heavy!r} if m in sys.modules])"
-    loaded = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
-                            text=True, check=True).stdout
-    assert loaded.strip() == "[]"

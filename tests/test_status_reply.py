@@ -109,13 +109,14 @@ def test_the_fakes_map_has_every_key_the_reply_reads_and_no_other():
     assert set(wire_status()) == wire_names()
 
 
-def test_the_typed_reply_imports_none_of_the_recorder_dataset_or_drivers():
+@pytest.mark.parametrize("module", ["tools.status_reply", "tools.replies"])  # `dnctl status`, `dnctl stop`
+def test_the_typed_replies_import_none_of_the_recorder_dataset_or_drivers(module):
     import subprocess
     import sys
     from pathlib import Path
 
     heavy = ("daemon.recording", "daemon.recorder", "model.dataset", "drivers.excitation", "numpy", "torch", "cv2")
-    code = f"import sys, tools.status_reply; print([m for m in {heavy!r} if m in sys.modules])"
+    code = f"import sys, {module}; print([m for m in {heavy!r} if m in sys.modules])"
     loaded = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
                             text=True, check=True).stdout
     assert loaded.strip() == "[]"

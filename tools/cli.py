@@ -99,9 +99,8 @@ def load_client_config(args):
                                    "asks the running daemon, which keeps the config it was started with; here "
                                    "only the settings that say how to reach it apply ("
                                    + ", ".join(sorted(CLIENT_KEYS)) + "). Change it in the daemon's config file "
-                                   "and restart the "
-                                   "daemon (systemd: /etc/dnctl/dnctl.toml, then `sudo systemctl restart dnctl`), "
-                                   "or start one with `dnctl daemon --set ...`")
+                                   "and restart the daemon (systemd: /etc/dnctl/dnctl.toml, then `sudo systemctl "
+                                   "restart dnctl`), or start one with `dnctl daemon --set ...`")
     return load_config_from(args)
 
 

@@ -40,8 +40,7 @@ def rate_figure(path: Path, scene: str, per_target: Mapping[str, RatePanels], ho
 
 def episode_figure(path: Path, title: str, trace, tau_max, th10: float) -> None:
     """Current images over time (the object green, the target magenta, white where they overlap, as in the
-    training report),
-    chamfer over time against th10, torque over time against the limits."""
+    training report), chamfer over time against th10, torque over time against the limits."""
     plt = headless_pyplot()
     shown = min(len(trace.images), 10)
     picks = np.linspace(0, len(trace.images) - 1, shown).round().astype(int) if shown else []

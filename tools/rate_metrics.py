@@ -103,18 +103,20 @@ def draw_rates(axis, curves: dict, reference: np.ndarray, threshold: float, titl
     Rate(th10). ``colors``: label -> a matplotlib colour, so that a method has its colour in every figure
     (the colour cycle where a label has none)."""
     colors = colors or {}
-    top = max([float(np.max(reference))] + [float(np.max(c)) for c in curves.values()])
-    for label, chamfers in curves.items():
+    right = 1.1 * max([float(np.max(reference))] + [float(np.max(c)) for c in curves.values()])
+
+    def step(chamfers, label, *style, **options):  # the exact curve, on to the right edge; Rate(th10) labelled
         x, y = rate_steps(chamfers)
         share = float(rate(chamfers, np.array([threshold]))[0])
-        axis.step(np.append(x, top * 1.1), np.append(y, 1.0), where="post", label=f"{label} {share:.2f}",
-                  color=colors.get(label), lw=1.3)
-    x, y = rate_steps(reference)
-    axis.step(np.append(x, top * 1.1), np.append(y, 1.0), "k--", where="post", lw=1.1,
-              label=f"{reference_label} {float(rate(reference, np.array([threshold]))[0]):.2f}")
+        axis.step(np.append(x, right), np.append(y, 1.0), *style, where="post", label=f"{label} {share:.2f}",
+                  **options)
+
+    for label, chamfers in curves.items():
+        step(chamfers, label, color=colors.get(label), lw=1.3)
+    step(reference, reference_label, "k--", lw=1.1)
     axis.axvline(threshold, color="0.35", lw=1.1, ls=":", label=f"th10 = {threshold:.0f} px")
     axis.set_xscale("log")
-    axis.set_xlim(SHOWN_FROM_PX, top * 1.1)
+    axis.set_xlim(SHOWN_FROM_PX, right)
     axis.set_title(title, fontsize=9)
     axis.set_xlabel("th_chamfer [px] (log)")
     axis.set_ylabel("Rate(th)")
