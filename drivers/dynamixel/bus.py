@@ -43,7 +43,7 @@ import contextlib
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
 import numpy as np
@@ -79,6 +79,17 @@ class MotorInfo:
     model_number: int
     model: str
     firmware: int
+
+
+@dataclass
+class _ReplyFindings:
+    """What one sync read's good replies report that may be a fault, each list in motor order:
+    hardware (motor ID, Hardware Error Status, packet error), watchdog (IDs whose Bus Watchdog expired),
+    reset (motor ID, Torque Enable, Bus Watchdog read: torque on but the motor lost activate()'s set-up)."""
+
+    hardware: list[tuple[int, int, int]] = field(default_factory=list)
+    watchdog: list[int] = field(default_factory=list)
+    reset: list[tuple[int, int, int]] = field(default_factory=list)
 
 
 class DynamixelMotorBus(MotorBus):
@@ -299,9 +310,8 @@ class DynamixelMotorBus(MotorBus):
                 self._applied = AppliedCommand(self._torque_model.torque(zero), zero, timestamp)
                 for motor_id in self._ids:
                     self._write_item(motor_id, ct.TORQUE_ENABLE, 1)
-                watchdog = self._config.watchdog_ms // ct.BUS_WATCHDOG_UNIT_MS
                 for motor_id in self._ids:
-                    self._write_item(motor_id, ct.BUS_WATCHDOG, watchdog)
+                    self._write_item(motor_id, ct.BUS_WATCHDOG, self._armed_watchdog)
             except BaseException:
                 self._torque_off_all()
                 raise
@@ -433,11 +443,40 @@ class DynamixelMotorBus(MotorBus):
         """Decode good replies into the held state; turn errors past the tolerance into a fault.
         ``tolerate``: True never faults on missing replies, False faults on any, None uses the tolerance.
         ``hardware`` False: a hardware error is only logged (connect must succeed so reboot() can clear it).
-        ``after_reboot``: reboot()'s own reads, where a hardware error has a cause that persists."""
-        offsets = self._layout.offsets
+        ``after_reboot``: reboot()'s own reads, where a hardware error has a cause that persists.
+        The checks run in order of severity; the first that trips raises (``_trip``)."""
         previous_status = self._hardware_status.copy()
-        hardware_faults, watchdog_faults, reset = [], [], []
-        armed = self._config.watchdog_ms // ct.BUS_WATCHDOG_UNIT_MS
+        found = self._take_replies(replies)
+        self._health = self._snapshot_health()
+        if hardware:
+            self._trip_on_hardware_error(found.hardware, after_reboot)
+        else:
+            self._log_hardware_errors(found.hardware, previous_status)
+        self._trip_on_voltage(hardware)
+        if found.watchdog:
+            self._trip(found.watchdog[0],
+                       f"bus watchdog expired: no instruction arrived for more than {self._config.watchdog_ms} ms "
+                       "(the control loop or the serial link stalled), the motor stopped")
+        if found.reset and hardware:
+            motor_id, torque_enable, watchdog = found.reset[0]
+            self._trip(motor_id, f"the motor no longer holds what activate set: Torque Enable {torque_enable} "
+                                 f"(1 set), Bus Watchdog {watchdog} ({self._armed_watchdog} set). It has reset (a dip "
+                                 "in its supply: check the power cable and connectors) or another program wrote to "
+                                 "it; `dnctl reset-fault` sets it up again")
+        if tolerate is not True:
+            self._trip_on_silence(1 if tolerate is False else self._config.max_consecutive_errors)
+
+    @property
+    def _armed_watchdog(self) -> int:
+        """The Bus Watchdog value activate() writes (its unit is 20 ms)."""
+        return self._config.watchdog_ms // ct.BUS_WATCHDOG_UNIT_MS
+
+    def _take_replies(self, replies: dict[int, tuple[int, int, bytes]]) -> _ReplyFindings:
+        """Decode every good reply into the held state and count the missing ones; return what the good
+        replies report that may be a fault."""
+        offsets = self._layout.offsets
+        findings = _ReplyFindings()
+        armed = self._armed_watchdog
         active = self.lifecycle is Lifecycle.ACTIVE
         for k, motor_id in enumerate(self._ids):
             result, error, data = replies[motor_id]
@@ -463,51 +502,49 @@ class DynamixelMotorBus(MotorBus):
             outside = high > 0 and not low <= self._voltage[k] <= high
             self._voltage_outside[k] = self._voltage_outside[k] + 1 if outside else 0
             if status or error & ALERT_BIT:
-                hardware_faults.append((motor_id, status, error))
+                findings.hardware.append((motor_id, status, error))
             if to_signed(watchdog, 8) == ct.BUS_WATCHDOG_TRIPPED:
-                watchdog_faults.append(motor_id)
+                findings.watchdog.append(motor_id)
             elif active and not status and (torque_enable != 1 or watchdog != armed):
-                reset.append((motor_id, torque_enable, to_signed(watchdog, 8)))
-        self._health = self._snapshot_health()
-        if hardware_faults and not hardware:
-            for motor_id, status, error in hardware_faults:
-                if status != previous_status[self._ids.index(motor_id)]:  # once, not at every read
-                    log.warning("motors: motor %d reports a hardware error: %s; it stays until the motor is "
-                                "rebooted", motor_id, describe_hardware_error(status))
-        elif hardware_faults:
-            motor_id, status, error = hardware_faults[0]
-            what = f"hardware error: {describe_hardware_error(status)}" + \
-                ("" if status else f" ({describe_packet_error(error)})")
-            advice = (", again right after the reboot: its cause is still there (let the motor cool, take off "
-                      "the load, check the supply), then reboot it again" if after_reboot  # not the reboot just done
-                      else "; torque is cut until the motor is rebooted: fix the cause, then `dnctl reset-fault` "
-                           "(the daemon reboots it), or with no daemon running `dnctl motors reboot --port "
-                           f"{self._config.port} --ids {motor_id}`")
-            self._trip(motor_id, what + advice, needs_reboot=True)
+                findings.reset.append((motor_id, torque_enable, to_signed(watchdog, 8)))
+        return findings
+
+    def _log_hardware_errors(self, hardware_errors: list[tuple[int, int, int]], previous_status) -> None:
+        for motor_id, status, error in hardware_errors:
+            if status != previous_status[self._ids.index(motor_id)]:  # once, not at every read
+                log.warning("motors: motor %d reports a hardware error: %s; it stays until the motor is "
+                            "rebooted", motor_id, describe_hardware_error(status))
+
+    def _trip_on_hardware_error(self, hardware_errors: list[tuple[int, int, int]], after_reboot: bool) -> None:
+        if not hardware_errors:
+            return
+        motor_id, status, error = hardware_errors[0]
+        what = f"hardware error: {describe_hardware_error(status)}" + \
+            ("" if status else f" ({describe_packet_error(error)})")
+        advice = (", again right after the reboot: its cause is still there (let the motor cool, take off "
+                  "the load, check the supply), then reboot it again" if after_reboot  # not the reboot just done
+                  else "; torque is cut until the motor is rebooted: fix the cause, then `dnctl reset-fault` "
+                       "(the daemon reboots it), or with no daemon running `dnctl motors reboot --port "
+                       f"{self._config.port} --ids {motor_id}`")
+        self._trip(motor_id, what + advice, needs_reboot=True)
+
+    def _trip_on_voltage(self, hardware: bool) -> None:
         # The factory Shutdown mask leaves the motor's own input-voltage error out (a supply out of range
         # does not cut its torque), so dnctl checks the voltage it reads against the motor's limits.
         # Consecutive reads: one sample of a dip under a current peak is not a failing supply. Only with
         # torque on: with it off there is nothing to stop, and `dnctl motors read` must go on showing it.
+        if not hardware or self.lifecycle is not Lifecycle.ACTIVE:
+            return
         sagging = [k for k in range(len(self._ids)) if self._voltage_outside[k] >= self._config.max_consecutive_errors]
-        if sagging and hardware and self.lifecycle is Lifecycle.ACTIVE:
+        if sagging:
             k = sagging[0]
             low, high = self._voltage_limits[k]
             self._trip(self._ids[k], f"input voltage {self._voltage[k]:.1f} V outside the motor's limits "
                                      f"{low:.1f}-{high:.1f} V (Min/Max Voltage Limit) in "
                                      f"{int(self._voltage_outside[k])} consecutive reads: check the supply")
-        if watchdog_faults:
-            self._trip(watchdog_faults[0],
-                       f"bus watchdog expired: no instruction arrived for more than {self._config.watchdog_ms} ms "
-                       "(the control loop or the serial link stalled), the motor stopped")
-        if reset and hardware:
-            motor_id, torque_enable, watchdog = reset[0]
-            self._trip(motor_id, f"the motor no longer holds what activate set: Torque Enable {torque_enable} "
-                                 f"(1 set), Bus Watchdog {watchdog} ({armed} set). It has reset (a dip in its "
-                                 "supply: check the power cable and connectors) or another program wrote to it; "
-                                 "`dnctl reset-fault` sets it up again")
-        if tolerate is True:
-            return
-        limit = 1 if tolerate is False else self._config.max_consecutive_errors
+
+    def _trip_on_silence(self, limit: int) -> None:
+        """A fault once a motor has missed ``limit`` reads in a row."""
         over = [i for k, i in enumerate(self._ids) if self._consecutive[k] >= limit]
         if over:
             k = self._ids.index(over[0])
