@@ -67,17 +67,11 @@ def run(quick: bool) -> None:
                   f"daemon process with telemetry to an attached client, model {model} ({kind}), planner "
                   f"{config.planner.method}; load average "
                   f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
-            cycles, lost, last_index, left = [], 0, None, None
+            cycles, left, messages = [], None, bench.follow(telemetry)
             while len(cycles) < frames and left is None:
-                item = telemetry.receive(5.0)
-                if item is None:
-                    raise RuntimeError("telemetry stopped:\n" + bench.log()[-3000:])
-                topic, message = item
+                topic, message = messages.next()
                 if topic != "cycle":
                     continue
-                if last_index is not None and message["index"] != last_index + 1:
-                    lost += message["index"] - last_index - 1
-                last_index = message["index"]
                 if message["mode"] == "CONTROL":
                     timing = message["timing"]
                     cycles.append((timing["lateness"], timing["total"], timing["plan"], message["overruns"],
@@ -98,7 +92,7 @@ def run(quick: bool) -> None:
         print(f"  ENDED EARLY after {len(timing)} of {frames} cycles ({len(timing) / rate:.0f} s): the daemon left "
               f"CONTROL for {left}")
     print(f"  control thread: {'SCHED_FIFO ' + str(PRIORITY) if fifo else 'normal priority (FIFO refused)'}; "
-          f"reference: {reference_kind}; telemetry: {len(timing)} CONTROL cycles, {lost} lost")
+          f"reference: {reference_kind}; telemetry: {len(timing)} CONTROL cycles, {messages.lost} lost")
     print(f"  deadline misses (skipped slots): {misses} (target 0) in {episodes} episode(s); bare loop late "
           f"by more than a period {stalls} time(s), {shared} of the miss episodes within 0.5 s of one "
           f"(machine stalls); hypervisor steal during the run {steal:.2f} s")

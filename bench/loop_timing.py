@@ -31,17 +31,11 @@ def run(quick: bool) -> None:
             print(f"RECORD on the real-time sim rod: {started['frames']} cycles ({seconds} s) at {rate:g} Hz, "
                   f"daemon process with telemetry to an attached client; load average {os.getloadavg()[0]:.2f} "
                   f"on {os.cpu_count()} cores", flush=True)
-            cycles, images, lost, done, polls = [], 0, 0, None, 0
-            last_index, last_poll = None, time.monotonic()
+            cycles, images, done, polls = [], 0, None, 0
+            last_poll, messages = time.monotonic(), bench.follow(telemetry)
             while done is None:
-                item = telemetry.receive(5.0)
-                if item is None:
-                    raise RuntimeError("telemetry stopped:\n" + bench.log()[-3000:])
-                topic, message = item
+                topic, message = messages.next()
                 if topic == "cycle":
-                    if last_index is not None and message["index"] != last_index + 1:
-                        lost += message["index"] - last_index - 1
-                    last_index = message["index"]
                     if message["mode"] == "RECORD":
                         cycles.append((message["timing"]["lateness"], message["timing"]["total"],
                                        message["overruns"], message["time"]))
@@ -65,7 +59,7 @@ def run(quick: bool) -> None:
     print(f"  control thread: {'SCHED_FIFO ' + str(PRIORITY) if fifo else 'normal priority (FIFO not permitted)'}"
           f"{', other threads nice -10' if niced else ''}; reference: {reference_kind}")
     print(f"  cycles seen {len(timing)} of {started['frames']}; dataset {done['frames']} frames, "
-          f"{done['dropped']} dropped; telemetry: {len(timing)} cycle + {images} image messages, {lost} lost; "
+          f"{done['dropped']} dropped; telemetry: {len(timing)} cycle + {images} image messages, {messages.lost} lost; "
           f"{polls} status polls")
     print(f"  deadline misses (skipped slots): {misses} (target 0) in {episodes} episode(s); daemon total "
           f"overruns {status.overruns}")

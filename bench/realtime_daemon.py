@@ -224,6 +224,10 @@ class BenchDaemon:
         from tools.client import Telemetry
         return Telemetry.from_config(self.config)
 
+    def follow(self, telemetry, silence_s: float = 5.0) -> "TelemetryFollower":
+        """The messages of ``telemetry`` (from ``self.telemetry()``), counting lost cycle messages."""
+        return TelemetryFollower(telemetry, self, silence_s)
+
     def start_reference(self, cycles: int) -> None:
         out = str(self.home / "reference.npy")
         self._reference = (out, cycles, subprocess.Popen(
@@ -253,6 +257,27 @@ class BenchDaemon:
         if self._daemon is not None:
             self._daemon.stop()
         shutil.rmtree(self.home, ignore_errors=True)
+
+
+class TelemetryFollower:
+    """A bench's telemetry, one message at a time. ``lost``: cycle messages missing between consecutive cycle
+    indices. A silence of ``silence_s`` is a RuntimeError with the daemon's log (the daemon stopped)."""
+
+    def __init__(self, telemetry, bench: BenchDaemon, silence_s: float):
+        self._telemetry, self._bench, self._silence_s = telemetry, bench, silence_s
+        self._last_index: Optional[int] = None
+        self.lost = 0
+
+    def next(self) -> tuple[str, dict]:
+        item = self._telemetry.receive(self._silence_s)
+        if item is None:
+            raise RuntimeError("telemetry stopped:\n" + self._bench.log()[-3000:])
+        topic, message = item
+        if topic == "cycle":
+            if self._last_index is not None and message["index"] != self._last_index + 1:
+                self.lost += message["index"] - self._last_index - 1
+            self._last_index = message["index"]
+        return topic, message
 
 
 def stall_accounting(times_s: np.ndarray, reference: np.ndarray, period: float) -> tuple[int, int, int]:
