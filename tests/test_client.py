@@ -313,3 +313,49 @@ def test_a_large_request_the_daemon_dropped_for_its_size_is_told_so_at_once(tmp_
         client.close()
         server.stop()
         context.term()
+
+
+class NoPeer:
+    """A REQ socket with no connected peer, as between a CURVE server's refusal of the client's key and
+    ZeroMQ's reconnect: send waits up to SNDTIMEO, then raises zmq.Again (without a SNDTIMEO it would wait
+    for ever)."""
+
+    def __init__(self, socket):
+        self._socket = socket
+        self.send_timeouts = []
+
+    def setsockopt(self, option, value):
+        if option == zmq.SNDTIMEO:
+            self.send_timeouts.append(value)
+        self._socket.setsockopt(option, value)
+
+    def send(self, data):
+        if not self.send_timeouts or self.send_timeouts[-1] < 0:
+            raise AssertionError("send without a timeout: with no peer it never returns")
+        raise zmq.Again()
+
+    def __getattr__(self, name):
+        return getattr(self._socket, name)
+
+
+def test_a_request_no_peer_takes_is_silence_not_a_hang(tmp_path):
+    from tools.client import DaemonUnavailable
+
+    context, endpoint, server = stand_in_daemon(tmp_path)
+    sockets = []
+
+    class Refused(Client):
+        def _open(self):
+            sockets.append(NoPeer(super()._open()))
+            return sockets[-1]
+
+    client = Refused(Endpoints(command=endpoint, telemetry=f"ipc://{tmp_path}/telemetry.sock"), timeout_s=0.2,
+                     attempts=2, context=context)
+    try:
+        with pytest.raises(DaemonUnavailable, match="no reply after 2 attempts of 0.2 s"):
+            client.call("status")
+        assert len(sockets) == 2 and all(socket.send_timeouts == [200] for socket in sockets)
+    finally:
+        client.close()
+        server.close(linger=0)
+        context.term()

@@ -35,10 +35,14 @@ class DocClient:
             if self.socket is None:
                 self.socket = self.context.socket(zmq.REQ)
                 self.socket.setsockopt(zmq.LINGER, 0)
+                self.socket.setsockopt(zmq.SNDTIMEO, 3000)
                 self.socket.connect(self.endpoint)
-            self.socket.send(msgpack.packb(request, use_bin_type=True))
-            if self.socket.poll(3000):
-                return msgpack.unpackb(self.socket.recv(), raw=False)
+            try:
+                self.socket.send(msgpack.packb(request, use_bin_type=True))
+                if self.socket.poll(3000):
+                    return msgpack.unpackb(self.socket.recv(), raw=False)
+            except zmq.Again:
+                pass  # no peer took it: as silence
             self.socket.close()
             self.socket = None
         raise TimeoutError("no daemon")

@@ -280,9 +280,14 @@ class Client(TypedCommands):
             if self._socket is None:
                 self._socket = self._open()
             try:
+                # A REQ socket with no connected peer blocks in send: between a CURVE server's refusal of this
+                # key (or of a plain client) and ZeroMQ's reconnect there is none, and `dnctl` would hang.
+                self._socket.setsockopt(zmq.SNDTIMEO, timeout_ms)
                 self._socket.send(data)
                 if self._socket.poll(timeout_ms, zmq.POLLIN):
                     return protocol.decode_reply(self._socket.recv())
+            except zmq.Again:
+                pass  # no peer took the request within the timeout: as silence
             except BaseException:
                 self._reset()  # interrupted (Ctrl-C) between send and reply: the next call needs a new socket
                 raise
@@ -297,8 +302,12 @@ class Client(TypedCommands):
         """A large request went unanswered: ask the daemon's own limit (status, on a fresh socket) and raise
         RequestTooLarge where the request was over it (ZeroMQ dropped it unread: retrying cannot help)."""
         socket = self._open()
+        socket.setsockopt(zmq.SNDTIMEO, int(1000 * PROBE_TIMEOUT_S))
         try:
-            socket.send(protocol.encode_request("status", {}, request_id=0))
+            try:
+                socket.send(protocol.encode_request("status", {}, request_id=0))
+            except zmq.Again:
+                return  # as silence, below
             if not socket.poll(int(1000 * PROBE_TIMEOUT_S), zmq.POLLIN):
                 return  # stalled, gone, or a CURVE key refused: the usual message says so
             reply = protocol.decode_reply(socket.recv())
