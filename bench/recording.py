@@ -77,7 +77,7 @@ class WriterLag:
         self._thread.join(10)
 
     def _run(self) -> None:
-        from model.dataset import LOG_FILE, META_FILE
+        from model.recording_format import LOG_FILE, META_FILE
 
         record_bytes, path = None, None
         while not self._stop.wait(self._interval_s):

@@ -2,8 +2,8 @@
 
 The same pieces as RECORD mode, in one thread on a lockstep clock: the sim camera and motor bus (through
 the driver registry, like the daemon), model.perception, the RECORD policy (drivers.excitation.RandomTorque)
-and model.dataset.DatasetWriter, at ``daemon.rate_hz`` (30 Hz). Each cycle k: sleep until k / rate, read
-the camera and the motors, perceive, draw the next random torque, write it, record what the bus applied.
+and model.recording_writer.DatasetWriter, at ``daemon.rate_hz`` (30 Hz). Each cycle k: sleep until k / rate,
+read the camera and the motors, perceive, draw the next random torque, write it, record what the bus applied.
 The result is a recording ``model.dataset.open_dataset`` reads like one made by ``dnctl record``.
 
 ``torque_probes`` replays the same random torque to chosen states and then holds constant torques, so a
@@ -73,7 +73,8 @@ def record_sim(path: str | Path, scene: str, frames: int, seed: int = 0, progres
     from tqdm import tqdm
 
     from daemon.recorder import describe_recording
-    from model.dataset import CloseSummary, DatasetWriter, FrameRecord, RecordLayout
+    from model.recording_format import CloseSummary, FrameRecord, RecordLayout
+    from model.recording_writer import DatasetWriter
 
     rig = _Rig(scene, seed, overrides)
     metadata = describe_recording(rig.config, source=scene, tau_max=tuple(float(v) for v in rig.tau_max),

@@ -231,9 +231,9 @@ def error_codes():
     ProtocolError and ModeError carry their own code."""
     from daemon.mailbox import LoopBusy
     from drivers.errors import DeviceError
-    from model.dataset import DatasetError
     from model.loading import ModelLoadError, ModelMismatchError
     from model.perception import PerceptionError
+    from model.recording_format import DatasetError
 
     return (
         (LoopBusy, ErrorCode.BUSY),

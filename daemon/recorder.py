@@ -2,10 +2,10 @@
 that writes frames off the control thread.
 
 Recorder: the control thread calls ``submit(record)`` (never blocks: a full queue drops the record, counts
-it and returns False); a writer thread appends records to a model.dataset recording, fsyncing about once a
-second. ``stop()`` drains the queue, closes the recording (closed.json) and returns a RecordingSummary, so a
-SIGTERM that ends with stop() loses nothing; a kill -9 loses only the records still queued (the queue holds
-at most ``record.queue_frames``; in steady state the writer keeps it near empty).
+it and returns False); a writer thread appends records to a recording (model.recording_writer), fsyncing
+about once a second. ``stop()`` drains the queue, closes the recording (closed.json) and returns a
+RecordingSummary, so a SIGTERM that ends with stop() loses nothing; a kill -9 loses only the records still
+queued (the queue holds at most ``record.queue_frames``; in steady state the writer keeps it near empty).
 """
 from __future__ import annotations
 
@@ -28,9 +28,9 @@ from drivers.config import CURRENT_UNIT_A, MODEL_TORQUE_CONSTANT
 from drivers.dynamixel.units import per_actuator
 from drivers.errors import DnctlError, LifecycleError
 from drivers.excitation import RandomTorque
-from model.dataset import (CloseSummary, DatasetError, DatasetWriter, FrameRecord, RecordLayout,
-                           require_new_recording_dir)
+from model.recording_format import CloseSummary, DatasetError, FrameRecord, RecordLayout
 from model.recording_metadata import RecordingMetadata
+from model.recording_writer import DatasetWriter, require_new_recording_dir
 
 log = logging.getLogger("dnctl.recorder")
 

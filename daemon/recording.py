@@ -26,7 +26,7 @@ from daemon.recorder import Recorder, RecordingSummary, describe_recording, make
 from daemon.sandbox import private_tmp_refusal, read_only_refusal
 from daemon.status import RecordingResult, RecordingStatus  # what status reports of a recording
 from drivers.excitation import RandomTorque
-from model.dataset import FrameRecord, RecordLayout, recording_bytes
+from model.recording_format import FrameRecord, RecordLayout, recording_bytes
 
 log = logging.getLogger("dnctl.recording")
 

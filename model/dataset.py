@@ -1,379 +1,29 @@
-"""Recordings: an append-only, crash-safe log of fixed-size frame records, readable with numpy alone.
+"""Reading, verifying and repairing recordings (the format: model.recording_format).
 
-A recording is a directory (format in docs/data.md, which is the contract):
-  meta.json       written once, atomically, before the first frame: format, version, record layout, metadata
-  background.npy  (S, S) uint8, the background perception subtracted: the captured one, or the uniform
-                  curtain (every daemon recording has one; a writer given none writes none)
-  frames.log      records, each a 12-byte header (b"DNFR", payload bytes u32, CRC-32 of the payload u32)
-                  and a packed little-endian payload whose fields meta.json lists; every record has the same
-                  size, so frame i starts at byte i * record_bytes
-  closed.json     written atomically by a clean close (frames, drops); missing after a crash. It is written
-                  over closed.json.tmp, allocated when the recording opens, so a full disk cannot stop it
-  repairs.json    appended by open_dataset() each time it cut a torn tail off frames.log
-
-Durability: the writer writes each record with one os.write (a killed process loses only what it had not
-yet written) and fsyncs about once a second (power loss loses at most that). A reader checks every record's
-magic, length and CRC: a torn tail is cut off (repaired) when no writer holds the recording's lock.
+open_dataset() memory-maps frames.log and checks every record's magic, length and CRC: a torn tail is cut
+off (repaired, logged in repairs.json first) when no writer holds the recording's lock. Dataset holds the
+valid records as arrays; Integrity says what the check found, DatasetInfo summarises a recording
+(``dnctl dataset info``) and non_finite() names the float fields that hold a NaN or an infinity.
 """
 from __future__ import annotations
 
-import datetime
 import fcntl
 import json
 import logging
 import os
-import shutil
-import time
 import zlib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
-from drivers.errors import DnctlError
+from model.recording_format import (BACKGROUND_FILE, CLOSED_FILE, FORMAT, HEADER, LOCK_FILE, LOG_FILE, MAGIC,
+                                    META_FILE, REPAIRS_FILE, VERSION, CloseSummary, DatasetError, RecordLayout)
 from model.recording_metadata import RecordingMetadata
+from model.recording_writer import remove_quietly, temporary_path, utc_now, write_json_atomically
 
 _log = logging.getLogger("dnctl.dataset")
-
-FORMAT = "dnctl-recording"
-VERSION = 1
-MAGIC = b"DNFR"
-HEADER = np.dtype([("magic", "S4"), ("length", "<u4"), ("crc", "<u4")])
-META_FILE, LOG_FILE, CLOSED_FILE, REPAIRS_FILE, BACKGROUND_FILE, LOCK_FILE = (
-    "meta.json", "frames.log", "closed.json", "repairs.json", "background.npy", ".lock")
-# closed.json's temporary file, made with this much room when the recording opens: a disk that others fill
-# meanwhile cannot keep the recording from closing cleanly with its error and counts on disk.
-CLOSED_RESERVE_BYTES = 16 * 1024
-
-
-# What a recording holds besides its records: meta.json, background.npy, closed.json's reserve (an upper bound).
-RECORDING_FILES_BYTES = 256 * 1024
-
-
-def recording_bytes(layout: "RecordLayout", frames: int) -> int:
-    """The disk space a recording of ``frames`` records of ``layout`` takes, its other files included."""
-    return frames * layout.record_bytes + RECORDING_FILES_BYTES
-
-
-class DatasetError(DnctlError, ValueError):
-    """A recording cannot be created, appended to or read (the message says which file and why)."""
-
-
-@dataclass(frozen=True)
-class CloseSummary:
-    """What the owner of a recording says of it at a clean close: DatasetWriter.close() writes it into
-    closed.json beside the writer's ``frames`` and ``closed_utc`` (docs/data.md). dropped: records not
-    written (refused, or discarded after a writer failure); gaps: jumps in frame_index among those written;
-    error: why the writer stopped, "" if it did not; submitted: records accepted for writing."""
-
-    dropped: int
-    gaps: int
-    error: str
-    submitted: int
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, closed: dict) -> Optional["CloseSummary"]:
-        """The summary in ``closed`` (closed.json as read); None where it has none (no closed.json, or a
-        writer closed without one). A field an older or other writer left out reads as 0 (error "").
-        TypeError, ValueError: a count that is not a number."""
-        if not any(f.name in closed for f in fields(cls)):
-            return None
-        return cls(dropped=int(closed.get("dropped", 0)), gaps=int(closed.get("gaps", 0)),
-                   error=str(closed.get("error") or ""), submitted=int(closed.get("submitted", 0)))
-
-
-@dataclass(frozen=True)
-class FrameRecord:
-    """One control cycle as recorded. Arrays are used as given (not copied): pass read-only ones.
-
-    frame_index: the slot since the recording started (0 for the first; consecutive while no slot is skipped
-    or record dropped: docs/data.md).
-    timestamp: camera capture time, s (daemon clock). frame_number: the camera's counter.
-    binary (S, S) uint8 {0, 1}; flow (2, S, S) float32; depth (S, S) float32 [0, 1] or None;
-    grey (S, S) uint8: the Percept fields (model/perception.py).
-    position rad, velocity rad/s, joint_torque Nm: (M,) float64 joint state; state_timestamp, s.
-    command: (M,) float64 Nm, the applied (clipped, quantised) torque; command_timestamp, s.
-    """
-
-    frame_index: int
-    timestamp: float
-    frame_number: int
-    binary: np.ndarray
-    flow: np.ndarray
-    depth: Optional[np.ndarray]
-    grey: np.ndarray
-    position: np.ndarray
-    velocity: np.ndarray
-    joint_torque: np.ndarray
-    state_timestamp: float
-    command: np.ndarray
-    command_timestamp: float
-
-    @classmethod
-    def from_parts(cls, frame_index: int, percept, state, applied) -> "FrameRecord":
-        """From a Percept, a JointState and an AppliedCommand (duck-typed: model/ imports no driver)."""
-        return cls(frame_index=int(frame_index), timestamp=percept.timestamp, frame_number=percept.frame_number,
-                   binary=percept.binary, flow=percept.flow, depth=percept.depth, grey=percept.grey,
-                   position=state.position, velocity=state.velocity, joint_torque=state.torque,
-                   state_timestamp=state.timestamp, command=applied.torque,
-                   command_timestamp=applied.timestamp)
-
-
-@dataclass(frozen=True)
-class RecordLayout:
-    """The fixed layout of every record of one recording: M actuators, S x S images, depth or not."""
-
-    num_actuators: int
-    size: int = 64
-    use_depth: bool = False
-
-    @classmethod
-    def of(cls, record: FrameRecord) -> "RecordLayout":
-        return cls(num_actuators=int(np.shape(record.position)[0]), size=int(np.shape(record.binary)[0]),
-                   use_depth=record.depth is not None)
-
-    def fields(self) -> list[tuple[str, str, tuple[int, ...]]]:
-        """(name, numpy dtype string, shape) of the payload, in file order."""
-        m, s = self.num_actuators, self.size
-        fields = [("frame_index", "<i8", ()), ("timestamp", "<f8", ()), ("frame_number", "<i8", ()),
-                  ("state_timestamp", "<f8", ()), ("command_timestamp", "<f8", ()), ("dropped", "<u8", ()),
-                  ("position", "<f8", (m,)), ("velocity", "<f8", (m,)), ("joint_torque", "<f8", (m,)),
-                  ("command", "<f8", (m,)), ("binary", "u1", (s, s)), ("grey", "u1", (s, s)),
-                  ("flow", "<f2", (2, s, s))]
-        if self.use_depth:
-            fields.append(("depth", "<f2", (s, s)))
-        return fields
-
-    @property
-    def payload_dtype(self) -> np.dtype:
-        return np.dtype([(name, dtype, shape) for name, dtype, shape in self.fields()])
-
-    @property
-    def record_dtype(self) -> np.dtype:
-        """Header and payload: ``np.fromfile(frames.log, record_dtype)`` reads a whole recording."""
-        return np.dtype(HEADER.descr + self.payload_dtype.descr)
-
-    @property
-    def record_bytes(self) -> int:
-        return self.record_dtype.itemsize
-
-    def check(self, record: FrameRecord) -> None:
-        """Raise DatasetError unless ``record`` fits this layout (shapes and depth presence)."""
-        m, s = self.num_actuators, self.size
-        expected = {"binary": (s, s), "grey": (s, s), "flow": (2, s, s), "position": (m,), "velocity": (m,),
-                    "joint_torque": (m,), "command": (m,)}
-        for name, shape in expected.items():
-            if np.shape(getattr(record, name)) != shape:
-                raise DatasetError(f"frame {record.frame_index}: {name} has shape "
-                                   f"{np.shape(getattr(record, name))}, the recording's layout needs {shape}")
-        if (record.depth is not None) != self.use_depth:
-            raise DatasetError(f"frame {record.frame_index}: depth is "
-                               f"{'missing' if self.use_depth else 'present'} but the recording "
-                               f"{'has' if self.use_depth else 'has no'} depth")
-        if self.use_depth and np.shape(record.depth) != (s, s):
-            raise DatasetError(f"frame {record.frame_index}: depth has shape {np.shape(record.depth)}")
-
-    def to_json(self) -> dict:
-        return {"num_actuators": self.num_actuators, "size": self.size, "use_depth": self.use_depth,
-                "magic": MAGIC.decode(), "header": [[n, d] for n, d in HEADER.descr],
-                "fields": [[n, d, list(s)] for n, d, s in self.fields()], "record_bytes": self.record_bytes}
-
-
-def _temporary(path: Path) -> Path:
-    return path.with_name(path.name + ".tmp")
-
-
-def _write_json_atomically(path: Path, data: Any) -> None:
-    """Write to a temporary name, fsync, rename, fsync the directory: the file is whole or absent. A
-    temporary file already there with room (_reserve) is written over in place, needing no new blocks."""
-    temporary = _temporary(path)
-    text = json.dumps(data, indent=1, sort_keys=True).encode()
-    reserved = temporary.exists() and temporary.stat().st_size >= len(text)
-    with open(temporary, "r+b" if reserved else "wb") as handle:
-        handle.write(text)
-        handle.truncate(len(text))
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temporary, path)
-    _fsync_dir(path.parent)
-
-
-def _reserve(path: Path, size: int) -> None:
-    """Make ``path``'s temporary file with ``size`` bytes allocated (zeros), fsynced."""
-    fd = os.open(_temporary(path), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    try:
-        os.posix_fallocate(fd, 0, size)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _free_space(path: Path) -> str:
-    """", N KiB free on its disk" for an error message (empty where it cannot be told)."""
-    for candidate in (path, *path.parents):
-        try:
-            return f", {shutil.disk_usage(candidate).free // 1024} KiB free on its disk"
-        except OSError:
-            continue
-    return ""
-
-
-def _utc_now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
-def require_new_recording_dir(path: Path) -> None:
-    """DatasetError unless ``path`` is absent or an empty directory: a recording is never overwritten."""
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
-        raise DatasetError(f"{path}: exists and is not an empty directory (a recording is never overwritten)")
-
-
-class DatasetWriter:
-    """Appends FrameRecords to a new recording. Not thread-safe: one writer thread owns it.
-
-    ``DatasetWriter(path, layout, metadata)`` does no I/O; ``open()`` creates the directory (which must not
-    exist or be empty), writes meta.json and background.npy and takes the recording's lock.
-    """
-
-    def __init__(self, path, layout: RecordLayout, metadata: RecordingMetadata,
-                 background: Optional[np.ndarray] = None, fsync_s: float = 1.0):
-        self.path = Path(path)
-        self.layout = layout
-        self.metadata = metadata
-        self.background = background
-        self.fsync_s = float(fsync_s)
-        self.frames = 0
-        self._fd: Optional[int] = None
-        self._lock_fd: Optional[int] = None
-        self._buffer = np.zeros(1, layout.payload_dtype)
-        # The payload fields a FrameRecord supplies (all but the writer's own drop counter), in file order.
-        self._record_fields = tuple(name for name, _, _ in layout.fields() if name != "dropped")
-        self._header = np.zeros(1, HEADER)
-        self._last_sync = 0.0
-
-    def open(self) -> "DatasetWriter":
-        require_new_recording_dir(self.path)
-        made_dir, locked = not self.path.exists(), False
-        try:
-            self.path.mkdir(parents=True, exist_ok=True)
-            self._lock_fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            locked = True  # from here on what is in the directory is this writer's
-            if self.background is not None:
-                background = np.ascontiguousarray(self.background, dtype=np.uint8)
-                with open(self.path / BACKGROUND_FILE, "wb") as handle:
-                    np.save(handle, background)
-                    handle.flush()
-                    os.fsync(handle.fileno())
-            meta = {"format": FORMAT, "version": VERSION, "created_utc": _utc_now(),
-                    "layout": self.layout.to_json(), "metadata": self.metadata.to_json(),
-                    "has_background": self.background is not None}
-            _write_json_atomically(self.path / META_FILE, meta)
-            _reserve(self.path / CLOSED_FILE, CLOSED_RESERVE_BYTES)
-            self._fd = os.open(self.path / LOG_FILE, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-            _fsync_dir(self.path)
-            if made_dir:  # the recording's own entry too: without it a power cut can lose the whole directory
-                _fsync_dir(self.path.parent)
-        except OSError as error:
-            if locked:  # never another writer's files
-                self._remove_partial(made_dir)
-            self._release()
-            left = "; nothing was left behind" if locked else ""
-            raise DatasetError(f"{self.path}: cannot create the recording: {error}{_free_space(self.path)}"
-                               f"{left}") from None
-        self._last_sync = time.monotonic()
-        return self
-
-    def _remove_partial(self, made_dir: bool) -> None:
-        """After a failed open(): the files it began (a half-written background on a full disk), and the
-        directory if it made it, so that no directory is left that looks like a recording and is not one."""
-        for name in (BACKGROUND_FILE, META_FILE, LOG_FILE, LOCK_FILE):
-            _remove_quietly(self.path / name)
-        _remove_quietly(_temporary(self.path / CLOSED_FILE))
-        if made_dir:
-            try:
-                self.path.rmdir()
-            except OSError:
-                pass
-
-    def append(self, record: FrameRecord, dropped: int = 0) -> None:
-        """Write one record (one os.write; sync_if_due makes it durable). ``dropped``: records dropped before
-        this one, cumulative."""
-        if self._fd is None:
-            raise DatasetError(f"{self.path}: the writer is not open")
-        self.layout.check(record)
-        row = self._buffer[0]
-        for name in self._record_fields:
-            row[name] = getattr(record, name)
-        row["dropped"] = dropped
-        payload = self._buffer.tobytes()
-        self._header[0] = (MAGIC, len(payload), zlib.crc32(payload))
-        data = self._header.tobytes() + payload
-        try:
-            written = os.write(self._fd, data)
-        except OSError as error:
-            self._cut_to(self.frames * self.layout.record_bytes)
-            raise DatasetError(f"{self.path / LOG_FILE}: write failed: {error}") from None
-        if written != len(data):  # a full disk first writes part of a record and raises nothing
-            self._cut_to(self.frames * self.layout.record_bytes)
-            raise DatasetError(f"{self.path / LOG_FILE}: only {written} of {len(data)} bytes written (disk full?"
-                               f"{_free_space(self.path)}); the {self.frames} records before it are kept")
-        self.frames += 1
-
-    def sync_if_due(self) -> None:
-        """sync() when the last one is ``fsync_s`` old. Apart from append(): a failed fsync must not make a
-        record that is already written count as lost."""
-        if time.monotonic() - self._last_sync >= self.fsync_s:
-            self.sync()
-
-    def _cut_to(self, size: int) -> None:
-        """Back to the last whole record after a failed write: a part-record would shift every later one
-        off the fixed record boundaries a reader relies on. (O_APPEND: the next write goes to the new end.)"""
-        try:
-            os.ftruncate(self._fd, size)
-        except OSError as error:
-            _log.error("dataset: cannot cut %s back to %d bytes after a failed write: %s", self.path / LOG_FILE,
-                      size, error)
-
-    def sync(self) -> None:
-        """Make everything written so far durable (fsync)."""
-        if self._fd is not None:
-            os.fsync(self._fd)
-            self._last_sync = time.monotonic()
-
-    def close(self, summary: Optional[CloseSummary] = None) -> None:
-        """fsync and write closed.json (``summary`` is added to it). Idempotent."""
-        if self._fd is None:
-            return
-        try:
-            os.fsync(self._fd)
-            os.close(self._fd)
-            self._fd = None
-            _write_json_atomically(self.path / CLOSED_FILE,
-                                   {"frames": self.frames, "closed_utc": _utc_now(),
-                                    **(summary.to_json() if summary is not None else {})})
-        finally:
-            self._release()
-
-    def _release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
-        if self._lock_fd is not None:
-            os.close(self._lock_fd)  # closing the descriptor drops the flock
-            self._lock_fd = None
 
 
 @dataclass(frozen=True)
@@ -699,7 +349,7 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
     if repair and torn_bytes and lock is not None:
         records = raw = None  # unmap before truncating
         repaired = _cut_and_log(path, log, whole * rb, list(repairs), {
-            "utc": _utc_now(), "torn_bytes": torn_bytes, "torn_records": torn_records, "frames_kept": int(good.size)})
+            "utc": utc_now(), "torn_bytes": torn_bytes, "torn_records": torn_records, "frames_kept": int(good.size)})
         records = _map(log, layout, whole)
     kept = records[:whole] if not corrupt else records[good]
     closed_frames = closed.get("frames") if isinstance(closed, dict) else None
@@ -719,14 +369,14 @@ def _cut_and_log(path: Path, log: Path, size: int, repairs: list, repair: dict) 
     if all(last.get(key) == repair[key] for key in ("torn_bytes", "frames_kept")):
         return _cut(log, size)  # logged by a reader killed before it cut: the same cut, not a second one
     try:
-        _write_json_atomically(path / REPAIRS_FILE, repairs + [repair])
+        write_json_atomically(path / REPAIRS_FILE, repairs + [repair])
     except OSError:
-        _remove_quietly(_temporary(path / REPAIRS_FILE))
+        remove_quietly(temporary_path(path / REPAIRS_FILE))
         return False
     if _cut(log, size):
         return True
     try:  # not cut after all: the log goes back to what it said
-        _write_json_atomically(path / REPAIRS_FILE, repairs)
+        write_json_atomically(path / REPAIRS_FILE, repairs)
     except OSError:
         pass
     return False
@@ -738,13 +388,6 @@ def _cut(log: Path, size: int) -> bool:
     except OSError:
         return False
     return True
-
-
-def _remove_quietly(path: Path) -> None:
-    try:
-        path.unlink()
-    except OSError:
-        pass
 
 
 def _map(log: Path, layout: RecordLayout, count: int) -> np.ndarray:

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from model.config import PerceptionConfig
-from model.dataset import (LOG_FILE, MAGIC, META_FILE, CloseSummary, DatasetError, DatasetWriter, FrameRecord,
-                           RecordLayout, open_dataset)
+from model.dataset import open_dataset
+from model.recording_format import LOG_FILE, MAGIC, META_FILE, CloseSummary, DatasetError, FrameRecord, RecordLayout
 from model.recording_metadata import RecordingMetadata
+from model.recording_writer import DatasetWriter
 
 S = 16
 
@@ -282,17 +283,17 @@ def test_from_parts_takes_percept_state_and_applied_command():
 def test_a_short_write_on_a_full_disk_is_cut_back_and_loses_no_other_record(tmp_path, monkeypatch):
     # A full disk first writes part of a record and raises nothing: that part must not stay, or every
     # later record sits off the fixed boundaries and the reader throws them away.
-    import model.dataset as dataset
+    import model.recording_writer as recording_writer
     path = tmp_path / "rec"
     layout = RecordLayout(num_actuators=2, size=S)
     writer = DatasetWriter(path, layout, RecordingMetadata(source="test")).open()
     for i in range(3):
         writer.append(make_record(i))
     real_write = os.write
-    monkeypatch.setattr(dataset.os, "write", lambda fd, data: real_write(fd, data[:len(data) // 3]))
+    monkeypatch.setattr(recording_writer.os, "write", lambda fd, data: real_write(fd, data[:len(data) // 3]))
     with pytest.raises(DatasetError, match=r"only \d+ of \d+ bytes written \(disk full\?, \d+ KiB free on its disk\)"):
         writer.append(make_record(3))
-    monkeypatch.setattr(dataset.os, "write", real_write)  # space freed: the next records go on
+    monkeypatch.setattr(recording_writer.os, "write", real_write)  # space freed: the next records go on
     for i in range(4, 8):
         writer.append(make_record(i))
     writer.close(CloseSummary(dropped=1, gaps=0, error="", submitted=8))
@@ -304,14 +305,14 @@ def test_a_short_write_on_a_full_disk_is_cut_back_and_loses_no_other_record(tmp_
 def test_a_recording_that_cannot_be_created_leaves_nothing_behind(tmp_path, monkeypatch):
     # A full disk at creation: the background is half written and numpy raises. No directory may stay
     # that holds a lock and part of a background but no meta.json ("not a dnctl recording").
-    import model.dataset as dataset
+    import model.recording_writer as recording_writer
     path = tmp_path / "recordings" / "rod-1"
 
     def half_written(handle, array):
         handle.write(b"\x93NUMPY" + b"\0" * 100)
         raise OSError("4096 requested and 3968 written")
 
-    monkeypatch.setattr(dataset.np, "save", half_written)
+    monkeypatch.setattr(recording_writer.np, "save", half_written)
     writer = DatasetWriter(path, RecordLayout(num_actuators=1, size=S), RecordingMetadata(source="test"),
                            background=np.zeros((S, S), np.uint8))
     with pytest.raises(DatasetError, match=r"cannot create the recording: 4096 requested and 3968 written, "
@@ -353,7 +354,7 @@ def test_a_reader_takes_the_lock_before_it_looks_at_the_log(tmp_path, monkeypatc
 def test_room_for_closed_json_is_kept_from_the_start(tmp_path):
     # A disk that something else fills while it records must not keep the recording from closing with its
     # counts and error: closed.json is written over a temporary file allocated when the recording opened.
-    from model.dataset import CLOSED_FILE, CLOSED_RESERVE_BYTES
+    from model.recording_format import CLOSED_FILE, CLOSED_RESERVE_BYTES
 
     writer = write(tmp_path / "rec", range(3), close=False)
     reserve = tmp_path / "rec" / (CLOSED_FILE + ".tmp")
@@ -366,11 +367,11 @@ def test_room_for_closed_json_is_kept_from_the_start(tmp_path):
 
 
 def test_a_new_recordings_own_directory_entry_is_made_durable(tmp_path, monkeypatch):
-    from model import dataset
+    from model import recording_writer
 
     synced = []
-    real = dataset._fsync_dir
-    monkeypatch.setattr(dataset, "_fsync_dir", lambda path: synced.append(path) or real(path))
+    real = recording_writer._fsync_dir
+    monkeypatch.setattr(recording_writer, "_fsync_dir", lambda path: synced.append(path) or real(path))
     write(tmp_path / "recordings" / "rec", range(2))
     assert tmp_path / "recordings" in synced  # the parent, where the recording's name lives
 
@@ -388,7 +389,7 @@ def test_a_cut_is_never_made_without_its_log_entry(tmp_path, monkeypatch, failin
     if failing == "log":  # no room for repairs.json: nothing is cut either
         def no_room(target, data):
             raise OSError(28, "No space left on device", str(target))
-        monkeypatch.setattr(dataset, "_write_json_atomically", no_room)
+        monkeypatch.setattr(dataset, "write_json_atomically", no_room)  # the reader's repair calls it
     else:  # the cut itself fails after the log was written: the log goes back to what it said
         def refuse(target, length):
             raise OSError(30, "Read-only file system", str(target))

@@ -10,8 +10,9 @@ import dataclasses
 
 import pytest
 
-from model.dataset import LOG_FILE, MAGIC, CloseSummary, DatasetWriter, RecordLayout
+from model.recording_format import LOG_FILE, MAGIC, CloseSummary, RecordLayout
 from model.recording_metadata import RecordingMetadata
+from model.recording_writer import DatasetWriter
 from tests.test_dataset import S, make_record, write
 from tests.test_perception import camera_image
 from tools.cli import main

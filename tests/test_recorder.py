@@ -18,8 +18,9 @@ from drivers.errors import ConfigError
 from daemon.recorder import Recorder, describe_recording, record_limits
 from drivers.excitation import RandomTorque
 from model.recording_metadata import RecordingMetadata
-from model import dataset as dataset_module
-from model.dataset import DatasetError, open_dataset
+from model import recording_writer
+from model.dataset import open_dataset
+from model.recording_format import DatasetError
 from tests.test_dataset import make_record
 
 
@@ -90,13 +91,13 @@ def test_recorder_writes_every_submitted_record(tmp_path):
 def gate_the_writer(monkeypatch) -> threading.Event:
     """Make every DatasetWriter.append wait until the returned event is set (a slow or hung disk)."""
     gate = threading.Event()
-    original = dataset_module.DatasetWriter.append
+    original = recording_writer.DatasetWriter.append
 
     def gated_append(self, record, dropped=0):
         gate.wait()
         original(self, record, dropped)
 
-    monkeypatch.setattr(dataset_module.DatasetWriter, "append", gated_append)
+    monkeypatch.setattr(recording_writer.DatasetWriter, "append", gated_append)
     return gate
 
 
@@ -133,7 +134,7 @@ def test_an_unexpected_writer_error_ends_the_recording_with_its_reason(tmp_path,
     def broken_append(self, record, dropped=0):
         raise ValueError("bad array")
 
-    monkeypatch.setattr(dataset_module.DatasetWriter, "append", broken_append)
+    monkeypatch.setattr(recording_writer.DatasetWriter, "append", broken_append)
     recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(fsync_s=0.05)).start()
     assert recorder.submit(make_record(0))
     for _ in range(500):  # the writer thread takes the record and fails
@@ -303,7 +304,7 @@ def test_a_file_where_the_directory_goes_is_named_a_file_not_a_directory(tmp_pat
 
 def test_a_failed_fsync_does_not_count_a_record_already_written_as_lost(tmp_path, monkeypatch):
     calls = []
-    real_sync = dataset_module.DatasetWriter.sync
+    real_sync = recording_writer.DatasetWriter.sync
 
     def sync_fails_once_frames_are_written(self):
         calls.append(self.frames)
@@ -311,9 +312,9 @@ def test_a_failed_fsync_does_not_count_a_record_already_written_as_lost(tmp_path
             raise OSError(5, "Input/output error")
         real_sync(self)
 
-    monkeypatch.setattr(dataset_module.DatasetWriter, "sync", sync_fails_once_frames_are_written)
+    monkeypatch.setattr(recording_writer.DatasetWriter, "sync", sync_fails_once_frames_are_written)
     ticks = iter(range(0, 10_000))  # the writer's clock: a second passes between any two looks, a sync is due
-    monkeypatch.setattr(dataset_module, "time", SimpleNamespace(monotonic=lambda: float(next(ticks))))
+    monkeypatch.setattr(recording_writer, "time", SimpleNamespace(monotonic=lambda: float(next(ticks))))
     recorder = Recorder(tmp_path / "rec", RecordingMetadata(source="test"), RecordConfig()).start()
     for i in (0, 1, 2, 10, 11, 12, 13, 14, 15, 16):  # a gap after frame 2
         recorder.submit(make_record(i))

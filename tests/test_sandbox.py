@@ -18,7 +18,7 @@ from daemon.config import load_config
 from daemon.protocol import ErrorCode, LoadModelArgs, ProtocolError
 from daemon.records import Mode
 from daemon.recording import RecordingFactory
-from model.dataset import RecordLayout, recording_bytes
+from model.recording_format import RecordLayout, recording_bytes
 
 # /proc/self/mountinfo of a service with PrivateTmp=yes (systemd 249): /tmp and /var/tmp are bind mounts of
 # its own directories; /home is ProtectHome=read-only.

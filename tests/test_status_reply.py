@@ -115,7 +115,8 @@ def test_the_typed_replies_import_none_of_the_recorder_dataset_or_drivers(module
     import sys
     from pathlib import Path
 
-    heavy = ("daemon.recording", "daemon.recorder", "model.dataset", "drivers.excitation", "numpy", "torch", "cv2")
+    heavy = ("daemon.recording", "daemon.recorder", "model.dataset", "model.recording_format", "model.recording_writer",
+             "drivers.excitation", "numpy", "torch", "cv2")
     code = f"import sys, {module}; print([m for m in {heavy!r} if m in sys.modules])"
     loaded = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
                             text=True, check=True).stdout

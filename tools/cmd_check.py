@@ -230,7 +230,7 @@ def realtime_check(priority: int) -> Iterator[Finding]:
 
 def storage_check(config, actuators: int) -> Iterator[Finding]:
     from daemon.protocol import recording_frames
-    from model.dataset import RecordLayout, recording_bytes
+    from model.recording_format import RecordLayout, recording_bytes
 
     state = Path(config.daemon.state_dir).absolute()
     existing = next(p for p in (state, *state.parents) if p.exists())

@@ -70,7 +70,8 @@ def run_preview(args: argparse.Namespace) -> int:
     plt = headless_pyplot()
     import numpy as np
 
-    from model.dataset import DatasetError, open_dataset
+    from model.dataset import open_dataset
+    from model.recording_format import DatasetError
 
     ds = open_dataset(args.path, repair=False)
     if len(ds) == 0:

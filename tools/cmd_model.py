@@ -79,7 +79,7 @@ def _lower(percent: float) -> str:
 
 def _refuse_overwriting(args, checkpoint: str) -> None:
     """Outputs that would destroy an input or each other: TrainingError before any work."""
-    from model.dataset import META_FILE
+    from model.recording_format import META_FILE
     from model.train import TrainingError
 
     outputs = {"--out": Path(args.out), "the checkpoint": Path(checkpoint)}
