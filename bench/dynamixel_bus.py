@@ -124,7 +124,7 @@ def record_on_emulator(seconds: float, out_dir: str, motors: str = "dynamixel", 
     overrides: extra ``section.key=value`` config overrides."""
     from daemon.assembly import build_loop, source_name
     from daemon.config import load_config
-    from daemon.records import Mode
+    from daemon.loop_values import Mode
     from daemon.recording import RecordingFactory
     from model.dataset import open_dataset
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from bench.realtime_daemon import PRIORITY, BenchDaemon, percentiles_ms, stall_accounting
 from daemon.machine import steal_s
-from daemon.records import RecordDone
+from daemon.loop_values import RecordDone
 
 
 def run(quick: bool) -> None:

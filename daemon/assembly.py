@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Callable, Optional, Sequence
 
 from daemon.loop import ControlLoop
-from daemon.records import CycleRecord, Event
+from daemon.loop_values import CycleRecord, Event
 from daemon.safety import PositionLimits, SafetyFilter
 from drivers import registry
 from drivers.clock import Clock, LockstepClock, RealClock

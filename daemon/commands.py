@@ -21,7 +21,7 @@ from daemon import protocol
 from daemon.assembly import hardware_spec, source_name
 from daemon.loop import ControlLoop
 from daemon.protocol import ErrorCode, ProtocolError
-from daemon.records import FAULT_HINT, Mode, back_to_idle_hint
+from daemon.loop_values import FAULT_HINT, Mode, back_to_idle_hint
 from daemon.sandbox import private_tmp_refusal
 from daemon.status import LoopStatus, ModelInfo
 from daemon.telemetry import float_list

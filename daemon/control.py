@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 
 from daemon.policy import ControlPolicy, PolicyOutput
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.safety import UnsafeCommand
 from drivers.errors import DnctlError
 from model.perception import network_input

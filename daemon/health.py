@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 from typing import Callable, Iterable, Sequence
 
-from daemon.records import Event, HealthChanged
+from daemon.loop_values import Event, HealthChanged
 
 log = logging.getLogger("dnctl.health")
 

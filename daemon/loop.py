@@ -53,7 +53,7 @@ from daemon.overruns import OverrunReporter
 from daemon.policy import ControlPolicy, Policy
 from daemon.protocol import ErrorCode, ProtocolError
 from daemon.recording import RecordingLedger, RecordSession
-from daemon.records import (
+from daemon.loop_values import (
     FAULT_HINT, TRANSITIONS, BackgroundCaptured, CycleRecord, CycleTiming, Event, Faulted, Heartbeat, Mode,
     ModeChanged, ModelLoaded, RecordDone, RecordProgress, TargetSet, back_to_idle_hint,
 )

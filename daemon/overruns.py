@@ -14,7 +14,7 @@ import resource
 
 from daemon.collector import CollectorTimer
 from daemon.machine import steal_s
-from daemon.records import CycleTiming
+from daemon.loop_values import CycleTiming
 
 log = logging.getLogger("dnctl.loop")  # the loop's warning: users filter and read it as the loop's
 

@@ -60,7 +60,7 @@ class Daemon:
         from daemon.commands import Commands, error_codes
         from daemon.notify import Notifier, Watchdog, watchdog_interval
         from daemon.recording import RecordingFactory
-        from daemon.records import Started, Stopping
+        from daemon.loop_values import Started, Stopping
         from daemon.server import CommandServer, bind_command_socket
         from daemon.telemetry import TelemetryPublisher
 

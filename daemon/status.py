@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Optional
 
-from daemon.records import Mode
+from daemon.loop_values import Mode
 
 
 @dataclass(frozen=True)

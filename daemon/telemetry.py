@@ -14,7 +14,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from daemon.protocol import PROTOCOL_VERSION, TOPIC_CYCLE, TOPIC_EVENT, TOPIC_IMAGE, pack
-from daemon.records import CycleRecord, Event
+from daemon.loop_values import CycleRecord, Event
 
 FAILURE_LOG_EVERY = 1000  # after the first failure (logged with its traceback), one line per this many more
 

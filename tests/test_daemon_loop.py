@@ -16,7 +16,7 @@ from daemon.loop import ControlLoop, ModeError
 from daemon.policy import ConstantPolicy, ControlPolicy, PolicyOutput
 from daemon.recorder import RecordingSummary
 from daemon.recording import RandomTorquePolicy, RecordSession
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.status import ModelInfo
 from daemon.telemetry import event_message
 from daemon.safety import SafetyFilter

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from daemon.notify import Notifier, Watchdog, watchdog_interval
-from daemon.records import Heartbeat, Mode
+from daemon.loop_values import Heartbeat, Mode
 from drivers.errors import DeviceConnectionError
 from drivers.fake import FakeCamera
 from test_daemon_loop import make_loop

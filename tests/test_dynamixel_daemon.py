@@ -7,7 +7,7 @@ import pytest
 
 from daemon.loop import ControlLoop
 from daemon.policy import ConstantPolicy
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.safety import SafetyFilter
 from drivers.base import Lifecycle
 from drivers.clock import RealClock

@@ -8,7 +8,7 @@ import dataclasses
 
 import pytest
 
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.status import ModelInfo
 from tests.test_status_reply import AnswersStatus
 from tools.replies import (CaptureBackgroundReply, CaptureTargetReply, ControlReply, LoadModelReply, RecordReply,

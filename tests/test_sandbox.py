@@ -16,7 +16,7 @@ from daemon import recording as recording_module
 from daemon import sandbox
 from daemon.config import load_config
 from daemon.protocol import ErrorCode, LoadModelArgs, ProtocolError
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.recording import RecordingFactory
 from model.recording_format import RecordLayout, recording_bytes
 

@@ -8,7 +8,7 @@ import dataclasses
 
 import pytest
 
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.status import ModelInfo, RecordingResult, RecordingStatus
 from tools.client import TypedCommands
 from tools.status_reply import JointReading, StatusReply, StatusReplyError

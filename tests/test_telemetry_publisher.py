@@ -4,7 +4,7 @@ import logging
 import msgpack
 import zmq
 
-from daemon.records import ModeChanged
+from daemon.loop_values import ModeChanged
 from daemon.telemetry import TOPIC_EVENT, TelemetryPublisher
 
 
@@ -61,7 +61,7 @@ def test_index_per_topic_is_as_docs_protocol_says():
 
     import numpy as np
 
-    from daemon.records import CycleRecord, CycleTiming, Mode
+    from daemon.loop_values import CycleRecord, CycleTiming, Mode
 
     class Recording:
         def __init__(self):

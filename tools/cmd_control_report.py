@@ -42,7 +42,7 @@ def _title(status: StatusReply) -> str:
 
 def _ready(status: StatusReply, with_target: bool) -> None:
     """ControlRunError unless the daemon can give a run to follow."""
-    from daemon.records import Mode
+    from daemon.loop_values import Mode
     from tools.control_run import ControlRunError
     if status.model is None:
         raise ControlRunError("no model is loaded: `dnctl load-model MODEL.pt` first")

@@ -181,7 +181,7 @@ def _diagnostics_lines(diagnostics: dict) -> list[str]:
 
 
 def cmd_set_target(args) -> int:
-    from daemon.records import Mode
+    from daemon.loop_values import Mode
 
     data = Path(args.png).read_bytes()
     with _client(args) as client:
@@ -245,7 +245,7 @@ def cmd_load_model(args) -> int:
 
 
 def cmd_reset_fault(args) -> int:
-    from daemon.records import Mode
+    from daemon.loop_values import Mode
 
     with _client(args) as client:
         result = client.reset_fault()
@@ -328,7 +328,7 @@ class WatchView:
         self.events.append(f"{'':>8}  {'(restarted)':<16} pid {status.pid}")
 
     def add(self, topic: str, message: dict) -> None:
-        from daemon.records import HealthChanged, Started, Stopping  # here, not when `dnctl` builds its parser
+        from daemon.loop_values import HealthChanged, Started, Stopping  # here, not when `dnctl` builds its parser
 
         kind = message.get("kind") if topic == "event" else None
         started = kind == Started.kind and message.get("pid") != self.status.pid

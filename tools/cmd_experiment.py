@@ -138,7 +138,7 @@ class DaemonSteps:
     def settle(self, seconds: float) -> None:
         """Wait in IDLE (torque off) at least ``seconds`` of loop time, and until every joint has turned
         slower than REST_RAD_S for REST_HOLD_S: the episode starts from rest."""
-        from daemon.records import Mode
+        from daemon.loop_values import Mode
 
         begun = still_since = None
         while True:
@@ -342,7 +342,7 @@ def _stop(client) -> None:
 
 
 def experiment(args) -> int:
-    from daemon.records import Mode
+    from daemon.loop_values import Mode
     from model.config import PLANNER_METHODS
     from model.loading import read_metadata
     from tools.cli import load_client_config

@@ -98,7 +98,7 @@ class ControlFollower:
         run = self.run
         index = message.get("index", -1)
         if topic == "event":
-            from daemon.records import ModeChanged, Stopping, TargetSet  # here, not when `dnctl` builds its parser
+            from daemon.loop_values import ModeChanged, Stopping, TargetSet  # here, not when `dnctl` builds its parser
 
             kind = message.get("kind")
             if kind == TargetSet.kind and self.started:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
-from daemon.records import Faulted, RecordDone, RecordProgress, Stopping
+from daemon.loop_values import Faulted, RecordDone, RecordProgress, Stopping
 
 if TYPE_CHECKING:
     from tools.status_reply import StatusReply

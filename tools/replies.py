@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional
 
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.status import ModelInfo
 from drivers.errors import DnctlError
 

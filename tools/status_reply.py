@@ -19,7 +19,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional
 
-from daemon.records import Mode
+from daemon.loop_values import Mode
 from daemon.status import ModelInfo, RecordingResult, RecordingStatus
 from tools.replies import ReplyError
 
