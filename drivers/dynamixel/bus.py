@@ -444,7 +444,8 @@ class DynamixelMotorBus(MotorBus):
         ``tolerate``: True never faults on missing replies, False faults on any, None uses the tolerance.
         ``hardware`` False: a hardware error is only logged (connect must succeed so reboot() can clear it).
         ``after_reboot``: reboot()'s own reads, where a hardware error has a cause that persists.
-        The checks run in order of severity; the first that trips raises (``_trip``)."""
+        The checks run in a fixed order: hardware error, voltage, watchdog, lost set-up, silence; the first that
+        trips raises (``_trip``)."""
         previous_status = self._hardware_status.copy()
         found = self._take_replies(replies)
         self._health = self._snapshot_health()
