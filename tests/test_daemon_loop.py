@@ -802,6 +802,25 @@ def test_a_recording_that_completes_with_a_torque_off_that_fails_publishes_one_f
     assert [e.kind for e in sink.events].count("record_done") == 1
 
 
+def test_a_fault_whose_torque_off_is_not_confirmed_enters_fault_with_its_own_reason_and_runs_on():
+    # The torque off is attempted before anything else; one that a motor does not confirm is logged (the
+    # motor watchdog stops it), never raised out of the cycle, and the first fault stays the reason.
+    loop, motors, sink = make_loop(motors_cls=UnconfirmedTorqueOff)
+
+    def boom(n):
+        raise RuntimeError("planner bug")
+
+    with loop:
+        loop.load_policy(ScriptedPolicy(boom), INFO)
+        loop.set_target(TARGET)
+        motors.fail = True
+        assert loop.run(cycles=3) == 3
+        assert loop.mode is Mode.FAULT and "planner bug" in loop.status().fault
+        assert motors.lifecycle is Lifecycle.PASSIVE and not motors.torque_enabled
+    faults = [e for e in sink.events if e.kind == "fault"]
+    assert len(faults) == 1 and "planner bug" in faults[0].reason
+
+
 def test_record_writes_exactly_the_frames_asked_for_then_idles():
     loop, motors, sink = make_loop()
     writer = ListWriter()

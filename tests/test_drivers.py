@@ -8,7 +8,7 @@ from drivers.base import Lifecycle
 from drivers.checker import ContractViolation, check_camera, check_motor_bus
 from drivers.clock import LockstepClock
 from drivers.config import CameraConfig, MotorsConfig
-from drivers.errors import LifecycleError
+from drivers.errors import DeviceError, LifecycleError
 from drivers.fake import FakeCamera, FakeMotorBus
 from drivers.types import CameraFrame, JointState
 
@@ -30,6 +30,57 @@ def test_lifecycle_is_enforced_by_the_base_class():
     assert bus.write([1.0]).torque[0] == pytest.approx(0.2)
     bus.disconnect()
     assert bus.lifecycle is Lifecycle.DISCONNECTED and not bus.torque_enabled
+
+
+def test_write_clamps_each_actuator_to_its_own_tau_max():
+    class TwoLimits(FakeMotorBus):  # a bus whose actuators have different limits
+        @property
+        def tau_max(self):
+            return np.array([0.2, 0.1])
+
+    with TwoLimits(MotorsConfig(type="fake", ids=(1, 2))) as bus:
+        bus.activate()
+        assert bus.write([1.0, -1.0]).torque.tolist() == [0.2, -0.1]
+        assert bus.write([-1.0, 1.0]).torque.tolist() == [-0.2, 0.1]
+
+
+class HookLog(FakeMotorBus):
+    """Records the lifecycle hooks the base class calls; ``fail``: the torque off raises, as a Dynamixel bus's
+    does when a motor does not confirm it."""
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.calls, self.fail = [], False
+
+    def _deactivate(self):
+        self.calls.append("deactivate")
+        super()._deactivate()
+        if self.fail:
+            raise DeviceError("torque off not confirmed by motor(s) 1")
+
+    def _disconnect(self):
+        self.calls.append("disconnect")
+        super()._disconnect()
+
+
+def test_disconnect_while_active_runs_the_torque_off_hook_first_and_closes_even_if_it_raises():
+    bus = HookLog(MotorsConfig(type="fake"))
+    bus.connect()
+    bus.disconnect()
+    assert bus.calls == ["disconnect"]  # passive: torque is already off
+    bus.calls.clear()
+    bus.connect()
+    bus.activate()
+    bus.write([0.1])
+    bus.disconnect()
+    assert bus.calls == ["deactivate", "disconnect"]
+    bus.calls.clear()
+    bus.connect()
+    bus.activate()
+    bus.fail = True
+    with pytest.raises(DeviceError, match="not confirmed"):  # the caller hears of it
+        bus.disconnect()
+    assert bus.calls == ["deactivate", "disconnect"] and bus.lifecycle is Lifecycle.DISCONNECTED
 
 
 def test_checker_catches_a_backend_that_does_not_clamp():

@@ -65,6 +65,7 @@ class PortTrouble:
     """Wraps the port handlers the bus creates (the real SDK PortHandler on the emulator's pty).
     ``short_sync_writes``: that many SYNC WRITE packets write nothing (the SDK then returns COMM_TX_FAIL).
     ``lost_goal_writes``: that many single WRITEs of Goal Current never reach the motors (no status reply).
+    ``lost_watchdog_arming``: likewise for single WRITEs of a non-zero Bus Watchdog (arming it; 0 gets through).
     ``unplugged``: the serial port fails as pyserial's does once the U2D2 is pulled out: reads and writes
     raise SerialException (an OSError), the input flush at the start of each transaction termios.error;
     ``port_calls_until_unplugged``: unplug after that many more calls."""
@@ -72,6 +73,7 @@ class PortTrouble:
     def __init__(self, monkeypatch):
         self.short_sync_writes = 0
         self.lost_goal_writes = 0
+        self.lost_watchdog_arming = 0
         self.unplugged = False
         self.port_calls_until_unplugged = None
         real = bus_module.make_port_handler
@@ -85,10 +87,14 @@ class PortTrouble:
                 if self.short_sync_writes and packet[7] == 0x83:  # the instruction byte: SYNC WRITE
                     self.short_sync_writes -= 1
                     return 0
-                is_write = packet[7] == 0x03  # WRITE: the address follows the instruction byte
-                if self.lost_goal_writes and is_write and packet[8] | packet[9] << 8 == ct.GOAL_CURRENT.address:
+                is_write = packet[7] == 0x03  # WRITE: the address follows the instruction byte, then the data
+                address = packet[8] | packet[9] << 8 if is_write else None
+                if self.lost_goal_writes and address == ct.GOAL_CURRENT.address:
                     self.lost_goal_writes -= 1
                     return len(packet)  # "sent", never arrives
+                if self.lost_watchdog_arming and address == ct.BUS_WATCHDOG.address and packet[10]:
+                    self.lost_watchdog_arming -= 1
+                    return len(packet)
                 return write(packet)
 
             def read_port(length):
@@ -200,6 +206,15 @@ def test_connect_restores_the_shutdown_bits_that_cut_torque(emulator):
     with make_bus(emulator):
         assert emulator.read_table(1, ct.SHUTDOWN.address, 1)[0] == 0b110101  # theirs kept, the defaults back
         assert emulator.read_table(2, ct.SHUTDOWN.address, 1)[0] == ct.SHUTDOWN.default
+
+
+def test_firmware_without_a_bus_watchdog_is_refused_unless_the_watchdog_is_off():
+    # before v38 an XM430 has no Bus Watchdog: a killed daemon would leave it holding its last goal
+    with Xm430Emulator(EmulatorSettings(ids=(1, 2), firmware=37)) as old:
+        with pytest.raises(DeviceConnectionError, match="motor 1: firmware v37 has no Bus Watchdog"):
+            make_bus(old, watchdog_ms=WATCHDOG_MS).connect()
+        with make_bus(old, watchdog_ms=0) as bus:  # said to be off: taken (with a warning)
+            assert [info.firmware for info in bus.motor_info] == [37, 37]
 
 
 def test_model_is_read_from_the_motors_and_checked(emulator):
@@ -423,6 +438,42 @@ def test_activate_refuses_when_the_zero_goal_is_not_confirmed(emulator, port_tro
         assert emulator.snapshot(1).torque_enabled
 
 
+def test_an_activate_that_fails_after_torque_on_turns_torque_off_again(emulator, port_trouble):
+    # Torque is on on both motors when arming their watchdogs fails: activate() raises and the bus stays
+    # PASSIVE, so nothing would ever turn that torque off (and no watchdog is armed to stop them).
+    with make_bus(emulator, watchdog_ms=WATCHDOG_MS) as bus:
+        port_trouble.lost_watchdog_arming = bus_module.ATTEMPTS  # every try for motor 1
+        with pytest.raises(DeviceConnectionError, match=f"motor 1: write Bus Watchdog = {WATCHDOG_UNITS}"):
+            bus.activate()
+        assert bus.lifecycle is Lifecycle.PASSIVE
+        assert not any(emulator.snapshot(i).torque_enabled for i in (1, 2))
+        bus.activate()
+        assert all(emulator.snapshot(i).bus_watchdog == WATCHDOG_UNITS for i in (1, 2))
+
+
+def test_torque_comes_on_only_once_the_zero_goal_is_in_place(emulator):
+    # A run killed with watchdog_ms = 0 leaves its goal in the motors' RAM; the next connect turns torque off
+    # but leaves the goal. Torque on before goal 0 would drive that goal until the zero arrived.
+    killed = make_bus(emulator, watchdog_ms=0)
+    killed.connect()
+    killed.activate()
+    killed.write([0.15, 0.15])
+    killed._close_port()
+    with make_bus(emulator, watchdog_ms=0) as bus:
+        assert emulator.snapshot(1).goal_current > 0 and not emulator.snapshot(1).torque_enabled
+        driven = []  # what each motor drives the moment its torque comes on
+        write_item = bus._write_item
+
+        def watch(motor_id, item, value):
+            write_item(motor_id, item, value)
+            if item is ct.TORQUE_ENABLE and value == 1:
+                driven.append((emulator.snapshot(motor_id).goal_current, emulator.snapshot(motor_id).delivered_current))
+
+        bus._write_item = watch
+        bus.activate()
+        assert driven == [(0, 0), (0, 0)]
+
+
 def test_torque_comes_on_with_a_zero_goal_after_a_killed_run(emulator, port_trouble):
     killed = make_bus(emulator, watchdog_ms=WATCHDOG_MS)
     killed.connect()
@@ -507,6 +558,17 @@ def test_torque_off_tries_every_motor_when_the_port_raises_for_one(emulator, por
         assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1, 2)) == []  # the port is not left busy
 
 
+def test_the_torque_off_broadcast_reaches_a_motor_it_does_not_name(emulator):
+    # The stop hook is given motors.ids: a motor on the bus that is not among them (a list that is out of date)
+    # must stop too. The broadcast to every motor does that; the confirmed writes go to the named ones only.
+    with make_bus(emulator, watchdog_ms=0) as bus:
+        bus.activate()
+        bus.write([0.1, 0.1])
+        assert emulator.snapshot(2).torque_enabled
+        assert bus_module.torque_off_confirmed(bus._packet, bus._port, (1,)) == []
+        assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+
+
 def test_a_torque_off_refused_in_its_status_packet_is_not_confirmed_but_the_alert_bit_alone_is(emulator):
     with make_bus(emulator) as bus:
         bus.activate()
@@ -545,6 +607,23 @@ def test_a_hardware_error_bit_becomes_a_readable_fault_until_reboot(emulator):
         bus.read()
         bus.write([0.05, 0.05])
         assert emulator.snapshot(2).torque_enabled
+
+
+def test_a_motor_whose_bus_watchdog_is_disarmed_with_torque_on_is_a_fault(emulator):
+    # Another program writes Bus Watchdog 0 while torque stays on: a daemon that died now would leave the
+    # motor driving its last goal. The read after it must see the watchdog is no longer what activate armed.
+    with make_bus(emulator, watchdog_ms=WATCHDOG_MS) as bus:
+        bus.activate()
+        bus.read()
+        bus.write([0.1, 0.1])
+        with bus._lock:
+            bus._write_item(2, ct.BUS_WATCHDOG, 0)
+        assert emulator.snapshot(2).torque_enabled and emulator.snapshot(2).bus_watchdog == 0
+        disarmed = rf"Torque Enable 1 \(1 set\), Bus Watchdog 0 \({WATCHDOG_UNITS} set\)"
+        with pytest.raises(MotorFault, match=disarmed) as fault:
+            bus.read()
+        assert fault.value.motor_id == 2
+        assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
 
 
 def test_a_supply_outside_the_voltage_limits_is_a_fault_after_consecutive_reads(emulator):
@@ -625,6 +704,31 @@ def test_disconnect_turns_torque_off(emulator):
     assert emulator.snapshot(1).torque_enabled
     bus.disconnect()
     assert not emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+
+
+def test_disconnect_tries_the_torque_off_again_on_a_motor_that_missed_it(emulator):
+    # deactivate()'s torque off does not reach motor 1 (the port fails on its packets, the broadcast's too):
+    # the caller hears of it, and the disconnect that follows tries again before closing the port.
+    with make_bus(emulator, watchdog_ms=0) as bus:
+        bus.activate()
+        bus.write([0.1, 0.1])
+        only, confirmed = bus._packet.write1ByteTxOnly, bus._packet.write1ByteTxRx
+
+        def refusing(write):
+            def send(port, motor_id, address, value):
+                if motor_id in (1, 0xFE):  # motor 1, and the broadcast
+                    port.is_using = True
+                    raise serial.SerialException("write failed: [Errno 5] Input/output error")
+                return write(port, motor_id, address, value)
+            return send
+
+        bus._packet.write1ByteTxOnly, bus._packet.write1ByteTxRx = refusing(only), refusing(confirmed)
+        with pytest.raises(DeviceError, match=r"torque off not confirmed by motor\(s\) 1:"):
+            bus.deactivate()
+        assert emulator.snapshot(1).torque_enabled and not emulator.snapshot(2).torque_enabled
+        bus._packet.write1ByteTxOnly, bus._packet.write1ByteTxRx = only, confirmed
+        bus.disconnect()
+        assert not emulator.snapshot(1).torque_enabled
 
 
 def test_one_caller_at_a_time_even_from_two_threads(emulator):

@@ -29,6 +29,14 @@ def test_a_saturating_policy_does_not_wind_the_rate_limit_up_past_tau_max():
     np.testing.assert_allclose(safety.filter([10.0, -10.0], HOME, 0.0, 0.0), [0.05, -0.05])
 
 
+@pytest.mark.parametrize("tau_max", [[0.2, 0.0], [0.2, -0.3], [[0.2, 0.3]]])
+def test_tau_max_must_be_one_positive_limit_per_actuator(tau_max):
+    # a negative limit would make the clip's bounds cross (numpy then gives the upper one, -0.3 Nm, whatever
+    # was asked), a zero one is a config mistake: refused when the filter is made, not found at the motors
+    with pytest.raises(ValueError, match="tau_max: expected"):
+        SafetyFilter(tau_max, rate_limit=0.0, stale_after_s=0.5)
+
+
 @pytest.mark.parametrize("command, observed_at, match", [
     ([math.nan, 0.0], 0.0, "non-finite"),
     ([0.0, math.inf], 0.0, "non-finite"),
@@ -68,6 +76,13 @@ def test_joint_positions_must_be_finite_and_one_per_actuator(position):
     # a NaN compares as inside every range: it must not pass as a joint within its limits
     with pytest.raises(UnsafeCommand, match="joint positions"):
         SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.1, 0.1], position, 0.0, 0.0)
+
+
+def test_position_limits_for_another_number_of_actuators_are_refused():
+    # one actuator's limits would otherwise broadcast over both joints of a two-motor bus
+    one = PositionLimits(low=np.array([-0.5]), high=np.array([0.5]), margin=0.3)
+    with pytest.raises(ValueError, match="position limits for 1 actuators, tau_max for 2"):
+        SafetyFilter(TAU, 0.0, 0.5, one)
 
 
 def test_without_limits_any_position_passes():

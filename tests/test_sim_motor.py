@@ -98,6 +98,10 @@ def test_torque_off_means_no_current():
 
 @pytest.mark.parametrize("settings, key, message", [
     ({"tau_max": 10.0}, "motors.tau_max", "10 Nm is above the XM430-W350's stall torque 4.1 Nm"),
+    ({"tau_max": 4.2}, "motors.tau_max", "4.2 Nm is above the XM430-W350's stall torque 4.1 Nm"),  # just above
+    # an offset as large as tau_max: zero current stands for a torque at or past the limit, either sign
+    ({"tau_max": 0.2, "torque_offset": (0.2,)}, "motors.torque_offset", "must be smaller than tau_max"),
+    ({"tau_max": 0.2, "torque_offset": (-0.25,)}, "motors.torque_offset", "must be smaller than tau_max"),
     ({"torque_constant": (0.171,)}, "motors.torque_constant", "0.171 Nm/A (actuator 0) is outside 0.89..3.57"),
     ({"torque_constant": (1.71, 17.4), "ids": (1, 2)}, "motors.torque_constant", "(actuator 1)"),
 ])
