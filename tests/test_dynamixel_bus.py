@@ -382,7 +382,7 @@ def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
             bus.read()
         assert fault.value.motor_id == 2 and "timeout" in fault.value.reason
         assert not emulator.snapshot(1).torque_enabled  # torque off attempted on the others: done
-        assert not emulator.snapshot(2).torque_enabled  # (the silent one heard the broadcast too)
+        assert not emulator.snapshot(2).torque_enabled  # it obeys writes, only its replies are lost
         assert emulator.snapshot(1).goal_current == 0
 
 

@@ -113,7 +113,8 @@ def test_torque_off_reaches_every_motor_and_reports_the_silent(emulator, capsys)
     args = ["motors", "torque-off", "--port", emulator.port, "--baud", "57600", "--ids", "3", "7"]
     assert main(args) == 1
     assert "NOT confirmed by [7]" in capsys.readouterr().err
-    assert not emulator.snapshot(3).torque_enabled and not emulator.snapshot(7).torque_enabled  # broadcast
+    # 7 obeys the writes, only its replies are lost (the broadcast is tested in test_dynamixel_bus.py)
+    assert not emulator.snapshot(3).torque_enabled and not emulator.snapshot(7).torque_enabled
 
 
 def test_torque_off_retries_a_lost_status_packet_instead_of_raising_a_false_alarm(emulator, capsys):
