@@ -4,19 +4,23 @@ Lifecycle (after ros2_control): DISCONNECTED -> connect() -> PASSIVE -> activate
 - PASSIVE: the device is open, reads work, torque is off, writes raise LifecycleError.
 - ACTIVE: commands flow. deactivate() returns to PASSIVE (torque off), disconnect() closes.
 Backends implement the underscored hooks; the public methods check the state and keep it consistent.
-A hook that raises leaves the device in the safest state it can reach: a failed activate stays PASSIVE,
-and disconnect() always ends DISCONNECTED.
+A hook that raises leaves the device in the safest state it can reach: a failed connect stays DISCONNECTED
+after ``_release_failed_connect`` has let go of what it opened, a failed activate stays PASSIVE, and
+disconnect() always ends DISCONNECTED.
 """
 from __future__ import annotations
 
 import abc
 import enum
+import logging
 from typing import Optional
 
 import numpy as np
 
 from drivers.errors import LifecycleError
 from drivers.types import AppliedCommand, CameraFrame, JointState
+
+log = logging.getLogger("dnctl.drivers")
 
 
 class Lifecycle(enum.Enum):
@@ -61,7 +65,14 @@ class Device(abc.ABC):
 
     def connect(self) -> None:
         self._require(Lifecycle.DISCONNECTED, action="connect")
-        self._connect()
+        try:
+            self._connect()
+        except BaseException:
+            try:
+                self._release_failed_connect()
+            except Exception as error:  # the reason the connect failed matters more than this one
+                log.warning("%s: releasing a failed connect failed: %r", type(self).__name__, error)
+            raise
         self._lifecycle = Lifecycle.PASSIVE
 
     def activate(self) -> None:
@@ -99,6 +110,11 @@ class Device(abc.ABC):
 
     @abc.abstractmethod
     def _connect(self) -> None: ...
+
+    def _release_failed_connect(self) -> None:
+        """``_connect`` raised: let go of what it had opened (and leave the hardware safe), so that connect()
+        can be tried again. Its own errors are logged, and the connect's error is the one raised. Default:
+        nothing to release."""
 
     def _activate(self) -> None:
         """Start commanding (motors: torque on). Default: nothing to do."""

@@ -83,6 +83,40 @@ def test_disconnect_while_active_runs_the_torque_off_hook_first_and_closes_even_
     assert bus.calls == ["deactivate", "disconnect"] and bus.lifecycle is Lifecycle.DISCONNECTED
 
 
+class FailingConnect(FakeMotorBus):
+    """A bus whose connect fails after it opened something (``opened``); ``release_fails``: the release that
+    the base class then asks for raises too."""
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.opened, self.fail, self.release_fails = False, True, False
+
+    def _connect(self):
+        self.opened = True
+        if self.fail:
+            raise DeviceError("motor 2 does not answer")
+        super()._connect()
+
+    def _release_failed_connect(self):
+        self.opened = False
+        if self.release_fails:
+            raise OSError("the port is gone")
+
+
+def test_a_failed_connect_is_released_by_the_base_class_and_can_be_tried_again(caplog):
+    bus = FailingConnect(MotorsConfig(type="fake"))
+    with pytest.raises(DeviceError, match="motor 2 does not answer"):
+        bus.connect()
+    assert not bus.opened and bus.lifecycle is Lifecycle.DISCONNECTED
+    bus.release_fails = True  # the connect's own error is the one the caller gets; the other is logged
+    with pytest.raises(DeviceError, match="motor 2 does not answer"):
+        bus.connect()
+    assert "releasing a failed connect failed: OSError('the port is gone')" in caplog.text
+    bus.fail = False
+    bus.connect()
+    assert bus.opened and bus.lifecycle is Lifecycle.PASSIVE
+
+
 def test_checker_catches_a_backend_that_does_not_clamp():
     class Unclamped(FakeMotorBus):
         def _write(self, torque):  # reports (and would send) ten times the clamped torque: a broken backend

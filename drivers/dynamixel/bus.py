@@ -257,16 +257,11 @@ class DynamixelMotorBus(MotorBus):
                 self._fault = None
                 self._initial_read(hardware=False)
                 self._pose_warnings = self._power_on_warnings()  # known once, at connect
-        except DeviceError:
-            self._abandon_setup()
+        except DeviceError:  # a ConnectionError, hence an OSError: not a serial port error
             raise
         except OSError as error:  # the port failed during set-up (unplugged): pyserial raises OSError
-            self._abandon_setup()
             raise DeviceConnectionError(f"motor bus {config.port}: serial port error during set-up: {error}") \
                 from error
-        except BaseException:
-            self._abandon_setup()
-            raise
 
     def _power_on_warnings(self) -> tuple[str, ...]:
         """Where a power cycle can make a joint read a turn off (drivers.dynamixel.homing)."""
@@ -275,9 +270,12 @@ class DynamixelMotorBus(MotorBus):
                  for k, motor_id in enumerate(self._ids))
         return tuple(warning for warning in found if warning)
 
-    def _abandon_setup(self) -> None:
-        """A connect that failed half way: torque off on every motor that hears it (one may still hold a
-        torque from before: another tool, a killed run without the watchdog), then close the port."""
+    def _release_failed_connect(self) -> None:
+        """A connect that failed once the port was open: torque off on every motor that hears it (one may
+        still hold a torque from before: another tool, a killed run without the watchdog), then close the
+        port. A port that did not open has nothing to release."""
+        if self._port is None:
+            return
         try:
             with self._lock:
                 failed = torque_off_confirmed(self._packet, self._port, self._ids)
