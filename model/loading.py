@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -237,6 +238,18 @@ class LoadedModel:
 def read_metadata(path: str | Path) -> ModelMetadata:
     """The metadata of an exported model without building the module (for `dnctl model info`)."""
     return _load(path)[1]
+
+
+def weights_sha256(path: str | Path) -> str:
+    """A digest of an exported model's parameters and buffers (name, dtype, shape and bytes of each, in
+    state-dict order): equal for two exports of the same trained weights, whatever their file names,
+    metadata and creation times (the file's own hash differs between them)."""
+    module, _ = _load(path)
+    digest = hashlib.sha256()
+    for name, tensor in module.state_dict().items():
+        digest.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}".encode())
+        digest.update(tensor.detach().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def load_model(path: str | Path, expect: Optional[HardwareSpec] = None) -> LoadedModel:

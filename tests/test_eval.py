@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from daemon.config import load_config
+from model.loading import weights_sha256
 from tools.cmd_eval import EvalOptions, evaluate
 from tools.eval_scenes import TARGETS, EvalError, render_target, scene_config
 from tools.eval_summary import SettingSummary, TargetSummary, checks
@@ -190,7 +191,12 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     # th10 is No Optimization's 10th percentile, so its own Rate(th10) is 0.10 up to one frame's share
     assert entry["th10"] == pytest.approx(np.percentile(reference, 10))
     assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=1 / reference.size + 1e-9)
-    assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks"]
+    assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks", "models", "machine"]
+    # what made the numbers: the model file run (its hash, the recording it says it learnt from) and the machine
+    (model,) = summary["models"]
+    assert model["file"] == "rod_T5.pt" and model["datasets"] == ["0" * 64]
+    assert model["weights_sha256"] == weights_sha256(models / "rod_T5.pt")
+    assert summary["machine"]["cpus"] >= 1 and summary["machine"]["versions"]["torch"] == torch.__version__
     assert list(entry) == ["description", "pose", "holdable", "th10", "no_optimization", "horizons"]
     assert list(entry["no_optimization"]) == [
         "rate_th10", "rate_th10_per_episode", "chamfer_mean", "chamfer_median", "chamfer_min",
@@ -210,6 +216,7 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     assert any("every optimising curve" in c["check"] for c in summary["checks"])
     printed = capsys.readouterr().out
     assert "| rod | A1 | 5 | Mixed |" in printed and "No Optimization" in printed
+    assert f"- rod_T5.pt: weights {model['weights_sha256'][:12]}, trained on 000000000000" in printed
 
 
 def _setting(rate_th10: float, above: bool) -> SettingSummary:

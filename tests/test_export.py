@@ -1,5 +1,7 @@
 """Export and loading: TorchScript with metadata inside, eager/scripted agreement (outputs and gradients),
 a fresh process with plain torch.jit.load, refusal of a model for other hardware, clear load errors."""
+import copy
+import dataclasses
 import json
 import os
 import subprocess
@@ -13,7 +15,7 @@ from torch import nn
 
 from model.export import export_model, make_metadata, script
 from model.loading import (DatasetIdentity, HardwareSpec, ModelLoadError, ModelMetadata, ModelMismatchError,
-                           ValidationMetrics, load_model, read_metadata)
+                           ValidationMetrics, load_model, read_metadata, weights_sha256)
 from model.net import DynamicsNet, NetSpec, Normalisation
 
 torch.set_num_threads(1)
@@ -64,6 +66,19 @@ def test_metadata_travels_inside_the_file(exported):
     with zipfile.ZipFile(path) as archive:  # a TorchScript archive with our JSON as an extra file
         name = next(n for n in archive.namelist() if n.endswith("extra/dnctl/metadata.json"))
         assert json.loads(archive.read(name))["horizon"] == 10
+
+
+def test_the_weights_digest_follows_the_weights_and_not_the_file(exported, tmp_path):
+    net, metadata, path = exported
+    # the same weights exported again, under another name, with other metadata: another file, the same digest
+    other_metadata = dataclasses.replace(metadata, datasets=(DatasetIdentity("/data/x", "cd" * 32, 5, "rod"),))
+    again = export_model(net, other_metadata, tmp_path / "copy.pt")
+    assert again.read_bytes() != path.read_bytes()
+    assert weights_sha256(again) == weights_sha256(path)
+    changed = copy.deepcopy(net)
+    with torch.no_grad():
+        next(changed.parameters()).view(-1)[0] += 1e-6  # one weight, a little
+    assert weights_sha256(export_model(changed, metadata, tmp_path / "changed.pt")) != weights_sha256(path)
 
 
 def test_metrics_of_a_model_from_before_the_test_set_read_as_selection_set_figures(exported):

@@ -8,7 +8,7 @@ import torch
 
 from bench.sim_recording import record_sim
 from model.dataset import open_dataset
-from model.loading import HardwareSpec, load_model
+from model.loading import HardwareSpec, load_model, weights_sha256
 from tools.cli import main
 
 torch.set_num_threads(1)
@@ -62,6 +62,7 @@ def test_train_command_exports_a_loadable_model_and_report(recording, tmp_path, 
     text = capsys.readouterr().out
     assert "T = 5 frames" in text and "tau_max = [0.2] Nm" in text
     assert "samples (figures on the selection set: no independent test chunks): loss" in text
+    assert f"weights     sha256 {weights_sha256(out)[:12]} " in text
     assert main(["model", "info", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["horizon"] == 5
 

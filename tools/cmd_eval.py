@@ -31,8 +31,9 @@ import numpy as np
 
 from tools.argtypes import comma_names, positive_float, positive_int
 from tools.eval_figures import RatePanels, episode_figure, rate_figure, save_mask
-from tools.eval_methods import METHODS, NO_OPTIMIZATION, check_model_identity, existing_model_path, policy_for, \
-    with_model_perception
+from tools.eval_methods import METHODS, NO_OPTIMIZATION, check_model_identity, existing_model_path, model_path, \
+    policy_for, with_model_perception
+from tools.eval_provenance import model_provenance, this_machine
 from tools.eval_scenes import EPISODE_SEED, TARGETS, EvalError, EvalTarget, render_target, scene_config
 from tools.eval_summary import (EvalSummary, Setting, SettingResult, SettingSummary, TargetSummary, checks,
                                 setting_summary, table)
@@ -106,7 +107,10 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
                         f"{options.seconds:g} s from rest per setting")
     summary = EvalSummary(options=options, frames_per_episode=cycles, scenes=scenes,
                           perception={scene: bases[scene].perception for scene in options.scenes},
-                          checks=checks(scenes))
+                          checks=checks(scenes),
+                          models=tuple(model_provenance(model_path(models, scene, horizon))
+                                       for scene in options.scenes for horizon in options.horizons),
+                          machine=this_machine())
     np.savez_compressed(out / "chamfers.npz", **{  # every frame's chamfer, (episodes, frames) per setting
         "_".join(str(part) for part in dataclasses.astuple(setting)): np.stack(result.chamfer)
         for setting, result in results.items()})

@@ -195,7 +195,7 @@ def run_train(args) -> int:
 
 
 def run_info(args) -> int:
-    from model.loading import chamfer_gain, describe_set, read_metadata
+    from model.loading import chamfer_gain, describe_set, read_metadata, weights_sha256
 
     metadata = read_metadata(args.path)
     if args.json:
@@ -223,5 +223,7 @@ def run_info(args) -> int:
         t = metadata.training
         lines.append(f"training    {t.epochs} epochs (kept {t.best_epoch}) in {t.duration_s:.0f} s, seed {t.seed}, "
                      f"{t.train_samples} samples, torch {t.torch_version}, {t.created_utc}")
+    # the file's own hash differs between two exports of the same weights (names, metadata, times inside)
+    lines.append(f"weights     sha256 {weights_sha256(args.path)[:12]} (the same trained weights in any file)")
     print("\n".join(lines))
     return 0

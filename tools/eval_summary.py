@@ -12,6 +12,7 @@ from tools.rate_metrics import ABOVE_TOLERANCE, rate, rate_figures, within_toler
 
 if TYPE_CHECKING:
     from tools.cmd_eval import EvalOptions
+    from tools.eval_provenance import Machine, ModelProvenance
 
 
 @dataclass(frozen=True)
@@ -112,7 +113,9 @@ class EvalSummary:
     """What an evaluation found; summary.json is ``dataclasses.asdict`` of it (horizon keys become strings).
 
     frames_per_episode: CONTROL cycles per episode. scenes: scene -> target name -> TargetSummary.
-    perception: the settings each scene ran with (its models').
+    perception: the settings each scene ran with (its models'). models: each model file's provenance, in the
+    order run. machine: where it ran. (The figures follow the model files, and those the machine that
+    trained them: docs/method.md.)
     """
 
     options: "EvalOptions"
@@ -120,6 +123,8 @@ class EvalSummary:
     scenes: Mapping[str, Mapping[str, TargetSummary]]
     perception: Mapping[str, object]
     checks: tuple[Check, ...]
+    models: tuple["ModelProvenance", ...] = ()
+    machine: Optional["Machine"] = None
 
 
 def checks(scenes: Mapping[str, Mapping[str, TargetSummary]]) -> tuple[Check, ...]:
@@ -166,4 +171,9 @@ def table(summary: EvalSummary) -> str:
                  f"{ABOVE_TOLERANCE:g} below No Optimization's (else: the largest shortfall and where).")
     lines.append("")
     lines += [f"- {'PASS' if c.passed else 'FAIL'}: {c.check}: {c.value}" for c in summary.checks]
+    if summary.models or summary.machine:  # what made these numbers: other model files give other ones
+        lines += ["", "Made with:"]
+        lines += [f"- {model.describe()}" for model in summary.models]
+        if summary.machine is not None:
+            lines.append(f"- machine: {summary.machine.describe()}")
     return "\n".join(lines) + "\n"
