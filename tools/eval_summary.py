@@ -171,7 +171,7 @@ def table(summary: EvalSummary) -> str:
                  f"{ABOVE_TOLERANCE:g} below No Optimization's (else: the largest shortfall and where).")
     lines.append("")
     lines += [f"- {'PASS' if c.passed else 'FAIL'}: {c.check}: {c.value}" for c in summary.checks]
-    if summary.models or summary.machine:  # what made these numbers: other model files give other ones
+    if summary.models or summary.machine:  # what made these numbers: other weights give other ones
         lines += ["", "Made with:"]
         lines += [f"- {model.describe()}" for model in summary.models]
         if summary.machine is not None:
