@@ -192,7 +192,7 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     assert entry["th10"] == pytest.approx(np.percentile(reference, 10))
     assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=1 / reference.size + 1e-9)
     assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks", "models", "machine"]
-    # what made the numbers: the model file run (its hash, the recording it says it learnt from) and the machine
+    # what made the numbers: the model run (its weights' digest, the recording it learnt from) and the machine
     (model,) = summary["models"]
     assert model["file"] == "rod_T5.pt" and model["datasets"] == ["0" * 64]
     assert model["weights_sha256"] == weights_sha256(models / "rod_T5.pt")

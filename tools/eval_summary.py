@@ -113,9 +113,9 @@ class EvalSummary:
     """What an evaluation found; summary.json is ``dataclasses.asdict`` of it (horizon keys become strings).
 
     frames_per_episode: CONTROL cycles per episode. scenes: scene -> target name -> TargetSummary.
-    perception: the settings each scene ran with (its models'). models: each model file's provenance, in the
-    order run. machine: where it ran. (The figures follow the model files, and those the machine that
-    trained them: docs/method.md.)
+    perception: the settings each scene ran with (its models'). models: each model's provenance, by scene
+    and horizon. machine: where it ran. (Other weights give other figures, and `make eval`'s recipe gave
+    other weights on another machine: docs/method.md.)
     """
 
     options: "EvalOptions"
