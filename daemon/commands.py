@@ -173,7 +173,7 @@ class Commands:
         return {"stopped": before.value, "mode": after.value}
 
     def load_model(self, args) -> dict:
-        from model.loading import load_model
+        from model.loading import load_model, module_weights_sha256
 
         mode = self._loop.mode
         if mode in (Mode.RECORD, Mode.CONTROL):
@@ -194,7 +194,8 @@ class Commands:
         method = args.method or self._config.planner.method
         policy = self._control_factory(loaded, method)
         info = ModelInfo(path=args.path, horizon=meta.horizon, num_actuators=meta.num_actuators,
-                         channels=meta.channels, image_size=meta.image_size, method=method)
+                         channels=meta.channels, image_size=meta.image_size, method=method,
+                         weights_sha256=module_weights_sha256(loaded.module))
         held_out = meta.metrics
         beats_copy = None if held_out is None else bool(held_out.chamfer < held_out.copy_chamfer)
         warnings = ()

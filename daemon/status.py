@@ -13,8 +13,10 @@ from daemon.loop_values import Mode
 
 @dataclass(frozen=True)
 class ModelInfo:
-    """The loaded model as `status` reports it: file, T, M, input channels, image side, and the planner's
-    initialiser (None where the caller does not name one: a policy without a planner, `dnctl eval`)."""
+    """The loaded model as `status` reports it: file, T, M, input channels, image side, the planner's
+    initialiser (None where the caller does not name one: a policy without a planner, `dnctl eval`), and
+    weights_sha256, a digest of its weights (model.loading.module_weights_sha256: the same trained weights
+    in any file; None where not known: a daemon before it, `dnctl eval`)."""
 
     path: str
     horizon: int
@@ -22,6 +24,7 @@ class ModelInfo:
     channels: int
     image_size: int
     method: Optional[str] = None
+    weights_sha256: Optional[str] = None
 
 
 @dataclass(frozen=True)

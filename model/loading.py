@@ -241,10 +241,14 @@ def read_metadata(path: str | Path) -> ModelMetadata:
 
 
 def weights_sha256(path: str | Path) -> str:
-    """A digest of an exported model's parameters and buffers (name, dtype, shape and bytes of each, in
-    state-dict order): equal for two exports of the same trained weights, whatever their file names,
-    metadata and creation times (the file's own hash differs between them)."""
-    module, _ = _load(path)
+    """``module_weights_sha256`` of the exported model at ``path``."""
+    return module_weights_sha256(_load(path)[0])
+
+
+def module_weights_sha256(module) -> str:
+    """A digest of a module's parameters and buffers (name, dtype, shape and bytes of each, in state-dict
+    order): equal for two exports of the same trained weights, whatever their file names, metadata and
+    creation times (the files' own hashes differ)."""
     digest = hashlib.sha256()
     for name, tensor in module.state_dict().items():
         digest.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}".encode())

@@ -39,8 +39,14 @@ def cycles(daemon, count: int) -> list[dict]:
 
 
 def test_control_toward_a_target_and_back_to_idle(daemon, model_path, tmp_path):
-    assert "T=5, M=1" in daemon.dnctl("load-model", str(model_path), check=True).stdout
-    assert daemon.status()["mode"] == "IDLE"
+    from model.loading import weights_sha256
+
+    digest = weights_sha256(model_path)  # which weights run, as `dnctl model info` names them
+    loaded = daemon.dnctl("load-model", str(model_path), check=True).stdout
+    assert "T=5, M=1" in loaded and f"weights {digest[:12]}" in loaded
+    status = daemon.status()
+    assert status["mode"] == "IDLE" and status["model"]["weights_sha256"] == digest
+    assert f"weights {digest[:12]})" in daemon.dnctl("status", check=True).stdout
     result = daemon.dnctl("set-target", str(target(daemon, tmp_path, 0.45)), check=True)
     assert "controlling toward it" in result.stdout and "CONTROL" in result.stdout
     records = [r for r in cycles(daemon, 20) if r["mode"] == "CONTROL"]

@@ -121,7 +121,8 @@ def test_the_summary_counts_lost_messages_overruns_and_where_the_chamfer_went():
 
 def setting(size=64):
     return RunSetting(model_path="/m/rod_T10.pt", horizon=10, method="mixed", camera="sim", motors="sim", scene="rod",
-                      tau_max=(0.2,), rate_hz=30.0, image_size=size, target_png=None, seconds_asked=1.0)
+                      tau_max=(0.2,), rate_hz=30.0, image_size=size, target_png=None, seconds_asked=1.0,
+                      weights_sha256="ab" * 32)
 
 
 def test_a_saved_run_reads_back(tmp_path):
@@ -141,6 +142,7 @@ def test_a_saved_run_reads_back(tmp_path):
     assert images["has_prediction"].tolist() == [False] + [True] * 8 and not images["predicted"][0].any()
     document = json.loads((tmp_path / "summary.json").read_text())
     assert document["cycles"] == 30 and document["horizon"] == 10 and document["images"] == 9
+    assert document["weights_sha256"] == "ab" * 32
     assert document["chamfer_first"] is None and summary.chamfer_min == 50.0 and document["start_index"] == 1
 
 
@@ -167,16 +169,21 @@ def test_the_control_figure_is_written(tmp_path, torque, tau_max):
 
 
 def test_the_run_setting_of_an_older_daemon_says_what_it_lacks():
-    """A daemon without model.method in status gives a setting whose method is None (not the text "None");
+    """A daemon without model.method in status gives a setting whose method is None (not the text "None")
+    and without model.weights_sha256 one whose digest is None;
     one without image_size cannot be followed, and says so instead of failing on int(None)."""
     from tests.test_status_reply import model_map, wire_status
     from tools.control_run import ControlRunError, RunSetting
     from tools.status_reply import StatusReply
 
+    # which weights ran goes into summary.json with the rest of the setting
+    current = RunSetting.from_status(StatusReply.from_wire(wire_status(model=model_map())), None, 5.0)
+    assert current.weights_sha256 == "ab" * 32
     model = model_map()
-    del model["method"]
+    del model["method"], model["weights_sha256"]
     setting = RunSetting.from_status(StatusReply.from_wire(wire_status(model=model)), None, 5.0)
     assert setting.method is None and setting.image_size == 64 and setting.horizon == 5
+    assert setting.weights_sha256 is None
     older = wire_status(model=model_map())
     del older["image_size"]
     with pytest.raises(ControlRunError, match="no image_size"):

@@ -11,7 +11,7 @@ from tools.cmd_experiment import REST_HOLD_S, DaemonSteps, ExperimentError
 class ScriptedDaemon(AnswersStatus):
     """Answers `status` from a list of (time, velocity) and counts the calls; pid and model as given."""
 
-    def __init__(self, samples, pid=7, model=("/m.pt", "mixed"), pids=None):
+    def __init__(self, samples, pid=7, model=("/m.pt", "mixed", "ab" * 32), pids=None):
         self.samples = list(samples)
         self.pid, self.pids = pid, list(pids or [])
         self.model = model
@@ -21,7 +21,8 @@ class ScriptedDaemon(AnswersStatus):
         pid = self.pids.pop(0) if self.pids else self.pid
         return wire_status(pid=pid, rate_hz=30.0, mode="IDLE", fault=None, time=time,
                            joint=joint_map(velocity=[velocity]),
-                           model=None if self.model is None else model_map(path=self.model[0], method=self.model[1]))
+                           model=None if self.model is None else model_map(path=self.model[0], method=self.model[1],
+                                                                           weights_sha256=self.model[2]))
 
 
 def steps(daemon):
@@ -51,10 +52,18 @@ def test_a_restarted_daemon_or_another_model_stops_the_experiment(monkeypatch):
     monkeypatch.setattr("time.sleep", lambda s: None)
     with pytest.raises(ExperimentError, match=r"the daemon restarted \(pid 7 -> 8\)"):
         steps(ScriptedDaemon([(0.0, 0.0)], pids=[7, 8])).settle(1.0)
-    changed = steps(ScriptedDaemon([(0.0, 0.0)], model=("/m.pt", "shift")))
-    changed.model = ("/m.pt", "mixed")
+    changed = steps(ScriptedDaemon([(0.0, 0.0)], model=("/m.pt", "shift", "ab" * 32)))
+    changed.model = ("/m.pt", "mixed", "ab" * 32)
     with pytest.raises(ExperimentError, match="the loaded model changed"):
         changed.settle(1.0)
+    # another file loaded from the same path, with the same initialiser: other weights, another model
+    replaced = steps(ScriptedDaemon([(0.1 * k, 0.0) for k in range(100)], model=("/m.pt", "mixed", "cd" * 32)))
+    replaced.model = ("/m.pt", "mixed", "ab" * 32)
+    with pytest.raises(ExperimentError, match=r"changed to /m.pt \(mixed, weights cdcdcdcdcdcd\) during .* it had "
+                                              r"loaded /m.pt \(mixed, weights abababababab\)"):
+        replaced.settle(1.0)
+    # the same model throughout: no complaint (the status times move on, so the rest is seen)
+    steps(ScriptedDaemon([(0.1 * k, 0.0) for k in range(100)])).settle(1.0)
 
 
 def test_a_stop_that_cannot_be_sent_warns_instead_of_hiding_why_the_experiment_stopped(capsys):

@@ -16,7 +16,7 @@ from tools.status_reply import JointReading, StatusReply, StatusReplyError
 
 def model_map(path="/m/rod_T5.pt", horizon=5, method="mixed", **changes) -> dict:
     return {"path": path, "horizon": horizon, "num_actuators": 1, "channels": 3, "image_size": 64, "method": method,
-            **changes}
+            "weights_sha256": "ab" * 32, **changes}
 
 
 def recording_map(path="/data/rod-1", frames=3, total=300, dropped=0, closing=False) -> dict:
@@ -60,7 +60,7 @@ def test_nested_maps_are_the_daemons_values_and_lists_are_tuples():
                        joint=joint_map((0.1,), (-0.2,), (0.05,)), target=True, warnings=["motor 1 is hot"])
     status = StatusReply.from_wire(wire)
     assert status.mode is Mode.RECORD and status.has_target and status.pid == 4242
-    assert status.model == ModelInfo("/m/rod_T5.pt", 5, 1, 3, 64, "mixed")
+    assert status.model == ModelInfo("/m/rod_T5.pt", 5, 1, 3, 64, "mixed", "ab" * 32)
     assert status.recording == RecordingStatus("/data/rod-1", 3, 300, 0, closing=True)
     assert status.last_recording == RecordingResult("/data/rod-0", 300, 0, True)
     assert [r.path for r in status.recent_recordings] == ["/data/rod-0", "/data/older"]
@@ -84,11 +84,11 @@ def test_an_older_daemon_without_the_later_keys_is_read_with_what_its_silence_me
     later = ("image_size", "repeated_frames", "loop_commands", "steal_s", "recent_recordings", "diagnostics",
              "warnings")
     wire = {k: v for k, v in wire_status(model=model_map(), recording=recording_map()).items() if k not in later}
-    del wire["model"]["method"], wire["recording"]["closing"]
+    del wire["model"]["method"], wire["model"]["weights_sha256"], wire["recording"]["closing"]
     status = StatusReply.from_wire(wire)
     assert (status.image_size, status.repeated_frames, status.loop_commands, status.steal_s) == (None,) * 4
     assert status.recent_recordings == () and status.warnings == () and status.diagnostics is None
-    assert status.model.method is None and status.recording.closing is False
+    assert status.model.method is None and status.model.weights_sha256 is None and status.recording.closing is False
 
 
 @pytest.mark.parametrize("wire, message", [

@@ -146,7 +146,7 @@ def cmd_status(args) -> int:
     if joint:
         print(f"joints    position {_fmt(joint.position)} rad, velocity {_fmt(joint.velocity)} rad/s")
     model = status.model
-    print(f"model     {model.path} (T={model.horizon})" if model else "model     none")
+    print(f"model     {model.path} (T={model.horizon}{_weights(model)})" if model else "model     none")
     print(f"target    {'set' if status.has_target else 'none'}, background "
           f"{'captured' if status.has_background else 'none'}")
     recording = status.recording
@@ -229,6 +229,11 @@ def cmd_control(args) -> int:
     return 0
 
 
+def _weights(model) -> str:
+    """", weights 1a2b3c4d5e6f" (`dnctl model info` prints the same digest), or "" from a daemon before it."""
+    return f", weights {model.weights_sha256[:12]}" if model.weights_sha256 else ""
+
+
 def cmd_load_model(args) -> int:
     with _client(args) as client:
         # method sent only when asked for: a daemon of an earlier version takes no such argument
@@ -236,7 +241,7 @@ def cmd_load_model(args) -> int:
     model = result.model
     note = "" if result.perception_matches else " (warning: trained with other perception settings)"
     print(f"loaded {model.path}: T={model.horizon}, M={model.num_actuators}, {model.channels} channels, "
-          f"{model.image_size} px, planner {'?' if model.method is None else model.method}{note}")
+          f"{model.image_size} px, planner {'?' if model.method is None else model.method}{_weights(model)}{note}")
     if result.beats_copy is False:
         print("warning: on its held-out data this model predicts worse than copying the current image "
               "(`dnctl model info` has the figures): record longer or train longer before relying on it",

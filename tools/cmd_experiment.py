@@ -20,7 +20,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Optional
 
 from drivers.errors import DnctlError
 from tools.argtypes import comma_names, positive_float, positive_int
@@ -80,6 +80,11 @@ REST_HOLD_S = 1.0    # ... for this long (loop time): the object is at rest
 REST_LIMIT_S = 60.0  # beyond --settle-s: an object that never comes to rest stops the experiment
 
 
+def _named(path: str, method: Optional[str], weights: Optional[str]) -> str:
+    """A loaded model as the messages name it: path, initialiser and the first 12 digits of its weights."""
+    return f"{path} ({method}, weights {weights[:12] if weights else 'unknown'})"
+
+
 class DaemonSteps:
     """The steps of an experiment, as requests to the daemon. client: tools.client.Client; telemetry:
     tools.client.Telemetry subscribed to every topic. The daemon must stay the one the experiment began
@@ -89,7 +94,7 @@ class DaemonSteps:
         self.client, self.telemetry = client, telemetry
         status = client.status()
         self.pid, self.rate_hz = status.pid, float(status.rate_hz)
-        self.model = None  # (path, method) of the model loaded last
+        self.model = None  # (path, method, weights digest) of the model loaded last
         # From asking for an episode's recording or target until its stop: what an interrupted or failed
         # experiment must stop. Outside it the daemon's RECORD or CONTROL is another client's.
         self.episode_running = False
@@ -117,16 +122,18 @@ class DaemonSteps:
         if status.pid != self.pid:
             raise ExperimentError(f"the daemon restarted (pid {self.pid} -> {status.pid}) during the experiment")
         model = status.model
-        if self.model is not None and (model is None or (model.path, model.method) != self.model):
-            raise ExperimentError(f"the loaded model changed to {model and (model.path, model.method)} "
-                                  f"during the experiment (another client?); it had loaded {self.model}")
+        # the digest too: another file loaded from the same path is another model
+        if self.model is not None and (model is None or (model.path, model.method, model.weights_sha256) != self.model):
+            now = "none" if model is None else _named(model.path, model.method, model.weights_sha256)
+            raise ExperimentError(f"the loaded model changed to {now} during the experiment (another client?); "
+                                  f"it had loaded {_named(*self.model)}")
         return status
 
     def load(self, model: Path, method: str) -> LoadModelReply:
         """load_model with ``method``; the reply. Warns about a model of other perception settings or one
         that predicts worse than copying."""
         result = self.client.load_model(str(model), method=method)
-        self.model = (str(model), method)
+        self.model = (str(model), method, result.model.weights_sha256)
         if result.perception_matches is False:
             print(f"warning: {model.name} was trained with other perception settings than the daemon's",
                   file=sys.stderr)

@@ -198,7 +198,8 @@ class RunSetting:
     scene, tau_max (Nm per actuator), the loop rate and image size S from the daemon's status; the target
     PNG given (None: the run under way) and the seconds asked for; the source of the frames and the
     perception settings (a map), which a baseline recording must share (rate-report; None from an older
-    daemon or summary)."""
+    daemon or summary); the digest of the model's weights (daemon.status.ModelInfo; None from an older
+    daemon)."""
 
     model_path: str
     horizon: int
@@ -213,6 +214,7 @@ class RunSetting:
     seconds_asked: float
     source: Optional[str] = None
     perception: Optional[Mapping[str, Any]] = field(default=None, hash=False)
+    weights_sha256: Optional[str] = None
 
     @classmethod
     def from_status(cls, status: StatusReply, target_png: Optional[str], seconds: float) -> "RunSetting":
@@ -224,7 +226,7 @@ class RunSetting:
                    camera=status.camera, motors=status.motors, scene=status.scene,
                    tau_max=status.tau_max, rate_hz=float(status.rate_hz),
                    image_size=int(status.image_size), target_png=target_png, seconds_asked=float(seconds),
-                   source=status.source, perception=status.perception)
+                   source=status.source, perception=status.perception, weights_sha256=model.weights_sha256)
 
 
 @dataclass(frozen=True)

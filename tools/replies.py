@@ -138,9 +138,10 @@ class StopReply:
 @dataclass(frozen=True)
 class LoadModelReply:
     """`load_model`: model, the loaded model as `status` reports it (daemon.status.ModelInfo; its ``method``
-    the initialiser it plans with, None from a daemon before ``method``); perception_matches, the model was
-    trained with the daemon's perception settings; beats_copy, its held-out chamfer is below copying the
-    current image's (None for a model without held-out figures, or from a daemon before ``beats_copy``)."""
+    the initialiser it plans with, None from a daemon before ``method``; ``weights_sha256`` None from a daemon
+    before it); perception_matches, the model was trained with the daemon's perception settings; beats_copy,
+    its held-out chamfer is below copying the current image's (None for a model without held-out figures, or
+    from a daemon before ``beats_copy``)."""
 
     model: ModelInfo
     perception_matches: bool
@@ -150,7 +151,8 @@ class LoadModelReply:
     def from_wire(cls, result: Mapping[str, Any]) -> "LoadModelReply":
         reply = _Reply("load_model", result)
         model = ModelInfo(path=reply["path"], horizon=reply["horizon"], num_actuators=reply["num_actuators"],
-                          channels=reply["channels"], image_size=reply["image_size"], method=reply.get("method"))
+                          channels=reply["channels"], image_size=reply["image_size"], method=reply.get("method"),
+                          weights_sha256=reply.get("weights_sha256"))
         return cls(model=model, perception_matches=reply["perception_matches"], beats_copy=reply.get("beats_copy"))
 
 

@@ -5,7 +5,8 @@
 added to the protocol after its first version may be missing (an older daemon), and their fields then
 hold what that daemon's silence means: None where nothing was reported (``image_size``,
 ``repeated_frames``, ``loop_commands``, ``steal_s``, ``diagnostics``), none (``recent_recordings``,
-``warnings``: empty), a model without ``method`` (None) and a recording not ``closing``. A key of the first version
+``warnings``: empty), a model without ``method`` or ``weights_sha256`` (None) and a recording
+not ``closing``. A key of the first version
 that is missing, or a mode outside the four, is a StatusReplyError. ``dnctl status --json`` prints the map as
 sent, not this.
 
