@@ -230,7 +230,8 @@ def cmd_control(args) -> int:
 
 
 def _weights(model) -> str:
-    """", weights 1a2b3c4d5e6f" (`dnctl model info` prints the same digest), or "" from a daemon before it."""
+    """The model line's ', weights 1a2b3c4d5e6f' (the digest `dnctl model info` prints), or '' from a daemon
+    before it."""
     return f", weights {model.weights_sha256[:12]}" if model.weights_sha256 else ""
 
 

@@ -175,7 +175,8 @@ def rod_job(config, out_dir: Path, options: RodJobOptions = RodJobOptions()) -> 
     times["eval"] = time.monotonic() - began - sum(times.values())
     metrics_path = job / "train" / "metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
-    lines = [f"dataset   {dataset}", f"model     {model}"]
+    weights = "".join(f" (weights {m.weights_sha256[:12]})" for m in summary.models)  # the one model evaluated
+    lines = [f"dataset   {dataset}", f"model     {model}{weights}"]
     held = metrics.get("held_out") or {}
     if held:
         lines.append(f"training  {metrics.get('epochs')} epochs in {metrics.get('training_seconds', 0):.0f} s "
