@@ -24,6 +24,31 @@ from pathlib import Path
 FRAMES = 10800
 NO_BUDGET_MINUTES = 600.0
 
+# The weights this recipe trained on the machines whose tables docs/method.md gives (the first 12 hex digits
+# of model.loading.weights_sha256), by model file. Other weights give another table (the cells move with the
+# models); the same ones should give that table again. The first machine's were not recorded.
+DOCUMENTED_WEIGHTS: dict[str, dict[str, str]] = {
+    "AMD EPYC, 2026-12-24 (docs/method.md, 'On another machine')": {
+        "rod_T5.pt": "97384bb6a530", "rod_T10.pt": "d270873e2c6f", "rod_T15.pt": "ebc80915b404",
+        "string_T5.pt": "dc4beaef5229", "string_T10.pt": "33ca623befb7", "string_T15.pt": "cbceff4db534"},
+}
+
+
+def documented_match(weights: dict[str, str]) -> str:
+    """What ``weights`` (model file name -> weights digest) are of the documented runs: a line for the log."""
+    for run, documented in DOCUMENTED_WEIGHTS.items():
+        shared = [name for name in weights if name in documented]
+        same = [name for name in shared if weights[name].startswith(documented[name])]
+        if shared and len(same) == len(shared):
+            return (f"weights: the same as the documented run on {run} for all {len(same)} models: its table "
+                    "should come out again (the evaluation repeats exactly on one machine; across machines only "
+                    "the training was compared)")
+        if same:
+            return (f"weights: {len(same)} of {len(shared)} models as in the documented run on {run} "
+                    f"({', '.join(same)}); the others differ, and so will their cells")
+    return ("weights: not those of a documented run (docs/method.md, 'On another machine'): expect other cells "
+            "than its tables, the checks' outcome likely the same")
+
 
 def _dnctl(*args: str) -> list[str]:
     return [sys.executable, "-m", "tools.cli", *args]
@@ -91,6 +116,9 @@ def main(argv=None) -> int:
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         for line in pool.map(lambda job: train_one(*job), jobs):
             print(line, flush=True)
+    if args.frames == FRAMES and args.epochs is None and args.validation_chunk_s is None:  # the documented recipe
+        from model.loading import weights_sha256
+        print(documented_match({model.name: weights_sha256(model) for _, _, model, _ in jobs}), flush=True)
     return subprocess.run(_dnctl("eval", "--scenes", ",".join(scenes), "--horizons", ",".join(map(str, horizons)),
                                  "--models", str(out / "models"), "--out", str(out / "eval"),
                                  "--episodes", str(args.episodes), "--seconds", str(args.seconds))).returncode

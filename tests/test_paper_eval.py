@@ -32,3 +32,18 @@ def test_bad_scenes_or_horizons_are_refused_before_any_work(tmp_path, capsys, op
         main(["--out", str(tmp_path / "out"), option, value])
     assert refused.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # nothing recorded or trained
+
+
+def test_the_weights_are_compared_with_the_documented_runs():
+    from bench.paper_eval import DOCUMENTED_WEIGHTS, documented_match
+
+    (run, documented), = DOCUMENTED_WEIGHTS.items()
+    full = {name: digest + "0" * 52 for name, digest in documented.items()}  # 64 hex digits, as computed
+    assert f"the same as the documented run on {run} for all 6 models" in documented_match(full)
+    rod_only = {name: digest for name, digest in full.items() if name.startswith("rod")}
+    assert "for all 3 models" in documented_match(rod_only)  # `--scenes rod`: the models it made
+    one_other = {**full, "string_T15.pt": "f" * 64}
+    assert "5 of 6 models as in the documented run" in documented_match(one_other)
+    assert "(rod_T5.pt, rod_T10.pt, rod_T15.pt, string_T5.pt, string_T10.pt); the others differ" in \
+        documented_match(one_other)
+    assert "not those of a documented run" in documented_match({name: "f" * 64 for name in full})
