@@ -7,6 +7,7 @@
    recording and seed give the same model however loaded the machine is (a budget cut would make the epoch
    count, and so the results, depend on the machine's speed at the time). Two trainings run at once, one torch
    thread each. A model already in ``OUT/models`` whose checkpoint says it finished is reused.
+   Then it says whether the weights are those of a documented run (DOCUMENTED_RUNS).
 3. `dnctl eval --scenes ... --horizons ... --models OUT/models --out OUT/eval`.
 
 About an hour on a 2-core machine. ``python -m bench.paper_eval --help`` lists the options.
@@ -19,35 +20,45 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 FRAMES = 10800
 NO_BUDGET_MINUTES = 600.0
 
-# The weights this recipe trained on the machines whose tables docs/method.md gives (the first 12 hex digits
-# of model.loading.weights_sha256), by model file. Other weights give another table (the cells move with the
-# models); the same ones should give that table again. The first machine's were not recorded.
-DOCUMENTED_WEIGHTS: dict[str, dict[str, str]] = {
-    "AMD EPYC, 2026-12-24 (docs/method.md, 'On another machine')": {
+@dataclass(frozen=True)
+class DocumentedRun:
+    """A run of this recipe whose table docs/method.md gives: where it ran, and each model file's weights
+    digest (the first 12 hex digits of model.loading.weights_sha256). Other weights give another table (the
+    cells move with the models); the same ones should give that table again."""
+
+    machine: str
+    weights: Mapping[str, str]
+
+
+# The first machine's weights were not recorded.
+DOCUMENTED_RUNS = (
+    DocumentedRun("AMD EPYC, 2026-12-24 (docs/method.md, 'On another machine')", {
         "rod_T5.pt": "97384bb6a530", "rod_T10.pt": "d270873e2c6f", "rod_T15.pt": "ebc80915b404",
-        "string_T5.pt": "dc4beaef5229", "string_T10.pt": "33ca623befb7", "string_T15.pt": "cbceff4db534"},
-}
+        "string_T5.pt": "dc4beaef5229", "string_T10.pt": "33ca623befb7", "string_T15.pt": "cbceff4db534"}),
+)
 
 
-def documented_match(weights: dict[str, str]) -> str:
+def documented_match(weights: Mapping[str, str]) -> str:
     """What ``weights`` (model file name -> weights digest) are of the documented runs: a line for the log."""
-    for run, documented in DOCUMENTED_WEIGHTS.items():
-        shared = [name for name in weights if name in documented]
-        same = [name for name in shared if weights[name].startswith(documented[name])]
+    for run in DOCUMENTED_RUNS:
+        shared = [name for name in weights if name in run.weights]
+        same = [name for name in shared if weights[name].startswith(run.weights[name])]
         if shared and len(same) == len(shared):
-            return (f"weights: the same as the documented run on {run} for all {len(same)} models: its table "
-                    "should come out again (the evaluation repeats exactly on one machine; across machines only "
-                    "the training was compared)")
+            return (f"weights: the same as the documented run on {run.machine} for all {len(same)} models: its "
+                    "table should come out again (the evaluation repeats exactly on one machine; across machines "
+                    "only the training was compared)")
         if same:
-            return (f"weights: {len(same)} of {len(shared)} models as in the documented run on {run} "
+            return (f"weights: {len(same)} of {len(shared)} models as in the documented run on {run.machine} "
                     f"({', '.join(same)}); the others differ, and so will their cells")
     return ("weights: not those of a documented run (docs/method.md, 'On another machine'): expect other cells "
-            "than its tables, the checks' outcome likely the same")
+            "than its tables (on the two machines so far the checks came out the same)")
 
 
 def _dnctl(*args: str) -> list[str]:

@@ -35,11 +35,11 @@ def test_bad_scenes_or_horizons_are_refused_before_any_work(tmp_path, capsys, op
 
 
 def test_the_weights_are_compared_with_the_documented_runs():
-    from bench.paper_eval import DOCUMENTED_WEIGHTS, documented_match
+    from bench.paper_eval import DOCUMENTED_RUNS, documented_match
 
-    (run, documented), = DOCUMENTED_WEIGHTS.items()
-    full = {name: digest + "0" * 52 for name, digest in documented.items()}  # 64 hex digits, as computed
-    assert f"the same as the documented run on {run} for all 6 models" in documented_match(full)
+    (run,) = DOCUMENTED_RUNS
+    full = {name: digest + "0" * 52 for name, digest in run.weights.items()}  # 64 hex digits, as computed
+    assert f"the same as the documented run on {run.machine} for all 6 models" in documented_match(full)
     rod_only = {name: digest for name, digest in full.items() if name.startswith("rod")}
     assert "for all 3 models" in documented_match(rod_only)  # `--scenes rod`: the models it made
     one_other = {**full, "string_T15.pt": "f" * 64}
