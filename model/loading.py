@@ -236,13 +236,20 @@ class LoadedModel:
 
 
 def read_metadata(path: str | Path) -> ModelMetadata:
-    """The metadata of an exported model without building the module (for `dnctl model info`)."""
+    """The metadata of an exported model, without load_model's checks against the hardware and itself."""
     return _load(path)[1]
+
+
+def read_identity(path: str | Path) -> tuple[ModelMetadata, str]:
+    """The metadata and ``module_weights_sha256`` of an exported model, from one load (as read_metadata,
+    without load_model's checks): for `dnctl model info` and `dnctl eval`'s provenance."""
+    module, metadata = _load(path)
+    return metadata, module_weights_sha256(module)
 
 
 def weights_sha256(path: str | Path) -> str:
     """``module_weights_sha256`` of the exported model at ``path``."""
-    return module_weights_sha256(_load(path)[0])
+    return read_identity(path)[1]
 
 
 def module_weights_sha256(module) -> str:

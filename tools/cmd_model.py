@@ -195,9 +195,9 @@ def run_train(args) -> int:
 
 
 def run_info(args) -> int:
-    from model.loading import chamfer_gain, describe_set, read_metadata, weights_sha256
+    from model.loading import chamfer_gain, describe_set, read_identity
 
-    metadata = read_metadata(args.path)
+    metadata, weights = read_identity(args.path)  # one load for both
     if args.json:
         json.dump(json.loads(metadata.to_json()), sys.stdout, indent=1, sort_keys=True)
         print()
@@ -224,6 +224,6 @@ def run_info(args) -> int:
         lines.append(f"training    {t.epochs} epochs (kept {t.best_epoch}) in {t.duration_s:.0f} s, seed {t.seed}, "
                      f"{t.train_samples} samples, torch {t.torch_version}, {t.created_utc}")
     # the file's own hash differs between two exports of the same weights (names, metadata, times inside)
-    lines.append(f"weights     sha256 {weights_sha256(args.path)[:12]} (the same trained weights in any file)")
+    lines.append(f"weights     sha256 {weights[:12]} (the same trained weights in any file)")
     print("\n".join(lines))
     return 0

@@ -50,11 +50,11 @@ class Machine:
 
 def model_provenance(path: Path) -> ModelProvenance:
     """The provenance of the model file at ``path``."""
-    from model.loading import read_metadata, weights_sha256
+    from model.loading import read_identity
 
-    metadata = read_metadata(path)
+    metadata, weights = read_identity(path)  # one load for both
     training, metrics = metadata.training, metadata.metrics
-    return ModelProvenance(file=path.name, weights_sha256=weights_sha256(path),
+    return ModelProvenance(file=path.name, weights_sha256=weights,
                            datasets=tuple(d.sha256 for d in metadata.datasets),
                            epochs=None if training is None else int(training.epochs),
                            best_epoch=None if training is None else int(training.best_epoch),
