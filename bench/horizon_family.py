@@ -1,0 +1,95 @@
+"""An experiment, not a feature: score each candidate at several horizons, as the paper's Discussion suggests
+("output the images not only at t+T but also at [t+1, t+T]"), with the models at hand instead of a new net.
+
+The planner of a T model normally scores a sequence by the loss of its image at t+T. Here the sequence's
+first k steps also go through the scene's model for horizon k, for every k in ``--family`` up to T (the
+`make eval` models: T = 5, 10, 15), and the candidate's loss is the ``min`` (reach the target at any of
+those horizons) or the ``mean`` (be near it at all of them) of the losses. Everything else is the paper's
+step: the best candidate by that loss, one normalised gradient step (by autograd through the nets), sent if
+it lowers the loss. Results: docs/method.md ("Scoring several horizons").
+
+    python -m bench.horizon_family --combine min -- --scenes string --horizons 10,15 \
+        --models eval-out/models --out family-min
+
+Everything after ``--`` is `dnctl eval`'s own arguments; the evaluation runs as `dnctl eval` does, with the
+planners built here.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from typing import Callable
+
+import torch
+
+COMBINES: dict[str, Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]] = {
+    # (K horizons, B candidates) losses -> (B,) combined loss, (B,) which horizon's image stands for it
+    "min": lambda losses: losses.min(dim=0),
+    "mean": lambda losses: (losses.mean(dim=0), torch.full(losses.shape[1:], losses.shape[0] - 1)),
+}
+
+
+def family_step(nets: list[tuple[object, int]], combine: str):
+    """A planner ``plan_step`` (model.planning_net's contract) scoring every candidate with ``nets``: pairs of
+    (planning net of horizon k, k), the longest last."""
+    reduce = COMBINES[combine]
+
+    def losses_of(features, joint, torques, target):
+        from model.net import image_losses
+
+        images = torch.stack([net.decode(f, joint, torques[:, :k]) for (net, k), f in zip(nets, features)])
+        combined, shown = reduce(torch.stack([image_losses(image, target) for image in images]))
+        return combined, images[shown, torch.arange(images.shape[1])]
+
+    def step(image, joint, torques, target, gamma, low, high):
+        from model.planning_net import normalised_step
+
+        with torch.no_grad():
+            features = [net.encode(image) for net, _ in nets]
+            losses, predicted = losses_of(features, joint, torques, target)
+        best = int(torch.argmin(losses))
+        tau = torques[best:best + 1].detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            (gradient,) = torch.autograd.grad(losses_of(features, joint, tau, target)[0].sum(), tau)
+        with torch.no_grad():
+            optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
+            after, predicted_after = losses_of(features, joint, optimised, target)
+        return predicted, losses, best, optimised, predicted_after, after
+    return step
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.horizon_family", description=__doc__.split("\n")[0])
+    parser.add_argument("--combine", choices=sorted(COMBINES), default="min")
+    parser.add_argument("--family", default="5,10,15", help="horizons whose models score a sequence besides T's own (those < T)")
+    parser.add_argument("eval_args", nargs=argparse.REMAINDER, help="-- then `dnctl eval`'s arguments")
+    args = parser.parse_args(argv)
+    family = sorted(int(k) for k in args.family.split(","))
+
+    import daemon.control as control
+    from model.loading import load_model
+    from model.planning_net import planning_net
+    from tools.cli import main as dnctl
+
+    paper_planner = control.create_planner
+
+    def create_planner(model, planner_config, tau_max, seed=None, warm_up=True):
+        planner = paper_planner(model, planner_config, tau_max, seed=seed, warm_up=False)
+        horizon = model.metadata.horizon
+        nets = []
+        for k in sorted({k for k in family if k < horizon} | {horizon}):
+            loaded = load_model(re.sub(r"_T\d+\.pt$", f"_T{k}.pt", model.path))
+            if loaded.metadata.horizon != k:
+                raise SystemExit(f"{loaded.path} is not a T = {k} model (its metadata: T = {loaded.metadata.horizon})")
+            nets.append((planning_net(loaded.module), k))
+        planner._plan_step = family_step(nets, args.combine)  # the experiment: the planner's scoring replaced
+        return planner
+
+    control.create_planner = create_planner  # dnctl eval builds its planners through this name
+    eval_args = args.eval_args[1:] if args.eval_args[:1] == ["--"] else args.eval_args
+    return dnctl(["eval", *eval_args])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
