@@ -170,7 +170,10 @@ def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel
     """The TorqueModel of ``config`` for one motor of each model in ``models`` (the same model for all):
     the model's torque constant and tau_max unless configured, the torque offset, and as current limit
     that of tau_max (or of ``current_limit_a`` if smaller), so that the motor itself refuses a goal beyond
-    tau_max. The one definition the hardware bus and the simulated one share."""
+    tau_max. Current Limit is one magnitude for both signs: with a torque offset the command range is
+    lopsided and the limit is its larger side, so on the other side the motor would accept up to
+    tau_max + 2 |offset| and only the software clamp (``command``) holds tau_max there. The one definition
+    the hardware bus and the simulated one share."""
     m, model = len(models), models[0]
     if any(other != model for other in models):
         raise ConfigError("motors.model", f"mixed models on one bus ({', '.join(sorted(set(models)))}) are not "
