@@ -4,9 +4,9 @@
 The planner of a T model normally scores a sequence by the loss of its image at t+T. Here the sequence's
 first k steps also go through the scene's model for horizon k, for every k in ``--family`` up to T (the
 `make eval` models: T = 5, 10, 15), and the candidate's loss is the ``min`` (reach the target at any of
-those horizons) or the ``mean`` (be near it at all of them) of the losses. Everything else is the paper's
-step: the best candidate by that loss, one normalised gradient step (by autograd through the nets), sent if
-it lowers the loss. Results: docs/method.md ("Scoring several horizons").
+those horizons), the ``mean`` (be near it at all of them) or the ``blend`` (half of each) of the losses.
+Everything else is the paper's step: the best candidate by that loss, one normalised gradient step (by
+autograd through the nets), sent if it lowers the loss. Results: docs/method.md ("Scoring several horizons").
 
     python -m bench.horizon_family --combine min -- --scenes string --horizons 10,15 \
         --models eval-out/models --out family-min
@@ -26,6 +26,7 @@ import torch
 COMBINES: dict[str, Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]] = {
     # (K horizons, B candidates) losses -> (B,) combined loss, (B,) which horizon's image stands for it
     "min": lambda losses: losses.min(dim=0),
+    "blend": lambda losses: (0.5 * (losses.min(dim=0).values + losses.mean(dim=0)), losses.min(dim=0).indices),
     "mean": lambda losses: (losses.mean(dim=0), torch.full(losses.shape[1:], losses.shape[0] - 1)),
 }
 

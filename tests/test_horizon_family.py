@@ -32,7 +32,8 @@ def test_shorter_horizons_score_the_first_k_steps_and_combine():
     with torch.no_grad():
         each = torch.stack([image_losses(short.decode(short.encode(image), joint, torques[:, :2]), target),
                             image_losses(long_.decode(long_.encode(image), joint, torques), target)])
-    for combine, expected in (("min", each.min(0).values), ("mean", each.mean(0))):
+    blend = 0.5 * (each.min(0).values + each.mean(0))
+    for combine, expected in (("min", each.min(0).values), ("mean", each.mean(0)), ("blend", blend)):
         predicted, losses, best, *_ = family_step([(short, 2), (long_, 4)], combine)(*args)
         torch.testing.assert_close(losses, expected)
         assert best == int(torch.argmin(expected))
