@@ -43,7 +43,7 @@ def family_step(nets: list[tuple[object, int]], combine: str):
         combined, shown = reduce(torch.stack([image_losses(image, target) for image in images]))
         return combined, images[shown, torch.arange(images.shape[1])]
 
-    def step(image, joint, torques, target, gamma, low, high):
+    def step(image, joint, torques, target, mix, gamma, low, high):  # mix: the planner's own, unused here
         from model.planning_net import normalised_step
 
         with torch.no_grad():
@@ -63,7 +63,8 @@ def family_step(nets: list[tuple[object, int]], combine: str):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.horizon_family", description=__doc__.split("\n")[0])
     parser.add_argument("--combine", choices=sorted(COMBINES), default="min")
-    parser.add_argument("--family", default="5,10,15", help="horizons whose models score a sequence besides T's own (those < T)")
+    parser.add_argument("--family", default="5,10,15",
+                        help="horizons whose models score a sequence besides T's own (those < T)")
     parser.add_argument("eval_args", nargs=argparse.REMAINDER, help="-- then `dnctl eval`'s arguments")
     args = parser.parse_args(argv)
     family = sorted(int(k) for k in args.family.split(","))

@@ -102,6 +102,8 @@ def main(argv=None) -> int:
     parser.add_argument("--epochs", type=int, default=None, help="most epochs (default: train.epochs)")
     parser.add_argument("--validation-chunk-s", type=float, default=None,
                         help="held-out chunk length, s (default: train.validation_chunk_s)")
+    parser.add_argument("--predicted-steps", type=int, default=None,
+                        help="images each net predicts on the way to t+T (default: train.predicted_steps, 1)")
     parser.add_argument("--episodes", type=int, default=5, help="eval episodes per setting (default 5)")
     parser.add_argument("--seconds", type=float, default=10.0, help="eval episode length (default 10 s)")
     args = parser.parse_args(argv)
@@ -120,14 +122,16 @@ def main(argv=None) -> int:
     (out / "models").mkdir(parents=True, exist_ok=True)
     recordings = record(scenes, out / "data", args.frames)
     extra = (("--epochs", str(args.epochs)) if args.epochs else ()) + \
-        (("--validation-chunk-s", str(args.validation_chunk_s)) if args.validation_chunk_s else ())
+        (("--validation-chunk-s", str(args.validation_chunk_s)) if args.validation_chunk_s else ()) + \
+        (("--predicted-steps", str(args.predicted_steps)) if args.predicted_steps else ())
     jobs = [(recordings[scene], h, out / "models" / f"{scene}_T{h}.pt", extra) for scene in scenes
             for h in horizons]
     print(f"training {len(jobs)} models, {args.jobs} at a time, no time budget", flush=True)
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         for line in pool.map(lambda job: train_one(*job), jobs):
             print(line, flush=True)
-    if args.frames == FRAMES and args.epochs is None and args.validation_chunk_s is None:  # the documented recipe
+    if (args.frames, args.epochs, args.validation_chunk_s, args.predicted_steps) == (FRAMES, None, None, None):
+        # the documented recipe
         from model.loading import weights_sha256
         print(documented_match({model.name: weights_sha256(model) for _, _, model, _ in jobs}), flush=True)
     return subprocess.run(_dnctl("eval", "--scenes", ",".join(scenes), "--horizons", ",".join(map(str, horizons)),

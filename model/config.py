@@ -95,6 +95,7 @@ def binary_image_differences(a: PerceptionConfig, b: PerceptionConfig) -> list[s
 PLANNER_METHODS = ("random", "constant", "shift", "mixed")
 SHIFT_NOISES = ("sequence", "element")
 RANDOM_DRAWS = ("walk", "element")
+STEP_SCORES = ("blend", "nearest", "mean", "last")
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,10 @@ class PlannerConfig:
     beta, so the planner's loss is the training loss (a Planner on a bare net, without a model's metadata,
     takes the paper's 0.5); > 0 overrides it (an experiment).
     seed: of the planner's random draws (Random, Shift noise); reproducible in lockstep simulation.
+    score_steps: how a model that predicts several steps (model/net.py, predicted_steps) scores a candidate
+    from its step losses: "blend" (half the lowest, half the mean), "nearest" (the lowest: reach the target
+    at some step), "mean" (near it all the way) or "last" (t+T alone, the paper's). With a one-step model,
+    the paper's, all four are its loss at t+T.
     """
 
     method: str = "mixed"
@@ -126,6 +131,7 @@ class PlannerConfig:
     random_step: float = 0.25
     beta: float = 0.0
     seed: int = 0
+    score_steps: str = "blend"
 
     def __post_init__(self):
         require(self.method in PLANNER_METHODS, "method", "one of " + ", ".join(PLANNER_METHODS))
@@ -138,6 +144,7 @@ class PlannerConfig:
         require(0 < self.random_step <= 2, "random_step", "must be in (0, 2]")
         require(self.beta >= 0, "beta", "must be >= 0 (0 = the model's training beta)")
         require(0 <= self.seed < 2 ** 32, "seed", "must be in 0..2^32-1")
+        require(self.score_steps in STEP_SCORES, "score_steps", "one of " + ", ".join(STEP_SCORES))
 
 
 @dataclass(frozen=True)
@@ -151,6 +158,8 @@ class TrainConfig:
     chunks in seconds. patience: epochs without a better validation loss before stopping.
     beta: loss blur scale (the paper's 0.5). seed: weights and shuffling. threads: torch intra-op threads.
     max_minutes: training time budget: the epoch running when it is spent ends after its current batch.
+    predicted_steps: K, images the net predicts on the way to t+T, evenly spaced, the last at t+T (1: the
+    paper's net; docs/model.md); the loss is the mean over them.
     """
 
     horizon: int = 10
@@ -166,9 +175,11 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     max_minutes: float = 12.0
+    predicted_steps: int = 1
 
     def __post_init__(self):
         require(1 <= self.horizon <= 120, "horizon", "must be in 1..120 frames")
+        require(1 <= self.predicted_steps <= self.horizon, "predicted_steps", "must be in 1..horizon")
         require(self.epochs >= 1, "epochs", "must be >= 1")
         require(self.batch_size >= 2, "batch_size", "must be >= 2 (batch norm)")
         require(math.isfinite(self.learning_rate) and self.learning_rate > 0, "learning_rate",

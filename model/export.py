@@ -42,13 +42,14 @@ def make_metadata(net: DynamicsNet, tau_max, *, rate_hz: float = 30.0, beta: flo
                          image_size=net.image_size, feature_size=net.feature_size,
                          tau_max=tuple(float(v) for v in tau), rate_hz=float(rate_hz), beta=float(beta),
                          use_depth=net.channels == 4, perception=perception, normalisation=net.normalisation(),
-                         datasets=tuple(datasets), metrics=metrics, training=training)
+                         datasets=tuple(datasets), metrics=metrics, training=training,
+                         predicted_steps=net.predicted_steps)
 
 
 def metadata_mismatch(net: DynamicsNet, metadata: ModelMetadata) -> list[str]:
     """Fields where ``metadata`` disagrees with ``net`` (empty when they agree)."""
     problems = [f"{name}: net {getattr(net, name)} != metadata {getattr(metadata, name)}"
-                for name in ("horizon", "num_actuators", "channels", "image_size", "feature_size")
+                for name in ("horizon", "num_actuators", "channels", "image_size", "feature_size", "predicted_steps")
                 if getattr(net, name) != getattr(metadata, name)]
     if net.normalisation() != metadata.normalisation:
         problems.append("normalisation: the metadata's statistics are not the module's")

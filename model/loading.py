@@ -160,6 +160,8 @@ class ModelMetadata:
     beta: the loss blur scale. use_depth: channel 4 is depth. perception: the pipeline settings the
     training data went through (use the same for live frames). normalisation: the input statistics inside
     the module. datasets: training data identity. metrics: held-out figures (None if not evaluated).
+    predicted_steps: K, images the net predicts on the way to t+T (model/net.py; 1, the paper's, for models
+    exported before it existed).
     """
 
     horizon: int
@@ -176,6 +178,7 @@ class ModelMetadata:
     datasets: tuple[DatasetIdentity, ...]
     metrics: Optional[ValidationMetrics]
     training: Optional[TrainingRecord]
+    predicted_steps: int = 1
     format: str = FORMAT
     version: int = FORMAT_VERSION
 
@@ -362,8 +365,9 @@ def replace_refusal(path: str | os.PathLike, kind: str) -> Optional[str]:
 
 
 def _self_check(module, metadata: ModelMetadata, path: str) -> None:
-    for name in ("horizon", "num_actuators", "channels", "image_size"):
-        actual = getattr(module, name, None)
+    for name, absent in (("horizon", None), ("num_actuators", None), ("channels", None), ("image_size", None),
+                         ("predicted_steps", 1)):  # a module exported before predicted_steps predicts one
+        actual = getattr(module, name, absent)
         if actual != getattr(metadata, name):
             raise ModelLoadError(f"{path}: module {name} = {actual} disagrees with its metadata "
                                  f"({getattr(metadata, name)})")
@@ -420,7 +424,7 @@ def _metadata_from_table(t: Mapping[str, Any]) -> ModelMetadata:
         image_size=int(t["image_size"]), feature_size=int(t["feature_size"]), tau_max=_tuple(t["tau_max"]),
         rate_hz=float(t["rate_hz"]), beta=float(t["beta"]), use_depth=bool(t["use_depth"]),
         perception=perception_from_table(t["perception"]), normalisation=normalisation, datasets=datasets,
-        metrics=metrics, training=training)
+        metrics=metrics, training=training, predicted_steps=int(t.get("predicted_steps", 1)))
     if len(metadata.tau_max) != metadata.num_actuators:
         raise ValueError(f"tau_max has {len(metadata.tau_max)} values for {metadata.num_actuators} actuators")
     return metadata

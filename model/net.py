@@ -1,11 +1,17 @@
 """Dynamics-Net (the paper's Section II-A and II-C): image + flow (+ depth), joint state and a torque
-sequence in, the image T frames later out.
+sequence in, the image T frames later out (and, with ``predicted_steps`` K > 1, the images at K steps on the
+way: the paper's Discussion suggests outputting "the images not only at t+T but also at [t+1, t+T]").
 
-Shapes (B batch, C input channels 3 or 4, S image side, M actuators, T horizon, F = 128 features):
+Shapes (B batch, C input channels 3 or 4, S image side, M actuators, T horizon, F = 128 features, K
+predicted steps, 1 as in the paper):
 
-    encode(image (B, C, S, S))                                   -> features (B, F)
-    decode(features (B, F), joint (B, M, 3), torques (B, T, M))  -> image (B, S, S) in [0, 1]
+    encode(image (B, C, S, S))                                        -> features (B, F)
+    decode(features (B, F), joint (B, M, 3), torques (B, T, M))       -> image (B, S, S) in [0, 1] at t+T
+    decode_steps(features (B, F), joint (B, M, 3), torques (B, T, M)) -> images (B, K, S, S) at t + steps
     forward(image, joint, torques) = decode(encode(image), joint, torques)
+
+``steps`` (NetSpec.steps, the scripted module's ``steps``) are the K frame offsets, evenly spaced and ending at
+T: ceil(T k / K) for k = 1..K (T = 15, K = 3: 5, 10, 15); the last image of ``decode_steps`` is ``decode``'s.
 
 ``image`` channels: binary object mask {0, 1}, optical flow x, flow y (S-pixels per frame / flow_scale,
 clipped to [-1, 1], as model.perception makes them), depth in [0, 1] (cloth only). ``joint[..., 0:3]``:
@@ -23,7 +29,7 @@ Layers, as the paper gives them:
 - FC block: 128 + M(3+T) -> 128 -> 128 -> 128 -> 256 units (linear, batch norm, ReLU).
 - Deconv block: the conv block mirrored: the 256 units as 64 x 2 x 2, five 3x3 transposed convolutions,
   stride 2, with 32, 16, 8, 4, 1 channels (2 -> 64 px); batch norm and ReLU except at the output, which is a
-  sigmoid.
+  sigmoid. With K predicted steps the output layer has K channels, one image per step; nothing else changes.
 
 The planner computes ``encode`` once per cycle (under ``torch.no_grad()``) and back-propagates through
 ``decode`` only: nothing in ``decode`` depends on the conv block's parameters.
@@ -47,12 +53,14 @@ class NetSpec:
 
     channels: input channels, 3 (binary, flow x, flow y) or 4 (+ depth). num_actuators: M.
     horizon: T, frames predicted ahead and length of the torque sequence. image_size: S, a multiple of 32.
+    predicted_steps: K, images predicted on the way to t+T, the last at t+T (1: the paper's net).
     """
 
     channels: int
     num_actuators: int
     horizon: int
     image_size: int = 64
+    predicted_steps: int = 1
 
     def __post_init__(self):
         if self.channels not in (3, 4):
@@ -63,6 +71,13 @@ class NetSpec:
             raise ValueError(f"horizon: must be >= 1, got {self.horizon}")
         if self.image_size < 32 or self.image_size % 32:
             raise ValueError(f"image_size: a multiple of 32, got {self.image_size}")
+        if not 1 <= self.predicted_steps <= self.horizon:
+            raise ValueError(f"predicted_steps: in 1..horizon ({self.horizon}), got {self.predicted_steps}")
+
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """The K frame offsets of the predicted images, evenly spaced, the last T."""
+        return predicted_steps(self.horizon, self.predicted_steps)
 
     @property
     def bottleneck_side(self) -> int:
@@ -107,6 +122,11 @@ class Normalisation:
                 raise ValueError(f"normalisation.{name}: must be > 0")
 
 
+def predicted_steps(horizon: int, count: int) -> tuple[int, ...]:
+    """``count`` frame offsets in 1..horizon, evenly spaced and ending at ``horizon``: ceil(T k / K)."""
+    return tuple(-(-horizon * k // count) for k in range(1, count + 1))
+
+
 def wrap_angle(position: torch.Tensor) -> torch.Tensor:
     """Angles in rad wrapped to [-pi, pi) (same shape)."""
     return torch.remainder(position + math.pi, 2 * math.pi) - math.pi
@@ -116,6 +136,13 @@ def image_losses(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """The training loss per sample: predicted (B, S, S), target (S, S) or (B, S, S) -> (B,), the mean over
     pixels of the squared difference (the target is the blurred image, model.perception.blurred_target)."""
     return (predicted - target).square().mean(dim=(1, 2))
+
+
+def step_losses(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``image_losses`` per predicted step: predicted (B, K, S, S), target (S, S) or (B, K, S, S) -> (B, K)."""
+    batch, steps = predicted.shape[0], predicted.shape[1]
+    target = target.flatten(0, 1) if target.dim() == 4 else target
+    return image_losses(predicted.flatten(0, 1), target).view(batch, steps)
 
 
 def _conv(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -149,6 +176,8 @@ class DynamicsNet(nn.Module):
         self.image_size = spec.image_size
         self.feature_size = FEATURES
         self.bottleneck_side = spec.bottleneck_side
+        self.predicted_steps = spec.predicted_steps
+        self.steps = list(spec.steps)
 
         side = spec.bottleneck_side
         conv_out = CONV_CHANNELS[-1] * side * side
@@ -160,7 +189,8 @@ class DynamicsNet(nn.Module):
                                 _linear(FC_UNITS[-1], conv_out))
         mirrored = CONV_CHANNELS[::-1]
         self.deconv = nn.Sequential(*[_deconv(a, b) for a, b in zip(mirrored[:-1], mirrored[1:])])
-        self.output = nn.ConvTranspose2d(mirrored[-1], 1, 3, stride=2, padding=1, output_padding=1)
+        self.output = nn.ConvTranspose2d(mirrored[-1], spec.predicted_steps, 3, stride=2, padding=1,
+                                         output_padding=1)
 
         self.register_buffer("image_mean", torch.zeros(spec.channels))
         self.register_buffer("image_std", torch.ones(spec.channels))
@@ -171,7 +201,7 @@ class DynamicsNet(nn.Module):
 
     @property
     def spec(self) -> NetSpec:
-        return NetSpec(self.channels, self.num_actuators, self.horizon, self.image_size)
+        return NetSpec(self.channels, self.num_actuators, self.horizon, self.image_size, self.predicted_steps)
 
     @torch.jit.unused
     def set_normalisation(self, normalisation: Normalisation) -> None:
@@ -204,11 +234,17 @@ class DynamicsNet(nn.Module):
 
     @torch.jit.export
     def decode(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> torch.Tensor:
-        """features (B|1, F), joint (B|1, M, 3) raw SI, torques (B, T, M) Nm -> image (B, S, S) in [0, 1].
+        """features (B|1, F), joint (B|1, M, 3) raw SI, torques (B, T, M) Nm -> image (B, S, S) in [0, 1] at
+        t+T (the last of ``decode_steps``).
 
         A batch of one in ``features`` and ``joint`` is broadcast over the torque batch (the planner's N
         candidates from one state).
         """
+        return self.decode_steps(features, joint, torques)[:, -1]
+
+    @torch.jit.export
+    def decode_steps(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> torch.Tensor:
+        """As ``decode``, every predicted step: -> images (B, K, S, S) in [0, 1] at t + ``steps``."""
         if features.dim() != 2 or features.shape[1] != self.feature_size:
             raise ValueError(f"features: expected (B, {self.feature_size}), got {list(features.shape)}")
         if joint.dim() != 3 or joint.shape[1] != self.num_actuators or joint.shape[2] != 3:
@@ -223,4 +259,4 @@ class DynamicsNet(nn.Module):
         sequence = torques / self.torque_scale
         x = torch.cat([features, joint.flatten(1), sequence.flatten(1)], dim=1)
         x = self.fc(x).view(batch, -1, self.bottleneck_side, self.bottleneck_side)
-        return torch.sigmoid(self.output(self.deconv(x))).squeeze(1)
+        return torch.sigmoid(self.output(self.deconv(x)))

@@ -5,7 +5,8 @@ One call of ``Planner.plan`` is one control cycle:
 1. the conv features of the current image are computed once, under ``no_grad`` (never back-propagated);
 2. N initial torque sequences come from the configured initialiser (Random, Constant, Shift or Mixed);
 3. all N go through ``net.decode`` in one batch; the loss of each is the training loss, the MSE between the
-   predicted image and the blurred target ``1 - tanh(beta * DT(target))``;
+   predicted image and the blurred target ``1 - tanh(beta * DT(target))`` (for a net that predicts several
+   steps on the way to t+T, its step losses combined as ``config.score_steps`` says, STEP_SCORES_MIX);
 4. the best one takes one normalised gradient step ``tau - gamma * g / |g|`` (gamma = step * tau_max per
    actuator), clipped to ``[-tau_max, tau_max]``, and is forwarded again;
 5. the first torque of the optimised sequence is sent if its loss is lower, else that of the initial one;
@@ -34,7 +35,7 @@ import numpy as np
 import torch
 
 from drivers.errors import DnctlError
-from model.config import PLANNER_METHODS, RANDOM_DRAWS, SHIFT_NOISES, PlannerConfig
+from model.config import PLANNER_METHODS, RANDOM_DRAWS, SHIFT_NOISES, STEP_SCORES, PlannerConfig
 from model.perception import blurred_target
 from model.planning_net import stepper
 
@@ -176,10 +177,19 @@ COMPOSITIONS: dict[str, Callable[[PlannerConfig], tuple[tuple[str, int], ...]]] 
     "shift": lambda c: (("shift", c.candidates),),
     "mixed": lambda c: (("constant", c.constant_candidates), ("shift", c.candidates - c.constant_candidates)),
 }
+# How a candidate's step losses (a net predicting K steps, model/net.py) make its loss, as the weights
+# (lowest step, every step / K, last step) of model.planning_net.step_weights. Each sums to 1, so with the
+# paper's one-step net every one of them is the loss at t+T.
+STEP_SCORES_MIX: dict[str, tuple[float, float, float]] = {
+    "blend": (0.5, 0.5, 0.0),  # reach the target at some step and stay near it: docs/method.md
+    "nearest": (1.0, 0.0, 0.0),
+    "mean": (0.0, 1.0, 0.0),
+    "last": (0.0, 0.0, 1.0),
+}
 if (set(COMPOSITIONS) != set(PLANNER_METHODS) or set(RANDOM_DRAW_FILLS) != set(RANDOM_DRAWS)
-        or set(SHIFT_NOISE_SHAPES) != set(SHIFT_NOISES)):
-    raise ImportError("model.planner's tables and model.config's names (methods, random draws, shift noises) "
-                      "disagree")
+        or set(SHIFT_NOISE_SHAPES) != set(SHIFT_NOISES) or set(STEP_SCORES_MIX) != set(STEP_SCORES)):
+    raise ImportError("model.planner's tables and model.config's names (methods, random draws, shift noises, "
+                      "step scores) disagree")
 
 LABELS = tuple(INITIALISERS)
 PAPER_BETA = 0.5  # the target blur when the config leaves it to a model's metadata but there is none
@@ -218,6 +228,7 @@ class Planner:
         self.tau_max = torch.from_numpy(tau32)
         self._low, self._high = -self.tau_max, self.tau_max
         self._gamma = config.step * self.tau_max                  # (M,) Nm, the step length per actuator
+        self._mix = torch.tensor(STEP_SCORES_MIX[config.score_steps])  # (3,) step weights of the loss
         self._generator = torch.Generator().manual_seed(self._seed)
         self._previous = torch.zeros(t, m)                         # last sequence sent, for Shift
         self._candidates = torch.zeros(n, t, m)                    # (N, T, M) initial sequences
@@ -322,7 +333,8 @@ class Planner:
                 fill()
             # conv features once, never back-propagated; N candidates; one step on the best; decoded again
             predicted, losses, best, optimised, predicted_after, after = self._plan_step(
-                image[None], self._joint, self._candidates, self._target, self._gamma, self._low, self._high)
+                image[None], self._joint, self._candidates, self._target, self._mix, self._gamma, self._low,
+                self._high)
         loss_before, loss_after = float(losses[best]), float(after)
         initial = self._candidates[best:best + 1]
         improved = loss_after < loss_before

@@ -10,18 +10,22 @@ tiny batches PyTorch's per-operation overhead, not arithmetic, sets much of the 
 the second forward of the best candidate that autograd needs and the autograd engine itself, and one call
 saves the Python between the steps (bench/planner.py).
 
-Shapes (F features, M actuators, T horizon, S image side, N candidates):
+Shapes (F features, M actuators, T horizon, S image side, N candidates, K predicted steps):
 
     encode(image (1, C, S, S))                                   -> features (1, F)
-    decode(features (B|1, F), joint (B|1, M, 3), torques (B, T, M)) -> image (B, S, S)
-    score(features (1, F), joint (1, M, 3), torques (N, T, M), target (S, S))
-        -> predicted (N, S, S), losses (N,), best index, gradient (1, T, M) of losses[best]
-    plan_step(image (1, C, S, S), joint (1, M, 3), torques (N, T, M), target (S, S),
+    decode(features (B|1, F), joint (B|1, M, 3), torques (B, T, M)) -> image (B, S, S) at t+T
+    decode_steps(features, joint, torques)                       -> images (B, K, S, S)
+    score(features (1, F), joint (1, M, 3), torques (N, T, M), target (S, S), mix (3,))
+        -> predicted (N, S, S) at t+T, losses (N,), best index, gradient (1, T, M) of losses[best]
+    plan_step(image (1, C, S, S), joint (1, M, 3), torques (N, T, M), target (S, S), mix (3,),
               gamma (M,), low (M,), high (M,))
         -> predicted (N, S, S), losses (N,), best index, optimised (1, T, M), its prediction (1, S, S)
            and loss (1,); optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
 
-The loss is the training loss, the mean over pixels of (predicted - target)^2 against the blurred target.
+The loss is the training loss, the mean over pixels of (predicted - target)^2 against the blurred target, at
+each predicted step; a candidate's loss combines its K step losses by ``mix`` = (nearest, mean, last)
+weights (``step_weights``; model.planner.STEP_SCORES). With the paper's one-step net every mix that sums to
+1 gives the loss at t+T.
 ``scorer(net)`` and ``stepper(net)`` give the same ``score`` and ``plan_step`` for any net with encode/decode,
 the gradient by autograd: the planner falls back to them; the tests check the explicit adjoint against
 ``scorer``, and ``planning_net`` checks the copy against both.
@@ -35,7 +39,25 @@ import torch
 import torch.nn.functional as F
 
 from drivers.errors import DnctlError
-from model.net import image_losses, wrap_angle
+from model.net import step_losses, wrap_angle
+
+
+def step_weights(losses: torch.Tensor, mix: torch.Tensor) -> torch.Tensor:
+    """(B, K) step losses, mix (3,) -> (B, K) weights: mix[0] on each row's lowest loss (reach the target at
+    some step), mix[1] / K on every step (be near it all the way), mix[2] on the last (the paper's t+T)."""
+    nearest = torch.zeros_like(losses).scatter_(1, torch.argmin(losses, 1, keepdim=True), 1.0)
+    last = torch.zeros_like(losses)
+    last[:, -1] = 1.0
+    return mix[0] * nearest + mix[1] / losses.shape[1] + mix[2] * last
+
+
+def combined_losses(images: torch.Tensor, target: torch.Tensor, mix: torch.Tensor
+                    ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """images (B, K, S, S), target (S, S), mix (3,) -> each candidate's loss (B,) and its step weights (B, K)
+    (constants of the gradient: piecewise, the lowest step fixed)."""
+    losses = step_losses(images, target)
+    weights = step_weights(losses.detach(), mix)
+    return (weights * losses).sum(1), weights
 
 
 def normalised_step(tau: torch.Tensor, gradient: torch.Tensor, gamma: torch.Tensor, low: torch.Tensor,
@@ -66,6 +88,7 @@ class PlanningNet(torch.nn.Module):
         self.image_size = int(net.image_size)
         self.feature_size = int(net.feature_size)
         self.bottleneck_side = int(net.bottleneck_side)
+        self.predicted_steps = int(net.predicted_steps)
         with torch.no_grad():
             self.image_mean = net.image_mean.detach().clone().view(1, -1, 1, 1)
             self.image_std = net.image_std.detach().clone().view(1, -1, 1, 1)
@@ -108,10 +131,15 @@ class PlanningNet(torch.nn.Module):
     @torch.jit.export
     def decode(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> torch.Tensor:
         """features (B|1, F), joint (B|1, M, 3) raw SI, torques (B, T, M) Nm -> image (B, S, S) in [0, 1]."""
+        return self._activations(features, joint, torques)[-1][:, -1]
+
+    @torch.jit.export
+    def decode_steps(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> torch.Tensor:
+        """As ``decode``, every predicted step: -> images (B, K, S, S) in [0, 1]."""
         return self._activations(features, joint, torques)[-1]
 
     def _activations(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor) -> List[torch.Tensor]:
-        """Every layer's output after its ReLU (the masks of the adjoint pass); the last is the image (B, S, S)."""
+        """Every layer's output after its ReLU (the masks of the adjoint pass); the last is the images (B, K, S, S)."""
         batch = torques.shape[0]
         joint = (torch.cat([wrap_angle(joint[:, :, :1]), joint[:, :, 1:]], dim=2) - self.joint_mean) / self.joint_std
         x = torch.cat([features.expand(batch, -1), joint.flatten(1).expand(batch, -1),
@@ -126,17 +154,18 @@ class PlanningNet(torch.nn.Module):
             x = torch.relu(F.conv_transpose2d(x, weight, bias, stride=2, padding=1, output_padding=1))
             out.append(x)
         x = torch.sigmoid(F.conv_transpose2d(x, self.output_weight, self.output_bias, stride=2, padding=1,
-                                             output_padding=1)).squeeze(1)
+                                             output_padding=1))
         out.append(x)
         return out
 
-    def _torque_gradient(self, out: List[torch.Tensor], target: torch.Tensor) -> torch.Tensor:
-        """The adjoint pass: ``out`` the activations of B candidates -> (B, T, M), the gradient of each
-        candidate's loss by its own torque sequence. Each transposed convolution's adjoint is the convolution
-        with the same weight; a ReLU passes the gradient where its output is > 0 (as autograd does)."""
+    def _torque_gradient(self, out: List[torch.Tensor], target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """The adjoint pass: ``out`` the activations of B candidates, ``weights`` (B, K) their step weights ->
+        (B, T, M), the gradient of each candidate's loss by its own torque sequence. Each transposed
+        convolution's adjoint is the convolution with the same weight; a ReLU passes the gradient where its
+        output is > 0 (as autograd does)."""
         predicted = out[-1]
         g = (predicted - target) * (2.0 / float(target.numel())) * predicted * (1.0 - predicted)
-        g = F.conv2d(g.unsqueeze(1), self.output_weight, stride=2, padding=1)
+        g = F.conv2d(g * weights[:, :, None, None], self.output_weight, stride=2, padding=1)
         for k in range(len(self.deconv_weight) - 1, -1, -1):
             g = F.conv2d(g * (out[len(self.fc_weight) + 1 + k] > 0), self.deconv_weight[k], stride=2, padding=1)
         g = torch.mm((g * (out[len(self.fc_weight)] > 0)).flatten(1), self.dense_weight.t())
@@ -147,24 +176,25 @@ class PlanningNet(torch.nn.Module):
 
     @torch.jit.export
     def score(self, features: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor,
-              target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]:
-        """The N candidates' predictions and losses, the best one's index and its torque gradient (1, T, M)."""
+              target: torch.Tensor, mix: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]:
+        """The N candidates' predictions at t+T and losses, the best one's index and its torque gradient
+        (1, T, M)."""
         out = self._activations(features, joint, torques)
-        losses = image_losses(out[-1], target)
+        losses, weights = combined_losses(out[-1], target, mix)
         best = int(torch.argmin(losses))
-        gradient = self._torque_gradient([a[best:best + 1] for a in out], target)
-        return out[-1], losses, best, gradient
+        gradient = self._torque_gradient([a[best:best + 1] for a in out], target, weights[best:best + 1])
+        return out[-1][:, -1], losses, best, gradient
 
     @torch.jit.export
     def plan_step(self, image: torch.Tensor, joint: torch.Tensor, torques: torch.Tensor, target: torch.Tensor,
-                  gamma: torch.Tensor, low: torch.Tensor, high: torch.Tensor
+                  mix: torch.Tensor, gamma: torch.Tensor, low: torch.Tensor, high: torch.Tensor
                   ) -> Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One planning step (module docstring): score the candidates, step the best one, decode it again."""
         features = self.encode(image)
-        predicted, losses, best, gradient = self.score(features, joint, torques, target)
+        predicted, losses, best, gradient = self.score(features, joint, torques, target, mix)
         optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
-        after = self.decode(features, joint, optimised)
-        return predicted, losses, best, optimised, after, image_losses(after, target)
+        after = self.decode_steps(features, joint, optimised)
+        return predicted, losses, best, optimised, after[:, -1], combined_losses(after, target, mix)[0]
 
 
 def planning_net(net) -> torch.jit.ScriptModule:
@@ -179,14 +209,15 @@ def planning_net(net) -> torch.jit.ScriptModule:
     from model.net import DynamicsNet, NetSpec
 
     try:
-        spec = NetSpec(int(net.channels), int(net.num_actuators), int(net.horizon), int(net.image_size))
+        spec = NetSpec(int(net.channels), int(net.num_actuators), int(net.horizon), int(net.image_size),
+                       int(getattr(net, "predicted_steps", 1)))  # 1: exported before it existed
         eager = DynamicsNet(spec)
         eager.load_state_dict(copy.deepcopy(net.state_dict()))
     except (AttributeError, RuntimeError, ValueError) as error:
         raise PlanningNetError(f"not a DynamicsNet, cannot prepare it for planning: {error}") from None
     with quiet_torchscript():
         frozen = torch.jit.freeze(torch.jit.script(PlanningNet(eager.eval()).eval()),
-                                  preserved_attrs=["encode", "decode", "score", "plan_step"])
+                                  preserved_attrs=["encode", "decode", "decode_steps", "score", "plan_step"])
     _check_agreement(net, frozen, spec)
     return frozen
 
@@ -195,36 +226,45 @@ def planning_net(net) -> torch.jit.ScriptModule:
 Score = Callable[..., Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]]
 
 
-def _autograd_score(net, features, joint, torques, target):
+def decoder_of_steps(net) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """``net.decode_steps`` where ``net`` has it, else ``net.decode`` as one step (B, 1, S, S)."""
+    if callable(getattr(net, "decode_steps", None)):
+        return net.decode_steps
+    return lambda features, joint, torques: net.decode(features, joint, torques)[:, None]
+
+
+def _autograd_score(decode_steps, features, joint, torques, target, mix):
     with torch.no_grad():
-        predicted = net.decode(features, joint, torques)
-        losses = image_losses(predicted, target)
+        predicted = decode_steps(features, joint, torques)
+        losses = combined_losses(predicted, target, mix)[0]
     best = int(torch.argmin(losses))
     tau = torques[best:best + 1].detach().clone().requires_grad_(True)
     with torch.enable_grad():
-        (gradient,) = torch.autograd.grad(image_losses(net.decode(features, joint, tau), target).sum(), tau)
-    return predicted, losses, best, gradient
+        loss = combined_losses(decode_steps(features, joint, tau), target, mix)[0].sum()
+        (gradient,) = torch.autograd.grad(loss, tau)
+    return predicted[:, -1], losses, best, gradient
 
 
 def scorer(net) -> Score:
     """``net.score`` where ``net`` has it (a PlanningNet), else the same contract computed by autograd
-    through ``net.decode`` (the second forward of the best candidate included)."""
+    through ``net.decode_steps`` or ``net.decode`` (the second forward of the best candidate included)."""
     if callable(getattr(net, "score", None)):
         return net.score
-    return lambda *args: _autograd_score(net, *args)
+    decode_steps = decoder_of_steps(net)
+    return lambda *args: _autograd_score(decode_steps, *args)
 
 
 PlanStep = Callable[..., Tuple[torch.Tensor, torch.Tensor, int, torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
-def _step_by_parts(net, score: Score, image, joint, torques, target, gamma, low, high):
+def _step_by_parts(net, score: Score, image, joint, torques, target, mix, gamma, low, high):
     with torch.no_grad():
         features = net.encode(image)
-    predicted, losses, best, gradient = score(features, joint, torques, target)
+    predicted, losses, best, gradient = score(features, joint, torques, target, mix)
     with torch.no_grad():
         optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
-        after = net.decode(features, joint, optimised)
-    return predicted, losses, best, optimised, after, image_losses(after, target)
+        after = decoder_of_steps(net)(features, joint, optimised)
+    return predicted, losses, best, optimised, after[:, -1], combined_losses(after, target, mix)[0]
 
 
 def stepper(net) -> PlanStep:
@@ -244,16 +284,17 @@ def _check_agreement(reference, candidate, spec) -> None:
     joint[..., 0] *= 20.0  # positions many turns out: a net must wrap them as model.net does (a freely spinning arm)
     torques = torch.rand(b, t, m, generator=generator) * 2 - 1
     target = torch.rand(s, s, generator=generator)
+    mix = torch.tensor([0.25, 0.5, 0.25])  # every kind of step weight at once
     results = []
     for module in (reference, candidate):
         score = scorer(module)
         with torch.no_grad():
             features = module.encode(image)
-        predicted, losses, best, gradient = score(features, joint, torques, target)
+        predicted, losses, best, gradient = score(features, joint, torques, target, mix)
         # each candidate alone is the best of its batch: the adjoint pass is checked for every sequence
-        each = torch.cat([score(features, joint, torques[i:i + 1], target)[3] for i in range(b)])
+        each = torch.cat([score(features, joint, torques[i:i + 1], target, mix)[3] for i in range(b)])
         limit = torch.ones(m)
-        step = stepper(module)(image, joint, torques, target, 0.25 * limit, -limit, limit)
+        step = stepper(module)(image, joint, torques, target, mix, 0.25 * limit, -limit, limit)
         results.append((best, features, predicted, losses, gradient, each, step[3], step[5]))
     (best_reference, *reference_values), (best_candidate, *candidate_values) = results
     hint = "(a model exported by an older dnctl, which did not wrap joint positions? train it again)"

@@ -2,7 +2,8 @@
 
 One sample is a frame t of a recording: input image (binary, flow x, flow y, (depth)) and joint state
 (position, velocity, torque) at t, the applied command (the dataset's ``command``) at t .. t+T-1, and the
-loss target ``blurred_target(binary[t+T], beta)``. Frames t .. t+T must lie in one gapless run of the
+loss target ``blurred_target(binary[t+T], beta)`` (with ``predicted_steps`` K > 1, the mean of the losses at
+each of the net's steps, model/net.py). Frames t .. t+T must lie in one gapless run of the
 recording (``Dataset.segments()``), so no sample spans a dropped frame.
 
 Validation is held out by time: every run is cut into chunks of ``validation_chunk_s`` seconds and whole
@@ -43,7 +44,7 @@ from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig, perception_differences
 from model.dataset import non_finite
 from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord, replace_refusal
-from model.net import DynamicsNet, NetSpec, Normalisation, image_losses, wrap_angle
+from model.net import DynamicsNet, NetSpec, Normalisation, step_losses, wrap_angle
 from model.perception import blurred_target
 
 CHECKPOINT_FORMAT = "dnctl-train-checkpoint-1"
@@ -65,12 +66,14 @@ class TrainingError(DnctlError, ValueError):
 @dataclass(frozen=True)
 class Batch:
     """Tensors of B samples. image (B, C, S, S), joint (B, M, 3), torques (B, T, M) Nm, target (B, S, S)
-    blurred target at t+T, current (B, S, S) and future (B, S, S) binary images at t and t+T."""
+    blurred target at t+T, step_targets (B, K, S, S) those at the net's K predicted steps (the last is
+    ``target``), current (B, S, S) and future (B, S, S) binary images at t and t+T."""
 
     image: torch.Tensor
     joint: torch.Tensor
     torques: torch.Tensor
     target: torch.Tensor
+    step_targets: torch.Tensor
     current: torch.Tensor
     future: torch.Tensor
 
@@ -167,7 +170,7 @@ def _check_overlap(datasets, paths, horizon: int) -> None:
 
 
 # The TrainConfig fields TrainingData is made with: a config given to train() must agree with the data's in these.
-DATA_FIELDS = ("horizon", "beta", "validation_fraction", "validation_chunk_s")
+DATA_FIELDS = ("horizon", "predicted_steps", "beta", "validation_fraction", "validation_chunk_s")
 
 
 class TrainingData:
@@ -344,7 +347,8 @@ class TrainingData:
     @property
     def spec(self) -> NetSpec:
         channels = 3 if self.depth is None else 4
-        return NetSpec(channels, self.command.shape[1], self.horizon, self.binary.shape[1])
+        return NetSpec(channels, self.command.shape[1], self.horizon, self.binary.shape[1],
+                       self.config.predicted_steps)
 
     def normalisation(self) -> Normalisation:
         """Input statistics over the training samples' frames (the torque sequence is scaled by tau_max)."""
@@ -374,10 +378,12 @@ class TrainingData:
         if self.depth is not None:
             parts.append(self.depth[frames, None].astype(np.float32))
         sequence = self.command[frames[:, None] + np.arange(self.horizon)]
+        steps = frames[:, None] + np.asarray(self.spec.steps)
         return Batch(image=torch.from_numpy(np.concatenate(parts, axis=1)),
                      joint=torch.from_numpy(self.joint[frames]),
                      torques=torch.from_numpy(np.ascontiguousarray(sequence)),
                      target=torch.from_numpy(self.blurred[future].astype(np.float32)),
+                     step_targets=torch.from_numpy(self.blurred[steps].astype(np.float32)),
                      current=torch.from_numpy(self.binary[frames].astype(np.float32)),
                      future=torch.from_numpy(self.binary[future].astype(np.float32)))
 
@@ -431,14 +437,21 @@ class TrainResult:
     compiled: Any = field(default=None, repr=False)  # scripted before training, for export_model(compiled=...)
 
 
+def sample_losses(net: DynamicsNet, batch: Batch) -> torch.Tensor:
+    """(B,) the training loss of each sample: the MSE against the blurred target, the mean over the net's
+    predicted steps (one, t+T, for the paper's net)."""
+    predicted = net.decode_steps(net.encode(batch.image), batch.joint, batch.torques)
+    return step_losses(predicted, batch.step_targets).mean(dim=1)
+
+
 def validation_loss(net: DynamicsNet, data: TrainingData, frames: np.ndarray, batch_size: int = 256) -> float:
-    """Mean MSE against the blurred target over ``frames`` (net put in eval mode)."""
+    """Mean training loss (``sample_losses``) over ``frames`` (net put in eval mode)."""
     net.eval()
     total, count = 0.0, 0
     with torch.no_grad():
         for start in range(0, len(frames), batch_size):
             batch = data.batch(frames[start:start + batch_size])
-            loss = image_losses(net(batch.image, batch.joint, batch.torques), batch.target)
+            loss = sample_losses(net, batch)
             total += float(loss.sum())
             count += len(loss)
     return total / max(count, 1)
@@ -450,6 +463,8 @@ RUN_BOUNDS = ("epochs", "max_minutes", "patience", "threads")
 
 def _fingerprint(config: TrainConfig, data: TrainingData) -> dict:
     settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in RUN_BOUNDS}
+    if settings["predicted_steps"] == 1:  # as in checkpoints from before it existed: they resume
+        del settings["predicted_steps"]
     return {"config": settings, "datasets": [i.sha256 for i in data.identities]}
 
 
@@ -471,7 +486,7 @@ def _train_epoch(net: DynamicsNet, optimiser, data: TrainingData, config: TrainC
     for number in range(batches):
         batch = data.batch(order[number * config.batch_size:(number + 1) * config.batch_size])
         optimiser.zero_grad(set_to_none=True)
-        loss = image_losses(net(batch.image, batch.joint, batch.torques), batch.target).mean()
+        loss = sample_losses(net, batch).mean()
         loss.backward()
         optimiser.step()
         total += float(loss.detach())

@@ -15,7 +15,8 @@ def _inputs(n=6, t=4, m=1, seed=0):
     torques = torch.rand(n, t, m, generator=generator) * 0.4 - 0.2
     target = torch.rand(S, S, generator=generator)
     limit = torch.full((m,), 0.2)
-    return image, torch.zeros(1, m, 3), torques, target, 0.25 * limit, -limit, limit
+    last = torch.tensor([0.0, 0.0, 1.0])  # the planner's step weights; its one-step nets ignore them
+    return image, torch.zeros(1, m, 3), torques, target, last, 0.25 * limit, -limit, limit
 
 
 def test_with_only_the_horizons_own_model_it_is_the_papers_step():

@@ -259,10 +259,10 @@ def test_bad_targets_and_images_are_refused_and_change_nothing():
     assert planner.plan(IMAGE, joint(1)).sequence.shape == (10, 1)
 
 
-def _net_with_batch_norm_statistics(m: int, horizon: int):
+def _net_with_batch_norm_statistics(m: int, horizon: int, predicted_steps: int = 1):
     from model.net import DynamicsNet, NetSpec
     torch.manual_seed(0)
-    net = DynamicsNet(NetSpec(3, m, horizon)).eval()
+    net = DynamicsNet(NetSpec(3, m, horizon, predicted_steps=predicted_steps)).eval()
     for module in net.modules():  # non-trivial batch-norm statistics, so folding is really exercised
         if isinstance(module, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
             module.running_mean.uniform_(-0.5, 0.5)
@@ -307,14 +307,51 @@ def test_the_explicit_backward_pass_gives_autograds_torque_gradients(m):
     assert scale > 0
     for score in (scorer(copy), scorer(net)):
         with torch.no_grad():
-            predicted, got_losses, best, gradient = score(features, joint_state, torques, target)
+            predicted, got_losses, best, gradient = score(features, joint_state, torques, target, LAST)
             # each candidate alone is the best of its batch: the adjoint pass checked for every sequence
-            alone = [score(features, joint_state, torques[i:i + 1], target)[3][0] for i in range(6)]
+            alone = [score(features, joint_state, torques[i:i + 1], target, LAST)[3][0] for i in range(6)]
         assert best == int(torch.argmin(losses))
         torch.testing.assert_close(got_losses, losses.detach(), rtol=1e-4, atol=1e-7)
         torch.testing.assert_close(gradient[0], expected[best], rtol=1e-3, atol=1e-4 * scale)
         torch.testing.assert_close(torch.stack(alone), expected, rtol=1e-3, atol=1e-4 * scale)
         assert predicted.shape == (6, S, S)
+
+
+LAST = torch.tensor([0.0, 0.0, 1.0])  # step weights: the loss at t+T alone (model.planner.STEP_SCORES_MIX)
+
+
+@pytest.mark.parametrize("score_steps", ["blend", "nearest", "mean", "last"])
+def test_a_net_predicting_several_steps_is_scored_by_its_step_losses_and_their_exact_gradient(score_steps):
+    from model.planner import STEP_SCORES_MIX
+    from model.planning_net import planning_net, scorer
+    net = _net_with_batch_norm_statistics(2, 6, predicted_steps=3)
+    copy = planning_net(net)
+    mix = torch.tensor(STEP_SCORES_MIX[score_steps])
+    generator = torch.Generator().manual_seed(4)
+    features = net.encode(torch.rand(1, 3, S, S, generator=generator)).detach()
+    joint_state = torch.randn(1, 2, 3, generator=generator)
+    torques = (torch.rand(6, 6, 2, generator=generator) * 2 - 1) * 0.2
+    target = torch.rand(S, S, generator=generator)
+    # the reference, written out: per candidate the loss at each of the 3 steps, weighted
+    tau = torques.clone().requires_grad_(True)
+    each = (net.decode_steps(features, joint_state, tau) - target).square().mean(dim=(2, 3))  # (6, 3)
+    nearest = torch.nn.functional.one_hot(each.detach().argmin(1), 3).float()
+    weights = mix[0] * nearest + mix[1] / 3 + mix[2] * torch.tensor([0.0, 0.0, 1.0])
+    losses = (weights * each).sum(1)
+    (expected,) = torch.autograd.grad(losses.sum(), tau)
+    scale = float(expected.abs().max())
+    for score in (scorer(copy), scorer(net)):
+        with torch.no_grad():
+            predicted, got_losses, best, gradient = score(features, joint_state, torques, target, mix)
+            alone = torch.stack([score(features, joint_state, torques[i:i + 1], target, mix)[3][0]
+                                 for i in range(6)])
+        assert best == int(torch.argmin(losses))
+        torch.testing.assert_close(got_losses, losses.detach(), rtol=1e-4, atol=1e-7)
+        torch.testing.assert_close(alone, expected, rtol=1e-3, atol=1e-4 * scale)
+        torch.testing.assert_close(predicted, net.decode(features, joint_state, torques).detach(), rtol=1e-4,
+                                   atol=1e-5)
+    if score_steps != "last":  # the earlier steps decide: another loss than t+T's alone
+        assert not torch.allclose(losses, each[:, -1])
 
 
 def test_planning_copy_refuses_what_is_not_a_dynamics_net():

@@ -19,8 +19,15 @@ TRAIN_FLAGS = (("horizon", argtypes.horizon, "frames ahead T, 1..120; the paper:
                ("threads", positive_int, "torch threads"),
                ("max_minutes", argtypes.positive_float, "training time budget, minutes"),
                ("validation_fraction", argtypes.fraction, "share held out, in (0, 1)"),
-               ("validation_chunk_s", argtypes.positive_float, "length of held-out chunks, s"))
+               ("validation_chunk_s", argtypes.positive_float, "length of held-out chunks, s"),
+               ("predicted_steps", positive_int, "images predicted on the way to t+T, 1..T (the last at t+T); "
+                                                 "the paper: 1"))
 FLAG_ALIASES = {"horizon": ("-T",)}
+
+
+def _steps_shown(steps) -> str:
+    """', predicting t+5, t+10, t+15' for a net of several steps; '' for the paper's one."""
+    return ", predicting " + ", ".join(f"t+{k}" for k in steps) if len(steps) > 1 else ""
 
 
 def register(subparsers, common) -> None:
@@ -152,7 +159,8 @@ def run_train(args) -> int:
     print(f"{len(data.binary)} frames from {len(datasets)} recording(s) ({data.facts.scene or 'hardware'}): "
           f"{len(data.train_index)} training, {len(data.validation_index)} selection and "
           f"{len(data.test_index)} test samples; M = {spec.num_actuators}, C = {spec.channels}, "
-          f"T = {spec.horizon}, tau_max = {data.facts.tau_max} Nm (prepared in {time.monotonic() - started:.1f} s)",
+          f"T = {spec.horizon}{_steps_shown(spec.steps)}, tau_max = {data.facts.tau_max} Nm "
+          f"(prepared in {time.monotonic() - started:.1f} s)",
           flush=True)
     began = time.time()
     try:
@@ -196,6 +204,7 @@ def run_train(args) -> int:
 
 def run_info(args) -> int:
     from model.loading import chamfer_gain, describe_set, read_identity
+    from model.net import predicted_steps
 
     metadata, weights = read_identity(args.path)  # one load for both
     if args.json:
@@ -204,7 +213,8 @@ def run_info(args) -> int:
         return 0
     lines = [f"model       {args.path}",
              f"horizon     T = {metadata.horizon} frames at {metadata.rate_hz:g} Hz "
-             f"({metadata.horizon / metadata.rate_hz:.2f} s ahead)",
+             f"({metadata.horizon / metadata.rate_hz:.2f} s ahead)"
+             + _steps_shown(predicted_steps(metadata.horizon, metadata.predicted_steps)),
              f"actuators   M = {metadata.num_actuators}, tau_max = {list(metadata.tau_max)} Nm",
              f"input       {metadata.channels} channels ({'with' if metadata.use_depth else 'no'} depth), "
              f"{metadata.image_size}x{metadata.image_size}, {metadata.feature_size} features",
