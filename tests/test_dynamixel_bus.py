@@ -181,6 +181,27 @@ def test_every_reply_answers_its_own_instruction_on_a_reconnect(emulator):
         assert {item for _, item, _ in seen} >= {ct.OPERATING_MODE, ct.CURRENT_LIMIT, ct.SHUTDOWN}
 
 
+def test_a_setting_that_does_not_take_is_refused_at_connect(emulator):
+    # Operating Mode written and confirmed, yet still position control when read back: the bus must not
+    # go on to drive currents into a motor that is not in current control.
+    sdk = dxl_sdk.import_sdk()
+    port = sdk.PortHandler(emulator.port)
+    assert port.openPort() and port.setBaudRate(1_000_000)
+    try:
+        packet = sdk.PacketHandler(2.0)
+        packet.write1ByteTxRx(port, 2, ct.TORQUE_ENABLE.address, 0)
+        packet.write1ByteTxRx(port, 2, ct.OPERATING_MODE.address, 3)  # position control
+    finally:
+        port.closePort()
+    bus = make_bus(emulator)
+    write = bus._write_item
+    bus._write_item = lambda motor_id, item, value: None if item is ct.OPERATING_MODE else write(motor_id, item, value)
+    with pytest.raises(DeviceConnectionError, match=r"motor \d: Operating Mode reads 3 after writing 0"):
+        bus.connect()
+    with make_bus(emulator):  # a write that takes: set up as before
+        assert emulator.snapshot(2).operating_mode == ct.OPERATING_MODE_CURRENT
+
+
 @pytest.mark.parametrize("level", [0, 1])
 def test_a_motor_left_at_a_low_status_return_level_is_set_up(emulator, level):
     # Status Return Level is RAM: another tool can leave it at 0 (a motor then answers pings only) or 1 (no

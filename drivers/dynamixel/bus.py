@@ -691,9 +691,16 @@ class DynamixelMotorBus(MotorBus):
         self._check(motor_id, f"write {item.name} = {value}", result, error)
 
     def _ensure_item(self, motor_id: int, item: ct.Item, value: int) -> None:
+        """``item`` = ``value``, written only where it differs, and read back: a confirmed write that did not
+        take (another tool writing meanwhile, a firmware that clamps the value) is a DeviceConnectionError."""
         old = self._read_item(motor_id, item)
         if old != value:
             self._write_item(motor_id, item, value)
+            now = self._read_item(motor_id, item)
+            if now != value:
+                raise DeviceConnectionError(f"motor {motor_id}: {item.name} reads {now} after writing {value} "
+                                            f"(it was {old}): the setting did not take; check the motor with "
+                                            "Dynamixel Wizard")
             change = f"motor {motor_id} {item.name} {old} -> {value}"
             self._settings_changed.append(change)
             log.info("motors: set %s%s", change, " (EEPROM)" if item.eeprom else "")
