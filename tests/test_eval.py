@@ -191,7 +191,9 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     # th10 is No Optimization's 10th percentile, so its own Rate(th10) is 0.10 up to one frame's share
     assert entry["th10"] == pytest.approx(np.percentile(reference, 10))
     assert entry["no_optimization"]["rate_th10"] == pytest.approx(0.1, abs=1 / reference.size + 1e-9)
-    assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks", "models", "machine"]
+    assert list(summary) == ["options", "frames_per_episode", "scenes", "perception", "checks", "models", "machine",
+                             "planner"]
+    assert summary["planner"]["score_steps"] == "blend" and summary["planner"]["candidates"] == 10
     # what made the numbers: the model run (its weights' digest, the recording it learnt from) and the machine
     (model,) = summary["models"]
     assert model["file"] == "rod_T5.pt" and model["datasets"] == ["0" * 64]
@@ -217,6 +219,8 @@ def test_a_tiny_evaluation_writes_figures_summary_and_table(models, tmp_path, ca
     printed = capsys.readouterr().out
     assert "| rod | A1 | 5 | Mixed |" in printed and "No Optimization" in printed
     assert f"- rod_T5.pt: weights {model['weights_sha256'][:12]}, trained on 000000000000" in printed
+    assert model["steps"] == [5]  # the paper's one-step net
+    assert "- planner: candidates 10, constant_candidates 3, alpha 0.25" in printed
 
 
 def _setting(rate_th10: float, above: bool) -> SettingSummary:

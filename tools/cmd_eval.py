@@ -110,7 +110,7 @@ def evaluate(base, options: EvalOptions, show_progress: bool = True) -> EvalSumm
                           checks=checks(scenes),
                           models=tuple(model_provenance(model_path(models, scene, horizon))
                                        for scene in options.scenes for horizon in options.horizons),
-                          machine=this_machine())
+                          machine=this_machine(), planner=base.planner)
     np.savez_compressed(out / "chamfers.npz", **{  # every frame's chamfer, (episodes, frames) per setting
         "_".join(str(part) for part in dataclasses.astuple(setting)): np.stack(result.chamfer)
         for setting, result in results.items()})

@@ -16,7 +16,8 @@ class ModelProvenance:
     the same trained weights give the same digest in any file). datasets: content hashes (sha256)
     of the recordings it was trained on, from its metadata. epochs: trained; best_epoch: the one kept;
     torch: the version it was trained with (all three None for a model without a training record).
-    held_out_chamfer_px: its held-out prediction error (None for a model that was not evaluated)."""
+    held_out_chamfer_px: its held-out prediction error (None for a model that was not evaluated).
+    steps: the frame offsets of the images it predicts (model/net.py; (T,) for the paper's one-step net)."""
 
     file: str
     weights_sha256: str
@@ -25,6 +26,7 @@ class ModelProvenance:
     best_epoch: Optional[int]
     held_out_chamfer_px: Optional[float]
     torch: Optional[str]
+    steps: tuple[int, ...] = ()
 
     def describe(self) -> str:
         data = ", ".join(d[:12] for d in self.datasets) or "unknown recordings"
@@ -32,7 +34,8 @@ class ModelProvenance:
                     f"{self.epochs} epochs (kept {self.best_epoch}), torch {self.torch}")
         error = ("not evaluated" if self.held_out_chamfer_px is None else
                  f"held-out chamfer {self.held_out_chamfer_px:.1f} px")
-        return f"{self.file}: weights {self.weights_sha256[:12]}, trained on {data}, {training}, {error}"
+        predicts = (", predicting " + ", ".join(f"t+{k}" for k in self.steps)) if len(self.steps) > 1 else ""
+        return f"{self.file}: weights {self.weights_sha256[:12]}{predicts}, trained on {data}, {training}, {error}"
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,7 @@ class Machine:
 def model_provenance(path: Path) -> ModelProvenance:
     """The provenance of the model file at ``path``."""
     from model.loading import read_identity
+    from model.net import predicted_steps
 
     metadata, weights = read_identity(path)  # one load for both
     training, metrics = metadata.training, metadata.metrics
@@ -59,7 +63,8 @@ def model_provenance(path: Path) -> ModelProvenance:
                            epochs=None if training is None else int(training.epochs),
                            best_epoch=None if training is None else int(training.best_epoch),
                            held_out_chamfer_px=None if metrics is None else float(metrics.chamfer),
-                           torch=None if training is None else str(training.torch_version))
+                           torch=None if training is None else str(training.torch_version),
+                           steps=predicted_steps(metadata.horizon, metadata.predicted_steps))
 
 
 def cpu_model() -> str:

@@ -115,7 +115,8 @@ class EvalSummary:
     frames_per_episode: CONTROL cycles per episode. scenes: scene -> target name -> TargetSummary.
     perception: the settings each scene ran with (its models'). models: each model's provenance, by scene
     and horizon. machine: where it ran. (Other weights give other figures, and `make eval`'s recipe gave
-    other weights on another machine: docs/method.md.)
+    other weights on another machine: docs/method.md.) planner: the [planner] settings every setting ran
+    with, its method replaced by the setting's (model.config.PlannerConfig; None in older summaries).
     """
 
     options: "EvalOptions"
@@ -125,6 +126,7 @@ class EvalSummary:
     checks: tuple[Check, ...]
     models: tuple["ModelProvenance", ...] = ()
     machine: Optional["Machine"] = None
+    planner: Optional[object] = None
 
 
 def checks(scenes: Mapping[str, Mapping[str, TargetSummary]]) -> tuple[Check, ...]:
@@ -174,6 +176,9 @@ def table(summary: EvalSummary) -> str:
     if summary.models or summary.machine:  # what made these numbers: other weights give other ones
         lines += ["", "Made with:"]
         lines += [f"- {model.describe()}" for model in summary.models]
+        if summary.planner is not None:
+            settings = {k: v for k, v in vars(summary.planner).items() if k != "method"}
+            lines.append("- planner: " + ", ".join(f"{k} {v}" for k, v in settings.items()))
         if summary.machine is not None:
             lines.append(f"- machine: {summary.machine.describe()}")
     return "\n".join(lines) + "\n"
