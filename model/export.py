@@ -118,9 +118,9 @@ def _verify(net: DynamicsNet, path: str) -> None:
     image = torch.rand(4, c, s, s, generator=generator)
     joint = torch.randn(4, m, 3, generator=generator)
     torques = (torch.rand(4, t, m, generator=generator) * 2 - 1) * eager.torque_scale
-    with torch.no_grad():
-        expected = eager(image, joint, torques)
-        actual = loaded(image, joint, torques)
+    with torch.no_grad():  # every predicted step (the last is forward's image at t+T)
+        expected = eager.decode_steps(eager.encode(image), joint, torques)
+        actual = loaded.decode_steps(loaded.encode(image), joint, torques)
     if not torch.allclose(expected, actual, atol=1e-5):
         raise ValueError(f"the exported model disagrees with the eager one by "
                          f"{float((expected - actual).abs().max()):.3g}")

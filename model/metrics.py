@@ -1,7 +1,8 @@
 """Held-out figures of a trained Dynamics-Net, beside two baselines.
 
 For each held-out sample t (frames t .. t+T of one held-out chunk, see model/train.py):
-- loss: MSE of the prediction against the blurred target of binary[t+T] (the training loss);
+- loss: MSE of the prediction against the blurred target of binary[t+T] (the training loss; for a net that
+  predicts K steps on the way, the mean over them, as in training; everything else is of the image at t+T);
 - chamfer: model.perception.chamfer between the prediction thresholded at ``threshold`` and binary[t+T]. The
   prediction is blurred like its target (a pixel next to the object is 1 - tanh(0.5) = 0.54 in the target)
   and less sure where the future is uncertain, so the threshold is calibrated: the level in 0.2 .. 0.8 with
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 
 from model.loading import ValidationMetrics, chamfer_gain
-from model.net import image_losses
+from model.net import step_losses
 from model.perception import chamfer
 
 
@@ -118,8 +119,9 @@ def held_out_figures(net, data, frames: np.ndarray, threshold: float = 0.5, batc
     with torch.no_grad():
         for start in range(0, len(frames), batch_size):
             batch = data.batch(frames[start:start + batch_size])
-            predicted = net(batch.image, batch.joint, batch.torques)
-            losses.append(image_losses(predicted, batch.target).numpy())
+            steps = net.decode_steps(net.encode(batch.image), batch.joint, batch.torques)
+            losses.append(step_losses(steps, batch.step_targets).mean(dim=1).numpy())
+            predicted = steps[:, -1]
             masks = (predicted > threshold).numpy()
             for mask, current, future in zip(masks, batch.current.numpy(), batch.future.numpy()):
                 predicted_chamfer.append(chamfer(mask, future))

@@ -6,7 +6,8 @@ One call of ``Planner.plan`` is one control cycle:
 2. N initial torque sequences come from the configured initialiser (Random, Constant, Shift or Mixed);
 3. all N go through ``net.decode`` in one batch; the loss of each is the training loss, the MSE between the
    predicted image and the blurred target ``1 - tanh(beta * DT(target))`` (for a net that predicts several
-   steps on the way to t+T, its step losses combined as ``config.score_steps`` says, STEP_SCORES_MIX);
+   steps on the way to t+T, ``decode_steps``: its step losses combined as ``config.score_steps`` says,
+   STEP_SCORES_MIX);
 4. the best one takes one normalised gradient step ``tau - gamma * g / |g|`` (gamma = step * tau_max per
    actuator), clipped to ``[-tau_max, tau_max]``, and is forwarded again;
 5. the first torque of the optimised sequence is sent if its loss is lower, else that of the initial one;
@@ -17,8 +18,9 @@ anytime refinement of all candidates over the rest of a cycle budget was built a
 single step, docs/method.md, and was removed.)
 
 The net is any object with ``encode(image (B, C, S, S)) -> (B, F)`` and
-``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)`` (the eager DynamicsNet or its
-TorchScript export); steps 1 and 3-4 then run one call each, the gradient by autograd. The daemon plans
+``decode(features (B, F), joint (B, M, 3), torques (B, T, M)) -> (B, S, S)``, and optionally ``decode_steps``
+-> (B, K, S, S) (the eager DynamicsNet or its TorchScript export); steps 1 and 3-4 then run one call each,
+the gradient by autograd. The daemon plans
 with the net's planning copy (model.planning_net), whose ``plan_step`` does steps 1 and 3-4 in one call,
 with an explicit backward pass; which of the two is used is fixed when the planner is built (``stepper``).
 The candidate, joint and last-sequence buffers are allocated in the constructor (the target in
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -177,14 +179,21 @@ COMPOSITIONS: dict[str, Callable[[PlannerConfig], tuple[tuple[str, int], ...]]] 
     "shift": lambda c: (("shift", c.candidates),),
     "mixed": lambda c: (("constant", c.constant_candidates), ("shift", c.candidates - c.constant_candidates)),
 }
-# How a candidate's step losses (a net predicting K steps, model/net.py) make its loss, as the weights
-# (lowest step, every step / K, last step) of model.planning_net.step_weights. Each sums to 1, so with the
-# paper's one-step net every one of them is the loss at t+T.
-STEP_SCORES_MIX: dict[str, tuple[float, float, float]] = {
-    "blend": (0.5, 0.5, 0.0),  # reach the target at some step and stay near it: docs/method.md
-    "nearest": (1.0, 0.0, 0.0),
-    "mean": (0.0, 1.0, 0.0),
-    "last": (0.0, 0.0, 1.0),
+class StepMix(NamedTuple):
+    """How a candidate's step losses (a net predicting K steps, model/net.py) make its loss: the weights of
+    model.planning_net.step_weights. They sum to 1, so with the paper's one-step net every mix is the loss at
+    t+T."""
+
+    nearest: float  # on the lowest step loss: reach the target at some step
+    mean: float     # spread over every step: be near it all the way
+    last: float     # on t+T, the paper's loss
+
+
+STEP_SCORES_MIX: dict[str, StepMix] = {
+    "blend": StepMix(nearest=0.5, mean=0.5, last=0.0),  # reach the target and stay near it: docs/method.md
+    "nearest": StepMix(nearest=1.0, mean=0.0, last=0.0),
+    "mean": StepMix(nearest=0.0, mean=1.0, last=0.0),
+    "last": StepMix(nearest=0.0, mean=0.0, last=1.0),
 }
 if (set(COMPOSITIONS) != set(PLANNER_METHODS) or set(RANDOM_DRAW_FILLS) != set(RANDOM_DRAWS)
         or set(SHIFT_NOISE_SHAPES) != set(SHIFT_NOISES) or set(STEP_SCORES_MIX) != set(STEP_SCORES)):

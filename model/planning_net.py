@@ -24,7 +24,7 @@ Shapes (F features, M actuators, T horizon, S image side, N candidates, K predic
 
 The loss is the training loss, the mean over pixels of (predicted - target)^2 against the blurred target, at
 each predicted step; a candidate's loss combines its K step losses by ``mix`` = (nearest, mean, last)
-weights (``step_weights``; model.planner.STEP_SCORES). With the paper's one-step net every mix that sums to
+weights (``step_weights``; model.planner.STEP_SCORES_MIX). With the paper's one-step net every mix that sums to
 1 gives the loss at t+T.
 ``scorer(net)`` and ``stepper(net)`` give the same ``score`` and ``plan_step`` for any net with encode/decode,
 the gradient by autograd: the planner falls back to them; the tests check the explicit adjoint against

@@ -44,7 +44,7 @@ from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig, perception_differences
 from model.dataset import non_finite
 from model.loading import DatasetIdentity, ModelMetadata, TrainingRecord, replace_refusal
-from model.net import DynamicsNet, NetSpec, Normalisation, step_losses, wrap_angle
+from model.net import DynamicsNet, NetSpec, Normalisation, predicted_steps, step_losses, wrap_angle
 from model.perception import blurred_target
 
 CHECKPOINT_FORMAT = "dnctl-train-checkpoint-1"
@@ -216,6 +216,7 @@ class TrainingData:
                                      .astype(np.float32) for d in datasets])
         self.command = np.concatenate([np.asarray(d.command, np.float32) for d in datasets])
         self.blurred = np.stack([blurred_target(mask, config.beta) for mask in self.binary]).astype(np.float16)
+        self._steps = np.asarray(predicted_steps(horizon, config.predicted_steps))  # frame offsets of the targets
         fraction = config.validation_fraction
         if shorten_chunks:  # the configured length is the longest: shorter where the share needs it
             validation_chunk_s = self._fitting_chunk_s(datasets, validation_chunk_s, horizon, fraction)
@@ -378,12 +379,11 @@ class TrainingData:
         if self.depth is not None:
             parts.append(self.depth[frames, None].astype(np.float32))
         sequence = self.command[frames[:, None] + np.arange(self.horizon)]
-        steps = frames[:, None] + np.asarray(self.spec.steps)
+        step_targets = torch.from_numpy(self.blurred[frames[:, None] + self._steps].astype(np.float32))
         return Batch(image=torch.from_numpy(np.concatenate(parts, axis=1)),
                      joint=torch.from_numpy(self.joint[frames]),
                      torques=torch.from_numpy(np.ascontiguousarray(sequence)),
-                     target=torch.from_numpy(self.blurred[future].astype(np.float32)),
-                     step_targets=torch.from_numpy(self.blurred[steps].astype(np.float32)),
+                     target=step_targets[:, -1], step_targets=step_targets,
                      current=torch.from_numpy(self.binary[frames].astype(np.float32)),
                      future=torch.from_numpy(self.binary[future].astype(np.float32)))
 

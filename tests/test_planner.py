@@ -324,7 +324,13 @@ LAST = torch.tensor([0.0, 0.0, 1.0])  # step weights: the loss at t+T alone (mod
 def test_a_net_predicting_several_steps_is_scored_by_its_step_losses_and_their_exact_gradient(score_steps):
     from model.planner import STEP_SCORES_MIX
     from model.planning_net import planning_net, scorer
-    net = _net_with_batch_norm_statistics(2, 6, predicted_steps=3)
+    from model.net import DynamicsNet, NetSpec
+    torch.manual_seed(0)
+    net = DynamicsNet(NetSpec(3, 2, 6, predicted_steps=3)).train()
+    with torch.no_grad():  # batch-norm statistics of real forward passes: live ReLUs, a gradient to check
+        for _ in range(5):
+            net(torch.rand(16, 3, S, S), torch.randn(16, 2, 3), torch.rand(16, 6, 2) * 0.4 - 0.2)
+    net.eval()
     copy = planning_net(net)
     mix = torch.tensor(STEP_SCORES_MIX[score_steps])
     generator = torch.Generator().manual_seed(4)
@@ -340,6 +346,7 @@ def test_a_net_predicting_several_steps_is_scored_by_its_step_losses_and_their_e
     losses = (weights * each).sum(1)
     (expected,) = torch.autograd.grad(losses.sum(), tau)
     scale = float(expected.abs().max())
+    assert scale > 0  # a gradient that can be wrong (an all-zero one would pass any relative tolerance)
     for score in (scorer(copy), scorer(net)):
         with torch.no_grad():
             predicted, got_losses, best, gradient = score(features, joint_state, torques, target, mix)

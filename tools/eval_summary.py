@@ -13,6 +13,7 @@ from tools.rate_metrics import ABOVE_TOLERANCE, rate, rate_figures, within_toler
 if TYPE_CHECKING:
     from tools.cmd_eval import EvalOptions
     from tools.eval_provenance import Machine, ModelProvenance
+    from model.config import PlannerConfig
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,8 @@ class EvalSummary:
     perception: the settings each scene ran with (its models'). models: each model's provenance, by scene
     and horizon. machine: where it ran. (Other weights give other figures, and `make eval`'s recipe gave
     other weights on another machine: docs/method.md.) planner: the [planner] settings every setting ran
-    with, its method replaced by the setting's (model.config.PlannerConfig; None in older summaries).
+    with (model.config.PlannerConfig; None in older summaries) but for its method and seed: each setting
+    runs its own method, and episode e draws planner seed e.
     """
 
     options: "EvalOptions"
@@ -126,7 +128,7 @@ class EvalSummary:
     checks: tuple[Check, ...]
     models: tuple["ModelProvenance", ...] = ()
     machine: Optional["Machine"] = None
-    planner: Optional[object] = None
+    planner: Optional["PlannerConfig"] = None
 
 
 def checks(scenes: Mapping[str, Mapping[str, TargetSummary]]) -> tuple[Check, ...]:
@@ -177,7 +179,7 @@ def table(summary: EvalSummary) -> str:
         lines += ["", "Made with:"]
         lines += [f"- {model.describe()}" for model in summary.models]
         if summary.planner is not None:
-            settings = {k: v for k, v in vars(summary.planner).items() if k != "method"}
+            settings = {k: v for k, v in vars(summary.planner).items() if k not in ("method", "seed")}
             lines.append("- planner: " + ", ".join(f"{k} {v}" for k, v in settings.items()))
         if summary.machine is not None:
             lines.append(f"- machine: {summary.machine.describe()}")
