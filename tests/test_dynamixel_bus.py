@@ -366,6 +366,23 @@ def test_a_motor_that_resets_with_torque_on_is_a_fault(emulator):
         bus.read()
 
 
+def test_torque_turned_on_behind_the_bus_while_passive_is_a_fault_that_turns_it_off(emulator):
+    # In IDLE dnctl holds torque off; a motor that reads Torque Enable 1 then was switched on by something
+    # else (another program, a second interface on the bus) and would take its goals unwatched.
+    with make_bus(emulator) as bus:
+        bus.read()  # passive, torque off: no fault
+        with bus._lock:  # the foreign write
+            bus._write_item(2, ct.TORQUE_ENABLE, 1)
+        assert emulator.snapshot(2).torque_enabled
+        with pytest.raises(MotorFault, match="torque is on while dnctl holds it off") as fault:
+            bus.read()
+        assert fault.value.motor_id == 2 and not emulator.snapshot(2).torque_enabled
+        bus.activate()  # dnctl's own torque on is not foreign
+        bus.read()
+        bus.deactivate()
+        bus.read()
+
+
 def test_a_connect_that_fails_half_way_still_turns_torque_off(emulator):
     # A motor may hold torque from before (another tool; a run killed with watchdog_ms = 0 and no stop hook).
     # The daemon that then fails to connect (motor 2's cable out) sits in FAULT: motor 1 must not go on.

@@ -85,11 +85,13 @@ class MotorInfo:
 class _ReplyFindings:
     """What one sync read's good replies report that may be a fault, each list in motor order:
     hardware (motor ID, Hardware Error Status, packet error), watchdog (IDs whose Bus Watchdog expired),
-    reset (motor ID, Torque Enable, Bus Watchdog read: torque on but the motor lost activate()'s set-up)."""
+    reset (motor ID, Torque Enable, Bus Watchdog read: torque on but the motor lost activate()'s set-up),
+    torque_on (IDs with torque on while the bus is not active: something other than activate() turned it on)."""
 
     hardware: list[tuple[int, int, int]] = field(default_factory=list)
     watchdog: list[int] = field(default_factory=list)
     reset: list[tuple[int, int, int]] = field(default_factory=list)
+    torque_on: list[int] = field(default_factory=list)
 
 
 class DynamixelMotorBus(MotorBus):
@@ -442,8 +444,8 @@ class DynamixelMotorBus(MotorBus):
         ``tolerate``: True never faults on missing replies, False faults on any, None uses the tolerance.
         ``hardware`` False: a hardware error is only logged (connect must succeed so reboot() can clear it).
         ``after_reboot``: reboot()'s own reads, where a hardware error has a cause that persists.
-        The checks run in a fixed order: hardware error, voltage, watchdog, lost set-up, silence; the first that
-        trips raises (``_trip``)."""
+        The checks run in a fixed order: hardware error, voltage, watchdog, lost set-up, torque on while not
+        active, silence; the first that trips raises (``_trip``)."""
         previous_status = self._hardware_status.copy()
         found = self._take_replies(replies)
         self._health = self._snapshot_health()
@@ -462,6 +464,9 @@ class DynamixelMotorBus(MotorBus):
                                  f"(1 set), Bus Watchdog {watchdog} ({self._armed_watchdog} set). It has reset (a dip "
                                  "in its supply: check the power cable and connectors) or another program wrote to "
                                  "it; `dnctl reset-fault` sets it up again")
+        if found.torque_on and hardware:
+            self._trip(found.torque_on[0], "torque is on while dnctl holds it off (not active): another program "
+                                           "or a second interface on the bus turned it on; dnctl turned it off")
         if tolerate is not True:
             self._trip_on_silence(1 if tolerate is False else self._config.max_consecutive_errors)
 
@@ -506,6 +511,8 @@ class DynamixelMotorBus(MotorBus):
                 findings.watchdog.append(motor_id)
             elif active and not status and (torque_enable != 1 or watchdog != armed):
                 findings.reset.append((motor_id, torque_enable, to_signed(watchdog, 8)))
+            elif not active and torque_enable == 1:
+                findings.torque_on.append(motor_id)
         return findings
 
     def _log_hardware_errors(self, hardware_errors: list[tuple[int, int, int]], previous_status) -> None:
