@@ -127,6 +127,11 @@ def predicted_steps(horizon: int, count: int) -> tuple[int, ...]:
     return tuple(-(-horizon * k // count) for k in range(1, count + 1))
 
 
+def describe_steps(steps) -> str:
+    """', predicting t+5, t+10, t+15' for a net of several steps; '' for the paper's one (for one-line summaries)."""
+    return ", predicting " + ", ".join(f"t+{k}" for k in steps) if len(steps) > 1 else ""
+
+
 def wrap_angle(position: torch.Tensor) -> torch.Tensor:
     """Angles in rad wrapped to [-pi, pi) (same shape)."""
     return torch.remainder(position + math.pi, 2 * math.pi) - math.pi

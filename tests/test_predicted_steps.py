@@ -13,7 +13,7 @@ from drivers.errors import ConfigError
 from model.config import PlannerConfig, TrainConfig
 from model.export import export_model, make_metadata
 from model.loading import ModelMetadata, load_model, read_metadata
-from model.net import DynamicsNet, NetSpec, image_losses, predicted_steps
+from model.net import DynamicsNet, NetSpec, describe_steps, image_losses, predicted_steps
 from model.planner import Planner
 from model.planning_net import planning_net
 from model.train import TrainingData, sample_losses, train
@@ -28,6 +28,7 @@ def test_steps_are_evenly_spaced_and_end_at_the_horizon():
     assert predicted_steps(10, 3) == (4, 7, 10)
     assert predicted_steps(5, 5) == (1, 2, 3, 4, 5)
     assert predicted_steps(7, 1) == (7,)
+    assert describe_steps((5, 10, 15)) == ", predicting t+5, t+10, t+15" and describe_steps((7,)) == ""
     for horizon in range(1, 31):
         for count in range(1, horizon + 1):
             steps = predicted_steps(horizon, count)
@@ -78,7 +79,7 @@ def test_a_one_step_nets_loss_is_the_papers_loss_at_t_plus_T():
                                                                    batch.target))
 
 
-def test_a_net_of_three_steps_trains_exports_and_plans(data3, tmp_path):
+def test_a_net_of_three_steps_trains_exports_and_plans(data3, tmp_path, capsys):
     config = dataclasses.replace(CONFIG, predicted_steps=3, epochs=2)
     result = train(data3, config, checkpoint=tmp_path / "m.ckpt", progress=False)
     assert result.metadata.predicted_steps == 3
@@ -87,6 +88,9 @@ def test_a_net_of_three_steps_trains_exports_and_plans(data3, tmp_path):
     loaded = load_model(path)
     assert loaded.module.predicted_steps == 3 and list(loaded.module.steps) == [2, 4, 5]
     assert read_metadata(path).predicted_steps == 3
+    from tools.cli import main
+    assert main(["model", "info", str(path)]) == 0
+    assert "T = 5 frames at 30 Hz (0.17 s ahead), predicting t+2, t+4, t+5" in capsys.readouterr().out
     # the planning copy keeps the K images, and the planner's step scores differ on them
     copy = planning_net(loaded.module)
     image = (np.random.default_rng(0).random((3, S, S)) < 0.1).astype(np.float32)

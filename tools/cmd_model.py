@@ -25,11 +25,6 @@ TRAIN_FLAGS = (("horizon", argtypes.horizon, "frames ahead T, 1..120; the paper:
 FLAG_ALIASES = {"horizon": ("-T",)}
 
 
-def _steps_shown(steps) -> str:
-    """', predicting t+5, t+10, t+15' for a net of several steps; '' for the paper's one."""
-    return ", predicting " + ", ".join(f"t+{k}" for k in steps) if len(steps) > 1 else ""
-
-
 def register(subparsers, common) -> None:
     from model.config import TrainConfig  # torch-free (model.train imports torch: only inside run_train)
     defaults = TrainConfig.__dataclass_fields__
@@ -112,6 +107,7 @@ def run_train(args) -> int:
     from model.dataset import open_dataset
     from model.export import export_model
     from model.loading import describe_set, replace_refusal
+    from model.net import describe_steps
     from model.train import StopReason, TrainingData, TrainingError, train
     from tools.cli import load_config_from
 
@@ -159,7 +155,7 @@ def run_train(args) -> int:
     print(f"{len(data.binary)} frames from {len(datasets)} recording(s) ({data.facts.scene or 'hardware'}): "
           f"{len(data.train_index)} training, {len(data.validation_index)} selection and "
           f"{len(data.test_index)} test samples; M = {spec.num_actuators}, C = {spec.channels}, "
-          f"T = {spec.horizon}{_steps_shown(spec.steps)}, tau_max = {data.facts.tau_max} Nm "
+          f"T = {spec.horizon}{describe_steps(spec.steps)}, tau_max = {data.facts.tau_max} Nm "
           f"(prepared in {time.monotonic() - started:.1f} s)",
           flush=True)
     began = time.time()
@@ -204,7 +200,7 @@ def run_train(args) -> int:
 
 def run_info(args) -> int:
     from model.loading import chamfer_gain, describe_set, read_identity
-    from model.net import predicted_steps
+    from model.net import describe_steps, predicted_steps
 
     metadata, weights = read_identity(args.path)  # one load for both
     if args.json:
@@ -214,7 +210,7 @@ def run_info(args) -> int:
     lines = [f"model       {args.path}",
              f"horizon     T = {metadata.horizon} frames at {metadata.rate_hz:g} Hz "
              f"({metadata.horizon / metadata.rate_hz:.2f} s ahead)"
-             + _steps_shown(predicted_steps(metadata.horizon, metadata.predicted_steps)),
+             + describe_steps(predicted_steps(metadata.horizon, metadata.predicted_steps)),
              f"actuators   M = {metadata.num_actuators}, tau_max = {list(metadata.tau_max)} Nm",
              f"input       {metadata.channels} channels ({'with' if metadata.use_depth else 'no'} depth), "
              f"{metadata.image_size}x{metadata.image_size}, {metadata.feature_size} features",

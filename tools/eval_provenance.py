@@ -34,8 +34,10 @@ class ModelProvenance:
                     f"{self.epochs} epochs (kept {self.best_epoch}), torch {self.torch}")
         error = ("not evaluated" if self.held_out_chamfer_px is None else
                  f"held-out chamfer {self.held_out_chamfer_px:.1f} px")
-        predicts = (", predicting " + ", ".join(f"t+{k}" for k in self.steps)) if len(self.steps) > 1 else ""
-        return f"{self.file}: weights {self.weights_sha256[:12]}{predicts}, trained on {data}, {training}, {error}"
+        from model.net import describe_steps
+
+        return (f"{self.file}: weights {self.weights_sha256[:12]}{describe_steps(self.steps)}, trained on {data}, "
+                f"{training}, {error}")
 
 
 @dataclass(frozen=True)
