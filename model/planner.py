@@ -179,6 +179,8 @@ COMPOSITIONS: dict[str, Callable[[PlannerConfig], tuple[tuple[str, int], ...]]] 
     "shift": lambda c: (("shift", c.candidates),),
     "mixed": lambda c: (("constant", c.constant_candidates), ("shift", c.candidates - c.constant_candidates)),
 }
+
+
 class StepMix(NamedTuple):
     """How a candidate's step losses (a net predicting K steps, model/net.py) make its loss: the weights of
     model.planning_net.step_weights. They sum to 1, so with the paper's one-step net every mix is the loss at
