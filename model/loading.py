@@ -30,7 +30,7 @@ import torch
 
 from drivers.errors import DnctlError, shortened
 from model.config import PerceptionConfig, perception_from_table
-from model.net import Normalisation
+from model.net import Normalisation, predicted_steps
 
 METADATA_FILE = "dnctl/metadata.json"
 FORMAT = "dnctl-dynamics-net"
@@ -181,6 +181,11 @@ class ModelMetadata:
     predicted_steps: int = 1
     format: str = FORMAT
     version: int = FORMAT_VERSION
+
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """The frame offsets of the images the net predicts (as NetSpec.steps), the last T."""
+        return predicted_steps(self.horizon, self.predicted_steps)
 
     def to_json(self) -> str:
         return json.dumps(_plain(self), indent=1, sort_keys=True, allow_nan=True)

@@ -200,7 +200,7 @@ def run_train(args) -> int:
 
 def run_info(args) -> int:
     from model.loading import chamfer_gain, describe_set, read_identity
-    from model.net import describe_steps, predicted_steps
+    from model.net import describe_steps
 
     metadata, weights = read_identity(args.path)  # one load for both
     if args.json:
@@ -210,7 +210,7 @@ def run_info(args) -> int:
     lines = [f"model       {args.path}",
              f"horizon     T = {metadata.horizon} frames at {metadata.rate_hz:g} Hz "
              f"({metadata.horizon / metadata.rate_hz:.2f} s ahead)"
-             + describe_steps(predicted_steps(metadata.horizon, metadata.predicted_steps)),
+             + describe_steps(metadata.steps),
              f"actuators   M = {metadata.num_actuators}, tau_max = {list(metadata.tau_max)} Nm",
              f"input       {metadata.channels} channels ({'with' if metadata.use_depth else 'no'} depth), "
              f"{metadata.image_size}x{metadata.image_size}, {metadata.feature_size} features",

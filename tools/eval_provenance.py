@@ -56,7 +56,6 @@ class Machine:
 def model_provenance(path: Path) -> ModelProvenance:
     """The provenance of the model file at ``path``."""
     from model.loading import read_identity
-    from model.net import predicted_steps
 
     metadata, weights = read_identity(path)  # one load for both
     training, metrics = metadata.training, metadata.metrics
@@ -66,7 +65,7 @@ def model_provenance(path: Path) -> ModelProvenance:
                            best_epoch=None if training is None else int(training.best_epoch),
                            held_out_chamfer_px=None if metrics is None else float(metrics.chamfer),
                            torch=None if training is None else str(training.torch_version),
-                           steps=predicted_steps(metadata.horizon, metadata.predicted_steps))
+                           steps=metadata.steps)
 
 
 def cpu_model() -> str:
