@@ -31,6 +31,7 @@ def family_step(nets: list[tuple[object, int]], combine: str, planner_config=Non
     """A planner ``plan_step`` (model.planning_net's contract) scoring every candidate with ``nets``: pairs of
     (planning net of horizon k, k), the longest last. planner_config: the [planner] settings (its
     blend_nearest weighs ``blend``; default: PlannerConfig())."""
+    from bench.scored_step import autograd_plan_step
     from model.config import PlannerConfig
     from model.planner import STEP_SCORES_MIX
 
@@ -45,21 +46,7 @@ def family_step(nets: list[tuple[object, int]], combine: str, planner_config=Non
         shown = weights.shape[1] - 1 - weights.flip(1).argmax(dim=1)
         return combined, images[torch.arange(images.shape[0]), shown]
 
-    def step(image, joint, torques, target, planner_mix, gamma, low, high):  # planner_mix: the planner's, unused
-        from model.planning_net import normalised_step
-
-        with torch.no_grad():
-            features = [net.encode(image) for net, _ in nets]
-            losses, predicted = losses_of(features, joint, torques, target)
-        best = int(torch.argmin(losses))
-        tau = torques[best:best + 1].detach().clone().requires_grad_(True)
-        with torch.enable_grad():
-            (gradient,) = torch.autograd.grad(losses_of(features, joint, tau, target)[0].sum(), tau)
-        with torch.no_grad():
-            optimised = normalised_step(torques[best:best + 1], gradient, gamma, low, high)
-            after, predicted_after = losses_of(features, joint, optimised, target)
-        return predicted, losses, best, optimised, predicted_after, after
-    return step
+    return autograd_plan_step([net for net, _ in nets], losses_of)
 
 
 def main(argv=None) -> int:
@@ -71,15 +58,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     family = sorted(int(k) for k in args.family.split(","))
 
-    import daemon.control as control
+    from bench.scored_step import eval_with
     from model.loading import load_model
     from model.planning_net import planning_net
-    from tools.cli import main as dnctl
 
-    paper_planner = control.create_planner
-
-    def create_planner(model, planner_config, tau_max, seed=None, warm_up=True):
-        planner = paper_planner(model, planner_config, tau_max, seed=seed, warm_up=False)
+    def plan_step_for(model, planner_config):
         horizon = model.metadata.horizon
         nets = []
         for k in sorted({k for k in family if k < horizon} | {horizon}):
@@ -87,12 +70,9 @@ def main(argv=None) -> int:
             if loaded.metadata.horizon != k:
                 raise SystemExit(f"{loaded.path} is not a T = {k} model (its metadata: T = {loaded.metadata.horizon})")
             nets.append((planning_net(loaded.module), k))
-        planner._plan_step = family_step(nets, args.combine, planner_config)  # the planner's scoring replaced
-        return planner
+        return family_step(nets, args.combine, planner_config)
 
-    control.create_planner = create_planner  # dnctl eval builds its planners through this name
-    eval_args = args.eval_args[1:] if args.eval_args[:1] == ["--"] else args.eval_args
-    return dnctl(["eval", *eval_args])
+    return eval_with(plan_step_for, args.eval_args)
 
 
 if __name__ == "__main__":

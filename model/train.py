@@ -202,10 +202,11 @@ class TrainingData:
         paths = list(paths) if paths is not None else [getattr(d, "path", f"dataset{i}") for i, d in
                                                        enumerate(datasets)]
         facts = [recording_facts(d) for d in datasets]
-        self._check_compatible(datasets, facts, paths)
+        # Recordings that say no direction (older ones) agree with any; the model keeps the one the others say.
+        said = next((k for k, f in enumerate(facts) if f.reverse), None)
+        self._check_compatible(datasets, facts, paths, said)
         horizon, validation_chunk_s = config.horizon, config.validation_chunk_s
-        # The model keeps the direction its recordings say (older ones say none, and agree with any).
-        self.facts = dataclasses.replace(facts[0], reverse=next((f.reverse for f in facts if f.reverse), ()))
+        self.facts = dataclasses.replace(facts[0], reverse=facts[said].reverse if said is not None else ())
         self.identities = tuple(dataset_identity(d, p) for d, p in zip(datasets, paths))
         first_with: dict[str, str] = {}
         for identity, path in zip(self.identities, paths):
@@ -278,9 +279,9 @@ class TrainingData:
         return hint
 
     @staticmethod
-    def _check_compatible(datasets, facts, paths) -> None:
+    def _check_compatible(datasets, facts, paths, first_said: Optional[int]) -> None:
+        """first_said: the index of the first recording that gives its motors' directions, None if none does."""
         first = datasets[0]
-        first_said = next((k for k, f in enumerate(facts) if f.reverse), None)  # the first to give directions
         for dataset, fact, path in zip(datasets, facts, paths):
             for name in ("binary", "flow", "command"):
                 if getattr(dataset, name).shape[1:] != getattr(first, name).shape[1:]:

@@ -332,9 +332,10 @@ class DynamixelMotorBus(MotorBus):
                     if held != 0:
                         raise MotorFault(motor_id, f"the motor holds Goal Current {held} after dnctl wrote 0 with "
                                                    "torque off, so torque on would apply that goal: torque stays "
-                                                   "off. A reboot brings its RAM back to the defaults: stop the "
-                                                   f"daemon, run `dnctl motors reboot --ids {motor_id}`, start it "
-                                                   "again; and report this with the motor's firmware version "
+                                                   "off. A reboot re-initialises its RAM: stop the daemon, run "
+                                                   f"`dnctl motors reboot --ids {motor_id}`, start it again. The "
+                                                   "e-manual gives Goal Current no initial value: if this repeats "
+                                                   "after the reboot, report it with the motor's firmware version "
                                                    "(`dnctl motors scan`)")
                 self._applied = AppliedCommand(self._torque_model.torque(zero), zero, timestamp)
                 self._goal_misses[:] = 0
