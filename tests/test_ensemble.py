@@ -41,3 +41,28 @@ def test_two_nets_score_by_the_mean_of_their_losses_and_step_down_its_gradient()
     with torch.no_grad():
         alone = image_losses(first.decode(first.encode(image), joint, torques), target)
     assert not torch.allclose(losses, alone)
+
+
+def test_eval_with_runs_dnctl_eval_with_every_planner_scoring_by_the_given_step(monkeypatch):
+    import types
+
+    import daemon.control as control
+    import tools.cli
+    from bench.scored_step import eval_with
+
+    def paper_planner(model, planner_config, tau_max, seed=None, warm_up=True):
+        return types.SimpleNamespace(_plan_step="the paper's", warm_up=warm_up)
+
+    monkeypatch.setattr(control, "create_planner", paper_planner)  # restored after the test
+    built = []
+
+    def dnctl(argv):
+        built.append((argv, control.create_planner("model", "config", [0.2], seed=3)))
+        return 0
+
+    monkeypatch.setattr(tools.cli, "main", dnctl)
+    assert eval_with(lambda model, config: ("ours", model, config), ["--", "--scenes", "rod"]) == 0
+    (argv, planner), = built
+    assert argv == ["eval", "--scenes", "rod"]
+    assert planner._plan_step == ("ours", "model", "config")
+    assert planner.warm_up is False  # the paper's planner is not compiled for a step that replaces it
