@@ -24,6 +24,9 @@ from pathlib import Path
 
 import torch
 
+# What the nets of an ensemble must share (model.loading.ModelMetadata): one image goes in, one target is scored.
+JOINED_BY = ("horizon", "predicted_steps", "num_actuators", "channels", "image_size", "tau_max", "perception")
+
 
 def ensemble_step(nets: list, mix: torch.Tensor):
     """A planner ``plan_step`` (model.planning_net's contract) scoring every candidate by the mean over ``nets``
@@ -59,10 +62,10 @@ def main(argv=None) -> int:
         nets = [planning_net(model.module)]
         for folder in others:
             loaded = load_model(folder / Path(model.path).name)
-            mine, theirs = model.metadata, loaded.metadata
-            if (theirs.horizon, theirs.predicted_steps) != (mine.horizon, mine.predicted_steps):
-                raise SystemExit(f"{loaded.path} predicts T = {theirs.horizon} in {theirs.predicted_steps} steps, "
-                                 f"{model.path} T = {mine.horizon} in {mine.predicted_steps}")
+            differ = [name for name in JOINED_BY if getattr(loaded.metadata, name) != getattr(model.metadata, name)]
+            if differ:
+                raise SystemExit(f"{loaded.path} and {model.path} differ in {', '.join(differ)}: an ensemble's nets "
+                                 "must see the same images and predict the same steps")
             nets.append(planning_net(loaded.module))
         return ensemble_step(nets, torch.tensor(STEP_SCORES_MIX[planner_config.score_steps](planner_config)))
 
