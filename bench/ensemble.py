@@ -12,9 +12,9 @@ the loss. Results: docs/method.md ("An ensemble of two samples").
         --models first/models --out ensemble
 
 Every model of ``--models`` is joined by the file of the same name in each ``--with`` folder, which must
-predict the same horizon and steps. Everything after ``--`` is `dnctl eval`'s own arguments; the evaluation
-runs as `dnctl eval` does, with the planners built here. Its provenance (summary.json, table.md) names the
-``--models`` nets only.
+agree with it in everything ``JOINED_BY`` names and in its motors' directions. Everything after ``--`` is
+`dnctl eval`'s own arguments; the evaluation runs as `dnctl eval` does, with the planners built here. Its
+provenance (summary.json, table.md) names the ``--models`` nets only.
 """
 from __future__ import annotations
 
@@ -24,8 +24,19 @@ from pathlib import Path
 
 import torch
 
-# What the nets of an ensemble must share (model.loading.ModelMetadata): one image goes in, one target is scored.
-JOINED_BY = ("horizon", "predicted_steps", "num_actuators", "channels", "image_size", "tau_max", "perception")
+# What the nets of an ensemble must share (model.loading.ModelMetadata): one image and joint state go in, one
+# torque sequence means one motion at one frame rate, one blurred target is scored.
+JOINED_BY = ("horizon", "predicted_steps", "num_actuators", "channels", "image_size", "tau_max", "rate_hz",
+             "beta", "perception")
+
+
+def differences(mine, theirs) -> list[str]:
+    """The fields two models' metadata must share and do not (JOINED_BY; reverse unless either leaves it
+    unsaid, as training treats recordings that do not say)."""
+    differ = [name for name in JOINED_BY if getattr(theirs, name) != getattr(mine, name)]
+    if mine.reverse and theirs.reverse and mine.reverse != theirs.reverse:
+        differ.append("reverse")
+    return differ
 
 
 def ensemble_step(nets: list, mix: torch.Tensor):
@@ -62,10 +73,10 @@ def main(argv=None) -> int:
         nets = [planning_net(model.module)]
         for folder in others:
             loaded = load_model(folder / Path(model.path).name)
-            differ = [name for name in JOINED_BY if getattr(loaded.metadata, name) != getattr(model.metadata, name)]
+            differ = differences(model.metadata, loaded.metadata)
             if differ:
-                raise SystemExit(f"{loaded.path} and {model.path} differ in {', '.join(differ)}: an ensemble's nets "
-                                 "must see the same images and predict the same steps")
+                raise SystemExit(f"{loaded.path} and {model.path} differ in {', '.join(differ)}: the nets of an "
+                                 "ensemble must share these")
             nets.append(planning_net(loaded.module))
         return ensemble_step(nets, torch.tensor(STEP_SCORES_MIX[planner_config.score_steps](planner_config)))
 
