@@ -404,6 +404,8 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
             shown = shortened(repr(version), SHOWN_NAME)
             raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {shown} is not supported; "
                                                                f"this daemon speaks version {PROTOCOL_VERSION}")
+        if cmd is None:
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, "cmd is missing: every request names its command")
         if not isinstance(cmd, str):
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")
         if cmd not in commands:

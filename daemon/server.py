@@ -127,9 +127,10 @@ class CommandServer:
             digest = _digest(request.args) if request.retry_key is not None else b""
             if ran is not None and (ran.cmd, ran.args) != (cmd, digest):
                 # A client that reuses a key would otherwise get another request's result and run nothing.
+                other = "with other arguments" if ran.cmd == cmd else f"request, not a {cmd}"
                 raise ProtocolError(ErrorCode.INVALID_ARGUMENT,
-                                    f"retry_key {request.retry_key!r} belongs to an earlier {ran.cmd} with other "
-                                    "arguments: draw a new key for every request")
+                                    f"retry_key {request.retry_key!r} belongs to an earlier {ran.cmd} {other}: draw "
+                                    "a new key for every request")
             if ran is not None:  # a copy of a request that ran: its reply, not a second run
                 reply = Reply.success(request, ran.result)
             else:

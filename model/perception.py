@@ -393,6 +393,16 @@ def _grey_transparent_level(data: bytes) -> Optional[int]:
     return None
 
 
+def _grey_samples(image: np.ndarray, data: bytes) -> tuple[np.ndarray, int, int]:
+    """(samples, largest sample, bit depth) of a decoded PNG as the file stores them: OpenCV scales 1-, 2- and
+    4-bit grey to 0-255 (a 2-bit 1 comes back as 85), so those are scaled back; 8-bit images are as decoded."""
+    depth = data[24]
+    if data[25] != 0 or depth >= 8:  # colour types other than grey hold 8 bits per sample once decoded
+        return image, 255, 8
+    top = (1 << depth) - 1
+    return (image.astype(np.uint16) * top // 255).astype(np.uint8), top, depth
+
+
 def png_size(data: bytes, what: str = "target") -> tuple[int, int]:
     """(width, height) from a PNG's header, refused (PerceptionError starting with ``what``) unless the bytes
     start like a PNG with a size of at most TARGET_MAX_SIDE px per side: a tiny file can claim gigapixels."""
@@ -477,7 +487,7 @@ def target_from_png(data: bytes, perception: Perception,
                     camera_size: Optional[tuple[int, int]] = None) -> np.ndarray:
     """A target image from PNG bytes: (S, S) uint8 {0, 1}.
 
-    An S x S PNG must be binary (every pixel 0/1 or 0/255, grey or colour) and is used as is; a larger one
+    An S x S PNG must be binary (every pixel 0/1 or 0/255, grey or colour; 0/1 or 0/3, 0/15 at 2, 4 bits) and is used as is; a larger one
     (a camera frame, grey, colour or with alpha, containing the ROI; at most TARGET_MAX_SIDE px per side;
     exactly ``camera_size`` (width, height) where that is given: the daemon's camera) goes through steps
     1-7 with the perception's current background. Anything else raises PerceptionError saying why
@@ -497,15 +507,16 @@ def target_from_png(data: bytes, perception: Perception,
                 raise PerceptionError(f"target: a {size}x{size} PNG must be a binary mask (grey, 0/1 or "
                                       "0/255), this one has colour")
             image = image[:, :, 0]
+        image, top, depth = _grey_samples(image, data)
         values = np.unique(image)
         if set(values.tolist()) <= {0, 1}:
             mask = image.astype(np.uint8)
-        elif set(values.tolist()) <= {0, 255}:
-            mask = (image // 255).astype(np.uint8)
+        elif set(values.tolist()) <= {0, top}:
+            mask = (image // top).astype(np.uint8)
         else:
             shown = ", ".join(str(v) for v in values[:6]) + (", ..." if len(values) > 6 else "")
-            raise PerceptionError(f"target: a {size}x{size} PNG must be binary (0/1 or 0/255); it has "
-                                  f"{len(values)} grey levels ({shown})")
+            raise PerceptionError(f"target: a {size}x{size} PNG must be binary (0/1 or 0/{top}); it has "
+                                  f"{len(values)} grey levels at {depth} bits ({shown})")
         if not mask.any():
             raise PerceptionError("target: the mask is empty (no object pixel)")
         return mask

@@ -602,6 +602,26 @@ def test_an_activate_that_fails_after_torque_on_turns_torque_off_again(emulator,
         assert all(emulator.snapshot(i).bus_watchdog == WATCHDOG_UNITS for i in (1, 2))
 
 
+def test_a_failed_activate_whose_torque_off_is_not_confirmed_says_so(emulator, port_trouble, caplog):
+    # The bus stays PASSIVE after a failed activate, so no later deactivate tries again: a motor that did not
+    # confirm the torque off must be named now.
+    with make_bus(emulator, watchdog_ms=WATCHDOG_MS) as bus:
+        port_trouble.lost_watchdog_arming = bus_module.ATTEMPTS
+        torque_off_all = bus._torque_off_all
+
+        def motor_2_unconfirmed():
+            torque_off_all()
+            return [2]
+
+        bus._torque_off_all = motor_2_unconfirmed
+        with caplog.at_level(logging.ERROR, logger=bus_module.log.name), pytest.raises(DeviceConnectionError):
+            bus.activate()
+        assert bus.lifecycle is Lifecycle.PASSIVE
+        assert any("after the failed activate, torque off was not confirmed by motor(s) 2" in r.getMessage()
+                   for r in caplog.records)
+        del bus._torque_off_all
+
+
 def test_torque_comes_on_only_once_the_zero_goal_is_in_place(emulator):
     # A run killed with watchdog_ms = 0 leaves its goal in the motors' RAM; the next connect turns torque off
     # but leaves the goal. Torque on before goal 0 would drive that goal until the zero arrived.

@@ -1,6 +1,8 @@
 """Perception on images with known answers: the seven steps, flow sign and magnitude, DT, chamfer, PNG targets."""
 from __future__ import annotations
 
+import zlib
+
 import cv2
 import numpy as np
 import pytest
@@ -434,6 +436,38 @@ def test_a_grey_png_whose_trns_chunk_makes_pixels_transparent_is_refused():
         target_from_png(with_grey_transparency(one_bit.tobytes(), 1), perception)
 
 
+def low_depth_grey_png(samples: np.ndarray, depth: int) -> bytes:
+    """A grey PNG of ``samples`` (H, W) stored at ``depth`` (1, 2 or 4) bits, written by hand: OpenCV writes
+    only 1- and 8-bit grey."""
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
+    h, w = samples.shape
+    per_byte = 8 // depth
+    rows = b""
+    for row in samples:
+        padded = np.concatenate([row, np.zeros(-w % per_byte, row.dtype)]).reshape(-1, per_byte)
+        packed = sum(padded[:, k].astype(np.int64) << (8 - depth * (k + 1)) for k in range(per_byte))
+        rows += b"\0" + packed.astype(np.uint8).tobytes()
+    header = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([depth, 0, 0, 0, 0])
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows))
+            + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("depth", [1, 2, 4])
+def test_a_low_bit_depth_grey_mask_is_read_by_its_own_samples(depth):
+    """0/1 and 0/max at 1, 2 and 4 bits are the mask; OpenCV's scaling to 0-255 (a 2-bit 1 is 85) is undone,
+    and a third level is refused naming the file's own samples."""
+    perception = Perception(PerceptionConfig())
+    mask = np.eye(S, dtype=np.uint8)
+    top = (1 << depth) - 1
+    for high in {1, top}:
+        np.testing.assert_array_equal(target_from_png(low_depth_grey_png(mask * high, depth), perception), mask)
+    if depth > 1:
+        three = (np.arange(S * S).reshape(S, S) % 3).astype(np.uint8)
+        with pytest.raises(PerceptionError, match=rf"0/1 or 0/{top}\); it has 3 grey levels at {depth} bits"):
+            target_from_png(low_depth_grey_png(three, depth), perception)
+
+
 def test_an_opaque_rgba_png_reads_as_its_colour_channels():
     perception = Perception(PerceptionConfig())
     mask = np.eye(S, dtype=np.uint8)
@@ -447,8 +481,8 @@ def test_target_from_png_rejects_wrong_shape_grey_levels_colour_and_empty():
         (np.zeros((100, 100), np.uint8), "neither"),
         (np.zeros((S, S + 1), np.uint8), "neither"),
         ((np.arange(S * S).reshape(S, S) % 7 * 30).astype(np.uint8),
-         r"7 grey levels \(0, 30, 60, 90, 120, 150, \.\.\.\)"),
-        ((np.arange(S * S).reshape(S, S) % 2 * 127).astype(np.uint8), r"2 grey levels \(0, 127\)"),
+         r"7 grey levels at 8 bits \(0, 30, 60, 90, 120, 150, \.\.\.\)"),
+        ((np.arange(S * S).reshape(S, S) % 2 * 127).astype(np.uint8), r"2 grey levels at 8 bits \(0, 127\)"),
         (np.dstack([np.full((S, S, 3), 255, np.uint8), np.eye(S, dtype=np.uint8) * 255]), "transparent pixels"),
         (np.dstack([np.zeros((S, S), np.uint8), np.full((S, S), 255, np.uint8), np.zeros((S, S), np.uint8)]),
          "colour"),

@@ -89,6 +89,10 @@ def test_an_invalid_id_is_not_echoed_but_the_known_command_is():
     error = refused(msgpack.packb({"v": 1, "cmd": "status", "id": 1.5}))
     assert (error.code, error.cmd, error.id) == (ErrorCode.BAD_MESSAGE, "status", None)
     assert refused(msgpack.packb({"v": 1, "cmd": "nosuch", "id": 3})).cmd is None
+    missing = refused(msgpack.packb({"v": 1, "id": 4}))
+    assert missing.code == ErrorCode.BAD_MESSAGE and "cmd is missing" in missing.message
+    wrong = refused(msgpack.packb({"v": 1, "cmd": 7, "id": 4}))
+    assert wrong.code == ErrorCode.BAD_MESSAGE and "cmd must be a string, got int" in wrong.message
 
 
 def test_unknown_commands_are_named():
@@ -226,7 +230,9 @@ def test_a_copy_of_a_request_that_ran_gets_its_reply_without_running_again():
     assert reused["ok"] is False and reused["error"]["code"] == "invalid_argument" and reused["id"] == 3
     assert "other arguments" in reused["error"]["message"] and len(runs) == 3
     other = msgpack.unpackb(server.handle(request(cmd="stop", retry_key="k" * 32)))  # and for another command
-    assert other["error"]["code"] == "invalid_argument" and "earlier record" in other["error"]["message"]
+    assert other["error"]["code"] == "invalid_argument"
+    assert "earlier record request, not a stop" in other["error"]["message"]
+    assert "other arguments" not in other["error"]["message"]
     assert len(runs) == 3
 
 

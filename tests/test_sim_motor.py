@@ -1,4 +1,5 @@
 """The simulated XM430: conversions, the current limit and the back-EMF speed limit."""
+import logging
 import math
 
 import numpy as np
@@ -113,6 +114,18 @@ def test_a_torque_the_motor_cannot_give_or_a_calibration_typo_is_refused(setting
     with pytest.raises(ConfigError) as refused:
         torque_model_for(config, ("XM430-W350",) * len(config.ids))
     assert refused.value.key == key and message in str(refused.value)
+
+
+def test_a_calibrated_torque_constant_far_from_the_datasheets_is_taken_with_a_warning(caplog):
+    # 0.9 Nm/A on a W350 (stall ratio 1.78): the Current Limit follows the calibration, so were it wrong the
+    # motor could give about twice tau_max; 1.71 Nm/A is the usual calibration and says nothing.
+    with caplog.at_level(logging.WARNING, logger="dnctl"):
+        torque_model_for(MotorsConfig(model="XM430-W350", torque_constant=(1.71,)), ("XM430-W350",))
+        assert not caplog.records
+        torque_model_for(MotorsConfig(model="XM430-W350", torque_constant=(0.9,)), ("XM430-W350",))
+    (record,) = caplog.records
+    assert "0.9 Nm/A (actuator 0) is 0.50 times the XM430-W350's stall ratio" in record.getMessage()
+    assert "up to 0.396 Nm" in record.getMessage()
 
 
 def test_a_calibrated_torque_constant_near_the_datasheets_is_taken():

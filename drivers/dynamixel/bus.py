@@ -344,7 +344,10 @@ class DynamixelMotorBus(MotorBus):
                 for motor_id in self._ids:
                     self._write_item(motor_id, ct.BUS_WATCHDOG, self._armed_watchdog)
             except BaseException:
-                self._torque_off_all()
+                failed = self._torque_off_all()
+                if failed:  # the bus stays passive, so no later deactivate will try again: say it now
+                    log.error("motors: after the failed activate, torque off was not confirmed by motor(s) %s: "
+                              "cut the motor power if they still hold torque", ", ".join(map(str, failed)))
                 raise
 
     def _deactivate(self) -> None:

@@ -147,6 +147,9 @@ def current_limit_units(current_limit_a: float) -> int:
 # A calibrated torque constant this far from the datasheet's stall ratio is a typo (1.71 written 0.171 sends
 # ten times the torque the software believes), not friction: refused.
 PLAUSIBLE_TORQUE_CONSTANT = (0.5, 2.0)
+# Within those bounds but this far off, it is accepted with a warning: the Current Limit written to the motor
+# (its own backstop) follows the calibration too, so a wrong low value lets the motor give up to twice tau_max.
+USUAL_TORQUE_CONSTANT = (0.8, 1.25)
 
 
 def _check_plausible(model: str, kt: np.ndarray, tau_max: float) -> None:
@@ -164,6 +167,14 @@ def _check_plausible(model: str, kt: np.ndarray, tau_max: float) -> None:
                           f"{low:.2f}..{high:.2f} Nm/A, {PLAUSIBLE_TORQUE_CONSTANT[0]:g}-"
                           f"{PLAUSIBLE_TORQUE_CONSTANT[1]:g} times the {model}'s stall ratio "
                           f"{sheet.torque_constant:.2f} Nm/A: a typo? (docs/hardware.md, Torque calibration)")
+    low, high = (factor * sheet.torque_constant for factor in USUAL_TORQUE_CONSTANT)
+    for k, value in enumerate(kt):
+        if not low <= value <= high:
+            log.warning("motors: torque_constant %g Nm/A (actuator %d) is %.2f times the %s's stall ratio %.2f "
+                        "Nm/A; the motor's Current Limit follows it, so at the stall ratio it could give up to "
+                        "%.3f Nm: check the calibration (docs/hardware.md, Torque calibration)", value, k,
+                        value / sheet.torque_constant, model, sheet.torque_constant,
+                        tau_max * sheet.torque_constant / value)
 
 
 def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel:
