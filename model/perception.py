@@ -487,7 +487,8 @@ def target_from_png(data: bytes, perception: Perception,
                     camera_size: Optional[tuple[int, int]] = None) -> np.ndarray:
     """A target image from PNG bytes: (S, S) uint8 {0, 1}.
 
-    An S x S PNG must be binary (every pixel 0/1 or 0/255, grey or colour; 0/1 or 0/3, 0/15 at 2, 4 bits) and is used as is; a larger one
+    An S x S PNG must be binary (every pixel 0/1 or 0/255, grey or colour; a 2- or 4-bit grey PNG 0/1 or 0/3,
+    0/15: its own samples) and is used as is; a larger one
     (a camera frame, grey, colour or with alpha, containing the ROI; at most TARGET_MAX_SIDE px per side;
     exactly ``camera_size`` (width, height) where that is given: the daemon's camera) goes through steps
     1-7 with the perception's current background. Anything else raises PerceptionError saying why
