@@ -244,11 +244,30 @@ def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] 
             raise ConfigError("", f"config file not found: {path}") from None
         except tomllib.TOMLDecodeError as error:
             raise ConfigError("", f"{path} is not valid TOML: {error}") from None
+    in_file = _dotted_keys(table)
+    overridden = set()
     for text in overrides:
-        _merge(table, *parse_override(text))
+        keys, value = parse_override(text)
+        _merge(table, keys, value)
+        overridden.add(".".join(keys))
     if sections is not None:
         table = _only(table, sections)
-    return build(Config, table)
+    try:
+        return build(Config, table)
+    except ConfigError as error:  # a key the file set, and no --set changed, is named with the file
+        if error.key not in in_file or error.key in overridden:
+            raise
+        raise ConfigError(error.key, f"{error.reason} (in {path})") from None
+
+
+def _dotted_keys(table: dict, prefix: str = "") -> set[str]:
+    """Every key of a TOML table and its sub-tables, dotted (``{"sim": {"scene": 1}}`` -> sim, sim.scene)."""
+    keys = set()
+    for name, value in table.items():
+        keys.add(prefix + name)
+        if isinstance(value, dict):
+            keys |= _dotted_keys(value, f"{prefix}{name}.")
+    return keys
 
 
 def _only(table: dict, sections: Iterable[str]) -> dict:

@@ -227,6 +227,8 @@ def _read_json(path: Path, what: str) -> Any:
             if inside:
                 listed = ", ".join(inside[:5]) + (", ..." if len(inside) > 5 else "")
                 hint = f"; it holds the recording(s) {listed}: give one of them"
+            else:
+                hint = "; `dnctl record` makes one (docs/data.md)"
         raise DatasetError(f"{path.parent}: not a dnctl recording ({path.name} is missing){hint}") from None
     except (OSError, json.JSONDecodeError) as error:
         raise DatasetError(f"{path}: cannot read the {what}: {error}") from None
@@ -275,7 +277,7 @@ def open_dataset(path, repair: bool = True, verify: bool = True) -> Dataset:
     """
     path = Path(path)
     if not path.is_dir():
-        raise DatasetError(f"{path}: no such recording directory")
+        raise DatasetError(f"{path}: no such recording directory (`dnctl record` makes one and prints its path)")
     # The lock first, then what the files say: a writer that closes after we looked at the log's size must
     # not find us cutting the log to that older size.
     lock = _try_lock(path)

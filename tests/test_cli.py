@@ -115,6 +115,13 @@ def test_a_client_command_refuses_a_set_the_daemon_would_not_see(command, capsys
     assert f"`dnctl {command[0]}` asks the running daemon" in err and "restart the daemon" in err
 
 
+def test_a_client_command_says_a_mistyped_set_is_an_unknown_key(capsys, tmp_path):
+    # Before, `dnctl status --set sim.scnee=string` was told to put the typo into the daemon's config file.
+    assert main(["status", "--set", "sim.scnee=string", "--set", f"daemon.runtime_dir={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert "sim.scnee: unknown key" in err and "would not reach the daemon" not in err
+
+
 def test_a_client_command_takes_the_settings_that_say_how_to_reach_the_daemon(capsys, tmp_path):
     assert main(["status", "--set", f"daemon.runtime_dir={tmp_path}", "--set", "daemon.command_timeout_s=1"]) == 2
     assert "no dnctl daemon answers" in capsys.readouterr().err  # it got as far as asking

@@ -57,6 +57,23 @@ def test_missing_file_and_bad_toml(tmp_path):
         load_config(bad, [])
 
 
+def test_a_bad_key_or_value_from_the_config_file_names_the_file(tmp_path):
+    config = tmp_path / "dnctl.toml"
+    config.write_text('[sim]\nscnee = "string"\n')
+    with pytest.raises(ConfigError, match=rf"^sim.scnee: unknown key .*\(in {config}\)$"):
+        load_config(config, [])
+    config.write_text("[daemon]\nstale_command_s = 0\n")
+    with pytest.raises(ConfigError, match=rf"^daemon.stale_command_s: .*\(in {config}\)$"):
+        load_config(config, [])
+    with pytest.raises(ConfigError) as overridden:  # a --set that gives the bad value is no fault of the file
+        load_config(config, ["daemon.stale_command_s=-1"])
+    assert str(config) not in str(overridden.value)
+    config.write_text("[camera]\nwidth = 320\n")
+    with pytest.raises(ConfigError) as default:  # nor a check of a key the file leaves unset
+        load_config(config, ["camera.height=240"])
+    assert default.value.key == "perception.roi" and "(in " not in str(default.value)
+
+
 def test_a_bus_watchdog_shorter_than_two_control_periods_is_refused_on_hardware():
     hardware = ["motors.type=dynamixel", "motors.model=XM430-W350"]
     with pytest.raises(ConfigError, match="shorter than two control periods") as error:

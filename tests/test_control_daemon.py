@@ -77,6 +77,11 @@ def test_control_toward_a_target_and_back_to_idle(daemon, model_path, tmp_path):
     assert wait_until(lambda: daemon.status()["mode"] == "IDLE", 10)
     idle = cycles(daemon, 3)
     assert all(not r["torque_on"] and r["loss_before"] is None for r in idle)
+    # the target stays stored: loading a model says how to start toward it, and does not start by itself
+    assert "a target is stored" not in loaded
+    again = daemon.dnctl("load-model", str(model_path), check=True).stdout
+    assert "a target is stored: `dnctl control` starts control toward it (torque on)" in again
+    assert daemon.status()["mode"] == "IDLE"
 
 
 def test_load_model_chooses_the_planner_s_initialiser_for_that_model(daemon, model_path, tmp_path):
@@ -161,7 +166,12 @@ def test_control_report_says_what_is_missing(daemon, model_path, tmp_path):
     daemon.dnctl("stop")
     result = daemon.dnctl("control-report", "--out", str(tmp_path / "r"))
     assert result.returncode == 2 and "not controlling: pass --target T.png" in result.stderr, result.stderr
+    assert "loop time" not in result.stderr  # refused before a progress bar is drawn
     assert not (tmp_path / "r").exists()
+    daemon.dnctl("set-target", str(target(daemon, tmp_path, 0.45)), check=True)
+    daemon.dnctl("stop", check=True)  # a target stored, in IDLE: the simpler way to start is named
+    stored = daemon.dnctl("control-report", "--out", str(tmp_path / "r"))
+    assert "`dnctl control` toward the stored target" in stored.stderr, stored.stderr
 
 
 def test_control_report_without_a_model_says_so(tmp_path):

@@ -1,6 +1,7 @@
 """``dnctl train`` on a short lockstep sim recording, ``dnctl model info``, and the offline recorder."""
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,6 +120,10 @@ def test_an_unwritable_output_is_refused_before_training_without_a_traceback(rec
     assert f"dnctl: error: cannot write the model (--out) {out}: {tmp_path / 'file.txt'}: not a directory" \
         in captured.err and "Traceback" not in captured.err
     assert "frames from" not in captured.out  # refused before the data were even prepared
+    # a directory that exists but takes no file: said so, not /proc's "No such file or directory"
+    assert _train_one_epoch(recording, Path("/proc/rod.pt")) == 2
+    assert "cannot write the model (--out) /proc/rod.pt: /proc: a file cannot be created there (" \
+        in capsys.readouterr().err
 
 
 def test_a_model_that_cannot_be_written_after_training_is_a_clear_error(recording, tmp_path, capsys,

@@ -92,6 +92,7 @@ def load_client_config(args):
     test would get the daemon's full torque."""
     from daemon.config import parse_override
     from drivers.errors import ConfigError
+    config = load_config_from(args)  # an unknown key or a bad value is said as such first: a typo is no setting
     for text in args.overrides:
         key = ".".join(parse_override(text)[0])
         if key not in CLIENT_KEYS:
@@ -101,7 +102,7 @@ def load_client_config(args):
                                    + ", ".join(sorted(CLIENT_KEYS)) + "). Change it in the daemon's config file "
                                    "and restart the daemon (systemd: /etc/dnctl/dnctl.toml, then `sudo systemctl "
                                    "restart dnctl`), or start one with `dnctl daemon --set ...`")
-    return load_config_from(args)
+    return config
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -49,8 +49,10 @@ def _ready(status: StatusReply, with_target: bool) -> None:
     if status.mode is Mode.FAULT:
         raise ControlRunError(f"the daemon is in FAULT ({status.fault}): `dnctl reset-fault` once fixed")
     if not with_target and status.mode is not Mode.CONTROL:
+        start = ("`dnctl control` toward the stored target, or `dnctl set-target T.png`" if status.has_target
+                 else "`dnctl set-target T.png`")
         raise ControlRunError(f"the daemon is in {status.mode.value}, not controlling: pass --target T.png, or "
-                              "start control first (`dnctl set-target T.png`)")
+                              f"start control first ({start})")
     if with_target and status.mode not in (Mode.IDLE, Mode.CONTROL):
         raise ControlRunError(f"the daemon is in {status.mode.value}: control starts from IDLE (`dnctl stop` "
                               "first)")
@@ -67,23 +69,23 @@ def control_report(args) -> int:
     config = load_client_config(args)
     png = Path(args.target).read_bytes() if args.target else None  # a missing file fails before anything
     out = Path(args.out)
-    with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry, \
-            tqdm(total=round(args.seconds, 1), unit="s", file=sys.stderr, dynamic_ncols=True,
-                 bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s loop time") as bar:
+    with Client.from_config(config) as client, Telemetry.from_config(config) as telemetry:
         status = client.status()
-        _ready(status, png is not None)
+        _ready(status, png is not None)  # before the bar: a refusal is the only output
         follower = ControlFollower(args.seconds, status.rate_hz, from_target=png is not None)
+        with tqdm(total=round(args.seconds, 1), unit="s", file=sys.stderr, dynamic_ncols=True,
+                  bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s loop time") as bar:
 
-        def progress(run) -> None:
-            bar.update(round(min(args.seconds, run.cycles[-1]["time"] - run.start), 1) - bar.n)
+            def progress(run) -> None:
+                bar.update(round(min(args.seconds, run.cycles[-1]["time"] - run.start), 1) - bar.n)
 
-        try:
-            time.sleep(0.3)  # the subscription reaches the daemon before the switch (ZeroMQ's slow joiner)
-            if png is not None:
-                switch_target(client, follower, png)
-            follow(telemetry, follower, silence_s=SILENCE_S, on_cycle=progress)
-        except KeyboardInterrupt:
-            follower.interrupt()
+            try:
+                time.sleep(0.3)  # the subscription reaches the daemon before the switch (ZeroMQ's slow joiner)
+                if png is not None:
+                    switch_target(client, follower, png)
+                follow(telemetry, follower, silence_s=SILENCE_S, on_cycle=progress)
+            except KeyboardInterrupt:
+                follower.interrupt()
     interrupted = follower.interrupted
     if interrupted and not follower.run.cycles:
         print("interrupted before any CONTROL cycle arrived: nothing written", file=sys.stderr)

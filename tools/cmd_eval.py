@@ -135,13 +135,20 @@ def _plan(options: EvalOptions) -> list[tuple[str, EvalTarget, Setting]]:
 
 
 def _check_models(models: Path, options: EvalOptions) -> None:
-    """EvalError unless every scene has its model for every horizon, and each says it is that model."""
+    """EvalError unless every scene has its model for every horizon, and each says it is that model; a model
+    that predicts worse than copying the current image is evaluated, with a warning on stderr."""
     from model.loading import read_metadata
 
     for scene in options.scenes:
         for horizon in options.horizons:
             path = existing_model_path(models, scene, horizon)
-            check_model_identity(path, read_metadata(path), scene, horizon)
+            metadata = read_metadata(path)
+            check_model_identity(path, metadata, scene, horizon)
+            held_out = metadata.metrics
+            if held_out is not None and held_out.chamfer >= held_out.copy_chamfer:
+                print(f"warning: {path} predicts its held-out images worse than copying the current image "
+                      f"(chamfer {held_out.chamfer:.0f} px against {held_out.copy_chamfer:.0f} px): its results "
+                      "say little about the method; record longer or train longer", file=sys.stderr)
 
 
 def _run_plan(bases, plan, masks, options: EvalOptions, cycles: int,

@@ -68,6 +68,8 @@ def _check_writable(directory: Path, what: str, path) -> None:
     except OSError as error:
         if isinstance(error, FileExistsError):  # mkdir's word for a file standing in the path
             where, reason = error.filename or directory, "not a directory"
+        elif directory.is_dir():  # it exists: the file could not be made there (/proc says "No such file")
+            where, reason = directory, f"a file cannot be created there ({error.strerror or error})"
         else:
             where, reason = directory, error.strerror or str(error)
         raise TrainingError(f"cannot write {what} {path}: {where}: {reason}; choose a place you can write "
