@@ -51,8 +51,8 @@ class DaemonConfig:
     torque_rate_limit: largest torque change per cycle the safety filter lets through, Nm; 0 = no limit.
     sched_fifo_priority: 0 off; 1..99 asks for SCHED_FIFO on the control thread, nice -10 for the other
     threads and locks the process's memory as it is touched (mlockall on fault); warns where not permitted.
-    torch_threads: intra-op threads for the planner (1 with SCHED_FIFO). state_dir: default place for
-    recordings and models.
+    torch_threads: intra-op threads for the planner (1 with SCHED_FIFO). state_dir: default place of
+    recordings (``<state_dir>/recordings``) and of the captured background (``background.png``).
     test_hooks: accept the `debug_stall` command (tests only).
     """
 

@@ -95,7 +95,8 @@ def create_planner(model, planner_config, tau_max, seed: int | None = None, warm
     """model.planner.Planner on the planning copy of ``model`` (a model.loading.LoadedModel).
 
     tau_max: (M,) Nm of the hardware (the loader has checked it against the model's). seed: of the
-    planner's draws (default: planner_config.seed). warm_up: compile and time it before returning.
+    planner's draws (default: planner_config.seed). warm_up: run a few plans before returning, so that
+    TorchScript compiles before the first cycle.
     """
     from model.planner import Planner
     from model.planning_net import planning_net

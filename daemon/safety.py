@@ -134,10 +134,6 @@ class SafetyFilter:
         self._excursions = np.zeros(self._shape, dtype=np.int64)  # excursions past a limit not logged yet
 
     @property
-    def tau_max(self) -> np.ndarray:
-        return self._tau_max.copy()
-
-    @property
     def position_limits(self) -> PositionLimits:
         return self._limits
 

@@ -155,11 +155,11 @@ class Dataset:
     a copy in memory of the good records where some were corrupt.
     """
 
-    def __init__(self, path: Path, meta: dict, metadata: RecordingMetadata, layout: RecordLayout,
-                 records: np.ndarray, integrity: Integrity, closed: dict, summary: Optional[CloseSummary],
+    def __init__(self, path: Path, *, metadata: RecordingMetadata, layout: RecordLayout, records: np.ndarray,
+                 integrity: Integrity, closed: dict, summary: Optional[CloseSummary],
                  background: Optional[np.ndarray]):
+        """closed: closed.json as read (empty where none was written); summary: what of it parsed."""
         self.path = path
-        self.meta = meta
         self.metadata = metadata
         self.layout = layout
         self.integrity = integrity
@@ -360,7 +360,8 @@ def _open_under(path: Path, lock: Optional[int], repair: bool, verify: bool) -> 
                           torn_records=torn_records, repaired=repaired, corrupt_records=corrupt,
                           previous_repairs=previous, missing_since_close=missing, problems=tuple(problems),
                           close_record_unreadable=close_record_unreadable)
-    return Dataset(path, meta, metadata, layout, kept, integrity, closed, summary, background)
+    return Dataset(path, metadata=metadata, layout=layout, records=kept, integrity=integrity, closed=closed,
+                   summary=summary, background=background)
 
 
 def _cut_and_log(path: Path, log: Path, size: int, repairs: list, repair: dict) -> bool:

@@ -3,9 +3,9 @@
 An exported model is a TorchScript file (model/export.py) with ``dnctl/metadata.json`` stored inside it as
 an extra file, so the file alone says what it was trained for. ``load_model(path, expect)`` is the only
 place in dnctl that calls ``torch.jit.load``; given the hardware it is about to drive (``HardwareSpec``) it
-refuses a model built for another number of actuators, input channels, image size or torque limit with a
-``ModelMismatchError`` that names both values. Nothing is changed by a refused load, so a daemon keeps
-its old model.
+refuses a model built for another number of actuators, input channels, image size, torque limit, frame rate,
+motor direction or source (``ModelMetadata.check``) with a ``ModelMismatchError`` that names both values.
+Nothing is changed by a refused load, so a daemon keeps its old model.
 
 TorchScript is deprecated in torch 2.13 and every ``torch.jit`` entry point warns; ``quiet_torchscript()``
 silences those warnings where we call them, so that ``-W error`` or a strict warning filter can never turn

@@ -89,10 +89,11 @@ def camera_warnings(stats: "CameraStats") -> tuple[str, ...]:
 
 @dataclass(frozen=True)
 class CameraStats:
-    """frames: framesets published. timeouts: wait timeouts since connect. resets: hardware resets tried.
-    errors: errors from the source (failed waits, conversions and reconnections). last_error: why the grabber
-    last failed ("" if never). skipped: gaps in the colour frame numbers of the published frames within one
-    stream: frames that never reached the grabber, or came without depth where depth is on."""
+    """frames: framesets published. timeouts: wait timeouts since connect. resets: hardware resets tried,
+    and stream restarts inside the SDK. errors: errors from the source (failed waits, conversions and
+    reconnections). last_error: why the grabber last failed ("" if never). skipped: gaps in the colour frame
+    numbers of the published frames within one stream: frames that never reached the grabber, or came
+    without depth where depth is on."""
 
     frames: int
     timeouts: int
