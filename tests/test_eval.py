@@ -241,10 +241,12 @@ def test_a_model_that_predicts_worse_than_copying_is_evaluated_with_a_warning(tm
     poor = ValidationMetrics(samples=35, loss=0.26, chamfer=1029.6, copy_chamfer=647.0, mean_chamfer=900.0)
     export_untrained(tmp_path / "rod_T5.pt", horizon=5, metrics=poor,
                      datasets=(DatasetIdentity("/data/rod", "0" * 64, 100, scene="rod"),))
-    assert main(["eval", "--scenes", "rod", "--targets", "A1", "--horizons", "5", "--methods", "constant",
-                 "--episodes", "1", "--seconds", "0.2", "--models", str(tmp_path), "--out", str(tmp_path / "out"),
-                 "--no-progress"]) == 0
+    quick = ["eval", "--scenes", "rod", "--targets", "A1", "--horizons", "5", "--methods", "constant", "--episodes",
+             "1", "--seconds", "0.2", "--models", str(tmp_path), "--out", str(tmp_path / "out"), "--no-progress"]
+    assert main(quick) == 0  # its check fails (an untrained model): a finding, not an error
     err = capsys.readouterr().err
+    assert main(quick + ["--strict"]) == 1  # unless asked for
+    assert "--strict: 1 of 1 checks failed" in capsys.readouterr().err
     assert ("rod_T5.pt predicts its held-out images worse than copying the current image (chamfer 1030 px "
             "against 647 px)") in err
 

@@ -247,6 +247,8 @@ def register(subparsers, common) -> None:
                         help="directory of <scene>_T<T>.pt models (`make eval` trains them into eval-out/models)")
     parser.add_argument("--out", default="eval-out", help="output directory (default eval-out)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit 1 when a check of the paper's results fails (default: 0, the checks are findings)")
     parser.set_defaults(run=run_eval)
 
 
@@ -261,4 +263,8 @@ def run_eval(args) -> int:
     summary = evaluate(load_config_from(args), options, show_progress=not args.no_progress)
     print(table(summary), end="")
     print(f"figures, summary.json and table.md in {options.out}")
+    failed = [check for check in summary.checks if not check.passed]
+    if args.strict and failed:
+        print(f"--strict: {len(failed)} of {len(summary.checks)} checks failed", file=sys.stderr)
+        return 1
     return 0
