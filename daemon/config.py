@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import tomllib
 import types
 import typing
@@ -255,9 +256,10 @@ def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] 
     try:
         return build(Config, table)
     except ConfigError as error:  # a key the file set, and no --set changed, is named with the file
-        if error.key not in in_file or error.key in overridden:
+        key = re.sub(r"\[\d+\]$", "", error.key)  # an element of a list: the list's key
+        if key not in in_file or any(key == given or key.startswith(given + ".") for given in overridden):
             raise
-        raise ConfigError(error.key, f"{error.reason} (in {path})") from None
+        raise ConfigError(error.key, f"{error.reason} (set in {path})") from None
 
 
 def _dotted_keys(table: dict, prefix: str = "") -> set[str]:

@@ -405,7 +405,7 @@ def decode_request(data: bytes, commands: dict[str, type]) -> Request:
             raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"protocol version {shown} is not supported; "
                                                                f"this daemon speaks version {PROTOCOL_VERSION}")
         if cmd is None:
-            raise ProtocolError(ErrorCode.BAD_MESSAGE, "cmd is missing: every request names its command")
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, "cmd is missing (or nil): every request names its command")
         if not isinstance(cmd, str):
             raise ProtocolError(ErrorCode.BAD_MESSAGE, f"cmd must be a string, got {type(cmd).__name__}")
         if cmd not in commands:

@@ -516,8 +516,9 @@ def target_from_png(data: bytes, perception: Perception,
             mask = (image // top).astype(np.uint8)
         else:
             shown = ", ".join(str(v) for v in values[:6]) + (", ..." if len(values) > 6 else "")
+            at = f" at {depth} bits" if depth < 8 else ""
             raise PerceptionError(f"target: a {size}x{size} PNG must be binary (0/1 or 0/{top}); it has "
-                                  f"{len(values)} grey levels at {depth} bits ({shown})")
+                                  f"{len(values)} grey levels{at} ({shown})")
         if not mask.any():
             raise PerceptionError("target: the mask is empty (no object pixel)")
         return mask

@@ -120,6 +120,10 @@ def test_a_client_command_says_a_mistyped_set_is_an_unknown_key(capsys, tmp_path
     assert main(["status", "--set", "sim.scnee=string", "--set", f"daemon.runtime_dir={tmp_path}"]) == 2
     err = capsys.readouterr().err
     assert "sim.scnee: unknown key" in err and "would not reach the daemon" not in err
+    # a known key the daemon would not see is refused as that, not by a check it fails beside other defaults
+    assert main(["status", "--set", "camera.width=320", "--set", f"daemon.runtime_dir={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert "camera.width: `--set camera.width=320` would not reach the daemon" in err and "roi" not in err
 
 
 def test_a_client_command_takes_the_settings_that_say_how_to_reach_the_daemon(capsys, tmp_path):

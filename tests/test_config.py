@@ -60,14 +60,21 @@ def test_missing_file_and_bad_toml(tmp_path):
 def test_a_bad_key_or_value_from_the_config_file_names_the_file(tmp_path):
     config = tmp_path / "dnctl.toml"
     config.write_text('[sim]\nscnee = "string"\n')
-    with pytest.raises(ConfigError, match=rf"^sim.scnee: unknown key .*\(in {config}\)$"):
+    with pytest.raises(ConfigError, match=rf"^sim.scnee: unknown key .*\(set in {config}\)$"):
         load_config(config, [])
     config.write_text("[daemon]\nstale_command_s = 0\n")
-    with pytest.raises(ConfigError, match=rf"^daemon.stale_command_s: .*\(in {config}\)$"):
+    with pytest.raises(ConfigError, match=rf"^daemon.stale_command_s: .*\(set in {config}\)$"):
         load_config(config, [])
     with pytest.raises(ConfigError) as overridden:  # a --set that gives the bad value is no fault of the file
         load_config(config, ["daemon.stale_command_s=-1"])
     assert str(config) not in str(overridden.value)
+    config.write_text('[sim]\nscene = "rod"\n')
+    with pytest.raises(ConfigError) as whole_table:  # nor one given by a --set of its whole table
+        load_config(config, ['sim={scene="nosuch"}'])
+    assert whole_table.value.key == "sim.scene" and str(config) not in str(whole_table.value)
+    config.write_text("[perception]\nroi = [0, 0, \"a\", 0]\n")
+    with pytest.raises(ConfigError, match=rf"\(set in {config}\)$"):  # an element of a list the file set
+        load_config(config, [])
     config.write_text("[camera]\nwidth = 320\n")
     with pytest.raises(ConfigError) as default:  # nor a check of a key the file leaves unset
         load_config(config, ["camera.height=240"])

@@ -92,16 +92,24 @@ def load_client_config(args):
     test would get the daemon's full torque."""
     from daemon.config import parse_override
     from drivers.errors import ConfigError
-    config = load_config_from(args)  # an unknown key or a bad value is said as such first: a typo is no setting
+    try:
+        config, problem = load_config_from(args), None
+    except ConfigError as error:
+        config, problem = None, error
     for text in args.overrides:
         key = ".".join(parse_override(text)[0])
         if key not in CLIENT_KEYS:
+            if problem is not None and problem.reason.startswith("unknown") and (
+                    key == problem.key or key.startswith(problem.key + ".")):
+                raise problem  # a typo is no setting: said as such, not sent to the daemon's config file
             raise ConfigError(key, f"`--set {shortened(text, 80)}` would not reach the daemon: `dnctl {args.command}` "
                                    "asks the running daemon, which keeps the config it was started with; here "
                                    "only the settings that say how to reach it apply ("
                                    + ", ".join(sorted(CLIENT_KEYS)) + "). Change it in the daemon's config file "
                                    "and restart the daemon (systemd: /etc/dnctl/dnctl.toml, then `sudo systemctl "
                                    "restart dnctl`), or start one with `dnctl daemon --set ...`")
+    if problem is not None:
+        raise problem
     return config
 
 

@@ -49,8 +49,8 @@ def _ready(status: StatusReply, with_target: bool) -> None:
     if status.mode is Mode.FAULT:
         raise ControlRunError(f"the daemon is in FAULT ({status.fault}): `dnctl reset-fault` once fixed")
     if not with_target and status.mode is not Mode.CONTROL:
-        start = ("`dnctl control` toward the stored target, or `dnctl set-target T.png`" if status.has_target
-                 else "`dnctl set-target T.png`")
+        start = ("`dnctl control` toward the stored target, or `dnctl set-target T.png`"
+                 if status.has_target and status.mode is Mode.IDLE else "`dnctl set-target T.png`")
         raise ControlRunError(f"the daemon is in {status.mode.value}, not controlling: pass --target T.png, or "
                               f"start control first ({start})")
     if with_target and status.mode not in (Mode.IDLE, Mode.CONTROL):

@@ -320,6 +320,7 @@ class DynamixelMotorBus(MotorBus):
                 self._write_item(motor_id, ct.BUS_WATCHDOG, 0)
             self._initial_read()  # every motor answers and reports no hardware error
             self._fault = None
+            torque_written = False
             try:
                 zero = np.zeros(len(self._ids), dtype=np.int64)
                 timestamp = self._clock()
@@ -339,15 +340,19 @@ class DynamixelMotorBus(MotorBus):
                                                    "(`dnctl motors scan`)")
                 self._applied = AppliedCommand(self._torque_model.torque(zero), zero, timestamp)
                 self._goal_misses[:] = 0
+                torque_written = True
                 for motor_id in self._ids:
                     self._write_item(motor_id, ct.TORQUE_ENABLE, 1)
                 for motor_id in self._ids:
                     self._write_item(motor_id, ct.BUS_WATCHDOG, self._armed_watchdog)
             except BaseException:
                 failed = self._torque_off_all()
-                if failed:  # the bus stays passive, so no later deactivate will try again: say it now
+                if failed and torque_written:  # the bus stays passive: no later deactivate tries again
                     log.error("motors: after the failed activate, torque off was not confirmed by motor(s) %s: "
                               "cut the motor power if they still hold torque", ", ".join(map(str, failed)))
+                elif failed:  # torque was off and confirmed so just before: a motor gone silent, no alarm
+                    log.warning("motors: after the failed activate (before torque on), torque off was not "
+                                "confirmed by motor(s) %s", ", ".join(map(str, failed)))
                 raise
 
     def _deactivate(self) -> None:

@@ -167,14 +167,6 @@ def _check_plausible(model: str, kt: np.ndarray, tau_max: float) -> None:
                           f"{low:.2f}..{high:.2f} Nm/A, {PLAUSIBLE_TORQUE_CONSTANT[0]:g}-"
                           f"{PLAUSIBLE_TORQUE_CONSTANT[1]:g} times the {model}'s stall ratio "
                           f"{sheet.torque_constant:.2f} Nm/A: a typo? (docs/hardware.md, Torque calibration)")
-    low, high = (factor * sheet.torque_constant for factor in USUAL_TORQUE_CONSTANT)
-    for k, value in enumerate(kt):
-        if not low <= value <= high:
-            log.warning("motors: torque_constant %g Nm/A (actuator %d) is %.2f times the %s's stall ratio %.2f "
-                        "Nm/A; the motor's Current Limit follows it, so at the stall ratio it could give up to "
-                        "%.3f Nm: check the calibration (docs/hardware.md, Torque calibration)", value, k,
-                        value / sheet.torque_constant, model, sheet.torque_constant,
-                        tau_max * sheet.torque_constant / value)
 
 
 def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel:
@@ -202,4 +194,32 @@ def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel
                     "clamped by the current limit", config.current_limit_a, np.round(reachable, 3).tolist(),
                     tau_max.tolist())
     low, high = TorqueModel(kt, offset, tau_max, configured).command_range
-    return TorqueModel(kt, offset, tau_max, np.maximum(high, -low))
+    torque_model = TorqueModel(kt, offset, tau_max, np.maximum(high, -low))
+    _warn_unusual(model, torque_model)
+    return torque_model
+
+
+_warned: set = set()  # torque models already warned about: the bus builds its model at set-up and at connect
+
+
+def _warn_unusual(model: str, torque_model: TorqueModel) -> None:
+    """A warning, once per process and set of values, for calibrated torque constants outside
+    USUAL_TORQUE_CONSTANT times the stall ratio, with the torque the motor's Current Limit then allows at the
+    stall ratio: above tau_max for a low constant (the backstop follows the calibration), below it for a high
+    one (commands would give less than asked)."""
+    sheet = XM430_DATASHEET[model]
+    low, high = (factor * sheet.torque_constant for factor in USUAL_TORQUE_CONSTANT)
+    kt = torque_model.torque_constant
+    odd = [k for k, value in enumerate(kt) if not low <= value <= high]
+    key = (model, tuple(kt), tuple(torque_model.torque_offset), tuple(torque_model.current_limit))
+    if not odd or key in _warned:
+        return
+    _warned.add(key)
+    at_sheet = torque_model.current_limit * CURRENT_UNIT_A * sheet.torque_constant + torque_model.torque_offset
+    found = "; ".join(f"actuator {k}: {kt[k]:g} Nm/A, {kt[k] / sheet.torque_constant:.2f} times, Current Limit "
+                      f"{at_sheet[k]:.3f} Nm at the stall ratio for tau_max {torque_model.tau_max[k]:g} Nm"
+                      for k in odd)
+    log.warning("motors: torque_constant far from the %s's stall ratio %.2f Nm/A (%s). The Current Limit, the "
+                "motor's own backstop, follows the calibration: were it wrong, the motor could give more than "
+                "tau_max (a low constant) or less than asked (a high one). Check the calibration "
+                "(docs/hardware.md, Torque calibration)", model, sheet.torque_constant, found)
