@@ -617,8 +617,15 @@ def test_a_failed_activate_whose_torque_off_is_not_confirmed_says_so(emulator, p
         with caplog.at_level(logging.ERROR, logger=bus_module.log.name), pytest.raises(DeviceConnectionError):
             bus.activate()
         assert bus.lifecycle is Lifecycle.PASSIVE
-        assert any("after the failed activate, torque off was not confirmed by motor(s) 2" in r.getMessage()
+        assert [r.levelno for r in caplog.records if "after the failed activate" in r.getMessage()] == [logging.ERROR]
+        assert any("torque off was not confirmed by motor(s) 2: cut the motor power" in r.getMessage()
                    for r in caplog.records)
+        caplog.clear()  # failed before any torque-on write (the zero goal not confirmed): news, not an alarm
+        port_trouble.lost_goal_writes = bus_module.ATTEMPTS
+        with caplog.at_level(logging.WARNING, logger=bus_module.log.name), pytest.raises(DeviceConnectionError):
+            bus.activate()
+        assert [r.levelno for r in caplog.records if "after the failed activate" in r.getMessage()] == [
+            logging.WARNING]
         del bus._torque_off_all
 
 
