@@ -451,13 +451,17 @@ class ControlLoop:
             self._activate_motors()
         else:
             self._deactivate_motors()
+        self._install(mode)
+        if mode is not old:
+            log.info("mode %s -> %s (%s)", old.value, mode.value, reason)
+            self._emit(ModeChanged(old.value, mode.value, reason))
+
+    def _install(self, mode: Mode) -> None:
+        """The mode, its cycle function, after-write step and pacing (torque is the caller's)."""
         self._mode = mode
         self._cycle = self._cycles[mode]
         self._after_write = self._afters[mode]
         self._pace = self._pace_for(mode)
-        if mode is not old:
-            log.info("mode %s -> %s (%s)", old.value, mode.value, reason)
-            self._emit(ModeChanged(old.value, mode.value, reason))
 
     def _activate_motors(self) -> None:
         """Torque on (PASSIVE -> ACTIVE). Motors that refuse are a device fault like any other: FAULT, and the
@@ -531,14 +535,17 @@ class ControlLoop:
             raise ModeError(f"record needs IDLE; the daemon is in {self._mode.value} (stop it first)")
         self._refuse_joints_beyond_margin("record")
         self._activate_motors()  # before the session is installed: a refusal leaves no recording behind
-        session.policy.reset()
-        session.start_time = self._next_deadline  # this cycle's deadline: commands run at its start
-        self._policy = session.policy
-        self._recording = session
+        previous_policy = self._policy
         try:
+            session.policy.reset()
+            session.start_time = self._next_deadline  # this cycle's deadline: commands run at its start
+            self._policy = session.policy
+            self._recording = session
             self._set_mode(Mode.RECORD, f"recording {session.total} frames to {session.path}")
-        except BaseException:
-            self._recording = None
+        except BaseException:  # all of it undone, torque off: never RECORD's torque without its session
+            self._recording, self._policy = None, previous_policy
+            self._install(Mode.IDLE)
+            self._deactivate_motors()
             raise
 
     def load_policy(self, policy: ControlPolicy, info: ModelInfo, warnings: tuple[str, ...] = ()) -> None:

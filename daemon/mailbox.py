@@ -79,3 +79,6 @@ class Mailbox:
                 future.set_result(action())
             except Exception as error:  # delivered to the caller through its Future
                 future.set_exception(error)
+            except BaseException as error:  # SystemExit, KeyboardInterrupt: the caller hears it, the loop ends
+                future.set_exception(error)
+                raise

@@ -37,6 +37,10 @@ log = logging.getLogger("dnctl.recorder")
 # stop() gives a hung writer (a stalled disk) this long. Under the unit's TimeoutStopSec=30: a stop by
 # systemd still writes the summary (the error names the hung writer) before its SIGKILL would come.
 STOP_TIMEOUT_S = 20.0
+# A queue still full this long after it filled means the writer is stuck (a stalled disk): the recording ends
+# then, instead of driving the robot on while every frame is dropped. It fills only after queue_frames of
+# lag (8.5 s at the default), so a slow fsync never trips it.
+WRITER_STALL_S = 2.0
 
 VERSIONED_PACKAGES = ("dnctl", "numpy", "opencv-python-headless", "pymunk", "torch", "pyzmq", "msgpack",
                       "dynamixel-sdk", "pyrealsense2")
@@ -148,6 +152,7 @@ class Recorder:
         self._error = ""
         self._stopped = False
         self._summary: Optional[RecordingSummary] = None
+        self._full_since: Optional[float] = None  # when submit() first found the queue full, this stretch
 
     def start(self) -> "Recorder":
         """Check the path and start the writer thread. Raises DatasetError if ``path`` is not new."""
@@ -172,10 +177,22 @@ class Recorder:
         except (queue.Full, DatasetError) as error:
             if isinstance(error, DatasetError):
                 self._error = str(error)
+            else:
+                self._note_full()
             self._dropped += 1
             return False
+        self._full_since = None
         self._submitted += 1
         return True
+
+    def _note_full(self) -> None:
+        """A record refused by a full queue: past WRITER_STALL_S of it, the writer counts as failed."""
+        now = time.monotonic()
+        if self._full_since is None:
+            self._full_since = now
+        elif now - self._full_since > WRITER_STALL_S:
+            self._error = (f"the writer took no record for {now - self._full_since:.1f} s with its queue of "
+                           f"{self._queue.maxsize} frames full (a stalled disk?): what was written stays readable")
 
     def failure(self) -> str:
         """"" while the writer is healthy, else why it stopped writing (the loop then ends the recording)."""

@@ -96,8 +96,12 @@ class TelemetryPublisher:
         self.dropped = 0
         self.failed = 0
 
-    def _send(self, topic: bytes, message: dict) -> None:
+    def _send(self, topic: bytes, build: Callable[[], Optional[dict]]) -> None:
+        """Build (None: nothing to send) and publish one message; building is inside the guard too."""
         try:
+            message = build()
+            if message is None:
+                return
             self._socket.send_multipart((topic, pack(message)), flags=self._flags)
             self.sent += 1
         except self._again:
@@ -111,12 +115,9 @@ class TelemetryPublisher:
                 log.error("telemetry: %d messages could not be published", self.failed)
 
     def cycle(self, record: CycleRecord) -> None:
-        self._send(TOPIC_CYCLE, cycle_message(record))
+        self._send(TOPIC_CYCLE, lambda: cycle_message(record))
         if record.index % self._image_every == 0:
-            message = image_message(record)
-            if message is not None:
-                self._send(TOPIC_IMAGE, message)
+            self._send(TOPIC_IMAGE, lambda: image_message(record))
 
     def event(self, event: Event) -> None:
-        index, time = self._position()
-        self._send(TOPIC_EVENT, event_message(event, index, time))
+        self._send(TOPIC_EVENT, lambda: event_message(event, *self._position()))

@@ -659,6 +659,25 @@ def test_record_after_control_ramps_up_from_zero_torque():
     assert np.all(np.abs(first.torque) <= 0.05 + 1e-12)
 
 
+def test_a_record_start_that_fails_after_torque_on_leaves_idle_with_torque_off():
+    # Before, a failure after the mode was set (here an event sink) left RECORD's cycle and torque on with no
+    # session: one random-torque command went out, then the loop faulted on the missing session.
+    loop, motors, sink = make_loop()
+
+    def refuse_record(event):
+        if getattr(event, "new", None) == Mode.RECORD.value:
+            raise RuntimeError("sink broke")
+
+    loop._event_sinks = (*loop._event_sinks, refuse_record)
+    with loop:
+        loop.run(cycles=1)
+        with pytest.raises(RuntimeError, match="sink broke"):
+            loop.start_record(record_session(ListWriter(), total=5))
+        assert loop.mode is Mode.IDLE and motors.lifecycle is Lifecycle.PASSIVE and not motors.torque_enabled
+        loop.run(cycles=3)
+        assert loop.mode is Mode.IDLE and all(r.mode is Mode.IDLE and not r.torque_on for r in sink.cycles)
+
+
 class StalledCamera(FakeCamera):
     """Delivers one frame, then keeps returning it: a backend that does not notice its own stall."""
 

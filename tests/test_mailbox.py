@@ -1,6 +1,7 @@
 """The mailbox between the command thread and the control thread: a command runs once or is refused."""
 from __future__ import annotations
 
+import sys
 import threading
 import time
 
@@ -87,3 +88,24 @@ def test_posted_counts_the_actions_queued_and_not_those_refused():
     with pytest.raises(LoopBusy, match="stopping"):
         mailbox.post(lambda: 3)
     assert mailbox.posted == 2
+
+
+def test_an_action_that_raises_systemexit_reaches_its_caller_and_ends_the_drain():
+    # Before, only Exception reached the Future: a SystemExit killed the control thread and left the caller
+    # (the command thread) waiting for ever, and with it the daemon's shutdown.
+    mailbox, outcome = Mailbox(), []
+
+    def caller():
+        try:
+            mailbox.call(lambda: sys.exit(3), 5.0)
+        except SystemExit as error:
+            outcome.append(error.code)
+
+    thread = threading.Thread(target=caller)
+    thread.start()
+    while mailbox._queue.empty():  # queued (posted counts just before the put)
+        time.sleep(0.001)
+    with pytest.raises(SystemExit):
+        mailbox.drain()
+    thread.join(2)
+    assert not thread.is_alive() and outcome == [3]

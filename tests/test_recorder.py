@@ -117,6 +117,25 @@ def test_overflow_is_counted_never_silent(tmp_path, monkeypatch):
     assert info.gaps >= 1  # dropped records leave a hole in frame_index
 
 
+def test_a_writer_stuck_with_its_queue_full_is_a_failure_and_what_it_wrote_stays(tmp_path, monkeypatch):
+    # Before, a stalled disk left the robot driven by random torque for the whole recording, every frame
+    # dropped, and said so only at stop.
+    from daemon import recorder as recorder_module
+    monkeypatch.setattr(recorder_module, "WRITER_STALL_S", 0.2)
+    gate = gate_the_writer(monkeypatch)
+    recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(queue_frames=8)).start()
+    accepted = sum(recorder.submit(make_record(i)) for i in range(20))  # the queue fills: drops begin
+    assert recorder.failure() == ""  # full for less than WRITER_STALL_S: a slow disk, not yet a stuck one
+    time.sleep(0.3)
+    assert not recorder.submit(make_record(20))
+    assert "the writer took no record for" in recorder.failure() and "queue of 8 frames full" in recorder.failure()
+    gate.set()  # the disk comes back: what was queued is written and the recording closes readable
+    summary = recorder.stop()
+    ds = open_dataset(tmp_path / "rec")
+    assert len(ds) == accepted == summary.frames and ds.info().integrity.closed_cleanly
+    assert "the writer took no record" in summary.error
+
+
 def test_a_writer_hung_at_stop_still_closes_the_recording_once_it_is_released(tmp_path, monkeypatch):
     gate = gate_the_writer(monkeypatch)
     recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(queue_frames=8, fsync_s=0.05)).start()

@@ -44,6 +44,22 @@ def test_a_closed_socket_is_counted_and_logged_once_never_raised(caplog):
     assert len(caplog.records) == 1 and caplog.records[0].exc_info is not None
 
 
+def test_a_message_that_cannot_be_built_is_counted_never_raised(caplog):
+    # Before, a message was built outside the guard: a bug in building one (here the position the events are
+    # stamped with) raised on the control thread and ended the daemon.
+    class Sent:
+        def send_multipart(self, parts, flags=0):
+            raise AssertionError("nothing is sent")
+
+    def broken_position():
+        raise ValueError("no position")
+
+    publisher = TelemetryPublisher(Sent(), image_every=3, position=broken_position)
+    with caplog.at_level(logging.ERROR, logger="dnctl.telemetry"):
+        publisher.event(ModeChanged("idle", "control", "target set"))
+    assert publisher.failed == 1 and publisher.sent == 0
+
+
 def test_a_full_queue_is_a_drop_not_a_failure():
     class Full:
         def send_multipart(self, parts, flags=0):
