@@ -124,7 +124,12 @@ def test_a_writer_stuck_with_its_queue_full_is_a_failure_and_what_it_wrote_stays
     monkeypatch.setattr(recorder_module, "WRITER_STALL_S", 0.2)
     gate = gate_the_writer(monkeypatch)
     recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(queue_frames=8)).start()
-    accepted = sum(recorder.submit(make_record(i)) for i in range(20))  # the queue fills: drops begin
+    assert recorder.submit(make_record(0))
+    deadline = time.monotonic() + 10
+    while recorder.status().queued and time.monotonic() < deadline:  # the writer holds it, stuck at the gate
+        time.sleep(0.001)
+    accepted = 1 + sum(recorder.submit(make_record(i)) for i in range(1, 20))  # the queue fills: drops begin
+    assert accepted == 9
     assert recorder.failure() == ""  # full for less than WRITER_STALL_S: a slow disk, not yet a stuck one
     time.sleep(0.3)
     assert not recorder.submit(make_record(20))
