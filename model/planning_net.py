@@ -63,7 +63,10 @@ def combined_losses(images: torch.Tensor, target: torch.Tensor, mix: torch.Tenso
 def normalised_step(tau: torch.Tensor, gradient: torch.Tensor, gamma: torch.Tensor, low: torch.Tensor,
                     high: torch.Tensor) -> torch.Tensor:
     """(B, T, M) -> (B, T, M): ``tau - gamma * g / |g|`` per sequence (gamma (M,) Nm per actuator), clipped
-    to [low, high] (M,)."""
+    to [low, high] (M,). A sequence whose gradient is not finite takes no step (the paper's rule then sends
+    the initial sequence, where a NaN step would fault the loop)."""
+    finite = torch.isfinite(gradient).flatten(1).all(1)[:, None, None]
+    gradient = torch.where(finite, gradient, torch.zeros_like(gradient))
     norm = torch.linalg.vector_norm(gradient.flatten(1), 2.0, [1]).clamp_min(1e-12)[:, None, None]
     return torch.clamp(tau - gamma * gradient / norm, low, high)
 

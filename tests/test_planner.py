@@ -206,6 +206,21 @@ def test_selection_keeps_the_initial_torque_when_the_step_makes_it_worse():
     assert plan.initialiser == "constant"
 
 
+def test_a_gradient_that_is_not_finite_takes_no_step_and_a_finite_one_its_full_step():
+    # Before, an inf element made the step inf/inf = NaN for the whole sequence: a NaN loss after the step,
+    # and the loop faulted where the paper sends the initial sequence.
+    from model.planning_net import normalised_step
+    tau = torch.tensor([[[0.05], [0.1]], [[0.0], [-0.1]]])
+    gradient = torch.tensor([[[float("inf")], [1.0]], [[3.0], [4.0]]])
+    gamma, low, high = torch.tensor([0.05]), torch.tensor([-0.2]), torch.tensor([0.2])
+    stepped = normalised_step(tau, gradient, gamma, low, high)
+    assert torch.isfinite(stepped).all()
+    torch.testing.assert_close(stepped[0], tau[0])  # not finite: unchanged
+    torch.testing.assert_close(stepped[1], tau[1] - 0.05 * torch.tensor([[0.6], [0.8]]))  # g / |g| = (0.6, 0.8)
+    nan = normalised_step(tau[:1], torch.full((1, 2, 1), float("nan")), gamma, low, high)
+    torch.testing.assert_close(nan, tau[:1])
+
+
 def test_the_chosen_initialiser_is_reported():
     planner = make("mixed", seed=2, target=0.3)
     seen = []
