@@ -65,10 +65,9 @@ def normalised_step(tau: torch.Tensor, gradient: torch.Tensor, gamma: torch.Tens
     """(B, T, M) -> (B, T, M): ``tau - gamma * g / |g|`` per sequence (gamma (M,) Nm per actuator), clipped
     to [low, high] (M,). A sequence whose gradient is not finite takes no step (the paper's rule then sends
     the initial sequence, where a NaN step would fault the loop)."""
-    finite = torch.isfinite(gradient).flatten(1).all(1)[:, None, None]
-    gradient = torch.where(finite, gradient, torch.zeros_like(gradient))
     norm = torch.linalg.vector_norm(gradient.flatten(1), 2.0, [1]).clamp_min(1e-12)[:, None, None]
-    return torch.clamp(tau - gamma * gradient / norm, low, high)
+    # inf / inf and NaN are NaN and finite / inf is 0: zeroing the NaNs zeroes the whole step (one op)
+    return torch.clamp(tau - gamma * torch.nan_to_num(gradient / norm, 0.0, 0.0, 0.0), low, high)
 
 
 class PlanningNetError(DnctlError, ValueError):
