@@ -176,10 +176,16 @@ class Dataset:
         return int(self._records.shape[0])
 
     def segments(self) -> list[tuple[int, int]]:
-        """(start, stop) row ranges whose frame_index increases by exactly 1 (no skipped or dropped frame)."""
+        """(start, stop) row ranges with no skipped or dropped frame: frame_index (the loop's slot) rises by
+        exactly 1, and frame_number (the camera's counter) by the recording's usual step (1 where camera and
+        loop run at one rate, 2 for a camera at twice the loop's), so that a frame the camera itself skipped
+        (phase drift on hardware, a reconnect) is a gap as well."""
         if len(self) == 0:
             return []
-        breaks = np.nonzero(np.diff(self.frame_index) != 1)[0] + 1
+        camera_steps = np.diff(self.frame_number)
+        steps, counts = np.unique(camera_steps[camera_steps > 0], return_counts=True)
+        usual = steps[np.argmax(counts)] if len(steps) else 1
+        breaks = np.nonzero((np.diff(self.frame_index) != 1) | (camera_steps != usual))[0] + 1
         edges = [0, *breaks.tolist(), len(self)]
         return list(zip(edges[:-1], edges[1:]))
 

@@ -40,6 +40,24 @@ def write(path, indices, m=2, depth=False, close=True, metadata=None, background
     return writer
 
 
+@pytest.mark.parametrize("camera_numbers, segments", [
+    ([100, 101, 102, 104, 105, 106], [(0, 3), (3, 6)]),  # the camera skipped a frame between slots 2 and 3
+    ([100, 102, 104, 106, 108, 110], [(0, 6)]),  # a camera at twice the loop's rate: its usual step is 2
+    ([100, 102, 104, 105, 107, 109], [(0, 3), (3, 6)]),  # ... and one slot whose frame came a frame early
+    ([100, 101, 102, 3, 4, 5], [(0, 3), (3, 6)]),  # the camera reconnected: its counter began again
+])
+def test_a_frame_the_camera_skipped_is_a_gap_though_every_loop_slot_is_there(tmp_path, camera_numbers, segments):
+    import dataclasses
+    layout = RecordLayout(num_actuators=2, size=S)
+    writer = DatasetWriter(tmp_path / "rec", layout, RecordingMetadata(source="test")).open()
+    for i, number in enumerate(camera_numbers):
+        writer.append(dataclasses.replace(make_record(i), frame_number=number), dropped=0)
+    writer.close(CloseSummary(dropped=0, gaps=0, error="", submitted=len(camera_numbers)))
+    ds = open_dataset(tmp_path / "rec")
+    assert list(ds.frame_index) == list(range(6)) and ds.segments() == segments
+    assert ds.info().gaps == len(segments) - 1 and ds.info().missing_frames == 0
+
+
 @pytest.mark.parametrize("depth", [False, True])
 def test_round_trip_every_field(tmp_path, depth):
     background = np.full((S, S), 7, np.uint8)
