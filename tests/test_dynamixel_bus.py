@@ -167,6 +167,16 @@ def test_the_hardware_current_limit_is_the_smaller_of_tau_max_and_current_limit_
         assert [emulator.snapshot(i).current_limit for i in (1, 2)] == [-int(low[0])] * 2
 
 
+def test_an_unusual_torque_constant_is_warned_about_once_per_start(emulator, caplog):
+    # The bus has its torque model from motors.model at construction; connecting to motors of that model
+    # keeps it, so the warning is not said a second time.
+    with caplog.at_level(logging.WARNING, logger="dnctl"):
+        with make_bus(emulator, torque_constant=(0.9,)):
+            pass
+    warned = [r for r in caplog.records if "torque_constant far from" in r.getMessage()]
+    assert len(warned) == 1 and "actuator 0: 0.9 Nm/A" in warned[0].getMessage()
+
+
 def test_every_reply_answers_its_own_instruction_on_a_reconnect(emulator):
     # A motor already at Status Return Level 2 answers the level write too; that reply must not be taken for
     # the answer to a later read during set-up (which would put every read after it one reply behind).

@@ -118,15 +118,12 @@ def test_a_torque_the_motor_cannot_give_or_a_calibration_typo_is_refused(setting
 
 def test_a_calibrated_torque_constant_far_from_the_datasheets_is_taken_with_a_warning(caplog):
     # 0.9 Nm/A on a W350 (stall ratio 1.78): the Current Limit follows the calibration (82 units), which at
-    # the stall ratio is about twice tau_max; 1.71 Nm/A is a usual calibration and says nothing. Said once per
-    # set of values: the bus builds its torque model twice at start.
-    from drivers.dynamixel import units
-    units._warned.clear()
+    # the stall ratio is about twice tau_max; 1.71 Nm/A is a usual calibration and says nothing. (Once per
+    # start: tests/test_dynamixel_bus.py.)
     with caplog.at_level(logging.WARNING, logger="dnctl"):
         torque_model_for(MotorsConfig(model="XM430-W350", torque_constant=(1.71,)), ("XM430-W350",))
         assert not caplog.records
-        for _ in range(2):
-            torque_model_for(MotorsConfig(model="XM430-W350", torque_constant=(0.9,)), ("XM430-W350",))
+        torque_model_for(MotorsConfig(model="XM430-W350", torque_constant=(0.9,)), ("XM430-W350",))
     (record,) = caplog.records
     assert ("actuator 0: 0.9 Nm/A, 0.50 times, Current Limit 0.393 Nm at the stall ratio for tau_max 0.2 Nm"
             in record.getMessage())

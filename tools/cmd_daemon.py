@@ -244,6 +244,10 @@ def cmd_load_model(args) -> int:
     with _client(args) as client:
         # method sent only when asked for: a daemon of an earlier version takes no such argument
         result = client.load_model(_absolute(args.path), method=args.method)
+        try:  # the load is done: a status that fails now only loses the hint below
+            status = client.status()
+        except DnctlError:
+            status = None
     model = result.model
     note = "" if result.perception_matches else " (warning: trained with other perception settings)"
     print(f"loaded {model.path}: T={model.horizon}, M={model.num_actuators}, {model.channels} channels, "
@@ -252,12 +256,7 @@ def cmd_load_model(args) -> int:
         print("warning: on its held-out data this model predicts worse than copying the current image "
               "(`dnctl model info` has the figures): record longer or train longer before relying on it",
               file=sys.stderr)
-    try:  # the load is done: a status that fails now only loses the hint
-        with _client(args) as client:
-            status = client.status()
-    except DnctlError:
-        return 0
-    if status.has_target and status.mode is Mode.IDLE:  # loading never turns torque on by itself
+    if status is not None and status.has_target and status.mode is Mode.IDLE:  # loading never starts torque
         print("a target is stored: `dnctl control` starts control toward it (torque on)")
     return 0
 

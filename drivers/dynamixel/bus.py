@@ -263,8 +263,9 @@ class DynamixelMotorBus(MotorBus):
                     wrong = [f"ID {info.motor_id} is {info.model}" for info in self.motor_info
                              if info.model != config.model]
                     raise DeviceConnectionError(f"motors.model is {config.model} but {', '.join(wrong)}")
-                self._models = models
-                self._torque_model = torque_model_for(config, models)
+                if models != self._models:  # with motors.model set, the one built at construction stands
+                    self._models = models
+                    self._torque_model = torque_model_for(config, models)
                 for info in self.motor_info:
                     if config.watchdog_ms and info.firmware < 38:
                         raise DeviceConnectionError(

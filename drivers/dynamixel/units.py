@@ -199,11 +199,8 @@ def torque_model_for(config: MotorsConfig, models: Sequence[str]) -> TorqueModel
     return torque_model
 
 
-_warned: set = set()  # torque models already warned about: the bus builds its model at set-up and at connect
-
-
 def _warn_unusual(model: str, torque_model: TorqueModel) -> None:
-    """A warning, once per process and set of values, for calibrated torque constants outside
+    """A warning (one line for all actuators) for calibrated torque constants outside
     USUAL_TORQUE_CONSTANT times the stall ratio, with the torque the motor's Current Limit then allows at the
     stall ratio: above tau_max for a low constant (the backstop follows the calibration), below it for a high
     one (commands would give less than asked)."""
@@ -211,10 +208,8 @@ def _warn_unusual(model: str, torque_model: TorqueModel) -> None:
     low, high = (factor * sheet.torque_constant for factor in USUAL_TORQUE_CONSTANT)
     kt = torque_model.torque_constant
     odd = [k for k, value in enumerate(kt) if not low <= value <= high]
-    key = (model, tuple(kt), tuple(torque_model.torque_offset), tuple(torque_model.current_limit))
-    if not odd or key in _warned:
+    if not odd:
         return
-    _warned.add(key)
     at_sheet = torque_model.current_limit * CURRENT_UNIT_A * sheet.torque_constant + torque_model.torque_offset
     found = "; ".join(f"actuator {k}: {kt[k]:g} Nm/A, {kt[k] / sheet.torque_constant:.2f} times, Current Limit "
                       f"{at_sheet[k]:.3f} Nm at the stall ratio for tau_max {torque_model.tau_max[k]:g} Nm"
