@@ -79,6 +79,7 @@ def record_sim(path: str | Path, scene: str, frames: int, seed: int = 0, progres
     rig = _Rig(scene, seed, overrides)
     metadata = describe_recording(rig.config, source=scene, tau_max=tuple(float(v) for v in rig.tau_max),
                                   dtau_max=(float(rig.dtau_max),), motors_reverse=tuple(rig.bus.reverse),
+                                  motors_zero_offset_rad=tuple(rig.bus.zero_offset_rad),
                                   generator="bench.sim_recording")
     writer = None
     started = time.monotonic()

@@ -64,9 +64,10 @@ def hardware_spec(loop: ControlLoop, config):
     from model.loading import HardwareSpec
 
     try:
-        reverse = tuple(loop.motors.reverse)
-    except DeviceError:  # not connected (a daemon that started in FAULT): start_control checks it then
-        reverse = ()
+        reverse, zeros = tuple(loop.motors.reverse), tuple(loop.motors.zero_offset_rad)
+    except DeviceError:  # not connected (a daemon that started in FAULT): start_control checks them then
+        reverse, zeros = (), ()
     return HardwareSpec(num_actuators=loop.motors.num_actuators, channels=4 if loop.camera.has_depth else 3,
                         tau_max=tuple(float(v) for v in loop.motors.tau_max), image_size=config.perception.size,
-                        source=source_name(config), rate_hz=config.daemon.rate_hz, reverse=reverse)
+                        source=source_name(config), rate_hz=config.daemon.rate_hz, reverse=reverse,
+                        zero_offset_rad=zeros)

@@ -152,7 +152,7 @@ class Commands:
 
     def record(self, args) -> dict:
         mode = self._loop.mode
-        if mode is not Mode.IDLE:
+        if mode is not Mode.IDLE:  # before create() makes a dataset directory; start_record checks it again
             raise ProtocolError(ErrorCode.BAD_STATE, f"record needs IDLE; the daemon is in {mode.value}"
                                                      + back_to_idle_hint(mode))
         try:
@@ -195,7 +195,8 @@ class Commands:
         policy = self._control_factory(loaded, method)
         info = ModelInfo(path=args.path, horizon=meta.horizon, num_actuators=meta.num_actuators,
                          channels=meta.channels, image_size=meta.image_size, method=method,
-                         weights_sha256=module_weights_sha256(loaded.module), reverse=meta.reverse)
+                         weights_sha256=module_weights_sha256(loaded.module), reverse=meta.reverse,
+                         zero_offset_rad=meta.zero_offset_rad)
         held_out = meta.metrics
         beats_copy = None if held_out is None else bool(held_out.chamfer < held_out.copy_chamfer)
         warnings = ()
@@ -234,12 +235,14 @@ def error_codes():
     from drivers.errors import DeviceError
     from model.loading import ModelLoadError, ModelMismatchError
     from model.perception import PerceptionError
+    from model.planning_net import PlanningNetError
     from model.recording_format import DatasetError
 
     return (
         (LoopBusy, ErrorCode.BUSY),
         (ModelMismatchError, ErrorCode.MODEL_MISMATCH),
         (ModelLoadError, ErrorCode.MODEL_ERROR),
+        (PlanningNetError, ErrorCode.MODEL_ERROR),  # a net the planner cannot take (e.g. an older export)
         (PerceptionError, ErrorCode.INVALID_ARGUMENT),
         (DatasetError, ErrorCode.IO_ERROR),
         (OSError, ErrorCode.IO_ERROR),

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional
 
 from drivers.config import CameraConfig, MotorsConfig, require
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, UnknownKeyError
 from drivers.registry import check_backend_types
 from model.config import PerceptionConfig, PlannerConfig, TrainConfig
 from sim_backend.config import SimConfig
@@ -201,7 +201,7 @@ def build(cls, table: Mapping[str, Any], prefix: str = ""):
     for name, value in table.items():
         key = f"{prefix}.{name}" if prefix else name
         if name not in names:
-            raise ConfigError(key, f"unknown key (known: {', '.join(sorted(names))})")
+            raise UnknownKeyError(key, f"unknown key (known: {', '.join(sorted(names))})")
         kwargs[name] = _coerce(value, hints[name], key)
     try:
         return cls(**kwargs)
@@ -259,7 +259,7 @@ def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] 
         key = re.sub(r"\[\d+\]$", "", error.key)  # an element of a list: the list's key
         if key not in in_file or any(key == given or key.startswith(given + ".") for given in overridden):
             raise
-        raise ConfigError(error.key, f"{error.reason} (set in {path})") from None
+        raise type(error)(error.key, f"{error.reason} (set in {path})") from None
 
 
 def _dotted_keys(table: dict, prefix: str = "") -> set[str]:

@@ -19,7 +19,7 @@ from typing import Optional
 
 import numpy as np
 
-from daemon.policy import ControlPolicy, PolicyOutput
+from daemon.policy import ControlPolicy, PolicyOutput, RandomTorquePolicy
 from daemon.loop_values import Mode
 from daemon.safety import UnsafeCommand
 from drivers.errors import DnctlError
@@ -63,25 +63,12 @@ class PlannerPolicy(ControlPolicy):
                             initialiser=plan.initialiser, plan_ms=plan.plan_ms, predicted=plan.predicted)
 
 
-class NoOptimization(ControlPolicy):
-    """The paper's baseline: random torque exactly as in recording (a drivers.excitation.RandomTorque, made by
+class NoOptimization(RandomTorquePolicy, ControlPolicy):
+    """The paper's baseline: random torque exactly as in recording (RECORD's own policy, made by
     ``no_optimization(config, motors)`` with the RECORD limits and grid); the target is ignored."""
-
-    def __init__(self, random_torque):
-        self._random = random_torque
-
-    def reset(self) -> None:
-        self._random.reset()
-
-    def reseed(self, seed: int) -> None:
-        self._random.seed = int(seed)
-        self._random.reset()
 
     def set_target(self, mask: np.ndarray) -> None:
         pass
-
-    def act(self, percept, state) -> PolicyOutput:
-        return PolicyOutput(torque=self._random.next())
 
 
 def no_optimization(config, motors) -> NoOptimization:

@@ -173,6 +173,26 @@ def refuse_old_zmtp(socket) -> None:
     socket.setsockopt(zmq.ZAP_DOMAIN, LOCAL_ZAP_DOMAIN)
 
 
+def bind_server_socket(context, kind: int, endpoint: str, max_message_bytes: int,
+                       curve: Optional[ServerCurve], send_hwm: Optional[int] = None):
+    """A socket of ``kind`` (zmq.REP for commands, zmq.PUB for telemetry) bound to ``endpoint`` the way both
+    of the daemon's sockets are: no linger at close, incoming messages capped at ``max_message_bytes`` (a
+    larger one drops the connection), CURVE when ``curve`` is given and otherwise no pre-ZMTP-3 peer."""
+    import zmq
+
+    socket = context.socket(kind)
+    if send_hwm is not None:
+        socket.setsockopt(zmq.SNDHWM, send_hwm)
+    socket.setsockopt(zmq.LINGER, 0)
+    socket.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
+    if curve is not None:
+        apply_server_curve(socket, curve)  # CURVE needs ZMTP 3: older peers are refused already
+    else:
+        refuse_old_zmtp(socket)
+    socket.bind(endpoint)
+    return socket
+
+
 def apply_client_curve(socket, curve: ClientCurve) -> None:
     import zmq
 

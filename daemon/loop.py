@@ -62,7 +62,7 @@ from daemon.status import LoopStatus, ModelInfo
 from daemon.timing_window import TimingWindow
 from drivers.base import Camera, Lifecycle, MotorBus
 from drivers.clock import Clock
-from drivers.config import describe_reverse
+from drivers.config import describe_reverse, describe_zeros, zeros_agree
 from drivers.errors import DeviceError, DeviceTimeoutError
 
 log = logging.getLogger("dnctl.loop")
@@ -267,7 +267,8 @@ class ControlLoop:
     def run(self, cycles: Optional[int] = None, until: Optional[Callable[[CycleRecord], bool]] = None,
             stop: Optional[threading.Event] = None) -> int:
         """Run cycles until ``cycles`` have run, ``until(record)`` is true, or ``stop`` is set.
-        The schedule starts at the call (first deadline: now). Returns the number of cycles run."""
+        The schedule starts at the call (``restart_schedule``: the first deadline is now without a camera
+        frame yet, else the next one phase-locked to the camera). Returns the number of cycles run."""
         self.restart_schedule()
         count = 0
         while (cycles is None or count < cycles) and not (stop is not None and stop.is_set()):
@@ -423,7 +424,8 @@ class ControlLoop:
             log.error("recording %s stopped: %s", session.path, failure)
             return
         if session.progress_due:
-            self._emit(RecordProgress(session.path, session.frames, session.total, session.dropped))
+            self._emit(RecordProgress(path=session.path, frames=session.frames, total=session.total,
+                                      dropped=session.dropped))
         if session.done:
             self._end_recording(complete=True, asynchronous=True)
 
@@ -519,8 +521,8 @@ class ControlLoop:
                 normal_priority()  # started by the control thread: do not inherit its SCHED_FIFO
             result, summary = session.close(complete)
             self._ledger.closed(order, session, result)
-            self.post_event(RecordDone(session.path, result.frames, session.total, result.dropped, complete,
-                                       summary))
+            self.post_event(RecordDone(path=session.path, frames=result.frames, total=session.total,
+                                       dropped=result.dropped, complete=result.complete, summary=summary))
 
         if asynchronous:  # closing a dataset flushes and fsyncs: never on the control thread
             thread = threading.Thread(target=finish, name="dnctl-record-finish")
@@ -603,23 +605,30 @@ class ControlLoop:
                             + back_to_idle_hint(self._mode))
         if self._mode is Mode.IDLE:
             self._refuse_joints_beyond_margin("control")
-            self._refuse_a_model_of_other_directions()
+            self._refuse_a_model_of_other_joints()
             self._control_policy.reset()
         self._policy = self._control_policy
         self._set_mode(Mode.CONTROL, "control toward the target")
 
-    def _refuse_a_model_of_other_directions(self) -> None:
-        # load_model checked the directions of the motors it found; a reconnect since (reset_fault) reads them
-        # afresh, and a daemon that started in FAULT had none to check.
-        trained = self._model.reverse if self._model is not None else ()
-        if not trained:  # a model that does not say its directions fits either
+    def _refuse_a_model_of_other_joints(self) -> None:
+        # load_model checked the directions and zeros of the motors it found; a reconnect since (reset_fault)
+        # reads them afresh, and a daemon that started in FAULT had none to check. A model that does not say
+        # them fits any.
+        if self._model is None:
             return
+        trained = self._model.reverse
         now = tuple(self._motors.reverse)
-        if now != trained:
+        if trained and now != trained:
             raise ModeError(f"control refused: the model {self._model.path} was trained with the motors turning "
                             f"reverse = {describe_reverse(trained)}, they now turn {describe_reverse(now)} "
                             "(motors.reverse, Drive Mode bit 0): load a model of these directions",
                             code=ErrorCode.MODEL_MISMATCH)
+        zeros = tuple(self._motors.zero_offset_rad)
+        if not zeros_agree(self._model.zero_offset_rad, zeros):
+            raise ModeError(f"control refused: the model {self._model.path} was trained with the motors' zeros at "
+                            f"{describe_zeros(self._model.zero_offset_rad)}, they are now at {describe_zeros(zeros)} "
+                            "(Homing Offset: `dnctl motors zero` was run since): set the zero back, or record and "
+                            "train again", code=ErrorCode.MODEL_MISMATCH)
 
     def _refuse_joints_beyond_margin(self, command: str) -> None:
         # A joint moved (by hand, torque off) further past its limit than the margin: the first cycle with

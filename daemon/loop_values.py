@@ -114,7 +114,7 @@ class Faulted(Event):
 class RecordProgress(Event):
     kind: ClassVar[str] = "record_progress"
     path: str
-    frames: int
+    frames: int  # RECORD cycles so far, dropped ones included (record_done's frames: those written)
     total: int
     dropped: int
 

@@ -2,7 +2,7 @@
 
 A notification is one datagram ("READY=1", "WATCHDOG=1", "STOPPING=1", "STATUS=...") to the AF_UNIX
 socket named by $NOTIFY_SOCKET ("@" at the start means the abstract namespace). With $WATCHDOG_USEC set
-(WatchdogSec= in the unit) the Watchdog thread sends WATCHDOG=1 every half period, but only while
+(WatchdogSec= in the unit) the Watchdog thread sends WATCHDOG=1 every quarter period, but only while
 ``healthy()`` says the control loop finished a cycle recently (or is in a bounded reset_fault: see
 ``Heartbeat.excuse``): a stalled loop stops the pings and systemd restarts the service. Without
 $NOTIFY_SOCKET everything here is a no-op.

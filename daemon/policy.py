@@ -78,3 +78,19 @@ class ConstantPolicy(ControlPolicy):
 
     def act(self, percept, state) -> PolicyOutput:
         return self._output
+
+
+class RandomTorquePolicy(Policy):
+    """RandomTorque (drivers.excitation) as a loop Policy: RECORD's policy, and No Optimization's."""
+
+    def __init__(self, source):
+        self._source = source
+
+    def reset(self) -> None:
+        self._source.reset()
+
+    def reseed(self, seed: int) -> None:
+        self._source.seed = int(seed)
+
+    def act(self, percept, state) -> PolicyOutput:
+        return PolicyOutput(torque=self._source.next())

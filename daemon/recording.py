@@ -20,12 +20,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Optional, Protocol
 
-from daemon.policy import Policy, PolicyOutput
+from daemon.policy import Policy, RandomTorquePolicy
 from daemon.protocol import recording_frames
 from daemon.recorder import Recorder, RecordingSummary, describe_recording, make_random_torque
 from daemon.sandbox import private_tmp_refusal, read_only_refusal
 from daemon.status import RecordingResult, RecordingStatus  # what status reports of a recording
-from drivers.excitation import RandomTorque
 from model.recording_format import FrameRecord, RecordLayout, recording_bytes
 
 log = logging.getLogger("dnctl.recording")
@@ -112,12 +111,14 @@ class RecordSession:
             summary = self.writer.stop()
         except Exception as error:
             log.exception("closing the dataset %s failed", self.path)
-            summary = RecordingSummary(path=str(self.path), frames=self.frames - self.dropped, dropped=self.dropped,
-                                       duration_s=0.0, gaps=0, error=f"{type(error).__name__}: {error}")
+            # the writer's own drops only: the held cycles are added to the result's below, as always
+            summary = RecordingSummary(path=str(self.path), frames=self.frames - self.dropped,
+                                       dropped=self.dropped - self.held, duration_s=0.0, gaps=0,
+                                       error=f"{type(error).__name__}: {error}")
         # Complete: it ran to its end and the writer wrote everything it was given (a writer that failed on
         # the frames still queued when the last one was handed over has an error).
-        result = RecordingResult(self.path, int(summary.frames), int(summary.dropped) + self.held,
-                                 complete and not summary.error)
+        result = RecordingResult(path=self.path, frames=int(summary.frames),
+                                 dropped=int(summary.dropped) + self.held, complete=complete and not summary.error)
         return result, summary
 
 
@@ -199,22 +200,6 @@ class RecordingLedger:
 LOCKSTEP_WAIT_S = 10.0
 
 
-class RandomTorquePolicy(Policy):
-    """RandomTorque as a loop Policy (RECORD's policy)."""
-
-    def __init__(self, source: RandomTorque):
-        self._source = source
-
-    def reset(self) -> None:
-        self._source.reset()
-
-    def reseed(self, seed: int) -> None:
-        self._source.seed = int(seed)
-
-    def act(self, percept, state) -> PolicyOutput:
-        return PolicyOutput(torque=self._source.next())
-
-
 def dataset_path(out_dir: Path, source: str) -> Path:
     """``out_dir/<source>-<UTC time>`` (with -2, -3, ... when taken): a new name, never an existing one."""
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
@@ -274,6 +259,7 @@ class RecordingFactory:
             torque_resolution=tuple(source.resolution.tolist()),
             seed=source.seed, actuator_models=tuple(loop.motors.actuator_models),
             motors_tau_max=tuple(loop.motors.tau_max.tolist()), motors_reverse=tuple(loop.motors.reverse),
+            motors_zero_offset_rad=tuple(loop.motors.zero_offset_rad),
             camera=self._config.camera.type,
             camera_has_depth=bool(loop.camera.has_depth), clock=loop.clock.name,
             background_captured=bool(loop.perception.has_background))

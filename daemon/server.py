@@ -44,20 +44,6 @@ def _digest(args) -> bytes:
     return hashlib.blake2b(pack(plain), digest_size=16).digest()
 
 
-def bind_command_socket(context: zmq.Context, endpoint: str, max_message_bytes: int, curve=None) -> zmq.Socket:
-    from daemon.endpoints import apply_server_curve, refuse_old_zmtp
-
-    socket = context.socket(zmq.REP)
-    socket.setsockopt(zmq.LINGER, 0)
-    socket.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
-    if curve is not None:
-        apply_server_curve(socket, curve)  # CURVE needs ZMTP 3: older peers are refused already
-    else:
-        refuse_old_zmtp(socket)
-    socket.bind(endpoint)
-    return socket
-
-
 class CommandServer:
     """socket: a bound REP socket, used only by this server's thread from ``start()`` on.
     handlers: command name -> handler(args) -> result map; commands: command name -> argument type."""

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Optional
 
 from daemon import hygiene, runtime_lock
-from daemon.endpoints import prepare_runtime_dir, resolve, server_curve, start_authenticator
+from daemon.endpoints import bind_server_socket, prepare_runtime_dir, resolve, server_curve, start_authenticator
 
 log = logging.getLogger("dnctl.daemon")
 
@@ -61,7 +61,7 @@ class Daemon:
         from daemon.notify import Notifier, Watchdog, watchdog_interval
         from daemon.recording import RecordingFactory
         from daemon.loop_values import Started, Stopping
-        from daemon.server import CommandServer, bind_command_socket
+        from daemon.server import CommandServer
         from daemon.telemetry import TelemetryPublisher
 
         config, cfg = self.config, self.config.daemon
@@ -83,7 +83,8 @@ class Daemon:
         try:
             if curve is not None:
                 authenticator = start_authenticator(context, curve)
-            publisher_socket = _bind_publisher(context, endpoints.telemetry, cfg.telemetry_hwm, curve)
+            publisher_socket = bind_server_socket(context, zmq.PUB, endpoints.telemetry, SUBSCRIPTION_MAX_BYTES,
+                                                  curve, send_hwm=cfg.telemetry_hwm)
             # The publisher stamps events with the loop's position, looked up when it publishes.
             publisher = TelemetryPublisher(publisher_socket, cfg.image_every,
                                            position=lambda: (loop.index, loop.clock.now()))
@@ -93,8 +94,8 @@ class Daemon:
             loop.run(cycles=WARMUP_CYCLES)  # first frames, caches, lazy imports: before anything is timed
             commands = Commands(loop, config, RecordingFactory(config, loop, source_name(config)),
                                 control_factory=_control_factory(config, loop))
-            server = CommandServer(bind_command_socket(context, endpoints.command, cfg.max_message_bytes, curve),
-                                   commands.table(), commands.commands(), error_codes())
+            command_socket = bind_server_socket(context, zmq.REP, endpoints.command, cfg.max_message_bytes, curve)
+            server = CommandServer(command_socket, commands.table(), commands.commands(), error_codes())
             hygiene.freeze_gc()
             status = loop.status()
             loop.post_event(Started(os.getpid(), loop.clock.name, status.mode.value, status.fault))
@@ -174,23 +175,6 @@ def _restore_background(loop, state_dir: str) -> None:
         loop.perception.set_background(color)
         log.info("perception background restored from %s (dnctl capture-background replaces it)",
                  Path(state_dir) / background_store.FILE)
-
-
-def _bind_publisher(context, endpoint: str, hwm: int, curve):
-    import zmq
-
-    from daemon.endpoints import apply_server_curve, refuse_old_zmtp
-
-    socket = context.socket(zmq.PUB)
-    socket.setsockopt(zmq.SNDHWM, hwm)
-    socket.setsockopt(zmq.LINGER, 0)
-    socket.setsockopt(zmq.MAXMSGSIZE, SUBSCRIPTION_MAX_BYTES)
-    if curve is not None:
-        apply_server_curve(socket, curve)
-    else:
-        refuse_old_zmtp(socket)
-    socket.bind(endpoint)
-    return socket
 
 
 def _control_factory(config, loop):

@@ -18,7 +18,8 @@ class ModelInfo:
     weights_sha256, a digest of its weights (model.loading.module_weights_sha256: the same trained weights
     in any file; None where not known: a daemon before it, `dnctl eval`). reverse: the motors' directions
     its recordings were made with (model.loading.ModelMetadata.reverse; empty: not said); control is refused
-    while the motors turn otherwise."""
+    while the motors turn otherwise. zero_offset_rad: the motors' zeros its recordings were made with (rad;
+    ModelMetadata.zero_offset_rad; empty: not said); control is refused while they lie elsewhere."""
 
     path: str
     horizon: int
@@ -28,9 +29,11 @@ class ModelInfo:
     method: Optional[str] = None
     weights_sha256: Optional[str] = None
     reverse: tuple[bool, ...] = ()
+    zero_offset_rad: tuple[float, ...] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "reverse", tuple(bool(r) for r in self.reverse))  # a list on the wire
+        object.__setattr__(self, "zero_offset_rad", tuple(float(v) for v in self.zero_offset_rad))
 
 
 @dataclass(frozen=True)

@@ -186,6 +186,14 @@ class MotorBus(Device):
         sim: their direction is fixed)."""
         return (False,) * self.num_actuators
 
+    @property
+    def zero_offset_rad(self) -> tuple[float, ...]:
+        """(M,) rad, where each actuator's own setting puts its zero (a Dynamixel's Homing Offset: Present
+        Position = encoder + offset), known once connected. The positions read are measured from it, so a
+        recording and a model keep it: re-zeroing the motors shifts every position a model was trained on
+        (model.loading.HardwareSpec.zero_offset_rad). Default: zeros (fake, sim: their zero is fixed)."""
+        return (0.0,) * self.num_actuators
+
     def read(self) -> JointState:
         self._require(Lifecycle.PASSIVE, Lifecycle.ACTIVE, action="read")
         return self._read()

@@ -183,6 +183,22 @@ def describe_reverse(reverse) -> str:
     return "[" + ", ".join("true" if value else "false" for value in reverse) + "]"
 
 
+# How far a motor's zero may lie from the one a model was trained with: 13 counts of an XM430 (1.1 deg), more
+# than the few counts by which two runs of `dnctl motors zero` at the same rest differ.
+ZERO_OFFSET_TOL_RAD = 0.02
+
+
+def zeros_agree(trained, now) -> bool:
+    """Whether motors whose zeros lie at ``now`` (M,) rad fit a model trained at ``trained`` (M,) rad
+    (drivers.base.MotorBus.zero_offset_rad); either empty (not said) fits."""
+    return not trained or not now or all(abs(a - b) <= ZERO_OFFSET_TOL_RAD for a, b in zip(trained, now))
+
+
+def describe_zeros(zeros) -> str:
+    """Motor zeros in rad: (0.0, -1.5708) -> "[+0.000, -1.571] rad"."""
+    return "[" + ", ".join(f"{value:+.3f}" for value in zeros) + "] rad"
+
+
 @dataclass(frozen=True, kw_only=True)
 class XM430Datasheet:
     """e-Manual figures of one XM430 model at 12 V: stall torque (Nm) and stall current (A), no-load speed

@@ -26,7 +26,12 @@ class ConfigError(DnctlError, ValueError):
 
     def under(self, prefix: str) -> "ConfigError":
         """The same error with its key placed under a section name (``motors`` + ``tau_max``)."""
-        return ConfigError(f"{prefix}.{self.key}" if self.key else prefix, self.reason)
+        return type(self)(f"{prefix}.{self.key}" if self.key else prefix, self.reason)
+
+
+class UnknownKeyError(ConfigError):
+    """A configuration key that no section has (a typo): said as such by a client, which would otherwise
+    report it as a setting that does not reach the daemon."""
 
 
 class LifecycleError(DnctlError, RuntimeError):

@@ -31,9 +31,9 @@ def script(net: DynamicsNet) -> torch.jit.ScriptModule:
 def make_metadata(net: DynamicsNet, tau_max, *, rate_hz: float = 30.0, beta: float = 0.5,
                   perception: PerceptionConfig = PerceptionConfig(), datasets: tuple[DatasetIdentity, ...] = (),
                   metrics: ValidationMetrics | None = None, training: TrainingRecord | None = None,
-                  reverse: tuple[bool, ...] = ()) -> ModelMetadata:
+                  reverse: tuple[bool, ...] = (), zero_offset_rad: tuple[float, ...] = ()) -> ModelMetadata:
     """The metadata of ``net`` (sizes and normalisation read from it). tau_max: (M,) Nm or one value for all.
-    reverse: the motors' directions in the training data (empty: not known).
+    reverse, zero_offset_rad: the motors' directions and zeros (rad) in the training data (empty: not known).
 
     An untrained model for plumbing checks is one call of ``export_untrained``.
     """
@@ -44,7 +44,8 @@ def make_metadata(net: DynamicsNet, tau_max, *, rate_hz: float = 30.0, beta: flo
                          tau_max=tuple(float(v) for v in tau), rate_hz=float(rate_hz), beta=float(beta),
                          use_depth=net.channels == 4, perception=perception, normalisation=net.normalisation(),
                          datasets=tuple(datasets), metrics=metrics, training=training,
-                         predicted_steps=net.predicted_steps, reverse=tuple(bool(r) for r in reverse))
+                         predicted_steps=net.predicted_steps, reverse=tuple(bool(r) for r in reverse),
+                         zero_offset_rad=tuple(float(v) for v in zero_offset_rad))
 
 
 def metadata_mismatch(net: DynamicsNet, metadata: ModelMetadata) -> list[str]:
@@ -58,6 +59,8 @@ def metadata_mismatch(net: DynamicsNet, metadata: ModelMetadata) -> list[str]:
         problems.append(f"tau_max: {len(metadata.tau_max)} values for {net.num_actuators} actuators")
     if metadata.reverse and len(metadata.reverse) != net.num_actuators:
         problems.append(f"reverse: {len(metadata.reverse)} values for {net.num_actuators} actuators")
+    if metadata.zero_offset_rad and len(metadata.zero_offset_rad) != net.num_actuators:
+        problems.append(f"zero_offset_rad: {len(metadata.zero_offset_rad)} values for {net.num_actuators} actuators")
     return problems
 
 

@@ -28,7 +28,7 @@ from typing import Any, Mapping, Optional
 
 import torch
 
-from drivers.config import describe_reverse
+from drivers.config import describe_reverse, describe_zeros, zeros_agree
 from drivers.errors import DnctlError, shortened
 from model.config import PerceptionConfig, perception_from_table
 from model.net import Normalisation, predicted_steps
@@ -78,6 +78,9 @@ class HardwareSpec:
     flow's pixels per frame all mean the training rate's.
     reverse: (M,) whether each motor turns the other way than its own (drivers.base.MotorBus.reverse); a
     model trained with another direction is refused (its torques would push the other way). Empty skips it.
+    zero_offset_rad: (M,) rad, where each motor's own setting puts its zero (drivers.base.MotorBus.
+    zero_offset_rad); a model trained with zeros more than ZERO_OFFSET_TOL_RAD away is refused (every joint
+    position it sees would be shifted). Empty skips it.
     """
 
     num_actuators: int
@@ -87,6 +90,7 @@ class HardwareSpec:
     source: str = ""
     rate_hz: Optional[float] = None
     reverse: tuple[bool, ...] = ()
+    zero_offset_rad: tuple[float, ...] = ()
 
     def __post_init__(self):
         tau = tuple(float(v) for v in self.tau_max)
@@ -96,6 +100,9 @@ class HardwareSpec:
         object.__setattr__(self, "reverse", tuple(bool(r) for r in self.reverse))
         if self.reverse and len(self.reverse) != self.num_actuators:
             raise ValueError(f"reverse: expected {self.num_actuators} values, got {len(self.reverse)}")
+        object.__setattr__(self, "zero_offset_rad", tuple(float(v) for v in self.zero_offset_rad))
+        if self.zero_offset_rad and len(self.zero_offset_rad) != self.num_actuators:
+            raise ValueError(f"zero_offset_rad: expected {self.num_actuators} values, got {len(self.zero_offset_rad)}")
 
 
 @dataclass(frozen=True)
@@ -171,6 +178,8 @@ class ModelMetadata:
     exported before it existed).
     reverse: (M,) the motors' directions in the training data (RecordingMetadata.motors_reverse; empty for
     models of recordings that did not say, and those exported before it existed).
+    zero_offset_rad: (M,) rad, the motors' zeros in the training data (RecordingMetadata.
+    motors_zero_offset_rad; empty where not said, as reverse).
     """
 
     horizon: int
@@ -189,6 +198,7 @@ class ModelMetadata:
     training: Optional[TrainingRecord]
     predicted_steps: int = 1
     reverse: tuple[bool, ...] = ()
+    zero_offset_rad: tuple[float, ...] = ()
     format: str = FORMAT
     version: int = FORMAT_VERSION
 
@@ -237,6 +247,10 @@ class ModelMetadata:
         if self.reverse and expect.reverse and self.reverse != expect.reverse:  # its torques would push the other way
             raise ModelMismatchError(path, "reverse", describe_reverse(self.reverse), describe_reverse(expect.reverse),
                                      "joint directions (motors.reverse, Drive Mode bit 0)")
+        if not zeros_agree(self.zero_offset_rad, expect.zero_offset_rad):  # every joint position would be shifted
+            raise ModelMismatchError(path, "zero_offset_rad", describe_zeros(self.zero_offset_rad),
+                                     describe_zeros(expect.zero_offset_rad),
+                                     "joint zeros (Homing Offset, `dnctl motors zero`)")
         # A rod model has the string's M, channels and tau_max, and would control it blindly.
         sources = sorted({d.scene for d in self.datasets if d.scene})
         if expect.source not in ("", "fake") and sources and expect.source not in sources:
@@ -449,9 +463,12 @@ def _metadata_from_table(t: Mapping[str, Any]) -> ModelMetadata:
         rate_hz=float(t["rate_hz"]), beta=float(t["beta"]), use_depth=bool(t["use_depth"]),
         perception=perception_from_table(t["perception"]), normalisation=normalisation, datasets=datasets,
         metrics=metrics, training=training, predicted_steps=int(t.get("predicted_steps", 1)),
-        reverse=_bools(t.get("reverse", ())))
+        reverse=_bools(t.get("reverse", ())), zero_offset_rad=_tuple(t.get("zero_offset_rad", ())))
     if len(metadata.tau_max) != metadata.num_actuators:
         raise ValueError(f"tau_max has {len(metadata.tau_max)} values for {metadata.num_actuators} actuators")
     if metadata.reverse and len(metadata.reverse) != metadata.num_actuators:
         raise ValueError(f"reverse has {len(metadata.reverse)} values for {metadata.num_actuators} actuators")
+    if metadata.zero_offset_rad and len(metadata.zero_offset_rad) != metadata.num_actuators:
+        raise ValueError(f"zero_offset_rad has {len(metadata.zero_offset_rad)} values for {metadata.num_actuators} "
+                         "actuators")
     return metadata

@@ -270,7 +270,8 @@ class Planner:
         return self._seed
 
     def reset(self, seed: Optional[int] = None) -> None:
-        """Start a new episode: forget the last sequence (Shift starts from zero torque); reseed if given."""
+        """Start a new episode: forget the last sequence (Shift starts from zero torque) and restart the draws
+        from ``seed`` (the one kept, when not given): the same seed repeats an episode's draws exactly."""
         self._previous.zero_()
         if seed is not None:
             self._seed = int(seed)

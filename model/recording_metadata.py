@@ -28,6 +28,8 @@ class RecordingMetadata:
     frames_planned, minutes: what the recording was started for. actuator_models, motors_tau_max: the
     motors' models and their configured limit (Nm). motors_reverse: whether each motor turned the other way
     than its own (drivers.base.MotorBus.reverse; a model keeps it, and is refused by motors set the other way).
+    motors_zero_offset_rad: where each motor's own setting put its zero, rad (drivers.base.MotorBus.
+    zero_offset_rad, a Dynamixel's Homing Offset; a model keeps it, and is refused by motors zeroed elsewhere).
     camera: the camera backend; camera_has_depth: whether
     it delivered depth. clock: "lockstep" or "realtime". background_captured: a background had been
     captured (else background.npy is the uniform curtain). generator: the program that wrote a recording
@@ -49,6 +51,7 @@ class RecordingMetadata:
     actuator_models: tuple[str, ...] = ()
     motors_tau_max: tuple[float, ...] = ()
     motors_reverse: tuple[bool, ...] = ()
+    motors_zero_offset_rad: tuple[float, ...] = ()
     camera: str = ""
     camera_has_depth: Optional[bool] = None
     clock: str = ""
@@ -110,6 +113,8 @@ class RecordingMetadata:
             actuator_models=tuple(str(v) for v in _list(data.get("actuator_models"))),
             motors_tau_max=read(_numbers, data.get("motors_tau_max"), "motors_tau_max", default=()),
             motors_reverse=read(_bools, data.get("motors_reverse"), "motors_reverse", default=()),
+            motors_zero_offset_rad=read(_numbers, data.get("motors_zero_offset_rad"), "motors_zero_offset_rad",
+                                        default=()),
             camera=read(_text, data, "camera", default=""),
             camera_has_depth=read(_optional_bool, data, "camera_has_depth"),
             clock=read(_text, data, "clock", default=""),

@@ -40,6 +40,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 import torch
 
+from drivers.config import ZERO_OFFSET_TOL_RAD, describe_zeros
 from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig, perception_differences
 from model.dataset import non_finite
@@ -87,6 +88,7 @@ class RecordingFacts:
     rate_hz: float
     perception: PerceptionConfig
     reverse: tuple[bool, ...] = ()  # each motor's direction (RecordingMetadata.motors_reverse); empty: not said
+    zero_offset_rad: tuple[float, ...] = ()  # each motor's zero (RecordingMetadata.motors_zero_offset_rad)
 
 
 def recording_facts(dataset) -> RecordingFacts:
@@ -109,9 +111,13 @@ def recording_facts(dataset) -> RecordingFacts:
     if meta.motors_reverse and len(meta.motors_reverse) != m:
         raise TrainingError(f"{getattr(dataset, 'path', 'dataset')}: its metadata gives {len(meta.motors_reverse)} "
                             f"motor directions (motors_reverse) for {m} actuators")
+    if meta.motors_zero_offset_rad and len(meta.motors_zero_offset_rad) != m:
+        raise TrainingError(f"{getattr(dataset, 'path', 'dataset')}: its metadata gives "
+                            f"{len(meta.motors_zero_offset_rad)} motor zeros (motors_zero_offset_rad) for {m} "
+                            "actuators")
     return RecordingFacts(scene="" if meta.source == "hardware" else meta.source, tau_max=tau,
                           rate_hz=float(rate), perception=meta.perception or PerceptionConfig(),
-                          reverse=tuple(meta.motors_reverse))
+                          reverse=tuple(meta.motors_reverse), zero_offset_rad=tuple(meta.motors_zero_offset_rad))
 
 
 def _check_finite(dataset, path: str) -> None:
@@ -203,10 +209,13 @@ class TrainingData:
                                                        enumerate(datasets)]
         facts = [recording_facts(d) for d in datasets]
         # Recordings that say no direction (older ones) agree with any; the model keeps the one the others say.
+        # So do those that say no zero (older ones, and recordings written outside the daemon).
         said = next((k for k, f in enumerate(facts) if f.reverse), None)
-        self._check_compatible(datasets, facts, paths, said)
+        zeroed = next((k for k, f in enumerate(facts) if f.zero_offset_rad), None)
+        self._check_compatible(datasets, facts, paths, said, zeroed)
         horizon, validation_chunk_s = config.horizon, config.validation_chunk_s
-        self.facts = dataclasses.replace(facts[0], reverse=facts[said].reverse if said is not None else ())
+        self.facts = dataclasses.replace(facts[0], reverse=facts[said].reverse if said is not None else (),
+                                         zero_offset_rad=facts[zeroed].zero_offset_rad if zeroed is not None else ())
         self.identities = tuple(dataset_identity(d, p) for d, p in zip(datasets, paths))
         first_with: dict[str, str] = {}
         for identity, path in zip(self.identities, paths):
@@ -279,8 +288,9 @@ class TrainingData:
         return hint
 
     @staticmethod
-    def _check_compatible(datasets, facts, paths, first_said: Optional[int]) -> None:
-        """first_said: the index of the first recording that gives its motors' directions, None if none does."""
+    def _check_compatible(datasets, facts, paths, first_said: Optional[int], first_zeroed: Optional[int]) -> None:
+        """first_said, first_zeroed: the index of the first recording that gives its motors' directions, its
+        motors' zeros; None if none does."""
         first = datasets[0]
         for dataset, fact, path in zip(datasets, facts, paths):
             for name in ("binary", "flow", "command"):
@@ -300,6 +310,12 @@ class TrainingData:
                 raise TrainingError(f"{path}: its motors' directions (motors_reverse {list(fact.reverse)}) differ "
                                     f"from {paths[first_said]}'s ({list(facts[first_said].reverse)}); a model "
                                     "holds in one direction: train one per direction")
+            if fact.zero_offset_rad and not np.allclose(fact.zero_offset_rad, facts[first_zeroed].zero_offset_rad,
+                                                        rtol=0.0, atol=ZERO_OFFSET_TOL_RAD):
+                raise TrainingError(f"{path}: its motors' zeros (motors_zero_offset_rad "
+                                    f"{describe_zeros(fact.zero_offset_rad)}) differ from {paths[first_zeroed]}'s "
+                                    f"({describe_zeros(facts[first_zeroed].zero_offset_rad)}): the motors were zeroed "
+                                    "again between them (Homing Offset), so their joint positions do not agree")
             if not math.isclose(fact.rate_hz, facts[0].rate_hz, rel_tol=1e-3):
                 raise TrainingError(f"{path}: rate_hz {fact.rate_hz:g} differs from {paths[0]}'s "
                                     f"{facts[0].rate_hz:g}")
@@ -662,5 +678,5 @@ def _evaluate_and_describe(net, data: TrainingData, config: TrainConfig, history
                               config=dataclasses.asdict(config))
     metadata = make_metadata(net, data.facts.tau_max, rate_hz=data.facts.rate_hz, beta=config.beta,
                              perception=data.facts.perception, datasets=data.identities, metrics=metrics,
-                             training=training, reverse=data.facts.reverse)
+                             training=training, reverse=data.facts.reverse, zero_offset_rad=data.facts.zero_offset_rad)
     return figures, metadata

@@ -66,7 +66,8 @@ def test_the_emulated_bus_is_set_up_as_the_daemon_does_and_each_write_is_listed(
     assert ("warn", "udev") in levels(out) and "has no FTDI latency timer" in out  # a pty: nothing to set
     assert "ok    motors    set for dnctl (as at every daemon start): motor 1 Operating Mode 3 -> 0" in out
     assert "dynamixel: 2 actuator(s) (XM430-W350, XM430-W350, tau_max 0.2 0.2 Nm) read" in out
-    assert " rad; reverse [false, false]\n" in out  # each motor's direction, as motors.reverse writes it
+    # each motor's direction, as motors.reverse writes it, and its zero: the rig's Homing Offset of -2048 counts
+    assert " rad; reverse [false, false], zeros [-3.142, -3.142] rad\n" in out
     assert emulator.snapshot(1).operating_mode == 0 and not emulator.snapshot(1).torque_enabled
     code, again = check(capsys, *dynamixel(emulator.port))
     assert code == 0 and "set for dnctl" not in again  # set up already: nothing written the second time
@@ -97,7 +98,8 @@ def test_a_joint_outside_its_position_limits_is_a_warning_and_past_the_margin_a_
     assert "warn  limits    motors.position_min_rad and motors.position_max_rad not set: in current control" in out
     code, out = check(capsys, *dynamixel(emulator.port, "motors.position_max_rad=[2.0]"))
     assert "warn  limits    motors.position_min_rad not set" in out
-    code, out = check(capsys, *dynamixel(emulator.port, "motors.position_max_rad=[2.0]", "motors.position_min_rad=[-2]"))
+    code, out = check(capsys, *dynamixel(emulator.port, "motors.position_max_rad=[2.0]",
+                                         "motors.position_min_rad=[-2]"))
     assert "limits" not in [topic for _, topic in levels(out)]
 
 

@@ -144,3 +144,12 @@ def test_config_show_prints_the_config_and_names_what_the_daemon_would_refuse_at
     assert main([part for s in settings for part in ("--set", s)] + ["config", "show"]) == 2
     out, err = capsys.readouterr()
     assert "[motors]" in out and message in err and "the daemon would not start with this config" in err
+
+
+def test_status_shows_the_figures_of_a_backend_it_does_not_know_field_by_field():
+    # the driver contract lets a backend report its own diagnostics dataclass: no KeyError in `dnctl status`
+    from tools.cmd_daemon import _diagnostics_lines
+    lines = _diagnostics_lines({"motors": {"packets": 12, "bus_errors": 0}, "camera": {"fps": 29.9, "note": "x" * 200}})
+    assert lines[0] == "motors    packets 12, bus_errors 0"
+    assert lines[1].startswith("camera    fps 29.9, note xxx") and "(200 characters)" in lines[1]
+    assert _diagnostics_lines({"motors": None, "camera": None}) == []

@@ -1,7 +1,7 @@
 import pytest
 
 from daemon.config import Config, load_config
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, UnknownKeyError
 
 
 def test_embedded_default_is_the_simulated_rod():
@@ -48,6 +48,14 @@ def test_bad_values_name_the_key(override, key):
     assert key in str(caught.value)
 
 
+def test_an_unknown_key_is_its_own_error_and_a_bad_value_is_not():
+    with pytest.raises(UnknownKeyError, match=r"^motors\.tau_mx: unknown key"):  # placed under its section
+        load_config(None, ["motors.tau_mx=0.1"])
+    with pytest.raises(ConfigError) as bad_value:
+        load_config(None, ["motors.tau_max=-1"])
+    assert not isinstance(bad_value.value, UnknownKeyError)
+
+
 def test_missing_file_and_bad_toml(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.toml", [])
@@ -60,7 +68,7 @@ def test_missing_file_and_bad_toml(tmp_path):
 def test_a_bad_key_or_value_from_the_config_file_names_the_file(tmp_path):
     config = tmp_path / "dnctl.toml"
     config.write_text('[sim]\nscnee = "string"\n')
-    with pytest.raises(ConfigError, match=rf"^sim.scnee: unknown key .*\(set in {config}\)$"):
+    with pytest.raises(UnknownKeyError, match=rf"^sim.scnee: unknown key .*\(set in {config}\)$"):
         load_config(config, [])
     config.write_text("[daemon]\nstale_command_s = 0\n")
     with pytest.raises(ConfigError, match=rf"^daemon.stale_command_s: .*\(set in {config}\)$"):

@@ -118,6 +118,7 @@ def test_no_optimization_is_the_recording_random_torque():
     np.testing.assert_array_equal(torques, [reference.next() for _ in range(50)])
     assert np.all(np.abs(torques) <= 0.2) and np.all(np.abs(np.diff(np.ravel(torques))) <= 0.1 + 1e-9)
     policy.reseed(3)
+    policy.reset()  # the episode's start (daemon.policy.Policy.reseed: it takes effect there)
     again = RandomTorque(reference.tau_max, reference.dtau_max, seed=3, resolution=reference.resolution)
     np.testing.assert_array_equal(policy.act(percept(), state()).torque, again.next())
     policy.set_target(target_mask())  # ignored

@@ -16,7 +16,8 @@ import pytest
 from daemon.loop import ControlLoop, ModeError
 from daemon.policy import ConstantPolicy, ControlPolicy, PolicyOutput
 from daemon.recorder import RecordingSummary
-from daemon.recording import RandomTorquePolicy, RecordSession
+from daemon.policy import RandomTorquePolicy
+from daemon.recording import RecordSession
 from daemon.loop_values import Mode
 from daemon.status import ModelInfo
 from daemon.telemetry import event_message
@@ -273,6 +274,35 @@ def test_control_is_refused_while_the_motors_turn_otherwise_than_the_model_was_t
         assert loop.set_target(TARGET) is True
 
 
+class RezeroedMotorBus(FakeMotorBus):
+    """A fake bus whose motors' zeros can be moved (as `dnctl motors zero --write` between two daemon runs)."""
+
+    zeros = (0.0, 0.0)
+
+    @property
+    def zero_offset_rad(self):
+        return self.zeros
+
+
+def test_control_is_refused_while_the_motors_zeros_lie_elsewhere_than_the_model_was_trained_with():
+    loop, motors, _ = make_loop(motors_cls=RezeroedMotorBus)
+    with loop:
+        loop.load_policy(ScriptedPolicy(lambda n: [0, 0]), dataclasses.replace(INFO, zero_offset_rad=(0.0, -3.1416)))
+        motors.zeros = (0.0, -1.5708)  # the second motor zeroed a quarter turn away since
+        with pytest.raises(ModeError) as caught:
+            loop.set_target(TARGET)
+        assert caught.value.code == "model_mismatch"
+        assert ("trained with the motors' zeros at [+0.000, -3.142] rad, they are now at [+0.000, -1.571] rad "
+                "(Homing Offset") in str(caught.value)
+        assert loop.mode is Mode.IDLE and not motors.torque_enabled
+        motors.zeros = (0.01, -3.13)  # within 0.02 rad: the few counts two runs of `motors zero` differ by
+        assert loop.set_target(TARGET) is True and loop.mode is Mode.CONTROL
+        loop.stop()
+        loop.load_policy(ScriptedPolicy(lambda n: [0, 0]), INFO)  # a model that does not say fits any
+        motors.zeros = (1.0, 1.0)
+        assert loop.set_target(TARGET) is True
+
+
 def test_a_model_loads_before_the_motors_have_told_their_directions():
     # a daemon that started in FAULT (the motors unplugged) still takes load-model; start_control checks then
     from daemon.assembly import hardware_spec
@@ -286,9 +316,11 @@ def test_a_model_loads_before_the_motors_have_told_their_directions():
     loop, motors, _ = make_loop(motors_cls=Unconnected)
     spec = hardware_spec(loop, load_config(overrides=["sim.clock=lockstep"]))
     assert spec.reverse == () and spec.num_actuators == 2
+    assert spec.zero_offset_rad == ()
     loop, motors, _ = make_loop(motors_cls=ReversibleMotorBus)
     motors.directions = (True, False)
-    assert hardware_spec(loop, load_config(overrides=["sim.clock=lockstep"])).reverse == (True, False)
+    spec = hardware_spec(loop, load_config(overrides=["sim.clock=lockstep"]))
+    assert spec.reverse == (True, False) and spec.zero_offset_rad == (0.0, 0.0)
 
 
 def test_set_target_with_a_model_starts_control_and_switches_targets():
@@ -1297,3 +1329,43 @@ def test_the_recording_ledger_keeps_the_last_ended_and_the_recent_closed_in_orde
         ledger.closed(ledger.ended(session), session, RecordingResult(f"/{k}", 1, 0, True))
     assert len(ledger.recent) == RECENT_RECORDINGS and ledger.recent[0].path == f"/{RECENT_RECORDINGS - 1}"
     assert ledger.last.path == f"/{RECENT_RECORDINGS - 1}"
+
+
+class FailingToCloseWriter(ListWriter):
+    def stop(self):
+        raise OSError(5, "Input/output error")
+
+
+def test_a_writer_that_fails_to_close_leaves_the_sessions_counts_each_cycle_once():
+    from types import SimpleNamespace
+
+    session = record_session(FailingToCloseWriter(), total=3)
+    applied = SimpleNamespace(torque=np.zeros(2))
+    session.take(0, SimpleNamespace(frame_number=1), SimpleNamespace(held=False), applied)
+    session.take(1, SimpleNamespace(frame_number=2), SimpleNamespace(held=True), applied)  # a lost reply
+    session.take(2, SimpleNamespace(frame_number=3), SimpleNamespace(held=False), applied)
+    result, summary = session.close(complete=True)
+    assert (result.frames, result.dropped, result.complete) == (2, 1, False)  # 3 cycles: 2 written, 1 held
+    assert "Input/output error" in summary.error
+
+
+class ErrorOnCloseWriter(ListWriter):
+    """Writes everything but reports an error in its summary (e.g. the final fsync failed)."""
+
+    def stop(self):
+        self.stopped = True
+        return RecordingSummary("/rec", len(self.records), 0, 0.0, 0, "OSError: fsync failed")
+
+
+def test_record_done_is_incomplete_when_the_writer_reports_an_error_as_status_says():
+    loop, motors, sink = make_loop()
+    with loop:
+        loop.start_record(record_session(ErrorOnCloseWriter(), total=3))
+        loop.run(cycles=5)
+        for thread in loop._finishers:
+            thread.join(10)
+        loop.run(cycles=1)  # the RecordDone event
+    done = [e for e in sink.events if e.kind == "record_done"]
+    assert len(done) == 1 and done[0].frames == 3 and not done[0].complete
+    assert done[0].summary.error == "OSError: fsync failed"
+    assert loop.status().last_recording.complete is False

@@ -19,6 +19,29 @@ def test_checker_passes_over_the_fake_backends():
     check_motor_bus(lambda: FakeMotorBus(MotorsConfig(type="fake", ids=(1, 2)), clock=clock.now))
 
 
+# Where the contract checker runs over each registered backend (through its registry factory where it can be
+# made offline). A backend added to drivers/registry.py without a checker run fails the test below.
+CHECKER_RUNS = {
+    ("camera", "fake"): "test_drivers:test_checker_passes_over_the_fake_backends",
+    ("motors", "fake"): "test_drivers:test_checker_passes_over_the_fake_backends",
+    ("camera", "sim"): "test_sim_devices:test_contract_checker_passes_over_the_sim_camera_and_bus",
+    ("motors", "sim"): "test_sim_devices:test_contract_checker_passes_over_the_sim_camera_and_bus",
+    ("camera", "realsense"): "test_realsense_camera:test_contract_checker_over_the_software_device",
+    ("motors", "dynamixel"): "test_dynamixel_bus:test_contract_checker_over_the_registry_factory",
+}
+
+
+def test_the_contract_checker_runs_over_every_registered_backend():
+    import importlib
+
+    from drivers.registry import CAMERA_BACKENDS, MOTOR_BUS_BACKENDS
+    registered = {("camera", name) for name in CAMERA_BACKENDS} | {("motors", name) for name in MOTOR_BUS_BACKENDS}
+    assert registered == set(CHECKER_RUNS), "a registered backend without a contract checker run (or a stale entry)"
+    for where in CHECKER_RUNS.values():
+        module, test = where.split(":")
+        assert callable(getattr(importlib.import_module(module), test, None)), f"{where} does not exist"
+
+
 def test_lifecycle_is_enforced_by_the_base_class():
     bus = FakeMotorBus(MotorsConfig(type="fake"))
     with pytest.raises(LifecycleError):

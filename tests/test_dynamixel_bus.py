@@ -2,6 +2,7 @@
 read + one sync write per cycle, the bus watchdog, tolerated and fatal communication faults, hardware
 errors, reboot, and the shipped contract checker."""
 import logging
+import math
 import sys
 import termios
 import threading
@@ -282,6 +283,8 @@ def test_the_configured_direction_is_set_at_connect_and_left_alone_without_one(e
 def test_the_direction_is_known_only_once_connected(emulator):
     with pytest.raises(DeviceError, match="connect first"):
         make_bus(emulator).reverse
+    with pytest.raises(DeviceError, match="Homing Offsets are read at connect"):
+        make_bus(emulator).zero_offset_rad
     with pytest.raises(ConfigError, match="reverse"):
         config_for(emulator, reverse=(True, False, True))
 
@@ -1007,3 +1010,13 @@ def test_contract_checker_over_real_motors():
     config = MotorsConfig(type="dynamixel", port=os.environ.get("DNCTL_DXL_PORT", "/dev/ttyUSB0"), ids=ids,
                           model=os.environ.get("DNCTL_DXL_MODEL", "XM430-W350"))
     check_motor_bus(lambda: DynamixelMotorBus(config, clock=time.monotonic))
+
+
+def test_the_motors_zeros_are_their_homing_offsets_read_at_connect_and_follow_a_write(emulator):
+    # a recording and a model keep them (drivers.base.MotorBus.zero_offset_rad): re-zeroing shifts positions
+    with make_bus(emulator) as bus:
+        assert bus.zero_offset_rad == pytest.approx((-math.pi, -math.pi))  # the rig's -2048 counts
+        bus.set_homing_offset(2, -1024)
+        assert bus.zero_offset_rad == pytest.approx((-math.pi, -math.pi / 2))
+    with make_bus(emulator) as bus:  # a new connect reads what the motor now holds
+        assert bus.zero_offset_rad == pytest.approx((-math.pi, -math.pi / 2))

@@ -1,7 +1,10 @@
 """The daemon's loop in RECORD mode with the Dynamixel backend on the XM430 emulator (its motor swings the
 simulated rod) and the sim camera, on the real clock: a short run of the 1-minute benchmark
 (bench/dynamixel_bus.py reports the figures; deadline misses are a timing figure, not asserted here)."""
+import math
+
 import numpy as np
+import pytest
 
 from bench.dynamixel_bus import record_on_emulator
 from model.dataset import open_dataset
@@ -28,3 +31,4 @@ def test_record_mode_on_the_emulated_bus_writes_every_frame(tmp_path):
     assert np.allclose(units, np.rint(units), atol=1e-6)
     assert dataset.metadata.clock == "realtime"
     assert dataset.metadata.motors_reverse == (True,)  # the direction connect set (Drive Mode bit 0) is kept
+    assert dataset.metadata.motors_zero_offset_rad == pytest.approx((-math.pi,))  # the rig's Homing Offset

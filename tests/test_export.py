@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch import nn
 
-from model.export import export_model, make_metadata, script
+from model.export import export_model, export_untrained, make_metadata, script
 from model.loading import (DatasetIdentity, HardwareSpec, ModelLoadError, ModelMetadata, ModelMismatchError,
                            ValidationMetrics, load_model, read_metadata, weights_sha256)
 from model.net import DynamicsNet, NetSpec, Normalisation
@@ -102,6 +102,22 @@ def test_a_model_that_does_not_say_its_motors_direction_fits_either(exported, tm
         load_model(older_path, expect=HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), reverse=reverse))
     with pytest.raises(ModelLoadError, match="reverse"):
         ModelMetadata.from_json(json.dumps({**table, "reverse": ["yes"]}))
+
+
+def test_a_model_is_refused_by_motors_zeroed_elsewhere_and_one_that_does_not_say_fits_any(tmp_path):
+    zeroed = export_untrained(tmp_path / "zeroed.pt", zero_offset_rad=(-3.1416,))
+    assert read_metadata(zeroed).zero_offset_rad == (-3.1416,)
+    spec = HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), zero_offset_rad=(-1.5708,))
+    with pytest.raises(ModelMismatchError, match=r"joint zeros \(Homing Offset, `dnctl motors zero`\) zero_offset_rad "
+                                                 r"= \[-3\.142\] rad, the hardware has \[-1\.571\] rad"):
+        load_model(zeroed, expect=spec)
+    for zeros in ((-3.13,), ()):  # within ZERO_OFFSET_TOL_RAD, or not known (a daemon started in FAULT)
+        load_model(zeroed, expect=dataclasses.replace(spec, zero_offset_rad=zeros))
+    unsaid = export_untrained(tmp_path / "unsaid.pt")
+    assert read_metadata(unsaid).zero_offset_rad == ()
+    load_model(unsaid, expect=spec)
+    with pytest.raises(ValueError, match="zero_offset_rad: expected 1 values"):
+        HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), zero_offset_rad=(0.0, 0.0))
 
 
 @pytest.mark.parametrize("spec", [NetSpec(3, 1, 10), NetSpec(4, 2, 5)])

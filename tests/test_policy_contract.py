@@ -9,9 +9,8 @@ import pytest
 
 from daemon.config import load_config
 from daemon.control import create_control_policy, no_optimization
-from daemon.policy import ConstantPolicy, Policy, PolicyOutput
+from daemon.policy import ConstantPolicy, Policy, PolicyOutput, RandomTorquePolicy
 from daemon.policy_checker import check_policy
-from daemon.recording import RandomTorquePolicy
 from drivers.checker import ContractViolation
 from drivers.excitation import RandomTorque
 

@@ -316,3 +316,18 @@ def test_the_value_count_matches_the_decoded_message(value):
     data = msgpack.packb({"v": 1, "args": {"x": value, "y": 2}}, use_bin_type=True)
     assert protocol.count_values(data, 10 ** 6) == values({"v": 1, "args": {"x": value, "y": 2}})
     assert protocol.count_values(data[:-1], 10 ** 6) <= values({"v": 1, "args": {"x": value, "y": 2}})
+
+
+def test_a_net_the_planner_cannot_take_is_a_model_error_not_a_bug():
+    # load_model builds the planning copy; an older export it cannot fold is the user's file, not an internal error
+    from daemon.commands import error_codes
+    from daemon.server import CommandServer
+    from model.planning_net import PlanningNetError
+
+    def load(args):
+        raise PlanningNetError("not a DynamicsNet, cannot prepare it for planning: train it again")
+
+    server = CommandServer(None, {name: load for name in COMMANDS}, COMMANDS, error_codes())
+    reply = msgpack.unpackb(server.handle(request(cmd="load_model", args={"path": "/m.pt"})))
+    assert reply["ok"] is False and reply["error"]["code"] == "model_error", reply
+    assert "train it again" in reply["error"]["message"]

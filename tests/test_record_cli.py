@@ -281,3 +281,21 @@ def test_record_says_the_background_warning_before_it_starts(capsys):
     with pytest.raises(KeyboardInterrupt):
         record(Hardware(None), ScriptedEvents(), 6.0, "")
     assert "warning: no background has been captured" in capsys.readouterr().err
+
+
+def test_the_bar_counts_cycles_and_never_runs_backwards_when_frames_were_dropped():
+    # record_progress's frames are RECORD cycles, record_done's the frames written (docs/protocol.md)
+    class RecordingBar(Bar):
+        def __init__(self):
+            self.positions = []
+
+        def update(self, k):
+            super().update(k)
+            self.positions.append(self.n)
+
+    events = ScriptedEvents({"kind": "record_progress", "path": PATH, "frames": 30, "dropped": 2},
+                            {"kind": "record_progress", "path": PATH, "frames": 60, "dropped": 3},
+                            {"kind": "record_done", "path": PATH, "frames": 57, "dropped": 3, "complete": True})
+    bar = RecordingBar()
+    done = follow_recording(DeadClient(), events, PATH, bar)
+    assert bar.positions == [30, 60, 60] and (done.frames, done.dropped) == (57, 3)

@@ -26,14 +26,15 @@ WIRE = {
     "record": {"path": "/data/rod-20270101-120000", "frames": 10800},
     "stop": {"mode": "IDLE", "stopped": "RECORD"},
     "load_model": {"path": "/m/rod_T5.pt", "horizon": 5, "num_actuators": 1, "channels": 3, "image_size": 64,
-                   "method": "mixed", "weights_sha256": "ab" * 32, "reverse": [False], "perception_matches": True,
-                   "beats_copy": False},
+                   "method": "mixed", "weights_sha256": "ab" * 32, "reverse": [False], "zero_offset_rad": [0.0],
+                   "perception_matches": True, "beats_copy": False},
     "reset_fault": {"mode": "IDLE"},
     "debug_stall": {},
 }
 
 # The keys added to the protocol since its first version: a daemon from before one sends none.
-LATER = {"capture_background": {"kept"}, "load_model": {"method", "weights_sha256", "reverse", "beats_copy"}}
+LATER = {"capture_background": {"kept"},
+         "load_model": {"method", "weights_sha256", "reverse", "zero_offset_rad", "beats_copy"}}
 
 
 class Scripted(AnswersStatus):
@@ -96,8 +97,9 @@ def test_stop_gives_the_mode_after_and_before():
 def test_load_model_gives_the_model_info_and_sends_method_only_when_given():
     client = Scripted()
     reply = client.load_model("/m/rod_T5.pt", method="mixed")
-    assert reply == LoadModelReply(model=ModelInfo("/m/rod_T5.pt", 5, 1, 3, 64, "mixed", "ab" * 32, (False,)),
-                                   perception_matches=True, beats_copy=False)
+    model = ModelInfo(path="/m/rod_T5.pt", horizon=5, num_actuators=1, channels=3, image_size=64, method="mixed",
+                      weights_sha256="ab" * 32, reverse=(False,), zero_offset_rad=(0.0,))
+    assert reply == LoadModelReply(model=model, perception_matches=True, beats_copy=False)
     client.load_model("/m/rod_T5.pt")
     client.load_model("/m/rod_T5.pt", method="")
     assert client.sent == [("load_model", {"path": "/m/rod_T5.pt", "method": "mixed"}),
@@ -138,8 +140,10 @@ def test_keys_a_newer_daemon_adds_are_ignored(cmd):
 @pytest.mark.parametrize("cmd, key", sorted((cmd, key) for cmd, keys in LATER.items() for key in keys))
 def test_a_key_added_since_the_first_version_may_be_missing(cmd, key):
     reply = TYPED[cmd](Scripted(**{cmd: {k: v for k, v in WIRE[cmd].items() if k != key}}))
-    value = getattr(reply.model, key) if key in ("method", "weights_sha256", "reverse") else getattr(reply, key)
-    assert value == (() if key == "reverse" else None)  # no directions said, as a model of an older dnctl
+    in_model = key in ("method", "weights_sha256", "reverse", "zero_offset_rad")
+    value = getattr(reply.model, key) if in_model else getattr(reply, key)
+    # no directions or zeros said, as a model of an older dnctl
+    assert value == (() if key in ("reverse", "zero_offset_rad") else None)
 
 
 FIRST_VERSION = sorted((cmd, key) for cmd in TYPED for key in WIRE[cmd] if key not in LATER.get(cmd, ()))

@@ -359,6 +359,24 @@ def test_the_motors_direction_goes_from_the_recordings_into_the_model_and_must_a
         TrainingData([wrong], TrainConfig(horizon=5))
 
 
+def test_the_motors_zeros_go_from_the_recordings_into_the_model_and_must_agree():
+    # re-zeroing the motors (Homing Offset) between two recordings shifts every joint position of one of them
+    first, rezeroed, unsaid = (pendulum_dataset(300, seed=k) for k in range(3))
+    for dataset, name, zeros in ((first, "rec-a", (-3.1416,)), (rezeroed, "rec-b", (-1.5708,)), (unsaid, "rec-c", ())):
+        dataset.path, dataset.metadata = name, dataclasses.replace(dataset.metadata, motors_zero_offset_rad=zeros)
+    with pytest.raises(TrainingError, match=r"^rec-b: its motors' zeros \(motors_zero_offset_rad \[-1\.571\] rad\) "
+                                            r"differ from rec-a's \(\[-3\.142\] rad\)"):
+        TrainingData([first, rezeroed], TrainConfig(horizon=5))
+    near = pendulum_dataset(300, seed=4)
+    near.path, near.metadata = "rec-d", dataclasses.replace(near.metadata, motors_zero_offset_rad=(-3.13,))
+    assert TrainingData([unsaid, first, near], TrainConfig(horizon=5)).facts.zero_offset_rad == (-3.1416,)
+    assert TrainingData([unsaid], TrainConfig(horizon=5, validation_chunk_s=2.0)).facts.zero_offset_rad == ()
+    wrong = pendulum_dataset(300)
+    wrong.metadata = dataclasses.replace(wrong.metadata, motors_zero_offset_rad=(0.0, 0.0))
+    with pytest.raises(TrainingError, match="2 motor zeros"):
+        TrainingData([wrong], TrainConfig(horizon=5))
+
+
 def test_time_budget_cuts_the_running_epoch(data):
     result = train(data, dataclasses.replace(CONFIG, epochs=50, max_minutes=1e-4), progress=False)
     assert result.stopped_because == "time budget"

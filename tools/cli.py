@@ -91,7 +91,7 @@ def load_client_config(args):
     (ConfigError): it would be silently ignored, and an operator who lowered ``record.tau_max`` for a first
     test would get the daemon's full torque."""
     from daemon.config import parse_override
-    from drivers.errors import ConfigError
+    from drivers.errors import ConfigError, UnknownKeyError
     try:
         config, problem = load_config_from(args), None
     except ConfigError as error:
@@ -99,7 +99,7 @@ def load_client_config(args):
     for text in args.overrides:
         key = ".".join(parse_override(text)[0])
         if key not in CLIENT_KEYS:
-            if problem is not None and problem.reason.startswith("unknown") and (
+            if isinstance(problem, UnknownKeyError) and (
                     key == problem.key or key.startswith(problem.key + ".")):
                 raise problem  # a typo is no setting: said as such, not sent to the daemon's config file
             raise ConfigError(key, f"`--set {shortened(text, 80)}` would not reach the daemon: `dnctl {args.command}` "

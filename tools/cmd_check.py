@@ -95,7 +95,7 @@ def run_checks(config) -> Iterator[Finding]:
 # -- the devices
 def motors_check(config, run: CheckRun) -> Iterator[Finding]:
     from daemon.safety import PositionLimits
-    from drivers.config import describe_reverse
+    from drivers.config import describe_reverse, describe_zeros
     from drivers.registry import create_motor_bus
 
     section = config.motors
@@ -110,7 +110,8 @@ def motors_check(config, run: CheckRun) -> Iterator[Finding]:
         shown = " ".join(f"{v:+.3f}" for v in position)
         yield Finding(Level.OK, "motors", f"{section.type}: {bus.num_actuators} actuator(s) ({models}, tau_max "
                                           f"{limits} Nm) read {reads} times, torque off; position {shown} rad; "
-                                          f"reverse {describe_reverse(bus.reverse)}")
+                                          f"reverse {describe_reverse(bus.reverse)}, zeros "
+                                          f"{describe_zeros(bus.zero_offset_rad)}")
         if lost:
             yield Finding(Level.WARN, "motors", f"{lost} of {reads} reads lost a reply in {READ_S:g} s: check the "
                                                 "cable, the bus termination and the baud rate")

@@ -13,6 +13,7 @@ from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
+from drivers.errors import shortened
 from model.config import PLANNER_METHODS
 from model.jsonable import as_json
 from tools.argtypes import positive_float, positive_int
@@ -161,25 +162,43 @@ def cmd_status(args) -> int:
     return 0
 
 
+# The fields each shipped backend's diagnostics carry (docs/protocol.md): a map with them gets its own line.
+DYNAMIXEL_FIELDS = frozenset({"transactions", "stale", "total_errors", "last_error", "voltage_v", "temperature_c"})
+REALSENSE_FIELDS = frozenset({"frames", "skipped", "timeouts", "resets", "errors", "last_error"})
+
+
 def _diagnostics_lines(diagnostics: dict) -> list[str]:
-    """`dnctl status` lines for the backends' own health figures (docs/protocol.md, status.diagnostics)."""
+    """`dnctl status` lines for the backends' own health figures (docs/protocol.md, status.diagnostics); the
+    figures of a backend this client does not know are shown as they came, field by field."""
     lines = []
     motors, camera = diagnostics.get("motors"), diagnostics.get("camera")
-    if motors and motors["transactions"]:  # nothing read yet (FAULT at connect): no figures to show
-        stale = sum(motors["stale"])
-        volts = " ".join(f"{v:.1f}" for v in motors["voltage_v"])
-        celsius = " ".join(f"{t:.0f}" for t in motors["temperature_c"])
-        lost_goals = sum(motors.get("lost_goal_writes", ()))
-        lines.append(f"motor bus {sum(motors['total_errors'])} lost replies in {motors['transactions']} sync "
-                     f"reads, {volts} V, {celsius} C" + (f", {stale} motor(s) stale (last reply lost)" if stale else "")
-                     + (f", {lost_goals} goal writes not taken" if lost_goals else "")
-                     + (f", last error {'; '.join(e for e in motors['last_error'] if e)}"
-                        if any(motors["last_error"]) else ""))
-    if camera:
+    if motors and DYNAMIXEL_FIELDS <= motors.keys():
+        if motors["transactions"]:  # nothing read yet (FAULT at connect): no figures to show
+            lines.append(_dynamixel_line(motors))
+    elif motors:
+        lines.append(f"motors    {_fields_line(motors)}")
+    if camera and REALSENSE_FIELDS <= camera.keys():
         lines.append(f"camera    {camera['frames']} frames ({camera['skipped']} not delivered), "
                      f"{camera['timeouts']} timeouts, {camera['resets']} resets, {camera['errors']} errors"
                      + (f" (last: {camera['last_error']})" if camera["last_error"] else ""))
+    elif camera:
+        lines.append(f"camera    {_fields_line(camera)}")
     return lines
+
+
+def _dynamixel_line(motors: dict) -> str:
+    stale = sum(motors["stale"])
+    volts = " ".join(f"{v:.1f}" for v in motors["voltage_v"])
+    celsius = " ".join(f"{t:.0f}" for t in motors["temperature_c"])
+    lost_goals = sum(motors.get("lost_goal_writes", ()))
+    return (f"motor bus {sum(motors['total_errors'])} lost replies in {motors['transactions']} sync "
+            f"reads, {volts} V, {celsius} C" + (f", {stale} motor(s) stale (last reply lost)" if stale else "")
+            + (f", {lost_goals} goal writes not taken" if lost_goals else "")
+            + (f", last error {'; '.join(e for e in motors['last_error'] if e)}" if any(motors["last_error"]) else ""))
+
+
+def _fields_line(figures: dict) -> str:
+    return ", ".join(f"{name} {shortened(str(value), 80)}" for name, value in figures.items())
 
 
 def cmd_set_target(args) -> int:

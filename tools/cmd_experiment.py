@@ -344,8 +344,10 @@ def _stop(client) -> None:
     try:
         client.call("stop")
     except DnctlError as error:
-        print(f"warning: could not stop the daemon ({error}): if it still runs, `dnctl stop`; the motors' Bus "
-              "Watchdog turns their torque off once no daemon writes", file=sys.stderr)
+        print(f"warning: could not stop the daemon ({error}): a daemon that still runs keeps controlling the "
+              "motors: `dnctl stop`, or `sudo systemctl stop dnctl`; a dead daemon's motors stop within "
+              "motors.watchdog_ms (Bus Watchdog) and the unit's ExecStopPost turns their torque off",
+              file=sys.stderr)
 
 
 def experiment(args) -> int:

@@ -201,7 +201,7 @@ def run_train(args) -> int:
 
 
 def run_info(args) -> int:
-    from drivers.config import describe_reverse
+    from drivers.config import describe_reverse, describe_zeros
     from model.loading import chamfer_gain, describe_set, read_identity
     from model.net import describe_steps
 
@@ -215,7 +215,8 @@ def run_info(args) -> int:
              f"({metadata.horizon / metadata.rate_hz:.2f} s ahead)"
              + describe_steps(metadata.steps),
              f"actuators   M = {metadata.num_actuators}, tau_max = {list(metadata.tau_max)} Nm"
-             + (f", reverse = {describe_reverse(metadata.reverse)}" if metadata.reverse else ""),
+             + (f", reverse = {describe_reverse(metadata.reverse)}" if metadata.reverse else "")
+             + (f", zeros {describe_zeros(metadata.zero_offset_rad)}" if metadata.zero_offset_rad else ""),
              f"input       {metadata.channels} channels ({'with' if metadata.use_depth else 'no'} depth), "
              f"{metadata.image_size}x{metadata.image_size}, {metadata.feature_size} features",
              f"loss        MSE vs 1 - tanh({metadata.beta:g} DT(target))",

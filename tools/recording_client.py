@@ -139,7 +139,9 @@ def follow_recording(client, events, path: str, bar, clock=time.monotonic) -> Re
                 reason = f"the daemon stopped ({message['reason']})"
             elif message.get("path") == path and kind in (RecordProgress.kind, RecordDone.kind):
                 bar.set_postfix(dropped=message["dropped"], refresh=False)
-                bar.update(message["frames"] - bar.n)  # one redraw per message
+                # the bar counts RECORD cycles: progress says them as frames, done as frames written + dropped
+                cycles = message["frames"] + (message["dropped"] if kind == RecordDone.kind else 0)
+                bar.update(cycles - bar.n)  # one redraw per message
                 if kind == RecordDone.kind:
                     return RecordingOutcome(message["frames"], message["dropped"], bool(message["complete"]),
                                             reason, str((message.get("summary") or {}).get("error") or ""))
@@ -157,7 +159,7 @@ def follow_recording(client, events, path: str, bar, clock=time.monotonic) -> Re
                 fault = f"the daemon faulted: {status.fault}" if status.fault else reason
                 if closed:
                     ours = closed[0]
-                    bar.update(ours.frames - bar.n)
+                    bar.update(ours.frames + ours.dropped - bar.n)
                     return RecordingOutcome(ours.frames, ours.dropped, bool(ours.complete), fault)
                 # Another client's recording began while ours was still being closed (status shows the
                 # newer one): ours is listed once its dataset is closed.

@@ -152,7 +152,8 @@ class LoadModelReply:
         reply = _Reply("load_model", result)
         model = ModelInfo(path=reply["path"], horizon=reply["horizon"], num_actuators=reply["num_actuators"],
                           channels=reply["channels"], image_size=reply["image_size"], method=reply.get("method"),
-                          weights_sha256=reply.get("weights_sha256"), reverse=reply.get("reverse") or ())
+                          weights_sha256=reply.get("weights_sha256"), reverse=reply.get("reverse") or (),
+                          zero_offset_rad=reply.get("zero_offset_rad") or ())
         return cls(model=model, perception_matches=reply["perception_matches"], beats_copy=reply.get("beats_copy"))
 
 

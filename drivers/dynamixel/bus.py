@@ -157,6 +157,12 @@ class DynamixelMotorBus(MotorBus):
         return self._reverse
 
     @property
+    def zero_offset_rad(self) -> tuple[float, ...]:
+        if self._reverse is None:  # read with it, in _configure
+            raise DeviceError("the motors' Homing Offsets are read at connect(): connect first")
+        return tuple(float(v) for v in position_to_rad(self._homing_offset))
+
+    @property
     def torque_model(self) -> TorqueModel:
         return self._require_model()
 
