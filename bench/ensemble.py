@@ -31,11 +31,15 @@ JOINED_BY = ("horizon", "predicted_steps", "num_actuators", "channels", "image_s
 
 
 def differences(mine, theirs) -> list[str]:
-    """The fields two models' metadata must share and do not (JOINED_BY; reverse unless either leaves it
-    unsaid, as training treats recordings that do not say)."""
+    """The fields two models' metadata must share and do not (JOINED_BY; reverse and the motors' zeros unless
+    either leaves them unsaid, as training treats recordings that do not say)."""
+    from drivers.config import zeros_agree
+
     differ = [name for name in JOINED_BY if getattr(theirs, name) != getattr(mine, name)]
     if mine.reverse and theirs.reverse and mine.reverse != theirs.reverse:
         differ.append("reverse")
+    if not zeros_agree(mine.zero_offset_rad, theirs.zero_offset_rad):
+        differ.append("zero_offset_rad")
     return differ
 
 

@@ -25,6 +25,8 @@ from daemon.loop_values import FAULT_HINT, Mode, back_to_idle_hint
 from daemon.sandbox import private_tmp_refusal
 from daemon.status import LoopStatus, ModelInfo
 from daemon.telemetry import float_list
+from drivers.config import zeros_agree, zeros_warning
+from drivers.errors import DeviceError
 from model.config import perception_differences
 
 log = logging.getLogger("dnctl.commands")
@@ -199,10 +201,10 @@ class Commands:
                          zero_offset_rad=meta.zero_offset_rad)
         held_out = meta.metrics
         beats_copy = None if held_out is None else bool(held_out.chamfer < held_out.copy_chamfer)
-        warnings = ()
+        warnings = self._zeros_warnings(args.path, meta.zero_offset_rad)
         if beats_copy is False:  # loaded all the same: the user asked for it, and may want to see it fail
             # said while it stays loaded too (status, watch): set-target starts control with it
-            warnings = (f"the loaded model predicts its held-out images worse than copying the current image "
+            warnings += (f"the loaded model predicts its held-out images worse than copying the current image "
                         f"(chamfer {held_out.chamfer:.0f} px against {held_out.copy_chamfer:.0f} px): control "
                         "with it is unlikely to reach a target; record or train longer",)
             log.warning("model %s predicts its held-out images worse than copying the current image "
@@ -210,7 +212,20 @@ class Commands:
                         args.path, held_out.chamfer, held_out.copy_chamfer)
         self._call(lambda: self._loop.load_policy(policy, info, warnings))
         return {**dataclasses.asdict(info), "perception_matches": meta.perception == self._config.perception,
-                "beats_copy": beats_copy}
+                "beats_copy": beats_copy, "warnings": list(warnings)}
+
+    def _zeros_warnings(self, path: str, trained: tuple[float, ...]) -> tuple[str, ...]:
+        """A model trained with the motors zeroed elsewhere is loaded with a warning (drivers.config.
+        zeros_warning); motors not connected (a daemon in FAULT) say nothing yet: control start checks."""
+        try:
+            now = tuple(self._loop.motors.zero_offset_rad)
+        except DeviceError:
+            return ()
+        if zeros_agree(trained, now):
+            return ()
+        warning = zeros_warning("the loaded model", trained, now)
+        log.warning("model %s: %s", path, warning)
+        return (warning,)
 
     def reset_fault(self, args) -> dict:
         return {"mode": self._call(self._loop.reset_fault).value}
@@ -232,7 +247,6 @@ def error_codes():
     """(exception type, code) pairs, first match wins: how a handler's exception becomes an error reply.
     ProtocolError and ModeError carry their own code."""
     from daemon.mailbox import LoopBusy
-    from drivers.errors import DeviceError
     from model.loading import ModelLoadError, ModelMismatchError
     from model.perception import PerceptionError
     from model.planning_net import PlanningNetError

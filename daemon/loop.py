@@ -62,7 +62,7 @@ from daemon.status import LoopStatus, ModelInfo
 from daemon.timing_window import TimingWindow
 from drivers.base import Camera, Lifecycle, MotorBus
 from drivers.clock import Clock
-from drivers.config import describe_reverse, describe_zeros, zeros_agree
+from drivers.config import describe_reverse, zeros_agree, zeros_warning
 from drivers.errors import DeviceError, DeviceTimeoutError
 
 log = logging.getLogger("dnctl.loop")
@@ -611,9 +611,9 @@ class ControlLoop:
         self._set_mode(Mode.CONTROL, "control toward the target")
 
     def _refuse_a_model_of_other_joints(self) -> None:
-        # load_model checked the directions and zeros of the motors it found; a reconnect since (reset_fault)
-        # reads them afresh, and a daemon that started in FAULT had none to check. A model that does not say
-        # them fits any.
+        # load_model checked the directions of the motors it found; a reconnect since (reset_fault) reads them
+        # afresh, and a daemon that started in FAULT had none to check. A model that does not say them fits
+        # any. A model of other zeros is only said (drivers.config.zeros_warning).
         if self._model is None:
             return
         trained = self._model.reverse
@@ -623,12 +623,10 @@ class ControlLoop:
                             f"reverse = {describe_reverse(trained)}, they now turn {describe_reverse(now)} "
                             "(motors.reverse, Drive Mode bit 0): load a model of these directions",
                             code=ErrorCode.MODEL_MISMATCH)
-        zeros = tuple(self._motors.zero_offset_rad)
+        zeros = tuple(self._motors.zero_offset_rad)  # load_model warned of what it found; a reconnect reads anew
         if not zeros_agree(self._model.zero_offset_rad, zeros):
-            raise ModeError(f"control refused: the model {self._model.path} was trained with the motors' zeros at "
-                            f"{describe_zeros(self._model.zero_offset_rad)}, they are now at {describe_zeros(zeros)} "
-                            "(Homing Offset: `dnctl motors zero` was run since): set the zero back, or record and "
-                            "train again", code=ErrorCode.MODEL_MISMATCH)
+            log.warning("control with %s: %s", self._model.path,
+                        zeros_warning("the model", self._model.zero_offset_rad, zeros))
 
     def _refuse_joints_beyond_margin(self, command: str) -> None:
         # A joint moved (by hand, torque off) further past its limit than the margin: the first cycle with

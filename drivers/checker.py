@@ -114,6 +114,9 @@ def check_motor_bus(make: Callable[[], MotorBus]) -> None:
         reverse = bus.reverse
         _check(len(reverse) == m and all(isinstance(r, bool) for r in reverse),
                "reverse is one bool per actuator once connected")
+        zeros = bus.zero_offset_rad
+        _check(len(zeros) == m and all(isinstance(z, float) and np.isfinite(z) for z in zeros),
+               "zero_offset_rad is one finite float (rad) per actuator once connected")
         state = bus.read()
         _check(isinstance(state, JointState), "read() returns a JointState")
         _check(state.num_actuators == m, "the state has M actuators")

@@ -183,20 +183,32 @@ def describe_reverse(reverse) -> str:
     return "[" + ", ".join("true" if value else "false" for value in reverse) + "]"
 
 
-# How far a motor's zero may lie from the one a model was trained with: 13 counts of an XM430 (1.1 deg), more
-# than the few counts by which two runs of `dnctl motors zero` at the same rest differ.
+# How far a motor's zero may lie from the one a model was trained with before dnctl says so: 13 counts of an
+# XM430 (1.1 deg), more than the few counts by which two runs of `dnctl motors zero` at the same rest differ.
 ZERO_OFFSET_TOL_RAD = 0.02
 
 
 def zeros_agree(trained, now) -> bool:
-    """Whether motors whose zeros lie at ``now`` (M,) rad fit a model trained at ``trained`` (M,) rad
-    (drivers.base.MotorBus.zero_offset_rad); either empty (not said) fits."""
-    return not trained or not now or all(abs(a - b) <= ZERO_OFFSET_TOL_RAD for a, b in zip(trained, now))
+    """Whether motors whose zeros lie at ``now`` (M,) rad agree with ``trained`` (M,) rad (drivers.base.
+    MotorBus.zero_offset_rad) to ZERO_OFFSET_TOL_RAD, whole turns apart counting as the same (positions are
+    wrapped to one turn for the model); either empty (not said) agrees."""
+    return not trained or not now or all(abs(math.remainder(a - b, 2.0 * math.pi)) <= ZERO_OFFSET_TOL_RAD
+                                         for a, b in zip(trained, now))
 
 
 def describe_zeros(zeros) -> str:
     """Motor zeros in rad: (0.0, -1.5708) -> "[+0.000, -1.571] rad"."""
     return "[" + ", ".join(f"{value:+.3f}" for value in zeros) + "] rad"
+
+
+def zeros_warning(what: str, trained, now) -> str:
+    """What to say when the motors' zeros ``now`` disagree with those ``what`` (a model, a recording) was made
+    with. A warning, not a refusal: the zero is a proxy for where the rest pose reads 0, and a motor or horn
+    replaced and zeroed again at the same rest pose has another Homing Offset and the same positions."""
+    return (f"the motors' zeros (Homing Offset) are at {describe_zeros(now)}, {what} was made with them at "
+            f"{describe_zeros(trained)}: if the motors were zeroed again at another pose since, every joint "
+            "position it sees is shifted (record and train again); after a new motor or horn zeroed at the "
+            "same rest pose, ignore this")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -28,7 +28,7 @@ from typing import Any, Mapping, Optional
 
 import torch
 
-from drivers.config import describe_reverse, describe_zeros, zeros_agree
+from drivers.config import describe_reverse
 from drivers.errors import DnctlError, shortened
 from model.config import PerceptionConfig, perception_from_table
 from model.net import Normalisation, predicted_steps
@@ -79,8 +79,8 @@ class HardwareSpec:
     reverse: (M,) whether each motor turns the other way than its own (drivers.base.MotorBus.reverse); a
     model trained with another direction is refused (its torques would push the other way). Empty skips it.
     zero_offset_rad: (M,) rad, where each motor's own setting puts its zero (drivers.base.MotorBus.
-    zero_offset_rad); a model trained with zeros more than ZERO_OFFSET_TOL_RAD away is refused (every joint
-    position it sees would be shifted). Empty skips it.
+    zero_offset_rad); not checked here: the daemon warns of a model trained with other zeros
+    (drivers.config.zeros_warning). Empty: not known.
     """
 
     num_actuators: int
@@ -244,17 +244,14 @@ class ModelMetadata:
                 raise ModelMismatchError(path, "tau_max", list(self.tau_max), list(expect.tau_max), "torque limits")
         if expect.rate_hz is not None and not math.isclose(self.rate_hz, expect.rate_hz, rel_tol=RATE_RTOL):
             raise ModelMismatchError(path, "rate_hz", self.rate_hz, expect.rate_hz, "recordings at")
-        if self.reverse and expect.reverse and self.reverse != expect.reverse:  # its torques would push the other way
-            raise ModelMismatchError(path, "reverse", describe_reverse(self.reverse), describe_reverse(expect.reverse),
-                                     "joint directions (motors.reverse, Drive Mode bit 0)")
-        if not zeros_agree(self.zero_offset_rad, expect.zero_offset_rad):  # every joint position would be shifted
-            raise ModelMismatchError(path, "zero_offset_rad", describe_zeros(self.zero_offset_rad),
-                                     describe_zeros(expect.zero_offset_rad),
-                                     "joint zeros (Homing Offset, `dnctl motors zero`)")
-        # A rod model has the string's M, channels and tau_max, and would control it blindly.
+        # A rod model has the string's M, channels and tau_max, and would control it blindly. Checked before
+        # the joints: a sim model on hardware is refused for being one, not for its motors' settings.
         sources = sorted({d.scene for d in self.datasets if d.scene})
         if expect.source not in ("", "fake") and sources and expect.source not in sources:
             raise ModelMismatchError(path, "source", ", ".join(sources), expect.source, "recordings of")
+        if self.reverse and expect.reverse and self.reverse != expect.reverse:  # its torques would push the other way
+            raise ModelMismatchError(path, "reverse", describe_reverse(self.reverse), describe_reverse(expect.reverse),
+                                     "joint directions (motors.reverse, Drive Mode bit 0)")
 
 
 @dataclass(frozen=True)

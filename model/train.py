@@ -40,7 +40,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 import torch
 
-from drivers.config import ZERO_OFFSET_TOL_RAD, describe_zeros
+from drivers.config import describe_zeros, zeros_agree
 from drivers.errors import DnctlError
 from model.config import PerceptionConfig, TrainConfig, perception_differences
 from model.dataset import non_finite
@@ -212,7 +212,16 @@ class TrainingData:
         # So do those that say no zero (older ones, and recordings written outside the daemon).
         said = next((k for k, f in enumerate(facts) if f.reverse), None)
         zeroed = next((k for k, f in enumerate(facts) if f.zero_offset_rad), None)
-        self._check_compatible(datasets, facts, paths, said, zeroed)
+        self._check_compatible(datasets, facts, paths, said)
+        # Zeros that differ are said, not refused: the Homing Offset is a proxy for where the rest reads 0
+        # (drivers.config.zeros_warning); the model keeps those of the first recording that says them.
+        self.warnings = tuple(
+            f"{path}: its motors' zeros (Homing Offset) {describe_zeros(fact.zero_offset_rad)} differ from "
+            f"{paths[zeroed]}'s {describe_zeros(facts[zeroed].zero_offset_rad)}: if the motors were zeroed again "
+            "at another pose between them, their joint positions do not agree (train on one of them); after a "
+            "new motor or horn zeroed at the same rest pose, ignore this"
+            for path, fact in zip(paths, facts)
+            if zeroed is not None and not zeros_agree(facts[zeroed].zero_offset_rad, fact.zero_offset_rad))
         horizon, validation_chunk_s = config.horizon, config.validation_chunk_s
         self.facts = dataclasses.replace(facts[0], reverse=facts[said].reverse if said is not None else (),
                                          zero_offset_rad=facts[zeroed].zero_offset_rad if zeroed is not None else ())
@@ -288,9 +297,8 @@ class TrainingData:
         return hint
 
     @staticmethod
-    def _check_compatible(datasets, facts, paths, first_said: Optional[int], first_zeroed: Optional[int]) -> None:
-        """first_said, first_zeroed: the index of the first recording that gives its motors' directions, its
-        motors' zeros; None if none does."""
+    def _check_compatible(datasets, facts, paths, first_said: Optional[int]) -> None:
+        """first_said: the index of the first recording that gives its motors' directions, None if none does."""
         first = datasets[0]
         for dataset, fact, path in zip(datasets, facts, paths):
             for name in ("binary", "flow", "command"):
@@ -310,12 +318,6 @@ class TrainingData:
                 raise TrainingError(f"{path}: its motors' directions (motors_reverse {list(fact.reverse)}) differ "
                                     f"from {paths[first_said]}'s ({list(facts[first_said].reverse)}); a model "
                                     "holds in one direction: train one per direction")
-            if fact.zero_offset_rad and not np.allclose(fact.zero_offset_rad, facts[first_zeroed].zero_offset_rad,
-                                                        rtol=0.0, atol=ZERO_OFFSET_TOL_RAD):
-                raise TrainingError(f"{path}: its motors' zeros (motors_zero_offset_rad "
-                                    f"{describe_zeros(fact.zero_offset_rad)}) differ from {paths[first_zeroed]}'s "
-                                    f"({describe_zeros(facts[first_zeroed].zero_offset_rad)}): the motors were zeroed "
-                                    "again between them (Homing Offset), so their joint positions do not agree")
             if not math.isclose(fact.rate_hz, facts[0].rate_hz, rel_tol=1e-3):
                 raise TrainingError(f"{path}: rate_hz {fact.rate_hz:g} differs from {paths[0]}'s "
                                     f"{facts[0].rate_hz:g}")

@@ -110,6 +110,21 @@ def test_a_model_of_motors_turning_the_other_way_is_refused_and_the_loaded_one_s
     assert daemon.status()["model"]["path"] == str(forward_model)
 
 
+def test_a_model_of_motors_zeroed_elsewhere_is_loaded_with_a_warning_that_status_keeps(daemon, tmp_path):
+    from model.export import export_untrained
+    daemon.dnctl("stop")
+    zeroed = export_untrained(tmp_path / "rod_T5_zeroed.pt", zero_offset_rad=(-1.5708,))  # the sim's zero is 0
+    loaded = daemon.dnctl("load-model", str(zeroed), check=True)
+    assert ("warning: the motors' zeros (Homing Offset) are at [+0.000] rad, the loaded model was made with them "
+            "at [-1.571] rad") in loaded.stderr
+    assert daemon.status()["model"]["zero_offset_rad"] == [-1.5708]
+    said = lambda: any("Homing Offset" in w for w in daemon.status()["warnings"])  # noqa: E731
+    assert wait_until(said, 10.0)  # status's warnings are those of the daemon's last check, once a second
+    unsaid = export_untrained(tmp_path / "rod_T5_unsaid.pt")
+    assert "Homing Offset" not in daemon.dnctl("load-model", str(unsaid), check=True).stderr
+    assert wait_until(lambda: not said(), 10.0)
+
+
 def test_a_model_made_with_other_perception_settings_is_loaded_with_a_warning_naming_them(model_path):
     process = DaemonProcess(clock="lockstep", sections={"perception": {"threshold": 90}}).start()
     try:

@@ -284,23 +284,25 @@ class RezeroedMotorBus(FakeMotorBus):
         return self.zeros
 
 
-def test_control_is_refused_while_the_motors_zeros_lie_elsewhere_than_the_model_was_trained_with():
+def test_control_with_the_motors_zeroed_elsewhere_than_the_model_was_trained_with_is_warned_of(caplog):
+    # a proxy for where the rest reads 0 (a new horn zeroed at the same rest has another offset): said, not refused
     loop, motors, _ = make_loop(motors_cls=RezeroedMotorBus)
-    with loop:
+    with loop, caplog.at_level("WARNING", logger="dnctl.loop"):
         loop.load_policy(ScriptedPolicy(lambda n: [0, 0]), dataclasses.replace(INFO, zero_offset_rad=(0.0, -3.1416)))
         motors.zeros = (0.0, -1.5708)  # the second motor zeroed a quarter turn away since
-        with pytest.raises(ModeError) as caught:
-            loop.set_target(TARGET)
-        assert caught.value.code == "model_mismatch"
-        assert ("trained with the motors' zeros at [+0.000, -3.142] rad, they are now at [+0.000, -1.571] rad "
-                "(Homing Offset") in str(caught.value)
-        assert loop.mode is Mode.IDLE and not motors.torque_enabled
-        motors.zeros = (0.01, -3.13)  # within 0.02 rad: the few counts two runs of `motors zero` differ by
         assert loop.set_target(TARGET) is True and loop.mode is Mode.CONTROL
+        (warning,) = [r.getMessage() for r in caplog.records if "Homing Offset" in r.getMessage()]
+        assert "are at [+0.000, -1.571] rad, the model was made with them at [+0.000, -3.142] rad" in warning
         loop.stop()
-        loop.load_policy(ScriptedPolicy(lambda n: [0, 0]), INFO)  # a model that does not say fits any
+        caplog.clear()
+        for zeros in ((0.01, -3.13), (0.0, 3.1416)):  # within 0.02 rad, or a whole turn apart: the same positions
+            motors.zeros = zeros
+            assert loop.set_target(TARGET) is True
+            loop.stop()
+        loop.load_policy(ScriptedPolicy(lambda n: [0, 0]), INFO)  # a model that does not say agrees with any
         motors.zeros = (1.0, 1.0)
         assert loop.set_target(TARGET) is True
+    assert not [r for r in caplog.records if "Homing Offset" in r.getMessage()]
 
 
 def test_a_model_loads_before_the_motors_have_told_their_directions():

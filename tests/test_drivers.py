@@ -149,6 +149,15 @@ def test_checker_catches_a_backend_that_does_not_clamp():
         check_motor_bus(lambda: Unclamped(MotorsConfig(type="fake")))
 
 
+@pytest.mark.parametrize("zeros", [(0,), (float("nan"),), (0.0, 0.0)])
+def test_checker_catches_motor_zeros_the_daemon_cannot_keep(zeros):
+    class BadZeros(FakeMotorBus):
+        zero_offset_rad = zeros  # one finite float per actuator is what recordings and models keep
+
+    with pytest.raises(ContractViolation, match="zero_offset_rad"):
+        check_motor_bus(lambda: BadZeros(MotorsConfig(type="fake")))
+
+
 @dataclasses.dataclass
 class MutableFigures:
     reads: int = 0

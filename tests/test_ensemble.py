@@ -141,10 +141,12 @@ def test_nets_that_disagree_in_what_an_ensemble_shares_are_named():
     import types
 
     def metadata(**changes):
-        fields = {name: 1 for name in JOINED_BY} | {"reverse": ()}
+        fields = {name: 1 for name in JOINED_BY} | {"reverse": (), "zero_offset_rad": ()}
         return types.SimpleNamespace(**(fields | changes))
 
     assert differences(metadata(), metadata()) == []
     assert differences(metadata(), metadata(beta=0.2, rate_hz=15)) == ["rate_hz", "beta"]
     assert differences(metadata(reverse=(True,)), metadata(reverse=(False,))) == ["reverse"]
     assert differences(metadata(reverse=(True,)), metadata()) == []  # a model that does not say agrees
+    assert differences(metadata(zero_offset_rad=(0.0,)), metadata(zero_offset_rad=(1.0,))) == ["zero_offset_rad"]
+    assert differences(metadata(zero_offset_rad=(0.0,)), metadata()) == []

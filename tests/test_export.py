@@ -104,18 +104,16 @@ def test_a_model_that_does_not_say_its_motors_direction_fits_either(exported, tm
         ModelMetadata.from_json(json.dumps({**table, "reverse": ["yes"]}))
 
 
-def test_a_model_is_refused_by_motors_zeroed_elsewhere_and_one_that_does_not_say_fits_any(tmp_path):
-    zeroed = export_untrained(tmp_path / "zeroed.pt", zero_offset_rad=(-3.1416,))
-    assert read_metadata(zeroed).zero_offset_rad == (-3.1416,)
-    spec = HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), zero_offset_rad=(-1.5708,))
-    with pytest.raises(ModelMismatchError, match=r"joint zeros \(Homing Offset, `dnctl motors zero`\) zero_offset_rad "
-                                                 r"= \[-3\.142\] rad, the hardware has \[-1\.571\] rad"):
-        load_model(zeroed, expect=spec)
-    for zeros in ((-3.13,), ()):  # within ZERO_OFFSET_TOL_RAD, or not known (a daemon started in FAULT)
-        load_model(zeroed, expect=dataclasses.replace(spec, zero_offset_rad=zeros))
-    unsaid = export_untrained(tmp_path / "unsaid.pt")
-    assert read_metadata(unsaid).zero_offset_rad == ()
-    load_model(unsaid, expect=spec)
+def test_a_model_keeps_its_motors_zeros_and_a_sim_model_on_hardware_is_refused_for_its_source(tmp_path):
+    sim = export_untrained(tmp_path / "rod.pt", zero_offset_rad=(0.0,), reverse=(False,),
+                           datasets=(DatasetIdentity("/data/rod", "ab" * 32, 10, "rod"),))
+    assert read_metadata(sim).zero_offset_rad == (0.0,)
+    rig = HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), source="hardware", reverse=(True,),
+                       zero_offset_rad=(-3.1416,))
+    with pytest.raises(ModelMismatchError, match="recordings of source = rod, the hardware has hardware"):
+        load_model(sim, expect=rig)  # for what it is, not for its motors' settings
+    load_model(sim, expect=dataclasses.replace(rig, source="", reverse=(False,)))  # zeros are not refused here
+    assert read_metadata(export_untrained(tmp_path / "unsaid.pt")).zero_offset_rad == ()
     with pytest.raises(ValueError, match="zero_offset_rad: expected 1 values"):
         HardwareSpec(num_actuators=1, channels=3, tau_max=(0.2,), zero_offset_rad=(0.0, 0.0))
 

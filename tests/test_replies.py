@@ -27,14 +27,14 @@ WIRE = {
     "stop": {"mode": "IDLE", "stopped": "RECORD"},
     "load_model": {"path": "/m/rod_T5.pt", "horizon": 5, "num_actuators": 1, "channels": 3, "image_size": 64,
                    "method": "mixed", "weights_sha256": "ab" * 32, "reverse": [False], "zero_offset_rad": [0.0],
-                   "perception_matches": True, "beats_copy": False},
+                   "perception_matches": True, "beats_copy": False, "warnings": ["the motors' zeros ..."]},
     "reset_fault": {"mode": "IDLE"},
     "debug_stall": {},
 }
 
 # The keys added to the protocol since its first version: a daemon from before one sends none.
 LATER = {"capture_background": {"kept"},
-         "load_model": {"method", "weights_sha256", "reverse", "zero_offset_rad", "beats_copy"}}
+         "load_model": {"method", "weights_sha256", "reverse", "zero_offset_rad", "beats_copy", "warnings"}}
 
 
 class Scripted(AnswersStatus):
@@ -99,7 +99,8 @@ def test_load_model_gives_the_model_info_and_sends_method_only_when_given():
     reply = client.load_model("/m/rod_T5.pt", method="mixed")
     model = ModelInfo(path="/m/rod_T5.pt", horizon=5, num_actuators=1, channels=3, image_size=64, method="mixed",
                       weights_sha256="ab" * 32, reverse=(False,), zero_offset_rad=(0.0,))
-    assert reply == LoadModelReply(model=model, perception_matches=True, beats_copy=False)
+    assert reply == LoadModelReply(model=model, perception_matches=True, beats_copy=False,
+                                   warnings=("the motors' zeros ...",))
     client.load_model("/m/rod_T5.pt")
     client.load_model("/m/rod_T5.pt", method="")
     assert client.sent == [("load_model", {"path": "/m/rod_T5.pt", "method": "mixed"}),
@@ -142,8 +143,8 @@ def test_a_key_added_since_the_first_version_may_be_missing(cmd, key):
     reply = TYPED[cmd](Scripted(**{cmd: {k: v for k, v in WIRE[cmd].items() if k != key}}))
     in_model = key in ("method", "weights_sha256", "reverse", "zero_offset_rad")
     value = getattr(reply.model, key) if in_model else getattr(reply, key)
-    # no directions or zeros said, as a model of an older dnctl
-    assert value == (() if key in ("reverse", "zero_offset_rad") else None)
+    # no directions, zeros or warnings said, as a model of an older dnctl
+    assert value == (() if key in ("reverse", "zero_offset_rad", "warnings") else None)
 
 
 FIRST_VERSION = sorted((cmd, key) for cmd in TYPED for key in WIRE[cmd] if key not in LATER.get(cmd, ()))

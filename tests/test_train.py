@@ -359,17 +359,20 @@ def test_the_motors_direction_goes_from_the_recordings_into_the_model_and_must_a
         TrainingData([wrong], TrainConfig(horizon=5))
 
 
-def test_the_motors_zeros_go_from_the_recordings_into_the_model_and_must_agree():
-    # re-zeroing the motors (Homing Offset) between two recordings shifts every joint position of one of them
+def test_the_motors_zeros_go_from_the_recordings_into_the_model_and_differing_ones_are_warned_of():
+    # re-zeroing the motors (Homing Offset) at another pose between two recordings shifts the positions of one
     first, rezeroed, unsaid = (pendulum_dataset(300, seed=k) for k in range(3))
     for dataset, name, zeros in ((first, "rec-a", (-3.1416,)), (rezeroed, "rec-b", (-1.5708,)), (unsaid, "rec-c", ())):
         dataset.path, dataset.metadata = name, dataclasses.replace(dataset.metadata, motors_zero_offset_rad=zeros)
-    with pytest.raises(TrainingError, match=r"^rec-b: its motors' zeros \(motors_zero_offset_rad \[-1\.571\] rad\) "
-                                            r"differ from rec-a's \(\[-3\.142\] rad\)"):
-        TrainingData([first, rezeroed], TrainConfig(horizon=5))
-    near = pendulum_dataset(300, seed=4)
+    data = TrainingData([unsaid, first, rezeroed], TrainConfig(horizon=5))
+    assert data.facts.zero_offset_rad == (-3.1416,)  # the first recording that says them
+    (warning,) = data.warnings
+    assert warning.startswith("rec-b: its motors' zeros (Homing Offset) [-1.571] rad differ from rec-a's "
+                              "[-3.142] rad: if the motors were zeroed again at another pose")
+    near, turned = pendulum_dataset(300, seed=4), pendulum_dataset(300, seed=5)
     near.path, near.metadata = "rec-d", dataclasses.replace(near.metadata, motors_zero_offset_rad=(-3.13,))
-    assert TrainingData([unsaid, first, near], TrainConfig(horizon=5)).facts.zero_offset_rad == (-3.1416,)
+    turned.path, turned.metadata = "rec-e", dataclasses.replace(turned.metadata, motors_zero_offset_rad=(3.1416,))
+    assert TrainingData([first, near, turned], TrainConfig(horizon=5)).warnings == ()  # 0.01 rad, a whole turn
     assert TrainingData([unsaid], TrainConfig(horizon=5, validation_chunk_s=2.0)).facts.zero_offset_rad == ()
     wrong = pendulum_dataset(300)
     wrong.metadata = dataclasses.replace(wrong.metadata, motors_zero_offset_rad=(0.0, 0.0))

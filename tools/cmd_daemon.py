@@ -271,7 +271,9 @@ def cmd_load_model(args) -> int:
     note = "" if result.perception_matches else " (warning: trained with other perception settings)"
     print(f"loaded {model.path}: T={model.horizon}, M={model.num_actuators}, {model.channels} channels, "
           f"{model.image_size} px, planner {'?' if model.method is None else model.method}{_weights(model)}{note}")
-    if result.beats_copy is False:
+    for warning in result.warnings:  # the model's held-out figures, the motors' zeros
+        print(f"warning: {warning}", file=sys.stderr)
+    if result.beats_copy is False and not result.warnings:  # a daemon from before the reply's warnings
         print("warning: on its held-out data this model predicts worse than copying the current image "
               "(`dnctl model info` has the figures): record longer or train longer before relying on it",
               file=sys.stderr)

@@ -147,6 +147,8 @@ def run_train(args) -> int:
     # validation_fraction of it with a test set: unless the length was asked for on this command line, shorter
     # chunks are held out, and the user is told.
     data = TrainingData(datasets, config, paths=args.datasets, shorten_chunks=args.validation_chunk_s is None)
+    for warning in data.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     if data.config.validation_chunk_s != config.validation_chunk_s:
         print(f"note: {len(data.binary) / data.facts.rate_hz:.1f} s of recording are too few chunks of "
               f"{config.validation_chunk_s:g} s (train.validation_chunk_s) to hold out about "

@@ -141,11 +141,13 @@ class LoadModelReply:
     the initialiser it plans with, None from a daemon before ``method``; ``weights_sha256`` None from a daemon
     before it); perception_matches, the model was trained with the daemon's perception settings; beats_copy,
     its held-out chamfer is below copying the current image's (None for a model without held-out figures, or
-    from a daemon before ``beats_copy``)."""
+    from a daemon before ``beats_copy``); warnings, what the daemon says about the model while it is loaded
+    (empty from a daemon before them)."""
 
     model: ModelInfo
     perception_matches: bool
     beats_copy: Optional[bool] = None
+    warnings: tuple[str, ...] = ()
 
     @classmethod
     def from_wire(cls, result: Mapping[str, Any]) -> "LoadModelReply":
@@ -154,7 +156,8 @@ class LoadModelReply:
                           channels=reply["channels"], image_size=reply["image_size"], method=reply.get("method"),
                           weights_sha256=reply.get("weights_sha256"), reverse=reply.get("reverse") or (),
                           zero_offset_rad=reply.get("zero_offset_rad") or ())
-        return cls(model=model, perception_matches=reply["perception_matches"], beats_copy=reply.get("beats_copy"))
+        return cls(model=model, perception_matches=reply["perception_matches"], beats_copy=reply.get("beats_copy"),
+                   warnings=tuple(str(w) for w in reply.get("warnings") or ()))
 
 
 @dataclass(frozen=True)
