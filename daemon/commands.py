@@ -205,8 +205,8 @@ class Commands:
         if beats_copy is False:  # loaded all the same: the user asked for it, and may want to see it fail
             # said while it stays loaded too (status, watch): set-target starts control with it
             warnings += (f"the loaded model predicts its held-out images worse than copying the current image "
-                        f"(chamfer {held_out.chamfer:.0f} px against {held_out.copy_chamfer:.0f} px): control "
-                        "with it is unlikely to reach a target; record or train longer",)
+                         f"(chamfer {held_out.chamfer:.0f} px against {held_out.copy_chamfer:.0f} px): control "
+                         "with it is unlikely to reach a target; record or train longer",)
             log.warning("model %s predicts its held-out images worse than copying the current image "
                         "(chamfer %.1f px against %.1f px): record or train longer before relying on it",
                         args.path, held_out.chamfer, held_out.copy_chamfer)

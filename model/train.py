@@ -187,8 +187,10 @@ DATA_FIELDS = ("horizon", "predicted_steps", "beta", "validation_fraction", "val
 class TrainingData:
     """The frames of one or more recordings, their samples, and the train/validation split.
 
-    Several recordings must agree in shapes, depth, tau_max, scene, frame rate and perception settings
-    (TrainingError naming the recordings and the field otherwise): ``facts`` are the first one's.
+    Several recordings must agree in shapes, depth, tau_max, scene, frame rate, perception settings and
+    motor directions (TrainingError naming the recordings and the field otherwise): ``facts`` are the first
+    one's (directions and zeros: the first that says them). ``warnings``: what to tell the user, one line each
+    (recordings whose motors were zeroed elsewhere than the first's).
 
     Arrays over all frames F of all recordings (concatenated): binary (F, S, S) uint8, flow (F, 2, S, S)
     float16, depth (F, S, S) float16 or None, joint (F, M, 3) float32, command (F, M) float32, blurred

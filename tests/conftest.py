@@ -16,5 +16,5 @@ def pytest_collection_modifyitems(config, items):
         return
     skip = pytest.mark.skip(reason="needs real hardware: set DNCTL_HARDWARE=1 with the robot attached")
     for item in items:
-        if "hardware" in item.keywords:
+        if item.get_closest_marker("hardware"):  # the marker, not any keyword (a parametrize id) of that name
             item.add_marker(skip)

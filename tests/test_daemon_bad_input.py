@@ -9,7 +9,7 @@ target is decoded on the command thread (in-process, threads recorded)."""
 from __future__ import annotations
 
 import math
-import os
+import random
 import socket
 import time
 import zlib
@@ -96,7 +96,7 @@ def claiming(data: bytes, side: int) -> bytes:
 
 GRADIENT = np.tile(np.arange(64, dtype=np.uint8) * 4, (64, 1))
 CASES = {
-    "garbage bytes": (os.urandom(512), "bad_message"),
+    "garbage bytes": (random.Random(1).randbytes(512), "bad_message"),
     "invalid msgpack": (b"\xc1\xc1\xc1", "bad_message"),
     "truncated msgpack": (packed(cmd="status")[:-2], "bad_message"),
     "not a map": (msgpack.packb([1, "status"]), "bad_message"),
@@ -125,7 +125,7 @@ CASES = {
     "out_dir not a string": (packed(cmd="record", args={"minutes": 1, "out_dir": b"/x"}), "invalid_argument"),
     "png not bytes": (packed(cmd="set_target", args={"png": "a picture"}), "invalid_argument"),
     "png empty": (packed(cmd="set_target", args={"png": b""}), "invalid_argument"),
-    "not a PNG": (packed(cmd="set_target", args={"png": b"GIF89a" + os.urandom(200)}), "invalid_argument"),
+    "not a PNG": (packed(cmd="set_target", args={"png": b"GIF89a" + random.Random(2).randbytes(200)}), "invalid_argument"),
     "truncated PNG": (packed(cmd="set_target", args={"png": png(np.eye(64) * 255)[:60]}), "invalid_argument"),
     "wrong-shaped PNG": (packed(cmd="set_target", args={"png": png(np.zeros((20, 30)))}), "invalid_argument"),
     "PNG claiming 20000x20000": (packed(cmd="set_target", args={"png": claiming(png(np.zeros((480, 640))), 20000)}),
@@ -162,7 +162,7 @@ def test_bad_request_gets_an_error_and_never_reaches_the_control_thread(daemon, 
 
 def test_garbage_model_file_is_refused(daemon, endpoint, tmp_path):
     path = tmp_path / "garbage.pt"
-    path.write_bytes(os.urandom(4096))
+    path.write_bytes(random.Random(3).randbytes(4096))
 
     def request():
         reply = send_raw(endpoint, packed(cmd="load_model", args={"path": str(path)}), timeout_s=30)
@@ -235,7 +235,7 @@ OLD_ZMTP_ENVELOPE_BREAKER = (zmtp1_frame(b"abc", True) + zmtp1_frame(b"defgh", T
                              + b"\0")
 RAW_PAYLOADS = {
     "old ZMTP envelope breaker": OLD_ZMTP_ENVELOPE_BREAKER,
-    "random bytes": os.urandom(1024),
+    "random bytes": random.Random(4).randbytes(1024),  # seeded: a failure repeats
     "0xff + zeros": b"\xff" * 10 + b"\x00" * 100,
     "HTTP": b"GET / HTTP/1.1\r\n\r\n",
 }

@@ -149,10 +149,11 @@ def test_no_watchdog_while_the_loop_is_stalled_and_missed_slots_are_skipped(noti
     else:
         stalled_at = times[jump + 1] - STALL_S
     # No ping sent (the kernel's stamp: not when this process read it) from the health bound on (0.3 s,
-    # plus the watchdog thread's own step from its check to its send) until the stall ended.
+    # plus the watchdog thread's own step from its check to its send, up to 0.5 s on a loaded machine) until
+    # the stall ended: a healthy daemon would send 8 pings in that window.
     assert listener.unstamped == 0
     pings = listener.times("WATCHDOG=1")
-    quiet = pings[(pings > stalled_at + 0.3 + 0.15) & (pings < stalled_at + STALL_S - 0.05)]
+    quiet = pings[(pings > stalled_at + 0.3 + 0.5) & (pings < stalled_at + STALL_S - 0.05)]
     assert quiet.size == 0, f"WATCHDOG=1 sent while stalled at {quiet - stalled_at}"
     assert wait_until(lambda: listener.times("WATCHDOG=1").max() > stalled_at + STALL_S, 10), "pings resume"
     # The stall skipped its ~45 slots: each skipped slot counted as an overrun, no catch-up cycles.

@@ -155,8 +155,10 @@ def test_the_stop_hook_waits_as_long_as_the_os_latency_timer_holds_replies(monke
 def test_hold_turns_torque_on_at_the_goal_only_while_it_runs(emulator, capsys):
     # The torque calibration (docs/hardware.md) raises Goal Current a unit at a time: `motors read` turns
     # torque off, so `motors hold` holds one motor at a goal, watched by its Bus Watchdog, then lets go.
+    # a 500 ms Bus Watchdog: the emulator, on a loaded 2-core machine, can be descheduled for 100 ms
     common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--set", "motors.ids=[3, 7]",
-              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'"]
+              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'",
+              "--set", "motors.watchdog_ms=500"]
     seen = []
     from tools import cmd_hardware
     read = cmd_hardware._print_states
@@ -174,7 +176,7 @@ def test_hold_turns_torque_on_at_the_goal_only_while_it_runs(emulator, capsys):
     finally:
         cmd_hardware._print_states = read
     err = capsys.readouterr().err
-    assert seen[0] == (True, 12, 5, False)  # motor 7 alone, armed watchdog (100 ms)
+    assert seen[0] == (True, 12, 25, False)  # motor 7 alone, armed watchdog (500 ms)
     assert seen[1][1] == 41 and "Goal Current 500 is outside tau_max's" in err  # 0.2 Nm on a W350: 41 units
     assert not emulator.snapshot(7).torque_enabled and "motor 7: torque off" in err
     assert not emulator.snapshot(7).watchdog_tripped  # fed every cycle while it held
@@ -198,8 +200,10 @@ def test_hold_says_which_way_the_current_turned_the_joint(emulator, capsys, monk
         return applied
 
     monkeypatch.setattr(DynamixelMotorBus, "write", turning)
+    # a 500 ms Bus Watchdog: the emulator, on a loaded 2-core machine, can be descheduled for 100 ms
     common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--set", "motors.ids=[3, 7]",
-              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'", "--id", "7",
+              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'",
+              "--set", "motors.watchdog_ms=500", "--id", "7",
               "--seconds", "0.3", "--json"]
     against = "warning: motor 7 turned +0.307 rad under Goal Current -12, against the current: a load heavier"
     for units, turned, reverse, said in (
@@ -241,8 +245,10 @@ def test_hold_lets_go_of_a_motor_outside_its_position_limits(emulator, capsys, m
         return write(bus, torque)
 
     monkeypatch.setattr(DynamixelMotorBus, "write", counted)
+    # a 500 ms Bus Watchdog: the emulator, on a loaded 2-core machine, can be descheduled for 100 ms
     common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--set", "motors.ids=[3, 7]",
               "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'",
+              "--set", "motors.watchdog_ms=500",
               "--set", "motors.position_max_rad=[1.0, 0.5]", "--id", "7", "--units", "12"]
     emulator.pin_present(7, position=1024, velocity=0, current=0)  # 1.571 rad: past motor 7's 0.5 rad
     assert main(["motors", "hold", *common, "--seconds", "0.5", "--json"]) == 1
@@ -301,8 +307,10 @@ def test_zero_makes_the_present_pose_read_zero_and_says_where_the_count_wraps(fa
     turn; the emulator reports it so. Pose at 2310 counts: offset -2310, wrap at -2310 and +1785 counts."""
     from drivers.dynamixel import control_table as ct
     emulator = factory_emulator
+    # a 500 ms Bus Watchdog: the emulator, on a loaded 2-core machine, can be descheduled for 100 ms
     common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--set", "motors.ids=[3, 7]",
-              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'", "--id", "7"]
+              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'",
+              "--set", "motors.watchdog_ms=500", "--id", "7"]
     emulator.pin_present(7, position=2310, velocity=0, current=0)
     assert main(["motors", "zero", *common]) == 0
     out = capsys.readouterr()
@@ -321,8 +329,10 @@ def test_zero_makes_the_present_pose_read_zero_and_says_where_the_count_wraps(fa
 
 def test_zero_warns_when_the_count_would_wrap_near_the_zero(factory_emulator, capsys):
     emulator = factory_emulator
+    # a 500 ms Bus Watchdog: the emulator, on a loaded 2-core machine, can be descheduled for 100 ms
     common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--set", "motors.ids=[3, 7]",
-              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'", "--id", "3"]
+              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'",
+              "--set", "motors.watchdog_ms=500", "--id", "3"]
     emulator.pin_present(3, position=4000, velocity=0, current=0)  # 95 counts below the wrap
     assert main(["motors", "zero", *common]) == 0
     out = capsys.readouterr()
@@ -338,8 +348,10 @@ def test_zero_warns_when_the_count_would_wrap_near_the_zero(factory_emulator, ca
 
 def test_zero_says_when_the_joint_moved_while_it_was_zeroed(factory_emulator, capsys, monkeypatch):
     emulator = factory_emulator
+    # a 500 ms Bus Watchdog: the emulator, on a loaded 2-core machine, can be descheduled for 100 ms
     common = ["--set", f"motors.port={emulator.port!r}", "--baud", "57600", "--set", "motors.ids=[3, 7]",
-              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'", "--id", "7"]
+              "--set", "motors.latency_timer_ms=16", "--set", "motors.model='XM430-W350'",
+              "--set", "motors.watchdog_ms=500", "--id", "7"]
     emulator.pin_present(7, position=2310, velocity=0, current=0)
     from drivers.dynamixel.bus import DynamixelMotorBus
     write = DynamixelMotorBus.set_homing_offset

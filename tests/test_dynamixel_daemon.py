@@ -121,6 +121,12 @@ def test_status_carries_the_bus_health_and_dnctl_status_shows_it(emulator, monke
     from daemon.commands import status_result
     from tools.cmd_daemon import _diagnostics_lines
     monkeypatch.setattr("drivers.dynamixel.bus.usb_latency_timer_ms", lambda port: 16)  # the stock FTDI timer
+    # a 2 s packet timeout: every reply comes here, and one the emulator was descheduled for (past the 34 ms
+    # one on a loaded machine) must not count as lost in the figures checked below
+    from drivers.dynamixel import bus as bus_module
+    real = bus_module.make_port_handler
+    monkeypatch.setattr(bus_module, "make_port_handler",
+                        lambda sdk, port, latency_ms, exclusive=True: real(sdk, port, 1000.0, exclusive))
     loop, _, sink = make_loop(emulator)
     with loop:
         loop.run(cycles=3)

@@ -11,11 +11,11 @@ from model.dataset import open_dataset
 
 
 def test_record_mode_on_the_emulated_bus_writes_every_frame(tmp_path):
-    # 34 ms packet timeouts and 10 tolerated errors: on the shared 2-core machine the emulator process can be
-    # descheduled for tens of ms, which a real motor (its own processor) never is.
+    # 34 ms packet timeouts, 10 tolerated errors and a 500 ms Bus Watchdog: on the shared 2-core machine the
+    # emulator process can be descheduled for tens of ms, which a real motor (its own processor) never is.
     run = record_on_emulator(2.0, str(tmp_path), motors="dynamixel",
                              overrides=("motors.latency_timer_ms=16", "motors.max_consecutive_errors=10",
-                                        "motors.reverse=[true]"))
+                                        "motors.reverse=[true]", "motors.watchdog_ms=500"))
     assert run.fault is None
     assert run.frames_planned == 60 and run.frames == 60 and run.dropped == 0
     (path,) = list(tmp_path.iterdir())

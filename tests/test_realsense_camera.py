@@ -152,6 +152,7 @@ def test_reading_does_not_wait_and_a_stalled_camera_is_an_error():
             assert wait_until(stale, 30)
             (error,), frames = answers[-1:], answers[:-1]
             assert isinstance(error, DeviceTimeoutError) and "ms old" in str(error)  # the reason, not a hang
+            assert frames  # reads were answered before the frame grew too old
             # each read answered from the frame it had (the grabber may have published one more before it
             # got stuck), while no wait of the grabber had ended
             assert len({frame.frame_number for frame in frames}) <= 1

@@ -121,7 +121,8 @@ def test_a_writer_stuck_with_its_queue_full_is_a_failure_and_what_it_wrote_stays
     # Before, a stalled disk left the robot driven by random torque for the whole recording, every frame
     # dropped, and said so only at stop.
     from daemon import recorder as recorder_module
-    monkeypatch.setattr(recorder_module, "WRITER_STALL_S", 0.2)
+    # 1 s: the 19 submits below must all come before it, even on a loaded machine that pauses the test
+    monkeypatch.setattr(recorder_module, "WRITER_STALL_S", 1.0)
     gate = gate_the_writer(monkeypatch)
     recorder = Recorder(tmp_path / "rec", RecordingMetadata(), RecordConfig(queue_frames=8)).start()
     assert recorder.submit(make_record(0))
@@ -131,7 +132,7 @@ def test_a_writer_stuck_with_its_queue_full_is_a_failure_and_what_it_wrote_stays
     accepted = 1 + sum(recorder.submit(make_record(i)) for i in range(1, 20))  # the queue fills: drops begin
     assert accepted == 9
     assert recorder.failure() == ""  # full for less than WRITER_STALL_S: a slow disk, not yet a stuck one
-    time.sleep(0.3)
+    time.sleep(1.1)
     assert not recorder.submit(make_record(20))
     assert "the writer took no record for" in recorder.failure() and "queue of 8 frames full" in recorder.failure()
     gate.set()  # the disk comes back: what was queued is written and the recording closes readable

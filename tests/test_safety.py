@@ -95,9 +95,10 @@ def test_without_limits_any_position_passes():
 def test_a_joint_carried_past_the_margin_faults(position, match):
     with pytest.raises(PositionLimitExceeded, match=match):
         SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], position, 0.0, 0.0)
-    # just inside the margin: withheld, not a fault
+    # just inside the margin: the outward torque withheld, not a fault
     inside = np.sign(position) * (np.abs(position) - 0.02)
-    SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter([0.0, 0.0], inside, 0.0, 0.0)
+    outward = np.sign(position) * 0.1
+    np.testing.assert_array_equal(SafetyFilter(TAU, 0.0, 0.5, LIMITS).filter(outward, inside, 0.0, 0.0), [0.0, 0.0])
 
 
 def test_a_fault_from_an_extrapolated_position_says_so_and_only_for_that_joint():

@@ -101,15 +101,23 @@ def test_a_recording_the_disk_has_no_room_for_is_refused_before_it_starts(tmp_pa
     need = recording_bytes(RecordLayout(2, config.perception.size, False), frames)
     monkeypatch.setattr(recording_module.shutil, "disk_usage", lambda path: SimpleNamespace(free=need + spare))
     started = []
-    monkeypatch.setattr(recording_module, "dataset_path", lambda *args: started.append(args) or tmp_path / "x")
+
+    class Named(Exception):
+        """The factory went on to name the recording: the room check let it through."""
+
+    def named(*args):
+        started.append(args)
+        raise Named
+
+    monkeypatch.setattr(recording_module, "dataset_path", named)
     if spare < 0:
         with pytest.raises(OSError) as refused:
             factory(**parts).create(0.5, str(tmp_path))
         assert refused.value.errno == errno.ENOSPC and not started
         assert f"0.5 minutes take {need / 1e9:.2f} GB ({frames} frames of" in str(refused.value)
         assert need > frames * RecordLayout(2, config.perception.size, False).record_bytes  # and its other files
-    else:  # exactly enough: it goes on to name the recording (and fails later on the stub loop)
-        with pytest.raises(AttributeError):
+    else:  # exactly enough: it goes on to name the recording
+        with pytest.raises(Named):
             factory(**parts).create(0.5, str(tmp_path))
         assert started
 

@@ -148,7 +148,7 @@ def test_set_pose_puts_each_scene_in_the_described_state():
     assert np.linalg.norm(points[-1] - points[0]) < 0.7 * string.params.length_m  # an arc, not a line
     string.set_pose(arm=0.0, settle=1.0)
     assert np.abs(string.string_points()[:, 0]).max() < 0.01  # hangs straight down after settling
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="'angle'"):  # the rod's key: the string has none of that name
         string.set_pose(angle=1.0)
 
 
