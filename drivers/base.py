@@ -190,8 +190,8 @@ class MotorBus(Device):
     def zero_offset_rad(self) -> tuple[float, ...]:
         """(M,) rad, where each actuator's own setting puts its zero (a Dynamixel's Homing Offset: Present
         Position = encoder + offset), known once connected. The positions read are measured from it, so a
-        recording and a model keep it: re-zeroing the motors shifts every position a model was trained on
-        (model.loading.HardwareSpec.zero_offset_rad). Default: zeros (fake, sim: their zero is fixed)."""
+        recording and a model keep it, and the daemon warns of a model whose motors were zeroed elsewhere
+        since (drivers.config.zeros_warning). Default: zeros (fake, sim: their zero is fixed)."""
         return (0.0,) * self.num_actuators
 
     def read(self) -> JointState:

@@ -218,7 +218,7 @@ def run_info(args) -> int:
              + describe_steps(metadata.steps),
              f"actuators   M = {metadata.num_actuators}, tau_max = {list(metadata.tau_max)} Nm"
              + (f", reverse = {describe_reverse(metadata.reverse)}" if metadata.reverse else "")
-             + (f", zeros {describe_zeros(metadata.zero_offset_rad)}" if metadata.zero_offset_rad else ""),
+             + (f", zeros = {describe_zeros(metadata.zero_offset_rad)}" if metadata.zero_offset_rad else ""),
              f"input       {metadata.channels} channels ({'with' if metadata.use_depth else 'no'} depth), "
              f"{metadata.image_size}x{metadata.image_size}, {metadata.feature_size} features",
              f"loss        MSE vs 1 - tanh({metadata.beta:g} DT(target))",
