@@ -459,7 +459,9 @@ def test_a_connect_that_fails_half_way_still_turns_torque_off(emulator):
 
 
 def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
-    with make_bus(emulator, max_consecutive_errors=3, watchdog_ms=0) as bus:  # the pauses must not trip one
+    # a 100 ms latency term (a 202 ms packet timeout): motor 1 stays live even when the emulator process is
+    # descheduled for tens of ms on a loaded machine; the pauses must not trip a watchdog
+    with make_bus(emulator, max_consecutive_errors=3, watchdog_ms=0, latency_timer_ms=100) as bus:
         bus.activate()
         assert not bus.read().held
         bus.write([0.1, 0.1])
@@ -485,7 +487,9 @@ def test_a_silent_motor_becomes_a_fault_naming_it_after_the_tolerance(emulator):
 
 
 def test_corrupt_and_late_replies_within_the_tolerance_are_survived(emulator):
-    with make_bus(emulator, watchdog_ms=500) as bus:  # this test pauses the "loop" for 0.1 s
+    # a 100 ms latency term (a 202 ms packet timeout), so that only the injected late reply is late on a loaded
+    # machine; a 1 s watchdog: this test pauses the "loop" for 0.4 s
+    with make_bus(emulator, watchdog_ms=1000, latency_timer_ms=100) as bus:
         bus.activate()
         emulator.inject(1, Fault("corrupt_crc", count=2))
         for _ in range(2):
@@ -494,10 +498,10 @@ def test_corrupt_and_late_replies_within_the_tolerance_are_survived(emulator):
         bus.read()
         assert bus.health.stale == (False, False) and bus.health.total_errors[0] >= 2
         assert "corrupt" in bus.health.last_error[0] or bus.health.total_errors[0] > 2
-        emulator.inject(2, Fault("late_reply", count=1, delay_s=0.08))  # past the 34 ms packet timeout
+        emulator.inject(2, Fault("late_reply", count=1, delay_s=0.3))  # past the 202 ms packet timeout
         bus.read()
         assert bus.health.stale[1]
-        time.sleep(0.1)
+        time.sleep(0.4)
         bus.read()
         assert bus.health.stale == (False, False)
         assert emulator.snapshot(1).torque_enabled
