@@ -186,7 +186,8 @@ class Commands:
         refusal = private_tmp_refusal(Path(args.path).absolute())
         if refusal:
             raise ProtocolError(ErrorCode.IO_ERROR, refusal)
-        loaded = load_model(args.path, expect=hardware_spec(self._loop, self._config))
+        spec = hardware_spec(self._loop, self._config)  # the devices read once: the check and the zeros' warning
+        loaded = load_model(args.path, expect=spec)
         meta = loaded.metadata
         if meta.perception != self._config.perception:
             differ = [f"{name} {getattr(meta.perception, name)!r} (daemon: {getattr(self._config.perception, name)!r})"
@@ -201,7 +202,7 @@ class Commands:
                          zero_offset_rad=meta.zero_offset_rad)
         held_out = meta.metrics
         beats_copy = None if held_out is None else bool(held_out.chamfer < held_out.copy_chamfer)
-        warnings = self._zeros_warnings(args.path, meta.zero_offset_rad)
+        warnings = _zeros_warnings(args.path, meta.zero_offset_rad, spec.zero_offset_rad)
         if beats_copy is False:  # loaded all the same: the user asked for it, and may want to see it fail
             # said while it stays loaded too (status, watch): set-target starts control with it
             warnings += (f"the loaded model predicts its held-out images worse than copying the current image "
@@ -213,19 +214,6 @@ class Commands:
         self._call(lambda: self._loop.load_policy(policy, info, warnings))
         return {**dataclasses.asdict(info), "perception_matches": meta.perception == self._config.perception,
                 "beats_copy": beats_copy, "warnings": list(warnings)}
-
-    def _zeros_warnings(self, path: str, trained: tuple[float, ...]) -> tuple[str, ...]:
-        """A model trained with the motors zeroed elsewhere is loaded with a warning (drivers.config.
-        zeros_warning); motors not connected (a daemon in FAULT) say nothing yet: control start checks."""
-        try:
-            now = tuple(self._loop.motors.zero_offset_rad)
-        except DeviceError:
-            return ()
-        if zeros_agree(trained, now):
-            return ()
-        warning = zeros_warning("the loaded model", trained, now)
-        log.warning("model %s: %s", path, warning)
-        return (warning,)
 
     def reset_fault(self, args) -> dict:
         return {"mode": self._call(self._loop.reset_fault).value}
@@ -242,6 +230,15 @@ def _version() -> str:
     except PackageNotFoundError:  # not installed (a bare checkout)
         return "unknown"
 
+
+def _zeros_warnings(path: str, trained: tuple[float, ...], now: tuple[float, ...]) -> tuple[str, ...]:
+    """A model trained with the motors zeroed elsewhere is loaded with a warning (drivers.config.zeros_warning);
+    motors not connected (a daemon in FAULT: ``now`` empty) say nothing yet: control start checks them."""
+    if zeros_agree(trained, now):
+        return ()
+    warning = zeros_warning("the loaded model", trained, now)
+    log.warning("model %s: %s", path, warning)
+    return (warning,)
 
 def error_codes():
     """(exception type, code) pairs, first match wins: how a handler's exception becomes an error reply.
